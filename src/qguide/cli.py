@@ -1,0 +1,291 @@
+"""The ``qguide`` command line.
+
+User errors (bad files, parameters, configurations) print one line ``qguide: error: ...`` on
+stderr and exit with status 2; ``--debug`` shows the traceback instead.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+from qguide import __version__
+from qguide.errors import ConfigError, QGuideError
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"size must be WxH, e.g. 320x192, got {text!r}") from None
+    if w < 16 or h < 16:
+        raise argparse.ArgumentTypeError(f"size must be at least 16x16, got {text!r}")
+    return w, h
+
+
+def _budget(text: str):
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"budget must be a count or a fraction, got {text!r}") from None
+    if v >= 1 and v.is_integer():
+        return int(v)
+    return v
+
+
+# ---- synth --------------------------------------------------------------------------------
+def cmd_synth(args) -> int:
+    from qguide.data.synthetic import write_synthetic_dataset
+
+    w, h = args.size
+    counts = write_synthetic_dataset(args.out, args.frames, w, h, seed=args.seed, progress=not args.quiet)
+    print(f"wrote {sum(counts.values())} frames to {args.out}: " + ", ".join(f"{k} {v}" for k, v in counts.items()))
+    return 0
+
+
+# ---- qmaps --------------------------------------------------------------------------------
+def cmd_qmaps(args) -> int:
+    from qguide._io import write_json_atomic
+    from qguide.data import SPLITS, load_reference_split
+    from qguide.metrics import get_metric
+    from qguide.parallel import map_frames
+    from qguide.patterns import resolve_budget
+    from qguide.pipeline import _qmap_job
+    from qguide.predictors import create_predictor
+    from qguide.qmaps import compute_qmap
+    from qguide.seeding import derive_rng
+    from qguide.store import FrameStore
+
+    get_metric(args.metric)
+    splits = SPLITS if args.split == "all" else [args.split]
+    dsets = {s: load_reference_split(args.data, s, depth_scale=args.depth_scale) for s in splits}
+    shape = dsets[splits[0]][0].shape
+    budget = resolve_budget(args.budget, shape)
+    opts = {"checkpoint": args.checkpoint} if args.checkpoint else {}
+    pred = create_predictor(args.predictor, **opts)  # validates the name before any work
+    params = {"predictor": args.predictor, "checkpoint": args.checkpoint, "budget": budget,
+              "budget_arg": args.budget, "J": args.iterations, "metric": args.metric,
+              "depth_threshold": args.depth_threshold, "seed": args.seed, "region": args.region,
+              "data": str(Path(args.data).resolve()), "frame_shape": list(shape)}
+    out = Path(args.out)
+    cfg_path = out / "qmaps.json"
+    if cfg_path.is_file():
+        from qguide._io import read_json
+
+        old = read_json(cfg_path)
+        if old != params:
+            raise ConfigError(f"{cfg_path}: Q maps there were made with other parameters; use another --out")
+    write_json_atomic(cfg_path, params)
+    store = FrameStore(out, "q")
+    t = time.time()
+    if args.checkpoint:
+        for s, ds in dsets.items():
+            for i, name in enumerate(ds.names):
+                if store.has(s, name):
+                    continue
+                f = ds[i]
+                q = compute_qmap(pred, f.rgb, f.depth, budget, args.iterations, args.metric, args.depth_threshold,
+                                 rng=derive_rng(args.seed, "qmap", name), region=args.region)
+                store.save(s, name, q)
+    else:
+        jobs = [(str(args.data), s, i, args.depth_scale, args.predictor, budget, args.iterations, args.metric,
+                 args.depth_threshold, args.region, args.seed, str(out))
+                for s, ds in dsets.items() for i, name in enumerate(ds.names) if not store.has(s, name)]
+        map_frames(_qmap_job, jobs, workers=args.workers, desc="Q maps", progress=not args.quiet)
+    n = sum(len(d) for d in dsets.values())
+    print(f"Q maps of {n} frames (B={budget}, J={args.iterations}, {args.metric}) in {out} [{time.time() - t:.1f} s]")
+    return 0
+
+
+# ---- toy1d --------------------------------------------------------------------------------
+def cmd_toy1d(args) -> int:
+    from qguide.toy1d import plot_toy, run_toy
+
+    r = run_toy(budget=args.budget, J=args.iterations, sigma=args.sigma, rng=args.seed)
+    print(f"random patterns: mean RMSE {r.random_rmse:.3f}")
+    print(f"Q-guided pattern: RMSE {r.adaptive_rmse:.3f}  ({r.random_rmse / r.adaptive_rmse:.1f}x lower)")
+    print("paper (Fig. 2): 0.392 vs 0.075")
+    if args.out:
+        plot_toy(r, args.out)
+        print(f"figure: {args.out}")
+    return 0
+
+
+# ---- run / status / evaluate / demo ----------------------------------------------------------
+def _rundir_for(cfg, out) -> Path:
+    return Path(out) if out else Path("runs") / cfg["run.name"]
+
+
+def _print_table(rundir: Path) -> None:
+    from qguide._io import read_json
+    from qguide.evaluate import table_markdown
+
+    table = read_json(rundir / "evaluate" / "table1.json")
+    print()
+    print(table_markdown(table))
+
+
+def cmd_run(args) -> int:
+    from qguide.config import load_config
+    from qguide.pipeline import run_pipeline
+
+    cfg = load_config(args.config, args.set)
+    rundir = _rundir_for(cfg, args.out)
+    t = time.time()
+    run_pipeline(rundir, cfg, stages=args.stage or None, progress=not args.quiet, force=args.force)
+    if (rundir / "evaluate" / "table1.json").is_file() and not args.stage:
+        _print_table(rundir)
+    print(f"run folder: {rundir}  ({time.time() - t:.0f} s)")
+    if (rundir / "report.html").is_file():
+        print(f"report: {rundir / 'report.html'}")
+    return 0
+
+
+def _stored_config(rundir: Path) -> dict:
+    from qguide.config import load_config
+
+    p = Path(rundir) / "config.toml"
+    if not p.is_file():
+        raise ConfigError(f"{rundir}: not a run folder (no config.toml)")
+    return load_config(p)
+
+
+def cmd_status(args) -> int:
+    from qguide.pipeline import Run
+
+    run = Run(Path(args.rundir), _stored_config(args.rundir))
+    width = max(len(s) for s, _, _ in run.status())
+    for name, state, el in run.status():
+        print(f"{name:<{width}}  {state:<30} {el:8.1f} s")
+    return 0
+
+
+def cmd_evaluate(args) -> int:
+    from qguide.pipeline import run_pipeline
+
+    cfg = _stored_config(args.rundir)
+    run_pipeline(args.rundir, cfg, stages=["evaluate", "report"], progress=not args.quiet, force=True)
+    _print_table(Path(args.rundir))
+    print(f"report: {Path(args.rundir) / 'report.html'}")
+    return 0
+
+
+def cmd_demo(args) -> int:
+    from qguide.config import load_config
+    from qguide.pipeline import run_pipeline
+
+    cfg = load_config(preset="quick", overrides=args.set)
+    rundir = Path(args.out)
+    t = time.time()
+    print(f"qguide demo: synthetic urban frames -> the 'quick' preset -> {rundir / 'report.html'}")
+    run_pipeline(rundir, cfg, progress=not args.quiet)
+    _print_table(rundir)
+    print(f"report: {rundir / 'report.html'}   table: {rundir / 'table1.json'}   ({time.time() - t:.0f} s)")
+    return 0
+
+
+def cmd_presets(args) -> int:
+    from qguide.config import list_presets, preset_text
+
+    for p in list_presets():
+        first = preset_text(p).splitlines()[0].lstrip("# ").strip()
+        print(f"{p:<10} {first}")
+    return 0
+
+
+# ---- parser -----------------------------------------------------------------------------------
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="qguide", description="RGB-guided adaptive depth sampling (Q maps, RGB2Q, "
+                                "Gaussian sampling) after Tcenov & Gilboa, CVPR 2022.")
+    p.add_argument("--version", action="version", version=f"qguide {__version__}")
+    p.add_argument("--debug", action="store_true", help="show tracebacks of errors")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+
+    s = sub.add_parser("synth", help="write synthetic urban RGB-D frames in the reference layout")
+    s.add_argument("--out", required=True, help="output folder (DIR/{train,validation,test}/{RGB,GT})")
+    s.add_argument("--frames", type=int, default=40, help="number of frames (70/15/15%% split)")
+    s.add_argument("--size", type=_size, default=(320, 192), help="WxH (default 320x192)")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--quiet", action="store_true")
+    s.set_defaults(func=cmd_synth)
+
+    s = sub.add_parser("qmaps", help="compute Q maps (Algorithm 1) for a dataset folder")
+    s.add_argument("--data", required=True, help="dataset in the reference layout")
+    s.add_argument("--out", required=True, help="output folder: OUT/<split>/<name>.npz (array q) + qmaps.json")
+    s.add_argument("--predictor", default="linear", help="predictor name (linear, nearest, fusionnet, ...)")
+    s.add_argument("--checkpoint", default=None, help="checkpoint of a learned predictor")
+    s.add_argument("--budget", type=_budget, default=0.01, help="samples: a count or a fraction of the frame")
+    s.add_argument("--iterations", "-J", type=int, default=100, help="random patterns per frame (J)")
+    s.add_argument("--metric", default="rmse", help="error measure (rmse, rel, mad, ...)")
+    s.add_argument("--depth-threshold", type=float, default=100.0, help="DT in metres")
+    s.add_argument("--depth-scale", type=float, default=256.0, help="stored depth value per metre")
+    s.add_argument("--split", default="all", choices=["all", "train", "validation", "test"])
+    s.add_argument("--region", default="valid", choices=["valid", "frame"], help="where random patterns are drawn")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--workers", type=int, default=0, help="worker processes (0 = all cores)")
+    s.add_argument("--quiet", action="store_true")
+    s.set_defaults(func=cmd_qmaps)
+
+    s = sub.add_parser("toy1d", help="the paper's 1-D toy example (Fig. 2)")
+    s.add_argument("--out", default=None, help="write the four-panel figure here (PNG)")
+    s.add_argument("--budget", type=int, default=15)
+    s.add_argument("--iterations", "-J", type=int, default=200)
+    s.add_argument("--sigma", type=float, default=6.0)
+    s.add_argument("--seed", type=int, default=0)
+    s.set_defaults(func=cmd_toy1d)
+
+    s = sub.add_parser("run", help="run or resume the whole pipeline from a configuration")
+    s.add_argument("config", help="a TOML configuration file or a preset name (qguide presets)")
+    s.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a configuration key")
+    s.add_argument("--out", default=None, help="run folder (default runs/<run.name>)")
+    s.add_argument("--stage", action="append", default=[], help="run only this stage (repeatable)")
+    s.add_argument("--force", action="store_true", help="redo the selected stages even if up to date")
+    s.add_argument("--quiet", action="store_true")
+    s.set_defaults(func=cmd_run)
+
+    s = sub.add_parser("status", help="which stages of a run are done")
+    s.add_argument("rundir")
+    s.set_defaults(func=cmd_status)
+
+    s = sub.add_parser("evaluate", help="recompute the evaluation and report from stored artifacts")
+    s.add_argument("rundir")
+    s.add_argument("--quiet", action="store_true")
+    s.set_defaults(func=cmd_evaluate)
+
+    s = sub.add_parser("demo", help="synthetic data -> quick preset -> report (the README's main command)")
+    s.add_argument("--out", default="runs/demo")
+    s.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    s.add_argument("--quiet", action="store_true")
+    s.set_defaults(func=cmd_demo)
+
+    s = sub.add_parser("presets", help="list the shipped presets")
+    s.set_defaults(func=cmd_presets)
+
+    for mod in ("qguide.cli_data", "qguide.cli_train"):
+        __import__(mod, fromlist=["register"]).register(sub)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    debug = "--debug" in argv or os.environ.get("QGUIDE_DEBUG") == "1"
+    try:
+        parser = build_parser()
+        args = parser.parse_args(argv)
+        return int(args.func(args) or 0)
+    except QGuideError as exc:
+        if debug:
+            raise
+        print(f"qguide: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("qguide: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

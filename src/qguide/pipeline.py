@@ -1,0 +1,618 @@
+"""The paper end to end as named, resumable stages (paper Steps 1-5 plus baselines and evaluation).
+
+Stages, in order (each one's outputs live in ``RUNDIR/<stage>/`` with a ``stage.json``):
+
+========================  ===============================================================
+``data``                  the dataset in the reference layout (synthesised or imported)
+``recon_random``          Step 1: train DepthReconRand on uniformly random patterns
+``qmaps``                 Step 2: true Q maps on every split (Algorithm 1)
+``rgb2q``                 Step 3: train RGB2Q on (RGB, Q) pairs of the training split
+``qhat``                  Step 3: predict Q-hat for every split
+``patterns_fixed``        grid and SLIC-superpixel patterns for every frame
+``sigma``                 choose sigma of Gaussian sampling on the validation split
+``patterns_importance``   Step 4: importance (Q-hat) and oracle (Q) patterns, coarse grid
+``recon_grid``            DepthReconGrid   (baseline network)
+``recon_superpixel``      DepthReconSP     (baseline network)
+``recon_importance``      Step 5: DepthReconQ
+``recon_oracle``          optional network trained on oracle patterns
+``evaluate``              the paper's protocol (Sec. 5): Table 1, per-frame CSV, figures
+``report``                the self-contained HTML report
+========================  ===============================================================
+
+A stage is skipped when its ``stage.json`` says it finished with the same *fingerprint*: a
+hash of the configuration keys it reads and of its upstream stages' fingerprints. Changing one
+parameter therefore reruns exactly the stages that depend on it. Within a stage, per-frame
+outputs already written under the same fingerprint are kept, so an interrupted stage resumes.
+"""
+
+from __future__ import annotations
+
+import inspect
+import math
+import platform
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+from qguide import __version__
+from qguide._io import read_json, write_json_atomic, write_text_atomic
+from qguide.config import to_toml
+from qguide.data.datasets import SPLITS, FrameDataset, load_reference_split
+from qguide.data.frame import valid_mask
+from qguide.errors import ConfigError, DataError
+from qguide.patterns import gaussian_sampling, grid_pattern, resolve_budget, superpixel_pattern
+from qguide.seeding import derive_rng
+from qguide.store import FrameStore, PatternStore, StageManifest, fingerprint
+
+LEARNED = ("fusionnet", "unet", "penet")
+
+
+@dataclass(frozen=True)
+class Stage:
+    name: str
+    deps: tuple[str, ...]
+    keys: tuple[str, ...]  # configuration keys (or "section." prefixes) the stage reads
+    doc: str
+
+
+PRED_TRAIN_KEYS = ("predictor.name", "predictor.size", "predictor.epochs", "predictor.batch_size",
+                   "predictor.lr", "predictor.patience", "sampling.budget", "sampling.depth_threshold",
+                   "sampling.metric", "run.seed")
+
+STAGES: tuple[Stage, ...] = (
+    Stage("data", (), ("data.", "run.seed"), "dataset in the reference layout"),
+    Stage("recon_random", ("data",), PRED_TRAIN_KEYS, "Step 1: DepthReconRand"),
+    Stage("qmaps", ("recon_random",), ("sampling.J", "sampling.qmap_region"), "Step 2: true Q maps"),
+    Stage("rgb2q", ("qmaps",), ("rgb2q.",), "Step 3: train RGB2Q"),
+    Stage("qhat", ("rgb2q",), (), "Step 3: predict Q-hat"),
+    Stage("patterns_fixed", ("data",), ("sampling.budget", "sampling.compactness"), "grid + superpixel patterns"),
+    Stage("sigma", ("qhat", "recon_random"), ("sampling.sigma", "sampling.sigma_grid", "sampling.grid_fraction",
+                                              "sampling.border"), "choose sigma on validation"),
+    Stage("patterns_importance", ("sigma", "qmaps"), (), "Step 4: Gaussian sampling + coarse grid"),
+    Stage("recon_grid", ("patterns_fixed", "recon_random"), ("predictor.init_from_rand",), "DepthReconGrid"),
+    Stage("recon_superpixel", ("patterns_fixed", "recon_random"), ("predictor.init_from_rand",), "DepthReconSP"),
+    Stage("recon_importance", ("patterns_importance", "recon_random"), ("predictor.init_from_rand",),
+          "Step 5: DepthReconQ"),
+    Stage("recon_oracle", ("patterns_importance", "recon_random"), ("predictor.init_from_rand",
+                                                                    "predictor.train_oracle"), "oracle network"),
+    Stage("evaluate", ("recon_grid", "recon_superpixel", "recon_importance", "recon_oracle", "patterns_fixed"),
+          ("evaluation.random_patterns", "evaluation.bootstrap"), "paper's protocol: Table 1"),
+    Stage("report", ("evaluate",), ("evaluation.figures", "run.name"), "HTML report"),
+)
+STAGE_NAMES = tuple(s.name for s in STAGES)
+_BY_NAME = {s.name: s for s in STAGES}
+
+
+def stage_config(cfg: dict, stage: Stage) -> dict:
+    return {k: v for k, v in cfg.items() if any(k == p or (p.endswith(".") and k.startswith(p)) for p in stage.keys)}
+
+
+def fingerprints(cfg: dict) -> dict[str, str]:
+    """Fingerprint of every stage: its own keys plus its upstream stages' fingerprints."""
+    fps: dict[str, str] = {}
+    for st in STAGES:
+        fps[st.name] = fingerprint({"stage": st.name, "config": stage_config(cfg, st),
+                                    "deps": [fps[d] for d in st.deps]})
+    return fps
+
+
+@dataclass
+class Run:
+    """A run folder and its configuration."""
+
+    rundir: Path
+    cfg: dict
+    progress: bool = True
+    log: Callable[[str], None] = print
+    _data: dict[str, FrameDataset] = field(default_factory=dict)
+
+    def __post_init__(self):
+        self.rundir = Path(self.rundir)
+        self.fps = fingerprints(self.cfg)
+
+    # ---- paths and shared objects -------------------------------------------------------
+    def dir(self, stage: str) -> Path:
+        return self.rundir / stage
+
+    @property
+    def seed(self) -> int:
+        return int(self.cfg["run.seed"])
+
+    @property
+    def learned(self) -> bool:
+        return self.cfg["predictor.name"].lower() in LEARNED
+
+    @property
+    def dt(self) -> float:
+        return float(self.cfg["sampling.depth_threshold"])
+
+    def data_root(self) -> Path:
+        info = read_json(self.dir("data") / "stage.json").get("info", {})
+        return Path(info.get("root", self.dir("data")))
+
+    def split(self, split: str) -> FrameDataset:
+        if split not in self._data:
+            scale = float(self.cfg["data.depth_scale"]) if self.cfg["data.source"] == "reference" else 256.0
+            self._data[split] = load_reference_split(self.data_root(), split, depth_scale=scale)
+        return self._data[split]
+
+    def frame_shape(self) -> tuple[int, int]:
+        return self.split("train")[0].shape
+
+    def budget(self) -> int:
+        return resolve_budget(self.cfg["sampling.budget"], self.frame_shape())
+
+    def qmaps(self) -> FrameStore:
+        return FrameStore(self.dir("qmaps"), "q")
+
+    def qhats(self) -> FrameStore:
+        return FrameStore(self.dir("qhat"), "qhat")
+
+    def patterns(self, kind: str) -> PatternStore:
+        sub = "patterns_fixed" if kind in ("grid", "superpixel") else "patterns_importance"
+        return PatternStore(self.dir(sub) / kind)
+
+    def sigma(self) -> float:
+        return float(read_json(self.dir("sigma") / "sigma.json")["sigma"])
+
+    def predictor_for(self, kind: str):
+        """The reconstruction network trained on pattern type ``kind`` (or P itself if untrained)."""
+        from qguide.predictors import create_predictor
+
+        name = self.cfg["predictor.name"]
+        if not self.learned:
+            return create_predictor(name)
+        stage = {"random": "recon_random", "random_valid": "recon_random", "grid": "recon_grid",
+                 "superpixel": "recon_superpixel", "importance": "recon_importance",
+                 "oracle": "recon_oracle" if self.cfg["predictor.train_oracle"] else "recon_importance"}[kind]
+        return create_predictor(name, checkpoint=self.dir(stage) / "best.safetensors",
+                                device=self.cfg["run.device"], batch_size=self.cfg["predictor.qmap_batch"])
+
+    # ---- status ---------------------------------------------------------------------------
+    def status(self) -> list[tuple[str, str, float]]:
+        out = []
+        for st in STAGES:
+            m = StageManifest(self.dir(st.name)).read()
+            if m is None:
+                state = "pending"
+            elif m.get("fingerprint") != self.fps[st.name]:
+                state = "stale (configuration changed)"
+            else:
+                state = m.get("status", "?")
+            out.append((st.name, state, float((m or {}).get("elapsed", 0.0))))
+        return out
+
+
+# ---------------------------------------------------------------------------------------------
+# stage implementations
+
+
+def _stage_data(run: Run) -> dict:
+    cfg = run.cfg
+    out = run.dir("data")
+    src = cfg["data.source"]
+    if src == "synthetic":
+        from qguide.data.synthetic import write_synthetic_dataset
+
+        counts = write_synthetic_dataset(out, cfg["data.frames"], cfg["data.width"], cfg["data.height"],
+                                         seed=run.seed, progress=run.progress)
+        return {"root": str(out), "counts": counts}
+    if src == "reference" and not cfg["data.resize"] and not cfg["data.max_frames"]:
+        root = Path(cfg["data.root"])
+        counts = {s: len(load_reference_split(root, s, depth_scale=float(cfg["data.depth_scale"]))) for s in SPLITS}
+        return {"root": str(root.resolve()), "counts": counts}
+    from qguide.data.convert import convert_dataset
+
+    if src == "reference":
+        dsets = {s: load_reference_split(cfg["data.root"], s, depth_scale=float(cfg["data.depth_scale"]))
+                 for s in SPLITS}
+    else:
+        from qguide.data.formats import open_dataset
+
+        dsets = open_dataset(src, cfg["data.root"])
+    caps = cfg["data.max_frames"]
+    for i, s in enumerate(SPLITS):
+        if s not in dsets:
+            raise DataError(f"{cfg['data.root']}: format {src!r} gives no {s!r} split")
+        if caps and i < len(caps) and caps[i] and len(dsets[s]) > caps[i]:
+            dsets[s] = _evenly(dsets[s], int(caps[i]))
+    if cfg["data.resize"]:
+        w, h = cfg["data.resize"]
+        dsets = {s: ResizedFrames(d, (w, h)) for s, d in dsets.items()}
+    counts = convert_dataset(dsets, out, progress=run.progress)
+    return {"root": str(out), "counts": counts}
+
+
+def _evenly(ds, n):
+    idx = np.linspace(0, len(ds) - 1, n).round().astype(int)
+    return [ds[int(i)] for i in idx] if not hasattr(ds, "files") else FrameDataset(
+        [ds.files[int(i)] for i in idx], ds.depth_scale, ds.invalid_values, ds.description)
+
+
+class ResizedFrames(Sequence):
+    """A lazy view of frames resized to (W, H): RGB by area averaging, depth by nearest sample."""
+
+    def __init__(self, frames, size):
+        self.frames, self.size = frames, tuple(size)
+
+    def __len__(self):
+        return len(self.frames)
+
+    def __getitem__(self, i):
+        from PIL import Image
+
+        from qguide.data.frame import Frame
+
+        f = self.frames[i]
+        w, h = self.size
+        rgb = np.asarray(Image.fromarray(f.rgb).resize((w, h), Image.BOX))
+        H, W = f.shape
+        rows = np.minimum((np.arange(h) + 0.5) * H / h, H - 1).astype(int)
+        cols = np.minimum((np.arange(w) + 0.5) * W / w, W - 1).astype(int)
+        depth = np.ascontiguousarray(f.depth[np.ix_(rows, cols)])
+        return Frame(rgb=np.ascontiguousarray(rgb, dtype=np.uint8), depth=depth.astype(np.float32), name=f.name)
+
+
+def _train_cfg(run: Run, section: str):
+    from qguide.training import TrainConfig
+
+    c = run.cfg
+    kw = dict(epochs=c[f"{section}.epochs"], batch_size=c[f"{section}.batch_size"], lr=c[f"{section}.lr"],
+              patience=c[f"{section}.patience"], seed=run.seed, device=c["run.device"], progress=run.progress)
+    names = {f.name for f in __import__("dataclasses").fields(TrainConfig)}
+    return TrainConfig(**{k: v for k, v in kw.items() if k in names})
+
+
+def _train_recon_stage(run: Run, pattern: str) -> dict:
+    if not run.learned:
+        return {"trained": False, "note": f"{run.cfg['predictor.name']} needs no training"}
+    from qguide.training import train_recon
+
+    c = run.cfg
+    out = run.dir(f"recon_{pattern}" if pattern != "random" else "recon_random")
+    fixed = None
+    if pattern != "random":
+        store = run.patterns(pattern)
+        shape = run.frame_shape()
+        # patterns are stored per split; training and validation frames have distinct names
+        def fixed(name, _store=store, _shape=shape):
+            for sp in ("train", "validation", "test"):
+                if _store.has(sp, name):
+                    return _store.load_mask(sp, name, _shape)
+            raise DataError(f"{_store.root}: no {pattern} pattern for frame {name}")
+    kwargs = dict(model_name=c["predictor.name"], model_kwargs={"size": c["predictor.size"]},
+                  train_frames=run.split("train"), val_frames=run.split("validation"), pattern=pattern,
+                  budget=run.budget(), metric=c["sampling.metric"], depth_threshold=run.dt,
+                  cfg=_train_cfg(run, "predictor"), out_dir=out, fixed_patterns=fixed)
+    if pattern != "random" and c["predictor.init_from_rand"]:
+        if "init_checkpoint" in inspect.signature(train_recon).parameters:
+            kwargs["init_checkpoint"] = run.dir("recon_random") / "best.safetensors"
+    t = time.time()
+    best = train_recon(**kwargs)
+    return {"trained": True, "checkpoint": str(best), "seconds": time.time() - t}
+
+
+def _qmap_job(args):
+    """One frame's Q map in a worker process (non-learned predictors)."""
+    (root, split, i, scale, pname, budget, J, metric, dt, region, seed, out_root) = args
+    from qguide.predictors import create_predictor
+    from qguide.qmaps import compute_qmap
+
+    ds = load_reference_split(root, split, depth_scale=scale)
+    f = ds[i]
+    store = FrameStore(out_root, "q")
+    if store.has(split, f.name):
+        return f.name
+    q = compute_qmap(create_predictor(pname), f.rgb, f.depth, budget, J, metric, dt,
+                     rng=derive_rng(seed, "qmap", f.name), region=region)
+    store.save(split, f.name, q)
+    return f.name
+
+
+def _stage_qmaps(run: Run) -> dict:
+    from qguide.parallel import map_frames
+    from qguide.qmaps import compute_qmap
+
+    c = run.cfg
+    store = run.qmaps()
+    budget = run.budget()
+    t = time.time()
+    n = 0
+    if not run.learned:
+        scale = 256.0 if c["data.source"] != "reference" else float(c["data.depth_scale"])
+        jobs = []
+        for sp in SPLITS:
+            ds = run.split(sp)
+            for i, name in enumerate(ds.names):
+                if not store.has(sp, name):
+                    jobs.append((str(run.data_root()), sp, i, scale, c["predictor.name"], budget, c["sampling.J"],
+                                 c["sampling.metric"], run.dt, c["sampling.qmap_region"], run.seed, str(store.root)))
+        map_frames(_qmap_job, jobs, workers=c["run.workers"], desc="Q maps", progress=run.progress)
+        n = len(jobs)
+    else:
+        from tqdm.auto import tqdm
+
+        pred = run.predictor_for("random")
+        for sp in SPLITS:
+            ds = run.split(sp)
+            for i in tqdm(range(len(ds)), desc=f"Q maps [{sp}]", disable=not run.progress, leave=False):
+                name = ds.names[i]
+                if store.has(sp, name):
+                    continue
+                f = ds[i]
+                q = compute_qmap(pred, f.rgb, f.depth, budget, c["sampling.J"], c["sampling.metric"], run.dt,
+                                 rng=derive_rng(run.seed, "qmap", f.name), batch_size=c["predictor.qmap_batch"],
+                                 region=c["sampling.qmap_region"])
+                store.save(sp, name, q)
+                n += 1
+    return {"computed": n, "seconds": time.time() - t, "budget": budget}
+
+
+def _stage_rgb2q(run: Run) -> dict:
+    from qguide.training import train_rgb2q
+
+    c = run.cfg
+    store = run.qmaps()
+
+    def qmap(name, _store=store):
+        for sp in SPLITS:
+            if _store.has(sp, name):
+                return _store.load(sp, name)
+        raise DataError(f"{_store.root}: no Q map for frame {name}")
+
+    t = time.time()
+    best = train_rgb2q(c["rgb2q.name"], {"size": c["rgb2q.size"]}, run.split("train"), run.split("validation"),
+                       qmap, _train_cfg(run, "rgb2q"), run.dir("rgb2q"), power=c["rgb2q.power"],
+                       adversarial=c["rgb2q.adversarial"], depth_threshold=run.dt)
+    return {"checkpoint": str(best), "seconds": time.time() - t}
+
+
+def _stage_qhat(run: Run) -> dict:
+    from qguide.rgb2q import load_rgb2q
+    from qguide.rgb2q.fidelity import qfidelity
+
+    model = load_rgb2q(run.dir("rgb2q") / "best.safetensors", device=run.cfg["run.device"])
+    store, qstore = run.qhats(), run.qmaps()
+    fid = {}
+    for sp in SPLITS:
+        ds = run.split(sp)
+        rows = []
+        for i, name in enumerate(ds.names):
+            f = ds[i]
+            if store.has(sp, name):
+                qh = store.load(sp, name, f.shape)
+            else:
+                qh = model.predict_q(f.rgb[None])[0]
+                store.save(sp, name, qh.astype(np.float32))
+            q = qstore.load(sp, name, f.shape)
+            r = qfidelity(qh, q, valid_mask(f.depth, run.dt))
+            rows.append({"frame": name, **r})
+        fid[sp] = rows
+    write_json_atomic(run.dir("qhat") / "fidelity.json", fid)
+    return {sp: {"pearson": float(np.nanmean([r["pearson"] for r in rows])),
+                 "spearman": float(np.nanmean([r["spearman"] for r in rows]))} for sp, rows in fid.items()}
+
+
+def _fixed_job(args):
+    root, split, i, scale, budget, compactness, out_root = args
+    ds = load_reference_split(root, split, depth_scale=scale)
+    name = ds.names[i]
+    g, s = PatternStore(Path(out_root) / "grid"), PatternStore(Path(out_root) / "superpixel")
+    if g.has(split, name) and s.has(split, name):
+        return name
+    f = ds[i]
+    if not g.has(split, name):
+        g.save_mask(split, name, grid_pattern(f.shape, budget))
+    if not s.has(split, name):
+        s.save_mask(split, name, superpixel_pattern(f.rgb, budget, compactness=compactness))
+    return name
+
+
+def _stage_patterns_fixed(run: Run) -> dict:
+    from qguide.parallel import map_frames
+
+    c = run.cfg
+    scale = 256.0 if c["data.source"] != "reference" else float(c["data.depth_scale"])
+    jobs = []
+    for sp in SPLITS:
+        for i, _ in enumerate(run.split(sp).names):
+            jobs.append((str(run.data_root()), sp, i, scale, run.budget(), float(c["sampling.compactness"]),
+                         str(run.dir("patterns_fixed"))))
+    t = time.time()
+    map_frames(_fixed_job, jobs, workers=c["run.workers"], desc="grid+superpixel", progress=run.progress)
+    return {"frames": len(jobs), "seconds": time.time() - t}
+
+
+def sigma_candidates(cfg: dict, shape: tuple[int, int], budget: int) -> list[float]:
+    """Sigmas tried by ``sigma = "auto"``: fractions of the mean sample spacing ``sqrt(H*W/B)``."""
+    if cfg["sampling.sigma_grid"]:
+        return [float(s) for s in cfg["sampling.sigma_grid"]]
+    spacing = math.sqrt(shape[0] * shape[1] / budget)
+    cands = sorted({round(max(0.5, f * spacing), 2) for f in (0.1, 0.2, 0.3, 0.4, 0.55, 0.7)})
+    return cands
+
+
+def _stage_sigma(run: Run) -> dict:
+    """Pick sigma on the validation split: mean M of DepthReconRand on Q-hat importance patterns."""
+    from qguide.metrics import evaluate as evaluate_metric
+    from qguide.qmaps import sparse_from_mask
+
+    c = run.cfg
+    val = run.split("validation")
+    budget = run.budget()
+    if c["sampling.sigma"] != "auto":
+        s = float(c["sampling.sigma"])
+        write_json_atomic(run.dir("sigma") / "sigma.json", {"sigma": s, "auto": False, "sweep": []})
+        return {"sigma": s, "auto": False}
+    pred = run.predictor_for("random")
+    cands = sigma_candidates(c, run.frame_shape(), budget)
+    sweep = []
+    qh_store, q_store = run.qhats(), run.qmaps()
+    for s in cands:
+        errs, oerrs = [], []
+        for i, name in enumerate(val.names):
+            f = val[i]
+            for src, acc in ((qh_store, errs), (q_store, oerrs)):
+                q = src.load("validation", name, f.shape)
+                m = gaussian_sampling(q, budget, s, grid_fraction=c["sampling.grid_fraction"], border=c["sampling.border"])
+                sp = sparse_from_mask(f.depth, m, run.dt)
+                y_hat = pred.predict(f.rgb[None], sp[None])[0]
+                acc.append(evaluate_metric(c["sampling.metric"], f.depth, y_hat, run.dt))
+        sweep.append({"sigma": s, "importance": float(np.nanmean(errs)), "oracle": float(np.nanmean(oerrs))})
+        run.log(f"  sigma {s:g}: {c['sampling.metric']} importance {sweep[-1]['importance']:.4f}, "
+                f"oracle {sweep[-1]['oracle']:.4f}")
+    # random baseline on the same frames, for the report
+    rnd = []
+    for i, name in enumerate(val.names):
+        f = val[i]
+        rng = derive_rng(run.seed, "sigma-random", name)
+        m = np.zeros(f.shape, bool)
+        m.flat[rng.choice(m.size, budget, replace=False)] = True
+        y_hat = pred.predict(f.rgb[None], sparse_from_mask(f.depth, m, run.dt)[None])[0]
+        rnd.append(evaluate_metric(c["sampling.metric"], f.depth, y_hat, run.dt))
+    best = min(sweep, key=lambda r: r["importance"])
+    res = {"sigma": best["sigma"], "auto": True, "sweep": sweep, "random": float(np.nanmean(rnd)),
+           "metric": c["sampling.metric"], "spacing": math.sqrt(np.prod(run.frame_shape()) / budget)}
+    write_json_atomic(run.dir("sigma") / "sigma.json", res)
+    return {"sigma": best["sigma"], "auto": True}
+
+
+def _importance_job(args):
+    q_root, qh_root, out_root, split, name, shape, budget, sigma, alpha, border = args
+    out = {k: PatternStore(Path(out_root) / k) for k in ("importance", "oracle")}
+    src = {"importance": FrameStore(qh_root, "qhat"), "oracle": FrameStore(q_root, "q")}
+    for k in ("importance", "oracle"):
+        if not out[k].has(split, name):
+            q = src[k].load(split, name, shape)
+            out[k].save_mask(split, name, gaussian_sampling(q, budget, sigma, grid_fraction=alpha, border=border))
+    return name
+
+
+def _stage_patterns_importance(run: Run) -> dict:
+    from qguide.parallel import map_frames
+
+    c = run.cfg
+    sigma = run.sigma()
+    shape = run.frame_shape()
+    jobs = [(str(run.dir("qmaps")), str(run.dir("qhat")), str(run.dir("patterns_importance")), sp, name, shape,
+             run.budget(), sigma, float(c["sampling.grid_fraction"]), int(c["sampling.border"]))
+            for sp in SPLITS for name in run.split(sp).names]
+    t = time.time()
+    map_frames(_importance_job, jobs, workers=1, desc="Gaussian sampling", progress=run.progress)
+    return {"frames": len(jobs), "sigma": sigma, "seconds": time.time() - t}
+
+
+def _stage_recon_oracle(run: Run) -> dict:
+    if not run.cfg["predictor.train_oracle"]:
+        return {"trained": False, "note": "oracle patterns are fed to DepthReconQ (predictor.train_oracle = false)"}
+    return _train_recon_stage(run, "oracle")
+
+
+def _stage_evaluate(run: Run) -> dict:
+    from qguide.evaluate import evaluate_run
+
+    return evaluate_run(run)
+
+
+def _stage_report(run: Run) -> dict:
+    from qguide.report import write_report
+
+    path = write_report(run)
+    return {"report": str(path)}
+
+
+IMPL: dict[str, Callable[[Run], dict]] = {
+    "data": _stage_data,
+    "recon_random": lambda r: _train_recon_stage(r, "random"),
+    "qmaps": _stage_qmaps,
+    "rgb2q": _stage_rgb2q,
+    "qhat": _stage_qhat,
+    "patterns_fixed": _stage_patterns_fixed,
+    "sigma": _stage_sigma,
+    "patterns_importance": _stage_patterns_importance,
+    "recon_grid": lambda r: _train_recon_stage(r, "grid"),
+    "recon_superpixel": lambda r: _train_recon_stage(r, "superpixel"),
+    "recon_importance": lambda r: _train_recon_stage(r, "importance"),
+    "recon_oracle": _stage_recon_oracle,
+    "evaluate": _stage_evaluate,
+    "report": _stage_report,
+}
+
+
+def run_pipeline(rundir: str | Path, cfg: dict, stages: Sequence[str] | None = None, progress: bool = True,
+                 log: Callable[[str], None] = print, force: bool = False) -> Run:
+    """Run (or resume) the pipeline in ``rundir``; only stages whose fingerprint changed are redone.
+
+    Parameters
+    ----------
+    rundir : path
+        The run folder; ``config.toml`` there records the configuration of the last call.
+    cfg : dict
+        A validated configuration (:func:`qguide.config.load_config`).
+    stages : list of str, optional
+        Run only these stages (their upstream stages must be done).
+    force : bool
+        Redo the selected stages even when they are up to date.
+    """
+    run = Run(Path(rundir), cfg, progress=progress, log=log)
+    run.rundir.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(run.rundir / "config.toml", to_toml(cfg))
+    selected = list(STAGE_NAMES) if not stages else list(stages)
+    for s in selected:
+        if s not in _BY_NAME:
+            raise ConfigError(f"unknown stage {s!r}; stages: {', '.join(STAGE_NAMES)}")
+    for st in STAGES:
+        if st.name not in selected:
+            continue
+        for d in st.deps:
+            if d not in selected and not StageManifest(run.dir(d)).is_done(run.fps[d]):
+                raise ConfigError(f"stage {st.name} needs stage {d}, which is not done for this configuration")
+        man = StageManifest(run.dir(st.name))
+        fp = run.fps[st.name]
+        if man.is_done(fp) and not force:
+            log(f"[{st.name}] up to date, skipped")
+            continue
+        keep = man.start(fp, stage_config(cfg, st)) and not force
+        if not keep:
+            _clear_stage(run.dir(st.name), keep={"stage.json"})
+            man.start(fp, stage_config(cfg, st))
+        log(f"[{st.name}] {st.doc} ...")
+        t = time.time()
+        info = IMPL[st.name](run)
+        el = time.time() - t
+        man.finish(fp, stage_config(cfg, st), info, el)
+        log(f"[{st.name}] done in {el:.1f} s")
+    return run
+
+
+def _clear_stage(folder: Path, keep: set[str]) -> None:
+    if not folder.is_dir():
+        return
+    for p in folder.iterdir():
+        if p.name in keep:
+            continue
+        if p.is_dir():
+            shutil.rmtree(p)
+        else:
+            p.unlink()
+
+
+def environment_info() -> dict[str, Any]:
+    import numpy
+    import scipy
+    import skimage
+
+    info = {"qguide": __version__, "python": platform.python_version(), "platform": platform.platform(),
+            "numpy": numpy.__version__, "scipy": scipy.__version__, "scikit-image": skimage.__version__}
+    try:
+        import torch
+
+        info["torch"] = torch.__version__
+        info["cuda"] = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "none"
+    except ImportError:  # pragma: no cover
+        pass
+    return info

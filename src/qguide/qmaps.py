@@ -1,0 +1,128 @@
+"""Q maps: the per-pixel expected error of a predictor under random sampling (paper Step 2).
+
+``Q = (1/J) sum_j q(y, P(RGB, s_r^j))`` (Eq. 5), computed by :func:`compute_qmap` exactly as
+Algorithm 1: J uniform random patterns of B samples, the predictor's reconstruction from each,
+the pointwise error term q of the chosen metric accumulated per pixel, Q set to 0 where
+``y > DT`` (or y has no ground truth), divided by J.
+
+Details the paper leaves out, as the reference code does them: the random patterns are drawn
+inside the valid region ``0 < y <= DT`` (a sample beyond DT would return nothing anyway), q is
+accumulated only there, and for RMSE the squared error is accumulated (no root).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from qguide.data.frame import valid_mask
+from qguide.errors import ConfigError, DataError
+from qguide.metrics import get_metric
+from qguide.patterns._checks import check_budget
+from qguide.patterns.random import as_generator
+
+
+def sparse_from_mask(depth: np.ndarray, mask: np.ndarray, depth_threshold: float) -> np.ndarray:
+    """What a sensor returns for pattern ``mask``: depth at samples with ``0 < y <= DT``, else 0.
+
+    Parameters
+    ----------
+    depth : ndarray (..., H, W)
+        Ground-truth depth in metres (0/NaN = none).
+    mask : ndarray of bool, broadcastable to ``depth``
+        The sampling pattern.
+    depth_threshold : float
+        DT: samples beyond it return nothing (paper Sec. 3.3).
+    """
+    ok = mask & valid_mask(depth, depth_threshold)
+    return np.where(ok, np.nan_to_num(depth, nan=0.0), 0.0).astype(np.float32)
+
+
+def compute_qmap(
+    predictor,
+    rgb: np.ndarray,
+    depth: np.ndarray,
+    budget: int,
+    J: int = 100,
+    metric: str = "rmse",
+    depth_threshold: float = 100.0,
+    rng=None,
+    batch_size: int = 8,
+    region: str = "valid",
+    dtype=np.float64,
+) -> np.ndarray:
+    """Algorithm 1 of the paper: the Q map of one frame.
+
+    Parameters
+    ----------
+    predictor : qguide.predictors.Predictor
+        P; called on batches of ``batch_size`` sparse inputs.
+    rgb : ndarray, shape (H, W, 3), uint8
+    depth : ndarray, shape (H, W), float32
+        Ground truth y in metres (0/NaN = none).
+    budget : int
+        B, samples per random pattern.
+    J : int
+        Number of random patterns (the paper uses 100).
+    metric : str
+        Name of a registered metric (its pointwise term q is accumulated).
+    depth_threshold : float
+        DT in metres.
+    rng : numpy.random.Generator or int
+        Explicit source of randomness for the J patterns.
+    batch_size : int
+        Patterns per predictor call.
+    region : {"valid", "frame"}
+        Draw patterns inside ``0 < y <= DT`` (the reference) or over the whole frame (samples
+        beyond DT then return nothing).
+    dtype : numpy dtype
+        Accumulator precision (float64 or float32).
+
+    Returns
+    -------
+    ndarray, shape (H, W), float32
+        Q; exactly 0 where y is invalid or beyond DT.
+
+    Raises
+    ------
+    DataError
+        No pixel of the frame is valid.
+    ConfigError
+        Bad budget, J or metric.
+    """
+    m = get_metric(metric)
+    rng = as_generator(rng)
+    depth = np.asarray(depth, dtype=np.float32)
+    if rgb.shape[:2] != depth.shape:
+        raise DataError(f"RGB is {rgb.shape[:2]} but depth is {depth.shape}")
+    if not isinstance(J, (int, np.integer)) or J < 1:
+        raise ConfigError(f"J (number of random patterns) must be a positive integer, got {J!r}")
+    valid = valid_mask(depth, depth_threshold)
+    n_valid = int(valid.sum())
+    if n_valid == 0:
+        raise DataError(f"no valid pixel (0 < depth <= {depth_threshold} m) in the frame")
+    h, w = depth.shape
+    if region == "valid":
+        cand = np.flatnonzero(valid)
+        check_budget(budget, (h, w), region_size=n_valid)
+    elif region == "frame":
+        cand = np.arange(h * w)
+        check_budget(budget, (h, w))
+    else:
+        raise ConfigError(f"unknown Q-map sampling region {region!r}; expected 'valid' or 'frame'")
+    y_valid = depth[valid].astype(np.float64)
+    acc = np.zeros(n_valid, dtype=dtype)
+    done = 0
+    while done < J:
+        n = min(batch_size, J - done)
+        masks = np.zeros((n, h * w), dtype=bool)
+        for i in range(n):
+            masks[i, cand[rng.choice(cand.size, size=budget, replace=False)]] = True
+        masks = masks.reshape(n, h, w)
+        sparse = sparse_from_mask(depth[None], masks, depth_threshold)
+        pred = predictor.predict(np.broadcast_to(rgb, (n, h, w, 3)), sparse)
+        for i in range(n):
+            acc += m.pointwise(y_valid, pred[i][valid].astype(np.float64)).astype(dtype)
+        done += n
+    q = np.zeros((h, w), dtype=np.float32)
+    q[valid] = (acc / J).astype(np.float32)
+    return q

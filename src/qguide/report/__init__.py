@@ -1,0 +1,143 @@
+"""The run report: one self-contained HTML page (tables, figures, configuration, timings, versions).
+
+Images are embedded as base64 data URIs so the page opens from disk anywhere; every string that
+comes from data or configuration is HTML-escaped.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import json
+import time
+from pathlib import Path
+
+from qguide._io import read_json, write_json_atomic, write_text_atomic
+from qguide.evaluate import LABELS
+
+CSS = """
+body{font-family:system-ui,-apple-system,Segoe UI,Roboto,sans-serif;max-width:1100px;margin:1.5em auto;
+padding:0 1em;color:#222;line-height:1.45}
+h1{font-size:1.6em;margin-bottom:.2em} h2{border-bottom:1px solid #ddd;padding-bottom:.2em;margin-top:1.6em}
+table{border-collapse:collapse;margin:.6em 0;font-size:.92em} th,td{border:1px solid #ccc;padding:.3em .6em;
+text-align:right} th{background:#f3f3f3} td:first-child,th:first-child{text-align:left}
+tr.ours td{background:#fff2f0;font-weight:600} img{max-width:100%;height:auto;border:1px solid #eee}
+code,pre{background:#f6f6f6;border-radius:3px} pre{padding:.6em;overflow-x:auto;font-size:.85em}
+.muted{color:#666;font-size:.9em} .grid2{display:grid;grid-template-columns:1fr 1fr;gap:1em}
+"""
+
+
+def _e(x) -> str:
+    return html.escape(str(x), quote=True)
+
+
+def _img(path: Path, alt: str) -> str:
+    if not path.is_file():
+        return ""
+    data = base64.b64encode(path.read_bytes()).decode("ascii")
+    return f'<figure><img alt="{_e(alt)}" src="data:image/png;base64,{data}"><figcaption class="muted">{_e(alt)}</figcaption></figure>'
+
+
+def _table1_html(table: dict, metrics=("rmse", "rel", "mad")) -> str:
+    rows = ["<table id='table1'><thead><tr><th>pattern</th>"
+            + "".join(f"<th>{m.upper()}</th><th>95% CI</th>" for m in metrics)
+            + f"<th>{metrics[0].upper()} vs random</th><th>{metrics[1].upper()} vs random</th>"
+            + f"<th>importance wins ({metrics[0].upper()})</th></tr></thead><tbody>"]
+    for p, v in table["patterns"].items():
+        cls = " class='ours'" if p == "importance" else ""
+        cells = "".join(f"<td>{v[m]:.4f}</td><td>[{table['ci95'][p][m][0]:.4f}, {table['ci95'][p][m][1]:.4f}]</td>"
+                        for m in metrics)
+        rel = table.get("relative_to_random", {}).get(p, {})
+        wr = table.get("win_rate", {}).get(p, {}).get(metrics[0])
+        rows.append(f"<tr{cls}><td>{_e(LABELS.get(p, p))}</td>{cells}"
+                    f"<td>{rel.get(metrics[0], float('nan')) * 100:+.1f}%</td>"
+                    f"<td>{rel.get(metrics[1], float('nan')) * 100:+.1f}%</td>"
+                    f"<td>{'-' if wr is None else f'{wr * 100:.0f}%'}</td></tr>")
+    rows.append("</tbody></table>")
+    return "".join(rows)
+
+
+def _simple_table(rows: list[list], head: list[str]) -> str:
+    h = "".join(f"<th>{_e(x)}</th>" for x in head)
+    body = "".join("<tr>" + "".join(f"<td>{_e(x)}</td>" for x in r) + "</tr>" for r in rows)
+    return f"<table><thead><tr>{h}</tr></thead><tbody>{body}</tbody></table>"
+
+
+def write_report(run) -> Path:
+    """Write ``RUNDIR/report.html`` and ``RUNDIR/table1.json``; return the report path."""
+    from qguide.config import to_toml
+    from qguide.pipeline import environment_info
+
+    ev = run.dir("evaluate")
+    table = read_json(ev / "table1.json")
+    write_json_atomic(run.rundir / "table1.json", table)
+    c = run.cfg
+    parts = [f"<!doctype html><html lang='en'><head><meta charset='utf-8'>"
+             f"<meta name='viewport' content='width=device-width,initial-scale=1'>"
+             f"<title>qguide report: {_e(c['run.name'])}</title><style>{CSS}</style></head><body>"]
+    parts.append(f"<h1>qguide report: {_e(c['run.name'])}</h1>")
+    h, w = table["frame_shape"]
+    parts.append(f"<p class='muted'>RGB-guided adaptive depth sampling (Tcenov &amp; Gilboa, CVPR 2022). "
+                 f"{table['frames']} test frames of {w}x{h} px, budget B = {table['budget']} samples "
+                 f"({100 * table['budget'] / (w * h):.2f}% of the frame), DT = {table['depth_threshold']:g} m, "
+                 f"metric M = {_e(table['metric'].upper())}, predictor P = {_e(table['predictor'])}, "
+                 f"Gaussian sampling sigma = {table['sigma']:g} px. Generated {_e(time.strftime('%Y-%m-%d %H:%M:%S'))}.</p>")
+    parts.append("<h2>Table 1: reconstruction error per sampling pattern</h2>")
+    parts.append("<p class='muted'>Mean over test frames (random rows: mean of the per-frame means of "
+                 f"{_e(c['evaluation.random_patterns'])} patterns), each pattern fed to the network trained on "
+                 "that pattern type; 95% bootstrap confidence intervals over frames; win rate = share of test "
+                 "frames where the importance pattern has the lower error.</p>")
+    parts.append(_table1_html(table))
+    if table.get("depthreconrand_column"):
+        parts.append("<h3>Every pattern fed to DepthReconRand</h3>")
+        parts.append(_table1_html({**table["depthreconrand_column"], "relative_to_random": {}, "win_rate": {}}))
+    fid_path = run.dir("qhat") / "fidelity.json"
+    if fid_path.is_file():
+        import numpy as np
+
+        fid = read_json(fid_path)
+        rows = [[sp, len(v), f"{np.nanmean([r['pearson'] for r in v]):.3f}",
+                 f"{np.nanmean([r['spearman'] for r in v]):.3f}"] for sp, v in fid.items()]
+        parts.append("<h2>Q-hat fidelity (RGB2Q vs true Q)</h2>")
+        parts.append(_simple_table(rows, ["split", "frames", "mean Pearson", "mean Spearman"]))
+        t = table["patterns"]
+        if all(k in t for k in ("random", "importance", "oracle")):
+            m = table["metric"]
+            gain_o = t["random"][m] - t["oracle"][m]
+            kept = (t["random"][m] - t["importance"][m]) / gain_o if gain_o else float("nan")
+            parts.append(f"<p>The Q-hat pattern keeps {kept * 100:.0f}% of the oracle pattern's "
+                         f"{_e(m.upper())} gain over random.</p>")
+    sig = read_json(run.dir("sigma") / "sigma.json")
+    parts.append("<h2>Sigma of Gaussian sampling</h2>")
+    if sig.get("auto"):
+        rows = [[f"{r['sigma']:g}", f"{r['importance']:.4f}", f"{r['oracle']:.4f}"] for r in sig["sweep"]]
+        parts.append(f"<p>Chosen on the validation split by {_e(sig['metric'].upper())} with DepthReconRand: "
+                     f"<b>sigma = {sig['sigma']:g} px</b> (mean sample spacing {sig['spacing']:.1f} px; random "
+                     f"patterns give {sig['random']:.4f}).</p>")
+        parts.append(_simple_table(rows, ["sigma", "importance (Q-hat)", "oracle (true Q)"]))
+    else:
+        parts.append(f"<p>Fixed by the configuration: sigma = {sig['sigma']:g} px.</p>")
+    parts.append("<h2>Figures</h2>")
+    parts.append(_img(ev / "fig_scatter.png", "Per-frame error of every pattern (paper Fig. 5)"))
+    parts.append(_img(ev / "fig_qualitative.png", "Patterns on RGB (red dots) and the reconstructions (paper Fig. 6)"))
+    parts.append(_img(ev / "fig_q.png", "True Q and Q-hat for test frames (paper Fig. 4 style)"))
+    parts.append(_img(ev / "fig_sigma.png", "Sigma sweep on the validation split"))
+    parts.append("<h2>Stages</h2>")
+    rows = []
+    for name, state, el in run.status():
+        if name == "report":
+            state = "done"
+        rows.append([name, state, f"{el:.1f}"])
+    parts.append(_simple_table(rows, ["stage", "status", "seconds"]))
+    skipped = run.dir("data") / "skipped.json"
+    if skipped.is_file():
+        parts.append("<h3>Skipped frames</h3>")
+        parts.append(_simple_table([[k, v] for k, v in read_json(skipped).items()], ["frame", "problem"]))
+    parts.append("<h2>Configuration</h2>")
+    parts.append(f"<pre>{_e(to_toml(c))}</pre>")
+    parts.append("<h2>Versions</h2>")
+    parts.append(f"<pre>{_e(json.dumps(environment_info(), indent=2))}</pre>")
+    parts.append("</body></html>")
+    path = run.rundir / "report.html"
+    write_text_atomic(path, "\n".join(parts))
+    return path
