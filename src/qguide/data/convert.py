@@ -1,0 +1,168 @@
+"""Convert any loaded dataset to the reference layout ``OUT/{train,validation,test}/{RGB,GT}/<name>.png``.
+
+Every file is written atomically (temporary file + rename), RGB first and GT last, so a frame
+whose GT exists is complete; a re-run skips complete pairs and so resumes an interrupted
+conversion. ``OUT/layout.json`` records the depth scale; a re-run with another scale is refused.
+Frame names are sanitised so that no name can escape the output folder.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import sys
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from qguide._io import read_json, write_json_atomic
+from qguide.data.datasets import SPLITS
+from qguide.data.frame import Frame
+from qguide.data.io import DEFAULT_DEPTH_SCALE, write_depth, write_rgb
+from qguide.errors import ConfigError, DataError
+
+__all__ = ["convert_dataset", "safe_name"]
+
+_UNSAFE = re.compile(r"[^A-Za-z0-9._+-]")
+
+
+def safe_name(name: str) -> str:
+    """A file-name-safe version of a frame name (no separators, no '..', no leading dot).
+
+    Characters other than letters, digits and ``._+-`` become ``_`` (so ``/`` and ``\\`` can
+    never make a path), every run of two or more dots becomes ``_``, and a leading dot becomes
+    ``_``; names are cut to 200 characters.
+
+    >>> safe_name("../../etc/passwd")
+    '____etc_passwd'
+    >>> safe_name("seq01_Omni_F_000123")
+    'seq01_Omni_F_000123'
+    """
+    if not isinstance(name, str) or not name:
+        raise DataError(f"frame name {name!r}: empty or not a string")
+    s = _UNSAFE.sub("_", name)
+    s = re.sub(r"\.{2,}", "_", s)
+    if s.startswith("."):
+        s = "_" + s[1:]
+    s = s[:200]
+    if s in ("", ".", ".."):  # pragma: no cover - excluded by the rules above
+        raise DataError(f"frame name {name!r}: cannot be made into a file name")
+    return s
+
+
+def _check_layout(out_dir: Path, depth_scale: float) -> None:
+    meta = out_dir / "layout.json"
+    if meta.is_file():
+        d = read_json(meta)
+        old = d.get("depth_scale") if isinstance(d, dict) else None
+        if old is not None and float(old) != float(depth_scale):
+            raise ConfigError(
+                f"{out_dir}: already holds a conversion with depth scale {old}; refusing to add frames "
+                f"with depth scale {depth_scale} (choose another output folder)"
+            )
+
+
+def convert_dataset(
+    datasets: dict[str, Sequence[Frame]],
+    out_dir: str | os.PathLike,
+    depth_scale: float = DEFAULT_DEPTH_SCALE,
+    progress: bool = False,
+) -> dict[str, int]:
+    """Write ``{split: frames}`` to the reference layout under ``out_dir``.
+
+    Parameters
+    ----------
+    datasets : dict
+        Split name (``train``, ``validation``, ``test``) -> a sequence of :class:`Frame`
+        (e.g. the result of :func:`qguide.data.formats.open_dataset`).
+    out_dir : path-like
+        Output root.
+    depth_scale : float
+        GT PNG value per metre (256: the reference convention, up to 255.99 m). Depth beyond the
+        encodable range (65535 / depth_scale) is written as 0 (no GT) instead of being clipped.
+    progress : bool
+        Print one progress line per split (and every 100 frames) to stderr.
+
+    Returns
+    -------
+    dict
+        Split -> number of frames now in the output (written now or already present).
+
+    Raises
+    ------
+    ConfigError
+        Unknown split name, bad scale, or ``out_dir`` converted before with another scale.
+    DataError
+        A source frame cannot be read, or two names of one split sanitise to the same file name.
+    """
+    out_dir = Path(out_dir)
+    bad = sorted(set(datasets) - set(SPLITS))
+    if bad:
+        raise ConfigError(f"unknown split(s) {', '.join(bad)}; expected {', '.join(SPLITS)}")
+    try:
+        depth_scale = float(depth_scale)
+    except (TypeError, ValueError):
+        raise ConfigError(f"depth scale must be a number, got {depth_scale!r}") from None
+    if not np.isfinite(depth_scale) or depth_scale <= 0:
+        raise ConfigError(f"depth scale must be positive, got {depth_scale}")
+    _check_layout(out_dir, depth_scale)
+    root_resolved = out_dir.resolve()
+    max_depth = 65535.0 / depth_scale
+
+    intrinsics = {getattr(ds, "intrinsics", None) for ds in datasets.values()}
+    meta = {"format": "reference", "depth_scale": depth_scale, "invalid_values": [0]}
+    semi = any(getattr(ds, "semi_dense", False) for ds in datasets.values())
+    if semi:
+        meta["semi_dense"] = True
+    write_json_atomic(out_dir / "layout.json", meta)
+    if len(intrinsics) == 1 and None not in intrinsics:
+        (intr,) = intrinsics
+        write_json_atomic(out_dir / "intrinsics.json", {k: float(v) for k, v in intr._asdict().items()})
+
+    counts: dict[str, int] = {}
+    for split, ds in datasets.items():
+        rgb_dir, gt_dir = out_dir / split / "RGB", out_dir / split / "GT"
+        names = list(getattr(ds, "names", None) or [])
+        n = len(ds)
+        if len(names) != n:
+            names = [None] * n  # learn names from the frames themselves
+        seen: dict[str, str] = {}
+        written = skipped = 0
+        for i in range(n):
+            frame = None
+            name = names[i]
+            if name is None:
+                frame = ds[i]
+                name = frame.name
+            fname = safe_name(name)
+            if fname in seen:
+                raise DataError(
+                    f"{out_dir / split}: frame names {seen[fname]!r} and {name!r} both map to file {fname}.png"
+                )
+            seen[fname] = name
+            rgb_path, gt_path = rgb_dir / f"{fname}.png", gt_dir / f"{fname}.png"
+            for p in (rgb_path, gt_path):
+                if root_resolved not in p.resolve().parents:  # defence in depth
+                    raise DataError(f"{p}: frame name {name!r} would escape {out_dir}")
+            if rgb_path.is_file() and gt_path.is_file():
+                skipped += 1
+            else:
+                if frame is None:
+                    frame = ds[i]
+                depth = np.nan_to_num(frame.depth.astype(np.float64), nan=0.0)
+                depth[depth * depth_scale > 65535.0 + 0.5] = 0.0
+                write_rgb(rgb_path, frame.rgb)
+                write_depth(gt_path, depth, depth_scale)
+                written += 1
+            if progress and (i + 1) % 100 == 0:
+                print(f"convert {split}: {i + 1}/{n}", file=sys.stderr, flush=True)
+        counts[split] = written + skipped
+        if progress:
+            print(
+                f"convert {split}: {counts[split]} frames ({written} written, {skipped} already present) "
+                f"-> {out_dir / split}; depth beyond {max_depth:.1f} m stored as no-GT",
+                file=sys.stderr,
+                flush=True,
+            )
+    return counts
