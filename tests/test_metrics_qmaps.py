@@ -131,3 +131,15 @@ def test_qmap_linear_highlights_depth_edges():
     edge = q[:, 25:35].mean()
     flat = np.concatenate([q[:, :15], q[:, 45:]], axis=1).mean()
     assert edge > 20 * flat
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_fast_linear_matches_reference(seed):
+    from qguide.predictors import linear_interpolate_reference
+
+    r = np.random.default_rng(seed)
+    h, w = r.integers(5, 70, size=2)
+    n = int(r.integers(3, max(4, h * w // 8)))
+    sp = np.zeros((h, w), np.float32)
+    sp.flat[r.choice(h * w, n, replace=False)] = r.random(n) * 50 + 0.5
+    assert np.allclose(linear_interpolate(sp), linear_interpolate_reference(sp), atol=1e-4, rtol=1e-5)

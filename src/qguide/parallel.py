@@ -22,12 +22,9 @@ def n_workers(requested: int = 0) -> int:
 
 
 def _init_worker() -> None:
-    try:
-        import torch
-
-        torch.set_num_threads(1)
-    except ImportError:  # pragma: no cover
-        pass
+    # one thread per worker process: the processes already use every core
+    os.environ["OMP_NUM_THREADS"] = "1"
+    os.environ["MKL_NUM_THREADS"] = "1"
 
 
 def map_frames(fn: Callable, items: Sequence, workers: int = 0, desc: str = "", progress: bool = True) -> list:

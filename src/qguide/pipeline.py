@@ -45,7 +45,7 @@ from qguide.data.datasets import SPLITS, FrameDataset, load_reference_split
 from qguide.data.frame import valid_mask
 from qguide.errors import ConfigError, DataError
 from qguide.patterns import gaussian_sampling, grid_pattern, resolve_budget, superpixel_pattern
-from qguide.seeding import derive_rng
+from qguide.seeding import derive_rng, derive_seed
 from qguide.store import FrameStore, PatternStore, StageManifest, fingerprint
 
 LEARNED = ("fusionnet", "unet", "penet")
@@ -315,7 +315,7 @@ def _qmap_job(args):
 
 def _stage_qmaps(run: Run) -> dict:
     from qguide.parallel import map_frames
-    from qguide.qmaps import compute_qmap
+    from qguide.qmaps import compute_qmap_device
 
     c = run.cfg
     store = run.qmaps()
@@ -344,9 +344,9 @@ def _stage_qmaps(run: Run) -> dict:
                 if store.has(sp, name):
                     continue
                 f = ds[i]
-                q = compute_qmap(pred, f.rgb, f.depth, budget, c["sampling.J"], c["sampling.metric"], run.dt,
-                                 rng=derive_rng(run.seed, "qmap", f.name), batch_size=c["predictor.qmap_batch"],
-                                 region=c["sampling.qmap_region"])
+                q = compute_qmap_device(pred, f.rgb, f.depth, budget, c["sampling.J"], c["sampling.metric"], run.dt,
+                                        seed=derive_seed(run.seed, "qmap", f.name),
+                                        batch_size=c["predictor.qmap_batch"], region=c["sampling.qmap_region"])
                 store.save(sp, name, q)
                 n += 1
     return {"computed": n, "seconds": time.time() - t, "budget": budget}

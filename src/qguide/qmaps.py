@@ -126,3 +126,87 @@ def compute_qmap(
     q = np.zeros((h, w), dtype=np.float32)
     q[valid] = (acc / J).astype(np.float32)
     return q
+
+
+def compute_qmap_device(
+    predictor,
+    rgb: np.ndarray,
+    depth: np.ndarray,
+    budget: int,
+    J: int = 100,
+    metric: str = "rmse",
+    depth_threshold: float = 100.0,
+    seed: int = 0,
+    batch_size: int = 16,
+    region: str = "valid",
+    accumulate_dtype=None,
+) -> np.ndarray:
+    """Algorithm 1 on the predictor's device: patterns drawn, predicted and accumulated there.
+
+    The same computation as :func:`compute_qmap` for a learned predictor exposing
+    ``predict_tensor(rgb_u8 (N,H,W,3), sparse (N,H,W)) -> (N,H,W)`` and ``device``: the J random
+    patterns are drawn with a ``torch.Generator`` seeded by ``seed`` on the device (a uniform
+    random B-subset of the region per pattern, as the top-B of i.i.d. uniform scores), the batch
+    of sparse inputs is built by scattering, and q is accumulated on the device under
+    ``torch.inference_mode``; only the final map returns to the host. Random streams differ from
+    the NumPy version (and between CPU and CUDA), the distribution is the same.
+
+    Parameters
+    ----------
+    seed : int
+        Seed of the device generator (derive it per frame, e.g. with
+        :func:`qguide.seeding.derive_seed`).
+    accumulate_dtype : torch dtype, optional
+        float64 by default on CPU, float32 on CUDA.
+
+    Other parameters as in :func:`compute_qmap`.
+    """
+    import torch
+
+    m = get_metric(metric)
+    dev = predictor.device
+    depth = np.asarray(depth, dtype=np.float32)
+    if rgb.shape[:2] != depth.shape:
+        raise DataError(f"RGB is {rgb.shape[:2]} but depth is {depth.shape}")
+    if not isinstance(J, (int, np.integer)) or J < 1:
+        raise ConfigError(f"J (number of random patterns) must be a positive integer, got {J!r}")
+    valid = valid_mask(depth, depth_threshold)
+    n_valid = int(valid.sum())
+    if n_valid == 0:
+        raise DataError(f"no valid pixel (0 < depth <= {depth_threshold} m) in the frame")
+    h, w = depth.shape
+    if region == "valid":
+        cand_np = np.flatnonzero(valid)
+        check_budget(budget, (h, w), region_size=n_valid)
+    elif region == "frame":
+        cand_np = np.arange(h * w)
+        check_budget(budget, (h, w))
+    else:
+        raise ConfigError(f"unknown Q-map sampling region {region!r}; expected 'valid' or 'frame'")
+    if accumulate_dtype is None:
+        accumulate_dtype = torch.float64 if dev.type == "cpu" else torch.float32
+    gen = torch.Generator(device=dev)
+    gen.manual_seed(int(seed) & ((1 << 63) - 1))
+    with torch.inference_mode():
+        y = torch.from_numpy(np.nan_to_num(depth, nan=0.0)).to(dev)
+        valid_t = torch.from_numpy(valid).to(dev)
+        returns = (y * valid_t).reshape(-1)  # what the sensor returns at each pixel (0 beyond DT)
+        cand = torch.from_numpy(cand_np).to(dev)
+        y_valid = y.reshape(-1)[torch.from_numpy(np.flatnonzero(valid)).to(dev)].to(accumulate_dtype)
+        vidx = torch.from_numpy(np.flatnonzero(valid)).to(dev)
+        rgb_t = torch.from_numpy(np.ascontiguousarray(rgb)).to(dev)
+        acc = torch.zeros(n_valid, dtype=accumulate_dtype, device=dev)
+        done = 0
+        while done < J:
+            n = min(batch_size, J - done)
+            scores = torch.rand((n, cand.numel()), generator=gen, device=dev)
+            pick = cand[scores.topk(budget, dim=1).indices]  # (n, B) flat pixel indices
+            sparse = torch.zeros((n, h * w), dtype=torch.float32, device=dev)
+            sparse.scatter_(1, pick, returns[pick])
+            pred = predictor.predict_tensor(rgb_t.expand(n, h, w, 3), sparse.view(n, h, w))
+            p_valid = pred.reshape(n, -1)[:, vidx].to(accumulate_dtype)
+            acc += m.pointwise(y_valid.expand(n, -1), p_valid).sum(dim=0)
+            done += n
+        q = torch.zeros(h * w, dtype=torch.float32, device=dev)
+        q[vidx] = (acc / J).to(torch.float32)
+        return q.view(h, w).cpu().numpy()

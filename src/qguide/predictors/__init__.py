@@ -25,6 +25,7 @@ from qguide.predictors.interpolation import (
     LinearInterpolation,
     NearestInterpolation,
     linear_interpolate,
+    linear_interpolate_reference,
     nearest_interpolate,
 )
 
@@ -70,6 +71,7 @@ __all__ = [
     "available_predictors",
     "create_predictor",
     "linear_interpolate",
+    "linear_interpolate_reference",
     "nearest_interpolate",
     "register_predictor",
 ]

@@ -1,0 +1,115 @@
+"""Learned depth-completion predictors (FusionNet, U-Net) behind the predictor registry.
+
+``create_predictor("fusionnet", checkpoint=PATH, device="auto", batch_size=8)`` rebuilds a
+trained network from its checkpoint alone; without ``checkpoint`` it builds an *untrained*
+network from ``size=`` ("tiny", "cpu", "paper") and keyword overrides (``trained`` is then
+False). Predictions are clipped at 0 m.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import nn
+
+from qguide.checkpoint import load_checkpoint, resolve_device
+from qguide.errors import ConfigError, QGuideError
+from qguide.nets import create_model, forward_padded
+from qguide.predictors import register_predictor
+from qguide.predictors.base import Predictor
+
+
+class NetworkPredictor(Predictor):
+    """A depth-completion network as a :class:`Predictor`.
+
+    Parameters
+    ----------
+    model : nn.Module
+        A network of :mod:`qguide.nets` with the depth-completion interface.
+    name : str
+        Registry name (``fusionnet``, ``unet``).
+    device : str or torch.device
+        ``"auto"``: CUDA when available, else CPU.
+    batch_size : int
+        Frames per forward pass.
+    meta : dict, optional
+        The checkpoint sidecar (empty for an untrained network).
+    trained : bool
+        Whether the weights come from a checkpoint.
+    """
+
+    uses_rgb = True
+
+    def __init__(self, model: nn.Module, name: str = "network", device="auto", batch_size: int = 8,
+                 meta: dict | None = None, trained: bool = False):
+        if int(batch_size) < 1:
+            raise ConfigError(f"batch_size must be >= 1, got {batch_size}")
+        self.name = name
+        self.device = resolve_device(device)
+        self.model = model.to(self.device).eval()
+        self.batch_size = int(batch_size)
+        self.meta = meta or {}
+        self.trained = bool(trained)
+
+    def predict_tensor(self, rgb_u8: torch.Tensor, sparse: torch.Tensor) -> torch.Tensor:
+        """Predict on device tensors without a host round-trip.
+
+        Parameters
+        ----------
+        rgb_u8 : Tensor (N, H, W, 3) uint8
+        sparse : Tensor (N, H, W) float32, metres (0 = no sample)
+
+        Returns
+        -------
+        Tensor (N, H, W) float32 on the same device, clipped at 0.
+        """
+        outs = []
+        with torch.inference_mode():
+            for i in range(0, rgb_u8.shape[0], self.batch_size):
+                rgb = rgb_u8[i:i + self.batch_size].to(self.device).permute(0, 3, 1, 2).float()
+                sp = sparse[i:i + self.batch_size].to(self.device, torch.float32)[:, None]
+                outs.append(forward_padded(self.model, rgb, sp)["depth"][:, 0].float().clamp_min_(0.0))
+        return torch.cat(outs, 0) if outs else torch.zeros(sparse.shape, dtype=torch.float32, device=self.device)
+
+    def predict(self, rgb: np.ndarray, sparse: np.ndarray) -> np.ndarray:
+        rgb, sparse = self.check_batch(rgb, sparse)
+        rgb = np.ascontiguousarray(rgb, dtype=np.uint8)
+        sparse = np.nan_to_num(np.ascontiguousarray(sparse, dtype=np.float32), nan=0.0)
+        out = np.empty(sparse.shape, dtype=np.float32)
+        for i in range(0, rgb.shape[0], self.batch_size):
+            r = torch.from_numpy(rgb[i:i + self.batch_size]).to(self.device)
+            s = torch.from_numpy(sparse[i:i + self.batch_size]).to(self.device)
+            out[i:i + self.batch_size] = self.predict_tensor(r, s).cpu().numpy()
+        return out
+
+
+def load_network_predictor(checkpoint, name: str | None = None, device="auto", batch_size: int = 8) -> NetworkPredictor:
+    """A :class:`NetworkPredictor` from a checkpoint; ``name`` (if given) must match the stored model."""
+    model, meta = load_checkpoint(checkpoint, device=resolve_device(device))
+    stored = meta["model_name"]
+    if name is not None and stored != name:
+        raise QGuideError(f"{checkpoint}: checkpoint holds a {stored!r} model, not {name!r}")
+    if not hasattr(model, "pad_multiple") or stored not in ("fusionnet", "unet"):
+        raise QGuideError(f"{checkpoint}: a {stored!r} model is not a depth-completion network")
+    return NetworkPredictor(model, stored, device, batch_size, meta, trained=True)
+
+
+def _factory(name: str):
+    def make(checkpoint=None, device="auto", batch_size: int = 8, size: str = "cpu", **overrides) -> NetworkPredictor:
+        if checkpoint is not None:
+            if overrides:
+                raise ConfigError(f"{name}: model options {sorted(overrides)} cannot be combined with a checkpoint")
+            return load_network_predictor(checkpoint, name, device, batch_size)
+        model = create_model(name, size=size, **overrides)
+        return NetworkPredictor(model, name, device, batch_size, {}, trained=False)
+
+    return make
+
+
+register_predictor("fusionnet")(_factory("fusionnet"))
+register_predictor("unet")(_factory("unet"))
+
+
+@register_predictor("penet")
+def _penet(**_options):
+    raise ConfigError("penet is not implemented in this build; use fusionnet or unet")
