@@ -1,0 +1,162 @@
+"""The fast Gaussian sampling kernel must make exactly the picks of the plain reference.
+
+``gaussian_sampling`` (compiled greedy loop with tile/band max tracking) is compared with
+``gaussian_sampling_reference`` (numpy argmax per pick, paper Step 4, Eqs. 6-7) on the pick
+order itself, not only on the masks: random maps, heavy ties, zero regions, NaN, tiny frames,
+exhausted maps, border and allowed masks.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from qguide.patterns.gaussian import (
+    gaussian_sampling,
+    gaussian_sampling_batch,
+    gaussian_sampling_reference,
+)
+
+
+def assert_same(q, budget, sigma, grid_fraction=0.05, border=0, allowed=None):
+    m_fast, o_fast = gaussian_sampling(q, budget, sigma, grid_fraction, border, allowed, return_order=True)
+    m_ref, o_ref = gaussian_sampling_reference(q, budget, sigma, grid_fraction, border, allowed, return_order=True)
+    assert o_fast.dtype == np.int64
+    np.testing.assert_array_equal(o_fast, o_ref)
+    np.testing.assert_array_equal(m_fast, m_ref)
+    # exact budget, no duplicates, the mask is the set of picks
+    assert int(m_fast.sum()) == budget
+    assert o_fast.size == budget
+    assert np.unique(o_fast).size == budget
+    assert m_fast.ravel()[o_fast].all()
+    return o_fast
+
+
+def _maps(rng, h, w):
+    """A spread of map kinds at one size."""
+    yield rng.random((h, w))
+    yield rng.integers(0, 4, (h, w)).astype(np.float64)  # many ties, zeros
+    yield np.full((h, w), 0.7)  # one big tie
+    yield np.zeros((h, w))  # exhausted from the start
+    q = rng.random((h, w)) ** 4
+    q[: h // 2, : w // 3] = 0.0  # zero region
+    yield q
+    q = rng.random((h, w))
+    q[rng.random((h, w)) < 0.1] = np.nan
+    q[rng.random((h, w)) < 0.02] = np.inf
+    q[rng.random((h, w)) < 0.05] = -1.0
+    yield q
+    yield np.round(rng.random((h, w)) * 2.0) / 2.0  # three levels
+    yield rng.random((h, w)).astype(np.float32)
+    yield rng.integers(0, 3, (h, w))  # integer dtype
+
+
+@pytest.mark.parametrize("sigma", [1.0, 2.0, 3.0])
+@pytest.mark.parametrize("grid_fraction", [0.0, 0.05, 0.5])
+def test_random_maps_match_reference(sigma, grid_fraction):
+    rng = np.random.default_rng(int(sigma * 10 + grid_fraction * 100))
+    for h, w in [(37, 53), (64, 48), (20, 90)]:
+        n = h * w
+        for q in _maps(rng, h, w):
+            for budget in (1, 7, n // 20, n // 4, n // 2):
+                assert_same(q, max(1, budget), sigma, grid_fraction)
+
+
+@pytest.mark.parametrize("shape", [(1, 1), (1, 9), (9, 1), (3, 3), (2, 17), (17, 2), (5, 5)])
+@pytest.mark.parametrize("sigma", [1.0, 3.0])
+def test_tiny_maps_window_exceeds_frame(shape, sigma):
+    rng = np.random.default_rng(shape[0] * 31 + shape[1])
+    n = shape[0] * shape[1]
+    for q in _maps(rng, *shape):
+        for budget in sorted({1, max(1, n // 2), n}):
+            for alpha in (0.0, 0.5):
+                assert_same(q, budget, sigma, alpha)
+
+
+def test_full_budget_and_exhaustion():
+    rng = np.random.default_rng(5)
+    q = rng.random((23, 31))
+    q[rng.random(q.shape) < 0.5] = 0.0
+    for sigma in (1.0, 2.0, 3.0):
+        for budget in (q.size // 3, q.size - 1, q.size):
+            assert_same(q, budget, sigma, 0.05)
+    # a single positive pixel: one greedy pick, then the fill
+    q = np.zeros((16, 16))
+    q[9, 3] = 2.0
+    o = assert_same(q, 40, 2.0, 0.0)
+    assert o[0] == 9 * 16 + 3
+
+
+def test_border_and_allowed():
+    rng = np.random.default_rng(11)
+    for h, w in [(40, 40), (33, 70), (6, 6)]:
+        q = rng.random((h, w))
+        allowed = rng.random((h, w)) < 0.6
+        for border in (0, 1, 3, 8):
+            for budget in (1, h * w // 10 + 1, h * w // 2):
+                assert_same(q, budget, 2.0, 0.05, border=border)
+                assert_same(q, budget, 3.0, 0.05, border=border, allowed=allowed)
+    ties = rng.integers(0, 2, (30, 41)).astype(float)
+    assert_same(ties, 300, 1.0, 0.05, border=2, allowed=rng.random((30, 41)) < 0.5)
+
+
+def test_larger_frame_with_ties_spanning_tiles():
+    """Equal maxima in different tiles of the same band: the lowest flat index must win."""
+    rng = np.random.default_rng(3)
+    h, w = 70, 150
+    for q in (rng.integers(0, 3, (h, w)).astype(float), np.ones((h, w)), np.tile(rng.random(w), (h, 1))):
+        for sigma in (1.0, 2.0, 3.0):
+            assert_same(q, 2000, sigma, 0.05)
+    # identical columns: every row band has equal maxima in many tiles
+    q = np.tile(rng.integers(0, 4, (h, 1)).astype(float), (1, w))
+    assert_same(q, 1500, 2.0, 0.0)
+
+
+def test_non_contiguous_input():
+    rng = np.random.default_rng(8)
+    q = rng.random((50, 60))
+    assert_same(q.T, 300, 2.0)
+    assert_same(q[::2, ::3], 200, 1.0)
+    assert_same(np.asfortranarray(q), 300, 3.0)
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    h=st.integers(1, 24),
+    w=st.integers(1, 24),
+    levels=st.integers(1, 5),
+    sigma=st.sampled_from([0.5, 1.0, 1.7, 2.0, 3.0]),
+    alpha=st.sampled_from([0.0, 0.05, 0.5]),
+    frac=st.floats(0.0, 1.0),
+    border=st.integers(0, 3),
+    seed=st.integers(0, 2**31 - 1),
+)
+def test_hypothesis_quantised_maps(h, w, levels, sigma, alpha, frac, border, seed):
+    rng = np.random.default_rng(seed)
+    q = np.floor(rng.random((h, w)) * levels) / levels
+    budget = max(1, min(h * w, int(round(frac * h * w))))
+    assert_same(q, budget, sigma, alpha, border=border)
+
+
+def test_batch_equals_sequential():
+    rng = np.random.default_rng(21)
+    qs = [rng.random((40, 64)) ** 2 for _ in range(5)]
+    qs[2] = rng.integers(0, 3, (40, 64)).astype(float)
+    qs[3][:, :30] = 0.0
+    seq = [gaussian_sampling(q, 300, 2.0) for q in qs]
+    for workers in (None, 1, 2, 3):
+        out = gaussian_sampling_batch(qs, 300, 2.0, workers=workers)
+        assert len(out) == len(qs)
+        for a, b in zip(out, seq):
+            np.testing.assert_array_equal(a, b)
+    stacked = gaussian_sampling_batch(np.stack(qs), 300, 2.0, grid_fraction=0.05, workers=2)
+    for a, b in zip(stacked, seq):
+        np.testing.assert_array_equal(a, b)
+    allowed = rng.random((40, 64)) < 0.7
+    out = gaussian_sampling_batch(qs, 200, 3.0, border=2, allowed=allowed, workers=2)
+    for a, q in zip(out, qs):
+        np.testing.assert_array_equal(a, gaussian_sampling_reference(q, 200, 3.0, border=2, allowed=allowed))
+    assert gaussian_sampling_batch([], 10, 2.0) == []
+    with pytest.raises(ValueError):
+        gaussian_sampling_batch(qs, 300, 2.0, workers=0)
