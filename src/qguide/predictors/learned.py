@@ -73,8 +73,8 @@ class NetworkPredictor(Predictor):
 
     def predict(self, rgb: np.ndarray, sparse: np.ndarray) -> np.ndarray:
         rgb, sparse = self.check_batch(rgb, sparse)
-        rgb = np.ascontiguousarray(rgb, dtype=np.uint8)
-        sparse = np.nan_to_num(np.ascontiguousarray(sparse, dtype=np.float32), nan=0.0)
+        rgb = np.array(rgb, dtype=np.uint8, order="C")  # a writable copy (frames may be read-only)
+        sparse = np.nan_to_num(np.array(sparse, dtype=np.float32, order="C"), nan=0.0)
         out = np.empty(sparse.shape, dtype=np.float32)
         for i in range(0, rgb.shape[0], self.batch_size):
             r = torch.from_numpy(rgb[i:i + self.batch_size]).to(self.device)

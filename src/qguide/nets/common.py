@@ -1,0 +1,65 @@
+"""Shared pieces of the networks: input normalisation, padding to a multiple, parameter counts.
+
+Conventions shared by every depth-completion network in :mod:`qguide.nets`:
+
+* ``forward(rgb, sparse)`` takes ``rgb`` as an (N, 3, H, W) float tensor in 0..255 and
+  ``sparse`` as an (N, 1, H, W) float tensor in metres (0 = no sample). H and W must be
+  multiples of the network's ``pad_multiple``; :func:`forward_padded` pads and crops for any
+  size.
+* The network normalises its own inputs: ``rgb / 255 - 0.5``; ``sparse / depth_scale`` plus a
+  binary validity channel ``sparse > 0``. Depth outputs are multiplied back by
+  ``depth_scale`` so they come out in metres.
+* ``forward`` returns a dict of (N, 1, H, W) tensors; ``"depth"`` is the prediction.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+def normalise_inputs(rgb: torch.Tensor, sparse: torch.Tensor, depth_scale: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(rgb/255 - 0.5, sparse/depth_scale, validity) for (N,3,H,W) rgb and (N,1,H,W) sparse."""
+    rgb_n = rgb / 255.0 - 0.5
+    valid = (sparse > 0).to(sparse.dtype)
+    return rgb_n, sparse / float(depth_scale), valid
+
+
+def pad_to_multiple(x: torch.Tensor, multiple: int, mode: str = "replicate") -> torch.Tensor:
+    """Pad an (N, C, H, W) tensor at the bottom/right so H and W are multiples of ``multiple``.
+
+    ``mode`` is ``"replicate"`` (images), ``"reflect"`` or ``"zero"`` (sparse depth: padding
+    must not invent samples).
+    """
+    h, w = x.shape[-2:]
+    ph, pw = (-h) % multiple, (-w) % multiple
+    if ph == 0 and pw == 0:
+        return x
+    if mode == "zero":
+        return F.pad(x, (0, pw, 0, ph), mode="constant", value=0.0)
+    if mode == "reflect" and (ph >= h or pw >= w):
+        mode = "replicate"
+    return F.pad(x, (0, pw, 0, ph), mode=mode)
+
+
+def forward_padded(model: nn.Module, rgb: torch.Tensor, sparse: torch.Tensor) -> dict[str, torch.Tensor]:
+    """Run a depth-completion network on any H x W.
+
+    ``rgb`` (N,3,H,W) float 0..255 is replicate-padded and ``sparse`` (N,1,H,W) metres is
+    zero-padded to the model's ``pad_multiple``; every output is cropped back to H x W.
+    """
+    h, w = rgb.shape[-2:]
+    m = int(getattr(model, "pad_multiple", 1))
+    out = model(pad_to_multiple(rgb, m, "replicate"), pad_to_multiple(sparse, m, "zero"))
+    return {k: v[..., :h, :w] for k, v in out.items()}
+
+
+def count_parameters(model: nn.Module, trainable_only: bool = False) -> int:
+    """Number of parameters of ``model``."""
+    return sum(p.numel() for p in model.parameters() if p.requires_grad or not trainable_only)
+
+
+def convbn(cin: int, cout: int, k: int = 3, stride: int = 1, pad: int = 1, dilation: int = 1) -> nn.Sequential:
+    """Conv (no bias) + BatchNorm."""
+    return nn.Sequential(nn.Conv2d(cin, cout, k, stride, pad, dilation=dilation, bias=False), nn.BatchNorm2d(cout))

@@ -1,0 +1,51 @@
+"""A small RGB-guided U-Net baseline for depth completion.
+
+Input ``[rgb/255 - 0.5, sparse/depth_scale, validity]`` (5 channels); ``levels`` poolings with
+``width * 2**i`` channels (two conv-BN-ReLU per level), transposed-conv upsampling with skip
+connections, a 1x1 output conv; the output is multiplied by ``depth_scale`` (metres). H and W
+must be multiples of ``2**levels`` (:func:`qguide.nets.common.forward_padded` pads any size).
+``forward(rgb (N,3,H,W) 0..255, sparse (N,1,H,W) metres) -> {"depth": (N,1,H,W)}``.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from qguide.nets.common import normalise_inputs
+
+
+def _double_conv(cin: int, cout: int) -> nn.Sequential:
+    return nn.Sequential(
+        nn.Conv2d(cin, cout, 3, padding=1, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True),
+        nn.Conv2d(cout, cout, 3, padding=1, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True),
+    )
+
+
+class UNet(nn.Module):
+    """RGB-guided U-Net: ``width`` base channels, ``levels`` downsamplings, ``depth_scale`` metres -> 1."""
+
+    def __init__(self, width: int = 16, levels: int = 3, depth_scale: float = 100.0):
+        super().__init__()
+        self.depth_scale = float(depth_scale)
+        self.levels = int(levels)
+        self.pad_multiple = 2 ** self.levels
+        chans = [width * 2**i for i in range(levels + 1)]
+        self.inc = _double_conv(5, chans[0])
+        self.down = nn.ModuleList([_double_conv(chans[i], chans[i + 1]) for i in range(levels)])
+        self.pool = nn.MaxPool2d(2)
+        self.up = nn.ModuleList([nn.ConvTranspose2d(chans[i + 1], chans[i], 2, stride=2) for i in reversed(range(levels))])
+        self.dec = nn.ModuleList([_double_conv(2 * chans[i], chans[i]) for i in reversed(range(levels))])
+        self.out = nn.Conv2d(chans[0], 1, 1)
+
+    def forward(self, rgb: torch.Tensor, sparse: torch.Tensor) -> dict[str, torch.Tensor]:
+        rgb_n, s, valid = normalise_inputs(rgb, sparse, self.depth_scale)
+        x = self.inc(torch.cat([rgb_n, s, valid], 1))
+        skips = [x]
+        for down in self.down:
+            x = down(self.pool(x))
+            skips.append(x)
+        skips.pop()
+        for up, dec in zip(self.up, self.dec):
+            x = dec(torch.cat([up(x), skips.pop()], 1))
+        return {"depth": self.out(x) * self.depth_scale}

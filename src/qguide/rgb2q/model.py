@@ -1,0 +1,98 @@
+"""RGB2Q inference: Q-hat from RGB alone with a trained Pix2PixHD generator (paper Step 3).
+
+Target scaling (stored in the checkpoint sidecar under ``extra.q_power`` / ``extra.q_scale``):
+``t = clip(Q**power / scale, 0, 1) * 2 - 1`` in [-1, 1]; inference undoes it:
+``Q-hat = (clip((out + 1) / 2, 0) * scale) ** (1 / power)``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import nn
+
+from qguide.checkpoint import load_checkpoint, resolve_device
+from qguide.errors import ConfigError, QGuideError
+from qguide.nets.common import pad_to_multiple
+
+
+def q_to_target(q, power: float, scale: float):
+    """Q (NumPy or torch) -> network target in [-1, 1]."""
+    if isinstance(q, torch.Tensor):
+        t = q.clamp_min(0) ** power / scale
+        return t.clamp(0, 1) * 2 - 1
+    t = np.maximum(np.asarray(q, dtype=np.float32), 0) ** power / scale
+    return (np.clip(t, 0, 1) * 2 - 1).astype(np.float32)
+
+
+def target_to_q(t, power: float, scale: float):
+    """Network output in [-1, 1] (NumPy or torch) -> Q-hat in Q's units, >= 0."""
+    if isinstance(t, torch.Tensor):
+        return (((t + 1) * 0.5).clamp_min(0) * scale) ** (1.0 / power)
+    return ((np.maximum((np.asarray(t) + 1) * 0.5, 0) * scale) ** (1.0 / power)).astype(np.float32)
+
+
+class RGB2QPredictor:
+    """Q-hat from RGB with a trained generator.
+
+    Attributes
+    ----------
+    model : nn.Module
+    power, scale : float
+        Target scaling of training.
+    device : torch.device
+    batch_size : int
+    meta : dict
+        The checkpoint sidecar.
+    """
+
+    def __init__(self, model: nn.Module, power: float, scale: float, device="auto", batch_size: int = 4, meta: dict | None = None):
+        if int(batch_size) < 1:
+            raise ConfigError(f"batch_size must be >= 1, got {batch_size}")
+        self.device = resolve_device(device)
+        self.model = model.to(self.device).eval()
+        self.power = float(power)
+        self.scale = float(scale)
+        self.batch_size = int(batch_size)
+        self.meta = meta or {}
+
+    def predict_q_tensor(self, rgb_u8: torch.Tensor) -> torch.Tensor:
+        """(N,H,W,3) uint8 tensor -> (N,H,W) float32 Q-hat tensor on the device."""
+        h, w = rgb_u8.shape[1:3]
+        m = int(getattr(self.model, "pad_multiple", 16))
+        outs = []
+        with torch.inference_mode():
+            for i in range(0, rgb_u8.shape[0], self.batch_size):
+                x = rgb_u8[i:i + self.batch_size].to(self.device).permute(0, 3, 1, 2).float()
+                y = self.model(pad_to_multiple(x, m, "reflect"))[:, 0, :h, :w].float()
+                outs.append(target_to_q(y, self.power, self.scale))
+        return torch.cat(outs, 0)
+
+    def predict_q(self, rgb: np.ndarray) -> np.ndarray:
+        """Q-hat for RGB frames.
+
+        Parameters
+        ----------
+        rgb : ndarray (N, H, W, 3) or (H, W, 3), uint8
+
+        Returns
+        -------
+        ndarray (N, H, W) (or (H, W)) float32, in Q's units, >= 0.
+        """
+        rgb = np.asarray(rgb)
+        single = rgb.ndim == 3
+        if single:
+            rgb = rgb[None]
+        if rgb.ndim != 4 or rgb.shape[-1] != 3:
+            raise ConfigError(f"rgb batch must be (N, H, W, 3), got {rgb.shape}")
+        out = self.predict_q_tensor(torch.from_numpy(np.array(rgb, dtype=np.uint8, order="C"))).cpu().numpy()
+        return out[0] if single else out
+
+
+def load_rgb2q(path, device="auto", batch_size: int = 4) -> RGB2QPredictor:
+    """Rebuild an RGB2Q predictor from a checkpoint written by :func:`qguide.training.train_rgb2q`."""
+    model, meta = load_checkpoint(path, device=resolve_device(device))
+    extra = meta.get("extra", {})
+    if meta["model_name"] != "pix2pixhd" or "q_scale" not in extra or "q_power" not in extra:
+        raise QGuideError(f"{path}: not an RGB2Q checkpoint (model {meta['model_name']!r}, no Q scaling in its sidecar)")
+    return RGB2QPredictor(model, extra["q_power"], extra["q_scale"], device, batch_size, meta)
