@@ -75,7 +75,7 @@ def test_overfit_two_frames(tmp_path):
     frames = [_frame(0), _frame(1)]
     cfg = _cfg(epochs=60, lr=5e-3, patience=100, flip=False)
     t = time.time()
-    best = train_recon("unet", {"size": "tiny", "width": 8}, frames, frames, "random", 150, "rmse", DT, cfg, tmp_path)
+    best = train_recon("unet", {"size": "tiny", "width": 8, "prior": False}, frames, frames, "random", 150, "rmse", DT, cfg, tmp_path)
     rows = (tmp_path / "log.csv").read_text().splitlines()[1:]
     first, last = (float(r.split(",")[1]) for r in (rows[0], rows[-1]))
     val = json.loads((tmp_path / "done.json").read_text())["best_val_rmse"]

@@ -37,6 +37,8 @@ SCHEMA: dict[str, tuple[Any, tuple, str]] = {
     "sampling.qmap_region": ("valid", (str,), "valid | frame: where Q-map random patterns are drawn"),
     "sampling.sigma": ("auto", (str, float, int), "Gaussian sampling sigma, or 'auto' (validation sweep)"),
     "sampling.sigma_grid": ([], (list,), "sigmas tried by 'auto'; default scales with sqrt(H*W/B)"),
+    "sampling.smoothing": ("auto", (str, float, int), "Gaussian pre-blur of Q/Q-hat in px (0 = paper), or 'auto'"),
+    "sampling.smoothing_grid": ([0.0, 1.0, 2.0], (list,), "blurs tried by 'auto'"),
     "sampling.grid_fraction": (0.05, (float, int), "alpha: share of B on the coarse grid"),
     "sampling.border": (0, (int,), "pixels of Q-hat border zeroed before sampling"),
     "sampling.compactness": (20.0, (float, int), "SLIC compactness of the superpixel baseline"),
@@ -163,6 +165,15 @@ def validate(cfg: dict[str, Any]) -> None:
             raise ConfigError(f"sampling.sigma: must be a number > 0 or 'auto', got {s!r}")
     elif not (isinstance(s, numbers.Real) and math.isfinite(s) and s > 0):
         raise ConfigError(f"sampling.sigma: must be a number > 0 or 'auto', got {s!r}")
+    sm = cfg["sampling.smoothing"]
+    if isinstance(sm, str):
+        if sm != "auto":
+            raise ConfigError(f"sampling.smoothing: must be a number >= 0 or 'auto', got {sm!r}")
+    elif not (math.isfinite(sm) and sm >= 0):
+        raise ConfigError(f"sampling.smoothing: must be a number >= 0 or 'auto', got {sm!r}")
+    for sg in cfg["sampling.smoothing_grid"]:
+        if isinstance(sg, bool) or not isinstance(sg, numbers.Real) or not math.isfinite(sg) or sg < 0:
+            raise ConfigError(f"sampling.smoothing_grid: every blur must be a number >= 0, got {sg!r}")
     for sg in cfg["sampling.sigma_grid"]:
         if isinstance(sg, bool) or not isinstance(sg, numbers.Real) or not math.isfinite(sg) or sg <= 0:
             raise ConfigError(f"sampling.sigma_grid: every sigma must be a number > 0, got {sg!r}")

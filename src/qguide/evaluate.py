@@ -77,11 +77,14 @@ def summarise(per_frame: list[dict], metrics=("rmse", "rel", "mad"), n_boot: int
 
 
 def table_markdown(table: dict, metrics=("rmse", "rel", "mad")) -> str:
-    """Table 1 as Markdown: mean [95% CI] per metric, change vs random, win rate of importance."""
+    """Table 1 as Markdown: mean [95% CI] per metric, change vs random, win rate of importance.
+
+    Rows follow the paper's order (random, grid, superpixels, importance, oracle)."""
     head = "| pattern | " + " | ".join(f"{m.upper()} [95% CI]" for m in metrics) + " | vs random (" + \
         metrics[0].upper() + ") | importance wins (" + metrics[0].upper() + ") |"
     lines = [head, "|" + "---|" * (len(metrics) + 3)]
-    for p, v in table["patterns"].items():
+    for p in _ordered(table["patterns"]):
+        v = table["patterns"][p]
         cells = []
         for m in metrics:
             lo, hi = table["ci95"][p][m]
@@ -91,6 +94,10 @@ def table_markdown(table: dict, metrics=("rmse", "rel", "mad")) -> str:
         lines.append(f"| {LABELS.get(p, p)} | " + " | ".join(cells) + f" | {rel * 100:+.1f}% | "
                      + (f"{wr * 100:.0f}%" if wr is not None else "-") + " |")
     return "\n".join(lines) + "\n"
+
+
+def _ordered(patterns: dict) -> list[str]:
+    return [p for p in ROWS if p in patterns] + [p for p in patterns if p not in ROWS]
 
 
 def evaluate_frame(frame, preds: dict, patterns: dict, dt: float, rand_pred=None) -> list[dict]:
@@ -172,7 +179,7 @@ def evaluate_run(run) -> dict:
     table["metric"] = c["sampling.metric"]
     table["depth_threshold"] = run.dt
     table["predictor"] = c["predictor.name"]
-    table["sigma"] = run.sigma()
+    table["sampling"] = {k: run.sampling_params(k) for k in ("importance", "oracle")}
     write_json_atomic(out / "table1.json", table)
     md = table_markdown(table)
     md_rand = table_markdown({**table_rand, "win_rate": {}})

@@ -108,15 +108,18 @@ def sigma_figure(run, path):
     if not s.get("sweep"):
         return False
     plt = _plt()
-    fig, ax = plt.subplots(figsize=(5, 3.2))
-    xs = [r["sigma"] for r in s["sweep"]]
-    ax.plot(xs, [r["importance"] for r in s["sweep"]], "o-", color="tab:red", label="importance (Q-hat)")
-    ax.plot(xs, [r["oracle"] for r in s["sweep"]], "s--", color="black", label="oracle (true Q)")
+    fig, ax = plt.subplots(figsize=(5.5, 3.4))
+    blurs = sorted({r["smoothing"] for r in s["sweep"]})
+    for j, b in enumerate(blurs):
+        rows = [r for r in s["sweep"] if r["smoothing"] == b]
+        xs = [r["sigma"] for r in rows]
+        a = 0.35 + 0.65 * (j + 1) / len(blurs)
+        ax.plot(xs, [r["importance"] for r in rows], "o-", color="tab:red", alpha=a, label=f"Q-hat, blur {b:g}")
+        ax.plot(xs, [r["oracle"] for r in rows], "s--", color="black", alpha=a, label=f"true Q, blur {b:g}")
     ax.axhline(s["random"], color="tab:gray", ls=":", label="random")
-    ax.axvline(s["sigma"], color="tab:red", alpha=0.3)
     ax.set_xlabel("sigma [px]")
     ax.set_ylabel(f"validation {s['metric'].upper()} (DepthReconRand)")
-    ax.legend(fontsize=7)
+    ax.legend(fontsize=6, ncol=2)
     _save(fig, path)
     return True
 

@@ -44,7 +44,7 @@ from qguide.config import to_toml
 from qguide.data.datasets import SPLITS, FrameDataset, load_reference_split
 from qguide.data.frame import valid_mask
 from qguide.errors import ConfigError, DataError
-from qguide.patterns import gaussian_sampling, grid_pattern, resolve_budget, superpixel_pattern
+from qguide.patterns import grid_pattern, random_pattern, resolve_budget, superpixel_pattern
 from qguide.seeding import derive_rng, derive_seed
 from qguide.store import FrameStore, PatternStore, StageManifest, fingerprint
 
@@ -71,7 +71,8 @@ STAGES: tuple[Stage, ...] = (
     Stage("qhat", ("rgb2q",), (), "Step 3: predict Q-hat"),
     Stage("patterns_fixed", ("data",), ("sampling.budget", "sampling.compactness"), "grid + superpixel patterns"),
     Stage("sigma", ("qhat", "recon_random"), ("sampling.sigma", "sampling.sigma_grid", "sampling.grid_fraction",
-                                              "sampling.border"), "choose sigma on validation"),
+                                              "sampling.border", "sampling.smoothing", "sampling.smoothing_grid"),
+          "choose sigma (and blur) on validation"),
     Stage("patterns_importance", ("sigma", "qmaps"), (), "Step 4: Gaussian sampling + coarse grid"),
     Stage("recon_grid", ("patterns_fixed", "recon_random"), ("predictor.init_from_rand",), "DepthReconGrid"),
     Stage("recon_superpixel", ("patterns_fixed", "recon_random"), ("predictor.init_from_rand",), "DepthReconSP"),
@@ -156,8 +157,9 @@ class Run:
         sub = "patterns_fixed" if kind in ("grid", "superpixel") else "patterns_importance"
         return PatternStore(self.dir(sub) / kind)
 
-    def sigma(self) -> float:
-        return float(read_json(self.dir("sigma") / "sigma.json")["sigma"])
+    def sampling_params(self, source: str) -> dict:
+        """Chosen ``{"sigma", "smoothing"}`` for ``importance`` (Q-hat) or ``oracle`` (true Q)."""
+        return read_json(self.dir("sigma") / "sigma.json")[source]
 
     def predictor_for(self, kind: str):
         """The reconstruction network trained on pattern type ``kind`` (or P itself if untrained)."""
@@ -432,63 +434,74 @@ def sigma_candidates(cfg: dict, shape: tuple[int, int], budget: int) -> list[flo
     if cfg["sampling.sigma_grid"]:
         return [float(s) for s in cfg["sampling.sigma_grid"]]
     spacing = math.sqrt(shape[0] * shape[1] / budget)
-    cands = sorted({round(max(0.5, f * spacing), 2) for f in (0.1, 0.2, 0.3, 0.4, 0.55, 0.7)})
-    return cands
+    return sorted({round(max(0.5, f * spacing), 2) for f in (0.1, 0.2, 0.3, 0.4, 0.55, 0.7)})
 
 
 def _stage_sigma(run: Run) -> dict:
-    """Pick sigma on the validation split: mean M of DepthReconRand on Q-hat importance patterns."""
+    """Choose sigma (and the pre-blur) of Gaussian sampling on the validation split.
+
+    For Q-hat (importance) and true Q (oracle) separately: the mean metric M of DepthReconRand
+    over validation frames for every (sigma, blur) pair of the grids; the smallest wins.
+    """
     from qguide.metrics import evaluate as evaluate_metric
+    from qguide.patterns import importance_pattern
     from qguide.qmaps import sparse_from_mask
 
     c = run.cfg
     val = run.split("validation")
     budget = run.budget()
-    if c["sampling.sigma"] != "auto":
-        s = float(c["sampling.sigma"])
-        write_json_atomic(run.dir("sigma") / "sigma.json", {"sigma": s, "auto": False, "sweep": []})
-        return {"sigma": s, "auto": False}
+    alpha, border = c["sampling.grid_fraction"], c["sampling.border"]
+    sig_auto, sm_auto = c["sampling.sigma"] == "auto", c["sampling.smoothing"] == "auto"
+    sigmas = sigma_candidates(c, run.frame_shape(), budget) if sig_auto else [float(c["sampling.sigma"])]
+    blurs = [float(b) for b in c["sampling.smoothing_grid"]] if sm_auto else [float(c["sampling.smoothing"])]
+    res = {"auto": sig_auto or sm_auto, "metric": c["sampling.metric"], "sweep": [],
+           "spacing": math.sqrt(np.prod(run.frame_shape()) / budget)}
+    if len(sigmas) == 1 and len(blurs) == 1:
+        for src in ("importance", "oracle"):
+            res[src] = {"sigma": sigmas[0], "smoothing": blurs[0]}
+        write_json_atomic(run.dir("sigma") / "sigma.json", res)
+        return {"importance": res["importance"], "oracle": res["oracle"]}
     pred = run.predictor_for("random")
-    cands = sigma_candidates(c, run.frame_shape(), budget)
-    sweep = []
-    qh_store, q_store = run.qhats(), run.qmaps()
-    for s in cands:
-        errs, oerrs = [], []
-        for i, name in enumerate(val.names):
-            f = val[i]
-            for src, acc in ((qh_store, errs), (q_store, oerrs)):
-                q = src.load("validation", name, f.shape)
-                m = gaussian_sampling(q, budget, s, grid_fraction=c["sampling.grid_fraction"], border=c["sampling.border"])
-                sp = sparse_from_mask(f.depth, m, run.dt)
-                y_hat = pred.predict(f.rgb[None], sp[None])[0]
-                acc.append(evaluate_metric(c["sampling.metric"], f.depth, y_hat, run.dt))
-        sweep.append({"sigma": s, "importance": float(np.nanmean(errs)), "oracle": float(np.nanmean(oerrs))})
-        run.log(f"  sigma {s:g}: {c['sampling.metric']} importance {sweep[-1]['importance']:.4f}, "
-                f"oracle {sweep[-1]['oracle']:.4f}")
-    # random baseline on the same frames, for the report
+    stores = {"importance": run.qhats(), "oracle": run.qmaps()}
+    frames = [val[i] for i in range(len(val))]
+    maps = {src: [st.load("validation", f.name, f.shape) for f in frames] for src, st in stores.items()}
+    for blur in blurs:
+        for s in sigmas:
+            row = {"sigma": s, "smoothing": blur}
+            for src in ("importance", "oracle"):
+                errs = []
+                for f, q in zip(frames, maps[src]):
+                    m = importance_pattern(q, budget, s, smoothing=blur, grid_fraction=alpha, border=border)
+                    y_hat = pred.predict(f.rgb[None], sparse_from_mask(f.depth, m, run.dt)[None])[0]
+                    errs.append(evaluate_metric(c["sampling.metric"], f.depth, y_hat, run.dt))
+                row[src] = float(np.nanmean(errs))
+            res["sweep"].append(row)
+            run.log(f"  sigma {s:g}, blur {blur:g}: {c['sampling.metric']} importance {row['importance']:.4f}, "
+                    f"oracle {row['oracle']:.4f}")
     rnd = []
-    for i, name in enumerate(val.names):
-        f = val[i]
-        rng = derive_rng(run.seed, "sigma-random", name)
-        m = np.zeros(f.shape, bool)
-        m.flat[rng.choice(m.size, budget, replace=False)] = True
+    for f in frames:
+        m = random_pattern(f.shape, budget, derive_rng(run.seed, "sigma-random", f.name))
         y_hat = pred.predict(f.rgb[None], sparse_from_mask(f.depth, m, run.dt)[None])[0]
         rnd.append(evaluate_metric(c["sampling.metric"], f.depth, y_hat, run.dt))
-    best = min(sweep, key=lambda r: r["importance"])
-    res = {"sigma": best["sigma"], "auto": True, "sweep": sweep, "random": float(np.nanmean(rnd)),
-           "metric": c["sampling.metric"], "spacing": math.sqrt(np.prod(run.frame_shape()) / budget)}
+    res["random"] = float(np.nanmean(rnd))
+    for src in ("importance", "oracle"):
+        best = min(res["sweep"], key=lambda r: r[src])
+        res[src] = {"sigma": best["sigma"], "smoothing": best["smoothing"]}
     write_json_atomic(run.dir("sigma") / "sigma.json", res)
-    return {"sigma": best["sigma"], "auto": True}
+    return {"importance": res["importance"], "oracle": res["oracle"]}
 
 
 def _importance_job(args):
-    q_root, qh_root, out_root, split, name, shape, budget, sigma, alpha, border = args
+    q_root, qh_root, out_root, split, name, shape, budget, params, alpha, border = args
+    from qguide.patterns import importance_pattern
+
     out = {k: PatternStore(Path(out_root) / k) for k in ("importance", "oracle")}
     src = {"importance": FrameStore(qh_root, "qhat"), "oracle": FrameStore(q_root, "q")}
     for k in ("importance", "oracle"):
         if not out[k].has(split, name):
             q = src[k].load(split, name, shape)
-            out[k].save_mask(split, name, gaussian_sampling(q, budget, sigma, grid_fraction=alpha, border=border))
+            out[k].save_mask(split, name, importance_pattern(q, budget, params[k]["sigma"], params[k]["smoothing"],
+                                                             grid_fraction=alpha, border=border))
     return name
 
 
@@ -496,14 +509,14 @@ def _stage_patterns_importance(run: Run) -> dict:
     from qguide.parallel import map_frames
 
     c = run.cfg
-    sigma = run.sigma()
+    params = {k: run.sampling_params(k) for k in ("importance", "oracle")}
     shape = run.frame_shape()
     jobs = [(str(run.dir("qmaps")), str(run.dir("qhat")), str(run.dir("patterns_importance")), sp, name, shape,
-             run.budget(), sigma, float(c["sampling.grid_fraction"]), int(c["sampling.border"]))
+             run.budget(), params, float(c["sampling.grid_fraction"]), int(c["sampling.border"]))
             for sp in SPLITS for name in run.split(sp).names]
     t = time.time()
     map_frames(_importance_job, jobs, workers=1, desc="Gaussian sampling", progress=run.progress)
-    return {"frames": len(jobs), "sigma": sigma, "seconds": time.time() - t}
+    return {"frames": len(jobs), "params": params, "seconds": time.time() - t}
 
 
 def _stage_recon_oracle(run: Run) -> dict:

@@ -194,7 +194,7 @@ def compute_qmap_device(
         cand = torch.from_numpy(cand_np).to(dev)
         y_valid = y.reshape(-1)[torch.from_numpy(np.flatnonzero(valid)).to(dev)].to(accumulate_dtype)
         vidx = torch.from_numpy(np.flatnonzero(valid)).to(dev)
-        rgb_t = torch.from_numpy(np.ascontiguousarray(rgb)).to(dev)
+        rgb_t = torch.from_numpy(np.array(rgb, dtype=np.uint8, copy=True)).to(dev)
         acc = torch.zeros(n_valid, dtype=accumulate_dtype, device=dev)
         done = 0
         while done < J:

@@ -40,13 +40,13 @@ DEPTH_MODELS = ("fusionnet", "unet")
 #: name -> size -> constructor kwargs
 MODEL_PRESETS: dict[str, dict[str, dict]] = {
     "fusionnet": {
-        "tiny": {"width": 4, "n_enc_blocks": 1, "n_dilated_groups": 1, "n_dec_blocks": 1},
-        "cpu": {"width": 8, "n_enc_blocks": 2, "n_dilated_groups": 1, "n_dec_blocks": 1},
+        "tiny": {"width": 4, "n_enc_blocks": 1, "n_dilated_groups": 1, "n_dec_blocks": 1, "prior": True},
+        "cpu": {"width": 8, "n_enc_blocks": 2, "n_dilated_groups": 1, "n_dec_blocks": 1, "prior": True},
         "paper": {"width": 16, "n_enc_blocks": 5, "n_dilated_groups": 2, "n_dec_blocks": 2, "dropout": 0.3},
     },
     "unet": {
-        "tiny": {"width": 4, "levels": 2},
-        "cpu": {"width": 12, "levels": 3},
+        "tiny": {"width": 4, "levels": 2, "prior": True},
+        "cpu": {"width": 12, "levels": 3, "prior": True},
         "paper": {"width": 32, "levels": 4},
     },
     "pix2pixhd": {

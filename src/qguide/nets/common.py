@@ -63,3 +63,49 @@ def count_parameters(model: nn.Module, trainable_only: bool = False) -> int:
 def convbn(cin: int, cout: int, k: int = 3, stride: int = 1, pad: int = 1, dilation: int = 1) -> nn.Sequential:
     """Conv (no bias) + BatchNorm."""
     return nn.Sequential(nn.Conv2d(cin, cout, k, stride, pad, dilation=dilation, bias=False), nn.BatchNorm2d(cout))
+
+
+def densify(sparse: torch.Tensor, valid: torch.Tensor, levels: int = 7) -> torch.Tensor:
+    """A dense first guess from sparse samples by pyramid hole filling (all on the device).
+
+    The samples' sums and counts are average-pooled ``levels`` times (2x2, ceil mode); from the
+    coarsest level down, every cell with samples takes their mean and every empty cell the
+    bilinear upsampling of the coarser estimate; cells empty even at the coarsest level take the
+    frame's sample mean. Sampled pixels keep their exact value. Used as the ``prior`` input of the
+    depth networks, which then predict a correction to it instead of depth from scratch: this
+    makes small networks trained briefly on CPU reach a useful accuracy (an addition to the
+    paper's FusionNet; ``prior=False`` gives the original).
+
+    Parameters
+    ----------
+    sparse : Tensor (N, 1, H, W)
+        Normalised depth at samples, 0 elsewhere.
+    valid : Tensor (N, 1, H, W)
+        1 at samples, 0 elsewhere.
+    """
+    num, den = sparse * valid, valid
+    pyr = [(num, den)]
+    for _ in range(levels):
+        if min(num.shape[-2:]) <= 1:
+            break
+        num = F.avg_pool2d(num, 2, ceil_mode=True)
+        den = F.avg_pool2d(den, 2, ceil_mode=True)
+        pyr.append((num, den))
+    total = valid.sum(dim=(2, 3), keepdim=True)
+    mean = (sparse * valid).sum(dim=(2, 3), keepdim=True) / total.clamp_min(1.0)
+    num, den = pyr[-1]
+    est = torch.where(den > 0, num / den.clamp_min(1e-12), mean.expand_as(num))
+    for num, den in reversed(pyr[:-1]):
+        up = F.interpolate(est, size=num.shape[-2:], mode="bilinear", align_corners=False)
+        est = torch.where(den > 0, num / den.clamp_min(1e-12), up)
+    return est
+
+
+def dense_priors(s: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Two dense first guesses from normalised sparse depth ``s``: the pyramid fill of depth and
+    the pyramid fill of log-depth (a geometric mean, which does not smear far depths over near
+    objects the way averaging depths does; lower relative error, higher absolute error)."""
+    arith = densify(s, valid)
+    logs = torch.where(valid > 0, torch.log(s.clamp_min(1e-6)), torch.zeros_like(s))
+    geo = torch.exp(densify(logs, valid)) * (valid.sum(dim=(2, 3), keepdim=True) > 0)
+    return arith, geo

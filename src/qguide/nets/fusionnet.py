@@ -28,7 +28,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from qguide.nets.common import convbn, normalise_inputs
+from qguide.nets.common import convbn, dense_priors, normalise_inputs
 
 
 class DownsamplerBlock(nn.Module):
@@ -161,31 +161,52 @@ class FusionNet(nn.Module):
         Dropout of the dilated blocks (ERFNet uses 0.3; 0 disables it).
     depth_scale : float
         Metres that map to 1.0 inside the network (default 100).
+    prior : bool
+        Feed two dense first guesses (:func:`qguide.nets.common.dense_priors`) to both branches
+        and predict every depth output as the geometric prior plus a learned correction, starting
+        from zero corrections. Not in the original FusionNet; it lets the small CPU-size networks
+        learn in a few epochs. ``False`` is the original.
     """
 
     pad_multiple = 8
 
     def __init__(self, width: int = 16, n_enc_blocks: int = 5, n_dilated_groups: int = 2, n_dec_blocks: int = 2,
-                 dropout: float = 0.0, depth_scale: float = 100.0):
+                 dropout: float = 0.0, depth_scale: float = 100.0, prior: bool = False):
         super().__init__()
         self.depth_scale = float(depth_scale)
-        self.global_net = ERFNet(5, 3, width, n_enc_blocks, n_dilated_groups, n_dec_blocks, dropout)
+        self.prior = bool(prior)
+        extra = 2 if self.prior else 0
+        self.global_net = ERFNet(5 + extra, 3, width, n_enc_blocks, n_dilated_groups, n_dec_blocks, dropout)
         ch = 2 * width
-        self.local_in = nn.Sequential(convbn(2, ch, 3, 1, 1), nn.ReLU(inplace=True))
+        self.local_in = nn.Sequential(convbn(2 + extra, ch, 3, 1, 1), nn.ReLU(inplace=True))
         self.hourglass1 = Hourglass1(ch)
         self.hourglass2 = Hourglass2(ch)
         self.fuse = nn.Sequential(convbn(ch, ch, 3, 1, 1), nn.ReLU(inplace=True), nn.Conv2d(ch, 2, 3, 1, 1, bias=True))
+        if self.prior:  # start exactly at the prior: zero corrections, equal confidences
+            for layer in (self.global_net.output_conv, self.fuse[-1]):
+                nn.init.zeros_(layer.weight)
+                nn.init.zeros_(layer.bias)
 
     def forward(self, rgb: torch.Tensor, sparse: torch.Tensor) -> dict[str, torch.Tensor]:
         rgb_n, s, valid = normalise_inputs(rgb, sparse, self.depth_scale)
-        g, em1, em2 = self.global_net(torch.cat([rgb_n, s, valid], 1))
+        if self.prior:
+            pa, p = dense_priors(s, valid)
+            g, em1, em2 = self.global_net(torch.cat([rgb_n, s, valid, pa, p], 1))
+        else:
+            g, em1, em2 = self.global_net(torch.cat([rgb_n, s, valid], 1))
         guidance, global_depth, global_conf = g[:, 0:1], g[:, 1:2], g[:, 2:3]
-        x = self.local_in(torch.cat([s, guidance], 1))
+        if self.prior:
+            guidance, global_depth = guidance + p, global_depth + p
+            x = self.local_in(torch.cat([s, guidance, pa, p], 1))
+        else:
+            x = self.local_in(torch.cat([s, guidance], 1))
         out1, f1, f2 = self.hourglass1(x, em1, em2)
         out1 = out1 + x
         out2 = self.hourglass2(out1, f1, f2) + x
         local = self.fuse(out2)
         local_depth, local_conf = local[:, 0:1], local[:, 1:2]
+        if self.prior:
+            local_depth = local_depth + p
         w = torch.softmax(torch.cat([local_conf, global_conf], 1), dim=1)
         fused = w[:, 0:1] * local_depth + w[:, 1:2] * global_depth
         k = self.depth_scale

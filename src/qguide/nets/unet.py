@@ -12,7 +12,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from qguide.nets.common import normalise_inputs
+from qguide.nets.common import dense_priors, normalise_inputs
 
 
 def _double_conv(cin: int, cout: int) -> nn.Sequential:
@@ -25,22 +25,27 @@ def _double_conv(cin: int, cout: int) -> nn.Sequential:
 class UNet(nn.Module):
     """RGB-guided U-Net: ``width`` base channels, ``levels`` downsamplings, ``depth_scale`` metres -> 1."""
 
-    def __init__(self, width: int = 16, levels: int = 3, depth_scale: float = 100.0):
+    def __init__(self, width: int = 16, levels: int = 3, depth_scale: float = 100.0, prior: bool = False):
         super().__init__()
         self.depth_scale = float(depth_scale)
+        self.prior = bool(prior)
         self.levels = int(levels)
         self.pad_multiple = 2 ** self.levels
         chans = [width * 2**i for i in range(levels + 1)]
-        self.inc = _double_conv(5, chans[0])
+        self.inc = _double_conv(7 if self.prior else 5, chans[0])
         self.down = nn.ModuleList([_double_conv(chans[i], chans[i + 1]) for i in range(levels)])
         self.pool = nn.MaxPool2d(2)
         self.up = nn.ModuleList([nn.ConvTranspose2d(chans[i + 1], chans[i], 2, stride=2) for i in reversed(range(levels))])
         self.dec = nn.ModuleList([_double_conv(2 * chans[i], chans[i]) for i in reversed(range(levels))])
         self.out = nn.Conv2d(chans[0], 1, 1)
+        if self.prior:  # start exactly at the prior
+            nn.init.zeros_(self.out.weight)
+            nn.init.zeros_(self.out.bias)
 
     def forward(self, rgb: torch.Tensor, sparse: torch.Tensor) -> dict[str, torch.Tensor]:
         rgb_n, s, valid = normalise_inputs(rgb, sparse, self.depth_scale)
-        x = self.inc(torch.cat([rgb_n, s, valid], 1))
+        pa, p = dense_priors(s, valid) if self.prior else (None, None)
+        x = self.inc(torch.cat([rgb_n, s, valid] + ([pa, p] if self.prior else []), 1))
         skips = [x]
         for down in self.down:
             x = down(self.pool(x))
@@ -48,4 +53,5 @@ class UNet(nn.Module):
         skips.pop()
         for up, dec in zip(self.up, self.dec):
             x = dec(torch.cat([up(x), skips.pop()], 1))
-        return {"depth": self.out(x) * self.depth_scale}
+        out = self.out(x) + p if self.prior else self.out(x)
+        return {"depth": out * self.depth_scale}

@@ -16,6 +16,7 @@ from qguide.errors import ConfigError
 from qguide.patterns._checks import resolve_budget
 from qguide.patterns.gaussian import attenuation_kernel, gaussian_sampling, gaussian_sampling_reference
 from qguide.patterns.grid import grid_pattern, grid_points
+from qguide.patterns.importance import importance_pattern, smooth_map
 from qguide.patterns.random import as_generator, random_pattern
 from qguide.patterns.superpixel import superpixel_pattern
 
@@ -29,6 +30,8 @@ __all__ = [
     "gaussian_sampling_reference",
     "grid_pattern",
     "grid_points",
+    "importance_pattern",
+    "smooth_map",
     "make_pattern",
     "random_pattern",
     "resolve_budget",

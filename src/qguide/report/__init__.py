@@ -43,7 +43,10 @@ def _table1_html(table: dict, metrics=("rmse", "rel", "mad")) -> str:
             + "".join(f"<th>{m.upper()}</th><th>95% CI</th>" for m in metrics)
             + f"<th>{metrics[0].upper()} vs random</th><th>{metrics[1].upper()} vs random</th>"
             + f"<th>importance wins ({metrics[0].upper()})</th></tr></thead><tbody>"]
-    for p, v in table["patterns"].items():
+    from qguide.evaluate import _ordered
+
+    for p in _ordered(table["patterns"]):
+        v = table["patterns"][p]
         cls = " class='ours'" if p == "importance" else ""
         cells = "".join(f"<td>{v[m]:.4f}</td><td>[{table['ci95'][p][m][0]:.4f}, {table['ci95'][p][m][1]:.4f}]</td>"
                         for m in metrics)
@@ -81,7 +84,9 @@ def write_report(run) -> Path:
                  f"{table['frames']} test frames of {w}x{h} px, budget B = {table['budget']} samples "
                  f"({100 * table['budget'] / (w * h):.2f}% of the frame), DT = {table['depth_threshold']:g} m, "
                  f"metric M = {_e(table['metric'].upper())}, predictor P = {_e(table['predictor'])}, "
-                 f"Gaussian sampling sigma = {table['sigma']:g} px. Generated {_e(time.strftime('%Y-%m-%d %H:%M:%S'))}.</p>")
+                 f"Gaussian sampling: Q-hat sigma = {table['sampling']['importance']['sigma']:g} px, blur "
+                 f"{table['sampling']['importance']['smoothing']:g} px; true Q sigma = "
+                 f"{table['sampling']['oracle']['sigma']:g} px, blur {table['sampling']['oracle']['smoothing']:g} px. Generated {_e(time.strftime('%Y-%m-%d %H:%M:%S'))}.</p>")
     parts.append("<h2>Table 1: reconstruction error per sampling pattern</h2>")
     parts.append("<p class='muted'>Mean over test frames (random rows: mean of the per-frame means of "
                  f"{_e(c['evaluation.random_patterns'])} patterns), each pattern fed to the network trained on "
@@ -108,15 +113,19 @@ def write_report(run) -> Path:
             parts.append(f"<p>The Q-hat pattern keeps {kept * 100:.0f}% of the oracle pattern's "
                          f"{_e(m.upper())} gain over random.</p>")
     sig = read_json(run.dir("sigma") / "sigma.json")
-    parts.append("<h2>Sigma of Gaussian sampling</h2>")
-    if sig.get("auto"):
-        rows = [[f"{r['sigma']:g}", f"{r['importance']:.4f}", f"{r['oracle']:.4f}"] for r in sig["sweep"]]
-        parts.append(f"<p>Chosen on the validation split by {_e(sig['metric'].upper())} with DepthReconRand: "
-                     f"<b>sigma = {sig['sigma']:g} px</b> (mean sample spacing {sig['spacing']:.1f} px; random "
-                     f"patterns give {sig['random']:.4f}).</p>")
-        parts.append(_simple_table(rows, ["sigma", "importance (Q-hat)", "oracle (true Q)"]))
+    parts.append("<h2>Sigma and blur of Gaussian sampling</h2>")
+    if sig.get("sweep"):
+        rows = [[f"{r['sigma']:g}", f"{r['smoothing']:g}", f"{r['importance']:.4f}", f"{r['oracle']:.4f}"]
+                for r in sig["sweep"]]
+        parts.append(f"<p>Chosen on the validation split by {_e(sig['metric'].upper())} with DepthReconRand "
+                     f"(mean sample spacing {sig['spacing']:.1f} px; random patterns give {sig['random']:.4f}): "
+                     f"Q-hat: <b>sigma {sig['importance']['sigma']:g} px, blur {sig['importance']['smoothing']:g} px</b>; "
+                     f"true Q: <b>sigma {sig['oracle']['sigma']:g} px, blur {sig['oracle']['smoothing']:g} px</b>. "
+                     f"Blur 0 is the paper's method.</p>")
+        parts.append(_simple_table(rows, ["sigma [px]", "blur [px]", "importance (Q-hat)", "oracle (true Q)"]))
     else:
-        parts.append(f"<p>Fixed by the configuration: sigma = {sig['sigma']:g} px.</p>")
+        parts.append(f"<p>Fixed by the configuration: sigma = {sig['importance']['sigma']:g} px, "
+                     f"blur = {sig['importance']['smoothing']:g} px.</p>")
     parts.append("<h2>Figures</h2>")
     parts.append(_img(ev / "fig_scatter.png", "Per-frame error of every pattern (paper Fig. 5)"))
     parts.append(_img(ev / "fig_qualitative.png", "Patterns on RGB (red dots) and the reconstructions (paper Fig. 6)"))
