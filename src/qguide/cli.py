@@ -14,6 +14,7 @@ from pathlib import Path
 
 from qguide import __version__
 from qguide.errors import ConfigError, QGuideError
+from qguide.patterns._checks import parse_budget
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -24,16 +25,6 @@ def _size(text: str) -> tuple[int, int]:
     if w < 16 or h < 16:
         raise argparse.ArgumentTypeError(f"size must be at least 16x16, got {text!r}")
     return w, h
-
-
-def _budget(text: str):
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"budget must be a count or a fraction, got {text!r}") from None
-    if v >= 1 and v.is_integer():
-        return int(v)
-    return v
 
 
 # ---- synth --------------------------------------------------------------------------------
@@ -218,7 +209,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", required=True, help="output folder: OUT/<split>/<name>.npz (array q) + qmaps.json")
     s.add_argument("--predictor", default="linear", help="predictor name (linear, nearest, fusionnet, ...)")
     s.add_argument("--checkpoint", default=None, help="checkpoint of a learned predictor")
-    s.add_argument("--budget", type=_budget, default=0.01, help="samples: a count or a fraction of the frame")
+    s.add_argument("--budget", type=parse_budget, default=0.01, help="samples: a count or a fraction of the frame")
     s.add_argument("--iterations", "-J", type=int, default=100, help="random patterns per frame (J)")
     s.add_argument("--metric", default="rmse", help="error measure (rmse, rel, mad, ...)")
     s.add_argument("--depth-threshold", type=float, default=100.0, help="DT in metres")
@@ -271,8 +262,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
+    argv = list(sys.argv[1:] if argv is None else argv)
     debug = "--debug" in argv or os.environ.get("QGUIDE_DEBUG") == "1"
+    argv = [a for a in argv if a != "--debug"]  # accepted anywhere on the line
     try:
         parser = build_parser()
         args = parser.parse_args(argv)

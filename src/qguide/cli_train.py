@@ -16,13 +16,7 @@ import argparse
 import time
 from pathlib import Path
 
-
-def _budget(text: str):
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"budget must be a count or a fraction, got {text!r}") from None
-    return int(v) if v >= 1 and v.is_integer() else v
+from qguide.patterns._checks import parse_budget
 
 
 def _common(p, lr_default_help: str) -> None:
@@ -50,8 +44,9 @@ def _cfg(args, **extra):
                        num_workers=args.num_workers, progress=not args.quiet, **extra)
 
 
-def _finder(root, key: str, what: str):
-    """``name -> array`` looking through ``ROOT/<split>/<name>.npz`` for every split."""
+def _finder(root, key: str, what: str, shape=None):
+    """``name -> array`` looking through ``ROOT/<split>/<name>.npz`` for every split (checked
+    against the frame ``shape`` when given, naming the file on a mismatch)."""
     from qguide.data import SPLITS
     from qguide.errors import DataError
     from qguide.store import FrameStore
@@ -63,7 +58,7 @@ def _finder(root, key: str, what: str):
     def find(name):
         for sp in SPLITS:
             if store.has(sp, name):
-                return store.load(sp, name)
+                return store.load(sp, name, shape)
         raise DataError(f"{root}: no {what} for frame {name} (expected {root}/<split>/{name}.npz)")
 
     return find
@@ -123,7 +118,7 @@ def cmd_train_rgb2q(args) -> int:
     train = load_reference_split(args.data, "train", depth_scale=args.depth_scale)
     val = load_reference_split(args.data, "validation", depth_scale=args.depth_scale)
     t = time.time()
-    best = train_rgb2q(args.model, {"size": args.size}, train, val, _finder(args.qmaps, "q", "Q map"), _cfg(args),
+    best = train_rgb2q(args.model, {"size": args.size}, train, val, _finder(args.qmaps, "q", "Q map", train[0].shape), _cfg(args),
                        args.out, power=args.power, adversarial=not args.no_adversarial,
                        depth_threshold=args.depth_threshold, l1_weight=args.l1_weight, vgg_weights=args.vgg_weights)
     print(f"best checkpoint: {best} ({time.time() - t:.1f} s)")
@@ -161,7 +156,7 @@ def register(subparsers) -> None:
                    help="random (a fresh pattern per epoch) or grid/superpixel/importance/oracle (with --patterns)")
     r.add_argument("--patterns", default=None, help="folder of <split>/<name>.npz patterns for a fixed pattern")
     r.add_argument("--metric", default="rmse", help="error measure M the loss follows (rmse, rel, mad, ...)")
-    r.add_argument("--budget", type=_budget, default=0.01, help="samples per frame: a count or a fraction (default 0.01)")
+    r.add_argument("--budget", type=parse_budget, default=0.01, help="samples per frame: a count or a fraction (default 0.01)")
     r.add_argument("--depth-threshold", type=float, default=100.0, help="sensor range DT in metres (default 100)")
     r.add_argument("--model", default="fusionnet", help="fusionnet or unet")
     r.add_argument("--aux-weight", type=float, default=0.1, help="weight of FusionNet's auxiliary outputs")

@@ -30,6 +30,7 @@ SCHEMA: dict[str, tuple[Any, tuple, str]] = {
     "data.height": (96, (int,), "synthetic: frame height"),
     "data.resize": ([], (list,), "optional [W, H] to resize every frame to (nearest for depth)"),
     "data.max_frames": ([], (list,), "optional [train, validation, test] caps on frames per split"),
+    "data.on_bad_frame": ("fail", (str,), "fail | skip: what a bad frame in the dataset does"),
     "sampling.budget": (0.01, (float, int), "B: a count, or a fraction of the frame (0 < B < 1)"),
     "sampling.depth_threshold": (100.0, (float, int), "DT in metres: samples beyond return nothing"),
     "sampling.metric": ("rmse", (str,), "error measure M (rmse, rel, mad or a registered one)"),
@@ -180,6 +181,8 @@ def validate(cfg: dict[str, Any]) -> None:
     a = cfg["sampling.grid_fraction"]
     if not 0 <= a < 1:
         raise ConfigError(f"sampling.grid_fraction: must be in [0, 1), got {a!r}")
+    if cfg["data.on_bad_frame"] not in ("fail", "skip"):
+        raise ConfigError(f"data.on_bad_frame: must be 'fail' or 'skip', got {cfg['data.on_bad_frame']!r}")
     if cfg["sampling.qmap_region"] not in ("valid", "frame"):
         raise ConfigError(f"sampling.qmap_region: must be 'valid' or 'frame', got {cfg['sampling.qmap_region']!r}")
     for key in ("sampling.J", "predictor.batch_size", "rgb2q.batch_size", "evaluation.random_patterns",

@@ -1145,6 +1145,7 @@ def write_synthetic_dataset(
     height: int = 192,
     seed: int = 0,
     progress: bool = False,
+    workers: int = 0,
 ) -> dict[str, int]:
     """Write a synthetic dataset in the reference layout ``out_dir/SPLIT/{RGB,GT}/<name>.png``.
 
@@ -1164,6 +1165,8 @@ def write_synthetic_dataset(
         Non-negative dataset seed.
     progress : bool
         Show a tqdm progress bar.
+    workers : int
+        Worker processes (0 = all cores); the files do not depend on it.
 
     Returns
     -------
@@ -1175,8 +1178,6 @@ def write_synthetic_dataset(
     ConfigError
         A bad argument.
     """
-    from qguide.data.io import write_depth, write_rgb
-
     n = _check_int(n_frames, "n_frames", 3)
     width = _check_int(width, "width", 16)
     height = _check_int(height, "height", 16)
@@ -1185,21 +1186,26 @@ def write_synthetic_dataset(
     if root.exists() and not root.is_dir():
         raise ConfigError(f"{root}: output path exists and is not a folder")
     splits = synthesize_split_names(n)
-    jobs = [(split, i) for split in _SPLITS for i in splits[split]]
-    if progress:
-        from tqdm import tqdm
+    jobs = [(str(root), split, i, width, height, seed) for split in _SPLITS for i in splits[split]
+            if not ((root / split / "RGB" / f"synth_{i:06d}.png").is_file()
+                    and (root / split / "GT" / f"synth_{i:06d}.png").is_file())]
+    from qguide.parallel import map_frames
 
-        jobs = tqdm(jobs, desc="synthetic frames", unit="frame")
-    for split, i in jobs:
-        name = f"synth_{i:06d}"
-        rgb_path = root / split / "RGB" / f"{name}.png"
-        gt_path = root / split / "GT" / f"{name}.png"
-        if rgb_path.is_file() and gt_path.is_file():
-            continue
-        frame = synthesize_frame(width, height, seed * SEED_STRIDE + i, name=name)
-        write_depth(gt_path, frame.depth)
-        write_rgb(rgb_path, frame.rgb)
+    # per-frame seeds: the same files whatever the number of workers
+    map_frames(_write_one, jobs, workers=workers if len(jobs) > 4 else 1, desc="synthetic frames", progress=progress)
     return {split: len(splits[split]) for split in _SPLITS}
+
+
+def _write_one(job) -> str:
+    """Render and write one frame (GT first, RGB last: a frame counts as present only when both are)."""
+    from qguide.data.io import write_depth, write_rgb
+
+    root, split, i, width, height, seed = job
+    name = f"synth_{i:06d}"
+    frame = synthesize_frame(width, height, seed * SEED_STRIDE + i, name=name)
+    write_depth(Path(root) / split / "GT" / f"{name}.png", frame.depth)
+    write_rgb(Path(root) / split / "RGB" / f"{name}.png", frame.rgb)
+    return name
 
 
 def render_preview(frames: list[Frame], path: str | os.PathLike, depth_max: float = 120.0) -> None:

@@ -67,3 +67,22 @@ def resolve_budget(budget, shape) -> int:
             raise ConfigError(f"budget fraction must be in (0, 1), got {budget!r}")
         return check_budget(max(1, int(round(budget * h * w))), shape)
     return check_budget(budget, shape)
+
+
+def parse_budget(text: str):
+    """Parse a budget from the command line: ``"154"`` -> 154 samples, ``"0.01"`` -> 1% of the frame.
+
+    Range checks happen in :func:`resolve_budget`, which names the problem.
+    """
+    import argparse
+
+    text = str(text).strip()
+    try:
+        return int(text)
+    except ValueError:
+        pass
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"budget must be a count or a fraction, got {text!r}") from None
+    return int(v) if v >= 1 and v.is_integer() else v

@@ -138,10 +138,12 @@ def write_report(run) -> Path:
             state = "done"
         rows.append([name, state, f"{el:.1f}"])
     parts.append(_simple_table(rows, ["stage", "status", "seconds"]))
-    skipped = run.dir("data") / "skipped.json"
-    if skipped.is_file():
-        parts.append("<h3>Skipped frames</h3>")
-        parts.append(_simple_table([[k, v] for k, v in read_json(skipped).items()], ["frame", "problem"]))
+    skipped = run.skipped()
+    parts.append("<h3>Skipped frames</h3>")
+    if skipped:
+        parts.append(_simple_table([[k, v] for k, v in skipped.items()], ["frame", "problem"]))
+    else:
+        parts.append("<p class='muted'>None: every frame passed the check stage.</p>")
     parts.append("<h2>Configuration</h2>")
     parts.append(f"<pre>{_e(to_toml(c))}</pre>")
     parts.append("<h2>Versions</h2>")
