@@ -126,7 +126,8 @@ def cmd_run(args) -> int:
     cfg = load_config(args.config, args.set)
     rundir = _rundir_for(cfg, args.out)
     t = time.time()
-    run_pipeline(rundir, cfg, stages=args.stage or None, progress=not args.quiet, force=args.force)
+    run_pipeline(rundir, cfg, stages=args.stage or None, progress=not args.quiet, force=args.force,
+                 distributed=args.distributed)
     if (rundir / "evaluate" / "table1.json").is_file() and not args.stage:
         _print_table(rundir)
     print(f"run folder: {rundir}  ({time.time() - t:.0f} s)")
@@ -236,6 +237,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--stage", action="append", default=[], help="run only this stage (repeatable)")
     s.add_argument("--force", action="store_true", help="redo the selected stages even if up to date")
     s.add_argument("--quiet", action="store_true")
+    s.add_argument("--distributed", action="store_true", help="join the torchrun job (automatic when WORLD_SIZE > 1; docs/distributed.md)")
     s.set_defaults(func=cmd_run)
 
     s = sub.add_parser("status", help="which stages of a run are done")
@@ -256,7 +258,7 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("presets", help="list the shipped presets")
     s.set_defaults(func=cmd_presets)
 
-    for mod in ("qguide.cli_data", "qguide.cli_train"):
+    for mod in ("qguide.cli_data", "qguide.cli_train", "qguide.cli_patterns"):
         __import__(mod, fromlist=["register"]).register(sub)
     return p
 
