@@ -1,4 +1,4 @@
-"""Neural networks: FusionNet and a U-Net (depth completion), Pix2PixHD (RGB2Q).
+"""Neural networks: FusionNet, PENet and a U-Net (depth completion), Pix2PixHD (RGB2Q).
 
 ``create_model(name, size="cpu", **overrides)`` builds a network from a preset of
 :data:`MODEL_PRESETS` (``tiny`` for tests, ``cpu`` for CPU runs, ``paper`` for the paper's
@@ -6,7 +6,7 @@ sizes) with keyword overrides. Every constructor keyword is JSON-serialisable, s
 stores ``model.init_kwargs`` and rebuilds the network from the file alone
 (:mod:`qguide.checkpoint`).
 
-Depth-completion networks (``fusionnet``, ``unet``) share one interface (see
+Depth-completion networks (``fusionnet``, ``penet``, ``unet``) share one interface (see
 :mod:`qguide.nets.common`): ``forward(rgb (N,3,H,W) float 0..255, sparse (N,1,H,W) metres)``
 returns a dict of (N,1,H,W) metre maps with key ``"depth"``; they normalise their own inputs
 (``rgb/255 - 0.5``, ``sparse/depth_scale`` + a validity channel) and need H, W multiples of
@@ -23,19 +23,21 @@ from torch import nn
 from qguide.errors import ConfigError
 from qguide.nets.common import count_parameters, forward_padded, pad_to_multiple
 from qguide.nets.fusionnet import FusionNet
+from qguide.nets.penet import PENet
 from qguide.nets.pix2pixhd import MultiscaleDiscriminator, Pix2PixHDGenerator, VGG19Features
 from qguide.nets.unet import UNet
 
 #: name -> constructor
 MODELS: dict[str, Callable[..., nn.Module]] = {
     "fusionnet": FusionNet,
+    "penet": PENet,
     "unet": UNet,
     "pix2pixhd": Pix2PixHDGenerator,
     "multiscale_discriminator": MultiscaleDiscriminator,
 }
 
 #: which models are depth-completion networks (vs. image translators)
-DEPTH_MODELS = ("fusionnet", "unet")
+DEPTH_MODELS = ("fusionnet", "penet", "unet")
 
 #: name -> size -> constructor kwargs
 MODEL_PRESETS: dict[str, dict[str, dict]] = {
@@ -43,6 +45,11 @@ MODEL_PRESETS: dict[str, dict[str, dict]] = {
         "tiny": {"width": 4, "n_enc_blocks": 1, "n_dilated_groups": 1, "n_dec_blocks": 1, "prior": True},
         "cpu": {"width": 8, "n_enc_blocks": 2, "n_dilated_groups": 1, "n_dec_blocks": 1, "prior": True},
         "paper": {"width": 16, "n_enc_blocks": 5, "n_dilated_groups": 2, "n_dec_blocks": 2, "dropout": 0.3},
+    },
+    "penet": {
+        "tiny": {"width": 4, "n_blocks": 1, "levels": 3, "refine": True, "refine_iters": 2, "prior": True},
+        "cpu": {"width": 8, "n_blocks": 1, "levels": 4, "refine": True, "refine_iters": 4, "prior": True},
+        "paper": {"width": 32, "n_blocks": 2, "levels": 5, "refine": True, "refine_iters": 12},
     },
     "unet": {
         "tiny": {"width": 4, "levels": 2, "prior": True},
@@ -101,6 +108,7 @@ __all__ = [
     "MODELS",
     "MODEL_PRESETS",
     "MultiscaleDiscriminator",
+    "PENet",
     "Pix2PixHDGenerator",
     "SIZES",
     "UNet",

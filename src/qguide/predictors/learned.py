@@ -1,4 +1,4 @@
-"""Learned depth-completion predictors (FusionNet, U-Net) behind the predictor registry.
+"""Learned depth-completion predictors (FusionNet, PENet, U-Net) behind the predictor registry.
 
 ``create_predictor("fusionnet", checkpoint=PATH, device="auto", batch_size=8)`` rebuilds a
 trained network from its checkpoint alone; without ``checkpoint`` it builds an *untrained*
@@ -14,7 +14,7 @@ from torch import nn
 
 from qguide.checkpoint import load_checkpoint, resolve_device
 from qguide.errors import ConfigError, QGuideError
-from qguide.nets import create_model, forward_padded
+from qguide.nets import DEPTH_MODELS, create_model, forward_padded
 from qguide.predictors import register_predictor
 from qguide.predictors.base import Predictor
 
@@ -27,7 +27,7 @@ class NetworkPredictor(Predictor):
     model : nn.Module
         A network of :mod:`qguide.nets` with the depth-completion interface.
     name : str
-        Registry name (``fusionnet``, ``unet``).
+        Registry name (``fusionnet``, ``penet``, ``unet``).
     device : str or torch.device
         ``"auto"``: CUDA when available, else CPU.
     batch_size : int
@@ -89,7 +89,7 @@ def load_network_predictor(checkpoint, name: str | None = None, device="auto", b
     stored = meta["model_name"]
     if name is not None and stored != name:
         raise QGuideError(f"{checkpoint}: checkpoint holds a {stored!r} model, not {name!r}")
-    if not hasattr(model, "pad_multiple") or stored not in ("fusionnet", "unet"):
+    if not hasattr(model, "pad_multiple") or stored not in DEPTH_MODELS:
         raise QGuideError(f"{checkpoint}: a {stored!r} model is not a depth-completion network")
     return NetworkPredictor(model, stored, device, batch_size, meta, trained=True)
 
@@ -106,10 +106,5 @@ def _factory(name: str):
     return make
 
 
-register_predictor("fusionnet")(_factory("fusionnet"))
-register_predictor("unet")(_factory("unet"))
-
-
-@register_predictor("penet")
-def _penet(**_options):
-    raise ConfigError("penet is not implemented in this build; use fusionnet or unet")
+for _name in ("fusionnet", "penet", "unet"):
+    register_predictor(_name)(_factory(_name))
