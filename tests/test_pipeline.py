@@ -124,3 +124,23 @@ def test_report_renders_in_browser(reference_run, tmp_path):
     r = subprocess.run([_chromium(), *flags, "--window-size=1280,2400", f"--screenshot={shot}", url],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0 and shot.stat().st_size > 20000
+
+
+def test_bad_frame_fail_or_skip(tmp_path):
+    from qguide.data.synthetic import write_synthetic_dataset
+
+    data = tmp_path / "data"
+    write_synthetic_dataset(data, 6, 64, 48, seed=3, workers=1)
+    bad = sorted((data / "train" / "GT").iterdir())[1]
+    bad.write_bytes(bad.read_bytes()[:50])
+    common = ["--set", "data.source=reference", "--set", f"data.root={data}", "--set", "evaluation.figures=1",
+              "--set", "predictor.name=linear", "--quiet"]
+    r = _qguide("run", "tiny", "--out", str(tmp_path / "fail"), *common)
+    assert r.returncode == 2 and bad.name in r.stderr and "truncated" in r.stderr, r.stderr[-1500:]
+    r = _qguide("run", "tiny", "--out", str(tmp_path / "skip"), *common, "--set", "data.on_bad_frame=skip")
+    assert r.returncode == 0, r.stderr[-1500:]
+    skipped = json.loads((tmp_path / "skip" / "check" / "skipped.json").read_text())
+    assert list(skipped) == [bad.stem]
+    html = (tmp_path / "skip" / "report.html").read_text()
+    assert bad.stem in html and "Skipped frames" in html
+    assert not (tmp_path / "skip" / "qmaps" / "train" / f"{bad.stem}.npz").exists()

@@ -128,6 +128,10 @@ def cmd_run(args) -> int:
     t = time.time()
     run_pipeline(rundir, cfg, stages=args.stage or None, progress=not args.quiet, force=args.force,
                  distributed=args.distributed)
+    from qguide import distributed as qdist
+
+    if not qdist.get_context().is_main:  # under torchrun: rank 0 prints
+        return 0
     if (rundir / "evaluate" / "table1.json").is_file() and not args.stage:
         _print_table(rundir)
     print(f"run folder: {rundir}  ({time.time() - t:.0f} s)")

@@ -60,6 +60,12 @@ SCHEMA: dict[str, tuple[Any, tuple, str]] = {
     "rgb2q.batch_size": (4, (int,), "training batch size"),
     "rgb2q.lr": (2e-4, (float,), "Adam learning rate"),
     "rgb2q.patience": (10, (int,), "early stop patience"),
+    "gofer.enabled": (False, (bool,), "add Gofer et al. 2021 (ensemble variance) as a row of Table 1"),
+    "gofer.K": (4, (int,), "phases of B/K samples"),
+    "gofer.M": (5, (int,), "ensemble members, trained on disjoint subsets of the training split"),
+    "gofer.selection": ("proportional", (str,), "greedy | proportional: how variance picks a phase's samples"),
+    "gofer.nms_radius": (0, (int,), "greedy only: minimum spacing of a phase's picks in px"),
+    "gofer.epochs": (0, (int,), "epochs per ensemble member (0 = predictor.epochs)"),
     "evaluation.random_patterns": (10, (int,), "random patterns per test frame"),
     "evaluation.bootstrap": (2000, (int,), "bootstrap resamples for 95% confidence intervals"),
     "evaluation.figures": (4, (int,), "frames shown in the qualitative figures"),
@@ -181,6 +187,10 @@ def validate(cfg: dict[str, Any]) -> None:
     a = cfg["sampling.grid_fraction"]
     if not 0 <= a < 1:
         raise ConfigError(f"sampling.grid_fraction: must be in [0, 1), got {a!r}")
+    if cfg["gofer.selection"] not in ("greedy", "proportional"):
+        raise ConfigError(f"gofer.selection: must be 'greedy' or 'proportional', got {cfg['gofer.selection']!r}")
+    if cfg["gofer.K"] < 1 or cfg["gofer.M"] < 2 or cfg["gofer.nms_radius"] < 0 or cfg["gofer.epochs"] < 0:
+        raise ConfigError("gofer: K >= 1, M >= 2, nms_radius >= 0 and epochs >= 0 are required")
     if cfg["data.on_bad_frame"] not in ("fail", "skip"):
         raise ConfigError(f"data.on_bad_frame: must be 'fail' or 'skip', got {cfg['data.on_bad_frame']!r}")
     if cfg["sampling.qmap_region"] not in ("valid", "frame"):

@@ -24,9 +24,10 @@ from qguide.patterns import random_pattern
 from qguide.qmaps import sparse_from_mask
 from qguide.seeding import derive_rng
 
-ROWS = ("random", "random_valid", "grid", "superpixel", "importance", "oracle")
+ROWS = ("random", "random_valid", "grid", "superpixel", "gofer", "importance", "oracle")
 LABELS = {"random": "Random", "random_valid": "Random (valid region only)", "grid": "Grid",
-          "superpixel": "SuperPixels", "importance": "Importance (ours, Q-hat)",
+          "superpixel": "SuperPixels", "gofer": "Gofer et al. 2021 (ensemble variance)",
+          "importance": "Importance (ours, Q-hat)",
           "oracle": "Importance oracle (true Q)"}
 REPORT_METRICS = ("rmse", "rel", "mad", "irmse", "delta1")
 
@@ -144,7 +145,8 @@ def evaluate_run(run) -> dict:
     c = run.cfg
     test = run.split("test")
     budget = run.budget()
-    kinds = ("random", "random_valid", "grid", "superpixel", "importance", "oracle")
+    kinds = ("random", "random_valid", "grid", "superpixel", "importance", "oracle") + (
+        ("gofer",) if run.gofer_enabled else ())
     preds = {}
     for k in kinds:
         preds[k] = run.predictor_for(k)
@@ -167,6 +169,8 @@ def evaluate_run(run) -> dict:
             "importance": run.patterns("importance").load_mask("test", f.name, f.shape),
             "oracle": run.patterns("oracle").load_mask("test", f.name, f.shape),
         }
+        if run.gofer_enabled:
+            pats["gofer"] = run.patterns("gofer").load_mask("test", f.name, f.shape)
         rows.extend(evaluate_frame(f, preds, pats, run.dt, rand_pred=rand_pred))
     out = run.dir("evaluate")
     _write_csv(out / "per_frame.csv", rows)

@@ -64,12 +64,15 @@ PRED_TRAIN_KEYS = ("predictor.name", "predictor.size", "predictor.epochs", "pred
                    "sampling.metric", "run.seed")
 
 STAGES: tuple[Stage, ...] = (
-    Stage("data", (), ("data.", "run.seed"), "dataset in the reference layout"),
-    Stage("recon_random", ("data",), PRED_TRAIN_KEYS, "Step 1: DepthReconRand"),
+    Stage("data", (), ("data.source", "data.root", "data.depth_scale", "data.frames", "data.width", "data.height",
+                       "data.resize", "data.max_frames", "run.seed"), "dataset in the reference layout"),
+    Stage("check", ("data",), ("data.on_bad_frame", "sampling.depth_threshold", "sampling.budget"),
+          "check every frame"),
+    Stage("recon_random", ("check",), PRED_TRAIN_KEYS, "Step 1: DepthReconRand"),
     Stage("qmaps", ("recon_random",), ("sampling.J", "sampling.qmap_region"), "Step 2: true Q maps"),
     Stage("rgb2q", ("qmaps",), ("rgb2q.",), "Step 3: train RGB2Q"),
     Stage("qhat", ("rgb2q",), (), "Step 3: predict Q-hat"),
-    Stage("patterns_fixed", ("data",), ("sampling.budget", "sampling.compactness"), "grid + superpixel patterns"),
+    Stage("patterns_fixed", ("check",), ("sampling.budget", "sampling.compactness"), "grid + superpixel patterns"),
     Stage("sigma", ("qhat", "recon_random"), ("sampling.sigma", "sampling.sigma_grid", "sampling.grid_fraction",
                                               "sampling.border", "sampling.smoothing", "sampling.smoothing_grid"),
           "choose sigma (and blur) on validation"),
@@ -80,7 +83,9 @@ STAGES: tuple[Stage, ...] = (
           "Step 5: DepthReconQ"),
     Stage("recon_oracle", ("patterns_importance", "recon_random"), ("predictor.init_from_rand",
                                                                     "predictor.train_oracle"), "oracle network"),
-    Stage("evaluate", ("recon_grid", "recon_superpixel", "recon_importance", "recon_oracle", "patterns_fixed"),
+    Stage("gofer", ("recon_random",), ("gofer.",), "Gofer et al. 2021: ensemble, patterns, final network"),
+    Stage("evaluate", ("recon_grid", "recon_superpixel", "recon_importance", "recon_oracle", "patterns_fixed",
+                       "gofer"),
           ("evaluation.random_patterns", "evaluation.bootstrap"), "paper's protocol: Table 1"),
     Stage("report", ("evaluate",), ("evaluation.figures", "run.name"), "HTML report"),
 )
@@ -135,11 +140,26 @@ class Run:
         info = read_json(self.dir("data") / "stage.json").get("info", {})
         return Path(info.get("root", self.dir("data")))
 
-    def split(self, split: str) -> FrameDataset:
-        if split not in self._data:
-            scale = float(self.cfg["data.depth_scale"]) if self.cfg["data.source"] == "reference" else 256.0
-            self._data[split] = load_reference_split(self.data_root(), split, depth_scale=scale)
-        return self._data[split]
+    def depth_scale(self) -> float:
+        return float(self.cfg["data.depth_scale"]) if self.cfg["data.source"] == "reference" else 256.0
+
+    def split(self, split: str, checked: bool = True) -> FrameDataset:
+        """The frames of ``split``, without those the ``check`` stage skipped."""
+        key = (split, checked)
+        if key not in self._data:
+            ds = load_reference_split(self.data_root(), split, depth_scale=self.depth_scale())
+            skipped = self.skipped() if checked else {}
+            if skipped:
+                ds = FrameDataset([f for f in ds.files if f.name not in skipped], ds.depth_scale,
+                                  ds.invalid_values, ds.description)
+                if len(ds) == 0:
+                    raise DataError(f"{self.data_root() / split}: every frame of the split was skipped as bad")
+            self._data[key] = ds
+        return self._data[key]
+
+    def skipped(self) -> dict[str, str]:
+        p = self.dir("check") / "skipped.json"
+        return read_json(p) if p.is_file() else {}
 
     def frame_shape(self) -> tuple[int, int]:
         return self.split("train")[0].shape
@@ -154,8 +174,14 @@ class Run:
         return FrameStore(self.dir("qhat"), "qhat")
 
     def patterns(self, kind: str) -> PatternStore:
+        if kind == "gofer":
+            return PatternStore(self.dir("gofer") / "patterns")
         sub = "patterns_fixed" if kind in ("grid", "superpixel") else "patterns_importance"
         return PatternStore(self.dir(sub) / kind)
+
+    @property
+    def gofer_enabled(self) -> bool:
+        return bool(self.cfg["gofer.enabled"]) and self.learned
 
     def sampling_params(self, source: str) -> dict:
         """Chosen ``{"sigma", "smoothing"}`` for ``importance`` (Q-hat) or ``oracle`` (true Q)."""
@@ -170,7 +196,8 @@ class Run:
             return create_predictor(name)
         stage = {"random": "recon_random", "random_valid": "recon_random", "grid": "recon_grid",
                  "superpixel": "recon_superpixel", "importance": "recon_importance",
-                 "oracle": "recon_oracle" if self.cfg["predictor.train_oracle"] else "recon_importance"}[kind]
+                 "oracle": "recon_oracle" if self.cfg["predictor.train_oracle"] else "recon_importance",
+                 "gofer": "gofer/final"}[kind]
         return create_predictor(name, checkpoint=self.dir(stage) / "best.safetensors",
                                 device=self.cfg["run.device"], batch_size=self.cfg["predictor.qmap_batch"])
 
@@ -201,7 +228,7 @@ def _stage_data(run: Run) -> dict:
         from qguide.data.synthetic import write_synthetic_dataset
 
         counts = write_synthetic_dataset(out, cfg["data.frames"], cfg["data.width"], cfg["data.height"],
-                                         seed=run.seed, progress=run.progress)
+                                         seed=run.seed, progress=run.progress, workers=cfg["run.workers"])
         return {"root": str(out), "counts": counts}
     if src == "reference" and not cfg["data.resize"] and not cfg["data.max_frames"]:
         root = Path(cfg["data.root"])
@@ -227,6 +254,55 @@ def _stage_data(run: Run) -> dict:
         dsets = {s: ResizedFrames(d, (w, h)) for s, d in dsets.items()}
     counts = convert_dataset(dsets, out, progress=run.progress)
     return {"root": str(out), "counts": counts}
+
+
+def _check_job(args):
+    root, split, i, scale, dt, budget = args
+    from qguide.errors import QGuideError
+
+    ds = load_reference_split(root, split, depth_scale=scale)
+    f = ds.files[i]
+    try:
+        frame = ds[i]
+    except QGuideError as exc:
+        return f.name, str(exc)
+    n_valid = int(valid_mask(frame.depth, dt).sum())
+    if n_valid == 0:
+        return f.name, f"{f.depth}: no valid pixel (0 < depth <= {dt:g} m)"
+    if n_valid < budget:
+        return f.name, f"{f.depth}: only {n_valid} valid pixels, fewer than the budget B = {budget}"
+    return f.name, None
+
+
+def _stage_check(run: Run) -> dict:
+    """Read every frame once: unreadable files, size mismatches, NaN/negative depth, frames with no
+    (or too few) valid pixels under DT. ``data.on_bad_frame = "fail"`` stops at the first with its
+    file and problem; ``"skip"`` leaves such frames out of every later stage and lists them in the
+    report."""
+    from qguide.parallel import map_frames
+
+    c = run.cfg
+    root = run.data_root()
+    first = run.split("train", checked=False)[0]
+    budget = resolve_budget(c["sampling.budget"], first.shape)
+    jobs = [(str(root), sp, i, run.depth_scale(), run.dt, budget)
+            for sp in SPLITS for i in range(len(run.split(sp, checked=False)))]
+    shapes = {}
+    bad: dict[str, str] = {}
+    for name, problem in map_frames(_check_job, jobs, workers=c["run.workers"], desc="check", progress=run.progress):
+        if problem is not None:
+            if c["data.on_bad_frame"] == "fail":
+                raise DataError(problem + " (data.on_bad_frame = 'skip' leaves such frames out)")
+            bad[name] = problem
+    for sp in SPLITS:
+        ds = run.split(sp, checked=False)
+        kept = [n for n in ds.names if n not in bad]
+        if not kept:
+            raise DataError(f"{root / sp}: no usable frame left in the split")
+        shapes[sp] = kept
+    write_json_atomic(run.dir("check") / "skipped.json", bad)
+    run._data.clear()
+    return {"skipped": len(bad), "frames": {sp: len(v) for sp, v in shapes.items()}}
 
 
 def _evenly(ds, n):
@@ -298,6 +374,11 @@ def _train_recon_stage(run: Run, pattern: str) -> dict:
     return {"trained": True, "checkpoint": str(best), "seconds": time.time() - t}
 
 
+def _index(ds: FrameDataset, key) -> int:
+    """A worker reopens the split unfiltered: find a frame by name (or take an index as is)."""
+    return ds.names.index(key) if isinstance(key, str) else int(key)
+
+
 def _qmap_job(args):
     """One frame's Q map in a worker process (non-learned predictors)."""
     (root, split, i, scale, pname, budget, J, metric, dt, region, seed, out_root) = args
@@ -305,7 +386,7 @@ def _qmap_job(args):
     from qguide.qmaps import compute_qmap
 
     ds = load_reference_split(root, split, depth_scale=scale)
-    f = ds[i]
+    f = ds[_index(ds, i)]
     store = FrameStore(out_root, "q")
     if store.has(split, f.name):
         return f.name
@@ -316,6 +397,7 @@ def _qmap_job(args):
 
 
 def _stage_qmaps(run: Run) -> dict:
+    from qguide import distributed as qdist
     from qguide.parallel import map_frames
     from qguide.qmaps import compute_qmap_device
 
@@ -324,33 +406,33 @@ def _stage_qmaps(run: Run) -> dict:
     budget = run.budget()
     t = time.time()
     n = 0
+    # under torchrun, frame k of the (split, index) list belongs to rank k % W, whether or not it
+    # is done already, so ownership never depends on timing; each map is seeded by its frame
+    # name only, hence identical on any world size (and a rerun computes what a dead rank left)
+    ctx = qdist.get_context()
+    frames = qdist.shard([(sp, i, name) for sp in SPLITS for i, name in enumerate(run.split(sp).names)], ctx)
     if not run.learned:
         scale = 256.0 if c["data.source"] != "reference" else float(c["data.depth_scale"])
-        jobs = []
-        for sp in SPLITS:
-            ds = run.split(sp)
-            for i, name in enumerate(ds.names):
-                if not store.has(sp, name):
-                    jobs.append((str(run.data_root()), sp, i, scale, c["predictor.name"], budget, c["sampling.J"],
-                                 c["sampling.metric"], run.dt, c["sampling.qmap_region"], run.seed, str(store.root)))
-        map_frames(_qmap_job, jobs, workers=c["run.workers"], desc="Q maps", progress=run.progress)
+        jobs = [(str(run.data_root()), sp, name, scale, c["predictor.name"], budget, c["sampling.J"],
+                 c["sampling.metric"], run.dt, c["sampling.qmap_region"], run.seed, str(store.root))
+                for sp, i, name in frames if not store.has(sp, name)]
+        map_frames(_qmap_job, jobs, workers=qdist.workers_per_rank(c["run.workers"], ctx), desc="Q maps",
+                   progress=run.progress)
         n = len(jobs)
     else:
         from tqdm.auto import tqdm
 
         pred = run.predictor_for("random")
-        for sp in SPLITS:
-            ds = run.split(sp)
-            for i in tqdm(range(len(ds)), desc=f"Q maps [{sp}]", disable=not run.progress, leave=False):
-                name = ds.names[i]
-                if store.has(sp, name):
-                    continue
-                f = ds[i]
-                q = compute_qmap_device(pred, f.rgb, f.depth, budget, c["sampling.J"], c["sampling.metric"], run.dt,
-                                        seed=derive_seed(run.seed, "qmap", f.name),
-                                        batch_size=c["predictor.qmap_batch"], region=c["sampling.qmap_region"])
-                store.save(sp, name, q)
-                n += 1
+        for sp, i, name in tqdm(frames, desc="Q maps", disable=not run.progress, leave=False):
+            if store.has(sp, name):
+                continue
+            f = run.split(sp)[i]
+            q = compute_qmap_device(pred, f.rgb, f.depth, budget, c["sampling.J"], c["sampling.metric"], run.dt,
+                                    seed=derive_seed(run.seed, "qmap", f.name),
+                                    batch_size=c["predictor.qmap_batch"], region=c["sampling.qmap_region"])
+            store.save(sp, name, q)
+            n += 1
+    n = int(qdist.all_reduce_sum(n))
     return {"computed": n, "seconds": time.time() - t, "budget": budget}
 
 
@@ -360,10 +442,12 @@ def _stage_rgb2q(run: Run) -> dict:
     c = run.cfg
     store = run.qmaps()
 
+    shape = run.frame_shape()
+
     def qmap(name, _store=store):
         for sp in SPLITS:
             if _store.has(sp, name):
-                return _store.load(sp, name)
+                return _store.load(sp, name, shape)
         raise DataError(f"{_store.root}: no Q map for frame {name}")
 
     t = time.time()
@@ -377,24 +461,31 @@ def _stage_qhat(run: Run) -> dict:
     from qguide.rgb2q import load_rgb2q
     from qguide.rgb2q.fidelity import qfidelity
 
+    from qguide import distributed as qdist
+
     model = load_rgb2q(run.dir("rgb2q") / "best.safetensors", device=run.cfg["run.device"])
     store, qstore = run.qhats(), run.qmaps()
-    fid = {}
-    for sp in SPLITS:
-        ds = run.split(sp)
-        rows = []
-        for i, name in enumerate(ds.names):
-            f = ds[i]
-            if store.has(sp, name):
-                qh = store.load(sp, name, f.shape)
-            else:
-                qh = model.predict_q(f.rgb[None])[0]
-                store.save(sp, name, qh.astype(np.float32))
-            q = qstore.load(sp, name, f.shape)
-            r = qfidelity(qh, q, valid_mask(f.depth, run.dt))
-            rows.append({"frame": name, **r})
-        fid[sp] = rows
-    write_json_atomic(run.dir("qhat") / "fidelity.json", fid)
+    # frames sharded over the ranks (frame k to rank k % W); the fidelity rows are gathered in
+    # frame order and rank 0 writes fidelity.json
+    ctx = qdist.get_context()
+    items = [(k, sp, i, name) for k, (sp, i, name) in
+             enumerate((sp, i, name) for sp in SPLITS for i, name in enumerate(run.split(sp).names))]
+    mine = []
+    for k, sp, i, name in qdist.shard(items, ctx):
+        f = run.split(sp)[i]
+        if store.has(sp, name):
+            qh = store.load(sp, name, f.shape)
+        else:
+            qh = model.predict_q(f.rgb[None])[0]
+            store.save(sp, name, qh.astype(np.float32))
+        q = qstore.load(sp, name, f.shape)
+        r = qfidelity(qh, q, valid_mask(f.depth, run.dt))
+        mine.append((k, sp, {"frame": name, **r}))
+    fid = {sp: [] for sp in SPLITS}
+    for _, sp, row in sorted((x for part in qdist.all_gather_object(mine) for x in part), key=lambda x: x[0]):
+        fid[sp].append(row)
+    if ctx.is_main:
+        write_json_atomic(run.dir("qhat") / "fidelity.json", fid)
     return {sp: {"pearson": float(np.nanmean([r["pearson"] for r in rows])),
                  "spearman": float(np.nanmean([r["spearman"] for r in rows]))} for sp, rows in fid.items()}
 
@@ -402,6 +493,7 @@ def _stage_qhat(run: Run) -> dict:
 def _fixed_job(args):
     root, split, i, scale, budget, compactness, out_root = args
     ds = load_reference_split(root, split, depth_scale=scale)
+    i = _index(ds, i)
     name = ds.names[i]
     g, s = PatternStore(Path(out_root) / "grid"), PatternStore(Path(out_root) / "superpixel")
     if g.has(split, name) and s.has(split, name):
@@ -421,11 +513,16 @@ def _stage_patterns_fixed(run: Run) -> dict:
     scale = 256.0 if c["data.source"] != "reference" else float(c["data.depth_scale"])
     jobs = []
     for sp in SPLITS:
-        for i, _ in enumerate(run.split(sp).names):
-            jobs.append((str(run.data_root()), sp, i, scale, run.budget(), float(c["sampling.compactness"]),
+        for name in run.split(sp).names:
+            jobs.append((str(run.data_root()), sp, name, scale, run.budget(), float(c["sampling.compactness"]),
                          str(run.dir("patterns_fixed"))))
     t = time.time()
-    map_frames(_fixed_job, jobs, workers=c["run.workers"], desc="grid+superpixel", progress=run.progress)
+    from qguide import distributed as qdist
+
+    ctx = qdist.get_context()  # frame k to rank k % W (a job skips patterns already written)
+    map_frames(_fixed_job, qdist.shard(jobs, ctx), workers=qdist.workers_per_rank(c["run.workers"], ctx),
+               desc="grid+superpixel", progress=run.progress)
+    qdist.barrier()
     return {"frames": len(jobs), "seconds": time.time() - t}
 
 
@@ -515,7 +612,11 @@ def _stage_patterns_importance(run: Run) -> dict:
              run.budget(), params, float(c["sampling.grid_fraction"]), int(c["sampling.border"]))
             for sp in SPLITS for name in run.split(sp).names]
     t = time.time()
-    map_frames(_importance_job, jobs, workers=1, desc="Gaussian sampling", progress=run.progress)
+    from qguide import distributed as qdist
+
+    # frame k to rank k % W (a job skips patterns already written); in-process on each rank
+    map_frames(_importance_job, qdist.shard(jobs), workers=1, desc="Gaussian sampling", progress=run.progress)
+    qdist.barrier()
     return {"frames": len(jobs), "params": params, "seconds": time.time() - t}
 
 
@@ -523,6 +624,62 @@ def _stage_recon_oracle(run: Run) -> dict:
     if not run.cfg["predictor.train_oracle"]:
         return {"trained": False, "note": "oracle patterns are fed to DepthReconQ (predictor.train_oracle = false)"}
     return _train_recon_stage(run, "oracle")
+
+
+def _stage_gofer(run: Run) -> dict:
+    """Gofer et al. 2021 as a competitor: train the ensemble, sample every frame in K closed-loop
+    phases (each phase sees only the depths sampled so far), train the final network on the
+    resulting patterns. Times of each part go into the report."""
+    if not run.cfg["gofer.enabled"]:
+        return {"enabled": False}
+    if not run.learned:
+        return {"enabled": False, "note": "Gofer needs a learned predictor for its ensemble"}
+    from tqdm.auto import tqdm
+
+    from qguide.gofer import gofer_pattern, load_ensemble, train_gofer_ensemble
+    from qguide.training import train_recon
+
+    c = run.cfg
+    budget, out = run.budget(), run.dir("gofer")
+    tcfg = _train_cfg(run, "predictor")
+    if c["gofer.epochs"]:
+        tcfg.epochs = int(c["gofer.epochs"])
+    t0 = time.time()
+    paths = train_gofer_ensemble(c["predictor.name"], {"size": c["predictor.size"]}, run.split("train"),
+                                 run.split("validation"), budget, c["gofer.K"], c["gofer.M"], c["sampling.metric"],
+                                 run.dt, tcfg, out / "ensemble")
+    t1 = time.time()
+    ens = load_ensemble(paths, device=c["run.device"], batch_size=c["predictor.qmap_batch"])
+    store = run.patterns("gofer")
+    for sp in SPLITS:
+        ds = run.split(sp)
+        for i in tqdm(range(len(ds)), desc=f"Gofer patterns [{sp}]", disable=not run.progress, leave=False):
+            name = ds.names[i]
+            if store.has(sp, name):
+                continue
+            f = ds[i]
+            mask = gofer_pattern(f.rgb, f.depth, budget, ens, K=c["gofer.K"], depth_threshold=run.dt,
+                                 selection=c["gofer.selection"], rng=derive_rng(run.seed, "gofer-pattern", name),
+                                 nms_radius=c["gofer.nms_radius"])
+            store.save_mask(sp, name, mask)
+    t2 = time.time()
+    shape = run.frame_shape()
+
+    def fixed(name, _store=store):
+        for sp in SPLITS:
+            if _store.has(sp, name):
+                return _store.load_mask(sp, name, shape)
+        raise DataError(f"{_store.root}: no Gofer pattern for frame {name}")
+
+    kwargs = {}
+    if c["predictor.init_from_rand"]:
+        kwargs["init_checkpoint"] = run.dir("recon_random") / "best.safetensors"
+    train_recon(c["predictor.name"], {"size": c["predictor.size"]}, run.split("train"), run.split("validation"),
+                "gofer", budget, c["sampling.metric"], run.dt, _train_cfg(run, "predictor"), out / "final",
+                fixed_patterns=fixed, **kwargs)
+    t3 = time.time()
+    return {"enabled": True, "ensemble_seconds": t1 - t0, "pattern_seconds": t2 - t1, "final_seconds": t3 - t2,
+            "members": len(paths)}
 
 
 def _stage_evaluate(run: Run) -> dict:
@@ -540,6 +697,7 @@ def _stage_report(run: Run) -> dict:
 
 IMPL: dict[str, Callable[[Run], dict]] = {
     "data": _stage_data,
+    "check": _stage_check,
     "recon_random": lambda r: _train_recon_stage(r, "random"),
     "qmaps": _stage_qmaps,
     "rgb2q": _stage_rgb2q,
@@ -551,13 +709,14 @@ IMPL: dict[str, Callable[[Run], dict]] = {
     "recon_superpixel": lambda r: _train_recon_stage(r, "superpixel"),
     "recon_importance": lambda r: _train_recon_stage(r, "importance"),
     "recon_oracle": _stage_recon_oracle,
+    "gofer": _stage_gofer,
     "evaluate": _stage_evaluate,
     "report": _stage_report,
 }
 
 
 def run_pipeline(rundir: str | Path, cfg: dict, stages: Sequence[str] | None = None, progress: bool = True,
-                 log: Callable[[str], None] = print, force: bool = False) -> Run:
+                 log: Callable[[str], None] = print, force: bool = False, distributed: bool = False) -> Run:
     """Run (or resume) the pipeline in ``rundir``; only stages whose fingerprint changed are redone.
 
     Parameters
@@ -570,14 +729,36 @@ def run_pipeline(rundir: str | Path, cfg: dict, stages: Sequence[str] | None = N
         Run only these stages (their upstream stages must be done).
     force : bool
         Redo the selected stages even when they are up to date.
+    distributed : bool
+        Join the torchrun job (:mod:`qguide.distributed`). A process launched by torchrun with
+        ``WORLD_SIZE > 1`` joins it anyway; without torchrun the run is a single process.
+        Per-frame stages (``qmaps``, ``qhat``, ``patterns_fixed``, ``patterns_importance``)
+        shard the frames over the ranks (frame k to rank k % W, each output written atomically
+        by its rank, then a barrier); training stages use DDP on all ranks; ``data``, ``check``,
+        ``sigma``, ``evaluate`` and ``report`` run on rank 0 while the others wait. Rank 0
+        writes ``config.toml`` and every ``stage.json``.
     """
-    run = Run(Path(rundir), cfg, progress=progress, log=log)
-    run.rundir.mkdir(parents=True, exist_ok=True)
-    write_text_atomic(run.rundir / "config.toml", to_toml(cfg))
+    from qguide import distributed as qdist
+    from qguide.errors import QGuideError
+
+    if distributed or qdist.launched_distributed():
+        ctx = qdist.init_distributed(cfg["run.device"])
+        if distributed and ctx.world_size == 1:
+            log("--distributed: not launched by torchrun (WORLD_SIZE unset or 1); running as one process")
+    else:
+        ctx = qdist.get_context()
+    main = ctx.is_main
+    main_only = {"data", "check", "sigma", "evaluate", "report"}  # neither per-frame nor training: rank 0
+    log = log if main else (lambda _msg: None)
+    run = Run(Path(rundir), cfg, progress=progress and main, log=log)
+    if main:
+        run.rundir.mkdir(parents=True, exist_ok=True)
+        write_text_atomic(run.rundir / "config.toml", to_toml(cfg))
     selected = list(STAGE_NAMES) if not stages else list(stages)
     for s in selected:
         if s not in _BY_NAME:
             raise ConfigError(f"unknown stage {s!r}; stages: {', '.join(STAGE_NAMES)}")
+    ctx.barrier()
     for st in STAGES:
         if st.name not in selected:
             continue
@@ -586,19 +767,34 @@ def run_pipeline(rundir: str | Path, cfg: dict, stages: Sequence[str] | None = N
                 raise ConfigError(f"stage {st.name} needs stage {d}, which is not done for this configuration")
         man = StageManifest(run.dir(st.name))
         fp = run.fps[st.name]
-        if man.is_done(fp) and not force:
+        if qdist.broadcast_object(man.is_done(fp) and not force):  # rank 0 decides for all
             log(f"[{st.name}] up to date, skipped")
             continue
-        keep = man.start(fp, stage_config(cfg, st)) and not force
-        if not keep:
-            _clear_stage(run.dir(st.name), keep={"stage.json"})
-            man.start(fp, stage_config(cfg, st))
-        log(f"[{st.name}] {st.doc} ...")
+        if main:
+            keep = man.start(fp, stage_config(cfg, st)) and not force
+            if not keep:
+                _clear_stage(run.dir(st.name), keep={"stage.json"})
+                man.start(fp, stage_config(cfg, st))
+        ctx.barrier()
+        log(f"[{st.name}] {st.doc} ..." + (f" [{ctx.world_size} ranks]" if ctx.world_size > 1 and
+                                             st.name not in main_only else ""))
         t = time.time()
-        info = IMPL[st.name](run)
+        err = None
+        try:
+            info = IMPL[st.name](run) if (main or st.name not in main_only) else {}
+        except Exception as exc:  # fail every rank together instead of leaving them waiting
+            err, info = exc, {}
+        if qdist.any_rank(err is not None):
+            if err is not None:
+                raise err
+            raise QGuideError(f"stage {st.name} failed on another rank")
         el = time.time() - t
-        man.finish(fp, stage_config(cfg, st), info, el)
+        if main:
+            man.finish(fp, stage_config(cfg, st), info, el)
+        ctx.barrier()
         log(f"[{st.name}] done in {el:.1f} s")
+    # the process group stays up for later calls in this process (a second init on the same
+    # MASTER_PORT would race); it is left at exit (qguide.distributed registers that)
     return run
 
 

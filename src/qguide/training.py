@@ -20,6 +20,18 @@ Conventions shared by both (``out_dir``):
 
 A different configuration in an ``out_dir`` that holds a run raises :class:`ConfigError`
 (raising ``epochs`` is allowed: the run continues).
+
+Multi-GPU / multi-node (launched by ``torchrun``, :mod:`qguide.distributed`): the networks run
+in ``DistributedDataParallel``, BatchNorm layers are synchronised across ranks, and
+``batch_size`` stays the *global* batch: each epoch's seeded batches are split like
+``DistributedSampler`` does (rank r takes items r, r+W, ...; per-rank batch = batch_size / W),
+so the union over ranks of a global batch is the single-process batch and, at the same
+``batch_size`` and ``lr``, the loss curve matches a single process within floating-point
+tolerance. To use more GPUs for a larger batch instead, raise ``batch_size`` to k x the
+per-GPU batch times W and the learning rate linearly with it (a new configuration, other
+results). Only rank 0 writes checkpoints, ``log.csv`` and ``done.json`` (the others wait at a
+barrier); checkpoints hold the un-wrapped networks, so a run resumes on any world size.
+Validation: each rank validates its shard of the frames, the mean is over all frames.
 """
 
 from __future__ import annotations
@@ -39,6 +51,7 @@ import torch
 import torch.nn.functional as F
 from torch.utils.data import DataLoader, Dataset
 
+from qguide import distributed as qdist
 from qguide._io import read_json, write_json_atomic, write_text_atomic
 from qguide.checkpoint import (
     load_train_state,
@@ -161,19 +174,28 @@ def _flip(seed: int, epoch: int, name: str) -> bool:
     return bool(derive_rng(seed, "flip", epoch, name).random() < 0.5)
 
 
+def phase_counts(budget: int, phases: int) -> list[int]:
+    """Samples gathered before each of ``phases`` phases of ``budget`` in all (remainder to the first phases)."""
+    q, r = divmod(int(budget), int(phases))
+    return [k * q + min(k, r) for k in range(int(phases))]
+
+
 class ReconDataset(Dataset):
     """Lazy (rgb, sparse, target) triples for depth-completion training and validation.
 
     ``pattern == "random"``: training draws a fresh pattern of ``budget`` pixels per frame per
     epoch with ``derive_rng(seed, "train-pattern", epoch, name)``; validation a fixed one with
-    ``derive_rng(seed, "val-pattern", name)``. Any other pattern reads ``fixed_patterns(name)``.
+    ``derive_rng(seed, "val-pattern", name)``. ``pattern == "random_phases"`` (the members of a
+    Gofer et al. 2021 ensemble, :mod:`qguide.gofer`): the same, but the same stream first picks
+    the number of samples uniformly from the ``phases`` phase counts ``{0, B/K, ..., (K-1)B/K}``
+    (:func:`phase_counts`). Any other pattern reads ``fixed_patterns(name)``.
     Samples on pixels without a return (``y > DT`` or no ground truth) give sparse = 0.
     Items: rgb (H,W,3) uint8, sparse (H,W) float32 metres, target (H,W) float32 (NaN -> 0).
     """
 
     def __init__(self, frames: Sequence[Frame], pattern: str, budget: int, depth_threshold: float, seed: int,
-                 fixed_patterns: Callable[[str], np.ndarray] | None, train: bool, flip: bool):
-        self.frames, self.pattern, self.budget = frames, pattern, budget
+                 fixed_patterns: Callable[[str], np.ndarray] | None, train: bool, flip: bool, phases: int = 1):
+        self.frames, self.pattern, self.budget, self.phases = frames, pattern, budget, int(phases)
         self.dt, self.seed, self.fixed, self.train, self.flip = float(depth_threshold), int(seed), fixed_patterns, train, flip
         self.epoch = 0
 
@@ -186,6 +208,12 @@ class ReconDataset(Dataset):
             rng = (derive_rng(self.seed, "train-pattern", self.epoch if epoch is None else epoch, frame.name)
                    if self.train else derive_rng(self.seed, "val-pattern", frame.name))
             return random_pattern(frame.shape, self.budget, rng)
+        if self.pattern == "random_phases":
+            rng = (derive_rng(self.seed, "train-pattern", self.epoch if epoch is None else epoch, frame.name)
+                   if self.train else derive_rng(self.seed, "val-pattern", frame.name))
+            counts = phase_counts(self.budget, self.phases)
+            n = counts[int(rng.integers(len(counts)))]
+            return random_pattern(frame.shape, n, rng) if n > 0 else np.zeros(frame.shape, dtype=bool)
         m = np.asarray(self.fixed(frame.name))
         if m.shape != frame.shape:
             raise DataError(f"pattern for frame {frame.name} is {m.shape}, the frame is {frame.shape}")
@@ -234,16 +262,38 @@ def _load_q(qmaps, f: Frame) -> np.ndarray:
     return np.nan_to_num(np.maximum(q, 0), nan=0.0, posinf=0.0)
 
 
-def _loader(ds: Dataset, cfg: TrainConfig, epoch: int, shuffle: bool) -> DataLoader:
-    n = len(ds)
+def _global_batches(n: int, cfg: TrainConfig, epoch: int, shuffle: bool) -> list[list[int]]:
+    """The epoch's batches of ``cfg.batch_size`` indices (a permutation seeded by seed and epoch)."""
     if shuffle:
         g = torch.Generator().manual_seed(derive_seed(cfg.seed, "order", epoch))
         order = torch.randperm(n, generator=g).tolist()
     else:
         order = list(range(n))
-    batches = [order[i:i + cfg.batch_size] for i in range(0, n, cfg.batch_size)]
+    return [order[i:i + cfg.batch_size] for i in range(0, n, cfg.batch_size)]
+
+
+def _loader(ds: Dataset, cfg: TrainConfig, epoch: int, shuffle: bool, batches: list | None = None) -> DataLoader:
+    if batches is None:
+        batches = _global_batches(len(ds), cfg, epoch, shuffle)
     return DataLoader(ds, batch_sampler=batches, num_workers=cfg.num_workers, collate_fn=_collate,
                       generator=torch.Generator().manual_seed(derive_seed(cfg.seed, "loader", epoch)))
+
+
+def _rank_batches(ds: Dataset, cfg: TrainConfig, epoch: int, shuffle: bool, ctx):
+    """This rank's share of every global batch, as ``(tensors, local indices, global batch size)``.
+
+    Global batch ``k`` (the same as on a single process) is split like ``DistributedSampler``
+    does: rank ``r`` takes its items ``r, r + W, r + 2W, ...``, so the union over ranks is the
+    single-process batch and the per-rank batch is ``batch_size / W``. A rank whose share is
+    empty (a last batch smaller than W) gets the batch's first item with no local indices;
+    the caller gives it zero weight (or slices it to an empty batch) so that it still takes
+    part in the collectives of that step.
+    """
+    glob = _global_batches(len(ds), cfg, epoch, shuffle)
+    mine = [b[ctx.rank::ctx.world_size] for b in glob]
+    loader = _loader(ds, cfg, epoch, shuffle, batches=[m or b[:1] for m, b in zip(mine, glob)])
+    for tensors, m, b in zip(loader, mine, glob):
+        yield tensors, m, len(b)
 
 
 # ------------------------------------------------------------------ the shared loop
@@ -289,9 +339,12 @@ def _fit(out_dir, cfg: TrainConfig, fingerprint: dict, model_name: str, model_kw
          optimizers: dict, schedulers: dict, scaler, train_epoch: Callable[[int, float], float],
          validate: Callable[[], float], higher_better: bool, metric_name: str, extra: dict) -> Path:
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    ctx = qdist.get_context()  # under torchrun: rank 0 writes every file, the other ranks wait at barriers
+    if ctx.is_main:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    ctx.barrier()
     best_path, last_path, done_path = out_dir / "best.safetensors", out_dir / "last.safetensors", out_dir / "done.json"
-    model = modules["model"]
+    model = modules["model"]  # the un-wrapped module (not DDP): checkpoints load on any world size
 
     def finished(d: dict) -> bool:
         return d.get("stopped_early") or int(d.get("epochs_run", 0)) >= cfg.epochs
@@ -348,21 +401,25 @@ def _fit(out_dir, cfg: TrainConfig, fingerprint: dict, model_name: str, model_kw
         history.append({"epoch": epoch, "train_loss": train_loss, "val": val, "lr": lr,
                         "seconds": time.perf_counter() - t0})
         ex = {**extra, "fingerprint": fingerprint, "epoch": epoch, f"val_{metric_name}": val}
-        if improved or not best_path.is_file():
-            save_checkpoint(best_path, model, model_name, model_kwargs, extra=ex)
-        state = {"epoch": epoch, "best": best, "best_epoch": best_epoch, "bad": bad, "history": history,
-                 "rng": _rng_state(), "scaler": scaler.state_dict() if scaler is not None else {},
-                 "modules": {k: m.state_dict() for k, m in modules.items() if k != "model"}}
-        save_checkpoint(last_path, model, model_name, model_kwargs, extra=ex,
-                        optimizer=optimizers, scheduler=schedulers, state=state)
-        _write_log(out_dir, history, metric_name)
+        if ctx.is_main:
+            if improved or not best_path.is_file():
+                save_checkpoint(best_path, model, model_name, model_kwargs, extra=ex)
+            state = {"epoch": epoch, "best": best, "best_epoch": best_epoch, "bad": bad, "history": history,
+                     "rng": _rng_state(), "scaler": scaler.state_dict() if scaler is not None else {},
+                     "modules": {k: m.state_dict() for k, m in modules.items() if k != "model"}}
+            save_checkpoint(last_path, model, model_name, model_kwargs, extra=ex,
+                            optimizer=optimizers, scheduler=schedulers, state=state)
+            _write_log(out_dir, history, metric_name)
+        ctx.barrier()
         if bad >= cfg.patience:
             stopped = True
             break
     runs = (history[-1]["epoch"] + 1) if history else 0
-    write_json_atomic(done_path, {"fingerprint": fingerprint, "epochs_run": runs, "best_epoch": best_epoch,
-                                  f"best_val_{metric_name}": best, "stopped_early": bool(stopped),
-                                  "best": best_path.name})
+    if ctx.is_main:
+        write_json_atomic(done_path, {"fingerprint": fingerprint, "epochs_run": runs, "best_epoch": best_epoch,
+                                      f"best_val_{metric_name}": best, "stopped_early": bool(stopped),
+                                      "best": best_path.name})
+    ctx.barrier()
     return best_path
 
 
@@ -375,6 +432,9 @@ def _build(name: str, model_kwargs: dict):
 
 def _setup(cfg: TrainConfig):
     dev = resolve_device(cfg.device)
+    ctx = qdist.init_distributed(cfg.device)  # single process unless launched by torchrun (WORLD_SIZE > 1)
+    if ctx.world_size > 1 and dev.type == "cuda":
+        dev = ctx.device  # one GPU per rank: cuda:LOCAL_RANK
     use_amp = bool(cfg.amp) and dev.type == "cuda"
     scaler = torch.amp.GradScaler("cuda", enabled=use_amp) if use_amp else None
     return dev, use_amp, scaler
@@ -398,13 +458,26 @@ def _backward_step(loss, opt, scaler):
 def _bar(loader, cfg, desc):
     from tqdm.auto import tqdm
 
-    return tqdm(loader, desc=desc, disable=not cfg.progress, leave=False, dynamic_ncols=True)
+    return tqdm(loader, desc=desc, disable=not cfg.progress or not qdist.get_context().is_main, leave=False,
+                dynamic_ncols=True)
+
+
+def _gather_mean(pairs: list[tuple[int, float]]) -> float:
+    """Mean of the finite per-frame values of all ranks (each validated its shard), in frame order.
+
+    The same number as a single process computes over the whole validation set: the
+    frame-count weighted mean of the ranks' means.
+    """
+    allp = sorted(p for part in qdist.all_gather_object(pairs) for p in part)
+    vals = [v for _, v in allp if math.isfinite(v)]
+    return float(np.mean(vals)) if vals else float("nan")
 
 
 # ------------------------------------------------------------------ reconstruction
 def train_recon(model_name: str, model_kwargs: dict, train_frames: Sequence[Frame], val_frames: Sequence[Frame],
                 pattern: str, budget: int, metric: str, depth_threshold: float, cfg: TrainConfig, out_dir,
-                fixed_patterns: Callable[[str], np.ndarray] | None = None, init_checkpoint=None) -> Path:
+                fixed_patterns: Callable[[str], np.ndarray] | None = None, init_checkpoint=None,
+                phases: int = 1) -> Path:
     """Train a depth-completion network; returns the best checkpoint (``out_dir/best.safetensors``).
 
     Parameters
@@ -419,7 +492,9 @@ def train_recon(model_name: str, model_kwargs: dict, train_frames: Sequence[Fram
     pattern : str
         ``random`` (fresh uniform pattern of ``budget`` pixels per frame per epoch) or any fixed
         pattern name (``grid``, ``superpixel``, ``importance``, ``oracle``) read from
-        ``fixed_patterns(frame name) -> bool HxW``.
+        ``fixed_patterns(frame name) -> bool HxW``. ``random_phases``: a uniform pattern whose
+        size is drawn per frame per epoch from the ``phases`` phase counts ``{0, B/K, ...,
+        (K-1)B/K}`` (Gofer et al. 2021 ensemble members, :mod:`qguide.gofer`).
     budget : int
         Samples per frame B (random patterns).
     metric : str
@@ -432,11 +507,15 @@ def train_recon(model_name: str, model_kwargs: dict, train_frames: Sequence[Fram
         ``name -> bool HxW`` pattern of a frame for the non-random patterns.
     init_checkpoint : path, optional
         Start from these weights (e.g. the DepthReconRand network) instead of a random init.
+    phases : int
+        K for ``pattern="random_phases"`` (ignored otherwise).
     """
     model_name = str(model_name).lower()
     if model_name not in DEPTH_MODELS:
         raise ConfigError(f"{model_name!r} is not a depth-completion network; use one of {', '.join(DEPTH_MODELS)}")
-    if pattern != "random" and fixed_patterns is None:
+    if pattern == "random_phases" and int(phases) < 1:
+        raise ConfigError(f"phases must be >= 1, got {phases}")
+    if pattern not in ("random", "random_phases") and fixed_patterns is None:
         raise ConfigError(f"pattern {pattern!r} needs fixed_patterns (a pattern per frame name)")
     if len(train_frames) == 0 or len(val_frames) == 0:
         raise DataError("training and validation sets must each hold at least one frame")
@@ -454,53 +533,83 @@ def train_recon(model_name: str, model_kwargs: dict, train_frames: Sequence[Fram
         init_from = str(init_checkpoint)
         if not (Path(out_dir) / "last.safetensors").is_file():
             load_weights(init_checkpoint, model)
+    # under torchrun: BatchNorm on the global batch, DDP averages the gradients (``net``); ``model``
+    # stays the un-wrapped module that validates and goes to the checkpoints
+    ctx = qdist.get_context()
+    model = qdist.convert_sync_batchnorm(model, ctx)
+    net = qdist.wrap_ddp(model, ctx)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr or 1e-3, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, mode="min", factor=cfg.lr_factor,
                                                        patience=cfg.lr_patience, min_lr=cfg.min_lr)
-    train_ds = ReconDataset(train_frames, pattern, budget, dt, cfg.seed, fixed_patterns, True, cfg.flip)
-    val_ds = ReconDataset(val_frames, pattern, budget, dt, cfg.seed, fixed_patterns, False, False)
-    aux_keys = ("local", "global", "guidance")
+    train_ds = ReconDataset(train_frames, pattern, budget, dt, cfg.seed, fixed_patterns, True, cfg.flip, phases=phases)
+    val_ds = ReconDataset(val_frames, pattern, budget, dt, cfg.seed, fixed_patterns, False, False, phases=phases)
+    ph = {"phases": int(phases)} if pattern == "random_phases" else {}  # older fingerprints unchanged
+    aux_keys = tuple(getattr(model, "aux_outputs", ("local", "global", "guidance")))
 
     def train_epoch(epoch: int, last_val: float) -> float:
         model.train()
         train_ds.epoch = epoch
         total, n = 0.0, 0
-        bar = _bar(_loader(train_ds, cfg, epoch, True), cfg, f"{model_name} epoch {epoch + 1}/{cfg.epochs}")
-        for rgb, sparse, target in bar:
+        dd = ctx.world_size > 1
+        batches = (_rank_batches(train_ds, cfg, epoch, True, ctx) if dd
+                   else ((b, None, None) for b in _loader(train_ds, cfg, epoch, True)))
+        bar = _bar(batches, cfg, f"{model_name} epoch {epoch + 1}/{cfg.epochs}")
+        for (rgb, sparse, target), mine, n_glob in bar:
+            if dd and not mine:  # an empty share of a short last batch: still in the collectives
+                rgb, sparse, target = rgb[:0], sparse[:0], target[:0]
             rgb = rgb.to(dev).permute(0, 3, 1, 2).float()
             sparse = sparse.to(dev)[:, None]
             target = target.to(dev)[:, None]
             valid = _valid_t(target, dt)
             with _autocast(dev, use_amp):
-                out = forward_padded(model, rgb, sparse)
+                out = forward_padded(net, rgb, sparse)
             loss = loss_fn(out["depth"], target, valid)
             aux = [loss_fn(out[k], target, valid) for k in aux_keys if k in out]
             if aux and cfg.aux_weight:
                 loss = loss + cfg.aux_weight * sum(aux)
+            if dd:
+                # the loss averages over the valid pixels of the *global* batch: weight this rank's
+                # mean by W x (its valid pixels / all ranks' valid pixels); DDP's gradient mean over
+                # ranks is then the single-process gradient
+                cnt = valid.sum().double()
+                gcnt = qdist.all_reduce_sum(cnt.detach())
+                loss = loss * (ctx.world_size * cnt / gcnt.clamp_min(1)).float()
             _backward_step(loss, opt, scaler)
-            total += float(loss.detach()) * rgb.shape[0]
-            n += rgb.shape[0]
+            if dd:
+                total += float(loss.detach()) / ctx.world_size * n_glob
+                n += n_glob
+            else:
+                total += float(loss.detach()) * rgb.shape[0]
+                n += rgb.shape[0]
             bar.set_postfix(loss=f"{total / n:.4g}", val=f"{last_val:.4g}")
+        if dd:
+            total = qdist.all_reduce_sum(total)
         return total / max(n, 1)
 
     def validate() -> float:
         model.eval()
         vals = []
+        dd = ctx.world_size > 1  # each rank validates its shard; the mean is over all frames
+        batches = (_rank_batches(val_ds, cfg, 0, False, ctx) if dd
+                   else ((b, None, None) for b in _loader(val_ds, cfg, 0, False)))
         with torch.inference_mode():
-            for rgb, sparse, target in _loader(val_ds, cfg, 0, False):
+            for (rgb, sparse, target), mine, _ in batches:
+                if dd and not mine:
+                    continue
                 rgb = rgb.to(dev).permute(0, 3, 1, 2).float()
                 with _autocast(dev, use_amp):
                     pred = forward_padded(model, rgb, sparse.to(dev)[:, None])["depth"][:, 0].float().clamp_min(0)
-                pred = pred.cpu().numpy()
-                for y, p in zip(target.numpy(), pred):
-                    vals.append(evaluate(met, y, p, dt))
+                vs = [evaluate(met, y, p, dt) for y, p in zip(target.numpy(), pred.cpu().numpy())]
+                vals.extend(zip(mine, vs) if dd else vs)
+        if dd:
+            return _gather_mean(vals)
         vals = [v for v in vals if math.isfinite(v)]
         return float(np.mean(vals)) if vals else float("nan")
 
     fp = _fingerprint("recon", cfg, model_name=model_name, model_kwargs=kwargs, pattern=pattern, budget=budget,
-                      metric=met.name, depth_threshold=dt, init_from=init_from, train=_names_hash(train_frames), val=_names_hash(val_frames))
+                      metric=met.name, depth_threshold=dt, init_from=init_from, train=_names_hash(train_frames), val=_names_hash(val_frames), **ph)
     extra = {"task": "recon", "pattern": pattern, "budget": budget, "metric": met.name, "depth_threshold": dt,
-             "train_config": _normalise(asdict(cfg))}
+             "train_config": _normalise(asdict(cfg)), **ph}
     return _fit(out_dir, cfg, fp, model_name, kwargs, {"model": model}, {"model": opt}, {"model": sched}, scaler,
                 train_epoch, validate, False, met.name, extra)
 
@@ -585,6 +694,11 @@ def train_rgb2q(model_name: str, model_kwargs: dict, train_frames: Sequence[Fram
                                                                 patience=cfg.lr_patience, min_lr=cfg.min_lr)
                   for k, o in optimizers.items()}
     vgg = VGG19Features.from_file(vgg_weights).to(dev) if (vgg_weights and adversarial) else None
+    # under torchrun: generator and discriminator in DDP (their gradients averaged over ranks);
+    # ``modules`` keeps the un-wrapped networks for validation and checkpoints. Pix2PixHD uses
+    # InstanceNorm (per sample), so there is no BatchNorm to synchronise (converted anyway).
+    ctx = qdist.get_context()
+    nets = {k: qdist.wrap_ddp(qdist.convert_sync_batchnorm(m, ctx), ctx) for k, m in modules.items()}
 
     out_dir = Path(out_dir)
     last = out_dir / "last.safetensors"
@@ -601,46 +715,79 @@ def train_rgb2q(model_name: str, model_kwargs: dict, train_frames: Sequence[Fram
             m.train()
         train_ds.epoch = epoch
         total, n = 0.0, 0
-        bar = _bar(_loader(train_ds, cfg, epoch, True), cfg, f"rgb2q epoch {epoch + 1}/{cfg.epochs}")
-        for rgb, target, _q, _d in bar:
+        dd = ctx.world_size > 1
+        batches = (_rank_batches(train_ds, cfg, epoch, True, ctx) if dd
+                   else ((b, None, None) for b in _loader(train_ds, cfg, epoch, True)))
+        bar = _bar(batches, cfg, f"rgb2q epoch {epoch + 1}/{cfg.epochs}")
+        for (rgb, target, _q, _d), mine, n_glob in bar:
+            # every loss term is a mean over the batch's samples: weight this rank's means by
+            # W x (its samples / the global batch) so that DDP's mean over ranks is the
+            # single-process gradient; an empty share runs one sample with weight 0
+            wr = ctx.world_size * len(mine) / n_glob if dd else 1.0
             rgb = rgb.to(dev).permute(0, 3, 1, 2).float()
             real = target.to(dev)[:, None]
             h, w = rgb.shape[-2:]
             with _autocast(dev, use_amp):
-                fake = G(pad_to_multiple(rgb, mult, "reflect"))[..., :h, :w]
+                fake = nets["model"](pad_to_multiple(rgb, mult, "reflect"))[..., :h, :w]
             fake = fake.float()
             loss_g = l1w * F.l1_loss(fake, real) if l1w else fake.new_zeros(())
             if adversarial:
                 D = modules["discriminator"]
                 rgb_n = rgb / 127.5 - 1.0
+                Dn = nets["discriminator"]
                 with _autocast(dev, use_amp):
-                    pred_fake_pool = D(torch.cat([rgb_n, fake.detach()], 1))
-                    pred_real = D(torch.cat([rgb_n, real], 1))
-                    pred_fake = D(torch.cat([rgb_n, fake], 1))
+                    pred_fake_pool = Dn(torch.cat([rgb_n, fake.detach()], 1))
+                    pred_real = Dn(torch.cat([rgb_n, real], 1))
+                    if dd:
+                        # the generator's pass: gradients to the fake only (D's from it are
+                        # discarded anyway), so D's DDP hooks fire once, in loss_d's backward
+                        D.requires_grad_(False)
+                        pred_fake = D(torch.cat([rgb_n, fake], 1))
+                        D.requires_grad_(True)
+                    else:
+                        pred_fake = D(torch.cat([rgb_n, fake], 1))
                 loss_g = loss_g + lsgan_loss(pred_fake, True) + fm_weight * feature_matching_loss(pred_fake, pred_real, int(dk["n_layers"]))
                 if vgg is not None:
                     loss_g = loss_g + vgg_weight * vgg_loss(vgg, fake, real)
                 loss_d = 0.5 * (lsgan_loss(pred_fake_pool, False) + lsgan_loss(pred_real, True))
+                if dd:
+                    loss_g, loss_d = loss_g * wr, loss_d * wr
                 _backward_step(loss_g, optimizers["model"], scaler)
                 _backward_step(loss_d, optimizers["discriminator"], scaler)
             else:
+                if dd:
+                    loss_g = loss_g * wr
                 _backward_step(loss_g, optimizers["model"], scaler)
-            total += float(loss_g.detach()) * rgb.shape[0]
-            n += rgb.shape[0]
+            if dd:
+                total += float(loss_g.detach()) / ctx.world_size * n_glob
+                n += n_glob
+            else:
+                total += float(loss_g.detach()) * rgb.shape[0]
+                n += rgb.shape[0]
             bar.set_postfix(loss=f"{total / n:.4g}", val=f"{last_val:.4g}")
+        if dd:
+            total = qdist.all_reduce_sum(total)
         return total / max(n, 1)
 
     def validate() -> float:
         G.eval()
         vals = []
+        dd = ctx.world_size > 1  # each rank validates its shard; the mean is over all frames
+        batches = (_rank_batches(val_ds, cfg, 0, False, ctx) if dd
+                   else ((b, None, None) for b in _loader(val_ds, cfg, 0, False)))
         with torch.inference_mode():
-            for rgb, _t, q, depth in _loader(val_ds, cfg, 0, False):
+            for (rgb, _t, q, depth), mine, _ in batches:
+                if dd and not mine:
+                    continue
                 rgb = rgb.to(dev).permute(0, 3, 1, 2).float()
                 h, w = rgb.shape[-2:]
                 out = G(pad_to_multiple(rgb, mult, "reflect"))[:, 0, :h, :w].float()
                 qhat = target_to_q(out, power, scale).cpu().numpy()
-                for qh, qq, d in zip(qhat, q.numpy(), depth.numpy()):
-                    vals.append(qfidelity(qh, qq, valid_mask(d, dt))["spearman"])
+                vs = [qfidelity(qh, qq, valid_mask(d, dt))["spearman"] for qh, qq, d in zip(qhat, q.numpy(), depth.numpy())]
+                vals.extend(zip(mine, vs) if dd else vs)
+        if dd:
+            v = _gather_mean(vals)
+            return v if math.isfinite(v) else 0.0
         vals = [v for v in vals if math.isfinite(v)]
         return float(np.mean(vals)) if vals else 0.0
 
@@ -654,4 +801,5 @@ def train_rgb2q(model_name: str, model_kwargs: dict, train_frames: Sequence[Fram
                 train_epoch, validate, True, "spearman", extra)
 
 
-__all__ = ["RGB2QDataset", "ReconDataset", "TrainConfig", "loss_for_metric", "q_target_scale", "train_recon", "train_rgb2q"]
+__all__ = ["RGB2QDataset", "ReconDataset", "TrainConfig", "loss_for_metric", "phase_counts", "q_target_scale", "train_recon",
+           "train_rgb2q"]

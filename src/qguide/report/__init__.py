@@ -112,6 +112,15 @@ def write_report(run) -> Path:
             kept = (t["random"][m] - t["importance"][m]) / gain_o if gain_o else float("nan")
             parts.append(f"<p>The Q-hat pattern keeps {kept * 100:.0f}% of the oracle pattern's "
                          f"{_e(m.upper())} gain over random.</p>")
+    gof = (read_json(run.dir("gofer") / "stage.json").get("info", {}) if (run.dir("gofer") / "stage.json").is_file()
+           else {})
+    if gof.get("enabled"):
+        parts.append("<h2>Gofer et al. 2021: cost</h2>")
+        parts.append(f"<p>Ensemble of {gof['members']} networks trained in {gof['ensemble_seconds']:.0f} s, "
+                     f"closed-loop patterns ({_e(c['gofer.K'])} phases, {_e(c['gofer.selection'])} selection) for "
+                     f"every frame in {gof['pattern_seconds']:.0f} s, final network in {gof['final_seconds']:.0f} s. "
+                     "Unlike the importance pattern it needs the depths measured in earlier phases of the same "
+                     "frame, so it cannot plan a frame's pattern before the sensor scans it.</p>")
     sig = read_json(run.dir("sigma") / "sigma.json")
     parts.append("<h2>Sigma and blur of Gaussian sampling</h2>")
     if sig.get("sweep"):
