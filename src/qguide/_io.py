@@ -22,6 +22,32 @@ _UMASK = os.umask(0)
 os.umask(_UMASK)
 
 
+# Fault injection for the interruption tests (never set in normal use):
+#   QGUIDE_FAULT_LOG=FILE          append the target of every atomic write to FILE
+#   QGUIDE_FAULT_KILL=N:before|after  SIGKILL this process at its N-th atomic write (1-based),
+#                                  just before or just after the rename
+_FAULT_COUNT = 0
+
+
+def _fault_point(path: Path, phase: str) -> None:
+    global _FAULT_COUNT
+    spec = os.environ.get("QGUIDE_FAULT_KILL")
+    logf = os.environ.get("QGUIDE_FAULT_LOG")
+    if not spec and not logf:
+        return
+    if phase == "before":
+        _FAULT_COUNT += 1
+        if logf:
+            with open(logf, "a", encoding="utf-8") as fh:
+                fh.write(f"{path}\n")
+    if spec:
+        n, when = spec.split(":")
+        if int(n) == _FAULT_COUNT and when == phase:
+            import signal
+
+            os.kill(os.getpid(), signal.SIGKILL)
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; rename it onto ``path`` if the block succeeds.
@@ -40,7 +66,9 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
         with open(tmp_path, "rb+") as fh:
             fh.flush()
             os.fsync(fh.fileno())
+        _fault_point(path, "before")
         os.replace(tmp_path, path)
+        _fault_point(path, "after")
     except OSError as exc:
         tmp_path.unlink(missing_ok=True)
         raise QGuideError(f"{path}: cannot write ({exc.strerror or exc})") from exc

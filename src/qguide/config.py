@@ -50,6 +50,7 @@ SCHEMA: dict[str, tuple[Any, tuple, str]] = {
     "predictor.lr": (1e-3, (float,), "Adam learning rate"),
     "predictor.patience": (8, (int,), "early stop after this many epochs without improvement"),
     "predictor.init_from_rand": (True, (bool,), "start DepthReconGrid/SP/Q from DepthReconRand's weights"),
+    "predictor.finetune_epochs": (0, (int,), "epochs of the networks started from DepthReconRand (0 = predictor.epochs)"),
     "predictor.train_oracle": (False, (bool,), "train a separate network on oracle patterns"),
     "predictor.qmap_batch": (16, (int,), "patterns per forward pass in the Q-map stage"),
     "rgb2q.name": ("pix2pixhd", (str,), "translator model"),
@@ -199,7 +200,7 @@ def validate(cfg: dict[str, Any]) -> None:
                 "predictor.qmap_batch", "data.frames"):
         if cfg[key] < 1:
             raise ConfigError(f"{key}: must be >= 1, got {cfg[key]!r}")
-    for key in ("predictor.epochs", "rgb2q.epochs", "sampling.border", "evaluation.bootstrap", "run.workers"):
+    for key in ("predictor.epochs", "predictor.finetune_epochs", "rgb2q.epochs", "sampling.border", "evaluation.bootstrap", "run.workers"):
         if cfg[key] < 0:
             raise ConfigError(f"{key}: must be >= 0, got {cfg[key]!r}")
     if cfg["data.source"] == "synthetic":

@@ -77,13 +77,14 @@ STAGES: tuple[Stage, ...] = (
                                               "sampling.border", "sampling.smoothing", "sampling.smoothing_grid"),
           "choose sigma (and blur) on validation"),
     Stage("patterns_importance", ("sigma", "qmaps"), (), "Step 4: Gaussian sampling + coarse grid"),
-    Stage("recon_grid", ("patterns_fixed", "recon_random"), ("predictor.init_from_rand",), "DepthReconGrid"),
-    Stage("recon_superpixel", ("patterns_fixed", "recon_random"), ("predictor.init_from_rand",), "DepthReconSP"),
-    Stage("recon_importance", ("patterns_importance", "recon_random"), ("predictor.init_from_rand",),
+    Stage("recon_grid", ("patterns_fixed", "recon_random"), ("predictor.init_from_rand", "predictor.finetune_epochs"), "DepthReconGrid"),
+    Stage("recon_superpixel", ("patterns_fixed", "recon_random"), ("predictor.init_from_rand", "predictor.finetune_epochs"), "DepthReconSP"),
+    Stage("recon_importance", ("patterns_importance", "recon_random"), ("predictor.init_from_rand", "predictor.finetune_epochs"),
           "Step 5: DepthReconQ"),
     Stage("recon_oracle", ("patterns_importance", "recon_random"), ("predictor.init_from_rand",
+                                                                    "predictor.finetune_epochs",
                                                                     "predictor.train_oracle"), "oracle network"),
-    Stage("gofer", ("recon_random",), ("gofer.",), "Gofer et al. 2021: ensemble, patterns, final network"),
+    Stage("gofer", ("recon_random",), ("gofer.", "predictor.init_from_rand", "predictor.finetune_epochs"), "Gofer et al. 2021: ensemble, patterns, final network"),
     Stage("evaluate", ("recon_grid", "recon_superpixel", "recon_importance", "recon_oracle", "patterns_fixed",
                        "gofer"),
           ("evaluation.random_patterns", "evaluation.bootstrap"), "paper's protocol: Table 1"),
@@ -345,6 +346,14 @@ def _train_cfg(run: Run, section: str):
     return TrainConfig(**{k: v for k, v in kw.items() if k in names})
 
 
+def _finetune_cfg(run: Run):
+    """Training settings of a network started from DepthReconRand's weights."""
+    cfg = _train_cfg(run, "predictor")
+    if run.cfg["predictor.init_from_rand"] and run.cfg["predictor.finetune_epochs"]:
+        cfg.epochs = int(run.cfg["predictor.finetune_epochs"])
+    return cfg
+
+
 def _train_recon_stage(run: Run, pattern: str) -> dict:
     if not run.learned:
         return {"trained": False, "note": f"{run.cfg['predictor.name']} needs no training"}
@@ -365,7 +374,8 @@ def _train_recon_stage(run: Run, pattern: str) -> dict:
     kwargs = dict(model_name=c["predictor.name"], model_kwargs={"size": c["predictor.size"]},
                   train_frames=run.split("train"), val_frames=run.split("validation"), pattern=pattern,
                   budget=run.budget(), metric=c["sampling.metric"], depth_threshold=run.dt,
-                  cfg=_train_cfg(run, "predictor"), out_dir=out, fixed_patterns=fixed)
+                  cfg=_train_cfg(run, "predictor") if pattern == "random" else _finetune_cfg(run), out_dir=out,
+                  fixed_patterns=fixed)
     if pattern != "random" and c["predictor.init_from_rand"]:
         if "init_checkpoint" in inspect.signature(train_recon).parameters:
             kwargs["init_checkpoint"] = run.dir("recon_random") / "best.safetensors"
@@ -675,7 +685,7 @@ def _stage_gofer(run: Run) -> dict:
     if c["predictor.init_from_rand"]:
         kwargs["init_checkpoint"] = run.dir("recon_random") / "best.safetensors"
     train_recon(c["predictor.name"], {"size": c["predictor.size"]}, run.split("train"), run.split("validation"),
-                "gofer", budget, c["sampling.metric"], run.dt, _train_cfg(run, "predictor"), out / "final",
+                "gofer", budget, c["sampling.metric"], run.dt, _finetune_cfg(run), out / "final",
                 fixed_patterns=fixed, **kwargs)
     t3 = time.time()
     return {"enabled": True, "ensemble_seconds": t1 - t0, "pattern_seconds": t2 - t1, "final_seconds": t3 - t2,
@@ -775,6 +785,9 @@ def run_pipeline(rundir: str | Path, cfg: dict, stages: Sequence[str] | None = N
             if not keep:
                 _clear_stage(run.dir(st.name), keep={"stage.json"})
                 man.start(fp, stage_config(cfg, st))
+            else:  # resuming: temporary files of writes that an interruption cut short
+                for tmp in run.dir(st.name).rglob(".*.tmp"):
+                    tmp.unlink(missing_ok=True)
         ctx.barrier()
         log(f"[{st.name}] {st.doc} ..." + (f" [{ctx.world_size} ranks]" if ctx.world_size > 1 and
                                              st.name not in main_only else ""))
