@@ -134,7 +134,7 @@ def test_bad_frame_fail_or_skip(tmp_path):
     bad = sorted((data / "train" / "GT").iterdir())[1]
     bad.write_bytes(bad.read_bytes()[:50])
     common = ["--set", "data.source=reference", "--set", f"data.root={data}", "--set", "evaluation.figures=1",
-              "--set", "predictor.name=linear", "--quiet"]
+              "--set", "predictor.name=linear", "--set", "run.name=<script>alert(1)</script>", "--quiet"]
     r = _qguide("run", "tiny", "--out", str(tmp_path / "fail"), *common)
     assert r.returncode == 2 and bad.name in r.stderr and "truncated" in r.stderr, r.stderr[-1500:]
     r = _qguide("run", "tiny", "--out", str(tmp_path / "skip"), *common, "--set", "data.on_bad_frame=skip")
@@ -143,4 +143,5 @@ def test_bad_frame_fail_or_skip(tmp_path):
     assert list(skipped) == [bad.stem]
     html = (tmp_path / "skip" / "report.html").read_text()
     assert bad.stem in html and "Skipped frames" in html
+    assert "<script>" not in html and "&lt;script&gt;" in html  # strings from data and config are escaped
     assert not (tmp_path / "skip" / "qmaps" / "train" / f"{bad.stem}.npz").exists()

@@ -177,7 +177,8 @@ def evaluate_run(run) -> dict:
     nb, seed = c["evaluation.bootstrap"], run.seed
     table = summarise(rows, n_boot=nb, seed=seed)
     table_rand = summarise(rows, n_boot=nb, seed=seed, column="rand")
-    table["depthreconrand_column"] = {"patterns": table_rand["patterns"], "ci95": table_rand["ci95"]}
+    table["depthreconrand_column"] = {"patterns": table_rand["patterns"], "ci95": table_rand["ci95"],
+                                      "relative_to_random": table_rand["relative_to_random"]}
     table["budget"] = budget
     table["frame_shape"] = list(test[0].shape)
     table["metric"] = c["sampling.metric"]

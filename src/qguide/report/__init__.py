@@ -50,7 +50,7 @@ def _table1_html(table: dict, metrics=("rmse", "rel", "mad")) -> str:
         cls = " class='ours'" if p == "importance" else ""
         cells = "".join(f"<td>{v[m]:.4f}</td><td>[{table['ci95'][p][m][0]:.4f}, {table['ci95'][p][m][1]:.4f}]</td>"
                         for m in metrics)
-        rel = table.get("relative_to_random", {}).get(p, {})
+        rel = table.get("relative_to_random", {}).get(p, {m: float("nan") for m in metrics})
         wr = table.get("win_rate", {}).get(p, {}).get(metrics[0])
         rows.append(f"<tr{cls}><td>{_e(LABELS.get(p, p))}</td>{cells}"
                     f"<td>{rel.get(metrics[0], float('nan')) * 100:+.1f}%</td>"
@@ -95,7 +95,7 @@ def write_report(run) -> Path:
     parts.append(_table1_html(table))
     if table.get("depthreconrand_column"):
         parts.append("<h3>Every pattern fed to DepthReconRand</h3>")
-        parts.append(_table1_html({**table["depthreconrand_column"], "relative_to_random": {}, "win_rate": {}}))
+        parts.append(_table1_html({"relative_to_random": {}, **table["depthreconrand_column"], "win_rate": {}}))
     fid_path = run.dir("qhat") / "fidelity.json"
     if fid_path.is_file():
         import numpy as np
