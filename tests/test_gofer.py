@@ -199,7 +199,8 @@ def test_random_phases_training_patterns():
 def test_networks_accept_zero_samples(name):
     s = torch.zeros(2, 1, 24, 32)
     pa, p = dense_priors(s, (s > 0).float())
-    assert torch.equal(pa, torch.zeros_like(s)) and torch.equal(p, torch.zeros_like(s))
+    # no sample at all: a constant first guess, so the networks still predict from RGB alone
+    assert torch.equal(pa, torch.full_like(s, 0.1)) and torch.equal(p, torch.full_like(s, 0.1))
     torch.manual_seed(0)
     model = create_model(name, size="tiny").eval()
     rgb = torch.from_numpy(np.stack([_frame(0).rgb, _frame(1).rgb])).permute(0, 3, 1, 2).float()

@@ -101,11 +101,17 @@ def densify(sparse: torch.Tensor, valid: torch.Tensor, levels: int = 7) -> torch
     return est
 
 
-def dense_priors(s: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def dense_priors(s: torch.Tensor, valid: torch.Tensor, empty: float = 0.1) -> tuple[torch.Tensor, torch.Tensor]:
     """Two dense first guesses from normalised sparse depth ``s``: the pyramid fill of depth and
     the pyramid fill of log-depth (a geometric mean, which does not smear far depths over near
-    objects the way averaging depths does; lower relative error, higher absolute error)."""
-    arith = densify(s, valid)
+    objects the way averaging depths does; lower relative error, higher absolute error).
+
+    A frame without any sample (e.g. the first phase of Gofer et al.'s sampler) gets the constant
+    ``empty`` (normalised units: 10 m at the default depth scale of 100 m) in both, so a network
+    predicting a relative correction of the prior can still predict depth from RGB alone.
+    """
+    has = valid.sum(dim=(2, 3), keepdim=True) > 0
+    arith = torch.where(has, densify(s, valid), torch.full_like(s, empty))
     logs = torch.where(valid > 0, torch.log(s.clamp_min(1e-6)), torch.zeros_like(s))
-    geo = torch.exp(densify(logs, valid)) * (valid.sum(dim=(2, 3), keepdim=True) > 0)
+    geo = torch.where(has, torch.exp(densify(logs, valid)), torch.full_like(s, empty))
     return arith, geo
