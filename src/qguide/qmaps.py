@@ -37,6 +37,27 @@ def sparse_from_mask(depth: np.ndarray, mask: np.ndarray, depth_threshold: float
     return np.where(ok, np.nan_to_num(depth, nan=0.0), 0.0).astype(np.float32)
 
 
+def _prepare_frame(rgb, depth, budget, J, depth_threshold, region):
+    """Checks shared by both versions of Algorithm 1: (depth, valid mask, candidate flat indices)."""
+    depth = np.asarray(depth, dtype=np.float32)
+    if rgb.shape[:2] != depth.shape:
+        raise DataError(f"RGB is {rgb.shape[:2]} but depth is {depth.shape}")
+    if isinstance(J, bool) or not isinstance(J, (int, np.integer)) or J < 1:
+        raise ConfigError(f"J (number of random patterns) must be a positive integer, got {J!r}")
+    valid = valid_mask(depth, depth_threshold)
+    n_valid = int(valid.sum())
+    if n_valid == 0:
+        raise DataError(f"no valid pixel (0 < depth <= {depth_threshold} m) in the frame")
+    h, w = depth.shape
+    if region == "valid":
+        check_budget(budget, (h, w), region_size=n_valid)
+        return depth, valid, np.flatnonzero(valid)
+    if region == "frame":
+        check_budget(budget, (h, w))
+        return depth, valid, np.arange(h * w)
+    raise ConfigError(f"unknown Q-map sampling region {region!r}; expected 'valid' or 'frame'")
+
+
 def compute_qmap(
     predictor,
     rgb: np.ndarray,
@@ -91,24 +112,9 @@ def compute_qmap(
     """
     m = get_metric(metric)
     rng = as_generator(rng)
-    depth = np.asarray(depth, dtype=np.float32)
-    if rgb.shape[:2] != depth.shape:
-        raise DataError(f"RGB is {rgb.shape[:2]} but depth is {depth.shape}")
-    if not isinstance(J, (int, np.integer)) or J < 1:
-        raise ConfigError(f"J (number of random patterns) must be a positive integer, got {J!r}")
-    valid = valid_mask(depth, depth_threshold)
-    n_valid = int(valid.sum())
-    if n_valid == 0:
-        raise DataError(f"no valid pixel (0 < depth <= {depth_threshold} m) in the frame")
+    depth, valid, cand = _prepare_frame(rgb, depth, budget, J, depth_threshold, region)
     h, w = depth.shape
-    if region == "valid":
-        cand = np.flatnonzero(valid)
-        check_budget(budget, (h, w), region_size=n_valid)
-    elif region == "frame":
-        cand = np.arange(h * w)
-        check_budget(budget, (h, w))
-    else:
-        raise ConfigError(f"unknown Q-map sampling region {region!r}; expected 'valid' or 'frame'")
+    n_valid = int(valid.sum())
     y_valid = depth[valid].astype(np.float64)
     acc = np.zeros(n_valid, dtype=dtype)
     done = 0
@@ -165,24 +171,9 @@ def compute_qmap_device(
 
     m = get_metric(metric)
     dev = predictor.device
-    depth = np.asarray(depth, dtype=np.float32)
-    if rgb.shape[:2] != depth.shape:
-        raise DataError(f"RGB is {rgb.shape[:2]} but depth is {depth.shape}")
-    if not isinstance(J, (int, np.integer)) or J < 1:
-        raise ConfigError(f"J (number of random patterns) must be a positive integer, got {J!r}")
-    valid = valid_mask(depth, depth_threshold)
-    n_valid = int(valid.sum())
-    if n_valid == 0:
-        raise DataError(f"no valid pixel (0 < depth <= {depth_threshold} m) in the frame")
+    depth, valid, cand_np = _prepare_frame(rgb, depth, budget, J, depth_threshold, region)
     h, w = depth.shape
-    if region == "valid":
-        cand_np = np.flatnonzero(valid)
-        check_budget(budget, (h, w), region_size=n_valid)
-    elif region == "frame":
-        cand_np = np.arange(h * w)
-        check_budget(budget, (h, w))
-    else:
-        raise ConfigError(f"unknown Q-map sampling region {region!r}; expected 'valid' or 'frame'")
+    n_valid = int(valid.sum())
     if accumulate_dtype is None:
         accumulate_dtype = torch.float64 if dev.type == "cpu" else torch.float32
     gen = torch.Generator(device=dev)

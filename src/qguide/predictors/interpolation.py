@@ -31,6 +31,19 @@ def nearest_interpolate(sparse: np.ndarray) -> np.ndarray:
     return vals[idx].reshape(h, w).astype(np.float32)
 
 
+def _triangulate(sparse: np.ndarray):
+    """Delaunay triangulation of the samples: (tri, points, values), or (None, ...) when the
+    samples are fewer than 3 or collinear (then nearest interpolation is used)."""
+    pts = np.argwhere(sparse > 0)
+    vals = sparse[pts[:, 0], pts[:, 1]].astype(np.float64)
+    if pts.shape[0] < 3:
+        return None, pts, vals
+    try:
+        return Delaunay(pts.astype(np.float64)), pts, vals
+    except QhullError:
+        return None, pts, vals
+
+
 def linear_interpolate_reference(sparse: np.ndarray) -> np.ndarray:
     """Piecewise-linear interpolation on the Delaunay triangulation of the samples (plain version).
 
@@ -51,14 +64,8 @@ def linear_interpolate_reference(sparse: np.ndarray) -> np.ndarray:
     ndarray, shape (H, W), float32
     """
     h, w = sparse.shape
-    pts = np.argwhere(sparse > 0)
-    n = pts.shape[0]
-    if n < 3:
-        return nearest_interpolate(sparse)
-    vals = sparse[pts[:, 0], pts[:, 1]].astype(np.float64)
-    try:
-        tri = Delaunay(pts.astype(np.float64))
-    except QhullError:
+    tri, pts, vals = _triangulate(sparse)
+    if tri is None:
         return nearest_interpolate(sparse)
     grid = _grid_points(h, w)
     simplex = tri.find_simplex(grid)
@@ -127,13 +134,8 @@ def linear_interpolate(sparse: np.ndarray) -> np.ndarray:
     if njit is None:
         return linear_interpolate_reference(sparse)
     h, w = sparse.shape
-    pts = np.argwhere(sparse > 0)
-    if pts.shape[0] < 3:
-        return nearest_interpolate(sparse)
-    vals = sparse[pts[:, 0], pts[:, 1]].astype(np.float64)
-    try:
-        tri = Delaunay(pts.astype(np.float64))
-    except QhullError:
+    tri, pts, vals = _triangulate(sparse)
+    if tri is None:
         return nearest_interpolate(sparse)
     out = np.full(h * w, np.nan)
     _raster(tri.points, vals, tri.simplices.astype(np.int64), h, w, out)
