@@ -17,7 +17,9 @@ from qguide.data.convert import convert_dataset, safe_name
 from qguide.data.formats import FORMATS, Intrinsics, associate, open_dataset, read_png_array
 from qguide.errors import ConfigError, DataError, QGuideError
 
-SEVEN = Path("/work/shared/data/7scenes-redkitchen")
+SEVEN = Path(__file__).resolve().parents[2] / "shared" / "data" / "7scenes-redkitchen"  # shared/ beside the clone
+if not SEVEN.is_dir():
+    SEVEN = Path("/work/shared/data/7scenes-redkitchen")
 H, W = 6, 8
 
 
