@@ -13,6 +13,7 @@
 from __future__ import annotations
 
 import argparse
+import functools
 import time
 from pathlib import Path
 
@@ -45,45 +46,24 @@ def _cfg(args, **extra):
 
 
 def _finder(root, key: str, what: str, shape=None):
-    """``name -> array`` looking through ``ROOT/<split>/<name>.npz`` for every split (checked
-    against the frame ``shape`` when given, naming the file on a mismatch)."""
-    from qguide.data import SPLITS
+    """``name -> array`` from ``ROOT/<split>/<name>.npz`` of whichever split holds the frame
+    (checked against the frame ``shape`` when given, naming the file on a mismatch)."""
     from qguide.errors import DataError
     from qguide.store import FrameStore
 
-    store = FrameStore(root, key)
     if not Path(root).is_dir():
         raise DataError(f"{root}: {what} folder not found")
-
-    def find(name):
-        for sp in SPLITS:
-            if store.has(sp, name):
-                return store.load(sp, name, shape)
-        raise DataError(f"{root}: no {what} for frame {name} (expected {root}/<split>/{name}.npz)")
-
-    return find
+    return functools.partial(FrameStore(root, key).find, shape=shape)
 
 
 def _pattern_finder(root, shape):
-    from qguide._io import load_npz
-    from qguide.data import SPLITS
+    """``name -> bool mask`` from a folder of pattern files (``idx`` + ``shape``, or a ``mask``)."""
     from qguide.errors import DataError
     from qguide.store import PatternStore
 
-    store = PatternStore(root)
     if not Path(root).is_dir():
         raise DataError(f"{root}: patterns folder not found")
-
-    def find(name):
-        for sp in SPLITS:
-            if store.has(sp, name):
-                z = load_npz(store.path(sp, name))
-                if "mask" in z:
-                    return z["mask"].astype(bool)
-                return store.load_mask(sp, name, shape)
-        raise DataError(f"{root}: no pattern for frame {name} (expected {root}/<split>/{name}.npz)")
-
-    return find
+    return functools.partial(PatternStore(root).find_mask, shape=shape)
 
 
 def cmd_train_recon(args) -> int:

@@ -27,6 +27,7 @@ outputs already written under the same fingerprint are kept, so an interrupted s
 
 from __future__ import annotations
 
+import functools
 import inspect
 import math
 import platform
@@ -363,14 +364,7 @@ def _train_recon_stage(run: Run, pattern: str) -> dict:
     out = run.dir(f"recon_{pattern}" if pattern != "random" else "recon_random")
     fixed = None
     if pattern != "random":
-        store = run.patterns(pattern)
-        shape = run.frame_shape()
-        # patterns are stored per split; training and validation frames have distinct names
-        def fixed(name, _store=store, _shape=shape):
-            for sp in ("train", "validation", "test"):
-                if _store.has(sp, name):
-                    return _store.load_mask(sp, name, _shape)
-            raise DataError(f"{_store.root}: no {pattern} pattern for frame {name}")
+        fixed = functools.partial(run.patterns(pattern).find_mask, shape=run.frame_shape())
     kwargs = dict(model_name=c["predictor.name"], model_kwargs={"size": c["predictor.size"]},
                   train_frames=run.split("train"), val_frames=run.split("validation"), pattern=pattern,
                   budget=run.budget(), metric=c["sampling.metric"], depth_threshold=run.dt,
@@ -450,16 +444,7 @@ def _stage_rgb2q(run: Run) -> dict:
     from qguide.training import train_rgb2q
 
     c = run.cfg
-    store = run.qmaps()
-
-    shape = run.frame_shape()
-
-    def qmap(name, _store=store):
-        for sp in SPLITS:
-            if _store.has(sp, name):
-                return _store.load(sp, name, shape)
-        raise DataError(f"{_store.root}: no Q map for frame {name}")
-
+    qmap = functools.partial(run.qmaps().find, shape=run.frame_shape())
     t = time.time()
     best = train_rgb2q(c["rgb2q.name"], {"size": c["rgb2q.size"]}, run.split("train"), run.split("validation"),
                        qmap, _train_cfg(run, "rgb2q"), run.dir("rgb2q"), power=c["rgb2q.power"],
@@ -673,14 +658,7 @@ def _stage_gofer(run: Run) -> dict:
                                  nms_radius=c["gofer.nms_radius"])
             store.save_mask(sp, name, mask)
     t2 = time.time()
-    shape = run.frame_shape()
-
-    def fixed(name, _store=store):
-        for sp in SPLITS:
-            if _store.has(sp, name):
-                return _store.load_mask(sp, name, shape)
-        raise DataError(f"{_store.root}: no Gofer pattern for frame {name}")
-
+    fixed = functools.partial(store.find_mask, shape=run.frame_shape())
     kwargs = {}
     if c["predictor.init_from_rand"]:
         kwargs["init_checkpoint"] = run.dir("recon_random") / "best.safetensors"

@@ -47,6 +47,18 @@ class FrameStore:
     def save(self, split: str, name: str, array: np.ndarray, **extra: np.ndarray) -> None:
         write_npz_atomic(self.path(split, name), **{self.key: array}, **extra)
 
+    def split_of(self, name: str) -> str:
+        """The split whose folder holds ``name`` (frame names are unique across splits)."""
+        for split in ("train", "validation", "test"):
+            if self.has(split, name):
+                return split
+        raise DataError(f"{self.root}: no {self.key!r} file for frame {name} (expected {self.root}/<split>/"
+                        f"{safe_name(name)}.npz)")
+
+    def find(self, name: str, shape: tuple[int, int] | None = None) -> np.ndarray:
+        """:meth:`load` from whichever split holds ``name``."""
+        return self.load(self.split_of(name), name, shape)
+
     def load(self, split: str, name: str, shape: tuple[int, int] | None = None) -> np.ndarray:
         p = self.path(split, name)
         z = load_npz(p)
@@ -68,9 +80,15 @@ class PatternStore(FrameStore):
         idx = np.flatnonzero(mask).astype(np.int32)
         self.save(split, name, idx, shape=np.asarray(mask.shape, dtype=np.int32))
 
+    def find_mask(self, name: str, shape: tuple[int, int]) -> np.ndarray:
+        """:meth:`load_mask` from whichever split holds ``name``."""
+        return self.load_mask(self.split_of(name), name, shape)
+
     def load_mask(self, split: str, name: str, shape: tuple[int, int]) -> np.ndarray:
         p = self.path(split, name)
         z = load_npz(p)
+        if "mask" in z and "idx" not in z:  # a plain boolean mask written by another tool
+            return z["mask"].astype(bool)
         if "idx" not in z or "shape" not in z:
             raise DataError(f"{p}: not a pattern file")
         if tuple(int(s) for s in z["shape"]) != tuple(shape):
