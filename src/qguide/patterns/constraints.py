@@ -62,7 +62,7 @@ from qguide.patterns.random import as_generator
 if HAVE_NUMBA:
     from numba import njit
 
-    from qguide.patterns.gaussian import _TILE_H, _TILE_W, _band_argmax, _first_band, _tile_argmax
+    from qguide.patterns._maxtiles import _TILE_H, _TILE_W, _band_argmax, _first_band, _tile_argmax
 else:  # pragma: no cover - numba is a declared dependency
 
     def njit(*args, **kwargs):

@@ -8,8 +8,8 @@ exactly as ``numpy.argmax`` does.
 
 :func:`gaussian_sampling_reference` is the plain specification; :func:`gaussian_sampling` is the
 fast kernel that must produce exactly the same picks in the same order: a Numba loop that keeps
-the maxima of 16x8 tiles and of tile-row bands, rescanning only the tiles whose argmax the
-attenuation window covered, instead of an ``argmax`` over the whole map per pick.
+the maxima of 8-pixel lines, of 16x8 tiles and of tile-row bands, recomputing only those whose
+argmax the attenuation window covered, instead of an ``argmax`` over the whole map per pick.
 :func:`gaussian_sampling_batch` runs it on several maps in a thread pool (the kernel releases
 the GIL).
 """
@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 import os
+import threading
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
@@ -32,11 +33,6 @@ try:  # numba is a declared dependency; without it the plain reference is used
 except ImportError:  # pragma: no cover - exercised only without numba
     njit = None
     HAVE_NUMBA = False
-
-# Tile size of the max hierarchy of the fast kernel (pixels -> 2-D tiles -> tile-row bands);
-# 8 int64 columns are one 64-byte line of the aligned map. Compile-time constants for Numba.
-_TILE_H = 16
-_TILE_W = 8
 
 
 def attenuation_kernel(sigma: float) -> np.ndarray:
@@ -59,7 +55,38 @@ def _aligned_float64(shape) -> np.ndarray:
     return buf[off : off + n].reshape(shape)
 
 
-def _prepare(q, budget, sigma, grid_fraction, border, allowed):
+_scratch = threading.local()
+
+
+def _workspace(H: int, Wp: int):
+    """This thread's reusable buffers of the fast kernel: the (H, Wp) map and the line maxima.
+
+    A frame is sampled in a few milliseconds, and allocating ~8 MB of fresh pages per call
+    (1280x760) costs a noticeable share of that in page faults; each thread keeps the largest
+    buffers it has needed (one frame's worth) and hands out aligned views of them.
+    """
+    need = H * Wp + 8
+    buf = getattr(_scratch, "work", None)
+    if buf is None or buf.size < need:
+        buf = _scratch.work = np.empty(need, dtype=np.float64)
+    off = (-buf.ctypes.data % 64) // 8
+    work = buf[off : off + H * Wp].reshape(H, Wp)
+    nl = ((H + 15) // 16) * (Wp // 8) * 16
+    lbuf = getattr(_scratch, "lmax", None)
+    if lbuf is None or lbuf.size < nl:
+        lbuf = _scratch.lmax = np.empty(nl, dtype=np.float64)
+    return work, lbuf[:nl].reshape((H + 15) // 16, Wp // 8, 16)
+
+
+def _prepare(q, budget, sigma, grid_fraction, border, allowed, padded=False):
+    """Checks, then the working copy of Q: float64, NaN / +-inf / negatives -> 0, border and
+    disallowed pixels -> 0, coarse grid picked and zeroed (paper Step 4).
+
+    Returns ``(work, mask, picks)``: ``work`` is (H, W) C-contiguous, or with ``padded`` the
+    (H, Wp) array of the fast kernel (``Wp`` = W rounded up to a multiple of 8, columns >= W
+    set to -1.0, 64-byte aligned, in this thread's workspace); ``mask`` and ``picks`` hold the
+    grid samples.
+    """
     q = check_map(q, "q")
     shape = q.shape
     check_budget(budget, shape)
@@ -67,16 +94,30 @@ def _prepare(q, budget, sigma, grid_fraction, border, allowed):
     check_grid_fraction(grid_fraction)
     if not isinstance(border, (int, np.integer)) or border < 0:
         raise ValueError(f"border must be a non-negative integer, got {border!r}")
-    if q.dtype.kind in "iu" or q.dtype in (np.float16, np.float32, np.float64):
-        # Same values as the general branch, in fewer passes: the cast to float64 is exact
-        # (or rounds like it), fmax turns NaN, -inf and negatives into 0, and +inf is zeroed.
-        work = _aligned_float64(shape)
-        np.copyto(work, q, casting="unsafe")
-        np.fmax(work, 0.0, out=work)
-        np.copyto(work, 0.0, where=work == np.inf)
+    H, W = shape
+    fast_dtype = q.dtype.kind in "iu" or q.dtype in (np.float16, np.float32, np.float64)
+    if padded and fast_dtype and HAVE_NUMBA:
+        # One compiled pass: cast, clip at 0, NaN/inf -> 0, padding (same values as below).
+        full, _ = _workspace(H, -(-W // 8) * 8)
+        src = q if q.dtype in (np.float32, np.float64) else np.asarray(q, dtype=np.float64)
+        _prepare_lines(src, full, W)
+        work = full[:, :W]
     else:
-        work = np.ascontiguousarray(np.where(np.isfinite(q), q, 0.0).astype(np.float64))
-        np.maximum(work, 0.0, out=work)
+        if fast_dtype:
+            # Same values as the general branch, in fewer passes: the cast to float64 is exact
+            # (or rounds like it), fmax turns NaN, -inf and negatives into 0, and +inf is zeroed.
+            work = _aligned_float64(shape)
+            np.copyto(work, q, casting="unsafe")
+            np.fmax(work, 0.0, out=work)
+            np.copyto(work, 0.0, where=work == np.inf)
+        else:
+            work = np.ascontiguousarray(np.where(np.isfinite(q), q, 0.0).astype(np.float64))
+            np.maximum(work, 0.0, out=work)
+        if padded:
+            full, _ = _workspace(H, -(-W // 8) * 8)
+            full[:, W:] = -1.0
+            full[:, :W] = work
+            work = full[:, :W]
     if border:
         work[:border, :] = 0
         work[-border:, :] = 0
@@ -92,11 +133,11 @@ def _prepare(q, budget, sigma, grid_fraction, border, allowed):
     picks: list[int] = []
     if n_grid > 0:
         rows, cols = grid_points(shape, n_grid)
-        flat = rows * shape[1] + cols
+        work[rows, cols] = 0.0
+        flat = rows * W + cols
         mask.flat[flat] = True
-        work.flat[flat] = 0.0
-        picks.extend(int(i) for i in flat)
-    return work, mask, picks
+        picks.extend(flat.tolist())
+    return (full if padded else work), mask, picks
 
 
 def _fill_shortfall(mask: np.ndarray, picks: list[int], budget: int, original_q: np.ndarray) -> None:
@@ -117,124 +158,179 @@ def _fill_shortfall(mask: np.ndarray, picks: list[int], budget: int, original_q:
 
 
 if HAVE_NUMBA:
-    # The max searches below run on the bits of the float64 map read as int64. The map holds
-    # only +0.0, -0.0 and positive finite values (_prepare clips at 0 and removes NaN/inf;
-    # the kernel of Eq. 6 lies in [0, 1)), and for non-negative IEEE doubles the int64 order
-    # and equality are exactly the float order and equality; -0.0 reads as the most negative
-    # int64, below every positive value. So among positive values the argmax and its ties are
-    # those of numpy.argmax, and "max <= 0" reads as "max int <= 0". Integer max reductions
-    # vectorise (float ones do not, in Numba), which makes tile rescans several times faster.
+    # The fast kernel keeps a four-level max hierarchy of the attenuated map:
+    #   line  = 8 consecutive pixels of one row (one 64-byte cache line of the padded map),
+    #   tile  = 16 lines stacked vertically (16 x 8 pixels),
+    #   group = 16 tiles side by side (16 x 128 pixels),
+    #   band  = the groups of one tile-row (16 whole rows),
+    # and the global argmax is in the first band holding the maximum (bands are row ranges in
+    # order). Window products (Eq. 6) are applied line by line with a kernel table padded with
+    # 1.0 (x * 1.0 == x exactly in IEEE arithmetic), so every touched line is multiplied as one
+    # vector and its max comes out of the same pass; a tile whose argmax the window covered is
+    # then rescanned from its 16 line maxima, not from its 128 pixels. The map holds only values
+    # >= 0 (and -1.0 in padding columns), so the float order is a total order here and equality
+    # is bit equality for every positive value; ``fastmath`` is limited to no-NaN / no-inf /
+    # no-signed-zero, which lets LLVM vectorise the max reductions and changes no product.
+    _FM = {"nnan", "ninf", "nsz"}
+    _LW = 8  # pixels per line
+    _LH = 16  # lines per tile
+    _BIG = np.iinfo(np.int64).max
 
     @njit(cache=True, nogil=True)
-    def _tile_argmax(bits, y0, y1, x0, x1):  # pragma: no cover - compiled
-        """Max of ``bits[y0:y1, x0:x1]`` and the row and column of its lowest flat index.
+    def _prepare_lines(q, work, W):  # pragma: no cover - compiled
+        """``work[:, :W] = q`` as float64 with NaN, +-inf and negatives set to 0; padding -1."""
+        H, Wp = work.shape
+        for y in range(H):
+            row = work[y]
+            src = q[y]
+            for x in range(W):
+                v = np.float64(src[x])
+                row[x] = v if (v > 0.0 and v != np.inf) else 0.0
+            for x in range(W, Wp):
+                row[x] = -1.0
 
-        Row maxima are vectorised reductions; the first row reaching the overall max (strict
-        ``>`` over the rows in order) is scanned for its first column equal to it.
-        """
-        W = bits.shape[1]
-        best = np.iinfo(np.int64).min
-        brow = y0
-        if x1 - x0 == _TILE_W:  # full-width tile: a fixed trip count that LLVM vectorises
-            for yy in range(y0, y1):
-                row = bits[yy, x0 : x0 + _TILE_W]
-                m = row[0]
-                for k in range(1, _TILE_W):
-                    v = row[k]
-                    m = v if v > m else m
-                if m > best:
-                    best = m
-                    brow = yy
-        else:
-            for yy in range(y0, y1):
-                m = bits[yy, x0]
-                for xx in range(x0 + 1, x1):
-                    v = bits[yy, xx]
-                    m = v if v > m else m
-                if m > best:
-                    best = m
-                    brow = yy
-        col = x0
-        for xx in range(x0, x1):
-            if bits[brow, xx] == best:
-                col = xx
-                break
-        return best, brow, col
+    @njit(cache=True, nogil=True, inline="always", fastmath=_FM)
+    def _line_max(work, yy, c0):  # pragma: no cover - compiled
+        w = work[yy, c0 : c0 + 8]
+        m0 = max(w[0], w[1])
+        m1 = max(w[2], w[3])
+        m2 = max(w[4], w[5])
+        m3 = max(w[6], w[7])
+        return max(max(m0, m1), max(m2, m3))
 
-    @njit(cache=True, nogil=True)
-    def _band_argmax(tmax, tidx, ty):  # pragma: no cover - compiled
-        """Max over the tiles of tile-row ``ty``; ties go to the lowest flat pixel index."""
-        ntx = tmax.shape[1]
-        best = tmax[ty, 0]
-        for tx in range(1, ntx):
-            v = tmax[ty, tx]
-            best = v if v > best else best
-        big = np.iinfo(np.int64).max
-        bi = big
-        for tx in range(ntx):
-            c = tidx[ty, tx] if tmax[ty, tx] == best else big
-            bi = c if c < bi else bi
+    @njit(cache=True, nogil=True, inline="always", fastmath=_FM)
+    def _mul_line(work, yy, c0, ktab, a, ky, j0):  # pragma: no cover - compiled
+        """Multiply one line by its 8 kernel-table entries (Eq. 6); return the line's new max."""
+        w = work[yy, c0 : c0 + 8]
+        k = ktab[a, ky, j0 : j0 + 8]
+        p0 = w[0] * k[0]
+        p1 = w[1] * k[1]
+        p2 = w[2] * k[2]
+        p3 = w[3] * k[3]
+        p4 = w[4] * k[4]
+        p5 = w[5] * k[5]
+        p6 = w[6] * k[6]
+        p7 = w[7] * k[7]
+        w[0] = p0
+        w[1] = p1
+        w[2] = p2
+        w[3] = p3
+        w[4] = p4
+        w[5] = p5
+        w[6] = p6
+        w[7] = p7
+        m0 = max(p0, p1)
+        m1 = max(p2, p3)
+        m2 = max(p4, p5)
+        m3 = max(p6, p7)
+        return max(max(m0, m1), max(m2, m3))
+
+    @njit(cache=True, nogil=True, inline="always", fastmath=_FM)
+    def _tile_best(lmax, work, ty, tx):  # pragma: no cover - compiled
+        """Max of tile (ty, tx) from its 16 line maxima, and the row/column of its lowest flat index."""
+        s = lmax[ty, tx]
+        best = s[0]
+        for k in range(1, 16):
+            best = max(best, s[k])
+        ry = 16
+        for k in range(16):
+            c = k if s[k] == best else 16
+            ry = min(ry, c)
+        y = ty * 16 + ry
+        c0 = tx * 8
+        w = work[y, c0 : c0 + 8]
+        col = 8
+        for k in range(8):
+            c = k if w[k] == best else 8
+            col = min(col, c)
+        return best, y, c0 + col
+
+    @njit(cache=True, nogil=True, inline="always", fastmath=_FM)
+    def _segment_best(vmax, vidx, ty, i0, i1):  # pragma: no cover - compiled
+        """Max of ``vmax[ty, i0:i1]``; ties go to the lowest flat pixel index ``vidx``."""
+        t = vmax[ty, i0:i1]
+        ti = vidx[ty, i0:i1]
+        best = t[0]
+        for i in range(1, t.shape[0]):
+            best = max(best, t[i])
+        bi = _BIG
+        for i in range(t.shape[0]):
+            c = ti[i] if t[i] == best else _BIG
+            bi = min(bi, c)
         return best, bi
 
-    @njit(cache=True, nogil=True)
-    def _first_band(bmax):  # pragma: no cover - compiled
-        """Index of the first band holding the overall max (bands are row ranges, in order)."""
-        best = bmax[0]
-        for ty in range(1, bmax.shape[0]):
-            v = bmax[ty]
-            best = v if v > best else best
-        for ty in range(bmax.shape[0]):
-            if bmax[ty] == best:
-                return ty
-        return 0
+    @njit(cache=True, nogil=True, fastmath=_FM)
+    def _greedy_numba(work, W, ktab, n_steps, lmax):  # pragma: no cover - compiled
+        """The greedy loop of :func:`gaussian_sampling_reference` on a prepared, padded map.
 
-    @njit(cache=True, nogil=True)
-    def _greedy_numba(work, kern, n_steps):  # pragma: no cover - compiled
-        """The greedy loop of :func:`gaussian_sampling_reference` on a prepared ``work`` map.
+        ``work`` is (H, Wp) float64 with ``Wp`` a multiple of 8: columns < W hold the prepared
+        map (values >= 0), the rest -1.0. It is modified in place. ``ktab`` is
+        :func:`_kernel_table` of the window; ``lmax`` (``ceil(H/16), Wp/8, 16``) receives the
+        line maxima (any initial content). At most ``n_steps`` flat indices (of the H x W map)
+        are returned in pick order, fewer when the map is exhausted (its max is <= 0).
 
-        ``work`` (C-contiguous float64, values >= 0) is modified in place; at most ``n_steps``
-        flat indices are returned, in pick order (fewer when the map is exhausted, i.e. its max
-        is <= 0). Instead of a full ``argmax`` per pick it keeps a two-level max hierarchy:
-
-        * level 1: 2-D tiles of ``th x tw`` pixels keep their max and its lowest flat index;
-        * level 2: each tile-row (a band of whole rows) keeps the max over its tiles, ties by
-          lowest flat index.
-
-        The global argmax is in the first band holding the max (bands are row ranges, in
-        order). Attenuation (Eq. 6) only lowers values (the kernel lies in [0, 1)), so a tile
-        or band whose argmax pixel lies outside the window keeps it; only those whose argmax
-        the window covers are recomputed. The window products are the reference's float64
-        multiplications, then the pick is set to 0, so every value is bit-identical.
+        Attenuation only lowers values (the kernel lies in [0, 1)), so a line, tile or band
+        whose argmax lies outside the window keeps it; only those whose argmax the window
+        covers are recomputed. The products are the reference's float64 multiplications of the
+        same pixels by the same factors in the same order, so all values, and hence the picks
+        and their tie-breaking (lowest flat index), are bit-identical.
         """
-        th = _TILE_H
-        tw = _TILE_W
-        H, W = work.shape
-        bits = work.view(np.int64)
-        r = kern.shape[0] // 2
-        nty = (H + th - 1) // th
-        ntx = (W + tw - 1) // tw
-        tmax = np.empty((nty, ntx), dtype=np.int64)
-        tidx = np.empty((nty, ntx), dtype=np.int64)
-        trow = np.empty((nty, ntx), dtype=np.int64)  # row and column of tidx (no divisions)
+        H, Wp = work.shape
+        r = ktab.shape[1] // 2
+        nl = ktab.shape[2] // 8
+        nty = (H + 15) // 16
+        ntx = Wp // 8
+        ngx = (ntx + 15) // 16
+        tmax = np.full((nty, ngx * 16), -1.0)  # tiles past ntx: padding, never a max
+        tidx = np.full((nty, ngx * 16), _BIG, dtype=np.int64)
+        trow = np.empty((nty, ntx), dtype=np.int64)
         tcol = np.empty((nty, ntx), dtype=np.int64)
-        bmax = np.empty(nty, dtype=np.int64)
+        gmax = np.empty((nty, ngx))
+        gidx = np.empty((nty, ngx), dtype=np.int64)
+        grow = np.empty((nty, ngx), dtype=np.int64)
+        gcol = np.empty((nty, ngx), dtype=np.int64)
+        bmax = np.empty(nty)
         bidx = np.empty(nty, dtype=np.int64)
+        brow = np.empty(nty, dtype=np.int64)
+        bcol = np.empty(nty, dtype=np.int64)
+        for yy in range(H):
+            ty = yy // 16
+            ry = yy - ty * 16
+            for tx in range(ntx):
+                lmax[ty, tx, ry] = _line_max(work, yy, tx * 8)
+        for ry in range(H - (nty - 1) * 16, 16):  # rows below the frame in the last tile-row
+            for tx in range(ntx):
+                lmax[nty - 1, tx, ry] = -1.0
         for ty in range(nty):
             for tx in range(ntx):
-                m, ay, ax = _tile_argmax(bits, ty * th, min(H, ty * th + th), tx * tw, min(W, tx * tw + tw))
+                m, ay, ax = _tile_best(lmax, work, ty, tx)
                 tmax[ty, tx] = m
                 tidx[ty, tx] = ay * W + ax
                 trow[ty, tx] = ay
                 tcol[ty, tx] = ax
-            m, i = _band_argmax(tmax, tidx, ty)
+            for gx in range(ngx):
+                m, i = _segment_best(tmax, tidx, ty, gx * 16, gx * 16 + 16)
+                gmax[ty, gx] = m
+                gidx[ty, gx] = i
+                grow[ty, gx] = i // W
+                gcol[ty, gx] = i - (i // W) * W
+            m, i = _segment_best(gmax, gidx, ty, 0, ngx)
             bmax[ty] = m
             bidx[ty] = i
+            brow[ty] = i // W
+            bcol[ty] = i - (i // W) * W
         out = np.empty(n_steps, dtype=np.int64)
         n = 0
         while n < n_steps:
-            tb = _first_band(bmax)
-            if bmax[tb] <= 0:  # the float max is <= 0: the map is exhausted
+            best = bmax[0]
+            for ty in range(1, nty):
+                best = max(best, bmax[ty])
+            if best <= 0.0:  # exhausted
                 break
+            tb = nty
+            for ty in range(nty):
+                c = ty if bmax[ty] == best else nty
+                tb = min(tb, c)
             idx = bidx[tb]
             y = idx // W
             x = idx - y * W
@@ -242,43 +338,98 @@ if HAVE_NUMBA:
             y1 = min(H, y + r + 1)
             x0 = max(0, x - r)
             x1 = min(W, x + r + 1)
-            nx = x1 - x0
-            kx0 = x0 - x + r
+            xs = x - r
+            l0 = xs // 8  # first line of the unclipped window (floor division)
+            a = xs - l0 * 8  # window offset inside that line: selects the kernel table
+            la = max(0, l0)
+            lb = min(ntx, l0 + nl)
             for yy in range(y0, y1):
-                wrow = work[yy, x0:x1]
-                krow = kern[yy - y + r, kx0 : kx0 + nx]
-                k = 0
-                while k + 4 <= nx:  # element-wise products, in chunks the SLP pass vectorises
-                    wrow[k] *= krow[k]
-                    wrow[k + 1] *= krow[k + 1]
-                    wrow[k + 2] *= krow[k + 2]
-                    wrow[k + 3] *= krow[k + 3]
-                    k += 4
-                while k < nx:
-                    wrow[k] *= krow[k]
-                    k += 1
-            work[y, x] = 0.0
+                ky = yy - y + r
+                ty = yy // 16
+                ry = yy - ty * 16
+                for ln in range(la, lb):
+                    lmax[ty, ln, ry] = _mul_line(work, yy, ln * 8, ktab, a, ky, (ln - l0) * 8)
+            work[y, x] = 0.0  # the reference's explicit zero (the kernel centre already gives 0)
+            ty = y // 16
+            lmax[ty, x // 8, y - ty * 16] = _line_max(work, y, (x // 8) * 8)
             out[n] = idx
             n += 1
-            for ty in range(y0 // th, (y1 - 1) // th + 1):
-                by = bidx[ty] // W
-                bx = bidx[ty] - by * W
-                band_hit = y0 <= by < y1 and x0 <= bx < x1
-                for tx in range(x0 // tw, (x1 - 1) // tw + 1):
+            tx0 = x0 // 8
+            tx1 = (x1 - 1) // 8
+            for ty in range(y0 // 16, (y1 - 1) // 16 + 1):
+                for tx in range(tx0, tx1 + 1):
                     ay = trow[ty, tx]
                     ax = tcol[ty, tx]
                     if y0 <= ay < y1 and x0 <= ax < x1:
-                        m, ay, ax = _tile_argmax(bits, ty * th, min(H, ty * th + th), tx * tw, min(W, tx * tw + tw))
+                        m, ay, ax = _tile_best(lmax, work, ty, tx)
                         tmax[ty, tx] = m
                         tidx[ty, tx] = ay * W + ax
                         trow[ty, tx] = ay
                         tcol[ty, tx] = ax
-                if band_hit:
-                    m, i = _band_argmax(tmax, tidx, ty)
+                for gx in range(tx0 // 16, tx1 // 16 + 1):
+                    gy = grow[ty, gx]
+                    gc = gcol[ty, gx]
+                    if y0 <= gy < y1 and x0 <= gc < x1:
+                        m, i = _segment_best(tmax, tidx, ty, gx * 16, gx * 16 + 16)
+                        gmax[ty, gx] = m
+                        gidx[ty, gx] = i
+                        gy = i // W
+                        grow[ty, gx] = gy
+                        gcol[ty, gx] = i - gy * W
+                if y0 <= brow[ty] < y1 and x0 <= bcol[ty] < x1:
+                    m, i = _segment_best(gmax, gidx, ty, 0, ngx)
                     bmax[ty] = m
                     bidx[ty] = i
+                    brow[ty] = i // W
+                    bcol[ty] = i - (i // W) * W
         return out[:n]
 
+
+def _kernel_table(kern: np.ndarray) -> np.ndarray:
+    """The window of Eq. 6 laid out per line alignment, padded with 1.0.
+
+    ``table[a, ky, j] = kern[ky, j - a]`` for ``0 <= j - a < 2r + 1`` and 1.0 elsewhere, for the
+    8 offsets ``a`` of the window's first column inside its first 8-pixel line and ``j`` over
+    ``nl`` whole lines, ``nl = ceil((2r + 1 + 7) / 8)``.
+    """
+    n = kern.shape[0]
+    nl = (n + 7 + 7) // 8
+    table = np.ones((8, n, nl * 8), dtype=np.float64)
+    for a in range(8):
+        table[a, :, a : a + n] = kern
+    return table
+
+
+_compile_lock = threading.Lock()
+_compiled = False
+
+
+def _greedy_fast(work: np.ndarray, W: int, kern: np.ndarray, n_steps: int) -> np.ndarray:
+    """Run :func:`_greedy_numba`, compiling it once with LLVM's SLP vectoriser enabled.
+
+    Numba leaves the superword-level-parallelism pass off by default; the 8-pixel line products
+    and maxima of the kernel are straight-line code that only that pass turns into vector
+    instructions (about 1.4x here). The flag is set only while this kernel compiles (its code is
+    then cached on disk); it changes instruction selection, never the float64 results.
+    """
+    global _compiled
+    if not _compiled:
+        with _compile_lock:
+            if not _compiled:
+                from numba.core import config as numba_config
+
+                old = numba_config.SLP_VECTORIZE
+                numba_config.SLP_VECTORIZE = 1
+                try:
+                    _greedy_numba.compile(
+                        "int64[::1](float64[:, ::1], int64, float64[:, :, ::1], int64, float64[:, :, ::1])"
+                    )
+                finally:
+                    numba_config.SLP_VECTORIZE = old
+                _compiled = True
+    H, Wp = work.shape
+    _, lmax = _workspace(H, Wp)
+    return _greedy_numba(work, W, kern, n_steps, lmax)
 
 def gaussian_sampling_reference(
     q: np.ndarray,
@@ -357,7 +508,7 @@ def gaussian_sampling(
     See :func:`gaussian_sampling_reference` for parameters and semantics. This is the entry
     point the rest of qguide uses; a fast kernel may replace the body as long as the picks and
     their order are identical. With numba (a declared dependency) the greedy loop runs in a
-    compiled kernel that keeps tile and band maxima (:func:`_greedy_numba`) instead of a full
+    compiled kernel that keeps line, tile and band maxima (:func:`_greedy_numba`) instead of a full
     ``argmax`` per pick; the window products are the same float64 multiplications in the same
     order, so the values, and hence the picks, are bit-identical.
 
@@ -370,12 +521,12 @@ def gaussian_sampling(
     """
     if not HAVE_NUMBA:  # pragma: no cover - numba is a declared dependency
         return gaussian_sampling_reference(q, budget, sigma, grid_fraction, border, allowed, return_order)
-    work, mask, picks = _prepare(q, budget, sigma, grid_fraction, border, allowed)
+    work, mask, picks = _prepare(q, budget, sigma, grid_fraction, border, allowed, padded=True)
     need = budget - len(picks)
     order = np.asarray(picks, dtype=np.int64)
     if need > 0:
-        greedy = _greedy_numba(work, attenuation_kernel(sigma), need)
-        mask.flat[greedy] = True
+        greedy = _greedy_fast(work, mask.shape[1], _kernel_table(attenuation_kernel(sigma)), need)
+        mask.reshape(-1)[greedy] = True
         order = np.concatenate((order, greedy))
         if greedy.size < need:  # exhausted map: the shared deterministic fill
             picks = order.tolist()
