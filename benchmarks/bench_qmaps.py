@@ -2,16 +2,20 @@
 
     python benchmarks/bench_qmaps.py                 # fusionnet "cpu", 160x96, J = 40, 6 frames
     python benchmarks/bench_qmaps.py --size 320x192 --model-size cpu --J 40 --frames 4 --batch 16
+    python benchmarks/bench_qmaps.py --size 1280x760 --model-size paper --J 100   # on a GPU
 
 Measured in one run, on the same frames and network (untrained weights: the cost of a forward
 pass does not depend on them):
 
 * pipeline: ``compute_qmap_device`` (patterns drawn, batched, predicted and accumulated on the
-  predictor's device, no per-pattern host round-trips);
+  predictor's device, no per-pattern host round-trips), channels-last network, batch size
+  ``auto`` (:func:`qguide.qmaps.choose_batch_size`, timed here and reported) unless ``--batch``;
 * pure forward: ``predict_tensor`` on prebuilt sparse batches of the same size, same number of
   passes: the ceiling for the pipeline; the report gives the pipeline's share of it;
 * reference-style loop: batches of 5 patterns, host-side NumPy patterns and accumulation after
-  every prediction (the structure of the authors' script), via ``compute_qmap(batch_size=5)``.
+  every prediction (the structure of the authors' script), via ``compute_qmap(batch_size=5)``,
+  with the plain PyTorch forward of the same weights (NCHW, as their script runs it); and the
+  same loop with qguide's channels-last forward, to separate the two gains.
 
 Also for linear interpolation: the compiled triangle rasteriser vs the find_simplex version.
 """
@@ -19,6 +23,7 @@ Also for linear interpolation: the compiled triangle rasteriser vs the find_simp
 from __future__ import annotations
 
 import argparse
+import copy
 import os
 import sys
 import time
@@ -31,8 +36,9 @@ import torch  # noqa: E402
 from qguide.data.synthetic import synthesize_frame  # noqa: E402
 from qguide.predictors import create_predictor  # noqa: E402
 from qguide.predictors.base import Predictor  # noqa: E402
+from qguide.predictors.learned import NetworkPredictor  # noqa: E402
 from qguide.predictors.interpolation import linear_interpolate_reference  # noqa: E402
-from qguide.qmaps import compute_qmap, compute_qmap_device  # noqa: E402
+from qguide.qmaps import choose_batch_size, compute_qmap, compute_qmap_device  # noqa: E402
 
 
 class ReferenceLinear(Predictor):
@@ -47,58 +53,75 @@ def main() -> int:
     ap.add_argument("--model-size", default="cpu")
     ap.add_argument("--J", type=int, default=40)
     ap.add_argument("--frames", type=int, default=6)
-    ap.add_argument("--batch", type=int, default=20)
+    ap.add_argument("--batch", default="auto", help="pipeline batch size, or auto")
     ap.add_argument("--budget", type=float, default=0.01)
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0 = torch default)")
+    ap.add_argument("--repeats", type=int, default=2, help="rounds; each figure is the best round")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
     w, h = (int(v) for v in args.size.split("x"))
     frames = [synthesize_frame(w, h, seed=100 + i) for i in range(args.frames)]
     B = max(1, int(round(args.budget * w * h)))
-    pred = create_predictor(args.model, size=args.model_size, batch_size=args.batch)
-    J, bs = args.J, args.batch
+    pred = create_predictor(args.model, size=args.model_size)
+    J = args.J
+    t = time.perf_counter()
+    bs = choose_batch_size(pred, (h, w), B, J) if args.batch == "auto" else int(args.batch)
+    t_choose = time.perf_counter() - t
+    pred.batch_size = bs
     print(f"machine: {os.cpu_count()} cores, torch threads {torch.get_num_threads()}, device {pred.device}, "
           f"load average {os.getloadavg()[0]:.2f}")
-    print(f"{args.model} '{args.model_size}', {w}x{h}, B={B}, J={J}, {len(frames)} frames, batch {bs}")
+    print(f"{args.model} '{args.model_size}', {w}x{h}, B={B}, J={J}, {len(frames)} frames, batch {bs}"
+          + (f" (auto, chosen in {t_choose:.1f} s)" if args.batch == "auto" else ""))
 
-    # warm-up
-    compute_qmap_device(pred, frames[0].rgb, frames[0].depth, B, J=bs, seed=0, batch_size=bs)
-
-    t = time.perf_counter()
-    for i, f in enumerate(frames):
-        compute_qmap_device(pred, f.rgb, f.depth, B, J=J, seed=i, batch_size=bs)
-    t_pipe = time.perf_counter() - t
-
-    # pure forward: same number of passes at the same batch size on prebuilt inputs
-    n_pass = len(frames) * int(np.ceil(J / bs))
+    # inputs of the pure forward: the same passes (sizes bs, ..., J mod bs per frame), prebuilt
+    sizes = [min(bs, J - k) for k in range(0, J, bs)] * len(frames)
     rgb_t = torch.from_numpy(np.stack([frames[0].rgb] * bs)).to(pred.device)
     sp = np.zeros((bs, h, w), np.float32)
     rng = np.random.default_rng(0)
     for k in range(bs):
         sp[k].flat[rng.choice(h * w, B, replace=False)] = 10.0
     sp_t = torch.from_numpy(sp).to(pred.device)
-    with torch.inference_mode():
-        t = time.perf_counter()
-        for _ in range(n_pass):
-            pred.predict_tensor(rgb_t, sp_t)
-        if pred.device.type == "cuda":
-            torch.cuda.synchronize()
-        t_fwd = time.perf_counter() - t
+    # the reference's forward: the same weights, plain NCHW eager PyTorch
+    plain = NetworkPredictor(copy.deepcopy(pred.model), pred.name, pred.device, 5, channels_last=False)
 
-    t = time.perf_counter()
-    for i, f in enumerate(frames):
-        compute_qmap(pred, f.rgb, f.depth, B, J=J, rng=i, batch_size=5)
-    t_ref = time.perf_counter() - t
+    def pipeline():
+        return [compute_qmap_device(pred, f.rgb, f.depth, B, J=J, seed=i, batch_size=bs) for i, f in enumerate(frames)]
+
+    def pure_forward():
+        with torch.inference_mode():
+            for n in sizes:
+                pred.predict_tensor(rgb_t[:n], sp_t[:n])
+            if pred.device.type == "cuda":
+                torch.cuda.synchronize()
+
+    def reference(p):
+        return [compute_qmap(p, f.rgb, f.depth, B, J=J, rng=i, batch_size=5) for i, f in enumerate(frames)]
+
+    # warm-up, then best of --repeats rounds, the four measurements interleaved in each round
+    compute_qmap_device(pred, frames[0].rgb, frames[0].depth, B, J=bs, seed=0, batch_size=bs)
+    compute_qmap(plain, frames[0].rgb, frames[0].depth, B, J=5, rng=0, batch_size=5)
+    best = {"pipe": float("inf"), "fwd": float("inf"), "ref": float("inf"), "ref_cl": float("inf")}
+    out = {}
+    for _ in range(max(1, args.repeats)):
+        for key, fn in (("pipe", pipeline), ("fwd", pure_forward), ("ref", lambda: reference(plain)),
+                        ("ref_cl", lambda: reference(pred))):
+            t = time.perf_counter()
+            out[key] = fn()
+            best[key] = min(best[key], time.perf_counter() - t)
+    t_pipe, t_fwd, t_ref, t_ref_cl = best["pipe"], best["fwd"], best["ref"], best["ref_cl"]
+    same_fwd = all(np.array_equal(a, b) for a, b in zip(out["ref"], out["ref_cl"]))
 
     print()
     print("| Q-map computation | seconds | frames/s | vs pipeline |")
     print("|---|---|---|---|")
-    print(f"| pipeline (device, batch {bs}) | {t_pipe:.2f} | {len(frames) / t_pipe:.2f} | 1.00 |")
+    print(f"| pipeline (device, batch {bs}, channels-last) | {t_pipe:.2f} | {len(frames) / t_pipe:.2f} | 1.00 |")
     print(f"| pure forward, same passes | {t_fwd:.2f} | {len(frames) / t_fwd:.2f} | {t_fwd / t_pipe:.2f} |")
-    print(f"| reference-style loop (batch 5, host) | {t_ref:.2f} | {len(frames) / t_ref:.2f} | {t_ref / t_pipe:.2f} |")
+    print(f"| reference-style loop (batch 5, host, NCHW forward) | {t_ref:.2f} | {len(frames) / t_ref:.2f} | {t_ref / t_pipe:.2f} |")
+    print(f"| reference-style loop with the channels-last forward | {t_ref_cl:.2f} | {len(frames) / t_ref_cl:.2f} | {t_ref_cl / t_pipe:.2f} |")
     print(f"\npipeline reaches {100 * t_fwd / t_pipe:.0f}% of the pure forward throughput; "
-          f"{t_ref / t_pipe:.2f}x the reference-style loop")
+          f"{t_ref / t_pipe:.2f}x the reference-style loop ({t_ref_cl / t_pipe:.2f}x of it with the same forward); "
+          f"NCHW and channels-last Q maps identical: {'yes' if same_fwd else 'NO'}")
 
     # linear interpolation
     lin = create_predictor("linear")

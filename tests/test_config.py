@@ -30,6 +30,11 @@ def test_overrides_and_types(tmp_path):
         load_config(overrides=["sampling.sigma=-1"])
     with pytest.raises(ConfigError, match="unknown preset"):
         load_config(preset="huge")
+    assert load_config(overrides=["predictor.qmap_batch=auto"])["predictor.qmap_batch"] == "auto"
+    assert load_config(overrides=["predictor.qmap_batch=6"])["predictor.qmap_batch"] == 6
+    for bad_batch in ("fast", "0", "-2"):
+        with pytest.raises(ConfigError, match="predictor.qmap_batch: must be a count >= 1 or 'auto'"):
+            load_config(overrides=[f"predictor.qmap_batch={bad_batch}"])
     bad = tmp_path / "c.toml"
     bad.write_text("[sampling]\nbudget = 'lots'\n")
     with pytest.raises(ConfigError, match=r"c\.toml: sampling.budget must be"):

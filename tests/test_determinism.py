@@ -47,6 +47,34 @@ def test_qmaps_do_not_depend_on_order_or_batch():
     assert np.array_equal(q1, q2)
 
 
+def test_device_qmaps_independent_of_batch_and_memory_format():
+    """The batch size (chosen by timing in the pipeline) and the channels-last layout change speed only."""
+    import copy
+
+    import torch
+
+    from qguide.predictors.learned import NetworkPredictor
+    from qguide.qmaps import choose_batch_size
+
+    f = synthesize_frame(64, 48, seed=9)
+    net = create_predictor("fusionnet", size="tiny", device="cpu")
+    plain = NetworkPredictor(copy.deepcopy(net.model), "fusionnet", "cpu", 8, channels_last=False)
+    assert any(p.dim() == 4 and p.is_contiguous(memory_format=torch.channels_last) and not p.is_contiguous()
+               for p in net.model.parameters())
+    assert all(p.is_contiguous() for p in plain.model.parameters())
+    seed = derive_seed(0, "qmap", f.name)
+    maps = []
+    for p, bs in ((net, 1), (net, 4), (net, 7), (plain, 7), (plain, 2)):
+        p.batch_size = bs
+        maps.append(compute_qmap_device(p, f.rgb, f.depth, 30, J=7, seed=seed, batch_size=bs))
+    for q in maps[1:]:
+        assert np.array_equal(q, maps[0])
+    net.batch_size = 3
+    chosen = choose_batch_size(net, f.shape, 30, limit=5)
+    assert chosen in (1, 2, 4) and net.batch_size == 3  # a candidate <= limit; the predictor is left as it was
+    assert choose_batch_size(net, f.shape, 30, limit=1) == 1
+
+
 def test_synthetic_dataset_independent_of_workers(tmp_path):
     write_synthetic_dataset(tmp_path / "a", 5, 48, 32, seed=2, workers=1)
     write_synthetic_dataset(tmp_path / "b", 5, 48, 32, seed=2, workers=2)

@@ -160,3 +160,32 @@ def test_batch_equals_sequential():
     assert gaussian_sampling_batch([], 10, 2.0) == []
     with pytest.raises(ValueError):
         gaussian_sampling_batch(qs, 300, 2.0, workers=0)
+
+
+def test_wide_windows_groups_and_extreme_values():
+    """Windows wider than a line (sigma 5, 7.3), frames spanning several 128-px groups, values
+    from subnormal to 1e300: the kernel's float order and its padded kernel table stay exact."""
+    rng = np.random.default_rng(17)
+    h, w = 45, 300
+    q = rng.random((h, w))
+    assert_same(q, 400, 5.0, 0.05)
+    assert_same(q, 250, 7.3, 0.0, border=4)
+    ext = rng.random((h, w)) * np.where(rng.random((h, w)) < 0.5, 1e-310, 1e300)
+    for sigma in (1.0, 3.0):
+        assert_same(ext, 900, sigma, 0.05)
+    # equal maxima in different groups of the same band, and in different bands
+    q = np.zeros((40, 260))
+    q[3, 250] = q[3, 5] = q[20, 130] = q[35, 0] = 1.0
+    o = assert_same(q, 12, 1.0, 0.0)
+    assert list(o[:4]) == [3 * 260 + 5, 3 * 260 + 250, 20 * 260 + 130, 35 * 260]
+
+
+def test_workspace_reuse_between_sizes():
+    """The per-thread buffers are reused across calls: their old content must never leak in."""
+    rng = np.random.default_rng(23)
+    big, small = rng.random((70, 133)), rng.random((19, 21))
+    first = gaussian_sampling(big, 700, 2.0, return_order=True)[1]
+    gaussian_sampling(small, 40, 1.0)
+    gaussian_sampling(np.full((70, 133), 9.0), 700, 3.0)
+    np.testing.assert_array_equal(gaussian_sampling(big, 700, 2.0, return_order=True)[1], first)
+    assert_same(small, 40, 1.0)

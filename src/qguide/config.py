@@ -52,7 +52,8 @@ SCHEMA: dict[str, tuple[Any, tuple, str]] = {
     "predictor.init_from_rand": (True, (bool,), "start DepthReconGrid/SP/Q from DepthReconRand's weights"),
     "predictor.finetune_epochs": (0, (int,), "epochs of the networks started from DepthReconRand (0 = predictor.epochs)"),
     "predictor.train_oracle": (False, (bool,), "train a separate network on oracle patterns"),
-    "predictor.qmap_batch": (16, (int,), "patterns per forward pass in the Q-map stage"),
+    "predictor.qmap_batch": ("auto", (str, int), "patterns per forward pass (Q maps, evaluation): a count, or "
+                             "'auto' = the fastest per pattern that fits the device, timed once per stage"),
     "rgb2q.name": ("pix2pixhd", (str,), "translator model"),
     "rgb2q.size": ("cpu", (str,), "translator size preset"),
     "rgb2q.adversarial": (True, (bool,), "Pix2PixHD losses (False: plain L1 regression)"),
@@ -196,8 +197,13 @@ def validate(cfg: dict[str, Any]) -> None:
         raise ConfigError(f"data.on_bad_frame: must be 'fail' or 'skip', got {cfg['data.on_bad_frame']!r}")
     if cfg["sampling.qmap_region"] not in ("valid", "frame"):
         raise ConfigError(f"sampling.qmap_region: must be 'valid' or 'frame', got {cfg['sampling.qmap_region']!r}")
+    qb = cfg["predictor.qmap_batch"]
+    if isinstance(qb, str) and qb != "auto":
+        raise ConfigError(f"predictor.qmap_batch: must be a count >= 1 or 'auto', got {qb!r}")
+    if not isinstance(qb, str) and qb < 1:
+        raise ConfigError(f"predictor.qmap_batch: must be a count >= 1 or 'auto', got {qb!r}")
     for key in ("sampling.J", "predictor.batch_size", "rgb2q.batch_size", "evaluation.random_patterns",
-                "predictor.qmap_batch", "data.frames"):
+                "data.frames"):
         if cfg[key] < 1:
             raise ConfigError(f"{key}: must be >= 1, got {cfg[key]!r}")
     for key in ("predictor.epochs", "predictor.finetune_epochs", "rgb2q.epochs", "sampling.border", "evaluation.bootstrap", "run.workers"):

@@ -117,6 +117,7 @@ class Run:
     progress: bool = True
     log: Callable[[str], None] = print
     _data: dict[str, FrameDataset] = field(default_factory=dict)
+    _batch: int | None = None
 
     def __post_init__(self):
         self.rundir = Path(self.rundir)
@@ -189,6 +190,27 @@ class Run:
         """Chosen ``{"sigma", "smoothing"}`` for ``importance`` (Q-hat) or ``oracle`` (true Q)."""
         return read_json(self.dir("sigma") / "sigma.json")[source]
 
+    def inference_batch(self) -> int:
+        """Patterns per forward pass of the networks (``predictor.qmap_batch``; 'auto' is timed once).
+
+        'auto' times an untrained network of the run's architecture on the run's frame size
+        (:func:`qguide.qmaps.choose_batch_size`; speed does not depend on the weights) the first
+        time a stage of this process needs it. Results do not depend on the choice.
+        """
+        v = self.cfg["predictor.qmap_batch"]
+        if v != "auto":
+            return int(v)
+        if self._batch is None:
+            from qguide.predictors import create_predictor
+            from qguide.qmaps import choose_batch_size
+
+            probe = create_predictor(self.cfg["predictor.name"], size=self.cfg["predictor.size"],
+                                     device=self.cfg["run.device"])
+            self._batch = choose_batch_size(probe, self.frame_shape(), self.budget(), self.cfg["sampling.J"],
+                                            seed=self.seed)
+            self.log(f"inference batch: {self._batch} patterns per forward pass ({probe.device}, timed)")
+        return self._batch
+
     def predictor_for(self, kind: str):
         """The reconstruction network trained on pattern type ``kind`` (or P itself if untrained)."""
         from qguide.predictors import create_predictor
@@ -201,7 +223,7 @@ class Run:
                  "oracle": "recon_oracle" if self.cfg["predictor.train_oracle"] else "recon_importance",
                  "gofer": "gofer/final"}[kind]
         return create_predictor(name, checkpoint=self.dir(stage) / "best.safetensors",
-                                device=self.cfg["run.device"], batch_size=self.cfg["predictor.qmap_batch"])
+                                device=self.cfg["run.device"], batch_size=self.inference_batch())
 
     # ---- status ---------------------------------------------------------------------------
     def status(self) -> list[tuple[str, str, float]]:
@@ -433,11 +455,14 @@ def _stage_qmaps(run: Run) -> dict:
             f = run.split(sp)[i]
             q = compute_qmap_device(pred, f.rgb, f.depth, budget, c["sampling.J"], c["sampling.metric"], run.dt,
                                     seed=derive_seed(run.seed, "qmap", f.name),
-                                    batch_size=c["predictor.qmap_batch"], region=c["sampling.qmap_region"])
+                                    batch_size=pred.batch_size, region=c["sampling.qmap_region"])
             store.save(sp, name, q)
             n += 1
     n = int(qdist.all_reduce_sum(n))
-    return {"computed": n, "seconds": time.time() - t, "budget": budget}
+    out = {"computed": n, "seconds": time.time() - t, "budget": budget}
+    if run.learned:
+        out["batch"] = run.inference_batch()
+    return out
 
 
 def _stage_rgb2q(run: Run) -> dict:
@@ -644,7 +669,7 @@ def _stage_gofer(run: Run) -> dict:
                                  run.split("validation"), budget, c["gofer.K"], c["gofer.M"], c["sampling.metric"],
                                  run.dt, tcfg, out / "ensemble")
     t1 = time.time()
-    ens = load_ensemble(paths, device=c["run.device"], batch_size=c["predictor.qmap_batch"])
+    ens = load_ensemble(paths, device=c["run.device"], batch_size=run.inference_batch())
     store = run.patterns("gofer")
     for sp in SPLITS:
         ds = run.split(sp)

@@ -201,3 +201,80 @@ def compute_qmap_device(
         q = torch.zeros(h * w, dtype=torch.float32, device=dev)
         q[vidx] = (acc / J).to(torch.float32)
         return q.view(h, w).cpu().numpy()
+
+
+def choose_batch_size(predictor, shape, budget: int, limit: int, candidates=(1, 2, 4, 8, 16, 32, 64, 128),
+                      seed: int = 0) -> int:
+    """Patterns per forward pass for Algorithm 1: the fastest per pattern that fits the device.
+
+    Larger batches are not always faster: on a CPU the activations of a big batch overflow the
+    caches and the cost per pattern grows (FusionNet-cpu at 320x192: 45 ms per pattern at batch
+    4, 71 ms at 16), while a GPU needs large batches to be busy but runs out of memory at some
+    size. This times one forward pass of each candidate size up to ``limit`` (usually J) on
+    random patterns of ``budget`` samples, after a warm-up pass, stopping at the first size that
+    does not fit (CUDA out of memory) or is clearly slower per pattern than the best so far. The
+    Q map does not depend on the batch size (each pattern is predicted on its own), only the
+    speed does.
+
+    Parameters
+    ----------
+    predictor : qguide.predictors.learned.NetworkPredictor
+        Needs ``predict_tensor`` and ``device``.
+    shape : (H, W)
+        Frame size.
+    budget : int
+        Samples per pattern.
+    limit : int
+        Largest batch worth trying (J: a frame never needs more).
+    candidates : sequence of int
+        Sizes to try, increasing.
+    seed : int
+        Seed of the probe patterns (their values do not affect timing).
+
+    Returns
+    -------
+    int
+        The chosen batch size, between 1 and ``max(1, limit)``.
+    """
+    import time
+
+    import torch
+
+    h, w = (int(s) for s in shape)
+    dev = predictor.device
+    sizes = [c for c in candidates if c <= max(1, int(limit))] or [1]
+    gen = torch.Generator(device=dev)
+    gen.manual_seed(int(seed))
+    old = predictor.batch_size
+
+    def sync():
+        if dev.type == "cuda":
+            torch.cuda.synchronize(dev)
+
+    best, best_t = sizes[0], float("inf")
+    try:
+        with torch.inference_mode():
+            for n in sizes:
+                rgb = torch.randint(0, 256, (n, h, w, 3), generator=gen, device=dev, dtype=torch.uint8)
+                scores = torch.rand((n, h * w), generator=gen, device=dev)
+                sparse = torch.zeros((n, h * w), device=dev)
+                sparse.scatter_(1, scores.topk(min(budget, h * w), dim=1).indices, 5.0)
+                sparse = sparse.view(n, h, w)
+                predictor.batch_size = n
+                try:
+                    predictor.predict_tensor(rgb, sparse)  # warm-up (allocator, kernel selection)
+                    sync()
+                    t = time.perf_counter()
+                    predictor.predict_tensor(rgb, sparse)
+                    sync()
+                    per = (time.perf_counter() - t) / n
+                except torch.cuda.OutOfMemoryError:
+                    torch.cuda.empty_cache()
+                    break
+                if per < best_t * 0.97:  # a bigger batch must be clearly faster to win
+                    best, best_t = n, per
+                elif per > best_t * 1.15:
+                    break
+    finally:
+        predictor.batch_size = old
+    return best

@@ -8,8 +8,8 @@ exactly as ``numpy.argmax`` does.
 
 :func:`gaussian_sampling_reference` is the plain specification; :func:`gaussian_sampling` is the
 fast kernel that must produce exactly the same picks in the same order: a Numba loop that keeps
-the maxima of 8-pixel lines, of 16x8 tiles and of tile-row bands, recomputing only those whose
-argmax the attenuation window covered, instead of an ``argmax`` over the whole map per pick.
+the maxima of 8-pixel lines, 16x8 tiles, 16x128 groups and 16-row bands, recomputing only those
+whose argmax the attenuation window covered, instead of an ``argmax`` over the whole map per pick.
 :func:`gaussian_sampling_batch` runs it on several maps in a thread pool (the kernel releases
 the GIL).
 """
@@ -172,8 +172,6 @@ if HAVE_NUMBA:
     # is bit equality for every positive value; ``fastmath`` is limited to no-NaN / no-inf /
     # no-signed-zero, which lets LLVM vectorise the max reductions and changes no product.
     _FM = {"nnan", "ninf", "nsz"}
-    _LW = 8  # pixels per line
-    _LH = 16  # lines per tile
     _BIG = np.iinfo(np.int64).max
 
     @njit(cache=True, nogil=True)
@@ -199,26 +197,28 @@ if HAVE_NUMBA:
         return max(max(m0, m1), max(m2, m3))
 
     @njit(cache=True, nogil=True, inline="always", fastmath=_FM)
-    def _mul_line(work, yy, c0, ktab, a, ky, j0):  # pragma: no cover - compiled
-        """Multiply one line by its 8 kernel-table entries (Eq. 6); return the line's new max."""
-        w = work[yy, c0 : c0 + 8]
-        k = ktab[a, ky, j0 : j0 + 8]
-        p0 = w[0] * k[0]
-        p1 = w[1] * k[1]
-        p2 = w[2] * k[2]
-        p3 = w[3] * k[3]
-        p4 = w[4] * k[4]
-        p5 = w[5] * k[5]
-        p6 = w[6] * k[6]
-        p7 = w[7] * k[7]
-        w[0] = p0
-        w[1] = p1
-        w[2] = p2
-        w[3] = p3
-        w[4] = p4
-        w[5] = p5
-        w[6] = p6
-        w[7] = p7
+    def _mul_line(wf, o, kf, ko):  # pragma: no cover - compiled
+        """Multiply the 8 pixels ``wf[o:o+8]`` by ``kf[ko:ko+8]`` (Eq. 6); return their new max.
+
+        Flat arrays and unsigned offsets: Numba then emits plain loads and stores (no negative-
+        index wrap-around), which the SLP pass packs into one vector multiply.
+        """
+        p0 = wf[o] * kf[ko]
+        p1 = wf[o + np.uint64(1)] * kf[ko + np.uint64(1)]
+        p2 = wf[o + np.uint64(2)] * kf[ko + np.uint64(2)]
+        p3 = wf[o + np.uint64(3)] * kf[ko + np.uint64(3)]
+        p4 = wf[o + np.uint64(4)] * kf[ko + np.uint64(4)]
+        p5 = wf[o + np.uint64(5)] * kf[ko + np.uint64(5)]
+        p6 = wf[o + np.uint64(6)] * kf[ko + np.uint64(6)]
+        p7 = wf[o + np.uint64(7)] * kf[ko + np.uint64(7)]
+        wf[o] = p0
+        wf[o + np.uint64(1)] = p1
+        wf[o + np.uint64(2)] = p2
+        wf[o + np.uint64(3)] = p3
+        wf[o + np.uint64(4)] = p4
+        wf[o + np.uint64(5)] = p5
+        wf[o + np.uint64(6)] = p6
+        wf[o + np.uint64(7)] = p7
         m0 = max(p0, p1)
         m1 = max(p2, p3)
         m2 = max(p4, p5)
@@ -320,6 +320,11 @@ if HAVE_NUMBA:
             brow[ty] = i // W
             bcol[ty] = i - (i // W) * W
         out = np.empty(n_steps, dtype=np.int64)
+        wf = work.reshape(-1)  # flat views for the window products
+        kf = ktab.reshape(-1)
+        lf = lmax.reshape(-1)
+        nk = ktab.shape[1]
+        nkw = ktab.shape[2]
         n = 0
         while n < n_steps:
             best = bmax[0]
@@ -348,7 +353,9 @@ if HAVE_NUMBA:
                 ty = yy // 16
                 ry = yy - ty * 16
                 for ln in range(la, lb):
-                    lmax[ty, ln, ry] = _mul_line(work, yy, ln * 8, ktab, a, ky, (ln - l0) * 8)
+                    o = np.uint64(yy * Wp + ln * 8)
+                    ko = np.uint64((a * nk + ky) * nkw + (ln - l0) * 8)
+                    lf[np.uint64((ty * ntx + ln) * 16 + ry)] = _mul_line(wf, o, kf, ko)
             work[y, x] = 0.0  # the reference's explicit zero (the kernel centre already gives 0)
             ty = y // 16
             lmax[ty, x // 8, y - ty * 16] = _line_max(work, y, (x // 8) * 8)

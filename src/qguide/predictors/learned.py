@@ -36,17 +36,23 @@ class NetworkPredictor(Predictor):
         The checkpoint sidecar (empty for an untrained network).
     trained : bool
         Whether the weights come from a checkpoint.
+    channels_last : bool
+        Run the network in channels-last (NHWC) memory format, converting ``model`` in place.
+        The outputs of the qguide networks are the same (bit-identical in the tests), and
+        convolutions run 1.0-1.7x faster on CPU (oneDNN) and use tensor-core-friendly layouts
+        on CUDA; see ``benchmarks/bench_qmaps.py``.
     """
 
     uses_rgb = True
 
     def __init__(self, model: nn.Module, name: str = "network", device="auto", batch_size: int = 8,
-                 meta: dict | None = None, trained: bool = False):
+                 meta: dict | None = None, trained: bool = False, channels_last: bool = True):
         if int(batch_size) < 1:
             raise ConfigError(f"batch_size must be >= 1, got {batch_size}")
         self.name = name
         self.device = resolve_device(device)
-        self.model = model.to(self.device).eval()
+        self.memory_format = torch.channels_last if channels_last else torch.contiguous_format
+        self.model = model.to(self.device).eval().to(memory_format=self.memory_format)
         self.batch_size = int(batch_size)
         self.meta = meta or {}
         self.trained = bool(trained)
@@ -67,6 +73,7 @@ class NetworkPredictor(Predictor):
         with torch.inference_mode():
             for i in range(0, rgb_u8.shape[0], self.batch_size):
                 rgb = rgb_u8[i:i + self.batch_size].to(self.device).permute(0, 3, 1, 2).float()
+                rgb = rgb.contiguous(memory_format=self.memory_format)
                 sp = sparse[i:i + self.batch_size].to(self.device, torch.float32)[:, None]
                 outs.append(forward_padded(self.model, rgb, sp)["depth"][:, 0].float().clamp_min_(0.0))
         return torch.cat(outs, 0) if outs else torch.zeros(sparse.shape, dtype=torch.float32, device=self.device)
