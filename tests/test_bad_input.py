@@ -152,6 +152,35 @@ def test_bad_checkpoints(tmp_path, capsys):
     (tmp_path / "bad.safetensors.json").write_text((tmp_path / "unet.safetensors.json").read_text())
     _expect([*QMAPS, "--data", d, "--out", tmp_path / "q2", "--predictor", "unet", "--checkpoint", bad], capsys,
             "bad.safetensors")
+    for batch in ("0", "many"):
+        _expect([*QMAPS, "--data", d, "--out", tmp_path / "q3", "--predictor", "unet", "--checkpoint", ck,
+                 "--batch", batch], capsys, "--batch", out=tmp_path / "q3")
+
+
+def test_learned_qmaps_cli_runs_on_the_device_pipeline(tmp_path, capsys):
+    """``qguide qmaps --checkpoint`` gives the maps of ``compute_qmap_device`` (seeded per frame), for
+    any --batch, and refuses to mix them into a folder made with other parameters."""
+    from qguide.checkpoint import save_checkpoint
+    from qguide.data import load_reference_split
+    from qguide.nets import create_model, model_kwargs
+    from qguide.predictors import create_predictor
+    from qguide.qmaps import compute_qmap_device
+    from qguide.seeding import derive_seed
+    from qguide.store import FrameStore
+
+    d = _dataset(tmp_path / "d")
+    ck = tmp_path / "unet.safetensors"
+    save_checkpoint(ck, create_model("unet", "tiny"), "unet", model_kwargs("unet", "tiny"))
+    args = [*QMAPS, "--data", d, "--predictor", "unet", "--checkpoint", ck, "--budget", "20", "--device", "cpu"]
+    assert main([str(a) for a in [*args, "--out", tmp_path / "qa"]]) == 0
+    assert main([str(a) for a in [*args, "--out", tmp_path / "qb", "--batch", "1"]]) == 0
+    pred = create_predictor("unet", checkpoint=ck, device="cpu")
+    f = load_reference_split(d, "test")[0]
+    want = compute_qmap_device(pred, f.rgb, f.depth, 20, J=2, seed=derive_seed(0, "qmap", f.name), batch_size=2)
+    for out in ("qa", "qb"):
+        got = FrameStore(tmp_path / out, "q").load("test", f.name)
+        np.testing.assert_array_equal(got, want)
+    _expect([*QMAPS, "--data", d, "--out", tmp_path / "qa", "--budget", "20"], capsys, "qmaps.json", "other parameters")
 
 
 def test_qmap_of_wrong_size(tmp_path, capsys):

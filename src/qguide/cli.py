@@ -46,8 +46,8 @@ def cmd_qmaps(args) -> int:
     from qguide.patterns import resolve_budget
     from qguide.pipeline import _qmap_job
     from qguide.predictors import create_predictor
-    from qguide.qmaps import compute_qmap
-    from qguide.seeding import derive_rng
+    from qguide.qmaps import choose_batch_size, compute_qmap_device
+    from qguide.seeding import derive_seed
     from qguide.store import FrameStore
 
     get_metric(args.metric)
@@ -55,12 +55,16 @@ def cmd_qmaps(args) -> int:
     dsets = {s: load_reference_split(args.data, s, depth_scale=args.depth_scale) for s in splits}
     shape = dsets[splits[0]][0].shape
     budget = resolve_budget(args.budget, shape)
-    opts = {"checkpoint": args.checkpoint} if args.checkpoint else {}
+    if args.batch != "auto" and (not args.batch.isdigit() or int(args.batch) < 1):
+        raise ConfigError(f"--batch: must be a count >= 1 or 'auto', got {args.batch!r}")
+    opts = {"checkpoint": args.checkpoint, "device": args.device} if args.checkpoint else {}
     pred = create_predictor(args.predictor, **opts)  # validates the name before any work
     params = {"predictor": args.predictor, "checkpoint": args.checkpoint, "budget": budget,
               "budget_arg": args.budget, "J": args.iterations, "metric": args.metric,
               "depth_threshold": args.depth_threshold, "seed": args.seed, "region": args.region,
               "data": str(Path(args.data).resolve()), "frame_shape": list(shape)}
+    if args.checkpoint:  # learned P: Algorithm 1 on the predictor's device (its own random stream)
+        params["engine"] = "device"
     out = Path(args.out)
     cfg_path = out / "qmaps.json"
     if cfg_path.is_file():
@@ -73,14 +77,18 @@ def cmd_qmaps(args) -> int:
     store = FrameStore(out, "q")
     t = time.time()
     if args.checkpoint:
-        for s, ds in dsets.items():
-            for i, name in enumerate(ds.names):
-                if store.has(s, name):
-                    continue
-                f = ds[i]
-                q = compute_qmap(pred, f.rgb, f.depth, budget, args.iterations, args.metric, args.depth_threshold,
-                                 rng=derive_rng(args.seed, "qmap", name), region=args.region)
-                store.save(s, name, q)
+        todo = [(s, i, name) for s, ds in dsets.items() for i, name in enumerate(ds.names) if not store.has(s, name)]
+        if todo:
+            bs = choose_batch_size(pred, shape, budget, args.iterations) if args.batch == "auto" else int(args.batch)
+            pred.batch_size = bs
+            if not args.quiet:
+                print(f"{pred.device}: {bs} patterns per forward pass")
+        for s, i, name in todo:
+            f = dsets[s][i]
+            q = compute_qmap_device(pred, f.rgb, f.depth, budget, args.iterations, args.metric, args.depth_threshold,
+                                    seed=derive_seed(args.seed, "qmap", name), batch_size=pred.batch_size,
+                                    region=args.region)
+            store.save(s, name, q)
     else:
         jobs = [(str(args.data), s, i, args.depth_scale, args.predictor, budget, args.iterations, args.metric,
                  args.depth_threshold, args.region, args.seed, str(out))
@@ -223,6 +231,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--region", default="valid", choices=["valid", "frame"], help="where random patterns are drawn")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--workers", type=int, default=0, help="worker processes (0 = all cores)")
+    s.add_argument("--device", default="auto", help="learned predictor: auto (CUDA if available), cpu, cuda[:N]")
+    s.add_argument("--batch", default="auto",
+                   help="learned predictor: patterns per forward pass, or auto (fastest that fits, timed once)")
     s.add_argument("--quiet", action="store_true")
     s.set_defaults(func=cmd_qmaps)
 

@@ -210,8 +210,10 @@ def choose_batch_size(predictor, shape, budget: int, limit: int, candidates=(1, 
     Larger batches are not always faster: on a CPU the activations of a big batch overflow the
     caches and the cost per pattern grows (FusionNet-cpu at 320x192: 45 ms per pattern at batch
     4, 71 ms at 16), while a GPU needs large batches to be busy but runs out of memory at some
-    size. This times one forward pass of each candidate size up to ``limit`` (usually J) on
-    random patterns of ``budget`` samples, after a warm-up pass, stopping at the first size that
+    size. This times forward passes of each candidate size up to ``limit`` (usually J) on
+    random patterns of ``budget`` samples (after a warm-up pass; at least 2 passes and 16
+    patterns per size, the fastest pass counts, so that a noisy machine does not decide the
+    choice), stopping at the first size that
     does not fit (CUDA out of memory) or is clearly slower per pattern than the best so far. The
     Q map does not depend on the batch size (each pattern is predicted on its own), only the
     speed does.
@@ -264,10 +266,12 @@ def choose_batch_size(predictor, shape, budget: int, limit: int, candidates=(1, 
                 try:
                     predictor.predict_tensor(rgb, sparse)  # warm-up (allocator, kernel selection)
                     sync()
-                    t = time.perf_counter()
-                    predictor.predict_tensor(rgb, sparse)
-                    sync()
-                    per = (time.perf_counter() - t) / n
+                    per = float("inf")
+                    for _ in range(max(2, -(-16 // n))):  # >= 16 patterns, the fastest call counts
+                        t = time.perf_counter()
+                        predictor.predict_tensor(rgb, sparse)
+                        sync()
+                        per = min(per, (time.perf_counter() - t) / n)
                 except torch.cuda.OutOfMemoryError:
                     torch.cuda.empty_cache()
                     break
