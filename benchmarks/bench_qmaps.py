@@ -9,7 +9,7 @@ pass does not depend on them):
 
 * pipeline: ``compute_qmap_device`` (patterns drawn, batched, predicted and accumulated on the
   predictor's device, no per-pattern host round-trips), channels-last network, batch size
-  ``auto`` (:func:`qguide.qmaps.choose_batch_size`, timed here and reported) unless ``--batch``;
+  ``auto`` (:func:`qguide.qmaps.choose_batch_size`, reported) unless ``--batch``;
 * pure forward: ``predict_tensor`` on prebuilt sparse batches of the same size, same number of
   passes: the ceiling for the pipeline; the report gives the pipeline's share of it;
 * reference-style loop: batches of 5 patterns, host-side NumPy patterns and accumulation after
@@ -64,6 +64,12 @@ def main() -> int:
     frames = [synthesize_frame(w, h, seed=100 + i) for i in range(args.frames)]
     B = max(1, int(round(args.budget * w * h)))
     pred = create_predictor(args.model, size=args.model_size)
+    # random weights everywhere: a fresh network starts its correction heads at zero, which would
+    # make every layout give the same output trivially
+    g = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        for prm in pred.model.parameters():
+            prm.add_(0.05 * torch.randn(prm.shape, generator=g).to(prm.device))
     J = args.J
     t = time.perf_counter()
     bs = choose_batch_size(pred, (h, w), B, J) if args.batch == "auto" else int(args.batch)
@@ -72,7 +78,8 @@ def main() -> int:
     print(f"machine: {os.cpu_count()} cores, torch threads {torch.get_num_threads()}, device {pred.device}, "
           f"load average {os.getloadavg()[0]:.2f}")
     print(f"{args.model} '{args.model_size}', {w}x{h}, B={B}, J={J}, {len(frames)} frames, batch {bs}"
-          + (f" (auto, chosen in {t_choose:.1f} s)" if args.batch == "auto" else ""))
+          + (f" (auto, chosen in {t_choose:.1f} s)" if args.batch == "auto" else "")
+          + "; weights: random (the cost of a pass does not depend on them)")
 
     # inputs of the pure forward: the same passes (sizes bs, ..., J mod bs per frame), prebuilt
     sizes = [min(bs, J - k) for k in range(0, J, bs)] * len(frames)
@@ -110,7 +117,7 @@ def main() -> int:
             out[key] = fn()
             best[key] = min(best[key], time.perf_counter() - t)
     t_pipe, t_fwd, t_ref, t_ref_cl = best["pipe"], best["fwd"], best["ref"], best["ref_cl"]
-    same_fwd = all(np.array_equal(a, b) for a, b in zip(out["ref"], out["ref_cl"]))
+    rel = max(float(np.abs(a - b).max() / max(np.abs(a).max(), 1e-30)) for a, b in zip(out["ref"], out["ref_cl"]))
 
     print()
     print("| Q-map computation | seconds | frames/s | vs pipeline |")
@@ -121,7 +128,7 @@ def main() -> int:
     print(f"| reference-style loop with the channels-last forward | {t_ref_cl:.2f} | {len(frames) / t_ref_cl:.2f} | {t_ref_cl / t_pipe:.2f} |")
     print(f"\npipeline reaches {100 * t_fwd / t_pipe:.0f}% of the pure forward throughput; "
           f"{t_ref / t_pipe:.2f}x the reference-style loop ({t_ref_cl / t_pipe:.2f}x of it with the same forward); "
-          f"NCHW and channels-last Q maps identical: {'yes' if same_fwd else 'NO'}")
+          f"NCHW vs channels-last Q maps: max difference {rel:.1e} of the largest Q")
 
     # linear interpolation
     lin = create_predictor("linear")

@@ -47,32 +47,44 @@ def test_qmaps_do_not_depend_on_order_or_batch():
     assert np.array_equal(q1, q2)
 
 
-def test_device_qmaps_independent_of_batch_and_memory_format():
-    """The batch size (chosen by timing in the pipeline) and the channels-last layout change speed only."""
+def test_device_qmaps_batch_and_memory_format():
+    """Same batch size -> bit-identical Q maps; another batch size or the NCHW layout changes only
+    the float rounding. The weights are perturbed everywhere: a fresh network starts its
+    correction heads at zero, which would make every path agree trivially."""
     import copy
 
     import torch
 
     from qguide.predictors.learned import NetworkPredictor
-    from qguide.qmaps import choose_batch_size
+    from qguide.qmaps import CPU_PIXELS_PER_PASS, choose_batch_size
 
     f = synthesize_frame(64, 48, seed=9)
     net = create_predictor("fusionnet", size="tiny", device="cpu")
+    g = torch.Generator().manual_seed(1)
+    with torch.no_grad():
+        for prm in net.model.parameters():
+            prm.add_(0.05 * torch.randn(prm.shape, generator=g))
     plain = NetworkPredictor(copy.deepcopy(net.model), "fusionnet", "cpu", 8, channels_last=False)
     assert any(p.dim() == 4 and p.is_contiguous(memory_format=torch.channels_last) and not p.is_contiguous()
                for p in net.model.parameters())
     assert all(p.is_contiguous() for p in plain.model.parameters())
     seed = derive_seed(0, "qmap", f.name)
-    maps = []
-    for p, bs in ((net, 1), (net, 4), (net, 7), (plain, 7), (plain, 2)):
+
+    def qmap(p, bs):
         p.batch_size = bs
-        maps.append(compute_qmap_device(p, f.rgb, f.depth, 30, J=7, seed=seed, batch_size=bs))
-    for q in maps[1:]:
-        assert np.array_equal(q, maps[0])
-    net.batch_size = 3
-    chosen = choose_batch_size(net, f.shape, 30, limit=5)
-    assert chosen in (1, 2, 4) and net.batch_size == 3  # a candidate <= limit; the predictor is left as it was
-    assert choose_batch_size(net, f.shape, 30, limit=1) == 1
+        return compute_qmap_device(p, f.rgb, f.depth, 30, J=7, seed=seed, batch_size=bs)
+
+    ref = qmap(net, 4)
+    assert np.array_equal(qmap(net, 4), ref)
+    scale = float(np.abs(ref).max())
+    assert scale > 0
+    for p, bs in ((net, 1), (net, 7), (plain, 4), (plain, 2)):
+        np.testing.assert_allclose(qmap(p, bs), ref, rtol=0, atol=1e-5 * scale)
+    # the automatic batch size follows a fixed rule (no timing): reruns choose the same
+    assert choose_batch_size(net, f.shape, 30, limit=100) == 32  # 2**17 // (64*48) = 42 -> 32
+    assert choose_batch_size(net, f.shape, 30, limit=5) == 5
+    assert choose_batch_size(net, (760, 1280), 9728, limit=100) == 1
+    assert CPU_PIXELS_PER_PASS // (96 * 160) == 8 and choose_batch_size(net, (96, 160), 154, 40) == 8
 
 
 def test_synthetic_dataset_independent_of_workers(tmp_path):

@@ -233,7 +233,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--workers", type=int, default=0, help="worker processes (0 = all cores)")
     s.add_argument("--device", default="auto", help="learned predictor: auto (CUDA if available), cpu, cuda[:N]")
     s.add_argument("--batch", default="auto",
-                   help="learned predictor: patterns per forward pass, or auto (fastest that fits, timed once)")
+                   help="learned predictor: patterns per forward pass, or auto (CPU caches / GPU memory)")
     s.add_argument("--quiet", action="store_true")
     s.set_defaults(func=cmd_qmaps)
 

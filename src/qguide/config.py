@@ -53,7 +53,7 @@ SCHEMA: dict[str, tuple[Any, tuple, str]] = {
     "predictor.finetune_epochs": (0, (int,), "epochs of the networks started from DepthReconRand (0 = predictor.epochs)"),
     "predictor.train_oracle": (False, (bool,), "train a separate network on oracle patterns"),
     "predictor.qmap_batch": ("auto", (str, int), "patterns per forward pass (Q maps, evaluation): a count, or "
-                             "'auto' = the fastest per pattern that fits the device, timed once per stage"),
+                             "'auto' = sized to the CPU caches, or the largest that fits the GPU"),
     "rgb2q.name": ("pix2pixhd", (str,), "translator model"),
     "rgb2q.size": ("cpu", (str,), "translator size preset"),
     "rgb2q.adversarial": (True, (bool,), "Pix2PixHD losses (False: plain L1 regression)"),

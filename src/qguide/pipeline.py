@@ -191,11 +191,12 @@ class Run:
         return read_json(self.dir("sigma") / "sigma.json")[source]
 
     def inference_batch(self) -> int:
-        """Patterns per forward pass of the networks (``predictor.qmap_batch``; 'auto' is timed once).
+        """Patterns per forward pass of the networks (``predictor.qmap_batch``).
 
-        'auto' times an untrained network of the run's architecture on the run's frame size
-        (:func:`qguide.qmaps.choose_batch_size`; speed does not depend on the weights) the first
-        time a stage of this process needs it. Results do not depend on the choice.
+        'auto' is :func:`qguide.qmaps.choose_batch_size` for the run's device and frame size
+        (on CUDA probed with an untrained network of the run's architecture: memory does not
+        depend on the weights). The rule never depends on timings, so a resumed run makes the
+        same choice and the same float roundings.
         """
         v = self.cfg["predictor.qmap_batch"]
         if v != "auto":
@@ -208,7 +209,7 @@ class Run:
                                      device=self.cfg["run.device"])
             self._batch = choose_batch_size(probe, self.frame_shape(), self.budget(), self.cfg["sampling.J"],
                                             seed=self.seed)
-            self.log(f"inference batch: {self._batch} patterns per forward pass ({probe.device}, timed)")
+            self.log(f"inference batch: {self._batch} patterns per forward pass ({probe.device})")
         return self._batch
 
     def predictor_for(self, kind: str):

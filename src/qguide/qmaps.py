@@ -203,20 +203,27 @@ def compute_qmap_device(
         return q.view(h, w).cpu().numpy()
 
 
-def choose_batch_size(predictor, shape, budget: int, limit: int, candidates=(1, 2, 4, 8, 16, 32, 64, 128),
-                      seed: int = 0) -> int:
-    """Patterns per forward pass for Algorithm 1: the fastest per pattern that fits the device.
+#: Pixels per forward pass on a CPU (patterns x H x W) that keep the activations of the qguide
+#: networks near the caches; measured with FusionNet-cpu (ms per pattern, 1 thread):
+#: 160x96: 20 / 12 / 11 / 11 / 15 at batch 1 / 4 / 8 / 16 / 32; 320x192: 47 / 45 / 53 / 71 at 1 / 4 /
+#: 8 / 16 (``benchmarks/bench_qmaps.py``).
+CPU_PIXELS_PER_PASS = 1 << 17
 
-    Larger batches are not always faster: on a CPU the activations of a big batch overflow the
+
+def choose_batch_size(predictor, shape, budget: int, limit: int, max_batch: int = 128) -> int:
+    """Patterns per forward pass for Algorithm 1 (``predictor.qmap_batch = "auto"``).
+
+    Larger batches are not always faster. On a CPU the activations of a big batch overflow the
     caches and the cost per pattern grows (FusionNet-cpu at 320x192: 45 ms per pattern at batch
-    4, 71 ms at 16), while a GPU needs large batches to be busy but runs out of memory at some
-    size. This times forward passes of each candidate size up to ``limit`` (usually J) on
-    random patterns of ``budget`` samples (after a warm-up pass; at least 2 passes and 16
-    patterns per size, the fastest pass counts, so that a noisy machine does not decide the
-    choice), stopping at the first size that
-    does not fit (CUDA out of memory) or is clearly slower per pattern than the best so far. The
-    Q map does not depend on the batch size (each pattern is predicted on its own), only the
-    speed does.
+    4, 71 ms at 16), so the batch is the largest power of two with at most
+    :data:`CPU_PIXELS_PER_PASS` pixels (at most ``limit``). On CUDA it is ``min(limit,
+    max_batch)``, halved until a forward pass fits in the device memory (catching the
+    out-of-memory error).
+
+    The rule depends on the device, the frame size and ``limit`` only, never on timings, so a
+    rerun or a resumed run makes the same choice and hence the same float roundings (a
+    convolution's rounding can depend on the batch it runs in: Q maps of different batch sizes
+    agree to about 1e-7 relative, not bit for bit).
 
     Parameters
     ----------
@@ -225,60 +232,43 @@ def choose_batch_size(predictor, shape, budget: int, limit: int, candidates=(1, 
     shape : (H, W)
         Frame size.
     budget : int
-        Samples per pattern.
+        Samples per pattern (of the CUDA probe's inputs).
     limit : int
-        Largest batch worth trying (J: a frame never needs more).
-    candidates : sequence of int
-        Sizes to try, increasing.
-    seed : int
-        Seed of the probe patterns (their values do not affect timing).
+        Largest batch worth using (J: a frame never needs more).
+    max_batch : int
+        Upper bound on CUDA.
 
     Returns
     -------
     int
-        The chosen batch size, between 1 and ``max(1, limit)``.
+        The batch size, between 1 and ``max(1, limit)``.
     """
-    import time
-
     import torch
 
     h, w = (int(s) for s in shape)
-    dev = predictor.device
-    sizes = [c for c in candidates if c <= max(1, int(limit))] or [1]
-    gen = torch.Generator(device=dev)
-    gen.manual_seed(int(seed))
+    top = max(1, min(int(limit), int(max_batch)))
+    if predictor.device.type != "cuda":
+        n = max(1, CPU_PIXELS_PER_PASS // max(1, h * w))
+        return min(1 << (n.bit_length() - 1), top)
+    n = top
     old = predictor.batch_size
-
-    def sync():
-        if dev.type == "cuda":
-            torch.cuda.synchronize(dev)
-
-    best, best_t = sizes[0], float("inf")
     try:
         with torch.inference_mode():
-            for n in sizes:
-                rgb = torch.randint(0, 256, (n, h, w, 3), generator=gen, device=dev, dtype=torch.uint8)
-                scores = torch.rand((n, h * w), generator=gen, device=dev)
-                sparse = torch.zeros((n, h * w), device=dev)
-                sparse.scatter_(1, scores.topk(min(budget, h * w), dim=1).indices, 5.0)
-                sparse = sparse.view(n, h, w)
+            while n > 1:
+                rgb = torch.zeros((n, h, w, 3), device=predictor.device, dtype=torch.uint8)
+                sparse = torch.zeros((n, h * w), device=predictor.device)
+                sparse[:, : min(budget, h * w)] = 5.0
                 predictor.batch_size = n
                 try:
-                    predictor.predict_tensor(rgb, sparse)  # warm-up (allocator, kernel selection)
-                    sync()
-                    per = float("inf")
-                    for _ in range(max(2, -(-16 // n))):  # >= 16 patterns, the fastest call counts
-                        t = time.perf_counter()
-                        predictor.predict_tensor(rgb, sparse)
-                        sync()
-                        per = min(per, (time.perf_counter() - t) / n)
+                    predictor.predict_tensor(rgb, sparse.view(n, h, w))
+                    torch.cuda.synchronize(predictor.device)
+                    break
                 except torch.cuda.OutOfMemoryError:
+                    del rgb, sparse
                     torch.cuda.empty_cache()
-                    break
-                if per < best_t * 0.97:  # a bigger batch must be clearly faster to win
-                    best, best_t = n, per
-                elif per > best_t * 1.15:
-                    break
+                    n //= 2
     finally:
         predictor.batch_size = old
-    return best
+        if predictor.device.type == "cuda":
+            torch.cuda.empty_cache()
+    return n

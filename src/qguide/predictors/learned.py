@@ -38,9 +38,10 @@ class NetworkPredictor(Predictor):
         Whether the weights come from a checkpoint.
     channels_last : bool
         Run the network in channels-last (NHWC) memory format, converting ``model`` in place.
-        The outputs of the qguide networks are the same (bit-identical in the tests), and
-        convolutions run 1.0-1.7x faster on CPU (oneDNN) and use tensor-core-friendly layouts
-        on CUDA; see ``benchmarks/bench_qmaps.py``.
+        The outputs are those of the NCHW network up to float rounding (convolutions sum in
+        another order: Q maps agree to ~1e-7 of their largest value), and convolutions run
+        1.0-1.7x faster on CPU (oneDNN) and use tensor-core-friendly layouts on CUDA; see
+        ``benchmarks/bench_qmaps.py``.
     """
 
     uses_rgb = True
