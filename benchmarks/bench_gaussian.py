@@ -3,8 +3,10 @@
     python benchmarks/bench_gaussian.py            # 1280x760, B = 9728, sigma 1, 2, 3
     python benchmarks/bench_gaussian.py --quick    # 320x190, B = 608
 
-For each sigma the reference runs once, the fast version best-of-N after a warm-up call (so the
-Numba compile is excluded); the pick orders must be identical. Then the batch API is timed on a
+For each sigma the reference runs best-of-2 (``--ref-repeats``), the fast version best-of-N
+after a warm-up call (so the Numba compile is excluded), interleaved; the pick orders must be
+identical. On a shared machine single timings vary by 10-20 %; the best of several is the
+figure least disturbed by other jobs. Then the batch API is timed on a
 few frames with 1 and 2 workers. Exits 1 if any picks differ.
 """
 
@@ -70,6 +72,7 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="320x190 with B = 608 instead of 1280x760, B = 9728")
     ap.add_argument("--repeats", type=int, default=7, help="best-of runs for the fast version")
     ap.add_argument("--frames", type=int, default=8, help="frames for the batch timing")
+    ap.add_argument("--ref-repeats", type=int, default=2, help="best-of runs for the plain reference")
     args = ap.parse_args(argv)
 
     if args.quick:
@@ -88,9 +91,11 @@ def main(argv=None) -> int:
     ok = True
     print(f"{'sigma':>5}  {'reference s':>11}  {'fast s':>9}  {'speed-up':>9}  {'identical':>9}")
     for sigma in (1.0, 2.0, 3.0):
-        t = time.perf_counter()
-        _, o_ref = gaussian_sampling_reference(q, budget, sigma, alpha, return_order=True)
-        t_ref = time.perf_counter() - t
+        t_ref = float("inf")
+        for _ in range(max(1, args.ref_repeats)):
+            t = time.perf_counter()
+            _, o_ref = gaussian_sampling_reference(q, budget, sigma, alpha, return_order=True)
+            t_ref = min(t_ref, time.perf_counter() - t)
         _, o_fast = gaussian_sampling(q, budget, sigma, alpha, return_order=True)
         same = np.array_equal(o_ref, o_fast)
         ok &= same
