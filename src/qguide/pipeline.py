@@ -207,8 +207,7 @@ class Run:
 
             probe = create_predictor(self.cfg["predictor.name"], size=self.cfg["predictor.size"],
                                      device=self.cfg["run.device"])
-            self._batch = choose_batch_size(probe, self.frame_shape(), self.budget(), self.cfg["sampling.J"],
-                                            seed=self.seed)
+            self._batch = choose_batch_size(probe, self.frame_shape(), self.budget(), self.cfg["sampling.J"])
             self.log(f"inference batch: {self._batch} patterns per forward pass ({probe.device})")
         return self._batch
 

@@ -438,6 +438,7 @@ def _greedy_fast(work: np.ndarray, W: int, kern: np.ndarray, n_steps: int) -> np
     _, lmax = _workspace(H, Wp)
     return _greedy_numba(work, W, kern, n_steps, lmax)
 
+
 def gaussian_sampling_reference(
     q: np.ndarray,
     budget: int,
