@@ -202,13 +202,17 @@ class Run:
         if v != "auto":
             return int(v)
         if self._batch is None:
+            from qguide.checkpoint import resolve_device
             from qguide.predictors import create_predictor
-            from qguide.qmaps import choose_batch_size
+            from qguide.qmaps import choose_batch_size, cpu_batch_size
 
-            probe = create_predictor(self.cfg["predictor.name"], size=self.cfg["predictor.size"],
-                                     device=self.cfg["run.device"])
-            self._batch = choose_batch_size(probe, self.frame_shape(), self.budget(), self.cfg["sampling.J"])
-            self.log(f"inference batch: {self._batch} patterns per forward pass ({probe.device})")
+            device = resolve_device(self.cfg["run.device"])
+            if device.type == "cuda":  # only the memory probe needs a network
+                probe = create_predictor(self.cfg["predictor.name"], size=self.cfg["predictor.size"], device=device)
+                self._batch = choose_batch_size(probe, self.frame_shape(), self.budget(), self.cfg["sampling.J"])
+            else:
+                self._batch = cpu_batch_size(self.frame_shape(), self.cfg["sampling.J"])
+            self.log(f"inference batch: {self._batch} patterns per forward pass ({device})")
         return self._batch
 
     def predictor_for(self, kind: str):

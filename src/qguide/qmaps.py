@@ -246,11 +246,9 @@ def choose_batch_size(predictor, shape, budget: int, limit: int, max_batch: int 
     import torch
 
     h, w = (int(s) for s in shape)
-    top = max(1, min(int(limit), int(max_batch)))
     if predictor.device.type != "cuda":
-        n = max(1, CPU_PIXELS_PER_PASS // max(1, h * w))
-        return min(1 << (n.bit_length() - 1), top)
-    n = top
+        return cpu_batch_size(shape, limit)
+    n = max(1, min(int(limit), int(max_batch)))
     old = predictor.batch_size
     try:
         with torch.inference_mode():
@@ -269,6 +267,13 @@ def choose_batch_size(predictor, shape, budget: int, limit: int, max_batch: int 
                     n //= 2
     finally:
         predictor.batch_size = old
-        if predictor.device.type == "cuda":
-            torch.cuda.empty_cache()
+        torch.cuda.empty_cache()
     return n
+
+
+def cpu_batch_size(shape, limit: int) -> int:
+    """The CPU rule of :func:`choose_batch_size`: the largest power of two with at most
+    :data:`CPU_PIXELS_PER_PASS` pixels per pass, at most ``limit`` (and at least 1)."""
+    h, w = (int(s) for s in shape)
+    n = max(1, CPU_PIXELS_PER_PASS // max(1, h * w))
+    return max(1, min(1 << (n.bit_length() - 1), int(limit)))

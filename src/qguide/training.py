@@ -444,6 +444,16 @@ def _autocast(dev, use_amp):
     return torch.autocast(device_type=dev.type, dtype=torch.float16, enabled=use_amp)
 
 
+def _loss_share(loss, world_size: int, count: int) -> tuple[float, int]:
+    """This step's contribution to an epoch's mean loss: ``(loss / world_size * count, count)``.
+
+    Under DDP every rank's loss is already weighted to the global batch (``count`` samples over
+    all ranks), so a rank adds its ``1 / world_size`` share; in one process ``world_size`` is 1
+    and ``count`` the local batch.
+    """
+    return float(loss.detach()) / world_size * count, count
+
+
 def _backward_step(loss, opt, scaler):
     opt.zero_grad(set_to_none=True)
     if scaler is not None:
@@ -575,12 +585,9 @@ def train_recon(model_name: str, model_kwargs: dict, train_frames: Sequence[Fram
                 gcnt = qdist.all_reduce_sum(cnt.detach())
                 loss = loss * (ctx.world_size * cnt / gcnt.clamp_min(1)).float()
             _backward_step(loss, opt, scaler)
-            if dd:
-                total += float(loss.detach()) / ctx.world_size * n_glob
-                n += n_glob
-            else:
-                total += float(loss.detach()) * rgb.shape[0]
-                n += rgb.shape[0]
+            part, k = _loss_share(loss, ctx.world_size, n_glob) if dd else _loss_share(loss, 1, rgb.shape[0])
+            total += part
+            n += k
             bar.set_postfix(loss=f"{total / n:.4g}", val=f"{last_val:.4g}")
         if dd:
             total = qdist.all_reduce_sum(total)
@@ -758,12 +765,9 @@ def train_rgb2q(model_name: str, model_kwargs: dict, train_frames: Sequence[Fram
                 if dd:
                     loss_g = loss_g * wr
                 _backward_step(loss_g, optimizers["model"], scaler)
-            if dd:
-                total += float(loss_g.detach()) / ctx.world_size * n_glob
-                n += n_glob
-            else:
-                total += float(loss_g.detach()) * rgb.shape[0]
-                n += rgb.shape[0]
+            part, k = _loss_share(loss_g, ctx.world_size, n_glob) if dd else _loss_share(loss_g, 1, rgb.shape[0])
+            total += part
+            n += k
             bar.set_postfix(loss=f"{total / n:.4g}", val=f"{last_val:.4g}")
         if dd:
             total = qdist.all_reduce_sum(total)

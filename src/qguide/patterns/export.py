@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from qguide._io import write_text_atomic
+from qguide._io import _json_default, write_text_atomic
 from qguide.errors import ConfigError, DataError
 
 __all__ = [
@@ -185,18 +185,6 @@ def write_pattern(path: str | os.PathLike, mask: np.ndarray, intrinsics=None, me
     if suffix == ".json":
         return write_pattern_json(path, mask, intrinsics, meta)
     raise ConfigError(f"{path}: pattern file must end in .csv or .json")
-
-
-def _json_default(obj):
-    if isinstance(obj, np.integer):
-        return int(obj)
-    if isinstance(obj, np.floating):
-        return float(obj)
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, Path):
-        return str(obj)
-    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
 
 
 def _int_cell(value: str, path, line: int, name: str) -> int:

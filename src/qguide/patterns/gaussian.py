@@ -416,7 +416,7 @@ def _greedy_fast(work: np.ndarray, W: int, kern: np.ndarray, n_steps: int) -> np
 
     Numba leaves the superword-level-parallelism pass off by default; the 8-pixel line products
     and maxima of the kernel are straight-line code that only that pass turns into vector
-    instructions (about 1.4x here). The flag is set only while this kernel compiles (its code is
+    instructions (without it the variants of this kernel measured 1.1-2.5x slower). The flag is set only while this kernel compiles (its code is
     then cached on disk); it changes instruction selection, never the float64 results.
     """
     global _compiled
@@ -435,7 +435,7 @@ def _greedy_fast(work: np.ndarray, W: int, kern: np.ndarray, n_steps: int) -> np
                     numba_config.SLP_VECTORIZE = old
                 _compiled = True
     H, Wp = work.shape
-    _, lmax = _workspace(H, Wp)
+    _, lmax = _workspace(H, Wp)  # the line-maxima buffer beside the map _prepare(padded=True) filled
     return _greedy_numba(work, W, kern, n_steps, lmax)
 
 
