@@ -5,9 +5,11 @@
 
 For each sigma the reference runs best-of-2 (``--ref-repeats``), the fast version best-of-N
 after a warm-up call (so the Numba compile is excluded), interleaved; the pick orders must be
-identical. On a shared machine single timings vary by 10-20 %; the best of several is the
-figure least disturbed by other jobs. Then the batch API is timed on a
-few frames with 1 and 2 workers. Exits 1 if any picks differ.
+identical. The same is done once under sensor constraints (the feasibility check inside the same
+compiled loop) and for a sigma far wider than the frame (the window cut at the frame). On a shared
+machine single timings vary by 10-20 %; the best of several is the figure least disturbed by
+other jobs. Then the batch API is timed on a few frames with 1 and 2 workers. Exits 1 if any
+picks differ.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "src"))
 
+from qguide.patterns.constraints import SensorConstraints  # noqa: E402
 from qguide.patterns.gaussian import (  # noqa: E402
     HAVE_NUMBA,
     gaussian_sampling,
@@ -89,18 +92,22 @@ def main(argv=None) -> int:
     print(f"first call (compile / cache load): {time.perf_counter() - t:.2f} s\n")
 
     ok = True
-    print(f"{'sigma':>5}  {'reference s':>11}  {'fast s':>9}  {'speed-up':>9}  {'identical':>9}")
-    for sigma in (1.0, 2.0, 3.0):
+    cons = SensorConstraints(max_per_row=max(4, budget // h * 2), column_bands=16, max_per_band=budget // 8,
+                             min_distance=2.0)
+    rows = [(f"{s:g}", s, None, budget) for s in (1.0, 2.0, 3.0)]
+    rows += [("2, constrained", 2.0, cons, budget), ("1e6 (window cut)", 1e6, None, 20)]
+    print(f"{'sigma':>16}  {'reference s':>11}  {'fast s':>9}  {'speed-up':>9}  {'identical':>9}")
+    for label, sigma, c, b in rows:
         t_ref = float("inf")
-        for _ in range(max(1, args.ref_repeats)):
+        for _ in range(max(1, args.ref_repeats if c is None else 1)):
             t = time.perf_counter()
-            _, o_ref = gaussian_sampling_reference(q, budget, sigma, alpha, return_order=True)
+            _, o_ref = gaussian_sampling_reference(q, b, sigma, alpha, constraints=c, return_order=True)
             t_ref = min(t_ref, time.perf_counter() - t)
-        _, o_fast = gaussian_sampling(q, budget, sigma, alpha, return_order=True)
+        _, o_fast = gaussian_sampling(q, b, sigma, alpha, constraints=c, return_order=True)
         same = np.array_equal(o_ref, o_fast)
         ok &= same
-        t_fast = best_of(lambda: gaussian_sampling(q, budget, sigma, alpha, return_order=True), args.repeats)
-        print(f"{sigma:5.0f}  {t_ref:11.3f}  {t_fast:9.5f}  {t_ref / t_fast:8.0f}x  {'yes' if same else 'NO':>9}")
+        t_fast = best_of(lambda: gaussian_sampling(q, b, sigma, alpha, constraints=c, return_order=True), args.repeats)
+        print(f"{label:>16}  {t_ref:11.3f}  {t_fast:9.5f}  {t_ref / t_fast:8.0f}x  {'yes' if same else 'NO':>9}")
 
     frames = [realistic_map(rng, h, w) for _ in range(args.frames)]
     seq = [gaussian_sampling(f, budget, 2.0, alpha) for f in frames]

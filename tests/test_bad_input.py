@@ -45,7 +45,7 @@ def _expect(args, capsys, *needles, out: Path | None = None):
     for n in needles:
         assert n in err, (n, err)
     if out is not None:
-        assert _files(out) - before <= {out / "qmaps.json"}, "partial output left"
+        assert _files(out) - before <= {out / "stage.json"}, "partial output left"
         assert not any(p.name.endswith(".tmp") for p in _files(out))
     return err
 
@@ -180,7 +180,7 @@ def test_learned_qmaps_cli_runs_on_the_device_pipeline(tmp_path, capsys):
     for out in ("qa", "qb"):
         got = FrameStore(tmp_path / out, "q").load("test", f.name)
         np.testing.assert_array_equal(got, want)
-    _expect([*QMAPS, "--data", d, "--out", tmp_path / "qa", "--budget", "20"], capsys, "qmaps.json", "other parameters")
+    _expect([*QMAPS, "--data", d, "--out", tmp_path / "qa", "--budget", "20"], capsys, "stage.json", "other parameters")
 
 
 def test_qmap_of_wrong_size(tmp_path, capsys):

@@ -1,4 +1,5 @@
-"""Sensor constraints on every pattern generator, exact budgets, export and the ``pattern`` CLI."""
+"""Sensor constraints (the ``constraints=`` argument of every pattern generator), exact budgets,
+export and the ``pattern`` CLI."""
 
 import argparse
 import csv
@@ -12,19 +13,16 @@ from PIL import Image
 from scipy.spatial.distance import pdist
 
 from qguide.errors import ConfigError, DataError, QGuideError
-from qguide.patterns import gaussian_sampling_reference, grid_pattern, superpixel_pattern
-from qguide.patterns.constraints import (
-    SensorConstraints,
-    Tracker,
-    check_pattern,
-    constrained_gaussian_sampling,
-    constrained_gaussian_sampling_reference,
-    constrained_grid,
-    constrained_importance,
-    constrained_pattern,
-    constrained_random,
-    constrained_superpixel,
+from qguide.patterns import (
+    gaussian_sampling,
+    gaussian_sampling_reference,
+    grid_pattern,
+    importance_pattern,
+    make_pattern,
+    random_pattern,
+    superpixel_pattern,
 )
+from qguide.patterns.constraints import SensorConstraints, Tracker, check_pattern
 from qguide.patterns.export import (
     angles_to_pixels,
     pattern_to_pixels,
@@ -101,17 +99,17 @@ def test_every_generator_respects_constraints_at_exact_budget(case):
     q = np.random.default_rng(case).random(shape) ** 3
     rgb = _rgb(h, w, case)
     masks = {
-        "random": constrained_random(shape, budget, case, cons),
-        "grid": constrained_grid(shape, budget, cons),
-        "superpixel": constrained_superpixel(rgb, budget, cons),
-        "gaussian": constrained_gaussian_sampling(q, budget, 1.5, cons),
-        "importance": constrained_importance(q, budget, 2.0, cons, smoothing=1.0),
+        "random": random_pattern(shape, budget, case, constraints=cons),
+        "grid": grid_pattern(shape, budget, constraints=cons),
+        "superpixel": superpixel_pattern(rgb, budget, constraints=cons),
+        "gaussian": gaussian_sampling(q, budget, 1.5, constraints=cons),
+        "importance": importance_pattern(q, budget, 2.0, smoothing=1.0, constraints=cons),
     }
     for name, m in masks.items():
         _assert_ok(m, cons, budget)
     # the readable loop and the compiled kernel pick the same pixels in the same order
-    m1, o1 = constrained_gaussian_sampling(q, budget, 1.5, cons, return_order=True)
-    m2, o2 = constrained_gaussian_sampling_reference(q, budget, 1.5, cons, return_order=True)
+    m1, o1 = gaussian_sampling(q, budget, 1.5, constraints=cons, return_order=True)
+    m2, o2 = gaussian_sampling_reference(q, budget, 1.5, constraints=cons, return_order=True)
     assert np.array_equal(o1, o2) and np.array_equal(m1, m2)
 
 
@@ -129,9 +127,9 @@ def test_row_band_caps_random_and_gaussian_hypothesis(h, w, seed, data):
             cons.validate((h, w), b)
         return
     q = np.random.default_rng(seed).random((h, w))
-    _assert_ok(constrained_random((h, w), b, seed, cons), cons, b)
-    _assert_ok(constrained_gaussian_sampling(q, b, 2.0, cons), cons, b)
-    _assert_ok(constrained_grid((h, w), b, cons), cons, b)
+    _assert_ok(random_pattern((h, w), b, seed, constraints=cons), cons, b)
+    _assert_ok(gaussian_sampling(q, b, 2.0, constraints=cons), cons, b)
+    _assert_ok(grid_pattern((h, w), b, constraints=cons), cons, b)
 
 
 @settings(max_examples=60, deadline=None)
@@ -144,17 +142,21 @@ def test_unconstrained_gaussian_equals_reference(h, w, seed, data):
     rng = np.random.default_rng(seed)
     q = rng.random((h, w)) * (rng.random((h, w)) > 0.4)  # zeros exhaust the map: the fill runs too
     ref_m, ref_o = gaussian_sampling_reference(q, b, sigma, alpha, border, return_order=True)
-    for fn in (constrained_gaussian_sampling, constrained_gaussian_sampling_reference):
-        m, o = fn(q, b, sigma, None, alpha, border, return_order=True)
+    for fn in (gaussian_sampling, gaussian_sampling_reference):
+        m, o = fn(q, b, sigma, alpha, border, return_order=True)
         assert np.array_equal(o, ref_o) and np.array_equal(m, ref_m)
-    m, o = constrained_gaussian_sampling(q, b, sigma, SensorConstraints(), alpha, border, return_order=True)
-    assert np.array_equal(o, ref_o)
+        # constraints with none active take the constrained path and still make the same picks
+        m, o = fn(q, b, sigma, alpha, border, constraints=SensorConstraints(), return_order=True)
+        assert np.array_equal(o, ref_o) and np.array_equal(m, ref_m)
 
 
-def test_unconstrained_grid_and_superpixel_equal_originals():
-    assert np.array_equal(constrained_grid((37, 53), 61), grid_pattern((37, 53), 61))
+def test_no_active_constraint_changes_nothing():
+    none = SensorConstraints()
+    assert np.array_equal(grid_pattern((37, 53), 61, constraints=none), grid_pattern((37, 53), 61))
     rgb = _rgb(40, 56)
-    assert np.array_equal(constrained_superpixel(rgb, 45), superpixel_pattern(rgb, 45))
+    assert np.array_equal(superpixel_pattern(rgb, 45, constraints=none), superpixel_pattern(rgb, 45))
+    q = np.random.default_rng(2).random((40, 56))
+    assert np.array_equal(importance_pattern(q, 70, 2.0, 1.0, constraints=none), importance_pattern(q, 70, 2.0, 1.0))
 
 
 def test_gaussian_skips_inside_the_loop_not_pruned_afterwards():
@@ -164,7 +166,7 @@ def test_gaussian_skips_inside_the_loop_not_pruned_afterwards():
     q[5, :] = 1.0
     q[12, 3] = 0.5
     cons = SensorConstraints(max_per_row=1)
-    m, order = constrained_gaussian_sampling(q, 10, 1.0, cons, grid_fraction=0.0, return_order=True)
+    m, order = gaussian_sampling(q, 10, 1.0, constraints=cons, grid_fraction=0.0, return_order=True)
     _assert_ok(m, cons, 10)
     assert order[0] == 5 * 30 and order[1] == 12 * 30 + 3
 
@@ -173,7 +175,7 @@ def test_shortfall_fill_respects_constraints():
     q = np.zeros((10, 10))
     q[2, 2] = 1.0  # the map is exhausted after one pick
     cons = SensorConstraints(max_per_row=1, min_distance=2.0)
-    m = constrained_gaussian_sampling(q, 5, 1.0, cons, grid_fraction=0.0)
+    m = gaussian_sampling(q, 5, 1.0, constraints=cons, grid_fraction=0.0)
     _assert_ok(m, cons, 5)
     assert m[2, 2]
 
@@ -185,8 +187,8 @@ def test_repair_reaches_a_feasible_budget_that_greedy_misses():
     cons = SensorConstraints(max_per_row=1, column_bands=2, max_per_band=1, roi=allowed)
     assert cons.validate((2, 2), 2) == 2
     q = np.array([[1.0, 0.1], [0.5, 0.0]])
-    for m in (constrained_gaussian_sampling(q, 2, 0.5, cons, grid_fraction=0.0), constrained_grid((2, 2), 2, cons),
-              constrained_random((2, 2), 2, 3, cons)):
+    for m in (gaussian_sampling(q, 2, 0.5, constraints=cons, grid_fraction=0.0), grid_pattern((2, 2), 2, constraints=cons),
+              random_pattern((2, 2), 2, 3, constraints=cons)):
         assert np.array_equal(m, np.array([[0, 1], [1, 0]], bool))
     t = Tracker(cons, (2, 2))
     assert t.try_add(0, 0) and not t.try_add(1, 0) and not t.try_add(0, 1)
@@ -210,8 +212,8 @@ def test_infeasible_constraints_raise(kw, shape, budget, match):
     with pytest.raises(ConfigError, match=match):
         cons.validate(shape, budget)
     q = np.ones(shape)
-    for fn in (lambda: constrained_random(shape, budget, 0, cons), lambda: constrained_grid(shape, budget, cons),
-               lambda: constrained_gaussian_sampling(q, budget, 1.0, cons)):
+    for fn in (lambda: random_pattern(shape, budget, 0, constraints=cons), lambda: grid_pattern(shape, budget, constraints=cons),
+               lambda: gaussian_sampling(q, budget, 1.0, constraints=cons)):
         with pytest.raises(ConfigError):
             fn()
 
@@ -220,13 +222,13 @@ def test_tight_min_distance_raises_or_places_exactly():
     cons = SensorConstraints(min_distance=3.0)
     q = np.random.default_rng(0).random((10, 10))
     # random sequential placement jams at about 60% of the densest packing: stay below that
-    for m in (constrained_grid((10, 10), 8, cons), constrained_random((10, 10), 8, 0, cons),
-              constrained_gaussian_sampling(q, 8, 1.0, cons)):
+    for m in (grid_pattern((10, 10), 8, constraints=cons), random_pattern((10, 10), 8, 0, constraints=cons),
+              gaussian_sampling(q, 8, 1.0, constraints=cons)):
         _assert_ok(m, cons, 8)
     with pytest.raises(ConfigError, match="minimum distance of 3 px allows at most 17"):
-        constrained_random((10, 10), 30, 0, cons)  # refused up front by the packing bound
+        random_pattern((10, 10), 30, 0, constraints=cons)  # refused up front by the packing bound
     with pytest.raises(ConfigError, match="only .* fit"):
-        constrained_random((10, 10), 17, 0, cons)  # within the bound, but the greedy placement stops short
+        random_pattern((10, 10), 17, 0, constraints=cons)  # within the bound, but the greedy placement stops short
 
 
 @pytest.mark.parametrize("kw", [dict(max_per_row=0), dict(column_bands=3), dict(max_per_band=2),
@@ -245,14 +247,41 @@ def test_dispatcher_kinds():
     valid[4:, :] = True
     q = np.random.default_rng(0).random(shape)
     for kind in ("random", "random_valid", "grid", "superpixel", "importance", "oracle"):
-        m = constrained_pattern(kind, shape, b, cons, rng=1, rgb=_rgb(*shape), q=q, valid=valid, smoothing=1.0)
+        m = make_pattern(kind, shape, b, rng=1, rgb=_rgb(*shape), q=q, valid=valid, smoothing=1.0, constraints=cons)
         _assert_ok(m, cons, b)
         if kind == "random_valid":
             assert not (m & ~valid).any()
     with pytest.raises(ConfigError, match="unknown pattern"):
-        constrained_pattern("nope", shape, b, cons)
+        make_pattern("nope", shape, b, constraints=cons)
     with pytest.raises(ConfigError, match="importance map"):
-        constrained_pattern("importance", shape, b, cons)
+        make_pattern("importance", shape, b, constraints=cons)
+    with pytest.raises(ConfigError, match="valid mask"):
+        make_pattern("random_valid", shape, b, rng=1, constraints=cons)
+    with pytest.raises(ConfigError, match="frame is"):
+        make_pattern("oracle", shape, b, q=q[:, :-1])
+
+
+def test_make_pattern_is_the_generators_with_or_without_constraints():
+    """One dispatcher: the kinds are the generators' calls (importance / oracle smooth alike)."""
+    shape, b = (30, 44), 40
+    q = np.random.default_rng(3).random(shape) ** 2
+    rgb = _rgb(*shape, 3)
+    valid = np.random.default_rng(4).random(shape) > 0.3
+    for cons in (None, SensorConstraints(max_per_row=2, min_distance=2.0)):
+        expect = {
+            "random": random_pattern(shape, b, 5, constraints=cons),
+            "random_valid": random_pattern(shape, b, 5, region=valid, constraints=cons),
+            "grid": grid_pattern(shape, b, constraints=cons),
+            "superpixel": superpixel_pattern(rgb, b, constraints=cons),
+            "importance": importance_pattern(q, b, 2.0, 1.5, constraints=cons),
+            "oracle": importance_pattern(q, b, 2.0, 1.5, constraints=cons),
+        }
+        for kind, m in expect.items():
+            got = make_pattern(kind, shape, b, rng=5, rgb=rgb, q=q, valid=valid, smoothing=1.5, constraints=cons)
+            assert np.array_equal(got, m), kind
+    # the blur is applied: with smoothing the pattern differs from plain Gaussian sampling of q
+    assert not np.array_equal(make_pattern("importance", shape, b, q=q, smoothing=1.5), gaussian_sampling(q, b, 2.0))
+    assert np.array_equal(make_pattern("importance", shape, b, q=q), gaussian_sampling(q, b, 2.0))
 
 
 def test_fast_enough_on_a_full_frame():
@@ -260,9 +289,9 @@ def test_fast_enough_on_a_full_frame():
 
     q = np.random.default_rng(0).random((192, 320)) ** 2
     cons = SensorConstraints(max_per_row=4, column_bands=8, max_per_band=100, min_distance=3.0)
-    constrained_gaussian_sampling(q[:20, :20], 5, 2.0, cons)  # compile
+    gaussian_sampling(q[:20, :20], 5, 2.0, constraints=cons)  # compile
     t = time.perf_counter()
-    m = constrained_gaussian_sampling(q, 614, 2.0, cons)
+    m = gaussian_sampling(q, 614, 2.0, constraints=cons)
     assert time.perf_counter() - t < 1.0
     _assert_ok(m, cons, 614)
 
@@ -297,7 +326,7 @@ def test_pattern_to_pixels_is_row_major():
 
 
 def test_csv_json_round_trip(tmp_path):
-    m = constrained_random((48, 64), 77, 5, SensorConstraints(max_per_row=3))
+    m = random_pattern((48, 64), 77, 5, constraints=SensorConstraints(max_per_row=3))
     intr = (585.0, 585.0, 32.0, 24.0)
     for name, fn in [("a.csv", lambda p: write_pattern_csv(p, m)), ("b.csv", lambda p: write_pattern_csv(p, m, intr)),
                      ("c.json", lambda p: write_pattern_json(p, m)),

@@ -40,13 +40,27 @@ def save_u16(path: Path, codes: np.ndarray) -> None:
     Image.fromarray(np.asarray(codes, dtype=np.uint16)).save(path)
 
 
-def save_png16_multi(path: Path, arr: np.ndarray) -> None:
-    """A 16-bit RGB/RGBA PNG (Pillow cannot write these), every row with filter 0."""
+def save_png16_multi(path: Path, arr: np.ndarray, paeth: bool = False) -> None:
+    """A 16-bit grey+alpha/RGB/RGBA PNG (Pillow cannot write these), rows with filter 0, or
+    alternately Paeth (4) and Average (3) filtered as libpng's adaptive filtering does."""
     path.parent.mkdir(parents=True, exist_ok=True)
     h, w, c = arr.shape
-    colour = {3: 2, 4: 6}[c]
+    colour = {2: 4, 3: 2, 4: 6}[c]
     raw = np.frombuffer(np.ascontiguousarray(arr.astype(">u2")).tobytes(), np.uint8).reshape(h, w * c * 2)
-    rows = b"".join(b"\x00" + raw[y].tobytes() for y in range(h))
+    if paeth:
+        bpp, r = 2 * c, raw.astype(np.int32)
+        a = np.zeros_like(r)
+        a[:, bpp:] = r[:, :-bpp]
+        b = np.zeros_like(r)
+        b[1:] = r[:-1]
+        cc = np.zeros_like(r)
+        cc[1:, bpp:] = r[:-1, :-bpp]
+        pa, pb, pc = abs(b - cc), abs(a - cc), abs(a + b - 2 * cc)
+        pred = np.where((pa <= pb) & (pa <= pc), a, np.where(pb <= pc, b, cc))
+        filt = [(b"\x04", (r - pred) % 256), (b"\x03", (r - (a + b) // 2) % 256)]
+        rows = b"".join(filt[y % 2][0] + filt[y % 2][1][y].astype(np.uint8).tobytes() for y in range(h))
+    else:
+        rows = b"".join(b"\x00" + raw[y].tobytes() for y in range(h))
 
     def chunk(t: bytes, d: bytes) -> bytes:
         return struct.pack(">I", len(d)) + t + d + struct.pack(">I", zlib.crc32(t + d) & 0xFFFFFFFF)
@@ -72,7 +86,7 @@ def truncate(path: Path) -> None:
 
 
 def test_registry_and_unknown_format(tmp_path):
-    assert set(FORMATS) == {"reference", "synthia", "kitti", "vkitti2", "nyuv2", "tum", "7scenes"}
+    assert set(FORMATS) == {"reference", "synthia", "kitti", "vkitti2", "nyuv2", "tum", "7scenes", "folder"}
     with pytest.raises(ConfigError, match="known formats: reference, synthia"):
         open_dataset("scannet", tmp_path)
     with pytest.raises(DataError, match="not found"):
@@ -92,8 +106,35 @@ def test_png_decoder_matches_pillow_on_filtered_png(tmp_path):
     save_png16_multi(tmp_path / "y.png", b)
     assert np.array_equal(read_png_array(tmp_path / "y.png"), b)
     truncate(tmp_path / "y.png")
-    with pytest.raises(DataError, match="y.png"):
+    with pytest.raises(DataError, match=r"y\.png: truncated PNG"):
         read_png_array(tmp_path / "y.png")
+
+
+@pytest.mark.parametrize("channels", [2, 3, 4])
+@pytest.mark.parametrize("paeth", [False, True])
+def test_png16_decoder_keeps_channels_and_order(tmp_path, channels, paeth):
+    """16-bit grey+alpha, RGB and RGBA come back at 16 bits, in the file's channel order."""
+    a = np.random.default_rng(channels).integers(0, 65536, (9, 11, channels)).astype(np.uint16)
+    a[:, :5] = (np.arange(5, dtype=np.uint16) * 1000)[None, :, None]  # smooth part: filters matter
+    save_png16_multi(tmp_path / "m.png", a, paeth=paeth)
+    got = read_png_array(tmp_path / "m.png")
+    assert got.dtype == np.uint16 and np.array_equal(got, a)
+    assert np.array_equal(read_png_array(tmp_path / "m.png", force=True), a)
+
+
+def test_png_decoder_errors_name_the_file(tmp_path):
+    with pytest.raises(DataError, match=r"nope\.png: depth file not found"):
+        read_png_array(tmp_path / "nope.png")
+    (tmp_path / "head.png").write_bytes(b"\x89PNG\r\n\x1a\n\x00\x00")
+    with pytest.raises(DataError, match=r"head\.png: unreadable or truncated PNG"):
+        read_png_array(tmp_path / "head.png")
+    b = np.random.default_rng(1).integers(0, 65536, (5, 7, 3)).astype(np.uint16)
+    save_png16_multi(tmp_path / "c.png", b)
+    data = bytearray((tmp_path / "c.png").read_bytes())
+    data[60:70] = b"\xff" * 10  # corrupt the compressed pixel data, keep the IEND chunk
+    (tmp_path / "c.png").write_bytes(bytes(data))
+    with pytest.raises(DataError, match=r"c\.png: (unreadable or corrupt|truncated) PNG"):
+        read_png_array(tmp_path / "c.png")
 
 
 # ----------------------------------------------------------------------------- 7-Scenes

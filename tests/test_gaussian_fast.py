@@ -2,8 +2,9 @@
 
 ``gaussian_sampling`` (compiled greedy loop with tile/band max tracking) is compared with
 ``gaussian_sampling_reference`` (numpy argmax per pick, paper Step 4, Eqs. 6-7) on the pick
-order itself, not only on the masks: random maps, heavy ties, zero regions, NaN, tiny frames,
-exhausted maps, border and allowed masks.
+order itself, not only on the masks: random maps, heavy ties, zero regions, tiny frames,
+exhausted maps, border and allowed masks, sensor constraints, and windows far wider than the
+frame (the window cut at the frame, checked against a plain loop with the full window).
 """
 
 from __future__ import annotations
@@ -12,16 +13,21 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
+from qguide.errors import DataError
+from qguide.patterns.constraints import SensorConstraints, check_pattern
 from qguide.patterns.gaussian import (
+    attenuation_kernel,
     gaussian_sampling,
     gaussian_sampling_batch,
     gaussian_sampling_reference,
 )
 
 
-def assert_same(q, budget, sigma, grid_fraction=0.05, border=0, allowed=None):
-    m_fast, o_fast = gaussian_sampling(q, budget, sigma, grid_fraction, border, allowed, return_order=True)
-    m_ref, o_ref = gaussian_sampling_reference(q, budget, sigma, grid_fraction, border, allowed, return_order=True)
+def assert_same(q, budget, sigma, grid_fraction=0.05, border=0, allowed=None, constraints=None):
+    m_fast, o_fast = gaussian_sampling(q, budget, sigma, grid_fraction, border, allowed, constraints,
+                                       return_order=True)
+    m_ref, o_ref = gaussian_sampling_reference(q, budget, sigma, grid_fraction, border, allowed, constraints,
+                                               return_order=True)
     assert o_fast.dtype == np.int64
     np.testing.assert_array_equal(o_fast, o_ref)
     np.testing.assert_array_equal(m_fast, m_ref)
@@ -30,6 +36,9 @@ def assert_same(q, budget, sigma, grid_fraction=0.05, border=0, allowed=None):
     assert o_fast.size == budget
     assert np.unique(o_fast).size == budget
     assert m_fast.ravel()[o_fast].all()
+    if allowed is not None:
+        assert not (m_fast & ~allowed).any()
+    assert check_pattern(m_fast, constraints) == []
     return o_fast
 
 
@@ -43,9 +52,7 @@ def _maps(rng, h, w):
     q[: h // 2, : w // 3] = 0.0  # zero region
     yield q
     q = rng.random((h, w))
-    q[rng.random((h, w)) < 0.1] = np.nan
-    q[rng.random((h, w)) < 0.02] = np.inf
-    q[rng.random((h, w)) < 0.05] = -1.0
+    q[rng.random((h, w)) < 0.1] = -0.0  # negative zero is a valid 0
     yield q
     yield np.round(rng.random((h, w)) * 2.0) / 2.0  # three levels
     yield rng.random((h, w)).astype(np.float32)
@@ -61,6 +68,21 @@ def test_random_maps_match_reference(sigma, grid_fraction):
         for q in _maps(rng, h, w):
             for budget in (1, 7, n // 20, n // 4, n // 2):
                 assert_same(q, max(1, budget), sigma, grid_fraction)
+
+
+def test_nan_inf_and_negative_maps_are_refused_by_both():
+    rng = np.random.default_rng(4)
+    for bad in (np.nan, np.inf, -np.inf, -1.0, -1e-30):
+        for dtype in (np.float64, np.float32):
+            q = rng.random((20, 37)).astype(dtype)
+            q[3, 5] = bad
+            for fn in (gaussian_sampling, gaussian_sampling_reference):
+                with pytest.raises(DataError, match="finite and >= 0: 1 value"):
+                    fn(q, 10, 2.0)
+    with pytest.raises(DataError, match="400 value"):
+        gaussian_sampling(np.full((20, 20), np.nan), 5, 1.0)  # used to give a pattern along row 0
+    with pytest.raises(DataError):
+        gaussian_sampling(-np.ones((4, 4), dtype=np.int64), 5, 1.0)
 
 
 @pytest.mark.parametrize("shape", [(1, 1), (1, 9), (9, 1), (3, 3), (2, 17), (17, 2), (5, 5)])
@@ -189,3 +211,109 @@ def test_workspace_reuse_between_sizes():
     gaussian_sampling(np.full((70, 133), 9.0), 700, 3.0)
     np.testing.assert_array_equal(gaussian_sampling(big, 700, 2.0, return_order=True)[1], first)
     assert_same(small, 40, 1.0)
+
+
+def _naive_full_window(q, budget, sigma, grid_fraction=0.0):
+    """Eqs. 6-7 with the *uncut* window (side 2 round(2.5 sigma) + 1), no grid, no fill."""
+    work = np.asarray(q, dtype=np.float64).copy()
+    h, w = work.shape
+    r = int(round(2.5 * sigma))
+    d = np.arange(-r, r + 1, dtype=np.float64)
+    kern = 1.0 - np.exp(-(d[:, None] ** 2 + d[None, :] ** 2) / (2.0 * sigma * sigma))
+    order = []
+    while len(order) < budget:
+        idx = int(np.argmax(work))
+        if work.flat[idx] <= 0:
+            break
+        y, x = divmod(idx, w)
+        y0, y1, x0, x1 = max(0, y - r), min(h, y + r + 1), max(0, x - r), min(w, x + r + 1)
+        work[y0:y1, x0:x1] *= kern[y0 - y + r : y1 - y + r, x0 - x + r : x1 - x + r]
+        work[y, x] = 0.0
+        order.append(idx)
+    return np.asarray(order, dtype=np.int64)
+
+
+@pytest.mark.parametrize("shape", [(1, 30), (9, 1), (7, 11), (20, 45)])
+@pytest.mark.parametrize("sigma", [4.0, 9.7, 40.0, 1e3])
+def test_window_cut_at_the_frame_changes_no_pick(shape, sigma):
+    """A window wider than the frame is cut to the offsets the frame can reach: same picks."""
+    rng = np.random.default_rng(int(sigma) + shape[0])
+    q = rng.random(shape) + 0.5
+    budget = max(1, q.size // 3)
+    expect = _naive_full_window(q, budget, sigma)
+    o = assert_same(q, budget, sigma, 0.0)
+    np.testing.assert_array_equal(o[: expect.size], expect)
+    kern = attenuation_kernel(sigma, shape)
+    assert kern.shape == (2 * min(int(round(2.5 * sigma)), shape[0] - 1) + 1,
+                          2 * min(int(round(2.5 * sigma)), shape[1] - 1) + 1)
+    if sigma < 100:
+        full = attenuation_kernel(sigma)
+        r, ry, rx = full.shape[0] // 2, kern.shape[0] // 2, kern.shape[1] // 2
+        np.testing.assert_array_equal(kern, full[r - ry : r + ry + 1, r - rx : r + rx + 1])
+
+
+@pytest.mark.parametrize("sigma", [1e6, 1e12, 1e200, 1.7e308])
+def test_huge_sigma_is_exact_and_small(sigma):
+    rng = np.random.default_rng(1)
+    q = rng.random((30, 41))
+    o = assert_same(q, 60, sigma, 0.05)
+    assert o.size == 60
+    assert attenuation_kernel(sigma, q.shape).shape == (59, 81)
+
+
+def test_attenuation_kernel_without_a_frame_is_bounded():
+    from qguide.errors import ConfigError
+
+    assert attenuation_kernel(400.0).shape == (2001, 2001)
+    with pytest.raises(ConfigError, match="pass the frame shape"):
+        attenuation_kernel(1e4)
+
+
+_CONSTRAINTS = [
+    SensorConstraints(),
+    SensorConstraints(max_per_row=2),
+    SensorConstraints(column_bands=5, max_per_band=40),
+    SensorConstraints(min_distance=2.5),
+    SensorConstraints(max_per_row=3, column_bands=4, max_per_band=60, min_distance=1.5),
+]
+
+
+@pytest.mark.parametrize("ci", range(len(_CONSTRAINTS)))
+@pytest.mark.parametrize("sigma", [1.0, 3.0, 7.3])
+def test_constrained_kernel_matches_reference(ci, sigma):
+    """The same compiled loop with the feasibility check on: same picks as the plain loop."""
+    cons = _CONSTRAINTS[ci]
+    rng = np.random.default_rng(ci * 10 + int(sigma))
+    for h, w in [(37, 53), (40, 150), (9, 260)]:
+        roi = rng.random((h, w)) < 0.8
+        for q in (rng.random((h, w)) ** 3, rng.integers(0, 3, (h, w)).astype(float),
+                  rng.random((h, w)) * (rng.random((h, w)) < 0.05)):
+            for budget in (1, 17, 60):
+                if cons.max_per_row and budget > cons.max_per_row * h:
+                    continue
+                for alpha in (0.0, 0.05, 0.5):
+                    assert_same(q, budget, sigma, alpha, border=1, constraints=cons)
+                assert_same(q, budget, sigma, 0.05, allowed=roi, constraints=cons)
+
+
+@settings(max_examples=40, deadline=None)
+@given(h=st.integers(1, 24), w=st.integers(1, 40), k=st.integers(1, 4), d=st.sampled_from([0.0, 1.5, 2.2, 3.0]),
+       sigma=st.sampled_from([0.5, 1.0, 2.0, 3.0, 50.0]), alpha=st.sampled_from([0.0, 0.05, 0.5]),
+       frac=st.floats(0.0, 1.0), seed=st.integers(0, 2**31 - 1))
+def test_hypothesis_constrained_kernel(h, w, k, d, sigma, alpha, frac, seed):
+    from qguide.errors import ConfigError
+
+    rng = np.random.default_rng(seed)
+    q = np.floor(rng.random((h, w)) * 3) / 3
+    cons = SensorConstraints(max_per_row=k, min_distance=d)
+    budget = max(1, int(round(frac * min(h * k, h * w) / (1 + d * d))))
+    try:
+        cons.validate((h, w), budget)
+    except ConfigError:
+        return
+    try:
+        assert_same(q, budget, sigma, alpha, constraints=cons)
+    except ConfigError as e:  # a tight minimum distance may jam: both must refuse alike
+        assert "only" in str(e)
+        with pytest.raises(ConfigError):
+            gaussian_sampling_reference(q, budget, sigma, alpha, constraints=cons)

@@ -23,6 +23,8 @@ def test_metrics_on_valid_pixels_only():
 def test_unknown_metric():
     with pytest.raises(ConfigError, match="unknown metric 'bogus'"):
         get_metric("bogus")
+    with pytest.raises(ConfigError, match="did you mean 'mad'"):
+        get_metric("mda")
 
 
 def test_register_custom_metric():

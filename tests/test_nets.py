@@ -210,3 +210,20 @@ def test_network_predictor(tmp_path, monkeypatch):
     assert q.trained and np.array_equal(q.predict(rgb, sparse), out)
     with pytest.raises(QGuideError, match="unet"):
         create_predictor("fusionnet", checkpoint=ck)
+
+
+def test_meta_parameter_count_matches_the_built_network():
+    """The count create_model checks against MAX_PARAMETERS is the real one, and counting leaves
+    the global RNG where it was (the weights of a seeded build do not change)."""
+    from qguide.nets import MODELS, check_model_kwargs, count_parameters_of
+
+    for name, sizes in MODEL_PRESETS.items():
+        for size in ("tiny", "cpu"):
+            kw = check_model_kwargs(name, sizes[size])
+            torch.manual_seed(0)
+            n = count_parameters_of(name, kw)
+            a = MODELS[name](**sizes[size])
+            torch.manual_seed(0)
+            b = MODELS[name](**sizes[size])
+            assert n == count_parameters(a)
+            assert all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), b.state_dict().values()))

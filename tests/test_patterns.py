@@ -152,3 +152,75 @@ def test_resolve_budget():
 def test_make_pattern_unknown():
     with pytest.raises(ConfigError, match="unknown pattern"):
         make_pattern("spiral", (4, 4), 2)
+
+
+# ---- input checks: one clear ValueError / TypeError at the top ---------------------------------
+def test_type_errors_are_both_type_and_config_errors():
+    from qguide.patterns import PatternTypeError
+
+    for call in (lambda: grid_pattern((10, 10), "ten"), lambda: random_pattern((10, 2.5), 3, 0),
+                 lambda: gaussian_sampling(np.ones((4, 4), dtype=complex), 3, 1.0),
+                 lambda: gaussian_sampling(np.ones((4, 4), dtype=bool), 3, 1.0),
+                 lambda: gaussian_sampling(np.ones((4, 4)), 3, "2"),
+                 lambda: gaussian_sampling(np.ones((4, 4)), 3, 1.0, allowed=np.full((4, 4), "x")),
+                 lambda: gaussian_sampling(np.ones((4, 4)), 3, 1.0, constraints="rows"),
+                 lambda: superpixel_pattern(np.zeros((8, 8, 3), dtype=object), 3)):
+        with pytest.raises(PatternTypeError) as e:
+            call()
+        assert isinstance(e.value, TypeError) and isinstance(e.value, ConfigError)
+
+
+def test_maps_must_be_finite_and_non_negative():
+    from qguide.errors import DataError
+    from qguide.patterns import importance_pattern, smooth_map
+
+    for bad in (np.nan, np.inf, -1.0):
+        q = np.ones((10, 12))
+        q[2, 3] = bad
+        for call in (lambda: gaussian_sampling(q, 5, 1.0), lambda: gaussian_sampling_reference(q, 5, 1.0),
+                     lambda: importance_pattern(q, 5, 1.0, 1.0), lambda: smooth_map(q, 1.0),
+                     lambda: make_pattern("oracle", (10, 12), 5, q=q)):
+            with pytest.raises(DataError, match="finite and >= 0"):
+                call()
+    with pytest.raises(ConfigError, match="empty"):
+        gaussian_sampling(np.ones((0, 5)), 1, 1.0)
+    with pytest.raises(ConfigError, match="2-D"):
+        gaussian_sampling(np.ones(5), 1, 1.0)
+
+
+def test_allowed_masks_hold_every_sample_or_refuse():
+    rng = np.random.default_rng(0)
+    q = rng.random((20, 30))
+    allowed = np.zeros((20, 30), bool)
+    allowed[5:9, 10:14] = True  # 16 pixels
+    for fn in (gaussian_sampling, gaussian_sampling_reference):
+        m = fn(q, 16, 2.0, grid_fraction=0.5, allowed=allowed)  # grid share, greedy and fill all inside
+        assert m.sum() == 16 and not (m & ~allowed).any()
+        with pytest.raises(ConfigError, match="allowed region \\(16 pixels\\)"):
+            fn(q, 17, 2.0, allowed=allowed)
+        with pytest.raises(ConfigError, match="allowed region \\(0 pixels\\)"):
+            fn(q, 1, 2.0, allowed=np.zeros((20, 30), bool))
+        with pytest.raises(ConfigError, match="mask is"):
+            fn(q, 1, 2.0, allowed=np.ones((20, 31), bool))
+    with pytest.raises(ConfigError, match="other than 0 and 1"):
+        random_pattern((4, 4), 2, 0, region=np.full((4, 4), 0.5))
+    m = random_pattern((4, 4), 2, 0, region=np.eye(4, dtype=np.uint8) * 255)  # nonzero integers are True
+    assert not (m & ~np.eye(4, dtype=bool)).any()
+
+
+@pytest.mark.parametrize("bad", [-1, 2.0, True, "1"])
+def test_bad_border(bad):
+    with pytest.raises(ConfigError, match="border"):
+        gaussian_sampling(np.ones((10, 10)), 5, 1.0, border=bad)
+
+
+def test_smoothing_bound():
+    from qguide.patterns import importance_pattern, smooth_map
+    from qguide.patterns.importance import smoothing_limit
+
+    q = np.random.default_rng(1).random((30, 100))
+    assert smoothing_limit(q.shape) == 100 and smoothing_limit((3, 4)) == 64
+    assert smooth_map(q, 100.0).shape == q.shape
+    for bad in (100.5, 1e9, -0.5, float("nan"), float("inf")):
+        with pytest.raises(ConfigError, match="smoothing"):
+            importance_pattern(q, 10, 2.0, smoothing=bad)

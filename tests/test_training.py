@@ -1,4 +1,4 @@
-"""The shared training loop: losses, patterns, overfitting, exact resume, RGB2Q, done.json."""
+"""The shared training loop: settings, losses, patterns, overfitting, exact resume, RGB2Q, done.json, CLI."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ from safetensors.torch import load_file
 from qguide.data.frame import Frame
 from qguide.errors import ConfigError
 from qguide.nets import model_kwargs
-from qguide.training import ReconDataset, TrainConfig, train_recon, train_rgb2q
+from qguide.training import RGB2QConfig, ReconDataset, TrainConfig, train_recon, train_rgb2q
 
 torch.set_num_threads(1)
 DT = 100.0
@@ -35,6 +35,12 @@ def _cfg(**kw) -> TrainConfig:
     base = dict(epochs=2, batch_size=2, progress=False, seed=3)
     base.update(kw)
     return TrainConfig(**base)
+
+
+def _rcfg(**kw) -> RGB2QConfig:
+    base = dict(epochs=2, batch_size=2, progress=False, seed=3, device="cpu")
+    base.update(kw)
+    return RGB2QConfig(**base)
 
 
 def test_random_patterns_exact_budget_and_no_returns_beyond_dt():
@@ -115,9 +121,9 @@ def test_done_json_makes_rerun_a_noop_and_config_change_refused(tmp_path, monkey
     done = json.loads((tmp_path / "done.json").read_text())
     assert done["epochs_run"] == 1
     stamp = (tmp_path / "last.safetensors").stat().st_mtime_ns
-    import qguide.training as tr
+    import qguide.training.loop as loop
 
-    monkeypatch.setattr(tr, "save_checkpoint", lambda *a, **k: (_ for _ in ()).throw(AssertionError("trained again")))
+    monkeypatch.setattr(loop, "save_checkpoint", lambda *a, **k: (_ for _ in ()).throw(AssertionError("trained again")))
     assert train_recon("unet", kw, frames, frames, "random", 100, "mad", DT, _cfg(epochs=1), tmp_path) == best
     assert (tmp_path / "last.safetensors").stat().st_mtime_ns == stamp
     with pytest.raises(ConfigError, match="different configuration"):
@@ -146,7 +152,7 @@ def test_rgb2q_trains_and_predicts(tmp_path, adversarial):
     frames = [_frame(i) for i in range(3)]
     qm = {f.name: _qmap(f) for f in frames}
     best = train_rgb2q("pix2pixhd", model_kwargs("pix2pixhd", "tiny"), frames[:2], frames[2:], qm.__getitem__,
-                       _cfg(epochs=2), tmp_path, adversarial=adversarial, depth_threshold=DT)
+                       _rcfg(adversarial=adversarial), tmp_path, depth_threshold=DT)
     meta = json.loads((tmp_path / "best.safetensors.json").read_text())
     assert meta["extra"]["q_power"] == 0.25 and meta["extra"]["q_scale"] > 0
     assert len((tmp_path / "log.csv").read_text().splitlines()) == 3
@@ -160,7 +166,7 @@ def test_rgb2q_trains_and_predicts(tmp_path, adversarial):
     # rerun after done.json: no-op
     t = time.time()
     assert train_rgb2q("pix2pixhd", model_kwargs("pix2pixhd", "tiny"), frames[:2], frames[2:], qm.__getitem__,
-                       _cfg(epochs=2), tmp_path, adversarial=adversarial, depth_threshold=DT) == best
+                       _rcfg(adversarial=adversarial), tmp_path, depth_threshold=DT) == best
     assert time.time() - t < 2
 
 
@@ -168,9 +174,9 @@ def test_rgb2q_resume_bit_identical(tmp_path):
     frames = [_frame(i) for i in range(3)]
     qm = {f.name: _qmap(f) for f in frames}
     args = ("pix2pixhd", model_kwargs("pix2pixhd", "tiny"), frames[:2], frames[2:], qm.__getitem__)
-    train_rgb2q(*args, _cfg(epochs=2), tmp_path / "a", depth_threshold=DT)
-    train_rgb2q(*args, _cfg(epochs=1), tmp_path / "b", depth_threshold=DT)
-    train_rgb2q(*args, _cfg(epochs=2), tmp_path / "b", depth_threshold=DT)
+    train_rgb2q(*args, _rcfg(epochs=2), tmp_path / "a", depth_threshold=DT)
+    train_rgb2q(*args, _rcfg(epochs=1), tmp_path / "b", depth_threshold=DT)
+    train_rgb2q(*args, _rcfg(epochs=2), tmp_path / "b", depth_threshold=DT)
     wa, wb = _weights(tmp_path / "a" / "last.safetensors"), _weights(tmp_path / "b" / "last.safetensors")
     assert all(torch.equal(wa[k], wb[k]) for k in wa)
     ta, tb = _weights(tmp_path / "a" / "last.train.safetensors"), _weights(tmp_path / "b" / "last.train.safetensors")
@@ -208,3 +214,167 @@ def test_cli_train_and_predict_q(tmp_path):
     assert a.func(a) == 0
     qh = FrameStore(tmp_path / "qhat", "qhat").load("test", "f3")
     assert qh.shape == (32, 48) and (qh >= 0).all()
+
+
+# ------------------------------------------------------------------ settings
+def _numeric(cls, name) -> bool:
+    import typing
+
+    from qguide._settings import field_types
+
+    tp = field_types(cls)[name]
+    types = set(typing.get_args(tp)) or {tp}
+    return bool(types & {int, float}) and bool not in types
+
+
+def test_every_setting_is_declared_with_a_meaning_and_a_range():
+    import dataclasses
+
+    from qguide.training.settings import RGB2QSettings, ReconSettings, RunSettings, TrainSettings
+
+    for cls in (TrainSettings, ReconSettings, RGB2QSettings, RunSettings, TrainConfig, RGB2QConfig):
+        for f in dataclasses.fields(cls):
+            m = f.metadata
+            assert m.get("doc"), f"{cls.__name__}.{f.name} has no meaning"
+            if _numeric(cls, f.name):
+                assert m.get("ge") is not None or m.get("gt") is not None, f"{cls.__name__}.{f.name}: no lower bound"
+                if f.name != "seed":
+                    assert m.get("le") is not None or m.get("lt") is not None, f"{cls.__name__}.{f.name}: no upper bound"
+
+
+@pytest.mark.parametrize("cls, field, value", [
+    (TrainConfig, "epochs", 0), (TrainConfig, "batch_size", 0), (TrainConfig, "batch_size", 5000),
+    (TrainConfig, "lr", 0.0), (TrainConfig, "lr_factor", 1.0), (TrainConfig, "patience", 0),
+    (TrainConfig, "num_workers", -1), (TrainConfig, "aux_weight", -0.1), (TrainConfig, "seed", -1),
+    (TrainConfig, "epochs", "3"), (TrainConfig, "amp", 1), (RGB2QConfig, "power", 0.0),
+    (RGB2QConfig, "l1_weight", -1.0), (RGB2QConfig, "discriminator_layers", 0), (RGB2QConfig, "epochs", 2.5),
+])
+def test_settings_out_of_range_raise_one_line_naming_the_field(cls, field, value):
+    with pytest.raises(ConfigError, match=f"^{field} must be"):
+        cls(**{field: value})
+
+
+def test_settings_and_registry_import_without_torch():
+    import subprocess
+    import sys
+
+    code = ("import sys, qguide.training, qguide.training.settings, qguide.rgb2q; "
+            "qguide.rgb2q.available_translators(); assert 'torch' not in sys.modules, 'torch imported'")
+    subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_rgb2q_options_from_config_defaults_and_keywords(tmp_path):
+    from qguide.training import rgb2q_options
+
+    assert rgb2q_options(_cfg())["power"] == 0.25 and rgb2q_options(_cfg())["adversarial"] is True
+    assert rgb2q_options(_rcfg(power=0.5))["power"] == 0.5
+    o = rgb2q_options(_rcfg(power=0.5, adversarial=False), power=0.3, vgg_weights=tmp_path / "vgg.pth")
+    assert o["power"] == 0.3 and o["adversarial"] is False and o["vgg_weights"] == str(tmp_path / "vgg.pth")
+    with pytest.raises(ConfigError, match="power must be > 0"):
+        rgb2q_options(_cfg(), power=0)
+    with pytest.raises(ConfigError, match="unknown RGB2Q option"):
+        rgb2q_options(_cfg(), powr=0.3)
+
+
+def test_every_rgb2q_option_reaches_the_fingerprint():
+    from qguide.training.tasks import RGB2Q_OPTIONS, rgb2q_objective, rgb2q_options
+
+    changed = {"power": 0.5, "adversarial": False, "l1_weight": 0.5, "fm_weight": 5.0, "vgg_weight": 5.0,
+               "vgg_weights": "vgg19.pth", "discriminator_width": 8, "discriminator_layers": 2,
+               "discriminator_scales": 1}
+    assert set(changed) == set(RGB2Q_OPTIONS), "a new RGB2Q option: add it to rgb2q_objective and here"
+    base = rgb2q_options(_rcfg())
+    ref = rgb2q_objective(base, True, {"ngf": 4})
+    assert ref["discriminator"] == {"input_nc": 4, "ndf": 4, "n_layers": 3, "num_D": 2} and ref["l1_weight"] == 0.0
+    for k, v in changed.items():
+        assert rgb2q_objective({**base, k: v}, True, {"ngf": 4}) != ref, k
+    plain = rgb2q_objective(base, False, {})  # a translator without a discriminator
+    assert not plain["adversarial"] and plain["discriminator"] is None and plain["l1_weight"] == 1.0
+
+
+def test_rgb2q_config_and_legacy_keywords_are_one_run(tmp_path):
+    frames = [_frame(i) for i in range(3)]
+    qm = {f.name: _qmap(f) for f in frames}
+    args = ("pix2pixhd", model_kwargs("pix2pixhd", "tiny"), frames[:2], frames[2:], qm.__getitem__)
+    legacy = _cfg(epochs=1, lr=2e-4, device="cpu")
+    train_rgb2q(*args, legacy, tmp_path / "a", power=0.5, fm_weight=5.0, depth_threshold=DT)
+    new = _rcfg(epochs=1, power=0.5, fm_weight=5.0)
+    best = train_rgb2q(*args, new, tmp_path / "b", depth_threshold=DT)
+    wa, wb = _weights(tmp_path / "a" / "last.safetensors"), _weights(tmp_path / "b" / "last.safetensors")
+    assert wa.keys() == wb.keys() and all(torch.equal(wa[k], wb[k]) for k in wa)
+    da, db = (json.loads((tmp_path / d / "done.json").read_text()) for d in "ab")
+    assert da["fingerprint"] == db["fingerprint"]
+    stamp = (tmp_path / "b" / "last.safetensors").stat().st_mtime_ns
+    assert train_rgb2q(*args, legacy, tmp_path / "b", power=0.5, fm_weight=5.0, depth_threshold=DT) == best
+    assert (tmp_path / "b" / "last.safetensors").stat().st_mtime_ns == stamp  # the same run: nothing retrained
+    with pytest.raises(ConfigError, match="different configuration"):  # a keyword overrides the config
+        train_rgb2q(*args, new, tmp_path / "b", fm_weight=2.0, depth_threshold=DT)
+
+
+def test_train_functions_check_their_config(tmp_path):
+    frames = [_frame(0)]
+    with pytest.raises(ConfigError, match="cfg must be a TrainConfig"):
+        train_recon("unet", model_kwargs("unet", "tiny"), frames, frames, "random", 10, "rmse", DT, _rcfg(), tmp_path)
+    from qguide.training.settings import RGB2QSettings
+
+    with pytest.raises(ConfigError, match="seed, device and progress"):
+        train_rgb2q("pix2pixhd", model_kwargs("pix2pixhd", "tiny"), frames, frames, lambda n: _qmap(frames[0]),
+                    RGB2QSettings(), tmp_path)
+
+
+# ------------------------------------------------------------------ command line
+def _parser():
+    import argparse
+
+    from qguide.cli_train import register
+
+    parser = argparse.ArgumentParser()
+    register(parser.add_subparsers(dest="cmd"))
+    return parser
+
+
+def test_cli_flags_take_their_defaults_from_the_settings(capsys):
+    from qguide.cli_train import settings_from_args
+
+    p = _parser()
+    a = p.parse_args(["train", "recon", "--data", "d", "--out", "o"])
+    assert settings_from_args(TrainConfig, a) == TrainConfig()
+    a = p.parse_args(["train", "rgb2q", "--data", "d", "--out", "o", "--qmaps", "q"])
+    assert settings_from_args(RGB2QConfig, a) == RGB2QConfig()
+    with pytest.raises(SystemExit):
+        p.parse_args(["train", "rgb2q", "--help"])
+    out = " ".join(capsys.readouterr().out.split())
+    assert f"(default: {RGB2QConfig().epochs})" in out and "--discriminator-layers" in out and "--no-flip" in out
+
+
+def test_cli_flags_reach_every_setting():
+    from qguide.cli_train import settings_from_args
+
+    a = _parser().parse_args(["train", "rgb2q", "--data", "d", "--out", "o", "--qmaps", "q", "--no-flip", "--lr", "none",
+                              "--epochs", "3", "--quiet", "--discriminator-layers", "2", "--l1-weight", "0.5",
+                              "--no-adversarial", "--amp", "--seed", "7"])
+    c = settings_from_args(RGB2QConfig, a)
+    assert (c.flip, c.lr, c.epochs, c.progress, c.discriminator_layers, c.l1_weight, c.adversarial, c.amp, c.seed) == \
+        (False, None, 3, False, 2, 0.5, False, True, 7)
+    a = _parser().parse_args(["train", "recon", "--data", "d", "--out", "o", "--epochs", "0"])
+    with pytest.raises(ConfigError, match="epochs must be >= 1"):
+        settings_from_args(TrainConfig, a)
+
+
+def test_run_config_of_a_configuration_section():
+    import dataclasses
+
+    from qguide._settings import setting
+    from qguide.training import run_config
+    from qguide.training.settings import RGB2QSettings, ReconSettings
+
+    @dataclasses.dataclass
+    class Predictor(ReconSettings):  # what a configuration section adds: fields outside training
+        name: str = setting("unet", "the network")
+
+    c = run_config(Predictor(epochs=3, aux_weight=0.2), seed=5, device="cpu", progress=False)
+    assert c == TrainConfig(epochs=3, aux_weight=0.2, seed=5, device="cpu", progress=False)
+    r = run_config(RGB2QSettings(power=0.5), seed=2)
+    assert r == RGB2QConfig(power=0.5, seed=2)
+    with pytest.raises(ConfigError, match="expected ReconSettings or RGB2QSettings"):
+        run_config(object())

@@ -7,6 +7,7 @@ interrupted stage never leaves a half-written artifact under its final name.
 from __future__ import annotations
 
 import contextlib
+import errno
 import io
 import json
 import os
@@ -48,33 +49,61 @@ def _fault_point(path: Path, phase: str) -> None:
             os.kill(os.getpid(), signal.SIGKILL)
 
 
+def _write_error(path: Path, exc: OSError) -> QGuideError:
+    """One line naming ``path`` for an OS error met while writing it."""
+    for parent in path.parents:  # a file where a folder is needed: say which
+        if parent.exists() or parent.is_symlink():
+            if not parent.is_dir():
+                return QGuideError(f"{path}: cannot write: {parent} is a file, not a folder")
+            break
+    reason = exc.strerror or str(exc) or type(exc).__name__
+    if exc.errno == errno.EROFS:
+        reason = "read-only file system"
+    return QGuideError(f"{path}: cannot write ({reason})")
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; rename it onto ``path`` if the block succeeds.
 
-    On any exception (including a full disk) the temporary file is removed and nothing is left
-    under ``path``'s name.
+    The parent folders are created as needed. On any exception the temporary file is removed
+    and nothing is left under ``path``'s name (an existing file there is kept as it was).
+
+    Raises
+    ------
+    QGuideError
+        Any OS error on the way (a parent that cannot be created or is a file, permission
+        denied, a read-only file system, no space left: ``ENOSPC``), as one line naming
+        ``path``; the original error is chained as ``__cause__``.
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    tmp_path = Path(tmp)
-    os.chmod(tmp_path, 0o666 & ~_UMASK)  # mkstemp makes 0600; artifacts get the usual permissions
+    tmp_path: Path | None = None
     try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+        os.close(fd)
+        tmp_path = Path(tmp)
+        os.chmod(tmp_path, 0o666 & ~_UMASK)  # mkstemp makes 0600; artifacts get the usual permissions
         yield tmp_path
         with open(tmp_path, "rb+") as fh:
             fh.flush()
             os.fsync(fh.fileno())
         _fault_point(path, "before")
         os.replace(tmp_path, path)
+        tmp_path = None
         _fault_point(path, "after")
     except OSError as exc:
-        tmp_path.unlink(missing_ok=True)
-        raise QGuideError(f"{path}: cannot write ({exc.strerror or exc})") from exc
+        _discard(tmp_path)
+        raise _write_error(path, exc) from exc
     except BaseException:
-        tmp_path.unlink(missing_ok=True)
+        _discard(tmp_path)
         raise
+
+
+def _discard(tmp_path: Path | None) -> None:
+    if tmp_path is not None:
+        with contextlib.suppress(OSError):
+            tmp_path.unlink(missing_ok=True)
 
 
 def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> None:

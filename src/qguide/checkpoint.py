@@ -145,6 +145,10 @@ def save_checkpoint(path: str | os.PathLike, model: nn.Module, model_name: str, 
     (:func:`train_state_path`) is written first, then the weights, then the sidecar.
     """
     path = Path(path)
+    if not isinstance(model_name, str) or not model_name:
+        raise QGuideError(f"{path}: model_name must be a non-empty string, got {model_name!r}")
+    if not isinstance(model_kwargs, dict):
+        raise QGuideError(f"{path}: model_kwargs must be a dict, got {type(model_kwargs).__name__}")
     try:
         json.dumps(model_kwargs)
     except TypeError as exc:
@@ -168,7 +172,12 @@ def save_checkpoint(path: str | os.PathLike, model: nn.Module, model_name: str, 
 
 
 def read_checkpoint_meta(path: str | os.PathLike) -> dict:
-    """The sidecar of ``path`` (model name, kwargs, version, extra); QGuideError if missing or bad."""
+    """The sidecar of ``path`` (model name, kwargs, version, extra); QGuideError if missing or bad.
+
+    The sidecar's fields are type-checked here (``model_name`` a string, ``model_kwargs`` and
+    ``extra`` mappings); the model arguments' values are checked against the model's declared
+    ranges by :func:`load_checkpoint` (:func:`qguide.nets.check_model_kwargs`).
+    """
     path = Path(path)
     side = sidecar_path(path)
     if not side.is_file():
@@ -178,31 +187,49 @@ def read_checkpoint_meta(path: str | os.PathLike) -> dict:
     meta = read_json(side)
     if not isinstance(meta, dict) or meta.get("format") != FORMAT or "model_name" not in meta:
         raise QGuideError(f"{side}: not a qguide checkpoint sidecar")
+    if not isinstance(meta["model_name"], str):
+        raise QGuideError(f"{side}: model_name must be a string, got {type(meta['model_name']).__name__}")
     meta.setdefault("model_kwargs", {})
     meta.setdefault("extra", {})
+    for key in ("model_kwargs", "extra"):
+        if not isinstance(meta[key], dict):
+            raise QGuideError(f"{side}: {key} must be a JSON object, got {_json_type(meta[key])}")
     return meta
+
+
+def _json_type(v: Any) -> str:
+    return {type(None): "null", list: "a list", str: "a string", bool: "a boolean",
+            int: "a number", float: "a number"}.get(type(v), type(v).__name__)
 
 
 def load_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu") -> tuple[nn.Module, dict]:
     """Rebuild the model stored at ``path`` and load its weights; returns ``(model in eval mode, meta)``.
 
+    Nothing is built before the sidecar has been checked: the model name must be registered and
+    every model argument must have its declared type and range (:data:`qguide.nets.MODEL_PARAMS`)
+    with a network of at most :data:`qguide.nets.MAX_PARAMETERS` weights. The weights are read
+    with safetensors (no pickle, no code executed).
+
     Raises
     ------
     QGuideError
-        The file or its sidecar is missing or corrupt, or the weights belong to another
-        architecture (missing / unexpected keys, shape mismatch).
+        The file or its sidecar is missing or corrupt, the sidecar names an unknown model or
+        holds model arguments of the wrong type or out of range (one line naming the sidecar),
+        or the weights belong to another architecture (missing / unexpected keys, shape
+        mismatch).
     """
     from qguide.nets import MODELS, create_model
 
     path = Path(path)
     meta = read_checkpoint_meta(path)
+    side = sidecar_path(path)
     name = meta["model_name"]
     if name not in MODELS:
         raise QGuideError(f"{path}: unknown model {name!r} in the checkpoint sidecar")
-    try:
+    try:  # create_model checks every argument (and counts the weights on "meta") before building
         model = create_model(name, size=None, **meta["model_kwargs"])
     except QGuideError as exc:
-        raise QGuideError(f"{path}: cannot rebuild model {name!r} ({exc})") from None
+        raise QGuideError(f"{side}: cannot rebuild model {name!r} ({exc})") from None
     weights = _read_safetensors(path)
     try:
         model.load_state_dict(weights, strict=True)

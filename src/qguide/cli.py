@@ -39,16 +39,15 @@ def cmd_synth(args) -> int:
 
 # ---- qmaps --------------------------------------------------------------------------------
 def cmd_qmaps(args) -> int:
-    from qguide._io import write_json_atomic
+    """Q maps of a dataset folder, resumable: ``OUT/stage.json`` records the parameters (the same
+    manifest as a pipeline stage), and maps already written under them are kept."""
     from qguide.data import SPLITS, load_reference_split
     from qguide.metrics import get_metric
-    from qguide.parallel import map_frames
     from qguide.patterns import resolve_budget
-    from qguide.pipeline import _qmap_job
-    from qguide.predictors import create_predictor
-    from qguide.qmaps import choose_batch_size, compute_qmap_device
-    from qguide.seeding import derive_seed
-    from qguide.store import FrameStore
+    from qguide.pipeline.qmaps import QMapParams, write_qmaps
+    from qguide.predictors import create_predictor, is_learned
+    from qguide.qmaps import choose_batch_size
+    from qguide.store import FrameStore, StageManifest, fingerprint
 
     get_metric(args.metric)
     splits = SPLITS if args.split == "all" else [args.split]
@@ -57,45 +56,51 @@ def cmd_qmaps(args) -> int:
     budget = resolve_budget(args.budget, shape)
     if args.batch != "auto" and (not args.batch.isdigit() or int(args.batch) < 1):
         raise ConfigError(f"--batch: must be a count >= 1 or 'auto', got {args.batch!r}")
+    if is_learned(args.predictor) and not args.checkpoint:
+        raise ConfigError(f"--predictor {args.predictor}: a learned predictor needs --checkpoint")
     opts = {"checkpoint": args.checkpoint, "device": args.device} if args.checkpoint else {}
     pred = create_predictor(args.predictor, **opts)  # validates the name before any work
-    params = {"predictor": args.predictor, "checkpoint": args.checkpoint, "budget": budget,
-              "budget_arg": args.budget, "J": args.iterations, "metric": args.metric,
-              "depth_threshold": args.depth_threshold, "seed": args.seed, "region": args.region,
-              "data": str(Path(args.data).resolve()), "frame_shape": list(shape)}
-    if args.checkpoint:  # learned P: Algorithm 1 on the predictor's device (its own random stream)
-        params["engine"] = "device"
+    params = QMapParams(budget, args.iterations, args.metric, args.depth_threshold, args.region, args.seed)
+    record = {"predictor": args.predictor, "checkpoint": args.checkpoint, "budget_arg": args.budget,
+              **params.__dict__, "data": str(Path(args.data).resolve()), "frame_shape": list(shape),
+              "engine": "device" if args.checkpoint else "host"}
     out = Path(args.out)
-    cfg_path = out / "qmaps.json"
-    if cfg_path.is_file():
-        from qguide._io import read_json
-
-        old = read_json(cfg_path)
-        if old != params:
-            raise ConfigError(f"{cfg_path}: Q maps there were made with other parameters; use another --out")
-    write_json_atomic(cfg_path, params)
+    if (out / "qmaps.json").is_file() and not (out / "stage.json").is_file():
+        raise ConfigError(f"{out}: holds Q maps of an older qguide (qmaps.json) whose parameters cannot be "
+                          "checked; use another --out")
+    man = StageManifest(out)
+    fp = fingerprint(record)
+    old = man.read()
+    if old and old.get("fingerprint") != fp:
+        raise ConfigError(f"{man.path}: Q maps there were made with other parameters; use another --out")
+    if man.is_done(fp):
+        print(f"{out}: Q maps up to date")
+        return 0
+    fresh = not out.exists()
+    man.start(fp, record)
     store = FrameStore(out, "q")
     t = time.time()
-    if args.checkpoint:
-        todo = [(s, i, name) for s, ds in dsets.items() for i, name in enumerate(ds.names) if not store.has(s, name)]
-        if todo:
-            bs = choose_batch_size(pred, shape, budget, args.iterations) if args.batch == "auto" else int(args.batch)
-            pred.batch_size = bs
-            if not args.quiet:
-                print(f"{pred.device}: {bs} patterns per forward pass")
-        for s, i, name in todo:
-            f = dsets[s][i]
-            q = compute_qmap_device(pred, f.rgb, f.depth, budget, args.iterations, args.metric, args.depth_threshold,
-                                    seed=derive_seed(args.seed, "qmap", name), batch_size=pred.batch_size,
-                                    region=args.region)
-            store.save(s, name, q)
-    else:
-        jobs = [(str(args.data), s, i, args.depth_scale, args.predictor, budget, args.iterations, args.metric,
-                 args.depth_threshold, args.region, args.seed, str(out))
-                for s, ds in dsets.items() for i, name in enumerate(ds.names) if not store.has(s, name)]
-        map_frames(_qmap_job, jobs, workers=args.workers, desc="Q maps", progress=not args.quiet)
-    n = sum(len(d) for d in dsets.values())
-    print(f"Q maps of {n} frames (B={budget}, J={args.iterations}, {args.metric}) in {out} [{time.time() - t:.1f} s]")
+    frames = [(s, n) for s, ds in dsets.items() for n in ds.names]
+    network = None
+    try:
+        if args.checkpoint:  # learned P: Algorithm 1 on the predictor's device (its own random stream)
+            network = pred
+            if any(not store.has(s, n) for s, n in frames):
+                pred.batch_size = (choose_batch_size(pred, shape, budget, args.iterations) if args.batch == "auto"
+                                   else int(args.batch))
+                if not args.quiet:
+                    print(f"{pred.device}: {pred.batch_size} patterns per forward pass")
+        n = write_qmaps(frames, args.data, dsets, store, params, args.predictor, network, workers=args.workers,
+                        progress=not args.quiet)
+    except BaseException:
+        if fresh and not any(p.is_file() and p.name != "stage.json" for p in out.rglob("*")):
+            import shutil
+
+            shutil.rmtree(out, ignore_errors=True)  # nothing was computed: leave nothing behind
+        raise
+    man.finish(fp, record, {"computed": n}, time.time() - t)
+    print(f"Q maps of {len(frames)} frames (B={budget}, J={args.iterations}, {args.metric}) in {out} "
+          f"[{time.time() - t:.1f} s]")
     return 0
 
 
@@ -115,7 +120,7 @@ def cmd_toy1d(args) -> int:
 
 # ---- run / status / evaluate / demo ----------------------------------------------------------
 def _rundir_for(cfg, out) -> Path:
-    return Path(out) if out else Path("runs") / cfg["run.name"]
+    return Path(out) if out else Path("runs") / cfg.run.name
 
 
 def _print_table(rundir: Path) -> None:
@@ -140,7 +145,7 @@ def cmd_run(args) -> int:
 
     if not qdist.get_context().is_main:  # under torchrun: rank 0 prints
         return 0
-    if (rundir / "evaluate" / "table1.json").is_file() and not args.stage:
+    if (rundir / "evaluate" / "table1.json").is_file() and (not args.stage or "evaluate" in args.stage):
         _print_table(rundir)
     print(f"run folder: {rundir}  ({time.time() - t:.0f} s)")
     if (rundir / "report.html").is_file():
@@ -148,7 +153,7 @@ def cmd_run(args) -> int:
     return 0
 
 
-def _stored_config(rundir: Path) -> dict:
+def _stored_config(rundir: Path):
     from qguide.config import load_config
 
     p = Path(rundir) / "config.toml"
@@ -191,6 +196,33 @@ def cmd_demo(args) -> int:
     return 0
 
 
+def cmd_config(args) -> int:
+    """List every configuration key with its type, range, default and meaning (or write TOML)."""
+    from qguide.config import defaults, describe_config, load_config, to_toml
+
+    cfg = load_config(args.preset, args.set) if args.preset else (load_config(overrides=args.set) if args.set
+                                                                   else defaults())
+    if args.toml:
+        print(to_toml(cfg, comments=True), end="")
+        return 0
+    rows = describe_config(cfg)
+    print("key" + " " * 31 + "type" + " " * 18 + "value" + " " * 14 + "meaning")
+    for r in rows:
+        value = _fmt_value(r["value"])
+        note = f" [{r['range']}]" if r["range"] else ""
+        default = "" if r["value"] == r["default"] else f" (default {_fmt_value(r['default'])})"
+        print(f"{r['key']:<34}{r['type']:<22}{value:<19}{r['doc']}{note}{default}")
+    return 0
+
+
+def _fmt_value(v) -> str:
+    if v is None:
+        return "none"
+    if isinstance(v, str):
+        return repr(v)
+    return str(v).lower() if isinstance(v, bool) else str(v)
+
+
 def cmd_presets(args) -> int:
     from qguide.config import list_presets, preset_text
 
@@ -219,7 +251,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("qmaps", help="compute Q maps (Algorithm 1) for a dataset folder")
     s.add_argument("--data", required=True, help="dataset in the reference layout")
-    s.add_argument("--out", required=True, help="output folder: OUT/<split>/<name>.npz (array q) + qmaps.json")
+    s.add_argument("--out", required=True, help="output folder: OUT/<split>/<name>.npz (array q) + stage.json (parameters, hashes; rerun to resume)")
     s.add_argument("--predictor", default="linear", help="predictor name (linear, nearest, fusionnet, ...)")
     s.add_argument("--checkpoint", default=None, help="checkpoint of a learned predictor")
     s.add_argument("--budget", type=parse_budget, default=0.01, help="samples: a count or a fraction of the frame")
@@ -269,6 +301,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     s.add_argument("--quiet", action="store_true")
     s.set_defaults(func=cmd_demo)
+
+    s = sub.add_parser("config", help="list every configuration key: type, value, range, meaning")
+    s.add_argument("preset", nargs="?", default=None, help="a preset name or TOML file (default: the defaults)")
+    s.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a configuration key")
+    s.add_argument("--toml", action="store_true", help="print a commented TOML configuration to start from")
+    s.set_defaults(func=cmd_config)
 
     s = sub.add_parser("presets", help="list the shipped presets")
     s.set_defaults(func=cmd_presets)

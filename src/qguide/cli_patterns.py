@@ -69,8 +69,8 @@ def _read_q(path: str, shape) -> np.ndarray:
 def cmd_pattern(args: argparse.Namespace) -> int:
     """``qguide pattern``: write the pattern's pixels (and beam angles) to ``--out``."""
     from qguide.data import read_rgb
-    from qguide.patterns import resolve_budget
-    from qguide.patterns.constraints import SensorConstraints, check_pattern, constrained_pattern
+    from qguide.patterns import check_pattern, make_pattern, resolve_budget
+    from qguide.patterns.constraints import SensorConstraints
     from qguide.patterns.export import parse_intrinsics, write_pattern
 
     out = Path(args.out)
@@ -94,9 +94,9 @@ def cmd_pattern(args: argparse.Namespace) -> int:
     cons = SensorConstraints(max_per_row=args.max_per_row, column_bands=args.column_bands,
                              max_per_band=args.max_per_band, min_distance=float(args.min_distance),
                              roi=roi, max_range_mask=far)
-    mask = constrained_pattern(args.kind, shape, budget, cons, rng=np.random.default_rng(args.seed), rgb=rgb, q=q,
-                               sigma=args.sigma, smoothing=args.smoothing, grid_fraction=args.grid_fraction,
-                               compactness=args.compactness)
+    mask = make_pattern(args.kind, shape, budget, rng=np.random.default_rng(args.seed), rgb=rgb, q=q,
+                        sigma=args.sigma, smoothing=args.smoothing, grid_fraction=args.grid_fraction,
+                        compactness=args.compactness, constraints=cons)
     problems = check_pattern(mask, cons)
     if problems or int(mask.sum()) != budget:  # pragma: no cover - guarded by the generators
         raise ConfigError(f"internal: pattern violates the constraints ({'; '.join(problems)})")

@@ -1,82 +1,201 @@
-"""The run configuration: one TOML file (plus ``--set key=value`` overrides) for every stage.
+"""The run configuration: typed sections, one declaration per setting.
 
-The schema below lists every key with its default and type. Unknown keys and values of the
-wrong type are errors that name the key. Presets ship as TOML files in ``qguide/presets``.
+A configuration is a :class:`Config` of seven sections (``run``, ``data``, ``sampling``,
+``predictor``, ``rgb2q``, ``gofer``, ``evaluation``), each a dataclass whose fields are declared
+with :func:`qguide._settings.setting` (type, default, range, meaning). That declaration is the
+only place that holds a default: presets are TOML data over it, ``--set key=value`` and the CLI
+flags map onto its fields, ``qguide config`` lists it, and the pipeline's stage fingerprints are
+derived from the keys a stage declares it reads (:mod:`qguide.pipeline.engine`).
+
+The training settings of the ``predictor`` and ``rgb2q`` sections are the library's own
+:class:`qguide.training.settings.ReconSettings` and :class:`~qguide.training.settings.RGB2QSettings`
+(the sections subclass them), so ``qguide run`` reaches every training setting that exists.
+
+Unknown keys, wrong types and out-of-range values are :class:`~qguide.errors.ConfigError` with
+one line naming the key (and, for a misspelt key, the nearest known one), raised when the
+configuration is loaded, before any stage runs.
 """
 
 from __future__ import annotations
 
 import copy
+import dataclasses
+import difflib
 import math
 import numbers
 import tomllib
+from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
+from qguide._settings import coerce, describe, setting, validate_settings
 from qguide.errors import ConfigError
-
-# key -> (default, allowed python types, short description)
-SCHEMA: dict[str, tuple[Any, tuple, str]] = {
-    "run.name": ("run", (str,), "name shown in the report"),
-    "run.seed": (0, (int,), "run seed; every random stream derives from it and the frame name"),
-    "run.device": ("auto", (str,), "auto | cpu | cuda | cuda:N"),
-    "run.workers": (0, (int,), "worker processes for per-frame stages (0 = all cores)"),
-    "data.source": ("synthetic", (str,), "synthetic | reference | a format name (7scenes, kitti, ...)"),
-    "data.root": ("", (str,), "dataset folder (not used for synthetic)"),
-    "data.depth_scale": (256.0, (float, int), "stored depth value per metre (reference layout)"),
-    "data.frames": (60, (int,), "synthetic: number of frames (70/15/15 % train/validation/test)"),
-    "data.width": (160, (int,), "synthetic: frame width"),
-    "data.height": (96, (int,), "synthetic: frame height"),
-    "data.resize": ([], (list,), "optional [W, H] to resize every frame to (nearest for depth)"),
-    "data.max_frames": ([], (list,), "optional [train, validation, test] caps on frames per split"),
-    "data.on_bad_frame": ("fail", (str,), "fail | skip: what a bad frame in the dataset does"),
-    "sampling.budget": (0.01, (float, int), "B: a count, or a fraction of the frame (0 < B < 1)"),
-    "sampling.depth_threshold": (100.0, (float, int), "DT in metres: samples beyond return nothing"),
-    "sampling.metric": ("rmse", (str,), "error measure M (rmse, rel, mad or a registered one)"),
-    "sampling.J": (100, (int,), "random patterns per Q map (Algorithm 1)"),
-    "sampling.qmap_region": ("valid", (str,), "valid | frame: where Q-map random patterns are drawn"),
-    "sampling.sigma": ("auto", (str, float, int), "Gaussian sampling sigma, or 'auto' (validation sweep)"),
-    "sampling.sigma_grid": ([], (list,), "sigmas tried by 'auto'; default scales with sqrt(H*W/B)"),
-    "sampling.smoothing": ("auto", (str, float, int), "Gaussian pre-blur of Q/Q-hat in px (0 = paper), or 'auto'"),
-    "sampling.smoothing_grid": ([0.0, 1.0, 2.0], (list,), "blurs tried by 'auto'"),
-    "sampling.grid_fraction": (0.05, (float, int), "alpha: share of B on the coarse grid"),
-    "sampling.border": (0, (int,), "pixels of Q-hat border zeroed before sampling"),
-    "sampling.compactness": (20.0, (float, int), "SLIC compactness of the superpixel baseline"),
-    "predictor.name": ("fusionnet", (str,), "P: linear | nearest | fusionnet | unet | penet"),
-    "predictor.size": ("cpu", (str,), "network size preset: tiny | cpu | paper"),
-    "predictor.epochs": (20, (int,), "training epochs per reconstruction network"),
-    "predictor.batch_size": (8, (int,), "training batch size"),
-    "predictor.lr": (1e-3, (float,), "Adam learning rate"),
-    "predictor.patience": (8, (int,), "early stop after this many epochs without improvement"),
-    "predictor.init_from_rand": (True, (bool,), "start DepthReconGrid/SP/Q from DepthReconRand's weights"),
-    "predictor.finetune_epochs": (0, (int,), "epochs of the networks started from DepthReconRand (0 = predictor.epochs)"),
-    "predictor.train_oracle": (False, (bool,), "train a separate network on oracle patterns"),
-    "predictor.qmap_batch": ("auto", (str, int), "patterns per forward pass (Q maps, evaluation): a count, or "
-                             "'auto' = sized to the CPU caches, or the largest that fits the GPU"),
-    "rgb2q.name": ("pix2pixhd", (str,), "translator model"),
-    "rgb2q.size": ("cpu", (str,), "translator size preset"),
-    "rgb2q.adversarial": (True, (bool,), "Pix2PixHD losses (False: plain L1 regression)"),
-    "rgb2q.power": (0.25, (float,), "train on Q**power (0.25 in the reference)"),
-    "rgb2q.epochs": (30, (int,), "training epochs"),
-    "rgb2q.batch_size": (4, (int,), "training batch size"),
-    "rgb2q.lr": (2e-4, (float,), "Adam learning rate"),
-    "rgb2q.patience": (10, (int,), "early stop patience"),
-    "gofer.enabled": (False, (bool,), "add Gofer et al. 2021 (ensemble variance) as a row of Table 1"),
-    "gofer.K": (4, (int,), "phases of B/K samples"),
-    "gofer.M": (5, (int,), "ensemble members, trained on disjoint subsets of the training split"),
-    "gofer.selection": ("proportional", (str,), "greedy | proportional: how variance picks a phase's samples"),
-    "gofer.nms_radius": (0, (int,), "greedy only: minimum spacing of a phase's picks in px"),
-    "gofer.epochs": (0, (int,), "epochs per ensemble member (0 = predictor.epochs)"),
-    "evaluation.random_patterns": (10, (int,), "random patterns per test frame"),
-    "evaluation.bootstrap": (2000, (int,), "bootstrap resamples for 95% confidence intervals"),
-    "evaluation.figures": (4, (int,), "frames shown in the qualitative figures"),
-}
+from qguide.training.settings import ReconSettings, RGB2QSettings
 
 
-def defaults() -> dict[str, Any]:
-    """A fresh flat dict of default values."""
-    return {k: copy.deepcopy(v[0]) for k, v in SCHEMA.items()}
+@dataclass
+class RunSection:
+    """Identity of a run: seed, device, parallelism."""
+
+    name: str = setting("run", "name shown in the report title")
+    seed: int = setting(0, "run seed; every random stream derives from it and the frame name", ge=0, le=2**63 - 1)
+    device: str = setting("auto", "auto | cpu | cuda | cuda:N (checked when the configuration is loaded)")
+    workers: int = setting(0, "worker processes for per-frame stages (0 = all cores)", ge=0, le=1024, inert=True)
+
+
+@dataclass
+class DataSection:
+    """Where the frames come from (the ``data`` and ``check`` stages)."""
+
+    source: str = setting("synthetic", "synthetic | reference | a format name (7scenes, kitti, ...)")
+    root: str = setting("", "dataset folder (not used for synthetic)")
+    depth_scale: float = setting(256.0, "stored depth value per metre (reference layout)", gt=0, le=1e9)
+    frames: int = setting(60, "synthetic: number of frames (70/15/15 % train/validation/test)", ge=3, le=100_000)
+    width: int = setting(160, "synthetic: frame width", ge=16, le=8192)
+    height: int = setting(96, "synthetic: frame height", ge=16, le=8192)
+    resize: list = setting([], "optional [W, H] to resize every frame to (nearest for depth)",
+                           items=(16, 8192, 2))
+    max_frames: list = setting([], "optional [train, validation, test] caps on frames per split (0 = no cap)",
+                               items=(0, 10_000_000, None))
+    on_bad_frame: str = setting("fail", "what a bad frame in the dataset does", choices=("fail", "skip"))
+
+
+@dataclass
+class SamplingSection:
+    """The sampling problem (B, DT, M) and the method's sampling parameters (Steps 2 and 4)."""
+
+    budget: float = setting(0.01, "B: a count, or a fraction of the frame (0 < B < 1)", gt=0, le=1e9)
+    depth_threshold: float = setting(100.0, "DT in metres: samples beyond return nothing", gt=0, le=1e6)
+    metric: str = setting("rmse", "error measure M (rmse, rel, mad or a registered one)")
+    J: int = setting(100, "random patterns per Q map (Algorithm 1)", ge=1, le=100_000)
+    qmap_region: str = setting("valid", "where Q-map random patterns are drawn", choices=("valid", "frame"))
+    sigma: float | str = setting("auto", "Gaussian sampling sigma in px, or 'auto' (validation sweep)",
+                                 gt=0, le=1024, choices=("auto",))
+    sigma_grid: list = setting([], "sigmas tried by 'auto'; default scales with sqrt(H*W/B)",
+                               items=(0.05, 1024, None))
+    smoothing: float | str = setting("auto", "Gaussian pre-blur of Q/Q-hat in px (0 = paper), or 'auto'",
+                                     ge=0, le=256, choices=("auto",))
+    smoothing_grid: list = setting([0.0, 1.0, 2.0], "blurs tried by 'auto'", items=(0, 256, None))
+    grid_fraction: float = setting(0.05, "alpha: share of B on the coarse grid", ge=0, lt=1)
+    border: int = setting(0, "pixels of Q-hat border zeroed before sampling", ge=0, le=4096)
+    compactness: float = setting(20.0, "SLIC compactness of the superpixel baseline", gt=0, le=1e4)
+
+
+@dataclass
+class PredictorSection(ReconSettings):
+    """P, the depth-completion predictor, with its training settings (Steps 1 and 5)."""
+
+    name: str = setting("fusionnet", "P: linear | nearest | fusionnet | unet | penet (or a registered one)")
+    size: str = setting("cpu", "network size preset", choices=("tiny", "cpu", "paper"))
+    init_from_rand: bool = setting(True, "start DepthReconGrid/SP/Q from DepthReconRand's weights")
+    finetune_epochs: int = setting(0, "epochs of the networks started from DepthReconRand (0 = epochs)",
+                                   ge=0, le=100_000)
+    train_oracle: bool = setting(False, "train a separate network on oracle patterns")
+    qmap_batch: int | str = setting("auto", "patterns per forward pass (Q maps, evaluation): a count, or "
+                                    "'auto' = sized to the CPU caches, or the largest that fits the GPU",
+                                    ge=1, le=4096, choices=("auto",))
+
+
+@dataclass
+class RGB2QSection(RGB2QSettings):
+    """The RGB-to-Q translator and its training (Step 3)."""
+
+    name: str = setting("pix2pixhd", "translator (qguide.rgb2q.available_translators())")
+    size: str = setting("cpu", "translator size preset", choices=("tiny", "cpu", "paper"))
+
+
+@dataclass
+class GoferSection:
+    """Gofer et al. 2021 (ensemble variance), a competitor row of Table 1."""
+
+    enabled: bool = setting(False, "add Gofer et al. 2021 (ensemble variance) as a row of Table 1")
+    K: int = setting(4, "phases of B/K samples", ge=1, le=1000)
+    M: int = setting(5, "ensemble members, trained on disjoint subsets of the training split", ge=2, le=100)
+    selection: str = setting("proportional", "how variance picks a phase's samples",
+                             choices=("greedy", "proportional"))
+    nms_radius: int = setting(0, "greedy only: minimum spacing of a phase's picks in px", ge=0, le=4096)
+    epochs: int = setting(0, "epochs per ensemble member (0 = predictor.epochs)", ge=0, le=100_000)
+
+
+@dataclass
+class EvaluationSection:
+    """The paper's protocol (Sec. 5) and the report."""
+
+    random_patterns: int = setting(10, "random patterns per test frame", ge=1, le=10_000)
+    bootstrap: int = setting(2000, "bootstrap resamples for 95% confidence intervals", ge=0, le=1_000_000)
+    figures: int = setting(4, "frames shown in the qualitative figures", ge=0, le=100)
+
+
+SECTIONS: dict[str, type] = {"run": RunSection, "data": DataSection, "sampling": SamplingSection,
+                             "predictor": PredictorSection, "rgb2q": RGB2QSection, "gofer": GoferSection,
+                             "evaluation": EvaluationSection}
+
+
+def _keys() -> list[str]:
+    return [f"{s}.{f.name}" for s, cls in SECTIONS.items() for f in dataclasses.fields(cls)]
+
+
+KEYS: tuple[str, ...] = tuple(_keys())
+
+
+@dataclass
+class Config:
+    """A validated configuration: one attribute per section (``cfg.sampling.budget``).
+
+    ``cfg["sampling.budget"]`` reads a key by its dotted name (as in TOML and ``--set``).
+    """
+
+    run: RunSection = dataclasses.field(default_factory=RunSection)
+    data: DataSection = dataclasses.field(default_factory=DataSection)
+    sampling: SamplingSection = dataclasses.field(default_factory=SamplingSection)
+    predictor: PredictorSection = dataclasses.field(default_factory=PredictorSection)
+    rgb2q: RGB2QSection = dataclasses.field(default_factory=RGB2QSection)
+    gofer: GoferSection = dataclasses.field(default_factory=GoferSection)
+    evaluation: EvaluationSection = dataclasses.field(default_factory=EvaluationSection)
+
+    def __getitem__(self, key: str) -> Any:
+        sec, name = _split_key(key, "key")
+        return getattr(getattr(self, sec), name)
+
+    def set(self, key: str, value: Any, where: str | None = None) -> None:
+        """Set one key, checked against its declaration (``where`` names the source in errors)."""
+        sec, name = _split_key(key, where or key)
+        section = getattr(self, sec)
+        setattr(section, name, coerce(type(section), name, value, f"{where + ': ' if where else ''}{key}"))
+
+    def keys(self) -> Iterator[str]:
+        return iter(KEYS)
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(KEYS)
+
+    def flat(self) -> dict[str, Any]:
+        """Every key with its value (copies of lists)."""
+        return {k: copy.deepcopy(self[k]) for k in KEYS}
+
+    def copy(self) -> "Config":
+        return copy.deepcopy(self)
+
+    @property
+    def learned(self) -> bool:
+        """Whether P is a trained network (as opposed to interpolation)."""
+        from qguide.predictors import is_learned
+
+        return is_learned(self.predictor.name)
+
+
+def _split_key(key: str, where: str) -> tuple[str, str]:
+    sec, _, name = str(key).partition(".")
+    if sec not in SECTIONS or not name or name not in {f.name for f in dataclasses.fields(SECTIONS[sec])}:
+        hint = difflib.get_close_matches(str(key), KEYS, n=1, cutoff=0.6)
+        raise ConfigError(f"{where}: unknown key {key!r}" + (f" (did you mean {hint[0]!r}?)" if hint else ""))
+    return sec, name
+
+
+def defaults() -> Config:
+    """A fresh configuration of default values."""
+    return Config()
 
 
 def _flatten(d: dict, prefix: str = "") -> dict[str, Any]:
@@ -90,24 +209,6 @@ def _flatten(d: dict, prefix: str = "") -> dict[str, Any]:
     return out
 
 
-def _check_value(key: str, value: Any, where: str) -> Any:
-    if key not in SCHEMA:
-        raise ConfigError(f"{where}: unknown key {key!r}")
-    default, types, _ = SCHEMA[key]
-    if float in types and isinstance(value, int) and not isinstance(value, bool):
-        value = float(value)
-    if isinstance(value, bool) and bool not in types:
-        raise ConfigError(f"{where}: {key} must be {_typename(types)}, got {value!r}")
-    if not isinstance(value, types):
-        raise ConfigError(f"{where}: {key} must be {_typename(types)}, got {value!r}")
-    return value
-
-
-def _typename(types) -> str:
-    return " or ".join({str: "a string", int: "an integer", float: "a number", bool: "true/false",
-                        list: "a list"}[t] for t in types)
-
-
 def parse_value(text: str) -> Any:
     """Parse a ``--set`` value as TOML (numbers, booleans, lists, quoted strings) or a bare string."""
     try:
@@ -117,17 +218,36 @@ def parse_value(text: str) -> Any:
 
 
 def load_config(path: str | Path | None = None, overrides: list[str] | None = None,
-                preset: str | None = None) -> dict[str, Any]:
-    """Load and validate a configuration: defaults < preset or file < ``key=value`` overrides."""
-    cfg = defaults()
+                preset: str | None = None) -> Config:
+    """Load and validate a configuration: defaults < preset or file < ``key=value`` overrides.
+
+    Parameters
+    ----------
+    path : path or str, optional
+        A TOML file, or a preset name.
+    overrides : list of str, optional
+        ``key=value`` items (values parsed as TOML, else taken as a string).
+    preset : str, optional
+        A preset applied before ``path``.
+
+    Returns
+    -------
+    Config
+
+    Raises
+    ------
+    ConfigError
+        A missing or invalid file, an unknown key, a wrong type, a value out of range, an
+        unavailable device.
+    """
+    cfg = Config()
     sources = []
     if preset is not None:
         sources.append((f"preset {preset}", preset_text(preset)))
     if path is not None:
         p = Path(path)
         if not p.is_file():
-            # a bare preset name is accepted where a file is expected
-            if str(path) in list_presets():
+            if str(path) in list_presets():  # a bare preset name is accepted where a file is expected
                 sources.append((f"preset {path}", preset_text(str(path))))
             else:
                 raise ConfigError(f"{p}: configuration file not found (presets: {', '.join(list_presets())})")
@@ -142,82 +262,84 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
         except tomllib.TOMLDecodeError as exc:
             raise ConfigError(f"{where}: invalid TOML ({exc})") from None
         for k, v in _flatten(data).items():
-            cfg[k] = _check_value(k, v, where)
+            cfg.set(k, v, where)
     for item in overrides or []:
         if "=" not in item:
             raise ConfigError(f"--set {item!r}: expected key=value")
         k, v = item.split("=", 1)
         k = k.strip()
-        cfg[k] = _check_value(k, parse_value(v.strip()), f"--set {k}")
+        cfg.set(k, parse_value(v.strip()), f"--set {k}")
     validate(cfg)
     return cfg
 
 
-def validate(cfg: dict[str, Any]) -> None:
-    """Range checks across keys (types are checked on load)."""
+def validate(cfg: Config) -> None:
+    """Checks across keys and against the registries and the machine (ranges are checked per key)."""
     from qguide.metrics import get_metric
     from qguide.predictors import available_predictors
 
-    get_metric(cfg["sampling.metric"])
-    if cfg["predictor.name"].lower() not in available_predictors():
-        raise ConfigError(f"predictor.name: unknown predictor {cfg['predictor.name']!r}; known: "
-                          f"{', '.join(available_predictors())}")
-    b = cfg["sampling.budget"]
-    if not (b > 0) or (isinstance(b, float) and b >= 1 and not float(b).is_integer()):
+    for name, sec in SECTIONS.items():
+        validate_settings(getattr(cfg, name), f"{name}.")
+    try:
+        get_metric(cfg.sampling.metric)
+    except ConfigError as exc:
+        raise ConfigError(f"sampling.metric: {exc}") from None
+    if cfg.predictor.name.lower() not in available_predictors():
+        hint = difflib.get_close_matches(cfg.predictor.name.lower(), available_predictors(), n=1)
+        raise ConfigError(f"predictor.name: unknown predictor {cfg.predictor.name!r}; known: "
+                          f"{', '.join(available_predictors())}" + (f" (did you mean {hint[0]!r}?)" if hint else ""))
+    from qguide.rgb2q import available_translators
+
+    if cfg.rgb2q.name not in available_translators():
+        raise ConfigError(f"rgb2q.name: unknown translator {cfg.rgb2q.name!r}; known: "
+                          f"{', '.join(available_translators())}")
+    b = cfg.sampling.budget
+    if b >= 1 and not float(b).is_integer():
         raise ConfigError(f"sampling.budget: must be a count >= 1 or a fraction in (0, 1), got {b!r}")
-    dt = cfg["sampling.depth_threshold"]
-    if not math.isfinite(dt) or dt <= 0:
-        raise ConfigError(f"sampling.depth_threshold: must be > 0, got {dt!r}")
-    s = cfg["sampling.sigma"]
-    if isinstance(s, str):
-        if s != "auto":
-            raise ConfigError(f"sampling.sigma: must be a number > 0 or 'auto', got {s!r}")
-    elif not (isinstance(s, numbers.Real) and math.isfinite(s) and s > 0):
-        raise ConfigError(f"sampling.sigma: must be a number > 0 or 'auto', got {s!r}")
-    sm = cfg["sampling.smoothing"]
-    if isinstance(sm, str):
-        if sm != "auto":
-            raise ConfigError(f"sampling.smoothing: must be a number >= 0 or 'auto', got {sm!r}")
-    elif not (math.isfinite(sm) and sm >= 0):
-        raise ConfigError(f"sampling.smoothing: must be a number >= 0 or 'auto', got {sm!r}")
-    for sg in cfg["sampling.smoothing_grid"]:
-        if isinstance(sg, bool) or not isinstance(sg, numbers.Real) or not math.isfinite(sg) or sg < 0:
-            raise ConfigError(f"sampling.smoothing_grid: every blur must be a number >= 0, got {sg!r}")
-    for sg in cfg["sampling.sigma_grid"]:
-        if isinstance(sg, bool) or not isinstance(sg, numbers.Real) or not math.isfinite(sg) or sg <= 0:
-            raise ConfigError(f"sampling.sigma_grid: every sigma must be a number > 0, got {sg!r}")
-    a = cfg["sampling.grid_fraction"]
-    if not 0 <= a < 1:
-        raise ConfigError(f"sampling.grid_fraction: must be in [0, 1), got {a!r}")
-    if cfg["gofer.selection"] not in ("greedy", "proportional"):
-        raise ConfigError(f"gofer.selection: must be 'greedy' or 'proportional', got {cfg['gofer.selection']!r}")
-    if cfg["gofer.K"] < 1 or cfg["gofer.M"] < 2 or cfg["gofer.nms_radius"] < 0 or cfg["gofer.epochs"] < 0:
-        raise ConfigError("gofer: K >= 1, M >= 2, nms_radius >= 0 and epochs >= 0 are required")
-    if cfg["data.on_bad_frame"] not in ("fail", "skip"):
-        raise ConfigError(f"data.on_bad_frame: must be 'fail' or 'skip', got {cfg['data.on_bad_frame']!r}")
-    if cfg["sampling.qmap_region"] not in ("valid", "frame"):
-        raise ConfigError(f"sampling.qmap_region: must be 'valid' or 'frame', got {cfg['sampling.qmap_region']!r}")
-    qb = cfg["predictor.qmap_batch"]
-    if isinstance(qb, str) and qb != "auto":
-        raise ConfigError(f"predictor.qmap_batch: must be a count >= 1 or 'auto', got {qb!r}")
-    if not isinstance(qb, str) and qb < 1:
-        raise ConfigError(f"predictor.qmap_batch: must be a count >= 1 or 'auto', got {qb!r}")
-    for key in ("sampling.J", "predictor.batch_size", "rgb2q.batch_size", "evaluation.random_patterns",
-                "data.frames"):
-        if cfg[key] < 1:
-            raise ConfigError(f"{key}: must be >= 1, got {cfg[key]!r}")
-    for key in ("predictor.epochs", "predictor.finetune_epochs", "rgb2q.epochs", "sampling.border", "evaluation.bootstrap", "run.workers"):
-        if cfg[key] < 0:
-            raise ConfigError(f"{key}: must be >= 0, got {cfg[key]!r}")
-    if cfg["data.source"] == "synthetic":
-        if cfg["data.width"] < 16 or cfg["data.height"] < 16:
-            raise ConfigError("data.width/data.height: synthetic frames must be at least 16x16")
-        if cfg["data.frames"] < 3:
-            raise ConfigError("data.frames: at least 3 synthetic frames (one per split)")
-    elif not cfg["data.root"]:
-        raise ConfigError(f"data.root: required for data.source = {cfg['data.source']!r}")
-    if cfg["data.resize"] and (len(cfg["data.resize"]) != 2 or not all(isinstance(v, int) and v >= 16 for v in cfg["data.resize"])):
-        raise ConfigError(f"data.resize: must be [W, H] integers >= 16, got {cfg['data.resize']!r}")
+    if cfg.sampling.smoothing == "auto" and not cfg.sampling.smoothing_grid:
+        raise ConfigError("sampling.smoothing_grid: must hold at least one blur when sampling.smoothing = 'auto'")
+    if isinstance(cfg.predictor.qmap_batch, str) and cfg.predictor.qmap_batch != "auto":
+        raise ConfigError(f"predictor.qmap_batch: must be a count >= 1 or 'auto', got {cfg.predictor.qmap_batch!r}")
+    if cfg.data.source == "synthetic":
+        pass
+    elif not cfg.data.root:
+        raise ConfigError(f"data.root: required for data.source = {cfg.data.source!r}")
+    else:
+        _check_source(cfg.data.source)
+    check_device(cfg.run.device, "run.device")
+
+
+def _check_source(source: str) -> None:
+    if source == "reference":
+        return
+    from qguide.data.formats import FORMATS
+
+    if source not in FORMATS:
+        hint = difflib.get_close_matches(source, list(FORMATS) + ["synthetic", "reference"], n=1)
+        raise ConfigError(f"data.source: unknown source {source!r}; known: synthetic, reference, "
+                          f"{', '.join(FORMATS)}" + (f" (did you mean {hint[0]!r}?)" if hint else ""))
+
+
+def check_device(device: str, where: str = "device") -> None:
+    """Reject a device this machine does not have, before any stage runs.
+
+    ``auto`` and ``cpu`` always pass; ``cuda`` / ``cuda:N`` need CUDA (and N below the device
+    count); anything else (``mps``, ``tpu``, a typo) is an error.
+    """
+    d = str(device).strip().lower()
+    if d in ("auto", "cpu"):
+        return
+    head, _, idx = d.partition(":")
+    if head != "cuda" or (idx and not idx.isdigit()):
+        raise ConfigError(f"{where}: unsupported device {device!r}; use auto, cpu, cuda or cuda:N")
+    import torch
+
+    if not torch.cuda.is_available():
+        raise ConfigError(f"{where}: {device!r} requested but CUDA is not available on this machine "
+                          "(use 'auto' or 'cpu')")
+    if idx and int(idx) >= torch.cuda.device_count():
+        raise ConfigError(f"{where}: {device!r} requested but this machine has {torch.cuda.device_count()} "
+                          "CUDA device(s)")
 
 
 def list_presets() -> list[str]:
@@ -227,24 +349,51 @@ def list_presets() -> list[str]:
 def preset_text(name: str) -> str:
     f = resources.files("qguide.presets") / f"{name}.toml"
     if not f.is_file():
-        raise ConfigError(f"unknown preset {name!r}; known: {', '.join(list_presets())}")
+        hint = difflib.get_close_matches(name, list_presets(), n=1)
+        raise ConfigError(f"unknown preset {name!r}; known: {', '.join(list_presets())}"
+                          + (f" (did you mean {hint[0]!r}?)" if hint else ""))
     return f.read_text(encoding="utf-8")
 
 
-def to_toml(cfg: dict[str, Any]) -> str:
-    """Render a flat configuration as TOML (sections by key prefix)."""
-    sections: dict[str, list[str]] = {}
-    for k in SCHEMA:
-        sec, name = k.split(".", 1)
-        sections.setdefault(sec, []).append(f"{name} = {_toml_value(cfg[k])}")
-    return "\n".join(f"[{s}]\n" + "\n".join(lines) + "\n" for s, lines in sections.items())
+def to_toml(cfg: Config, comments: bool = False) -> str:
+    """Render a configuration as TOML, one table per section (``comments``: each key's meaning)."""
+    out = []
+    for sec, cls in SECTIONS.items():
+        lines = [f"[{sec}]"]
+        for row in describe(cls):
+            if comments:
+                rng = f"; {row['range']}" if row["range"] else ""
+                lines.append(f"# {row['doc']} ({row['type']}{rng})")
+            value = getattr(getattr(cfg, sec), row["name"])
+            if value is None:  # TOML has no null: a missing key loads as its default (None)
+                lines.append(f"# {row['name']} = (none)")
+            else:
+                lines.append(f"{row['name']} = {_toml_value(value)}")
+        out.append("\n".join(lines) + "\n")
+    return "\n".join(out)
+
+
+def describe_config(cfg: Config | None = None) -> list[dict]:
+    """Every key with type, range, default, current value and meaning (``qguide config``)."""
+    cfg = cfg or Config()
+    rows = []
+    for sec, cls in SECTIONS.items():
+        for row in describe(cls):
+            rows.append({**row, "key": f"{sec}.{row['name']}", "value": getattr(getattr(cfg, sec), row["name"])})
+    return rows
 
 
 def _toml_value(v: Any) -> str:
+    if v is None:
+        raise ConfigError("a value of None cannot be written as TOML")
     if isinstance(v, bool):
         return "true" if v else "false"
     if isinstance(v, str):
         return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
     if isinstance(v, list):
         return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, float) and not math.isfinite(v):
+        raise ConfigError(f"a non-finite value {v!r} cannot be written as TOML")
+    if isinstance(v, numbers.Integral):
+        return str(int(v))
     return repr(v)

@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import warnings
 from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from typing import Callable, Iterable, Sequence
 
 from tqdm.auto import tqdm
@@ -40,10 +42,21 @@ def map_frames(fn: Callable, items: Sequence, workers: int = 0, desc: str = "", 
                 bar.update(1)
             return out
         ctx = mp.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=w, mp_context=ctx, initializer=_init_worker) as ex:
-            out = []
-            for r in ex.map(fn, items, chunksize=max(1, len(items) // (w * 8))):
-                out.append(r)
+        out = []
+        try:
+            with ProcessPoolExecutor(max_workers=w, mp_context=ctx, initializer=_init_worker) as ex:
+                for r in ex.map(fn, items, chunksize=max(1, len(items) // (w * 8))):
+                    out.append(r)
+                    bar.update(1)
+            return out
+        except BrokenProcessPool:
+            # worker processes could not start: typically a script that calls the pipeline
+            # without `if __name__ == "__main__":` (spawned workers re-run the script). Results do
+            # not depend on the number of workers, so the remaining items run here.
+            warnings.warn("worker processes could not start (a script without `if __name__ == \"__main__\":`?); "
+                          "continuing in this process", RuntimeWarning, stacklevel=2)
+            for it in items[len(out):]:
+                out.append(fn(it))
                 bar.update(1)
             return out
     finally:

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
-import re
+import os
+import socket
 import time
 from pathlib import Path
 from typing import Any
@@ -14,15 +16,10 @@ import numpy as np
 from qguide import __version__
 from qguide._io import load_npz, read_json, write_json_atomic, write_npz_atomic
 from qguide.errors import DataError, QGuideError
+from qguide.naming import artifact_name
 
-_SAFE = re.compile(r"[^A-Za-z0-9._-]")
-
-
-def safe_name(name: str) -> str:
-    """A frame name usable as a file name that cannot escape its folder."""
-    s = _SAFE.sub("_", str(name))
-    s = s.lstrip(".") or "_"
-    return s
+#: the file name of a frame's artifacts (unique and reversible, see :mod:`qguide.naming`)
+safe_name = artifact_name
 
 
 def fingerprint(obj: Any) -> str:
@@ -98,8 +95,75 @@ class PatternStore(FrameStore):
         return m.reshape(shape)
 
 
+def file_digest(path: str | Path, chunk: int = 1 << 20) -> str:
+    """SHA-256 of a file's content (hex)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        while True:
+            b = fh.read(chunk)
+            if not b:
+                break
+            h.update(b)
+    return h.hexdigest()
+
+
+def scan_outputs(folder: str | Path, previous: dict | None = None) -> dict[str, dict]:
+    """``{relative path: {"size", "mtime_ns", "sha256"}}`` of every file under ``folder``.
+
+    ``stage.json`` and temporary files are left out. A file whose size and modification time
+    match ``previous`` keeps its recorded hash (no re-read).
+    """
+    folder = Path(folder)
+    out: dict[str, dict] = {}
+    if not folder.is_dir():
+        return out
+    prev = previous or {}
+    for p in sorted(folder.rglob("*")):
+        if not p.is_file() or p.name == "stage.json" or p.name.endswith(".tmp"):
+            continue
+        rel = p.relative_to(folder).as_posix()
+        st = p.stat()
+        old = prev.get(rel)
+        if old and old.get("size") == st.st_size and old.get("mtime_ns") == st.st_mtime_ns:
+            out[rel] = dict(old)
+        else:
+            out[rel] = {"size": st.st_size, "mtime_ns": st.st_mtime_ns, "sha256": file_digest(p)}
+    return out
+
+
+def outputs_digest(outputs: dict[str, dict]) -> str:
+    """One hash over a stage's recorded outputs (names and content hashes)."""
+    return fingerprint({k: v["sha256"] for k, v in sorted(outputs.items())})
+
+
+def verify_outputs(folder: str | Path, recorded: dict[str, dict]) -> list[str]:
+    """Problems with a finished stage's outputs: missing files, or files whose content changed.
+
+    Size and modification time are compared first; a file that differs in either is hashed,
+    so a file merely touched (same content) passes.
+    """
+    folder = Path(folder)
+    problems = []
+    for rel, rec in recorded.items():
+        p = folder / rel
+        if not p.is_file():
+            problems.append(f"{p}: missing")
+            continue
+        st = p.stat()
+        if st.st_size != rec.get("size"):
+            problems.append(f"{p}: changed (size {st.st_size}, recorded {rec.get('size')})")
+        elif st.st_mtime_ns != rec.get("mtime_ns") and file_digest(p) != rec.get("sha256"):
+            problems.append(f"{p}: changed (content differs from the recorded hash)")
+    return problems
+
+
 class StageManifest:
-    """``<stage dir>/stage.json``: status, fingerprint and configuration of a stage's outputs."""
+    """``<stage dir>/stage.json``: status, fingerprint, configuration and outputs of a stage.
+
+    The one resume mechanism of qguide: pipeline stages, ``qguide qmaps`` and training folders
+    record here what configuration made their outputs and what they wrote (sizes and SHA-256
+    hashes); a stage whose fingerprint matches and whose recorded outputs are intact is done.
+    """
 
     def __init__(self, folder: str | Path):
         self.folder = Path(folder)
@@ -113,9 +177,38 @@ class StageManifest:
         except QGuideError:
             return None
 
-    def is_done(self, fp: str) -> bool:
+    def is_done(self, fp: str, inputs: dict[str, str] | None = None) -> bool:
+        """Finished with fingerprint ``fp``, outputs intact, and (if given) the same upstream
+        output digests ``inputs`` as when it ran."""
         m = self.read()
-        return bool(m and m.get("status") == "done" and m.get("fingerprint") == fp)
+        if not (m and m.get("status") == "done" and m.get("fingerprint") == fp):
+            return False
+        recorded = m.get("inputs")
+        if inputs is not None and recorded and recorded != inputs:
+            return False
+        return not verify_outputs(self.folder, m.get("outputs", {}))
+
+    def problems(self) -> list[str]:
+        """What is wrong with a finished stage's recorded outputs (empty when intact)."""
+        m = self.read() or {}
+        return verify_outputs(self.folder, m.get("outputs", {})) if m.get("status") == "done" else []
+
+    def changed_files(self) -> list[str]:
+        """Relative paths of recorded outputs that are missing or whose content changed."""
+        m = self.read() or {}
+        folder = self.folder
+        out = []
+        for rel, rec in m.get("outputs", {}).items():
+            if verify_outputs(folder, {rel: rec}):
+                out.append(rel)
+        return out
+
+    def digest(self) -> str | None:
+        """The digest of the outputs recorded when the stage finished (None if not done)."""
+        m = self.read()
+        if not m or m.get("status") != "done":
+            return None
+        return m.get("digest") or outputs_digest(m.get("outputs", {}))
 
     def start(self, fp: str, config: dict) -> bool:
         """Mark running; return True when earlier partial outputs with the same fingerprint may be kept."""
@@ -126,9 +219,84 @@ class StageManifest:
                                       "elapsed_before": (m or {}).get("elapsed", 0.0) if keep else 0.0})
         return keep
 
-    def finish(self, fp: str, config: dict, info: dict | None = None, elapsed: float = 0.0) -> None:
+    def finish(self, fp: str, config: dict, info: dict | None = None, elapsed: float = 0.0,
+               inputs: dict[str, str] | None = None) -> None:
+        """Mark done, recording every output file (size, mtime, SHA-256) and the upstream digests."""
         m = self.read() or {}
+        outputs = scan_outputs(self.folder)
         write_json_atomic(self.path, {"status": "done", "fingerprint": fp, "config": config,
                                       "finished": time.time(), "qguide": __version__,
                                       "elapsed": float(m.get("elapsed_before", 0.0)) + elapsed,
-                                      "info": info or {}})
+                                      "inputs": inputs or {}, "outputs": outputs,
+                                      "digest": outputs_digest(outputs), "info": info or {}})
+
+
+class RunLock:
+    """An exclusive lock on a run folder (``RUNDIR/.lock``), held while a process works in it.
+
+    Uses ``fcntl.flock``: the kernel drops the lock when the holder exits or dies, so a lock
+    left by a killed process is taken over by the next run without any clean-up. The file
+    records the holder (pid, host, start time) for the error message of a second process.
+    """
+
+    def __init__(self, rundir: str | Path):
+        self.rundir = Path(rundir)
+        self.path = self.rundir / ".lock"
+        self._fh = None
+
+    def acquire(self) -> "RunLock":
+        import fcntl
+
+        try:
+            self.rundir.mkdir(parents=True, exist_ok=True)
+            fh = open(self.path, "a+", encoding="utf-8")
+        except OSError as exc:
+            raise QGuideError(f"{self.rundir}: cannot use as a run folder ({exc.strerror or exc})") from None
+        try:
+            fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as exc:
+            fh.seek(0)
+            holder = fh.read().strip() or "another process"
+            fh.close()
+            if exc.errno in (errno.EAGAIN, errno.EACCES, errno.EWOULDBLOCK):
+                raise QGuideError(f"{self.rundir}: in use by {holder}; wait for it to finish or use another "
+                                  "run folder") from None
+            raise QGuideError(f"{self.path}: cannot lock ({exc.strerror or exc})") from None
+        fh.seek(0)
+        fh.truncate()
+        fh.write(f"pid {os.getpid()} on {socket.gethostname()} since {time.strftime('%Y-%m-%d %H:%M:%S')}\n")
+        fh.flush()
+        self._fh = fh
+        return self
+
+    def release(self) -> None:
+        if self._fh is not None:
+            import fcntl
+
+            try:
+                fcntl.flock(self._fh.fileno(), fcntl.LOCK_UN)
+            finally:
+                self._fh.close()
+                self._fh = None
+
+    def __enter__(self) -> "RunLock":
+        return self.acquire()
+
+    def __exit__(self, *exc) -> None:
+        self.release()
+
+    @staticmethod
+    def is_held(rundir: str | Path) -> bool:
+        """Whether some live process holds the lock of ``rundir`` (this one included)."""
+        import fcntl
+
+        p = Path(rundir) / ".lock"
+        if not p.is_file():
+            return False
+        with open(p, "a+", encoding="utf-8") as fh:
+            try:
+                fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:
+                return True
+            fcntl.flock(fh.fileno(), fcntl.LOCK_UN)
+            return False

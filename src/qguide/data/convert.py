@@ -2,8 +2,9 @@
 
 Every file is written atomically (temporary file + rename), RGB first and GT last, so a frame
 whose GT exists is complete; a re-run skips complete pairs and so resumes an interrupted
-conversion. ``OUT/layout.json`` records the depth scale; a re-run with another scale is refused.
-Frame names are sanitised so that no name can escape the output folder.
+conversion. ``OUT/layout.json`` records the depth scale (and the frame size when frames are
+resized with ``resize=(W, H)``); a re-run with another scale or size is refused. Frame names are
+sanitised so that no name can escape the output folder.
 """
 
 from __future__ import annotations
@@ -20,9 +21,10 @@ from qguide._io import read_json, write_json_atomic
 from qguide.data.datasets import SPLITS
 from qguide.data.frame import Frame
 from qguide.data.io import DEFAULT_DEPTH_SCALE, write_depth, write_rgb
+from qguide.data.resize import ResizedFrames
 from qguide.errors import ConfigError, DataError
 
-__all__ = ["convert_dataset", "safe_name"]
+__all__ = ["convert_dataset", "resize_datasets", "safe_name"]
 
 _UNSAFE = re.compile(r"[^A-Za-z0-9._+-]")
 
@@ -51,7 +53,7 @@ def safe_name(name: str) -> str:
     return s
 
 
-def _check_layout(out_dir: Path, depth_scale: float) -> None:
+def _check_layout(out_dir: Path, depth_scale: float, size: tuple[int, int] | None = None) -> None:
     meta = out_dir / "layout.json"
     if meta.is_file():
         d = read_json(meta)
@@ -61,6 +63,50 @@ def _check_layout(out_dir: Path, depth_scale: float) -> None:
                 f"{out_dir}: already holds a conversion with depth scale {old}; refusing to add frames "
                 f"with depth scale {depth_scale} (choose another output folder)"
             )
+        old_size = d.get("size") if isinstance(d, dict) else None
+        if old_size is not None and (size is None or list(old_size) != list(size)):
+            now = f"{size[0]}x{size[1]}" if size else "their own size"
+            raise ConfigError(
+                f"{out_dir}: already holds frames resized to {old_size[0]}x{old_size[1]}; refusing to add frames "
+                f"at {now} (pass --resize {old_size[0]}x{old_size[1]} or choose another output folder)"
+            )
+
+
+class _ResizedSplit(ResizedFrames):
+    """:class:`ResizedFrames` that keeps the split's names and semi-density, with scaled intrinsics."""
+
+    def __init__(self, frames: Sequence[Frame], size: tuple[int, int]):
+        super().__init__(frames, size)
+        names = getattr(frames, "names", None)
+        self.names = list(names) if names is not None and len(names) == len(frames) else None
+        self.semi_dense = bool(getattr(frames, "semi_dense", False))
+        self.description = getattr(frames, "description", "")
+        intr = getattr(frames, "intrinsics", None)
+        self.intrinsics = None
+        if intr is not None and len(frames):
+            h, w = frames[0].shape
+            sx, sy = size[0] / w, size[1] / h
+            # pixel centres: x' + 0.5 = (x + 0.5) * sx
+            self.intrinsics = type(intr)(intr.fx * sx, intr.fy * sy, (intr.cx + 0.5) * sx - 0.5,
+                                         (intr.cy + 0.5) * sy - 0.5)
+
+
+def resize_datasets(datasets: dict[str, Sequence[Frame]], size: tuple[int, int]) -> dict[str, Sequence[Frame]]:
+    """Lazy views of every split resized to ``size = (W, H)`` (:func:`qguide.data.resize.resize_frame`:
+    RGB by area averaging, depth by nearest sample), keeping names and semi-density and scaling
+    the intrinsics (read from the first frame's size)."""
+    w, h = _check_size(size)
+    return {s: _ResizedSplit(ds, (w, h)) for s, ds in datasets.items()}
+
+
+def _check_size(size) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in size)
+    except (TypeError, ValueError):
+        raise ConfigError(f"resize: expected (width, height), got {size!r}") from None
+    if w < 1 or h < 1:
+        raise ConfigError(f"resize: size must be positive, got {w}x{h}")
+    return w, h
 
 
 def convert_dataset(
@@ -68,6 +114,7 @@ def convert_dataset(
     out_dir: str | os.PathLike,
     depth_scale: float = DEFAULT_DEPTH_SCALE,
     progress: bool = False,
+    resize: tuple[int, int] | None = None,
 ) -> dict[str, int]:
     """Write ``{split: frames}`` to the reference layout under ``out_dir``.
 
@@ -83,6 +130,9 @@ def convert_dataset(
         encodable range (65535 / depth_scale) is written as 0 (no GT) instead of being clipped.
     progress : bool
         Print one progress line per split (and every 100 frames) to stderr.
+    resize : (int, int), optional
+        Resize every frame to ``(W, H)`` (:func:`resize_datasets`); recorded in ``layout.json`` as
+        ``size``, and a later conversion into ``out_dir`` at another size is refused.
 
     Returns
     -------
@@ -92,7 +142,8 @@ def convert_dataset(
     Raises
     ------
     ConfigError
-        Unknown split name, bad scale, or ``out_dir`` converted before with another scale.
+        Unknown split name, bad scale or size, or ``out_dir`` converted before with another scale
+        or size.
     DataError
         A source frame cannot be read, or two names of one split sanitise to the same file name.
     """
@@ -106,7 +157,10 @@ def convert_dataset(
         raise ConfigError(f"depth scale must be a number, got {depth_scale!r}") from None
     if not np.isfinite(depth_scale) or depth_scale <= 0:
         raise ConfigError(f"depth scale must be positive, got {depth_scale}")
-    _check_layout(out_dir, depth_scale)
+    if resize is not None:
+        resize = _check_size(resize)
+        datasets = resize_datasets(datasets, resize)
+    _check_layout(out_dir, depth_scale, resize)
     root_resolved = out_dir.resolve()
     max_depth = 65535.0 / depth_scale
 
@@ -115,6 +169,8 @@ def convert_dataset(
     semi = any(getattr(ds, "semi_dense", False) for ds in datasets.values())
     if semi:
         meta["semi_dense"] = True
+    if resize is not None:
+        meta["size"] = list(resize)
     write_json_atomic(out_dir / "layout.json", meta)
     if len(intrinsics) == 1 and None not in intrinsics:
         (intr,) = intrinsics

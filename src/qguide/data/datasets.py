@@ -29,6 +29,8 @@ from qguide.errors import DataError
 
 SPLITS = ("train", "validation", "test")
 _IMAGE_EXT = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
+#: ground truth may also be a ``.npy`` array (integer codes or float metres)
+_DEPTH_EXT = _IMAGE_EXT + (".npy",)
 
 
 @dataclass(frozen=True)
@@ -44,12 +46,15 @@ class FrameFiles:
 class FrameDataset(Sequence[Frame]):
     """A list of frame files read on demand.
 
+    Depth files are decoded by :func:`~qguide.data.io.read_depth`: integer codes are divided
+    by ``depth_scale``, float files (32-bit TIFF, ``.npy``) are metres already.
+
     Parameters
     ----------
     files : list of FrameFiles
         The frames, in order.
     depth_scale : float
-        Stored depth value per metre.
+        Stored depth value per metre (integer encodings).
     invalid_values : tuple of int
         Raw depth codes meaning "no return".
     """
@@ -84,11 +89,11 @@ class FrameDataset(Sequence[Frame]):
         return [f.name for f in self.files]
 
 
-def _list_images(folder: Path) -> dict[str, Path]:
+def _list_images(folder: Path, suffixes: tuple[str, ...] = _IMAGE_EXT) -> dict[str, Path]:
     return {
         p.stem: p
         for p in sorted(folder.iterdir())
-        if p.is_file() and p.suffix.lower() in _IMAGE_EXT and not p.name.startswith(".")
+        if p.is_file() and p.suffix.lower() in suffixes and not p.name.startswith(".")
     }
 
 
@@ -114,7 +119,7 @@ def load_reference_split(
     for sub in ("RGB", "GT"):
         if not (base / sub).is_dir():
             raise DataError(f"{base / sub}: folder not found (expected the layout ROOT/{split}/RGB and ROOT/{split}/GT)")
-    rgbs, gts = _list_images(base / "RGB"), _list_images(base / "GT")
+    rgbs, gts = _list_images(base / "RGB"), _list_images(base / "GT", _DEPTH_EXT)
     if not allow_unpaired:
         only_rgb = sorted(set(rgbs) - set(gts))
         only_gt = sorted(set(gts) - set(rgbs))

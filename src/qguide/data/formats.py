@@ -18,6 +18,7 @@ vkitti2    ``SceneXX/<variation>/frames/{rgb,depth}/Camera_N/``   uint16, cm, 65
 nyuv2      ``nyu_depth_v2_labeled.mat`` (HDF5)                    float metres
 tum        ``rgb.txt`` + ``depth.txt`` (timestamps)               uint16, metres x 5000
 7scenes    ``frame-NNNNNN.color.jpg`` + ``frame-NNNNNN.depth.png`` uint16, mm, 0/65535 = none
+folder     two globs (default ``rgb/*``, ``depth/*``), paired by name  uint16 / depth_scale (1000: mm)
 =========  =====================================================  ==============================
 
 Options common to every format: ``depth_scale`` (stored value per metre; overrides the format's
@@ -34,8 +35,6 @@ import inspect
 import math
 import os
 import re
-import struct
-import zlib
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator, NamedTuple, Sequence
@@ -44,11 +43,12 @@ import numpy as np
 
 from qguide.data.datasets import SPLITS, FrameDataset, FrameFiles, load_reference_split
 from qguide.data.frame import Frame
-from qguide.data.io import DEFAULT_DEPTH_SCALE, read_depth, read_rgb
+from qguide.data.io import DEFAULT_DEPTH_SCALE, read_depth, read_png_array, read_rgb
 from qguide.errors import ConfigError, DataError
 
 __all__ = [
     "FORMATS",
+    "FolderFormat",
     "Format",
     "H5Dataset",
     "Intrinsics",
@@ -189,155 +189,6 @@ def _open_h5(path: Path):
         return h5py.File(path, "r")
     except Exception as exc:
         raise DataError(f"{path}: not a readable HDF5 / MATLAB v7.3 file ({exc})") from None
-
-
-# --------------------------------------------------------------------------------------------
-# 16-bit multi-channel PNG (Pillow truncates those to 8 bit)
-# --------------------------------------------------------------------------------------------
-
-_PNG_SIG = b"\x89PNG\r\n\x1a\n"
-_PNG_CHANNELS = {0: 1, 2: 3, 4: 2, 6: 4}
-
-
-def _unfilter_rows_py(rows, ftypes, bpp, out):  # pragma: no cover - jitted or fallback
-    h, stride = rows.shape
-    for y in range(h):
-        f = ftypes[y]
-        for i in range(stride):
-            x = np.int32(rows[y, i])
-            a = np.int32(out[y, i - bpp]) if i >= bpp else np.int32(0)
-            b = np.int32(out[y - 1, i]) if y > 0 else np.int32(0)
-            c = np.int32(out[y - 1, i - bpp]) if (y > 0 and i >= bpp) else np.int32(0)
-            if f == 0:
-                v = x
-            elif f == 1:
-                v = x + a
-            elif f == 2:
-                v = x + b
-            elif f == 3:
-                v = x + (a + b) // 2
-            else:
-                p = a + b - c
-                pa, pb, pc = abs(p - a), abs(p - b), abs(p - c)
-                if pa <= pb and pa <= pc:
-                    v = x + a
-                elif pb <= pc:
-                    v = x + b
-                else:
-                    v = x + c
-            out[y, i] = v & 255
-    return out
-
-
-@functools.lru_cache(maxsize=1)
-def _unfilter_impl():
-    try:
-        import numba
-
-        return numba.njit(cache=False)(_unfilter_rows_py)
-    except Exception:  # numba missing or failing: the vectorised path below handles most rows
-        return None
-
-
-def _unfilter(rows: np.ndarray, ftypes: np.ndarray, bpp: int, where: Path) -> np.ndarray:
-    if np.any(ftypes > 4):
-        raise DataError(f"{where}: corrupt PNG (unknown row filter {int(ftypes.max())})")
-    h, stride = rows.shape
-    out = np.zeros((h, stride), dtype=np.uint8)
-    if np.any(ftypes >= 3):
-        jit = _unfilter_impl()
-        if jit is not None:
-            return jit(rows, ftypes, bpp, out)
-    prev = np.zeros(stride, dtype=np.uint8)
-    for y in range(h):
-        f = int(ftypes[y])
-        line = rows[y]
-        if f == 0:
-            cur = line.copy()
-        elif f == 1:
-            cur = (np.cumsum(line.reshape(-1, bpp).astype(np.int64), axis=0) % 256).astype(np.uint8).ravel()
-        elif f == 2:
-            cur = line + prev
-        else:  # Average / Paeth without numba: one row at a time in Python
-            tmp = np.zeros((2, stride), dtype=np.uint8)
-            tmp[0] = prev
-            _unfilter_rows_py(np.stack([prev, line]), np.array([0, f]), bpp, tmp)
-            cur = tmp[1]
-        out[y] = cur
-        prev = cur
-    return out
-
-
-def read_png_array(path: str | os.PathLike, force: bool = False) -> np.ndarray:
-    """Read a non-interlaced 8- or 16-bit PNG with all its channels and full precision.
-
-    Returns an (H, W) or (H, W, C) array of uint8 or uint16. Pillow reads 16-bit colour PNGs as
-    8-bit, which is why SYNTHIA depth needs this decoder (``force=True`` uses it for any
-    non-interlaced 8/16-bit PNG, for testing); all other images are read with Pillow.
-
-    Raises
-    ------
-    DataError
-        Missing, not a PNG, truncated or corrupt (the message names the file).
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise DataError(f"{path}: depth file not found")
-    try:
-        data = path.read_bytes()
-    except OSError as exc:
-        raise DataError(f"{path}: cannot read ({exc.strerror or exc})") from None
-    if data[:8] != _PNG_SIG:
-        return _pillow_array(path)
-    pos, ihdr, idat = 8, None, []
-    while pos + 8 <= len(data):
-        length, ctype = struct.unpack(">I4s", data[pos : pos + 8])
-        chunk = data[pos + 8 : pos + 8 + length]
-        if len(chunk) < length:
-            raise DataError(f"{path}: truncated PNG (chunk {ctype!r} cut short)")
-        pos += 12 + length
-        if ctype == b"IHDR":
-            ihdr = struct.unpack(">IIBBBBB", chunk[:13])
-        elif ctype == b"IDAT":
-            idat.append(chunk)
-        elif ctype == b"IEND":
-            break
-    if ihdr is None or not idat:
-        raise DataError(f"{path}: truncated or corrupt PNG (no {'IHDR' if ihdr is None else 'IDAT'} chunk)")
-    w, h, bit_depth, colour, _comp, _filt, interlace = ihdr
-    if interlace or colour not in _PNG_CHANNELS or bit_depth not in (8, 16):
-        return _pillow_array(path)
-    if not force and (colour not in (2, 4, 6) or bit_depth != 16):
-        return _pillow_array(path)  # Pillow keeps full precision for everything but 16-bit colour
-    channels = _PNG_CHANNELS[colour]
-    bpp = channels * bit_depth // 8
-    stride = w * bpp
-    dec = zlib.decompressobj()
-    try:
-        raw = dec.decompress(b"".join(idat))
-    except zlib.error as exc:
-        raise DataError(f"{path}: truncated or corrupt PNG data ({exc})") from None
-    if len(raw) < h * (stride + 1):
-        raise DataError(f"{path}: truncated PNG ({len(raw)} of {h * (stride + 1)} bytes of pixel data)")
-    buf = np.frombuffer(raw, dtype=np.uint8, count=h * (stride + 1)).reshape(h, stride + 1)
-    pixels = _unfilter(np.ascontiguousarray(buf[:, 1:]), np.ascontiguousarray(buf[:, 0]), bpp, path)
-    if bit_depth == 16:
-        arr = pixels.view(">u2").astype(np.uint16)
-    else:
-        arr = pixels
-    arr = arr.reshape(h, w, channels)
-    return arr[..., 0] if channels == 1 else arr
-
-
-def _pillow_array(path: Path) -> np.ndarray:
-    from PIL import Image
-
-    try:
-        with Image.open(path) as im:
-            im.load()
-            return np.asarray(im)
-    except Exception as exc:
-        raise DataError(f"{path}: unreadable or truncated image ({exc})") from None
 
 
 def read_synthia_depth(
@@ -582,7 +433,7 @@ class SynthiaFormat(Format):
     not read. Override with ``depth_scale`` (value per metre), ``depth_channel`` and
     ``invalid_values`` if your copy differs; ``qguide data check --format synthia`` flags
     implausible ranges. Pillow truncates 16-bit colour PNGs to 8 bit, so these files are decoded
-    by :func:`read_png_array`.
+    by :func:`read_png_array` (with OpenCV).
 
     Options: ``cameras`` (default the paper's left-front ``Omni_F`` and left-rear ``Omni_B``),
     ``weather`` (default ``SUMMER``), ``stereo`` (default ``Stereo_Left``), ``split_preset``:
@@ -1151,6 +1002,35 @@ class SevenScenesFormat(Format):
         return out, problems
 
 
+class FolderFormat(Format):
+    """Your own folder: RGB and depth files found by two globs and paired by name.
+
+    ``rgb`` and ``depth`` are glob patterns relative to ``ROOT`` (default ``rgb/*`` and
+    ``depth/*``); a frame's name is the text the wildcards matched (joined by ``_``), and an RGB
+    file pairs with the depth file of the same name (see :mod:`qguide.data.folder`). Depth:
+    integer codes / ``depth_scale`` (default 1000: millimetres), codes in ``invalid_values``
+    (default ``0``; e.g. ``0,65535``) mean no return; float files (32-bit TIFF, ``.npy``) are
+    metres. Splits: frames in natural name order, consecutively by ``fractions`` (default
+    0.75 / 0.125 / 0.125) or by inclusive ``ranges`` (``"train=0-99;validation=100-119;test=120-139"``)
+    of indices (``range_by="index"``, default) or names (``range_by="name"``). Other options:
+    ``semi_dense`` (default false; true for LiDAR-like GT such as KITTI's), ``intrinsics``
+    (``"fx,fy,cx,cy"`` in pixels, default none).
+    """
+
+    name = "folder"
+    summary = "RGB and depth files matched by two globs (default rgb/* and depth/*) and paired by name"
+    default_depth_scale = 1000.0
+    split_presets = ("fractions",)
+
+    def load(self, root, depth_scale=None, split_preset=None, strict=True, rgb="rgb/*", depth="depth/*",
+             invalid_values=(0,), fractions=None, ranges=None, range_by="index", semi_dense=False, intrinsics=None):
+        from qguide.data.folder import load_folder
+
+        self._preset(split_preset)
+        return load_folder(root, rgb, depth, self._scale(depth_scale), invalid_values, fractions, ranges,
+                           range_by, semi_dense, intrinsics)
+
+
 FORMATS: dict[str, Format] = {
     f.name: f
     for f in (
@@ -1161,6 +1041,7 @@ FORMATS: dict[str, Format] = {
         NyuV2Format(),
         TumFormat(),
         SevenScenesFormat(),
+        FolderFormat(),
     )
 }
 
@@ -1182,7 +1063,10 @@ def _load(fmt: str, root, **options) -> tuple[dict[str, Sequence[Frame]], list[s
         raise ConfigError(f"format {fmt}: unknown option(s) {', '.join(bad)}; accepted: {', '.join(known)}")
     root = Path(root)
     if not root.exists():
-        raise DataError(f"{root}: not found")
+        from qguide.data.fetch import fetch_hint
+
+        hint = fetch_hint(fmt, root)
+        raise DataError(f"{root}: not found" + (f"; {hint}" if hint else ""))
     options = {k: v for k, v in options.items() if v is not None}
     if isinstance(options.get("strict"), str):
         options["strict"] = options["strict"].strip().lower() in ("1", "true", "yes", "on")

@@ -1,10 +1,17 @@
-"""Hardware constraints of a depth sensor, respected by every pattern generator at the exact budget.
+"""Hardware constraints of a depth sensor: the data class, its feasibility rules and the tracker.
 
 A real scanning sensor (a LiDAR with a programmable pattern, a MEMS scanner) cannot fire any set of
 B pixels: it has a limited number of returns per scan line, per group of columns, a minimum angular
 separation between beams, a field of view, and a maximum range. :class:`SensorConstraints`
-describes those limits; the ``constrained_*`` generators build a pattern with **exactly** B pixels
-that satisfies all of them, or raise :class:`~qguide.errors.ConfigError` with a one-line message.
+describes those limits. Every pattern generator takes one as its ``constraints`` argument
+(:func:`~qguide.patterns.random.random_pattern`, :func:`~qguide.patterns.grid.grid_pattern`,
+:func:`~qguide.patterns.superpixel.superpixel_pattern`,
+:func:`~qguide.patterns.gaussian.gaussian_sampling`,
+:func:`~qguide.patterns.importance.importance_pattern`) and then returns **exactly** B pixels
+that satisfy all of them, or raises :class:`~qguide.errors.ConfigError` with a one-line message.
+This module holds what they share: the constraints, the incremental feasibility check
+(:class:`Tracker`, also called from inside the compiled Gaussian kernel), the top-up and repair
+steps, and :func:`check_pattern`.
 
 Constraints (all optional; a constraint that is ``None`` / 0 is off):
 
@@ -16,22 +23,6 @@ Constraints (all optional; a constraint that is ``None`` / 0 is off):
 * ``roi``: a boolean (H, W) mask, samples only where it is True (the field of view);
 * ``max_range_mask``: a boolean (H, W) mask, True where sampling is allowed, e.g. where Q-hat or
   RGB2Q does not predict depth beyond DT (a sample there would return nothing).
-
-The generators (pixel order = flat row-major index ``y * W + x``):
-
-* :func:`constrained_random` - a uniform random order of the allowed pixels, each accepted if it
-  is still feasible;
-* :func:`constrained_grid` - the grid pattern's points (:func:`~qguide.patterns.grid.grid_points`)
-  that are feasible, topped up by farthest-point sampling among feasible pixels;
-* :func:`constrained_superpixel` - SLIC centres, largest superpixels first, topped up likewise;
-* :func:`constrained_gaussian_sampling` - paper Step 4 with the constraints *inside* the greedy
-  loop: a maximum that violates a constraint is set to 0 in the working map (no attenuation) and
-  the next maximum is taken; grid-share points and the shortfall fill respect them too. With no
-  constraints its picks are exactly those of
-  :func:`~qguide.patterns.gaussian.gaussian_sampling_reference`.
-  :func:`constrained_gaussian_sampling_reference` is the plain ``argmax``-per-pick loop;
-* :func:`constrained_pattern` - the dispatcher by pattern name (as
-  :func:`~qguide.patterns.make_pattern`).
 
 Exactness and feasibility. Every constraint only ever *removes* candidates as samples are added
 (it is monotone), so a single pass over an order of candidates gives a maximal feasible set. When
@@ -54,16 +45,11 @@ from collections import deque
 import numpy as np
 
 from qguide.errors import ConfigError
-from qguide.patterns._checks import check_budget, check_grid_fraction, check_shape, check_sigma
-from qguide.patterns.gaussian import HAVE_NUMBA, _prepare, attenuation_kernel
-from qguide.patterns.grid import grid_points
-from qguide.patterns.random import as_generator
+from qguide.patterns._checks import PatternTypeError, check_budget, check_mask, check_shape
 
-if HAVE_NUMBA:
+try:  # numba is a declared dependency; without it the helpers run as plain Python
     from numba import njit
-
-    from qguide.patterns._maxtiles import _TILE_H, _TILE_W, _band_argmax, _first_band, _tile_argmax
-else:  # pragma: no cover - numba is a declared dependency
+except ImportError:  # pragma: no cover - exercised only without numba
 
     def njit(*args, **kwargs):
         if args and callable(args[0]):
@@ -71,18 +57,7 @@ else:  # pragma: no cover - numba is a declared dependency
         return lambda f: f
 
 
-__all__ = [
-    "SensorConstraints",
-    "Tracker",
-    "constrained_random",
-    "constrained_grid",
-    "constrained_superpixel",
-    "constrained_gaussian_sampling",
-    "constrained_gaussian_sampling_reference",
-    "constrained_importance",
-    "constrained_pattern",
-    "check_pattern",
-]
+__all__ = ["SensorConstraints", "Tracker", "check_pattern", "farthest_fill", "finish"]
 
 _BIG = np.iinfo(np.int64).max // 4
 
@@ -90,22 +65,15 @@ _BIG = np.iinfo(np.int64).max // 4
 def _opt_int(value, name: str, lo: int = 1):
     if value is None:
         return None
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < lo:
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Integral):
+        raise PatternTypeError(f"{name} must be an integer >= {lo}, got {value!r}")
+    if value < lo:
         raise ConfigError(f"{name} must be an integer >= {lo}, got {value!r}")
     return int(value)
 
 
 def _opt_mask(value, name: str, shape):
-    if value is None:
-        return None
-    m = np.asarray(value)
-    if m.shape != tuple(shape):
-        raise ConfigError(f"{name} mask is {m.shape}, frame is {tuple(shape)}")
-    if m.dtype != bool:
-        if not np.issubdtype(m.dtype, np.number):
-            raise ConfigError(f"{name} mask must be boolean, got {m.dtype}")
-        m = m != 0
-    return m
+    return None if value is None else check_mask(value, name, shape)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -123,9 +91,17 @@ class SensorConstraints:
     min_distance : float
         Minimum Euclidean distance in pixels between any two samples (0: none).
     roi : ndarray of bool (H, W), optional
-        Region of interest; samples only where True.
+        Region of interest; samples only where True (bool, integer nonzero = True, or 0/1 floats;
+        the shape is checked against each frame).
     max_range_mask : ndarray of bool (H, W), optional
         True where sampling is allowed (e.g. where Q-hat does not predict beyond DT).
+
+    Raises
+    ------
+    PatternTypeError
+        (a TypeError and ConfigError) A field of the wrong type.
+    ConfigError
+        A field out of its range, or ``column_bands`` without ``max_per_band`` (or vice versa).
 
     Examples
     --------
@@ -152,8 +128,17 @@ class SensorConstraints:
         if (self.column_bands is None) != (self.max_per_band is None):
             raise ConfigError("column_bands and max_per_band must be given together")
         d = self.min_distance
-        if isinstance(d, bool) or not isinstance(d, numbers.Real) or not math.isfinite(d) or d < 0:
+        if isinstance(d, (bool, np.bool_)) or not isinstance(d, numbers.Real):
+            raise PatternTypeError(f"min_distance must be a real number, got {d!r}")
+        if not math.isfinite(d) or d < 0:
             raise ConfigError(f"min_distance must be a finite number >= 0, got {d!r}")
+        for name in ("roi", "max_range_mask"):
+            m = getattr(self, name)
+            if m is not None:  # the dtype now, the shape against the frame where it is used
+                shape = np.shape(m)
+                if len(shape) != 2:
+                    raise ConfigError(f"{name} must be a 2-D mask, got shape {shape}")
+                check_mask(m, name, shape)
 
     # -- description -------------------------------------------------------------------------
     @property
@@ -190,17 +175,28 @@ class SensorConstraints:
     def band_of_column(self, width: int) -> np.ndarray:
         """Band index of each column, ``floor(x * N / W)`` (all 0 without bands)."""
         n = self.column_bands or 1
+        if n > width:
+            raise ConfigError(f"column_bands {n} is more than the {width} columns of the frame")
         return (np.arange(width, dtype=np.int64) * n) // width
 
-    def conflict_offsets(self) -> tuple[np.ndarray, np.ndarray]:
-        """Offsets (dy, dx) != (0, 0) with ``dy^2 + dx^2 < d^2``: pixels too close to a sample."""
+    def conflict_offsets(self, shape=None) -> tuple[np.ndarray, np.ndarray]:
+        """Offsets (dy, dx) != (0, 0) with ``dy^2 + dx^2 < d^2``: pixels too close to a sample.
+
+        With the frame's ``shape`` (H, W), only offsets with ``|dy| < H`` and ``|dx| < W`` are
+        listed: larger ones never join two pixels of the frame, so the check is unchanged and
+        the table stays within ``(2H - 1) x (2W - 1)`` whatever ``min_distance`` is.
+        """
         d = float(self.min_distance)
         if d <= 1:
             return np.zeros(0, np.int64), np.zeros(0, np.int64)
         r = int(math.ceil(d))
-        dy, dx = np.mgrid[-r : r + 1, -r : r + 1]
-        sel = (dy * dy + dx * dx < d * d) & ~((dy == 0) & (dx == 0))
-        return dy[sel].astype(np.int64), dx[sel].astype(np.int64)
+        ry, rx = (r, r) if shape is None else (min(r, shape[0] - 1), min(r, shape[1] - 1))
+        dy = np.arange(-ry, ry + 1, dtype=np.int64)[:, None]
+        dx = np.arange(-rx, rx + 1, dtype=np.int64)[None, :]
+        sel = dy * dy + dx * dx < d * d
+        sel[ry, rx] = False
+        iy, ix = np.nonzero(sel)  # row-major, as the disc was always listed
+        return iy - ry, ix - rx
 
     # -- feasibility ------------------------------------------------------------------------
     def validate(self, shape, budget, region: np.ndarray | None = None) -> int:
@@ -216,12 +212,16 @@ class SensorConstraints:
             raise ConfigError(f"column_bands {self.column_bands} is more than the {w} columns of the frame")
         allowed = self.allowed_mask((h, w))
         if region is not None:
-            allowed &= _opt_mask(region, "region", (h, w))
+            allowed &= check_mask(region, "region", (h, w))
         n_allowed = int(allowed.sum())
+        # caps above the frame's pixel count are no cap (and stay within int64 below)
+        k_row = None if self.max_per_row is None else min(self.max_per_row, h * w)
+        k_band = None if self.max_per_band is None else min(self.max_per_band, h * w)
         if budget > n_allowed:
-            raise ConfigError(f"budget {budget} is infeasible: only {n_allowed} pixels are allowed by the ROI/range masks")
+            where = "ROI/range masks" if region is None else "ROI/range masks and the region"
+            raise ConfigError(f"budget {budget} is infeasible: only {n_allowed} pixels are allowed by the {where}")
         if self.max_per_row is not None:
-            cap = int(np.minimum(allowed.sum(axis=1), self.max_per_row).sum())
+            cap = int(np.minimum(allowed.sum(axis=1), k_row).sum())
             if budget > cap:
                 rows = int(allowed.any(axis=1).sum())
                 raise ConfigError(f"budget {budget} is infeasible: at most {self.max_per_row} samples in each of "
@@ -229,22 +229,24 @@ class SensorConstraints:
         band = self.band_of_column(w)
         if self.column_bands is not None:
             per_band = np.bincount(band, weights=allowed.sum(axis=0), minlength=self.column_bands).astype(np.int64)
-            cap = int(np.minimum(per_band, self.max_per_band).sum())
+            cap = int(np.minimum(per_band, k_band).sum())
             if budget > cap:
                 raise ConfigError(f"budget {budget} is infeasible: {self.column_bands} column bands x at most "
                                   f"{self.max_per_band} samples allow {cap}")
         if self.max_per_row is not None and self.column_bands is not None:
-            cap = _row_band_maxflow(allowed, band, self.column_bands, self.max_per_row, self.max_per_band)
+            cap = _row_band_maxflow(allowed, band, self.column_bands, k_row, k_band)
             if budget > cap:
                 raise ConfigError(f"budget {budget} is infeasible: rows (max {self.max_per_row}) and column bands "
                                   f"(max {self.max_per_band}) together allow {cap} samples")
         d = float(self.min_distance)
         if d > 1:
-            step = int(math.ceil(d))  # samples in one row (column) are >= ceil(d) apart
-            row_cap = np.array([_packing_1d(allowed[y], step) for y in range(h)])
+            # samples in one row (column) are >= ceil(d) apart; beyond the frame's side a larger
+            # step packs the same (one per line)
+            step = min(int(math.ceil(d)), max(h, w) + 1)
+            row_cap = _packing_lines(allowed, step)
             if self.max_per_row is not None:
-                row_cap = np.minimum(row_cap, self.max_per_row)
-            col_cap = sum(_packing_1d(allowed[:, x], step) for x in range(w))
+                row_cap = np.minimum(row_cap, k_row)
+            col_cap = _packing_lines(np.ascontiguousarray(allowed.T), step).sum()
             ys, xs = np.nonzero(allowed)
             a, b = float(ys.max() - ys.min()), float(xs.max() - xs.min())
             oler = int(math.floor(2 / math.sqrt(3) * a * b / (d * d) + (a + b) / d + 1))
@@ -255,14 +257,23 @@ class SensorConstraints:
         return budget
 
 
-def _packing_1d(line: np.ndarray, step: int) -> int:
-    """Most samples at mutual distance >= ``step`` among the True entries of ``line`` (greedy is optimal)."""
-    n, last = 0, -_BIG
-    for i in np.flatnonzero(line):
-        if i - last >= step:
-            n += 1
-            last = i
-    return n
+@njit(cache=True, nogil=True)
+def _packing_lines(mask, step):  # pragma: no cover - compiled
+    """Per row of ``mask``: most samples at mutual distance >= ``step`` among its True entries.
+
+    Greedy from the left is optimal in 1-D.
+    """
+    h, w = mask.shape
+    out = np.zeros(h, dtype=np.int64)
+    for i in range(h):
+        n = 0
+        last = -step
+        for j in range(w):
+            if mask[i, j] and j - last >= step:
+                n += 1
+                last = j
+        out[i] = n
+    return out
 
 
 def _row_band_maxflow(allowed, band, n_bands, row_cap, band_cap) -> int:
@@ -271,8 +282,10 @@ def _row_band_maxflow(allowed, band, n_bands, row_cap, band_cap) -> int:
     from scipy.sparse.csgraph import maximum_flow
 
     h, w = allowed.shape
-    cell = np.zeros((h, n_bands), dtype=np.int64)
-    np.add.at(cell, (slice(None), band), allowed.astype(np.int64))
+    # allowed pixels per (row, band); bands are runs of columns, none empty (n_bands <= w)
+    starts = np.flatnonzero(np.r_[True, band[1:] != band[:-1]])
+    cell = np.add.reduceat(allowed.astype(np.int64), starts, axis=1)
+    row_cap, band_cap = min(int(row_cap), h * w), min(int(band_cap), h * w)  # int32 capacities
     # nodes: 0 source, 1..h rows, h+1..h+n bands, h+n+1 sink
     src, sink = 0, h + n_bands + 1
     rr, bb = np.nonzero(cell)
@@ -346,20 +359,22 @@ class Tracker:
 
     def __init__(self, constraints: SensorConstraints | None, shape, region: np.ndarray | None = None):
         c = constraints if constraints is not None else SensorConstraints()
+        if not isinstance(c, SensorConstraints):
+            raise PatternTypeError(f"constraints must be a SensorConstraints or None, got {type(c).__name__}")
         h, w = check_shape(shape)
         self.constraints = c
         self.shape = (h, w)
         allowed = c.allowed_mask((h, w))
         if region is not None:
-            allowed &= _opt_mask(region, "region", (h, w))
+            allowed &= check_mask(region, "region", (h, w))
         self.allowed = np.ascontiguousarray(allowed)
         self.occ = np.zeros((h, w), dtype=bool)
         self.row_count = np.zeros(h, dtype=np.int64)
-        self.row_cap = int(c.max_per_row) if c.max_per_row is not None else _BIG
+        self.row_cap = min(int(c.max_per_row), _BIG) if c.max_per_row is not None else _BIG
         self.band_of_col = c.band_of_column(w)
         self.band_count = np.zeros(int(c.column_bands or 1), dtype=np.int64)
-        self.band_cap = int(c.max_per_band) if c.max_per_band is not None else _BIG
-        self.offy, self.offx = c.conflict_offsets()
+        self.band_cap = min(int(c.max_per_band), _BIG) if c.max_per_band is not None else _BIG
+        self.offy, self.offx = c.conflict_offsets((h, w))
         self.picks: list[int] = []
 
     def __len__(self) -> int:
@@ -482,9 +497,14 @@ class Tracker:
                 b = pb
 
 
-def _finish(tracker: Tracker, budget: int, priority: np.ndarray | None, what: str) -> np.ndarray:
-    """Repair if short, then return the mask or raise ConfigError naming the shortfall."""
-    if len(tracker) < budget and priority is not None:
+def finish(tracker: Tracker, budget: int, priority: np.ndarray | None, what: str) -> np.ndarray:
+    """Repair if short (:meth:`Tracker.repair`), then return the mask or raise ConfigError naming the shortfall.
+
+    ``priority`` (flat, lower = preferred, ``None``: flat index order) steers the repair.
+    """
+    if len(tracker) < budget:
+        if priority is None:
+            priority = np.arange(tracker.shape[0] * tracker.shape[1], dtype=np.int64)
         tracker.repair(budget, priority)
     if len(tracker) < budget:
         raise ConfigError(f"cannot place {budget} {what} samples under the constraints "
@@ -493,11 +513,12 @@ def _finish(tracker: Tracker, budget: int, priority: np.ndarray | None, what: st
     return tracker.mask()
 
 
-def _farthest_fill(tracker: Tracker, budget: int) -> None:
+def farthest_fill(tracker: Tracker, budget: int) -> None:
     """Add feasible pixels one by one at the largest distance from all samples (lowest index on ties).
 
-    The same rule as the superpixel pattern's fill (Euclidean distance to the nearest sample,
-    +inf when there is none), restricted to the pixels feasible at each step.
+    The top-up of the grid and superpixel patterns: Euclidean distance to the nearest sample
+    (+inf when there is none), among the pixels feasible at each step (without constraints: the
+    free pixels of the region). Stops early when no pixel is feasible.
     """
     need = budget - len(tracker)
     if need <= 0:
@@ -532,328 +553,36 @@ def _farthest_fill(tracker: Tracker, budget: int) -> None:
             ok[yy2[inside], xx2[inside]] = False
 
 
-def _distance_priority(tracker: Tracker) -> np.ndarray:
-    """Repair priority for spatial patterns: flat index order (deterministic)."""
-    h, w = tracker.shape
-    return np.arange(h * w, dtype=np.int64)
 
-
-# ---- generators ----------------------------------------------------------------------------
-def constrained_random(shape, budget: int, rng, constraints: SensorConstraints | None = None,
-                       region: np.ndarray | None = None) -> np.ndarray:
-    """Uniform random pattern under the constraints, exactly ``budget`` samples.
-
-    The allowed pixels (ROI, range mask, optional ``region``) are visited in a uniformly random
-    order (``rng.permutation``) and each is accepted if it is still feasible; deterministic for a
-    given seed. A maximal set smaller than the budget is repaired (rows/bands) or refused.
-    """
-    c = constraints if constraints is not None else SensorConstraints()
-    h, w = check_shape(shape)
-    rng = as_generator(rng)
-    budget = c.validate((h, w), budget, region=region)
-    tr = Tracker(c, (h, w), region=region)
-    cand = np.flatnonzero(tr.allowed)
-    order = cand[rng.permutation(cand.size)]
-    tr.accept_in_order(order, budget)
-    priority = np.full(h * w, _BIG, dtype=np.int64)
-    priority[order] = np.arange(order.size)
-    return _finish(tr, budget, priority, "random")
-
-
-def constrained_grid(shape, budget: int, constraints: SensorConstraints | None = None) -> np.ndarray:
-    """The grid pattern under the constraints, exactly ``budget`` samples.
-
-    The points of :func:`~qguide.patterns.grid.grid_points` (row-major) that are feasible are
-    kept; the rest of the budget is topped up by farthest-point sampling among feasible pixels.
-    Without constraints this is :func:`~qguide.patterns.grid.grid_pattern`.
-    """
-    c = constraints if constraints is not None else SensorConstraints()
-    h, w = check_shape(shape)
-    budget = c.validate((h, w), budget)
-    tr = Tracker(c, (h, w))
-    rr, cc = grid_points((h, w), budget)
-    tr.accept_in_order(rr * w + cc, budget)
-    _farthest_fill(tr, budget)
-    return _finish(tr, budget, _distance_priority(tr), "grid")
-
-
-def _superpixel_centres(rgb, budget, compactness, allowed, max_tries=4):
-    """Centres and sizes of SLIC superpixels inside ``allowed`` (the retry rule of superpixel_pattern)."""
-    from skimage.segmentation import slic
-
-    from qguide.patterns.superpixel import _centres
-
-    request, best = budget, None
-    for _ in range(max_tries):
-        labels = slic(rgb, n_segments=max(1, request), compactness=compactness, start_label=0, channel_axis=-1)
-        centres, sizes, _ = _centres(labels)
-        inside = allowed.ravel()[centres]
-        centres, sizes = centres[inside], sizes[inside]
-        k = centres.size
-        if best is None or abs(k - budget) < abs(best[0].size - budget) or k >= budget > best[0].size:
-            best = (centres, sizes)
-        if k >= budget:
-            break
-        request = int(np.ceil(request * budget / max(k, 1))) + 1
-    return best
-
-
-def constrained_superpixel(rgb: np.ndarray, budget: int, constraints: SensorConstraints | None = None,
-                           compactness: float = 20.0) -> np.ndarray:
-    """SLIC superpixel centres under the constraints, exactly ``budget`` samples.
-
-    The centres (the pixel of each superpixel nearest its centre of mass, as in
-    :func:`~qguide.patterns.superpixel.superpixel_pattern`) are tried largest superpixel first
-    (ties by lowest flat index) and kept if feasible; the rest is topped up by farthest-point
-    sampling among feasible pixels. Without constraints this is ``superpixel_pattern``.
-    """
-    rgb = np.asarray(rgb)
-    if rgb.ndim != 3 or rgb.shape[2] != 3:
-        raise ConfigError(f"rgb must be (H, W, 3), got {rgb.shape}")
-    c = constraints if constraints is not None else SensorConstraints()
-    h, w = rgb.shape[:2]
-    budget = c.validate((h, w), budget)
-    tr = Tracker(c, (h, w))
-    centres, sizes = _superpixel_centres(rgb, budget, compactness, tr.allowed)
-    order = centres[np.lexsort((centres, -sizes))]
-    tr.accept_in_order(order, budget)
-    _farthest_fill(tr, budget)
-    return _finish(tr, budget, _distance_priority(tr), "superpixel")
-
-
-def _gaussian_setup(q, budget, sigma, constraints, grid_fraction, border):
-    c = constraints if constraints is not None else SensorConstraints()
-    q = np.asarray(q)
-    if q.ndim != 2:
-        raise ConfigError(f"q must be a 2-D map, got shape {q.shape}")
-    check_sigma(sigma)
-    check_grid_fraction(grid_fraction)
-    budget = c.validate(q.shape, budget)
-    tr = Tracker(c, q.shape)
-    allowed = None if tr.allowed.all() else tr.allowed
-    work, _, _ = _prepare(q, budget, sigma, 0.0, border, allowed)  # the grid share is done here
-    n_grid = int(math.floor(grid_fraction * budget))
-    if n_grid > 0:
-        rr, cc = grid_points(q.shape, n_grid)
-        flat = rr * q.shape[1] + cc
-        tr.accept_in_order(flat, n_grid)
-        work.flat[flat] = 0.0  # rejected grid points stay infeasible (constraints are monotone)
-    return c, q, budget, tr, allowed, work
-
-
-def _gaussian_finish(q, budget, tr, allowed):
-    """Shortfall fill: feasible pixels in decreasing original q (ties by lowest flat index)."""
-    h, w = tr.shape
-    fill_q = q if allowed is None else np.where(allowed, q, 0.0)
-    qq = np.where(np.isfinite(fill_q), fill_q, 0.0).ravel()
-    everything = np.arange(h * w)
-    order = np.lexsort((everything, -qq))
-    if len(tr) < budget:
-        tr.accept_in_order(order, budget - len(tr))
-    priority = np.empty(h * w, dtype=np.int64)
-    priority[order] = np.arange(order.size)
-    return _finish(tr, budget, priority, "importance")
-
-
-def constrained_gaussian_sampling_reference(q, budget: int, sigma: float, constraints: SensorConstraints | None = None,
-                                            grid_fraction: float = 0.05, border: int = 0, return_order: bool = False):
-    """Plain greedy Gaussian sampling (Eqs. 6-7) with the constraints inside the loop.
-
-    Each step takes ``argmax`` of the working map (lowest flat index on ties) and stops when the
-    maximum is <= 0. A maximum that is not feasible is set to 0 (no attenuation, no sample) and the
-    next maximum is taken; a feasible one is sampled, the window around it is multiplied by
-    :func:`~qguide.patterns.gaussian.attenuation_kernel` and the pick is set to 0. The grid share
-    ``floor(alpha B)`` keeps its feasible points; the shortfall (exhausted map) is filled with
-    feasible pixels by decreasing original q. Without constraints the picks equal
-    :func:`~qguide.patterns.gaussian.gaussian_sampling_reference`.
-    """
-    c, q, budget, tr, allowed, work = _gaussian_setup(q, budget, sigma, constraints, grid_fraction, border)
-    H, W = work.shape
-    kern = attenuation_kernel(sigma)
-    r = kern.shape[0] // 2
-    while len(tr) < budget:
-        idx = int(np.argmax(work))
-        if work.flat[idx] <= 0.0:
-            break
-        y, x = divmod(idx, W)
-        if not tr.feasible(y, x):
-            work[y, x] = 0.0
-            continue
-        y0, y1 = max(0, y - r), min(H, y + r + 1)
-        x0, x1 = max(0, x - r), min(W, x + r + 1)
-        work[y0:y1, x0:x1] *= kern[y0 - y + r : y1 - y + r, x0 - x + r : x1 - x + r]
-        work[y, x] = 0.0
-        tr.add(y, x)
-    mask = _gaussian_finish(q, budget, tr, allowed)
-    return (mask, np.asarray(tr.picks, dtype=np.int64)) if return_order else mask
-
-
-if HAVE_NUMBA:
-
-    @njit(cache=True, nogil=True)
-    def _greedy_constrained_numba(work, kern, n_steps, allowed, occ, row_count, row_cap, band_of_col,
-                                  band_count, band_cap, offy, offx):  # pragma: no cover - compiled
-        """:func:`constrained_gaussian_sampling_reference`'s loop with the tile/band max hierarchy
-        of :func:`qguide.patterns.gaussian._greedy_numba` (same values, same picks)."""
-        th = _TILE_H
-        tw = _TILE_W
-        H, W = work.shape
-        bits = work.view(np.int64)
-        r = kern.shape[0] // 2
-        nty = (H + th - 1) // th
-        ntx = (W + tw - 1) // tw
-        tmax = np.empty((nty, ntx), dtype=np.int64)
-        tidx = np.empty((nty, ntx), dtype=np.int64)
-        trow = np.empty((nty, ntx), dtype=np.int64)
-        tcol = np.empty((nty, ntx), dtype=np.int64)
-        bmax = np.empty(nty, dtype=np.int64)
-        bidx = np.empty(nty, dtype=np.int64)
-        for ty in range(nty):
-            for tx in range(ntx):
-                m, ay, ax = _tile_argmax(bits, ty * th, min(H, ty * th + th), tx * tw, min(W, tx * tw + tw))
-                tmax[ty, tx] = m
-                tidx[ty, tx] = ay * W + ax
-                trow[ty, tx] = ay
-                tcol[ty, tx] = ax
-            m, i = _band_argmax(tmax, tidx, ty)
-            bmax[ty] = m
-            bidx[ty] = i
-        out = np.empty(n_steps, dtype=np.int64)
-        n = 0
-        while n < n_steps:
-            tb = _first_band(bmax)
-            if bmax[tb] <= 0:
-                break
-            idx = bidx[tb]
-            y = idx // W
-            x = idx - y * W
-            if _feasible(y, x, allowed, occ, row_count, row_cap, band_of_col, band_count, band_cap, offy, offx):
-                y0 = max(0, y - r)
-                y1 = min(H, y + r + 1)
-                x0 = max(0, x - r)
-                x1 = min(W, x + r + 1)
-                kx0 = x0 - x + r
-                for yy in range(y0, y1):
-                    ky = yy - y + r
-                    for xx in range(x0, x1):
-                        work[yy, xx] *= kern[ky, kx0 + xx - x0]
-                work[y, x] = 0.0
-                _take(y, x, occ, row_count, band_of_col, band_count)
-                out[n] = idx
-                n += 1
-            else:  # skipped: zeroed, no attenuation
-                work[y, x] = 0.0
-                y0 = y
-                y1 = y + 1
-                x0 = x
-                x1 = x + 1
-            for ty in range(y0 // th, (y1 - 1) // th + 1):
-                by = bidx[ty] // W
-                bx = bidx[ty] - by * W
-                band_hit = y0 <= by < y1 and x0 <= bx < x1
-                for tx in range(x0 // tw, (x1 - 1) // tw + 1):
-                    ay = trow[ty, tx]
-                    ax = tcol[ty, tx]
-                    if y0 <= ay < y1 and x0 <= ax < x1:
-                        m, ay, ax = _tile_argmax(bits, ty * th, min(H, ty * th + th), tx * tw, min(W, tx * tw + tw))
-                        tmax[ty, tx] = m
-                        tidx[ty, tx] = ay * W + ax
-                        trow[ty, tx] = ay
-                        tcol[ty, tx] = ax
-                if band_hit:
-                    m, i = _band_argmax(tmax, tidx, ty)
-                    bmax[ty] = m
-                    bidx[ty] = i
-        return out[:n]
-
-
-def constrained_gaussian_sampling(q, budget: int, sigma: float, constraints: SensorConstraints | None = None,
-                                  grid_fraction: float = 0.05, border: int = 0, return_order: bool = False):
-    """Gaussian sampling (paper Step 4) honouring sensor constraints; exactly ``budget`` samples.
-
-    The same picks, in the same order, as :func:`constrained_gaussian_sampling_reference` (which
-    documents the rule), computed by a compiled kernel that keeps tile and band maxima instead of
-    an ``argmax`` over the whole map per pick. Without constraints the picks are those of
-    :func:`~qguide.patterns.gaussian.gaussian_sampling_reference`.
+def check_pattern(mask: np.ndarray, constraints: SensorConstraints | None) -> list[str]:
+    """The constraints that ``mask`` violates, as one-line descriptions (empty: all satisfied).
 
     Parameters
     ----------
-    q : ndarray (H, W)
-        Importance map (Q or Q-hat), non-negative; NaN counts as 0.
-    budget : int
-        Exact number of samples B.
-    sigma : float
-        Attenuation kernel width (Eq. 6).
-    constraints : SensorConstraints, optional
-    grid_fraction, border
-        As for :func:`~qguide.patterns.gaussian.gaussian_sampling`.
-    return_order : bool
-        Also return the flat indices in pick order (grid, greedy, fill, then any repair).
+    mask : ndarray of bool, shape (H, W)
+        A sampling pattern.
+    constraints : SensorConstraints or None
+        ``None`` checks nothing (an empty list).
+
+    Returns
+    -------
+    list of str
 
     Raises
     ------
+    PatternTypeError
+        (a TypeError) ``mask`` is not a boolean-like array, or ``constraints`` is not a
+        SensorConstraints.
     ConfigError
-        The constraints make the budget infeasible.
+        ``mask`` is not 2-D, or a constraint mask does not match its shape.
     """
-    if not HAVE_NUMBA:  # pragma: no cover
-        return constrained_gaussian_sampling_reference(q, budget, sigma, constraints, grid_fraction, border, return_order)
-    c, q, budget, tr, allowed, work = _gaussian_setup(q, budget, sigma, constraints, grid_fraction, border)
-    need = budget - len(tr)
-    if need > 0:
-        got = _greedy_constrained_numba(work, attenuation_kernel(sigma), need, *tr._state())
-        tr.picks.extend(int(i) for i in got)
-    mask = _gaussian_finish(q, budget, tr, allowed)
-    return (mask, np.asarray(tr.picks, dtype=np.int64)) if return_order else mask
-
-
-def constrained_importance(q, budget: int, sigma: float, constraints: SensorConstraints | None = None,
-                           smoothing: float = 0.0, grid_fraction: float = 0.05, border: int = 0) -> np.ndarray:
-    """:func:`~qguide.patterns.importance.importance_pattern` (optional blur + Gaussian sampling) under constraints."""
-    from qguide.patterns.importance import smooth_map
-
-    qs = smooth_map(q, smoothing)
-    qs[~(np.asarray(q) > 0)] = 0.0
-    return constrained_gaussian_sampling(qs, budget, sigma, constraints, grid_fraction=grid_fraction, border=border)
-
-
-KINDS = ("random", "random_valid", "grid", "superpixel", "importance", "oracle")
-
-
-def constrained_pattern(kind: str, shape, budget: int, constraints: SensorConstraints | None = None, *, rng=None,
-                        rgb: np.ndarray | None = None, q: np.ndarray | None = None, valid: np.ndarray | None = None,
-                        sigma: float = 2.0, smoothing: float = 0.0, grid_fraction: float = 0.05, border: int = 0,
-                        compactness: float = 20.0) -> np.ndarray:
-    """Build a constrained pattern by name (the kinds of :func:`~qguide.patterns.make_pattern`).
-
-    ``random_valid`` draws inside ``valid`` (pixels with ground truth); ``importance`` / ``oracle``
-    run :func:`constrained_importance` on ``q`` (Q-hat or true Q) with ``smoothing``.
-    """
-    if kind == "random":
-        return constrained_random(shape, budget, rng, constraints)
-    if kind == "random_valid":
-        if valid is None:
-            raise ConfigError("the random_valid pattern needs the valid mask")
-        return constrained_random(shape, budget, rng, constraints, region=valid)
-    if kind == "grid":
-        return constrained_grid(shape, budget, constraints)
-    if kind == "superpixel":
-        if rgb is None:
-            raise ConfigError("the superpixel pattern needs the RGB image")
-        return constrained_superpixel(rgb, budget, constraints, compactness=compactness)
-    if kind in ("importance", "oracle"):
-        if q is None:
-            raise ConfigError(f"the {kind} pattern needs an importance map")
-        if tuple(np.shape(q)) != tuple(check_shape(shape)):
-            raise ConfigError(f"importance map is {np.shape(q)}, frame is {tuple(shape)}")
-        return constrained_importance(q, budget, sigma, constraints, smoothing=smoothing,
-                                      grid_fraction=grid_fraction, border=border)
-    raise ConfigError(f"unknown pattern {kind!r}; expected one of {', '.join(KINDS)}")
-
-
-def check_pattern(mask: np.ndarray, constraints: SensorConstraints | None) -> list[str]:
-    """The constraints that ``mask`` violates, as one-line descriptions (empty: all satisfied)."""
+    if constraints is not None and not isinstance(constraints, SensorConstraints):
+        raise PatternTypeError(f"constraints must be a SensorConstraints or None, got {type(constraints).__name__}")
     c = constraints if constraints is not None else SensorConstraints()
-    mask = np.asarray(mask, dtype=bool)
+    shape = np.shape(mask)
+    if len(shape) != 2:
+        raise ConfigError(f"pattern mask must be 2-D, got shape {shape}")
+    mask = check_mask(mask, "pattern", shape)
     h, w = mask.shape
     out = []
     if (mask & ~c.allowed_mask((h, w))).any():

@@ -1,4 +1,4 @@
-"""Gaussian sampling with a coarse grid (paper Step 4, Eqs. 6-7).
+"""Gaussian sampling with a coarse grid (paper Step 4, Eqs. 6-7), with optional sensor constraints.
 
 Given an importance map Q (or Q-hat), spend a share ``alpha`` of the budget on a square grid,
 zero Q at the grid pixels, then repeat until the budget is spent: pick the global maximum of Q and
@@ -6,12 +6,18 @@ multiply Q around it by ``k(x, y) = 1 - exp(-(x^2 + y^2) / (2 sigma^2))`` (Eq. 6
 side ``2 * round(2.5 sigma) + 1`` (Eq. 7). Ties are broken by the lowest flat (row-major) index,
 exactly as ``numpy.argmax`` does.
 
-:func:`gaussian_sampling_reference` is the plain specification; :func:`gaussian_sampling` is the
-fast kernel that must produce exactly the same picks in the same order: a Numba loop that keeps
-the maxima of 8-pixel lines, 16x8 tiles, 16x128 groups and 16-row bands, recomputing only those
-whose argmax the attenuation window covered, instead of an ``argmax`` over the whole map per pick.
-:func:`gaussian_sampling_batch` runs it on several maps in a thread pool (the kernel releases
-the GIL).
+With :class:`~qguide.patterns.constraints.SensorConstraints` the constraints act *inside* the
+greedy loop: a maximum that is not feasible is set to 0 (no attenuation, no sample) and the next
+maximum is taken; the grid share keeps its feasible points and the shortfall fill and its repair
+respect them too.
+
+:func:`gaussian_sampling_reference` is the plain specification (one ``argmax`` over the whole map
+per pick); :func:`gaussian_sampling` is the entry point, a fast kernel that must make exactly the
+same picks in the same order, with or without constraints: a Numba loop that keeps the maxima of
+8-pixel lines, 16x8 tiles, 16x128 groups and 16-row bands, recomputing only those whose argmax the
+attenuation window (or a rejected maximum) touched. Both share :func:`_setup` (checks, the working
+map, the grid share) and :func:`_complete` (the fill). :func:`gaussian_sampling_batch` runs the
+fast version on several maps in a thread pool (the kernel releases the GIL).
 """
 
 from __future__ import annotations
@@ -20,10 +26,26 @@ import math
 import os
 import threading
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
 
 import numpy as np
 
-from qguide.patterns._checks import check_budget, check_map, check_sigma, check_grid_fraction
+from qguide.errors import ConfigError
+from qguide.patterns._checks import (
+    PatternTypeError,
+    check_border,
+    check_budget,
+    check_constraints,
+    check_count,
+    check_grid_fraction,
+    check_map,
+    check_mask,
+    check_shape,
+    check_sigma,
+    count_invalid,
+    raise_invalid,
+)
+from qguide.patterns.constraints import SensorConstraints, Tracker, _feasible, _take, finish
 from qguide.patterns.grid import grid_points
 
 try:  # numba is a declared dependency; without it the plain reference is used
@@ -34,17 +56,107 @@ except ImportError:  # pragma: no cover - exercised only without numba
     njit = None
     HAVE_NUMBA = False
 
+#: Largest window radius :func:`attenuation_kernel` builds without a frame shape (sigma ~ 410).
+MAX_FREE_RADIUS = 1024
 
-def attenuation_kernel(sigma: float) -> np.ndarray:
+
+def window_radius(sigma: float) -> int:
+    """``round(2.5 * sigma)``: the half-side of the window of Eq. 7 (Python's round-half-to-even).
+
+    Saturates at ``2**62`` (sigma ~ 1.8e18 and beyond, including a product that overflows to
+    infinity) so that the frame cap of :func:`window_radii` always applies.
+    """
+    x = 2.5 * check_sigma(sigma)
+    return int(round(x)) if x < 2.0**62 else 2**62
+
+
+def window_radii(sigma: float, shape) -> tuple[int, int]:
+    """The radii ``(ry, rx)`` of the window of Eq. 7 that an (H, W) frame can use.
+
+    A window centred inside the frame reaches at most ``H - 1`` rows and ``W - 1`` columns from its
+    centre, and the window is only ever applied within the frame (clipped at its edges), so
+    ``ry = min(round(2.5 sigma), H - 1)`` and ``rx = min(round(2.5 sigma), W - 1)`` give exactly
+    the same products as the full window: a window wider than the frame is the same as one
+    truncated at the frame. This bounds the kernel's memory by about 4 H W values for any sigma.
+    """
+    h, w = check_shape(shape)
+    r = window_radius(sigma)
+    return min(r, h - 1), min(r, w - 1)
+
+
+def _kernel_into(out: np.ndarray, sigma: float, ry: int, rx: int) -> np.ndarray:
+    """Write ``1 - exp(-(dy^2 + dx^2) / (2 sigma^2))`` for ``|dy| <= ry, |dx| <= rx`` into ``out``.
+
+    In place, one (2 ry + 1, 2 rx + 1) array at a time; the same float64 operations in the same
+    order as the expression of Eq. 6, so the values are bit-identical to it. The centre is set to
+    exactly 0 (what the formula gives, except for a sigma so small that ``2 sigma^2`` underflows
+    to 0 and ``0 / 0`` would make it NaN; the window is then that single pixel).
+    """
+    dy = np.arange(-ry, ry + 1, dtype=np.float64)
+    dx = np.arange(-rx, rx + 1, dtype=np.float64)
+    np.add(dy[:, None] ** 2, dx[None, :] ** 2, out=out)
+    np.negative(out, out=out)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        np.divide(out, 2.0 * sigma * sigma, out=out)
+    np.exp(out, out=out)
+    np.subtract(1.0, out, out=out)
+    out[ry, rx] = 0.0
+    return out
+
+
+def attenuation_kernel(sigma: float, shape=None) -> np.ndarray:
     """The window ``1 - exp(-(dx^2 + dy^2) / (2 sigma^2))`` of paper Eq. 6.
 
-    Its side is ``2 * round(2.5 * sigma) + 1`` (5, 11, 17 for sigma 1, 2, 3; Python's
-    round-half-to-even). The centre is exactly 0, so a picked pixel is never picked again.
+    Parameters
+    ----------
+    sigma : float
+        Attenuation width, > 0.
+    shape : (int, int), optional
+        The frame the window is applied in. Given, the window is cut to the offsets the frame can
+        reach (:func:`window_radii`): ``(2 ry + 1, 2 rx + 1)``, exactly equivalent inside the
+        frame, never larger than about twice the frame in each direction whatever sigma is.
+
+    Returns
+    -------
+    ndarray of float64, shape (2 r + 1, 2 r + 1) or (2 ry + 1, 2 rx + 1)
+        Side ``2 * round(2.5 * sigma) + 1`` (Eq. 7: 5, 11, 17 for sigma 1, 2, 3; Python's
+        round-half-to-even). The centre is exactly 0, so a picked pixel is never picked again.
+
+    Raises
+    ------
+    ConfigError
+        Bad sigma; or, without ``shape``, a radius above :data:`MAX_FREE_RADIUS` (pass the frame's
+        shape to get the part of such a window that a frame uses).
+
+    References
+    ----------
+    Tcenov & Gilboa, "How to Guide Adaptive Depth Sampling?", CVPR 2022, Eqs. 6-7.
     """
-    r = int(round(2.5 * sigma))
-    d = np.arange(-r, r + 1, dtype=np.float64)
-    d2 = d[:, None] ** 2 + d[None, :] ** 2
-    return (1.0 - np.exp(-d2 / (2.0 * sigma * sigma))).astype(np.float64)
+    sigma = check_sigma(sigma)
+    if shape is None:
+        r = window_radius(sigma)
+        if r > MAX_FREE_RADIUS:
+            raise ConfigError(f"sigma {sigma:g} gives a {2 * r + 1}-px window; pass the frame shape to cut it to the frame")
+        ry = rx = r
+    else:
+        ry, rx = window_radii(sigma, shape)
+    return _kernel_into(np.empty((2 * ry + 1, 2 * rx + 1)), sigma, ry, rx)
+
+
+def _kernel_table(sigma: float, ry: int, rx: int) -> np.ndarray:
+    """The window of Eq. 6 padded with 1.0 for the fast kernel's 8-pixel line products.
+
+    ``table[ky, 8 + j] = kern[ky, j]`` for ``0 <= j < 2 rx + 1`` and 1.0 elsewhere, with
+    ``nl * 8 + 8`` columns, ``nl = (2 rx + 1 + 14) // 8`` (the most 8-pixel lines a window row
+    covers). A line whose first pixel lies ``a`` columns right of the window's first line start
+    reads 8 consecutive entries from ``8 * (line - first line) + 8 - a``; entries outside the
+    window are 1.0 and ``x * 1.0 == x`` exactly, so only the window's own factors change pixels.
+    """
+    nx = 2 * rx + 1
+    nl = (nx + 14) // 8
+    table = np.ones((2 * ry + 1, nl * 8 + 8), dtype=np.float64)
+    _kernel_into(table[:, 8 : 8 + nx], sigma, ry, rx)
+    return table
 
 
 def _aligned_float64(shape) -> np.ndarray:
@@ -78,41 +190,67 @@ def _workspace(H: int, Wp: int):
     return work, lbuf[:nl].reshape((H + 15) // 16, Wp // 8, 16)
 
 
-def _prepare(q, budget, sigma, grid_fraction, border, allowed, padded=False):
-    """Checks, then the working copy of Q: float64, NaN / +-inf / negatives -> 0, border and
-    disallowed pixels -> 0, coarse grid picked and zeroed (paper Step 4).
+@dataclass
+class _Sampling:
+    """The state shared by the reference loop and the fast kernel (see :func:`_setup`).
 
-    Returns ``(work, mask, picks)``: ``work`` is (H, W) C-contiguous, or with ``padded`` the
-    (H, Wp) array of the fast kernel (``Wp`` = W rounded up to a multiple of 8, columns >= W
-    set to -1.0, 64-byte aligned, in this thread's workspace); ``mask`` and ``picks`` hold the
-    grid samples.
+    ``work`` is the (H, W) working map (a view into ``full``, the padded (H, Wp) buffer of the fast
+    kernel, when ``padded``). Without constraints the picks so far are ``mask`` and the chunks of
+    ``order``; with constraints they live in ``tracker`` (``tracker.picks``, ``tracker.occ``).
+    """
+
+    q: np.ndarray
+    budget: int
+    allowed: np.ndarray | None
+    work: np.ndarray
+    full: np.ndarray
+    tracker: Tracker | None
+    mask: np.ndarray | None
+    order: list
+
+    @property
+    def n_picked(self) -> int:
+        if self.tracker is not None:
+            return len(self.tracker)
+        return sum(int(c.size) for c in self.order)
+
+
+def _setup(q, budget, sigma, grid_fraction, border, allowed, constraints, padded: bool) -> _Sampling:
+    """Checks, the working copy of Q, and the coarse grid share (paper Step 4).
+
+    The working map is Q as float64 with the border and the pixels outside ``allowed`` (and
+    outside the constraints' ROI / range masks) set to 0, and the grid pixels zeroed after the
+    grid share ``floor(alpha * B)`` took them (those that are allowed and, with constraints,
+    feasible). With ``padded`` it is the (H, Wp) array of the fast kernel (``Wp`` = W rounded up
+    to a multiple of 8, columns >= W set to -1.0, 64-byte aligned, in this thread's workspace).
     """
     q = check_map(q, "q")
     shape = q.shape
-    check_budget(budget, shape)
-    check_sigma(sigma)
-    check_grid_fraction(grid_fraction)
-    if not isinstance(border, (int, np.integer)) or border < 0:
-        raise ValueError(f"border must be a non-negative integer, got {border!r}")
     H, W = shape
-    fast_dtype = q.dtype.kind in "iu" or q.dtype in (np.float16, np.float32, np.float64)
-    if padded and fast_dtype and HAVE_NUMBA:
-        # One compiled pass: cast, clip at 0, NaN/inf -> 0, padding (same values as below).
+    check_sigma(sigma)
+    alpha = check_grid_fraction(grid_fraction)
+    border = check_border(border)
+    check_constraints(constraints)
+    if allowed is not None:
+        allowed = check_mask(allowed, "allowed", shape)
+    if constraints is None:
+        budget = check_budget(budget, shape, region_size=None if allowed is None else int(np.count_nonzero(allowed)))
+        tracker = None
+    else:
+        budget = constraints.validate(shape, budget, region=allowed)
+        tracker = Tracker(constraints, shape, region=allowed)
+        allowed = None if tracker.allowed.all() else tracker.allowed
+    if padded and HAVE_NUMBA:
+        # One compiled pass: cast, check (no NaN, inf or negative value), padding.
         full, _ = _workspace(H, -(-W // 8) * 8)
         src = q if q.dtype in (np.float32, np.float64) else np.asarray(q, dtype=np.float64)
-        _prepare_lines(src, full, W)
+        raise_invalid(_prepare_lines(src, full, W), "q")
         work = full[:, :W]
     else:
-        if fast_dtype:
-            # Same values as the general branch, in fewer passes: the cast to float64 is exact
-            # (or rounds like it), fmax turns NaN, -inf and negatives into 0, and +inf is zeroed.
-            work = _aligned_float64(shape)
-            np.copyto(work, q, casting="unsafe")
-            np.fmax(work, 0.0, out=work)
-            np.copyto(work, 0.0, where=work == np.inf)
-        else:
-            work = np.ascontiguousarray(np.where(np.isfinite(q), q, 0.0).astype(np.float64))
-            np.maximum(work, 0.0, out=work)
+        work = _aligned_float64(shape)
+        np.copyto(work, q, casting="unsafe")
+        raise_invalid(count_invalid(work), "q")
+        full = work
         if padded:
             full, _ = _workspace(H, -(-W // 8) * 8)
             full[:, W:] = -1.0
@@ -124,37 +262,166 @@ def _prepare(q, budget, sigma, grid_fraction, border, allowed, padded=False):
         work[:, :border] = 0
         work[:, -border:] = 0
     if allowed is not None:
-        allowed = np.asarray(allowed, dtype=bool)
-        if allowed.shape != shape:
-            raise ValueError(f"allowed mask is {allowed.shape}, map is {shape}")
         work[~allowed] = 0
-    n_grid = int(math.floor(grid_fraction * budget))
-    mask = np.zeros(shape, dtype=bool)
-    picks: list[int] = []
+    n_grid = int(math.floor(alpha * budget))
+    mask = None if tracker is not None else np.zeros(shape, dtype=bool)
+    order: list = []
     if n_grid > 0:
         rows, cols = grid_points(shape, n_grid)
-        work[rows, cols] = 0.0
         flat = rows * W + cols
-        mask.flat[flat] = True
-        picks.extend(flat.tolist())
-    return (full if padded else work), mask, picks
+        if tracker is not None:
+            tracker.accept_in_order(flat, n_grid)
+        else:
+            if allowed is not None:
+                flat = flat[allowed.ravel()[flat]]
+            mask.flat[flat] = True
+            order.append(flat.astype(np.int64))
+        work[rows, cols] = 0.0  # rejected grid points stay out too (constraints are monotone)
+    return _Sampling(q, budget, allowed, work, full, tracker, mask, order)
 
 
-def _fill_shortfall(mask: np.ndarray, picks: list[int], budget: int, original_q: np.ndarray) -> None:
-    """Spend the rest of the budget when the attenuated map is exhausted (all zero).
+def _fill_order(q: np.ndarray, allowed: np.ndarray | None) -> np.ndarray:
+    """All flat indices by decreasing Q (0 outside ``allowed``), ties by the lowest flat index."""
+    key = np.asarray(q, dtype=np.float64).ravel()
+    if allowed is not None:
+        key = np.where(allowed.ravel(), key, 0.0)
+    return np.lexsort((np.arange(key.size), -key))
 
-    Deterministic and duplicate-free: the unpicked pixels are taken in decreasing order of the
-    original Q (ties by lowest flat index), so pixels with Q > 0 come before pixels with Q = 0.
+
+def _complete(s: _Sampling, return_order: bool):
+    """Spend what the greedy loop left of the budget (the map is exhausted: its max is 0).
+
+    Deterministic and duplicate-free: the free allowed (with constraints: feasible) pixels are
+    taken in decreasing order of the original Q, ties by lowest flat index, so pixels with Q > 0
+    come before pixels with Q = 0. With constraints a shortfall after that is repaired over rows
+    and bands (:func:`~qguide.patterns.constraints.finish`) or raises ConfigError.
     """
-    need = budget - len(picks)
-    if need <= 0:
-        return
-    q = np.where(np.isfinite(original_q), original_q, 0.0).ravel()
-    free = np.flatnonzero(~mask.ravel())
-    order = np.lexsort((free, -q[free]))  # primary: -q, secondary: index
-    chosen = free[order[:need]]
-    mask.flat[chosen] = True
-    picks.extend(int(i) for i in chosen)
+    need = s.budget - s.n_picked
+    if s.tracker is not None:
+        tr = s.tracker
+        priority = None
+        if need > 0:
+            fill = _fill_order(s.q, s.allowed)
+            tr.accept_in_order(fill, need)
+            priority = np.empty(fill.size, dtype=np.int64)
+            priority[fill] = np.arange(fill.size)
+        mask = finish(tr, s.budget, priority, "importance")
+        return (mask, np.asarray(tr.picks, dtype=np.int64)) if return_order else mask
+    mask = s.mask
+    if need > 0:
+        fill = _fill_order(s.q, s.allowed)
+        free = ~mask.ravel()
+        if s.allowed is not None:
+            free &= s.allowed.ravel()
+        chosen = fill[free[fill]][:need]
+        mask.flat[chosen] = True
+        s.order.append(chosen.astype(np.int64))
+    if not return_order:
+        return mask
+    order = np.concatenate(s.order) if s.order else np.zeros(0, dtype=np.int64)
+    return mask, order
+
+
+_PARAMETERS_DOC = """
+    Parameters
+    ----------
+    q : ndarray, shape (H, W)
+        Importance map (Q or Q-hat): integer or float, every value finite and >= 0.
+    budget : int
+        Exact number of samples B, ``1 <= B <= `` the number of pixels allowed.
+    sigma : float
+        Width of the attenuation kernel (Eq. 6), > 0. Any finite value is accepted: the window
+        (Eq. 7, side ``2 round(2.5 sigma) + 1``) is cut to the offsets the frame can reach
+        (:func:`window_radii`), which changes no product, so memory stays within about 4 H W
+        values however large sigma is.
+    grid_fraction : float
+        Share alpha of the budget spent on a coarse square grid first, in [0, 1):
+        ``floor(alpha * B)`` grid points (those inside ``allowed`` and, with constraints,
+        feasible are kept; the greedy loop spends the rest).
+    border : int
+        Width of a frame border where Q is zeroed first (the reference uses 8 for generated maps).
+    allowed : ndarray of bool, shape (H, W), optional
+        The only pixels that may be sampled (by the grid, the greedy loop and the fill); must hold
+        at least ``budget`` pixels.
+    constraints : SensorConstraints, optional
+        Sensor limits, enforced inside the greedy loop (see the module docstring).
+    return_order : bool
+        Also return the flat indices in the order they were picked.
+
+    Returns
+    -------
+    mask : ndarray of bool, shape (H, W)
+        Exactly ``budget`` True pixels, all inside ``allowed`` and satisfying ``constraints``.
+    order : ndarray of int64, optional
+        Flat indices in pick order (grid first, then greedy, then the fill and any repair).
+
+    Raises
+    ------
+    PatternTypeError
+        (a TypeError and ConfigError) An argument of the wrong type or dtype.
+    DataError
+        ``q`` holds NaN, infinite or negative values.
+    ConfigError
+        A bad budget, sigma, grid fraction, border or mask, or constraints that make the budget
+        infeasible.
+
+    References
+    ----------
+    Tcenov & Gilboa, "How to Guide Adaptive Depth Sampling?", CVPR 2022, Step 4, Eqs. 6-7.
+"""
+
+
+def gaussian_sampling_reference(
+    q: np.ndarray,
+    budget: int,
+    sigma: float,
+    grid_fraction: float = 0.05,
+    border: int = 0,
+    allowed: np.ndarray | None = None,
+    constraints: SensorConstraints | None = None,
+    return_order: bool = False,
+):
+    """Plain greedy Gaussian sampling: the specification of :func:`gaussian_sampling`.
+    {params}
+    Notes
+    -----
+    Each greedy step takes ``argmax`` over the whole map (lowest flat index on ties) and stops
+    early when the maximum is 0: the map is exhausted and the remaining budget is filled by
+    decreasing original Q, never duplicating a pixel (the reference code's argmax wrapped into
+    padding and made duplicates here). With constraints a maximum that is not feasible is set
+    to 0 (no attenuation, no sample) and the next one is taken.
+    """
+    s = _setup(q, budget, sigma, grid_fraction, border, allowed, constraints, padded=False)
+    work, tr = s.work, s.tracker
+    H, W = work.shape
+    kern = attenuation_kernel(sigma, (H, W))
+    ry, rx = kern.shape[0] // 2, kern.shape[1] // 2
+    picks: list[int] = []
+    while s.n_picked + len(picks) < s.budget:
+        idx = int(np.argmax(work))
+        if work.flat[idx] <= 0.0:
+            break
+        y, x = divmod(idx, W)
+        if tr is not None and not tr.feasible(y, x):
+            work[y, x] = 0.0
+            continue
+        y0, y1 = max(0, y - ry), min(H, y + ry + 1)
+        x0, x1 = max(0, x - rx), min(W, x + rx + 1)
+        work[y0:y1, x0:x1] *= kern[y0 - y + ry : y1 - y + ry, x0 - x + rx : x1 - x + rx]
+        work[y, x] = 0.0
+        if tr is not None:
+            tr.add(y, x)
+        else:
+            picks.append(idx)
+    if tr is None and picks:
+        got = np.asarray(picks, dtype=np.int64)
+        s.mask.flat[got] = True
+        s.order.append(got)
+    return _complete(s, return_order)
+
+
+if gaussian_sampling_reference.__doc__:  # not under python -OO
+    gaussian_sampling_reference.__doc__ = gaussian_sampling_reference.__doc__.replace("{params}", _PARAMETERS_DOC)
 
 
 if HAVE_NUMBA:
@@ -176,16 +443,25 @@ if HAVE_NUMBA:
 
     @njit(cache=True, nogil=True)
     def _prepare_lines(q, work, W):  # pragma: no cover - compiled
-        """``work[:, :W] = q`` as float64 with NaN, +-inf and negatives set to 0; padding -1."""
+        """``work[:, :W] = q`` as float64, padding -1; returns how many values are NaN, inf or < 0.
+
+        Those are written as 0 (the caller refuses the map when the count is not 0); -0.0 is
+        written as +0.0.
+        """
         H, Wp = work.shape
+        bad = 0
         for y in range(H):
             row = work[y]
             src = q[y]
-            for x in range(W):
+            b = 0
+            for x in range(W):  # non-short-circuit selects and a per-row count: the loop vectorises
                 v = np.float64(src[x])
-                row[x] = v if (v > 0.0 and v != np.inf) else 0.0
+                row[x] = v if (v > 0.0) & (v != np.inf) else 0.0
+                b += np.int64(not ((v >= 0.0) & (v != np.inf)))
+            bad += b
             for x in range(W, Wp):
                 row[x] = -1.0
+        return bad
 
     @njit(cache=True, nogil=True, inline="always", fastmath=_FM)
     def _line_max(work, yy, c0):  # pragma: no cover - compiled
@@ -260,14 +536,21 @@ if HAVE_NUMBA:
         return best, bi
 
     @njit(cache=True, nogil=True, fastmath=_FM)
-    def _greedy_numba(work, W, ktab, n_steps, lmax):  # pragma: no cover - compiled
+    def _greedy_numba(work, W, ktab, rx, n_steps, lmax, check, allowed, occ, row_count, row_cap, band_of_col,
+                      band_count, band_cap, offy, offx):  # pragma: no cover - compiled
         """The greedy loop of :func:`gaussian_sampling_reference` on a prepared, padded map.
 
         ``work`` is (H, Wp) float64 with ``Wp`` a multiple of 8: columns < W hold the prepared
         map (values >= 0), the rest -1.0. It is modified in place. ``ktab`` is
-        :func:`_kernel_table` of the window; ``lmax`` (``ceil(H/16), Wp/8, 16``) receives the
-        line maxima (any initial content). At most ``n_steps`` flat indices (of the H x W map)
-        are returned in pick order, fewer when the map is exhausted (its max is <= 0).
+        :func:`_kernel_table` of the window (radii ``ktab.shape[0] // 2`` and ``rx``); ``lmax``
+        (``ceil(H/16), Wp/8, 16``) receives the line maxima (any initial content). At most
+        ``n_steps`` flat indices (of the H x W map) are returned in pick order, fewer when the
+        map is exhausted (its max is <= 0).
+
+        With ``check`` each maximum is first tested by the constraints' feasibility check on the
+        tracker state that follows (:class:`~qguide.patterns.constraints.Tracker`, updated in
+        place for every pick); an infeasible one is set to 0 and its line, tile, group and band
+        are updated as for a one-pixel window. Without ``check`` those arrays are not read.
 
         Attenuation only lowers values (the kernel lies in [0, 1)), so a line, tile or band
         whose argmax lies outside the window keeps it; only those whose argmax the window
@@ -276,8 +559,9 @@ if HAVE_NUMBA:
         and their tie-breaking (lowest flat index), are bit-identical.
         """
         H, Wp = work.shape
-        r = ktab.shape[1] // 2
-        nl = ktab.shape[2] // 8
+        ry = ktab.shape[0] // 2
+        nkw = ktab.shape[1]
+        nl = (nkw - 8) // 8
         nty = (H + 15) // 16
         ntx = Wp // 8
         ngx = (ntx + 15) // 16
@@ -295,12 +579,12 @@ if HAVE_NUMBA:
         bcol = np.empty(nty, dtype=np.int64)
         for yy in range(H):
             ty = yy // 16
-            ry = yy - ty * 16
+            r16 = yy - ty * 16
             for tx in range(ntx):
-                lmax[ty, tx, ry] = _line_max(work, yy, tx * 8)
-        for ry in range(H - (nty - 1) * 16, 16):  # rows below the frame in the last tile-row
+                lmax[ty, tx, r16] = _line_max(work, yy, tx * 8)
+        for r16 in range(H - (nty - 1) * 16, 16):  # rows below the frame in the last tile-row
             for tx in range(ntx):
-                lmax[nty - 1, tx, ry] = -1.0
+                lmax[nty - 1, tx, r16] = -1.0
         for ty in range(nty):
             for tx in range(ntx):
                 m, ay, ax = _tile_best(lmax, work, ty, tx)
@@ -323,8 +607,6 @@ if HAVE_NUMBA:
         wf = work.reshape(-1)  # flat views for the window products
         kf = ktab.reshape(-1)
         lf = lmax.reshape(-1)
-        nk = ktab.shape[1]
-        nkw = ktab.shape[2]
         n = 0
         while n < n_steps:
             best = bmax[0]
@@ -339,28 +621,37 @@ if HAVE_NUMBA:
             idx = bidx[tb]
             y = idx // W
             x = idx - y * W
-            y0 = max(0, y - r)
-            y1 = min(H, y + r + 1)
-            x0 = max(0, x - r)
-            x1 = min(W, x + r + 1)
-            xs = x - r
-            l0 = xs // 8  # first line of the unclipped window (floor division)
-            a = xs - l0 * 8  # window offset inside that line: selects the kernel table
-            la = max(0, l0)
-            lb = min(ntx, l0 + nl)
-            for yy in range(y0, y1):
-                ky = yy - y + r
-                ty = yy // 16
-                ry = yy - ty * 16
-                for ln in range(la, lb):
-                    o = np.uint64(yy * Wp + ln * 8)
-                    ko = np.uint64((a * nk + ky) * nkw + (ln - l0) * 8)
-                    lf[np.uint64((ty * ntx + ln) * 16 + ry)] = _mul_line(wf, o, kf, ko)
+            if check and not _feasible(y, x, allowed, occ, row_count, row_cap, band_of_col, band_count, band_cap,
+                                       offy, offx):
+                y0 = y  # rejected: only the pixel itself is zeroed below
+                y1 = y + 1
+                x0 = x
+                x1 = x + 1
+            else:
+                y0 = max(0, y - ry)
+                y1 = min(H, y + ry + 1)
+                x0 = max(0, x - rx)
+                x1 = min(W, x + rx + 1)
+                xs = x - rx
+                l0 = xs // 8  # first line of the unclipped window (floor division)
+                a = xs - l0 * 8  # window offset inside that line: where its row starts in the table
+                la = max(0, l0)
+                lb = min(ntx, l0 + nl)
+                for yy in range(y0, y1):
+                    ky = yy - y + ry
+                    ty = yy // 16
+                    r16 = yy - ty * 16
+                    for ln in range(la, lb):
+                        o = np.uint64(yy * Wp + ln * 8)
+                        ko = np.uint64(ky * nkw + (ln - l0) * 8 + 8 - a)
+                        lf[np.uint64((ty * ntx + ln) * 16 + r16)] = _mul_line(wf, o, kf, ko)
+                if check:
+                    _take(y, x, occ, row_count, band_of_col, band_count)
+                out[n] = idx
+                n += 1
             work[y, x] = 0.0  # the reference's explicit zero (the kernel centre already gives 0)
             ty = y // 16
             lmax[ty, x // 8, y - ty * 16] = _line_max(work, y, (x // 8) * 8)
-            out[n] = idx
-            n += 1
             tx0 = x0 // 8
             tx1 = (x1 - 1) // 8
             for ty in range(y0 // 16, (y1 - 1) // 16 + 1):
@@ -392,32 +683,24 @@ if HAVE_NUMBA:
         return out[:n]
 
 
-def _kernel_table(kern: np.ndarray) -> np.ndarray:
-    """The window of Eq. 6 laid out per line alignment, padded with 1.0.
-
-    ``table[a, ky, j] = kern[ky, j - a]`` for ``0 <= j - a < 2r + 1`` and 1.0 elsewhere, for the
-    8 offsets ``a`` of the window's first column inside its first 8-pixel line and ``j`` over
-    ``nl`` whole lines, ``nl = ceil((2r + 1 + 7) / 8)``.
-    """
-    n = kern.shape[0]
-    nl = (n + 7 + 7) // 8
-    table = np.ones((8, n, nl * 8), dtype=np.float64)
-    for a in range(8):
-        table[a, :, a : a + n] = kern
-    return table
-
-
 _compile_lock = threading.Lock()
 _compiled = False
+_SIGNATURE = ("int64[::1](float64[:, ::1], int64, float64[:, ::1], int64, int64, float64[:, :, ::1], boolean, "
+              "boolean[:, ::1], boolean[:, ::1], int64[::1], int64, int64[::1], int64[::1], int64, int64[::1], int64[::1])")
+# The tracker state the kernel is given without constraints (never read: ``check`` is False).
+_NO_BOOL = np.zeros((1, 1), dtype=bool)
+_NO_INT = np.zeros(1, dtype=np.int64)
 
 
-def _greedy_fast(work: np.ndarray, W: int, kern: np.ndarray, n_steps: int) -> np.ndarray:
+def _greedy_fast(work: np.ndarray, W: int, ktab: np.ndarray, rx: int, n_steps: int,
+                 tracker: Tracker | None) -> np.ndarray:
     """Run :func:`_greedy_numba`, compiling it once with LLVM's SLP vectoriser enabled.
 
     Numba leaves the superword-level-parallelism pass off by default; the 8-pixel line products
     and maxima of the kernel are straight-line code that only that pass turns into vector
-    instructions (without it the variants of this kernel measured 1.1-2.5x slower). The flag is set only while this kernel compiles (its code is
-    then cached on disk); it changes instruction selection, never the float64 results.
+    instructions (without it the variants of this kernel measured 1.1-2.5x slower). The flag is
+    set only while this kernel compiles (its code is then cached on disk); it changes instruction
+    selection, never the float64 results.
     """
     global _compiled
     if not _compiled:
@@ -428,78 +711,17 @@ def _greedy_fast(work: np.ndarray, W: int, kern: np.ndarray, n_steps: int) -> np
                 old = numba_config.SLP_VECTORIZE
                 numba_config.SLP_VECTORIZE = 1
                 try:
-                    _greedy_numba.compile(
-                        "int64[::1](float64[:, ::1], int64, float64[:, :, ::1], int64, float64[:, :, ::1])"
-                    )
+                    _greedy_numba.compile(_SIGNATURE)
                 finally:
                     numba_config.SLP_VECTORIZE = old
                 _compiled = True
     H, Wp = work.shape
-    _, lmax = _workspace(H, Wp)  # the line-maxima buffer beside the map _prepare(padded=True) filled
-    return _greedy_numba(work, W, kern, n_steps, lmax)
-
-
-def gaussian_sampling_reference(
-    q: np.ndarray,
-    budget: int,
-    sigma: float,
-    grid_fraction: float = 0.05,
-    border: int = 0,
-    allowed: np.ndarray | None = None,
-    return_order: bool = False,
-):
-    """Plain greedy Gaussian sampling: the specification of :func:`gaussian_sampling`.
-
-    Parameters
-    ----------
-    q : ndarray, shape (H, W)
-        Importance map (Q or Q-hat), non-negative; NaN counts as 0.
-    budget : int
-        Exact number of samples B, ``1 <= B <= H*W``.
-    sigma : float
-        Width of the attenuation kernel (Eq. 6), > 0.
-    grid_fraction : float
-        Share alpha of the budget spent on a coarse square grid first, in [0, 1).
-        ``floor(alpha * B)`` grid samples.
-    border : int
-        Width of a frame border where Q is zeroed first (the reference uses 8 for generated maps).
-    allowed : ndarray of bool, optional
-        Pixels that may be picked by the greedy loop (Q is zeroed elsewhere).
-    return_order : bool
-        Also return the flat indices in the order they were picked.
-
-    Returns
-    -------
-    mask : ndarray of bool, shape (H, W)
-        Exactly ``budget`` True pixels.
-    order : ndarray of int64, optional
-        Flat indices in pick order (grid first, then greedy, then any deterministic fill).
-
-    Notes
-    -----
-    Each greedy step takes ``argmax`` over the whole map (lowest flat index on ties) and stops
-    early when the maximum is 0: the map is exhausted and the remaining budget is filled by
-    decreasing original Q, never duplicating a pixel (the reference code's argmax wrapped into
-    padding and made duplicates here).
-    """
-    work, mask, picks = _prepare(q, budget, sigma, grid_fraction, border, allowed)
-    H, W = work.shape
-    kern = attenuation_kernel(sigma)
-    r = kern.shape[0] // 2
-    while len(picks) < budget:
-        idx = int(np.argmax(work))
-        if work.flat[idx] <= 0.0:
-            break
-        y, x = divmod(idx, W)
-        y0, y1 = max(0, y - r), min(H, y + r + 1)
-        x0, x1 = max(0, x - r), min(W, x + r + 1)
-        work[y0:y1, x0:x1] *= kern[y0 - y + r : y1 - y + r, x0 - x + r : x1 - x + r]
-        work[y, x] = 0.0
-        mask[y, x] = True
-        picks.append(idx)
-    _fill_shortfall(mask, picks, budget, q if allowed is None else np.where(allowed, q, 0.0))
-    order = np.asarray(picks, dtype=np.int64)
-    return (mask, order) if return_order else mask
+    _, lmax = _workspace(H, Wp)  # the line-maxima buffer beside the map _setup(padded=True) filled
+    if tracker is None:
+        state = (False, _NO_BOOL, _NO_BOOL, _NO_INT, 0, _NO_INT, _NO_INT, 0, _NO_INT, _NO_INT)
+    else:
+        state = (True, *tracker._state())
+    return _greedy_numba(work, W, ktab, rx, n_steps, lmax, *state)
 
 
 def gaussian_sampling(
@@ -509,38 +731,48 @@ def gaussian_sampling(
     grid_fraction: float = 0.05,
     border: int = 0,
     allowed: np.ndarray | None = None,
+    constraints: SensorConstraints | None = None,
     return_order: bool = False,
 ):
-    """Gaussian sampling with a coarse grid (paper Step 4); same picks as the reference.
+    """Gaussian sampling with a coarse grid (paper Step 4), optionally under sensor constraints.
 
-    See :func:`gaussian_sampling_reference` for parameters and semantics. This is the entry
-    point the rest of qguide uses; a fast kernel may replace the body as long as the picks and
-    their order are identical. With numba (a declared dependency) the greedy loop runs in a
-    compiled kernel that keeps line, tile and band maxima (:func:`_greedy_numba`) instead of a full
-    ``argmax`` per pick; the window products are the same float64 multiplications in the same
-    order, so the values, and hence the picks, are bit-identical.
-
+    The entry point the rest of qguide uses; it makes exactly the picks, in the same order, of
+    :func:`gaussian_sampling_reference` (which documents the rule), with or without constraints.
+    With numba (a declared dependency) the greedy loop runs in a compiled kernel that keeps
+    line, tile and band maxima (:func:`_greedy_numba`) instead of a full ``argmax`` per pick;
+    the window products are the same float64 multiplications in the same order, so the values,
+    and hence the picks, are bit-identical.
+    {params}
     Examples
     --------
     >>> import numpy as np
     >>> q = np.random.default_rng(0).random((40, 60))
     >>> int(gaussian_sampling(q, 50, sigma=2.0).sum())
     50
+    >>> from qguide.patterns.constraints import SensorConstraints
+    >>> m = gaussian_sampling(q, 50, 2.0, constraints=SensorConstraints(max_per_row=2))
+    >>> int(m.sum()), int(m.sum(axis=1).max())
+    (50, 2)
     """
     if not HAVE_NUMBA:  # pragma: no cover - numba is a declared dependency
-        return gaussian_sampling_reference(q, budget, sigma, grid_fraction, border, allowed, return_order)
-    work, mask, picks = _prepare(q, budget, sigma, grid_fraction, border, allowed, padded=True)
-    need = budget - len(picks)
-    order = np.asarray(picks, dtype=np.int64)
+        return gaussian_sampling_reference(q, budget, sigma, grid_fraction, border, allowed, constraints,
+                                           return_order)
+    s = _setup(q, budget, sigma, grid_fraction, border, allowed, constraints, padded=True)
+    need = s.budget - s.n_picked
     if need > 0:
-        greedy = _greedy_fast(work, mask.shape[1], _kernel_table(attenuation_kernel(sigma)), need)
-        mask.reshape(-1)[greedy] = True
-        order = np.concatenate((order, greedy))
-        if greedy.size < need:  # exhausted map: the shared deterministic fill
-            picks = order.tolist()
-            _fill_shortfall(mask, picks, budget, q if allowed is None else np.where(allowed, q, 0.0))
-            order = np.asarray(picks, dtype=np.int64)
-    return (mask, order) if return_order else mask
+        H, W = s.work.shape
+        ry, rx = window_radii(sigma, (H, W))
+        got = _greedy_fast(s.full, W, _kernel_table(float(sigma), ry, rx), rx, need, s.tracker)
+        if s.tracker is not None:
+            s.tracker.picks.extend(got.tolist())  # the kernel updated its occupancy and counts
+        else:
+            s.mask.reshape(-1)[got] = True
+            s.order.append(got)
+    return _complete(s, return_order)
+
+
+if gaussian_sampling.__doc__:  # not under python -OO
+    gaussian_sampling.__doc__ = gaussian_sampling.__doc__.replace("{params}", _PARAMETERS_DOC)
 
 
 def gaussian_sampling_batch(
@@ -550,6 +782,7 @@ def gaussian_sampling_batch(
     grid_fraction: float = 0.05,
     border: int = 0,
     allowed: np.ndarray | None = None,
+    constraints: SensorConstraints | None = None,
     workers: int | None = None,
 ) -> list[np.ndarray]:
     """:func:`gaussian_sampling` of several maps in a thread pool; masks in input order.
@@ -557,8 +790,9 @@ def gaussian_sampling_batch(
     Parameters
     ----------
     qs : sequence of (H, W) arrays, or ndarray of shape (N, H, W)
-        Importance maps; they need not share a shape (unless ``allowed`` is given).
-    budget, sigma, grid_fraction, border, allowed
+        Importance maps; they need not share a shape (unless ``allowed`` or masks in
+        ``constraints`` are given).
+    budget, sigma, grid_fraction, border, allowed, constraints
         As for :func:`gaussian_sampling` (Eqs. 6-7), the same for every map.
     workers : int, optional
         Number of threads, default ``os.cpu_count()``. The compiled kernel releases the GIL, so
@@ -568,16 +802,31 @@ def gaussian_sampling_batch(
     -------
     list of ndarray of bool
         One mask with exactly ``budget`` samples per map.
+
+    Raises
+    ------
+    ConfigError
+        A bad ``workers``, or any error of :func:`gaussian_sampling` on one of the maps.
     """
-    maps = list(qs)
+    check_count(budget, "budget")  # the frame size is checked per map
+    check_sigma(sigma)
+    check_grid_fraction(grid_fraction)
+    check_border(border)
+    check_constraints(constraints)
+    if isinstance(qs, np.ndarray) and qs.ndim != 3:
+        raise ConfigError(f"qs must be a sequence of 2-D maps or an (N, H, W) array, got shape {qs.shape}")
+    try:
+        maps = list(qs)
+    except TypeError:
+        raise PatternTypeError(f"qs must be a sequence of 2-D maps, got {type(qs).__name__}") from None
     if workers is None:
         workers = os.cpu_count() or 1
-    if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
-        raise ValueError(f"workers must be a positive integer, got {workers!r}")
+    if isinstance(workers, (bool, np.bool_)) or not isinstance(workers, (int, np.integer)) or workers < 1:
+        raise ConfigError(f"workers must be a positive integer, got {workers!r}")
     workers = min(int(workers), max(1, len(maps)))
 
     def one(q):
-        return gaussian_sampling(q, budget, sigma, grid_fraction, border, allowed)
+        return gaussian_sampling(q, budget, sigma, grid_fraction, border, allowed, constraints)
 
     if workers == 1 or len(maps) <= 1:
         return [one(q) for q in maps]

@@ -6,7 +6,8 @@ import math
 
 import numpy as np
 
-from qguide.patterns._checks import check_budget, check_shape
+from qguide.patterns._checks import check_budget, check_constraints, check_shape
+from qguide.patterns.constraints import SensorConstraints, Tracker, farthest_fill, finish
 
 
 def _lattice_dims(h: int, w: int, budget: int) -> tuple[int, int]:
@@ -46,7 +47,7 @@ def grid_points(shape, budget: int) -> tuple[np.ndarray, np.ndarray]:
     return rr, cc
 
 
-def grid_pattern(shape, budget: int) -> np.ndarray:
+def grid_pattern(shape, budget: int, constraints: SensorConstraints | None = None) -> np.ndarray:
     """Boolean mask with exactly ``budget`` samples on an evenly spaced square lattice.
 
     Parameters
@@ -55,10 +56,25 @@ def grid_pattern(shape, budget: int) -> np.ndarray:
         Frame size (H, W).
     budget : int
         Number of samples B, ``1 <= B <= H*W``.
+    constraints : SensorConstraints, optional
+        Sensor limits: the points of :func:`grid_points` (row-major) that are feasible are kept,
+        and the rest of the budget is topped up by farthest-point sampling among feasible pixels
+        (then repaired over rows and bands, or refused).
 
     Returns
     -------
     ndarray of bool, shape (H, W)
+        Exactly ``budget`` True, satisfying ``constraints``.
+
+    Raises
+    ------
+    ConfigError
+        Bad shape or budget (a PatternTypeError, also a TypeError, for wrong types), or
+        constraints that make the budget infeasible.
+
+    References
+    ----------
+    Tcenov & Gilboa, "How to Guide Adaptive Depth Sampling?", CVPR 2022, Sec. 5 (grid baseline).
 
     Examples
     --------
@@ -66,7 +82,15 @@ def grid_pattern(shape, budget: int) -> np.ndarray:
     7
     """
     h, w = check_shape(shape)
+    check_constraints(constraints)
+    if constraints is None:
+        rr, cc = grid_points((h, w), budget)
+        mask = np.zeros((h, w), dtype=bool)
+        mask[rr, cc] = True
+        return mask
+    budget = constraints.validate((h, w), budget)
+    tr = Tracker(constraints, (h, w))
     rr, cc = grid_points((h, w), budget)
-    mask = np.zeros((h, w), dtype=bool)
-    mask[rr, cc] = True
-    return mask
+    tr.accept_in_order(rr * w + cc, budget)
+    farthest_fill(tr, budget)
+    return finish(tr, budget, None, "grid")

@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
-from scipy import ndimage
 from skimage.segmentation import slic
 
-from qguide.patterns._checks import check_budget
+from qguide.errors import ConfigError
+from qguide.patterns._checks import PatternTypeError, _is_real, check_constraints, check_count, check_mask, check_rgb
+from qguide.patterns.constraints import SensorConstraints, Tracker, farthest_fill, finish
 
 
 def _centres(labels: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -29,89 +32,95 @@ def _centres(labels: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return best, sizes, ids
 
 
+def _slic_centres(rgb, budget: int, compactness: float, allowed: np.ndarray, max_tries: int):
+    """Centres and sizes of the SLIC superpixels whose centre is ``allowed``.
+
+    SLIC rarely returns exactly the requested number of segments; it is rerun with a corrected
+    request up to ``max_tries`` times, keeping the run closest to the budget (preferring one that
+    reaches it).
+    """
+    request, best = budget, None
+    for _ in range(max_tries):
+        labels = slic(rgb, n_segments=max(1, request), compactness=compactness, start_label=0, channel_axis=-1)
+        centres, sizes, _ = _centres(labels)
+        inside = allowed.ravel()[centres]
+        centres, sizes = centres[inside], sizes[inside]
+        k = centres.size
+        if best is None or abs(k - budget) < abs(best[0].size - budget) or k >= budget > best[0].size:
+            best = (centres, sizes)
+        if k >= budget:
+            break
+        request = int(np.ceil(request * budget / max(k, 1))) + 1
+    return best
+
+
 def superpixel_pattern(
     rgb: np.ndarray,
     budget: int,
     compactness: float = 20.0,
     region: np.ndarray | None = None,
     max_tries: int = 4,
+    constraints: SensorConstraints | None = None,
 ) -> np.ndarray:
     """One sample per SLIC superpixel, at the superpixel's pixel nearest its centre of mass.
 
     Parameters
     ----------
-    rgb : ndarray, shape (H, W, 3), uint8
-        The colour image that SLIC segments.
+    rgb : ndarray, shape (H, W, 3)
+        The colour image that SLIC segments (uint8, or finite floats).
     budget : int
         Exact number of samples B.
     compactness : float
-        SLIC compactness (the reference used MATLAB's 20).
+        SLIC compactness, a finite number > 0 (the reference used MATLAB's 20).
     region : ndarray of bool, optional
         Samples must lie inside this mask (e.g. pixels with ground truth on semi-dense data).
     max_tries : int
         SLIC rarely returns exactly the requested number of segments; it is rerun with a corrected
-        request up to this many times.
+        request up to this many times (>= 1).
+    constraints : SensorConstraints, optional
+        Sensor limits: centres are kept only while feasible, and the top-up is among feasible
+        pixels (then repaired over rows and bands, or refused).
 
     Returns
     -------
-    ndarray of bool, shape (H, W), exactly ``budget`` True.
+    ndarray of bool, shape (H, W)
+        Exactly ``budget`` True, inside ``region`` and satisfying ``constraints``.
+
+    Raises
+    ------
+    PatternTypeError
+        (a TypeError) An argument of the wrong type or dtype.
+    DataError
+        ``rgb`` holds NaN or infinite values.
+    ConfigError
+        Bad shapes, budget or parameters, or a budget that the region / constraints cannot hold.
 
     Notes
     -----
-    Exactness: if SLIC gives more superpixels than B, the B largest keep their sample; if fewer,
-    the shortfall is filled one sample at a time at the pixel farthest (Euclidean) from all
+    Exactness: the centres are tried largest superpixel first (ties by lowest flat index) and
+    kept while the budget is not reached (and, with constraints, while feasible); a shortfall is
+    filled one sample at a time at the allowed (feasible) pixel farthest (Euclidean) from all
     samples so far, which keeps the pattern's spacing even. Deterministic for a given image.
+
+    References
+    ----------
+    Wolff et al., "Super-pixel sampling for efficient depth completion", 2020; Tcenov & Gilboa,
+    "How to Guide Adaptive Depth Sampling?", CVPR 2022, Sec. 5 (SuperPixels baseline).
     """
-    rgb = np.asarray(rgb)
-    if rgb.ndim != 3 or rgb.shape[2] != 3:
-        raise ValueError(f"rgb must be (H, W, 3), got {rgb.shape}")
+    rgb = check_rgb(rgb)
     h, w = rgb.shape[:2]
-    allowed = np.ones((h, w), dtype=bool) if region is None else np.asarray(region, dtype=bool)
-    budget = check_budget(budget, (h, w), region_size=int(allowed.sum()) if region is not None else None)
-
-    request = budget
-    best_pick = None
-    for _ in range(max_tries):
-        labels = slic(rgb, n_segments=max(1, request), compactness=compactness, start_label=0,
-                      channel_axis=-1)
-        centres, sizes, _ = _centres(labels)
-        inside = allowed.ravel()[centres]
-        centres, sizes = centres[inside], sizes[inside]
-        k = centres.size
-        if best_pick is None or abs(k - budget) < abs(best_pick[0].size - budget) or (
-            k >= budget > best_pick[0].size
-        ):
-            best_pick = (centres, sizes)
-        if k >= budget:
-            break
-        request = int(np.ceil(request * budget / max(k, 1))) + 1
-    centres, sizes = best_pick
-    if centres.size > budget:
-        keep = np.lexsort((centres, -sizes))[:budget]
-        centres = centres[keep]
-    mask = np.zeros(h * w, dtype=bool)
-    mask[centres] = True
-    mask = mask.reshape(h, w)
-    _fill_farthest(mask, budget, allowed)
-    return mask
-
-
-def _fill_farthest(mask: np.ndarray, budget: int, allowed: np.ndarray) -> None:
-    """Add samples one by one at the allowed pixel farthest from all samples (lowest index on ties)."""
-    need = budget - int(mask.sum())
-    if need <= 0:
-        return
-    h, w = mask.shape
-    if mask.any():
-        dist2 = ndimage.distance_transform_edt(~mask) ** 2
-    else:
-        dist2 = np.full((h, w), np.inf)
-    yy, xx = np.mgrid[:h, :w]
-    for _ in range(need):
-        cand = np.where(allowed & ~mask, dist2, -1.0)
-        idx = int(np.argmax(cand))
-        if cand.flat[idx] < 0:
-            raise ValueError("no free pixel left for the superpixel pattern")
-        mask.flat[idx] = True
-        y, x = divmod(idx, w)
-        np.minimum(dist2, (yy - y) ** 2 + (xx - x) ** 2, out=dist2)
+    if not _is_real(compactness):
+        raise PatternTypeError(f"compactness must be a real number, got {compactness!r}")
+    if not math.isfinite(compactness) or compactness <= 0:
+        raise ConfigError(f"compactness must be a finite number > 0, got {compactness!r}")
+    max_tries = check_count(max_tries, "max_tries")
+    check_constraints(constraints)
+    if region is not None:
+        region = check_mask(region, "region", (h, w))
+    c = constraints if constraints is not None else SensorConstraints()
+    budget = c.validate((h, w), budget, region=region)
+    tr = Tracker(c, (h, w), region=region)
+    centres, sizes = _slic_centres(rgb, budget, float(compactness), tr.allowed, max_tries)
+    tr.accept_in_order(centres[np.lexsort((centres, -sizes))], budget)
+    farthest_fill(tr, budget)
+    return finish(tr, budget, None, "superpixel")

@@ -30,19 +30,35 @@ from qguide.predictors.interpolation import (
 )
 
 PREDICTORS: dict[str, Callable[..., Predictor]] = {}
-#: names whose factories live in modules imported on first use (torch is slow to import)
+#: names of predictors that are trained (networks); the others need no training
+TRAINABLE: set[str] = set()
+#: names whose factories live in modules imported on first use (torch is slow to import); all trainable
 _LAZY = {"fusionnet": "qguide.predictors.learned", "unet": "qguide.predictors.learned",
          "penet": "qguide.predictors.learned"}
 
 
-def register_predictor(name: str):
-    """Decorator registering a factory ``(**options) -> Predictor`` under ``name``."""
+def register_predictor(name: str, trainable: bool = False):
+    """Decorator registering a factory ``(**options) -> Predictor`` under ``name``.
+
+    ``trainable``: the predictor is a network that the pipeline trains per pattern kind (its
+    factory then accepts ``checkpoint=``, ``device=`` and ``batch_size=``).
+    """
 
     def deco(factory):
         PREDICTORS[name.lower()] = factory
+        if trainable:
+            TRAINABLE.add(name.lower())
+        else:
+            TRAINABLE.discard(name.lower())
         return factory
 
     return deco
+
+
+def is_learned(name: str) -> bool:
+    """Whether predictor ``name`` is trained (a network) rather than used as it is."""
+    key = str(name).lower()
+    return key in TRAINABLE or (key in _LAZY and key not in PREDICTORS)
 
 
 register_predictor("linear")(lambda **kw: LinearInterpolation(**kw))
@@ -69,6 +85,7 @@ __all__ = [
     "NearestInterpolation",
     "Predictor",
     "available_predictors",
+    "is_learned",
     "create_predictor",
     "linear_interpolate",
     "linear_interpolate_reference",

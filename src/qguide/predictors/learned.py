@@ -115,4 +115,4 @@ def _factory(name: str):
 
 
 for _name in ("fusionnet", "penet", "unet"):
-    register_predictor(_name)(_factory(_name))
+    register_predictor(_name, trainable=True)(_factory(_name))

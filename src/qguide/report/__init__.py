@@ -9,11 +9,66 @@ from __future__ import annotations
 import base64
 import html
 import json
+import platform
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
-from qguide._io import read_json, write_json_atomic, write_text_atomic
-from qguide.evaluate import LABELS
+from qguide._io import read_json, write_text_atomic
+from qguide.evaluate import ordered
+from qguide.patterns.kinds import KINDS
+
+
+def environment_info() -> dict[str, Any]:
+    """Versions of qguide, Python and the numerical stack, and the CUDA device if any."""
+    import numpy
+    import scipy
+    import skimage
+
+    from qguide import __version__
+
+    info = {"qguide": __version__, "python": platform.python_version(), "platform": platform.platform(),
+            "numpy": numpy.__version__, "scipy": scipy.__version__, "scikit-image": skimage.__version__}
+    try:
+        import torch
+
+        info["torch"] = torch.__version__
+        info["cuda"] = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "none"
+    except ImportError:  # pragma: no cover
+        pass
+    return info
+
+
+@dataclass
+class ReportInputs:
+    """Everything the report shows, gathered by the pipeline's ``report`` stage.
+
+    Attributes
+    ----------
+    title : str
+    table : dict
+        Table 1 (``evaluate/table1.json``).
+    layout : qguide.pipeline.layout.RunLayout
+        Where the figures, ``sigma.json`` and ``fidelity.json`` are.
+    stages : list of (name, state, seconds)
+    skipped : dict
+        Frames left out by the check stage, with their problem.
+    config_toml : str
+    random_patterns : int
+        Random patterns per test frame.
+    gofer : dict
+        The gofer stage's record (``enabled``, times, ``K``, ``selection``), or empty.
+    """
+
+    title: str
+    table: dict
+    layout: Any
+    stages: list = field(default_factory=list)
+    skipped: dict = field(default_factory=dict)
+    config_toml: str = ""
+    random_patterns: int = 0
+    gofer: dict = field(default_factory=dict)
 
 CSS = """
 body{font-family:system-ui,-apple-system,Segoe UI,Roboto,sans-serif;max-width:1100px;margin:1.5em auto;
@@ -39,25 +94,33 @@ def _img(path: Path, alt: str) -> str:
 
 
 def _table1_html(table: dict, metrics=("rmse", "rel", "mad")) -> str:
+    lin = table.get("linear_column", {}).get("patterns", {})
     rows = ["<table id='table1'><thead><tr><th>pattern</th>"
             + "".join(f"<th>{m.upper()}</th><th>95% CI</th>" for m in metrics)
             + f"<th>{metrics[0].upper()} vs random</th><th>{metrics[1].upper()} vs random</th>"
-            + f"<th>importance wins ({metrics[0].upper()})</th></tr></thead><tbody>"]
-    from qguide.evaluate import _ordered
-
-    for p in _ordered(table["patterns"]):
+            + f"<th>importance wins ({metrics[0].upper()})</th>"
+            + (f"<th>linear interp., same samples ({metrics[0].upper()})</th><th>network vs linear</th>"
+               if lin else "") + "</tr></thead><tbody>"]
+    for p in ordered(table["patterns"]):
         v = table["patterns"][p]
-        cls = " class='ours'" if p == "importance" else ""
+        cls = " class='ours'" if p in KINDS and KINDS[p].ours else ""
         cells = "".join(f"<td>{v[m]:.4f}</td><td>[{table['ci95'][p][m][0]:.4f}, {table['ci95'][p][m][1]:.4f}]</td>"
                         for m in metrics)
         rel = table.get("relative_to_random", {}).get(p, {m: float("nan") for m in metrics})
         wr = table.get("win_rate", {}).get(p, {}).get(metrics[0])
-        rows.append(f"<tr{cls}><td>{_e(LABELS.get(p, p))}</td>{cells}"
+        rows.append(f"<tr{cls}><td>{_e(KINDS[p].label if p in KINDS else p)}</td>{cells}"
                     f"<td>{rel.get(metrics[0], float('nan')) * 100:+.1f}%</td>"
                     f"<td>{rel.get(metrics[1], float('nan')) * 100:+.1f}%</td>"
-                    f"<td>{'-' if wr is None else f'{wr * 100:.0f}%'}</td></tr>")
+                    f"<td>{'-' if wr is None else f'{wr * 100:.0f}%'}</td>"
+                    + (_linear_cells(v[metrics[0]], lin.get(p, {}).get(metrics[0])) if lin else "") + "</tr>")
     rows.append("</tbody></table>")
     return "".join(rows)
+
+
+def _linear_cells(own: float, linear: float | None) -> str:
+    if linear is None:
+        return "<td>-</td><td>-</td>"
+    return f"<td>{linear:.4f}</td><td>{(own / linear - 1) * 100:+.1f}%</td>"
 
 
 def _simple_table(rows: list[list], head: list[str]) -> str:
@@ -66,19 +129,13 @@ def _simple_table(rows: list[list], head: list[str]) -> str:
     return f"<table><thead><tr>{h}</tr></thead><tbody>{body}</tbody></table>"
 
 
-def write_report(run) -> Path:
-    """Write ``RUNDIR/report.html`` and ``RUNDIR/table1.json``; return the report path."""
-    from qguide.config import to_toml
-    from qguide.pipeline import environment_info
-
-    ev = run.dir("evaluate")
-    table = read_json(ev / "table1.json")
-    write_json_atomic(run.rundir / "table1.json", table)
-    c = run.cfg
+def write_report(path: str | Path, inp: ReportInputs) -> Path:
+    """Write the self-contained HTML report of a run to ``path``; return ``path``."""
+    table, lay = inp.table, inp.layout
     parts = [f"<!doctype html><html lang='en'><head><meta charset='utf-8'>"
              f"<meta name='viewport' content='width=device-width,initial-scale=1'>"
-             f"<title>qguide report: {_e(c['run.name'])}</title><style>{CSS}</style></head><body>"]
-    parts.append(f"<h1>qguide report: {_e(c['run.name'])}</h1>")
+             f"<title>qguide report: {_e(inp.title)}</title><style>{CSS}</style></head><body>"]
+    parts.append(f"<h1>qguide report: {_e(inp.title)}</h1>")
     h, w = table["frame_shape"]
     parts.append(f"<p class='muted'>RGB-guided adaptive depth sampling (Tcenov &amp; Gilboa, CVPR 2022). "
                  f"{table['frames']} test frames of {w}x{h} px, budget B = {table['budget']} samples "
@@ -89,14 +146,14 @@ def write_report(run) -> Path:
                  f"{table['sampling']['oracle']['sigma']:g} px, blur {table['sampling']['oracle']['smoothing']:g} px. Generated {_e(time.strftime('%Y-%m-%d %H:%M:%S'))}.</p>")
     parts.append("<h2>Table 1: reconstruction error per sampling pattern</h2>")
     parts.append("<p class='muted'>Mean over test frames (random rows: mean of the per-frame means of "
-                 f"{_e(c['evaluation.random_patterns'])} patterns), each pattern fed to the network trained on "
+                 f"{_e(inp.random_patterns)} patterns), each pattern fed to the network trained on "
                  "that pattern type; 95% bootstrap confidence intervals over frames; win rate = share of test "
                  "frames where the importance pattern has the lower error.</p>")
     parts.append(_table1_html(table))
     if table.get("depthreconrand_column"):
         parts.append("<h3>Every pattern fed to DepthReconRand</h3>")
         parts.append(_table1_html({"relative_to_random": {}, **table["depthreconrand_column"], "win_rate": {}}))
-    fid_path = run.dir("qhat") / "fidelity.json"
+    fid_path = lay.fidelity_file
     if fid_path.is_file():
         import numpy as np
 
@@ -112,16 +169,15 @@ def write_report(run) -> Path:
             kept = (t["random"][m] - t["importance"][m]) / gain_o if gain_o else float("nan")
             parts.append(f"<p>The Q-hat pattern keeps {kept * 100:.0f}% of the oracle pattern's "
                          f"{_e(m.upper())} gain over random.</p>")
-    gof = (read_json(run.dir("gofer") / "stage.json").get("info", {}) if (run.dir("gofer") / "stage.json").is_file()
-           else {})
+    gof = inp.gofer
     if gof.get("enabled"):
         parts.append("<h2>Gofer et al. 2021: cost</h2>")
         parts.append(f"<p>Ensemble of {gof['members']} networks trained in {gof['ensemble_seconds']:.0f} s, "
-                     f"closed-loop patterns ({_e(c['gofer.K'])} phases, {_e(c['gofer.selection'])} selection) for "
+                     f"closed-loop patterns ({_e(gof.get('K', '?'))} phases, {_e(gof.get('selection', '?'))} selection) for "
                      f"every frame in {gof['pattern_seconds']:.0f} s, final network in {gof['final_seconds']:.0f} s. "
                      "Unlike the importance pattern it needs the depths measured in earlier phases of the same "
                      "frame, so it cannot plan a frame's pattern before the sensor scans it.</p>")
-    sig = read_json(run.dir("sigma") / "sigma.json")
+    sig = read_json(lay.sigma_file)
     parts.append("<h2>Sigma and blur of Gaussian sampling</h2>")
     if sig.get("sweep"):
         rows = [[f"{r['sigma']:g}", f"{r['smoothing']:g}", f"{r['importance']:.4f}", f"{r['oracle']:.4f}"]
@@ -136,28 +192,24 @@ def write_report(run) -> Path:
         parts.append(f"<p>Fixed by the configuration: sigma = {sig['importance']['sigma']:g} px, "
                      f"blur = {sig['importance']['smoothing']:g} px.</p>")
     parts.append("<h2>Figures</h2>")
-    parts.append(_img(ev / "fig_scatter.png", "Per-frame error of every pattern (paper Fig. 5)"))
-    parts.append(_img(ev / "fig_qualitative.png", "Patterns on RGB (red dots) and the reconstructions (paper Fig. 6)"))
-    parts.append(_img(ev / "fig_q.png", "True Q and Q-hat for test frames (paper Fig. 4 style)"))
-    parts.append(_img(ev / "fig_sigma.png", "Sigma sweep on the validation split"))
+    parts.append(_img(lay.figure("scatter"), "Per-frame error of every pattern (paper Fig. 5)"))
+    parts.append(_img(lay.figure("qualitative"), "Patterns on RGB (red dots) and the reconstructions (paper Fig. 6)"))
+    parts.append(_img(lay.figure("q"), "True Q and Q-hat for test frames (paper Fig. 4 style)"))
+    parts.append(_img(lay.figure("sigma"), "Sigma sweep on the validation split"))
     parts.append("<h2>Stages</h2>")
-    rows = []
-    for name, state, el in run.status():
-        if name == "report":
-            state = "done"
-        rows.append([name, state, f"{el:.1f}"])
+    rows = [[name, state, f"{el:.1f}"] for name, state, el in inp.stages]
     parts.append(_simple_table(rows, ["stage", "status", "seconds"]))
-    skipped = run.skipped()
+    skipped = inp.skipped
     parts.append("<h3>Skipped frames</h3>")
     if skipped:
         parts.append(_simple_table([[k, v] for k, v in skipped.items()], ["frame", "problem"]))
     else:
         parts.append("<p class='muted'>None: every frame passed the check stage.</p>")
     parts.append("<h2>Configuration</h2>")
-    parts.append(f"<pre>{_e(to_toml(c))}</pre>")
+    parts.append(f"<pre>{_e(inp.config_toml)}</pre>")
     parts.append("<h2>Versions</h2>")
     parts.append(f"<pre>{_e(json.dumps(environment_info(), indent=2))}</pre>")
     parts.append("</body></html>")
-    path = run.rundir / "report.html"
+    path = Path(path)
     write_text_atomic(path, "\n".join(parts))
     return path

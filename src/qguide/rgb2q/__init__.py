@@ -1,13 +1,25 @@
 """RGB2Q (paper Step 3): Q-hat from RGB alone, and how faithful it is to Q.
 
-* :func:`load_rgb2q` / :class:`RGB2QPredictor` - inference with a trained Pix2PixHD generator
-  (``predict_q(rgb) -> Q-hat``); training is :func:`qguide.training.train_rgb2q`.
+* translators by name (:mod:`qguide.rgb2q.translators`): :func:`register_translator`,
+  :func:`create_translator`, :func:`available_translators` - ``pix2pixhd`` (adversarial) and
+  ``regression`` built in; training is :func:`qguide.training.train_rgb2q`;
+* :func:`load_rgb2q` / :class:`RGB2QPredictor` - inference with a trained translator
+  (``predict_q(rgb) -> Q-hat``);
 * :func:`qfidelity` - Pearson / Spearman correlation of Q-hat with Q over valid pixels.
 """
 
 from __future__ import annotations
 
 from qguide.rgb2q.fidelity import qfidelity
+from qguide.rgb2q.translators import (
+    TRANSLATORS,
+    TranslatorSpec,
+    available_translators,
+    create_translator,
+    register_translator,
+    translator_kwargs,
+    translator_spec,
+)
 
 _LAZY = {"RGB2QPredictor", "load_rgb2q", "q_to_target", "target_to_q"}
 
@@ -20,4 +32,5 @@ def __getattr__(name):  # torch is imported only when the model is needed
     raise AttributeError(f"module 'qguide.rgb2q' has no attribute {name!r}")
 
 
-__all__ = ["RGB2QPredictor", "load_rgb2q", "q_to_target", "target_to_q", "qfidelity"]
+__all__ = ["RGB2QPredictor", "TRANSLATORS", "TranslatorSpec", "available_translators", "create_translator", "load_rgb2q",
+           "q_to_target", "qfidelity", "register_translator", "target_to_q", "translator_kwargs", "translator_spec"]

@@ -1,4 +1,4 @@
-"""RGB2Q inference: Q-hat from RGB alone with a trained Pix2PixHD generator (paper Step 3).
+"""RGB2Q inference: Q-hat from RGB alone with a trained translator (paper Step 3).
 
 Target scaling (stored in the checkpoint sidecar under ``extra.q_power`` / ``extra.q_scale``):
 ``t = clip(Q**power / scale, 0, 1) * 2 - 1`` in [-1, 1]; inference undoes it:
@@ -11,7 +11,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from qguide.checkpoint import load_checkpoint, resolve_device
+from qguide.checkpoint import load_weights, read_checkpoint_meta, resolve_device
 from qguide.errors import ConfigError, QGuideError
 from qguide.nets.common import pad_to_multiple
 
@@ -90,9 +90,38 @@ class RGB2QPredictor:
 
 
 def load_rgb2q(path, device="auto", batch_size: int = 4) -> RGB2QPredictor:
-    """Rebuild an RGB2Q predictor from a checkpoint written by :func:`qguide.training.train_rgb2q`."""
-    model, meta = load_checkpoint(path, device=resolve_device(device))
+    """Rebuild an RGB2Q predictor from a checkpoint written by :func:`qguide.training.train_rgb2q`.
+
+    Parameters
+    ----------
+    path : path
+        ``best.safetensors`` (or ``last.safetensors``) of an RGB2Q run; its sidecar names the
+        translator (any registered one, :func:`qguide.rgb2q.available_translators`), its
+        kwargs and the target scaling.
+    device : str
+    batch_size : int
+        Frames per forward pass.
+
+    Returns
+    -------
+    RGB2QPredictor
+
+    Raises
+    ------
+    QGuideError
+        The file or sidecar is missing or corrupt, the sidecar names no registered translator
+        or lacks the Q scaling, or the weights do not match the architecture.
+    """
+    from qguide.rgb2q.translators import TRANSLATORS, create_translator
+
+    meta = read_checkpoint_meta(path)
     extra = meta.get("extra", {})
-    if meta["model_name"] != "pix2pixhd" or "q_scale" not in extra or "q_power" not in extra:
-        raise QGuideError(f"{path}: not an RGB2Q checkpoint (model {meta['model_name']!r}, no Q scaling in its sidecar)")
+    name = str(meta["model_name"])
+    if name not in TRANSLATORS or "q_scale" not in extra or "q_power" not in extra:
+        raise QGuideError(f"{path}: not an RGB2Q checkpoint (model {name!r}, no Q scaling in its sidecar)")
+    try:
+        model = create_translator(name, size=None, **meta["model_kwargs"])
+    except QGuideError as exc:
+        raise QGuideError(f"{path}: cannot rebuild translator {name!r} ({exc})") from None
+    load_weights(path, model)
     return RGB2QPredictor(model, extra["q_power"], extra["q_scale"], device, batch_size, meta)

@@ -1,0 +1,285 @@
+"""The registry of pattern kinds: one entry per row of Table 1.
+
+A :class:`PatternKind` says everything the rest of qguide needs to know about a kind of
+sampling pattern: its name and labels, its colour in figures, how a mask is built from a
+frame's inputs, when it is built (drawn fresh at evaluation, built once per frame from the RGB
+image, or by Gaussian sampling of an importance map after sigma is chosen), and which
+depth-completion network reconstructs it (a network trained on its own patterns, or another
+kind's). Evaluation, figures, the report, the CLI and the pipeline's stage table all read this
+registry, so adding a kind is one :func:`register_kind` call::
+
+    from qguide.patterns.kinds import PatternKind, register_kind
+
+    register_kind(PatternKind(
+        name="edges", label="Image edges (gradient magnitude)", short="Edges", colour="tab:orange",
+        when="fixed", build=lambda inp, budget, params: gaussian_sampling(edge_map(inp.rgb), budget, 2.0)))
+
+The pipeline then builds ``edges`` patterns for every frame in its ``patterns_fixed`` stage,
+trains ``recon_edges`` on them (``network`` defaults to the kind itself) and adds the row to
+Table 1, the figures and the report.
+
+References
+----------
+Tcenov & Gilboa, "How to Guide Adaptive Depth Sampling?", CVPR 2022, Sec. 5 and Table 1.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Callable, Mapping
+
+import numpy as np
+
+from qguide.errors import ConfigError
+
+#: when a kind's masks are made: drawn fresh at evaluation (``"drawn"``), once per frame from the
+#: frame itself (``"fixed"``, stage ``patterns_fixed``), by Gaussian sampling of an importance
+#: map after sigma is chosen (``"importance"``, stage ``patterns_importance``), or by a stage of
+#: its own (``"stage"``: Gofer et al.)
+WHEN = ("drawn", "fixed", "importance", "stage")
+
+
+@dataclass(frozen=True)
+class PatternInputs:
+    """What a frame offers a pattern builder.
+
+    Attributes
+    ----------
+    shape : (int, int)
+        Frame size (H, W).
+    rgb : ndarray (H, W, 3) uint8, optional
+    valid : ndarray (H, W) bool, optional
+        Pixels with a return (0 < depth <= DT).
+    qmap : ndarray (H, W) float, optional
+        The importance map of the kind's ``map_source`` (Q-hat or true Q).
+    rng : numpy.random.Generator, optional
+        The kind's random stream for this frame (drawn kinds).
+    """
+
+    shape: tuple[int, int]
+    rgb: np.ndarray | None = None
+    valid: np.ndarray | None = None
+    qmap: np.ndarray | None = None
+    rng: np.random.Generator | None = None
+
+
+Builder = Callable[[PatternInputs, int, Mapping[str, Any]], np.ndarray]
+
+
+@dataclass(frozen=True)
+class PatternKind:
+    """One kind of sampling pattern (one row of Table 1).
+
+    Attributes
+    ----------
+    name : str
+        Registry name (``random``, ``grid``, ...); also names the stage ``recon_<name>`` that
+        trains its network and the folder of its stored patterns.
+    label : str
+        Row label of Table 1 and legend entry.
+    short : str
+        Panel title in figures.
+    colour : str
+        Matplotlib colour.
+    when : str
+        One of :data:`WHEN`.
+    build : callable, optional
+        ``build(inputs, budget, params) -> bool mask`` with exactly ``budget`` samples (None for
+        ``when = "stage"`` kinds). ``params`` holds ``compactness``, ``sigma``, ``smoothing``,
+        ``grid_fraction``, ``border`` and ``constraints`` (a :class:`SensorConstraints` or None).
+    network : str, optional
+        The kind whose network reconstructs this kind's patterns; ``None``: a network trained on
+        this kind's own patterns (stage ``recon_<name>``).
+    fallback : str, optional
+        The network used instead when this kind's own training is switched off by
+        ``trained_if``.
+    trained_if : str, optional
+        A boolean configuration key that switches this kind's own network on.
+    map_source : str, optional
+        ``"qhat"`` (RGB2Q's Q-hat) or ``"q"`` (the true Q map) for ``when = "importance"``.
+    draws : str, optional
+        For drawn kinds: the configuration key giving how many patterns a test frame gets.
+    seed_key : str
+        Name of the random stream of drawn kinds (``derive_rng(seed, seed_key, frame, k)``).
+    region : str
+        ``"frame"`` or ``"valid"``: where the budget must fit.
+    ours : bool
+        The method's own row (highlighted; win rates are computed against it).
+    description : str
+        A sentence for the report.
+    """
+
+    name: str
+    label: str
+    short: str
+    colour: str
+    when: str
+    build: Builder | None = None
+    network: str | None = None
+    fallback: str | None = None
+    trained_if: str | None = None
+    map_source: str | None = None
+    draws: str | None = None
+    seed_key: str = ""
+    region: str = "frame"
+    ours: bool = False
+    description: str = ""
+    extra: dict = field(default_factory=dict, compare=False)
+
+    def __post_init__(self):
+        if self.when not in WHEN:
+            raise ConfigError(f"pattern kind {self.name!r}: when must be one of {', '.join(WHEN)}, got {self.when!r}")
+        if self.when != "stage" and self.build is None:
+            raise ConfigError(f"pattern kind {self.name!r}: a builder is required for when = {self.when!r}")
+        if self.when == "importance" and self.map_source not in ("qhat", "q"):
+            raise ConfigError(f"pattern kind {self.name!r}: map_source must be 'qhat' or 'q'")
+
+    @property
+    def trains_own(self) -> bool:
+        """Whether a network may be trained on this kind's own patterns."""
+        return self.network is None
+
+    @property
+    def stored(self) -> bool:
+        """Whether masks are stored per frame (everything but drawn kinds)."""
+        return self.when != "drawn"
+
+
+KINDS: dict[str, PatternKind] = {}
+
+
+def register_kind(kind: PatternKind, replace: bool = False) -> PatternKind:
+    """Add ``kind`` to the registry (in table order: registration order).
+
+    Raises
+    ------
+    ConfigError
+        A kind of that name exists and ``replace`` is False, or the name is not a plain
+        identifier (it names folders and stages).
+    """
+    if not kind.name.isidentifier():
+        raise ConfigError(f"pattern kind name {kind.name!r}: must be a plain identifier")
+    if kind.name in KINDS and not replace:
+        raise ConfigError(f"pattern kind {kind.name!r} is registered already")
+    for ref in (kind.network, kind.fallback):
+        if ref is not None and ref not in KINDS and ref != kind.name:
+            raise ConfigError(f"pattern kind {kind.name!r}: network {ref!r} is not a registered kind")
+    KINDS[kind.name] = kind
+    return kind
+
+
+def unregister_kind(name: str) -> None:
+    """Remove a kind (for tests and plug-ins that add one temporarily)."""
+    KINDS.pop(name, None)
+
+
+def get_kind(name: str) -> PatternKind:
+    """The kind registered as ``name``; unknown names are a one-line error."""
+    try:
+        return KINDS[name]
+    except KeyError:
+        raise ConfigError(f"unknown pattern kind {name!r}; known: {', '.join(KINDS)}") from None
+
+
+def kind_names(when: str | None = None) -> list[str]:
+    """Registered names in table order (only those built ``when``, if given)."""
+    return [k.name for k in KINDS.values() if when is None or k.when == when]
+
+
+def labels() -> dict[str, str]:
+    return {k.name: k.label for k in KINDS.values()}
+
+
+def colours() -> dict[str, str]:
+    return {k.name: k.colour for k in KINDS.values()}
+
+
+def network_of(name: str, switches: Mapping[str, bool] | None = None) -> str:
+    """The kind whose trained network reconstructs patterns of kind ``name``.
+
+    ``switches`` maps configuration keys (``trained_if``) to their values; a kind whose own
+    training is switched off is reconstructed by its ``fallback``.
+    """
+    k = get_kind(name)
+    if k.network is not None:
+        return k.network
+    if k.trained_if is not None and not (switches or {}).get(k.trained_if, False):
+        return k.fallback or name
+    return name
+
+
+def build_pattern(name: str, inputs: PatternInputs, budget: int, params: Mapping[str, Any] | None = None) -> np.ndarray:
+    """Build one mask of kind ``name`` (see :attr:`PatternKind.build`)."""
+    k = get_kind(name)
+    if k.build is None:
+        raise ConfigError(f"pattern kind {name!r} is built by its own stage, not from a frame's inputs")
+    return k.build(inputs, int(budget), dict(params or {}))
+
+
+# ---------------------------------------------------------------------------- built-in kinds
+def _need(inputs: PatternInputs, what: str, kind: str):
+    v = getattr(inputs, what)
+    if v is None:
+        raise ConfigError(f"the {kind} pattern needs {'the RGB image' if what == 'rgb' else what}")
+    return v
+
+
+def _random(inputs, budget, params):
+    from qguide.patterns.random import random_pattern
+
+    return random_pattern(inputs.shape, budget, _need(inputs, "rng", "random"), **_constraints(params))
+
+
+def _random_valid(inputs, budget, params):
+    from qguide.patterns.random import random_pattern
+
+    valid = _need(inputs, "valid", "random_valid")
+    return random_pattern(inputs.shape, budget, _need(inputs, "rng", "random_valid"), region=valid,
+                          **_constraints(params))
+
+
+def _grid(inputs, budget, params):
+    from qguide.patterns.grid import grid_pattern
+
+    return grid_pattern(inputs.shape, budget, **_constraints(params))
+
+
+def _superpixel(inputs, budget, params):
+    from qguide.patterns.superpixel import superpixel_pattern
+
+    return superpixel_pattern(_need(inputs, "rgb", "superpixel"), budget,
+                              compactness=float(params.get("compactness", 20.0)), **_constraints(params))
+
+
+def _gaussian(inputs, budget, params):
+    from qguide.patterns.importance import importance_pattern
+
+    return importance_pattern(_need(inputs, "qmap", "importance"), budget, float(params["sigma"]),
+                              float(params.get("smoothing", 0.0)),
+                              grid_fraction=float(params.get("grid_fraction", 0.05)),
+                              border=int(params.get("border", 0)), **_constraints(params))
+
+
+def _constraints(params) -> dict:
+    c = params.get("constraints")
+    return {} if c is None else {"constraints": c}
+
+
+register_kind(PatternKind("random", "Random", "Random", "tab:gray", "drawn", _random, draws="evaluation.random_patterns",
+                          seed_key="eval-random", description="uniformly random pixels (the neutral pattern of Eq. 4)"))
+register_kind(PatternKind("random_valid", "Random (valid region only)", "Random (valid)", "tab:purple", "drawn",
+                          _random_valid, network="random", draws="evaluation.random_patterns",
+                          seed_key="eval-random-valid", region="valid",
+                          description="uniformly random pixels among those with a return (qguide's stronger baseline)"))
+register_kind(PatternKind("grid", "Grid", "Grid", "tab:blue", "fixed", _grid,
+                          description="an evenly spaced square lattice"))
+register_kind(PatternKind("superpixel", "SuperPixels", "SuperPixels", "tab:green", "fixed", _superpixel,
+                          description="one sample per SLIC superpixel (Wolff et al. 2020)"))
+register_kind(PatternKind("gofer", "Gofer et al. 2021 (ensemble variance)", "Gofer", "tab:brown", "stage",
+                          description="closed-loop ensemble-variance sampling (Gofer et al. 2021)"))
+register_kind(PatternKind("importance", "Importance (ours, Q-hat)", "Importance (Q-hat)", "tab:red", "importance",
+                          _gaussian, map_source="qhat", ours=True,
+                          description="Gaussian sampling with a coarse grid of RGB2Q's Q-hat (Step 4)"))
+register_kind(PatternKind("oracle", "Importance oracle (true Q)", "Oracle (true Q)", "black", "importance",
+                          _gaussian, map_source="q", fallback="importance", trained_if="predictor.train_oracle",
+                          description="the same sampling of the true Q map (an upper bound: needs the depth)"))

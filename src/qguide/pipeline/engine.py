@@ -1,0 +1,281 @@
+"""The stage engine: named stages, fingerprints derived from what they read, resume, ranks, locking.
+
+A :class:`Stage` names its upstream stages and the configuration keys (or whole sections) it
+reads. Its fingerprint is a hash of the values of those keys (settings declared ``inert`` left
+out) and of its upstream stages' fingerprints, so changing one key reruns exactly the stages
+that read it and everything downstream of them. A stage body receives a :class:`StageContext`
+whose configuration view refuses any key the stage did not declare: a key cannot be read
+without being fingerprinted.
+
+A stage is *done* when its ``stage.json`` (:class:`qguide.store.StageManifest`) holds the same
+fingerprint, every output file it recorded is present with the recorded content, and its
+upstream stages' output digests are those it was run on. Anything else reruns it: a changed
+configuration, a deleted or edited artifact, an upstream stage that was redone with another
+result. Per-frame outputs written under the same fingerprint are kept when an interrupted stage
+resumes. One process at a time works in a run folder (:class:`qguide.store.RunLock`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import multiprocessing as mp
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+from qguide._io import write_text_atomic
+from qguide.config import KEYS, SECTIONS, Config, to_toml
+from qguide.errors import ConfigError, QGuideError
+from qguide.store import RunLock, StageManifest, fingerprint
+
+
+class UndeclaredRead(RuntimeError):
+    """A stage read a configuration key it does not declare (a programming error in qguide)."""
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One step of the pipeline.
+
+    Attributes
+    ----------
+    name : str
+        Folder name under the run folder.
+    deps : tuple of str
+        Upstream stages (their outputs are this stage's inputs).
+    reads : tuple of str
+        Configuration keys (``"sampling.budget"``) or whole sections (``"gofer"``) the body reads.
+    body : callable
+        ``body(ctx: StageContext) -> dict`` (the dict is stored as ``info`` in ``stage.json``).
+    doc : str
+        One line shown while it runs.
+    main_only : bool
+        Under torchrun: run on rank 0 while the other ranks wait (neither per-frame nor training).
+    salt : tuple
+        What else shapes the outputs besides configuration keys (for example the names of the
+        pattern kinds a stage builds); hashed into the fingerprint.
+    per_frame : bool
+        Outputs are independent per-frame files: when some of a finished stage's files are
+        missing or changed, only those are removed and recomputed (other stages start over).
+    """
+
+    name: str
+    deps: tuple[str, ...]
+    reads: tuple[str, ...]
+    body: Callable[["StageContext"], dict]
+    doc: str
+    main_only: bool = False
+    salt: tuple = ()
+    per_frame: bool = False
+
+    def keys(self) -> tuple[str, ...]:
+        """Every configuration key the stage reads (sections expanded)."""
+        out = []
+        for r in self.reads:
+            if r in SECTIONS:
+                out += [k for k in KEYS if k.startswith(r + ".")]
+            elif r in KEYS:
+                out.append(r)
+            else:
+                raise ConfigError(f"stage {self.name}: reads unknown key or section {r!r}")
+        return tuple(dict.fromkeys(out))
+
+
+def _inert_keys() -> set[str]:
+    out = set()
+    for sec, cls in SECTIONS.items():
+        for f in dataclasses.fields(cls):
+            if f.metadata.get("inert"):
+                out.add(f"{sec}.{f.name}")
+    return out
+
+
+INERT = frozenset(_inert_keys())
+
+
+def stage_config(cfg: Config, stage: Stage) -> dict[str, Any]:
+    """The values of the keys ``stage`` reads, inert ones left out (what its fingerprint hashes)."""
+    return {k: cfg[k] for k in stage.keys() if k not in INERT}
+
+
+def fingerprints(cfg: Config, stages: Sequence[Stage]) -> dict[str, str]:
+    """Fingerprint of every stage: its own keys' values plus its upstream stages' fingerprints."""
+    fps: dict[str, str] = {}
+    for st in stages:
+        spec = {"stage": st.name, "config": stage_config(cfg, st), "deps": [fps[d] for d in st.deps]}
+        if st.salt:
+            spec["salt"] = list(st.salt)
+        fps[st.name] = fingerprint(spec)
+    return fps
+
+
+class _SectionView:
+    __slots__ = ("_sec", "_name", "_allowed", "_stage")
+
+    def __init__(self, sec, name, allowed, stage):
+        object.__setattr__(self, "_sec", sec)
+        object.__setattr__(self, "_name", name)
+        object.__setattr__(self, "_allowed", allowed)
+        object.__setattr__(self, "_stage", stage)
+
+    def __getattr__(self, item):
+        key = f"{self._name}.{item}"
+        if key not in self._allowed:
+            raise UndeclaredRead(f"stage {self._stage} reads {key}, which it does not declare in Stage.reads")
+        return getattr(self._sec, item)
+
+    def __setattr__(self, key, value):
+        raise AttributeError("a stage's configuration is read-only")
+
+
+def section_type(section) -> type:
+    """The dataclass of a configuration section or of a stage's view of one."""
+    return type(section._sec) if isinstance(section, _SectionView) else type(section)
+
+
+class ConfigView:
+    """A read-only view of a :class:`Config` that admits only the keys a stage declares."""
+
+    def __init__(self, cfg: Config, allowed: set[str], stage: str):
+        self._cfg, self._allowed, self._stage = cfg, frozenset(allowed), stage
+
+    def __getattr__(self, name):
+        if name.startswith("_"):
+            raise AttributeError(name)
+        if name not in SECTIONS:
+            raise AttributeError(f"configuration has no section {name!r}")
+        return _SectionView(getattr(self._cfg, name), name, self._allowed, self._stage)
+
+    def __getitem__(self, key: str):
+        if key not in self._allowed:
+            raise UndeclaredRead(f"stage {self._stage} reads {key}, which it does not declare in Stage.reads")
+        return self._cfg[key]
+
+
+@dataclass
+class StageContext:
+    """What a stage body gets: its configuration view, the run's layout and services."""
+
+    stage: Stage
+    cfg: ConfigView
+    run: Any  # qguide.pipeline.run.Run (the run folder's services)
+    log: Callable[[str], None]
+    progress: bool
+
+    @property
+    def layout(self):
+        return self.run.layout
+
+    @property
+    def out(self) -> Path:
+        return self.run.layout.stage_dir(self.stage.name)
+
+
+def _clear_stage(folder: Path, keep: set[str]) -> None:
+    if not folder.is_dir():
+        return
+    for p in folder.iterdir():
+        if p.name in keep:
+            continue
+        if p.is_dir():
+            shutil.rmtree(p)
+        else:
+            p.unlink()
+
+
+def _refuse_bootstrap_child() -> None:
+    """A worker process re-importing a script without a main guard must not start a run."""
+    proc = mp.current_process()
+    if mp.parent_process() is not None and getattr(proc, "_inheriting", False):
+        raise QGuideError("run_pipeline was called while a worker process was starting: call it under "
+                          "`if __name__ == \"__main__\":` in your script, or set run.workers = 1")
+
+
+def execute(run, stages: Sequence[Stage], selected: Sequence[str] | None = None, force: bool = False,
+            progress: bool = True, log: Callable[[str], None] = print) -> None:
+    """Run (or resume) ``selected`` stages of ``run`` (a :class:`qguide.pipeline.run.Run`).
+
+    The run folder is locked for the whole call; a second process on the same folder gets a
+    one-line :class:`QGuideError` naming the holder. Under torchrun every rank takes part; rank 0
+    holds the lock, writes ``config.toml`` and every ``stage.json``.
+    """
+    from qguide import distributed as qdist
+
+    _refuse_bootstrap_child()
+    ctx = qdist.get_context()
+    main = ctx.is_main
+    by_name = {s.name: s for s in stages}
+    chosen = [s.name for s in stages] if not selected else list(selected)
+    for s in chosen:
+        if s not in by_name:
+            raise ConfigError(f"unknown stage {s!r}; stages: {', '.join(by_name)}")
+    lock = RunLock(run.rundir).acquire() if main else None
+    try:
+        if main:
+            write_text_atomic(run.rundir / "config.toml", to_toml(run.cfg))
+        ctx.barrier()
+        for st in stages:
+            if st.name not in chosen:
+                continue
+            for d in st.deps:
+                if d not in chosen and not run.manifest(d).is_done(run.fps[d], run.inputs_of(by_name[d])):
+                    raise ConfigError(f"stage {st.name} needs stage {d}, which is not done for this configuration "
+                                      f"(run it first: qguide run CONFIG --stage {d})")
+            _run_stage(run, st, force, ctx, log)
+    finally:
+        if lock is not None:
+            lock.release()
+
+
+def _run_stage(run, st: Stage, force: bool, ctx, log) -> None:
+    from qguide import distributed as qdist
+
+    main = ctx.is_main
+    man, fp = run.manifest(st.name), run.fps[st.name]
+    inputs = run.inputs_of(st)
+    scfg = stage_config(run.cfg, st)
+    if qdist.broadcast_object(man.is_done(fp, inputs) and not force):  # rank 0 decides for all
+        log(f"[{st.name}] up to date, skipped")
+        return
+    if main:
+        old = man.read()
+        if old and old.get("status") == "done" and old.get("fingerprint") == fp and not force:
+            problems = man.problems()
+            why = problems or ["an upstream stage was redone with other outputs"]
+            log(f"[{st.name}] outputs changed since it finished ({why[0]}{' ...' if len(why) > 1 else ''}); redoing")
+            keep = st.per_frame and bool(problems) and old.get("inputs", inputs) in (inputs, {})
+            if keep:  # drop just the damaged per-frame files; the body recomputes what is missing
+                for rel in man.changed_files():
+                    (man.folder / rel).unlink(missing_ok=True)
+                man.start(fp, scfg)
+        else:
+            keep = man.start(fp, scfg) and not force
+        if not keep:
+            _clear_stage(man.folder, keep={"stage.json"})
+            man.start(fp, scfg)
+        else:  # resuming: temporary files of writes that an interruption cut short
+            for tmp in man.folder.rglob(".*.tmp"):
+                tmp.unlink(missing_ok=True)
+    ctx.barrier()
+    log(f"[{st.name}] {st.doc} ..." + (f" [{ctx.world_size} ranks]" if ctx.world_size > 1 and not st.main_only
+                                       else ""))
+    t = time.time()
+    err, info = None, {}
+    try:
+        if main or not st.main_only:
+            sctx = run.context(st, ConfigView(run.cfg, set(st.keys()), st.name), log, run.progress and main)
+            info = st.body(sctx) or {}
+    except Exception as exc:  # fail every rank together instead of leaving them waiting
+        err = exc
+    if qdist.any_rank(err is not None):
+        if err is not None:
+            raise err
+        raise QGuideError(f"stage {st.name} failed on another rank")
+    el = time.time() - t
+    if main:
+        man.finish(fp, scfg, info, el, inputs=inputs)
+    ctx.barrier()
+    run.forget_cache()
+    log(f"[{st.name}] done in {el:.1f} s")

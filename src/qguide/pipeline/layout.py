@@ -1,0 +1,120 @@
+"""Where every artifact of a run lives: one object names every path.
+
+::
+
+    RUNDIR/
+      config.toml                  the configuration of the last call
+      .lock                        held while a process works in the folder
+      report.html, table1.json     copies of the report stage's outputs, for convenience
+      data/                        the dataset in the reference layout (unless used in place)
+      check/skipped.json           frames left out, with their problem
+      recon_<kind>/best.safetensors  the network trained on patterns of <kind>
+      qmaps/<split>/<frame>.npz    true Q maps (array q)
+      rgb2q/best.safetensors       the RGB2Q translator
+      qhat/<split>/<frame>.npz     Q-hat (array qhat); qhat/fidelity.json
+      patterns_fixed/<kind>/<split>/<frame>.npz        grid, superpixel, ...
+      sigma/sigma.json             the chosen sigma and blur per importance kind
+      patterns_importance/<kind>/<split>/<frame>.npz   importance, oracle
+      gofer/{ensemble,patterns,final}/
+      evaluate/{per_frame.csv,table1.json,table1.md,fig_*.png}
+      report/{report.html,table1.json}
+
+Frame file names come from :func:`qguide.naming.artifact_name` (unique and reversible).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from qguide.patterns.kinds import get_kind
+from qguide.store import FrameStore, PatternStore
+
+
+class RunLayout:
+    """The paths of one run folder."""
+
+    def __init__(self, rundir: str | Path):
+        self.rundir = Path(rundir)
+
+    # folders and files of the run
+    def stage_dir(self, stage: str) -> Path:
+        return self.rundir / stage
+
+    @property
+    def config_file(self) -> Path:
+        return self.rundir / "config.toml"
+
+    @property
+    def skipped_file(self) -> Path:
+        return self.stage_dir("check") / "skipped.json"
+
+    @property
+    def sigma_file(self) -> Path:
+        return self.stage_dir("sigma") / "sigma.json"
+
+    @property
+    def fidelity_file(self) -> Path:
+        return self.stage_dir("qhat") / "fidelity.json"
+
+    @property
+    def rgb2q_checkpoint(self) -> Path:
+        return self.stage_dir("rgb2q") / "best.safetensors"
+
+    @property
+    def evaluate_dir(self) -> Path:
+        return self.stage_dir("evaluate")
+
+    @property
+    def per_frame_csv(self) -> Path:
+        return self.evaluate_dir / "per_frame.csv"
+
+    @property
+    def table1_json(self) -> Path:
+        return self.evaluate_dir / "table1.json"
+
+    @property
+    def table1_md(self) -> Path:
+        return self.evaluate_dir / "table1.md"
+
+    def figure(self, name: str) -> Path:
+        return self.evaluate_dir / f"fig_{name}.png"
+
+    @property
+    def report_dir(self) -> Path:
+        return self.stage_dir("report")
+
+    @property
+    def report_html(self) -> Path:
+        return self.report_dir / "report.html"
+
+    # per-frame stores
+    def qmaps(self) -> FrameStore:
+        return FrameStore(self.stage_dir("qmaps"), "q")
+
+    def qhats(self) -> FrameStore:
+        return FrameStore(self.stage_dir("qhat"), "qhat")
+
+    def importance_map(self, source: str) -> FrameStore:
+        """The store of the map an importance kind samples: ``"qhat"`` or ``"q"``."""
+        return self.qhats() if source == "qhat" else self.qmaps()
+
+    def pattern_stage(self, kind: str) -> str:
+        """The stage that writes the stored patterns of ``kind``."""
+        when = get_kind(kind).when
+        return {"fixed": "patterns_fixed", "importance": "patterns_importance", "stage": kind}[when]
+
+    def patterns(self, kind: str) -> PatternStore:
+        k = get_kind(kind)
+        if k.when == "stage":
+            return PatternStore(self.stage_dir(kind) / "patterns")
+        return PatternStore(self.stage_dir(self.pattern_stage(kind)) / kind)
+
+    def network_stage(self, kind: str) -> str:
+        """The stage that trains the network of pattern kind ``kind`` (its own patterns)."""
+        return kind if get_kind(kind).when == "stage" else f"recon_{kind}"
+
+    def checkpoint(self, kind: str) -> Path:
+        """The best checkpoint of the network trained on patterns of ``kind``."""
+        if get_kind(kind).when == "stage":
+            return self.stage_dir(kind) / "final" / "best.safetensors"
+        return self.stage_dir(self.network_stage(kind)) / "best.safetensors"

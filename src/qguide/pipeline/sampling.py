@@ -1,0 +1,216 @@
+"""Stages ``patterns_fixed``, ``sigma`` and ``patterns_importance`` (paper Step 4).
+
+* ``patterns_fixed``: every kind of :mod:`qguide.patterns.kinds` built from the frame alone
+  (grid, superpixels, ...), stored per frame;
+* ``sigma``: sigma (and the optional pre-blur) of Gaussian sampling per importance kind, chosen
+  on the validation split by the metric M with DepthReconRand (:func:`choose_sampling`);
+* ``patterns_importance``: Gaussian sampling with a coarse grid (Eqs. 6-7) of each importance
+  kind's map (Q-hat for ``importance``, the true Q for ``oracle``).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Mapping, Sequence
+
+import numpy as np
+
+from qguide._io import write_json_atomic
+from qguide.data.datasets import SPLITS, load_reference_split
+from qguide.patterns.kinds import PatternInputs, build_pattern, get_kind, kind_names
+from qguide.seeding import derive_rng
+from qguide.store import FrameStore, PatternStore
+
+
+@dataclass(frozen=True)
+class FixedJob:
+    """One frame's fixed patterns (picklable for worker processes)."""
+
+    root: str
+    split: str
+    name: str
+    depth_scale: float
+    budget: int
+    kinds: tuple[str, ...]
+    params: tuple[tuple[str, float], ...]
+    out_root: str
+    seed: int
+
+
+def fixed_job(job: FixedJob) -> str:
+    """Build and store every fixed kind of one frame (skipping those already stored)."""
+    stores = {k: PatternStore(Path(job.out_root) / k) for k in job.kinds}
+    todo = [k for k in job.kinds if not stores[k].has(job.split, job.name)]
+    if not todo:
+        return job.name
+    ds = load_reference_split(job.root, job.split, depth_scale=job.depth_scale)
+    f = ds[ds.names.index(job.name)]
+    params = dict(job.params)
+    for k in todo:
+        inputs = PatternInputs(f.shape, rgb=f.rgb, rng=derive_rng(job.seed, "pattern", k, f.name))
+        stores[k].save_mask(job.split, job.name, build_pattern(k, inputs, job.budget, params))
+    return job.name
+
+
+def stage_patterns_fixed(ctx) -> dict:
+    from qguide import distributed as qdist
+    from qguide.parallel import map_frames
+
+    c = ctx.cfg
+    kinds = tuple(kind_names("fixed"))
+    params = (("compactness", float(c.sampling.compactness)),)
+    run = ctx.run
+    jobs = [FixedJob(str(run.data_root()), sp, name, run.depth_scale(), ctx.budget(), kinds, params,
+                     str(ctx.out), ctx.seed)
+            for sp in SPLITS for name in ctx.split(sp).names]
+    t = time.time()
+    dist = qdist.get_context()  # frame k to rank k % W (a job skips patterns already written)
+    map_frames(fixed_job, qdist.shard(jobs, dist), workers=qdist.workers_per_rank(c.run.workers, dist),
+               desc="+".join(kinds), progress=ctx.progress)
+    qdist.barrier()
+    return {"frames": len(jobs), "kinds": list(kinds), "seconds": time.time() - t}
+
+
+def sigma_candidates(sigma_grid: Sequence[float], shape: tuple[int, int], budget: int) -> list[float]:
+    """Sigmas tried by ``sigma = "auto"``: ``sigma_grid``, or fractions of the mean sample
+    spacing ``sqrt(H*W/B)`` (0.1 to 0.7 of it, at least 0.5 px)."""
+    if sigma_grid:
+        return [float(s) for s in sigma_grid]
+    spacing = math.sqrt(shape[0] * shape[1] / budget)
+    return sorted({round(max(0.5, f * spacing), 2) for f in (0.1, 0.2, 0.3, 0.4, 0.55, 0.7)})
+
+
+def choose_sampling(frames: Sequence, maps: Mapping[str, Sequence[np.ndarray]], predict: Callable,
+                    evaluate_metric: Callable, budget: int, sigmas: Sequence[float], blurs: Sequence[float],
+                    grid_fraction: float, border: int, log: Callable[[str], None] = lambda _m: None,
+                    metric_name: str = "M") -> dict:
+    """Sweep (blur, sigma) for each importance map and keep the pair with the lowest mean error.
+
+    Parameters
+    ----------
+    frames : sequence of Frame
+        Validation frames.
+    maps : mapping kind -> list of maps
+        One importance map per frame for each kind (``importance``: Q-hat, ``oracle``: true Q).
+    predict : callable
+        ``predict(frame, mask) -> dense depth`` (DepthReconRand).
+    evaluate_metric : callable
+        ``evaluate_metric(frame, y_hat) -> float`` (the metric M).
+
+    Returns
+    -------
+    dict
+        ``{"sweep": [{"sigma", "smoothing", kind: mean error, ...}], kind: {"sigma", "smoothing"}}``.
+    """
+    from qguide.patterns import importance_pattern
+
+    res: dict = {"sweep": []}
+    for blur in blurs:
+        for s in sigmas:
+            row = {"sigma": s, "smoothing": blur}
+            for kind, qs in maps.items():
+                errs = []
+                for f, q in zip(frames, qs):
+                    m = importance_pattern(q, budget, s, smoothing=blur, grid_fraction=grid_fraction, border=border)
+                    errs.append(evaluate_metric(f, predict(f, m)))
+                row[kind] = float(np.nanmean(errs))
+            res["sweep"].append(row)
+            log(f"  sigma {s:g}, blur {blur:g}: {metric_name} "
+                + ", ".join(f"{k} {row[k]:.4f}" for k in maps))
+    for kind in maps:
+        best = min(res["sweep"], key=lambda r: r[kind])
+        res[kind] = {"sigma": best["sigma"], "smoothing": best["smoothing"]}
+    return res
+
+
+def stage_sigma(ctx) -> dict:
+    """Choose sigma (and the pre-blur) of Gaussian sampling on the validation split, for Q-hat
+    (importance) and true Q (oracle) separately, by the mean metric M of DepthReconRand."""
+    from qguide.metrics import evaluate as evaluate_metric
+    from qguide.qmaps import sparse_from_mask
+
+    c = ctx.cfg.sampling
+    kinds = kind_names("importance")
+    val = ctx.split("validation")
+    budget = ctx.budget()
+    sig_auto, sm_auto = c.sigma == "auto", c.smoothing == "auto"
+    sigmas = sigma_candidates(c.sigma_grid, ctx.frame_shape(), budget) if sig_auto else [float(c.sigma)]
+    blurs = [float(b) for b in c.smoothing_grid] if sm_auto else [float(c.smoothing)]
+    head = {"auto": sig_auto or sm_auto, "metric": c.metric, "kinds": kinds,
+            "spacing": math.sqrt(np.prod(ctx.frame_shape()) / budget)}
+    if len(sigmas) == 1 and len(blurs) == 1:
+        res = {**head, "sweep": [], **{k: {"sigma": sigmas[0], "smoothing": blurs[0]} for k in kinds}}
+        write_json_atomic(ctx.layout.sigma_file, res)
+        return {k: res[k] for k in kinds}
+    pred = ctx.predictor_for("random")
+    dt = ctx.dt
+    frames = [val[i] for i in range(len(val))]
+    maps = {k: [ctx.layout.importance_map(get_kind(k).map_source).load("validation", f.name, f.shape)
+                for f in frames] for k in kinds}
+
+    def predict(f, m):
+        return pred.predict(f.rgb[None], sparse_from_mask(f.depth, m, dt)[None])[0]
+
+    def error(f, y_hat):
+        return evaluate_metric(c.metric, f.depth, y_hat, dt)
+
+    res = {**head, **choose_sampling(frames, maps, predict, error, budget, sigmas, blurs, c.grid_fraction, c.border,
+                                     ctx.log, c.metric)}
+    from qguide.patterns import random_pattern
+
+    rnd = [error(f, predict(f, random_pattern(f.shape, budget, derive_rng(ctx.seed, "sigma-random", f.name))))
+           for f in frames]
+    res["random"] = float(np.nanmean(rnd))
+    write_json_atomic(ctx.layout.sigma_file, res)
+    return {k: res[k] for k in kinds}
+
+
+@dataclass(frozen=True)
+class ImportanceJob:
+    """One frame's importance patterns (Gaussian sampling of its maps)."""
+
+    split: str
+    name: str
+    shape: tuple[int, int]
+    budget: int
+    kinds: tuple[str, ...]
+    maps: tuple[tuple[str, str], ...]  # (store root, array key) of each kind's map
+    params: tuple[tuple[str, float, float], ...]  # (kind, sigma, smoothing)
+    grid_fraction: float
+    border: int
+    out_root: str
+
+
+def importance_job(job: ImportanceJob) -> str:
+    """Gaussian sampling with a coarse grid (Eqs. 6-7) of one frame's map for each kind."""
+    for kind, (root, key), (_, sigma, smoothing) in zip(job.kinds, job.maps, job.params):
+        out = PatternStore(Path(job.out_root) / kind)
+        if out.has(job.split, job.name):
+            continue
+        q = FrameStore(root, key).load(job.split, job.name, job.shape)
+        params = {"sigma": sigma, "smoothing": smoothing, "grid_fraction": job.grid_fraction, "border": job.border}
+        out.save_mask(job.split, job.name, build_pattern(kind, PatternInputs(job.shape, qmap=q), job.budget, params))
+    return job.name
+
+
+def stage_patterns_importance(ctx) -> dict:
+    from qguide import distributed as qdist
+    from qguide.parallel import map_frames
+
+    c = ctx.cfg.sampling
+    kinds = tuple(kind_names("importance"))
+    chosen = {k: ctx.run.sampling_params(k) for k in kinds}
+    stores = [ctx.layout.importance_map(get_kind(k).map_source) for k in kinds]
+    roots = tuple((str(st.root), st.key) for st in stores)
+    params = tuple((k, float(chosen[k]["sigma"]), float(chosen[k]["smoothing"])) for k in kinds)
+    shape = ctx.frame_shape()
+    jobs = [ImportanceJob(sp, name, shape, ctx.budget(), kinds, roots, params, float(c.grid_fraction), int(c.border),
+                          str(ctx.out)) for sp in SPLITS for name in ctx.split(sp).names]
+    t = time.time()
+    # frame k to rank k % W (a job skips patterns already written); in-process on each rank
+    map_frames(importance_job, qdist.shard(jobs), workers=1, desc="Gaussian sampling", progress=ctx.progress)
+    qdist.barrier()
+    return {"frames": len(jobs), "params": chosen, "seconds": time.time() - t}

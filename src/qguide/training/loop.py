@@ -1,0 +1,437 @@
+"""The one epoch / validation loop of every network: resume, checkpoints, early stop, plateau LR, DDP.
+
+A task (:mod:`qguide.training.tasks`) supplies its networks, optimizers, datasets and two
+methods, Lightning-style:
+
+* ``training_step(batch, share) -> loss``: one optimisation step on this rank's share of a
+  global batch (forward, loss, backward, optimizer steps), returning the step's loss;
+* ``validation_step(batch) -> per-frame values`` of the validation metric.
+
+:func:`fit` owns everything else: the seeded batches of an epoch and their split over ranks,
+the epoch's mean loss, validation (each rank validates its shard, the mean is over all
+frames), the plateau schedule, early stopping, the checkpoints, ``log.csv``, ``done.json`` and
+resuming from ``last.safetensors``.
+
+Files of ``out_dir`` (rank 0 writes them; the other ranks wait at a barrier):
+
+* ``best.safetensors`` + ``.json``: the weights of the best validation metric so far;
+* ``last.safetensors`` + ``.json`` and ``last.train.safetensors`` + ``.json``: the latest
+  epoch's weights, and its optimizer, scheduler, epoch, history, RNG (and other networks')
+  state;
+* ``log.csv``: epoch, train loss, validation metric, learning rate, seconds;
+* ``done.json``: written when the run is finished (the fingerprint, ``epochs_run``,
+  ``best_epoch``, ``best_val_<metric>``, ``stopped_early``, ``best``).
+
+Every sidecar and ``done.json`` hold the run's *fingerprint*: the task, the model and its
+kwargs, the data (hashes of the frame names), the task's options and the training settings
+that change results (:data:`qguide.training.settings.RESUMABLE` and inert ones left out).
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import io
+import json
+import math
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, Protocol, Sequence
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from qguide import distributed as qdist
+from qguide._io import read_json, write_json_atomic, write_text_atomic
+from qguide.checkpoint import (
+    load_train_state,
+    load_weights,
+    read_checkpoint_meta,
+    resolve_device,
+    save_checkpoint,
+    sidecar_path,
+    train_state_path,
+)
+from qguide.errors import ConfigError, QGuideError
+from qguide.training.data import rank_batches
+from qguide.training.settings import RunSettings, TrainSettings, loop_fields
+
+
+# ------------------------------------------------------------------ the device and precision
+@dataclass
+class TrainEnv:
+    """Where a run trains: device, mixed precision, and the process group.
+
+    Attributes
+    ----------
+    device : torch.device
+        ``cuda:LOCAL_RANK`` for each rank of a CUDA job under ``torchrun``.
+    amp : bool
+        float16 autocast (CUDA only).
+    scaler : torch.amp.GradScaler or None
+        Gradient scaling with ``amp``.
+    ctx : qguide.distributed.DistContext
+    """
+
+    device: torch.device
+    amp: bool
+    scaler: Any
+    ctx: qdist.DistContext
+
+    @classmethod
+    def setup(cls, cfg) -> "TrainEnv":
+        """Resolve ``cfg.device`` and join the process group (single process unless launched by torchrun)."""
+        check_config(cfg)
+        dev = resolve_device(cfg.device)
+        ctx = qdist.init_distributed(cfg.device)
+        if ctx.world_size > 1 and dev.type == "cuda":
+            dev = ctx.device  # one GPU per rank: cuda:LOCAL_RANK
+        use_amp = bool(cfg.amp) and dev.type == "cuda"
+        scaler = torch.amp.GradScaler("cuda", enabled=use_amp) if use_amp else None
+        return cls(dev, use_amp, scaler, ctx)
+
+    @property
+    def distributed(self) -> bool:
+        return self.ctx.world_size > 1
+
+    def autocast(self):
+        """float16 autocast on the device when ``amp`` (else a no-op context)."""
+        return torch.autocast(device_type=self.device.type, dtype=torch.float16, enabled=self.amp)
+
+    def backward_step(self, loss: torch.Tensor, opt: torch.optim.Optimizer) -> None:
+        """Zero the gradients, back-propagate ``loss`` (scaled with ``amp``) and step ``opt``."""
+        opt.zero_grad(set_to_none=True)
+        if self.scaler is not None:
+            self.scaler.scale(loss).backward()
+            self.scaler.step(opt)
+            self.scaler.update()
+        else:
+            loss.backward()
+            opt.step()
+
+    def wrap(self, module: torch.nn.Module) -> torch.nn.Module:
+        """``module`` with synchronised BatchNorm in DistributedDataParallel under torchrun (else as is)."""
+        return qdist.wrap_ddp(qdist.convert_sync_batchnorm(module, self.ctx), self.ctx)
+
+
+def check_config(cfg) -> None:
+    """Raise ConfigError unless ``cfg`` holds training settings and seed, device, progress."""
+    if not isinstance(cfg, TrainSettings) or not isinstance(cfg, RunSettings):
+        raise ConfigError(f"cfg must be a TrainConfig or RGB2QConfig (training settings with seed, device and "
+                          f"progress), got {type(cfg).__name__}")
+
+
+@dataclass(frozen=True)
+class Share:
+    """This rank's part of one global batch.
+
+    Attributes
+    ----------
+    world_size : int
+    local : list of int or None
+        The global batch's items this rank holds (None in one process, where it holds all).
+    total : int
+        Items in the global batch.
+    """
+
+    world_size: int
+    local: list | None
+    total: int
+
+    @property
+    def distributed(self) -> bool:
+        return self.world_size > 1
+
+    @property
+    def empty(self) -> bool:
+        """True for a rank with no item of a short last batch (it still joins the collectives)."""
+        return self.distributed and not self.local
+
+    @property
+    def weight(self) -> float:
+        """``W x local items / global items``: a rank's mean over its items times this, averaged over
+        ranks by DDP, is the mean over the global batch (1 in one process)."""
+        return self.world_size * len(self.local) / self.total if self.distributed else 1.0
+
+
+class Task(Protocol):
+    """What :func:`fit` needs of a task (see :class:`qguide.training.tasks.ReconTask`)."""
+
+    env: TrainEnv
+    label: str  # progress-bar label
+    metric_name: str  # the validation metric, in ``log.csv``, ``done.json`` and the sidecars
+    higher_better: bool
+    empty_value: float  # the validation value when no frame gives a finite one
+    model_name: str
+    model_kwargs: dict
+    modules: dict  # "model" (checkpointed weights) and any other network (training state)
+    optimizers: dict
+    schedulers: dict
+    train_data: Dataset
+    val_data: Dataset
+    fingerprint: dict
+    extra: dict
+
+    def training_step(self, batch: tuple, share: Share) -> torch.Tensor: ...
+
+    def validation_step(self, batch: tuple) -> list[float]: ...
+
+
+# ------------------------------------------------------------------ fingerprints
+def names_hash(frames: Sequence) -> str:
+    """A short hash of the frames' names (the data part of a fingerprint)."""
+    names = getattr(frames, "names", None)
+    if names is None:
+        names = [f.name for f in frames]
+    return hashlib.sha256("\x1f".join(names).encode()).hexdigest()[:16]
+
+
+def normalise(obj):
+    """``obj`` as it reads back from JSON (tuples as lists, paths as strings)."""
+    return json.loads(json.dumps(obj, default=str))
+
+
+def fingerprint(kind: str, cfg, settings: dict | None = None, **items) -> dict:
+    """The run's fingerprint: ``kind``, the loop settings of ``cfg`` (+ ``settings``) and ``items``."""
+    c = {k: getattr(cfg, k) for k in loop_fields()}
+    c.update(settings or {})
+    return normalise({"kind": kind, "config": c, **items})
+
+
+def config_record(cfg) -> dict:
+    """Every setting of ``cfg`` (stored in the sidecars as ``train_config``)."""
+    return normalise(asdict(cfg))
+
+
+# ------------------------------------------------------------------ the loop
+def _rng_state() -> dict:
+    st = {"torch": torch.get_rng_state()}
+    if torch.cuda.is_available():
+        st["cuda"] = list(torch.cuda.get_rng_state_all())
+    return st
+
+
+def _set_rng_state(st: dict) -> None:
+    torch.set_rng_state(st["torch"].to(torch.uint8).cpu())
+    if "cuda" in st and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all([t.to(torch.uint8).cpu() for t in st["cuda"]])
+
+
+def _write_log(out_dir: Path, history: list[dict], metric_name: str) -> None:
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(["epoch", "train_loss", f"val_{metric_name}", "lr", "seconds"])
+    for h in history:
+        w.writerow([h["epoch"], f"{h['train_loss']:.6g}", f"{h['val']:.6g}", f"{h['lr']:.6g}", f"{h['seconds']:.2f}"])
+    write_text_atomic(out_dir / "log.csv", buf.getvalue())
+
+
+def _loss_share(loss, world_size: int, count: int) -> tuple[float, int]:
+    """This step's contribution to an epoch's mean loss: ``(loss / world_size * count, count)``.
+
+    Under DDP every rank's loss is already weighted to the global batch (``count`` samples over
+    all ranks), so a rank adds its ``1 / world_size`` share; in one process ``world_size`` is 1
+    and ``count`` the batch.
+    """
+    return float(loss.detach()) / world_size * count, count
+
+
+def _gather_mean(pairs: list[tuple[int, float]]) -> float:
+    """Mean of the finite per-frame values of all ranks (each validated its shard), in frame order.
+
+    The same number as a single process computes over the whole validation set: the
+    frame-count weighted mean of the ranks' means.
+    """
+    allp = sorted(p for part in qdist.all_gather_object(pairs) for p in part)
+    vals = [v for _, v in allp if math.isfinite(v)]
+    return float(np.mean(vals)) if vals else float("nan")
+
+
+def _bar(batches, cfg, desc):
+    from tqdm.auto import tqdm
+
+    return tqdm(batches, desc=desc, disable=not cfg.progress or not qdist.get_context().is_main, leave=False,
+                dynamic_ncols=True)
+
+
+def train_epoch(task: Task, cfg, epoch: int, last_val: float) -> float:
+    """One epoch of ``task.training_step`` over the seeded global batches; returns the mean loss.
+
+    The mean is over the epoch's samples (each step's loss weighted by its global batch), the
+    same number on any world size.
+    """
+    for m in task.modules.values():
+        m.train()
+    task.train_data.epoch = epoch
+    ctx = task.env.ctx
+    total, n = 0.0, 0
+    batches = rank_batches(task.train_data, cfg.batch_size, cfg.seed, epoch, True, cfg.num_workers,
+                           ctx.rank, ctx.world_size)
+    bar = _bar(batches, cfg, f"{task.label} epoch {epoch + 1}/{cfg.epochs}")
+    for batch, local, n_glob in bar:
+        loss = task.training_step(batch, Share(ctx.world_size, local, n_glob))
+        part, k = _loss_share(loss, ctx.world_size, n_glob)
+        total += part
+        n += k
+        bar.set_postfix(loss=f"{total / n:.4g}", val=f"{last_val:.4g}")
+    if ctx.world_size > 1:
+        total = qdist.all_reduce_sum(total)
+    return total / max(n, 1)
+
+
+def validate(task: Task, cfg) -> float:
+    """The mean of ``task.validation_step``'s finite per-frame values over all validation frames.
+
+    Each rank validates its shard of the frames (``task.empty_value`` when none is finite).
+    """
+    task.modules["model"].eval()
+    ctx = task.env.ctx
+    dd = ctx.world_size > 1
+    vals: list = []
+    batches = rank_batches(task.val_data, cfg.batch_size, cfg.seed, 0, False, cfg.num_workers, ctx.rank,
+                           ctx.world_size)
+    with torch.inference_mode():
+        for batch, local, _ in batches:
+            if dd and not local:
+                continue
+            vs = task.validation_step(batch)
+            vals.extend(zip(local, vs) if dd else vs)
+    if dd:
+        v = _gather_mean(vals)
+    else:
+        finite = [v for v in vals if math.isfinite(v)]
+        v = float(np.mean(finite)) if finite else float("nan")
+    return v if math.isfinite(v) else task.empty_value
+
+
+def is_done(out_dir, fingerprint: dict, epochs: int) -> bool:
+    """Whether ``out_dir`` holds a finished run of ``fingerprint`` for ``epochs`` epochs.
+
+    Finished: ``done.json`` holds the same fingerprint, and the run stopped early or ran at
+    least ``epochs`` epochs, and ``best.safetensors`` exists. A ``done.json`` of another
+    fingerprint raises ConfigError.
+    """
+    out_dir = Path(out_dir)
+    done_path = out_dir / "done.json"
+    if not done_path.is_file():
+        return False
+    d = read_json(done_path)
+    if d.get("fingerprint") != fingerprint:
+        raise ConfigError(f"{out_dir}: holds a finished run with a different configuration; use another output folder")
+    finished = d.get("stopped_early") or int(d.get("epochs_run", 0)) >= int(epochs)
+    return bool(finished) and (out_dir / "best.safetensors").is_file()
+
+
+def fit(task: Task, cfg, out_dir) -> Path:
+    """Train ``task`` for up to ``cfg.epochs`` epochs in ``out_dir``; returns ``out_dir/best.safetensors``.
+
+    Parameters
+    ----------
+    task : Task
+        Networks, optimizers, schedulers, data and the two steps.
+    cfg : TrainConfig or RGB2QConfig
+        ``epochs``, ``batch_size``, ``patience``, ``seed``, ``num_workers``, ``progress`` are
+        read here.
+    out_dir : path
+
+    Returns
+    -------
+    Path
+        The best checkpoint.
+
+    Raises
+    ------
+    ConfigError
+        ``out_dir`` holds a run of another fingerprint.
+    QGuideError
+        ``last.safetensors`` and its training state disagree (a torn write).
+
+    Notes
+    -----
+    A rerun returns at once when :func:`is_done`; otherwise it resumes from ``last`` (the
+    epoch after the last one saved, with the optimizer, scheduler, early-stopping and RNG
+    state), so that 1 + 1 epochs give the weights of 2 epochs bit for bit on CPU.
+    """
+    out_dir = Path(out_dir)
+    ctx = task.env.ctx  # under torchrun: rank 0 writes every file, the other ranks wait at barriers
+    if ctx.is_main:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    ctx.barrier()
+    best_path, last_path, done_path = out_dir / "best.safetensors", out_dir / "last.safetensors", out_dir / "done.json"
+    fp, modules, optimizers, schedulers, scaler = (task.fingerprint, task.modules, task.optimizers, task.schedulers,
+                                                   task.env.scaler)
+    model = modules["model"]  # the un-wrapped module (not DDP): checkpoints load on any world size
+    if is_done(out_dir, fp, cfg.epochs):
+        return best_path
+
+    start, best, best_epoch, bad, history, stopped = 0, None, -1, 0, [], False
+    if last_path.is_file() and sidecar_path(last_path).is_file():
+        meta = read_checkpoint_meta(last_path)
+        if meta["extra"].get("fingerprint") != fp:
+            raise ConfigError(f"{out_dir}: holds a run with a different configuration (model, data, pattern or "
+                              f"training settings); use another output folder or delete it")
+        ts = load_train_state(last_path)
+        st = ts["state"]
+        if int(st["epoch"]) != int(meta["extra"].get("epoch", -1)):
+            raise QGuideError(f"{train_state_path(last_path)}: training state (epoch {st['epoch']}) does not match "
+                              f"{last_path.name} (epoch {meta['extra'].get('epoch')}); delete both to restart")
+        load_weights(last_path, model)
+        for k, m in modules.items():
+            if k != "model":
+                m.load_state_dict(st["modules"][k])
+        for k, o in optimizers.items():
+            o.load_state_dict(ts["optimizer"][k])
+        for k, s in schedulers.items():
+            s.load_state_dict(ts["scheduler"][k])
+        if scaler is not None and st.get("scaler"):
+            scaler.load_state_dict(st["scaler"])
+        _set_rng_state(st["rng"])
+        start, best, best_epoch, bad, history = int(st["epoch"]) + 1, st["best"], int(st["best_epoch"]), int(st["bad"]), st["history"]
+        stopped = bad >= cfg.patience
+
+    metric_name, higher_better = task.metric_name, task.higher_better
+    last_val = history[-1]["val"] if history else float("nan")
+    for epoch in range(start, cfg.epochs):
+        if stopped:
+            break
+        t0 = time.perf_counter()
+        train_loss = float(train_epoch(task, cfg, epoch, last_val))
+        val = float(validate(task, cfg))
+        last_val = val
+        for s in schedulers.values():
+            s.step(val if math.isfinite(val) else (-math.inf if higher_better else math.inf))
+        improved = math.isfinite(val) and (best is None or (val > best if higher_better else val < best))
+        if improved:
+            best, best_epoch, bad = val, epoch, 0
+        else:
+            bad += 1
+        lr = float(next(iter(optimizers.values())).param_groups[0]["lr"])
+        history.append({"epoch": epoch, "train_loss": train_loss, "val": val, "lr": lr,
+                        "seconds": time.perf_counter() - t0})
+        ex = {**task.extra, "fingerprint": fp, "epoch": epoch, f"val_{metric_name}": val}
+        if ctx.is_main:
+            if improved or not best_path.is_file():
+                save_checkpoint(best_path, model, task.model_name, task.model_kwargs, extra=ex)
+            state = {"epoch": epoch, "best": best, "best_epoch": best_epoch, "bad": bad, "history": history,
+                     "rng": _rng_state(), "scaler": scaler.state_dict() if scaler is not None else {},
+                     "modules": {k: m.state_dict() for k, m in modules.items() if k != "model"}}
+            save_checkpoint(last_path, model, task.model_name, task.model_kwargs, extra=ex,
+                            optimizer=optimizers, scheduler=schedulers, state=state)
+            _write_log(out_dir, history, metric_name)
+        ctx.barrier()
+        if bad >= cfg.patience:
+            stopped = True
+            break
+    runs = (history[-1]["epoch"] + 1) if history else 0
+    if ctx.is_main:
+        write_json_atomic(done_path, {"fingerprint": fp, "epochs_run": runs, "best_epoch": best_epoch,
+                                      f"best_val_{metric_name}": best, "stopped_early": bool(stopped),
+                                      "best": best_path.name})
+    ctx.barrier()
+    return best_path
+
+
+__all__ = ["Share", "Task", "TrainEnv", "check_config", "fingerprint", "fit", "is_done", "names_hash", "train_epoch",
+           "validate"]
