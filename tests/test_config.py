@@ -156,6 +156,8 @@ def test_each_key_changes_exactly_the_stages_reading_it(preset):
                 if d in ds:
                     ds.add(s.name)
     for key in KEYS:
+        if key == "evaluation.metrics":  # adds stages (a metric branch): tests/test_branches.py
+            continue
         cfg = base.copy()
         cfg.set(key, _other_value(key, cfg))
         changed = {s for s, fp in fingerprints(cfg).items() if fp != fp0[s]}

@@ -205,18 +205,18 @@ def test_a_kind_added_in_one_call_gets_patterns_a_row_and_figures(tmp_path):
         mag = np.hypot(*np.gradient(g)) + 1e-6
         return gaussian_sampling(mag, budget, 2.0)
 
-    register_kind(PatternKind("edges", "Image edges (gradient magnitude)", "Edges", "tab:orange", "fixed", edges))
+    register_kind(PatternKind("sobel", "Sobel edges (a kind added by a test)", "Sobel", "tab:olive", "fixed", edges))
     try:
         run_pipeline(tmp_path / "run", _cfg(), progress=False, log=lambda _m: None)
         table = json.loads((tmp_path / "run" / "table1.json").read_text())
-        assert "edges" in table["patterns"] and "edges" in table["win_rate"]
-        assert len(list((tmp_path / "run" / "patterns_fixed" / "edges").rglob("*.npz"))) == 6
-        assert "Image edges (gradient magnitude)" in (tmp_path / "run" / "report.html").read_text()
+        assert "sobel" in table["patterns"] and "sobel" in table["win_rate"]
+        assert len(list((tmp_path / "run" / "patterns_fixed" / "sobel").rglob("*.npz"))) == 6
+        assert "Sobel edges (a kind added by a test)" in (tmp_path / "run" / "report.html").read_text()
         from qguide.pipeline import stage_table
 
-        assert "recon_edges" in [s.name for s in stage_table()]
+        assert "recon_sobel" in [s.name for s in stage_table()]
     finally:
-        unregister_kind("edges")
+        unregister_kind("sobel")
 
 
 # ---------------------------------------------------------------- bad outputs and inputs at the CLI

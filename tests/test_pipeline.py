@@ -40,7 +40,7 @@ def test_tiny_pipeline_end_to_end(reference_run):
     rundir, seconds = reference_run
     assert seconds < 60
     table = json.loads((rundir / "table1.json").read_text())
-    assert set(table["patterns"]) == {"random", "random_valid", "grid", "superpixel", "importance", "oracle"}
+    assert set(table["patterns"]) == {"random", "random_valid", "grid", "superpixel", "edges", "importance", "oracle"}
     for row in table["patterns"].values():
         assert set(row) >= {"rmse", "rel", "mad"} and all(v > 0 for v in row.values())
     assert (rundir / "report.html").is_file()
@@ -88,7 +88,8 @@ def test_changing_one_parameter_reruns_only_dependent_stages(reference_run, tmp_
     run_pipeline(run, cfg, progress=False, log=logs.append)
     ran = {line.split("]")[0][1:] for line in logs if line.endswith("...")}
     skipped = {line.split("]")[0][1:] for line in logs if "up to date" in line}
-    assert ran == {"sigma", "patterns_importance", "recon_importance", "recon_oracle", "evaluate", "report"}
+    assert ran == {"sigma", "patterns_importance", "recon_edges", "recon_importance", "recon_oracle", "evaluate", "table1",
+                   "report"}
     assert skipped == set(STAGE_NAMES) - ran
 
 

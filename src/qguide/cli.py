@@ -127,7 +127,7 @@ def _print_table(rundir: Path) -> None:
     from qguide._io import read_json
     from qguide.evaluate import table_markdown
 
-    table = read_json(rundir / "evaluate" / "table1.json")
+    table = read_json(rundir / "table1" / "table1.json")
     print()
     print(table_markdown(table))
 
@@ -145,7 +145,7 @@ def cmd_run(args) -> int:
 
     if not qdist.get_context().is_main:  # under torchrun: rank 0 prints
         return 0
-    if (rundir / "evaluate" / "table1.json").is_file() and (not args.stage or "evaluate" in args.stage):
+    if (rundir / "table1" / "table1.json").is_file() and (not args.stage or "table1" in args.stage):
         _print_table(rundir)
     print(f"run folder: {rundir}  ({time.time() - t:.0f} s)")
     if (rundir / "report.html").is_file():
@@ -176,7 +176,8 @@ def cmd_evaluate(args) -> int:
     from qguide.pipeline import run_pipeline
 
     cfg = _stored_config(args.rundir)
-    run_pipeline(args.rundir, cfg, stages=["evaluate", "report"], progress=not args.quiet, force=True)
+    stages = [s for s in ("evaluate", *(f"evaluate@{m}" for m in cfg.branches[1:]), "table1", "report")]
+    run_pipeline(args.rundir, cfg, stages=stages, progress=not args.quiet, force=True)
     _print_table(Path(args.rundir))
     print(f"report: {Path(args.rundir) / 'report.html'}")
     return 0
@@ -193,6 +194,54 @@ def cmd_demo(args) -> int:
     run_pipeline(rundir, cfg, progress=not args.quiet)
     _print_table(rundir)
     print(f"report: {rundir / 'report.html'}   table: {rundir / 'table1.json'}   ({time.time() - t:.0f} s)")
+    return 0
+
+
+def cmd_sweep(args) -> int:
+    """Run one configuration over several seeds (and a small grid of --set values), each a normal
+    resumable run in OUT/<label>/, and aggregate Table 1: mean and spread of every row."""
+    import itertools
+
+    from qguide._io import read_json, write_json_atomic, write_text_atomic
+    from qguide.config import load_config
+    from qguide.evaluate import aggregate_markdown, aggregate_tables
+    from qguide.pipeline import run_pipeline
+
+    seeds = [int(x) for x in str(args.seeds).split(",") if x.strip()]
+    if not seeds:
+        raise ConfigError("--seeds: give at least one seed, e.g. 0,1,2")
+    grid = []
+    for item in args.grid:
+        if "=" not in item or not item.split("=", 1)[1]:
+            raise ConfigError(f"--grid {item!r}: expected key=v1,v2,...")
+        k, vals = item.split("=", 1)
+        grid.append([f"{k.strip()}={v.strip()}" for v in vals.split(",")])
+    combos = list(itertools.product(*grid)) if grid else [()]
+    out = Path(args.out)
+    runs = []
+    for combo in combos:
+        for seed in seeds:
+            sets = [*args.set, *combo, f"run.seed={seed}"]
+            cfg = load_config(args.config, sets)  # every configuration is checked before any runs
+            label = "_".join([f"seed{seed}"] + [c.replace("=", "-").replace("/", "_") for c in combo])
+            runs.append((label, cfg, combo))
+    tables = {}
+    for label, cfg, combo in runs:
+        print(f"[sweep] {label}")
+        run_pipeline(out / label, cfg, progress=not args.quiet)
+        tables[label] = read_json(out / label / "table1" / "table1.json")
+    summary = {}
+    md = []
+    for combo in combos:
+        sub = {lab: tables[lab] for lab, _, c in runs if c == combo}
+        agg = aggregate_tables(sub)
+        key = " ".join(combo) or "all"
+        summary[key] = agg
+        md += [f"## {key}", "", aggregate_markdown(agg)]
+    write_json_atomic(out / "sweep.json", summary)
+    write_text_atomic(out / "sweep.md", "\n".join(md))
+    print("\n".join(md))
+    print(f"sweep: {out / 'sweep.md'}")
     return 0
 
 
@@ -233,6 +282,11 @@ def cmd_presets(args) -> int:
 
 
 # ---- parser -----------------------------------------------------------------------------------
+def _parser(sub, name: str, **kw) -> argparse.ArgumentParser:
+    """A subcommand whose --help shows every option's default."""
+    return sub.add_parser(name, formatter_class=argparse.ArgumentDefaultsHelpFormatter, **kw)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="qguide", description="RGB-guided adaptive depth sampling (Q maps, RGB2Q, "
                                 "Gaussian sampling) after Tcenov & Gilboa, CVPR 2022.")
@@ -241,26 +295,28 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
 
-    s = sub.add_parser("synth", help="write synthetic urban RGB-D frames in the reference layout")
+    s = _parser(sub, "synth", help="write synthetic urban RGB-D frames in the reference layout")
     s.add_argument("--out", required=True, help="output folder (DIR/{train,validation,test}/{RGB,GT})")
     s.add_argument("--frames", type=int, default=40, help="number of frames (70/15/15%% split)")
-    s.add_argument("--size", type=_size, default=(320, 192), help="WxH (default 320x192)")
+    s.add_argument("--size", type=_size, default="320x192", help="WxH")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--quiet", action="store_true")
     s.set_defaults(func=cmd_synth)
 
-    s = sub.add_parser("qmaps", help="compute Q maps (Algorithm 1) for a dataset folder")
+    s = _parser(sub, "qmaps", help="compute Q maps (Algorithm 1) for a dataset folder")
     s.add_argument("--data", required=True, help="dataset in the reference layout")
     s.add_argument("--out", required=True, help="output folder: OUT/<split>/<name>.npz (array q) + stage.json (parameters, hashes; rerun to resume)")
     s.add_argument("--predictor", default="linear", help="predictor name (linear, nearest, fusionnet, ...)")
     s.add_argument("--checkpoint", default=None, help="checkpoint of a learned predictor")
     s.add_argument("--budget", type=parse_budget, default=0.01, help="samples: a count or a fraction of the frame")
-    s.add_argument("--iterations", "-J", type=int, default=100, help="random patterns per frame (J)")
+    s.add_argument("-J", "--J", "--iterations", dest="iterations", type=int, default=100,
+                   help="random patterns per frame (sampling.J)")
     s.add_argument("--metric", default="rmse", help="error measure (rmse, rel, mad, ...)")
     s.add_argument("--depth-threshold", type=float, default=100.0, help="DT in metres")
     s.add_argument("--depth-scale", type=float, default=256.0, help="stored depth value per metre")
     s.add_argument("--split", default="all", choices=["all", "train", "validation", "test"])
-    s.add_argument("--region", default="valid", choices=["valid", "frame"], help="where random patterns are drawn")
+    s.add_argument("--qmap-region", "--region", dest="region", default="valid", choices=["valid", "frame"],
+                   help="where random patterns are drawn (sampling.qmap_region)")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--workers", type=int, default=0, help="worker processes (0 = all cores)")
     s.add_argument("--device", default="auto", help="learned predictor: auto (CUDA if available), cpu, cuda[:N]")
@@ -269,7 +325,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--quiet", action="store_true")
     s.set_defaults(func=cmd_qmaps)
 
-    s = sub.add_parser("toy1d", help="the paper's 1-D toy example (Fig. 2)")
+    s = _parser(sub, "toy1d", help="the paper's 1-D toy example (Fig. 2)")
     s.add_argument("--out", default=None, help="write the four-panel figure here (PNG)")
     s.add_argument("--budget", type=int, default=15)
     s.add_argument("--iterations", "-J", type=int, default=200)
@@ -277,7 +333,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, default=0)
     s.set_defaults(func=cmd_toy1d)
 
-    s = sub.add_parser("run", help="run or resume the whole pipeline from a configuration")
+    s = _parser(sub, "run", help="run or resume the whole pipeline from a configuration")
     s.add_argument("config", help="a TOML configuration file or a preset name (qguide presets)")
     s.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a configuration key")
     s.add_argument("--out", default=None, help="run folder (default runs/<run.name>)")
@@ -287,28 +343,38 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--distributed", action="store_true", help="join the torchrun job (automatic when WORLD_SIZE > 1; docs/distributed.md)")
     s.set_defaults(func=cmd_run)
 
-    s = sub.add_parser("status", help="which stages of a run are done")
+    s = _parser(sub, "status", help="which stages of a run are done")
     s.add_argument("rundir")
     s.set_defaults(func=cmd_status)
 
-    s = sub.add_parser("evaluate", help="recompute the evaluation and report from stored artifacts")
+    s = _parser(sub, "evaluate", help="recompute the evaluation and report from stored artifacts")
     s.add_argument("rundir")
     s.add_argument("--quiet", action="store_true")
     s.set_defaults(func=cmd_evaluate)
 
-    s = sub.add_parser("demo", help="synthetic data -> quick preset -> report (the README's main command)")
+    s = _parser(sub, "demo", help="synthetic data -> quick preset -> report (the README's main command)")
     s.add_argument("--out", default="runs/demo")
     s.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     s.add_argument("--quiet", action="store_true")
     s.set_defaults(func=cmd_demo)
 
-    s = sub.add_parser("config", help="list every configuration key: type, value, range, meaning")
+    s = _parser(sub, "sweep", help="run a configuration over several seeds (and --grid values), aggregate Table 1")
+    s.add_argument("config", help="a TOML configuration file or a preset name")
+    s.add_argument("--seeds", default="0,1,2", help="comma-separated run seeds (default: 0,1,2)")
+    s.add_argument("--grid", action="append", default=[], metavar="KEY=V1,V2",
+                   help="also sweep a key over values (repeatable: the runs are the product)")
+    s.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a configuration key")
+    s.add_argument("--out", required=True, help="folder of the runs (OUT/<label>/) and of sweep.json / sweep.md")
+    s.add_argument("--quiet", action="store_true")
+    s.set_defaults(func=cmd_sweep)
+
+    s = _parser(sub, "config", help="list every configuration key: type, value, range, meaning")
     s.add_argument("preset", nargs="?", default=None, help="a preset name or TOML file (default: the defaults)")
     s.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a configuration key")
     s.add_argument("--toml", action="store_true", help="print a commented TOML configuration to start from")
     s.set_defaults(func=cmd_config)
 
-    s = sub.add_parser("presets", help="list the shipped presets")
+    s = _parser(sub, "presets", help="list the shipped presets")
     s.set_defaults(func=cmd_presets)
 
     for mod in ("qguide.cli_data", "qguide.cli_train", "qguide.cli_patterns"):

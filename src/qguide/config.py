@@ -51,6 +51,8 @@ class DataSection:
     source: str = setting("synthetic", "synthetic | reference | a format name (7scenes, kitti, ...)")
     root: str = setting("", "dataset folder (not used for synthetic)")
     depth_scale: float = setting(256.0, "stored depth value per metre (reference layout)", gt=0, le=1e9)
+    seed: int = setting(-1, "synthetic: seed of the generated scenes (-1 = run.seed; fix it to vary only the "
+                            "training seed, e.g. in qguide sweep)", ge=-1, le=2**63 - 1)
     frames: int = setting(60, "synthetic: number of frames (70/15/15 % train/validation/test)", ge=3, le=100_000)
     width: int = setting(160, "synthetic: frame width", ge=16, le=8192)
     height: int = setting(96, "synthetic: frame height", ge=16, le=8192)
@@ -122,6 +124,9 @@ class GoferSection:
 class EvaluationSection:
     """The paper's protocol (Sec. 5) and the report."""
 
+    metrics: list = setting([], "more error measures M, each with its own pipeline branch (Q maps, RGB2Q, sigma, "
+                                "networks): Table 1 takes each column from the branch of its metric, as the paper "
+                                "does; the first branch is sampling.metric")
     random_patterns: int = setting(10, "random patterns per test frame", ge=1, le=10_000)
     bootstrap: int = setting(2000, "bootstrap resamples for 95% confidence intervals", ge=0, le=1_000_000)
     figures: int = setting(4, "frames shown in the qualitative figures", ge=0, le=100)
@@ -176,6 +181,12 @@ class Config:
 
     def copy(self) -> "Config":
         return copy.deepcopy(self)
+
+    @property
+    def branches(self) -> list[str]:
+        """The error measures with a pipeline branch: ``sampling.metric`` first, then the
+        others of ``evaluation.metrics``."""
+        return list(dict.fromkeys([self.sampling.metric, *self.evaluation.metrics]))
 
     @property
     def learned(self) -> bool:
@@ -288,6 +299,15 @@ def validate(cfg: Config) -> None:
         hint = difflib.get_close_matches(cfg.predictor.name.lower(), available_predictors(), n=1)
         raise ConfigError(f"predictor.name: unknown predictor {cfg.predictor.name!r}; known: "
                           f"{', '.join(available_predictors())}" + (f" (did you mean {hint[0]!r}?)" if hint else ""))
+    for m in cfg.evaluation.metrics:
+        if not isinstance(m, str):
+            raise ConfigError(f"evaluation.metrics: every item must be a metric name, got {m!r}")
+        try:
+            get_metric(m)
+        except ConfigError as exc:
+            raise ConfigError(f"evaluation.metrics: {exc}") from None
+    if len(set(cfg.evaluation.metrics)) != len(cfg.evaluation.metrics):
+        raise ConfigError(f"evaluation.metrics: a metric is listed twice: {cfg.evaluation.metrics!r}")
     from qguide.rgb2q import available_translators
 
     if cfg.rgb2q.name not in available_translators():

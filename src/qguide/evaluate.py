@@ -103,31 +103,143 @@ def summarise(per_frame: list[dict], metrics=("rmse", "rel", "mad"), n_boot: int
 
 
 def table_markdown(table: dict, metrics=("rmse", "rel", "mad")) -> str:
-    """Table 1 as Markdown: mean [95% CI] per metric, change vs random, win rate of importance,
-    and (when the table has it) linear interpolation from the same samples beside the network.
+    """Table 1 as Markdown: mean [95% CI] per metric, change against random and the method's
+    paired win rate for the first two metrics, and (when the table has it) linear interpolation
+    from the same samples beside the network. A first line names the branch of each column.
 
     Rows follow the pattern-kind registry's order (random, grid, superpixels, ..., importance,
     oracle)."""
     m0 = metrics[0].upper()
+    shown = metrics[:2]
+    ours = _ours()
     lin = table.get("linear_column", {}).get("patterns", {})
-    head = "| pattern | " + " | ".join(f"{m.upper()} [95% CI]" for m in metrics) + f" | vs random ({m0}) | " \
-        f"importance wins ({m0}) |" + (f" linear interp., same samples ({m0}) | network vs linear |" if lin else "")
-    lines = [head, "|" + "---|" * (len(metrics) + 3 + (2 if lin else 0))]
+    head = "| pattern | " + " | ".join(f"{m.upper()} [95% CI]" for m in metrics) + " | " \
+        + " | ".join(f"vs random ({m.upper()})" for m in shown) + " | " \
+        + " | ".join(f"{ours} wins ({m.upper()})" for m in shown) + " |" \
+        + (f" linear interp., same samples ({m0}) | network vs linear |" if lin else "")
+    lines = [columns_note(table), "", head, "|" + "---|" * (len(metrics) + 1 + 2 * len(shown) + (2 if lin else 0))]
     for p in ordered(table["patterns"]):
         v = table["patterns"][p]
         cells = []
         for m in metrics:
             lo, hi = table["ci95"][p][m]
             cells.append(f"{v[m]:.4f} [{lo:.4f}, {hi:.4f}]")
-        rel = table["relative_to_random"].get(p, {}).get(metrics[0], float("nan"))
-        wr = table["win_rate"].get(p, {}).get(metrics[0])
-        line = f"| {KINDS[p].label if p in KINDS else p} | " + " | ".join(cells) + f" | {rel * 100:+.1f}% | " \
-            + (f"{wr * 100:.0f}%" if wr is not None else "-") + " |"
+        for m in shown:
+            cells.append(f"{table['relative_to_random'].get(p, {}).get(m, float('nan')) * 100:+.1f}%")
+        for m in shown:
+            wr = table["win_rate"].get(p, {}).get(m)
+            cells.append(f"{wr * 100:.0f}%" if wr is not None else "-")
+        line = f"| {KINDS[p].label if p in KINDS else p} | " + " | ".join(cells) + " |"
         if lin:
             lv = lin.get(p, {}).get(metrics[0], float("nan"))
             line += f" {lv:.4f} | {(v[metrics[0]] / lv - 1) * 100:+.1f}% |"
         lines.append(line)
     return "\n".join(lines) + "\n"
+
+
+def combine_tables(tables: dict[str, dict], primary: str, metrics=("rmse", "rel", "mad")) -> dict:
+    """Table 1 as the paper made it: each column from the pipeline branch of its metric.
+
+    Parameters
+    ----------
+    tables : dict
+        ``{metric M: Table 1 of the pipeline run with that M}`` (:func:`summarise` output plus the
+        extra columns the evaluate stage adds).
+    primary : str
+        The first branch (``sampling.metric``): columns without a branch of their own come from it.
+    metrics : tuple of str
+        The columns.
+
+    Returns
+    -------
+    dict
+        The primary table with every column ``m`` (means, intervals, change against random, win
+        rates, the DepthReconRand and linear-interpolation columns) replaced by branch ``m``'s,
+        where that branch exists, and ``columns = {m: branch}`` naming where each came from.
+
+    References
+    ----------
+    Tcenov & Gilboa, CVPR 2022, Table 1: RMSE from pipelines run with M = RMSE, REL from
+    pipelines run with M = REL.
+    """
+    import copy
+
+    out = copy.deepcopy(tables[primary])
+    columns = {m: (m if m in tables else primary) for m in metrics}
+    for m, b in columns.items():
+        if b == primary:
+            continue
+        src = tables[b]
+        for key in ("patterns", "ci95", "relative_to_random", "win_rate"):
+            for kind, vals in src.get(key, {}).items():
+                if m in vals:
+                    out.setdefault(key, {}).setdefault(kind, {})[m] = vals[m]
+        for col in ("depthreconrand_column", "linear_column"):
+            if col in src and col in out:
+                for key in ("patterns", "ci95", "relative_to_random"):
+                    for kind, vals in src[col].get(key, {}).items():
+                        if m in vals:
+                            out[col].setdefault(key, {}).setdefault(kind, {})[m] = vals[m]
+    out["columns"] = columns
+    out["branches"] = {b: {"sampling": t.get("sampling", {}), "frames": t.get("frames")} for b, t in tables.items()}
+    return out
+
+
+def aggregate_tables(tables: dict[str, dict], metrics=("rmse", "rel")) -> dict:
+    """Mean and spread of Table 1 over several runs (seeds, or a small grid of configurations).
+
+    Parameters
+    ----------
+    tables : dict
+        ``{run label: Table 1}`` (``table1.json`` of each run).
+    metrics : tuple of str
+
+    Returns
+    -------
+    dict
+        ``{"runs": [labels], "patterns": {kind: {m: {"mean", "std", "min", "max", "values"}}},
+        "relative_to_random": {kind: {m: {...}}}}``: for every row and metric the mean, the
+        sample standard deviation (ddof 1; 0 for one run), the range, and the per-run values
+        of the error and of its change against random.
+    """
+    def stats(vals):
+        v = np.asarray(vals, dtype=np.float64)
+        return {"mean": float(v.mean()), "std": float(v.std(ddof=1)) if v.size > 1 else 0.0,
+                "min": float(v.min()), "max": float(v.max()), "values": [float(x) for x in v]}
+
+    labels = list(tables)
+    kinds = [k for k in ordered(set().union(*[t["patterns"] for t in tables.values()]))
+             if all(k in t["patterns"] for t in tables.values())]
+    out: dict = {"runs": labels, "patterns": {}, "relative_to_random": {}}
+    for k in kinds:
+        out["patterns"][k] = {m: stats([tables[r]["patterns"][k][m] for r in labels]) for m in metrics}
+        out["relative_to_random"][k] = {m: stats([tables[r]["relative_to_random"][k][m] for r in labels])
+                                        for m in metrics}
+    return out
+
+
+def aggregate_markdown(agg: dict, metrics=("rmse", "rel")) -> str:
+    """The aggregate of :func:`aggregate_tables` as Markdown: mean ± std (ddof 1) over runs."""
+    n = len(agg["runs"])
+    head = "| pattern | " + " | ".join(f"{m.upper()} (mean ± std)" for m in metrics) + " | " \
+        + " | ".join(f"{m.upper()} vs random (mean ± std, range)" for m in metrics) + " |"
+    lines = [f"Over {n} runs: {', '.join(agg['runs'])}.", "", head, "|" + "---|" * (1 + 2 * len(metrics))]
+    for k in agg["patterns"]:
+        cells = [f"{agg['patterns'][k][m]['mean']:.4f} ± {agg['patterns'][k][m]['std']:.4f}" for m in metrics]
+        for m in metrics:
+            r = agg["relative_to_random"][k][m]
+            cells.append(f"{r['mean'] * 100:+.1f}% ± {r['std'] * 100:.1f} [{r['min'] * 100:+.1f}, {r['max'] * 100:+.1f}]")
+        lines.append(f"| {KINDS[k].label if k in KINDS else k} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def columns_note(table: dict) -> str:
+    """One sentence saying which pipeline branch each column of ``table`` comes from."""
+    cols = table.get("columns")
+    if not cols:
+        return f"Every column from the pipeline run with M = {str(table.get('metric', '?')).upper()}."
+    order = [m for m in REPORT_METRICS if m in cols] + sorted(m for m in cols if m not in REPORT_METRICS)
+    return "Columns: " + ", ".join(f"{m.upper()} from the M = {cols[m].upper()} pipeline" for m in order) + "."
 
 
 def ordered(patterns) -> list[str]:

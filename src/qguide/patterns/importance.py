@@ -134,3 +134,34 @@ def importance_pattern(q: np.ndarray, budget: int, sigma: float, smoothing: floa
     qs = smooth_map(q, smoothing)
     qs[~(q > 0)] = 0.0
     return gaussian_sampling(qs, budget, sigma, grid_fraction=grid_fraction, border=border, constraints=constraints)
+
+
+def edge_importance(rgb: np.ndarray, smoothing: float = 1.0) -> np.ndarray:
+    """A hand-made importance map from the image alone: the gradient magnitude of the luminance.
+
+    The baseline a reviewer asks for first: sampling where the image has edges, with the same
+    Gaussian sampling and grid share as the method, tells how much RGB2Q learns beyond "sample at
+    edges".
+
+    Parameters
+    ----------
+    rgb : ndarray, shape (H, W, 3), uint8
+    smoothing : float
+        Gaussian blur in px of the luminance before the Sobel derivatives (noise suppression).
+
+    Returns
+    -------
+    ndarray, shape (H, W), float64
+        Sobel gradient magnitude (>= 0, finite), plus a tiny floor so that flat images still give a
+        valid map.
+    """
+    from scipy import ndimage
+
+    a = np.asarray(rgb)
+    if a.ndim != 3 or a.shape[2] != 3 or a.shape[0] < 1 or a.shape[1] < 1:
+        raise ConfigError(f"rgb must be an (H, W, 3) image, got shape {a.shape}")
+    lum = a.astype(np.float64) @ np.array([0.299, 0.587, 0.114])
+    if smoothing > 0:
+        lum = ndimage.gaussian_filter(lum, float(smoothing), mode="nearest")
+    g = np.hypot(ndimage.sobel(lum, axis=0, mode="nearest"), ndimage.sobel(lum, axis=1, mode="nearest"))
+    return g + 1e-6

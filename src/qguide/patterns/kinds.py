@@ -11,11 +11,11 @@ registry, so adding a kind is one :func:`register_kind` call::
     from qguide.patterns.kinds import PatternKind, register_kind
 
     register_kind(PatternKind(
-        name="edges", label="Image edges (gradient magnitude)", short="Edges", colour="tab:orange",
+        name="sobel", label="Sobel edges", short="Sobel", colour="tab:olive",
         when="fixed", build=lambda inp, budget, params: gaussian_sampling(edge_map(inp.rgb), budget, 2.0)))
 
-The pipeline then builds ``edges`` patterns for every frame in its ``patterns_fixed`` stage,
-trains ``recon_edges`` on them (``network`` defaults to the kind itself) and adds the row to
+The pipeline then builds ``sobel`` patterns for every frame in its ``patterns_fixed`` stage,
+trains ``recon_sobel`` on them (``network`` defaults to the kind itself) and adds the row to
 Table 1, the figures and the report.
 
 References
@@ -96,7 +96,10 @@ class PatternKind:
     trained_if : str, optional
         A boolean configuration key that switches this kind's own network on.
     map_source : str, optional
-        ``"qhat"`` (RGB2Q's Q-hat) or ``"q"`` (the true Q map) for ``when = "importance"``.
+        For ``when = "importance"``: ``"qhat"`` (RGB2Q's Q-hat), ``"q"`` (the true Q map), or
+        ``"rgb"`` (``map_fn`` of the frame's RGB image, a hand-made map).
+    map_fn : callable, optional
+        ``map_fn(rgb) -> map`` for ``map_source = "rgb"``.
     draws : str, optional
         For drawn kinds: the configuration key giving how many patterns a test frame gets.
     seed_key : str
@@ -119,6 +122,7 @@ class PatternKind:
     fallback: str | None = None
     trained_if: str | None = None
     map_source: str | None = None
+    map_fn: Callable[[np.ndarray], np.ndarray] | None = None
     draws: str | None = None
     seed_key: str = ""
     region: str = "frame"
@@ -131,8 +135,10 @@ class PatternKind:
             raise ConfigError(f"pattern kind {self.name!r}: when must be one of {', '.join(WHEN)}, got {self.when!r}")
         if self.when != "stage" and self.build is None:
             raise ConfigError(f"pattern kind {self.name!r}: a builder is required for when = {self.when!r}")
-        if self.when == "importance" and self.map_source not in ("qhat", "q"):
-            raise ConfigError(f"pattern kind {self.name!r}: map_source must be 'qhat' or 'q'")
+        if self.when == "importance" and self.map_source not in ("qhat", "q", "rgb"):
+            raise ConfigError(f"pattern kind {self.name!r}: map_source must be 'qhat', 'q' or 'rgb'")
+        if self.map_source == "rgb" and self.map_fn is None:
+            raise ConfigError(f"pattern kind {self.name!r}: map_source 'rgb' needs a map_fn")
 
     @property
     def trains_own(self) -> bool:
@@ -277,6 +283,16 @@ register_kind(PatternKind("superpixel", "SuperPixels", "SuperPixels", "tab:green
                           description="one sample per SLIC superpixel (Wolff et al. 2020)"))
 register_kind(PatternKind("gofer", "Gofer et al. 2021 (ensemble variance)", "Gofer", "tab:brown", "stage",
                           description="closed-loop ensemble-variance sampling (Gofer et al. 2021)"))
+def _edges(rgb):
+    from qguide.patterns.importance import edge_importance
+
+    return edge_importance(rgb)
+
+
+register_kind(PatternKind("edges", "Image edges (gradient magnitude)", "Edges", "tab:orange", "importance", _gaussian,
+                          map_source="rgb", map_fn=_edges,
+                          description="Gaussian sampling with the same grid share of the RGB image's gradient "
+                                      "magnitude: how much RGB2Q learns beyond sampling at edges"))
 register_kind(PatternKind("importance", "Importance (ours, Q-hat)", "Importance (Q-hat)", "tab:red", "importance",
                           _gaussian, map_source="qhat", ours=True,
                           description="Gaussian sampling with a coarse grid of RGB2Q's Q-hat (Step 4)"))

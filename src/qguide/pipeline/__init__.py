@@ -32,14 +32,15 @@ STAGES: tuple[Stage, ...] = build_stages()
 STAGE_NAMES: tuple[str, ...] = tuple(s.name for s in STAGES)
 
 
-def stage_table() -> tuple[Stage, ...]:
-    """The stage table for the pattern kinds registered now (a kind added later adds stages)."""
-    return build_stages()
+def stage_table(cfg: Config | None = None) -> tuple[Stage, ...]:
+    """The stage table for the pattern kinds registered now (a kind added later adds stages) and
+    the metric branches of ``cfg`` (``evaluation.metrics``)."""
+    return build_stages(cfg)
 
 
 def fingerprints(cfg: Config) -> dict[str, str]:
     """Fingerprint of every stage of ``cfg``'s pipeline."""
-    return _fingerprints(cfg, build_stages())
+    return _fingerprints(cfg, build_stages(cfg))
 
 
 def run_pipeline(rundir: str | Path, cfg: Config, stages: Sequence[str] | None = None, progress: bool = True,
@@ -85,7 +86,7 @@ def run_pipeline(rundir: str | Path, cfg: Config, stages: Sequence[str] | None =
         ctx = qdist.get_context()
     main = ctx.is_main
     log = log if main else (lambda _msg: None)
-    run = Run(Path(rundir), cfg, progress=progress and main, log=log, stages=build_stages())
+    run = Run(Path(rundir), cfg, progress=progress and main, log=log, stages=build_stages(cfg))
     execute(run, run.stages, stages, force=force, progress=progress, log=log)
     # the process group stays up for later calls in this process (a second init on the same
     # MASTER_PORT would race); it is left at exit (qguide.distributed registers that)

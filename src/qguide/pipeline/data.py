@@ -30,13 +30,16 @@ def stage_data(ctx) -> dict:
     if src == "synthetic":
         from qguide.data.synthetic import write_synthetic_dataset
 
-        counts = write_synthetic_dataset(out, d.frames, d.width, d.height, seed=ctx.seed, progress=ctx.progress,
+        seed = ctx.seed if d.seed < 0 else int(d.seed)
+        counts = write_synthetic_dataset(out, d.frames, d.width, d.height, seed=seed, progress=ctx.progress,
                                          workers=ctx.cfg.run.workers)
-        return {"root": str(out), "counts": counts, "depth_scale": DEFAULT_DEPTH_SCALE}
+        return {"root": str(out), "counts": counts, "depth_scale": DEFAULT_DEPTH_SCALE, "source": src,
+                "description": f"synthetic urban scenes, {d.width}x{d.height} (qguide.data.synthetic)"}
     if src == "reference" and not d.resize and not d.max_frames:
         root = Path(d.root)
         counts = {s: len(load_reference_split(root, s, depth_scale=float(d.depth_scale))) for s in SPLITS}
-        return {"root": str(root.resolve()), "counts": counts, "depth_scale": float(d.depth_scale)}
+        return {"root": str(root.resolve()), "counts": counts, "depth_scale": float(d.depth_scale), "source": src,
+                "description": f"reference layout at {root}"}
     if src == "reference":
         dsets = {s: load_reference_split(d.root, s, depth_scale=float(d.depth_scale)) for s in SPLITS}
     else:
@@ -54,7 +57,9 @@ def stage_data(ctx) -> dict:
     if d.resize:
         dsets = {s: ResizedFrames(v, tuple(d.resize)) for s, v in dsets.items()}
     counts = convert_dataset(dsets, out, progress=ctx.progress)
-    return {"root": str(out), "counts": counts, "depth_scale": DEFAULT_DEPTH_SCALE}
+    desc = f"{src} at {d.root}" + (f", resized to {d.resize[0]}x{d.resize[1]}" if d.resize else "")
+    return {"root": str(out), "counts": counts, "depth_scale": DEFAULT_DEPTH_SCALE, "source": src,
+            "description": desc}
 
 
 @dataclass(frozen=True)

@@ -59,6 +59,12 @@ class Stage:
     per_frame : bool
         Outputs are independent per-frame files: when some of a finished stage's files are
         missing or changed, only those are removed and recomputed (other stages start over).
+    branch : str, optional
+        The error measure of a metric branch (``qmaps@rel`` is stage ``qmaps`` of the M = REL
+        branch, in ``RUNDIR/M_rel/qmaps``); None for the first branch and shared stages.
+    overrides : tuple of (key, value)
+        Configuration values the stage sees instead of the configuration's (a branch's
+        ``sampling.metric``); part of its fingerprint.
     """
 
     name: str
@@ -69,6 +75,8 @@ class Stage:
     main_only: bool = False
     salt: tuple = ()
     per_frame: bool = False
+    branch: str | None = None
+    overrides: tuple = ()
 
     def keys(self) -> tuple[str, ...]:
         """Every configuration key the stage reads (sections expanded)."""
@@ -96,8 +104,10 @@ INERT = frozenset(_inert_keys())
 
 
 def stage_config(cfg: Config, stage: Stage) -> dict[str, Any]:
-    """The values of the keys ``stage`` reads, inert ones left out (what its fingerprint hashes)."""
-    return {k: cfg[k] for k in stage.keys() if k not in INERT}
+    """The values of the keys ``stage`` reads (its overrides applied), inert ones left out: what
+    its fingerprint hashes."""
+    over = dict(stage.overrides)
+    return {k: over.get(k, cfg[k]) for k in stage.keys() if k not in INERT}
 
 
 def fingerprints(cfg: Config, stages: Sequence[Stage]) -> dict[str, str]:
@@ -112,18 +122,21 @@ def fingerprints(cfg: Config, stages: Sequence[Stage]) -> dict[str, str]:
 
 
 class _SectionView:
-    __slots__ = ("_sec", "_name", "_allowed", "_stage")
+    __slots__ = ("_sec", "_name", "_allowed", "_stage", "_over")
 
-    def __init__(self, sec, name, allowed, stage):
+    def __init__(self, sec, name, allowed, stage, over=None):
         object.__setattr__(self, "_sec", sec)
         object.__setattr__(self, "_name", name)
         object.__setattr__(self, "_allowed", allowed)
         object.__setattr__(self, "_stage", stage)
+        object.__setattr__(self, "_over", over or {})
 
     def __getattr__(self, item):
         key = f"{self._name}.{item}"
         if key not in self._allowed:
             raise UndeclaredRead(f"stage {self._stage} reads {key}, which it does not declare in Stage.reads")
+        if key in self._over:
+            return self._over[key]
         return getattr(self._sec, item)
 
     def __setattr__(self, key, value):
@@ -138,20 +151,21 @@ def section_type(section) -> type:
 class ConfigView:
     """A read-only view of a :class:`Config` that admits only the keys a stage declares."""
 
-    def __init__(self, cfg: Config, allowed: set[str], stage: str):
+    def __init__(self, cfg: Config, allowed: set[str], stage: str, overrides: tuple | dict = ()):
         self._cfg, self._allowed, self._stage = cfg, frozenset(allowed), stage
+        self._over = dict(overrides)
 
     def __getattr__(self, name):
         if name.startswith("_"):
             raise AttributeError(name)
         if name not in SECTIONS:
             raise AttributeError(f"configuration has no section {name!r}")
-        return _SectionView(getattr(self._cfg, name), name, self._allowed, self._stage)
+        return _SectionView(getattr(self._cfg, name), name, self._allowed, self._stage, self._over)
 
     def __getitem__(self, key: str):
         if key not in self._allowed:
             raise UndeclaredRead(f"stage {self._stage} reads {key}, which it does not declare in Stage.reads")
-        return self._cfg[key]
+        return self._over.get(key, self._cfg[key])
 
 
 @dataclass
@@ -166,7 +180,8 @@ class StageContext:
 
     @property
     def layout(self):
-        return self.run.layout
+        """The run's layout as this stage sees it (a branch stage sees its branch's folders)."""
+        return self.run.layout_for(self.stage.branch)
 
     @property
     def out(self) -> Path:
@@ -265,7 +280,8 @@ def _run_stage(run, st: Stage, force: bool, ctx, log) -> None:
     err, info = None, {}
     try:
         if main or not st.main_only:
-            sctx = run.context(st, ConfigView(run.cfg, set(st.keys()), st.name), log, run.progress and main)
+            sctx = run.context(st, ConfigView(run.cfg, set(st.keys()), st.name, st.overrides), log,
+                               run.progress and main)
             info = st.body(sctx) or {}
     except Exception as exc:  # fail every rank together instead of leaving them waiting
         err = exc

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from qguide._io import read_json, write_json_atomic, write_text_atomic
-from qguide.evaluate import evaluate_frame, summarise, table_markdown, write_csv
+from qguide.evaluate import combine_tables, evaluate_frame, summarise, table_markdown, write_csv
 from qguide.patterns.kinds import KINDS, PatternInputs, build_pattern
 from qguide.qmaps import sparse_from_mask
 from qguide.seeding import derive_rng
@@ -83,11 +83,12 @@ def stage_evaluate(ctx) -> dict:
     table["frame_shape"] = list(test[0].shape)
     table["metric"] = c.sampling.metric
     table["depth_threshold"] = ctx.dt
-    table["predictor"] = c.predictor.name
-    table["sampling"] = {k: ctx.run.sampling_params(k) for k in kinds if KINDS[k].when == "importance"}
+    table["predictor"] = c.predictor.name if not ctx.learned else f"{c.predictor.name} ({c.predictor.size} size)"
+    table["learned"] = ctx.learned
+    table["sampling"] = {k: ctx.sampling_params(k) for k in kinds if KINDS[k].when == "importance"}
     write_json_atomic(lay.table1_json, table)
     md = table_markdown(table)
-    md_rand = table_markdown({**table_rand, "win_rate": {}})
+    md_rand = table_markdown({**table_rand, "win_rate": {}, "metric": c.sampling.metric})
     write_text_atomic(lay.table1_md, md + "\nAll patterns fed to DepthReconRand:\n\n" + md_rand)
     _figures(ctx, rows, kinds, preds, test, budget)
     return {"frames": len(test), "table": table["patterns"]}
@@ -124,20 +125,37 @@ def _figures(ctx, rows, kinds, preds, test, budget) -> list[str]:
     return made
 
 
+def stage_table1(ctx) -> dict:
+    """Table 1 as the paper made it: RMSE from the M = RMSE branch, REL from the M = REL branch
+    (each branch with its own Q maps, RGB2Q, sigma and networks); a column without a branch of
+    its own comes from the first branch (``sampling.metric``)."""
+    primary = ctx.cfg.sampling.metric
+    branches = list(dict.fromkeys([primary, *ctx.cfg.evaluation.metrics]))
+    tables = {b: read_json(ctx.run.layout_for(None if b == primary else b).table1_json) for b in branches}
+    table = combine_tables(tables, primary)
+    write_json_atomic(ctx.out / "table1.json", table)
+    write_text_atomic(ctx.out / "table1.md", table_markdown(table))
+    return {"columns": table["columns"]}
+
+
 def stage_report(ctx) -> dict:
     """The HTML report, plus copies of it and of Table 1 at the top of the run folder."""
     from qguide.config import to_toml
     from qguide.report import ReportInputs, write_report
 
     lay = ctx.layout
-    table = read_json(lay.table1_json)
+    table = read_json(lay.stage_dir("table1") / "table1.json")
     gofer = dict(ctx.info("gofer"))
     if gofer.get("enabled"):
         gofer.update({"K": ctx.cfg.gofer.K, "selection": ctx.cfg.gofer.selection})
     stages = [(name, "done" if name == "report" else state, el) for name, state, el in ctx.run.status()]
+    info = ctx.info("data")
+    data = info.get("description") or info.get("root", "")
+    counts = info.get("counts", {})
+    subtitle = f"data: {data} ({', '.join(f'{k} {v}' for k, v in counts.items())} frames)" if counts else ""
     inp = ReportInputs(title=ctx.cfg.run.name, table=table, layout=lay, stages=stages, skipped=ctx.run.skipped(),
                        config_toml=to_toml(ctx.run.cfg), random_patterns=ctx.cfg.evaluation.random_patterns,
-                       gofer=gofer)
+                       gofer=gofer, subtitle=subtitle)
     path = write_report(lay.report_html, inp)
     write_json_atomic(lay.report_dir / "table1.json", table)
     # convenience copies where users look first (not part of any stage's record)

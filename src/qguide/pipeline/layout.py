@@ -17,6 +17,8 @@
       patterns_importance/<kind>/<split>/<frame>.npz   importance, oracle
       gofer/{ensemble,patterns,final}/
       evaluate/{per_frame.csv,table1.json,table1.md,fig_*.png}
+      M_<metric>/<stage>/          the stages of a further metric branch (evaluation.metrics)
+      table1/{table1.json,table1.md}   Table 1, each column from the branch of its metric
       report/{report.html,table1.json}
 
 Frame file names come from :func:`qguide.naming.artifact_name` (unique and reversible).
@@ -31,14 +33,31 @@ from qguide.store import FrameStore, PatternStore
 
 
 class RunLayout:
-    """The paths of one run folder."""
+    """The paths of one run folder, as seen from one metric branch.
 
-    def __init__(self, rundir: str | Path):
+    Parameters
+    ----------
+    rundir : path
+    branch : str, optional
+        A metric branch other than the first (``"rel"``): the stages in ``branched`` then live
+        in ``RUNDIR/M_<branch>/<stage>``; shared stages (data, check, fixed patterns, Gofer)
+        stay where they are.
+    branched : set of str
+        Names of the stages that have one instance per branch.
+    """
+
+    def __init__(self, rundir: str | Path, branch: str | None = None, branched: frozenset = frozenset()):
         self.rundir = Path(rundir)
+        self.branch = branch
+        self.branched = frozenset(branched)
 
     # folders and files of the run
     def stage_dir(self, stage: str) -> Path:
-        return self.rundir / stage
+        """The folder of ``stage``; ``"qmaps@rel"`` names the M = REL branch's explicitly."""
+        base, _, br = stage.partition("@")
+        if not br and self.branch and base in self.branched:
+            br = self.branch
+        return self.rundir / f"M_{br}" / base if br else self.rundir / base
 
     @property
     def config_file(self) -> Path:

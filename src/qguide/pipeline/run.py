@@ -40,10 +40,15 @@ class Run:
         from qguide.pipeline.stages import build_stages
 
         self.rundir = Path(self.rundir)
-        self.layout = RunLayout(self.rundir)
         if self.stages is None:
-            self.stages = build_stages()
+            self.stages = build_stages(self.cfg)
+        self._branched = frozenset(s.name.partition("@")[0] for s in self.stages if s.branch)
+        self.layout = RunLayout(self.rundir, None, self._branched)
         self.fps = fingerprints(self.cfg, self.stages)
+
+    def layout_for(self, branch: str | None) -> RunLayout:
+        """The layout as a stage of metric branch ``branch`` sees it (None: the first branch)."""
+        return self.layout if not branch else RunLayout(self.rundir, branch, self._branched)
 
     # ---- manifests -------------------------------------------------------------------------
     def dir(self, stage: str) -> Path:
@@ -153,20 +158,20 @@ class Run:
         switch = get_kind(kind).trained_if
         return network_of(kind, {switch: bool(c[switch])} if switch else {})
 
-    def predictor_for(self, kind: str, cfg=None):
+    def predictor_for(self, kind: str, cfg=None, layout: RunLayout | None = None):
         """The reconstruction network trained on pattern kind ``kind`` (or P itself if untrained)."""
         from qguide.predictors import create_predictor
 
         c = self._c(cfg)
         if not self.learned(c):
             return create_predictor(c.predictor.name)
-        ckpt = self.layout.checkpoint(self.network_kind(kind, c))
+        ckpt = (layout or self.layout).checkpoint(self.network_kind(kind, c))
         return create_predictor(c.predictor.name, checkpoint=ckpt, device=c.run.device,
                                 batch_size=self.inference_batch(c))
 
-    def sampling_params(self, kind: str) -> dict:
+    def sampling_params(self, kind: str, layout: RunLayout | None = None) -> dict:
         """Chosen ``{"sigma", "smoothing"}`` for an importance kind (``importance``, ``oracle``)."""
-        return read_json(self.layout.sigma_file)[kind]
+        return read_json((layout or self.layout).sigma_file)[kind]
 
     # ---- status ---------------------------------------------------------------------------
     def status(self) -> list[tuple[str, str, float]]:
@@ -227,7 +232,10 @@ class PipelineContext(StageContext):
         return self.run.inference_batch(self.cfg)
 
     def predictor_for(self, kind: str):
-        return self.run.predictor_for(kind, self.cfg)
+        return self.run.predictor_for(kind, self.cfg, self.layout)
+
+    def sampling_params(self, kind: str) -> dict:
+        return self.run.sampling_params(kind, self.layout)
 
     def network_kind(self, kind: str) -> str:
         return self.run.network_kind(kind, self.cfg)

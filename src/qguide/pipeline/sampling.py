@@ -148,8 +148,7 @@ def stage_sigma(ctx) -> dict:
     pred = ctx.predictor_for("random")
     dt = ctx.dt
     frames = [val[i] for i in range(len(val))]
-    maps = {k: [ctx.layout.importance_map(get_kind(k).map_source).load("validation", f.name, f.shape)
-                for f in frames] for k in kinds}
+    maps = {k: [_frame_map(ctx.layout, k, "validation", f) for f in frames] for k in kinds}
 
     def predict(f, m):
         return pred.predict(f.rgb[None], sparse_from_mask(f.depth, m, dt)[None])[0]
@@ -168,6 +167,14 @@ def stage_sigma(ctx) -> dict:
     return {k: res[k] for k in kinds}
 
 
+def _frame_map(layout, kind: str, split: str, frame) -> np.ndarray:
+    """The importance map a kind samples for one frame: a stored Q-hat / Q, or ``map_fn(rgb)``."""
+    k = get_kind(kind)
+    if k.map_source == "rgb":
+        return k.map_fn(frame.rgb)
+    return layout.importance_map(k.map_source).load(split, frame.name, frame.shape)
+
+
 @dataclass(frozen=True)
 class ImportanceJob:
     """One frame's importance patterns (Gaussian sampling of its maps)."""
@@ -177,20 +184,29 @@ class ImportanceJob:
     shape: tuple[int, int]
     budget: int
     kinds: tuple[str, ...]
-    maps: tuple[tuple[str, str], ...]  # (store root, array key) of each kind's map
+    maps: tuple[tuple[str, str] | None, ...]  # (store root, array key) of each kind's map; None: from RGB
     params: tuple[tuple[str, float, float], ...]  # (kind, sigma, smoothing)
     grid_fraction: float
     border: int
     out_root: str
+    data_root: str = ""
+    depth_scale: float = 256.0
 
 
 def importance_job(job: ImportanceJob) -> str:
     """Gaussian sampling with a coarse grid (Eqs. 6-7) of one frame's map for each kind."""
-    for kind, (root, key), (_, sigma, smoothing) in zip(job.kinds, job.maps, job.params):
+    rgb = None
+    for kind, src, (_, sigma, smoothing) in zip(job.kinds, job.maps, job.params):
         out = PatternStore(Path(job.out_root) / kind)
         if out.has(job.split, job.name):
             continue
-        q = FrameStore(root, key).load(job.split, job.name, job.shape)
+        if src is None:  # a map made from the RGB image
+            if rgb is None:
+                ds = load_reference_split(job.data_root, job.split, depth_scale=job.depth_scale)
+                rgb = ds[ds.names.index(job.name)].rgb
+            q = get_kind(kind).map_fn(rgb)
+        else:
+            q = FrameStore(src[0], src[1]).load(job.split, job.name, job.shape)
         params = {"sigma": sigma, "smoothing": smoothing, "grid_fraction": job.grid_fraction, "border": job.border}
         out.save_mask(job.split, job.name, build_pattern(kind, PatternInputs(job.shape, qmap=q), job.budget, params))
     return job.name
@@ -202,13 +218,15 @@ def stage_patterns_importance(ctx) -> dict:
 
     c = ctx.cfg.sampling
     kinds = tuple(kind_names("importance"))
-    chosen = {k: ctx.run.sampling_params(k) for k in kinds}
-    stores = [ctx.layout.importance_map(get_kind(k).map_source) for k in kinds]
-    roots = tuple((str(st.root), st.key) for st in stores)
+    chosen = {k: ctx.sampling_params(k) for k in kinds}
+    stores = [None if get_kind(k).map_source == "rgb" else ctx.layout.importance_map(get_kind(k).map_source)
+              for k in kinds]
+    roots = tuple(None if st is None else (str(st.root), st.key) for st in stores)
     params = tuple((k, float(chosen[k]["sigma"]), float(chosen[k]["smoothing"])) for k in kinds)
     shape = ctx.frame_shape()
     jobs = [ImportanceJob(sp, name, shape, ctx.budget(), kinds, roots, params, float(c.grid_fraction), int(c.border),
-                          str(ctx.out)) for sp in SPLITS for name in ctx.split(sp).names]
+                          str(ctx.out), str(ctx.run.data_root()), ctx.run.depth_scale())
+            for sp in SPLITS for name in ctx.split(sp).names]
     t = time.time()
     # frame k to rank k % W (a job skips patterns already written); in-process on each rank
     map_frames(importance_job, qdist.shard(jobs), workers=1, desc="Gaussian sampling", progress=ctx.progress)

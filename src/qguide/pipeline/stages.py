@@ -14,6 +14,9 @@
                           DepthReconQ (``recon_importance``, Step 5), the oracle's
 ``gofer``                 Gofer et al. 2021: ensemble, closed-loop patterns, final network
 ``evaluate``              the paper's protocol (Sec. 5): Table 1, per-frame CSV, figures
+``<stage>@<m>``           the stages that depend on M again for each further metric m of
+                          ``evaluation.metrics`` (folder ``M_<m>/<stage>``)
+``table1``                Table 1 as the paper made it: each column from the branch of its M
 ``report``                the self-contained HTML report
 ========================  ===============================================================
 
@@ -23,10 +26,12 @@ Each stage lists the configuration keys it reads; its fingerprint is derived fro
 
 from __future__ import annotations
 
+import dataclasses
+
 from qguide.patterns.kinds import KINDS
 from qguide.pipeline.data import stage_check, stage_data
 from qguide.pipeline.engine import Stage
-from qguide.pipeline.evaluation import stage_evaluate, stage_report
+from qguide.pipeline.evaluation import stage_evaluate, stage_report, stage_table1
 from qguide.pipeline.gofer import GOFER_READS, stage_gofer
 from qguide.pipeline.qmaps import stage_qmaps
 from qguide.pipeline.recon import make_recon_body, recon_reads
@@ -41,15 +46,50 @@ INFERENCE_KEYS = ("predictor.name", "predictor.size", "predictor.qmap_batch", "r
 SAMPLE_KEYS = ("sampling.budget", "sampling.depth_threshold", "sampling.metric", "run.seed")
 
 
-def build_stages() -> tuple[Stage, ...]:
-    """The pipeline's stages in execution order, for the pattern kinds registered now."""
+#: stages with one instance per metric branch: everything whose result depends on M
+BRANCHED = ("recon_random", "qmaps", "rgb2q", "qhat", "sigma", "patterns_importance", "evaluate")
+
+
+def build_stages(cfg=None) -> tuple[Stage, ...]:
+    """The pipeline's stages in execution order, for the pattern kinds registered now and the
+    metric branches of ``cfg`` (``evaluation.metrics``; none without ``cfg``)."""
+    base = _base_stages()
+    extra = [m for m in (cfg.branches[1:] if cfg is not None else [])]
+    if not extra:
+        return base
+    branched = set(BRANCHED) | {s.name for s in base if s.name.startswith("recon_")}
+    out = []
+    for st in base:
+        if st.name in ("table1", "report"):
+            continue
+        out.append(st)
+        if st.name == "evaluate":  # then every branch's stages, in the same order
+            for m in extra:
+                for b in base:
+                    if b.name in branched:
+                        out.append(_branch(b, m, branched))
+    t1 = next(s for s in base if s.name == "table1")
+    out.append(dataclasses.replace(t1, deps=t1.deps + tuple(f"evaluate@{m}" for m in extra)))
+    out.append(next(s for s in base if s.name == "report"))
+    return tuple(out)
+
+
+def _branch(st: Stage, metric: str, branched: set[str]) -> Stage:
+    return dataclasses.replace(st, name=f"{st.name}@{metric}",
+                               deps=tuple(f"{d}@{metric}" if d in branched else d for d in st.deps),
+                               doc=f"{st.doc} [M = {metric}]", branch=metric,
+                               reads=tuple(dict.fromkeys(st.reads + ("sampling.metric",))),
+                               overrides=(("sampling.metric", metric),))
+
+
+def _base_stages() -> tuple[Stage, ...]:
     fixed = tuple(n for n, k in KINDS.items() if k.when == "fixed")
     importance = tuple(n for n, k in KINDS.items() if k.when == "importance")
     stage_kinds = tuple(n for n, k in KINDS.items() if k.when == "stage")
     trained = tuple(n for n, k in KINDS.items() if k.trains_own and k.when in ("fixed", "importance"))
     switches = tuple(dict.fromkeys(k.trained_if for k in KINDS.values() if k.trained_if))
     st = [
-        Stage("data", (), ("data.source", "data.root", "data.depth_scale", "data.frames", "data.width",
+        Stage("data", (), ("data.source", "data.root", "data.depth_scale", "data.seed", "data.frames", "data.width",
                            "data.height", "data.resize", "data.max_frames", "run.seed", "run.workers"),
               stage_data, "dataset in the reference layout", main_only=True),
         Stage("check", ("data",), ("data.on_bad_frame", "sampling.depth_threshold", "sampling.budget",
@@ -84,6 +124,9 @@ def build_stages() -> tuple[Stage, ...]:
                     ("evaluation.random_patterns", "evaluation.bootstrap", "evaluation.figures") + switches
                     + SAMPLE_KEYS + INFERENCE_KEYS,
                     stage_evaluate, "paper's protocol: Table 1", main_only=True, salt=tuple(KINDS)))
-    st.append(Stage("report", ("evaluate",), ("run.name", "evaluation.random_patterns", "gofer.K", "gofer.selection"),
+    st.append(Stage("table1", ("evaluate",), ("sampling.metric", "evaluation.metrics"), stage_table1,
+                    "Table 1: each column from the branch of its metric", main_only=True))
+    st.append(Stage("report", ("table1",), ("run.name", "evaluation.random_patterns", "gofer.K", "gofer.selection",
+                                           "sampling.metric", "evaluation.metrics"),
                     stage_report, "HTML report", main_only=True))
     return tuple(st)

@@ -69,6 +69,7 @@ class ReportInputs:
     config_toml: str = ""
     random_patterns: int = 0
     gofer: dict = field(default_factory=dict)
+    subtitle: str = ""
 
 CSS = """
 body{font-family:system-ui,-apple-system,Segoe UI,Roboto,sans-serif;max-width:1100px;margin:1.5em auto;
@@ -78,7 +79,7 @@ table{border-collapse:collapse;margin:.6em 0;font-size:.92em} th,td{border:1px s
 text-align:right} th{background:#f3f3f3} td:first-child,th:first-child{text-align:left}
 tr.ours td{background:#fff2f0;font-weight:600} img{max-width:100%;height:auto;border:1px solid #eee}
 code,pre{background:#f6f6f6;border-radius:3px} pre{padding:.6em;overflow-x:auto;font-size:.85em}
-.muted{color:#666;font-size:.9em} .grid2{display:grid;grid-template-columns:1fr 1fr;gap:1em}
+.muted{color:#666;font-size:.9em} .warn{background:#fff7e0;border-left:4px solid #e0a000;padding:.3em .6em} .grid2{display:grid;grid-template-columns:1fr 1fr;gap:1em}
 """
 
 
@@ -98,7 +99,7 @@ def _table1_html(table: dict, metrics=("rmse", "rel", "mad")) -> str:
     rows = ["<table id='table1'><thead><tr><th>pattern</th>"
             + "".join(f"<th>{m.upper()}</th><th>95% CI</th>" for m in metrics)
             + f"<th>{metrics[0].upper()} vs random</th><th>{metrics[1].upper()} vs random</th>"
-            + f"<th>importance wins ({metrics[0].upper()})</th>"
+            + f"<th>importance wins ({metrics[0].upper()})</th><th>importance wins ({metrics[1].upper()})</th>"
             + (f"<th>linear interp., same samples ({metrics[0].upper()})</th><th>network vs linear</th>"
                if lin else "") + "</tr></thead><tbody>"]
     for p in ordered(table["patterns"]):
@@ -108,13 +109,39 @@ def _table1_html(table: dict, metrics=("rmse", "rel", "mad")) -> str:
                         for m in metrics)
         rel = table.get("relative_to_random", {}).get(p, {m: float("nan") for m in metrics})
         wr = table.get("win_rate", {}).get(p, {}).get(metrics[0])
+        wr1 = table.get("win_rate", {}).get(p, {}).get(metrics[1])
         rows.append(f"<tr{cls}><td>{_e(KINDS[p].label if p in KINDS else p)}</td>{cells}"
                     f"<td>{rel.get(metrics[0], float('nan')) * 100:+.1f}%</td>"
                     f"<td>{rel.get(metrics[1], float('nan')) * 100:+.1f}%</td>"
                     f"<td>{'-' if wr is None else f'{wr * 100:.0f}%'}</td>"
+                    f"<td>{'-' if wr1 is None else f'{wr1 * 100:.0f}%'}</td>"
                     + (_linear_cells(v[metrics[0]], lin.get(p, {}).get(metrics[0])) if lin else "") + "</tr>")
     rows.append("</tbody></table>")
     return "".join(rows)
+
+
+def report_warnings(table: dict, sigma: dict) -> list[str]:
+    """What a careful reader should know before trusting the table: too few test frames for the
+    intervals to mean anything, a sigma or blur chosen at the edge of its search grid."""
+    out = []
+    n = int(table.get("frames", 0))
+    if n < 5:
+        out.append(f"only {n} test frame{'s' if n != 1 else ''}: the 95% intervals and win rates rest on too few "
+                   "frames to mean much (use more test frames)")
+    sweep = sigma.get("sweep") or []
+    if sweep:
+        sig_grid = sorted({r["sigma"] for r in sweep})
+        blur_grid = sorted({r["smoothing"] for r in sweep})
+        for k in sigma.get("kinds") or []:
+            ch = sigma.get(k, {})
+            if len(sig_grid) > 1 and ch.get("sigma") in (sig_grid[0], sig_grid[-1]):
+                out.append(f"{k}: sigma {ch['sigma']:g} px is at the edge of the searched grid "
+                           f"({', '.join(f'{x:g}' for x in sig_grid)}); the best value may lie outside it "
+                           "(sampling.sigma_grid)")
+            if len(blur_grid) > 1 and ch.get("smoothing") == blur_grid[-1] and blur_grid[-1] > 0:
+                out.append(f"{k}: blur {ch['smoothing']:g} px is the largest searched "
+                           "(sampling.smoothing_grid)")
+    return out
 
 
 def _linear_cells(own: float, linear: float | None) -> str:
@@ -136,21 +163,30 @@ def write_report(path: str | Path, inp: ReportInputs) -> Path:
              f"<meta name='viewport' content='width=device-width,initial-scale=1'>"
              f"<title>qguide report: {_e(inp.title)}</title><style>{CSS}</style></head><body>"]
     parts.append(f"<h1>qguide report: {_e(inp.title)}</h1>")
+    if inp.subtitle:
+        parts.append(f"<p><b>{_e(inp.subtitle)}</b></p>")
     h, w = table["frame_shape"]
     parts.append(f"<p class='muted'>RGB-guided adaptive depth sampling (Tcenov &amp; Gilboa, CVPR 2022). "
                  f"{table['frames']} test frames of {w}x{h} px, budget B = {table['budget']} samples "
                  f"({100 * table['budget'] / (w * h):.2f}% of the frame), DT = {table['depth_threshold']:g} m, "
-                 f"metric M = {_e(table['metric'].upper())}, predictor P = {_e(table['predictor'])}, "
+                 f"metric M = {_e(', '.join(c.upper() for c in dict.fromkeys((table.get('columns') or {'m': table['metric']}).values())))}, predictor P = {_e(table['predictor'])}, "
                  f"Gaussian sampling: Q-hat sigma = {table['sampling']['importance']['sigma']:g} px, blur "
                  f"{table['sampling']['importance']['smoothing']:g} px; true Q sigma = "
                  f"{table['sampling']['oracle']['sigma']:g} px, blur {table['sampling']['oracle']['smoothing']:g} px. Generated {_e(time.strftime('%Y-%m-%d %H:%M:%S'))}.</p>")
+    for w_ in report_warnings(table, read_json(lay.sigma_file) if lay.sigma_file.is_file() else {}):
+        parts.append(f"<p class='warn'>&#9888; {_e(w_)}</p>")
+    learned = bool(table.get("learned", bool(table.get("linear_column"))))
     parts.append("<h2>Table 1: reconstruction error per sampling pattern</h2>")
+    fed = ("each pattern fed to the network trained on that pattern type" if learned else
+           f"every pattern reconstructed by {_e(table['predictor'])} (no training)")
     parts.append("<p class='muted'>Mean over test frames (random rows: mean of the per-frame means of "
-                 f"{_e(inp.random_patterns)} patterns), each pattern fed to the network trained on "
-                 "that pattern type; 95% bootstrap confidence intervals over frames; win rate = share of test "
-                 "frames where the importance pattern has the lower error.</p>")
+                 f"{_e(inp.random_patterns)} patterns), {fed}; 95% bootstrap confidence intervals over frames; "
+                 "win rate = share of test frames where the importance pattern has the lower error, per column.</p>")
+    from qguide.evaluate import columns_note
+
+    parts.append(f"<p>{_e(columns_note(table))}</p>")
     parts.append(_table1_html(table))
-    if table.get("depthreconrand_column"):
+    if table.get("depthreconrand_column") and learned:
         parts.append("<h3>Every pattern fed to DepthReconRand</h3>")
         parts.append(_table1_html({"relative_to_random": {}, **table["depthreconrand_column"], "win_rate": {}}))
     fid_path = lay.fidelity_file
@@ -179,18 +215,20 @@ def write_report(path: str | Path, inp: ReportInputs) -> Path:
                      "frame, so it cannot plan a frame's pattern before the sensor scans it.</p>")
     sig = read_json(lay.sigma_file)
     parts.append("<h2>Sigma and blur of Gaussian sampling</h2>")
+    skinds = sig.get("kinds") or [k for k in ("importance", "oracle") if k in sig]
     if sig.get("sweep"):
-        rows = [[f"{r['sigma']:g}", f"{r['smoothing']:g}", f"{r['importance']:.4f}", f"{r['oracle']:.4f}"]
-                for r in sig["sweep"]]
+        rows = [[f"{r['sigma']:g}", f"{r['smoothing']:g}"] + [f"{r[k]:.4f}" for k in skinds] for r in sig["sweep"]]
+        chosen = "; ".join(f"{_e(KINDS[k].short if k in KINDS else k)}: <b>sigma {sig[k]['sigma']:g} px, blur "
+                           f"{sig[k]['smoothing']:g} px</b>" for k in skinds)
         parts.append(f"<p>Chosen on the validation split by {_e(sig['metric'].upper())} with DepthReconRand "
                      f"(mean sample spacing {sig['spacing']:.1f} px; random patterns give {sig['random']:.4f}): "
-                     f"Q-hat: <b>sigma {sig['importance']['sigma']:g} px, blur {sig['importance']['smoothing']:g} px</b>; "
-                     f"true Q: <b>sigma {sig['oracle']['sigma']:g} px, blur {sig['oracle']['smoothing']:g} px</b>. "
-                     f"Blur 0 is the paper's method.</p>")
-        parts.append(_simple_table(rows, ["sigma [px]", "blur [px]", "importance (Q-hat)", "oracle (true Q)"]))
+                     f"{chosen}. Blur 0 is the paper's method.</p>")
+        parts.append(_simple_table(rows, ["sigma [px]", "blur [px]"]
+                                   + [KINDS[k].short if k in KINDS else k for k in skinds]))
     else:
-        parts.append(f"<p>Fixed by the configuration: sigma = {sig['importance']['sigma']:g} px, "
-                     f"blur = {sig['importance']['smoothing']:g} px.</p>")
+        k0 = skinds[0]
+        parts.append(f"<p>Fixed by the configuration: sigma = {sig[k0]['sigma']:g} px, "
+                     f"blur = {sig[k0]['smoothing']:g} px.</p>")
     parts.append("<h2>Figures</h2>")
     parts.append(_img(lay.figure("scatter"), "Per-frame error of every pattern (paper Fig. 5)"))
     parts.append(_img(lay.figure("qualitative"), "Patterns on RGB (red dots) and the reconstructions (paper Fig. 6)"))

@@ -1,0 +1,113 @@
+"""Table 1 as the paper made it (a pipeline branch per metric), seed sweeps, the edges baseline."""
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from qguide.config import load_config
+from qguide.errors import ConfigError
+from qguide.evaluate import aggregate_tables, combine_tables
+from qguide.pipeline import fingerprints, run_pipeline, stage_table
+
+LINEAR = ["predictor.name=linear", "data.frames=6", "data.width=64", "data.height=48", "sampling.J=3",
+          "evaluation.figures=1", "evaluation.random_patterns=2", "evaluation.bootstrap=50",
+          "sampling.sigma_grid=[1.0, 2.0]", "sampling.smoothing_grid=[0.0]", "run.workers=1", "rgb2q.epochs=1"]
+
+
+def _cfg(*extra):
+    return load_config(preset="tiny", overrides=[*LINEAR, *extra])
+
+
+def test_branch_stages_share_what_does_not_depend_on_m():
+    names = [s.name for s in stage_table(_cfg('evaluation.metrics=["rel"]'))]
+    for st in ("qmaps", "rgb2q", "qhat", "sigma", "patterns_importance", "recon_random", "recon_importance",
+               "evaluate"):
+        assert st in names and f"{st}@rel" in names
+    for shared in ("data", "check", "patterns_fixed", "gofer", "table1", "report"):
+        assert shared in names and f"{shared}@rel" not in names
+    a = fingerprints(_cfg())
+    b = fingerprints(_cfg('evaluation.metrics=["rel"]'))
+    assert all(a[s] == b[s] for s in a if s not in ("table1", "report"))  # the first branch is untouched
+    with pytest.raises(ConfigError, match="evaluation.metrics: unknown metric"):
+        _cfg('evaluation.metrics=["psnr"]')
+    with pytest.raises(ConfigError, match="listed twice"):
+        _cfg('evaluation.metrics=["rel", "rel"]')
+
+
+def test_combine_tables_takes_each_column_from_its_branch():
+    def table(v):
+        pats = {"random": {"rmse": v, "rel": v / 10, "mad": v / 2}, "importance": {"rmse": v / 2, "rel": v / 20,
+                                                                                   "mad": v / 4}}
+        return {"patterns": pats, "ci95": {k: {m: [x * 0.9, x * 1.1] for m, x in r.items()} for k, r in pats.items()},
+                "relative_to_random": {k: {m: x / pats["random"][m] - 1 for m, x in r.items()} for k, r in pats.items()},
+                "win_rate": {"random": {"rmse": 0.9, "rel": 0.8, "mad": 0.7}}, "metric": "?"}
+
+    t = combine_tables({"rmse": table(1.0), "rel": table(3.0)}, "rmse")
+    assert t["columns"] == {"rmse": "rmse", "rel": "rel", "mad": "rmse"}
+    assert t["patterns"]["random"] == {"rmse": 1.0, "rel": 0.3, "mad": 0.5}
+    assert t["ci95"]["importance"]["rel"] == pytest.approx([0.135, 0.165])
+
+
+@pytest.fixture(scope="module")
+def matched_run(tmp_path_factory):
+    rundir = tmp_path_factory.mktemp("br") / "run"
+    run_pipeline(rundir, _cfg('evaluation.metrics=["rel"]'), progress=False, log=lambda _m: None)
+    return rundir
+
+
+def test_m_matched_table1(matched_run):
+    t = json.loads((matched_run / "table1.json").read_text())
+    assert t["columns"] == {"rmse": "rmse", "rel": "rel", "mad": "rmse"}
+    rmse = json.loads((matched_run / "evaluate" / "table1.json").read_text())
+    rel = json.loads((matched_run / "M_rel" / "evaluate" / "table1.json").read_text())
+    for k in t["patterns"]:
+        assert t["patterns"][k]["rmse"] == rmse["patterns"][k]["rmse"]
+        assert t["patterns"][k]["rel"] == rel["patterns"][k]["rel"]
+    # the REL branch has its own Q maps (Algorithm 1 with q = |y - y_hat| / y)
+    qa = sorted((matched_run / "qmaps" / "test").glob("*.npz"))[0]
+    qb = matched_run / "M_rel" / "qmaps" / "test" / qa.name
+    assert not np.allclose(np.load(qa)["q"], np.load(qb)["q"])
+    html = (matched_run / "report.html").read_text()
+    assert "REL from the M = REL pipeline" in html
+    md = (matched_run / "table1" / "table1.md").read_text()
+    assert md.startswith("Columns: RMSE from the M = RMSE pipeline, REL from the M = REL pipeline")
+
+
+def test_edges_baseline_row(matched_run):
+    t = json.loads((matched_run / "table1.json").read_text())
+    assert "edges" in t["patterns"] and "edges" in t["win_rate"]
+    assert len(list((matched_run / "patterns_importance" / "edges").rglob("*.npz"))) == 6
+    sig = json.loads((matched_run / "sigma" / "sigma.json").read_text())
+    assert "edges" in sig and all("edges" in r for r in sig["sweep"])
+
+
+def test_aggregate_tables_mean_and_spread():
+    def t(x):
+        return {"patterns": {"random": {"rmse": x, "rel": 1.0}, "importance": {"rmse": x / 2, "rel": 0.5}},
+                "relative_to_random": {"random": {"rmse": 0.0, "rel": 0.0},
+                                       "importance": {"rmse": -0.5, "rel": -0.5 + x / 100}}}
+
+    agg = aggregate_tables({"a": t(2.0), "b": t(4.0), "c": t(6.0)})
+    assert agg["patterns"]["random"]["rmse"]["mean"] == 4.0
+    assert agg["patterns"]["random"]["rmse"]["std"] == pytest.approx(2.0)
+    assert agg["relative_to_random"]["importance"]["rel"]["values"] == pytest.approx([-0.48, -0.46, -0.44])
+
+
+def test_sweep_cli_runs_each_seed_and_aggregates(tmp_path):
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    args = [sys.executable, "-m", "qguide.cli", "sweep", "tiny", "--seeds", "0,1", "--out", str(tmp_path / "sw"),
+            "--quiet", "--set", "data.seed=0"] + [a for x in LINEAR for a in ("--set", x)]
+    r = subprocess.run(args, capture_output=True, text=True, timeout=900, env=env)
+    assert r.returncode == 0, r.stderr[-2000:]
+    agg = json.loads((tmp_path / "sw" / "sweep.json").read_text())["all"]
+    assert agg["runs"] == ["seed0", "seed1"]
+    assert len(agg["patterns"]["importance"]["rmse"]["values"]) == 2
+    # the data seed is fixed, so both runs saw the same frames
+    a = sorted((tmp_path / "sw" / "seed0" / "data" / "test" / "RGB").iterdir())
+    b = sorted((tmp_path / "sw" / "seed1" / "data" / "test" / "RGB").iterdir())
+    assert [p.read_bytes() for p in a] == [p.read_bytes() for p in b]
+    assert "mean ± std" in (tmp_path / "sw" / "sweep.md").read_text()
