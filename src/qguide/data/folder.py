@@ -43,6 +43,7 @@ from pathlib import Path, PurePosixPath
 from typing import Any, Mapping, Sequence
 
 from qguide.data.datasets import _DEPTH_EXT, _IMAGE_EXT, SPLITS, FrameDataset, FrameFiles, split_by_ranges
+from qguide.data.formats import FORMATS, Format, Intrinsics, _make, _pair
 from qguide.errors import ConfigError, DataError
 
 __all__ = ["glob_regex", "load_folder", "match_files", "natural_key", "parse_range", "split_frames"]
@@ -265,8 +266,6 @@ def _as_bool(value: Any, what: str) -> bool:
 
 
 def _intrinsics(value: Any):
-    from qguide.data.formats import Intrinsics
-
     if value is None:
         return None
     try:
@@ -296,8 +295,6 @@ def load_folder(
     (one line each, naming the file). Raises :class:`~qguide.errors.DataError` when ``root`` is
     not a folder or a pattern matches nothing, :class:`~qguide.errors.ConfigError` for bad options.
     """
-    from qguide.data.formats import _make, _pair
-
     root = Path(root)
     if not root.is_dir():
         raise DataError(f"{root}: folder not found")
@@ -326,3 +323,33 @@ def load_folder(
     out = {s: _make(f, depth_scale, invalid, intr, f"{root} [folder {s}]", semi_dense=semi)
            for s, f in parts.items() if f}
     return out, problems
+
+
+class FolderFormat(Format):
+    """Your own folder: RGB and depth files found by two globs and paired by name.
+
+    ``rgb`` and ``depth`` are glob patterns relative to ``ROOT`` (default ``rgb/*`` and
+    ``depth/*``); a frame's name is the text the wildcards matched (joined by ``_``), and an RGB
+    file pairs with the depth file of the same name (see :mod:`qguide.data.folder`). Depth:
+    integer codes / ``depth_scale`` (default 1000: millimetres), codes in ``invalid_values``
+    (default ``0``; e.g. ``0,65535``) mean no return; float files (32-bit TIFF, ``.npy``) are
+    metres. Splits: frames in natural name order, consecutively by ``fractions`` (default
+    0.75 / 0.125 / 0.125) or by inclusive ``ranges`` (``"train=0-99;validation=100-119;test=120-139"``)
+    of indices (``range_by="index"``, default) or names (``range_by="name"``). Other options:
+    ``semi_dense`` (default false; true for LiDAR-like GT such as KITTI's), ``intrinsics``
+    (``"fx,fy,cx,cy"`` in pixels, default none).
+    """
+
+    name = "folder"
+    summary = "RGB and depth files matched by two globs (default rgb/* and depth/*) and paired by name"
+    default_depth_scale = 1000.0
+    split_presets = ("fractions",)
+
+    def load(self, root, depth_scale=None, split_preset=None, strict=True, rgb="rgb/*", depth="depth/*",
+             invalid_values=(0,), fractions=None, ranges=None, range_by="index", semi_dense=False, intrinsics=None):
+        self._preset(split_preset)
+        return load_folder(root, rgb, depth, self._scale(depth_scale), invalid_values, fractions, ranges,
+                           range_by, semi_dense, intrinsics)
+
+
+FORMATS[FolderFormat.name] = FolderFormat()

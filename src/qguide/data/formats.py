@@ -1002,35 +1002,7 @@ class SevenScenesFormat(Format):
         return out, problems
 
 
-class FolderFormat(Format):
-    """Your own folder: RGB and depth files found by two globs and paired by name.
-
-    ``rgb`` and ``depth`` are glob patterns relative to ``ROOT`` (default ``rgb/*`` and
-    ``depth/*``); a frame's name is the text the wildcards matched (joined by ``_``), and an RGB
-    file pairs with the depth file of the same name (see :mod:`qguide.data.folder`). Depth:
-    integer codes / ``depth_scale`` (default 1000: millimetres), codes in ``invalid_values``
-    (default ``0``; e.g. ``0,65535``) mean no return; float files (32-bit TIFF, ``.npy``) are
-    metres. Splits: frames in natural name order, consecutively by ``fractions`` (default
-    0.75 / 0.125 / 0.125) or by inclusive ``ranges`` (``"train=0-99;validation=100-119;test=120-139"``)
-    of indices (``range_by="index"``, default) or names (``range_by="name"``). Other options:
-    ``semi_dense`` (default false; true for LiDAR-like GT such as KITTI's), ``intrinsics``
-    (``"fx,fy,cx,cy"`` in pixels, default none).
-    """
-
-    name = "folder"
-    summary = "RGB and depth files matched by two globs (default rgb/* and depth/*) and paired by name"
-    default_depth_scale = 1000.0
-    split_presets = ("fractions",)
-
-    def load(self, root, depth_scale=None, split_preset=None, strict=True, rgb="rgb/*", depth="depth/*",
-             invalid_values=(0,), fractions=None, ranges=None, range_by="index", semi_dense=False, intrinsics=None):
-        from qguide.data.folder import load_folder
-
-        self._preset(split_preset)
-        return load_folder(root, rgb, depth, self._scale(depth_scale), invalid_values, fractions, ranges,
-                           range_by, semi_dense, intrinsics)
-
-
+#: the registered formats; :mod:`qguide.data.folder` adds ``folder`` when ``qguide.data`` is imported
 FORMATS: dict[str, Format] = {
     f.name: f
     for f in (
@@ -1041,7 +1013,6 @@ FORMATS: dict[str, Format] = {
         NyuV2Format(),
         TumFormat(),
         SevenScenesFormat(),
-        FolderFormat(),
     )
 }
 

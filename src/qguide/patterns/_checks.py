@@ -165,15 +165,6 @@ def check_rgb(rgb) -> np.ndarray:
     return rgb
 
 
-def check_constraints(constraints):
-    """``None`` or a :class:`~qguide.patterns.constraints.SensorConstraints`."""
-    from qguide.patterns.constraints import SensorConstraints
-
-    if constraints is not None and not isinstance(constraints, SensorConstraints):
-        raise PatternTypeError(f"constraints must be a SensorConstraints or None, got {type(constraints).__name__}")
-    return constraints
-
-
 def resolve_budget(budget, shape) -> int:
     """Turn a budget given as a count (int >= 1) or a fraction of the frame (0 < float < 1) into a count."""
     h, w = check_shape(shape)

@@ -602,3 +602,10 @@ def check_pattern(mask: np.ndarray, constraints: SensorConstraints | None) -> li
             if pairs:
                 out.append(f"{len(pairs)} pairs closer than {c.min_distance:g} px")
     return out
+
+
+def check_constraints(constraints):
+    """``None`` or a :class:`~qguide.patterns.constraints.SensorConstraints`."""
+    if constraints is not None and not isinstance(constraints, SensorConstraints):
+        raise PatternTypeError(f"constraints must be a SensorConstraints or None, got {type(constraints).__name__}")
+    return constraints

@@ -35,7 +35,6 @@ from qguide.patterns._checks import (
     PatternTypeError,
     check_border,
     check_budget,
-    check_constraints,
     check_count,
     check_grid_fraction,
     check_map,
@@ -45,7 +44,7 @@ from qguide.patterns._checks import (
     count_invalid,
     raise_invalid,
 )
-from qguide.patterns.constraints import SensorConstraints, Tracker, _feasible, _take, finish
+from qguide.patterns.constraints import check_constraints, SensorConstraints, Tracker, _feasible, _take, finish
 from qguide.patterns.grid import grid_points
 
 try:  # numba is a declared dependency; without it the plain reference is used

@@ -6,8 +6,8 @@ import math
 
 import numpy as np
 
-from qguide.patterns._checks import check_budget, check_constraints, check_shape
-from qguide.patterns.constraints import SensorConstraints, Tracker, farthest_fill, finish
+from qguide.patterns._checks import check_budget, check_shape
+from qguide.patterns.constraints import check_constraints, SensorConstraints, Tracker, farthest_fill, finish
 
 
 def _lattice_dims(h: int, w: int, budget: int) -> tuple[int, int]:

@@ -13,12 +13,11 @@ from qguide.patterns._checks import (
     _is_real,
     check_border,
     check_budget,
-    check_constraints,
     check_grid_fraction,
     check_importance,
     check_sigma,
 )
-from qguide.patterns.constraints import SensorConstraints
+from qguide.patterns.constraints import check_constraints, SensorConstraints
 from qguide.patterns.gaussian import gaussian_sampling
 
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 
 from qguide.errors import ConfigError
-from qguide.patterns._checks import PatternTypeError, check_budget, check_constraints, check_mask, check_shape
-from qguide.patterns.constraints import _BIG, SensorConstraints, Tracker, finish
+from qguide.patterns._checks import PatternTypeError, check_budget, check_mask, check_shape
+from qguide.patterns.constraints import check_constraints, _BIG, SensorConstraints, Tracker, finish
 
 
 def as_generator(rng) -> np.random.Generator:

@@ -8,8 +8,8 @@ import numpy as np
 from skimage.segmentation import slic
 
 from qguide.errors import ConfigError
-from qguide.patterns._checks import PatternTypeError, _is_real, check_constraints, check_count, check_mask, check_rgb
-from qguide.patterns.constraints import SensorConstraints, Tracker, farthest_fill, finish
+from qguide.patterns._checks import PatternTypeError, _is_real, check_count, check_mask, check_rgb
+from qguide.patterns.constraints import check_constraints, SensorConstraints, Tracker, farthest_fill, finish
 
 
 def _centres(labels: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
