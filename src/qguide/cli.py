@@ -18,13 +18,10 @@ from qguide.patterns._checks import parse_budget
 
 
 def _size(text: str) -> tuple[int, int]:
-    try:
-        w, h = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"size must be WxH, e.g. 320x192, got {text!r}") from None
-    if w < 16 or h < 16:
-        raise argparse.ArgumentTypeError(f"size must be at least 16x16, got {text!r}")
-    return w, h
+    """A synthetic frame size: WxH, at least 16x16."""
+    from qguide.data.resize import parse_size
+
+    return parse_size(text, minimum=16)
 
 
 # ---- synth --------------------------------------------------------------------------------

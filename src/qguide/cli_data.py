@@ -47,13 +47,10 @@ def _format_help() -> str:
 
 
 def _size(text: str) -> tuple[int, int]:
-    try:
-        w, h = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"size must be WxH, e.g. 320x240, got {text!r}") from None
-    if w < 1 or h < 1:
-        raise argparse.ArgumentTypeError(f"size must be positive, got {text!r}")
-    return w, h
+    """A ``--resize`` size: WxH, positive."""
+    from qguide.data.resize import parse_size
+
+    return parse_size(text)
 
 
 #: source-layout flags -> format option they set

@@ -10,6 +10,25 @@ from qguide.data.frame import Frame
 from qguide.errors import ConfigError
 
 
+def parse_size(text: str, minimum: int = 1) -> tuple[int, int]:
+    """``"WxH"`` -> ``(W, H)``, each at least ``minimum`` (for ``--size`` and ``--resize``).
+
+    Raises
+    ------
+    argparse.ArgumentTypeError
+        Not of the form WxH, or a side below ``minimum``.
+    """
+    import argparse
+
+    try:
+        w, h = (int(v) for v in str(text).lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"size must be WxH, e.g. 320x240, got {text!r}") from None
+    if w < minimum or h < minimum:
+        raise argparse.ArgumentTypeError(f"size must be at least {minimum}x{minimum}, got {text!r}")
+    return w, h
+
+
 def resize_frame(frame: Frame, size: tuple[int, int]) -> Frame:
     """``frame`` resized to ``size = (W, H)``: RGB by area averaging, depth by nearest sample.
 
