@@ -11,4 +11,12 @@ __version__ = "0.1.0"
 
 from qguide.errors import QGuideError  # noqa: E402
 
-__all__ = ["QGuideError", "__version__"]
+__all__ = ["QGuideError", "Sampler", "__version__"]
+
+
+def __getattr__(name):  # ``from qguide import Sampler`` without importing torch at ``import qguide``
+    if name == "Sampler":
+        from qguide.sampler import Sampler
+
+        return Sampler
+    raise AttributeError(f"module 'qguide' has no attribute {name!r}")

@@ -374,7 +374,7 @@ def build_parser() -> argparse.ArgumentParser:
     s = _parser(sub, "presets", help="list the shipped presets")
     s.set_defaults(func=cmd_presets)
 
-    for mod in ("qguide.cli_data", "qguide.cli_train", "qguide.cli_patterns"):
+    for mod in ("qguide.cli_data", "qguide.cli_train", "qguide.cli_patterns", "qguide.cli_sample"):
         __import__(mod, fromlist=["register"]).register(sub)
     return p
 

@@ -1,0 +1,82 @@
+"""Package a finished run folder as a pretrained qguide model (a folder of at most 5 MB files).
+
+    python scripts/make_pretrained.py RUNDIR NAME [--card-from ABOUT.md] [--description TEXT]
+                                      [--qhat-scale S] [--retrain "COMMAND"] [--out DIR] [--force]
+
+Copies RGB2Q, every completion network the run trained (``recon_<kind>``), ``sigma/sigma.json``,
+the configuration and Table 1 out of RUNDIR into ``src/qguide/models/NAME/`` (or ``--out``),
+checks that no file exceeds 5 MB, and writes ``model.json`` and the model card ``card.md``
+(training data, configuration, Table 1, the command that retrains it, licences: MIT for the
+weights; the dataset's terms for the data, e.g. "trained on 7-Scenes (Microsoft Research
+licence terms apply to the data)").
+
+``--qhat-scale S`` (< 1) makes RGB2Q run at S times the training resolution by default. It is
+accepted only when the importance row's mean error on the run's test split with that Q-hat
+stays inside Table 1's 95% interval (``qguide.simulate.compare_qhat_scales``; the comparison
+goes into the card); ``--force`` records it anyway.
+
+``--onnx`` also writes ONNX files of the networks into ``NAME/onnx/`` (``qguide export``), which
+``Sampler(..., backend="onnxruntime")`` then uses instead of exporting in memory.
+
+``--card-from`` names a Markdown file whose text goes into the card under "About" (what the data
+is, intended use). Exit status 2 with one line on any user error.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "src"))
+
+from qguide.errors import ConfigError, QGuideError  # noqa: E402
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("rundir", help="a finished (evaluated) run folder")
+    ap.add_argument("name", help="model name (letters, digits, - and _)")
+    ap.add_argument("--card-from", default=None, metavar="ABOUT.md", help="Markdown text for the card's About section")
+    ap.add_argument("--description", default="", help="one line for qguide models (default: from the configuration)")
+    ap.add_argument("--qhat-scale", type=float, default=1.0, help="default RGB2Q resolution factor in (0, 1]")
+    ap.add_argument("--retrain", default=None, help="the exact command that made the run (recorded in the card)")
+    ap.add_argument("--out", default=None, help="model folder (default src/qguide/models/NAME)")
+    ap.add_argument("--force", action="store_true", help="record --qhat-scale even outside Table 1's interval")
+    ap.add_argument("--onnx", action="store_true",
+                    help="also write ONNX files into NAME/onnx/ (used by the onnxruntime backend; needs qguide[onnx])")
+    args = ap.parse_args(argv)
+    try:
+        from qguide.models import MODELS_DIR, comparison_markdown, package_run
+
+        out = Path(args.out) if args.out else MODELS_DIR / args.name
+        comparison = None
+        if args.qhat_scale != 1.0:
+            from qguide.simulate import compare_qhat_scales
+
+            comparison = compare_qhat_scales(args.rundir, [args.qhat_scale])
+            print(comparison_markdown(comparison), end="")
+            if not comparison["rows"][-1]["inside"] and not args.force:
+                raise ConfigError(f"--qhat-scale {args.qhat_scale:g}: the importance row leaves Table 1's 95% "
+                                  "interval (see above); use a larger scale or --force")
+        package_run(args.rundir, out, args.name, description=args.description, card_from=args.card_from,
+                    qhat_scale=args.qhat_scale, retrain=args.retrain, comparison=comparison)
+        if args.onnx:
+            from qguide.export import export_onnx
+            from qguide.models import MAX_FILE_BYTES
+
+            for p in export_onnx(out, out / "onnx").values():
+                if p.stat().st_size > MAX_FILE_BYTES:
+                    raise ConfigError(f"{p}: more than 5 MB; ship the model without --onnx")
+    except QGuideError as exc:
+        print(f"make_pretrained: error: {exc}", file=sys.stderr)
+        return 2
+    sizes = sorted((p.stat().st_size, p.name) for p in out.rglob("*") if p.is_file())
+    print(f"wrote model {args.name!r} to {out}: {len(sizes)} files, largest {sizes[-1][1]} "
+          f"({sizes[-1][0] / 1024 / 1024:.2f} MB)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,428 @@
+"""CLI subcommands on RGB alone with a trained model: ``sample``, ``complete``, ``simulate``,
+``models`` and ``export``.
+
+``register(subparsers)`` adds them to the main parser; each sets ``func`` (and ``handler``) to a
+function ``(args) -> int``. User errors are raised as :class:`~qguide.errors.QGuideError`
+(one line, exit status 2). ``--model`` takes a pretrained name (``qguide models``), a model
+folder or a run folder.
+
+Examples::
+
+    qguide models
+    qguide sample --model indoor --rgb frame.jpg --budget 0.01 --out p/
+    qguide sample --model runs/q1 --rgb frames/ --budget 154 --max-per-row 4 --intrinsics 585,585,320,240 --out p/
+    qguide complete --model indoor --rgb frame.jpg --sparse p/frame.csv --out dense.png
+    qguide simulate --model runs/q1 --data data/synth --split test
+    qguide export --model indoor --out onnx/
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+
+from qguide.errors import ConfigError, DataError
+
+__all__ = ["IMAGE_SUFFIXES", "VIDEO_SUFFIXES", "cmd_complete", "cmd_export", "cmd_models", "cmd_sample",
+           "cmd_simulate", "iter_frames", "read_samples_csv", "register"]
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".ppm")
+VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg")
+VIDEO_HINT = "reading video needs a video plugin for imageio: pip install 'imageio[ffmpeg]' (or 'imageio[pyav]')"
+
+
+# ------------------------------------------------------------------------- inputs
+def _video_frames(path: Path) -> Iterator[tuple[str, np.ndarray]]:
+    import importlib.util
+
+    if importlib.util.find_spec("imageio_ffmpeg") is None and importlib.util.find_spec("av") is None:
+        raise ConfigError(f"{path}: {VIDEO_HINT}")
+    import imageio.v3 as iio
+
+    try:
+        for i, frame in enumerate(iio.imiter(path)):
+            arr = np.asarray(frame)
+            if arr.ndim == 2:
+                arr = np.repeat(arr[..., None], 3, axis=2)
+            yield f"{path.stem}_{i:06d}", np.ascontiguousarray(arr[..., :3], dtype=np.uint8)
+    except ConfigError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - the plugins raise their own types
+        detail = str(exc).splitlines()[0][:200] if str(exc) else type(exc).__name__
+        raise DataError(f"{path}: cannot read the video ({detail})") from None
+
+
+def iter_frames(source) -> Iterator[tuple[str, np.ndarray]]:
+    """``(name, rgb)`` of an image file, every image of a folder (sorted), or every frame of a video.
+
+    Raises
+    ------
+    DataError
+        Missing source, a folder without images, an unreadable image or video.
+    ConfigError
+        A video without a video plugin installed (the message says what to install).
+    """
+    from qguide.data import read_rgb
+
+    src = Path(source)
+    if src.is_dir():
+        files = sorted(p for p in src.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
+        if not files:
+            raise DataError(f"{src}: no images ({', '.join(IMAGE_SUFFIXES)}) in the folder")
+        for p in files:
+            yield p.stem, read_rgb(p)
+        return
+    if not src.exists():
+        raise DataError(f"{src}: RGB file or folder not found")
+    if src.suffix.lower() in VIDEO_SUFFIXES:
+        yield from _video_frames(src)
+        return
+    yield src.stem, read_rgb(src)
+
+
+def _count_frames(source) -> int | None:
+    src = Path(source)
+    if src.is_dir():
+        return sum(1 for p in src.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
+    return None if src.suffix.lower() in VIDEO_SUFFIXES else 1
+
+
+def read_samples_csv(path, shape) -> np.ndarray:
+    """Sparse depth (H, W) metres from a sampler CSV with a measured-depth column.
+
+    The CSV has the header of :func:`qguide.patterns.export.write_pattern_csv` (``row,col``,
+    optionally angles) plus a column ``depth_m`` (or ``depth``) in metres; an empty cell, 0 or
+    NaN means the sample returned nothing.
+
+    Raises
+    ------
+    DataError
+        Unreadable file, no depth column, a non-integer or out-of-frame pixel, a duplicate,
+        negative or infinite depth.
+    """
+    path = Path(path)
+    h, w = shape
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise DataError(f"{path}: samples file not found") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise DataError(f"{path}: cannot read ({exc})") from None
+    rows = list(csv.reader(io.StringIO(text)))
+    if not rows:
+        raise DataError(f"{path}: empty samples file")
+    header = [c.strip().lower() for c in rows[0]]
+    if "row" not in header or "col" not in header:
+        raise DataError(f"{path}: CSV header must name the columns row and col, got {','.join(rows[0])}")
+    dcol = next((header.index(c) for c in ("depth_m", "depth") if c in header), None)
+    if dcol is None:
+        raise DataError(f"{path}: no measured-depth column (depth_m or depth, metres) beside row,col")
+    ir, ic = header.index("row"), header.index("col")
+    sparse = np.zeros((h, w), np.float32)
+    seen = np.zeros((h, w), bool)
+    for n, rec in enumerate(rows[1:], start=2):
+        if not rec or all(not c.strip() for c in rec):
+            continue
+        if len(rec) < len(header):
+            raise DataError(f"{path}: line {n}: {len(rec)} fields, expected {len(header)}")
+        try:
+            r, c = float(rec[ir]), float(rec[ic])
+        except ValueError:
+            raise DataError(f"{path}: line {n}: row/col {rec[ir]!r}, {rec[ic]!r} are not numbers") from None
+        if not (r.is_integer() and c.is_integer()):
+            raise DataError(f"{path}: line {n}: row/col must be integer pixel indices")
+        r, c = int(r), int(c)
+        if not (0 <= r < h and 0 <= c < w):
+            raise DataError(f"{path}: line {n}: pixel ({r}, {c}) is outside the {h}x{w} frame (rows x cols)")
+        if seen[r, c]:
+            raise DataError(f"{path}: line {n}: pixel ({r}, {c}) is listed twice")
+        seen[r, c] = True
+        cell = rec[dcol].strip()
+        if not cell:
+            continue
+        try:
+            d = float(cell)
+        except ValueError:
+            raise DataError(f"{path}: line {n}: depth {cell!r} is not a number") from None
+        if math.isnan(d):
+            continue
+        if math.isinf(d) or d < 0:
+            raise DataError(f"{path}: line {n}: depth {cell!r} must be finite metres >= 0")
+        sparse[r, c] = d
+    return sparse
+
+
+def _constraints(args, shape):
+    from qguide.cli_patterns import _read_mask
+
+    if (args.column_bands is None) != (args.max_per_band is None):
+        raise ConfigError("--column-bands and --max-per-band must be given together")
+    out = {}
+    for k in ("max_per_row", "column_bands", "max_per_band"):
+        if getattr(args, k) is not None:
+            out[k] = getattr(args, k)
+    if args.min_distance:
+        out["min_distance"] = float(args.min_distance)
+    if args.roi:
+        out["roi"] = _read_mask(args.roi, shape, "ROI mask")
+    if args.max_range_mask:
+        out["max_range_mask"] = _read_mask(args.max_range_mask, shape, "max-range mask")
+    return out
+
+
+def _sampler(args):
+    from qguide.sampler import load_sampler
+
+    opts = {"device": args.device, "backend": args.backend}
+    if getattr(args, "qhat_scale", None) is not None:
+        opts["qhat_scale"] = args.qhat_scale
+    return load_sampler(args.model, **opts)
+
+
+def _write_mask_png(path: Path, mask: np.ndarray) -> None:
+    from PIL import Image
+
+    from qguide._io import atomic_path
+
+    with atomic_path(path) as tmp:
+        Image.fromarray(np.where(mask, 255, 0).astype(np.uint8), "L").save(tmp, format="PNG")
+
+
+# ------------------------------------------------------------------------- commands
+def cmd_sample(args) -> int:
+    """``qguide sample``: per frame a mask PNG and the sensor export (CSV or JSON)."""
+    from tqdm.auto import tqdm
+
+    from qguide.patterns.export import parse_intrinsics, write_pattern
+
+    intr = parse_intrinsics(args.intrinsics) if args.intrinsics else None
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {out}: exists and is not a folder")
+    sampler = _sampler(args)
+    frames = iter_frames(args.rgb)
+    bar = tqdm(frames, total=_count_frames(args.rgb), desc="sample", unit="frame", disable=args.quiet, leave=False)
+    n = 0
+    cons_cache: dict = {}
+    budget_n = None
+    for name, rgb in bar:
+        shape = rgb.shape[:2]
+        if shape not in cons_cache:
+            cons_cache[shape] = _constraints(args, shape)
+        mask = sampler.pattern(rgb, args.budget, args.kind, seed=args.seed + n, **cons_cache[shape])
+        budget_n = int(mask.sum())
+        cons = {k: (v if not isinstance(v, np.ndarray) else "mask") for k, v in cons_cache[shape].items()}
+        meta = {"kind": args.kind, "budget": budget_n, "model": str(args.model), "rgb": name,
+                "network_for_completion": sampler.network_for(args.kind), "constraints": cons}
+        _write_mask_png(out / f"{name}_mask.png", mask)
+        write_pattern(out / f"{name}.{args.format}", mask, intr, meta)
+        n += 1
+    bar.close()
+    print(f"wrote {n} pattern{'s' if n != 1 else ''} of {budget_n} samples ({args.kind}, model {sampler.name}) "
+          f"to {out}")
+    return 0
+
+
+def cmd_complete(args) -> int:
+    """``qguide complete``: dense depth (KITTI uint16 PNG, metres x scale) from RGB + samples."""
+    from qguide.data import read_depth, read_rgb, write_depth
+
+    out = Path(args.out)
+    if out.suffix.lower() != ".png":
+        raise ConfigError(f"--out {out}: must end in .png (uint16 depth, metres x {args.depth_scale:g})")
+    rgb = read_rgb(args.rgb)
+    shape = rgb.shape[:2]
+    sp_path = Path(args.sparse)
+    if sp_path.suffix.lower() == ".csv":
+        sparse = read_samples_csv(sp_path, shape)
+    else:
+        sparse = read_depth(sp_path, scale=args.depth_scale)
+        if sparse.shape != shape:
+            raise DataError(f"{sp_path}: sparse depth is {sparse.shape[1]}x{sparse.shape[0]}, the RGB image is "
+                            f"{shape[1]}x{shape[0]} (WxH)")
+    if not (sparse > 0).any():
+        raise DataError(f"{sp_path}: holds no sample with a depth")
+    sampler = _sampler(args)
+    dense = sampler.complete(rgb, sparse, args.kind)
+    write_depth(out, dense, scale=args.depth_scale)
+    print(f"wrote dense depth {shape[1]}x{shape[0]} from {int((sparse > 0).sum())} samples "
+          f"({sampler.network_for(args.kind) or sampler.spec.predictor} network) to {out}")
+    return 0
+
+
+def cmd_simulate(args) -> int:
+    """``qguide simulate``: the closed loop on a dataset in the reference layout."""
+    from qguide.data import load_reference_split
+    from qguide.simulate import simulate
+
+    sampler = _sampler(args)
+    frames = load_reference_split(args.data, args.split, depth_scale=args.depth_scale)
+    if args.max_frames:
+        from qguide.data.resize import evenly
+
+        frames = evenly(frames, min(args.max_frames, len(frames)))
+    budget = args.budget
+    if budget is None:
+        spec = sampler.spec
+        if spec.train_budget is None or spec.train_shape is None:
+            raise ConfigError(f"model {sampler.name}: records no training budget; give --budget")
+        budget = spec.train_budget / (spec.train_shape[0] * spec.train_shape[1])
+    cons = _constraints(args, frames[0].shape) if (args.max_per_row or args.column_bands or args.min_distance
+                                                   or args.roi or args.max_range_mask) else {}
+    res = simulate(sampler, frames, budget, args.kind, depth_threshold=args.depth_threshold, progress=not args.quiet,
+                   seed=args.seed, **cons)
+    if args.out:
+        res.to_csv(args.out)
+    s = res.summary
+    print(f"simulated {s['frames']} frames of {Path(args.data) / args.split}: {args.kind} patterns of {s['budget']} "
+          f"samples, model {sampler.name}, DT {s['depth_threshold']:g} m")
+    print(res.describe())
+    if args.out:
+        print(f"per-frame rows: {args.out}")
+    return 0
+
+
+def cmd_models(args) -> int:
+    """``qguide models``: one name a line, a blank line, then each name with its description."""
+    import sys
+
+    from qguide.models import available_models, model_info
+
+    names = available_models()
+    if not names:
+        print("no pretrained models are installed (a run folder works as --model too)", file=sys.stderr)
+        return 0
+    infos = {n: model_info(n) for n in names}
+    for n in names:
+        print(n)
+    print()
+    for n in names:
+        print(f"{n}: {infos[n].get('description', '')}")
+    return 0
+
+
+def cmd_export(args) -> int:
+    """``qguide export``: ONNX files of RGB2Q and the completion networks, checked against PyTorch."""
+    from qguide.export import export_onnx
+
+    shape = None
+    if args.shape:
+        try:
+            w, h = (int(v) for v in args.shape.lower().split("x"))
+        except ValueError:
+            raise ConfigError(f"--shape must be WxH, e.g. 640x480, got {args.shape!r}") from None
+        shape = (h, w)
+    files = export_onnx(args.model, args.out, shape=shape)
+    from qguide._io import read_json
+
+    doc = read_json(files["manifest"])
+    for key, entry in doc["files"].items():
+        print(f"{key}: {Path(args.out) / entry['file']}  inputs ({', '.join(entry['inputs'])})  "
+              f"max |onnx - torch| = {entry['max_abs_diff']:.2g}")
+    print(f"manifest: {files['manifest']}")
+    return 0
+
+
+# ------------------------------------------------------------------------- parser
+def _budget(text: str):
+    from qguide.patterns._checks import parse_budget
+
+    return parse_budget(text)
+
+
+def _add_model(p, backend: bool = True) -> None:
+    p.add_argument("--model", required=True, metavar="NAME_OR_DIR",
+                   help="a pretrained model name (qguide models), a model folder or a run folder")
+    p.add_argument("--device", default="auto", help="auto (CUDA if available), cpu, cuda[:N]")
+    if backend:
+        p.add_argument("--backend", default="torch", choices=["torch", "onnxruntime"], help="inference backend")
+
+
+def _add_constraints(p) -> None:
+    g = p.add_argument_group("sensor constraints (as in qguide pattern)")
+    g.add_argument("--max-per-row", type=int, default=None, metavar="K", help="at most K samples per image row")
+    g.add_argument("--column-bands", type=int, default=None, metavar="N", help="split the columns into N bands")
+    g.add_argument("--max-per-band", type=int, default=None, metavar="K", help="at most K samples per column band")
+    g.add_argument("--min-distance", type=float, default=0.0, metavar="D",
+                   help="minimum distance between samples in px")
+    g.add_argument("--roi", default=None, metavar="MASK.png", help="sample only where this mask is nonzero")
+    g.add_argument("--max-range-mask", default=None, metavar="MASK.png",
+                   help="sample only where this mask is nonzero (e.g. where depth is predicted within DT)")
+
+
+def _kinds_help() -> str:
+    return "pattern kind: importance (Q-hat), random, random_valid, grid, superpixel"
+
+
+def register(subparsers) -> None:
+    """Add ``sample``, ``complete``, ``simulate``, ``models`` and ``export`` to an argparse ``subparsers``."""
+    p = subparsers.add_parser(
+        "sample", help="sampling patterns from RGB alone with a trained model (mask PNG + sensor export)",
+        description="Build a pattern of exactly B samples for every frame (an image, a folder of images, or a "
+                    "video) from the RGB image alone, and write OUT/<frame>_mask.png and OUT/<frame>.csv "
+                    "(or .json): the pixels row-major and, with --intrinsics, beam angles. Video needs "
+                    "pip install 'imageio[ffmpeg]'.")
+    _add_model(p)
+    p.add_argument("--rgb", required=True, metavar="IMAGE|FOLDER|VIDEO", help="the frames")
+    p.add_argument("--budget", required=True, type=_budget, metavar="B", help="samples: a count or a fraction (0.01)")
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    p.add_argument("--kind", default="importance", help=_kinds_help())
+    p.add_argument("--seed", type=int, default=0, help="seed of random kinds (frame k uses seed + k)")
+    p.add_argument("--qhat-scale", type=float, default=None, metavar="S",
+                   help="RGB2Q resolution factor in (0, 1] (default: the model's)")
+    p.add_argument("--format", default="csv", choices=["csv", "json"], help="sensor export format (default csv)")
+    p.add_argument("--intrinsics", default=None, metavar="fx,fy,cx,cy", help="pinhole intrinsics: also write angles")
+    _add_constraints(p)
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_sample, handler=cmd_sample)
+
+    p = subparsers.add_parser(
+        "complete", help="dense depth from an RGB image and sparse samples with a trained model",
+        description="Complete sparse depth (a uint16 PNG, metres x 256, 0 = none; or the sampler's CSV with a "
+                    "depth_m column) to dense depth, written as a uint16 PNG (metres x 256).")
+    _add_model(p)
+    p.add_argument("--rgb", required=True, metavar="IMAGE")
+    p.add_argument("--sparse", required=True, metavar="SPARSE.png|SAMPLES.csv")
+    p.add_argument("--out", required=True, metavar="DENSE.png")
+    p.add_argument("--kind", default="importance", help="the pattern kind of the samples (picks the network)")
+    p.add_argument("--depth-scale", type=float, default=256.0, help="PNG value per metre (default 256, KITTI)")
+    p.set_defaults(func=cmd_complete, handler=cmd_complete)
+
+    p = subparsers.add_parser(
+        "simulate", help="closed loop on a dataset: RGB -> pattern -> sensor (ground truth) -> completion -> error",
+        description="For every frame of a split in the reference layout: build the pattern from RGB, let the "
+                    "'sensor' return the ground truth at those pixels (nothing beyond DT), complete it, and "
+                    "report RMSE / REL / MAD and frames per second.")
+    _add_model(p)
+    p.add_argument("--data", required=True, metavar="DIR", help="dataset in the reference layout")
+    p.add_argument("--split", default="test", choices=["train", "validation", "test"])
+    p.add_argument("--budget", type=_budget, default=None, metavar="B",
+                   help="samples per frame (default: the model's training share of the frame)")
+    p.add_argument("--kind", default="importance", help=_kinds_help())
+    p.add_argument("--depth-threshold", type=float, default=None, help="DT in metres (default: the model's)")
+    p.add_argument("--depth-scale", type=float, default=256.0, help="stored depth value per metre")
+    p.add_argument("--max-frames", type=int, default=0, help="use this many frames, spread over the split (0 = all)")
+    p.add_argument("--qhat-scale", type=float, default=None, metavar="S", help="RGB2Q resolution factor in (0, 1]")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default=None, metavar="ROWS.csv", help="write the per-frame rows here")
+    _add_constraints(p)
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_simulate, handler=cmd_simulate)
+
+    p = subparsers.add_parser("models", help="list the pretrained models (names, then descriptions)",
+                              description="One model name a line, a blank line, then 'name: description' lines.")
+    p.set_defaults(func=cmd_models, handler=cmd_models)
+
+    p = subparsers.add_parser("export", help="write ONNX files of RGB2Q and the completion networks",
+                              description="Export RGB2Q and every completion network of a model to ONNX "
+                                          "(dynamic batch and frame size), each checked against PyTorch with "
+                                          "onnxruntime; needs pip install 'qguide[onnx]'.")
+    p.add_argument("--model", required=True, metavar="NAME_OR_DIR")
+    p.add_argument("--out", required=True, metavar="DIR")
+    p.add_argument("--shape", default=None, metavar="WxH", help="frame size to trace at (default: the training size)")
+    p.set_defaults(func=cmd_export, handler=cmd_export)

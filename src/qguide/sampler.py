@@ -1,0 +1,791 @@
+"""Online adaptive depth sampling with a trained model: RGB -> pattern -> sparse depth -> dense depth.
+
+A :class:`Sampler` holds what a finished run (or a pretrained model built from one) learnt: the
+RGB2Q translator (paper Step 3), the chosen parameters of Gaussian sampling with a coarse grid
+(Step 4: sigma, pre-blur, grid share, border), and the depth-completion networks trained per
+pattern kind (Steps 1 and 5). It then works on frames the run never saw, from RGB alone::
+
+    from qguide import Sampler
+
+    s = Sampler.from_pretrained("indoor")              # or Sampler.from_run("runs/q1")
+    mask = s.pattern(rgb, 0.01)                        # exactly 1% of the pixels, from Q-hat
+    mask = s.pattern(rgb, 614, max_per_row=4)          # under sensor constraints
+    dense = s.complete(rgb, sparse)                    # metres; the network trained on importance
+
+Resolution rule
+---------------
+A model records the frame size (H0, W0) and the budget B0 it was trained with. For a frame of
+size (H, W):
+
+* its scale is ``s = sqrt(H0 * W0 / (H * W))``: the resize that gives the frame the training
+  pixel count at its own aspect ratio. When ``1 / (1 + tol) <= s <= 1 + tol`` (``tol`` =
+  ``scale_tolerance``, default 0.25) the frame counts as being at the training scale: ``s = 1``
+  and every network runs on the frame as it is, fully convolutionally (padded to the network's
+  multiple). The training size itself is such a frame, and there the Sampler reproduces the
+  run's own patterns and predictions exactly.
+* RGB2Q runs on the RGB image resized to ``round(s * qhat_scale * (H, W))`` (area averaging when
+  shrinking, bilinear when enlarging); Q-hat is resampled bilinearly back to (H, W).
+  ``qhat_scale < 1`` predicts Q-hat at a lower resolution for speed
+  (``benchmarks/bench_online.py`` measures what it costs in Table 1 terms).
+* Gaussian sampling runs on the frame's own grid and returns exactly B samples. Sigma is the
+  run's sigma times the ratio of mean sample spacings ``sqrt(H*W/B) / sqrt(H0*W0/B0)`` (the run
+  chose it as a fraction of that spacing); the pre-blur and the border are widths in Q-hat
+  pixels and scale with ``1 / s``. At the training size and budget all three are the run's.
+* Completion runs the network at ``round(s * (H, W))``: the RGB image is resized as for RGB2Q;
+  the sparse depth is *scattered*: every sample moves to the pixel that holds its centre, and
+  when several land on one pixel the one nearest that pixel's centre is kept (depth is never
+  averaged or interpolated across samples). The dense prediction is resized bilinearly back to
+  (H, W).
+
+The other pattern kinds of :mod:`qguide.patterns.kinds` (``random``, seeded; ``random_valid``
+with ``valid=``; ``grid``; ``superpixel``) are built on the frame's own grid; the oracle (true Q)
+and closed-loop kinds (Gofer et al.) need more than the RGB image and are refused.
+
+Backends: ``backend="torch"`` runs the PyTorch networks on ``device`` (``"auto"``: CUDA when
+available); ``backend="onnxruntime"`` runs the same predictors with each network's forward
+replaced by an onnxruntime session (:mod:`qguide.export`): every host-side step (padding, the
+inputs the predictor derives from the samples) is the PyTorch predictor's own code.
+
+References
+----------
+Tcenov & Gilboa, "How to Guide Adaptive Depth Sampling?", CVPR 2022, Steps 3-5.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import math
+import time
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+from qguide.errors import ConfigError, DataError, QGuideError
+
+__all__ = ["SAMPLING_DEFAULTS", "SCALE_TOLERANCE", "Sampler", "SamplerSpec", "load_sampler", "scatter_sparse"]
+
+#: sampling parameters a model carries, with the defaults of the pipeline's configuration
+SAMPLING_DEFAULTS: dict[str, float] = {"sigma": 2.0, "smoothing": 0.0, "grid_fraction": 0.05, "border": 0,
+                                       "compactness": 20.0}
+#: a frame whose scale is within this fraction of the training scale runs at its own size
+SCALE_TOLERANCE = 0.25
+#: the inference backends
+_BACKENDS = ("torch", "onnxruntime")
+
+
+def _constraint_fields() -> tuple[str, ...]:
+    from qguide.patterns.constraints import SensorConstraints
+
+    return tuple(f.name for f in dataclasses.fields(SensorConstraints))
+
+
+@dataclass(frozen=True)
+class SamplerSpec:
+    """The files and parameters of a model (what :class:`Sampler` loads).
+
+    Attributes
+    ----------
+    rgb2q : Path or None
+        RGB2Q checkpoint (safetensors + sidecar); None: no importance patterns.
+    networks : dict kind -> Path
+        Depth-completion checkpoint trained on each pattern kind.
+    sampling : dict
+        ``sigma``, ``smoothing``, ``grid_fraction``, ``border`` (importance) and ``compactness``
+        (superpixels).
+    predictor : str
+        Registry name of the completion predictor (``fusionnet``, ..., or ``linear``).
+    train_shape : (int, int) or None
+        (H0, W0) of the training frames; None: every frame runs at its own size.
+    train_budget : int or None
+        B0, the training budget; None: sigma is not rescaled.
+    depth_threshold, metric : float, str, optional
+        DT and M of the run (simulation defaults).
+    qhat_scale : float
+        Default resolution factor of RGB2Q (1: the training scale).
+    name, source : str
+        Shown in messages (model name, run or model folder).
+    onnx_dir : Path, optional
+        A folder written by :func:`qguide.export.export_onnx` for this model.
+    """
+
+    rgb2q: Path | None
+    networks: Mapping[str, Path]
+    sampling: Mapping[str, float]
+    predictor: str = "fusionnet"
+    train_shape: tuple[int, int] | None = None
+    train_budget: int | None = None
+    depth_threshold: float | None = None
+    metric: str | None = None
+    qhat_scale: float = 1.0
+    name: str = ""
+    source: str = ""
+    onnx_dir: Path | None = None
+    extra: dict = field(default_factory=dict, compare=False)
+
+
+def _check_sampling(sampling: Mapping[str, Any] | None) -> dict[str, float]:
+    out = dict(SAMPLING_DEFAULTS)
+    for k, v in dict(sampling or {}).items():
+        if k not in SAMPLING_DEFAULTS:
+            hint = difflib.get_close_matches(str(k), SAMPLING_DEFAULTS, n=1)
+            raise ConfigError(f"sampling: unknown key {k!r}" + (f" (did you mean {hint[0]!r}?)" if hint else "")
+                              + f"; known: {', '.join(SAMPLING_DEFAULTS)}")
+        try:
+            f = float(v)
+        except (TypeError, ValueError):
+            raise ConfigError(f"sampling.{k} must be a number, got {v!r}") from None
+        if not math.isfinite(f) or f < 0 or (k in ("sigma", "compactness") and f <= 0):
+            bound = "> 0" if k in ("sigma", "compactness") else ">= 0"
+            raise ConfigError(f"sampling.{k} must be a finite number {bound}, got {v!r}")
+        out[k] = int(f) if k == "border" else f
+    return out
+
+
+def _check_qhat_scale(v) -> float:
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        raise ConfigError(f"qhat_scale must be a number in (0, 1], got {v!r}") from None
+    if not math.isfinite(f) or not 0 < f <= 1:
+        raise ConfigError(f"qhat_scale must be a number in (0, 1], got {v!r}")
+    return f
+
+
+def _as_batch_rgb(rgb) -> tuple[np.ndarray, bool]:
+    """(N, H, W, 3) uint8 and whether a single frame was given."""
+    if not isinstance(rgb, np.ndarray):
+        rgb = np.asarray(rgb)
+    if rgb.dtype != np.uint8:
+        raise DataError(f"rgb must be uint8 (H, W, 3) or (N, H, W, 3), got dtype {rgb.dtype}")
+    single = rgb.ndim == 3
+    if single:
+        rgb = rgb[None]
+    if rgb.ndim != 4 or rgb.shape[-1] != 3:
+        raise DataError(f"rgb must be (H, W, 3) or (N, H, W, 3) uint8, got shape {rgb.shape}")
+    if rgb.shape[0] == 0 or rgb.shape[1] < 1 or rgb.shape[2] < 1:
+        raise DataError(f"rgb holds no frame or an empty frame (shape {rgb.shape})")
+    return rgb, single
+
+
+def _as_batch_sparse(sparse, shape: tuple[int, ...]) -> np.ndarray:
+    """(N, H, W) float32 metres (0 = no sample) matching ``shape`` (N, H, W)."""
+    sp = np.asarray(sparse)
+    if not (np.issubdtype(sp.dtype, np.floating) or np.issubdtype(sp.dtype, np.integer)):
+        raise DataError(f"sparse depth must be numeric metres, got dtype {sp.dtype}")
+    sp = sp.astype(np.float32)
+    if sp.ndim == 2:
+        sp = sp[None]
+    if sp.shape != tuple(shape):
+        raise DataError(f"sparse depth is {sp.shape}, the RGB frames are {tuple(shape)} (N, H, W)")
+    sp = np.nan_to_num(sp, nan=0.0)  # NaN: no return
+    if np.isinf(sp).any():
+        raise DataError("sparse depth holds infinite values")
+    if (sp < 0).any():
+        raise DataError("sparse depth holds negative values (metres; 0 = no sample)")
+    return sp
+
+
+def _resize(img: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """Resize an (H, W[, C]) image to ``size = (h, w)``: area averaging down, bilinear up."""
+    import cv2
+
+    h, w = size
+    if img.shape[:2] == (h, w):
+        return img
+    shrink = h * w < img.shape[0] * img.shape[1]
+    return cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+
+
+def scatter_sparse(sparse: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """Move sparse samples of an (H, W) map onto an (h, w) grid without mixing depths.
+
+    Every sample (row r, column c) goes to the target pixel holding its centre,
+    ``(floor((r + 0.5) h / H), floor((c + 0.5) w / W))``. When several samples land on one
+    target pixel, the one whose centre is nearest that pixel's centre keeps it (ties: the first
+    in row-major order); depth is never averaged or interpolated across samples.
+
+    Parameters
+    ----------
+    sparse : ndarray (H, W) float
+        Metres at samples, 0 elsewhere.
+    size : (int, int)
+        Target (h, w).
+
+    Returns
+    -------
+    ndarray (h, w) float32
+
+    Examples
+    --------
+    >>> s = np.zeros((6, 6), np.float32); s[0, 0] = 2.0; s[1, 1] = 3.0
+    >>> float(scatter_sparse(s, (2, 2))[0, 0])  # (1, 1) is the centre of its 3x3 block
+    3.0
+    """
+    sparse = np.asarray(sparse, dtype=np.float32)
+    H, W = sparse.shape
+    h, w = (int(v) for v in size)
+    out = np.zeros((h, w), dtype=np.float32)
+    r, c = np.nonzero(sparse > 0)
+    if r.size == 0:
+        return out
+    fr, fc = (r + 0.5) * h / H, (c + 0.5) * w / W
+    tr, tc = np.minimum(fr.astype(np.int64), h - 1), np.minimum(fc.astype(np.int64), w - 1)
+    dist = (fr - tr - 0.5) ** 2 + (fc - tc - 0.5) ** 2
+    flat = tr * w + tc
+    order = np.lexsort((np.arange(r.size), dist, flat))  # by target, then distance, then row-major
+    first = np.ones(order.size, dtype=bool)
+    first[1:] = flat[order][1:] != flat[order][:-1]
+    keep = order[first]
+    out.ravel()[flat[keep]] = sparse[r[keep], c[keep]]
+    return out
+
+
+class Sampler:
+    """RGB -> sampling pattern -> dense depth with a trained model.
+
+    Build one with :meth:`from_pretrained`, :meth:`from_run` or :meth:`from_checkpoints`; the
+    networks are loaded on first use. See the module docstring for the resolution rule.
+
+    Parameters
+    ----------
+    spec : SamplerSpec
+    device : str
+        ``"auto"`` (CUDA when available, else CPU), ``"cpu"``, ``"cuda[:N]"``.
+    backend : str
+        ``"torch"`` or ``"onnxruntime"`` (needs ``pip install qguide[onnx]``).
+    qhat_scale : float, optional
+        Resolution factor of RGB2Q in (0, 1] relative to the training scale (default: the
+        model's, 1 for a run).
+    scale_tolerance : float
+        See the resolution rule.
+    batch_size : int
+        Frames per forward pass. 1 (default) makes a batch's results equal its frames' results
+        one by one, as in the pipeline's stages.
+    onnx_dir : path, optional
+        ONNX files written by :func:`qguide.export.export_onnx` for this model (onnxruntime
+        backend); networks without a matching file there are exported in memory on first use.
+    verbose : bool
+        Warn (``warnings.warn``) when a kind is completed by another kind's network.
+
+    Attributes
+    ----------
+    timings : dict
+        Seconds of each step of the last :meth:`pattern` (``rgb2q``, ``upsample``,
+        ``sampling``) or :meth:`complete` (``resize``, ``network``, ``upsample``) call.
+    """
+
+    def __init__(self, spec: SamplerSpec, device: str = "auto", backend: str = "torch", qhat_scale: float | None = None,
+                 scale_tolerance: float = SCALE_TOLERANCE, batch_size: int = 1, onnx_dir=None, verbose: bool = True):
+        from qguide.patterns.kinds import get_kind
+
+        if backend not in _BACKENDS:
+            raise ConfigError(f"backend must be one of {', '.join(_BACKENDS)}, got {backend!r}")
+        if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
+            raise ConfigError(f"batch_size must be an integer >= 1, got {batch_size!r}")
+        try:
+            tol = float(scale_tolerance)
+        except (TypeError, ValueError):
+            tol = float("nan")
+        if not math.isfinite(tol) or tol < 0:
+            raise ConfigError(f"scale_tolerance must be a number >= 0, got {scale_tolerance!r}")
+        for k in spec.networks:
+            get_kind(k)  # unknown kinds: one line listing the registered ones
+        if backend == "onnxruntime":
+            from qguide.export import require_onnxruntime
+
+            require_onnxruntime()
+        self.spec = spec
+        self.sampling = _check_sampling(spec.sampling)
+        self.device = device
+        self.backend = backend
+        self.qhat_scale = _check_qhat_scale(spec.qhat_scale if qhat_scale is None else qhat_scale)
+        self.scale_tolerance = tol
+        self.batch_size = batch_size
+        self.onnx_dir = Path(onnx_dir) if onnx_dir is not None else spec.onnx_dir
+        self.verbose = bool(verbose)
+        self.timings: dict[str, float] = {}
+        self._rgb2q = None
+        self._nets: dict[str, Any] = {}
+        self._warned: set[str] = set()
+
+    # ---------------------------------------------------------------- constructors
+    @classmethod
+    def from_pretrained(cls, name: str, **options) -> "Sampler":
+        """A model shipped with qguide (``qguide models`` lists them) or a model folder.
+
+        Parameters
+        ----------
+        name : str or path
+            A name of :func:`qguide.models.available_models`, or a folder holding ``model.json``.
+        **options
+            Passed to :class:`Sampler` (``device``, ``backend``, ``qhat_scale``, ...).
+
+        Raises
+        ------
+        ConfigError
+            Unknown name (with a "did you mean"), or a corrupt model folder.
+        """
+        from qguide.models import model_dir, spec_from_model_dir
+
+        p = Path(name)
+        folder = p if (p / "model.json").is_file() else model_dir(str(name))
+        return cls(spec_from_model_dir(folder), **options)
+
+    @classmethod
+    def from_run(cls, rundir, **options) -> "Sampler":
+        """The model of a finished run folder (``qguide run``): its RGB2Q, ``sigma/sigma.json``,
+        sampling configuration and every trained ``recon_<kind>`` network.
+
+        Raises
+        ------
+        ConfigError
+            Not a run folder, or one whose RGB2Q, sigma and network stages have not run.
+        """
+        return cls(spec_from_run(rundir), **options)
+
+    @classmethod
+    def from_checkpoints(cls, rgb2q=None, networks: Mapping[str, Any] | None = None,
+                         sampling: Mapping[str, float] | None = None, predictor: str = "fusionnet",
+                         train_shape: tuple[int, int] | None = None, train_budget: int | None = None,
+                         **options) -> "Sampler":
+        """A model from loose checkpoint files.
+
+        Parameters
+        ----------
+        rgb2q : path, optional
+            RGB2Q checkpoint.
+        networks : dict kind -> path, optional
+            Completion networks by the pattern kind they were trained on (``random`` is the
+            fallback of every kind).
+        sampling : dict, optional
+            ``sigma``, ``smoothing``, ``grid_fraction``, ``border``, ``compactness``.
+        predictor : str
+            Predictor registry name of the networks (or ``linear``/``nearest``: no networks).
+        train_shape, train_budget : optional
+            (H0, W0) and B0 of training, for the resolution rule; without them every frame runs
+            at its own size and sigma is used as given.
+        """
+        from qguide.predictors import available_predictors
+
+        if str(predictor).lower() not in available_predictors():
+            raise ConfigError(f"unknown predictor {predictor!r}; known: {', '.join(available_predictors())}")
+        nets = {str(k): Path(v) for k, v in dict(networks or {}).items()}
+        for k, v in nets.items():
+            if not v.is_file():
+                raise ConfigError(f"{v}: checkpoint of the {k!r} network not found")
+        if rgb2q is not None and not Path(rgb2q).is_file():
+            raise ConfigError(f"{rgb2q}: RGB2Q checkpoint not found")
+        shape = None if train_shape is None else _check_shape(train_shape, "train_shape")
+        spec = SamplerSpec(Path(rgb2q) if rgb2q is not None else None, nets, _check_sampling(sampling),
+                           str(predictor).lower(), shape, None if train_budget is None else int(train_budget),
+                           source="checkpoints")
+        return cls(spec, **options)
+
+    # ---------------------------------------------------------------- description
+    @property
+    def name(self) -> str:
+        return self.spec.name or self.spec.source
+
+    @property
+    def kinds(self) -> list[str]:
+        """Pattern kinds :meth:`pattern` can build from RGB (``importance`` needs RGB2Q)."""
+        from qguide.patterns.kinds import KINDS
+
+        out = []
+        for k in KINDS.values():
+            if k.when == "stage" or (k.when == "importance" and k.map_source != "qhat"):
+                continue
+            if k.when == "importance" and self.spec.rgb2q is None:
+                continue
+            out.append(k.name)
+        return out
+
+    def __repr__(self) -> str:
+        return (f"Sampler({self.name!r}, predictor={self.spec.predictor!r}, networks={sorted(self.spec.networks)}, "
+                f"backend={self.backend!r}, qhat_scale={self.qhat_scale:g})")
+
+    def scale(self, shape) -> float:
+        """The factor frames of ``shape`` (H, W) are resized by for the networks (1: as they are)."""
+        h, w = _check_shape(shape, "frame shape")
+        if self.spec.train_shape is None:
+            return 1.0
+        H0, W0 = self.spec.train_shape
+        s = math.sqrt(H0 * W0 / (h * w))
+        return 1.0 if 1.0 / (1.0 + self.scale_tolerance) <= s <= 1.0 + self.scale_tolerance else s
+
+    def _net_size(self, shape, factor: float) -> tuple[int, int]:
+        h, w = shape
+        if factor == 1.0:
+            return int(h), int(w)
+        return max(8, int(round(h * factor))), max(8, int(round(w * factor)))
+
+    def sampling_for(self, shape, budget: int) -> dict[str, float]:
+        """Sigma, blur, grid share and border of Gaussian sampling for a frame (resolution rule)."""
+        p = dict(self.sampling)
+        s = self.scale(shape)
+        h, w = shape
+        if self.spec.train_shape is not None and self.spec.train_budget:
+            H0, W0 = self.spec.train_shape
+            p["sigma"] = p["sigma"] * math.sqrt(h * w / budget) / math.sqrt(H0 * W0 / self.spec.train_budget)
+        if s != 1.0:
+            p["smoothing"] = p["smoothing"] / s
+            p["border"] = int(round(p["border"] / s))
+        return p
+
+    # ---------------------------------------------------------------- networks
+    def _load_rgb2q(self):
+        if self._rgb2q is None:
+            if self.spec.rgb2q is None:
+                raise ConfigError(f"model {self.name}: has no RGB2Q translator, so no importance patterns "
+                                  f"(kinds available: {', '.join(self.kinds)})")
+            from qguide.rgb2q import load_rgb2q
+
+            pred = load_rgb2q(self.spec.rgb2q, device=self.device, batch_size=self.batch_size)
+            if self.backend == "onnxruntime":
+                from qguide.export import onnx_rgb2q
+
+                onnx_rgb2q(pred, self._onnx_file(self.spec.rgb2q), self._trace_shape())
+            self._rgb2q = pred
+        return self._rgb2q
+
+    def _trace_shape(self) -> tuple[int, int]:
+        return tuple(self.spec.train_shape) if self.spec.train_shape else (64, 64)
+
+    def _onnx_file(self, checkpoint: Path):
+        if self.onnx_dir is None:
+            return None
+        from qguide.export import find_onnx
+
+        return find_onnx(self.onnx_dir, checkpoint)
+
+    def network_for(self, kind: str) -> str | None:
+        """The pattern kind whose network completes patterns of ``kind`` (None: interpolation).
+
+        The kind's own network when the model has one; else the network the pattern-kind
+        registry names for it (``random_valid`` -> ``random``, ``oracle`` -> ``importance``);
+        else ``random`` (DepthReconRand), in which case :meth:`complete` says so with a warning.
+        """
+        return self._network_for(kind)[0]
+
+    def _network_for(self, kind: str) -> tuple[str | None, bool]:
+        from qguide.patterns.kinds import get_kind, network_of
+        from qguide.predictors import is_learned
+
+        get_kind(kind)
+        if not is_learned(self.spec.predictor):
+            return None, False
+        nets = self.spec.networks
+        for cand in (kind, network_of(kind)):
+            if cand in nets:
+                return cand, False
+        if "random" in nets:
+            return "random", True
+        raise ConfigError(f"model {self.name}: no completion network for {kind!r} patterns and no 'random' network "
+                          f"to fall back to (networks: {', '.join(sorted(nets)) or 'none'})")
+
+    def predictor(self, kind: str = "importance"):
+        """The :class:`~qguide.predictors.Predictor` that :meth:`complete` uses for ``kind``."""
+        from qguide.predictors import create_predictor
+
+        net, fallback = self._network_for(kind)
+        if net is None:  # interpolation: no training, no network
+            if None not in self._nets:
+                self._nets[None] = create_predictor(self.spec.predictor)
+            return self._nets[None]
+        if fallback and kind not in self._warned and self.verbose:
+            self._warned.add(kind)
+            warnings.warn(f"model {self.name} has no network trained on {kind!r} patterns; completing them with the "
+                          f"'random' network (DepthReconRand)", stacklevel=3)
+        if net not in self._nets:
+            path = self.spec.networks[net]
+            pred = create_predictor(self.spec.predictor, checkpoint=path, device=self.device,
+                                    batch_size=self.batch_size)
+            if self.backend == "onnxruntime":
+                from qguide.export import onnx_network
+
+                onnx_network(pred, self._onnx_file(path), self._trace_shape(), self.spec.depth_threshold)
+            self._nets[net] = pred
+        return self._nets[net]
+
+    # ---------------------------------------------------------------- Q-hat and patterns
+    def qhat(self, rgb) -> np.ndarray:
+        """Q-hat (paper Step 3) at the frame's size: (H, W) or (N, H, W) float32 >= 0.
+
+        RGB2Q runs at ``scale(shape) * qhat_scale`` of the frame (resolution rule).
+        """
+        rgb, single = _as_batch_rgb(rgb)
+        q = self._qhat(rgb)
+        return q[0] if single else q
+
+    def _qhat(self, rgb: np.ndarray) -> np.ndarray:
+        model = self._load_rgb2q()
+        n, h, w = rgb.shape[:3]
+        size = self._net_size((h, w), self.scale((h, w)) * self.qhat_scale)
+        t0 = time.perf_counter()
+        small = rgb if size == (h, w) else np.stack([_resize(f, size) for f in rgb])
+        t1 = time.perf_counter()
+        q = model.predict_q(small).astype(np.float32, copy=False)
+        t2 = time.perf_counter()
+        if size != (h, w):
+            q = np.stack([np.maximum(_resize(x, (h, w)), 0.0) for x in q]).astype(np.float32)
+        t3 = time.perf_counter()
+        self.timings = {"rgb2q": t2 - t1, "upsample": (t1 - t0) + (t3 - t2)}
+        return q
+
+    def pattern(self, rgb, budget, kind: str = "importance", *, seed: int | None = 0, rng=None, valid=None,
+                constraints=None, **constraint_fields) -> np.ndarray:
+        """A sampling pattern with exactly ``budget`` samples from the RGB image alone.
+
+        Parameters
+        ----------
+        rgb : ndarray (H, W, 3) or (N, H, W, 3) uint8
+            Frames of any size (resolution rule in the module docstring).
+        budget : int or float
+            Samples per frame: a count, or a fraction of the frame in (0, 1).
+        kind : str
+            ``importance`` (Gaussian sampling of Q-hat with the model's sigma and blur, Step 4)
+            or another registered kind: ``random`` (seeded), ``random_valid`` (needs
+            ``valid``), ``grid``, ``superpixel``.
+        seed : int, optional
+            Seed of ``random`` / ``random_valid`` (a batch draws its frames in turn from one
+            generator).
+        rng : numpy.random.Generator, optional
+            Used instead of ``seed``.
+        valid : ndarray (H, W) or (N, H, W) bool, optional
+            Where ``random_valid`` may sample.
+        constraints : SensorConstraints, optional
+            Sensor constraints; or give their fields as keyword arguments instead.
+        **constraint_fields
+            ``max_per_row``, ``column_bands``, ``max_per_band``, ``min_distance``, ``roi``,
+            ``max_range_mask`` (:class:`~qguide.patterns.SensorConstraints`).
+
+        Returns
+        -------
+        ndarray of bool, (H, W) or (N, H, W)
+            Exactly ``budget`` True per frame, satisfying the constraints.
+
+        Raises
+        ------
+        ConfigError
+            Unknown kind or constraint, a kind that needs more than RGB (oracle, gofer), a
+            budget larger than the frame, infeasible constraints.
+        DataError
+            Not an (N, H, W, 3) uint8 image.
+        """
+        from qguide.patterns import make_pattern, resolve_budget
+        from qguide.patterns.constraints import SensorConstraints
+        from qguide.patterns.kinds import get_kind
+
+        rgb, single = _as_batch_rgb(rgb)
+        k = get_kind(kind)
+        n, h, w = rgb.shape[:3]
+        B = resolve_budget(budget, (h, w))
+        if k.when == "stage":
+            raise ConfigError(f"the {kind!r} pattern is built by its own closed-loop stage, not from one RGB frame; "
+                              f"kinds from RGB: {', '.join(self.kinds)}")
+        if k.when == "importance" and k.map_source == "q":
+            raise ConfigError(f"the {kind!r} pattern samples the true Q map, which needs ground-truth depth; "
+                              f"use kind='importance' (Q-hat from RGB)")
+        if k.when == "importance" and k.map_source != "qhat":
+            raise ConfigError(f"the {kind!r} pattern (a map made from RGB by its kind) is not built by the Sampler "
+                              f"yet; kinds from RGB: {', '.join(self.kinds)}")
+        cons = _make_constraints(constraints, constraint_fields, SensorConstraints)
+        if k.region == "valid":
+            if valid is None:
+                raise ConfigError(f"the {kind!r} pattern needs valid= (a boolean mask of pixels with a return)")
+            valid = np.asarray(valid).astype(bool)
+            if valid.ndim == 2:
+                valid = np.broadcast_to(valid, (n, h, w))
+            if valid.shape != (n, h, w):
+                raise DataError(f"valid mask is {valid.shape}, the frames are {(n, h, w)}")
+        if rng is None:
+            rng = np.random.default_rng(0 if seed is None else seed)
+        elif not isinstance(rng, np.random.Generator):
+            raise ConfigError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
+        params = self.sampling_for((h, w), B)
+        q = self._qhat(rgb) if k.when == "importance" else None
+        timings = dict(self.timings) if q is not None else {}
+        t = time.perf_counter()
+        out = np.empty((n, h, w), dtype=bool)
+        for i in range(n):
+            out[i] = make_pattern(kind, (h, w), B, rng=rng, rgb=rgb[i], q=None if q is None else q[i],
+                                  valid=None if valid is None else valid[i], sigma=params["sigma"],
+                                  smoothing=params["smoothing"], grid_fraction=params["grid_fraction"],
+                                  border=int(params["border"]), compactness=params["compactness"], constraints=cons)
+        timings["sampling"] = time.perf_counter() - t
+        self.timings = timings
+        return out[0] if single else out
+
+    # ---------------------------------------------------------------- completion
+    def complete(self, rgb, sparse, kind: str = "importance") -> np.ndarray:
+        """Dense depth from the RGB image and sparse samples (Step 5's network for ``kind``).
+
+        Parameters
+        ----------
+        rgb : ndarray (H, W, 3) or (N, H, W, 3) uint8
+        sparse : ndarray (H, W) or (N, H, W)
+            Measured depth in metres at the sampled pixels, 0 (or NaN) elsewhere.
+        kind : str
+            The pattern kind the samples follow: completed by the network trained on that kind
+            (:meth:`network_for`; the random network when the model has none, with a warning).
+
+        Returns
+        -------
+        ndarray (H, W) or (N, H, W) float32
+            Metres, >= 0.
+
+        Raises
+        ------
+        DataError
+            Bad image, sparse depth of another size, negative or infinite depth.
+        ConfigError
+            Unknown kind, or a model without completion networks.
+        """
+        rgb, single = _as_batch_rgb(rgb)
+        n, h, w = rgb.shape[:3]
+        sp = _as_batch_sparse(sparse, (n, h, w))
+        pred = self.predictor(kind)
+        size = self._net_size((h, w), self.scale((h, w)))
+        t0 = time.perf_counter()
+        if size != (h, w):
+            rgb_s = np.stack([_resize(f, size) for f in rgb])
+            sp_s = np.stack([scatter_sparse(x, size) for x in sp])
+        else:
+            rgb_s, sp_s = rgb, sp
+        t1 = time.perf_counter()
+        y = pred.predict(rgb_s, sp_s)
+        t2 = time.perf_counter()
+        if size != (h, w):
+            y = np.stack([np.maximum(_resize(x, (h, w)), 0.0) for x in y])
+        y = np.asarray(y, dtype=np.float32)
+        self.timings = {"resize": t1 - t0, "network": t2 - t1, "upsample": time.perf_counter() - t2}
+        return y[0] if single else y
+
+    def sense(self, depth, mask, depth_threshold: float | None = None) -> np.ndarray:
+        """What the sensor returns: ground truth at the pattern's pixels, 0 elsewhere and beyond DT.
+
+        ``depth_threshold`` defaults to the model's DT (no limit when it has none).
+        """
+        from qguide.qmaps import sparse_from_mask
+
+        dt = self.spec.depth_threshold if depth_threshold is None else depth_threshold
+        dt = float("inf") if dt is None else float(dt)
+        depth = np.asarray(depth, dtype=np.float32)
+        mask = np.asarray(mask, dtype=bool)
+        if depth.ndim == 2:
+            return sparse_from_mask(depth, mask, dt)
+        return np.stack([sparse_from_mask(d, m, dt) for d, m in zip(depth, mask)])
+
+
+# -------------------------------------------------------------------- helpers
+def _check_shape(shape, what: str) -> tuple[int, int]:
+    try:
+        h, w = (int(v) for v in shape)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{what} must be (H, W), got {shape!r}") from None
+    if h < 1 or w < 1:
+        raise ConfigError(f"{what} must be positive, got {shape!r}")
+    return h, w
+
+
+def _make_constraints(constraints, fields: dict, cls):
+    if constraints is not None and fields:
+        raise ConfigError("give either constraints= or constraint keyword arguments, not both")
+    if constraints is not None:
+        if not isinstance(constraints, cls):
+            raise ConfigError(f"constraints must be a SensorConstraints, got {type(constraints).__name__}")
+        return constraints
+    if not fields:
+        return None
+    known = _constraint_fields()
+    for k in fields:
+        if k not in known:
+            hint = difflib.get_close_matches(k, known, n=1)
+            raise ConfigError(f"unknown pattern option {k!r}" + (f" (did you mean {hint[0]!r}?)" if hint else "")
+                              + f"; sensor constraints: {', '.join(known)}")
+    return cls(**fields)
+
+
+def spec_from_run(rundir) -> SamplerSpec:
+    """The :class:`SamplerSpec` of a finished run folder (see :meth:`Sampler.from_run`)."""
+    import tomllib
+
+    from qguide._io import read_json
+    from qguide.config import defaults
+    from qguide.patterns.kinds import KINDS
+    from qguide.pipeline.layout import RunLayout
+    from qguide.predictors import is_learned
+
+    rundir = Path(rundir)
+    lay = RunLayout(rundir)
+    if not lay.config_file.is_file():
+        raise ConfigError(f"{rundir}: not a run folder (no config.toml; qguide run writes one)")
+    try:
+        raw = tomllib.loads(lay.config_file.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+        raise ConfigError(f"{lay.config_file}: unreadable configuration ({exc})") from None
+    d = defaults()
+
+    def key(name: str):
+        sec, _, k = name.partition(".")
+        return raw.get(sec, {}).get(k, d[name])
+
+    if not lay.sigma_file.is_file():
+        raise ConfigError(f"{rundir}: {lay.sigma_file.relative_to(rundir)} is missing (the sigma stage has not run)")
+    chosen = read_json(lay.sigma_file).get("importance")
+    if not isinstance(chosen, dict) or "sigma" not in chosen:
+        raise ConfigError(f"{lay.sigma_file}: holds no chosen sigma for 'importance'")
+    sampling = {"sigma": chosen["sigma"], "smoothing": chosen.get("smoothing", 0.0),
+                "grid_fraction": key("sampling.grid_fraction"), "border": key("sampling.border"),
+                "compactness": key("sampling.compactness")}
+    predictor = str(key("predictor.name")).lower()
+    nets = {}
+    if is_learned(predictor):
+        for name, k in KINDS.items():
+            if not k.trains_own or k.when == "stage" or (k.when == "importance" and k.map_source != "qhat"):
+                continue
+            p = lay.checkpoint(name)
+            if p.is_file():
+                nets[name] = p
+        if "random" not in nets:
+            raise ConfigError(f"{rundir}: {lay.checkpoint('random').relative_to(rundir)} is missing "
+                              f"(DepthReconRand, stage recon_random, has not run)")
+    rgb2q = lay.rgb2q_checkpoint if lay.rgb2q_checkpoint.is_file() else None
+    shape, budget = _run_shape_budget(rundir, lay)
+    return SamplerSpec(rgb2q, nets, _check_sampling(sampling), predictor, shape, budget,
+                       float(key("sampling.depth_threshold")), str(key("sampling.metric")), 1.0,
+                       name=rundir.name, source=str(rundir))
+
+
+def _run_shape_budget(rundir: Path, lay) -> tuple[tuple[int, int] | None, int | None]:
+    """(H0, W0) and B0 of a run: from Table 1 when evaluated, else from its data and sidecars."""
+    from qguide._io import read_json
+
+    if lay.table1_json.is_file():
+        t = read_json(lay.table1_json)
+        if "frame_shape" in t and "budget" in t:
+            return (int(t["frame_shape"][0]), int(t["frame_shape"][1])), int(t["budget"])
+    try:
+        from qguide.config import load_config
+        from qguide.pipeline.run import Run
+
+        run = Run(rundir, load_config(lay.config_file), progress=False, log=lambda _m: None)
+        return run.frame_shape(), run.budget()
+    except QGuideError:
+        return None, None
+
+
+def load_sampler(model: str, **options) -> Sampler:
+    """A Sampler from a pretrained name, a model folder (``model.json``) or a run folder."""
+    p = Path(str(model))
+    if p.is_dir() and (p / "model.json").is_file():
+        return Sampler.from_pretrained(p, **options)
+    if p.is_dir() and (p / "config.toml").is_file():
+        return Sampler.from_run(p, **options)
+    if p.exists() or "/" in str(model) or str(model).startswith("."):
+        raise ConfigError(f"{model}: neither a run folder (config.toml) nor a model folder (model.json)")
+    return Sampler.from_pretrained(str(model), **options)

@@ -1,0 +1,221 @@
+"""Closed-loop simulation of an adaptive depth sensor, and the Q-hat resolution check.
+
+:func:`simulate` plays the online loop on frames with ground truth: RGB -> pattern (the
+:class:`~qguide.sampler.Sampler`) -> the "sensor" returns the ground-truth depth at exactly
+those pixels (nothing beyond DT, nothing where the ground truth has no value) -> completion ->
+error against the ground truth, with the time each frame took.
+
+:func:`compare_qhat_scales` checks, on a finished run folder, what predicting Q-hat at a
+reduced resolution (``qhat_scale < 1``) costs: the importance patterns and the reconstruction
+error over the run's test frames against the full-resolution ones and against Table 1's 95%
+interval of the importance row.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from qguide.errors import ConfigError
+
+__all__ = ["SimulationResult", "compare_qhat_scales", "simulate"]
+
+METRICS = ("rmse", "rel", "mad")
+
+
+@dataclass
+class SimulationResult:
+    """Per-frame rows and their summary.
+
+    Attributes
+    ----------
+    rows : list of dict
+        ``frame``, ``samples``, ``returns`` (samples with a return), one entry per metric,
+        ``pattern_ms``, ``complete_ms``, ``fps``.
+    summary : dict
+        ``frames``, the mean of each metric, mean ``pattern_ms`` / ``complete_ms``, ``fps``
+        (frames over the total time), ``kind``, ``budget``.
+    """
+
+    rows: list[dict] = field(default_factory=list)
+    summary: dict = field(default_factory=dict)
+
+    def to_csv(self, path) -> None:
+        """Write the rows as CSV, atomically."""
+        from qguide._io import write_text_atomic
+
+        buf = io.StringIO()
+        if self.rows:
+            wr = csv.DictWriter(buf, fieldnames=list(self.rows[0]), lineterminator="\n")
+            wr.writeheader()
+            wr.writerows(self.rows)
+        write_text_atomic(path, buf.getvalue())
+
+    def describe(self) -> str:
+        """One line: the mean errors, latencies and frame rate."""
+        s = self.summary
+        errs = "  ".join(f"{m.upper()} {s[m]:.4f}" for m in METRICS if m in s)
+        return (f"{errs}   pattern {s['pattern_ms']:.1f} ms  completion {s['complete_ms']:.1f} ms  "
+                f"{s['fps']:.1f} frames/s")
+
+
+def simulate(sampler, frames: Sequence, budget, kind: str = "importance", depth_threshold: float | None = None,
+             metrics: Sequence[str] = METRICS, progress: bool = False, seed: int = 0,
+             **pattern_options) -> SimulationResult:
+    """Run RGB -> pattern -> sensor -> completion -> error on every frame.
+
+    Parameters
+    ----------
+    sampler : Sampler
+    frames : sequence of Frame
+        Frames with ground truth (``rgb``, ``depth`` in metres, ``name``), e.g. a
+        :class:`~qguide.data.FrameDataset`.
+    budget : int or float
+        Samples per frame: a count or a fraction of the frame.
+    kind : str
+        Pattern kind (:meth:`Sampler.pattern`); completed by the network trained on it.
+    depth_threshold : float, optional
+        DT in metres: the sensor returns nothing beyond it, and errors are measured up to it
+        (default the model's DT; no limit when it has none).
+    metrics : sequence of str
+        Registered metrics to report.
+    progress : bool
+        Show a progress bar.
+    seed : int
+        Seed of random patterns (one generator over all frames).
+    **pattern_options
+        Sensor constraints for :meth:`Sampler.pattern` (``max_per_row=...``).
+
+    Returns
+    -------
+    SimulationResult
+
+    Raises
+    ------
+    ConfigError
+        No frames, an unknown metric, or any error of the sampler.
+    """
+    from tqdm.auto import tqdm
+
+    from qguide.metrics import evaluate, get_metric
+
+    for m in metrics:
+        get_metric(m)
+    if len(frames) == 0:
+        raise ConfigError("simulate: no frames")
+    dt = sampler.spec.depth_threshold if depth_threshold is None else float(depth_threshold)
+    dt = float("inf") if dt is None else float(dt)
+    rng = np.random.default_rng(seed)
+    rows = []
+    total = 0.0
+    for i in tqdm(range(len(frames)), desc="simulate", disable=not progress, leave=False):
+        f = frames[i]
+        t0 = time.perf_counter()
+        mask = sampler.pattern(f.rgb, budget, kind, rng=rng, **pattern_options)
+        t1 = time.perf_counter()
+        sparse = sampler.sense(f.depth, mask, dt)
+        t2 = time.perf_counter()
+        y = sampler.complete(f.rgb, sparse, kind)
+        t3 = time.perf_counter()
+        row = {"frame": f.name, "samples": int(mask.sum()), "returns": int((sparse > 0).sum())}
+        for m in metrics:
+            row[m] = float(evaluate(m, f.depth, y, dt))
+        row.update(pattern_ms=(t1 - t0) * 1e3, complete_ms=(t3 - t2) * 1e3, fps=1.0 / max(t3 - t0 - (t2 - t1), 1e-9))
+        total += t3 - t0 - (t2 - t1)
+        rows.append(row)
+    summary = {"frames": len(rows), "kind": kind, "budget": rows[0]["samples"], "depth_threshold": dt}
+    for m in metrics:
+        summary[m] = float(np.nanmean([r[m] for r in rows]))
+    summary["pattern_ms"] = float(np.mean([r["pattern_ms"] for r in rows]))
+    summary["complete_ms"] = float(np.mean([r["complete_ms"] for r in rows]))
+    summary["fps"] = len(rows) / max(total, 1e-9)
+    return SimulationResult(rows, summary)
+
+
+def compare_qhat_scales(rundir, scales: Sequence[float] = (1.0, 0.5), split: str = "test", backend: str = "torch",
+                        progress: bool = False) -> dict:
+    """Importance patterns and errors from Q-hat predicted at reduced resolutions, on a finished run.
+
+    For every ``qhat_scale`` the run's own Sampler (:meth:`Sampler.from_run`) builds the
+    importance pattern of every frame of ``split`` at the run's budget, the sensor returns the
+    ground truth there, the run's importance network completes it, and the run's metrics are
+    averaged. At scale 1 the patterns are the run's stored ones and the mean of M is Table 1's.
+
+    Parameters
+    ----------
+    rundir : path
+        A finished (evaluated) run folder.
+    scales : sequence of float
+        ``qhat_scale`` values in (0, 1]; 1 is always included first.
+    split : str
+        The split to use (Table 1 is over ``test``).
+    backend : str
+        ``torch`` or ``onnxruntime``.
+
+    Returns
+    -------
+    dict
+        ``run``, ``split``, ``frames``, ``metric`` (M), ``table1_mean`` and ``table1_ci95`` (of
+        the importance row), and ``rows``: per scale ``qhat_scale``, the mean of each metric,
+        ``overlap`` (mean share of samples shared with the run's stored pattern),
+        ``distance_px`` (mean distance of a sample to the nearest sample of the stored pattern),
+        ``identical`` (frames whose pattern equals the stored one), ``rgb2q_ms`` (mean time of
+        RGB2Q and resampling per frame), ``inside`` (the mean of M lies in Table 1's interval).
+    """
+    from scipy.ndimage import distance_transform_edt
+
+    from qguide._io import read_json
+    from qguide.config import load_config
+    from qguide.metrics import evaluate
+    from qguide.pipeline.layout import RunLayout
+    from qguide.pipeline.run import Run
+    from qguide.sampler import Sampler, _check_qhat_scale
+
+    rundir = Path(rundir)
+    lay = RunLayout(rundir)
+    sampler = Sampler.from_run(rundir, backend=backend, verbose=False)
+    metric = sampler.spec.metric or "rmse"
+    frames = Run(rundir, load_config(lay.config_file), progress=False, log=lambda _m: None).split(split)
+    budget = sampler.spec.train_budget
+    dt = sampler.spec.depth_threshold
+    stored = lay.patterns("importance")
+    table = read_json(lay.table1_json) if lay.table1_json.is_file() else {}
+    mean = table.get("patterns", {}).get("importance", {}).get(metric)
+    ci = table.get("ci95", {}).get("importance", {}).get(metric)
+    todo = [1.0] + [_check_qhat_scale(s) for s in scales if float(s) != 1.0]
+    names = METRICS + ((metric,) if metric not in METRICS else ())
+    rows = []
+    from tqdm.auto import tqdm
+
+    for s in todo:
+        sampler.qhat_scale = s
+        vals = {m: [] for m in names}
+        overlap, near, same, t_q = [], [], 0, []
+        for i in tqdm(range(len(frames)), desc=f"qhat_scale {s:g}", disable=not progress, leave=False):
+            f = frames[i]
+            mask = sampler.pattern(f.rgb, budget)
+            t_q.append(sampler.timings["rgb2q"] + sampler.timings["upsample"])
+            if stored.has(split, f.name):
+                ref = stored.load_mask(split, f.name, f.shape)
+                overlap.append(float((mask & ref).sum()) / budget)
+                near.append(float(distance_transform_edt(~ref)[mask].mean()))
+                same += bool(np.array_equal(mask, ref))
+            y = sampler.complete(f.rgb, sampler.sense(f.depth, mask, dt), "importance")
+            for m in names:
+                vals[m].append(float(evaluate(m, f.depth, y, dt)))
+        row = {"qhat_scale": s, **{m: float(np.nanmean(v)) for m, v in vals.items()},
+               "overlap": float(np.mean(overlap)) if overlap else float("nan"),
+               "distance_px": float(np.mean(near)) if near else float("nan"), "identical": same,
+               "rgb2q_ms": float(np.mean(t_q)) * 1e3}
+        row["inside"] = bool(ci is not None and ci[0] - 1e-9 <= row[metric] <= ci[1] + 1e-9)
+        rows.append(row)
+    h, w = frames[0].shape
+    return {"run": str(rundir), "split": split, "frames": len(frames), "budget": budget, "metric": metric,
+            "spacing_px": float(np.sqrt(h * w / budget)),
+            "table1_mean": mean, "table1_ci95": ci, "rows": rows}

@@ -1,0 +1,555 @@
+"""qguide.Sampler on a tiny finished run: patterns, completion, any frame size, CLI, models, simulation."""
+
+import csv
+import os
+import subprocess
+import sys
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from qguide.cli import main as qguide_main
+from qguide.data import load_reference_split, read_depth
+from qguide.errors import ConfigError, DataError
+from qguide.patterns import SensorConstraints, check_pattern
+from qguide.pipeline.layout import RunLayout
+from qguide.sampler import Sampler, scatter_sparse
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = ["--set", "data.frames=6", "--set", "evaluation.figures=0", "--set", "evaluation.bootstrap=50"]
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    """A finished tiny run folder (64x48 frames, tiny networks)."""
+    rundir = tmp_path_factory.mktemp("sampler") / "run"
+    assert qguide_main(["run", "tiny", "--out", str(rundir), "--quiet", *TINY]) == 0
+    return rundir
+
+
+@pytest.fixture(scope="module")
+def sampler(run):
+    return Sampler.from_run(run)
+
+
+@pytest.fixture(scope="module")
+def frames(run):
+    return {sp: load_reference_split(run / "data", sp) for sp in ("train", "validation", "test")}
+
+
+@pytest.fixture(scope="module")
+def fixture_models(run, tmp_path_factory):
+    """A folder of model folders holding one model packaged from the tiny run."""
+    from qguide.models import package_run
+
+    root = tmp_path_factory.mktemp("models")
+    package_run(run, root / "tinyfixture", "tinyfixture", description="tiny test model")
+    return root
+
+
+def _cli(*args, env_extra=None):
+    env = dict(os.environ, OMP_NUM_THREADS="1", **(env_extra or {}))
+    return subprocess.run([sys.executable, "-m", "qguide.cli", *map(str, args)], capture_output=True, text=True,
+                          timeout=300, env=env)
+
+
+def _one_line_error(r, needle):
+    assert r.returncode == 2, (r.stdout, r.stderr)
+    lines = [ln for ln in r.stderr.strip().splitlines() if ln.startswith("qguide: error:")]
+    assert len(lines) == 1 and needle in lines[0], r.stderr
+    assert "Traceback" not in r.stderr
+
+
+# ------------------------------------------------------------------ the run's own results
+def test_from_run_reproduces_stored_importance_patterns(run, sampler, frames):
+    lay = RunLayout(run)
+    store = lay.patterns("importance")
+    B = sampler.spec.train_budget
+    n = 0
+    for sp, ds in frames.items():
+        for f in ds:
+            mask = sampler.pattern(f.rgb, B)
+            assert np.array_equal(mask, store.load_mask(sp, f.name, f.shape)), (sp, f.name)
+            n += 1
+    assert n == 6
+    # the same Q-hat as the run's qhat stage
+    f = frames["test"][0]
+    assert np.array_equal(sampler.qhat(f.rgb), lay.qhats().load("test", f.name, f.shape))
+
+
+def test_complete_equals_the_runs_network(run, sampler, frames):
+    from qguide.predictors import create_predictor
+
+    f = frames["test"][0]
+    lay = RunLayout(run)
+    for kind in ("importance", "grid", "random"):
+        mask = lay.patterns("importance").load_mask("test", f.name, f.shape)
+        sparse = sampler.sense(f.depth, mask)
+        ref = create_predictor("fusionnet", checkpoint=lay.checkpoint(kind)).predict(f.rgb[None], sparse[None])[0]
+        got = sampler.complete(f.rgb, sparse, kind)
+        assert got.dtype == np.float32 and np.array_equal(got, ref), kind
+    assert sampler.network_for("random_valid") == "random"
+
+
+def test_batches_equal_single_frames(sampler, frames):
+    ds = frames["train"]
+    rgb = np.stack([ds[i].rgb for i in range(3)])
+    depth = np.stack([ds[i].depth for i in range(3)])
+    masks = sampler.pattern(rgb, 0.02)
+    assert masks.shape == (3, 48, 64)
+    for i in range(3):
+        assert np.array_equal(masks[i], sampler.pattern(rgb[i], 0.02))
+    sparse = sampler.sense(depth, masks)
+    dense = sampler.complete(rgb, sparse)
+    for i in range(3):
+        assert np.array_equal(dense[i], sampler.complete(rgb[i], sparse[i]))
+
+
+def test_simulate_matches_table1(run, sampler, frames):
+    from qguide._io import read_json
+    from qguide.simulate import simulate
+
+    res = simulate(sampler, frames["test"], sampler.spec.train_budget, "importance")
+    table = read_json(run / "table1.json")
+    assert res.summary["frames"] == 1 and res.rows[0]["samples"] == sampler.spec.train_budget
+    for m in ("rmse", "rel", "mad"):
+        assert res.summary[m] == pytest.approx(table["patterns"]["importance"][m], rel=1e-6)
+    assert res.summary["fps"] > 0 and res.rows[0]["pattern_ms"] > 0
+
+
+def test_compare_qhat_scales(run):
+    from qguide.models import comparison_markdown
+    from qguide.simulate import compare_qhat_scales
+
+    cmp = compare_qhat_scales(run, [0.5])
+    full, half = cmp["rows"]
+    assert full["qhat_scale"] == 1.0 and full["overlap"] == 1.0 and full["identical"] == 1
+    assert full["distance_px"] == 0.0 and full["inside"]
+    assert full["rmse"] == pytest.approx(cmp["table1_mean"], rel=1e-6)
+    assert half["qhat_scale"] == 0.5 and np.isfinite(half["rmse"]) and half["distance_px"] >= 0
+    md = comparison_markdown(cmp)
+    assert md.count("\n| ") >= 2 and "| 0.5 |" in md
+
+
+# ------------------------------------------------------------------ patterns: exact budgets
+CONSTRAINTS = [{}, {"max_per_row": 4}, {"min_distance": 2.0}, {"column_bands": 4, "max_per_band": 70},
+               {"roi": "left"}]
+
+
+@pytest.mark.parametrize("kind", ["importance", "random", "random_valid", "grid", "superpixel"])
+@pytest.mark.parametrize("cons", CONSTRAINTS, ids=["none", "rows", "distance", "bands", "roi"])
+@pytest.mark.parametrize("scale", [1, 2])
+def test_exact_budget_every_kind(sampler, frames, kind, cons, scale):
+    f = frames["test"][0]
+    rgb = np.repeat(np.repeat(f.rgb, scale, 0), scale, 1)
+    h, w = rgb.shape[:2]
+    cons = dict(cons)
+    if cons.get("roi") == "left":
+        roi = np.zeros((h, w), bool)
+        roi[:, : w // 2] = True
+        cons["roi"] = roi
+    B = 50 * scale
+    valid = np.ones((h, w), bool)
+    valid[: h // 3] = False
+    opts = {"valid": valid} if kind == "random_valid" else {}
+    mask = sampler.pattern(rgb, B, kind, seed=3, **opts, **cons)
+    assert mask.shape == (h, w) and mask.dtype == bool and int(mask.sum()) == B
+    if cons:
+        assert check_pattern(mask, SensorConstraints(**cons)) == []
+    if kind == "random_valid":
+        assert not (mask & ~valid).any()
+    # a fraction budget is the same count
+    frac = sampler.pattern(rgb, 0.02, kind, seed=3, **opts, **cons)
+    assert int(frac.sum()) == round(0.02 * h * w)
+
+
+def test_random_is_seeded(sampler, frames):
+    rgb = frames["test"][0].rgb
+    a = sampler.pattern(rgb, 40, "random", seed=1)
+    assert np.array_equal(a, sampler.pattern(rgb, 40, "random", seed=1))
+    assert not np.array_equal(a, sampler.pattern(rgb, 40, "random", seed=2))
+
+
+def test_pattern_refusals(sampler, frames):
+    rgb = frames["test"][0].rgb
+    with pytest.raises(ConfigError, match="larger than the frame"):
+        sampler.pattern(rgb, 48 * 64 + 1)
+    with pytest.raises(ConfigError, match="true Q"):
+        sampler.pattern(rgb, 10, "oracle")
+    with pytest.raises(ConfigError, match="closed-loop"):
+        sampler.pattern(rgb, 10, "gofer")
+    with pytest.raises(ConfigError, match="unknown pattern kind"):
+        sampler.pattern(rgb, 10, "nosuchkind")
+    with pytest.raises(ConfigError, match="not built by the Sampler yet"):
+        sampler.pattern(rgb, 10, "edges")
+    with pytest.raises(ConfigError, match="did you mean 'max_per_row'"):
+        sampler.pattern(rgb, 10, max_per_rows=3)
+    with pytest.raises(ConfigError, match="needs valid="):
+        sampler.pattern(rgb, 10, "random_valid")
+    with pytest.raises(ConfigError, match="infeasible"):
+        sampler.pattern(rgb, 200, max_per_row=2)
+    with pytest.raises(DataError, match="uint8"):
+        sampler.pattern(rgb.astype(np.float32), 10)
+    with pytest.raises(DataError, match="shape"):
+        sampler.pattern(rgb[..., :2], 10)
+
+
+# ------------------------------------------------------------------ any frame size
+def test_resolution_rule(sampler):
+    assert sampler.scale((48, 64)) == 1.0
+    assert sampler.scale((52, 68)) == 1.0  # within the tolerance: runs at its own size
+    assert sampler.scale((96, 128)) == pytest.approx(0.5)
+    assert sampler._net_size((96, 128), 0.5) == (48, 64)
+    assert sampler._net_size((30, 40), sampler.scale((30, 40))) == (48, 64)
+    B0 = sampler.spec.train_budget
+    base = sampler.sampling_for((48, 64), B0)
+    assert base == sampler.sampling
+    # sigma follows the mean sample spacing; blur and border follow the image scale
+    assert sampler.sampling_for((48, 64), 4 * B0)["sigma"] == pytest.approx(base["sigma"] / 2)
+    assert sampler.sampling_for((96, 128), 4 * B0)["sigma"] == pytest.approx(base["sigma"])
+
+
+def test_double_size_frames(sampler, frames):
+    f = frames["test"][0]
+    rgb = np.repeat(np.repeat(f.rgb, 2, 0), 2, 1)
+    depth = np.repeat(np.repeat(f.depth, 2, 0), 2, 1)
+    q = sampler.qhat(rgb)
+    assert q.shape == (96, 128) and q.dtype == np.float32 and (q >= 0).all()
+    mask = sampler.pattern(rgb, 0.01)
+    assert mask.shape == (96, 128) and int(mask.sum()) == round(0.01 * 96 * 128)
+    sparse = sampler.sense(depth, mask)
+    dense = sampler.complete(rgb, sparse)
+    assert dense.shape == (96, 128) and np.isfinite(dense).all()
+    # the documented rule: network at the training size on resized RGB and scattered samples
+    import cv2
+
+    pred = sampler.predictor("importance")
+    small = pred.predict(cv2.resize(rgb, (64, 48), interpolation=cv2.INTER_AREA)[None],
+                         scatter_sparse(sparse, (48, 64))[None])[0]
+    assert np.allclose(dense, cv2.resize(small, (128, 96), interpolation=cv2.INTER_LINEAR), atol=1e-5)
+
+
+def test_odd_and_small_frames(sampler, frames):
+    f = frames["test"][0]
+    for h, w in ((37, 53), (30, 40), (101, 77)):
+        rgb = np.ascontiguousarray(np.resize(f.rgb, (h, w, 3)))
+        mask = sampler.pattern(rgb, 20)
+        assert mask.shape == (h, w) and int(mask.sum()) == 20
+        dense = sampler.complete(rgb, sampler.sense(np.full((h, w), 7.0, np.float32), mask))
+        assert dense.shape == (h, w)
+
+
+def test_scatter_sparse_never_mixes_depths(rng):
+    s = np.zeros((40, 60), np.float32)
+    idx = rng.choice(s.size, 300, replace=False)
+    s.ravel()[idx] = rng.uniform(1, 80, idx.size)
+    out = scatter_sparse(s, (10, 15))
+    vals = set(s[s > 0].tolist())
+    assert out.shape == (10, 15) and all(v in vals for v in out[out > 0].tolist())
+    assert 0 < (out > 0).sum() <= 150
+    assert np.array_equal(scatter_sparse(s, (40, 60)), s)
+    up = scatter_sparse(s, (80, 120))
+    assert (up > 0).sum() == 300 and sorted(up[up > 0].tolist()) == sorted(s[s > 0].tolist())
+    t = np.zeros((6, 6), np.float32)
+    t[0, 0], t[1, 1], t[5, 5] = 2.0, 3.0, 5.0  # (1, 1) is the centre of its 3x3 block: it wins over (0, 0)
+    assert scatter_sparse(t, (2, 2)).tolist() == [[3.0, 0.0], [0.0, 5.0]]
+    t[1, 1] = 0.0
+    t[0, 1], t[1, 0] = 4.0, 6.0  # equally near the centre: the first in row-major order wins
+    assert scatter_sparse(t, (2, 2))[0, 0] == 4.0
+
+
+def test_complete_refusals(sampler, frames):
+    f = frames["test"][0]
+    with pytest.raises(DataError, match="does not match|the RGB frames"):
+        sampler.complete(f.rgb, np.zeros((10, 10), np.float32))
+    with pytest.raises(DataError, match="negative"):
+        sampler.complete(f.rgb, -np.ones((48, 64), np.float32))
+
+
+def test_fallback_to_random_network_says_so(run, frames):
+    lay = RunLayout(run)
+    s = Sampler.from_checkpoints(rgb2q=lay.rgb2q_checkpoint, networks={"random": lay.checkpoint("random")},
+                                 sampling={"sigma": 2.0}, train_shape=(48, 64), train_budget=61)
+    f = frames["test"][0]
+    sparse = s.sense(f.depth, s.pattern(f.rgb, 61))
+    with pytest.warns(UserWarning, match="no network trained on 'importance'.*'random'"):
+        got = s.complete(f.rgb, sparse, "importance")
+    assert s.network_for("importance") == "random"
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # said once per kind
+        assert np.array_equal(got, s.complete(f.rgb, sparse, "importance"))
+        assert np.array_equal(got, s.complete(f.rgb, sparse, "random"))
+    with pytest.raises(ConfigError, match="did you mean 'sigma'"):
+        Sampler.from_checkpoints(rgb2q=lay.rgb2q_checkpoint, sampling={"sgma": 2.0})
+
+
+def test_interpolation_model_and_missing_rgb2q(run, frames):
+    s = Sampler.from_checkpoints(predictor="linear")
+    f = frames["test"][0]
+    assert s.network_for("grid") is None
+    mask = s.pattern(f.rgb, 61, "grid")
+    from qguide.predictors import create_predictor
+
+    sparse = s.sense(f.depth, mask)
+    assert np.array_equal(s.complete(f.rgb, sparse, "grid"), create_predictor("linear").predict(f.rgb, sparse)[0])
+    with pytest.raises(ConfigError, match="no RGB2Q"):
+        s.pattern(f.rgb, 61)
+
+
+def test_from_run_refuses_unfinished_folders(tmp_path, run):
+    with pytest.raises(ConfigError, match="not a run folder"):
+        Sampler.from_run(tmp_path)
+    (tmp_path / "config.toml").write_text((run / "config.toml").read_text())
+    with pytest.raises(ConfigError, match="sigma stage has not run"):
+        Sampler.from_run(tmp_path)
+
+
+def test_import_qguide_does_not_import_torch():
+    code = ("import sys, qguide; from qguide import Sampler; import qguide.sampler, qguide.models; "
+            "assert 'torch' not in sys.modules, 'torch imported'; print(Sampler.__name__)")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and r.stdout.strip() == "Sampler", r.stderr
+
+
+# ------------------------------------------------------------------ models
+def test_models_registry_and_listing(fixture_models, monkeypatch, capsys):
+    from qguide.models import available_models, model_dir
+
+    monkeypatch.setenv("QGUIDE_MODEL_PATH", str(fixture_models))
+    names = available_models()
+    assert "tinyfixture" in names
+    assert model_dir("tinyfixture") == fixture_models / "tinyfixture"
+    with pytest.raises(ConfigError, match="did you mean 'tinyfixture'"):
+        model_dir("tinyfixtur")
+    assert qguide_main(["models"]) == 0
+    out = capsys.readouterr().out
+    head, _, tail = out.partition("\n\n")
+    assert head.splitlines() == names
+    desc = tail.strip().splitlines()
+    assert [d.split(": ", 1)[0] for d in desc] == names
+    assert "tinyfixture: tiny test model" in desc
+
+
+def test_packaged_model_equals_the_run(fixture_models, run, sampler, frames):
+    s = Sampler.from_pretrained(fixture_models / "tinyfixture")
+    f = frames["test"][0]
+    m = s.pattern(f.rgb, 61)
+    assert np.array_equal(m, sampler.pattern(f.rgb, 61))
+    sparse = s.sense(f.depth, m)
+    assert np.array_equal(s.complete(f.rgb, sparse), sampler.complete(f.rgb, sparse))
+    folder = fixture_models / "tinyfixture"
+    for p in folder.iterdir():
+        assert p.stat().st_size <= 5 * 1024 * 1024
+    card = (folder / "card.md").read_text()
+    for needle in ("## Table 1", "Importance (ours, Q-hat)", "qguide run config.toml", "MIT", "## Training data"):
+        assert needle in card
+    assert (folder / "sigma.json").is_file() and (folder / "config.toml").is_file()
+
+
+def test_make_pretrained_script(run, tmp_path):
+    about = tmp_path / "about.md"
+    about.write_text("Frames of the embedded generator, for tests.\n")
+    r = subprocess.run([sys.executable, str(ROOT / "scripts" / "make_pretrained.py"), str(run), "scripttest",
+                        "--card-from", str(about), "--out", str(tmp_path / "m"), "--retrain", "qguide run tiny"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    card = (tmp_path / "m" / "card.md").read_text()
+    assert "Frames of the embedded generator" in card and "qguide run tiny" in card
+    r = subprocess.run([sys.executable, str(ROOT / "scripts" / "make_pretrained.py"), str(run), "scripttest",
+                        "--out", str(tmp_path / "m")], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 2 and "not an empty folder" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+
+
+def test_package_refuses_large_files_and_names_data_licence(run, tmp_path):
+    from qguide.models import _card, package_run
+
+    with pytest.raises(ConfigError, match="more than .* per file"):
+        package_run(run, tmp_path / "big", "big", max_file_bytes=100_000)
+    assert not (tmp_path / "big").exists()
+    with pytest.raises(ConfigError, match="model name"):
+        package_run(run, tmp_path / "x", "bad name")
+    doc = {"train_shape": [120, 160], "networks": {"random": "r"}, "predictor": "fusionnet", "train_budget": 192,
+           "depth_threshold": 4.0, "metric": "rmse", "sampling": {"sigma": 2.0}, "qhat_scale": 1.0}
+    from qguide._io import read_json
+
+    text = _card("indoor", "d", doc, {"data": {"source": "7scenes"}}, read_json(run / "table1.json"), {}, None, None,
+                 None, "trained on 7-Scenes (Microsoft Research licence terms apply to the data)")
+    assert "trained on 7-Scenes (Microsoft Research licence terms apply to the data)" in text
+
+
+# ------------------------------------------------------------------ CLI
+def _example_jpeg(path, w=160, h=120):
+    from PIL import Image
+
+    from qguide.data.synthetic import synthesize_frame
+
+    f = synthesize_frame(w, h, seed=11)
+    Image.fromarray(f.rgb).save(path, quality=90)
+    return f
+
+
+def _model_names(fixture_models):
+    """The shipped pretrained models, or the tiny fixture model when none ships yet."""
+    from qguide.models import MODELS_DIR
+
+    shipped = sorted(p.name for p in MODELS_DIR.iterdir() if (p / "model.json").is_file())
+    return shipped or ["tinyfixture"]
+
+
+def test_readme_example_sample_with_a_pretrained_name(fixture_models, tmp_path):
+    jpg = tmp_path / "some_frame.jpg"
+    _example_jpeg(jpg, 160, 120)
+    for name in _model_names(fixture_models):
+        out = tmp_path / f"p_{name}"
+        r = _cli("sample", "--model", name, "--rgb", jpg, "--budget", "0.01", "--out", out, "--quiet",
+                 env_extra={"QGUIDE_MODEL_PATH": str(fixture_models)})
+        assert r.returncode == 0, r.stderr
+        from PIL import Image
+
+        mask = np.asarray(Image.open(out / "some_frame_mask.png")) > 0
+        assert mask.shape == (120, 160) and int(mask.sum()) == 192
+        rows = list(csv.DictReader(open(out / "some_frame.csv")))
+        assert len(rows) == 192 and {(int(r["row"]), int(r["col"])) for r in rows} == set(map(tuple, np.argwhere(mask)))
+
+
+def test_sample_with_a_run_folder_and_complete_round_trip(run, frames, tmp_path, sampler):
+    from PIL import Image
+
+    from qguide.data import write_rgb
+
+    f = frames["test"][0]
+    png = tmp_path / "frame.png"
+    write_rgb(png, f.rgb)
+    out = tmp_path / "p"
+    r = _cli("sample", "--model", run, "--rgb", png, "--budget", "61", "--out", out, "--intrinsics", "50,50,32,24",
+             "--max-per-row", "4", "--quiet")
+    assert r.returncode == 0, r.stderr
+    mask = np.asarray(Image.open(out / "frame_mask.png")) > 0
+    assert int(mask.sum()) == 61 and check_pattern(mask, SensorConstraints(max_per_row=4)) == []
+    assert np.array_equal(mask, sampler.pattern(f.rgb, 61, max_per_row=4))
+    # the sensor appends its readings to the CSV; qguide complete reads them
+    rows = list(csv.DictReader(open(out / "frame.csv")))
+    assert set(rows[0]) == {"row", "col", "azimuth_deg", "elevation_deg"}
+    samples = tmp_path / "samples.csv"
+    returned = sampler.sense(f.depth, mask)  # nothing beyond DT
+    with open(samples, "w", newline="") as fh:
+        wr = csv.writer(fh)
+        wr.writerow(["row", "col", "azimuth_deg", "elevation_deg", "depth_m"])
+        for x in rows:
+            d = returned[int(x["row"]), int(x["col"])]
+            wr.writerow([x["row"], x["col"], x["azimuth_deg"], x["elevation_deg"], repr(float(d)) if d > 0 else ""])
+    dense_png = tmp_path / "dense.png"
+    r = _cli("complete", "--model", run, "--rgb", png, "--sparse", samples, "--out", dense_png)
+    assert r.returncode == 0, r.stderr
+    dense = read_depth(dense_png)
+    ref = sampler.complete(f.rgb, sampler.sense(f.depth, mask))
+    assert dense.shape == (48, 64) and np.max(np.abs(dense - np.clip(ref, 0, 65535 / 256))) <= 0.5 / 256 + 1e-6
+    # the same from a sparse KITTI PNG (metres x 256)
+    from qguide.data import write_depth
+
+    sp_png = tmp_path / "sparse.png"
+    write_depth(sp_png, sampler.sense(f.depth, mask))
+    r = _cli("complete", "--model", run, "--rgb", png, "--sparse", sp_png, "--out", tmp_path / "dense2.png")
+    assert r.returncode == 0, r.stderr
+    ref2 = sampler.complete(f.rgb, read_depth(sp_png))
+    assert np.max(np.abs(read_depth(tmp_path / "dense2.png") - ref2)) <= 0.5 / 256 + 1e-6
+
+
+def test_sample_folder_of_frames(run, frames, tmp_path):
+    from qguide.data import write_rgb
+
+    src = tmp_path / "frames"
+    for f in frames["train"]:
+        write_rgb(src / f"{f.name}.png", f.rgb)
+    out = tmp_path / "p"
+    assert qguide_main(["sample", "--model", str(run), "--rgb", str(src), "--budget", "0.01", "--out", str(out),
+                        "--kind", "grid", "--format", "json", "--quiet"]) == 0
+    assert sorted(p.name for p in out.glob("*.json")) == sorted(f"{f.name}.json" for f in frames["train"])
+    from qguide.patterns.export import read_pattern
+
+    assert int(read_pattern(out / f"{frames['train'][0].name}.json", (48, 64)).sum()) == 31
+
+
+def test_simulate_cli(run, tmp_path):
+    r = _cli("simulate", "--model", run, "--data", run / "data", "--split", "test", "--out", tmp_path / "rows.csv",
+             "--quiet")
+    assert r.returncode == 0, r.stderr
+    assert "RMSE" in r.stdout and "frames/s" in r.stdout
+    rows = list(csv.DictReader(open(tmp_path / "rows.csv")))
+    assert len(rows) == 1 and int(rows[0]["samples"]) == 61
+
+
+def test_cli_bad_inputs(run, fixture_models, tmp_path):
+    env = {"QGUIDE_MODEL_PATH": str(fixture_models)}
+    png = tmp_path / "f.png"
+    _example_jpeg(png, 64, 48)
+    bad = tmp_path / "bad.png"
+    bad.write_text("not an image")
+    _one_line_error(_cli("sample", "--model", "tinyfixtur", "--rgb", png, "--budget", "0.01", "--out", tmp_path / "o",
+                         env_extra=env), "did you mean 'tinyfixture'")
+    _one_line_error(_cli("sample", "--model", run, "--rgb", bad, "--budget", "0.01", "--out", tmp_path / "o"),
+                    "unreadable or truncated image")
+    _one_line_error(_cli("sample", "--model", run, "--rgb", tmp_path / "missing.png", "--budget", "0.01", "--out",
+                         tmp_path / "o"), "not found")
+    _one_line_error(_cli("sample", "--model", run, "--rgb", png, "--budget", "100000", "--out", tmp_path / "o"),
+                    "larger than the frame")
+    _one_line_error(_cli("sample", "--model", run, "--rgb", png, "--budget", "10", "--kind", "oracle", "--out",
+                         tmp_path / "o"), "true Q")
+    _one_line_error(_cli("sample", "--model", tmp_path, "--rgb", png, "--budget", "10", "--out", tmp_path / "o"),
+                    "neither a run folder")
+    nodepth = tmp_path / "s.csv"
+    nodepth.write_text("row,col\n1,2\n")
+    _one_line_error(_cli("complete", "--model", run, "--rgb", png, "--sparse", nodepth, "--out", tmp_path / "d.png"),
+                    "no measured-depth column")
+    outside = tmp_path / "o.csv"
+    outside.write_text("row,col,depth_m\n100,2,3.0\n")
+    _one_line_error(_cli("complete", "--model", run, "--rgb", png, "--sparse", outside, "--out", tmp_path / "d.png"),
+                    "outside the 48x64 frame")
+    _one_line_error(_cli("complete", "--model", run, "--rgb", png, "--sparse", nodepth, "--out", tmp_path / "d.tif"),
+                    "must end in .png")
+    assert not (tmp_path / "o").exists() and not (tmp_path / "d.png").exists()
+
+
+def test_video_needs_a_plugin(tmp_path, monkeypatch):
+    import importlib.util
+
+    from qguide.cli_sample import iter_frames
+
+    video = tmp_path / "clip.mp4"
+    video.write_bytes(b"\x00" * 64)
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None)
+    with pytest.raises(ConfigError, match=r"pip install 'imageio\[ffmpeg\]'"):
+        list(iter_frames(video))
+
+
+def test_video_frames_are_named_and_sampled(tmp_path, monkeypatch, sampler, frames):
+    """With a plugin present, every decoded frame becomes one pattern (the decoder is stubbed here)."""
+    import importlib.util
+
+    import imageio.v3 as iio
+
+    from qguide.cli_sample import iter_frames
+
+    video = tmp_path / "clip.mp4"
+    video.write_bytes(b"\x00" * 64)
+    clip = [frames["train"][i].rgb for i in range(3)]
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: object())
+    monkeypatch.setattr(iio, "imiter", lambda path, **kw: iter(clip))
+    got = list(iter_frames(video))
+    assert [n for n, _ in got] == ["clip_000000", "clip_000001", "clip_000002"]
+    assert all(np.array_equal(a, b) for (_, a), b in zip(got, clip))
+
+
+def test_export_cli_on_a_run(run, tmp_path):
+    pytest.importorskip("onnxruntime")
+    r = _cli("export", "--model", run, "--out", tmp_path / "onnx")
+    assert r.returncode == 0, r.stderr
+    names = sorted(p.name for p in (tmp_path / "onnx").iterdir())
+    assert names == ["onnx.json", "recon_grid.onnx", "recon_importance.onnx", "recon_random.onnx",
+                     "recon_superpixel.onnx", "rgb2q.onnx"]
+    s = Sampler.from_run(run, backend="onnxruntime", onnx_dir=tmp_path / "onnx")
+    t = Sampler.from_run(run)
+    rgb = np.repeat(np.repeat(load_reference_split(run / "data", "test")[0].rgb, 2, 0), 2, 1)
+    assert np.allclose(s.qhat(rgb), t.qhat(rgb), atol=1e-4 * max(1.0, float(t.qhat(rgb).max())))
