@@ -78,8 +78,9 @@ def test_export_writes_checked_files(exported):
         onnx.checker.check_model(onnx.load(str(out / entry["file"])))
         assert entry["max_abs_diff"] <= TOLERANCE * max(1.0, entry["reference_max"]), key
         assert entry["checkpoint_sha256"]
-    # inputs are the forward's own arguments, by name
-    assert doc["files"]["recon_random"]["inputs"] == ["rgb", "sparse"]
+    # inputs are the forward's own arguments, by name (a cpu/tiny network also takes the
+    # host-computed linear interpolation of the samples, its prior)
+    assert doc["files"]["recon_random"]["inputs"] == ["rgb", "sparse", "prior"]
     assert doc["files"]["recon_random"]["outputs"][0] == "depth"
     assert doc["files"]["rgb2q"]["output_kind"] == "tensor"
 

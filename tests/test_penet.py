@@ -40,11 +40,11 @@ def _frame(i: int, h: int = 32, w: int = 48) -> Frame:
 def test_registered_as_depth_model():
     assert "penet" in DEPTH_MODELS and set(MODEL_PRESETS["penet"]) == {"tiny", "cpu", "paper"}
     assert not MODEL_PRESETS["penet"]["paper"].get("prior", False) and MODEL_PRESETS["penet"]["paper"]["refine"]
-    assert all(MODEL_PRESETS["penet"][s]["prior"] for s in ("tiny", "cpu"))
+    assert all(MODEL_PRESETS["penet"][s]["prior"] == "linear" for s in ("tiny", "cpu"))
 
 
 @pytest.mark.parametrize("refine", [False, True])
-@pytest.mark.parametrize("prior", [False, True])
+@pytest.mark.parametrize("prior", [False, True, "linear"])
 def test_output_shapes_odd_size(refine, prior):
     torch.manual_seed(0)
     m = create_model("penet", "tiny", refine=refine, prior=prior).eval()
@@ -61,7 +61,7 @@ def test_output_shapes_odd_size(refine, prior):
 
 def test_prior_starts_at_the_geometric_prior():
     torch.manual_seed(0)
-    m = create_model("penet", "tiny", refine=True).eval()  # tiny has prior=True
+    m = create_model("penet", "tiny", refine=True, prior="pyramid").eval()
     rgb, sparse = _inputs(h=32, w=48)
     with torch.no_grad():
         out = m(rgb, sparse)
@@ -73,7 +73,7 @@ def test_prior_starts_at_the_geometric_prior():
     assert torch.allclose(out["depth"], torch.where(sparse > 0, sparse, p), atol=1e-4)
 
 
-@pytest.mark.parametrize("prior", [False, True])
+@pytest.mark.parametrize("prior", [False, True, "linear"])
 def test_refinement_keeps_measurements(prior):
     torch.manual_seed(1)
     m = create_model("penet", "tiny", refine=True, refine_iters=3, prior=prior)

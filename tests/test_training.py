@@ -13,7 +13,9 @@ from safetensors.torch import load_file
 from qguide.data.frame import Frame
 from qguide.errors import ConfigError
 from qguide.nets import model_kwargs
+from qguide.predictors import linear_interpolate
 from qguide.training import RGB2QConfig, ReconDataset, TrainConfig, train_recon, train_rgb2q
+from qguide.training.data import Augment, FrameTransform
 
 torch.set_num_threads(1)
 DT = 100.0
@@ -378,3 +380,171 @@ def test_run_config_of_a_configuration_section():
     assert r == RGB2QConfig(power=0.5, seed=2)
     with pytest.raises(ConfigError, match="expected ReconSettings or RGB2QSettings"):
         run_config(object())
+
+
+# ------------------------------------------------------------------ augmentation
+_AUG = Augment(flip=True, scale=1.4, colour=0.3)
+
+
+def _transforms(shape, n=40):
+    ts = [FrameTransform.draw(_AUG, shape, 0, e, f"f{k}") for e in range(n // 4) for k in range(4)]
+    assert any(t.flip for t in ts) and any(not t.flip for t in ts) and any(t.full != t.shape for t in ts)
+    return ts
+
+
+def test_augmentation_moves_every_sample_with_its_depth():
+    """A sample at pixel p of the original lands on a pixel p' of the transformed frame where the
+    transformed depth is the depth at p; samples cropped away are dropped, none merge."""
+    f = _frame(0)
+    rng = np.random.default_rng(0)
+    depth = f.depth + rng.random(f.shape).astype(np.float32)  # every pixel distinct
+    for t in _transforms(f.shape):
+        mask = rng.random(f.shape) < 0.2
+        moved = t.map_mask(mask)
+        td = t.nearest(depth)
+        assert td.shape == f.shape and moved.sum() <= mask.sum()
+        src = set(depth[mask].tolist())
+        assert set(td[moved].tolist()) <= src  # every moved sample shows the depth of one original sample
+        assert len(set(td[moved].tolist())) == int(moved.sum())  # and no two the same one
+        ys, xs = np.nonzero(mask)
+        for y, x in zip(ys[:30], xs[:30]):  # each original sample: where it went, if it stayed in view
+            hit = np.argwhere(moved & (td == depth[y, x]))
+            assert len(hit) <= 1
+            if len(hit):
+                r, c = hit[0]
+                assert t.rows[r] == y and t.cols[c] == x
+        if t.full == t.shape:  # no zoom: nothing is cropped away
+            assert moved.sum() == mask.sum()
+
+
+def test_augmentation_transforms_rgb_with_the_depth():
+    f = _frame(1)
+    for t in _transforms(f.shape, 12):
+        if t.full == t.shape:
+            img = FrameTransform(t.shape, t.full, t.offset, t.flip, (1.0, 1.0, 1.0)).image(f.rgb)
+            assert np.array_equal(img, f.rgb[:, ::-1] if t.flip else f.rgb)
+        img = t.image(f.rgb)
+        assert img.shape == f.rgb.shape and img.dtype == np.uint8
+    t = FrameTransform(f.shape, (48, 72), (5, 9), True, (1.0, 1.0, 1.0))  # zoom 1.5, crop, flip
+    ramp = np.repeat(np.repeat(np.arange(48, dtype=np.float32)[None, :, None] * 5, 32, 0), 3, 2).astype(np.uint8)
+    img = t.image(ramp).astype(float)
+    nearest = t.nearest(ramp).astype(float)
+    assert np.abs(img - nearest).max() <= 5 * 0.5 + 1  # bilinear and nearest agree within half a pixel
+
+
+def test_augmented_items_keep_patterns_aligned():
+    frames = [_frame(i) for i in range(3)]
+    aug_fixed = {}
+    rng = np.random.default_rng(3)
+    for f in frames:
+        aug_fixed[f.name] = rng.random(f.shape) < 0.1
+    ds = ReconDataset(frames, "superpixel", 0, DT, 0, lambda n: aug_fixed[n], train=True, flip=_AUG, prior=True)
+    for epoch in range(6):
+        ds.epoch = epoch
+        for i, f in enumerate(frames):
+            t = ds.transform(f)
+            rgb, sparse, target, prior = (x.numpy() for x in ds[i])
+            depth = np.nan_to_num(f.depth)
+            assert np.array_equal(target, t.nearest(depth)) and np.array_equal(rgb, t.image(f.rgb))
+            moved = t.map_mask(aug_fixed[f.name])
+            assert np.array_equal(sparse > 0, moved & (target > 0) & (target <= DT))
+            assert np.array_equal(sparse[sparse > 0], target[sparse > 0])
+            assert np.array_equal(prior, linear_interpolate(sparse))
+    # random patterns are drawn on the transformed frame: exactly B samples, as at test
+    rd = ReconDataset(frames, "random", 200, DT, 0, None, train=True, flip=_AUG)
+    for epoch in range(4):
+        rd.epoch = epoch
+        for i, f in enumerate(frames):
+            _, sparse, target = (x.numpy() for x in rd[i])
+            sel = rd.mask(f) & (target > 0) & (target <= DT)
+            assert rd.mask(f).sum() == 200 and np.array_equal(sparse > 0, sel)
+
+
+def test_grid_patterns_stay_on_their_test_lattice():
+    from qguide.patterns import grid_pattern
+
+    frames = [_frame(i) for i in range(4)]
+    grid = grid_pattern((32, 48), 60)
+    ds = ReconDataset(frames, "grid", 60, DT, 0, lambda name: grid, train=True, flip=_AUG)
+    seen_flip = seen_zoom = False
+    for epoch in range(8):
+        ds.epoch = epoch
+        for i, f in enumerate(frames):
+            t = ds.transform(f)
+            seen_flip |= t.flip
+            seen_zoom |= t.full != t.shape
+            _, sparse, target = (x.numpy() for x in ds[i])
+            assert np.array_equal(sparse > 0, grid & (target > 0) & (target <= DT))
+    assert seen_flip and seen_zoom
+
+
+def test_augmentation_is_seeded_per_epoch_and_frame():
+    frames = [_frame(i) for i in range(2)]
+    a = ReconDataset(frames, "random", 100, DT, 5, None, train=True, flip=_AUG, prior=True)
+    b = ReconDataset(frames, "random", 100, DT, 5, None, train=True, flip=_AUG, prior=True)
+    a.epoch = b.epoch = 3
+    assert all(torch.equal(x, y) for x, y in zip(a[1], b[1]))
+    first = a[1]
+    a.epoch = 4
+    assert not torch.equal(first[0], a[1][0])
+    val = ReconDataset(frames, "random", 100, DT, 5, None, train=False, flip=_AUG)
+    assert val.transform(frames[0]) is None
+    assert np.array_equal(val[0][0].numpy(), frames[0].rgb)
+
+
+def test_warmup_cosine_schedule():
+    from qguide.training.loop import WarmupCosine
+
+    opt = torch.optim.Adam([torch.nn.Parameter(torch.zeros(1))], lr=1.0)
+    s = WarmupCosine(opt, 0.01, epochs=10, steps_per_epoch=4, warmup_epochs=1, min_lr=1e-5)
+    rates = [s.rate(k) for k in range(40)]
+    assert rates[:4] == pytest.approx([0.0025, 0.005, 0.0075, 0.01])
+    assert all(x >= y for x, y in zip(rates[4:], rates[5:])) and rates[-1] < 5e-5
+    assert s.rate(40) == pytest.approx(1e-5)  # the end of the last epoch
+    s.set_position(2, 1)
+    assert opt.param_groups[0]["lr"] == rates[9] and s.state_dict() == {}
+
+
+@pytest.mark.parametrize("schedule", ["cosine", "plateau"])
+def test_interrupted_run_resumes_bit_identical(tmp_path, monkeypatch, schedule):
+    """A run killed after its first epoch and rerun with the same settings ends with the weights of
+    an uninterrupted run (augmentation, patterns and the per-step schedule are all seeded)."""
+    import qguide.training.loop as loop
+
+    frames = [_frame(i) for i in range(3)]
+    val = [_frame(7)]
+    kw = model_kwargs("fusionnet", "tiny")
+    cfg = _cfg(epochs=3, lr_schedule=schedule, scale_aug=1.3, colour_aug=0.2)
+    train_recon("fusionnet", kw, frames, val, "random", 120, "rmse", DT, cfg, tmp_path / "a")
+    real, calls = loop.validate, []
+
+    def dies_in_epoch_two(task, c):
+        # the first epoch has written its log (the validation of the starting weights, when the
+        # task has one, comes before it): the next validation is epoch two's
+        calls.append(1)
+        if (tmp_path / "b" / "log.csv").is_file():
+            raise KeyboardInterrupt
+        return real(task, c)
+
+    monkeypatch.setattr(loop, "validate", dies_in_epoch_two)
+    with pytest.raises(KeyboardInterrupt):
+        train_recon("fusionnet", kw, frames, val, "random", 120, "rmse", DT, cfg, tmp_path / "b")
+    monkeypatch.setattr(loop, "validate", real)
+    assert len((tmp_path / "b" / "log.csv").read_text().splitlines()) == 2
+    train_recon("fusionnet", kw, frames, val, "random", 120, "rmse", DT, cfg, tmp_path / "b")
+    for name in ("last.safetensors", "best.safetensors"):
+        wa, wb = _weights(tmp_path / "a" / name), _weights(tmp_path / "b" / name)
+        assert wa.keys() == wb.keys() and all(torch.equal(wa[k], wb[k]) for k in wa), name
+    la = [r.split(",")[:4] for r in (tmp_path / "a" / "log.csv").read_text().splitlines()]
+    lb = [r.split(",")[:4] for r in (tmp_path / "b" / "log.csv").read_text().splitlines()]
+    assert la == lb  # the same losses, metrics and learning rates
+
+
+def test_best_epoch_weights_are_returned(tmp_path):
+    frames = [_frame(i) for i in range(3)]
+    best = train_recon("unet", model_kwargs("unet", "tiny"), frames, [_frame(8)], "random", 120, "rmse", DT,
+                       _cfg(epochs=4, lr=0.05), tmp_path)
+    done = json.loads((tmp_path / "done.json").read_text())
+    meta = json.loads((tmp_path / "best.safetensors.json").read_text())
+    assert best.name == "best.safetensors" and meta["extra"]["epoch"] == done["best_epoch"]
+    assert meta["extra"]["val_rmse"] == done["best_val_rmse"]

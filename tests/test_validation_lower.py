@@ -316,7 +316,7 @@ def _tamper(path: Path, **changes) -> None:
     ({"kw_width": True}, "width must be an integer"),
     ({"kw_width": "8"}, "width must be an integer"),
     ({"kw_levels": 10**6}, "levels must be in [0, 8]"),
-    ({"kw_prior": "yes"}, "prior must be true or false"),
+    ({"kw_prior": "yes"}, "prior must be one of none, pyramid, linear"),
     ({"kw_depth_scale": -1}, "depth_scale must be in (0, 1e+06]"),
     ({"kw_colour": 3}, "unknown argument(s) colour"),
     ({"model_kwargs": [4, 2]}, "model_kwargs must be a JSON object, got a list"),

@@ -7,10 +7,13 @@ stores ``model.init_kwargs`` and rebuilds the network from the file alone
 (:mod:`qguide.checkpoint`).
 
 Depth-completion networks (``fusionnet``, ``penet``, ``unet``) share one interface (see
-:mod:`qguide.nets.common`): ``forward(rgb (N,3,H,W) float 0..255, sparse (N,1,H,W) metres)``
-returns a dict of (N,1,H,W) metre maps with key ``"depth"``; they normalise their own inputs
-(``rgb/255 - 0.5``, ``sparse/depth_scale`` + a validity channel) and need H, W multiples of
-``model.pad_multiple`` (use :func:`forward_padded` for any size).
+:mod:`qguide.nets.common`): ``forward(rgb (N,3,H,W) float 0..255, sparse (N,1,H,W) metres,
+prior=None)`` returns a dict of (N,1,H,W) metre maps with key ``"depth"``; they normalise their
+own inputs (``rgb/255 - 0.5``, ``sparse/depth_scale`` + a validity channel) and need H, W
+multiples of ``model.pad_multiple`` (use :func:`forward_padded` for any size). The ``tiny`` and
+``cpu`` sizes start from the linear interpolation of the samples (``prior="linear"``: ``prior``
+is that interpolation, computed on the host; an untrained network returns it exactly); the
+``paper`` sizes are the original networks (``prior="none"``).
 
 Every constructor keyword has a declared type and range in :data:`MODEL_PARAMS`, checked by
 :func:`check_model_kwargs` before anything is built, and the parameter count of the network is
@@ -31,7 +34,16 @@ import torch
 from torch import nn
 
 from qguide.errors import ConfigError, ConfigTypeError
-from qguide.nets.common import count_parameters, forward_padded, pad_to_multiple
+from qguide.nets.common import (
+    PRIORS,
+    bounded_relative,
+    count_parameters,
+    forward_padded,
+    linear_prior,
+    linear_prior_tensor,
+    pad_to_multiple,
+    uses_linear_prior,
+)
 from qguide.nets.fusionnet import FusionNet
 from qguide.nets.penet import PENet
 from qguide.nets.pix2pixhd import MultiscaleDiscriminator, Pix2PixHDGenerator, VGG19Features
@@ -52,18 +64,18 @@ DEPTH_MODELS = ("fusionnet", "penet", "unet")
 #: name -> size -> constructor kwargs
 MODEL_PRESETS: dict[str, dict[str, dict]] = {
     "fusionnet": {
-        "tiny": {"width": 4, "n_enc_blocks": 1, "n_dilated_groups": 1, "n_dec_blocks": 1, "prior": True},
-        "cpu": {"width": 8, "n_enc_blocks": 2, "n_dilated_groups": 1, "n_dec_blocks": 1, "prior": True},
+        "tiny": {"width": 4, "n_enc_blocks": 1, "n_dilated_groups": 1, "n_dec_blocks": 1, "prior": "linear"},
+        "cpu": {"width": 8, "n_enc_blocks": 2, "n_dilated_groups": 1, "n_dec_blocks": 1, "prior": "linear"},
         "paper": {"width": 16, "n_enc_blocks": 5, "n_dilated_groups": 2, "n_dec_blocks": 2, "dropout": 0.3},
     },
     "penet": {
-        "tiny": {"width": 4, "n_blocks": 1, "levels": 3, "refine": True, "refine_iters": 2, "prior": True},
-        "cpu": {"width": 8, "n_blocks": 1, "levels": 4, "refine": True, "refine_iters": 4, "prior": True},
+        "tiny": {"width": 4, "n_blocks": 1, "levels": 3, "refine": True, "refine_iters": 2, "prior": "linear"},
+        "cpu": {"width": 8, "n_blocks": 1, "levels": 4, "refine": True, "refine_iters": 4, "prior": "linear"},
         "paper": {"width": 32, "n_blocks": 2, "levels": 5, "refine": True, "refine_iters": 12},
     },
     "unet": {
-        "tiny": {"width": 4, "levels": 2, "prior": True},
-        "cpu": {"width": 12, "levels": 3, "prior": True},
+        "tiny": {"width": 4, "levels": 2, "prior": "linear"},
+        "cpu": {"width": 24, "levels": 3, "prior": "linear"},
         "paper": {"width": 32, "levels": 4},
     },
     "pix2pixhd": {
@@ -85,8 +97,9 @@ class Param:
     """Type and range of one constructor keyword.
 
     ``kind`` is ``"int"``, ``"real"``, ``"bool"``, ``"ints"`` (a list of ints of length
-    ``min_len .. max_len``, each in ``[lo, hi]``) or ``"choice"`` (one of ``choices``). Ranges
-    are inclusive except ``hi`` of a real when ``hi_open``.
+    ``min_len .. max_len``, each in ``[lo, hi]``) or ``"choice"`` (one of ``choices``, or a
+    value of ``aliases``: ``(old, new)`` pairs, e.g. a boolean that older checkpoints stored,
+    normalised to ``new``). Ranges are inclusive except ``hi`` of a real when ``hi_open``.
     """
 
     kind: str
@@ -97,6 +110,7 @@ class Param:
     choices: tuple = ()
     min_len: int = 1
     max_len: int = 8
+    aliases: tuple = ()
 
 
 _WIDTH = Param("int", 1, 4096)
@@ -105,16 +119,20 @@ _LEVELS = Param("int", 1, 8)
 _SCALE = Param("real", 0, 1e6, lo_open=True)
 _BOOL = Param("bool")
 _CHANNELS = Param("int", 1, 64)
+#: the dense prior of a depth network (``True`` / ``False`` in checkpoints older than ``"linear"``)
+_PRIOR = Param("choice", choices=PRIORS, aliases=((True, "pyramid"), (False, "none")))
+_BOUND = Param("real", 0, 20, lo_open=True)
 
 #: name -> keyword -> :class:`Param`: every keyword a model accepts, with its type and range
 MODEL_PARAMS: dict[str, dict[str, Param]] = {
     "fusionnet": {"width": _WIDTH, "n_enc_blocks": _BLOCKS, "n_dilated_groups": _BLOCKS,
                   "n_dec_blocks": _BLOCKS, "dropout": Param("real", 0, 1, hi_open=True),
-                  "depth_scale": _SCALE, "prior": _BOOL},
+                  "depth_scale": _SCALE, "prior": _PRIOR, "correction_bound": _BOUND},
     "penet": {"width": _WIDTH, "n_blocks": Param("int", 1, 64), "levels": _LEVELS, "refine": _BOOL,
               "refine_iters": _BLOCKS, "refine_dilations": Param("ints", 1, 64, min_len=1, max_len=8),
-              "depth_scale": _SCALE, "prior": _BOOL},
-    "unet": {"width": _WIDTH, "levels": Param("int", 0, 8), "depth_scale": _SCALE, "prior": _BOOL},
+              "depth_scale": _SCALE, "prior": _PRIOR, "correction_bound": _BOUND},
+    "unet": {"width": _WIDTH, "levels": Param("int", 0, 8), "depth_scale": _SCALE, "prior": _PRIOR,
+             "correction_bound": _BOUND},
     "pix2pixhd": {"input_nc": _CHANNELS, "output_nc": _CHANNELS, "ngf": _WIDTH, "n_downsampling": Param("int", 0, 8),
                   "n_blocks": _BLOCKS, "n_local_enhancers": Param("choice", choices=(0, 1)),
                   "n_blocks_local": _BLOCKS},
@@ -138,6 +156,9 @@ def _check_param(where: str, key: str, spec: Param, v: Any) -> Any:
             raise ConfigTypeError(f"{where}: {key} must be true or false, got {v!r}")
         return v
     if spec.kind == "choice":
+        for old, new in spec.aliases:
+            if type(v) is type(old) and v == old:
+                return new
         if isinstance(v, bool) or v not in spec.choices:
             raise ConfigError(f"{where}: {key} must be one of {', '.join(map(str, spec.choices))}, got {v!r}")
         return v
@@ -274,6 +295,7 @@ __all__ = [
     "MAX_PARAMETERS",
     "MODEL_PARAMS",
     "MODEL_PRESETS",
+    "PRIORS",
     "Param",
     "MultiscaleDiscriminator",
     "PENet",
@@ -281,11 +303,15 @@ __all__ = [
     "SIZES",
     "UNet",
     "VGG19Features",
+    "bounded_relative",
     "check_model_kwargs",
     "count_parameters",
     "count_parameters_of",
     "create_model",
     "forward_padded",
+    "linear_prior",
+    "linear_prior_tensor",
     "model_kwargs",
     "pad_to_multiple",
+    "uses_linear_prior",
 ]

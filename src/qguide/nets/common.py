@@ -10,10 +10,26 @@ Conventions shared by every depth-completion network in :mod:`qguide.nets`:
   binary validity channel ``sparse > 0``. Depth outputs are multiplied back by
   ``depth_scale`` so they come out in metres.
 * ``forward`` returns a dict of (N, 1, H, W) tensors; ``"depth"`` is the prediction.
+
+Dense priors (the ``prior`` keyword of every depth network, :data:`PRIORS`):
+
+* ``"none"`` - the original networks: depth from RGB and the samples alone.
+* ``"pyramid"`` - a pyramid hole filling computed inside the network (:func:`dense_priors`),
+  corrected by ``exp`` of a learned output (the former ``prior=True``).
+* ``"linear"`` - the triangulated linear interpolation of the samples
+  (:func:`qguide.predictors.interpolation.linear_interpolate`), computed on the host per
+  (frame, pattern) and passed as ``forward(rgb, sparse, prior)`` ((N, 1, H, W) metres, 0 for a
+  frame without samples). Every depth output is ``prior * exp(c * tanh(out))``
+  (:func:`bounded_relative`) with a zero-initialised last layer: an untrained network returns
+  the interpolation exactly, and a trained one can move it by at most a factor ``e**c``. A frame
+  without any sample takes a learned constant depth instead.
 """
 
 from __future__ import annotations
 
+import math
+
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -43,15 +59,24 @@ def pad_to_multiple(x: torch.Tensor, multiple: int, mode: str = "replicate") -> 
     return F.pad(x, (0, pw, 0, ph), mode=mode)
 
 
-def forward_padded(model: nn.Module, rgb: torch.Tensor, sparse: torch.Tensor) -> dict[str, torch.Tensor]:
+def forward_padded(model: nn.Module, rgb: torch.Tensor, sparse: torch.Tensor,
+                   prior: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
     """Run a depth-completion network on any H x W.
 
     ``rgb`` (N,3,H,W) float 0..255 is replicate-padded and ``sparse`` (N,1,H,W) metres is
-    zero-padded to the model's ``pad_multiple``; every output is cropped back to H x W.
+    zero-padded to the model's ``pad_multiple``; every output is cropped back to H x W. A
+    network with ``prior = "linear"`` gets ``prior`` (N,1,H,W) metres replicate-padded; when it
+    is not given, the interpolation of ``sparse`` is computed here, on the host, before padding
+    (:func:`linear_prior_tensor`).
     """
     h, w = rgb.shape[-2:]
     m = int(getattr(model, "pad_multiple", 1))
-    out = model(pad_to_multiple(rgb, m, "replicate"), pad_to_multiple(sparse, m, "zero"))
+    args = [pad_to_multiple(rgb, m, "replicate"), pad_to_multiple(sparse, m, "zero")]
+    if uses_linear_prior(model):
+        if prior is None:
+            prior = linear_prior_tensor(sparse)
+        args.append(pad_to_multiple(prior.to(sparse.dtype), m, "replicate"))
+    out = model(*args)
     return {k: v[..., :h, :w] for k, v in out.items()}
 
 
@@ -115,3 +140,98 @@ def dense_priors(s: torch.Tensor, valid: torch.Tensor, empty: float = 0.1) -> tu
     logs = torch.where(valid > 0, torch.log(s.clamp_min(1e-6)), torch.zeros_like(s))
     geo = torch.where(has, torch.exp(densify(logs, valid)), torch.full_like(s, empty))
     return arith, geo
+
+
+# ---------------------------------------------------------------- the linear-interpolation prior
+#: the dense first guesses a depth network can start from (its ``prior`` keyword)
+PRIORS = ("none", "pyramid", "linear")
+
+
+def prior_mode(prior) -> str:
+    """The prior of a network's ``prior`` keyword: one of :data:`PRIORS`; ``True`` / ``False``
+    (checkpoints written before the linear prior existed) mean ``"pyramid"`` / ``"none"``."""
+    if prior is True:
+        return "pyramid"
+    if prior is False or prior is None:
+        return "none"
+    if prior not in PRIORS:
+        raise ValueError(f"prior must be one of {', '.join(PRIORS)}, got {prior!r}")
+    return str(prior)
+
+
+def uses_linear_prior(model: nn.Module) -> bool:
+    """Whether ``model`` (or the module a DDP wrapper holds) takes the host-computed linear prior."""
+    inner = getattr(model, "module", model)
+    return getattr(inner, "prior", None) == "linear"
+
+
+def linear_prior(sparse: np.ndarray) -> np.ndarray:
+    """The prior of one (frame, pattern): linear interpolation of the samples (H, W) float32.
+
+    :func:`qguide.predictors.interpolation.linear_interpolate` (triangulated, nearest sample
+    outside the convex hull); zeros when the frame has no sample (the network then uses its
+    learned constant).
+    """
+    from qguide.predictors.interpolation import linear_interpolate
+
+    s = np.asarray(sparse, dtype=np.float32)
+    if not (s > 0).any():
+        return np.zeros(s.shape, dtype=np.float32)
+    return linear_interpolate(np.where(s > 0, s, 0).astype(np.float32))
+
+
+def linear_prior_tensor(sparse: torch.Tensor) -> torch.Tensor:
+    """:func:`linear_prior` of every frame of (N, 1, H, W) or (N, H, W) ``sparse``, computed on the
+    host and returned float32 in the same shape on ``sparse``'s device."""
+    s = sparse.detach().to("cpu", torch.float32).numpy()
+    flat = s.reshape((-1,) + s.shape[-2:])
+    out = np.stack([linear_prior(f) for f in flat]) if flat.shape[0] else np.zeros(flat.shape, np.float32)
+    return torch.from_numpy(out.reshape(s.shape)).to(sparse.device)
+
+
+def bounded_relative(prior: torch.Tensor, out: torch.Tensor, bound: float) -> torch.Tensor:
+    """``prior * exp(bound * tanh(out))``: a relative correction of ``prior`` by a factor in
+    ``[e**-bound, e**bound]``, symmetric in log-depth (equally easy near and far). ``out = 0``
+    gives ``prior`` exactly (``tanh(0) = 0``, ``exp(0) = 1``), so a zero-initialised last layer
+    starts the network at its prior, and the bound keeps a badly trained network from straying
+    far from it."""
+    return prior * torch.exp(float(bound) * torch.tanh(out.to(prior.dtype)))
+
+
+class LinearPrior(nn.Module):
+    """Inputs and output form of a network built on the linear-interpolation prior.
+
+    Holds the learned log-depth used where a frame has no sample (initialised at
+    ``0.1 * depth_scale``, 10 m by default) and the correction bound. :meth:`inputs` makes the
+    scale-free input channels: with ``m`` the mean of the prior over the frame,
+    ``sparse / m`` (0 without a sample) and ``log(prior / m)``. Scale-free inputs suit a relative
+    correction: the same shape of error is corrected the same way at 1 m and at 50 m.
+    """
+
+    def __init__(self, depth_scale: float, bound: float):
+        super().__init__()
+        self.bound = float(bound)
+        if not (self.bound > 0 and math.isfinite(self.bound)):
+            raise ValueError(f"correction_bound must be a positive number, got {bound!r}")
+        self.empty_log_depth = nn.Parameter(torch.tensor(math.log(0.1 * float(depth_scale)), dtype=torch.float32))
+
+    def resolve(self, sparse: torch.Tensor, prior: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(prior, m)``: the prior in metres with the learned constant in frames without samples
+        (computed on the host when ``prior`` is None), and the per-frame scale ``m`` (N,1,1,1)."""
+        if prior is None:
+            prior = linear_prior_tensor(sparse)
+        prior = prior.to(sparse.dtype)
+        has = (sparse > 0).flatten(1).any(1).view(-1, 1, 1, 1)
+        const = torch.exp(self.empty_log_depth).to(prior.dtype).expand_as(prior)
+        prior = torch.where(has, prior, const)
+        m = prior.mean(dim=(2, 3), keepdim=True).clamp_min(1e-6)
+        return prior, m
+
+    @staticmethod
+    def log_ratio(depth: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
+        """``log(depth / m)``, the scale-free form of a depth map fed to a network."""
+        return torch.log(depth.clamp_min(1e-6) / m)
+
+    def relative(self, prior: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
+        """:func:`bounded_relative` with this network's bound."""
+        return bounded_relative(prior, out, self.bound)

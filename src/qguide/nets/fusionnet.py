@@ -16,6 +16,12 @@ metres, H and W multiples of 8. The network normalises them itself (``rgb/255 - 
 ``depth`` (fused), ``local``, ``global`` and ``guidance`` (guidance is supervised like a depth,
 as in the reference).
 
+With ``prior="linear"`` (the CPU sizes) both branches also see the linear interpolation of the
+samples (computed on the host, passed as ``forward(rgb, sparse, prior)``) as ``log(prior / m)``
+(``m``: the frame's mean prior; depths are fed as ``sparse / m``), and every depth output is
+``prior * exp(c * tanh(out))`` with zero-initialised output layers and equal confidences: an
+untrained FusionNet returns the interpolation exactly (see :mod:`qguide.nets.common`).
+
 Width: ``width`` is the ERFNet base width (16 in the paper: 16/64/128 channels at 1/2, 1/4,
 1/8); the hourglasses use ``2 * width`` channels. ``n_enc_blocks`` non-bt-1d blocks at 1/4
 (paper 5), ``n_dilated_groups`` groups of 4 dilated blocks at 1/8 (paper 2), ``n_dec_blocks``
@@ -28,7 +34,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from qguide.nets.common import convbn, dense_priors, normalise_inputs
+from qguide.nets.common import LinearPrior, convbn, dense_priors, normalise_inputs, prior_mode
 
 
 class DownsamplerBlock(nn.Module):
@@ -168,41 +174,49 @@ class FusionNet(nn.Module):
         Dropout of the dilated blocks (ERFNet uses 0.3; 0 disables it).
     depth_scale : float
         Metres that map to 1.0 inside the network (default 100).
-    prior : bool
-        Feed two dense first guesses (:func:`qguide.nets.common.dense_priors`) to both branches
-        and predict every depth output as the geometric prior times ``exp`` of a learned correction,
-        starting from zero corrections. Not in the original FusionNet; it lets the small CPU-size networks
-        learn in a few epochs. ``False`` is the original.
+    prior : {"none", "pyramid", "linear"}
+        Not in the original FusionNet (``"none"``); both priors let the small CPU-size networks
+        learn in a few epochs. ``"pyramid"`` (the former ``True``): two dense first guesses
+        (:func:`qguide.nets.common.dense_priors`) fed to both branches, every depth output the
+        geometric prior times ``exp`` of a learned correction. ``"linear"``: the host-computed
+        linear interpolation of the samples, every depth output a bounded relative correction of
+        it (:func:`qguide.nets.common.bounded_relative`).
+    correction_bound : float
+        ``c`` of the linear prior's correction ``prior * exp(c * tanh(out))``.
     """
 
     pad_multiple = 8
 
     def __init__(self, width: int = 16, n_enc_blocks: int = 5, n_dilated_groups: int = 2, n_dec_blocks: int = 2,
-                 dropout: float = 0.0, depth_scale: float = 100.0, prior: bool = False):
+                 dropout: float = 0.0, depth_scale: float = 100.0, prior: str | bool = "none",
+                 correction_bound: float = 1.0):
         super().__init__()
         self.depth_scale = float(depth_scale)
-        self.prior = bool(prior)
-        extra = 2 if self.prior else 0
+        self.prior = prior_mode(prior)
+        self.linear = LinearPrior(self.depth_scale, correction_bound) if self.prior == "linear" else None
+        extra = {"none": 0, "pyramid": 2, "linear": 1}[self.prior]
         self.global_net = ERFNet(5 + extra, 3, width, n_enc_blocks, n_dilated_groups, n_dec_blocks, dropout)
         ch = 2 * width
         self.local_in = nn.Sequential(convbn(2 + extra, ch, 3, 1, 1), nn.ReLU(inplace=True))
         self.hourglass1 = Hourglass1(ch)
         self.hourglass2 = Hourglass2(ch)
         self.fuse = nn.Sequential(convbn(ch, ch, 3, 1, 1), nn.ReLU(inplace=True), nn.Conv2d(ch, 2, 3, 1, 1, bias=True))
-        if self.prior:  # start exactly at the prior: zero corrections, equal confidences
+        if self.prior != "none":  # start exactly at the prior: zero corrections, equal confidences
             for layer in (self.global_net.output_conv, self.fuse[-1]):
                 nn.init.zeros_(layer.weight)
                 nn.init.zeros_(layer.bias)
 
-    def forward(self, rgb: torch.Tensor, sparse: torch.Tensor) -> dict[str, torch.Tensor]:
+    def forward(self, rgb: torch.Tensor, sparse: torch.Tensor, prior: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+        if self.prior == "linear":
+            return self._forward_linear(rgb, sparse, prior)
         rgb_n, s, valid = normalise_inputs(rgb, sparse, self.depth_scale)
-        if self.prior:
+        if self.prior == "pyramid":
             pa, p = dense_priors(s, valid)
             g, em1, em2 = self.global_net(torch.cat([rgb_n, s, valid, pa, p], 1))
         else:
             g, em1, em2 = self.global_net(torch.cat([rgb_n, s, valid], 1))
         guidance, global_depth, global_conf = g[:, 0:1], g[:, 1:2], g[:, 2:3]
-        if self.prior:
+        if self.prior == "pyramid":
             guidance, global_depth = _relative(p, guidance), _relative(p, global_depth)
             x = self.local_in(torch.cat([s, guidance, pa, p], 1))
         else:
@@ -212,9 +226,29 @@ class FusionNet(nn.Module):
         out2 = self.hourglass2(out1, f1, f2) + x
         local = self.fuse(out2)
         local_depth, local_conf = local[:, 0:1], local[:, 1:2]
-        if self.prior:
+        if self.prior == "pyramid":
             local_depth = _relative(p, local_depth)
         w = torch.softmax(torch.cat([local_conf, global_conf], 1), dim=1)
         fused = w[:, 0:1] * local_depth + w[:, 1:2] * global_depth
         k = self.depth_scale
         return {"depth": fused * k, "local": local_depth * k, "global": global_depth * k, "guidance": guidance * k}
+
+    def _forward_linear(self, rgb: torch.Tensor, sparse: torch.Tensor, prior: torch.Tensor | None) -> dict[str, torch.Tensor]:
+        """FusionNet on the linear prior: outputs in metres, each a bounded relative correction of it."""
+        lin = self.linear
+        rgb_n = rgb / 255.0 - 0.5
+        valid = (sparse > 0).to(sparse.dtype)
+        prior, m = lin.resolve(sparse, prior)
+        s, lp = sparse / m, lin.log_ratio(prior, m)
+        g, em1, em2 = self.global_net(torch.cat([rgb_n, s, valid, lp], 1))
+        guidance, global_depth = lin.relative(prior, g[:, 0:1]), lin.relative(prior, g[:, 1:2])
+        global_conf = g[:, 2:3]
+        x = self.local_in(torch.cat([s, lin.log_ratio(guidance, m), lp], 1))
+        out1, f1, f2 = self.hourglass1(x, em1, em2)
+        out1 = out1 + x
+        out2 = self.hourglass2(out1, f1, f2) + x
+        local = self.fuse(out2)
+        local_depth, local_conf = lin.relative(prior, local[:, 0:1]), local[:, 1:2]
+        w = torch.softmax(torch.cat([local_conf, global_conf], 1), dim=1)
+        fused = w[:, 0:1] * local_depth + w[:, 1:2] * global_depth
+        return {"depth": fused, "local": local_depth, "global": global_depth, "guidance": guidance}

@@ -24,6 +24,13 @@ refinement head. The paper builds Q maps for PENet as well as for FusionNet.
   step the sparse measurements are written back: at sampled pixels the refined depth equals
   the measurement exactly.
 
+With ``prior="linear"`` (the CPU sizes) both branches also see the host-computed linear
+interpolation of the samples (``forward(rgb, sparse, prior)``) as ``log(prior / m)`` (``m``: the
+frame's mean prior; depths are fed as ``sparse / m``, the CD depth as ``log(cd / m)``); both
+branch depths are ``prior * exp(c * tanh(out))`` with zero-initialised output layers, equal
+confidences and an identity refinement: an untrained PENet returns the interpolation exactly
+(it holds the samples already, so writing them back changes nothing).
+
 Left out of the original: the geometric (3D position) encoding of the encoder blocks, which
 needs camera intrinsics that the reference layout does not store; the learned confidence of
 the sparse input in DA-CSPN++ (the measurements are kept as they are); the multi-resolution
@@ -51,7 +58,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from qguide.nets.common import dense_priors, normalise_inputs
+from qguide.nets.common import LinearPrior, dense_priors, normalise_inputs, prior_mode
 
 
 def _convbnrelu(cin: int, cout: int, k: int = 3, stride: int = 1) -> nn.Sequential:
@@ -169,12 +176,16 @@ class PENet(nn.Module):
         Dilations of the 3x3 propagation kernels (default 1 and 2), mixed per pixel.
     depth_scale : float
         Metres that map to 1.0 inside the network (default 100).
-    prior : bool
-        Feed two dense first guesses (:func:`qguide.nets.common.dense_priors`) to both branches
-        and predict both branch depths as the geometric prior plus a learned correction,
-        starting from zero corrections, equal confidences and an identity refinement. Not in
-        the original PENet; it lets the small CPU-size networks learn in a few epochs.
-        ``False`` is the original.
+    prior : {"none", "pyramid", "linear"}
+        Not in the original PENet (``"none"``); both priors let the small CPU-size networks
+        learn in a few epochs, starting from zero corrections, equal confidences and an
+        identity refinement. ``"pyramid"`` (the former ``True``): two dense first guesses
+        (:func:`qguide.nets.common.dense_priors`) fed to both branches, both branch depths the
+        geometric prior plus a learned correction. ``"linear"``: the host-computed linear
+        interpolation, both branch depths a bounded relative correction of it
+        (:func:`qguide.nets.common.bounded_relative`).
+    correction_bound : float
+        ``c`` of the linear prior's correction ``prior * exp(c * tanh(out))``.
     """
 
     #: auxiliary outputs (depths in metres) that training may supervise like ``depth``
@@ -182,19 +193,20 @@ class PENet(nn.Module):
 
     def __init__(self, width: int = 32, n_blocks: int = 2, levels: int = 5, refine: bool = False,
                  refine_iters: int = 6, refine_dilations: Sequence[int] = (1, 2), depth_scale: float = 100.0,
-                 prior: bool = False):
+                 prior: str | bool = "none", correction_bound: float = 1.0):
         super().__init__()
         if int(width) < 1 or int(n_blocks) < 1 or int(levels) < 1:
             raise ValueError(f"width, n_blocks and levels must be >= 1, got {width}, {n_blocks}, {levels}")
         self.depth_scale = float(depth_scale)
-        self.prior = bool(prior)
+        self.prior = prior_mode(prior)
+        self.linear = LinearPrior(self.depth_scale, correction_bound) if self.prior == "linear" else None
         self.refine = bool(refine)
         self.levels = int(levels)
         self.pad_multiple = 2 ** self.levels
         if self.refine:
             self.aux_outputs = ("colour", "depth_branch", "backbone")
         ch = [int(width) * 2 ** i for i in range(self.levels + 1)]
-        extra = 2 if self.prior else 0
+        extra = {"none": 0, "pyramid": 2, "linear": 1}[self.prior]
         # colour-dominant branch
         self.cd_stem = _convbnrelu(5 + extra, ch[0], 5)
         self.cd_enc = nn.ModuleList([_stage(ch[i], ch[i + 1], n_blocks) for i in range(self.levels)])
@@ -205,17 +217,25 @@ class PENet(nn.Module):
         self.dd_enc = nn.ModuleList([_stage(2 * ch[i], ch[i + 1], n_blocks) for i in range(self.levels)])
         self.dd_dec = nn.ModuleList([_deconvbnrelu(ch[i + 1], ch[i]) for i in range(self.levels)])
         self.dd_out = nn.Conv2d(ch[0], 2, 3, 1, 1, bias=True)
-        if self.prior:  # start exactly at the prior: zero corrections, equal confidences
+        if self.prior != "none":  # start exactly at the prior: zero corrections, equal confidences
             for layer in (self.cd_out, self.dd_out):
                 nn.init.zeros_(layer.weight)
                 nn.init.zeros_(layer.bias)
-        self.refiner = (CSPNRefine(2 * ch[0], refine_iters, refine_dilations, zero_init=self.prior)
+        self.refiner = (CSPNRefine(2 * ch[0], refine_iters, refine_dilations, zero_init=self.prior != "none")
                         if self.refine else None)
 
-    def forward(self, rgb: torch.Tensor, sparse: torch.Tensor) -> dict[str, torch.Tensor]:
-        rgb_n, s, valid = normalise_inputs(rgb, sparse, self.depth_scale)
-        priors = list(dense_priors(s, valid)) if self.prior else []
-        p = priors[1] if self.prior else None
+    def forward(self, rgb: torch.Tensor, sparse: torch.Tensor, prior: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+        lin = self.linear
+        if lin is not None:  # scale-free inputs; depths in metres throughout
+            rgb_n = rgb / 255.0 - 0.5
+            valid = (sparse > 0).to(sparse.dtype)
+            p, m = lin.resolve(sparse, prior)
+            s = sparse / m
+            priors = [lin.log_ratio(p, m)]
+        else:
+            rgb_n, s, valid = normalise_inputs(rgb, sparse, self.depth_scale)
+            priors = list(dense_priors(s, valid)) if self.prior == "pyramid" else []
+            p = priors[1] if priors else None
         # colour-dominant branch
         enc = [self.cd_stem(torch.cat([rgb_n, s, valid] + priors, 1))]
         for stage in self.cd_enc:
@@ -227,10 +247,15 @@ class PENet(nn.Module):
             cd_feats[i] = x
         cd = self.cd_out(x)
         cd_depth, cd_conf = cd[:, 0:1], cd[:, 1:2]
-        if self.prior:
-            cd_depth = cd_depth + p
+        if lin is not None:
+            cd_depth = lin.relative(p, cd_depth)
+            cd_in = lin.log_ratio(cd_depth, m)
+        else:
+            if self.prior == "pyramid":
+                cd_depth = cd_depth + p
+            cd_in = cd_depth
         # depth-dominant branch
-        y = self.dd_stem(torch.cat([s, valid, cd_depth] + priors, 1))
+        y = self.dd_stem(torch.cat([s, valid, cd_in] + priors, 1))
         dd_enc = [y]
         for i, stage in enumerate(self.dd_enc):
             y = stage(torch.cat([cd_feats[i], y], 1))
@@ -242,11 +267,13 @@ class PENet(nn.Module):
                 y = y + dd_enc[i]
         dd = self.dd_out(y)
         dd_depth, dd_conf = dd[:, 0:1], dd[:, 1:2]
-        if self.prior:
+        if lin is not None:
+            dd_depth = lin.relative(p, dd_depth)
+        elif self.prior == "pyramid":
             dd_depth = dd_depth + p
         w = torch.softmax(torch.cat([cd_conf, dd_conf], 1), dim=1)
         fused = w[:, 0:1] * cd_depth + w[:, 1:2] * dd_depth
-        k = self.depth_scale
+        k = 1.0 if lin is not None else self.depth_scale
         out = {"colour": cd_depth * k, "depth_branch": dd_depth * k}
         if self.refiner is not None:
             out["backbone"] = fused * k  # propagation is linear: refine in metres, keep samples exact

@@ -4,7 +4,12 @@ Input ``[rgb/255 - 0.5, sparse/depth_scale, validity]`` (5 channels); ``levels``
 ``width * 2**i`` channels (two conv-BN-ReLU per level), transposed-conv upsampling with skip
 connections, a 1x1 output conv; the output is multiplied by ``depth_scale`` (metres). H and W
 must be multiples of ``2**levels`` (:func:`qguide.nets.common.forward_padded` pads any size).
-``forward(rgb (N,3,H,W) 0..255, sparse (N,1,H,W) metres) -> {"depth": (N,1,H,W)}``.
+``forward(rgb (N,3,H,W) 0..255, sparse (N,1,H,W) metres, prior=None) -> {"depth": (N,1,H,W)}``.
+
+With ``prior="linear"`` the input holds ``[rgb/255 - 0.5, sparse / m, validity, log(prior / m)]``
+(``m``: the frame's mean prior) and the output is ``prior * exp(c * tanh(out))``
+(:func:`qguide.nets.common.bounded_relative`, zero-initialised: an untrained U-Net returns the
+linear interpolation of the samples exactly).
 """
 
 from __future__ import annotations
@@ -12,7 +17,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from qguide.nets.common import dense_priors, normalise_inputs
+from qguide.nets.common import LinearPrior, dense_priors, normalise_inputs, prior_mode
 
 
 def _double_conv(cin: int, cout: int) -> nn.Sequential:
@@ -23,29 +28,41 @@ def _double_conv(cin: int, cout: int) -> nn.Sequential:
 
 
 class UNet(nn.Module):
-    """RGB-guided U-Net: ``width`` base channels, ``levels`` downsamplings, ``depth_scale`` metres -> 1."""
+    """RGB-guided U-Net: ``width`` base channels, ``levels`` downsamplings, ``depth_scale`` metres -> 1.
 
-    def __init__(self, width: int = 16, levels: int = 3, depth_scale: float = 100.0, prior: bool = False):
+    ``prior``: ``"none"`` (depth from scratch), ``"pyramid"`` (additive correction of the
+    in-network pyramid fill, the former ``True``) or ``"linear"`` (bounded relative correction
+    of the host-computed linear interpolation, at most a factor ``e**correction_bound``); see
+    :mod:`qguide.nets.common`.
+    """
+
+    def __init__(self, width: int = 16, levels: int = 3, depth_scale: float = 100.0, prior: str | bool = "none",
+                 correction_bound: float = 1.0):
         super().__init__()
         self.depth_scale = float(depth_scale)
-        self.prior = bool(prior)
+        self.prior = prior_mode(prior)
         self.levels = int(levels)
         self.pad_multiple = 2 ** self.levels
         chans = [width * 2**i for i in range(levels + 1)]
-        self.inc = _double_conv(7 if self.prior else 5, chans[0])
+        self.linear = LinearPrior(self.depth_scale, correction_bound) if self.prior == "linear" else None
+        self.inc = _double_conv({"none": 5, "pyramid": 7, "linear": 6}[self.prior], chans[0])
         self.down = nn.ModuleList([_double_conv(chans[i], chans[i + 1]) for i in range(levels)])
         self.pool = nn.MaxPool2d(2)
         self.up = nn.ModuleList([nn.ConvTranspose2d(chans[i + 1], chans[i], 2, stride=2) for i in reversed(range(levels))])
         self.dec = nn.ModuleList([_double_conv(2 * chans[i], chans[i]) for i in reversed(range(levels))])
         self.out = nn.Conv2d(chans[0], 1, 1)
-        if self.prior:  # start exactly at the prior
+        if self.prior != "none":  # start exactly at the prior
             nn.init.zeros_(self.out.weight)
             nn.init.zeros_(self.out.bias)
 
-    def forward(self, rgb: torch.Tensor, sparse: torch.Tensor) -> dict[str, torch.Tensor]:
+    def forward(self, rgb: torch.Tensor, sparse: torch.Tensor, prior: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         rgb_n, s, valid = normalise_inputs(rgb, sparse, self.depth_scale)
-        pa, p = dense_priors(s, valid) if self.prior else (None, None)
-        x = self.inc(torch.cat([rgb_n, s, valid] + ([pa, p] if self.prior else []), 1))
+        if self.prior == "linear":
+            prior, m = self.linear.resolve(sparse, prior)
+            x = self.inc(torch.cat([rgb_n, sparse / m, valid, self.linear.log_ratio(prior, m)], 1))
+        else:
+            pa, p = dense_priors(s, valid) if self.prior == "pyramid" else (None, None)
+            x = self.inc(torch.cat([rgb_n, s, valid] + ([pa, p] if self.prior == "pyramid" else []), 1))
         skips = [x]
         for down in self.down:
             x = down(self.pool(x))
@@ -53,5 +70,7 @@ class UNet(nn.Module):
         skips.pop()
         for up, dec in zip(self.up, self.dec):
             x = dec(torch.cat([up(x), skips.pop()], 1))
-        out = self.out(x) + p if self.prior else self.out(x)
+        if self.prior == "linear":
+            return {"depth": self.linear.relative(prior, self.out(x))}
+        out = self.out(x) + p if self.prior == "pyramid" else self.out(x)
         return {"depth": out * self.depth_scale}

@@ -4,6 +4,11 @@
 trained network from its checkpoint alone; without ``checkpoint`` it builds an *untrained*
 network from ``size=`` ("tiny", "cpu", "paper") and keyword overrides (``trained`` is then
 False). Predictions are clipped at 0 m.
+
+A network built on the linear-interpolation prior (``prior="linear"``, the ``tiny`` and ``cpu``
+sizes) gets the interpolation of every (frame, pattern), computed on the host by
+:func:`qguide.predictors.interpolation.linear_interpolate`; such a network untrained (or with a
+zero correction) predicts exactly what the ``linear`` predictor does.
 """
 
 from __future__ import annotations
@@ -14,7 +19,7 @@ from torch import nn
 
 from qguide.checkpoint import load_checkpoint, resolve_device
 from qguide.errors import ConfigError, QGuideError
-from qguide.nets import DEPTH_MODELS, create_model, forward_padded
+from qguide.nets import DEPTH_MODELS, create_model, forward_padded, linear_prior, uses_linear_prior
 from qguide.predictors import register_predictor
 from qguide.predictors.base import Predictor
 
@@ -57,14 +62,28 @@ class NetworkPredictor(Predictor):
         self.batch_size = int(batch_size)
         self.meta = meta or {}
         self.trained = bool(trained)
+        #: whether the network takes the host-computed linear interpolation of the samples
+        self.linear_prior = uses_linear_prior(self.model)
 
-    def predict_tensor(self, rgb_u8: torch.Tensor, sparse: torch.Tensor) -> torch.Tensor:
-        """Predict on device tensors without a host round-trip.
+    def priors(self, sparse: np.ndarray) -> np.ndarray | None:
+        """The linear-interpolation prior of every pattern of (N, H, W) ``sparse`` (None when the
+        network takes none): :func:`qguide.nets.linear_prior`, on the host."""
+        if not self.linear_prior:
+            return None
+        sparse = np.asarray(sparse, dtype=np.float32)
+        return np.stack([linear_prior(s) for s in sparse]) if len(sparse) else np.zeros(sparse.shape, np.float32)
+
+    def predict_tensor(self, rgb_u8: torch.Tensor, sparse: torch.Tensor, prior: torch.Tensor | None = None) -> torch.Tensor:
+        """Predict on device tensors (a network on the linear prior computes it on the host
+        unless ``prior`` is given: one round-trip of the sparse inputs).
 
         Parameters
         ----------
         rgb_u8 : Tensor (N, H, W, 3) uint8
         sparse : Tensor (N, H, W) float32, metres (0 = no sample)
+        prior : Tensor (N, H, W) float32, optional
+            The linear interpolation of ``sparse`` (:meth:`priors`); ignored by networks
+            without the linear prior.
 
         Returns
         -------
@@ -76,7 +95,11 @@ class NetworkPredictor(Predictor):
                 rgb = rgb_u8[i:i + self.batch_size].to(self.device).permute(0, 3, 1, 2).float()
                 rgb = rgb.contiguous(memory_format=self.memory_format)
                 sp = sparse[i:i + self.batch_size].to(self.device, torch.float32)[:, None]
-                outs.append(forward_padded(self.model, rgb, sp)["depth"][:, 0].float().clamp_min_(0.0))
+                pr = None
+                if self.linear_prior:
+                    pr = (torch.from_numpy(self.priors(sp[:, 0].cpu().numpy())) if prior is None
+                          else prior[i:i + self.batch_size]).to(self.device, torch.float32)[:, None]
+                outs.append(forward_padded(self.model, rgb, sp, pr)["depth"][:, 0].float().clamp_min_(0.0))
         return torch.cat(outs, 0) if outs else torch.zeros(sparse.shape, dtype=torch.float32, device=self.device)
 
     def predict(self, rgb: np.ndarray, sparse: np.ndarray) -> np.ndarray:
@@ -87,7 +110,9 @@ class NetworkPredictor(Predictor):
         for i in range(0, rgb.shape[0], self.batch_size):
             r = torch.from_numpy(rgb[i:i + self.batch_size]).to(self.device)
             s = torch.from_numpy(sparse[i:i + self.batch_size]).to(self.device)
-            out[i:i + self.batch_size] = self.predict_tensor(r, s).cpu().numpy()
+            pr = self.priors(sparse[i:i + self.batch_size])
+            pr = None if pr is None else torch.from_numpy(pr).to(self.device)
+            out[i:i + self.batch_size] = self.predict_tensor(r, s, pr).cpu().numpy()
         return out
 
 

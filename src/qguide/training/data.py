@@ -1,6 +1,7 @@
 """Training data: lazy datasets of (inputs, targets) and the seeded batches of an epoch.
 
-* :class:`ReconDataset` - (rgb, sparse, target) for depth completion (paper Steps 1 and 5);
+* :class:`ReconDataset` - (rgb, sparse, target[, prior]) for depth completion (paper Steps 1
+  and 5), with seeded augmentation (:class:`Augment`, :class:`FrameTransform`);
 * :class:`RGB2QDataset` - (rgb, target, q, depth) for RGB2Q (paper Step 3);
 * :func:`global_batches` / :func:`rank_batches` - an epoch's batches, the same on any world
   size: a permutation seeded by the seed and the epoch, split over ranks like
@@ -12,6 +13,7 @@ what makes a resumed run bit-identical to an uninterrupted one.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Callable, Iterator, Sequence
 
 import numpy as np
@@ -33,6 +35,154 @@ def _collate(items):
 
 def _flip(seed: int, epoch: int, name: str) -> bool:
     return bool(derive_rng(seed, "flip", epoch, name).random() < 0.5)
+
+
+#: fixed patterns that depend on the frame size only (a lattice): under augmentation the stored
+#: mask is applied to the transformed frame as it is, so that training sees the lattice the test
+#: uses (transforming its positions would shift or stretch it onto lattices the test never uses)
+LATTICE_PATTERNS = ("grid",)
+
+
+@dataclass(frozen=True)
+class Augment:
+    """What training augmentation may do to a frame (all off by default).
+
+    Attributes
+    ----------
+    flip : bool
+        Horizontal flips (probability 1/2).
+    scale : float
+        Largest zoom ``s``: the frame is resized by a factor drawn uniformly from ``[1, scale]``
+        (RGB bilinear, depth nearest) and a window of the original size is cropped at a random
+        offset; 1 = no zoom and no crop.
+    colour : float
+        Colour jitter: brightness, contrast and saturation factors drawn from
+        ``[1 - colour, 1 + colour]``; 0 = none.
+    """
+
+    flip: bool = False
+    scale: float = 1.0
+    colour: float = 0.0
+
+    @property
+    def active(self) -> bool:
+        return self.flip or self.scale > 1.0 or self.colour > 0.0
+
+
+def _src_index(n_out: int, n_src: int, n_full: int, offset: int) -> np.ndarray:
+    """Source index of every output pixel of a nearest resize ``n_src -> n_full`` cropped at
+    ``offset``: pixel centres map to pixel centres, ``floor((r + offset + 0.5) * n_src / n_full)``,
+    in exact integer arithmetic."""
+    r = np.arange(n_out, dtype=np.int64) + int(offset)
+    return np.minimum(((2 * r + 1) * n_src) // (2 * n_full), n_src - 1)
+
+
+def _bilinear_taps(n_out: int, n_src: int, n_full: int, offset: int):
+    """(i0, i1, w1) of a bilinear resize ``n_src -> n_full`` cropped at ``offset`` (half-pixel centres)."""
+    u = (np.arange(n_out, dtype=np.float64) + offset + 0.5) * n_src / n_full - 0.5
+    u = np.clip(u, 0, n_src - 1)
+    i0 = np.floor(u).astype(np.int64)
+    i1 = np.minimum(i0 + 1, n_src - 1)
+    return i0, i1, (u - i0).astype(np.float32)
+
+
+@dataclass(frozen=True)
+class FrameTransform:
+    """One drawn augmentation of a frame of size ``shape``: zoom + crop, flip, colour jitter.
+
+    The output has the input's size. Output pixel ``(r, c)`` shows the input pixel
+    ``(rows[r], cols[c])`` (nearest, for depth and masks); the RGB image is resampled
+    bilinearly on the same pixel-centre mapping. Because the zoom is never below 1, every input
+    pixel has at least one output pixel showing it, and :meth:`map_mask` moves a sample at input
+    pixel ``p`` to such a pixel ``p'`` (the middle one), where the transformed depth is the
+    depth at ``p``: a moved pattern still samples what the sensor measured.
+    """
+
+    shape: tuple[int, int]
+    full: tuple[int, int]  # the size after the zoom, before the crop
+    offset: tuple[int, int]
+    flip: bool
+    jitter: tuple[float, float, float]  # brightness, contrast, saturation factors
+
+    @classmethod
+    def draw(cls, aug: Augment, shape, seed: int, epoch: int, name: str) -> "FrameTransform":
+        """The transform of frame ``name`` in ``epoch``: ``derive_rng(seed, "augment", epoch, name)``."""
+        h, w = (int(v) for v in shape)
+        rng = derive_rng(seed, "augment", epoch, name)
+        u = rng.random(6)  # a fixed number of draws whatever is switched on
+        s = 1.0 + (float(aug.scale) - 1.0) * u[0] if aug.scale > 1.0 else 1.0
+        fh, fw = max(h, int(round(s * h))), max(w, int(round(s * w)))
+        oy, ox = int(u[1] * (fh - h + 1)), int(u[2] * (fw - w + 1))
+        oy, ox = min(oy, fh - h), min(ox, fw - w)
+        flip = bool(aug.flip and u[3] < 0.5)
+        j = float(aug.colour)
+        rest = rng.random(2)
+        jitter = (1.0 + j * (2 * u[4] - 1), 1.0 + j * (2 * u[5] - 1), 1.0 + j * (2 * rest[0] - 1)) if j > 0 \
+            else (1.0, 1.0, 1.0)
+        return cls((h, w), (fh, fw), (oy, ox), flip, jitter)
+
+    @property
+    def identity(self) -> bool:
+        return self.full == self.shape and not self.flip and self.jitter == (1.0, 1.0, 1.0)
+
+    @property
+    def rows(self) -> np.ndarray:
+        return _src_index(self.shape[0], self.shape[0], self.full[0], self.offset[0])
+
+    @property
+    def cols(self) -> np.ndarray:
+        c = _src_index(self.shape[1], self.shape[1], self.full[1], self.offset[1])
+        return c[::-1] if self.flip else c
+
+    def nearest(self, a: np.ndarray) -> np.ndarray:
+        """An (H, W, ...) map (depth, a mask) resampled by nearest neighbour."""
+        return np.ascontiguousarray(np.asarray(a)[self.rows][:, self.cols])
+
+    def image(self, rgb: np.ndarray) -> np.ndarray:
+        """The (H, W, 3) uint8 image zoomed (bilinear), cropped, flipped and colour-jittered."""
+        h, w = self.shape
+        x = np.asarray(rgb, dtype=np.float32)
+        if self.full != self.shape:
+            r0, r1, wr = _bilinear_taps(h, h, self.full[0], self.offset[0])
+            c0, c1, wc = _bilinear_taps(w, w, self.full[1], self.offset[1])
+            x = x[r0] * (1 - wr)[:, None, None] + x[r1] * wr[:, None, None]
+            x = x[:, c0] * (1 - wc)[None, :, None] + x[:, c1] * wc[None, :, None]
+        if self.flip:
+            x = x[:, ::-1]
+        b, c, sat = self.jitter
+        if (b, c, sat) != (1.0, 1.0, 1.0):
+            x = x * b
+            grey = x @ np.array([0.299, 0.587, 0.114], dtype=np.float32)
+            x = (x - grey.mean()) * c + grey.mean()
+            grey = (grey - grey.mean()) * c + grey.mean()
+            x = grey[..., None] + (x - grey[..., None]) * sat
+        return np.ascontiguousarray(np.clip(np.rint(x), 0, 255).astype(np.uint8))
+
+    def map_mask(self, mask: np.ndarray) -> np.ndarray:
+        """Move the samples of a (H, W) bool pattern with the frame (see the class notes).
+
+        Samples whose pixel is cropped away are dropped; no two samples land on one pixel.
+        """
+        h, w = self.shape
+        out = np.zeros((h, w), dtype=bool)
+        ys, xs = np.nonzero(mask)
+        ty = self._target(ys, h, self.full[0], self.offset[0])
+        tx = self._target(xs, w, self.full[1], self.offset[1])
+        keep = (ty >= 0) & (tx >= 0)
+        tx = np.where(keep, tx, 0)
+        if self.flip:
+            tx = w - 1 - tx
+        out[ty[keep], tx[keep]] = True
+        return out
+
+    @staticmethod
+    def _target(src: np.ndarray, n: int, n_full: int, offset: int) -> np.ndarray:
+        """The output index showing each source index (-1 where cropped away)."""
+        full_src = _src_index(n_full, n, n_full, 0)  # every resized pixel's source, non-decreasing
+        lo = np.searchsorted(full_src, src, "left")
+        hi = np.searchsorted(full_src, src, "right")
+        t = (lo + hi - 1) // 2 - int(offset)
+        return np.where((t >= 0) & (t < n), t, -1)
 
 
 def phase_counts(budget: int, phases: int) -> list[int]:
@@ -64,13 +214,29 @@ class ReconDataset(Dataset):
     the number of samples uniformly from the ``phases`` phase counts ``{0, B/K, ..., (K-1)B/K}``
     (:func:`phase_counts`). Any other pattern reads ``fixed_patterns(name)``.
     Samples on pixels without a return (``y > DT`` or no ground truth) give sparse = 0.
-    Items: rgb (H,W,3) uint8, sparse (H,W) float32 metres, target (H,W) float32 (NaN -> 0).
+    Items: rgb (H,W,3) uint8, sparse (H,W) float32 metres, target (H,W) float32 (NaN -> 0), and
+    with ``prior`` a fourth: the linear interpolation of sparse (H,W) float32
+    (:func:`qguide.nets.linear_prior`, zeros without a sample), computed here, i.e. in the
+    DataLoader workers.
+
+    Augmentation (training only): ``flip`` (a bool, the former switch) or an :class:`Augment`.
+    Each frame's transform is drawn per epoch from ``derive_rng(seed, "augment", epoch,
+    name)`` (:class:`FrameTransform`) and applied to RGB and depth; the pattern follows the
+    frame: random patterns are drawn on the transformed frame (exactly ``budget`` samples, as at
+    test), lattice patterns (:data:`LATTICE_PATTERNS`) keep their stored mask on the transformed
+    frame (the test's lattice), and any other fixed pattern has its samples moved with the frame
+    (:meth:`FrameTransform.map_mask`; a zoom crops some away).
     """
 
     def __init__(self, frames: Sequence[Frame], pattern: str, budget: int, depth_threshold: float, seed: int,
-                 fixed_patterns: Callable[[str], np.ndarray] | None, train: bool, flip: bool, phases: int = 1):
+                 fixed_patterns: Callable[[str], np.ndarray] | None, train: bool, flip: "bool | Augment",
+                 phases: int = 1, prior: bool = False, lattice: bool | None = None):
         self.frames, self.pattern, self.budget, self.phases = frames, pattern, budget, int(phases)
-        self.dt, self.seed, self.fixed, self.train, self.flip = float(depth_threshold), int(seed), fixed_patterns, train, flip
+        self.dt, self.seed, self.fixed, self.train = float(depth_threshold), int(seed), fixed_patterns, train
+        self.augment = flip if isinstance(flip, Augment) else Augment(flip=bool(flip))
+        self.flip = self.augment.flip
+        self.prior = bool(prior)
+        self.lattice = pattern in LATTICE_PATTERNS if lattice is None else bool(lattice)
         self.epoch = 0
 
     def __len__(self):
@@ -93,16 +259,33 @@ class ReconDataset(Dataset):
             raise DataError(f"pattern for frame {frame.name} is {m.shape}, the frame is {frame.shape}")
         return m.astype(bool)
 
+    def transform(self, frame: Frame, epoch: int | None = None) -> FrameTransform | None:
+        """The augmentation of ``frame`` in ``epoch`` (None: validation, or augmentation off)."""
+        if not self.train or not self.augment.active:
+            return None
+        return FrameTransform.draw(self.augment, frame.shape, self.seed, self.epoch if epoch is None else epoch,
+                                   frame.name)
+
     def __getitem__(self, i):
         f = self.frames[i]
         depth = np.nan_to_num(f.depth, nan=0.0, posinf=0.0, neginf=0.0).astype(np.float32)
-        mask = self.mask(f)
-        sparse = np.where(mask & valid_mask(depth, self.dt), depth, 0.0).astype(np.float32)
         rgb = f.rgb
-        if self.train and self.flip and _flip(self.seed, self.epoch, f.name):
-            rgb, sparse, depth = rgb[:, ::-1], sparse[:, ::-1], depth[:, ::-1]
-        return (torch.from_numpy(np.array(rgb, dtype=np.uint8, order="C")), torch.from_numpy(np.ascontiguousarray(sparse)),
-                torch.from_numpy(np.array(depth, dtype=np.float32, order="C")))
+        tf = self.transform(f)
+        drawn = self.pattern in ("random", "random_phases")
+        mask = self.mask(f)
+        if tf is not None and not tf.identity:
+            rgb, depth = tf.image(rgb), tf.nearest(depth)
+            if not drawn and not self.lattice:
+                mask = tf.map_mask(mask)
+        sparse = np.where(mask & valid_mask(depth, self.dt), depth, 0.0).astype(np.float32)
+        items = [torch.from_numpy(np.array(rgb, dtype=np.uint8, order="C")),
+                 torch.from_numpy(np.ascontiguousarray(sparse)),
+                 torch.from_numpy(np.array(depth, dtype=np.float32, order="C"))]
+        if self.prior:
+            from qguide.nets.common import linear_prior
+
+            items.append(torch.from_numpy(linear_prior(sparse)))
+        return tuple(items)
 
 
 class RGB2QDataset(Dataset):
@@ -176,4 +359,4 @@ def rank_batches(ds: Dataset, batch_size: int, seed: int, epoch: int, shuffle: b
         yield tensors, m, len(b)
 
 
-__all__ = ["RGB2QDataset", "ReconDataset", "global_batches", "load_q", "loader", "phase_counts", "rank_batches"]
+__all__ = ["Augment", "FrameTransform", "LATTICE_PATTERNS", "RGB2QDataset", "ReconDataset", "global_batches", "load_q", "loader", "phase_counts", "rank_batches"]

@@ -9,12 +9,15 @@ methods, Lightning-style:
 
 :func:`fit` owns everything else: the seeded batches of an epoch and their split over ranks,
 the epoch's mean loss, validation (each rank validates its shard, the mean is over all
-frames), the plateau schedule, early stopping, the checkpoints, ``log.csv``, ``done.json`` and
+frames), the learning-rate schedules (``ReduceLROnPlateau`` stepped on the validation metric
+after each epoch; a per-step schedule such as :class:`WarmupCosine` set before every step),
+early stopping, the checkpoints, ``log.csv``, ``done.json`` and
 resuming from ``last.safetensors``.
 
 Files of ``out_dir`` (rank 0 writes them; the other ranks wait at a barrier):
 
-* ``best.safetensors`` + ``.json``: the weights of the best validation metric so far;
+* ``best.safetensors`` + ``.json``: the weights of the best validation metric so far (for a
+  task with ``validate_start = True`` the starting weights count too, as epoch -1);
 * ``last.safetensors`` + ``.json`` and ``last.train.safetensors`` + ``.json``: the latest
   epoch's weights, and its optimizer, scheduler, epoch, history, RNG (and other networks')
   state;
@@ -173,10 +176,65 @@ class Task(Protocol):
     val_data: Dataset
     fingerprint: dict
     extra: dict
+    # optional: ``validate_start = True`` makes the starting weights a candidate best (epoch -1)
 
     def training_step(self, batch: tuple, share: Share) -> torch.Tensor: ...
 
     def validation_step(self, batch: tuple) -> list[float]: ...
+
+
+# ------------------------------------------------------------------ schedules
+class WarmupCosine:
+    """Linear warm-up then cosine decay of an optimizer's learning rate, set before every step.
+
+    Step ``k`` of ``K = epochs * steps_per_epoch`` (``W`` warm-up steps) gets
+    ``lr * (k + 1) / W`` while ``k < W``, then
+    ``min_lr + (lr - min_lr) * (1 + cos(pi * (k - W) / (K - W))) / 2``.
+
+    The rate is a function of the position (epoch, step) alone, so the scheduler has no state
+    to save: a resumed run sets the same rates as an uninterrupted one. :func:`fit` calls
+    :meth:`set_position` before every training step and never steps it on the validation
+    metric (``per_step = True``).
+    """
+
+    per_step = True
+
+    def __init__(self, optimizer, lr: float, epochs: int, steps_per_epoch: int, warmup_epochs: float = 1.0,
+                 min_lr: float = 0.0):
+        self.optimizer = optimizer
+        self.lr, self.min_lr = float(lr), min(float(min_lr), float(lr))
+        self.steps_per_epoch = max(1, int(steps_per_epoch))
+        self.total = max(1, int(epochs) * self.steps_per_epoch)
+        self.warmup = min(self.total, int(round(float(warmup_epochs) * self.steps_per_epoch)))
+        self.set_position(0, 0)
+
+    def rate(self, step: int) -> float:
+        """The learning rate of global step ``step`` (0-based)."""
+        k = int(step)
+        if k < self.warmup:
+            return self.lr * (k + 1) / self.warmup
+        span = max(1, self.total - self.warmup)
+        t = min(1.0, (k - self.warmup) / span)
+        return self.min_lr + (self.lr - self.min_lr) * 0.5 * (1.0 + math.cos(math.pi * t))
+
+    def set_position(self, epoch: int, step: int) -> None:
+        """Set the rate of step ``step`` of epoch ``epoch``."""
+        lr = self.rate(int(epoch) * self.steps_per_epoch + int(step))
+        for g in self.optimizer.param_groups:
+            g["lr"] = lr
+
+    def step(self, *_args) -> None:  # per-step: nothing happens at the end of an epoch
+        return None
+
+    def state_dict(self) -> dict:
+        return {}
+
+    def load_state_dict(self, state: dict) -> None:
+        return None
+
+
+def _per_step(scheduler) -> bool:
+    return bool(getattr(scheduler, "per_step", False))
 
 
 # ------------------------------------------------------------------ fingerprints
@@ -270,7 +328,10 @@ def train_epoch(task: Task, cfg, epoch: int, last_val: float) -> float:
     batches = rank_batches(task.train_data, cfg.batch_size, cfg.seed, epoch, True, cfg.num_workers,
                            ctx.rank, ctx.world_size)
     bar = _bar(batches, cfg, f"{task.label} epoch {epoch + 1}/{cfg.epochs}")
-    for batch, local, n_glob in bar:
+    per_step = [s for s in task.schedulers.values() if _per_step(s)]
+    for i, (batch, local, n_glob) in enumerate(bar):
+        for s in per_step:
+            s.set_position(epoch, i)
         loss = task.training_step(batch, Share(ctx.world_size, local, n_glob))
         part, k = _loss_share(loss, ctx.world_size, n_glob)
         total += part
@@ -392,6 +453,16 @@ def fit(task: Task, cfg, out_dir) -> Path:
         stopped = bad >= cfg.patience
 
     metric_name, higher_better = task.metric_name, task.higher_better
+    if start == 0 and best is None and getattr(task, "validate_start", False):
+        # the starting weights are a candidate too (a network that starts at linear interpolation,
+        # or from DepthReconRand's weights): training can then only improve on them
+        val0 = float(validate(task, cfg))
+        if math.isfinite(val0):
+            best, best_epoch = val0, -1
+            if ctx.is_main:
+                save_checkpoint(best_path, model, task.model_name, task.model_kwargs,
+                                extra={**task.extra, "fingerprint": fp, "epoch": -1, f"val_{metric_name}": val0})
+            ctx.barrier()
     last_val = history[-1]["val"] if history else float("nan")
     for epoch in range(start, cfg.epochs):
         if stopped:
@@ -401,7 +472,8 @@ def fit(task: Task, cfg, out_dir) -> Path:
         val = float(validate(task, cfg))
         last_val = val
         for s in schedulers.values():
-            s.step(val if math.isfinite(val) else (-math.inf if higher_better else math.inf))
+            if not _per_step(s):
+                s.step(val if math.isfinite(val) else (-math.inf if higher_better else math.inf))
         improved = math.isfinite(val) and (best is None or (val > best if higher_better else val < best))
         if improved:
             best, best_epoch, bad = val, epoch, 0
@@ -433,5 +505,5 @@ def fit(task: Task, cfg, out_dir) -> Path:
     return best_path
 
 
-__all__ = ["Share", "Task", "TrainEnv", "check_config", "fingerprint", "fit", "is_done", "names_hash", "train_epoch",
+__all__ = ["Share", "Task", "TrainEnv", "WarmupCosine", "check_config", "fingerprint", "fit", "is_done", "names_hash", "train_epoch",
            "validate"]

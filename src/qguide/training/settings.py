@@ -87,6 +87,23 @@ class ReconSettings(TrainSettings):
     aux_weight : float
         Weight of the auxiliary outputs (FusionNet's local, global and guidance maps) in the
         loss; networks without auxiliary outputs ignore it.
+    lr_schedule : str
+        ``"cosine"``: a linear warm-up over ``warmup_epochs`` then a cosine decay to ``min_lr``
+        at ``epochs``, set before every step (:class:`qguide.training.loop.WarmupCosine`);
+        ``"plateau"``: ``ReduceLROnPlateau`` on the validation metric (``lr_factor``,
+        ``lr_patience``, ``min_lr``). With ``"cosine"`` the curve depends on ``epochs``: raising
+        ``epochs`` of a finished run continues it on the stretched curve.
+    warmup_epochs : float
+        Warm-up of the cosine schedule, in epochs (fractions allowed).
+    init_lr_factor : float
+        Factor on ``lr`` for a network started from other weights (``init_checkpoint``: the
+        DepthReconGrid / SP / Q networks started from DepthReconRand's).
+    scale_aug : float
+        Largest zoom of the training frames (resize by ``[1, scale_aug]``, crop back to the frame
+        size; 1 = off), see :class:`qguide.training.data.Augment`.
+    colour_aug : float
+        Colour jitter of the training RGB (brightness, contrast, saturation in
+        ``[1 - colour_aug, 1 + colour_aug]``; 0 = off).
     """
 
     epochs: int = setting(20, "training epochs per reconstruction network", ge=1, le=_BIG)
@@ -94,6 +111,13 @@ class ReconSettings(TrainSettings):
     lr: float | None = setting(1e-3, "Adam learning rate (none: 1e-3)", gt=0, le=10)
     patience: int = setting(8, "early stop after this many epochs without improvement", ge=1, le=_BIG)
     aux_weight: float = setting(0.1, "weight of the auxiliary outputs (FusionNet) in the loss", ge=0, le=1000)
+    lr_schedule: str = setting("cosine", "learning-rate schedule: cosine (warm-up, then cosine decay over the "
+                               "epochs) or plateau (halve on a validation plateau)", choices=("cosine", "plateau"))
+    warmup_epochs: float = setting(1.0, "cosine schedule: epochs of linear warm-up", ge=0, le=_BIG)
+    init_lr_factor: float = setting(1.0, "learning-rate factor of a network started from DepthReconRand's weights",
+                                    gt=0, le=10)
+    scale_aug: float = setting(1.25, "training augmentation: largest zoom (resize + crop; 1 = off)", ge=1, le=4)
+    colour_aug: float = setting(0.2, "training augmentation: colour jitter strength (0 = off)", ge=0, lt=1)
 
 
 @dataclass

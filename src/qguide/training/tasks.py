@@ -29,10 +29,10 @@ from qguide.checkpoint import load_weights, read_checkpoint_meta, sidecar_path
 from qguide.data.frame import Frame, valid_mask
 from qguide.errors import ConfigError, DataError
 from qguide.metrics import evaluate, get_metric
-from qguide.nets import DEPTH_MODELS, create_model, forward_padded, pad_to_multiple
+from qguide.nets import DEPTH_MODELS, create_model, forward_padded, pad_to_multiple, uses_linear_prior
 from qguide.seeding import derive_rng, derive_seed
-from qguide.training.data import RGB2QDataset, ReconDataset, load_q
-from qguide.training.loop import Share, TrainEnv, config_record, fingerprint, fit, names_hash
+from qguide.training.data import Augment, RGB2QDataset, ReconDataset, load_q
+from qguide.training.loop import Share, TrainEnv, WarmupCosine, config_record, fingerprint, fit, names_hash
 from qguide.training.settings import ReconSettings, RGB2QSettings, own_fields
 
 
@@ -87,10 +87,19 @@ class ReconTask:
     Attributes
     ----------
     modules, optimizers, schedulers : dict
-        ``"model"``: the network, Adam (``lr`` default 1e-3), ``ReduceLROnPlateau`` (min).
+        ``"model"``: the network, Adam (``lr`` default 1e-3, times ``init_lr_factor`` when
+        started from ``init_checkpoint``), and :class:`~qguide.training.loop.WarmupCosine`
+        (``lr_schedule = "cosine"``) or ``ReduceLROnPlateau`` (min).
     train_data, val_data : ReconDataset
+        Training frames augmented by ``flip``, ``scale_aug`` and ``colour_aug``; both give
+        the linear-interpolation prior of every item to a network that takes it.
     fingerprint, extra : dict
         What identifies the run, and the sidecars' ``extra``.
+    validate_start : bool
+        The starting weights are validated before the first epoch and kept as the best
+        checkpoint (epoch -1) unless an epoch beats them: true for a network on the linear
+        prior (which starts at interpolation exactly) and for one started from
+        ``init_checkpoint``.
     """
 
     higher_better = False
@@ -123,17 +132,28 @@ class ReconTask:
         model = qdist.convert_sync_batchnorm(model, ctx)
         self.net = qdist.wrap_ddp(model, ctx)
         self.model = model
-        opt = torch.optim.Adam(model.parameters(), lr=cfg.lr or 1e-3, weight_decay=cfg.weight_decay)
-        sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, mode="min", factor=cfg.lr_factor,
-                                                           patience=cfg.lr_patience, min_lr=cfg.min_lr)
-        self.modules, self.optimizers, self.schedulers = {"model": model}, {"model": opt}, {"model": sched}
-        self.train_data = ReconDataset(train_frames, pattern, budget, self.dt, cfg.seed, fixed_patterns, True, cfg.flip,
-                                       phases=phases)
+        lr = (cfg.lr or 1e-3) * (cfg.init_lr_factor if init_checkpoint is not None else 1.0)
+        opt = torch.optim.Adam(model.parameters(), lr=lr, weight_decay=cfg.weight_decay)
+        prior = uses_linear_prior(model)
+        augment = Augment(flip=bool(cfg.flip), scale=float(cfg.scale_aug), colour=float(cfg.colour_aug))
+        self.train_data = ReconDataset(train_frames, pattern, budget, self.dt, cfg.seed, fixed_patterns, True, augment,
+                                       phases=phases, prior=prior)
         self.val_data = ReconDataset(val_frames, pattern, budget, self.dt, cfg.seed, fixed_patterns, False, False,
-                                     phases=phases)
+                                     phases=phases, prior=prior)
+        if cfg.lr_schedule == "cosine":
+            steps = math.ceil(len(self.train_data) / cfg.batch_size)
+            sched = WarmupCosine(opt, lr, cfg.epochs, steps, cfg.warmup_epochs, min(cfg.min_lr, lr))
+        else:
+            sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, mode="min", factor=cfg.lr_factor,
+                                                               patience=cfg.lr_patience, min_lr=cfg.min_lr)
+        self.modules, self.optimizers, self.schedulers = {"model": model}, {"model": opt}, {"model": sched}
         self.aux_keys = tuple(getattr(model, "aux_outputs", ("local", "global", "guidance")))
+        #: the starting weights compete for best.safetensors (epoch -1): a network that starts at
+        #: linear interpolation, or from another network's weights, never ends worse on validation
+        self.validate_start = bool(prior or init_checkpoint is not None)
         ph = {"phases": int(phases)} if pattern == "random_phases" else {}  # older fingerprints unchanged
-        self.fingerprint = fingerprint("recon", cfg, {"aux_weight": cfg.aux_weight}, model_name=model_name,
+        recon = {k: getattr(cfg, k) for k in own_fields(ReconSettings)}
+        self.fingerprint = fingerprint("recon", cfg, recon, model_name=model_name,
                                        model_kwargs=self.model_kwargs, pattern=pattern, budget=budget,
                                        metric=self.metric_name, depth_threshold=self.dt, init_from=init_from,
                                        train=names_hash(train_frames), val=names_hash(val_frames), **ph)
@@ -147,16 +167,17 @@ class ReconTask:
         mean is weighted by W x (its valid pixels / all ranks' valid pixels), so that DDP's
         gradient mean over ranks is the single-process gradient.
         """
-        rgb, sparse, target = batch
+        rgb, sparse, target, *rest = batch
         if share.empty:  # an empty share of a short last batch: still in the collectives
-            rgb, sparse, target = rgb[:0], sparse[:0], target[:0]
+            rgb, sparse, target, rest = rgb[:0], sparse[:0], target[:0], [r[:0] for r in rest]
         dev = self.env.device
         rgb = rgb.to(dev).permute(0, 3, 1, 2).float()
         sparse = sparse.to(dev)[:, None]
         target = target.to(dev)[:, None]
+        prior = rest[0].to(dev)[:, None] if rest else None
         valid = _valid_t(target, self.dt)
         with self.env.autocast():
-            out = forward_padded(self.net, rgb, sparse)
+            out = forward_padded(self.net, rgb, sparse, prior)
         loss = self.loss_fn(out["depth"], target, valid)
         aux = [self.loss_fn(out[k], target, valid) for k in self.aux_keys if k in out]
         if aux and self.cfg.aux_weight:
@@ -172,11 +193,12 @@ class ReconTask:
 
     def validation_step(self, batch: tuple) -> list[float]:
         """Error measure M of each frame of the batch (predictions clamped at 0)."""
-        rgb, sparse, target = batch
+        rgb, sparse, target, *rest = batch
         dev = self.env.device
         rgb = rgb.to(dev).permute(0, 3, 1, 2).float()
+        prior = rest[0].to(dev)[:, None] if rest else None
         with self.env.autocast():
-            pred = forward_padded(self.model, rgb, sparse.to(dev)[:, None])["depth"][:, 0].float().clamp_min(0)
+            pred = forward_padded(self.model, rgb, sparse.to(dev)[:, None], prior)["depth"][:, 0].float().clamp_min(0)
         return [evaluate(self.metric, y, p, self.dt) for y, p in zip(target.numpy(), pred.cpu().numpy())]
 
 
