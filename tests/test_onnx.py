@@ -119,7 +119,7 @@ def test_a_forward_with_more_inputs_exports_them():
     """A network taking a host-side prior (rgb, sparse, prior) exports and runs with all three."""
     from torch import nn
 
-    from qguide.export import OnnxModule, _session, require_onnxruntime
+    from qguide.onnx_backend import OnnxModule, _session, require_onnxruntime
 
     class WithPrior(nn.Module):
         pad_multiple = 4
@@ -161,7 +161,7 @@ def test_a_forward_with_more_inputs_exports_them():
 
 
 def test_tolerance_is_enforced(ckpts, monkeypatch):
-    import qguide.export as ex
+    import qguide.onnx_backend as ex
 
     monkeypatch.setattr(ex, "TOLERANCE", -1.0)
     s = Sampler.from_checkpoints(**ckpts)

@@ -140,7 +140,8 @@ def model_info(name: str) -> dict:
 
 def spec_from_model_dir(folder):
     """The :class:`~qguide.sampler.SamplerSpec` of a model folder."""
-    from qguide.sampler import SamplerSpec, _check_sampling
+    from qguide.sampler_spec import SamplerSpec
+    from qguide.sampler_spec import check_sampling as _check_sampling
 
     folder = Path(folder)
     doc = read_model(folder)
@@ -203,7 +204,8 @@ def package_run(rundir, out, name: str, description: str = "", card_from=None, q
     import tomllib
 
     from qguide._io import read_json, write_json_atomic, write_text_atomic
-    from qguide.sampler import _check_qhat_scale, spec_from_run
+    from qguide.sampler_spec import check_qhat_scale as _check_qhat_scale
+    from qguide.sampler_spec import spec_from_run
 
     rundir, out = Path(rundir), Path(out)
     if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_-]*", name or ""):

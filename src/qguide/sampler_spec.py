@@ -1,0 +1,165 @@
+"""What a model is made of: the files and parameters a :class:`~qguide.sampler.Sampler` loads.
+
+:class:`SamplerSpec` names the RGB2Q checkpoint, the completion network of each pattern kind and
+the parameters of Gaussian sampling (paper Steps 3-5); :func:`spec_from_run` reads one from a
+finished run folder. Both :mod:`qguide.sampler` and :mod:`qguide.models` (pretrained models)
+build on it, so it imports neither.
+"""
+
+from __future__ import annotations
+
+import difflib
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping
+
+from qguide.errors import ConfigError, QGuideError
+
+__all__ = ["SAMPLING_DEFAULTS", "SCALE_TOLERANCE", "SamplerSpec", "check_qhat_scale", "check_sampling",
+           "spec_from_run"]
+
+#: sampling parameters a model carries, with the defaults of the pipeline's configuration
+SAMPLING_DEFAULTS: dict[str, float] = {"sigma": 2.0, "smoothing": 0.0, "grid_fraction": 0.05, "border": 0,
+                                       "compactness": 20.0}
+#: a frame whose scale is within this fraction of the training scale runs at its own size
+SCALE_TOLERANCE = 0.25
+@dataclass(frozen=True)
+class SamplerSpec:
+    """The files and parameters of a model (what :class:`Sampler` loads).
+
+    Attributes
+    ----------
+    rgb2q : Path or None
+        RGB2Q checkpoint (safetensors + sidecar); None: no importance patterns.
+    networks : dict kind -> Path
+        Depth-completion checkpoint trained on each pattern kind.
+    sampling : dict
+        ``sigma``, ``smoothing``, ``grid_fraction``, ``border`` (importance) and ``compactness``
+        (superpixels).
+    predictor : str
+        Registry name of the completion predictor (``fusionnet``, ..., or ``linear``).
+    train_shape : (int, int) or None
+        (H0, W0) of the training frames; None: every frame runs at its own size.
+    train_budget : int or None
+        B0, the training budget; None: sigma is not rescaled.
+    depth_threshold, metric : float, str, optional
+        DT and M of the run (simulation defaults).
+    qhat_scale : float
+        Default resolution factor of RGB2Q (1: the training scale).
+    name, source : str
+        Shown in messages (model name, run or model folder).
+    onnx_dir : Path, optional
+        A folder written by :func:`qguide.export.export_onnx` for this model.
+    """
+
+    rgb2q: Path | None
+    networks: Mapping[str, Path]
+    sampling: Mapping[str, float]
+    predictor: str = "fusionnet"
+    train_shape: tuple[int, int] | None = None
+    train_budget: int | None = None
+    depth_threshold: float | None = None
+    metric: str | None = None
+    qhat_scale: float = 1.0
+    name: str = ""
+    source: str = ""
+    onnx_dir: Path | None = None
+    extra: dict = field(default_factory=dict, compare=False)
+
+
+def check_sampling(sampling: Mapping[str, Any] | None) -> dict[str, float]:
+    out = dict(SAMPLING_DEFAULTS)
+    for k, v in dict(sampling or {}).items():
+        if k not in SAMPLING_DEFAULTS:
+            hint = difflib.get_close_matches(str(k), SAMPLING_DEFAULTS, n=1)
+            raise ConfigError(f"sampling: unknown key {k!r}" + (f" (did you mean {hint[0]!r}?)" if hint else "")
+                              + f"; known: {', '.join(SAMPLING_DEFAULTS)}")
+        try:
+            f = float(v)
+        except (TypeError, ValueError):
+            raise ConfigError(f"sampling.{k} must be a number, got {v!r}") from None
+        if not math.isfinite(f) or f < 0 or (k in ("sigma", "compactness") and f <= 0):
+            bound = "> 0" if k in ("sigma", "compactness") else ">= 0"
+            raise ConfigError(f"sampling.{k} must be a finite number {bound}, got {v!r}")
+        out[k] = int(f) if k == "border" else f
+    return out
+
+
+def check_qhat_scale(v) -> float:
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        raise ConfigError(f"qhat_scale must be a number in (0, 1], got {v!r}") from None
+    if not math.isfinite(f) or not 0 < f <= 1:
+        raise ConfigError(f"qhat_scale must be a number in (0, 1], got {v!r}")
+    return f
+
+
+def spec_from_run(rundir) -> SamplerSpec:
+    """The :class:`SamplerSpec` of a finished run folder (see :meth:`Sampler.from_run`)."""
+    import tomllib
+
+    from qguide._io import read_json
+    from qguide.config import defaults
+    from qguide.patterns.kinds import KINDS
+    from qguide.pipeline.layout import RunLayout
+    from qguide.predictors import is_learned
+
+    rundir = Path(rundir)
+    lay = RunLayout(rundir)
+    if not lay.config_file.is_file():
+        raise ConfigError(f"{rundir}: not a run folder (no config.toml; qguide run writes one)")
+    try:
+        raw = tomllib.loads(lay.config_file.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+        raise ConfigError(f"{lay.config_file}: unreadable configuration ({exc})") from None
+    d = defaults()
+
+    def key(name: str):
+        sec, _, k = name.partition(".")
+        return raw.get(sec, {}).get(k, d[name])
+
+    if not lay.sigma_file.is_file():
+        raise ConfigError(f"{rundir}: {lay.sigma_file.relative_to(rundir)} is missing (the sigma stage has not run)")
+    chosen = read_json(lay.sigma_file).get("importance")
+    if not isinstance(chosen, dict) or "sigma" not in chosen:
+        raise ConfigError(f"{lay.sigma_file}: holds no chosen sigma for 'importance'")
+    sampling = {"sigma": chosen["sigma"], "smoothing": chosen.get("smoothing", 0.0),
+                "grid_fraction": key("sampling.grid_fraction"), "border": key("sampling.border"),
+                "compactness": key("sampling.compactness")}
+    predictor = str(key("predictor.name")).lower()
+    nets = {}
+    if is_learned(predictor):
+        for name, k in KINDS.items():
+            if not k.trains_own or k.when == "stage" or (k.when == "importance" and k.map_source != "qhat"):
+                continue
+            p = lay.checkpoint(name)
+            if p.is_file():
+                nets[name] = p
+        if "random" not in nets:
+            raise ConfigError(f"{rundir}: {lay.checkpoint('random').relative_to(rundir)} is missing "
+                              f"(DepthReconRand, stage recon_random, has not run)")
+    rgb2q = lay.rgb2q_checkpoint if lay.rgb2q_checkpoint.is_file() else None
+    shape, budget = _run_shape_budget(rundir, lay)
+    return SamplerSpec(rgb2q, nets, check_sampling(sampling), predictor, shape, budget,
+                       float(key("sampling.depth_threshold")), str(key("sampling.metric")), 1.0,
+                       name=rundir.name, source=str(rundir))
+
+
+def _run_shape_budget(rundir: Path, lay) -> tuple[tuple[int, int] | None, int | None]:
+    """(H0, W0) and B0 of a run: from Table 1 when evaluated, else from its data and sidecars."""
+    from qguide._io import read_json
+
+    if lay.table1_json.is_file():
+        t = read_json(lay.table1_json)
+        if "frame_shape" in t and "budget" in t:
+            return (int(t["frame_shape"][0]), int(t["frame_shape"][1])), int(t["budget"])
+    try:
+        from qguide.config import load_config
+        from qguide.pipeline.run import Run
+
+        run = Run(rundir, load_config(lay.config_file), progress=False, log=lambda _m: None)
+        return run.frame_shape(), run.budget()
+    except QGuideError:
+        return None, None
