@@ -1,6 +1,7 @@
 """qguide.Sampler on a tiny finished run: patterns, completion, any frame size, CLI, models, simulation."""
 
 import csv
+import json
 import os
 import subprocess
 import sys
@@ -79,6 +80,25 @@ def test_from_run_reproduces_stored_importance_patterns(run, sampler, frames):
     assert np.array_equal(sampler.qhat(f.rgb), lay.qhats().load("test", f.name, f.shape))
 
 
+def test_from_run_reproduces_stored_edges_patterns_and_network(run, sampler, frames):
+    """The image-edges baseline from RGB alone: the run's sigma for it, its patterns and its network."""
+    lay = RunLayout(run)
+    chosen = json.loads(lay.sigma_file.read_text())["edges"]
+    assert sampler.spec.kind_sampling["edges"]["sigma"] == chosen["sigma"]
+    assert "edges" in sampler.kinds and sampler.network_for("edges") == "edges"
+    store = lay.patterns("edges")
+    B = sampler.spec.train_budget
+    for sp, ds in frames.items():
+        for f in ds:
+            assert np.array_equal(sampler.pattern(f.rgb, B, "edges"), store.load_mask(sp, f.name, f.shape)), (sp, f.name)
+    from qguide.predictors import create_predictor
+
+    f = frames["test"][0]
+    sparse = sampler.sense(f.depth, store.load_mask("test", f.name, f.shape))
+    net = create_predictor(sampler.spec.predictor, checkpoint=lay.checkpoint("edges"))
+    assert np.array_equal(sampler.complete(f.rgb, sparse, "edges"), net.predict(f.rgb[None], sparse[None])[0])
+
+
 def test_complete_equals_the_runs_network(run, sampler, frames):
     from qguide.predictors import create_predictor
 
@@ -138,7 +158,7 @@ CONSTRAINTS = [{}, {"max_per_row": 4}, {"min_distance": 2.0}, {"column_bands": 4
                {"roi": "left"}]
 
 
-@pytest.mark.parametrize("kind", ["importance", "random", "random_valid", "grid", "superpixel"])
+@pytest.mark.parametrize("kind", ["importance", "edges", "random", "random_valid", "grid", "superpixel"])
 @pytest.mark.parametrize("cons", CONSTRAINTS, ids=["none", "rows", "distance", "bands", "roi"])
 @pytest.mark.parametrize("scale", [1, 2])
 def test_exact_budget_every_kind(sampler, frames, kind, cons, scale):
@@ -182,8 +202,6 @@ def test_pattern_refusals(sampler, frames):
         sampler.pattern(rgb, 10, "gofer")
     with pytest.raises(ConfigError, match="unknown pattern kind"):
         sampler.pattern(rgb, 10, "nosuchkind")
-    with pytest.raises(ConfigError, match="not built by the Sampler yet"):
-        sampler.pattern(rgb, 10, "edges")
     with pytest.raises(ConfigError, match="did you mean 'max_per_row'"):
         sampler.pattern(rgb, 10, max_per_rows=3)
     with pytest.raises(ConfigError, match="needs valid="):

@@ -38,7 +38,8 @@ size (H, W):
   (H, W).
 
 The other pattern kinds of :mod:`qguide.patterns.kinds` (``random``, seeded; ``random_valid``
-with ``valid=``; ``grid``; ``superpixel``) are built on the frame's own grid; the oracle (true Q)
+with ``valid=``; ``grid``; ``superpixel``; ``edges``, Gaussian sampling of the image gradient
+with the sigma the run chose for it) are built on the frame's own grid; the oracle (true Q)
 and closed-loop kinds (Gofer et al.) need more than the RGB image and are refused.
 
 Backends: ``backend="torch"`` runs the PyTorch networks on ``device`` (``"auto"``: CUDA when
@@ -322,14 +323,14 @@ class Sampler:
 
     @property
     def kinds(self) -> list[str]:
-        """Pattern kinds :meth:`pattern` can build from RGB (``importance`` needs RGB2Q)."""
+        """Pattern kinds :meth:`pattern` can build from RGB alone (``importance`` needs RGB2Q)."""
         from qguide.patterns.kinds import KINDS
 
         out = []
         for k in KINDS.values():
-            if k.when == "stage" or (k.when == "importance" and k.map_source != "qhat"):
+            if k.when == "stage" or (k.when == "importance" and k.map_source == "q"):
                 continue
-            if k.when == "importance" and self.spec.rgb2q is None:
+            if k.when == "importance" and k.map_source == "qhat" and self.spec.rgb2q is None:
                 continue
             out.append(k.name)
         return out
@@ -353,9 +354,14 @@ class Sampler:
             return int(h), int(w)
         return max(8, int(round(h * factor))), max(8, int(round(w * factor)))
 
-    def sampling_for(self, shape, budget: int) -> dict[str, float]:
-        """Sigma, blur, grid share and border of Gaussian sampling for a frame (resolution rule)."""
+    def sampling_for(self, shape, budget: int, kind: str = "importance") -> dict[str, float]:
+        """Sigma, blur, grid share and border of Gaussian sampling for a frame (resolution rule).
+
+        ``kind``: an importance kind with its own chosen sigma and blur
+        (:attr:`SamplerSpec.kind_sampling`, e.g. ``edges``) uses them instead of Q-hat's.
+        """
         p = dict(self.sampling)
+        p.update(self.spec.kind_sampling.get(kind, {}))
         s = self.scale(shape)
         h, w = shape
         if self.spec.train_shape is not None and self.spec.train_budget:
@@ -520,9 +526,6 @@ class Sampler:
         if k.when == "importance" and k.map_source == "q":
             raise ConfigError(f"the {kind!r} pattern samples the true Q map, which needs ground-truth depth; "
                               f"use kind='importance' (Q-hat from RGB)")
-        if k.when == "importance" and k.map_source != "qhat":
-            raise ConfigError(f"the {kind!r} pattern (a map made from RGB by its kind) is not built by the Sampler "
-                              f"yet; kinds from RGB: {', '.join(self.kinds)}")
         cons = _make_constraints(constraints, constraint_fields, SensorConstraints)
         if k.region == "valid":
             if valid is None:
@@ -536,9 +539,14 @@ class Sampler:
             rng = np.random.default_rng(0 if seed is None else seed)
         elif not isinstance(rng, np.random.Generator):
             raise ConfigError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
-        params = self.sampling_for((h, w), B)
-        q = self._qhat(rgb) if k.when == "importance" else None
-        timings = dict(self.timings) if q is not None else {}
+        params = self.sampling_for((h, w), B, kind)
+        if k.when == "importance" and k.map_source == "rgb":  # a hand-made map of the RGB image (edges)
+            t = time.perf_counter()
+            q = np.stack([np.asarray(k.map_fn(rgb[i]), dtype=np.float32) for i in range(n)])
+            timings = {"map": time.perf_counter() - t}
+        else:
+            q = self._qhat(rgb) if k.when == "importance" else None
+            timings = dict(self.timings) if q is not None else {}
         t = time.perf_counter()
         out = np.empty((n, h, w), dtype=bool)
         for i in range(n):

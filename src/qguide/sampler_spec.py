@@ -16,7 +16,7 @@ from typing import Any, Mapping
 
 from qguide.errors import ConfigError, QGuideError
 
-__all__ = ["SAMPLING_DEFAULTS", "SCALE_TOLERANCE", "SamplerSpec", "check_qhat_scale", "check_sampling",
+__all__ = ["SAMPLING_DEFAULTS", "SCALE_TOLERANCE", "SamplerSpec", "check_kind_sampling", "check_qhat_scale", "check_sampling",
            "spec_from_run"]
 
 #: sampling parameters a model carries, with the defaults of the pipeline's configuration
@@ -51,6 +51,10 @@ class SamplerSpec:
         Shown in messages (model name, run or model folder).
     onnx_dir : Path, optional
         A folder written by :func:`qguide.export.export_onnx` for this model.
+    kind_sampling : dict kind -> dict, optional
+        ``sigma`` and ``smoothing`` chosen for other importance kinds whose map is made from RGB
+        alone (``edges``: the image gradient), each tuned by the run's sigma stage like
+        ``importance``'s; a kind missing here uses ``sampling``'s.
     """
 
     rgb2q: Path | None
@@ -66,6 +70,7 @@ class SamplerSpec:
     source: str = ""
     onnx_dir: Path | None = None
     extra: dict = field(default_factory=dict, compare=False)
+    kind_sampling: Mapping[str, Mapping[str, float]] = field(default_factory=dict)
 
 
 def check_sampling(sampling: Mapping[str, Any] | None) -> dict[str, float]:
@@ -83,6 +88,17 @@ def check_sampling(sampling: Mapping[str, Any] | None) -> dict[str, float]:
             bound = "> 0" if k in ("sigma", "compactness") else ">= 0"
             raise ConfigError(f"sampling.{k} must be a finite number {bound}, got {v!r}")
         out[k] = int(f) if k == "border" else f
+    return out
+
+
+def check_kind_sampling(kind_sampling: Mapping[str, Any] | None) -> dict[str, dict[str, float]]:
+    """Validated :attr:`SamplerSpec.kind_sampling`: kind -> {``sigma`` > 0, ``smoothing`` >= 0}."""
+    out = {}
+    for kind, v in dict(kind_sampling or {}).items():
+        if not isinstance(v, Mapping) or set(v) - {"sigma", "smoothing"} or "sigma" not in v:
+            raise ConfigError(f"kind_sampling.{kind} must be a table of sigma (and smoothing), got {v!r}")
+        got = check_sampling(v)
+        out[str(kind)] = {"sigma": got["sigma"], "smoothing": got["smoothing"] if "smoothing" in v else 0.0}
     return out
 
 
@@ -132,7 +148,7 @@ def spec_from_run(rundir) -> SamplerSpec:
     nets = {}
     if is_learned(predictor):
         for name, k in KINDS.items():
-            if not k.trains_own or k.when == "stage" or (k.when == "importance" and k.map_source != "qhat"):
+            if not k.trains_own or k.when == "stage" or (k.when == "importance" and k.map_source == "q"):
                 continue
             p = lay.checkpoint(name)
             if p.is_file():
@@ -140,11 +156,16 @@ def spec_from_run(rundir) -> SamplerSpec:
         if "random" not in nets:
             raise ConfigError(f"{rundir}: {lay.checkpoint('random').relative_to(rundir)} is missing "
                               f"(DepthReconRand, stage recon_random, has not run)")
+    sig = read_json(lay.sigma_file)
+    kind_sampling = {name: {"sigma": float(sig[name]["sigma"]), "smoothing": float(sig[name].get("smoothing", 0.0))}
+                     for name, k in KINDS.items()
+                     if k.when == "importance" and k.map_source == "rgb" and isinstance(sig.get(name), dict)
+                     and "sigma" in sig[name]}
     rgb2q = lay.rgb2q_checkpoint if lay.rgb2q_checkpoint.is_file() else None
     shape, budget = _run_shape_budget(rundir, lay)
     return SamplerSpec(rgb2q, nets, check_sampling(sampling), predictor, shape, budget,
                        float(key("sampling.depth_threshold")), str(key("sampling.metric")), 1.0,
-                       name=rundir.name, source=str(rundir))
+                       name=rundir.name, source=str(rundir), kind_sampling=check_kind_sampling(kind_sampling))
 
 
 def _run_shape_budget(rundir: Path, lay) -> tuple[tuple[int, int] | None, int | None]:

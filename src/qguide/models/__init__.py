@@ -141,6 +141,7 @@ def model_info(name: str) -> dict:
 def spec_from_model_dir(folder):
     """The :class:`~qguide.sampler.SamplerSpec` of a model folder."""
     from qguide.sampler_spec import SamplerSpec
+    from qguide.sampler_spec import check_kind_sampling
     from qguide.sampler_spec import check_sampling as _check_sampling
 
     folder = Path(folder)
@@ -155,7 +156,8 @@ def spec_from_model_dir(folder):
                        float(doc["depth_threshold"]) if doc.get("depth_threshold") else None,
                        doc.get("metric"), float(doc.get("qhat_scale", 1.0)), name=str(doc["name"]),
                        source=str(folder), onnx_dir=onnx if (onnx / "onnx.json").is_file() else None,
-                       extra={"description": doc.get("description", "")})
+                       extra={"description": doc.get("description", "")},
+                       kind_sampling=check_kind_sampling(doc.get("kind_sampling")))
 
 
 # ------------------------------------------------------------------------- packaging
@@ -248,6 +250,7 @@ def package_run(rundir, out, name: str, description: str = "", card_from=None, q
     doc = {"format": FORMAT, "version": VERSION, "name": name, "description": description,
            "predictor": spec.predictor, "rgb2q": "rgb2q.safetensors" if spec.rgb2q is not None else None,
            "networks": {k: f"recon_{k}.safetensors" for k in spec.networks}, "sampling": dict(spec.sampling),
+           "kind_sampling": {k: dict(v) for k, v in spec.kind_sampling.items()},
            "train_shape": [h, w], "train_budget": spec.train_budget, "depth_threshold": spec.depth_threshold,
            "metric": spec.metric, "qhat_scale": qhat_scale, "licence": WEIGHTS_LICENCE, "data_licence": data_licence,
            "source_run": str(rundir)}
