@@ -177,7 +177,7 @@ def test_a_network_that_trains_badly_falls_back_to_interpolation(tmp_path):
     best = train_recon("unet", {"size": "tiny"}, frames[:4], frames[4:], "random", 61, "rmse", 100.0, cfg, tmp_path)
     done = json.loads((tmp_path / "done.json").read_text())
     vals = [float(r.split(",")[2]) for r in (tmp_path / "log.csv").read_text().splitlines()[1:]]
-    assert done["best_epoch"] == -1 and all(v > done["best_val_rmse"] for v in vals)
+    assert done["best_epoch"] == 0 and all(v > done["best_val_rmse"] for v in vals)
     pred = create_predictor("unet", checkpoint=best, device="cpu")
     sparse = _sparse(frames[5], 61, 100.0, 2, 2)
     assert np.array_equal(pred.predict(np.repeat(frames[5].rgb[None], 2, 0), sparse),

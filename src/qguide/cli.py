@@ -252,12 +252,15 @@ def cmd_config(args) -> int:
         print(to_toml(cfg, comments=True), end="")
         return 0
     rows = describe_config(cfg)
-    print("key" + " " * 31 + "type" + " " * 18 + "value" + " " * 14 + "meaning")
+    wk = max(len("key"), *(len(r["key"]) for r in rows)) + 2
+    wt = max(len("type"), *(len(r["type"]) for r in rows)) + 2
+    wv = max(len("value"), *(min(len(_fmt_value(r["value"])), 24) for r in rows)) + 2
+    print(f"{'key':<{wk}}{'type':<{wt}}{'value':<{wv}}meaning")
     for r in rows:
         value = _fmt_value(r["value"])
         note = f" [{r['range']}]" if r["range"] else ""
         default = "" if r["value"] == r["default"] else f" (default {_fmt_value(r['default'])})"
-        print(f"{r['key']:<34}{r['type']:<22}{value:<19}{r['doc']}{note}{default}")
+        print(f"{r['key']:<{wk}}{r['type']:<{wt}}{value + ' ':<{wv}}{r['doc']}{note}{default}")
     return 0
 
 

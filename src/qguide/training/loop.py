@@ -17,11 +17,15 @@ resuming from ``last.safetensors``.
 Files of ``out_dir`` (rank 0 writes them; the other ranks wait at a barrier):
 
 * ``best.safetensors`` + ``.json``: the weights of the best validation metric so far (for a
-  task with ``validate_start = True`` the starting weights count too, as epoch -1);
+  task with ``validate_start = True`` the starting weights count too, as epoch 0);
 * ``last.safetensors`` + ``.json`` and ``last.train.safetensors`` + ``.json``: the latest
   epoch's weights, and its optimizer, scheduler, epoch, history, RNG (and other networks')
   state;
 * ``log.csv``: epoch, train loss, validation metric, learning rate, seconds;
+
+Epochs are numbered from 1 everywhere a user sees them (the progress bar ``epoch 3/10``,
+``log.csv``, the ``epoch`` of a checkpoint's sidecar, ``best_epoch`` of ``done.json``); epoch 0
+is the starting weights, before any training step.
 * ``done.json``: written when the run is finished (the fingerprint, ``epochs_run``,
   ``best_epoch``, ``best_val_<metric>``, ``stopped_early``, ``best``).
 
@@ -58,7 +62,7 @@ from qguide.checkpoint import (
     train_state_path,
 )
 from qguide.errors import ConfigError, QGuideError
-from qguide.training.data import rank_batches
+from qguide.training.data import global_batches, rank_batches
 from qguide.training.settings import RunSettings, TrainSettings, loop_fields
 
 
@@ -102,6 +106,18 @@ class TrainEnv:
     def autocast(self):
         """float16 autocast on the device when ``amp`` (else a no-op context)."""
         return torch.autocast(device_type=self.device.type, dtype=torch.float16, enabled=self.amp)
+
+    def backward(self, loss: torch.Tensor) -> None:
+        """Back-propagate ``loss`` (scaled with ``amp``), adding to the gradients already there."""
+        (self.scaler.scale(loss) if self.scaler is not None else loss).backward()
+
+    def step(self, opt: torch.optim.Optimizer) -> None:
+        """Step ``opt`` on the accumulated gradients (unscaled and checked with ``amp``)."""
+        if self.scaler is not None:
+            self.scaler.step(opt)
+            self.scaler.update()
+        else:
+            opt.step()
 
     def backward_step(self, loss: torch.Tensor, opt: torch.optim.Optimizer) -> None:
         """Zero the gradients, back-propagate ``loss`` (scaled with ``amp``) and step ``opt``."""
@@ -176,7 +192,7 @@ class Task(Protocol):
     val_data: Dataset
     fingerprint: dict
     extra: dict
-    # optional: ``validate_start = True`` makes the starting weights a candidate best (epoch -1)
+    # optional: ``validate_start = True`` makes the starting weights a candidate best (epoch 0)
 
     def training_step(self, batch: tuple, share: Share) -> torch.Tensor: ...
 
@@ -307,11 +323,11 @@ def _gather_mean(pairs: list[tuple[int, float]]) -> float:
     return float(np.mean(vals)) if vals else float("nan")
 
 
-def _bar(batches, cfg, desc):
+def _bar(batches, cfg, desc, total=None):
     from tqdm.auto import tqdm
 
-    return tqdm(batches, desc=desc, disable=not cfg.progress or not qdist.get_context().is_main, leave=False,
-                dynamic_ncols=True)
+    return tqdm(batches, desc=desc, total=total, unit="batch",
+                disable=not cfg.progress or not qdist.get_context().is_main, leave=False, dynamic_ncols=True)
 
 
 def train_epoch(task: Task, cfg, epoch: int, last_val: float) -> float:
@@ -327,7 +343,8 @@ def train_epoch(task: Task, cfg, epoch: int, last_val: float) -> float:
     total, n = 0.0, 0
     batches = rank_batches(task.train_data, cfg.batch_size, cfg.seed, epoch, True, cfg.num_workers,
                            ctx.rank, ctx.world_size)
-    bar = _bar(batches, cfg, f"{task.label} epoch {epoch + 1}/{cfg.epochs}")
+    n_batches = len(global_batches(len(task.train_data), cfg.batch_size, cfg.seed, epoch, True))
+    bar = _bar(batches, cfg, f"{task.label} epoch {epoch + 1}/{cfg.epochs}", total=n_batches)
     per_step = [s for s in task.schedulers.values() if _per_step(s)]
     for i, (batch, local, n_glob) in enumerate(bar):
         for s in per_step:
@@ -336,7 +353,7 @@ def train_epoch(task: Task, cfg, epoch: int, last_val: float) -> float:
         part, k = _loss_share(loss, ctx.world_size, n_glob)
         total += part
         n += k
-        bar.set_postfix(loss=f"{total / n:.4g}", val=f"{last_val:.4g}")
+        bar.set_postfix(loss=f"{total / n:.4g}", **({"val": f"{last_val:.4g}"} if math.isfinite(last_val) else {}))
     if ctx.world_size > 1:
         total = qdist.all_reduce_sum(total)
     return total / max(n, 1)
@@ -435,8 +452,8 @@ def fit(task: Task, cfg, out_dir) -> Path:
                               f"training settings); use another output folder or delete it")
         ts = load_train_state(last_path)
         st = ts["state"]
-        if int(st["epoch"]) != int(meta["extra"].get("epoch", -1)):
-            raise QGuideError(f"{train_state_path(last_path)}: training state (epoch {st['epoch']}) does not match "
+        if int(st["epoch"]) + 1 != int(meta["extra"].get("epoch", -1)):
+            raise QGuideError(f"{train_state_path(last_path)}: training state (epoch {int(st['epoch']) + 1}) does not match "
                               f"{last_path.name} (epoch {meta['extra'].get('epoch')}); delete both to restart")
         load_weights(last_path, model)
         for k, m in modules.items():
@@ -458,12 +475,12 @@ def fit(task: Task, cfg, out_dir) -> Path:
         # or from DepthReconRand's weights): training can then only improve on them
         val0 = float(validate(task, cfg))
         if math.isfinite(val0):
-            best, best_epoch = val0, -1
+            best, best_epoch = val0, 0
             if ctx.is_main:
                 save_checkpoint(best_path, model, task.model_name, task.model_kwargs,
-                                extra={**task.extra, "fingerprint": fp, "epoch": -1, f"val_{metric_name}": val0})
+                                extra={**task.extra, "fingerprint": fp, "epoch": 0, f"val_{metric_name}": val0})
             ctx.barrier()
-    last_val = history[-1]["val"] if history else float("nan")
+    last_val = history[-1]["val"] if history else (best if best is not None else float("nan"))
     for epoch in range(start, cfg.epochs):
         if stopped:
             break
@@ -476,13 +493,13 @@ def fit(task: Task, cfg, out_dir) -> Path:
                 s.step(val if math.isfinite(val) else (-math.inf if higher_better else math.inf))
         improved = math.isfinite(val) and (best is None or (val > best if higher_better else val < best))
         if improved:
-            best, best_epoch, bad = val, epoch, 0
+            best, best_epoch, bad = val, epoch + 1, 0
         else:
             bad += 1
         lr = float(next(iter(optimizers.values())).param_groups[0]["lr"])
-        history.append({"epoch": epoch, "train_loss": train_loss, "val": val, "lr": lr,
+        history.append({"epoch": epoch + 1, "train_loss": train_loss, "val": val, "lr": lr,
                         "seconds": time.perf_counter() - t0})
-        ex = {**task.extra, "fingerprint": fp, "epoch": epoch, f"val_{metric_name}": val}
+        ex = {**task.extra, "fingerprint": fp, "epoch": epoch + 1, f"val_{metric_name}": val}
         if ctx.is_main:
             if improved or not best_path.is_file():
                 save_checkpoint(best_path, model, task.model_name, task.model_kwargs, extra=ex)
@@ -496,7 +513,7 @@ def fit(task: Task, cfg, out_dir) -> Path:
         if bad >= cfg.patience:
             stopped = True
             break
-    runs = (history[-1]["epoch"] + 1) if history else 0
+    runs = history[-1]["epoch"] if history else 0
     if ctx.is_main:
         write_json_atomic(done_path, {"fingerprint": fp, "epochs_run": runs, "best_epoch": best_epoch,
                                       f"best_val_{metric_name}": best, "stopped_early": bool(stopped),

@@ -104,6 +104,13 @@ class ReconSettings(TrainSettings):
     colour_aug : float
         Colour jitter of the training RGB (brightness, contrast, saturation in
         ``[1 - colour_aug, 1 + colour_aug]``; 0 = off).
+    micro_batch : int or "auto"
+        Frames per forward/backward pass. A batch larger than it is split into micro-batches
+        whose gradients are accumulated (each weighted by its share of the batch's valid
+        pixels), so the optimizer step is the one of the whole batch (exactly, for a network
+        without BatchNorm; BatchNorm then normalises over each micro-batch). 0: the whole batch
+        at once. ``"auto"``: the largest micro-batch whose estimated activation memory fits
+        the free memory of the device (:func:`qguide.training.memory.auto_micro_batch`).
     """
 
     epochs: int = setting(20, "training epochs per reconstruction network", ge=1, le=_BIG)
@@ -118,6 +125,9 @@ class ReconSettings(TrainSettings):
                                     gt=0, le=10)
     scale_aug: float = setting(1.25, "training augmentation: largest zoom (resize + crop; 1 = off)", ge=1, le=4)
     colour_aug: float = setting(0.2, "training augmentation: colour jitter strength (0 = off)", ge=0, lt=1)
+    micro_batch: int | str = setting(0, "frames per forward/backward pass, gradients accumulated over the batch "
+                                     "(0 = the whole batch; auto = sized to the device's free memory)",
+                                     ge=0, le=4096, choices=("auto",))
 
 
 @dataclass

@@ -15,6 +15,7 @@ same seed gives the same weights) and supplies ``training_step`` and ``validatio
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 from pathlib import Path
@@ -33,6 +34,7 @@ from qguide.nets import DEPTH_MODELS, create_model, forward_padded, pad_to_multi
 from qguide.seeding import derive_rng, derive_seed
 from qguide.training.data import Augment, RGB2QDataset, ReconDataset, load_q
 from qguide.training.loop import Share, TrainEnv, WarmupCosine, config_record, fingerprint, fit, names_hash
+from qguide.training.memory import micro_slices
 from qguide.training.settings import ReconSettings, RGB2QSettings, own_fields
 
 
@@ -97,7 +99,7 @@ class ReconTask:
         What identifies the run, and the sidecars' ``extra``.
     validate_start : bool
         The starting weights are validated before the first epoch and kept as the best
-        checkpoint (epoch -1) unless an epoch beats them: true for a network on the linear
+        checkpoint (epoch 0) unless an epoch beats them: true for a network on the linear
         prior (which starts at interpolation exactly) and for one started from
         ``init_checkpoint``.
     """
@@ -148,9 +150,10 @@ class ReconTask:
                                                                patience=cfg.lr_patience, min_lr=cfg.min_lr)
         self.modules, self.optimizers, self.schedulers = {"model": model}, {"model": opt}, {"model": sched}
         self.aux_keys = tuple(getattr(model, "aux_outputs", ("local", "global", "guidance")))
-        #: the starting weights compete for best.safetensors (epoch -1): a network that starts at
+        #: the starting weights compete for best.safetensors (epoch 0): a network that starts at
         #: linear interpolation, or from another network's weights, never ends worse on validation
         self.validate_start = bool(prior or init_checkpoint is not None)
+        self._auto_micro: int | None = None
         ph = {"phases": int(phases)} if pattern == "random_phases" else {}  # older fingerprints unchanged
         recon = {k: getattr(cfg, k) for k in own_fields(ReconSettings)}
         self.fingerprint = fingerprint("recon", cfg, recon, model_name=model_name,
@@ -176,20 +179,51 @@ class ReconTask:
         target = target.to(dev)[:, None]
         prior = rest[0].to(dev)[:, None] if rest else None
         valid = _valid_t(target, self.dt)
-        with self.env.autocast():
-            out = forward_padded(self.net, rgb, sparse, prior)
-        loss = self.loss_fn(out["depth"], target, valid)
-        aux = [self.loss_fn(out[k], target, valid) for k in self.aux_keys if k in out]
-        if aux and self.cfg.aux_weight:
-            loss = loss + self.cfg.aux_weight * sum(aux)
+        cnt = valid.sum().double()
+        # the batch's loss is the mean over its valid pixels: a micro-batch's mean, weighted by its
+        # share of them, sums to it (and its gradient to the batch's)
+        scale = torch.ones((), dtype=torch.float64, device=dev)
         if share.distributed:
             from qguide import distributed as qdist
 
-            cnt = valid.sum().double()
             gcnt = qdist.all_reduce_sum(cnt.detach())
-            loss = loss * (share.world_size * cnt / gcnt.clamp_min(1)).float()
-        self.env.backward_step(loss, self.optimizers["model"])
-        return loss
+            scale = share.world_size * cnt / gcnt.clamp_min(1)
+        parts = micro_slices(rgb.shape[0], self._micro_batch(rgb, sparse, prior))
+        opt = self.optimizers["model"]
+        opt.zero_grad(set_to_none=True)
+        total = torch.zeros((), device=dev)
+        for i, sl in enumerate(parts):
+            v = valid[sl]
+            w = (scale * (v.sum().double() / cnt.clamp_min(1) if len(parts) > 1 else 1.0)).float()
+            sync = i == len(parts) - 1 or not hasattr(self.net, "no_sync")
+            with (contextlib.nullcontext() if sync else self.net.no_sync()):
+                with self.env.autocast():
+                    out = forward_padded(self.net, rgb[sl], sparse[sl], None if prior is None else prior[sl])
+                loss = self.loss_fn(out["depth"], target[sl], v)
+                aux = [self.loss_fn(out[k], target[sl], v) for k in self.aux_keys if k in out]
+                if aux and self.cfg.aux_weight:
+                    loss = loss + self.cfg.aux_weight * sum(aux)
+                self.env.backward(loss * w)
+            total = total + (loss * w).detach()
+        self.env.step(opt)
+        return total
+
+    def _micro_batch(self, rgb: torch.Tensor, sparse: torch.Tensor, prior) -> int:
+        """Frames per pass (``micro_batch``); ``"auto"`` is sized once, on the first batch."""
+        mb = self.cfg.micro_batch
+        if mb != "auto":
+            return int(mb)
+        if self._auto_micro is None:
+            from qguide.training.memory import activation_bytes, auto_micro_batch, free_memory
+
+            one = (rgb[:1], sparse[:1]) + (() if prior is None else (prior[:1],))
+            per = activation_bytes(self.model, lambda: one)
+            self._auto_micro = auto_micro_batch(self.cfg.batch_size, per, free_memory(self.env.device))
+            if self._auto_micro < self.cfg.batch_size:
+                print(f"{self.label}: micro-batches of {self._auto_micro} frames (about {per / 2**20:.0f} MB of "
+                      f"activations per frame), gradients accumulated over batches of {self.cfg.batch_size}",
+                      flush=True)
+        return self._auto_micro
 
     def validation_step(self, batch: tuple) -> list[float]:
         """Error measure M of each frame of the batch (predictions clamped at 0)."""
