@@ -85,6 +85,26 @@ def test_edges_baseline_row(matched_run):
     assert "edges" in sig and all("edges" in r for r in sig["sweep"])
 
 
+def test_report_compares_q_hat_and_patterns_across_branches(matched_run):
+    import html as _html
+    import re
+
+    page = _html.unescape((matched_run / "report.html").read_text())
+    assert (matched_run / "report" / "fig_metrics.png").stat().st_size > 5000
+    cap = re.search(r"Q-hat and the importance pattern for (.*?)</figcaption>", page).group(1)
+    sig = {m: json.loads((matched_run / d / "sigma" / "sigma.json").read_text())["importance"]
+           for m, d in (("rmse", "."), ("rel", "M_rel"))}
+    assert cap.startswith("M = RMSE and M = REL side by side")
+    for m in ("rmse", "rel"):
+        assert f"M = {m.upper()} (sigma {sig[m]['sigma']:g} px, blur {sig[m]['smoothing']:g} px)" in cap
+    # a linear-P run trains only its translators: the curves say so, for both branches
+    train = re.search(r"Training curves from each training folder(.*?)</figcaption>", page).group(1)
+    assert "RGB2Q translator (Step 3): rgb2q and rgb2q@rel" in train and "depth-completion" not in train
+    # the Q-map comparison over B, P and M is drawn once, by the first branch
+    assert (matched_run / "evaluate" / "fig_qmaps_bpm.png").is_file()
+    assert not (matched_run / "M_rel" / "evaluate" / "fig_qmaps_bpm.png").exists()
+
+
 def test_aggregate_tables_mean_and_spread():
     def t(x):
         return {"patterns": {"random": {"rmse": x, "rel": 1.0}, "importance": {"rmse": x / 2, "rel": 0.5}},

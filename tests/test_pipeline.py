@@ -109,13 +109,17 @@ def _chromium():
     return None
 
 
+def _flags(tmp_path):
+    return ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+            "--disable-background-networking", "--disable-component-update", "--disable-sync",
+            f"--user-data-dir={tmp_path / 'profile'}"]
+
+
 @pytest.mark.skipif(_chromium() is None, reason="needs Debian's chromium (make test installs it)")
 def test_report_renders_in_browser(reference_run, tmp_path):
     rundir, _ = reference_run
     url = (rundir / "report.html").resolve().as_uri()
-    flags = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-             "--disable-background-networking", "--disable-component-update", "--disable-sync",
-             f"--user-data-dir={tmp_path / 'profile'}"]
+    flags = _flags(tmp_path)
     dom = subprocess.run([_chromium(), *flags, "--dump-dom", url], capture_output=True, text=True, timeout=120)
     assert dom.returncode == 0, dom.stderr[-1000:]
     html = dom.stdout
@@ -125,6 +129,141 @@ def test_report_renders_in_browser(reference_run, tmp_path):
     r = subprocess.run([_chromium(), *flags, "--window-size=1280,2400", f"--screenshot={shot}", url],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0 and shot.stat().st_size > 20000
+
+
+def _run_tiny(tmp_path_factory, name, *sets):
+    rundir = tmp_path_factory.mktemp(name) / "run"
+    r = _qguide("run", "tiny", "--out", str(rundir), "--quiet", *TINY, *[a for x in sets for a in ("--set", x)])
+    assert r.returncode == 0, r.stderr[-2000:]
+    return rundir
+
+
+@pytest.fixture(scope="module")
+def linear_run(tmp_path_factory):
+    """P = linear interpolation: nothing but RGB2Q trains."""
+    return _run_tiny(tmp_path_factory, "lin", "predictor.name=linear")
+
+
+@pytest.fixture(scope="module")
+def rel_run(tmp_path_factory):
+    """M = REL for the whole pipeline (Q maps, networks, sigma)."""
+    return _run_tiny(tmp_path_factory, "rel", "sampling.metric=rel")
+
+
+#: appended to a copy of a report (the report itself holds no script): once the page has loaded,
+#: what a reader sees, and every element that reaches past the viewport without a scrolling box
+#: of its own to hold it (a cut-off table column or figure)
+_PROBE = """<script>
+window.addEventListener('load', function () {
+  const cw = document.documentElement.clientWidth, cut = [];
+  for (const el of document.body.querySelectorAll('*')) {
+    const r = el.getBoundingClientRect();
+    if ((r.width === 0 && r.height === 0) || (r.right <= cw + 1 && r.left >= -1)) continue;
+    let a = el.parentElement, held = false;
+    while (a && a !== document.body) {
+      const o = getComputedStyle(a).overflowX;
+      if ((o === 'auto' || o === 'scroll') && a.getBoundingClientRect().right <= cw + 1) { held = true; break; }
+      a = a.parentElement;
+    }
+    if (!held) cut.push(el.tagName + ' right=' + Math.round(r.right));
+  }
+  const probe = {cw: cw, sw: document.documentElement.scrollWidth, cut: cut.slice(0, 20),
+    captions: Array.from(document.querySelectorAll('figcaption'), e => e.textContent),
+    headers: Array.from(document.querySelectorAll('#table1 th'), e => e.textContent),
+    images: Array.from(document.images, i => [i.naturalWidth, i.clientWidth]),
+    text: document.body.innerText};
+  document.body.setAttribute('data-probe', JSON.stringify(probe));
+});
+</script>"""
+
+
+def _render(report: Path, tmp_path, width: int) -> dict:
+    """The probe's findings for ``report`` in a ``width`` px wide headless Chromium window."""
+    import html as _html
+    import re
+
+    page = tmp_path / f"probe_{report.parent.parent.name}_{width}.html"
+    page.write_text(report.read_text(encoding="utf-8").replace("</body>", _PROBE + "</body>"), encoding="utf-8")
+    dom = subprocess.run([_chromium(), *_flags(tmp_path), f"--window-size={width},3000", "--dump-dom",
+                          page.resolve().as_uri()], capture_output=True, text=True, timeout=120)
+    assert dom.returncode == 0, dom.stderr[-1000:]
+    m = re.search(r'data-probe="([^"]*)"', dom.stdout)
+    assert m, "the probe did not run"
+    return json.loads(_html.unescape(m.group(1)))
+
+
+def _caption(probe: dict, start: str) -> str:
+    [c] = [c for c in probe["captions"] if c.startswith(start)]
+    return c
+
+
+@pytest.mark.skipif(_chromium() is None, reason="needs Debian's chromium (make test installs it)")
+@pytest.mark.parametrize("which", ["linear", "rel"])
+def test_report_at_800px_nothing_cut_off_and_captions_fit_the_run(which, linear_run, rel_run, tmp_path):
+    from PIL import Image
+
+    rundir = linear_run if which == "linear" else rel_run
+    report = rundir / "report.html"
+    narrow = _render(report, tmp_path, 800)
+    assert narrow["cw"] <= 800 and narrow["sw"] <= narrow["cw"], narrow["sw"]  # no horizontal page scroll
+    assert narrow["cut"] == [], narrow["cut"]
+    assert len(narrow["images"]) >= 6 and all(0 < shown <= narrow["cw"] for _, shown in narrow["images"])
+    # at a desktop width every figure is shown at its natural size, where its >= 10 pt text is 10 pt
+    wide = _render(report, tmp_path, 1280)
+    assert all(shown == natural for natural, shown in wide["images"]), wide["images"]
+    shot = tmp_path / f"shot_{which}.png"
+    r = subprocess.run([_chromium(), *_flags(tmp_path), "--window-size=800,3000", f"--screenshot={shot}",
+                        report.resolve().as_uri()], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and Image.open(shot).size == (800, 3000)
+
+    text, heads = narrow["text"], narrow["headers"]
+    assert "RMSE" in heads and "REL" in heads and "importance wins (REL)" in heads
+    qcap = _caption(narrow, "True Q (Algorithm 1")
+    bpm = _caption(narrow, "Q maps for different B, P and M")
+    assert "B = 61 (2%)" in bpm and "B = 6 (0.2%)" in bpm and "J = 4 random patterns" in bpm
+    assert all(f"{m} (q = " in bpm for m in ("RMSE", "REL", "MAD"))
+    if which == "linear":
+        assert "predictor P = linear" in text and "linear (no training)" in _caption(narrow, "Patterns on RGB")
+        for phrase in ("DepthRecon", "network trained", "trained network", "networks trained", "trained on that"):
+            assert phrase not in text, phrase
+        assert "network vs linear" not in heads
+        assert "P = linear" in qcap and "predictors linear interpolation;" in bpm
+        train = _caption(narrow, "Training curves")
+        assert "RGB2Q translator" in train and "depth-completion" not in train
+    else:
+        assert "metric M = REL" in text and "from the M = REL pipeline" in text
+        assert "M = RMSE" not in text and "from the M = RMSE" not in text
+        assert "M = REL" in qcap and "relative error" in qcap and "squared error" not in qcap
+        assert "frame's REL" in _caption(narrow, "Patterns on RGB")
+        assert "validation REL" in _caption(narrow, "Sigma sweep")
+        assert "DepthReconRand (fusionnet) (this run's trained network) and linear interpolation" in bpm
+        assert "network vs linear" in heads
+
+
+def test_qmap_comparison_cell_of_the_run_is_its_stored_q_map(linear_run, rel_run):
+    """The Q-map comparison recomputes the run's own (P, B, M) cell exactly as stage qmaps did, so
+    the figure's maps are the pipeline's Q maps, with a trained P as with interpolation."""
+    import numpy as np
+
+    from qguide.pipeline import Run
+    from qguide.pipeline.evaluation import qmap_of
+
+    for rundir, metric in ((linear_run, "rmse"), (rel_run, "rel")):
+        info = json.loads((rundir / "evaluate" / "qmaps_bpm.json").read_text())
+        cfg = load_config(rundir / "config.toml")
+        run = Run(rundir, cfg, progress=False, log=lambda _m: None)
+        test = run.split("test")
+        f = test[test.names.index(info["frames"][0])]
+        stored = run.layout.qmaps().load("test", f.name, f.shape)
+        q = qmap_of(run.predictor_for("random"), f, info["budgets"][0], cfg.sampling.J, metric, run.dt, run.seed,
+                    cfg.sampling.qmap_region)
+        assert np.array_equal(q, stored)
+        assert info["run_metric"] == metric and info["metrics"] == ["rmse", "rel", "mad"]
+        other = qmap_of(run.predictor_for("random"), f, info["budgets"][1], cfg.sampling.J, metric, run.dt,
+                        run.seed, cfg.sampling.qmap_region)
+        assert not np.array_equal(other, stored)  # B/10 is another map
+        assert (rundir / "evaluate" / "fig_qmaps_bpm.png").is_file()
+        assert (rundir / "report" / "fig_training.png").is_file()
 
 
 def test_bad_frame_fail_or_skip(tmp_path):

@@ -121,12 +121,13 @@ def _base_stages() -> tuple[Stage, ...]:
                             "Gofer et al. 2021: ensemble, patterns, final network"))
     networks = tuple(s.name for s in st if s.name.startswith("recon_") and s.name != "recon_random")
     st.append(Stage("evaluate", networks + ("patterns_fixed", "patterns_importance") + stage_kinds,
-                    ("evaluation.random_patterns", "evaluation.bootstrap", "evaluation.figures") + switches
+                    ("evaluation.random_patterns", "evaluation.bootstrap", "evaluation.figures", "sampling.qmap_region")
+                    + switches
                     + SAMPLE_KEYS + INFERENCE_KEYS,
                     stage_evaluate, "paper's protocol: Table 1", main_only=True, salt=tuple(KINDS)))
     st.append(Stage("table1", ("evaluate",), ("sampling.metric", "evaluation.metrics"), stage_table1,
                     "Table 1: each column from the branch of its metric", main_only=True))
     st.append(Stage("report", ("table1",), ("run.name", "evaluation.random_patterns", "gofer.K", "gofer.selection",
-                                           "sampling.metric", "evaluation.metrics"),
+                                           "sampling.metric", "evaluation.metrics", "evaluation.figures"),
                     stage_report, "HTML report", main_only=True))
     return tuple(st)

@@ -59,6 +59,11 @@ class ReportInputs:
         Random patterns per test frame.
     gofer : dict
         The gofer stage's record (``enabled``, times, ``K``, ``selection``), or empty.
+    subtitle : str
+        A bold line under the title (the data the run used).
+    figures : list of (path, alt, caption)
+        Figures drawn by the report stage itself (the metric-branch comparison, the training
+        curves), shown after the evaluation's.
     """
 
     title: str
@@ -70,16 +75,24 @@ class ReportInputs:
     random_patterns: int = 0
     gofer: dict = field(default_factory=dict)
     subtitle: str = ""
+    figures: list = field(default_factory=list)
+
 
 CSS = """
+*,*::before,*::after{box-sizing:border-box}
 body{font-family:system-ui,-apple-system,Segoe UI,Roboto,sans-serif;max-width:1100px;margin:1.5em auto;
 padding:0 1em;color:#222;line-height:1.45}
 h1{font-size:1.6em;margin-bottom:.2em} h2{border-bottom:1px solid #ddd;padding-bottom:.2em;margin-top:1.6em}
-table{border-collapse:collapse;margin:.6em 0;font-size:.92em} th,td{border:1px solid #ccc;padding:.3em .6em;
-text-align:right} th{background:#f3f3f3} td:first-child,th:first-child{text-align:left}
-tr.ours td{background:#fff2f0;font-weight:600} img{max-width:100%;height:auto;border:1px solid #eee}
-code,pre{background:#f6f6f6;border-radius:3px} pre{padding:.6em;overflow-x:auto;font-size:.85em}
-.muted{color:#666;font-size:.9em} .warn{background:#fff7e0;border-left:4px solid #e0a000;padding:.3em .6em} .grid2{display:grid;grid-template-columns:1fr 1fr;gap:1em}
+h1,h2,h3,p,figcaption,li{overflow-wrap:anywhere}
+.scroll{max-width:100%;overflow-x:auto;margin:.6em 0}
+table{border-collapse:collapse;font-size:.92em} th,td{border:1px solid #ccc;padding:.3em .6em;
+text-align:right} td{white-space:nowrap} th{background:#f3f3f3;vertical-align:bottom}
+td:first-child,th:first-child{text-align:left}
+tr.ours td{background:#fff2f0;font-weight:600}
+figure{margin:1.2em 0} img{display:block;max-width:100%;height:auto;border:1px solid #eee}
+figcaption{margin-top:.3em}
+code,pre{background:#f6f6f6;border-radius:3px} pre{padding:.6em;overflow-x:auto;font-size:.85em;max-width:100%}
+.muted{color:#666;font-size:.9em} .warn{background:#fff7e0;border-left:4px solid #e0a000;padding:.3em .6em}
 """
 
 
@@ -87,11 +100,19 @@ def _e(x) -> str:
     return html.escape(str(x), quote=True)
 
 
-def _img(path: Path, alt: str) -> str:
+def _img(path: Path, alt: str, caption: str | None = None) -> str:
+    """A figure embedded as a data URI (nothing when the file is missing); ``caption`` defaults
+    to ``alt``."""
     if not path.is_file():
         return ""
     data = base64.b64encode(path.read_bytes()).decode("ascii")
-    return f'<figure><img alt="{_e(alt)}" src="data:image/png;base64,{data}"><figcaption class="muted">{_e(alt)}</figcaption></figure>'
+    return (f'<figure><img alt="{_e(alt)}" src="data:image/png;base64,{data}">'
+            f'<figcaption class="muted">{_e(caption or alt)}</figcaption></figure>')
+
+
+def _scroll(table_html: str) -> str:
+    """A table in a horizontally scrollable box: a wide table never widens the page."""
+    return f"<div class='scroll'>{table_html}</div>"
 
 
 def _table1_html(table: dict, metrics=("rmse", "rel", "mad")) -> str:
@@ -117,7 +138,7 @@ def _table1_html(table: dict, metrics=("rmse", "rel", "mad")) -> str:
                     f"<td>{'-' if wr1 is None else f'{wr1 * 100:.0f}%'}</td>"
                     + (_linear_cells(v[metrics[0]], lin.get(p, {}).get(metrics[0])) if lin else "") + "</tr>")
     rows.append("</tbody></table>")
-    return "".join(rows)
+    return _scroll("".join(rows))
 
 
 def report_warnings(table: dict, sigma: dict) -> list[str]:
@@ -153,7 +174,97 @@ def _linear_cells(own: float, linear: float | None) -> str:
 def _simple_table(rows: list[list], head: list[str]) -> str:
     h = "".join(f"<th>{_e(x)}</th>" for x in head)
     body = "".join("<tr>" + "".join(f"<td>{_e(x)}</td>" for x in r) + "</tr>" for r in rows)
-    return f"<table><thead><tr>{h}</tr></thead><tbody>{body}</tbody></table>"
+    return _scroll(f"<table><thead><tr>{h}</tr></thead><tbody>{body}</tbody></table>")
+
+
+def reconstructed_by(table: dict) -> str:
+    """How Table 1's patterns were reconstructed: by the network trained on each pattern type,
+    or by the untrained P."""
+    if table.get("learned", bool(table.get("linear_column"))):
+        return "each pattern reconstructed by the network trained on that pattern type"
+    return f"every pattern reconstructed by {table['predictor']} (no training)"
+
+
+def _q_term(metric: str) -> str:
+    from qguide.figures import q_label
+
+    return q_label(metric).replace("Q: expected ", "")
+
+
+def _frames_word(frames) -> str:
+    return "frames" if len(frames) > 1 else "frame"
+
+
+def _fmt_list(xs) -> str:
+    xs = [str(x) for x in xs]
+    return xs[0] if len(xs) == 1 else ", ".join(xs[:-1]) + " and " + xs[-1]
+
+
+def figure_captions(table: dict, qmap_info: dict | None = None) -> dict[str, tuple[str, str]]:
+    """``name -> (alt, caption)`` of the evaluation's figures (``evaluate/fig_<name>.png``): what
+    each shows, for this run's metric M and predictor P."""
+    m = str(table.get("metric", "rmse")).upper()
+    learned = table.get("learned", bool(table.get("linear_column")))
+    p_sweep = "DepthReconRand" if learned else str(table["predictor"])
+    fed = reconstructed_by(table)
+    caps = {
+        "scatter": ("Per-frame error of every pattern (paper Fig. 5)",
+                    f"Per-frame RMSE and REL of every pattern (paper Fig. 5), {fed}; test frames sorted by the "
+                    "random pattern's error."),
+        "qualitative": ("Patterns and reconstructions (paper Fig. 6)",
+                        f"Patterns on RGB (red markers) above their reconstructions (paper Fig. 6), {fed}; panel "
+                        f"titles give the frame's {m}; depth colour bar in metres, grey = no ground truth."),
+        "q": ("True Q and Q-hat for test frames (paper Fig. 4 style)",
+              f"True Q (Algorithm 1 with P = {p_sweep}) and Q-hat (RGB2Q from "
+              f"RGB alone) for test frames, M = {m}: expected {_q_term(table.get('metric', 'rmse'))} per pixel, "
+              "drawn on a power scale (Q^0.25) for viewing, colour bar in true values; grey: no valid ground truth "
+              "(0 < y <= DT), where Q is 0 by definition."),
+        "sigma": ("Sigma sweep on the validation split",
+                  f"Sigma sweep on the validation split: validation {m} of the Gaussian-sampling patterns, "
+                  f"reconstructed by {p_sweep}."),
+    }
+    if qmap_info:
+        caps["qmaps_bpm"] = ("Q maps over budget B, predictor P and error measure M",
+                             qmap_comparison_caption(qmap_info))
+    return caps
+
+
+def qmap_comparison_caption(info: dict) -> str:
+    """Caption of the Q-map comparison over B, P and M (``evaluate/qmaps_bpm.json``)."""
+    h, w = info["frame_shape"]
+    bs = _fmt_list(f"B = {b} ({100 * b / (h * w):.2g}%)" for b in info["budgets"])
+    ms = _fmt_list(f"{x.upper()} (q = {_q_term(x)})" for x in info["metrics"])
+    ps = _fmt_list(f"{p} (this run's trained network)" if p in info.get("trained", []) else p
+                   for p in info["predictors"])
+    frames = _fmt_list(info["frames"])
+    region = "inside 0 < y <= DT" if info.get("region", "valid") == "valid" else "over the whole frame"
+    return (f"Q maps for different B, P and M (the paper's comparison), computed for this report with Algorithm 1 "
+            f"(J = {info['J']} random patterns per map, drawn {region}) on test {_frames_word(info['frames'])} "
+            f"{frames}: budgets {bs}; predictors {ps}; error measures {ms}. At one budget every P and M sees the "
+            "same random patterns. Each column shares a colour scale (power scale Q^0.25 for viewing, colour bar "
+            "in true values), so brighter means harder to reconstruct for that P and M; grey: no valid ground truth.")
+
+
+def metric_comparison_caption(branches, frames, budget: int, sigmas: dict) -> str:
+    """Caption of the Q-hat / importance-pattern comparison across metric branches."""
+    per = _fmt_list(f"M = {b.upper()} (sigma {sigmas[b]['sigma']:g} px, blur {sigmas[b].get('smoothing', 0):g} px)"
+                    if sigmas.get(b, {}).get("sigma") is not None else f"M = {b.upper()}" for b in branches)
+    return (f"Q-hat and the importance pattern for {_fmt_list(f'M = {b.upper()}' for b in branches)} side by side "
+            f"(the paper's comparison of Q-hat and s* across error measures), test {_frames_word(frames)} "
+            f"{_fmt_list(frames)}: each branch's own RGB2Q predicts Q-hat from RGB, and Gaussian sampling with the "
+            f"sigma chosen for that branch places B = {budget} samples: {per}. Q-hat colour bars in the unit of "
+            "each metric's q (power scale Q^0.25).")
+
+
+def training_caption(curves) -> str:
+    """Caption of the training curves: which networks trained, from which log files."""
+    fams: dict[str, list[str]] = {}
+    for c in curves:
+        fams.setdefault(c.family, []).append(c.label)
+    what = "; ".join(f"{fam}: {_fmt_list(labels)}" for fam, labels in fams.items())
+    return (f"Training curves from each training folder's log.csv: the mean training loss and the validation "
+            f"metric per epoch ({what}). With predictor.tensorboard / rgb2q.tensorboard = true and the tensorboard "
+            "package installed, the same curves are also written as TensorBoard event files in each folder's tb/.")
 
 
 def write_report(path: str | Path, inp: ReportInputs) -> Path:
@@ -214,13 +325,14 @@ def write_report(path: str | Path, inp: ReportInputs) -> Path:
                      "Unlike the importance pattern it needs the depths measured in earlier phases of the same "
                      "frame, so it cannot plan a frame's pattern before the sensor scans it.</p>")
     sig = read_json(lay.sigma_file)
+    p_sweep = "DepthReconRand" if learned else str(table["predictor"])
     parts.append("<h2>Sigma and blur of Gaussian sampling</h2>")
     skinds = sig.get("kinds") or [k for k in ("importance", "oracle") if k in sig]
     if sig.get("sweep"):
         rows = [[f"{r['sigma']:g}", f"{r['smoothing']:g}"] + [f"{r[k]:.4f}" for k in skinds] for r in sig["sweep"]]
         chosen = "; ".join(f"{_e(KINDS[k].short if k in KINDS else k)}: <b>sigma {sig[k]['sigma']:g} px, blur "
                            f"{sig[k]['smoothing']:g} px</b>" for k in skinds)
-        parts.append(f"<p>Chosen on the validation split by {_e(sig['metric'].upper())} with DepthReconRand "
+        parts.append(f"<p>Chosen on the validation split by {_e(sig['metric'].upper())} with {_e(p_sweep)} "
                      f"(mean sample spacing {sig['spacing']:.1f} px; random patterns give {sig['random']:.4f}): "
                      f"{chosen}. Blur 0 is the paper's method.</p>")
         parts.append(_simple_table(rows, ["sigma [px]", "blur [px]"]
@@ -230,10 +342,14 @@ def write_report(path: str | Path, inp: ReportInputs) -> Path:
         parts.append(f"<p>Fixed by the configuration: sigma = {sig[k0]['sigma']:g} px, "
                      f"blur = {sig[k0]['smoothing']:g} px.</p>")
     parts.append("<h2>Figures</h2>")
-    parts.append(_img(lay.figure("scatter"), "Per-frame error of every pattern (paper Fig. 5)"))
-    parts.append(_img(lay.figure("qualitative"), "Patterns on RGB (red dots) and the reconstructions (paper Fig. 6)"))
-    parts.append(_img(lay.figure("q"), "True Q and Q-hat for test frames (paper Fig. 4 style)"))
-    parts.append(_img(lay.figure("sigma"), "Sigma sweep on the validation split"))
+    qinfo_path = lay.evaluate_dir / "qmaps_bpm.json"  # the Q-map comparison's record (evaluate stage)
+    caps = figure_captions(table, read_json(qinfo_path) if qinfo_path.is_file() else None)
+    for name in ("scatter", "qualitative", "q", "qmaps_bpm"):
+        if name in caps:
+            parts.append(_img(lay.figure(name), *caps[name]))
+    for fig_path, alt, caption in inp.figures:
+        parts.append(_img(Path(fig_path), alt, caption))
+    parts.append(_img(lay.figure("sigma"), *caps["sigma"]))
     parts.append("<h2>Stages</h2>")
     rows = [[name, state, f"{el:.1f}"] for name, state, el in inp.stages]
     parts.append(_simple_table(rows, ["stage", "status", "seconds"]))

@@ -22,6 +22,8 @@ Files of ``out_dir`` (rank 0 writes them; the other ranks wait at a barrier):
   epoch's weights, and its optimizer, scheduler, epoch, history, RNG (and other networks')
   state;
 * ``log.csv``: epoch, train loss, validation metric, learning rate, seconds;
+* ``tb/``: the same curves as TensorBoard event files, with ``tensorboard = True`` and the
+  ``tensorboard`` package installed (:func:`tensorboard_writer`);
 
 Epochs are numbered from 1 everywhere a user sees them (the progress bar ``epoch 3/10``,
 ``log.csv``, the ``epoch`` of a checkpoint's sidecar, ``best_epoch`` of ``done.json``); epoch 0
@@ -302,6 +304,41 @@ def _write_log(out_dir: Path, history: list[dict], metric_name: str) -> None:
     write_text_atomic(out_dir / "log.csv", buf.getvalue())
 
 
+def tensorboard_writer(out_dir, purge_step: int | None = None):
+    """A TensorBoard ``SummaryWriter`` on ``out_dir/tb``, or None without ``torch.utils.tensorboard``.
+
+    Parameters
+    ----------
+    out_dir : path
+        The training folder.
+    purge_step : int, optional
+        Events of earlier writers at this step or later are discarded by TensorBoard (a resumed
+        run rewrites its curve from there).
+
+    Returns
+    -------
+    SummaryWriter or None
+        None when ``torch.utils.tensorboard`` cannot be imported (it needs the ``tensorboard``
+        package, which qguide does not install).
+    """
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:
+        return None
+    kw = {} if purge_step is None else {"purge_step": int(purge_step)}
+    return SummaryWriter(log_dir=str(Path(out_dir) / "tb"), **kw)
+
+
+def log_tensorboard(writer, row: dict, metric_name: str) -> None:
+    """One epoch of ``log.csv`` as TensorBoard scalars, at global step = the epoch (from 1)."""
+    step = int(row["epoch"])
+    writer.add_scalar("train/loss", float(row["train_loss"]), step)
+    writer.add_scalar(f"validation/{metric_name}", float(row["val"]), step)
+    writer.add_scalar("train/lr", float(row["lr"]), step)
+    writer.add_scalar("train/seconds", float(row["seconds"]), step)
+    writer.flush()
+
+
 def _loss_share(loss, world_size: int, count: int) -> tuple[float, int]:
     """This step's contribution to an epoch's mean loss: ``(loss / world_size * count, count)``.
 
@@ -481,6 +518,7 @@ def fit(task: Task, cfg, out_dir) -> Path:
                                 extra={**task.extra, "fingerprint": fp, "epoch": 0, f"val_{metric_name}": val0})
             ctx.barrier()
     last_val = history[-1]["val"] if history else (best if best is not None else float("nan"))
+    tb, tb_tried = None, False  # the TensorBoard writer (rank 0, cfg.tensorboard)
     for epoch in range(start, cfg.epochs):
         if stopped:
             break
@@ -509,10 +547,22 @@ def fit(task: Task, cfg, out_dir) -> Path:
             save_checkpoint(last_path, model, task.model_name, task.model_kwargs, extra=ex,
                             optimizer=optimizers, scheduler=schedulers, state=state)
             _write_log(out_dir, history, metric_name)
+            if not tb_tried and getattr(cfg, "tensorboard", False):
+                # opened at the first epoch of this call; a resumed run writes its whole history
+                # again (TensorBoard drops the earlier writer's events from step 1 on)
+                tb_tried, new = True, history
+                tb = tensorboard_writer(out_dir, purge_step=1 if start else None)
+            else:
+                new = history[-1:]
+            if tb is not None:
+                for row in new:
+                    log_tensorboard(tb, row, metric_name)
         ctx.barrier()
         if bad >= cfg.patience:
             stopped = True
             break
+    if tb is not None:
+        tb.close()
     runs = history[-1]["epoch"] if history else 0
     if ctx.is_main:
         write_json_atomic(done_path, {"fingerprint": fp, "epochs_run": runs, "best_epoch": best_epoch,
@@ -522,5 +572,5 @@ def fit(task: Task, cfg, out_dir) -> Path:
     return best_path
 
 
-__all__ = ["Share", "Task", "TrainEnv", "WarmupCosine", "check_config", "fingerprint", "fit", "is_done", "names_hash", "train_epoch",
-           "validate"]
+__all__ = ["Share", "Task", "TrainEnv", "WarmupCosine", "check_config", "fingerprint", "fit", "is_done",
+           "log_tensorboard", "names_hash", "tensorboard_writer", "train_epoch", "validate"]

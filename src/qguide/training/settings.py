@@ -57,6 +57,11 @@ class TrainSettings:
         Adam weight decay (the generator's only, for RGB2Q).
     num_workers : int
         DataLoader workers; inert (no result depends on it).
+    tensorboard : bool
+        Also write the training and validation curves as TensorBoard event files under the
+        training folder's ``tb/`` (when ``torch.utils.tensorboard`` can be imported, which needs
+        the ``tensorboard`` package; otherwise nothing is written). Inert: ``log.csv`` holds the
+        same curves whatever its value.
     """
 
     epochs: int = setting(20, "maximum number of training epochs", ge=1, le=_BIG)
@@ -71,6 +76,9 @@ class TrainSettings:
     flip: bool = setting(True, "random horizontal flips of the training frames")
     weight_decay: float = setting(0.0, "Adam weight decay", ge=0, le=1)
     num_workers: int = setting(0, "DataLoader worker processes", ge=0, le=256, inert=True)
+    tensorboard: bool = setting(False, "also log the training curves as TensorBoard event files in <training "
+                                "folder>/tb (needs the tensorboard package; without it nothing is written)",
+                                inert=True)
 
     def __post_init__(self):
         validate_settings(self)
