@@ -43,6 +43,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--qhat-scale", type=float, default=1.0, help="default RGB2Q resolution factor in (0, 1]")
     ap.add_argument("--retrain", default=None, help="the exact command that made the run (recorded in the card)")
     ap.add_argument("--out", default=None, help="model folder (default src/qguide/models/NAME)")
+    ap.add_argument("--kinds", default=None,
+                    help="comma-separated pattern kinds whose networks to ship (random always; default: all)")
     ap.add_argument("--force", action="store_true", help="record --qhat-scale even outside Table 1's interval")
     ap.add_argument("--onnx", action="store_true",
                     help="also write ONNX files into NAME/onnx/ (used by the onnxruntime backend; needs qguide[onnx])")
@@ -61,7 +63,8 @@ def main(argv: list[str] | None = None) -> int:
                 raise ConfigError(f"--qhat-scale {args.qhat_scale:g}: the importance row leaves Table 1's 95% "
                                   "interval (see above); use a larger scale or --force")
         package_run(args.rundir, out, args.name, description=args.description, card_from=args.card_from,
-                    qhat_scale=args.qhat_scale, retrain=args.retrain, comparison=comparison)
+                    qhat_scale=args.qhat_scale, retrain=args.retrain, comparison=comparison,
+                    kinds=args.kinds.split(",") if args.kinds else None)
         if args.onnx:
             from qguide.export import export_onnx
             from qguide.models import MAX_FILE_BYTES

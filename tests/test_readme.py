@@ -25,3 +25,30 @@ def test_readme_python_examples_run(tmp_path):
     r = subprocess.run([sys.executable, str(script)], cwd=tmp_path, capture_output=True, text=True, timeout=600,
                        env=env)
     assert r.returncode == 0, r.stderr[-3000:]
+
+
+def _bash_lines(prefix: str) -> list[str]:
+    blocks = re.findall(r"```bash\n(.*?)```", README.read_text(encoding="utf-8"), flags=re.S)
+    return [ln.split("#")[0].strip() for b in blocks for ln in b.splitlines() if ln.startswith(prefix)]
+
+
+def test_readme_pretrained_sample_example_runs(tmp_path):
+    """`qguide sample --model <shipped indoor model> --rgb some_frame.jpg ...` as the README writes it,
+    on a fresh folder with no run: exactly 1% of the frame's pixels in the mask and the CSV."""
+    import numpy as np
+    from PIL import Image
+
+    from qguide.data.synthetic import synthesize_frame
+
+    (line,) = _bash_lines("qguide sample --model indoor")
+    f = synthesize_frame(320, 240, seed=3)
+    Image.fromarray(f.rgb).save(tmp_path / "some_frame.jpg", quality=92)
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    args = line.split()[1:]
+    r = subprocess.run([sys.executable, "-m", "qguide.cli", *args, "--quiet"], cwd=tmp_path, capture_output=True,
+                       text=True, timeout=300, env=env)
+    assert r.returncode == 0, r.stderr[-2000:]
+    mask = np.asarray(Image.open(tmp_path / "p" / "some_frame_mask.png")) > 0
+    assert mask.shape == (240, 320) and int(mask.sum()) == round(0.01 * 240 * 320)
+    rows = (tmp_path / "p" / "some_frame.csv").read_text().splitlines()
+    assert rows[0].startswith("row,col") and len(rows) - 1 == int(mask.sum())

@@ -565,9 +565,30 @@ def test_export_cli_on_a_run(run, tmp_path):
     r = _cli("export", "--model", run, "--out", tmp_path / "onnx")
     assert r.returncode == 0, r.stderr
     names = sorted(p.name for p in (tmp_path / "onnx").iterdir())
-    assert names == ["onnx.json", "recon_grid.onnx", "recon_importance.onnx", "recon_random.onnx",
-                     "recon_superpixel.onnx", "rgb2q.onnx"]
+    assert names == ["onnx.json", "recon_edges.onnx", "recon_grid.onnx", "recon_importance.onnx",
+                     "recon_random.onnx", "recon_superpixel.onnx", "rgb2q.onnx"]
     s = Sampler.from_run(run, backend="onnxruntime", onnx_dir=tmp_path / "onnx")
     t = Sampler.from_run(run)
     rgb = np.repeat(np.repeat(load_reference_split(run / "data", "test")[0].rgb, 2, 0), 2, 1)
     assert np.allclose(s.qhat(rgb), t.qhat(rgb), atol=1e-4 * max(1.0, float(t.qhat(rgb).max())))
+
+
+@pytest.mark.parametrize("name", ["indoor", "street"])
+def test_shipped_models_load_by_name_without_a_run(name):
+    """The pretrained models in the package: every file at most 5 MB, a card with its training data,
+    Table 1, retraining command and licence, and a Sampler that samples and completes from RGB alone."""
+    from qguide.data.synthetic import synthesize_frame
+    from qguide.models import MAX_FILE_BYTES, available_models, model_dir
+
+    assert name in available_models()
+    folder = model_dir(name)
+    assert all(p.stat().st_size <= MAX_FILE_BYTES for p in folder.rglob("*") if p.is_file())
+    card = (folder / "card.md").read_text(encoding="utf-8")
+    for section in ("## Training data", "## Table 1", "## Retraining", "## Licence"):
+        assert section in card, section
+    s = Sampler.from_pretrained(name)
+    f = synthesize_frame(200, 150, seed=11)
+    mask = s.pattern(f.rgb, 0.01)
+    assert mask.shape == (150, 200) and int(mask.sum()) == 300
+    dense = s.complete(f.rgb, s.sense(f.depth, mask))
+    assert dense.shape == (150, 200) and np.isfinite(dense).all() and (dense >= 0).all()

@@ -356,7 +356,7 @@ def _add_constraints(p) -> None:
 
 
 def _kinds_help() -> str:
-    return "pattern kind: importance (Q-hat), random, random_valid, grid, superpixel"
+    return "pattern kind: importance (Q-hat), edges (image gradient), random, random_valid, grid, superpixel"
 
 
 def register(subparsers) -> None:

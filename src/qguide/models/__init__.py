@@ -24,6 +24,7 @@ name wins over the same name found there.
 
 from __future__ import annotations
 
+import dataclasses
 import difflib
 import os
 import shutil
@@ -167,7 +168,7 @@ def _size_mb(n: int) -> str:
 
 def package_run(rundir, out, name: str, description: str = "", card_from=None, qhat_scale: float = 1.0,
                 retrain: str | None = None, comparison: dict | None = None,
-                max_file_bytes: int = MAX_FILE_BYTES) -> Path:
+                max_file_bytes: int = MAX_FILE_BYTES, kinds=None) -> Path:
     """Copy a finished run's model into a model folder and write its card.
 
     Parameters
@@ -191,6 +192,9 @@ def package_run(rundir, out, name: str, description: str = "", card_from=None, q
         :func:`qguide.simulate.compare_qhat_scales` result, shown in the card.
     max_file_bytes : int
         Refuse files larger than this.
+    kinds : sequence of str, optional
+        Ship only the completion networks of these pattern kinds (``random`` always: it is
+        the fallback of every kind without its own network); default every network of the run.
 
     Returns
     -------
@@ -214,6 +218,13 @@ def package_run(rundir, out, name: str, description: str = "", card_from=None, q
         raise ConfigError(f"model name must be letters, digits, '-' and '_', got {name!r}")
     qhat_scale = _check_qhat_scale(qhat_scale)
     spec = spec_from_run(rundir)
+    if kinds is not None:
+        want = {"random", *map(str, kinds)}
+        missing = sorted(want - set(spec.networks))
+        if missing:
+            raise ConfigError(f"{rundir}: has no network for {', '.join(missing)} (networks: "
+                              f"{', '.join(sorted(spec.networks))})")
+        spec = dataclasses.replace(spec, networks={k: v for k, v in spec.networks.items() if k in want})
     table_path = rundir / "evaluate" / "table1.json"
     if not table_path.is_file():
         raise ConfigError(f"{rundir}: not evaluated (no evaluate/table1.json); finish the run with qguide run first")
@@ -253,7 +264,7 @@ def package_run(rundir, out, name: str, description: str = "", card_from=None, q
            "kind_sampling": {k: dict(v) for k, v in spec.kind_sampling.items()},
            "train_shape": [h, w], "train_budget": spec.train_budget, "depth_threshold": spec.depth_threshold,
            "metric": spec.metric, "qhat_scale": qhat_scale, "licence": WEIGHTS_LICENCE, "data_licence": data_licence,
-           "source_run": str(rundir)}
+           "source_run": str(rundir), "kinds_selected": kinds is not None}
     table = read_json(table_path)
     card = _card(name, description, doc, cfg, table, files, card_from, retrain, comparison, data_licence)
     out.mkdir(parents=True, exist_ok=True)
@@ -303,7 +314,9 @@ def _card(name, description, doc, cfg, table, files, card_from, retrain, compari
               "From the folder where the configuration's `data.root` resolves, with this model's `config.toml`:", "",
               "```bash", cmd,
               f"python scripts/make_pretrained.py runs/{name} {name}" + (" --card-from CARD.md" if card_from else "")
-              + (f" --qhat-scale {doc['qhat_scale']:g}" if doc["qhat_scale"] != 1 else ""),
+              + (f" --qhat-scale {doc['qhat_scale']:g}" if doc["qhat_scale"] != 1 else "")
+              + (f" --kinds {','.join(k for k in doc['networks'] if k != 'random')}" if doc.get("kinds_selected")
+                 else ""),
               "```", "",
               "## Licence", "",
               f"- weights: {WEIGHTS_LICENCE}",
