@@ -175,3 +175,16 @@ def test_metric_comparison_figure(drawn, tmp_path):
     assert "Q-hat, M = RMSE" in texts and "Q-hat, M = REL" in texts
     assert "Q-hat: expected squared error [m²]" in texts and "Q-hat: expected relative error |y − ŷ|/y" in texts
     assert any(t.startswith("importance pattern, M = REL") and "sigma 3 px" in t for t in texts)
+
+
+def test_paper_preset_is_the_papers_method_and_others_name_their_additions():
+    from qguide.config import load_config
+    from qguide.report import paper_differences
+
+    assert paper_differences(load_config(preset="paper")) == []
+    quick = " ".join(paper_differences(load_config(preset="quick")))
+    for needle in ("blurred", "linear interpolation", "init_from_rand", "train_oracle", "zoom + crop", "Pix2PixHD"):
+        assert needle in quick, needle
+    lin = paper_differences(load_config(preset="linear"))
+    assert not any("DepthRecon" in d or "P (" in d for d in lin)
+    assert paper_differences(load_config(preset="paper", overrides=["sampling.smoothing=1.0"]))[0].startswith("Q and")

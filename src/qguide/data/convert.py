@@ -185,6 +185,11 @@ def convert_dataset(
             names = [None] * n  # learn names from the frames themselves
         seen: dict[str, str] = {}
         written = skipped = 0
+        bar = None
+        if progress:
+            from tqdm.auto import tqdm
+
+            bar = tqdm(total=n, desc=f"convert {split}", unit="frame", leave=False, dynamic_ncols=True)
         for i in range(n):
             frame = None
             name = names[i]
@@ -211,9 +216,11 @@ def convert_dataset(
                 write_rgb(rgb_path, frame.rgb)
                 write_depth(gt_path, depth, depth_scale)
                 written += 1
-            if progress and (i + 1) % 100 == 0:
-                print(f"convert {split}: {i + 1}/{n}", file=sys.stderr, flush=True)
+            if bar is not None:
+                bar.update(1)
         counts[split] = written + skipped
+        if bar is not None:
+            bar.close()
         if progress:
             print(
                 f"convert {split}: {counts[split]} frames ({written} written, {skipped} already present) "

@@ -307,7 +307,7 @@ def stage_report(ctx) -> dict:
     """The HTML report, plus copies of it and of Table 1 at the top of the run folder."""
     from qguide.config import to_toml
     from qguide.figures import training_figure
-    from qguide.report import ReportInputs, training_caption, write_report
+    from qguide.report import ReportInputs, paper_differences, training_caption, write_report
 
     lay = ctx.layout
     table = read_json(lay.stage_dir("table1") / "table1.json")
@@ -328,7 +328,7 @@ def stage_report(ctx) -> dict:
         figures.append((report_figure(lay, TRAINING_FIGURE), "Training curves", training_caption(curves)))
     inp = ReportInputs(title=ctx.cfg.run.name, table=table, layout=lay, stages=stages, skipped=ctx.run.skipped(),
                        config_toml=to_toml(ctx.run.cfg), random_patterns=ctx.cfg.evaluation.random_patterns,
-                       gofer=gofer, subtitle=subtitle, figures=figures)
+                       gofer=gofer, subtitle=subtitle, figures=figures, differences=paper_differences(ctx.run.cfg))
     path = write_report(lay.report_html, inp)
     write_json_atomic(lay.report_dir / "table1.json", table)
     # convenience copies where users look first (not part of any stage's record)

@@ -76,6 +76,66 @@ class ReportInputs:
     gofer: dict = field(default_factory=dict)
     subtitle: str = ""
     figures: list = field(default_factory=list)
+    differences: list = field(default_factory=list)
+
+
+def paper_differences(cfg) -> list[str]:
+    """What this run's configuration adds to (or changes from) the paper's method, one line each.
+
+    Parameters
+    ----------
+    cfg : qguide.config.Config
+        The run's configuration.
+
+    Returns
+    -------
+    list of str
+        Empty for the ``paper`` preset with its defaults: the paper's method (Steps 1-5 as
+        published: no pre-blur, networks trained from scratch, oracle patterns fed to
+        DepthReconQ, Pix2PixHD as RGB2Q, no augmentation beyond flips). The extra Table 1 rows
+        that qguide always adds (random in the valid region, image edges, the linear and
+        DepthReconRand columns) are evaluation, not method, and are named in the captions.
+    """
+    from qguide.nets import model_kwargs
+
+    out = []
+    s, p, r = cfg.sampling, cfg.predictor, cfg.rgb2q
+    if s.smoothing == "auto" or float(s.smoothing or 0) > 0:
+        out.append(f"Q and Q-hat are blurred before Gaussian sampling (sampling.smoothing = {s.smoothing!r}); "
+                   "the paper samples the maps as they are")
+    if s.sigma == "auto" and [float(v) for v in (s.sigma_grid or [])] != [1.0, 2.0, 3.0]:
+        out.append("sigma of Gaussian sampling is chosen on the validation split by M from a grid that scales with "
+                   "the mean sample spacing (sampling.sigma_grid); the reference swept {1, 2, 3} px")
+    from qguide.predictors import is_learned
+
+    learned = is_learned(p.name)
+    if learned:
+        try:
+            prior = model_kwargs(p.name, p.size).get("prior", "none")
+        except Exception:  # noqa: BLE001 - a registered predictor without size presets
+            prior = "none"
+        if prior == "linear":
+            out.append(f"P ({p.name} '{p.size}') predicts a bounded relative correction of the linear interpolation "
+                       "of the samples, starting at interpolation exactly; the paper's P is the plain network")
+        elif prior == "pyramid":
+            out.append(f"P ({p.name} '{p.size}') corrects a pyramid hole filling of the samples")
+        if p.size != "paper":
+            out.append(f"P is the small '{p.size}' size of {p.name}, not the paper's")
+        if p.init_from_rand:
+            out.append("DepthReconGrid / SP / Q start from DepthReconRand's weights (predictor.init_from_rand); "
+                       "the paper trains each from scratch")
+        if p.train_oracle:
+            out.append("the oracle row has its own network trained on oracle patterns (predictor.train_oracle); the "
+                       "paper feeds oracle patterns to DepthReconQ")
+        aug = [n for n, on in (("zoom + crop", p.scale_aug > 1), ("colour jitter", p.colour_aug > 0)) if on]
+        if aug:
+            out.append(f"depth-completion training augments the frames: {', '.join(aug)} "
+                       "(predictor.scale_aug, predictor.colour_aug)")
+    if r.name != "pix2pixhd":
+        out.append(f"RGB2Q is the '{r.name}' translator; the paper's is Pix2PixHD")
+    elif r.size != "paper":
+        out.append(f"RGB2Q is Pix2PixHD at the small '{r.size}' size")
+    return out
 
 
 CSS = """
@@ -296,6 +356,11 @@ def write_report(path: str | Path, inp: ReportInputs) -> Path:
     from qguide.evaluate import columns_note
 
     parts.append(f"<p>{_e(columns_note(table))}</p>")
+    if inp.differences:
+        parts.append("<p><b>This run's method differs from the paper's:</b></p><ul>"
+                     + "".join(f"<li>{_e(d)}</li>" for d in inp.differences) + "</ul>")
+    else:
+        parts.append("<p><b>This run is the paper's method</b> (no qguide addition switched on).</p>")
     parts.append(_table1_html(table))
     if table.get("depthreconrand_column") and learned:
         parts.append("<h3>Every pattern fed to DepthReconRand</h3>")
