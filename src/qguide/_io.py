@@ -130,6 +130,18 @@ def write_npz_atomic(path: str | os.PathLike, **arrays: np.ndarray) -> None:
     write_bytes_atomic(path, buf.getvalue())
 
 
+def read_text(path: str | os.PathLike, what: str = "file", error: type = QGuideError) -> str:
+    """A UTF-8 text file's contents; ``error`` naming the file (``<path>: <what> not found`` or
+    ``cannot read``) when it is missing or unreadable."""
+    path = Path(path)
+    try:
+        return path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise error(f"{path}: {what} not found") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise error(f"{path}: cannot read ({exc})") from None
+
+
 def read_json(path: str | os.PathLike) -> Any:
     """Read a JSON file, raising :class:`QGuideError` naming the file on failure."""
     path = Path(path)

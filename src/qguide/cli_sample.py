@@ -26,6 +26,7 @@ from typing import Iterator
 
 import numpy as np
 
+from qguide._io import read_text
 from qguide.errors import ConfigError, DataError
 
 __all__ = ["IMAGE_SUFFIXES", "VIDEO_SUFFIXES", "cmd_complete", "cmd_export", "cmd_models", "cmd_sample",
@@ -107,12 +108,7 @@ def read_samples_csv(path, shape) -> np.ndarray:
     """
     path = Path(path)
     h, w = shape
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise DataError(f"{path}: samples file not found") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise DataError(f"{path}: cannot read ({exc})") from None
+    text = read_text(path, "samples file", DataError)
     rows = list(csv.reader(io.StringIO(text)))
     if not rows:
         raise DataError(f"{path}: empty samples file")

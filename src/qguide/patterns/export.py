@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from qguide._io import _json_default, write_text_atomic
+from qguide._io import _json_default, read_text, write_text_atomic
 from qguide.errors import ConfigError, DataError
 
 __all__ = [
@@ -204,12 +204,7 @@ def read_pattern(path: str | os.PathLike, shape) -> np.ndarray:
     """
     path = Path(path)
     h, w = (int(s) for s in shape)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise DataError(f"{path}: pattern file not found") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise DataError(f"{path}: cannot read ({exc})") from None
+    text = read_text(path, "pattern file", DataError)
     if path.suffix.lower() == ".json" or text.lstrip().startswith("{"):
         try:
             doc = json.loads(text)

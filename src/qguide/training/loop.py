@@ -64,7 +64,7 @@ from qguide.checkpoint import (
     train_state_path,
 )
 from qguide.errors import ConfigError, QGuideError
-from qguide.training.data import global_batches, rank_batches
+from qguide.training.data import rank_batches
 from qguide.training.settings import RunSettings, TrainSettings, loop_fields
 
 
@@ -380,7 +380,7 @@ def train_epoch(task: Task, cfg, epoch: int, last_val: float) -> float:
     total, n = 0.0, 0
     batches = rank_batches(task.train_data, cfg.batch_size, cfg.seed, epoch, True, cfg.num_workers,
                            ctx.rank, ctx.world_size)
-    n_batches = len(global_batches(len(task.train_data), cfg.batch_size, cfg.seed, epoch, True))
+    n_batches = math.ceil(len(task.train_data) / cfg.batch_size)  # global_batches' count
     bar = _bar(batches, cfg, f"{task.label} epoch {epoch + 1}/{cfg.epochs}", total=n_batches)
     per_step = [s for s in task.schedulers.values() if _per_step(s)]
     for i, (batch, local, n_glob) in enumerate(bar):
