@@ -85,6 +85,34 @@ def test_edges_baseline_row(matched_run):
     assert "edges" in sig and all("edges" in r for r in sig["sweep"])
 
 
+def test_grid_share_chosen_on_validation_and_used(matched_run):
+    """sampling.grid_fraction = 'auto' (the default): every (share, blur, sigma) is tried, each kind
+    keeps its best triple, and the stored patterns are Gaussian sampling with exactly that triple."""
+    from qguide.config import load_config as _lc
+    from qguide.data.datasets import load_reference_split
+    from qguide.patterns import importance_pattern
+    from qguide.pipeline.layout import RunLayout
+    from qguide.store import PatternStore
+
+    assert _lc(preset="tiny").sampling.grid_fraction == "auto"
+    sig = json.loads((matched_run / "sigma" / "sigma.json").read_text())
+    shares = _lc(preset="tiny").sampling.grid_fraction_grid
+    assert sorted({r["grid_fraction"] for r in sig["sweep"]}) == sorted(shares)
+    assert len(sig["sweep"]) == len(shares) * 2  # x sigmas {1, 2} x blur {0}
+    for k in sig["kinds"]:
+        best = min(sig["sweep"], key=lambda r: r[k])
+        assert sig[k] == {key: best[key] for key in ("sigma", "smoothing", "grid_fraction")}
+    ds = load_reference_split(matched_run / "data", "test")
+    f = ds[0]
+    lay = RunLayout(matched_run)
+    qhat = lay.qhats().load("test", f.name, f.shape)
+    want = importance_pattern(qhat, int(json.loads((matched_run / "table1.json").read_text())["budget"]),
+                              sig["importance"]["sigma"], smoothing=sig["importance"]["smoothing"],
+                              grid_fraction=sig["importance"]["grid_fraction"])
+    got = PatternStore(matched_run / "patterns_importance" / "importance").load_mask("test", f.name, f.shape)
+    assert np.array_equal(got, want)
+
+
 def test_report_compares_q_hat_and_patterns_across_branches(matched_run):
     import html as _html
     import re
@@ -96,7 +124,8 @@ def test_report_compares_q_hat_and_patterns_across_branches(matched_run):
            for m, d in (("rmse", "."), ("rel", "M_rel"))}
     assert cap.startswith("M = RMSE and M = REL side by side")
     for m in ("rmse", "rel"):
-        assert f"M = {m.upper()} (sigma {sig[m]['sigma']:g} px, blur {sig[m]['smoothing']:g} px)" in cap
+        assert (f"M = {m.upper()} (sigma {sig[m]['sigma']:g} px, blur {sig[m]['smoothing']:g} px, "
+                f"grid share {sig[m]['grid_fraction']:g})") in cap
     # a linear-P run trains only its translators: the curves say so, for both branches
     train = re.search(r"Training curves from each training folder(.*?)</figcaption>", page).group(1)
     assert "RGB2Q translator (Step 3): rgb2q and rgb2q@rel" in train and "depth-completion" not in train
@@ -131,3 +160,35 @@ def test_sweep_cli_runs_each_seed_and_aggregates(tmp_path):
     b = sorted((tmp_path / "sw" / "seed1" / "data" / "test" / "RGB").iterdir())
     assert [p.read_bytes() for p in a] == [p.read_bytes() for p in b]
     assert "mean ± std" in (tmp_path / "sw" / "sweep.md").read_text()
+
+
+def test_further_branch_networks_start_from_the_first_branch(tmp_path):
+    """predictor.branch_finetune_epochs: recon_<kind>@rel starts from recon_<kind>'s weights, trains
+    that many epochs with M = REL, and depends on it; 0 keeps the branches independent."""
+    from qguide.pipeline.stages import build_stages
+    from qguide.store import file_digest
+
+    net = ["predictor.name=unet", "predictor.size=tiny", "predictor.epochs=2", "predictor.finetune_epochs=1",
+           'evaluation.metrics=["rel"]']
+    off = {s.name: s for s in build_stages(_cfg(*net))}
+    on_cfg = _cfg(*net, "predictor.branch_finetune_epochs=1")
+    on = {s.name: s for s in build_stages(on_cfg)}
+    assert "recon_grid" not in off["recon_grid@rel"].deps and "recon_grid" in on["recon_grid@rel"].deps
+    assert "recon_random" in on["recon_random@rel"].deps
+    a, b = fingerprints(_cfg(*net)), fingerprints(on_cfg)
+    assert a["recon_grid"] == b["recon_grid"] and a["recon_grid@rel"] != b["recon_grid@rel"]
+    wanted = ["data", "check", "patterns_fixed", "recon_random", "recon_grid", "recon_random@rel", "recon_grid@rel"]
+    run = run_pipeline(tmp_path / "run", on_cfg, stages=wanted, progress=False, log=lambda _m: None)
+    first = run.layout_for(None).checkpoint("grid")
+    branch = run.layout_for("rel").checkpoint("grid")
+    done = json.loads((branch.parent / "done.json").read_text())
+    assert done["epochs_run"] == 1  # predictor.branch_finetune_epochs, not finetune_epochs or epochs
+    assert done["fingerprint"]["metric"] == "rel"
+    # started from the first branch's grid network, not from DepthReconRand@rel
+    assert done["fingerprint"]["init_from"] == file_digest(first)
+    assert file_digest(first) != file_digest(run.layout_for("rel").checkpoint("random"))
+    rand = json.loads((run.layout_for("rel").checkpoint("random").parent / "done.json").read_text())
+    assert rand["fingerprint"]["init_from"] == file_digest(run.layout_for(None).checkpoint("random"))
+    # an importance network samples its branch's own map: it starts from that branch's DepthReconRand
+    assert "recon_importance" not in on["recon_importance@rel"].deps
+    assert "recon_random@rel" in on["recon_importance@rel"].deps

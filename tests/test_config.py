@@ -105,7 +105,7 @@ def test_describe_lists_every_key_with_doc():
     assert [r["key"] for r in rows] == list(KEYS)
     assert all(r["doc"] for r in rows)
     by = {r["key"]: r for r in rows}
-    assert by["sampling.J"]["value"] == 40 and by["sampling.J"]["default"] == 100
+    assert by["sampling.J"]["value"] == 30 and by["sampling.J"]["default"] == 100
     assert "[1, 100000]" in by["sampling.J"]["range"]
 
 
@@ -120,7 +120,7 @@ def _other_value(key: str, cfg: Config):
                "sampling.sigma": 2.5, "sampling.smoothing": 1.5, "predictor.qmap_batch": 3,
                "data.resize": [32, 24], "data.max_frames": [3, 2, 1], "sampling.sigma_grid": [1.5],
                "sampling.smoothing_grid": [0.5], "predictor.lr": 0.003, "rgb2q.lr": 0.003,
-               "rgb2q.l1_weight": 2.0}
+               "rgb2q.l1_weight": 2.0, "sampling.grid_fraction": 0.1, "sampling.grid_fraction_grid": [0.05, 0.5]}
     if key in special:
         return special[key]
     if isinstance(v, bool):

@@ -183,8 +183,15 @@ def test_paper_preset_is_the_papers_method_and_others_name_their_additions():
 
     assert paper_differences(load_config(preset="paper")) == []
     quick = " ".join(paper_differences(load_config(preset="quick")))
-    for needle in ("blurred", "linear interpolation", "init_from_rand", "train_oracle", "zoom + crop", "Pix2PixHD"):
+    for needle in ("blurred", "linear interpolation", "init_from_rand", "branch_finetune_epochs", "grid_fraction",
+                   "zoom + crop", "Pix2PixHD", "rgb2q.adversarial"):
         assert needle in quick, needle
+    assert "train_oracle" not in quick  # the demo feeds oracle patterns to DepthReconQ, as the paper does
+    assert "train_oracle" in " ".join(paper_differences(load_config(preset="quick",
+                                                                    overrides=["predictor.train_oracle=true"])))
+    assert "predictor.prior" not in quick and "the paper's P is the plain network" in quick
+    assert not any("linear interpolation of the samples" in d
+                   for d in paper_differences(load_config(preset="quick", overrides=["predictor.prior=none"])))
     lin = paper_differences(load_config(preset="linear"))
     assert not any("DepthRecon" in d or "P (" in d for d in lin)
     assert paper_differences(load_config(preset="paper", overrides=["sampling.smoothing=1.0"]))[0].startswith("Q and")

@@ -182,3 +182,21 @@ def test_a_network_that_trains_badly_falls_back_to_interpolation(tmp_path):
     sparse = _sparse(frames[5], 61, 100.0, 2, 2)
     assert np.array_equal(pred.predict(np.repeat(frames[5].rgb[None], 2, 0), sparse),
                           np.stack([linear_interpolate(s) for s in sparse]))
+
+
+def test_predictor_prior_setting_reaches_the_pipeline_networks(tmp_path):
+    """predictor.prior = "none" trains the plain network of a size whose preset has the linear
+    prior (the scaling study's 'without prior' point); "auto" keeps the preset's."""
+    from qguide.config import load_config
+    from qguide.pipeline import run_pipeline
+    from qguide.pipeline.recon import network_kwargs
+
+    base = ["data.frames=6", "data.width=64", "data.height=48", "predictor.name=unet", "predictor.epochs=1"]
+    for prior, want in (("none", "none"), ("auto", "linear")):
+        cfg = load_config(preset="tiny", overrides=[*base, f"predictor.prior={prior}"])
+        assert network_kwargs(cfg.predictor) == ({"size": "tiny"} if prior == "auto" else
+                                                 {"size": "tiny", "prior": "none"})
+        run = run_pipeline(tmp_path / prior, cfg, stages=["data", "check", "recon_random"], progress=False,
+                           log=lambda _m: None)
+        model, _meta = load_checkpoint(run.layout.checkpoint("random"))
+        assert model.init_kwargs.get("prior", "none") == want

@@ -85,6 +85,12 @@ def test_from_run_reproduces_stored_edges_patterns_and_network(run, sampler, fra
     lay = RunLayout(run)
     chosen = json.loads(lay.sigma_file.read_text())["edges"]
     assert sampler.spec.kind_sampling["edges"]["sigma"] == chosen["sigma"]
+    # the grid share the sigma stage chose (sampling.grid_fraction = "auto") travels with the model
+    assert sampler.spec.kind_sampling["edges"]["grid_fraction"] == chosen["grid_fraction"]
+    imp = json.loads(lay.sigma_file.read_text())["importance"]
+    assert sampler.spec.sampling["grid_fraction"] == imp["grid_fraction"]
+    assert sampler.sampling_for(frames["test"][0].shape, sampler.spec.train_budget, "edges")["grid_fraction"] == \
+        chosen["grid_fraction"]
     assert "edges" in sampler.kinds and sampler.network_for("edges") == "edges"
     store = lay.patterns("edges")
     B = sampler.spec.train_budget

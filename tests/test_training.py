@@ -132,6 +132,34 @@ def test_done_json_makes_rerun_a_noop_and_config_change_refused(tmp_path, monkey
         train_recon("unet", kw, frames, frames, "random", 100, "rmse", DT, _cfg(epochs=1), tmp_path)
 
 
+def test_finetuned_run_folder_moves_with_its_starting_weights(tmp_path, monkeypatch):
+    """The fingerprint holds the starting checkpoint's content, not its path: a copied run folder
+    resumes without retraining, other starting weights are another configuration."""
+    import shutil
+
+    frames = [_frame(0), _frame(1)]
+    kw = model_kwargs("unet", "tiny")
+    start = train_recon("unet", kw, frames, frames, "random", 100, "rmse", DT, _cfg(epochs=1), tmp_path / "a" / "rand")
+    best = train_recon("unet", kw, frames, frames, "random", 100, "rmse", DT, _cfg(epochs=1), tmp_path / "a" / "fine",
+                       init_checkpoint=start)
+    shutil.copytree(tmp_path / "a", tmp_path / "b")
+    shutil.rmtree(tmp_path / "a")
+    import qguide.training.loop as loop
+
+    monkeypatch.setattr(loop, "save_checkpoint", lambda *a, **k: (_ for _ in ()).throw(AssertionError("trained again")))
+    moved = train_recon("unet", kw, frames, frames, "random", 100, "rmse", DT, _cfg(epochs=1), tmp_path / "b" / "fine",
+                        init_checkpoint=tmp_path / "b" / "rand" / best.name)
+    assert moved == tmp_path / "b" / "fine" / best.name
+    from safetensors.torch import save_file
+
+    other = tmp_path / "other.safetensors"  # the same network with other weights
+    save_file({k: v + 0.01 if v.is_floating_point() else v
+               for k, v in load_file(tmp_path / "b" / "rand" / best.name).items()}, other)
+    with pytest.raises(ConfigError, match="different configuration"):
+        train_recon("unet", kw, frames, frames, "random", 100, "rmse", DT, _cfg(epochs=1), tmp_path / "b" / "fine",
+                    init_checkpoint=other)
+
+
 def test_early_stopping(tmp_path):
     frames = [_frame(0)]
     cfg = _cfg(epochs=50, patience=1, lr=1e-7)

@@ -79,7 +79,10 @@ class SamplingSection:
     smoothing: float | str = setting("auto", "Gaussian pre-blur of Q/Q-hat in px (0 = paper), or 'auto'",
                                      ge=0, le=256, choices=("auto",))
     smoothing_grid: list = setting([0.0, 1.0, 2.0], "blurs tried by 'auto'", items=(0, 256, None))
-    grid_fraction: float = setting(0.05, "alpha: share of B on the coarse grid", ge=0, lt=1)
+    grid_fraction: float | str = setting("auto", "alpha: share of B on the coarse grid (paper 0.05), or 'auto' "
+                                         "(chosen with sigma on validation)", ge=0, lt=1, choices=("auto",))
+    grid_fraction_grid: list = setting([0.05, 0.15, 0.3, 0.5], "grid shares tried by 'auto'",
+                                       items=(0, 0.99, None))
     border: int = setting(0, "pixels of Q-hat border zeroed before sampling", ge=0, le=4096)
     compactness: float = setting(20.0, "SLIC compactness of the superpixel baseline", gt=0, le=1e4)
 
@@ -90,9 +93,16 @@ class PredictorSection(ReconSettings):
 
     name: str = setting("fusionnet", "P: linear | nearest | fusionnet | unet | penet (or a registered one)")
     size: str = setting("cpu", "network size preset", choices=("tiny", "cpu", "paper"))
+    prior: str = setting("auto", "dense prior the network corrects: auto (its size's: linear for tiny/cpu, none "
+                         "for paper), linear (triangulated interpolation of the samples) or none",
+                         choices=("auto", "linear", "none"))
     init_from_rand: bool = setting(True, "start DepthReconGrid/SP/Q from DepthReconRand's weights")
     finetune_epochs: int = setting(0, "epochs of the networks started from DepthReconRand (0 = epochs)",
                                    ge=0, le=100_000)
+    branch_finetune_epochs: int = setting(0, "epochs of a further metric branch's networks, each started from the "
+                                          "first branch's network of its kind (random, grid, superpixels) or from "
+                                          "the branch's DepthReconRand (importance kinds); 0 = trained like the "
+                                          "first branch's", ge=0, le=100_000)
     train_oracle: bool = setting(False, "train a separate network on oracle patterns")
     qmap_batch: int | str = setting("auto", "patterns per forward pass (Q maps, evaluation): a count, or "
                                     "'auto' = sized to the CPU caches, or the largest that fits the GPU",

@@ -350,22 +350,29 @@ def q_figure(items: Sequence[tuple], path, metric: str = "rmse", dt: float | Non
 
 @_styled
 def sigma_figure(sweep: dict, path, predictor: str = "DepthReconRand") -> bool:
-    """Validation error against sigma per blur, for each importance kind (``sigma.json``);
-    ``predictor`` names the P that reconstructed the validation patterns."""
+    """Validation error against sigma per blur and grid share, for each importance kind
+    (``sigma.json``); ``predictor`` names the P that reconstructed the validation patterns. With
+    several grid shares the chosen (blur, share) curve of each kind is drawn dark and labelled."""
     if not sweep.get("sweep"):
         return False
     plt = _plt()
     fig, ax = plt.subplots(figsize=(9.0, 4.6), layout="constrained")
-    blurs = sorted({r["smoothing"] for r in sweep["sweep"]})
     kinds = sweep.get("kinds") or [k for k in ("importance", "oracle") if k in sweep["sweep"][0]]
     styles = ("o-", "s--", "^-.", "v:")
-    for j, b in enumerate(blurs):
-        rows = [r for r in sweep["sweep"] if r["smoothing"] == b]
+    # one curve per kind and (blur, grid share) pair; with several shares only each kind's best
+    # pair is drawn dark, the others light, so the figure stays readable
+    groups = sorted({(r["smoothing"], r.get("grid_fraction", 0.05)) for r in sweep["sweep"]})
+    several = len({g[1] for g in groups}) > 1
+    for j, (b, alpha) in enumerate(groups):
+        rows = [r for r in sweep["sweep"] if (r["smoothing"], r.get("grid_fraction", 0.05)) == (b, alpha)]
         xs = [r["sigma"] for r in rows]
-        a = 0.35 + 0.65 * (j + 1) / len(blurs)
         for i, k in enumerate(kinds):
+            ch = sweep.get(k, {})
+            best = (ch.get("smoothing"), ch.get("grid_fraction", 0.05)) == (b, alpha)
+            a = (1.0 if best else 0.25) if several else 0.35 + 0.65 * (j + 1) / len(groups)
+            label = f"{_short(k)}, blur {b:g} px" + (f", grid share {alpha:g}" if several else "")
             ax.plot(xs, [r[k] for r in rows], styles[i % len(styles)], color=_colour(k), alpha=a,
-                    label=f"{_short(k)}, blur {b:g} px")
+                    label=label if (best or not several) else None)
     if "random" in sweep:
         ax.axhline(sweep["random"], color=_colour("random"), ls=":", label="random")
     ax.set_xlabel("sigma [px]")

@@ -52,9 +52,9 @@ class SamplerSpec:
     onnx_dir : Path, optional
         A folder written by :func:`qguide.export.export_onnx` for this model.
     kind_sampling : dict kind -> dict, optional
-        ``sigma`` and ``smoothing`` chosen for other importance kinds whose map is made from RGB
-        alone (``edges``: the image gradient), each tuned by the run's sigma stage like
-        ``importance``'s; a kind missing here uses ``sampling``'s.
+        ``sigma``, ``smoothing`` (and ``grid_fraction``) chosen for other importance kinds whose
+        map is made from RGB alone (``edges``: the image gradient), each tuned by the run's sigma
+        stage like ``importance``'s; a kind or key missing here uses ``sampling``'s.
     """
 
     rgb2q: Path | None
@@ -92,13 +92,17 @@ def check_sampling(sampling: Mapping[str, Any] | None) -> dict[str, float]:
 
 
 def check_kind_sampling(kind_sampling: Mapping[str, Any] | None) -> dict[str, dict[str, float]]:
-    """Validated :attr:`SamplerSpec.kind_sampling`: kind -> {``sigma`` > 0, ``smoothing`` >= 0}."""
+    """Validated :attr:`SamplerSpec.kind_sampling`: kind -> {``sigma`` > 0, ``smoothing`` >= 0,
+    optionally ``grid_fraction`` in [0, 1)}."""
     out = {}
     for kind, v in dict(kind_sampling or {}).items():
-        if not isinstance(v, Mapping) or set(v) - {"sigma", "smoothing"} or "sigma" not in v:
-            raise ConfigError(f"kind_sampling.{kind} must be a table of sigma (and smoothing), got {v!r}")
+        if not isinstance(v, Mapping) or set(v) - {"sigma", "smoothing", "grid_fraction"} or "sigma" not in v:
+            raise ConfigError(f"kind_sampling.{kind} must be a table of sigma (and smoothing, grid_fraction), "
+                              f"got {v!r}")
         got = check_sampling(v)
         out[str(kind)] = {"sigma": got["sigma"], "smoothing": got["smoothing"] if "smoothing" in v else 0.0}
+        if "grid_fraction" in v:
+            out[str(kind)]["grid_fraction"] = got["grid_fraction"]
     return out
 
 
@@ -141,8 +145,10 @@ def spec_from_run(rundir) -> SamplerSpec:
     chosen = read_json(lay.sigma_file).get("importance")
     if not isinstance(chosen, dict) or "sigma" not in chosen:
         raise ConfigError(f"{lay.sigma_file}: holds no chosen sigma for 'importance'")
+    gf = key("sampling.grid_fraction")  # a run's sigma stage records the share it used (chosen when 'auto')
+    gf = chosen.get("grid_fraction", 0.05 if gf == "auto" else gf)
     sampling = {"sigma": chosen["sigma"], "smoothing": chosen.get("smoothing", 0.0),
-                "grid_fraction": key("sampling.grid_fraction"), "border": key("sampling.border"),
+                "grid_fraction": gf, "border": key("sampling.border"),
                 "compactness": key("sampling.compactness")}
     predictor = str(key("predictor.name")).lower()
     nets = {}
@@ -157,7 +163,9 @@ def spec_from_run(rundir) -> SamplerSpec:
             raise ConfigError(f"{rundir}: {lay.checkpoint('random').relative_to(rundir)} is missing "
                               f"(DepthReconRand, stage recon_random, has not run)")
     sig = read_json(lay.sigma_file)
-    kind_sampling = {name: {"sigma": float(sig[name]["sigma"]), "smoothing": float(sig[name].get("smoothing", 0.0))}
+    kind_sampling = {name: {"sigma": float(sig[name]["sigma"]), "smoothing": float(sig[name].get("smoothing", 0.0)),
+                            **({"grid_fraction": float(sig[name]["grid_fraction"])}
+                               if "grid_fraction" in sig[name] else {})}
                      for name, k in KINDS.items()
                      if k.when == "importance" and k.map_source == "rgb" and isinstance(sig.get(name), dict)
                      and "sigma" in sig[name]}

@@ -86,7 +86,8 @@ def stage_evaluate(ctx) -> dict:
     table["frame_shape"] = list(test[0].shape)
     table["metric"] = c.sampling.metric
     table["depth_threshold"] = ctx.dt
-    table["predictor"] = c.predictor.name if not ctx.learned else f"{c.predictor.name} ({c.predictor.size} size)"
+    prior = f", {c.predictor.prior} prior" if c.predictor.prior != "auto" else ""
+    table["predictor"] = c.predictor.name if not ctx.learned else f"{c.predictor.name} ({c.predictor.size} size{prior})"
     table["learned"] = ctx.learned
     table["sampling"] = {k: ctx.sampling_params(k) for k in kinds if KINDS[k].when == "importance"}
     write_json_atomic(lay.table1_json, table)

@@ -11,7 +11,8 @@ import functools
 import time
 
 from qguide.data.datasets import SPLITS
-from qguide.pipeline.recon import FINETUNE_KEYS, PREDICTOR_TRAIN_KEYS, PROBLEM_KEYS, predictor_train_config
+from qguide.pipeline.recon import (FINETUNE_KEYS, PREDICTOR_TRAIN_KEYS, PROBLEM_KEYS, network_kwargs,
+                                   predictor_train_config)
 from qguide.seeding import derive_rng
 
 GOFER_READS = ("gofer", "predictor.qmap_batch", "sampling.J") + PREDICTOR_TRAIN_KEYS + PROBLEM_KEYS + FINETUNE_KEYS
@@ -34,7 +35,7 @@ def stage_gofer(ctx) -> dict:
     if g.epochs:
         tcfg.epochs = int(g.epochs)
     t0 = time.time()
-    paths = train_gofer_ensemble(c.predictor.name, {"size": c.predictor.size}, ctx.split("train"),
+    paths = train_gofer_ensemble(c.predictor.name, network_kwargs(c.predictor), ctx.split("train"),
                                  ctx.split("validation"), budget, g.K, g.M, c.sampling.metric, ctx.dt, tcfg,
                                  out / "ensemble")
     t1 = time.time()
@@ -55,7 +56,7 @@ def stage_gofer(ctx) -> dict:
     kwargs = {}
     if c.predictor.init_from_rand:
         kwargs["init_checkpoint"] = ctx.layout.checkpoint("random")
-    train_recon(c.predictor.name, {"size": c.predictor.size}, ctx.split("train"), ctx.split("validation"),
+    train_recon(c.predictor.name, network_kwargs(c.predictor), ctx.split("train"), ctx.split("validation"),
                 "gofer", budget, c.sampling.metric, ctx.dt, predictor_train_config(ctx, finetune=True), out / "final",
                 fixed_patterns=fixed, **kwargs)
     t3 = time.time()

@@ -16,11 +16,22 @@ import time
 from qguide.training.settings import ReconSettings
 
 #: the predictor keys a training reads (every training setting, plus the architecture)
-PREDICTOR_TRAIN_KEYS = tuple(["predictor.name", "predictor.size"]
+PREDICTOR_TRAIN_KEYS = tuple(["predictor.name", "predictor.size", "predictor.prior"]
                              + [f"predictor.{f.name}" for f in dataclasses.fields(ReconSettings)])
 #: what every depth-completion training reads besides the predictor section
 PROBLEM_KEYS = ("sampling.budget", "sampling.depth_threshold", "sampling.metric", "run.seed", "run.device")
 FINETUNE_KEYS = ("predictor.init_from_rand", "predictor.finetune_epochs")
+#: what a network of a further metric branch (``recon_<kind>@<m>``) reads besides
+BRANCH_KEYS = ("predictor.branch_finetune_epochs",)
+
+
+def network_kwargs(predictor) -> dict:
+    """Constructor keywords of the ``predictor`` section's network: its size preset, and the
+    prior when ``predictor.prior`` is not ``auto``."""
+    kw = {"size": predictor.size}
+    if predictor.prior != "auto":
+        kw["prior"] = predictor.prior
+    return kw
 
 
 def train_config(section, seed: int, device: str, progress: bool, epochs: int | None = None):
@@ -38,13 +49,40 @@ def train_config(section, seed: int, device: str, progress: bool, epochs: int | 
     return cls(**kw, seed=int(seed), device=device, progress=progress)
 
 
-def predictor_train_config(ctx, finetune: bool):
-    """Training settings of ``recon_*`` (``finetune``: a network started from DepthReconRand)."""
+def predictor_train_config(ctx, finetune: bool, branch_start: bool = False):
+    """Training settings of ``recon_*`` (``finetune``: a network started from DepthReconRand;
+    ``branch_start``: a further metric branch's network started from the first branch's)."""
     p = ctx.cfg.predictor
     epochs = None
-    if finetune and p.init_from_rand and p.finetune_epochs:
+    if branch_start:
+        epochs = p.branch_finetune_epochs
+    elif finetune and p.init_from_rand and p.finetune_epochs:
         epochs = p.finetune_epochs
     return train_config(p, ctx.seed, ctx.cfg.run.device, ctx.progress, epochs)
+
+
+def same_patterns_in_every_branch(kind: str) -> bool:
+    """Whether a kind's patterns are the same in every metric branch (random draws and the fixed
+    kinds: grid, superpixels); an importance kind samples its branch's own map and sigma."""
+    from qguide.patterns.kinds import get_kind
+
+    return kind == "random" or get_kind(kind).when == "fixed"
+
+
+def branch_start_checkpoint(ctx, kind: str):
+    """The starting weights of ``recon_<kind>@<m>``: the first branch's network of the same kind
+    when the patterns are the same in every branch, else this branch's DepthReconRand (which has
+    seen this branch's M, and from which an importance network of the first branch differs in
+    patterns as well as in M)."""
+    if same_patterns_in_every_branch(kind):
+        return ctx.run.layout_for(None).checkpoint(kind)
+    return ctx.layout.checkpoint("random")
+
+
+def branch_start(cfg, branch: str | None) -> bool:
+    """Whether the networks of metric branch ``branch`` start from the first branch's network of
+    the same pattern kind (``predictor.branch_finetune_epochs`` > 0 and a further branch)."""
+    return bool(branch) and int(cfg["predictor.branch_finetune_epochs"]) > 0 and cfg.predictor.name != "linear"
 
 
 def recon_reads(kind: str) -> tuple[str, ...]:
@@ -79,11 +117,15 @@ def _train_recon(ctx, kind: str) -> dict:
     fixed = None
     if kind != "random":
         fixed = functools.partial(ctx.layout.patterns(kind).find_mask, shape=ctx.frame_shape())
-    kwargs = dict(model_name=c.predictor.name, model_kwargs={"size": c.predictor.size},
+    start = branch_start(c, ctx.stage.branch)
+    kwargs = dict(model_name=c.predictor.name, model_kwargs=network_kwargs(c.predictor),
                   train_frames=ctx.split("train"), val_frames=ctx.split("validation"), pattern=kind,
                   budget=ctx.budget(), metric=c.sampling.metric, depth_threshold=ctx.dt,
-                  cfg=predictor_train_config(ctx, finetune=kind != "random"), out_dir=ctx.out, fixed_patterns=fixed)
-    if kind != "random" and c.predictor.init_from_rand:
+                  cfg=predictor_train_config(ctx, finetune=kind != "random", branch_start=start), out_dir=ctx.out,
+                  fixed_patterns=fixed)
+    if start:  # retrained with this branch's M from the closest network there is
+        kwargs["init_checkpoint"] = branch_start_checkpoint(ctx, kind)
+    elif kind != "random" and c.predictor.init_from_rand:
         kwargs["init_checkpoint"] = ctx.layout.checkpoint("random")
     t = time.time()
     best = train_recon(**kwargs)

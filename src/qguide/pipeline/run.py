@@ -170,8 +170,14 @@ class Run:
                                 batch_size=self.inference_batch(c))
 
     def sampling_params(self, kind: str, layout: RunLayout | None = None) -> dict:
-        """Chosen ``{"sigma", "smoothing"}`` for an importance kind (``importance``, ``oracle``)."""
-        return read_json((layout or self.layout).sigma_file)[kind]
+        """Chosen ``{"sigma", "smoothing", "grid_fraction"}`` for an importance kind (``importance``,
+        ``oracle``, ``edges``); a ``sigma.json`` written before the grid share was chosen holds the
+        configured share."""
+        chosen = dict(read_json((layout or self.layout).sigma_file)[kind])
+        if "grid_fraction" not in chosen:
+            gf = self.cfg.sampling.grid_fraction
+            chosen["grid_fraction"] = 0.05 if gf == "auto" else float(gf)
+        return chosen
 
     # ---- status ---------------------------------------------------------------------------
     def status(self) -> list[tuple[str, str, float]]:

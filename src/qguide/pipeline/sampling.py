@@ -83,11 +83,25 @@ def sigma_candidates(sigma_grid: Sequence[float], shape: tuple[int, int], budget
     return sorted({round(max(0.5, f * spacing), 2) for f in (0.1, 0.2, 0.3, 0.4, 0.55, 0.7)})
 
 
+def grid_fraction_candidates(grid: Sequence[float]) -> list[float]:
+    """Grid shares tried by ``grid_fraction = "auto"``: ``grid`` sorted, duplicates removed (the
+    paper's fixed share is 0.05)."""
+    from qguide.patterns._checks import check_grid_fraction
+
+    out = sorted({check_grid_fraction(float(a)) for a in grid})
+    if not out:
+        from qguide.errors import ConfigError
+
+        raise ConfigError("sampling.grid_fraction_grid is empty: give the shares 'auto' chooses from")
+    return out
+
+
 def choose_sampling(frames: Sequence, maps: Mapping[str, Sequence[np.ndarray]], predict: Callable,
                     evaluate_metric: Callable, budget: int, sigmas: Sequence[float], blurs: Sequence[float],
-                    grid_fraction: float, border: int, log: Callable[[str], None] = lambda _m: None,
-                    metric_name: str = "M") -> dict:
-    """Sweep (blur, sigma) for each importance map and keep the pair with the lowest mean error.
+                    grid_fraction: float | Sequence[float], border: int,
+                    log: Callable[[str], None] = lambda _m: None, metric_name: str = "M") -> dict:
+    """Sweep (blur, sigma, grid share) for each importance map and keep the triple with the lowest
+    mean error.
 
     Parameters
     ----------
@@ -96,33 +110,42 @@ def choose_sampling(frames: Sequence, maps: Mapping[str, Sequence[np.ndarray]], 
     maps : mapping kind -> list of maps
         One importance map per frame for each kind (``importance``: Q-hat, ``oracle``: true Q).
     predict : callable
-        ``predict(frame, mask) -> dense depth`` (DepthReconRand).
+        ``predict(frames, masks) -> dense depths``, one per frame (DepthReconRand on a batch).
     evaluate_metric : callable
         ``evaluate_metric(frame, y_hat) -> float`` (the metric M).
+    budget : int
+        B.
+    sigmas, blurs : sequence of float
+        Candidate sigmas of Eq. 6 and pre-blurs of the map.
+    grid_fraction : float or sequence of float
+        The coarse grid's share alpha of B (Step 4), or the candidate shares.
 
     Returns
     -------
     dict
-        ``{"sweep": [{"sigma", "smoothing", kind: mean error, ...}], kind: {"sigma", "smoothing"}}``.
+        ``{"sweep": [{"sigma", "smoothing", "grid_fraction", kind: mean error, ...}],
+        kind: {"sigma", "smoothing", "grid_fraction"}}``; a tie goes to the first triple in sweep
+        order (share, then blur, then sigma, each in the order given).
     """
     from qguide.patterns import importance_pattern
 
+    fractions = [float(grid_fraction)] if np.isscalar(grid_fraction) else [float(a) for a in grid_fraction]
     res: dict = {"sweep": []}
-    for blur in blurs:
-        for s in sigmas:
-            row = {"sigma": s, "smoothing": blur}
-            for kind, qs in maps.items():
-                errs = []
-                for f, q in zip(frames, qs):
-                    m = importance_pattern(q, budget, s, smoothing=blur, grid_fraction=grid_fraction, border=border)
-                    errs.append(evaluate_metric(f, predict(f, m)))
-                row[kind] = float(np.nanmean(errs))
-            res["sweep"].append(row)
-            log(f"  sigma {s:g}, blur {blur:g}: {metric_name} "
-                + ", ".join(f"{k} {row[k]:.4f}" for k in maps))
+    for alpha in fractions:
+        for blur in blurs:
+            for s in sigmas:
+                row = {"sigma": s, "smoothing": blur, "grid_fraction": alpha}
+                for kind, qs in maps.items():
+                    masks = [importance_pattern(q, budget, s, smoothing=blur, grid_fraction=alpha, border=border)
+                             for q in qs]
+                    errs = [evaluate_metric(f, y) for f, y in zip(frames, predict(frames, masks))]
+                    row[kind] = float(np.nanmean(errs))
+                res["sweep"].append(row)
+                log(f"  sigma {s:g}, blur {blur:g}, grid share {alpha:g}: {metric_name} "
+                    + ", ".join(f"{k} {row[k]:.4f}" for k in maps))
     for kind in maps:
         best = min(res["sweep"], key=lambda r: r[kind])
-        res[kind] = {"sigma": best["sigma"], "smoothing": best["smoothing"]}
+        res[kind] = {"sigma": best["sigma"], "smoothing": best["smoothing"], "grid_fraction": best["grid_fraction"]}
     return res
 
 
@@ -136,13 +159,15 @@ def stage_sigma(ctx) -> dict:
     kinds = kind_names("importance")
     val = ctx.split("validation")
     budget = ctx.budget()
-    sig_auto, sm_auto = c.sigma == "auto", c.smoothing == "auto"
+    sig_auto, sm_auto, gf_auto = c.sigma == "auto", c.smoothing == "auto", c.grid_fraction == "auto"
     sigmas = sigma_candidates(c.sigma_grid, ctx.frame_shape(), budget) if sig_auto else [float(c.sigma)]
     blurs = [float(b) for b in c.smoothing_grid] if sm_auto else [float(c.smoothing)]
-    head = {"auto": sig_auto or sm_auto, "metric": c.metric, "kinds": kinds,
+    fractions = grid_fraction_candidates(c.grid_fraction_grid) if gf_auto else [float(c.grid_fraction)]
+    head = {"auto": sig_auto or sm_auto or gf_auto, "metric": c.metric, "kinds": kinds,
             "spacing": math.sqrt(np.prod(ctx.frame_shape()) / budget)}
-    if len(sigmas) == 1 and len(blurs) == 1:
-        res = {**head, "sweep": [], **{k: {"sigma": sigmas[0], "smoothing": blurs[0]} for k in kinds}}
+    if len(sigmas) == 1 and len(blurs) == 1 and len(fractions) == 1:
+        res = {**head, "sweep": [], **{k: {"sigma": sigmas[0], "smoothing": blurs[0], "grid_fraction": fractions[0]}
+                                       for k in kinds}}
         write_json_atomic(ctx.layout.sigma_file, res)
         return {k: res[k] for k in kinds}
     pred = ctx.predictor_for("random")
@@ -150,18 +175,23 @@ def stage_sigma(ctx) -> dict:
     frames = [val[i] for i in range(len(val))]
     maps = {k: [_frame_map(ctx.layout, k, "validation", f) for f in frames] for k in kinds}
 
-    def predict(f, m):
-        return pred.predict(f.rgb[None], sparse_from_mask(f.depth, m, dt)[None])[0]
+    def predict(fs, masks, chunk=16):  # batched, a few frames at a time (bounded host memory)
+        out = []
+        for i in range(0, len(fs), chunk):
+            part = list(zip(fs[i:i + chunk], masks[i:i + chunk]))
+            out.extend(pred.predict(np.stack([f.rgb for f, _ in part]),
+                                    np.stack([sparse_from_mask(f.depth, m, dt) for f, m in part])))
+        return out
 
     def error(f, y_hat):
         return evaluate_metric(c.metric, f.depth, y_hat, dt)
 
-    res = {**head, **choose_sampling(frames, maps, predict, error, budget, sigmas, blurs, c.grid_fraction, c.border,
+    res = {**head, **choose_sampling(frames, maps, predict, error, budget, sigmas, blurs, fractions, c.border,
                                      ctx.log, c.metric)}
     from qguide.patterns import random_pattern
 
-    rnd = [error(f, predict(f, random_pattern(f.shape, budget, derive_rng(ctx.seed, "sigma-random", f.name))))
-           for f in frames]
+    rnd_masks = [random_pattern(f.shape, budget, derive_rng(ctx.seed, "sigma-random", f.name)) for f in frames]
+    rnd = [error(f, y) for f, y in zip(frames, predict(frames, rnd_masks))]
     res["random"] = float(np.nanmean(rnd))
     write_json_atomic(ctx.layout.sigma_file, res)
     return {k: res[k] for k in kinds}
@@ -185,8 +215,7 @@ class ImportanceJob:
     budget: int
     kinds: tuple[str, ...]
     maps: tuple[tuple[str, str] | None, ...]  # (store root, array key) of each kind's map; None: from RGB
-    params: tuple[tuple[str, float, float], ...]  # (kind, sigma, smoothing)
-    grid_fraction: float
+    params: tuple[tuple[str, float, float, float], ...]  # (kind, sigma, smoothing, grid share)
     border: int
     out_root: str
     data_root: str = ""
@@ -196,7 +225,7 @@ class ImportanceJob:
 def importance_job(job: ImportanceJob) -> str:
     """Gaussian sampling with a coarse grid (Eqs. 6-7) of one frame's map for each kind."""
     rgb = None
-    for kind, src, (_, sigma, smoothing) in zip(job.kinds, job.maps, job.params):
+    for kind, src, (_, sigma, smoothing, alpha) in zip(job.kinds, job.maps, job.params):
         out = PatternStore(Path(job.out_root) / kind)
         if out.has(job.split, job.name):
             continue
@@ -207,7 +236,7 @@ def importance_job(job: ImportanceJob) -> str:
             q = get_kind(kind).map_fn(rgb)
         else:
             q = FrameStore(src[0], src[1]).load(job.split, job.name, job.shape)
-        params = {"sigma": sigma, "smoothing": smoothing, "grid_fraction": job.grid_fraction, "border": job.border}
+        params = {"sigma": sigma, "smoothing": smoothing, "grid_fraction": alpha, "border": job.border}
         out.save_mask(job.split, job.name, build_pattern(kind, PatternInputs(job.shape, qmap=q), job.budget, params))
     return job.name
 
@@ -222,9 +251,10 @@ def stage_patterns_importance(ctx) -> dict:
     stores = [None if get_kind(k).map_source == "rgb" else ctx.layout.importance_map(get_kind(k).map_source)
               for k in kinds]
     roots = tuple(None if st is None else (str(st.root), st.key) for st in stores)
-    params = tuple((k, float(chosen[k]["sigma"]), float(chosen[k]["smoothing"])) for k in kinds)
+    params = tuple((k, float(chosen[k]["sigma"]), float(chosen[k]["smoothing"]), float(chosen[k]["grid_fraction"]))
+                   for k in kinds)
     shape = ctx.frame_shape()
-    jobs = [ImportanceJob(sp, name, shape, ctx.budget(), kinds, roots, params, float(c.grid_fraction), int(c.border),
+    jobs = [ImportanceJob(sp, name, shape, ctx.budget(), kinds, roots, params, int(c.border),
                           str(ctx.out), str(ctx.run.data_root()), ctx.run.depth_scale())
             for sp in SPLITS for name in ctx.split(sp).names]
     t = time.time()

@@ -42,7 +42,8 @@ _NETWORK_DOCS = {"random": "Step 1: DepthReconRand", "grid": "DepthReconGrid (ba
                  "superpixel": "DepthReconSP (baseline network)", "importance": "Step 5: DepthReconQ",
                  "oracle": "oracle network (predictor.train_oracle)"}
 #: what predictor_for / inference_batch read: every stage that runs a trained network declares them
-INFERENCE_KEYS = ("predictor.name", "predictor.size", "predictor.qmap_batch", "run.device", "sampling.J")
+INFERENCE_KEYS = ("predictor.name", "predictor.size", "predictor.prior", "predictor.qmap_batch", "run.device",
+                  "sampling.J")
 SAMPLE_KEYS = ("sampling.budget", "sampling.depth_threshold", "sampling.metric", "run.seed")
 
 
@@ -67,18 +68,35 @@ def build_stages(cfg=None) -> tuple[Stage, ...]:
             for m in extra:
                 for b in base:
                     if b.name in branched:
-                        out.append(_branch(b, m, branched))
+                        out.append(_branch(b, m, branched, warm_start(cfg, b.name, m)))
     t1 = next(s for s in base if s.name == "table1")
     out.append(dataclasses.replace(t1, deps=t1.deps + tuple(f"evaluate@{m}" for m in extra)))
     out.append(next(s for s in base if s.name == "report"))
     return tuple(out)
 
 
-def _branch(st: Stage, metric: str, branched: set[str]) -> Stage:
-    return dataclasses.replace(st, name=f"{st.name}@{metric}",
-                               deps=tuple(f"{d}@{metric}" if d in branched else d for d in st.deps),
-                               doc=f"{st.doc} [M = {metric}]", branch=metric,
-                               reads=tuple(dict.fromkeys(st.reads + ("sampling.metric",))),
+def warm_start(cfg, stage: str, metric: str) -> bool:
+    """Whether stage ``stage`` of metric branch ``metric`` is a network started from the first
+    branch's ``stage`` (``predictor.branch_finetune_epochs``, a kind whose patterns are the same in
+    every branch)."""
+    from qguide.pipeline.recon import branch_start, same_patterns_in_every_branch
+
+    return (stage.startswith("recon_") and branch_start(cfg, metric)
+            and same_patterns_in_every_branch(stage[len("recon_"):]))
+
+
+def _branch(st: Stage, metric: str, branched: set[str], warm: bool = False) -> Stage:
+    deps = tuple(f"{d}@{metric}" if d in branched else d for d in st.deps)
+    reads = st.reads + ("sampling.metric",)
+    if st.name.startswith("recon_"):
+        from qguide.pipeline.recon import BRANCH_KEYS
+
+        reads += BRANCH_KEYS
+        if warm:  # started from the first branch's network of the same kind
+            deps += (st.name,)
+    return dataclasses.replace(st, name=f"{st.name}@{metric}", deps=deps,
+                               doc=f"{st.doc} [M = {metric}]" + (" (from the first branch's)" if warm else ""),
+                               branch=metric, reads=tuple(dict.fromkeys(reads)),
                                overrides=(("sampling.metric", metric),))
 
 
@@ -104,8 +122,9 @@ def _base_stages() -> tuple[Stage, ...]:
         Stage("patterns_fixed", ("check",), ("sampling.budget", "sampling.compactness", "run.seed", "run.workers"),
               stage_patterns_fixed, " + ".join(fixed) + " patterns", salt=fixed, per_frame=True),
         Stage("sigma", ("qhat", "recon_random"), ("sampling.sigma", "sampling.sigma_grid", "sampling.grid_fraction",
+                                                  "sampling.grid_fraction_grid",
                                                   "sampling.border", "sampling.smoothing", "sampling.smoothing_grid")
-              + SAMPLE_KEYS + INFERENCE_KEYS, stage_sigma, "choose sigma (and blur) on validation",
+              + SAMPLE_KEYS + INFERENCE_KEYS, stage_sigma, "choose sigma, blur and grid share on validation",
               main_only=True, salt=importance),
         Stage("patterns_importance", ("sigma", "qmaps"), ("sampling.grid_fraction", "sampling.border",
                                                           "sampling.budget"),

@@ -103,6 +103,12 @@ def paper_differences(cfg) -> list[str]:
     if s.smoothing == "auto" or float(s.smoothing or 0) > 0:
         out.append(f"Q and Q-hat are blurred before Gaussian sampling (sampling.smoothing = {s.smoothing!r}); "
                    "the paper samples the maps as they are")
+    if s.grid_fraction == "auto":
+        out.append("the coarse grid's share of B is chosen with sigma on the validation split by M "
+                   f"(sampling.grid_fraction = 'auto', from {s.grid_fraction_grid}); the paper fixes it at 0.05")
+    elif float(s.grid_fraction) != 0.05:
+        out.append(f"the coarse grid takes {float(s.grid_fraction):g} of B (sampling.grid_fraction); the paper's "
+                   "share is 0.05")
     if s.sigma == "auto" and [float(v) for v in (s.sigma_grid or [])] != [1.0, 2.0, 3.0]:
         out.append("sigma of Gaussian sampling is chosen on the validation split by M from a grid that scales with "
                    "the mean sample spacing (sampling.sigma_grid); the reference swept {1, 2, 3} px")
@@ -111,7 +117,7 @@ def paper_differences(cfg) -> list[str]:
     learned = is_learned(p.name)
     if learned:
         try:
-            prior = model_kwargs(p.name, p.size).get("prior", "none")
+            prior = model_kwargs(p.name, p.size).get("prior", "none") if p.prior == "auto" else p.prior
         except Exception:  # noqa: BLE001 - a registered predictor without size presets
             prior = "none"
         if prior == "linear":
@@ -124,6 +130,11 @@ def paper_differences(cfg) -> list[str]:
         if p.init_from_rand:
             out.append("DepthReconGrid / SP / Q start from DepthReconRand's weights (predictor.init_from_rand); "
                        "the paper trains each from scratch")
+        if p.branch_finetune_epochs and len(list(dict.fromkeys([s.metric, *cfg.evaluation.metrics]))) > 1:
+            out.append(f"the networks of the further metric branches train {p.branch_finetune_epochs} epochs with "
+                       "their own M, DepthReconRand, DepthReconGrid and DepthReconSP from the first branch's "
+                       "network of their kind, the importance networks from the branch's DepthReconRand "
+                       "(predictor.branch_finetune_epochs); the paper trains them separately")
         if p.train_oracle:
             out.append("the oracle row has its own network trained on oracle patterns (predictor.train_oracle); the "
                        "paper feeds oracle patterns to DepthReconQ")
@@ -135,6 +146,9 @@ def paper_differences(cfg) -> list[str]:
         out.append(f"RGB2Q is the '{r.name}' translator; the paper's is Pix2PixHD")
     elif r.size != "paper":
         out.append(f"RGB2Q is Pix2PixHD at the small '{r.size}' size")
+    if r.name == "pix2pixhd" and not r.adversarial:
+        out.append("RGB2Q's generator is trained as a plain L1 regression onto Q (rgb2q.adversarial = false), "
+                   "without Pix2PixHD's discriminators")
     return out
 
 
@@ -201,6 +215,12 @@ def _table1_html(table: dict, metrics=("rmse", "rel", "mad")) -> str:
     return _scroll("".join(rows))
 
 
+def _sampling_text(chosen: dict) -> str:
+    """``sigma 2.4 px, blur 0 px, grid share 0.3`` of a chosen sampling record."""
+    return (f"sigma {chosen['sigma']:g} px, blur {chosen.get('smoothing', 0.0):g} px, "
+            f"grid share {chosen.get('grid_fraction', 0.05):g}")
+
+
 def report_warnings(table: dict, sigma: dict) -> list[str]:
     """What a careful reader should know before trusting the table: too few test frames for the
     intervals to mean anything, a sigma or blur chosen at the edge of its search grid."""
@@ -213,12 +233,17 @@ def report_warnings(table: dict, sigma: dict) -> list[str]:
     if sweep:
         sig_grid = sorted({r["sigma"] for r in sweep})
         blur_grid = sorted({r["smoothing"] for r in sweep})
+        share_grid = sorted({r.get("grid_fraction", 0.05) for r in sweep})
         for k in sigma.get("kinds") or []:
             ch = sigma.get(k, {})
             if len(sig_grid) > 1 and ch.get("sigma") in (sig_grid[0], sig_grid[-1]):
                 out.append(f"{k}: sigma {ch['sigma']:g} px is at the edge of the searched grid "
                            f"({', '.join(f'{x:g}' for x in sig_grid)}); the best value may lie outside it "
                            "(sampling.sigma_grid)")
+            if len(share_grid) > 1 and ch.get("grid_fraction") == share_grid[-1]:
+                out.append(f"{k}: grid share {ch['grid_fraction']:g} is the largest searched "
+                           f"({', '.join(f'{x:g}' for x in share_grid)}); the best value may lie above it "
+                           "(sampling.grid_fraction_grid)")
             if len(blur_grid) > 1 and ch.get("smoothing") == blur_grid[-1] and blur_grid[-1] > 0:
                 out.append(f"{k}: blur {ch['smoothing']:g} px is the largest searched "
                            "(sampling.smoothing_grid)")
@@ -307,12 +332,12 @@ def qmap_comparison_caption(info: dict) -> str:
 
 def metric_comparison_caption(branches, frames, budget: int, sigmas: dict) -> str:
     """Caption of the Q-hat / importance-pattern comparison across metric branches."""
-    per = _fmt_list(f"M = {b.upper()} (sigma {sigmas[b]['sigma']:g} px, blur {sigmas[b].get('smoothing', 0):g} px)"
+    per = _fmt_list(f"M = {b.upper()} ({_sampling_text(sigmas[b])})"
                     if sigmas.get(b, {}).get("sigma") is not None else f"M = {b.upper()}" for b in branches)
     return (f"Q-hat and the importance pattern for {_fmt_list(f'M = {b.upper()}' for b in branches)} side by side "
             f"(the paper's comparison of Q-hat and s* across error measures), test {_frames_word(frames)} "
             f"{_fmt_list(frames)}: each branch's own RGB2Q predicts Q-hat from RGB, and Gaussian sampling with the "
-            f"sigma chosen for that branch places B = {budget} samples: {per}. Q-hat colour bars in the unit of "
+            f"sigma (blur, grid share) chosen for that branch places B = {budget} samples: {per}. Q-hat colour bars in the unit of "
             "each metric's q (power scale Q^0.25).")
 
 
@@ -341,9 +366,8 @@ def write_report(path: str | Path, inp: ReportInputs) -> Path:
                  f"{table['frames']} test frames of {w}x{h} px, budget B = {table['budget']} samples "
                  f"({100 * table['budget'] / (w * h):.2f}% of the frame), DT = {table['depth_threshold']:g} m, "
                  f"metric M = {_e(', '.join(c.upper() for c in dict.fromkeys((table.get('columns') or {'m': table['metric']}).values())))}, predictor P = {_e(table['predictor'])}, "
-                 f"Gaussian sampling: Q-hat sigma = {table['sampling']['importance']['sigma']:g} px, blur "
-                 f"{table['sampling']['importance']['smoothing']:g} px; true Q sigma = "
-                 f"{table['sampling']['oracle']['sigma']:g} px, blur {table['sampling']['oracle']['smoothing']:g} px. Generated {_e(time.strftime('%Y-%m-%d %H:%M:%S'))}.</p>")
+                 f"Gaussian sampling: Q-hat {_sampling_text(table['sampling']['importance'])}; true Q "
+                 f"{_sampling_text(table['sampling']['oracle'])}. Generated {_e(time.strftime('%Y-%m-%d %H:%M:%S'))}.</p>")
     for w_ in report_warnings(table, read_json(lay.sigma_file) if lay.sigma_file.is_file() else {}):
         parts.append(f"<p class='warn'>&#9888; {_e(w_)}</p>")
     learned = bool(table.get("learned", bool(table.get("linear_column"))))
@@ -394,18 +418,17 @@ def write_report(path: str | Path, inp: ReportInputs) -> Path:
     parts.append("<h2>Sigma and blur of Gaussian sampling</h2>")
     skinds = sig.get("kinds") or [k for k in ("importance", "oracle") if k in sig]
     if sig.get("sweep"):
-        rows = [[f"{r['sigma']:g}", f"{r['smoothing']:g}"] + [f"{r[k]:.4f}" for k in skinds] for r in sig["sweep"]]
-        chosen = "; ".join(f"{_e(KINDS[k].short if k in KINDS else k)}: <b>sigma {sig[k]['sigma']:g} px, blur "
-                           f"{sig[k]['smoothing']:g} px</b>" for k in skinds)
+        rows = [[f"{r['sigma']:g}", f"{r['smoothing']:g}", f"{r.get('grid_fraction', 0.05):g}"]
+                + [f"{r[k]:.4f}" for k in skinds] for r in sig["sweep"]]
+        chosen = "; ".join(f"{_e(KINDS[k].short if k in KINDS else k)}: <b>{_sampling_text(sig[k])}</b>" for k in skinds)
         parts.append(f"<p>Chosen on the validation split by {_e(sig['metric'].upper())} with {_e(p_sweep)} "
                      f"(mean sample spacing {sig['spacing']:.1f} px; random patterns give {sig['random']:.4f}): "
                      f"{chosen}. Blur 0 is the paper's method.</p>")
-        parts.append(_simple_table(rows, ["sigma [px]", "blur [px]"]
+        parts.append(_simple_table(rows, ["sigma [px]", "blur [px]", "grid share"]
                                    + [KINDS[k].short if k in KINDS else k for k in skinds]))
     else:
         k0 = skinds[0]
-        parts.append(f"<p>Fixed by the configuration: sigma = {sig[k0]['sigma']:g} px, "
-                     f"blur = {sig[k0]['smoothing']:g} px.</p>")
+        parts.append(f"<p>Fixed by the configuration: {_sampling_text(sig[k0])}.</p>")
     parts.append("<h2>Figures</h2>")
     qinfo_path = lay.evaluate_dir / "qmaps_bpm.json"  # the Q-map comparison's record (evaluate stage)
     caps = figure_captions(table, read_json(qinfo_path) if qinfo_path.is_file() else None)

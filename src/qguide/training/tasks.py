@@ -123,7 +123,10 @@ class ReconTask:
         self.model_kwargs = model.init_kwargs
         init_from = None
         if init_checkpoint is not None:
-            init_from = str(init_checkpoint)
+            # the starting weights' content, not their path: a copied or moved run folder resumes
+            from qguide.store import file_digest
+
+            init_from = file_digest(init_checkpoint)
             if not (Path(out_dir) / "last.safetensors").is_file():
                 load_weights(init_checkpoint, model)
         # under torchrun: BatchNorm on the global batch, DDP averages the gradients (``net``); ``model``
