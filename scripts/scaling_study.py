@@ -11,9 +11,9 @@ scenes at a fixed sample density (B = 1% of the frame):
 * ``size``: P = linear interpolation, 160x96, 320x192, 640x384 (``--sizes``), ``--size-frames``
   frames each;
 * ``frames``: P = linear interpolation at 160x96 with 30, 60, 120 frames (``--frame-counts``);
-* ``levers``: at 320x192, what lets Q-hat keep up with the oracle: RGB2Q as an L1 regression instead
-  of Pix2PixHD's adversarial losses (training length: RGB2Q's validation curve, ``rgb2q/log.csv``, of
-  every size point is in ``scaling.json``);
+* ``levers``: at 320x192, what lets Q-hat keep up with the oracle: RGB2Q trained 2x longer, RGB2Q as
+  an L1 regression instead of Pix2PixHD's adversarial losses (RGB2Q's validation curve,
+  ``rgb2q/log.csv``, of every point is in ``scaling.json``);
 * ``predictor``: the quick preset's frames (100 at 160x96, M = RMSE branch only) with P = linear
   interpolation, the learned FusionNet "cpu" on its linear prior (the demo's P) and the same network
   without a prior (``predictor.prior = "none"``).
@@ -55,6 +55,7 @@ def points(args) -> list[dict]:
     if "levers" in args.axes:
         base = ["data.width=320", "data.height=192", f"data.frames={args.size_frames}"]
         for name, label, extra in (("base", "320x192 as is", []),
+                                   ("epochs", "RGB2Q 2x longer", ["rgb2q.epochs=30"]),
                                    ("regression", "RGB2Q L1 regression", ["rgb2q.adversarial=false",
                                                                            "rgb2q.lr=0.001"])):
             out.append({"axis": "levers", "name": f"lever_{name}", "label": label, "x": len(out), "preset": "linear",
@@ -157,7 +158,7 @@ def write_figure(res: list[dict], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     axes = list(dict.fromkeys(r["axis"] for r in res))
-    fig, axs = plt.subplots(1, len(axes), figsize=(5.2 * len(axes), 4.6), layout="constrained", squeeze=False)
+    fig, axs = plt.subplots(1, len(axes), figsize=(5.2 * len(axes), 5.0), layout="constrained", squeeze=False)
     for ax, axis in zip(axs[0], axes):
         rows = [r for r in res if r["axis"] == axis]
         xs = list(range(len(rows)))
@@ -176,7 +177,8 @@ def write_figure(res: list[dict], path: Path) -> None:
                      .get(axis, axis), fontsize=12)
         ax.tick_params(labelsize=10)
         ax.grid(alpha=0.3)
-    axs[0][0].legend(fontsize=10, loc="lower left")
+    handles, labels = axs[0][0].get_legend_handles_labels()
+    fig.legend(handles, labels, fontsize=10, loc="outside lower center", ncol=4)
     fig.savefig(path, dpi=100)
     plt.close(fig)
 
