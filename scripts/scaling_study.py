@@ -82,10 +82,10 @@ def run_point(p: dict, out: Path, done: dict) -> float:
     then up to date)."""
     import shutil
 
-    same = done.get(config_text(p))
-    if same and not (out / p["name"]).exists():
+    text = config_text(p)
+    same = done.setdefault(text, p["name"])
+    if same != p["name"] and not (out / p["name"]).exists():
         shutil.copytree(out / same, out / p["name"], ignore=shutil.ignore_patterns(".lock"))
-    done.setdefault(config_text(p), p["name"])
     cmd = [sys.executable, "-m", "qguide.cli", "run", p["preset"], "--out", str(out / p["name"]), "--quiet"]
     for s in p["sets"]:
         cmd += ["--set", s]

@@ -146,7 +146,7 @@ def spec_from_run(rundir) -> SamplerSpec:
     if not isinstance(chosen, dict) or "sigma" not in chosen:
         raise ConfigError(f"{lay.sigma_file}: holds no chosen sigma for 'importance'")
     gf = key("sampling.grid_fraction")  # a run's sigma stage records the share it used (chosen when 'auto')
-    gf = chosen.get("grid_fraction", 0.05 if gf == "auto" else gf)
+    gf = chosen.get("grid_fraction", SAMPLING_DEFAULTS["grid_fraction"] if gf == "auto" else gf)
     sampling = {"sigma": chosen["sigma"], "smoothing": chosen.get("smoothing", 0.0),
                 "grid_fraction": gf, "border": key("sampling.border"),
                 "compactness": key("sampling.compactness")}

@@ -82,7 +82,9 @@ def branch_start_checkpoint(ctx, kind: str):
 def branch_start(cfg, branch: str | None) -> bool:
     """Whether the networks of metric branch ``branch`` start from the first branch's network of
     the same pattern kind (``predictor.branch_finetune_epochs`` > 0 and a further branch)."""
-    return bool(branch) and int(cfg["predictor.branch_finetune_epochs"]) > 0 and cfg.predictor.name != "linear"
+    from qguide.predictors import is_learned
+
+    return bool(branch) and int(cfg["predictor.branch_finetune_epochs"]) > 0 and is_learned(cfg.predictor.name)
 
 
 def recon_reads(kind: str) -> tuple[str, ...]:

@@ -175,8 +175,10 @@ class Run:
         configured share."""
         chosen = dict(read_json((layout or self.layout).sigma_file)[kind])
         if "grid_fraction" not in chosen:
+            from qguide.sampler_spec import SAMPLING_DEFAULTS
+
             gf = self.cfg.sampling.grid_fraction
-            chosen["grid_fraction"] = 0.05 if gf == "auto" else float(gf)
+            chosen["grid_fraction"] = SAMPLING_DEFAULTS["grid_fraction"] if gf == "auto" else float(gf)
         return chosen
 
     # ---- status ---------------------------------------------------------------------------
