@@ -312,7 +312,10 @@ def test_every_rgb2q_option_reaches_the_fingerprint():
     changed = {"power": 0.5, "adversarial": False, "l1_weight": 0.5, "fm_weight": 5.0, "vgg_weight": 5.0,
                "vgg_weights": "vgg19.pth", "discriminator_width": 8, "discriminator_layers": 2,
                "discriminator_scales": 1}
-    assert set(changed) == set(RGB2Q_OPTIONS), "a new RGB2Q option: add it to rgb2q_objective and here"
+    # the augmentation options are no part of the objective: the task adds them to its fingerprint
+    # (test_rgb2q_augmentation_reaches_the_training_fingerprint)
+    augment = {"scale_aug", "colour_aug"}
+    assert set(changed) | augment == set(RGB2Q_OPTIONS), "a new RGB2Q option: add it to rgb2q_objective and here"
     base = rgb2q_options(_rcfg())
     ref = rgb2q_objective(base, True, {"ngf": 4})
     assert ref["discriminator"] == {"input_nc": 4, "ndf": 4, "n_layers": 3, "num_D": 2} and ref["l1_weight"] == 0.0
@@ -576,3 +579,46 @@ def test_best_epoch_weights_are_returned(tmp_path):
     meta = json.loads((tmp_path / "best.safetensors.json").read_text())
     assert best.name == "best.safetensors" and meta["extra"]["epoch"] == done["best_epoch"]
     assert meta["extra"]["val_rmse"] == done["best_val_rmse"]
+
+
+def test_rgb2q_augmentation_moves_q_with_the_frame_and_off_keeps_the_flips():
+    from qguide.rgb2q.model import q_to_target
+    from qguide.training.data import RGB2QDataset
+
+    frames = [_frame(i) for i in range(3)]
+    qm = {f.name: _qmap(f) for f in frames}
+    aug = Augment(flip=True, scale=1.3, colour=0.3)
+    ds = RGB2QDataset(frames, qm.__getitem__, 0.25, 1.0, 7, True, True, aug)
+    seen_zoom = seen_jitter = False
+    for epoch in range(6):
+        ds.epoch = epoch
+        for i, f in enumerate(frames):
+            t = FrameTransform.draw(aug, f.shape, 7, epoch, f.name)
+            seen_zoom |= t.full != t.shape
+            seen_jitter |= t.jitter != (1.0, 1.0, 1.0)
+            rgb, target, q, depth = (x.numpy() for x in ds[i])
+            assert np.array_equal(q, t.nearest(qm[f.name])) and np.array_equal(rgb, t.image(f.rgb))
+            assert np.array_equal(target, t.nearest(q_to_target(qm[f.name], 0.25, 1.0)))
+            assert np.array_equal(depth, t.nearest(np.nan_to_num(f.depth)))
+    assert seen_zoom and seen_jitter
+    # flips only: the same items as a dataset built before zoom and jitter existed
+    plain = RGB2QDataset(frames, qm.__getitem__, 0.25, 1.0, 7, True, True)
+    flips = RGB2QDataset(frames, qm.__getitem__, 0.25, 1.0, 7, True, True, Augment(flip=True))
+    for epoch in range(4):
+        plain.epoch = flips.epoch = epoch
+        assert all(torch.equal(x, y) for i in range(3) for x, y in zip(plain[i], flips[i]))
+    val = RGB2QDataset(frames, qm.__getitem__, 0.25, 1.0, 7, False, False, aug)
+    assert np.array_equal(val[0][0].numpy(), frames[0].rgb)
+
+
+def test_rgb2q_augmentation_reaches_the_training_fingerprint(tmp_path):
+    frames = [_frame(i) for i in range(3)]
+    qm = {f.name: _qmap(f) for f in frames}
+    args = ("regression", {"size": "tiny"}, frames[:2], frames[2:], qm.__getitem__)
+    train_rgb2q(*args, _rcfg(epochs=1), tmp_path / "a", depth_threshold=DT)
+    train_rgb2q(*args, _rcfg(epochs=1, colour_aug=0.2), tmp_path / "b", depth_threshold=DT)
+    fa = json.loads((tmp_path / "a" / "done.json").read_text())
+    fb = json.loads((tmp_path / "b" / "done.json").read_text())
+    assert "augment" not in fa["fingerprint"]["config"] and fb["fingerprint"]["config"]["augment"] == {"scale": 1.0, "colour": 0.2}
+    with pytest.raises(ConfigError, match="different configuration"):  # a finished folder refuses another configuration
+        train_rgb2q(*args, _rcfg(epochs=1, colour_aug=0.3), tmp_path / "b", depth_threshold=DT)

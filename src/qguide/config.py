@@ -83,6 +83,8 @@ class SamplingSection:
                                          "(chosen with sigma on validation)", ge=0, lt=1, choices=("auto",))
     grid_fraction_grid: list = setting([0.05, 0.15, 0.3, 0.5], "grid shares tried by 'auto'",
                                        items=(0, 0.99, None))
+    grid_fraction_margin: float = setting(0.0, "'auto' keeps the smallest share of the grid unless another one "
+                                          "lowers the validation error by more than this fraction", ge=0, lt=1)
     border: int = setting(0, "pixels of Q-hat border zeroed before sampling", ge=0, le=4096)
     compactness: float = setting(20.0, "SLIC compactness of the superpixel baseline", gt=0, le=1e4)
 

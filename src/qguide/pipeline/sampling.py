@@ -99,7 +99,8 @@ def grid_fraction_candidates(grid: Sequence[float]) -> list[float]:
 def choose_sampling(frames: Sequence, maps: Mapping[str, Sequence[np.ndarray]], predict: Callable,
                     evaluate_metric: Callable, budget: int, sigmas: Sequence[float], blurs: Sequence[float],
                     grid_fraction: float | Sequence[float], border: int,
-                    log: Callable[[str], None] = lambda _m: None, metric_name: str = "M") -> dict:
+                    log: Callable[[str], None] = lambda _m: None, metric_name: str = "M",
+                    margin: float = 0.0) -> dict:
     """Sweep (blur, sigma, grid share) for each importance map and keep the triple with the lowest
     mean error.
 
@@ -119,6 +120,11 @@ def choose_sampling(frames: Sequence, maps: Mapping[str, Sequence[np.ndarray]], 
         Candidate sigmas of Eq. 6 and pre-blurs of the map.
     grid_fraction : float or sequence of float
         The coarse grid's share alpha of B (Step 4), or the candidate shares.
+    margin : float
+        With several shares: the first one (the paper's 0.05 in the default grid) is kept unless
+        the best triple of another share lowers the mean error by more than this fraction of
+        the first share's best (0: the lowest error wins). Validation differences of a percent
+        are within the noise of a few dozen frames; the margin keeps the paper's share there.
 
     Returns
     -------
@@ -145,6 +151,9 @@ def choose_sampling(frames: Sequence, maps: Mapping[str, Sequence[np.ndarray]], 
                     + ", ".join(f"{k} {row[k]:.4f}" for k in maps))
     for kind in maps:
         best = min(res["sweep"], key=lambda r: r[kind])
+        first = min((r for r in res["sweep"] if r["grid_fraction"] == fractions[0]), key=lambda r: r[kind])
+        if not best[kind] < first[kind] * (1.0 - float(margin)):
+            best = first
         res[kind] = {"sigma": best["sigma"], "smoothing": best["smoothing"], "grid_fraction": best["grid_fraction"]}
     return res
 
@@ -187,7 +196,7 @@ def stage_sigma(ctx) -> dict:
         return evaluate_metric(c.metric, f.depth, y_hat, dt)
 
     res = {**head, **choose_sampling(frames, maps, predict, error, budget, sigmas, blurs, fractions, c.border,
-                                     ctx.log, c.metric)}
+                                     ctx.log, c.metric, c.grid_fraction_margin)}
     from qguide.patterns import random_pattern
 
     rnd_masks = [random_pattern(f.shape, budget, derive_rng(ctx.seed, "sigma-random", f.name)) for f in frames]

@@ -122,7 +122,7 @@ def _base_stages() -> tuple[Stage, ...]:
         Stage("patterns_fixed", ("check",), ("sampling.budget", "sampling.compactness", "run.seed", "run.workers"),
               stage_patterns_fixed, " + ".join(fixed) + " patterns", salt=fixed, per_frame=True),
         Stage("sigma", ("qhat", "recon_random"), ("sampling.sigma", "sampling.sigma_grid", "sampling.grid_fraction",
-                                                  "sampling.grid_fraction_grid",
+                                                  "sampling.grid_fraction_grid", "sampling.grid_fraction_margin",
                                                   "sampling.border", "sampling.smoothing", "sampling.smoothing_grid")
               + SAMPLE_KEYS + INFERENCE_KEYS, stage_sigma, "choose sigma, blur and grid share on validation",
               main_only=True, salt=importance),

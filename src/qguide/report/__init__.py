@@ -104,8 +104,10 @@ def paper_differences(cfg) -> list[str]:
         out.append(f"Q and Q-hat are blurred before Gaussian sampling (sampling.smoothing = {s.smoothing!r}); "
                    "the paper samples the maps as they are")
     if s.grid_fraction == "auto":
+        keep = (f", the smallest kept unless another lowers the error by more than {s.grid_fraction_margin:.0%}"
+                if s.grid_fraction_margin > 0 else "")
         out.append("the coarse grid's share of B is chosen with sigma on the validation split by M "
-                   f"(sampling.grid_fraction = 'auto', from {s.grid_fraction_grid}); the paper fixes it at 0.05")
+                   f"(sampling.grid_fraction = 'auto', from {s.grid_fraction_grid}{keep}); the paper fixes it at 0.05")
     elif float(s.grid_fraction) != 0.05:
         out.append(f"the coarse grid takes {float(s.grid_fraction):g} of B (sampling.grid_fraction); the paper's "
                    "share is 0.05")

@@ -291,9 +291,12 @@ class ReconDataset(Dataset):
 class RGB2QDataset(Dataset):
     """Lazy (rgb, target, q, depth) items; target = Q**power scaled to [-1, 1] (:func:`qguide.rgb2q.q_to_target`)."""
 
-    def __init__(self, frames, qmaps, power, scale, seed, train, flip):
+    def __init__(self, frames, qmaps, power, scale, seed, train, flip, augment: Augment | None = None):
         self.frames, self.qmaps, self.power, self.scale = frames, qmaps, power, scale
         self.seed, self.train, self.flip = seed, train, flip
+        # zoom and colour jitter (``rgb2q.scale_aug`` / ``rgb2q.colour_aug``); without them the
+        # flips are drawn as before, so that runs made before the options resume unchanged
+        self.augment = augment if augment is not None and (augment.scale > 1.0 or augment.colour > 0.0) else None
         self.epoch = 0
 
     def __len__(self):
@@ -307,7 +310,11 @@ class RGB2QDataset(Dataset):
         depth = np.nan_to_num(f.depth, nan=0.0, posinf=0.0, neginf=0.0).astype(np.float32)
         t = q_to_target(q, self.power, self.scale)
         rgb = f.rgb
-        if self.train and self.flip and _flip(self.seed, self.epoch, f.name):
+        if self.train and self.augment is not None:
+            tr = FrameTransform.draw(self.augment, f.shape, self.seed, self.epoch, f.name)
+            if not tr.identity:  # Q, its target and depth move with the frame (nearest); RGB is resampled
+                rgb, t, q, depth = tr.image(rgb), tr.nearest(t), tr.nearest(q), tr.nearest(depth)
+        elif self.train and self.flip and _flip(self.seed, self.epoch, f.name):
             rgb, t, q, depth = rgb[:, ::-1], t[:, ::-1], q[:, ::-1], depth[:, ::-1]
         return tuple(torch.from_numpy(np.array(a, order="C")) for a in (rgb, t, q, depth))
 

@@ -161,6 +161,11 @@ class RGB2QSettings(TrainSettings):
     discriminator_width, discriminator_layers, discriminator_scales : int
         The multiscale PatchGAN: ``ndf`` (0: ``min(64, ngf)`` of the generator), layers per
         scale, scales.
+    scale_aug, colour_aug : float
+        Training augmentation beyond flips: a zoom drawn from ``[1, scale_aug]`` with a crop of
+        the original size (RGB bilinear, Q and depth nearest) and colour jitter of the RGB input
+        (brightness, contrast, saturation in ``[1 - colour_aug, 1 + colour_aug]``); Q does not
+        depend on colour, so jitter teaches the translator to ignore it.
     """
 
     epochs: int = setting(30, "training epochs", ge=1, le=_BIG)
@@ -176,6 +181,10 @@ class RGB2QSettings(TrainSettings):
     discriminator_width: int = setting(0, "discriminator ndf (0 = min(64, generator ngf))", ge=0, le=1024)
     discriminator_layers: int = setting(3, "PatchGAN layers per discriminator scale", ge=1, le=8)
     discriminator_scales: int = setting(2, "discriminator scales (1, 1/2, 1/4, ...)", ge=1, le=6)
+    scale_aug: float = setting(1.0, "training augmentation: largest zoom (resize + crop of RGB and Q; 1 = off)",
+                               ge=1, le=4)
+    colour_aug: float = setting(0.0, "training augmentation: colour jitter strength of the RGB input (0 = off)",
+                                ge=0, lt=1)
 
 
 @dataclass
