@@ -192,3 +192,30 @@ def test_further_branch_networks_start_from_the_first_branch(tmp_path):
     # an importance network samples its branch's own map: it starts from that branch's DepthReconRand
     assert "recon_importance" not in on["recon_importance@rel"].deps
     assert "recon_random@rel" in on["recon_importance@rel"].deps
+
+
+def test_branch_importance_epochs_reach_only_the_branch_own_pattern_networks():
+    """predictor.branch_importance_epochs: the epochs of a further branch's importance networks
+    (started from the branch's DepthReconRand); 0 falls back to branch_finetune_epochs. Only those
+    stages read it."""
+    from types import SimpleNamespace
+
+    from qguide.pipeline.recon import predictor_train_config
+
+    net = ["predictor.name=unet", "predictor.size=tiny", "predictor.epochs=5", "predictor.finetune_epochs=3",
+           'evaluation.metrics=["rel"]', "predictor.branch_finetune_epochs=1"]
+    base, more = _cfg(*net), _cfg(*net, "predictor.branch_importance_epochs=4")
+    a, b = fingerprints(base), fingerprints(more)
+    changed = {k for k in a if a[k] != b[k]}
+    assert {"recon_importance@rel", "recon_edges@rel"} <= changed
+    assert not changed & {"recon_grid@rel", "recon_superpixel@rel", "recon_random@rel", "recon_importance",
+                          "recon_grid", "sigma@rel", "qmaps@rel"}
+
+    def epochs(cfg, **kw):
+        ctx = SimpleNamespace(cfg=cfg, seed=0, progress=False)
+        return predictor_train_config(ctx, finetune=True, **kw).epochs
+
+    assert epochs(more, branch_start=True, own_patterns=True) == 4
+    assert epochs(more, branch_start=True, own_patterns=False) == 1
+    assert epochs(base, branch_start=True, own_patterns=True) == 1  # 0: branch_finetune_epochs
+    assert epochs(more) == 3  # the first branch: finetune_epochs

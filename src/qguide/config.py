@@ -105,6 +105,10 @@ class PredictorSection(ReconSettings):
                                           "first branch's network of its kind (random, grid, superpixels) or from "
                                           "the branch's DepthReconRand (importance kinds); 0 = trained like the "
                                           "first branch's", ge=0, le=100_000)
+    branch_importance_epochs: int = setting(0, "epochs of a further metric branch's importance networks "
+                                            "(DepthReconQ, edges: their patterns differ between branches), "
+                                            "each started from the branch's DepthReconRand; 0 = "
+                                            "branch_finetune_epochs", ge=0, le=100_000)
     train_oracle: bool = setting(False, "train a separate network on oracle patterns")
     qmap_batch: int | str = setting("auto", "patterns per forward pass (Q maps, evaluation): a count, or "
                                     "'auto' = sized to the CPU caches, or the largest that fits the GPU",

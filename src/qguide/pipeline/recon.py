@@ -23,6 +23,8 @@ PROBLEM_KEYS = ("sampling.budget", "sampling.depth_threshold", "sampling.metric"
 FINETUNE_KEYS = ("predictor.init_from_rand", "predictor.finetune_epochs")
 #: what a network of a further metric branch (``recon_<kind>@<m>``) reads besides
 BRANCH_KEYS = ("predictor.branch_finetune_epochs",)
+#: read, besides BRANCH_KEYS, by a further branch's networks of kinds whose patterns are the branch's own
+BRANCH_OWN_PATTERN_KEYS = ("predictor.branch_importance_epochs",)
 
 
 def network_kwargs(predictor) -> dict:
@@ -49,13 +51,16 @@ def train_config(section, seed: int, device: str, progress: bool, epochs: int | 
     return cls(**kw, seed=int(seed), device=device, progress=progress)
 
 
-def predictor_train_config(ctx, finetune: bool, branch_start: bool = False):
+def predictor_train_config(ctx, finetune: bool, branch_start: bool = False, own_patterns: bool = False):
     """Training settings of ``recon_*`` (``finetune``: a network started from DepthReconRand;
-    ``branch_start``: a further metric branch's network started from the first branch's)."""
+    ``branch_start``: a further metric branch's network started from the closest one there is;
+    ``own_patterns``: of a kind whose patterns are that branch's own, started from the branch's
+    DepthReconRand: ``predictor.branch_importance_epochs`` when set)."""
     p = ctx.cfg.predictor
     epochs = None
     if branch_start:
-        epochs = p.branch_finetune_epochs
+        epochs = p.branch_importance_epochs if own_patterns and p.branch_importance_epochs else \
+            p.branch_finetune_epochs
     elif finetune and p.init_from_rand and p.finetune_epochs:
         epochs = p.finetune_epochs
     return train_config(p, ctx.seed, ctx.cfg.run.device, ctx.progress, epochs)
@@ -123,7 +128,8 @@ def _train_recon(ctx, kind: str) -> dict:
     kwargs = dict(model_name=c.predictor.name, model_kwargs=network_kwargs(c.predictor),
                   train_frames=ctx.split("train"), val_frames=ctx.split("validation"), pattern=kind,
                   budget=ctx.budget(), metric=c.sampling.metric, depth_threshold=ctx.dt,
-                  cfg=predictor_train_config(ctx, finetune=kind != "random", branch_start=start), out_dir=ctx.out,
+                  cfg=predictor_train_config(ctx, finetune=kind != "random", branch_start=start,
+                                             own_patterns=not same_patterns_in_every_branch(kind)), out_dir=ctx.out,
                   fixed_patterns=fixed)
     if start:  # retrained with this branch's M from the closest network there is
         kwargs["init_checkpoint"] = branch_start_checkpoint(ctx, kind)

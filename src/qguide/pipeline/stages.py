@@ -89,9 +89,11 @@ def _branch(st: Stage, metric: str, branched: set[str], warm: bool = False) -> S
     deps = tuple(f"{d}@{metric}" if d in branched else d for d in st.deps)
     reads = st.reads + ("sampling.metric",)
     if st.name.startswith("recon_"):
-        from qguide.pipeline.recon import BRANCH_KEYS
+        from qguide.pipeline.recon import BRANCH_KEYS, BRANCH_OWN_PATTERN_KEYS, same_patterns_in_every_branch
 
         reads += BRANCH_KEYS
+        if not same_patterns_in_every_branch(st.name[len("recon_"):]):
+            reads += BRANCH_OWN_PATTERN_KEYS
         if warm:  # started from the first branch's network of the same kind
             deps += (st.name,)
     return dataclasses.replace(st, name=f"{st.name}@{metric}", deps=deps,
