@@ -21,21 +21,29 @@ def _frames(n=3, h=48, w=64):
     return out
 
 
-def test_a_misleading_map_makes_the_sweep_spend_more_on_the_grid():
-    """An importance map that puts everything in one corner of a frame whose depth varies
-    everywhere: with interpolation as P, the sweep must pick the largest grid share."""
-    frames = _frames()
+def _corner_maps(frames):
+    """Importance maps that put everything in one corner of each frame."""
     qs = []
     for f in frames:
         q = np.full(f.shape, 1e-6, np.float32)
         q[:8, :8] = 1.0
         qs.append(q)
+    return qs
 
-    def predict(fs, masks):
-        return [linear_interpolate(sparse_from_mask(f.depth, m, 100.0)) for f, m in zip(fs, masks)]
 
-    def error(f, y):
-        return evaluate_metric("rmse", f.depth, y, 100.0)
+def _interpolate(fs, masks):
+    return [linear_interpolate(sparse_from_mask(f.depth, m, 100.0)) for f, m in zip(fs, masks)]
+
+
+def _rmse(f, y):
+    return evaluate_metric("rmse", f.depth, y, 100.0)
+
+
+def test_a_misleading_map_makes_the_sweep_spend_more_on_the_grid():
+    """An importance map that puts everything in one corner of a frame whose depth varies
+    everywhere: with interpolation as P, the sweep must pick the largest grid share."""
+    frames = _frames()
+    qs, predict, error = _corner_maps(frames), _interpolate, _rmse
 
     res = choose_sampling(frames, {"importance": qs}, predict, error, 60, [1.0, 2.0], [0.0], [0.05, 0.3, 0.6], 0)
     assert len(res["sweep"]) == 6 and {r["grid_fraction"] for r in res["sweep"]} == {0.05, 0.3, 0.6}
@@ -59,17 +67,7 @@ def test_margin_keeps_the_first_share_unless_another_wins_by_more():
     """``margin``: another share replaces the first only if its best error is lower by more than
     the margin; the triple kept is the first share's own best."""
     frames = _frames()
-    qs = []
-    for f in frames:
-        q = np.full(f.shape, 1e-6, np.float32)
-        q[:8, :8] = 1.0
-        qs.append(q)
-
-    def predict(fs, masks):
-        return [linear_interpolate(sparse_from_mask(f.depth, m, 100.0)) for f, m in zip(fs, masks)]
-
-    def error(f, y):
-        return evaluate_metric("rmse", f.depth, y, 100.0)
+    qs, predict, error = _corner_maps(frames), _interpolate, _rmse
 
     args = (frames, {"importance": qs}, predict, error, 60, [1.0, 2.0], [0.0], [0.05, 0.6], 0)
     free = choose_sampling(*args)

@@ -15,13 +15,14 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from qguide.errors import ConfigError, QGuideError
+from qguide._defaults import PAPER_GRID_FRACTION, recorded_grid_fraction
 
 __all__ = ["SAMPLING_DEFAULTS", "SCALE_TOLERANCE", "SamplerSpec", "check_kind_sampling", "check_qhat_scale", "check_sampling",
            "spec_from_run"]
 
 #: sampling parameters a model carries, with the defaults of the pipeline's configuration
-SAMPLING_DEFAULTS: dict[str, float] = {"sigma": 2.0, "smoothing": 0.0, "grid_fraction": 0.05, "border": 0,
-                                       "compactness": 20.0}
+SAMPLING_DEFAULTS: dict[str, float] = {"sigma": 2.0, "smoothing": 0.0, "grid_fraction": PAPER_GRID_FRACTION,
+                                       "border": 0, "compactness": 20.0}
 #: a frame whose scale is within this fraction of the training scale runs at its own size
 SCALE_TOLERANCE = 0.25
 @dataclass(frozen=True)
@@ -145,8 +146,7 @@ def spec_from_run(rundir) -> SamplerSpec:
     chosen = read_json(lay.sigma_file).get("importance")
     if not isinstance(chosen, dict) or "sigma" not in chosen:
         raise ConfigError(f"{lay.sigma_file}: holds no chosen sigma for 'importance'")
-    gf = key("sampling.grid_fraction")  # a run's sigma stage records the share it used (chosen when 'auto')
-    gf = chosen.get("grid_fraction", SAMPLING_DEFAULTS["grid_fraction"] if gf == "auto" else gf)
+    gf = recorded_grid_fraction(chosen, key("sampling.grid_fraction"))  # the share the sigma stage used
     sampling = {"sigma": chosen["sigma"], "smoothing": chosen.get("smoothing", 0.0),
                 "grid_fraction": gf, "border": key("sampling.border"),
                 "compactness": key("sampling.compactness")}

@@ -173,12 +173,10 @@ class Run:
         """Chosen ``{"sigma", "smoothing", "grid_fraction"}`` for an importance kind (``importance``,
         ``oracle``, ``edges``); a ``sigma.json`` written before the grid share was chosen holds the
         configured share."""
-        chosen = dict(read_json((layout or self.layout).sigma_file)[kind])
-        if "grid_fraction" not in chosen:
-            from qguide.sampler_spec import SAMPLING_DEFAULTS
+        from qguide._defaults import recorded_grid_fraction
 
-            gf = self.cfg.sampling.grid_fraction
-            chosen["grid_fraction"] = SAMPLING_DEFAULTS["grid_fraction"] if gf == "auto" else float(gf)
+        chosen = dict(read_json((layout or self.layout).sigma_file)[kind])
+        chosen["grid_fraction"] = recorded_grid_fraction(chosen, self.cfg.sampling.grid_fraction)
         return chosen
 
     # ---- status ---------------------------------------------------------------------------
