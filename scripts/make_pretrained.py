@@ -2,6 +2,8 @@
 
     python scripts/make_pretrained.py RUNDIR NAME [--card-from ABOUT.md] [--description TEXT]
                                       [--qhat-scale S] [--retrain "COMMAND"] [--out DIR] [--force]
+                                      [--validity WHERE.md]
+    python scripts/make_pretrained.py --update-card MODEL_DIR --validity WHERE.md
 
 Copies RGB2Q, every completion network the run trained (``recon_<kind>``), ``sigma/sigma.json``,
 the configuration and Table 1 out of RUNDIR into ``src/qguide/models/NAME/`` (or ``--out``),
@@ -19,7 +21,9 @@ goes into the card); ``--force`` records it anyway.
 ``Sampler(..., backend="onnxruntime")`` then uses instead of exporting in memory.
 
 ``--card-from`` names a Markdown file whose text goes into the card under "About" (what the data
-is, intended use). Exit status 2 with one line on any user error.
+is, intended use). ``--validity`` names one for the section "Where it was shown to work, and where
+it was not" (measurements beyond the run's test split, e.g. ``scripts/transfer_study.py``);
+``--update-card MODEL_DIR`` writes only that section into an existing model folder's card. Exit status 2 with one line on any user error.
 """
 
 from __future__ import annotations
@@ -36,8 +40,8 @@ from qguide.errors import ConfigError, QGuideError  # noqa: E402
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("rundir", help="a finished (evaluated) run folder")
-    ap.add_argument("name", help="model name (letters, digits, - and _)")
+    ap.add_argument("rundir", nargs="?", help="a finished (evaluated) run folder")
+    ap.add_argument("name", nargs="?", help="model name (letters, digits, - and _)")
     ap.add_argument("--card-from", default=None, metavar="ABOUT.md", help="Markdown text for the card's About section")
     ap.add_argument("--description", default="", help="one line for qguide models (default: from the configuration)")
     ap.add_argument("--qhat-scale", type=float, default=1.0, help="default RGB2Q resolution factor in (0, 1]")
@@ -48,9 +52,21 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--force", action="store_true", help="record --qhat-scale even outside Table 1's interval")
     ap.add_argument("--onnx", action="store_true",
                     help="also write ONNX files into NAME/onnx/ (used by the onnxruntime backend; needs qguide[onnx])")
+    ap.add_argument("--validity", default=None, metavar="WHERE.md",
+                    help="Markdown text for the card's section on where the model was shown to work and where not")
+    ap.add_argument("--update-card", default=None, metavar="MODEL_DIR",
+                    help="write only the --validity section into this model folder's card, then stop")
     args = ap.parse_args(argv)
+    if args.update_card is None and (args.rundir is None or args.name is None):
+        ap.error("RUNDIR and NAME are required (or --update-card MODEL_DIR --validity FILE)")
     try:
-        from qguide.models import MODELS_DIR, comparison_markdown, package_run
+        from qguide.models import MODELS_DIR, comparison_markdown, package_run, set_card_section
+
+        if args.update_card is not None:
+            if args.validity is None:
+                raise ConfigError("--update-card needs --validity FILE")
+            print(f"updated {set_card_section(args.update_card, args.validity)}")
+            return 0
 
         out = Path(args.out) if args.out else MODELS_DIR / args.name
         comparison = None
@@ -64,7 +80,7 @@ def main(argv: list[str] | None = None) -> int:
                                   "interval (see above); use a larger scale or --force")
         package_run(args.rundir, out, args.name, description=args.description, card_from=args.card_from,
                     qhat_scale=args.qhat_scale, retrain=args.retrain, comparison=comparison,
-                    kinds=args.kinds.split(",") if args.kinds else None)
+                    kinds=args.kinds.split(",") if args.kinds else None, validity=args.validity)
         if args.onnx:
             from qguide.export import export_onnx
             from qguide.models import MAX_FILE_BYTES

@@ -52,3 +52,25 @@ def test_readme_pretrained_sample_example_runs(tmp_path):
     assert mask.shape == (240, 320) and int(mask.sum()) == round(0.01 * 240 * 320)
     rows = (tmp_path / "p" / "some_frame.csv").read_text().splitlines()
     assert rows[0].startswith("row,col") and len(rows) - 1 == int(mask.sum())
+
+
+def test_readme_transfer_check_runs(tmp_path):
+    """The README's check of a pretrained model on the user's own frames (`qguide simulate ... --against grid`):
+    on frames in the reference layout it simulates both kinds and says which is better."""
+    from qguide.data.convert import convert_dataset
+    from qguide.data.frame import Frame
+    from qguide.data.synthetic import synthesize_frame
+
+    (line,) = _bash_lines("qguide simulate --model indoor")
+    frames = []
+    for i in range(2):  # street scenes scaled into the indoor sensor's range (DT 4 m)
+        f = synthesize_frame(160, 120, seed=20 + i)
+        frames.append(Frame(rgb=f.rgb, depth=(f.depth * 0.04).astype("float32"), name=f"f{i}"))
+    convert_dataset({"test": frames}, tmp_path / "my_frames")
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    r = subprocess.run([sys.executable, "-m", "qguide.cli", *line.split()[1:], "--quiet"], cwd=tmp_path,
+                       capture_output=True, text=True, timeout=300, env=env)
+    assert r.returncode == 0, r.stderr[-2000:]
+    verdict = [ln for ln in r.stdout.splitlines() if ln.startswith("importance vs grid: RMSE")]
+    assert len(verdict) == 1 and ("better than grid" in verdict[0] or "worse than grid" in verdict[0])
+    assert "simulated 2 frames" in r.stdout

@@ -386,6 +386,36 @@ def test_make_pretrained_script(run, tmp_path):
     assert r.returncode == 2 and "not an empty folder" in r.stderr and len(r.stderr.strip().splitlines()) == 1
 
 
+def test_card_validity_section(run, tmp_path):
+    """The section on where a model was shown to work: written at packaging, replaced in place later."""
+    from qguide.models import VALIDITY_TITLE, set_card_section
+
+    where = tmp_path / "where.md"
+    where.write_text("Beats the grid on frames A; loses on frames B.\n")
+    script = [sys.executable, str(ROOT / "scripts" / "make_pretrained.py")]
+    r = subprocess.run(script + [str(run), "v", "--out", str(tmp_path / "m"), "--validity", str(where)],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    card = (tmp_path / "m" / "card.md").read_text()
+    head = f"## {VALIDITY_TITLE}"
+    assert card.count(head) == 1 and card.index(head) < card.index("## Retraining")
+    assert "loses on frames B" in card
+    where.write_text("Now also measured on frames C.\n")
+    r = subprocess.run(script + ["--update-card", str(tmp_path / "m"), "--validity", str(where)],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    card2 = (tmp_path / "m" / "card.md").read_text()
+    assert card2.count(head) == 1 and "frames C" in card2 and "frames B" not in card2
+    assert card2.replace("Now also measured on frames C.", "Beats the grid on frames A; loses on frames B.") == card
+    with pytest.raises(ConfigError, match="not a model folder"):
+        set_card_section(tmp_path, where)
+    (tmp_path / "empty.md").write_text("\n")
+    with pytest.raises(ConfigError, match="empty"):
+        set_card_section(tmp_path / "m", tmp_path / "empty.md")
+    r = subprocess.run(script + ["--update-card", str(tmp_path / "m")], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 2 and "--update-card needs --validity" in r.stderr
+
+
 def test_package_refuses_large_files_and_names_data_licence(run, tmp_path):
     from qguide.models import _card, package_run
 
@@ -498,11 +528,92 @@ def test_sample_folder_of_frames(run, frames, tmp_path):
 
 def test_simulate_cli(run, tmp_path):
     r = _cli("simulate", "--model", run, "--data", run / "data", "--split", "test", "--out", tmp_path / "rows.csv",
-             "--quiet")
+             "--quiet", "--against", "grid")
     assert r.returncode == 0, r.stderr
     assert "RMSE" in r.stdout and "frames/s" in r.stdout
     rows = list(csv.DictReader(open(tmp_path / "rows.csv")))
-    assert len(rows) == 1 and int(rows[0]["samples"]) == 61
+    grid_rows = list(csv.DictReader(open(tmp_path / "rows_grid.csv")))
+    assert len(rows) == 1 and int(rows[0]["samples"]) == 61 and int(grid_rows[0]["samples"]) == 61
+    imp, grd = float(rows[0]["rmse"]), float(grid_rows[0]["rmse"])
+    line = next(ln for ln in r.stdout.splitlines() if ln.startswith("importance vs grid"))
+    assert f"{imp / grd - 1:+.1%}" in line and ("better" if imp < grd else "worse") in line
+    _one_line_error(_cli("simulate", "--model", run, "--data", run / "data", "--against", "gird"), "gird")
+
+
+def test_compare_results():
+    from qguide.simulate import SimulationResult, compare_results
+
+    def res(kind, errs):
+        rows = [{"frame": f"f{i}", "rmse": e} for i, e in enumerate(errs)]
+        return SimulationResult(rows, {"kind": kind, "rmse": float(np.mean(errs))})
+
+    c = compare_results(res("importance", [1.0, 2.0, 3.0, 2.0]), res("grid", [2.0, 1.0, 4.0, 3.0]))
+    assert c["a"] == "importance" and c["b"] == "grid" and c["frames"] == 4
+    assert c["relative"] == pytest.approx(8 / 10 - 1) and c["wins"] == 0.75
+    with pytest.raises(ConfigError, match="different frames"):
+        compare_results(res("importance", [1.0, 2.0]), res("grid", [1.0]))
+    with pytest.raises(ConfigError, match="metric 'rel'"):
+        compare_results(res("importance", [1.0]), res("grid", [1.0]), "rel")
+
+
+def _transfer_study():
+    sys.path.insert(0, str(ROOT / "scripts"))
+    try:
+        import transfer_study
+    finally:
+        sys.path.pop(0)
+    return transfer_study
+
+
+def test_transfer_frames():
+    """The other scene of the transfer study: Middlebury Motorcycle as metric depth, cut into five frames."""
+    ts = _transfer_study()
+    z = ts.depth_from_disparity(np.array([[60.0, np.nan, np.inf, 0.0, -5.0]]), focal_px=1000.0, baseline_mm=200.0,
+                                doffs_px=40.0)
+    assert z[0, 0] == pytest.approx(2.0) and (z[0, 1:] == 0).all()
+    boxes = ts.crop_boxes((500, 741), 4 / 3)
+    assert [b[0] for b in boxes] == ["full", "top-left", "top-right", "bottom-left", "bottom-right"]
+    full = boxes[0]
+    assert full[3:] == (500, 667) and full[2] == (741 - 667) // 2
+    quads = np.zeros((500, 741), int)
+    for _, y0, x0, h, w in boxes[1:]:
+        quads[y0:y0 + h, x0:x0 + w] += 1
+    assert quads.max() == 1 and quads.sum() == 4 * 250 * 333  # disjoint quadrants inside the full crop
+    frames = ts.motorcycle_frames((64, 48))
+    assert len(frames) == 5 and len({f.name for f in frames}) == 5
+    for f in frames:
+        assert f.shape == (48, 64) and f.rgb.dtype == np.uint8
+        d = f.depth[f.depth > 0]
+        assert 0.3 < d.size / f.depth.size and 1.5 < d.min() and d.max() < 6.0  # the scene lies 2-5 m away
+
+
+def test_transfer_study_script(fixture_models, tmp_path):
+    """transfer_study.py on a model folder: every pattern row, each variant, and a dataset simulate can read."""
+    model = fixture_models / "tinyfixture"
+    r = subprocess.run([sys.executable, str(ROOT / "scripts" / "transfer_study.py"), "--model", str(model),
+                        "--out", str(tmp_path / "t"), "--J", "3", "--variant", "grid50:grid_fraction=0.5",
+                        "--write-frames", str(tmp_path / "moto")], capture_output=True, text=True, timeout=600,
+                       env=dict(os.environ, OMP_NUM_THREADS="1"))
+    assert r.returncode == 0, r.stderr
+    doc = json.loads((tmp_path / "t" / "transfer.json").read_text())
+    assert [v["name"] for v in doc["results"]] == ["as shipped", "grid50"]
+    assert doc["meta"]["frames"] == 5 and doc["meta"]["budget"] == 61
+    for v in doc["results"]:
+        for net in ("own", "linear"):
+            rm = v[net]["rmse"]
+            assert set(rm) == {"random", "grid", "superpixel", "edges", "importance", "oracle"}
+            assert v[net]["importance_vs_grid"] == pytest.approx(rm["importance"] / rm["grid"] - 1, abs=1e-3)
+    # the grid share changes importance only
+    a, b = (v["own"]["rmse"] for v in doc["results"])
+    assert a["grid"] == b["grid"] and a["oracle"] == b["oracle"] and a["importance"] != b["importance"]
+    assert "| grid50 |" in (tmp_path / "t" / "transfer.md").read_text()
+    s = _cli("simulate", "--model", model, "--data", tmp_path / "moto", "--against", "grid", "--quiet")
+    assert s.returncode == 0, s.stderr
+    assert "simulated 5 frames" in s.stdout and "importance vs grid" in s.stdout
+    bad = subprocess.run([sys.executable, str(ROOT / "scripts" / "transfer_study.py"), "--model", str(model),
+                          "--out", str(tmp_path / "u"), "--variant", "x:sigma=3"], capture_output=True, text=True,
+                         timeout=300)
+    assert bad.returncode == 2 and "expected NAME:rgb2q=PATH" in bad.stderr and not (tmp_path / "u").exists()
 
 
 def test_cli_bad_inputs(run, fixture_models, tmp_path):
@@ -582,7 +693,7 @@ def test_export_cli_on_a_run(run, tmp_path):
 @pytest.mark.parametrize("name", ["indoor", "street"])
 def test_shipped_models_load_by_name_without_a_run(name):
     """The pretrained models in the package: every file at most 5 MB, a card with its training data,
-    Table 1, retraining command and licence, and a Sampler that samples and completes from RGB alone."""
+    Table 1, where it was shown to work and where not, retraining command and licence, and a Sampler that samples and completes from RGB alone."""
     from qguide.data.synthetic import synthesize_frame
     from qguide.models import MAX_FILE_BYTES, available_models, model_dir
 
@@ -590,7 +701,9 @@ def test_shipped_models_load_by_name_without_a_run(name):
     folder = model_dir(name)
     assert all(p.stat().st_size <= MAX_FILE_BYTES for p in folder.rglob("*") if p.is_file())
     card = (folder / "card.md").read_text(encoding="utf-8")
-    for section in ("## Training data", "## Table 1", "## Retraining", "## Licence"):
+    from qguide.models import VALIDITY_TITLE
+
+    for section in ("## Training data", "## Table 1", f"## {VALIDITY_TITLE}", "## Retraining", "## Licence"):
         assert section in card, section
     s = Sampler.from_pretrained(name)
     f = synthesize_frame(200, 150, seed=11)

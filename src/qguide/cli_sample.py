@@ -254,7 +254,8 @@ def cmd_complete(args) -> int:
 def cmd_simulate(args) -> int:
     """``qguide simulate``: the closed loop on a dataset in the reference layout."""
     from qguide.data import load_reference_split
-    from qguide.simulate import simulate
+    from qguide.patterns.kinds import get_kind
+    from qguide.simulate import compare_results, simulate
 
     sampler = _sampler(args)
     frames = load_reference_split(args.data, args.split, depth_scale=args.depth_scale)
@@ -270,15 +271,32 @@ def cmd_simulate(args) -> int:
         budget = spec.train_budget / (spec.train_shape[0] * spec.train_shape[1])
     cons = _constraints(args, frames[0].shape) if (args.max_per_row or args.column_bands or args.min_distance
                                                    or args.roi or args.max_range_mask) else {}
-    res = simulate(sampler, frames, budget, args.kind, depth_threshold=args.depth_threshold, progress=not args.quiet,
-                   seed=args.seed, **cons)
-    if args.out:
-        res.to_csv(args.out)
+    against = [k.strip() for k in (args.against or "").split(",") if k.strip()]
+    for k in against:
+        get_kind(k)  # an unknown kind fails before any simulation
+    results = {}
+    for kind in [args.kind] + [k for k in against if k != args.kind]:
+        results[kind] = simulate(sampler, frames, budget, kind, depth_threshold=args.depth_threshold,
+                                 progress=not args.quiet, seed=args.seed, **cons)
+    res = results[args.kind]
     s = res.summary
     print(f"simulated {s['frames']} frames of {Path(args.data) / args.split}: {args.kind} patterns of {s['budget']} "
           f"samples, model {sampler.name}, DT {s['depth_threshold']:g} m")
     print(res.describe())
+    for kind, other in results.items():
+        if kind == args.kind:
+            continue
+        c = compare_results(res, other, "rmse")
+        print(f"{kind}: {other.describe()}")
+        verdict = "better" if c["relative"] < 0 else "worse"
+        print(f"{args.kind} vs {kind}: RMSE {c['relative']:+.1%} ({c['mean_a']:.4f} vs {c['mean_b']:.4f} m), "
+              f"lower on {c['wins']:.0%} of {c['frames']} frames: {verdict} than {kind} on this data")
     if args.out:
+        res.to_csv(args.out)
+        out = Path(args.out)
+        for kind, other in results.items():
+            if kind != args.kind:
+                other.to_csv(out.with_name(f"{out.stem}_{kind}{out.suffix or '.csv'}"))
         print(f"per-frame rows: {args.out}")
     return 0
 
@@ -406,6 +424,9 @@ def register(subparsers) -> None:
     p.add_argument("--qhat-scale", type=float, default=None, metavar="S", help="RGB2Q resolution factor in (0, 1]")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=None, metavar="ROWS.csv", help="write the per-frame rows here")
+    p.add_argument("--against", default=None, metavar="KIND[,KIND]",
+                   help="also simulate these kinds on the same frames and compare (e.g. grid: does the model's "
+                        "importance pattern beat the grid on this data?); their rows go to ROWS_<kind>.csv")
     _add_constraints(p)
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_simulate, handler=cmd_simulate)

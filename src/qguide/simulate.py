@@ -5,6 +5,11 @@
 those pixels (nothing beyond DT, nothing where the ground truth has no value) -> completion ->
 error against the ground truth, with the time each frame took.
 
+:func:`compare_results` sets two such runs side by side (the same frames, two pattern kinds): how
+much one kind's mean error differs from the other's and on how many frames it is lower, which is
+how a user checks whether a model's importance patterns beat the grid on a scene of their own
+before trusting it there (``qguide simulate --against grid``).
+
 :func:`compare_qhat_scales` checks, on a finished run folder, what predicting Q-hat at a
 reduced resolution (``qhat_scale < 1``) costs: the importance patterns and the reconstruction
 error over the run's test frames against the full-resolution ones and against Table 1's 95%
@@ -24,7 +29,7 @@ import numpy as np
 
 from qguide.errors import ConfigError
 
-__all__ = ["SimulationResult", "compare_qhat_scales", "simulate"]
+__all__ = ["SimulationResult", "compare_qhat_scales", "compare_results", "simulate"]
 
 METRICS = ("rmse", "rel", "mad")
 
@@ -63,6 +68,43 @@ class SimulationResult:
         errs = "  ".join(f"{m.upper()} {s[m]:.4f}" for m in METRICS if m in s)
         return (f"{errs}   pattern {s['pattern_ms']:.1f} ms  completion {s['complete_ms']:.1f} ms  "
                 f"{s['fps']:.1f} frames/s")
+
+
+def compare_results(a: SimulationResult, b: SimulationResult, metric: str = "rmse") -> dict:
+    """``a`` against ``b``, simulated on the same frames: relative difference of the mean error and wins.
+
+    Parameters
+    ----------
+    a, b : SimulationResult
+        Two :func:`simulate` results over the same frames (in any order).
+    metric : str
+        A metric both results hold.
+
+    Returns
+    -------
+    dict
+        ``metric``, ``a`` and ``b`` (the kinds), ``mean_a``, ``mean_b``, ``relative`` (``mean_a /
+        mean_b - 1``: negative when ``a`` is better), ``wins`` (share of frames where ``a``'s error
+        is lower), ``frames``.
+
+    Raises
+    ------
+    ConfigError
+        The results cover different frames, or do not hold ``metric``.
+    """
+    fa = {r["frame"]: r for r in a.rows}
+    fb = {r["frame"]: r for r in b.rows}
+    if set(fa) != set(fb) or not fa:
+        raise ConfigError("compare_results: the two simulations cover different frames")
+    if metric not in a.summary or metric not in b.summary:
+        raise ConfigError(f"compare_results: metric {metric!r} is not in both results")
+    ea = np.array([fa[n][metric] for n in sorted(fa)], dtype=np.float64)
+    eb = np.array([fb[n][metric] for n in sorted(fa)], dtype=np.float64)
+    ok = np.isfinite(ea) & np.isfinite(eb)
+    mean_a, mean_b = float(ea[ok].mean()), float(eb[ok].mean())
+    return {"metric": metric, "a": a.summary.get("kind"), "b": b.summary.get("kind"), "mean_a": mean_a,
+            "mean_b": mean_b, "relative": mean_a / mean_b - 1.0 if mean_b > 0 else float("nan"),
+            "wins": float((ea[ok] < eb[ok]).mean()), "frames": int(ok.sum())}
 
 
 def simulate(sampler, frames: Sequence, budget, kind: str = "importance", depth_threshold: float | None = None,

@@ -34,7 +34,7 @@ from typing import Any
 from qguide.errors import ConfigError
 
 __all__ = ["ENV_PATH", "MAX_FILE_BYTES", "MODELS_DIR", "available_models", "model_dir", "model_info",
-           "package_run", "read_model", "spec_from_model_dir"]
+           "package_run", "read_model", "set_card_section", "spec_from_model_dir", "VALIDITY_TITLE"]
 
 #: the folder of the shipped models
 MODELS_DIR = Path(__file__).resolve().parent
@@ -168,7 +168,7 @@ def _size_mb(n: int) -> str:
 
 def package_run(rundir, out, name: str, description: str = "", card_from=None, qhat_scale: float = 1.0,
                 retrain: str | None = None, comparison: dict | None = None,
-                max_file_bytes: int = MAX_FILE_BYTES, kinds=None) -> Path:
+                max_file_bytes: int = MAX_FILE_BYTES, kinds=None, validity=None) -> Path:
     """Copy a finished run's model into a model folder and write its card.
 
     Parameters
@@ -195,6 +195,10 @@ def package_run(rundir, out, name: str, description: str = "", card_from=None, q
     kinds : sequence of str, optional
         Ship only the completion networks of these pattern kinds (``random`` always: it is
         the fallback of every kind without its own network); default every network of the run.
+    validity : path, optional
+        A Markdown file for the card's section :data:`VALIDITY_TITLE`: the data the model was
+        measured on beyond its own test split, where it beat the grid and where it did not
+        (see :func:`set_card_section`).
 
     Returns
     -------
@@ -267,12 +271,65 @@ def package_run(rundir, out, name: str, description: str = "", card_from=None, q
            "source_run": str(rundir), "kinds_selected": kinds is not None}
     table = read_json(table_path)
     card = _card(name, description, doc, cfg, table, files, card_from, retrain, comparison, data_licence)
+    if validity is not None:
+        card = _with_section(card, VALIDITY_TITLE, _read_section(validity))
     out.mkdir(parents=True, exist_ok=True)
     for dst, src in files.items():
         shutil.copyfile(src, out / dst)
     write_json_atomic(out / "model.json", doc)
     write_text_atomic(out / "card.md", card)
     return out
+
+
+#: the card section on where a model was shown to work and where it was not
+VALIDITY_TITLE = "Where it was shown to work, and where it was not"
+
+
+def _read_section(path) -> str:
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"{p}: card section file not found")
+    text = p.read_text(encoding="utf-8").strip()
+    if not text:
+        raise ConfigError(f"{p}: card section file is empty")
+    return text
+
+
+def _with_section(card: str, title: str, text: str) -> str:
+    """``card`` with section ``## title`` holding ``text``: replaced where it exists, else put
+    before "## Retraining" (or at the end)."""
+    lines = card.rstrip("\n").split("\n")
+    head = f"## {title}"
+    body = ["", text.strip(), ""]
+    if head in lines:
+        i = lines.index(head)
+        j = next((k for k in range(i + 1, len(lines)) if lines[k].startswith("## ")), len(lines))
+        lines[i + 1:j] = body
+    else:
+        j = lines.index("## Retraining") if "## Retraining" in lines else len(lines)
+        lines[j:j] = [head] + body
+    return "\n".join(lines) + "\n"
+
+
+def set_card_section(model_folder, validity, title: str = VALIDITY_TITLE) -> Path:
+    """Write the card section ``title`` of a packaged model from a Markdown file (atomically).
+
+    For a model already shipped: its measurements on other data are added without repackaging
+    the weights. Returns the card's path.
+
+    Raises
+    ------
+    ConfigError
+        Not a model folder (no ``model.json`` and ``card.md``), or a missing or empty file.
+    """
+    from qguide._io import write_text_atomic
+
+    folder = Path(model_folder)
+    card = folder / "card.md"
+    if not (folder / "model.json").is_file() or not card.is_file():
+        raise ConfigError(f"{folder}: not a model folder (needs model.json and card.md)")
+    write_text_atomic(card, _with_section(card.read_text(encoding="utf-8"), title, _read_section(validity)))
+    return card
 
 
 def _card(name, description, doc, cfg, table, files, card_from, retrain, comparison, data_licence) -> str:
