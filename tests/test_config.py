@@ -182,3 +182,17 @@ def test_every_section_field_declared_with_doc():
     for sec, cls in SECTIONS.items():
         for row in describe(cls):
             assert row["doc"], f"{sec}.{row['name']}"
+
+
+def test_new_settings_leave_fingerprints_alone_at_their_default():
+    """A setting declared ``new`` (rgb2q.ensemble) is left out of fingerprints at its default, so run folders
+    made before it existed stay valid; another value reruns rgb2q and what follows, nothing before."""
+    from qguide.pipeline.engine import NEW_DEFAULTS
+
+    assert NEW_DEFAULTS["rgb2q.ensemble"] == 1
+    a = fingerprints(load_config(preset="quick"))
+    assert fingerprints(load_config(preset="quick", overrides=["rgb2q.ensemble=1"])) == a
+    c = fingerprints(load_config(preset="quick", overrides=["rgb2q.ensemble=3"]))
+    changed = {s for s in STAGE_NAMES if a[s] != c[s]}
+    assert {"rgb2q", "qhat", "sigma", "patterns_importance", "recon_importance", "evaluate"} <= changed
+    assert not changed & {"data", "qmaps", "recon_random", "recon_grid", "patterns_fixed"}

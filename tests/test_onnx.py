@@ -183,3 +183,19 @@ def test_manifest_errors(tmp_path, ckpts):
     (tmp_path / "onnx.json").write_text('{"format": "other"}')
     with pytest.raises(ConfigError, match="not a qguide ONNX manifest"):
         find_onnx(tmp_path, ckpts["networks"]["random"])
+
+
+def test_rgb2q_ensemble_exports_and_equals_pytorch(ckpts, tmp_path):
+    """An RGB2Q ensemble (rgb2q.ensemble > 1) is one network: it exports and runs on onnxruntime like any other."""
+    from qguide.rgb2q import save_ensemble
+
+    gk = model_kwargs("pix2pixhd", "tiny")
+    other = save_checkpoint(tmp_path / "other.safetensors", _perturbed(create_model("pix2pixhd", size=None, **gk), 7),
+                            "pix2pixhd", gk, extra={"q_power": 0.25, "q_scale": 2.0})
+    ens = save_ensemble([ckpts["rgb2q"], other], tmp_path / "ens.safetensors")
+    spec = dict(ckpts, rgb2q=ens)
+    rgb, _ = _frame(*SHAPE, seed=3)
+    want = Sampler.from_checkpoints(**spec).qhat(rgb)
+    got = Sampler.from_checkpoints(**spec, backend="onnxruntime").qhat(rgb)
+    ok, diff = _close(got, want)
+    assert ok, diff

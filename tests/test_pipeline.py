@@ -79,18 +79,48 @@ def test_sigkill_then_resume_gives_same_table(reference_run, tmp_path, kill_afte
     assert _table(run) == _table(rundir)
 
 
-def test_changing_one_parameter_reruns_only_dependent_stages(reference_run, tmp_path):
-    rundir, _ = reference_run
-    run = tmp_path / "copy"
+def _rerun_copy(rundir, run, override):
+    """Copy a finished tiny run to ``run`` and resume it with one more override: (stages run, skipped)."""
     shutil.copytree(rundir, run)
-    cfg = load_config("tiny", overrides=["data.frames=6", "evaluation.figures=1", "sampling.grid_fraction=0.2"])
+    cfg = load_config("tiny", overrides=["data.frames=6", "evaluation.figures=1", override])
     logs = []
     run_pipeline(run, cfg, progress=False, log=logs.append)
-    ran = {line.split("]")[0][1:] for line in logs if line.endswith("...")}
-    skipped = {line.split("]")[0][1:] for line in logs if "up to date" in line}
+    return ({line.split("]")[0][1:] for line in logs if line.endswith("...")},
+            {line.split("]")[0][1:] for line in logs if "up to date" in line})
+
+
+def test_changing_one_parameter_reruns_only_dependent_stages(reference_run, tmp_path):
+    rundir, _ = reference_run
+    ran, skipped = _rerun_copy(rundir, tmp_path / "copy", "sampling.grid_fraction=0.2")
     assert ran == {"sigma", "patterns_importance", "recon_edges", "recon_importance", "recon_oracle", "evaluate", "table1",
                    "report"}
     assert skipped == set(STAGE_NAMES) - ran
+
+
+def test_rgb2q_ensemble_run_resumes_with_its_members(reference_run, tmp_path):
+    """rgb2q.ensemble = 2 on a copy of a finished run: rgb2q trains two members (seeds run.seed, run.seed + 1;
+    member 0 is the single run's translator) into one checkpoint whose Q-hat is their mean, and the run
+    reruns from rgb2q on; the steps before it are kept."""
+    import numpy as np
+
+    from qguide.data import load_reference_split
+    from qguide.rgb2q import load_rgb2q
+
+    rundir, _ = reference_run
+    run = tmp_path / "ens"
+    ran, _ = _rerun_copy(rundir, run, "rgb2q.ensemble=2")
+    assert {"rgb2q", "qhat", "sigma", "recon_importance", "evaluate"} <= ran
+    assert not ran & {"data", "qmaps", "recon_random", "recon_grid", "patterns_fixed"}
+    members = [load_rgb2q(run / "rgb2q" / f"member{k}" / "best.safetensors", device="cpu") for k in range(2)]
+    ens = load_rgb2q(run / "rgb2q" / "best.safetensors", device="cpu")
+    single = load_rgb2q(rundir / "rgb2q" / "best.safetensors", device="cpu")
+    f = load_reference_split(run / "data", "test")[0]
+    q0, q1 = (m.predict_q(f.rgb) for m in members)
+    # member 0 is the single run's translator (up to the float summation order of another thread count)
+    assert np.allclose(q0, single.predict_q(f.rgb), rtol=1e-4, atol=1e-6 * float(q0.max()))
+    assert not np.allclose(q0, q1, rtol=1e-2)
+    assert np.allclose(ens.predict_q(f.rgb), 0.5 * (q0 + q1), rtol=1e-4, atol=1e-6 * float(q0.max()))
+    assert set(_table(run)) == set(_table(rundir))
 
 
 def test_bad_config_exits_2(tmp_path):

@@ -124,3 +124,45 @@ def test_load_rgb2q_refuses_other_checkpoints(tmp_path):
     save_checkpoint(tmp_path / "w.safetensors", w, "regression", g.init_kwargs, extra={"q_scale": 1.0, "q_power": 0.25})
     with pytest.raises(QGuideError, match="weights do not match"):
         load_rgb2q(tmp_path / "w.safetensors", device="cpu")
+
+
+def _members(tmp_path, n=2):
+    """Regression translators with random weights and different target scalings."""
+    from qguide.checkpoint import save_checkpoint
+
+    paths = []
+    for k in range(n):
+        torch.manual_seed(k)
+        g = create_translator("regression", size="tiny")
+        with torch.no_grad():
+            for p in g.parameters():
+                p.add_(0.05 * torch.randn(p.shape))
+        paths.append(save_checkpoint(tmp_path / f"m{k}.safetensors", g, "regression", g.init_kwargs,
+                                     extra={"q_scale": 1.0 + k, "q_power": 0.25 + 0.25 * k}))
+    return paths
+
+
+def test_ensemble_is_the_mean_of_its_members(tmp_path):
+    """rgb2q.ensemble: one checkpoint whose Q-hat equals the mean of its members' Q-hat, each with its own scaling."""
+    from qguide.rgb2q import ENSEMBLE_NAME, EnsembleTranslator, save_ensemble
+
+    paths = _members(tmp_path, 3)
+    ens = save_ensemble(paths, tmp_path / "ens.safetensors")
+    meta = json.loads((tmp_path / "ens.safetensors.json").read_text())
+    assert meta["model_name"] == ENSEMBLE_NAME and meta["extra"]["ensemble"] == 3
+    assert [m["q_power"] for m in meta["model_kwargs"]["members"]] == [0.25, 0.5, 0.75]
+    model = load_rgb2q(ens, device="cpu")
+    assert isinstance(model.model, EnsembleTranslator) and model.power == 0.25 and model.scale == 1.0
+    rgb = (np.random.default_rng(0).random((2, 37, 50, 3)) * 255).astype(np.uint8)  # not a multiple of 16
+    mean = np.mean([load_rgb2q(p, device="cpu").predict_q(rgb) for p in paths], axis=0)
+    got = model.predict_q(rgb)
+    assert got.shape == (2, 37, 50) and np.allclose(got, mean, rtol=1e-4, atol=1e-6 * mean.max())
+    one = save_ensemble(paths[:1], tmp_path / "one.safetensors")  # one member: that member exactly
+    assert np.allclose(load_rgb2q(one, device="cpu").predict_q(rgb), load_rgb2q(paths[0], device="cpu").predict_q(rgb),
+                       rtol=1e-5, atol=1e-7)
+    with pytest.raises(QGuideError, match="is an ensemble already"):
+        save_ensemble([ens], tmp_path / "nested.safetensors")
+    meta["model_kwargs"]["members"][1]["model_name"] = "nope"
+    (tmp_path / "ens.safetensors.json").write_text(json.dumps(meta))
+    with pytest.raises(QGuideError, match="cannot rebuild member 1 .*unknown translator 'nope'"):
+        load_rgb2q(ens, device="cpu")

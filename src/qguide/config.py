@@ -121,6 +121,8 @@ class RGB2QSection(RGB2QSettings):
 
     name: str = setting("pix2pixhd", "translator (qguide.rgb2q.available_translators())")
     size: str = setting("cpu", "translator size preset", choices=("tiny", "cpu", "paper"))
+    ensemble: int = setting(1, "translators trained with seeds run.seed, run.seed + 1, ...; Q-hat is their mean "
+                            "(1 = one translator, the paper's)", ge=1, le=16, new=True)
 
 
 @dataclass

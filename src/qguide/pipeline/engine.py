@@ -103,11 +103,34 @@ def _inert_keys() -> set[str]:
 INERT = frozenset(_inert_keys())
 
 
+def _new_keys() -> dict[str, Any]:
+    """``section.key`` -> default of every setting declared ``new`` (left out of fingerprints at
+    its default)."""
+    out = {}
+    for sec, cls in SECTIONS.items():
+        for f in dataclasses.fields(cls):
+            if f.metadata.get("new"):
+                out[f"{sec}.{f.name}"] = f.default
+    return out
+
+
+NEW_DEFAULTS = _new_keys()
+_ABSENT = object()
+
+
 def stage_config(cfg: Config, stage: Stage) -> dict[str, Any]:
-    """The values of the keys ``stage`` reads (its overrides applied), inert ones left out: what
-    its fingerprint hashes."""
+    """The values of the keys ``stage`` reads (its overrides applied), inert ones left out, and
+    settings declared ``new`` left out at their default: what its fingerprint hashes."""
     over = dict(stage.overrides)
-    return {k: over.get(k, cfg[k]) for k in stage.keys() if k not in INERT}
+    out = {}
+    for k in stage.keys():
+        if k in INERT:
+            continue
+        v = over.get(k, cfg[k])
+        if NEW_DEFAULTS.get(k, _ABSENT) == v:
+            continue
+        out[k] = v
+    return out
 
 
 def fingerprints(cfg: Config, stages: Sequence[Stage]) -> dict[str, str]:

@@ -151,6 +151,9 @@ def paper_differences(cfg) -> list[str]:
     if r.name == "pix2pixhd" and not r.adversarial:
         out.append("RGB2Q's generator is trained as a plain L1 regression onto Q (rgb2q.adversarial = false), "
                    "without Pix2PixHD's discriminators")
+    if int(getattr(r, "ensemble", 1)) > 1:
+        out.append(f"Q-hat is the mean of {int(r.ensemble)} RGB2Q translators trained with seeds run.seed, "
+                   f"run.seed + 1, ... (rgb2q.ensemble); the paper trains one")
     return out
 
 

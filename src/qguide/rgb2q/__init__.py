@@ -4,7 +4,7 @@
   :func:`create_translator`, :func:`available_translators` - ``pix2pixhd`` (adversarial) and
   ``regression`` built in; training is :func:`qguide.training.train_rgb2q`;
 * :func:`load_rgb2q` / :class:`RGB2QPredictor` - inference with a trained translator
-  (``predict_q(rgb) -> Q-hat``);
+  (``predict_q(rgb) -> Q-hat``); :func:`save_ensemble` averages several in one checkpoint;
 * :func:`qfidelity` - Pearson / Spearman correlation of Q-hat with Q over valid pixels.
 """
 
@@ -21,7 +21,8 @@ from qguide.rgb2q.translators import (
     translator_spec,
 )
 
-_LAZY = {"RGB2QPredictor", "load_rgb2q", "q_to_target", "target_to_q"}
+_LAZY = {"ENSEMBLE_NAME", "EnsembleTranslator", "RGB2QPredictor", "load_rgb2q", "q_to_target", "save_ensemble",
+         "target_to_q"}
 
 
 def __getattr__(name):  # torch is imported only when the model is needed
@@ -32,5 +33,5 @@ def __getattr__(name):  # torch is imported only when the model is needed
     raise AttributeError(f"module 'qguide.rgb2q' has no attribute {name!r}")
 
 
-__all__ = ["RGB2QPredictor", "TRANSLATORS", "TranslatorSpec", "available_translators", "create_translator", "load_rgb2q",
+__all__ = ["ENSEMBLE_NAME", "EnsembleTranslator", "RGB2QPredictor", "save_ensemble", "TRANSLATORS", "TranslatorSpec", "available_translators", "create_translator", "load_rgb2q",
            "q_to_target", "qfidelity", "register_translator", "target_to_q", "translator_kwargs", "translator_spec"]

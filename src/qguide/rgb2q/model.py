@@ -3,6 +3,10 @@
 Target scaling (stored in the checkpoint sidecar under ``extra.q_power`` / ``extra.q_scale``):
 ``t = clip(Q**power / scale, 0, 1) * 2 - 1`` in [-1, 1]; inference undoes it:
 ``Q-hat = (clip((out + 1) / 2, 0) * scale) ** (1 / power)``.
+
+An ensemble (``rgb2q.ensemble = K``: K translators trained with different seeds) is stored as one
+checkpoint (:func:`save_ensemble`) holding an :class:`EnsembleTranslator`, whose output is the mean
+of its members' Q-hat in the target space of its first member; :func:`load_rgb2q` loads either.
 """
 
 from __future__ import annotations
@@ -89,6 +93,75 @@ class RGB2QPredictor:
         return out[0] if single else out
 
 
+#: the ``model_name`` of an ensemble checkpoint (:func:`save_ensemble`)
+ENSEMBLE_NAME = "rgb2q-ensemble"
+
+
+class EnsembleTranslator(nn.Module):
+    """The mean Q-hat of several trained translators, as one network.
+
+    Each member keeps its own target scaling ``(power_k, scale_k)``. ``forward`` maps every
+    member's output to Q (:func:`target_to_q`), averages, and maps the mean back to the target
+    space of ``(power, scale)`` without clipping, so that :class:`RGB2QPredictor` with that
+    scaling returns the mean exactly. Averaging the Q-hat of translators trained with different
+    seeds lowers the variance of the fit (a qguide addition to paper Step 3).
+
+    Parameters
+    ----------
+    members : sequence of nn.Module
+        Translators (single-channel output, first channel used).
+    scalings : sequence of (float, float)
+        ``(power_k, scale_k)`` of each member's training.
+    """
+
+    def __init__(self, members, scalings):
+        super().__init__()
+        if len(members) < 1 or len(members) != len(scalings):
+            raise ConfigError(f"an ensemble needs one scaling per member, got {len(members)} and {len(scalings)}")
+        self.members = nn.ModuleList(members)
+        self.scalings = [(float(p), float(s)) for p, s in scalings]
+        self.power, self.scale = self.scalings[0]
+        self.pad_multiple = int(np.lcm.reduce([int(getattr(m, "pad_multiple", 1)) for m in members]))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        q = None
+        for m, (p, s) in zip(self.members, self.scalings):
+            qk = target_to_q(m(x)[:, :1].float(), p, s)
+            q = qk if q is None else q + qk
+        q = q / len(self.members)
+        return 2.0 * (q ** self.power / self.scale) - 1.0
+
+
+def save_ensemble(member_paths, out_path):
+    """Write one RGB2Q checkpoint averaging the translators of ``member_paths`` (see
+    :class:`EnsembleTranslator`); its sidecar names each member's translator, kwargs, scaling and
+    SHA-256, so it loads with :func:`load_rgb2q` like a single translator.
+
+    Raises
+    ------
+    QGuideError
+        A member that is not an RGB2Q checkpoint, or one that is itself an ensemble.
+    """
+    import hashlib
+    from pathlib import Path
+
+    from qguide.checkpoint import save_checkpoint
+
+    members, scalings, desc = [], [], []
+    for p in map(Path, member_paths):
+        pred = load_rgb2q(p, device="cpu")
+        if pred.meta.get("model_name") == ENSEMBLE_NAME:
+            raise QGuideError(f"{p}: is an ensemble already; give its members")
+        members.append(pred.model)
+        scalings.append((pred.power, pred.scale))
+        desc.append({"model_name": pred.meta["model_name"], "model_kwargs": pred.meta["model_kwargs"],
+                     "q_power": pred.power, "q_scale": pred.scale,
+                     "sha256": hashlib.sha256(p.read_bytes()).hexdigest()})
+    ens = EnsembleTranslator(members, scalings)
+    return save_checkpoint(out_path, ens, ENSEMBLE_NAME, {"members": desc},
+                           extra={"q_power": ens.power, "q_scale": ens.scale, "ensemble": len(members)})
+
+
 def load_rgb2q(path, device="auto", batch_size: int = 4) -> RGB2QPredictor:
     """Rebuild an RGB2Q predictor from a checkpoint written by :func:`qguide.training.train_rgb2q`.
 
@@ -117,11 +190,35 @@ def load_rgb2q(path, device="auto", batch_size: int = 4) -> RGB2QPredictor:
     meta = read_checkpoint_meta(path)
     extra = meta.get("extra", {})
     name = str(meta["model_name"])
+    if name == ENSEMBLE_NAME:
+        return _load_ensemble(path, meta, device, batch_size)
     if name not in TRANSLATORS or "q_scale" not in extra or "q_power" not in extra:
         raise QGuideError(f"{path}: not an RGB2Q checkpoint (model {name!r}, no Q scaling in its sidecar)")
     try:
         model = create_translator(name, size=None, **meta["model_kwargs"])
     except QGuideError as exc:
         raise QGuideError(f"{path}: cannot rebuild translator {name!r} ({exc})") from None
+    load_weights(path, model)
+    return RGB2QPredictor(model, extra["q_power"], extra["q_scale"], device, batch_size, meta)
+
+
+def _load_ensemble(path, meta: dict, device, batch_size: int) -> RGB2QPredictor:
+    from qguide.rgb2q.translators import TRANSLATORS, create_translator
+
+    extra = meta.get("extra", {})
+    desc = meta.get("model_kwargs", {}).get("members")
+    if not isinstance(desc, list) or not desc or "q_scale" not in extra or "q_power" not in extra:
+        raise QGuideError(f"{path}: corrupt RGB2Q ensemble sidecar (no members or no Q scaling)")
+    members, scalings = [], []
+    for k, d in enumerate(desc):
+        try:
+            name = str(d["model_name"])
+            if name not in TRANSLATORS:
+                raise QGuideError(f"unknown translator {name!r}")
+            members.append(create_translator(name, size=None, **d["model_kwargs"]))
+            scalings.append((float(d["q_power"]), float(d["q_scale"])))
+        except (KeyError, TypeError, ValueError, QGuideError) as exc:
+            raise QGuideError(f"{path}: cannot rebuild member {k} of the RGB2Q ensemble ({exc})") from None
+    model = EnsembleTranslator(members, scalings)
     load_weights(path, model)
     return RGB2QPredictor(model, extra["q_power"], extra["q_scale"], device, batch_size, meta)
