@@ -540,6 +540,30 @@ def test_simulate_cli(run, tmp_path):
     _one_line_error(_cli("simulate", "--model", run, "--data", run / "data", "--against", "gird"), "gird")
 
 
+def test_linear_completion_option(run, frames):
+    """completion="linear": the model's patterns completed by interpolation at the frame's own size."""
+    from qguide.predictors import create_predictor
+
+    lin = Sampler.from_run(run, completion="linear")
+    assert "completion='linear'" in repr(lin) and lin.network_for("importance") is None
+    lp = create_predictor("linear")
+    from qguide.data.resize import resize_frame
+
+    for f in (frames["test"][0], resize_frame(frames["test"][0], (96, 72))):  # training size and another
+        rgb = f.rgb
+        mask = lin.pattern(rgb, 0.02)
+        sparse = lin.sense(f.depth, mask)
+        want = lp.predict(rgb[None], sparse[None])[0]
+        assert np.array_equal(lin.complete(rgb, sparse), want)
+        assert np.array_equal(lin.complete(rgb, sparse, kind="grid"), want)
+    assert list(lin._nets) == [None]  # no network was loaded
+    with pytest.raises(ConfigError, match="completion must be one of network, linear"):
+        Sampler.from_run(run, completion="nearest")
+    r = _cli("simulate", "--model", run, "--data", run / "data", "--completion", "linear", "--quiet")
+    assert r.returncode == 0, r.stderr
+    assert "completed by linear interpolation" in r.stdout
+
+
 def test_compare_results():
     from qguide.simulate import SimulationResult, compare_results
 

@@ -177,6 +177,8 @@ def _sampler(args):
     opts = {"device": args.device, "backend": args.backend}
     if getattr(args, "qhat_scale", None) is not None:
         opts["qhat_scale"] = args.qhat_scale
+    if getattr(args, "completion", None) is not None:
+        opts["completion"] = args.completion
     return load_sampler(args.model, **opts)
 
 
@@ -281,7 +283,8 @@ def cmd_simulate(args) -> int:
     res = results[args.kind]
     s = res.summary
     print(f"simulated {s['frames']} frames of {Path(args.data) / args.split}: {args.kind} patterns of {s['budget']} "
-          f"samples, model {sampler.name}, DT {s['depth_threshold']:g} m")
+          f"samples, model {sampler.name}, DT {s['depth_threshold']:g} m"
+          + (", completed by linear interpolation" if sampler.completion == "linear" else ""))
     print(res.describe())
     for kind, other in results.items():
         if kind == args.kind:
@@ -357,6 +360,12 @@ def _add_model(p, backend: bool = True) -> None:
         p.add_argument("--backend", default="torch", choices=["torch", "onnxruntime"], help="inference backend")
 
 
+def _add_completion(p) -> None:
+    p.add_argument("--completion", default="network", choices=["network", "linear"],
+                   help="complete with the model's network for the pattern kind, or with linear interpolation of "
+                        "the samples (where the model card or --against shows that its networks lose to it)")
+
+
 def _add_constraints(p) -> None:
     g = p.add_argument_group("sensor constraints (as in qguide pattern)")
     g.add_argument("--max-per-row", type=int, default=None, metavar="K", help="at most K samples per image row")
@@ -404,6 +413,7 @@ def register(subparsers) -> None:
     p.add_argument("--sparse", required=True, metavar="SPARSE.png|SAMPLES.csv")
     p.add_argument("--out", required=True, metavar="DENSE.png")
     p.add_argument("--kind", default="importance", help="the pattern kind of the samples (picks the network)")
+    _add_completion(p)
     p.add_argument("--depth-scale", type=float, default=256.0, help="PNG value per metre (default 256, KITTI)")
     p.set_defaults(func=cmd_complete, handler=cmd_complete)
 
@@ -422,6 +432,7 @@ def register(subparsers) -> None:
     p.add_argument("--depth-scale", type=float, default=256.0, help="stored depth value per metre")
     p.add_argument("--max-frames", type=int, default=0, help="use this many frames, spread over the split (0 = all)")
     p.add_argument("--qhat-scale", type=float, default=None, metavar="S", help="RGB2Q resolution factor in (0, 1]")
+    _add_completion(p)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=None, metavar="ROWS.csv", help="write the per-frame rows here")
     p.add_argument("--against", default=None, metavar="KIND[,KIND]",

@@ -78,6 +78,8 @@ __all__ = ["SAMPLING_DEFAULTS", "SCALE_TOLERANCE", "Sampler", "SamplerSpec", "lo
 
 #: the inference backends
 _BACKENDS = ("torch", "onnxruntime")
+#: what :meth:`Sampler.complete` completes with
+_COMPLETIONS = ("network", "linear")
 
 
 def _constraint_fields() -> tuple[str, ...]:
@@ -201,6 +203,11 @@ class Sampler:
         backend); networks without a matching file there are exported in memory on first use.
     verbose : bool
         Warn (``warnings.warn``) when a kind is completed by another kind's network.
+    completion : str
+        ``"network"`` (default): the model's network trained on the pattern kind; ``"linear"``:
+        linear interpolation of the samples at the frame's own size, for scenes where the
+        model's networks lose to it (check with ``qguide simulate --against grid``, see the
+        model card).
 
     Attributes
     ----------
@@ -210,11 +217,14 @@ class Sampler:
     """
 
     def __init__(self, spec: SamplerSpec, device: str = "auto", backend: str = "torch", qhat_scale: float | None = None,
-                 scale_tolerance: float = SCALE_TOLERANCE, batch_size: int = 1, onnx_dir=None, verbose: bool = True):
+                 scale_tolerance: float = SCALE_TOLERANCE, batch_size: int = 1, onnx_dir=None, verbose: bool = True,
+                 completion: str = "network"):
         from qguide.patterns.kinds import get_kind
 
         if backend not in _BACKENDS:
             raise ConfigError(f"backend must be one of {', '.join(_BACKENDS)}, got {backend!r}")
+        if completion not in _COMPLETIONS:
+            raise ConfigError(f"completion must be one of {', '.join(_COMPLETIONS)}, got {completion!r}")
         if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
             raise ConfigError(f"batch_size must be an integer >= 1, got {batch_size!r}")
         try:
@@ -238,6 +248,7 @@ class Sampler:
         self.batch_size = batch_size
         self.onnx_dir = Path(onnx_dir) if onnx_dir is not None else spec.onnx_dir
         self.verbose = bool(verbose)
+        self.completion = completion
         self.timings: dict[str, float] = {}
         self._rgb2q = None
         self._nets: dict[str, Any] = {}
@@ -337,7 +348,7 @@ class Sampler:
 
     def __repr__(self) -> str:
         return (f"Sampler({self.name!r}, predictor={self.spec.predictor!r}, networks={sorted(self.spec.networks)}, "
-                f"backend={self.backend!r}, qhat_scale={self.qhat_scale:g})")
+                f"backend={self.backend!r}, qhat_scale={self.qhat_scale:g}, completion={self.completion!r})")
 
     def scale(self, shape) -> float:
         """The factor frames of ``shape`` (H, W) are resized by for the networks (1: as they are)."""
@@ -412,7 +423,7 @@ class Sampler:
         from qguide.predictors import is_learned
 
         get_kind(kind)
-        if not is_learned(self.spec.predictor):
+        if self.completion == "linear" or not is_learned(self.spec.predictor):
             return None, False
         nets = self.spec.networks
         for cand in (kind, network_of(kind)):
@@ -430,7 +441,7 @@ class Sampler:
         net, fallback = self._network_for(kind)
         if net is None:  # interpolation: no training, no network
             if None not in self._nets:
-                self._nets[None] = create_predictor(self.spec.predictor)
+                self._nets[None] = create_predictor("linear" if self.completion == "linear" else self.spec.predictor)
             return self._nets[None]
         if fallback and kind not in self._warned and self.verbose:
             self._warned.add(kind)
@@ -587,7 +598,7 @@ class Sampler:
         n, h, w = rgb.shape[:3]
         sp = _as_batch_sparse(sparse, (n, h, w))
         pred = self.predictor(kind)
-        size = self._net_size((h, w), self.scale((h, w)))
+        size = (h, w) if self.completion == "linear" else self._net_size((h, w), self.scale((h, w)))
         t0 = time.perf_counter()
         if size != (h, w):
             rgb_s = np.stack([_resize(f, size) for f in rgb])
