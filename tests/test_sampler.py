@@ -735,3 +735,31 @@ def test_shipped_models_load_by_name_without_a_run(name):
     assert mask.shape == (150, 200) and int(mask.sum()) == 300
     dense = s.complete(f.rgb, s.sense(f.depth, mask))
     assert dense.shape == (150, 200) and np.isfinite(dense).all() and (dense >= 0).all()
+
+
+def test_transfer_mix_and_correction_bound_scripts(run, tmp_path):
+    """The two training studies of docs/results/transfer.md run on a finished run and write what they print."""
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    r = subprocess.run([sys.executable, str(ROOT / "scripts" / "transfer_mix.py"), "--run", str(run), "--out",
+                        str(tmp_path / "mix"), "--variants", "kitchen"], capture_output=True, text=True, timeout=600,
+                       env=env)
+    assert r.returncode == 0, r.stderr[-2000:]
+    (row,) = json.loads((tmp_path / "mix" / "transfer_mix.json").read_text())
+    assert row["variant"] == "kitchen" and row["motorcycle"]["frames"] == 5
+    for scene in ("kitchen", "motorcycle"):
+        rm = row[scene]["rmse"]
+        assert set(rm) == {"importance", "oracle", "grid", "random"}
+        assert row[scene]["importance_vs_grid"] == pytest.approx(rm["importance"] / rm["grid"] - 1, abs=1e-3)
+    assert "| kitchen | 0 |" in (tmp_path / "mix" / "transfer_mix.md").read_text()
+    bad = subprocess.run([sys.executable, str(ROOT / "scripts" / "transfer_mix.py"), "--run", str(run), "--out",
+                          str(tmp_path / "x"), "--variants", "kitchn"], capture_output=True, text=True, timeout=300)
+    assert bad.returncode == 2 and "unknown variant 'kitchn'" in bad.stderr
+    r = subprocess.run([sys.executable, str(ROOT / "scripts" / "correction_bound_study.py"), "--run", str(run),
+                        "--bound", "0.25", "--out", str(tmp_path / "b")], capture_output=True, text=True, timeout=600,
+                       env=env)
+    assert r.returncode == 0, r.stderr[-2000:]
+    res = json.loads((tmp_path / "b" / "bound0.25.json").read_text())
+    for scene in ("test", "motorcycle"):
+        assert set(res[scene]) == {"run", "bound 0.25", "linear"} and res[scene]["linear"]["vs_linear"] == 0
+    meta = json.loads((tmp_path / "b" / "bound0.25" / "best.safetensors.json").read_text())
+    assert meta["model_kwargs"]["correction_bound"] == 0.25
