@@ -30,17 +30,16 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 
 def _scores(nets: dict, frames, budget: int, dt: float, seed: int) -> dict:
-    from qguide.metrics import evaluate
     from qguide.patterns import random_pattern
-    from qguide.qmaps import sparse_from_mask
+    from transfer_study import rmse
 
     rng = np.random.default_rng(seed)
     res = {k: [] for k in nets}
     for f in frames:
         for _ in range(5):
-            sparse = sparse_from_mask(f.depth, random_pattern(f.shape, budget, rng=rng), dt)
+            mask = random_pattern(f.shape, budget, rng=rng)
             for k, p in nets.items():
-                res[k].append(float(evaluate("rmse", f.depth, p.predict(f.rgb[None], sparse[None])[0], dt)))
+                res[k].append(rmse(f, p, mask, dt))
     lin = float(np.mean(res["linear"]))
     return {k: {"rmse": round(float(np.mean(v)), 5), "vs_linear": round(float(np.mean(v)) / lin - 1, 4)}
             for k, v in res.items()}

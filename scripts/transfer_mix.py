@@ -79,18 +79,16 @@ def qmaps_for(frames, path: Path, budget: int, J: int, dt: float, seed: int) -> 
 
 def score(model, frames, q: dict, budget: int, dt: float, params: dict, seed: int) -> dict:
     """Importance (Q-hat), grid, random (5 patterns) and oracle, completed by interpolation: mean RMSE, gains, wins."""
-    from qguide.metrics import evaluate
     from qguide.patterns import grid_pattern, random_pattern
     from qguide.patterns.kinds import PatternInputs, build_pattern
     from qguide.predictors import create_predictor
-    from qguide.qmaps import sparse_from_mask
     from qguide.rgb2q.fidelity import qfidelity
+    from transfer_study import rmse as rmse_of
 
     P = create_predictor("linear")
 
     def rmse(f, m):
-        y = P.predict(f.rgb[None], sparse_from_mask(f.depth, m, dt)[None])[0]
-        return float(evaluate("rmse", f.depth, y, dt))
+        return rmse_of(f, P, m, dt)
 
     rows, spear = [], []
     rng = np.random.default_rng(seed)

@@ -107,7 +107,8 @@ def parse_variant(text: str) -> dict:
     return out
 
 
-def _rmse(frame, pred, mask, dt):
+def rmse(frame, pred, mask, dt) -> float:
+    """RMSE up to DT of ``pred`` completing what the sensor returns at ``mask`` on ``frame``."""
     from qguide.metrics import evaluate
     from qguide.qmaps import sparse_from_mask
 
@@ -129,15 +130,15 @@ def baselines(sampler, frames, budget: int, dt: float, J: int, seed: int) -> dic
         rows = {}
         for kind in ("grid", "superpixel", "edges"):
             m = sampler.pattern(f.rgb, budget, kind)
-            rows[kind] = (_rmse(f, sampler.predictor(kind), m, dt), _rmse(f, linear, m, dt))
+            rows[kind] = (rmse(f, sampler.predictor(kind), m, dt), rmse(f, linear, m, dt))
         rnd = [sampler.pattern(f.rgb, budget, "random", seed=seed + j) for j in range(10)]
-        rows["random"] = tuple(float(np.mean([_rmse(f, p, m, dt) for m in rnd])) for p in (rand, linear))
+        rows["random"] = tuple(float(np.mean([rmse(f, p, m, dt) for m in rnd])) for p in (rand, linear))
         q = {}
         for net, p in (("own", rand), ("linear", linear)):  # the oracle of each predictor's own Q
             q[net] = compute_qmap(p, f.rgb, f.depth, budget, J=J, metric="rmse", depth_threshold=dt, rng=seed)
         params = sampler.sampling_for(f.shape, budget, "oracle")
         om = {net: build_pattern("oracle", PatternInputs(f.shape, qmap=q[net]), budget, params) for net in q}
-        rows["oracle"] = (_rmse(f, sampler.predictor("oracle"), om["own"], dt), _rmse(f, linear, om["linear"], dt))
+        rows["oracle"] = (rmse(f, sampler.predictor("oracle"), om["own"], dt), rmse(f, linear, om["linear"], dt))
         out[f.name] = {"rmse": rows, "q": q["own"]}
     return out
 
@@ -151,7 +152,7 @@ def evaluate_variant(sampler, frames, base: dict, budget: int, dt: float) -> dic
     imp, spear = {}, []
     for f in frames:
         m = sampler.pattern(f.rgb, budget, "importance")
-        imp[f.name] = (_rmse(f, sampler.predictor("importance"), m, dt), _rmse(f, linear, m, dt))
+        imp[f.name] = (rmse(f, sampler.predictor("importance"), m, dt), rmse(f, linear, m, dt))
         spear.append(qfidelity(sampler.qhat(f.rgb), base[f.name]["q"], f.valid_mask(dt))["spearman"])
     res = {"spearman": float(np.nanmean(spear)), "frames": len(frames)}
     for col, net in ((0, "own"), (1, "linear")):
@@ -218,11 +219,12 @@ def main(argv=None) -> int:
         base = baselines(sampler, frames, budget, dt, args.J, args.seed)
         results = []
         for v in variants:
-            spec = sampler.spec if "rgb2q" not in v else replace(sampler.spec, rgb2q=Path(v["rgb2q"]))
-            s = Sampler(spec, qhat_scale=v.get("qhat_scale"), verbose=False)
-            s._nets = sampler._nets  # the same completion networks, loaded once
+            spec = sampler.spec
+            if "rgb2q" in v:
+                spec = replace(spec, rgb2q=Path(v["rgb2q"]))
             if "grid_fraction" in v:
-                s.sampling["grid_fraction"] = float(v["grid_fraction"])
+                spec = replace(spec, sampling={**spec.sampling, "grid_fraction": float(v["grid_fraction"])})
+            s = Sampler(spec, qhat_scale=v.get("qhat_scale"), verbose=False)
             res = {**v, **evaluate_variant(s, frames, base, budget, dt)}
             results.append(res)
             print(json.dumps(res))

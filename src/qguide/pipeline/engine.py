@@ -91,30 +91,15 @@ class Stage:
         return tuple(dict.fromkeys(out))
 
 
-def _inert_keys() -> set[str]:
-    out = set()
-    for sec, cls in SECTIONS.items():
-        for f in dataclasses.fields(cls):
-            if f.metadata.get("inert"):
-                out.add(f"{sec}.{f.name}")
-    return out
+def _marked(flag: str) -> dict[str, Any]:
+    """``section.key`` -> default of every setting whose declaration sets ``flag`` (``inert``, ``new``)."""
+    return {f"{sec}.{f.name}": f.default for sec, cls in SECTIONS.items() for f in dataclasses.fields(cls)
+            if f.metadata.get(flag)}
 
 
-INERT = frozenset(_inert_keys())
-
-
-def _new_keys() -> dict[str, Any]:
-    """``section.key`` -> default of every setting declared ``new`` (left out of fingerprints at
-    its default)."""
-    out = {}
-    for sec, cls in SECTIONS.items():
-        for f in dataclasses.fields(cls):
-            if f.metadata.get("new"):
-                out[f"{sec}.{f.name}"] = f.default
-    return out
-
-
-NEW_DEFAULTS = _new_keys()
+INERT = frozenset(_marked("inert"))
+#: settings declared ``new`` and their defaults: left out of fingerprints at the default
+NEW_DEFAULTS = _marked("new")
 _ABSENT = object()
 
 
