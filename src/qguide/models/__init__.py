@@ -166,6 +166,25 @@ def _size_mb(n: int) -> str:
     return f"{n / 1024 / 1024:.2f} MB" if n >= 1024 * 1024 else f"{n / 1024:.1f} kB"
 
 
+def _model_files(rundir: Path, spec, table_path: Path, max_file_bytes: int) -> dict[str, Path]:
+    """Model-folder name -> run file of everything a packaged model holds (checkpoints with
+    their sidecars); ConfigError for a file over ``max_file_bytes``."""
+    files: dict[str, Path] = {"sigma.json": rundir / "sigma" / "sigma.json", "config.toml": rundir / "config.toml",
+                              "table1.json": table_path}
+    if spec.rgb2q is not None:
+        files["rgb2q.safetensors"] = spec.rgb2q
+    for kind, p in spec.networks.items():
+        files[f"recon_{kind}.safetensors"] = p
+    for dst in [k for k in files if k.endswith(".safetensors")]:
+        files[dst + ".json"] = Path(str(files[dst]) + ".json")
+    for dst, src in files.items():
+        size = src.stat().st_size
+        if size > max_file_bytes:
+            raise ConfigError(f"{src}: {_size_mb(size)}, more than {_size_mb(max_file_bytes)} per file of a shipped "
+                              "model (train a smaller network size)")
+    return files
+
+
 def package_run(rundir, out, name: str, description: str = "", card_from=None, qhat_scale: float = 1.0,
                 retrain: str | None = None, comparison: dict | None = None,
                 max_file_bytes: int = MAX_FILE_BYTES, kinds=None, validity=None) -> Path:
@@ -236,19 +255,7 @@ def package_run(rundir, out, name: str, description: str = "", card_from=None, q
         raise ConfigError(f"{rundir}: cannot tell the training frame size and budget")
     cfg_text = (rundir / "config.toml").read_text(encoding="utf-8")
     cfg = tomllib.loads(cfg_text)
-    files: dict[str, Path] = {"sigma.json": rundir / "sigma" / "sigma.json", "config.toml": rundir / "config.toml",
-                              "table1.json": table_path}
-    if spec.rgb2q is not None:
-        files["rgb2q.safetensors"] = spec.rgb2q
-    for kind, p in spec.networks.items():
-        files[f"recon_{kind}.safetensors"] = p
-    for dst in [k for k in files if k.endswith(".safetensors")]:
-        files[dst + ".json"] = Path(str(files[dst]) + ".json")
-    for dst, src in files.items():
-        size = src.stat().st_size
-        if size > max_file_bytes:
-            raise ConfigError(f"{src}: {_size_mb(size)}, more than {_size_mb(max_file_bytes)} per file of a shipped "
-                              "model (train a smaller network size)")
+    files = _model_files(rundir, spec, table_path, max_file_bytes)
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise ConfigError(f"{out}: exists and is not an empty folder")
     data = cfg.get("data", {})
