@@ -120,7 +120,8 @@ def _other_value(key: str, cfg: Config):
                "sampling.sigma": 2.5, "sampling.smoothing": 1.5, "predictor.qmap_batch": 3,
                "data.resize": [32, 24], "data.max_frames": [3, 2, 1], "sampling.sigma_grid": [1.5],
                "sampling.smoothing_grid": [0.5], "predictor.lr": 0.003, "rgb2q.lr": 0.003,
-               "rgb2q.l1_weight": 2.0, "sampling.grid_fraction": 0.1, "sampling.grid_fraction_grid": [0.05, 0.5]}
+               "rgb2q.l1_weight": 2.0, "sampling.grid_fraction": 0.1, "sampling.grid_fraction_grid": [0.05, 0.5],
+               "sampling.qmap_predictor": "nearest"}
     if key in special:
         return special[key]
     if isinstance(v, bool):
@@ -196,3 +197,20 @@ def test_new_settings_leave_fingerprints_alone_at_their_default():
     changed = {s for s in STAGE_NAMES if a[s] != c[s]}
     assert {"rgb2q", "qhat", "sigma", "patterns_importance", "recon_importance", "evaluate"} <= changed
     assert not changed & {"data", "qmaps", "recon_random", "recon_grid", "patterns_fixed"}
+
+
+def test_qmap_predictor_is_new_and_checked():
+    """sampling.qmap_predictor: empty (P itself) leaves every fingerprint alone; an interpolation reruns the Q
+    maps and what follows, not DepthReconRand; a network or an unknown name is refused with the key named."""
+    from qguide.pipeline.engine import NEW_DEFAULTS
+
+    assert NEW_DEFAULTS["sampling.qmap_predictor"] == ""
+    a = fingerprints(load_config(preset="quick"))
+    c = fingerprints(load_config(preset="quick", overrides=["sampling.qmap_predictor=linear"]))
+    changed = {s for s in STAGE_NAMES if a[s] != c[s]}
+    assert {"qmaps", "rgb2q", "qhat", "sigma", "patterns_importance", "recon_importance", "evaluate"} <= changed
+    assert not changed & {"data", "recon_random", "recon_grid", "recon_superpixel", "patterns_fixed"}
+    with pytest.raises(ConfigError, match="sampling.qmap_predictor: 'unet' is a network"):
+        load_config(preset="quick", overrides=["sampling.qmap_predictor=unet"])
+    with pytest.raises(ConfigError, match="sampling.qmap_predictor: unknown predictor 'lineer'.*'linear'"):
+        load_config(preset="quick", overrides=["sampling.qmap_predictor=lineer"])

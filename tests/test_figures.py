@@ -190,6 +190,9 @@ def test_paper_preset_is_the_papers_method_and_others_name_their_additions():
     assert "rgb2q.ensemble" not in quick
     assert any("mean of 3 RGB2Q translators" in d
                for d in paper_differences(load_config(preset="paper", overrides=["rgb2q.ensemble=3"])))
+    assert "sampling.qmap_predictor" not in quick
+    assert any("those of linear interpolation (sampling.qmap_predictor)" in d
+               for d in paper_differences(load_config(preset="paper", overrides=["sampling.qmap_predictor=linear"])))
     assert "train_oracle" in " ".join(paper_differences(load_config(preset="quick",
                                                                     overrides=["predictor.train_oracle=true"])))
     assert "predictor.prior" not in quick and "the paper's P is the plain network" in quick

@@ -123,6 +123,37 @@ def test_rgb2q_ensemble_run_resumes_with_its_members(reference_run, tmp_path):
     assert set(_table(run)) == set(_table(rundir))
 
 
+def test_qmap_predictor_linear_guides_with_interpolations_q(reference_run, tmp_path):
+    """sampling.qmap_predictor = linear on a copy of a finished run: the Q maps are those of linear
+    interpolation (Algorithm 1 on the host, the same random stream as ``qguide qmaps --predictor linear``),
+    DepthReconRand and the fixed kinds' networks are kept, and the importance rows are rebuilt from them."""
+    import numpy as np
+
+    from qguide.data import load_reference_split
+    from qguide.patterns._checks import resolve_budget
+    from qguide.predictors import create_predictor
+    from qguide.qmaps import compute_qmap
+    from qguide.seeding import derive_rng
+    from qguide.store import FrameStore
+
+    rundir, _ = reference_run
+    run = tmp_path / "guide"
+    ran, _ = _rerun_copy(rundir, run, "sampling.qmap_predictor=linear")
+    assert {"qmaps", "rgb2q", "qhat", "sigma", "recon_importance", "evaluate"} <= ran
+    assert not ran & {"data", "recon_random", "recon_grid", "recon_superpixel", "patterns_fixed"}
+    cfg = load_config("tiny", overrides=["data.frames=6"])
+    f = load_reference_split(run / "data", "test")[0]
+    q = FrameStore(run / "qmaps", "q").load("test", f.name)
+    budget = resolve_budget(cfg.sampling.budget, f.depth.shape)
+    want = compute_qmap(create_predictor("linear"), f.rgb, f.depth, budget, cfg.sampling.J, cfg.sampling.metric,
+                        cfg.sampling.depth_threshold, rng=derive_rng(cfg.run.seed, "qmap", f.name),
+                        region=cfg.sampling.qmap_region)
+    assert np.array_equal(q, want)
+    assert not np.array_equal(q, FrameStore(rundir / "qmaps", "q").load("test", f.name))
+    assert _table(run)["grid"] == _table(rundir)["grid"]
+    assert _table(run)["importance"] != _table(rundir)["importance"]
+
+
 def test_bad_config_exits_2(tmp_path):
     r = _qguide("run", "tiny", "--out", str(tmp_path / "x"), "--set", "sampling.metric=psnr")
     assert r.returncode == 2 and "unknown metric 'psnr'" in r.stderr and "Traceback" not in r.stderr

@@ -23,10 +23,16 @@ from qguide.qmaps import compute_qmap, sparse_from_mask  # noqa: E402
 SETTINGS = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow],
                     derandomize=True)
 
+def F32(x: float) -> float:
+    """``x`` rounded to the nearest float32, as a Python float (exactly representable in float32)."""
+    return float(np.float32(x))
+
+
 #: depths: mostly plausible metres, with NaN, +-inf, negatives, zeros and extremes mixed in
 DEPTH_VALUES = st.one_of(
     st.floats(0.125, 50.0, width=32),
-    st.sampled_from([0.0, -0.0, np.nan, np.inf, -np.inf, -1.0, 1e-30, 3e38, 150.0]),
+    # the extremes as float32 values: newer Hypothesis refuses a float64 element that float32 rounds
+    st.sampled_from([0.0, -0.0, np.nan, np.inf, -np.inf, -1.0, F32(1e-30), F32(3e38), 150.0]),
 )
 SMALL = st.integers(0, 5)
 
@@ -133,7 +139,7 @@ def test_sparse_from_mask_contract(data, shape, mask_shape, mask_dtype, dt):
     assert (out[~np.broadcast_to(mask, out.shape)] == 0).all()
 
 
-PRED_VALUES = st.one_of(st.floats(-10.0, 60.0, width=32), st.sampled_from([0.0, np.nan, np.inf, -np.inf, 3e38]))
+PRED_VALUES = st.one_of(st.floats(-10.0, 60.0, width=32), st.sampled_from([0.0, np.nan, np.inf, -np.inf, F32(3e38)]))
 
 
 @SETTINGS

@@ -72,6 +72,9 @@ class SamplingSection:
     metric: str = setting("rmse", "error measure M (rmse, rel, mad or a registered one)")
     J: int = setting(100, "random patterns per Q map (Algorithm 1)", ge=1, le=100_000)
     qmap_region: str = setting("valid", "where Q-map random patterns are drawn", choices=("valid", "frame"))
+    qmap_predictor: str = setting("", "predictor whose Q maps guide the sampling ('' = P itself, the paper's; "
+                                  "or an interpolation such as linear, whose error RGB2Q follows more "
+                                  "closely); P still completes every pattern", new=True)
     sigma: float | str = setting("auto", "Gaussian sampling sigma in px, or 'auto' (validation sweep)",
                                  gt=0, le=1024, choices=("auto",))
     sigma_grid: list = setting([], "sigmas tried by 'auto'; default scales with sqrt(H*W/B)",
@@ -317,6 +320,7 @@ def validate(cfg: Config) -> None:
         hint = difflib.get_close_matches(cfg.predictor.name.lower(), available_predictors(), n=1)
         raise ConfigError(f"predictor.name: unknown predictor {cfg.predictor.name!r}; known: "
                           f"{', '.join(available_predictors())}" + (f" (did you mean {hint[0]!r}?)" if hint else ""))
+    _check_qmap_predictor(cfg.sampling.qmap_predictor)
     for m in cfg.evaluation.metrics:
         if not isinstance(m, str):
             raise ConfigError(f"evaluation.metrics: every item must be a metric name, got {m!r}")
@@ -345,6 +349,21 @@ def validate(cfg: Config) -> None:
     else:
         _check_source(cfg.data.source)
     check_device(cfg.run.device, "run.device")
+
+
+def _check_qmap_predictor(name: str) -> None:
+    """``sampling.qmap_predictor`` is empty (P itself) or a registered predictor used as it is."""
+    from qguide.predictors import available_predictors, is_learned
+
+    if not name:
+        return
+    if name.lower() not in available_predictors():
+        hint = difflib.get_close_matches(name.lower(), available_predictors(), n=1)
+        raise ConfigError(f"sampling.qmap_predictor: unknown predictor {name!r}; known: "
+                          f"{', '.join(available_predictors())}" + (f" (did you mean {hint[0]!r}?)" if hint else ""))
+    if is_learned(name):
+        raise ConfigError(f"sampling.qmap_predictor: {name!r} is a network; the Q maps of a network come from "
+                          "predictor.name itself (leave sampling.qmap_predictor empty)")
 
 
 def _check_source(source: str) -> None:

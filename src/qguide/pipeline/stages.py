@@ -115,7 +115,7 @@ def _base_stages() -> tuple[Stage, ...]:
         Stage("check", ("data",), ("data.on_bad_frame", "sampling.depth_threshold", "sampling.budget",
                                    "run.workers"), stage_check, "check every frame", main_only=True),
         Stage("recon_random", ("check",), recon_reads("random"), make_recon_body("random"), _NETWORK_DOCS["random"]),
-        Stage("qmaps", ("recon_random",), ("sampling.J", "sampling.qmap_region", "run.workers")
+        Stage("qmaps", ("recon_random",), ("sampling.J", "sampling.qmap_region", "sampling.qmap_predictor", "run.workers")
               + SAMPLE_KEYS + INFERENCE_KEYS, stage_qmaps, "Step 2: true Q maps", per_frame=True),
         Stage("rgb2q", ("qmaps",), RGB2Q_KEYS + ("sampling.depth_threshold", "run.seed", "run.device"),
               stage_rgb2q, "Step 3: train RGB2Q"),
