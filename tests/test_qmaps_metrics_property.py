@@ -23,6 +23,7 @@ from qguide.qmaps import compute_qmap, sparse_from_mask  # noqa: E402
 SETTINGS = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow],
                     derandomize=True)
 
+
 def F32(x: float) -> float:
     """``x`` rounded to the nearest float32, as a Python float (exactly representable in float32)."""
     return float(np.float32(x))

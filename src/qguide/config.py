@@ -308,7 +308,6 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
 def validate(cfg: Config) -> None:
     """Checks across keys and against the registries and the machine (ranges are checked per key)."""
     from qguide.metrics import get_metric
-    from qguide.predictors import available_predictors
 
     for name, sec in SECTIONS.items():
         validate_settings(getattr(cfg, name), f"{name}.")
@@ -316,10 +315,7 @@ def validate(cfg: Config) -> None:
         get_metric(cfg.sampling.metric)
     except ConfigError as exc:
         raise ConfigError(f"sampling.metric: {exc}") from None
-    if cfg.predictor.name.lower() not in available_predictors():
-        hint = difflib.get_close_matches(cfg.predictor.name.lower(), available_predictors(), n=1)
-        raise ConfigError(f"predictor.name: unknown predictor {cfg.predictor.name!r}; known: "
-                          f"{', '.join(available_predictors())}" + (f" (did you mean {hint[0]!r}?)" if hint else ""))
+    _check_predictor(cfg.predictor.name, "predictor.name")
     _check_qmap_predictor(cfg.sampling.qmap_predictor)
     for m in cfg.evaluation.metrics:
         if not isinstance(m, str):
@@ -351,16 +347,24 @@ def validate(cfg: Config) -> None:
     check_device(cfg.run.device, "run.device")
 
 
+def _check_predictor(name: str, key: str) -> None:
+    """``name`` (the value of ``key``) is a registered predictor; otherwise the error names the closest."""
+    from qguide.predictors import available_predictors
+
+    known = available_predictors()
+    if name.lower() not in known:
+        hint = difflib.get_close_matches(name.lower(), known, n=1)
+        raise ConfigError(f"{key}: unknown predictor {name!r}; known: {', '.join(known)}"
+                          + (f" (did you mean {hint[0]!r}?)" if hint else ""))
+
+
 def _check_qmap_predictor(name: str) -> None:
     """``sampling.qmap_predictor`` is empty (P itself) or a registered predictor used as it is."""
-    from qguide.predictors import available_predictors, is_learned
+    from qguide.predictors import is_learned
 
     if not name:
         return
-    if name.lower() not in available_predictors():
-        hint = difflib.get_close_matches(name.lower(), available_predictors(), n=1)
-        raise ConfigError(f"sampling.qmap_predictor: unknown predictor {name!r}; known: "
-                          f"{', '.join(available_predictors())}" + (f" (did you mean {hint[0]!r}?)" if hint else ""))
+    _check_predictor(name, "sampling.qmap_predictor")
     if is_learned(name):
         raise ConfigError(f"sampling.qmap_predictor: {name!r} is a network; the Q maps of a network come from "
                           "predictor.name itself (leave sampling.qmap_predictor empty)")

@@ -144,7 +144,7 @@ def paper_differences(cfg) -> list[str]:
         if aug:
             out.append(f"depth-completion training augments the frames: {', '.join(aug)} "
                        "(predictor.scale_aug, predictor.colour_aug)")
-    guide = getattr(s, "qmap_predictor", "")
+    guide = s.qmap_predictor
     if guide and guide != p.name:
         out.append(f"the Q maps that RGB2Q learns and the oracle row samples are those of {guide} interpolation "
                    f"(sampling.qmap_predictor), not of P; P ({p.name}) completes every pattern. The paper's Q "
