@@ -1,0 +1,145 @@
+"""Two-pass sampling (qguide.patterns.twopass): exact budgets, the first pass kept, the rule on real frames."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from qguide.errors import DataError
+from qguide.patterns import gaussian_sampling, grid_pattern
+from qguide.patterns.twopass import (
+    depth_edge_importance,
+    first_pass,
+    first_pass_depth,
+    first_pass_size,
+    second_pass,
+    twopass_rule_pattern,
+)
+
+SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
+if not SHARED.is_dir():  # a worktree beside the checkout
+    SHARED = Path("/work/shared/data")
+
+
+def _scene(h=60, w=80, seed=0):
+    """A floor ramp with two boxes in front: depth edges where colour would say nothing."""
+    rng = np.random.default_rng(seed)
+    d = np.linspace(3.0, 1.5, h)[:, None] * np.ones((1, w))
+    d[15:40, 10:30] = 1.0
+    d[25:55, 50:70] = 0.8 + 0.01 * rng.random((30, 20))
+    return d
+
+
+@pytest.mark.parametrize("budget,share", [(48, 0.5), (97, 0.3), (200, 0.05), (10, 0.0), (31, 0.9)])
+def test_full_pattern_has_exactly_b_and_contains_the_first_pass(budget, share):
+    d = _scene()
+    first = first_pass(d.shape, budget, share)
+    assert first.sum() == first_pass_size(budget, share)
+    mask = twopass_rule_pattern(d, budget, sigma=2.0, share=share, blur=1.0, depth_threshold=4.0)
+    assert mask.sum() == budget
+    assert not (first & ~mask).any()
+
+
+def test_second_pass_never_remeasures_a_first_pass_pixel():
+    d = _scene()
+    budget, share = 96, 0.5
+    first = first_pass(d.shape, budget, share)
+    q2 = depth_edge_importance(np.where(first, d, 0.0))
+    q2[first] = 1e6  # the first-pass pixels are the most "important": they must still not be picked again
+    mask = second_pass(q2, budget, 2.0, share, first=first)
+    assert mask.sum() == budget and (mask & first).sum() == first.sum()
+    # the greedy picks are exactly budget - |first| pixels outside the first pass
+    assert (mask & ~first).sum() == budget - first.sum()
+
+
+def test_first_pass_is_the_grid_share_of_gaussian_sampling():
+    q = np.random.default_rng(3).random((40, 50))
+    for budget, share in ((60, 0.5), (60, 0.05)):
+        first = first_pass(q.shape, budget, share)
+        assert not (first & ~gaussian_sampling(q, budget, 2.0, grid_fraction=share)).any()
+    np.testing.assert_array_equal(first_pass((40, 50), 60, 0.5), grid_pattern((40, 50), 30))
+
+
+def test_a_moved_first_pass_is_refused():
+    d = _scene()
+    first = first_pass(d.shape, 48, 0.5)
+    moved = np.roll(first, 1, axis=1)
+    with pytest.raises(DataError, match="not the coarse grid"):
+        second_pass(np.ones(d.shape), 48, 2.0, 0.5, first=moved)
+
+
+def test_rule_concentrates_on_depth_edges_and_ignores_scale():
+    d = _scene()
+    first = first_pass(d.shape, 96, 0.5)
+    q = depth_edge_importance(np.where(first, d, 0.0), blur=1.0)
+    q10 = depth_edge_importance(np.where(first, 10 * d, 0.0), blur=1.0)
+    np.testing.assert_allclose(q, q10, rtol=1e-9, atol=1e-12)  # log depth: a room's scale does not matter
+    edge = np.zeros(d.shape, bool)
+    edge[13:42, 8:12] = edge[13:42, 28:32] = True
+    assert q[edge].mean() > 5 * q[5:12, 35:45].mean()  # a box edge against a flat stretch of floor
+
+
+def test_rule_without_returns_falls_back_to_uniform():
+    q = depth_edge_importance(np.zeros((30, 40)))
+    assert q.shape == (30, 40) and (q == 1).all()
+    assert first_pass_depth(np.zeros((30, 40))) is None
+    mask = twopass_rule_pattern(np.zeros((30, 40)), 24, 2.0, 0.5)
+    assert mask.sum() == 24
+
+
+@pytest.mark.parametrize("bad", [np.inf, -1.0])
+def test_bad_first_pass_depth_is_one_line_error(bad):
+    sp = np.zeros((20, 20))
+    sp[3, 3] = bad
+    with pytest.raises(DataError, match="first-pass depth"):
+        depth_edge_importance(sp)
+
+
+def test_rule_is_deterministic():
+    d = _scene(seed=1)
+    a = twopass_rule_pattern(d, 120, 3.0, 0.5, 1.0)
+    b = twopass_rule_pattern(d.copy(), 120, 3.0, 0.5, 1.0)
+    np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.skipif(not (SHARED / "7scenes-redkitchen").is_dir(), reason="the shared 7-Scenes frames are not here")
+def test_rule_beats_the_grid_on_kitchen_test_frames():
+    """The measured claim of the rule: on real frames, interpolation of its samples beats the grid's."""
+    from qguide.data.formats import open_dataset
+    from qguide.data.resize import resize_frame
+    from qguide.predictors.interpolation import linear_interpolate
+    from qguide.qmaps import sparse_from_mask
+
+    test = open_dataset("7scenes", SHARED / "7scenes-redkitchen", split="test")["test"]
+    dt, budget, wins, ratios = 4.0, 192, 0, []
+    idx = np.linspace(0, len(test) - 1, 10).astype(int)
+    for i in idx:
+        f = resize_frame(test[int(i)], (160, 120))
+        d = f.depth.astype(np.float64)
+        gt = (d > 0) & (d <= dt)
+        err = []
+        for mask in (grid_pattern(d.shape, budget), twopass_rule_pattern(d, budget, 2.0, 0.5, 2.0, depth_threshold=dt)):
+            pred = linear_interpolate(sparse_from_mask(d, mask, depth_threshold=dt))
+            err.append(np.sqrt(np.mean((pred[gt] - d[gt]) ** 2)))
+        wins += err[1] < err[0]
+        ratios.append(err[1] / err[0])
+    assert wins >= 7 and np.mean(ratios) < 0.97
+
+
+@pytest.mark.skipif(not (SHARED / "7scenes-redkitchen").is_dir(), reason="the shared 7-Scenes frames are not here")
+def test_study_script_smoke(tmp_path):
+    import importlib.util
+    import json
+
+    path = Path(__file__).resolve().parents[1] / "scripts" / "twopass_rule_study.py"
+    spec = importlib.util.spec_from_file_location("twopass_rule_study", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    src = f"7scenes:{SHARED / '7scenes-redkitchen'}"
+    assert mod.main(["--out", str(tmp_path), "--source", src, "--max-frames", "2", "--size", "80x60"]) == 0
+    res = json.loads((tmp_path / "twopass_rule.json").read_text())
+    assert res["meta"]["budget"] == 48 and res["results"][src]["frames"] == 2
+    assert (tmp_path / "twopass_rule.md").read_text().startswith("twopass_rule (sigma")
+    assert mod.main(["--out", str(tmp_path / "x"), "--source", "nonsense"]) == 2
