@@ -30,7 +30,7 @@ chromium:
 	  echo "chromium not installed: the browser test will be skipped"; }
 
 test: $(STAMP) chromium
-	$(PY) -m pytest tests
+	$(PY) -m pytest tests src/qguide
 
 bench: $(STAMP)
 	$(PY) benchmarks/bench_gaussian.py
