@@ -99,8 +99,8 @@ def test_grid_share_chosen_on_validation_and_used(matched_run):
     shares = _lc(preset="tiny").sampling.grid_fraction_grid
     assert sorted({r["grid_fraction"] for r in sig["sweep"]}) == sorted(shares)
     assert len(sig["sweep"]) == len(shares) * 2  # x sigmas {1, 2} x blur {0}
-    for k in sig["kinds"]:
-        best = min(sig["sweep"], key=lambda r: r[k])
+    for k in sig["kinds"]:  # a two-pass kind sweeps first-pass shares of its own ("sweep_shares")
+        best = min((r for r in sig["sweep"] + sig.get("sweep_shares", []) if k in r), key=lambda r: r[k])
         assert sig[k] == {key: best[key] for key in ("sigma", "smoothing", "grid_fraction")}
     ds = load_reference_split(matched_run / "data", "test")
     f = ds[0]

@@ -143,3 +143,37 @@ def test_study_script_smoke(tmp_path):
     assert res["meta"]["budget"] == 48 and res["results"][src]["frames"] == 2
     assert (tmp_path / "twopass_rule.md").read_text().startswith("twopass_rule (sigma")
     assert mod.main(["--out", str(tmp_path / "x"), "--source", "nonsense"]) == 2
+
+
+def test_choose_sampling_sweeps_a_two_pass_kinds_own_shares():
+    """The sigma stage's chooser: a two-pass kind's map depends on the share, which it picks from its own list."""
+    from qguide.data.frame import Frame
+    from qguide.pipeline.sampling import choose_sampling, first_pass_map
+    from qguide.predictors.interpolation import linear_interpolate
+    from qguide.qmaps import sparse_from_mask
+
+    frames = [Frame(rgb=np.zeros((60, 80, 3), np.uint8), depth=_scene(seed=s).astype(np.float32), name=f"f{s}")
+              for s in range(3)]
+    budget, dt = 96, 4.0
+    calls = []
+
+    def maps_at(share):
+        calls.append(share)
+        return [first_pass_map("twopass_rule", f, budget, share, dt) for f in frames]
+
+    def predict(fs, masks):
+        return [linear_interpolate(sparse_from_mask(f.depth, m, dt)) for f, m in zip(fs, masks)]
+
+    def error(f, y):
+        return float(np.sqrt(np.mean((y - f.depth) ** 2)))
+
+    grid_maps = [np.ones((60, 80)) for _ in frames]
+    res = choose_sampling(frames, {"importance": grid_maps, "twopass_rule": maps_at}, predict, error, budget,
+                          [2.0, 3.0], [0.0], [0.05], 0, kind_fractions={"twopass_rule": (0.5, 0.3)})
+    assert calls == [0.5, 0.3]  # maps built once per share
+    assert {r["grid_fraction"] for r in res["sweep"]} == {0.05} and all("twopass_rule" not in r for r in res["sweep"])
+    assert {r["grid_fraction"] for r in res["sweep_shares"]} == {0.5, 0.3}
+    assert all("importance" not in r for r in res["sweep_shares"])
+    best = min(res["sweep_shares"], key=lambda r: r["twopass_rule"])
+    assert res["twopass_rule"] == {k: best[k] for k in ("sigma", "smoothing", "grid_fraction")}
+    assert res["importance"]["grid_fraction"] == 0.05

@@ -353,20 +353,24 @@ def sigma_figure(sweep: dict, path, predictor: str = "DepthReconRand") -> bool:
     """Validation error against sigma per blur and grid share, for each importance kind
     (``sigma.json``); ``predictor`` names the P that reconstructed the validation patterns. With
     several grid shares the chosen (blur, share) curve of each kind is drawn dark and labelled."""
-    if not sweep.get("sweep"):
+    allrows = list(sweep.get("sweep") or []) + list(sweep.get("sweep_shares") or [])  # two-pass kinds: own shares
+    if not allrows:
         return False
     plt = _plt()
     fig, ax = plt.subplots(figsize=(9.0, 4.6), layout="constrained")
-    kinds = sweep.get("kinds") or [k for k in ("importance", "oracle") if k in sweep["sweep"][0]]
+    kinds = sweep.get("kinds") or [k for k in ("importance", "oracle") if k in allrows[0]]
     styles = ("o-", "s--", "^-.", "v:")
     # one curve per kind and (blur, grid share) pair; with several shares only each kind's best
     # pair is drawn dark, the others light, so the figure stays readable
-    groups = sorted({(r["smoothing"], r.get("grid_fraction", 0.05)) for r in sweep["sweep"]})
+    groups = sorted({(r["smoothing"], r.get("grid_fraction", 0.05)) for r in allrows})
     several = len({g[1] for g in groups}) > 1
     for j, (b, alpha) in enumerate(groups):
-        rows = [r for r in sweep["sweep"] if (r["smoothing"], r.get("grid_fraction", 0.05)) == (b, alpha)]
-        xs = [r["sigma"] for r in rows]
+        group = [r for r in allrows if (r["smoothing"], r.get("grid_fraction", 0.05)) == (b, alpha)]
         for i, k in enumerate(kinds):
+            rows = [r for r in group if k in r]
+            if not rows:
+                continue
+            xs = [r["sigma"] for r in rows]
             ch = sweep.get(k, {})
             best = (ch.get("smoothing"), ch.get("grid_fraction", 0.05)) == (b, alpha)
             a = (1.0 if best else 0.25) if several else 0.35 + 0.65 * (j + 1) / len(groups)

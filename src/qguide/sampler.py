@@ -339,7 +339,7 @@ class Sampler:
 
         out = []
         for k in KINDS.values():
-            if k.when == "stage" or (k.when == "importance" and k.map_source == "q"):
+            if k.when == "stage" or (k.when == "importance" and k.map_source in ("q", "first")):
                 continue
             if k.when == "importance" and k.map_source == "qhat" and self.spec.rgb2q is None:
                 continue
@@ -537,6 +537,9 @@ class Sampler:
         if k.when == "importance" and k.map_source == "q":
             raise ConfigError(f"the {kind!r} pattern samples the true Q map, which needs ground-truth depth; "
                               f"use kind='importance' (Q-hat from RGB)")
+        if k.two_pass:
+            raise ConfigError(f"the {kind!r} pattern needs the returns of a first pass, which the Sampler does not "
+                              f"take yet; kinds from RGB: {', '.join(self.kinds)}")
         cons = _make_constraints(constraints, constraint_fields, SensorConstraints)
         if k.region == "valid":
             if valid is None:

@@ -167,7 +167,7 @@ def spec_from_run(rundir) -> SamplerSpec:
                             **({"grid_fraction": float(sig[name]["grid_fraction"])}
                                if "grid_fraction" in sig[name] else {})}
                      for name, k in KINDS.items()
-                     if k.when == "importance" and k.map_source == "rgb" and isinstance(sig.get(name), dict)
+                     if k.when == "importance" and k.map_source in ("rgb", "first") and isinstance(sig.get(name), dict)
                      and "sigma" in sig[name]}
     rgb2q = lay.rgb2q_checkpoint if lay.rgb2q_checkpoint.is_file() else None
     shape, budget = _run_shape_budget(rundir, lay)

@@ -37,6 +37,8 @@ from qguide.errors import ConfigError
 #: map after sigma is chosen (``"importance"``, stage ``patterns_importance``), or by a stage of
 #: its own (``"stage"``: Gofer et al.)
 WHEN = ("drawn", "fixed", "importance", "stage")
+#: where an importance kind's map comes from (see :attr:`PatternKind.map_source`)
+MAP_SOURCES = ("qhat", "q", "rgb", "first")
 
 
 @dataclass(frozen=True)
@@ -96,10 +98,18 @@ class PatternKind:
     trained_if : str, optional
         A boolean configuration key that switches this kind's own network on.
     map_source : str, optional
-        For ``when = "importance"``: ``"qhat"`` (RGB2Q's Q-hat), ``"q"`` (the true Q map), or
-        ``"rgb"`` (``map_fn`` of the frame's RGB image, a hand-made map).
+        For ``when = "importance"``: ``"qhat"`` (RGB2Q's Q-hat), ``"q"`` (the true Q map),
+        ``"rgb"`` (``map_fn`` of the frame's RGB image, a hand-made map), or ``"first"`` (a
+        two-pass kind: ``map_fn`` of the RGB image and the returns of a first pass, the coarse
+        grid share of Step 4, measured before the rest is placed; :mod:`qguide.patterns.twopass`).
     map_fn : callable, optional
-        ``map_fn(rgb) -> map`` for ``map_source = "rgb"``.
+        ``map_fn(rgb) -> map`` for ``map_source = "rgb"``; ``map_fn(rgb, first_sparse) -> map``
+        for ``map_source = "first"`` (``first_sparse``: metres at the first-pass pixels that
+        returned, 0 elsewhere).
+    shares : tuple of float, optional
+        For ``map_source = "first"``: the first-pass shares of B that the ``sigma`` stage chooses
+        from (with sigma and the pre-blur) on validation, instead of the run's grid shares; the
+        first is the default, used when nothing is swept.
     draws : str, optional
         For drawn kinds: the configuration key giving how many patterns a test frame gets.
     seed_key : str
@@ -122,7 +132,8 @@ class PatternKind:
     fallback: str | None = None
     trained_if: str | None = None
     map_source: str | None = None
-    map_fn: Callable[[np.ndarray], np.ndarray] | None = None
+    map_fn: Callable[..., np.ndarray] | None = None
+    shares: tuple[float, ...] | None = None
     draws: str | None = None
     seed_key: str = ""
     region: str = "frame"
@@ -135,15 +146,22 @@ class PatternKind:
             raise ConfigError(f"pattern kind {self.name!r}: when must be one of {', '.join(WHEN)}, got {self.when!r}")
         if self.when != "stage" and self.build is None:
             raise ConfigError(f"pattern kind {self.name!r}: a builder is required for when = {self.when!r}")
-        if self.when == "importance" and self.map_source not in ("qhat", "q", "rgb"):
-            raise ConfigError(f"pattern kind {self.name!r}: map_source must be 'qhat', 'q' or 'rgb'")
-        if self.map_source == "rgb" and self.map_fn is None:
-            raise ConfigError(f"pattern kind {self.name!r}: map_source 'rgb' needs a map_fn")
+        if self.when == "importance" and self.map_source not in MAP_SOURCES:
+            raise ConfigError(f"pattern kind {self.name!r}: map_source must be one of {', '.join(MAP_SOURCES)}")
+        if self.map_source in ("rgb", "first") and self.map_fn is None:
+            raise ConfigError(f"pattern kind {self.name!r}: map_source {self.map_source!r} needs a map_fn")
+        if self.map_source == "first" and not self.shares:
+            raise ConfigError(f"pattern kind {self.name!r}: map_source 'first' needs its candidate first-pass shares")
 
     @property
     def trains_own(self) -> bool:
         """Whether a network may be trained on this kind's own patterns."""
         return self.network is None
+
+    @property
+    def two_pass(self) -> bool:
+        """Whether the kind's map needs the returns of a first pass (``map_source = "first"``)."""
+        return self.when == "importance" and self.map_source == "first"
 
     @property
     def stored(self) -> bool:
@@ -299,3 +317,15 @@ register_kind(PatternKind("importance", "Importance (ours, Q-hat)", "Importance 
 register_kind(PatternKind("oracle", "Importance oracle (true Q)", "Oracle (true Q)", "black", "importance",
                           _gaussian, map_source="q", fallback="importance", trained_if="predictor.train_oracle",
                           description="the same sampling of the true Q map (an upper bound: needs the depth)"))
+
+
+def _depth_edges(rgb, first_sparse):
+    from qguide.patterns.twopass import depth_edge_importance
+
+    return depth_edge_importance(first_sparse, blur=0.0)  # the sigma stage chooses the pre-blur
+
+
+register_kind(PatternKind("twopass_rule", "Two-pass rule (depth edges of a first pass)", "Two-pass rule", "tab:cyan",
+                          "importance", _gaussian, map_source="first", map_fn=_depth_edges, shares=(0.5, 0.3, 0.7),
+                          description="a first pass on the coarse grid is measured; the rest is placed by Gaussian "
+                                      "sampling of the gradient of its interpolated log depth (no learning, no RGB)"))

@@ -96,11 +96,11 @@ def grid_fraction_candidates(grid: Sequence[float]) -> list[float]:
     return out
 
 
-def choose_sampling(frames: Sequence, maps: Mapping[str, Sequence[np.ndarray]], predict: Callable,
+def choose_sampling(frames: Sequence, maps: Mapping[str, Sequence[np.ndarray] | Callable], predict: Callable,
                     evaluate_metric: Callable, budget: int, sigmas: Sequence[float], blurs: Sequence[float],
                     grid_fraction: float | Sequence[float], border: int,
                     log: Callable[[str], None] = lambda _m: None, metric_name: str = "M",
-                    margin: float = 0.0) -> dict:
+                    margin: float = 0.0, kind_fractions: Mapping[str, Sequence[float]] | None = None) -> dict:
     """Sweep (blur, sigma, grid share) for each importance map and keep the triple with the lowest
     mean error.
 
@@ -108,8 +108,10 @@ def choose_sampling(frames: Sequence, maps: Mapping[str, Sequence[np.ndarray]], 
     ----------
     frames : sequence of Frame
         Validation frames.
-    maps : mapping kind -> list of maps
-        One importance map per frame for each kind (``importance``: Q-hat, ``oracle``: true Q).
+    maps : mapping kind -> list of maps, or kind -> callable
+        One importance map per frame for each kind (``importance``: Q-hat, ``oracle``: true Q);
+        for a two-pass kind, ``maps[kind](share)`` gives them (the map depends on the first
+        pass, which is the grid share).
     predict : callable
         ``predict(frames, masks) -> dense depths``, one per frame (DepthReconRand on a batch).
     evaluate_metric : callable
@@ -125,37 +127,65 @@ def choose_sampling(frames: Sequence, maps: Mapping[str, Sequence[np.ndarray]], 
         the best triple of another share lowers the mean error by more than this fraction of
         the first share's best (0: the lowest error wins). Validation differences of a percent
         are within the noise of a few dozen frames; the margin keeps the paper's share there.
+    kind_fractions : mapping kind -> sequence of float, optional
+        Kinds that choose among shares of their own (two-pass kinds: the first pass's share);
+        their rows go to ``"sweep_shares"`` and the lowest error wins (no margin).
 
     Returns
     -------
     dict
         ``{"sweep": [{"sigma", "smoothing", "grid_fraction", kind: mean error, ...}],
-        kind: {"sigma", "smoothing", "grid_fraction"}}``; a tie goes to the first triple in sweep
-        order (share, then blur, then sigma, each in the order given).
+        kind: {"sigma", "smoothing", "grid_fraction"}}`` (and ``"sweep_shares"`` with
+        ``kind_fractions``); a tie goes to the first triple in sweep order (share, then blur,
+        then sigma, each in the order given).
     """
+    fractions = [float(grid_fraction)] if np.isscalar(grid_fraction) else [float(a) for a in grid_fraction]
+    own = {k: [float(a) for a in v] for k, v in (kind_fractions or {}).items() if k in maps}
+    sweep_args = (frames, predict, evaluate_metric, budget, sigmas, blurs, border, log, metric_name)
+    common = {k: v for k, v in maps.items() if k not in own}
+    res: dict = {"sweep": _sweep(common, fractions, *sweep_args) if common else []}
+    if own:
+        res["sweep_shares"] = [row for k in own for row in _sweep({k: maps[k]}, own[k], *sweep_args)]
+    for kind in maps:
+        rows = [r for r in res["sweep"] + res.get("sweep_shares", []) if kind in r]
+        best = min(rows, key=lambda r: r[kind])
+        if kind not in own:
+            first = min((r for r in rows if r["grid_fraction"] == fractions[0]), key=lambda r: r[kind])
+            if not best[kind] < first[kind] * (1.0 - float(margin)):
+                best = first
+        res[kind] = {"sigma": best["sigma"], "smoothing": best["smoothing"], "grid_fraction": best["grid_fraction"]}
+    return res
+
+
+def _sweep(maps, fractions, frames, predict, evaluate_metric, budget, sigmas, blurs, border, log, metric_name) -> list:
+    """The rows of :func:`choose_sampling`'s sweep for ``maps`` over ``fractions`` x blurs x sigmas."""
     from qguide.patterns import importance_pattern
 
-    fractions = [float(grid_fraction)] if np.isscalar(grid_fraction) else [float(a) for a in grid_fraction]
-    res: dict = {"sweep": []}
+    rows = []
     for alpha in fractions:
+        at = {k: (v(alpha) if callable(v) else v) for k, v in maps.items()}
         for blur in blurs:
             for s in sigmas:
                 row = {"sigma": s, "smoothing": blur, "grid_fraction": alpha}
-                for kind, qs in maps.items():
+                for kind, qs in at.items():
                     masks = [importance_pattern(q, budget, s, smoothing=blur, grid_fraction=alpha, border=border)
                              for q in qs]
                     errs = [evaluate_metric(f, y) for f, y in zip(frames, predict(frames, masks))]
                     row[kind] = float(np.nanmean(errs))
-                res["sweep"].append(row)
+                rows.append(row)
                 log(f"  sigma {s:g}, blur {blur:g}, grid share {alpha:g}: {metric_name} "
-                    + ", ".join(f"{k} {row[k]:.4f}" for k in maps))
-    for kind in maps:
-        best = min(res["sweep"], key=lambda r: r[kind])
-        first = min((r for r in res["sweep"] if r["grid_fraction"] == fractions[0]), key=lambda r: r[kind])
-        if not best[kind] < first[kind] * (1.0 - float(margin)):
-            best = first
-        res[kind] = {"sigma": best["sigma"], "smoothing": best["smoothing"], "grid_fraction": best["grid_fraction"]}
-    return res
+                    + ", ".join(f"{k} {row[k]:.4f}" for k in at))
+    return rows
+
+
+def first_pass_map(kind: str, frame, budget: int, share: float, depth_threshold: float) -> np.ndarray:
+    """A two-pass kind's map for one frame: its first pass (``floor(share * B)`` grid pixels)
+    measured from the frame's depth (nothing beyond DT), then ``map_fn(rgb, returns)``."""
+    from qguide.patterns.twopass import first_pass
+    from qguide.qmaps import sparse_from_mask
+
+    first = first_pass(frame.shape, budget, share)
+    return get_kind(kind).map_fn(frame.rgb, sparse_from_mask(frame.depth, first, depth_threshold))
 
 
 def stage_sigma(ctx) -> dict:
@@ -175,14 +205,17 @@ def stage_sigma(ctx) -> dict:
     head = {"auto": sig_auto or sm_auto or gf_auto, "metric": c.metric, "kinds": kinds,
             "spacing": math.sqrt(np.prod(ctx.frame_shape()) / budget)}
     if len(sigmas) == 1 and len(blurs) == 1 and len(fractions) == 1:
-        res = {**head, "sweep": [], **{k: {"sigma": sigmas[0], "smoothing": blurs[0], "grid_fraction": fractions[0]}
-                                       for k in kinds}}
+        res = {**head, "sweep": [], **{k: {"sigma": sigmas[0], "smoothing": blurs[0],
+                                           "grid_fraction": get_kind(k).shares[0] if get_kind(k).two_pass
+                                           else fractions[0]} for k in kinds}}
         write_json_atomic(ctx.layout.sigma_file, res)
         return {k: res[k] for k in kinds}
     pred = ctx.predictor_for("random")
     dt = ctx.dt
     frames = [val[i] for i in range(len(val))]
-    maps = {k: [_frame_map(ctx.layout, k, "validation", f) for f in frames] for k in kinds}
+    maps = {k: (_two_pass_maps(k, frames, budget, dt) if get_kind(k).two_pass
+                else [_frame_map(ctx.layout, k, "validation", f) for f in frames]) for k in kinds}
+    own = {k: get_kind(k).shares for k in kinds if get_kind(k).two_pass}
 
     def predict(fs, masks, chunk=16):  # batched, a few frames at a time (bounded host memory)
         out = []
@@ -196,7 +229,7 @@ def stage_sigma(ctx) -> dict:
         return evaluate_metric(c.metric, f.depth, y_hat, dt)
 
     res = {**head, **choose_sampling(frames, maps, predict, error, budget, sigmas, blurs, fractions, c.border,
-                                     ctx.log, c.metric, c.grid_fraction_margin)}
+                                     ctx.log, c.metric, c.grid_fraction_margin, kind_fractions=own)}
     from qguide.patterns import random_pattern
 
     rnd_masks = [random_pattern(f.shape, budget, derive_rng(ctx.seed, "sigma-random", f.name)) for f in frames]
@@ -204,6 +237,11 @@ def stage_sigma(ctx) -> dict:
     res["random"] = float(np.nanmean(rnd))
     write_json_atomic(ctx.layout.sigma_file, res)
     return {k: res[k] for k in kinds}
+
+
+def _two_pass_maps(kind: str, frames, budget: int, dt: float) -> Callable:
+    """``share -> [map per frame]`` of a two-pass kind (the first pass depends on the share)."""
+    return lambda share: [first_pass_map(kind, f, budget, share, dt) for f in frames]
 
 
 def _frame_map(layout, kind: str, split: str, frame) -> np.ndarray:
@@ -229,20 +267,23 @@ class ImportanceJob:
     out_root: str
     data_root: str = ""
     depth_scale: float = 256.0
+    depth_threshold: float = 0.0  # DT: what a two-pass kind's first pass returns
 
 
 def importance_job(job: ImportanceJob) -> str:
     """Gaussian sampling with a coarse grid (Eqs. 6-7) of one frame's map for each kind."""
-    rgb = None
+    frame = None
     for kind, src, (_, sigma, smoothing, alpha) in zip(job.kinds, job.maps, job.params):
         out = PatternStore(Path(job.out_root) / kind)
         if out.has(job.split, job.name):
             continue
-        if src is None:  # a map made from the RGB image
-            if rgb is None:
+        if src is None:  # a map made from the frame (its RGB image, or a first pass of its depth)
+            if frame is None:
                 ds = load_reference_split(job.data_root, job.split, depth_scale=job.depth_scale)
-                rgb = ds[ds.names.index(job.name)].rgb
-            q = get_kind(kind).map_fn(rgb)
+                frame = ds[ds.names.index(job.name)]
+            k = get_kind(kind)
+            q = (first_pass_map(kind, frame, job.budget, alpha, job.depth_threshold) if k.two_pass
+                 else k.map_fn(frame.rgb))
         else:
             q = FrameStore(src[0], src[1]).load(job.split, job.name, job.shape)
         params = {"sigma": sigma, "smoothing": smoothing, "grid_fraction": alpha, "border": job.border}
@@ -257,14 +298,14 @@ def stage_patterns_importance(ctx) -> dict:
     c = ctx.cfg.sampling
     kinds = tuple(kind_names("importance"))
     chosen = {k: ctx.sampling_params(k) for k in kinds}
-    stores = [None if get_kind(k).map_source == "rgb" else ctx.layout.importance_map(get_kind(k).map_source)
+    stores = [None if get_kind(k).map_source in ("rgb", "first") else ctx.layout.importance_map(get_kind(k).map_source)
               for k in kinds]
     roots = tuple(None if st is None else (str(st.root), st.key) for st in stores)
     params = tuple((k, float(chosen[k]["sigma"]), float(chosen[k]["smoothing"]), float(chosen[k]["grid_fraction"]))
                    for k in kinds)
     shape = ctx.frame_shape()
     jobs = [ImportanceJob(sp, name, shape, ctx.budget(), kinds, roots, params, int(c.border),
-                          str(ctx.out), str(ctx.run.data_root()), ctx.run.depth_scale())
+                          str(ctx.out), str(ctx.run.data_root()), ctx.run.depth_scale(), float(ctx.dt))
             for sp in SPLITS for name in ctx.split(sp).names]
     t = time.time()
     # frame k to rank k % W (a job skips patterns already written); in-process on each rank

@@ -129,7 +129,7 @@ def _base_stages() -> tuple[Stage, ...]:
               + SAMPLE_KEYS + INFERENCE_KEYS, stage_sigma, "choose sigma, blur and grid share on validation",
               main_only=True, salt=importance),
         Stage("patterns_importance", ("sigma", "qmaps"), ("sampling.grid_fraction", "sampling.border",
-                                                          "sampling.budget"),
+                                                          "sampling.budget", "sampling.depth_threshold"),
               stage_patterns_importance, "Step 4: Gaussian sampling + coarse grid", salt=importance, per_frame=True),
     ]
     for kind in trained:

@@ -427,9 +427,10 @@ def write_report(path: str | Path, inp: ReportInputs) -> Path:
     p_sweep = "DepthReconRand" if learned else str(table["predictor"])
     parts.append("<h2>Sigma and blur of Gaussian sampling</h2>")
     skinds = sig.get("kinds") or [k for k in ("importance", "oracle") if k in sig]
-    if sig.get("sweep"):
+    if sig.get("sweep") or sig.get("sweep_shares"):  # two-pass kinds sweep shares of their own ("-": not swept)
         rows = [[f"{r['sigma']:g}", f"{r['smoothing']:g}", f"{r.get('grid_fraction', 0.05):g}"]
-                + [f"{r[k]:.4f}" for k in skinds] for r in sig["sweep"]]
+                + [f"{r[k]:.4f}" if k in r else "-" for k in skinds]
+                for r in list(sig.get("sweep") or []) + list(sig.get("sweep_shares") or [])]
         chosen = "; ".join(f"{_e(KINDS[k].short if k in KINDS else k)}: <b>{_sampling_text(sig[k])}</b>" for k in skinds)
         parts.append(f"<p>Chosen on the validation split by {_e(sig['metric'].upper())} with {_e(p_sweep)} "
                      f"(mean sample spacing {sig['spacing']:.1f} px; random patterns give {sig['random']:.4f}): "
