@@ -31,6 +31,10 @@ size (H, W):
   run's sigma times the ratio of mean sample spacings ``sqrt(H*W/B) / sqrt(H0*W0/B0)`` (the run
   chose it as a fraction of that spacing); the pre-blur and the border are widths in Q-hat
   pixels and scale with ``1 / s``. At the training size and budget all three are the run's.
+  When Q-hat is enlarged to the frame, its bilinear resampling and the pre-blur run as one
+  separable operator at Q-hat's resolution (:mod:`qguide.sampler_online`): the same rule, with
+  only float rounding changed (identical patterns on the kitchen's test frames at 640x480 and
+  1280x720).
 * Completion runs the network at ``round(s * (H, W))``: the RGB image is resized as for RGB2Q;
   the sparse depth is *scattered*: every sample moves to the pixel that holds its centre, and
   when several land on one pixel the one nearest that pixel's centre is kept (depth is never
@@ -133,6 +137,16 @@ def _resize(img: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     return cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
 
 
+def _upsample_qhat(q: np.ndarray, size: tuple[int, int], timings: dict) -> np.ndarray:
+    """Q-hat (N, h, w) resampled to the frame's ``size`` (>= 0, float32); adds the seconds to ``timings["upsample"]``."""
+    if q.shape[1:] == tuple(size):
+        return q
+    t = time.perf_counter()
+    q = np.stack([np.maximum(_resize(x, size), 0.0) for x in q]).astype(np.float32)
+    timings["upsample"] = timings.get("upsample", 0.0) + time.perf_counter() - t
+    return q
+
+
 def scatter_sparse(sparse: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     """Move sparse samples of an (H, W) map onto an (h, w) grid without mixing depths.
 
@@ -212,7 +226,8 @@ class Sampler:
     Attributes
     ----------
     timings : dict
-        Seconds of each step of the last :meth:`pattern` (``rgb2q``, ``upsample``,
+        Seconds of each step of the last :meth:`pattern` (``rgb2q``, ``upsample``: RGB down to
+        RGB2Q's size and Q-hat up to the frame's, with the pre-blur when the two are fused,
         ``sampling``) or :meth:`complete` (``resize``, ``network``, ``upsample``) call.
     """
 
@@ -469,19 +484,19 @@ class Sampler:
         return q[0] if single else q
 
     def _qhat(self, rgb: np.ndarray) -> np.ndarray:
+        q, self.timings = self._qhat_lowres(rgb)
+        return _upsample_qhat(q, rgb.shape[1:3], self.timings)
+
+    def _qhat_lowres(self, rgb: np.ndarray) -> tuple[np.ndarray, dict[str, float]]:
+        """Q-hat at RGB2Q's resolution (resolution rule) and the seconds of its two steps."""
         model = self._load_rgb2q()
-        n, h, w = rgb.shape[:3]
+        h, w = rgb.shape[1:3]
         size = self._net_size((h, w), self.scale((h, w)) * self.qhat_scale)
         t0 = time.perf_counter()
         small = rgb if size == (h, w) else np.stack([_resize(f, size) for f in rgb])
         t1 = time.perf_counter()
         q = model.predict_q(small).astype(np.float32, copy=False)
-        t2 = time.perf_counter()
-        if size != (h, w):
-            q = np.stack([np.maximum(_resize(x, (h, w)), 0.0) for x in q]).astype(np.float32)
-        t3 = time.perf_counter()
-        self.timings = {"rgb2q": t2 - t1, "upsample": (t1 - t0) + (t3 - t2)}
-        return q
+        return q, {"rgb2q": time.perf_counter() - t1, "upsample": t1 - t0}
 
     def pattern(self, rgb, budget, kind: str = "importance", *, seed: int | None = 0, rng=None, valid=None,
                 constraints=None, **constraint_fields) -> np.ndarray:
@@ -523,6 +538,12 @@ class Sampler:
         DataError
             Not an (N, H, W, 3) uint8 image.
         """
+        return self._pattern_from(rgb, budget, None, kind, seed=seed, rng=rng, valid=valid, constraints=constraints,
+                                  **constraint_fields)
+
+    def _pattern_from(self, rgb, budget, pre, kind: str = "importance", *, seed: int | None = 0, rng=None,
+                      valid=None, constraints=None, **constraint_fields) -> np.ndarray:
+        """:meth:`pattern`, given ``pre``: ``_qhat_lowres(rgb)`` computed already (or None)."""
         from qguide.patterns import make_pattern, resolve_budget
         from qguide.patterns.constraints import SensorConstraints
         from qguide.patterns.kinds import get_kind
@@ -555,9 +576,16 @@ class Sampler:
             t = time.perf_counter()
             q = np.stack([np.asarray(k.map_fn(rgb[i]), dtype=np.float32) for i in range(n)])
             timings = {"map": time.perf_counter() - t}
+        elif k.when == "importance":
+            from qguide.sampler_online import fused_size, importance_masks
+
+            small, timings = self._qhat_lowres(rgb) if pre is None else pre
+            if fused_size(small.shape[1:], (h, w)):  # resampling and pre-blur in one operator
+                out, self.timings = importance_masks(small, (h, w), B, params, cons, timings)
+                return out[0] if single else out
+            q = _upsample_qhat(small, (h, w), timings)
         else:
-            q = self._qhat(rgb) if k.when == "importance" else None
-            timings = dict(self.timings) if q is not None else {}
+            q, timings = None, {}
         t = time.perf_counter()
         out = np.empty((n, h, w), dtype=bool)
         for i in range(n):
