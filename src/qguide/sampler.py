@@ -597,6 +597,66 @@ class Sampler:
         self.timings = timings
         return out[0] if single else out
 
+    def stream(self, frames, budget, kind: str = "importance", *, sense=None, on_frame=None, overlap: bool = True,
+               stats=None, **pattern_options):
+        """Patterns (and dense depth) for a sequence of frames, RGB2Q running one frame ahead.
+
+        Parameters
+        ----------
+        frames : iterable of ndarray (H, W, 3) uint8
+            The camera's frames, one at a time (any sizes; a size seen before reuses its cached
+            operator and buffers). With ``overlap`` the iterator is read in a worker thread.
+        budget : int or float
+            Samples per frame, as for :meth:`pattern`.
+        kind : str
+            The pattern kind, as for :meth:`pattern`.
+        sense : callable ``(index, mask) -> sparse``, optional
+            The sensor: given frame ``index``'s pattern, its returns (metres, 0 = none); each
+            frame is then completed (:meth:`complete` with the kind's network).
+        on_frame : callable ``(StreamFrame) -> None``, optional
+            Called with every result before it is yielded.
+        overlap : bool
+            Run the RGB resize and RGB2Q of frame ``t + 1`` in a worker thread while frame ``t``
+            is sampled and completed (PyTorch and the sampling kernel release the GIL). On two
+            cores, ``torch.set_num_threads(1)`` gives each of the two a core.
+        stats : StreamStats, optional
+            Receives the per-frame seconds; by default a new one, kept as :attr:`stream_stats`.
+        **pattern_options
+            ``seed``, ``rng``, ``valid``, ``constraints`` or constraint fields, as for :meth:`pattern`
+            (the same for every frame: ``seed`` gives every frame the same draw, as calling
+            :meth:`pattern` on each would).
+
+        Yields
+        ------
+        StreamFrame
+            ``index``, ``mask`` (exactly ``budget`` samples, the same as :meth:`pattern` of the
+            frame), ``dense`` (with ``sense``), ``latency`` (seconds from the frame being read
+            to its result). Per-frame percentiles: ``sampler.stream_stats.summary()``.
+
+        Examples
+        --------
+        >>> s = Sampler.from_pretrained("indoor", device="cpu")          # doctest: +SKIP
+        >>> for r in s.stream(camera_frames(), 0.01, sense=lidar):       # doctest: +SKIP
+        ...     publish(r.dense)
+        >>> s.stream_stats.summary()["latency"]                           # doctest: +SKIP
+        {'p50': ..., 'p95': ..., 'max': ...}
+        """
+        from qguide.patterns.kinds import get_kind
+        from qguide.sampler_online import StreamStats, stream
+
+        k = get_kind(kind)
+        needs_q = k.when == "importance" and k.map_source == "qhat"
+
+        def prepare(frame):
+            rgb, single = _as_batch_rgb(frame)
+            if not single:
+                raise DataError(f"stream takes one (H, W, 3) frame at a time, got shape {rgb.shape}")
+            return rgb, (self._qhat_lowres(rgb) if needs_q else None)
+
+        self.stream_stats = StreamStats() if stats is None else stats
+        return stream(self, frames, budget, prepare, kind=kind, sense=sense, on_frame=on_frame, overlap=overlap,
+                      stats=self.stream_stats, **pattern_options)
+
     # ---------------------------------------------------------------- completion
     def complete(self, rgb, sparse, kind: str = "importance") -> np.ndarray:
         """Dense depth from the RGB image and sparse samples (Step 5's network for ``kind``).

@@ -7,6 +7,10 @@ one separable operator applied at Q-hat's resolution on one side
 (:func:`qguide.patterns.resample.upsample_smooth`, cached per frame geometry); the
 full-resolution Q-hat is never formed.
 
+:func:`stream` runs a sequence of frames through RGB -> pattern with the translator of frame
+``t + 1`` in a worker thread while frame ``t`` is being sampled (the sampling kernel and PyTorch
+both release the GIL), and reports per-frame latency percentiles (:class:`StreamStats`).
+
 References
 ----------
 Tcenov & Gilboa, "How to Guide Adaptive Depth Sampling?", CVPR 2022, Steps 3-4.
@@ -14,7 +18,11 @@ Tcenov & Gilboa, "How to Guide Adaptive Depth Sampling?", CVPR 2022, Steps 3-4.
 
 from __future__ import annotations
 
+import queue
+import threading
 import time
+from dataclasses import dataclass, field
+from typing import Callable, Iterable, Iterator
 
 import numpy as np
 
@@ -60,3 +68,131 @@ def importance_masks(q_small: np.ndarray, frame: tuple[int, int], budget: int, p
     tm["upsample"] = tm.get("upsample", 0.0) + t_map
     tm["sampling"] = t_smp
     return out, tm
+
+
+# -------------------------------------------------------------------- streaming
+def _percentiles(xs) -> dict[str, float]:
+    a = np.asarray(xs, dtype=np.float64) * 1e3
+    return {"p50": float(np.percentile(a, 50)), "p95": float(np.percentile(a, 95)), "max": float(a.max())}
+
+
+@dataclass
+class StreamStats:
+    """Per-frame seconds of a :func:`stream`, by step; :meth:`summary` gives milliseconds.
+
+    ``latency``: from the frame being taken from the iterator to its result being ready (the
+    pattern, and with ``sense`` the dense depth). ``interval``: between consecutive results (the
+    sustained frame time). ``rgb2q`` (the RGB resized to RGB2Q's size and its forward, in the
+    worker thread with overlap), ``sampling`` (the map and Gaussian sampling after RGB2Q) and
+    ``complete`` are the steps themselves.
+    """
+
+    latency: list[float] = field(default_factory=list)
+    interval: list[float] = field(default_factory=list)
+    rgb2q: list[float] = field(default_factory=list)
+    sampling: list[float] = field(default_factory=list)
+    complete: list[float] = field(default_factory=list)
+
+    def summary(self) -> dict[str, dict[str, float]]:
+        """``{step: {"p50", "p95", "max"}}`` in milliseconds, for the steps that ran."""
+        return {k: _percentiles(v) for k, v in vars(self).items() if v}
+
+
+@dataclass
+class StreamFrame:
+    """One frame's result of :func:`stream`: its index, pattern, dense depth (with ``sense``), seconds."""
+
+    index: int
+    mask: np.ndarray
+    dense: np.ndarray | None
+    latency: float
+
+
+_END = object()
+
+
+class _Ahead:
+    """Takes frames from the iterator and runs RGB2Q on them one frame ahead, in a worker thread."""
+
+    def __init__(self, frames, prepare: Callable, threaded: bool):
+        self._it, self._prepare = iter(frames), prepare
+        self._threaded = threaded
+        if threaded:
+            self._q: queue.Queue = queue.Queue(maxsize=1)
+            self._stop = threading.Event()
+            self._thread = threading.Thread(target=self._run, name="qguide-stream-rgb2q", daemon=True)
+            self._thread.start()
+
+    def _one(self):
+        frame = next(self._it, _END)
+        if frame is _END:
+            return _END
+        t = time.perf_counter()
+        return t, *self._prepare(frame)
+
+    def _run(self):
+        while not self._stop.is_set():
+            try:
+                item = self._one()
+            except BaseException as e:  # handed to the consumer, raised there
+                item = e
+            while not self._stop.is_set():
+                try:
+                    self._q.put(item, timeout=0.05)
+                    break
+                except queue.Full:
+                    continue
+            if item is _END or isinstance(item, BaseException):
+                return
+
+    def get(self):
+        item = self._q.get() if self._threaded else self._one()
+        if isinstance(item, BaseException):
+            raise item
+        return item
+
+    def close(self):
+        if self._threaded:
+            self._stop.set()
+            self._thread.join()
+
+
+def stream(sampler, frames: Iterable, budget, prepare: Callable, *, kind: str = "importance",
+           sense: Callable | None = None, on_frame: Callable | None = None, overlap: bool = True,
+           stats: StreamStats | None = None, **pattern_options) -> Iterator[StreamFrame]:
+    """RGB -> pattern (-> dense depth) for a sequence of frames; see :meth:`Sampler.stream`.
+
+    ``prepare(frame) -> (batch, pre)``: the checked (1, H, W, 3) frame and its ``_qhat_lowres``
+    (or None), run in the worker thread with ``overlap``.
+    """
+    stats = StreamStats() if stats is None else stats
+    ahead = _Ahead(frames, prepare, overlap)
+    last, index = None, 0
+    try:
+        while True:
+            item = ahead.get()
+            if item is _END:
+                return
+            t_in, rgb, pre = item
+            mask = sampler._pattern_from(rgb, budget, pre, kind, **pattern_options)[0]
+            worker = sum(pre[1].values()) if pre is not None else 0.0  # RGB resized + RGB2Q's forward
+            if pre is not None:
+                stats.rgb2q.append(worker)
+            stats.sampling.append(sum(sampler.timings.values()) - worker)
+            dense = None
+            if sense is not None:
+                t = time.perf_counter()
+                dense = sampler.complete(rgb[0], sense(index, mask), kind=kind)
+                stats.complete.append(time.perf_counter() - t)
+            ready = time.perf_counter()
+            stats.latency.append(ready - t_in)
+            if last is not None:
+                stats.interval.append(ready - last)
+            last = ready
+            out = StreamFrame(index, mask, dense, ready - t_in)
+            if on_frame is not None:
+                on_frame(out)
+            yield out
+            index += 1
+    finally:
+        ahead.close()
