@@ -1,20 +1,30 @@
 """Benchmark: online latency of RGB -> pattern and sparse -> dense (qguide.Sampler), batch 1.
 
-    python benchmarks/bench_online.py                         # cpu-size networks trained at 160x120
+    python benchmarks/bench_online.py                         # the shipped indoor model, 640x480 and 1280x720
+    python benchmarks/bench_online.py --untrained             # untrained cpu-size networks trained at 160x120
     python benchmarks/bench_online.py --run runs/demo         # a finished run's networks (+ the Q-hat check)
-    python benchmarks/bench_online.py --model indoor          # a pretrained model
-    python benchmarks/bench_online.py --quick                 # fewer repeats, 640x480 only
+    python benchmarks/bench_online.py --quick                 # fewer repeats, 640x480 only, torch only
+    python benchmarks/bench_online.py --sizes 64x48 --repeats 2 --stream-frames 3   # the smoke test's size
 
-For 640x480 and 1280x720 frames and both backends (PyTorch, onnxruntime) it times, per frame
-(median of ``--repeats`` after a warm-up call), RGB -> pattern split into its steps (RGB2Q,
-resampling: RGB down to RGB2Q's size and Q-hat back up, Gaussian sampling) and sparse -> dense
-(resizing RGB and scattering the samples to the network's size, host-side input preparation in
-the predictor - where a prior computed on the host goes - the network's forward, upsampling of
-the prediction). Without ``--run``/``--model`` the networks are untrained ``cpu``-size
-Pix2PixHD and FusionNet with a training size of 160x120 (the 7scenes preset): timings do not
-depend on the weights. A row "full-resolution RGB2Q" shows what RGB2Q costs when it runs on the
-whole frame (no resolution rule), the figure the targets were set against. Targets: RGB ->
-pattern <= 50 ms and sparse -> dense <= 100 ms per 640x480 frame on 2 cores.
+For 640x480 and 1280x720 frames, 1% of the pixels, it times per frame (p50 and p95 of
+``--repeats`` after a warm-up call) RGB -> pattern split into its steps (``Sampler.timings``:
+RGB2Q, resampling with the fused pre-blur, Gaussian sampling) and sparse -> dense (the whole
+``Sampler.complete`` call, with every step its ``timings`` reports and the network's forward
+measured by hooks: whatever the completion does, the same code times it). Then
+``Sampler.stream`` runs ``--stream-frames`` frames arriving at ``--fps`` (RGB2Q one frame ahead
+in a worker thread) and its latency and frame-interval percentiles are printed.
+
+A fixed reference computation (``scipy.ndimage.gaussian_filter`` of a fixed 480x640 float64 map
+with sigma 8 px, the pre-blur the 640x480 pattern used before issue #30; single-threaded) is
+timed before every frame size, and each figure is also given as a ratio to its p50: on another
+machine, or under other load, the ratios compare where the milliseconds do not. On a CUDA
+machine (``--device auto``, the default) every size is timed on the CPU and on the GPU.
+
+Targets of issue #30 (p50, 2 cores): RGB -> pattern <= 15 ms at 640x480 and <= 33 ms at
+1280x720; sparse -> dense <= 33 ms and <= 66 ms. Without ``--run``/``--model`` ... see
+``--untrained``: untrained ``cpu``-size Pix2PixHD and FusionNet with a training size of 160x120
+(timings do not depend on the weights). A row "full-resolution RGB2Q" shows what RGB2Q costs
+on the whole frame (no resolution rule).
 
 With ``--run RUNDIR`` it then compares, on the run's test frames, importance patterns and
 reconstruction errors from Q-hat predicted at full and reduced resolution
@@ -25,8 +35,9 @@ compares, on the source's test frames at their native size and against native gr
 patterns from Q-hat at the training scale (what the Sampler does) with patterns from RGB2Q run
 on the whole frame, both completed the same way.
 
-Timings on a machine shared with other jobs vary; the median of several repeats is reported, and
-the load average is printed so the numbers can be judged.
+Timings on a machine shared with other jobs vary: the load average is printed, and the ratio to
+the reference computation is the figure to compare. Exits 1 when a target of a size it has is
+missed by the p50 on the CPU.
 """
 
 from __future__ import annotations
@@ -88,6 +99,12 @@ class _NetTimer:
         self.h2.remove()
 
 
+def _pct(xs) -> tuple[float, float]:
+    """(p50, p95) in milliseconds."""
+    a = np.asarray(xs, dtype=np.float64) * 1e3
+    return float(np.percentile(a, 50)), float(np.percentile(a, 95))
+
+
 def _median(xs):
     return float(np.median(xs)) * 1e3
 
@@ -96,36 +113,88 @@ def _best(xs):
     return float(np.min(xs)) * 1e3
 
 
-def bench(sampler, h, w, budget_fraction, repeats):
-    """Per-frame milliseconds of each step (medians)."""
+_REF_MAP = None
+
+
+def reference_seconds(repeats: int = 5) -> list[float]:
+    """Seconds of the fixed reference computation: a sigma-8 Gaussian filter of a fixed 480x640 map."""
+    from scipy.ndimage import gaussian_filter
+
+    global _REF_MAP
+    if _REF_MAP is None:
+        _REF_MAP = np.random.default_rng(30).random((480, 640))
+    out = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        gaussian_filter(_REF_MAP, 8.0, mode="nearest")
+        out.append(time.perf_counter() - t)
+    return out
+
+
+def _sync(device: str):
+    if device.startswith("cuda"):
+        import torch
+
+        torch.cuda.synchronize()
+
+
+def bench(sampler, h, w, budget_fraction, repeats, device: str = "cpu"):
+    """Per-frame seconds of every step: ``{"pattern": {step: [s, ...]}, "complete": {...}}`` and B.
+
+    The steps are ``Sampler.timings`` after each call (whatever keys the call reports) plus the
+    wall time of the whole call; for the completion also ``forward``, the network's forward
+    (hooks), when the predictor has a network.
+    """
     rgb, depth = _frame(h, w)
     budget = max(1, int(round(budget_fraction * h * w)))
     sampler.pattern(rgb, budget)  # warm-up: loads, compiles, first-call allocations
-    steps = {"rgb2q": [], "upsample": [], "sampling": [], "pattern": []}
+    pat: dict[str, list] = {"pattern": []}
     for _ in range(repeats):
         t = time.perf_counter()
         mask = sampler.pattern(rgb, budget)
-        steps["pattern"].append(time.perf_counter() - t)
-        for k in ("rgb2q", "upsample", "sampling"):
-            steps[k].append(sampler.timings[k])
+        _sync(device)
+        pat["pattern"].append(time.perf_counter() - t)
+        for k, v in sampler.timings.items():
+            pat.setdefault(k, []).append(v)
     sparse = sampler.sense(depth, mask)
-    pred = sampler.predictor("importance")
+    model = getattr(sampler.predictor("importance"), "model", None)
     sampler.complete(rgb, sparse)
-    timer = _NetTimer(pred.model)
-    comp = {"resize": [], "host": [], "network": [], "upsample": [], "complete": []}
+    timer = _NetTimer(model) if model is not None else None
+    comp: dict[str, list] = {"complete": []}
     for _ in range(repeats):
-        timer.total = 0.0
+        if timer is not None:
+            timer.total = 0.0
         t = time.perf_counter()
         sampler.complete(rgb, sparse)
+        _sync(device)
         comp["complete"].append(time.perf_counter() - t)
-        tm = sampler.timings
-        comp["resize"].append(tm["resize"])
-        comp["network"].append(timer.total)
-        comp["host"].append(tm["network"] - timer.total)
-        comp["upsample"].append(tm["upsample"])
-    timer.close()
-    best = {"pattern": _best(steps["pattern"]), "complete": _best(comp["complete"])}
-    return {k: _median(v) for k, v in steps.items()}, {k: _median(v) for k, v in comp.items()}, budget, best
+        for k, v in sampler.timings.items():
+            comp.setdefault(k, []).append(v)
+        if timer is not None:
+            comp.setdefault("forward", []).append(timer.total)
+    if timer is not None:
+        timer.close()
+    return {"pattern": pat, "complete": comp}, budget
+
+
+def bench_stream(sampler, h, w, budget_fraction, n_frames: int, fps: float):
+    """``Sampler.stream`` over ``n_frames`` distinct frames arriving at ``fps``: its StreamStats summary."""
+    frames = [_frame(h, w, seed=i) for i in range(n_frames)]
+    budget = max(1, int(round(budget_fraction * h * w)))
+    list(sampler.stream([f[0] for f in frames[:1]], budget))  # warm-up
+
+    def camera():
+        t0 = time.perf_counter()
+        for i, (rgb, _) in enumerate(frames):
+            wait = t0 + i / fps - time.perf_counter()
+            if wait > 0:
+                time.sleep(wait)
+            yield rgb
+
+    sense = lambda i, m: sampler.sense(frames[i][1], m)  # noqa: E731
+    for _ in sampler.stream(camera(), budget, sense=sense):
+        pass
+    return sampler.stream_stats.summary()
 
 
 def native_comparison(rundir, max_frames: int = 0):
@@ -193,77 +262,131 @@ def _print_native(res):
           f"{same * 100:.1f}% of its samples sit on the same pixels")
 
 
-def _shares(d, keys, total_key):
-    tot = d[total_key]
-    return "  ".join(f"{k} {d[k]:.1f} ({d[k] / tot * 100:.0f}%)" for k in keys)
+#: issue #30's targets, p50 ms on 2 cores: (RGB -> pattern, sparse -> dense) by frame (W, H)
+TARGETS = {(640, 480): (15.0, 33.0), (1280, 720): (33.0, 66.0)}
 
 
-def main(argv=None) -> int:
+def _row(name, xs, ref_ms):
+    p50, p95 = _pct(xs)
+    return f"    {name:<10} p50 {p50:8.2f} ms  p95 {p95:8.2f} ms   ({p50 / ref_ms:5.2f}x reference)"
+
+
+def _print_stage(label, steps, total, ref_ms):
+    print(f"  {label}")
+    print(_row(total, steps[total], ref_ms))
+    for k, v in steps.items():
+        if k != total:
+            print(_row(k, v, ref_ms))
+
+
+def _full_res_rgb2q(s, h, w, repeats):
+    from dataclasses import replace
+
+    from qguide.sampler import Sampler
+
+    full = Sampler(replace(s.spec, train_shape=None), device="cpu", verbose=False)  # same files
+    rgb = _frame(h, w)[0]
+    full.qhat(rgb)
+    ts = []
+    for _ in range(max(2, repeats // 2)):
+        full.qhat(rgb)
+        ts.append(full.timings["rgb2q"])
+    print(f"  full-resolution RGB2Q ({w}x{h}, no resolution rule): {_median(ts):.1f} ms (best {_best(ts):.1f})")
+
+
+def _one_size(make, backend, device, w, h, args) -> bool:
+    """Times one configuration and prints it; True when the targets of its size (if any) are met."""
+    s = make(backend=backend, device=device)
+    ref = reference_seconds(args.ref_repeats)
+    res, budget = bench(s, h, w, args.budget, args.repeats, device)
+    ref += reference_seconds(args.ref_repeats)  # before and after: the load the figures saw
+    ref_ms = _pct(ref)[0]
+    net = s.scale((h, w))
+    qh, qw = s._net_size((h, w), net * s.qhat_scale)
+    print(f"\n[{backend}, {device}] {w}x{h}, B = {budget}; RGB2Q at {qw}x{qh}; reference computation "
+          f"p50 {ref_ms:.2f} ms (p95 {_pct(ref)[1]:.2f})")
+    _print_stage("RGB -> pattern", res["pattern"], "pattern", ref_ms)
+    _print_stage("sparse -> dense (Sampler.complete; forward: the network's own)", res["complete"], "complete", ref_ms)
+    good = True
+    if (w, h) in TARGETS and device == "cpu":
+        tp, tc = TARGETS[(w, h)]
+        p, c = _pct(res["pattern"]["pattern"])[0], _pct(res["complete"]["complete"])[0]
+        good = p <= tp and c <= tc
+        print(f"  targets (p50 <= {tp:g} ms, {tc:g} ms): pattern {'met' if p <= tp else 'NOT met'} ({p:.1f}), "
+              f"dense {'met' if c <= tc else 'NOT met'} ({c:.1f})")
+    if args.stream_frames > 1:
+        st = bench_stream(s, h, w, args.budget, args.stream_frames, args.fps)
+        print(f"  Sampler.stream, {args.stream_frames} frames at {args.fps:g} fps, with completion "
+              "(RGB2Q one frame ahead):")
+        for k, v in st.items():
+            print(f"    {k:<10} p50 {v['p50']:8.2f} ms  p95 {v['p95']:8.2f} ms   ({v['p50'] / ref_ms:5.2f}x reference)")
+    if backend == "torch" and device == "cpu" and s.spec.train_shape is not None and args.full_res:
+        _full_res_rgb2q(s, h, w, args.repeats)
+    return good
+
+
+def _devices(choice: str) -> list[str]:
+    import torch
+
+    if choice == "auto":
+        return ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+    return [d.strip() for d in choice.split(",") if d.strip()]
+
+
+def _parse(argv):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--run", default=None, help="a finished run folder (its networks; and the Q-hat check)")
-    ap.add_argument("--model", default=None, help="a pretrained model name or folder")
+    ap.add_argument("--model", default="indoor", help="a pretrained model name or folder (default: indoor)")
+    ap.add_argument("--untrained", action="store_true", help="untrained cpu-size networks trained at 160x120")
     ap.add_argument("--sizes", default="640x480,1280x720", help="frame sizes WxH, comma-separated")
     ap.add_argument("--budget", type=float, default=0.01, help="samples as a fraction of the frame")
-    ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--repeats", type=int, default=20, help="timed calls per step (p50 / p95 of them)")
+    ap.add_argument("--ref-repeats", type=int, default=5, help="reference computations before and after each size")
     ap.add_argument("--threads", type=int, default=2, help="torch / onnxruntime threads")
     ap.add_argument("--backends", default="torch,onnxruntime")
+    ap.add_argument("--device", default="auto", help="auto (CPU, and CUDA when there is one), cpu, cuda")
+    ap.add_argument("--stream-frames", type=int, default=20, help="frames through Sampler.stream (0: skip)")
+    ap.add_argument("--fps", type=float, default=30.0, help="frame rate of the simulated camera of the stream")
+    ap.add_argument("--no-full-res", dest="full_res", action="store_false", help="skip the full-resolution RGB2Q row")
     ap.add_argument("--qhat-scales", type=float, nargs="*", default=[0.75, 0.5])
-    ap.add_argument("--quick", action="store_true", help="3 repeats, 640x480 only")
+    ap.add_argument("--quick", action="store_true", help="5 repeats, 640x480 only, torch only")
     ap.add_argument("--native-frames", type=int, default=0,
                     help="--run with resized frames: test frames at native size to compare on (0 = the run's cap)")
     args = ap.parse_args(argv)
+    if args.quick:
+        args.repeats, args.sizes, args.backends, args.stream_frames = 5, "640x480", "torch", 5
+    return args
+
+
+def main(argv=None) -> int:
+    args = _parse(argv)
     import torch
 
     torch.set_num_threads(args.threads)
     from qguide.sampler import Sampler, load_sampler
 
-    if args.quick:
-        args.repeats, args.sizes = 3, "640x480"
     sizes = [tuple(int(v) for v in s.split("x")) for s in args.sizes.split(",")]
     tmp = tempfile.TemporaryDirectory()
-    if args.run or args.model:
-        source = args.run or args.model
-        make = lambda **kw: load_sampler(source, device="cpu", verbose=False, **kw)  # noqa: E731
-    else:
+    if args.untrained and not args.run:
         ck = _untrained_model(Path(tmp.name))
         source = "untrained cpu-size Pix2PixHD + FusionNet, training size 160x120"
-        make = lambda **kw: Sampler.from_checkpoints(**ck, device="cpu", verbose=False, **kw)  # noqa: E731
+        make = lambda **kw: Sampler.from_checkpoints(**ck, verbose=False, **kw)  # noqa: E731
+    else:
+        source = args.run or args.model
+        make = lambda **kw: load_sampler(source, verbose=False, **kw)  # noqa: E731
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
-    print(f"model: {source}; {args.threads} threads; load average {load:.1f}; torch {torch.__version__}")
-    s0 = make()
+    print(f"model: {source}; {args.threads} threads; load average {load:.1f}; torch {torch.__version__}; "
+          f"{os.cpu_count()} CPUs")
+    s0 = make(device="cpu")
     print(f"training size {s0.spec.train_shape}, budget fraction {args.budget:g}, batch 1, "
-          f"median of {args.repeats} after a warm-up")
+          f"p50 / p95 of {args.repeats} calls after a warm-up")
     ok = True
     for backend in [b.strip() for b in args.backends.split(",") if b.strip()]:
-        for w, h in sizes:
-            s = make(backend=backend)
-            pat, comp, budget, best = bench(s, h, w, args.budget, args.repeats)
-            net = s.scale((h, w))
-            qh, qw = s._net_size((h, w), net * s.qhat_scale)
-            print(f"\n[{backend}] {w}x{h}, B = {budget}; RGB2Q at {qw}x{qh}, completion at "
-                  f"{s._net_size((h, w), net)[1]}x{s._net_size((h, w), net)[0]}")
-            print(f"  RGB -> pattern  {pat['pattern']:7.1f} ms (best {best['pattern']:.1f})   "
-                  + _shares(pat, ("rgb2q", "upsample", "sampling"), "pattern"))
-            print(f"  sparse -> dense {comp['complete']:7.1f} ms (best {best['complete']:.1f})   "
-                  + _shares(comp, ("resize", "host", "network", "upsample"), "complete")
-                  + "   (host: the predictor's input preparation, incl. a host-side prior)")
-            if (w, h) == (640, 480):
-                good = pat["pattern"] <= 50 and comp["complete"] <= 100
-                ok &= good
-                print(f"  targets (50 ms, 100 ms at 640x480): {'met' if good else 'NOT met'} by the medians, "
-                      f"{'met' if best['pattern'] <= 50 and best['complete'] <= 100 else 'NOT met'} by the best")
-            if backend == "torch" and s.spec.train_shape is not None:
-                from dataclasses import replace
-
-                full = Sampler(replace(s.spec, train_shape=None), device="cpu", verbose=False)  # same files
-                rgb = _frame(h, w)[0]
-                full.qhat(rgb)
-                ts = []
-                for _ in range(max(2, args.repeats // 2)):
-                    full.qhat(rgb)
-                    ts.append(full.timings["rgb2q"])
-                print(f"  full-resolution RGB2Q ({w}x{h}, no resolution rule): {_median(ts):.1f} ms "
-                      f"(best {_best(ts):.1f})")
+        for device in _devices(args.device):
+            if backend != "torch" and device != "cpu":
+                continue  # onnxruntime runs on the CPU here
+            for w, h in sizes:
+                ok &= _one_size(make, backend, device, w, h, args)
     if args.run:
         from qguide.models import comparison_markdown
         from qguide.simulate import compare_qhat_scales

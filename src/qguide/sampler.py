@@ -579,7 +579,7 @@ class Sampler:
         elif k.when == "importance":
             from qguide.sampler_online import fused_size, importance_masks
 
-            small, timings = self._qhat_lowres(rgb) if pre is None else pre
+            small, timings = self._qhat_lowres(rgb) if pre is None else (pre[0], dict(pre[1]))
             if fused_size(small.shape[1:], (h, w)):  # resampling and pre-blur in one operator
                 out, self.timings = importance_masks(small, (h, w), B, params, cons, timings)
                 return out[0] if single else out
