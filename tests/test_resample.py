@@ -108,3 +108,35 @@ def test_sampler_pattern_equals_the_plain_two_steps(indoor):
     assert np.array_equal(batch[0], mask) and int(batch[1].sum()) == B
     m4 = indoor.pattern(rgb, B, max_per_row=4)  # constraints go through the fused path too
     assert int(m4.sum()) == B and int(m4.sum(axis=1).max()) <= 4
+
+
+@pytest.mark.parametrize("case", ["plain", "exhausted", "constrained", "allowed"])
+def test_sampling_of_a_filled_map_equals_gaussian_sampling(case):
+    """gaussian_sampling_of writes the map into the kernel's workspace: the picks do not change."""
+    from qguide.patterns import SensorConstraints
+    from qguide.patterns.gaussian import gaussian_sampling_of
+
+    rng = np.random.default_rng(5)
+    q = rng.random((37, 53)) ** 2  # 53 columns: the workspace has padding columns
+    kw = {"border": 2}
+    budget = 60
+    if case == "exhausted":  # fewer positive pixels than the budget: the fill order needs the map again
+        q[:, 5:] = 0.0
+        budget = 250
+    if case == "constrained":
+        kw["constraints"] = SensorConstraints(max_per_row=3, min_distance=1.5)
+    if case == "allowed":
+        kw["allowed"] = rng.random((37, 53)) > 0.3
+    calls = []
+
+    def fill(out):
+        calls.append(out.shape)
+        out[...] = q
+
+    m, o = gaussian_sampling_of(fill, (37, 53), budget, 2.0, 0.1, return_order=True, **kw)
+    m_ref, o_ref = gaussian_sampling(q, budget, 2.0, 0.1, return_order=True, **kw)
+    assert np.array_equal(o, o_ref) and np.array_equal(m, m_ref) and int(m.sum()) == budget
+    assert calls[0] == (37, 53) and len(calls) == (2 if case == "exhausted" else 1)
+    if case == "plain":
+        _, o_plain = gaussian_sampling_reference(q, budget, 2.0, 0.1, return_order=True, **kw)
+        assert np.array_equal(o, o_plain)

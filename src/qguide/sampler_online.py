@@ -49,22 +49,27 @@ def importance_masks(q_small: np.ndarray, frame: tuple[int, int], budget: int, p
         ``timings`` (RGB2Q's steps) with ``upsample`` grown by the fused map's seconds and
         ``sampling`` the kernel's.
     """
-    from qguide.patterns.gaussian import gaussian_sampling
+    from qguide.patterns.gaussian import gaussian_sampling_of
     from qguide.patterns.importance import check_smoothing
     from qguide.patterns.resample import upsample_smooth
 
     tm = dict(timings or {})
     smoothing = check_smoothing(float(params["smoothing"]), frame)
     out = np.empty((q_small.shape[0], *frame), dtype=bool)
-    t_map = t_smp = 0.0
+    t_map = t_all = 0.0
     for i, q in enumerate(q_small):
+        def fill(view, q=q):  # the map straight into the sampling kernel's workspace (no full-frame copy)
+            nonlocal t_map
+            t = time.perf_counter()
+            upsample_smooth(q, frame, smoothing, out=view)
+            t_map += time.perf_counter() - t
+
         t0 = time.perf_counter()
-        qs = upsample_smooth(q, frame, smoothing)
-        t1 = time.perf_counter()
-        out[i] = gaussian_sampling(qs, budget, float(params["sigma"]), grid_fraction=float(params["grid_fraction"]),
-                                   border=int(params["border"]), constraints=constraints)
-        t_map += t1 - t0
-        t_smp += time.perf_counter() - t1
+        out[i] = gaussian_sampling_of(fill, frame, budget, float(params["sigma"]),
+                                      grid_fraction=float(params["grid_fraction"]), border=int(params["border"]),
+                                      constraints=constraints)
+        t_all += time.perf_counter() - t0
+    t_smp = t_all - t_map
     tm["upsample"] = tm.get("upsample", 0.0) + t_map
     tm["sampling"] = t_smp
     return out, tm

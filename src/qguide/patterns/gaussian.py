@@ -206,6 +206,11 @@ class _Sampling:
     tracker: Tracker | None
     mask: np.ndarray | None
     order: list
+    rebuild: object = None  # with a ``fill`` map: makes the original map again for the fill order
+
+    def original(self) -> np.ndarray:
+        """The prepared map before the greedy loop (``q``, or the ``fill`` map made again)."""
+        return self.q if self.rebuild is None else self.rebuild()
 
     @property
     def n_picked(self) -> int:
@@ -214,8 +219,11 @@ class _Sampling:
         return sum(int(c.size) for c in self.order)
 
 
-def _setup(q, budget, sigma, grid_fraction, border, allowed, constraints, padded: bool) -> _Sampling:
+def _setup(q, budget, sigma, grid_fraction, border, allowed, constraints, padded: bool, fill=None) -> _Sampling:
     """Checks, the working copy of Q, and the coarse grid share (paper Step 4).
+
+    With ``fill`` (fast kernel only), ``q`` is the frame's (H, W) and ``fill(view)`` writes the
+    map (float64, finite, >= 0: the caller guarantees it) straight into the workspace.
 
     The working map is Q as float64 with the border and the pixels outside ``allowed`` (and
     outside the constraints' ROI / range masks) set to 0, and the grid pixels zeroed after the
@@ -223,8 +231,11 @@ def _setup(q, budget, sigma, grid_fraction, border, allowed, constraints, padded
     feasible). With ``padded`` it is the (H, Wp) array of the fast kernel (``Wp`` = W rounded up
     to a multiple of 8, columns >= W set to -1.0, 64-byte aligned, in this thread's workspace).
     """
-    q = check_map(q, "q")
-    shape = q.shape
+    if fill is None:
+        q = check_map(q, "q")
+        shape = q.shape
+    else:
+        shape = check_shape(q)
     H, W = shape
     check_sigma(sigma)
     alpha = check_grid_fraction(grid_fraction)
@@ -239,7 +250,20 @@ def _setup(q, budget, sigma, grid_fraction, border, allowed, constraints, padded
         budget = constraints.validate(shape, budget, region=allowed)
         tracker = Tracker(constraints, shape, region=allowed)
         allowed = None if tracker.allowed.all() else tracker.allowed
-    if padded and HAVE_NUMBA:
+    rebuild = None
+    if fill is not None:
+        full, _ = _workspace(H, -(-W // 8) * 8)
+        full[:, W:] = -1.0
+        work = full[:, :W]
+        fill(work)
+
+        def rebuild():
+            out = np.empty(shape, dtype=np.float64)
+            fill(out)
+            return out
+
+        q = work
+    elif padded and HAVE_NUMBA:
         # One compiled pass: cast, check (no NaN, inf or negative value), padding.
         full, _ = _workspace(H, -(-W // 8) * 8)
         src = q if q.dtype in (np.float32, np.float64) else np.asarray(q, dtype=np.float64)
@@ -276,7 +300,7 @@ def _setup(q, budget, sigma, grid_fraction, border, allowed, constraints, padded
             mask.flat[flat] = True
             order.append(flat.astype(np.int64))
         work[rows, cols] = 0.0  # rejected grid points stay out too (constraints are monotone)
-    return _Sampling(q, budget, allowed, work, full, tracker, mask, order)
+    return _Sampling(q, budget, allowed, work, full, tracker, mask, order, rebuild)
 
 
 def _fill_order(q: np.ndarray, allowed: np.ndarray | None) -> np.ndarray:
@@ -300,7 +324,7 @@ def _complete(s: _Sampling, return_order: bool):
         tr = s.tracker
         priority = None
         if need > 0:
-            fill = _fill_order(s.q, s.allowed)
+            fill = _fill_order(s.original(), s.allowed)
             tr.accept_in_order(fill, need)
             priority = np.empty(fill.size, dtype=np.int64)
             priority[fill] = np.arange(fill.size)
@@ -308,7 +332,7 @@ def _complete(s: _Sampling, return_order: bool):
         return (mask, np.asarray(tr.picks, dtype=np.int64)) if return_order else mask
     mask = s.mask
     if need > 0:
-        fill = _fill_order(s.q, s.allowed)
+        fill = _fill_order(s.original(), s.allowed)
         free = ~mask.ravel()
         if s.allowed is not None:
             free &= s.allowed.ravel()
@@ -756,7 +780,11 @@ def gaussian_sampling(
     if not HAVE_NUMBA:  # pragma: no cover - numba is a declared dependency
         return gaussian_sampling_reference(q, budget, sigma, grid_fraction, border, allowed, constraints,
                                            return_order)
-    s = _setup(q, budget, sigma, grid_fraction, border, allowed, constraints, padded=True)
+    return _sample_fast(q, budget, sigma, grid_fraction, border, allowed, constraints, return_order, None)
+
+
+def _sample_fast(q, budget, sigma, grid_fraction, border, allowed, constraints, return_order, fill):
+    s = _setup(q, budget, sigma, grid_fraction, border, allowed, constraints, padded=True, fill=fill)
     need = s.budget - s.n_picked
     if need > 0:
         H, W = s.work.shape
@@ -768,6 +796,34 @@ def gaussian_sampling(
             s.mask.reshape(-1)[got] = True
             s.order.append(got)
     return _complete(s, return_order)
+
+
+def gaussian_sampling_of(fill, shape, budget: int, sigma: float, grid_fraction: float = 0.05, border: int = 0,
+                         allowed: np.ndarray | None = None, constraints: SensorConstraints | None = None,
+                         return_order: bool = False):
+    """:func:`gaussian_sampling` of the map that ``fill(out)`` writes into an (H, W) float64 array.
+
+    The map is written straight into the fast kernel's workspace, so the full-frame cast-and-copy
+    of :func:`gaussian_sampling` is saved (the Sampler's fused Q-hat map,
+    :mod:`qguide.patterns.resample`). ``fill`` must write every pixel of the (possibly strided)
+    view it is given, with finite values >= 0: they are not checked. It is called once, and
+    again for the fill order in the rare case where the greedy loop exhausts the map. The picks
+    are those of :func:`gaussian_sampling` of the same map.
+
+    Parameters
+    ----------
+    fill : callable ``(out) -> None``
+    shape : (int, int)
+        The map's (H, W).
+    budget, sigma, grid_fraction, border, allowed, constraints, return_order
+        As for :func:`gaussian_sampling` (paper Step 4, Eqs. 6-7).
+    """
+    if not HAVE_NUMBA:  # pragma: no cover - numba is a declared dependency
+        q = np.empty(check_shape(shape), dtype=np.float64)
+        fill(q)
+        return gaussian_sampling_reference(q, budget, sigma, grid_fraction, border, allowed, constraints,
+                                           return_order)
+    return _sample_fast(tuple(shape), budget, sigma, grid_fraction, border, allowed, constraints, return_order, fill)
 
 
 if gaussian_sampling.__doc__:  # not under python -OO
