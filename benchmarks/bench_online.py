@@ -8,7 +8,9 @@
 
 For 640x480 and 1280x720 frames, 1% of the pixels, it times per frame (p50 and p95 of
 ``--repeats`` after a warm-up call) RGB -> pattern split into its steps (``Sampler.timings``:
-RGB2Q, resampling with the fused pre-blur, Gaussian sampling) and sparse -> dense (the whole
+RGB2Q, resampling with the fused pre-blur, Gaussian sampling; and ``plain``, the same pattern
+by the steps of before issue #30, timed in the same run and checked to be identical) and
+sparse -> dense (the whole
 ``Sampler.complete`` call, with every step its ``timings`` reports and the network's forward
 measured by hooks: whatever the completion does, the same code times it). Then
 ``Sampler.stream`` runs ``--stream-frames`` frames arriving at ``--fps`` (RGB2Q one frame ahead
@@ -156,6 +158,7 @@ def bench(sampler, h, w, budget_fraction, repeats, device: str = "cpu"):
         pat["pattern"].append(time.perf_counter() - t)
         for k, v in sampler.timings.items():
             pat.setdefault(k, []).append(v)
+    plain, same = _plain_pattern(sampler, rgb, budget, repeats, mask, device)
     sparse = sampler.sense(depth, mask)
     model = getattr(sampler.predictor("importance"), "model", None)
     sampler.complete(rgb, sparse)
@@ -174,7 +177,30 @@ def bench(sampler, h, w, budget_fraction, repeats, device: str = "cpu"):
             comp.setdefault("forward", []).append(timer.total)
     if timer is not None:
         timer.close()
-    return {"pattern": pat, "complete": comp}, budget
+    pat["plain"] = plain
+    return {"pattern": pat, "complete": comp, "same": same}, budget
+
+
+def _plain_pattern(sampler, rgb, budget, repeats, mask, device):
+    """Seconds of the pattern by the plain steps of before issue #30 (Q-hat resampled to the frame,
+    ``smooth_map``, Gaussian sampling), and whether its pattern is the Sampler's."""
+    from qguide.patterns import make_pattern
+
+    h, w = rgb.shape[:2]
+    p = sampler.sampling_for((h, w), budget)
+
+    def plain():
+        return make_pattern("importance", (h, w), budget, q=sampler.qhat(rgb), sigma=p["sigma"],
+                            smoothing=p["smoothing"], grid_fraction=p["grid_fraction"], border=int(p["border"]))
+
+    same = bool(np.array_equal(plain(), mask))
+    ts = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        plain()
+        _sync(device)
+        ts.append(time.perf_counter() - t)
+    return ts, same
 
 
 def bench_stream(sampler, h, w, budget_fraction, n_frames: int, fps: float):
@@ -305,7 +331,8 @@ def _one_size(make, backend, device, w, h, args) -> bool:
     qh, qw = s._net_size((h, w), net * s.qhat_scale)
     print(f"\n[{backend}, {device}] {w}x{h}, B = {budget}; RGB2Q at {qw}x{qh}; reference computation "
           f"p50 {ref_ms:.2f} ms (p95 {_pct(ref)[1]:.2f})")
-    _print_stage("RGB -> pattern", res["pattern"], "pattern", ref_ms)
+    _print_stage("RGB -> pattern (plain: the steps of before issue #30, timed in the same run; patterns "
+                 f"{'identical' if res['same'] else 'DIFFERENT'})", res["pattern"], "pattern", ref_ms)
     _print_stage("sparse -> dense (Sampler.complete; forward: the network's own)", res["complete"], "complete", ref_ms)
     good = True
     if (w, h) in TARGETS and device == "cpu":

@@ -21,7 +21,7 @@ def test_bench_online_smoke(capsys):
                      "--device", "cpu", "--stream-frames", "3", "--fps", "1000", "--no-full-res"]) == 0
     out = capsys.readouterr().out  # 320x240: Q-hat is enlarged, the fused resampling and blur run
     for needle in ("RGB -> pattern", "sparse -> dense", "reference computation", "Sampler.stream", "latency",
-                   "x reference"):
+                   "x reference", "patterns identical"):
         assert needle in out, needle
 
 
