@@ -22,6 +22,7 @@ fast version on several maps in a thread pool (the kernel releases the GIL).
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 import threading
@@ -142,8 +143,12 @@ def attenuation_kernel(sigma: float, shape=None) -> np.ndarray:
     return _kernel_into(np.empty((2 * ry + 1, 2 * rx + 1)), sigma, ry, rx)
 
 
+@functools.lru_cache(maxsize=16)
 def _kernel_table(sigma: float, ry: int, rx: int) -> np.ndarray:
     """The window of Eq. 6 padded with 1.0 for the fast kernel's 8-pixel line products.
+
+    Cached per (sigma, radii), i.e. per frame size and sigma of a stream: never write into it
+    (it stays writeable only because the compiled kernel's signature takes a plain array).
 
     ``table[ky, 8 + j] = kern[ky, j]`` for ``0 <= j < 2 rx + 1`` and 1.0 elsewhere, with
     ``nl * 8 + 8`` columns, ``nl = (2 rx + 1 + 14) // 8`` (the most 8-pixel lines a window row
@@ -187,6 +192,15 @@ def _workspace(H: int, Wp: int):
     if lbuf is None or lbuf.size < nl:
         lbuf = _scratch.lmax = np.empty(nl, dtype=np.float64)
     return work, lbuf[:nl].reshape((H + 15) // 16, Wp // 8, 16)
+
+
+@functools.lru_cache(maxsize=16)
+def _grid_points(shape: tuple[int, int], n: int) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`~qguide.patterns.grid.grid_points`, cached per frame size and grid share (read-only)."""
+    rows, cols = grid_points(shape, n)
+    rows.flags.writeable = False
+    cols.flags.writeable = False
+    return rows, cols
 
 
 @dataclass
@@ -290,7 +304,7 @@ def _setup(q, budget, sigma, grid_fraction, border, allowed, constraints, padded
     mask = None if tracker is not None else np.zeros(shape, dtype=bool)
     order: list = []
     if n_grid > 0:
-        rows, cols = grid_points(shape, n_grid)
+        rows, cols = _grid_points(shape, n_grid)
         flat = rows * W + cols
         if tracker is not None:
             tracker.accept_in_order(flat, n_grid)
