@@ -288,6 +288,28 @@ def _print_native(res):
           f"{same * 100:.1f}% of its samples sit on the same pixels")
 
 
+def identity_check(sampler, files, sizes, budget_fraction) -> list[tuple[int, int, int, int]]:
+    """On real RGB files, resized to each (W, H) unless already that size: how many frames give the
+    same importance pattern by ``Sampler.pattern`` and by the plain steps of before issue #30.
+
+    Returns ``[(W, H, identical, frames), ...]``.
+    """
+    import cv2
+
+    rows = []
+    for w, h in sizes:
+        budget = max(1, int(round(budget_fraction * h * w)))
+        same = 0
+        for fn in files:
+            rgb = cv2.cvtColor(cv2.imread(str(fn), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+            if rgb.shape[:2] != (h, w):
+                rgb = cv2.resize(rgb, (w, h), interpolation=cv2.INTER_LINEAR)
+            mask = sampler.pattern(rgb, budget)
+            same += _plain_pattern(sampler, rgb, budget, 0, mask, "cpu")[1]
+        rows.append((w, h, same, len(files)))
+    return rows
+
+
 #: issue #30's targets, p50 ms on 2 cores: (RGB -> pattern, sparse -> dense) by frame (W, H)
 TARGETS = {(640, 480): (15.0, 33.0), (1280, 720): (33.0, 66.0)}
 
@@ -375,6 +397,9 @@ def _parse(argv):
     ap.add_argument("--stream-frames", type=int, default=20, help="frames through Sampler.stream (0: skip)")
     ap.add_argument("--fps", type=float, default=30.0, help="frame rate of the simulated camera of the stream")
     ap.add_argument("--no-full-res", dest="full_res", action="store_false", help="skip the full-resolution RGB2Q row")
+    ap.add_argument("--identity-frames", default=None,
+                    help="a glob of RGB files (e.g. the kitchen's frame-0007*.color.jpg): check that the fused and "
+                         "the plain steps give the same patterns on them at every size")
     ap.add_argument("--qhat-scales", type=float, nargs="*", default=[0.75, 0.5])
     ap.add_argument("--quick", action="store_true", help="5 repeats, 640x480 only, torch only")
     ap.add_argument("--native-frames", type=int, default=0,
@@ -414,6 +439,14 @@ def main(argv=None) -> int:
                 continue  # onnxruntime runs on the CPU here
             for w, h in sizes:
                 ok &= _one_size(make, backend, device, w, h, args)
+    if args.identity_frames:
+        import glob
+
+        files = sorted(glob.glob(args.identity_frames))
+        print(f"\nfused vs plain pattern steps on {len(files)} frames of {args.identity_frames}:")
+        for w, h, same, n in identity_check(make(device="cpu"), files, sizes, args.budget):
+            print(f"  {w}x{h}: identical patterns on {same}/{n} frames")
+            ok &= same == n
     if args.run:
         from qguide.models import comparison_markdown
         from qguide.simulate import compare_qhat_scales

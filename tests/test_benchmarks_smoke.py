@@ -5,6 +5,8 @@ from __future__ import annotations
 import importlib.util
 from pathlib import Path
 
+import pytest
+
 BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
 
 
@@ -23,6 +25,20 @@ def test_bench_online_smoke(capsys):
     for needle in ("RGB -> pattern", "sparse -> dense", "reference computation", "Sampler.stream", "latency",
                    "x reference", "patterns identical"):
         assert needle in out, needle
+
+
+def test_bench_online_identity_check_on_real_frames(capsys):
+    """The fused and the plain pattern steps agree on two real kitchen frames (resized to 320x240)."""
+    data = BENCH.parents[1] / "shared" / "data" / "7scenes-redkitchen"  # ../shared/data beside the checkout
+    if not (data / "frame-000700.color.jpg").is_file():
+        pytest.skip("the kitchen frames are not here")
+    mod = _load("bench_online")
+    from qguide.sampler import Sampler
+
+    files = [data / "frame-000700.color.jpg", data / "frame-000750.color.jpg"]
+    rows = mod.identity_check(Sampler.from_pretrained("indoor", device="cpu", verbose=False), files, [(320, 240)],
+                              0.01)
+    assert rows == [(320, 240, 2, 2)]
 
 
 def test_profile_online_smoke(capsys):
