@@ -12,7 +12,9 @@ RGB2Q, resampling with the fused pre-blur, Gaussian sampling; and ``plain``, the
 by the steps of before issue #30, timed in the same run and checked to be identical) and
 sparse -> dense (the whole
 ``Sampler.complete`` call, with every step its ``timings`` reports and the network's forward
-measured by hooks: whatever the completion does, the same code times it). Then
+measured by hooks: whatever the completion does, the same code times it). ``pattern cpu`` and
+``complete cpu`` are the process's CPU seconds for the call (all its threads): with
+``--threads 1`` the figure least disturbed by other jobs on a shared machine. Then
 ``Sampler.stream`` runs ``--stream-frames`` frames arriving at ``--fps`` (RGB2Q one frame ahead
 in a worker thread) and its latency and frame-interval percentiles are printed.
 
@@ -118,8 +120,10 @@ def _best(xs):
 _REF_MAP = None
 
 
-def reference_seconds(repeats: int = 5) -> list[float]:
-    """Seconds of the fixed reference computation: a sigma-8 Gaussian filter of a fixed 480x640 map."""
+def reference_seconds(repeats: int = 5, clock=time.perf_counter) -> list[float]:
+    """Seconds of the fixed reference computation: a sigma-8 Gaussian filter of a fixed 480x640 map.
+
+    ``clock``: ``time.perf_counter`` (wall) or ``time.process_time`` (CPU)."""
     from scipy.ndimage import gaussian_filter
 
     global _REF_MAP
@@ -127,9 +131,9 @@ def reference_seconds(repeats: int = 5) -> list[float]:
         _REF_MAP = np.random.default_rng(30).random((480, 640))
     out = []
     for _ in range(repeats):
-        t = time.perf_counter()
+        t = clock()
         gaussian_filter(_REF_MAP, 8.0, mode="nearest")
-        out.append(time.perf_counter() - t)
+        out.append(clock() - t)
     return out
 
 
@@ -151,11 +155,13 @@ def bench(sampler, h, w, budget_fraction, repeats, device: str = "cpu"):
     budget = max(1, int(round(budget_fraction * h * w)))
     sampler.pattern(rgb, budget)  # warm-up: loads, compiles, first-call allocations
     pat: dict[str, list] = {"pattern": []}
+    pat["pattern cpu"] = []
     for _ in range(repeats):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         mask = sampler.pattern(rgb, budget)
         _sync(device)
         pat["pattern"].append(time.perf_counter() - t)
+        pat["pattern cpu"].append(time.process_time() - c)
         for k, v in sampler.timings.items():
             pat.setdefault(k, []).append(v)
     plain, same = _plain_pattern(sampler, rgb, budget, repeats, mask, device)
@@ -163,14 +169,15 @@ def bench(sampler, h, w, budget_fraction, repeats, device: str = "cpu"):
     model = getattr(sampler.predictor("importance"), "model", None)
     sampler.complete(rgb, sparse)
     timer = _NetTimer(model) if model is not None else None
-    comp: dict[str, list] = {"complete": []}
+    comp: dict[str, list] = {"complete": [], "complete cpu": []}
     for _ in range(repeats):
         if timer is not None:
             timer.total = 0.0
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         sampler.complete(rgb, sparse)
         _sync(device)
         comp["complete"].append(time.perf_counter() - t)
+        comp["complete cpu"].append(time.process_time() - c)
         for k, v in sampler.timings.items():
             comp.setdefault(k, []).append(v)
         if timer is not None:
@@ -316,15 +323,15 @@ TARGETS = {(640, 480): (15.0, 33.0), (1280, 720): (33.0, 66.0)}
 
 def _row(name, xs, ref_ms):
     p50, p95 = _pct(xs)
-    return f"    {name:<10} p50 {p50:8.2f} ms  p95 {p95:8.2f} ms   ({p50 / ref_ms:5.2f}x reference)"
+    return f"    {name:<12} p50 {p50:8.2f} ms  p95 {p95:8.2f} ms   ({p50 / ref_ms:5.2f}x reference)"
 
 
-def _print_stage(label, steps, total, ref_ms):
+def _print_stage(label, steps, total, ref_ms, ref_cpu_ms):
     print(f"  {label}")
     print(_row(total, steps[total], ref_ms))
     for k, v in steps.items():
         if k != total:
-            print(_row(k, v, ref_ms))
+            print(_row(k, v, ref_cpu_ms if k.endswith(" cpu") else ref_ms))
 
 
 def _full_res_rgb2q(s, h, w, repeats):
@@ -345,17 +352,19 @@ def _full_res_rgb2q(s, h, w, repeats):
 def _one_size(make, backend, device, w, h, args) -> bool:
     """Times one configuration and prints it; True when the targets of its size (if any) are met."""
     s = make(backend=backend, device=device)
-    ref = reference_seconds(args.ref_repeats)
+    ref, ref_cpu = reference_seconds(args.ref_repeats), reference_seconds(args.ref_repeats, time.process_time)
     res, budget = bench(s, h, w, args.budget, args.repeats, device)
     ref += reference_seconds(args.ref_repeats)  # before and after: the load the figures saw
-    ref_ms = _pct(ref)[0]
+    ref_cpu += reference_seconds(args.ref_repeats, time.process_time)
+    ref_ms, ref_cpu_ms = _pct(ref)[0], _pct(ref_cpu)[0]
     net = s.scale((h, w))
     qh, qw = s._net_size((h, w), net * s.qhat_scale)
     print(f"\n[{backend}, {device}] {w}x{h}, B = {budget}; RGB2Q at {qw}x{qh}; reference computation "
-          f"p50 {ref_ms:.2f} ms (p95 {_pct(ref)[1]:.2f})")
+          f"p50 {ref_ms:.2f} ms (p95 {_pct(ref)[1]:.2f}; CPU p50 {ref_cpu_ms:.2f} ms)")
     _print_stage("RGB -> pattern (plain: the steps of before issue #30, timed in the same run; patterns "
-                 f"{'identical' if res['same'] else 'DIFFERENT'})", res["pattern"], "pattern", ref_ms)
-    _print_stage("sparse -> dense (Sampler.complete; forward: the network's own)", res["complete"], "complete", ref_ms)
+                 f"{'identical' if res['same'] else 'DIFFERENT'})", res["pattern"], "pattern", ref_ms, ref_cpu_ms)
+    _print_stage("sparse -> dense (Sampler.complete; forward: the network's own)", res["complete"], "complete",
+                 ref_ms, ref_cpu_ms)
     good = True
     if (w, h) in TARGETS and device == "cpu":
         tp, tc = TARGETS[(w, h)]

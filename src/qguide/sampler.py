@@ -11,6 +11,8 @@ pattern kind (Steps 1 and 5). It then works on frames the run never saw, from RG
     mask = s.pattern(rgb, 0.01)                        # exactly 1% of the pixels, from Q-hat
     mask = s.pattern(rgb, 614, max_per_row=4)          # under sensor constraints
     dense = s.complete(rgb, sparse)                    # metres; the network trained on importance
+    for r in s.stream(frames, 0.01, sense=lidar):      # a sequence: RGB2Q one frame ahead, latency
+        ...                                            # percentiles in s.stream_stats.summary()
 
 Resolution rule
 ---------------
@@ -138,7 +140,7 @@ def _resize(img: np.ndarray, size: tuple[int, int]) -> np.ndarray:
 
 
 def _upsample_qhat(q: np.ndarray, size: tuple[int, int], timings: dict) -> np.ndarray:
-    """Q-hat (N, h, w) resampled to the frame's ``size`` (>= 0, float32); adds the seconds to ``timings["upsample"]``."""
+    """Q-hat (N, h, w) resampled to the frame's ``size`` (>= 0, float32); its seconds go to ``timings["upsample"]``."""
     if q.shape[1:] == tuple(size):
         return q
     t = time.perf_counter()
