@@ -84,18 +84,21 @@ def _frame(h, w, seed=0):
 
 
 class _NetTimer:
-    """Seconds spent inside a module's forward (forward pre/post hooks)."""
+    """Seconds spent inside a module's forward (forward pre/post hooks; on CUDA synchronised)."""
 
-    def __init__(self, module):
+    def __init__(self, module, device: str = "cpu"):
         self.total = 0.0
         self._t = 0.0
+        self._device = device
         self.h1 = module.register_forward_pre_hook(self._pre)
         self.h2 = module.register_forward_hook(self._post)
 
     def _pre(self, *_):
+        _sync(self._device)
         self._t = time.perf_counter()
 
     def _post(self, *_):
+        _sync(self._device)
         self.total += time.perf_counter() - self._t
 
     def close(self):
@@ -168,7 +171,7 @@ def bench(sampler, h, w, budget_fraction, repeats, device: str = "cpu"):
     sparse = sampler.sense(depth, mask)
     model = getattr(sampler.predictor("importance"), "model", None)
     sampler.complete(rgb, sparse)
-    timer = _NetTimer(model) if model is not None else None
+    timer = _NetTimer(model, device) if model is not None else None
     comp: dict[str, list] = {"complete": [], "complete cpu": []}
     for _ in range(repeats):
         if timer is not None:

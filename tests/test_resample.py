@@ -81,6 +81,9 @@ def test_bad_input():
         UpsampleSmooth((12, 16), (6, 64), 2.0)
     with pytest.raises(ConfigError, match="smoothing"):
         UpsampleSmooth((12, 16), (48, 64), -1.0)
+    for out in (np.empty((40, 64)), np.empty((48, 64), np.float32), np.empty((48, 128))[:, ::2]):
+        with pytest.raises(ConfigError, match="out must be"):
+            upsample_smooth(_qhat((12, 16)), (48, 64), 2.0, out=out)
 
 
 @pytest.fixture(scope="module")

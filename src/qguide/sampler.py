@@ -231,6 +231,8 @@ class Sampler:
         Seconds of each step of the last :meth:`pattern` (``rgb2q``, ``upsample``: RGB down to
         RGB2Q's size and Q-hat up to the frame's, with the pre-blur when the two are fused,
         ``sampling``) or :meth:`complete` (``resize``, ``network``, ``upsample``) call.
+    stream_stats : StreamStats or None
+        Per-frame seconds of the last :meth:`stream` (``summary()``: p50 / p95 / max in ms).
     """
 
     def __init__(self, spec: SamplerSpec, device: str = "auto", backend: str = "torch", qhat_scale: float | None = None,
@@ -267,6 +269,7 @@ class Sampler:
         self.verbose = bool(verbose)
         self.completion = completion
         self.timings: dict[str, float] = {}
+        self.stream_stats = None
         self._rgb2q = None
         self._nets: dict[str, Any] = {}
         self._warned: set[str] = set()

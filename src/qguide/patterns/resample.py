@@ -144,6 +144,8 @@ class UpsampleSmooth:
         self._tmp = threading.local()
         self._uy = bilinear_matrix(h, H) if smoothing else self.a
         self._uxt = np.ascontiguousarray(bilinear_matrix(w, W).T) if smoothing else self.bt
+        self._uylo, self._uyhi = _band(self._uy)
+        self._uxlo, self._uxhi = _band(self._uxt)
 
     def __call__(self, q: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """The (H, W) float64 map: blurred where the resampled Q-hat is > 0, exactly 0 elsewhere.
@@ -158,18 +160,28 @@ class UpsampleSmooth:
         H, W = self.size
         if out is None:
             out = np.empty((H, W), dtype=np.float64)
-        if HAVE_NUMBA:
-            tmp = getattr(self._tmp, "buf", None)
-            if tmp is None:
-                tmp = self._tmp.buf = np.empty((self.small[0], W), dtype=np.float64)
-            _banded_apply(q, self.a, self._alo, self._ahi, self.bt, self._blo, self._bhi, tmp, out)
-            res = out[:, :W]
-        else:  # pragma: no cover - numba is a declared dependency
-            res = np.matmul(self.a, q @ self.bt, out=out)
+        elif not isinstance(out, np.ndarray) or out.shape != (H, W) or out.dtype != np.float64 or out.strides[1] != 8:
+            raise ConfigError(f"out must be an ({H}, {W}) float64 array with contiguous rows, got "
+                              f"{getattr(out, 'shape', type(out).__name__)} {getattr(out, 'dtype', '')}")
+        res = self._apply(q, self.a, self._alo, self._ahi, self.bt, self._blo, self._bhi, out)
         if not (q > 0).all():  # the resampled map is 0 where every neighbour it mixes is 0
-            zero = (self._uy @ (q > 0).astype(np.float64) @ self._uxt) <= 0
-            res[zero] = 0.0
+            reach = getattr(self._tmp, "reach", None)
+            if reach is None:
+                reach = self._tmp.reach = np.empty((H, W), dtype=np.float64)
+            ind = (q > 0).astype(np.float64)
+            self._apply(ind, self._uy, self._uylo, self._uyhi, self._uxt, self._uxlo, self._uxhi, reach)
+            res[reach <= 0] = 0.0
         return res
+
+    def _apply(self, q, a, alo, ahi, bt, blo, bhi, out):
+        """``out = a @ q @ bt`` (banded with Numba; this thread's scratch row buffer)."""
+        if not HAVE_NUMBA:  # pragma: no cover - numba is a declared dependency
+            return np.matmul(a, q @ bt, out=out)
+        tmp = getattr(self._tmp, "buf", None)
+        if tmp is None:
+            tmp = self._tmp.buf = np.empty((self.small[0], self.size[1]), dtype=np.float64)
+        _banded_apply(q, a, alo, ahi, bt, blo, bhi, tmp, out)
+        return out
 
 
 _cache: OrderedDict = OrderedDict()
