@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -78,3 +79,18 @@ def test_stream_errors_and_early_stop(indoor, frames):
     next(it)
     it.close()  # the worker thread stops with the generator
     assert threading.active_count() == before
+
+
+def test_stream_reads_at_most_one_frame_ahead(indoor, frames):
+    """The worker takes frame t + 1 from the camera only once frame t is being processed."""
+    read = []
+
+    def camera():
+        for i in range(6):
+            read.append(i)
+            yield frames[i % 2].rgb
+
+    for r in indoor.stream(camera(), 20):
+        time.sleep(0.05)  # a slow consumer: the worker must not run further ahead
+        assert len(read) <= r.index + 2, (r.index, len(read))
+    assert len(read) == 6

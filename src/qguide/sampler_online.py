@@ -117,13 +117,18 @@ _END = object()
 
 
 class _Ahead:
-    """Takes frames from the iterator and runs RGB2Q on them one frame ahead, in a worker thread."""
+    """Takes frames from the iterator and runs RGB2Q on them one frame ahead, in a worker thread.
+
+    The worker reads frame ``t + 1`` only once the consumer has taken frame ``t``: at most one
+    frame waits, so a slow consumer gets the camera's newer frames rather than a backlog.
+    """
 
     def __init__(self, frames, prepare: Callable, threaded: bool):
         self._it, self._prepare = iter(frames), prepare
         self._threaded = threaded
         if threaded:
             self._q: queue.Queue = queue.Queue(maxsize=1)
+            self._taken = threading.Semaphore(0)
             self._stop = threading.Event()
             self._thread = threading.Thread(target=self._run, name="qguide-stream-rgb2q", daemon=True)
             self._thread.start()
@@ -149,9 +154,15 @@ class _Ahead:
                     continue
             if item is _END or isinstance(item, BaseException):
                 return
+            while not self._stop.is_set() and not self._taken.acquire(timeout=0.05):
+                continue
 
     def get(self):
-        item = self._q.get() if self._threaded else self._one()
+        if self._threaded:
+            item = self._q.get()
+            self._taken.release()
+        else:
+            item = self._one()
         if isinstance(item, BaseException):
             raise item
         return item
