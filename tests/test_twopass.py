@@ -177,3 +177,45 @@ def test_choose_sampling_sweeps_a_two_pass_kinds_own_shares():
     best = min(res["sweep_shares"], key=lambda r: r["twopass_rule"])
     assert res["twopass_rule"] == {k: best[k] for k in ("sigma", "smoothing", "grid_fraction")}
     assert res["importance"]["grid_fraction"] == 0.05
+
+
+def _linear_sampler():
+    from qguide import Sampler
+
+    return Sampler.from_checkpoints(predictor="linear", sampling={"sigma": 2.0, "smoothing": 1.0, "grid_fraction": 0.05})
+
+
+def test_sampler_two_pass_gives_exactly_b_with_the_first_pass():
+    s = _linear_sampler()
+    d = _scene()
+    rgb = np.zeros(d.shape + (3,), np.uint8)
+    first = s.first_pass(rgb, 96, "twopass_rule")
+    assert first.sum() == 48  # the rule's default share, 0.5, where the model chose none
+    np.testing.assert_array_equal(first, first_pass(d.shape, 96, 0.5))
+    measured = np.where(first, d, 0.0)
+    mask = s.pattern(rgb, 96, "twopass_rule", first=measured)
+    assert mask.sum() == 96 and not (first & ~mask).any()
+    want = twopass_rule_pattern(d, 96, sigma=2.0, share=0.5, blur=1.0)  # the same rule, the same parameters
+    np.testing.assert_array_equal(mask, want)
+    batch = s.pattern(np.stack([rgb, rgb]), 96, "twopass_rule", first=np.stack([measured, measured]))
+    assert batch.shape == (2,) + d.shape and (batch.sum(axis=(1, 2)) == 96).all()
+
+
+def test_sampler_two_pass_refuses_what_it_cannot_use():
+    from qguide.errors import ConfigError
+
+    s = _linear_sampler()
+    d = _scene()
+    rgb = np.zeros(d.shape + (3,), np.uint8)
+    with pytest.raises(ConfigError, match="needs first="):
+        s.pattern(rgb, 96, "twopass_rule")
+    with pytest.raises(ConfigError, match="first= is for two-pass kinds"):
+        s.pattern(rgb, 96, "grid", first=np.zeros(d.shape))
+    with pytest.raises(ConfigError, match="not a two-pass kind"):
+        s.first_pass(rgb, 96, "grid")
+    stray = np.where(first_pass(d.shape, 96, 0.5), d, 0.0)
+    stray[0, 0] = 1.0  # not a first-pass pixel
+    with pytest.raises(DataError, match="outside the first pass"):
+        s.pattern(rgb, 96, "twopass_rule", first=stray)
+    with pytest.raises(DataError):
+        s.pattern(rgb, 96, "twopass_rule", first=np.zeros((10, 10)))

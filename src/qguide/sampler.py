@@ -110,6 +110,20 @@ def _as_batch_rgb(rgb) -> tuple[np.ndarray, bool]:
     return rgb, single
 
 
+def _two_pass_maps(k, rgb: np.ndarray, first, budget: int, share: float) -> np.ndarray:
+    """A two-pass kind's maps of a batch from the first pass's returns (checked to lie on it)."""
+    from qguide.patterns.twopass import first_pass
+
+    n, h, w = rgb.shape[:3]
+    fp = _as_batch_sparse(first, (n, h, w))
+    expected = first_pass((h, w), budget, share)
+    stray = (fp > 0) & ~expected
+    if stray.any():
+        raise DataError(f"first= holds {int(stray.sum())} sample(s) outside the first pass of B = {budget} "
+                        f"(share {share:g}: {int(expected.sum())} grid pixels, Sampler.first_pass)")
+    return np.stack([np.asarray(k.map_fn(rgb[i], fp[i]), dtype=np.float32) for i in range(n)])
+
+
 def _as_batch_sparse(sparse, shape: tuple[int, ...]) -> np.ndarray:
     """(N, H, W) float32 metres (0 = no sample) matching ``shape`` (N, H, W)."""
     sp = np.asarray(sparse)
@@ -393,6 +407,7 @@ class Sampler:
         """
         p = dict(self.sampling)
         p.update(self.spec.kind_sampling.get(kind, {}))
+        p["grid_fraction"] = self._share_of(kind, p["grid_fraction"])
         s = self.scale(shape)
         h, w = shape
         if self.spec.train_shape is not None and self.spec.train_budget:
@@ -402,6 +417,48 @@ class Sampler:
             p["smoothing"] = p["smoothing"] / s
             p["border"] = int(round(p["border"] / s))
         return p
+
+    def _share_of(self, kind: str, default: float) -> float:
+        """The grid share of ``kind``: a two-pass kind's first-pass share is its chosen one, or the
+        first of its candidate shares when the model did not choose one (a rule needs no training)."""
+        from qguide.patterns.kinds import get_kind
+
+        k = get_kind(kind)
+        if not k.two_pass:
+            return default
+        return float(self.spec.kind_sampling.get(kind, {}).get("grid_fraction", k.shares[0]))
+
+    def first_pass(self, shape, budget, kind: str = "twopass_rule") -> np.ndarray:
+        """The pixels to measure first for a two-pass kind: the coarse grid of its share (Step 4).
+
+        Measure them, then give their depths to :meth:`pattern` as ``first=``; the full pattern
+        it returns holds exactly ``budget`` pixels, these among them.
+
+        Parameters
+        ----------
+        shape : (int, int) or ndarray (H, W, 3)
+            The frame's size, or the frame itself.
+        budget : int or float
+            The frame's whole budget (both passes), as for :meth:`pattern`.
+        kind : str
+            A two-pass pattern kind (``twopass_rule``).
+
+        Returns
+        -------
+        ndarray of bool, (H, W)
+            ``floor(share * B)`` True, share = the kind's first-pass share.
+        """
+        from qguide.patterns import resolve_budget
+        from qguide.patterns.kinds import get_kind
+        from qguide.patterns.twopass import first_pass
+
+        if not get_kind(kind).two_pass:
+            raise ConfigError(f"first_pass: {kind!r} is not a two-pass kind (two-pass kinds: twopass_rule)")
+        if isinstance(shape, np.ndarray) and shape.ndim == 3:
+            shape = shape.shape[:2]
+        h, w = _check_shape(shape, "frame shape")
+        B = resolve_budget(budget, (h, w))
+        return first_pass((h, w), B, self.sampling_for((h, w), B, kind)["grid_fraction"])
 
     # ---------------------------------------------------------------- networks
     def _load_rgb2q(self):
@@ -504,7 +561,7 @@ class Sampler:
         return q, {"rgb2q": time.perf_counter() - t1, "upsample": t1 - t0}
 
     def pattern(self, rgb, budget, kind: str = "importance", *, seed: int | None = 0, rng=None, valid=None,
-                constraints=None, **constraint_fields) -> np.ndarray:
+                first=None, constraints=None, **constraint_fields) -> np.ndarray:
         """A sampling pattern with exactly ``budget`` samples from the RGB image alone.
 
         Parameters
@@ -524,6 +581,10 @@ class Sampler:
             Used instead of ``seed``.
         valid : ndarray (H, W) or (N, H, W) bool, optional
             Where ``random_valid`` may sample.
+        first : ndarray (H, W) or (N, H, W), optional
+            For a two-pass kind (``twopass_rule``): metres the sensor returned at the pixels of
+            :meth:`first_pass` (0 or NaN: no return; nothing outside them). The pattern then
+            holds those pixels and places the rest.
         constraints : SensorConstraints, optional
             Sensor constraints; or give their fields as keyword arguments instead.
         **constraint_fields
@@ -543,11 +604,11 @@ class Sampler:
         DataError
             Not an (N, H, W, 3) uint8 image.
         """
-        return self._pattern_from(rgb, budget, None, kind, seed=seed, rng=rng, valid=valid, constraints=constraints,
-                                  **constraint_fields)
+        return self._pattern_from(rgb, budget, None, kind, seed=seed, rng=rng, valid=valid, first=first,
+                                  constraints=constraints, **constraint_fields)
 
     def _pattern_from(self, rgb, budget, pre, kind: str = "importance", *, seed: int | None = 0, rng=None,
-                      valid=None, constraints=None, **constraint_fields) -> np.ndarray:
+                      valid=None, first=None, constraints=None, **constraint_fields) -> np.ndarray:
         """:meth:`pattern`, given ``pre``: ``_qhat_lowres(rgb)`` computed already (or None)."""
         from qguide.patterns import make_pattern, resolve_budget
         from qguide.patterns.constraints import SensorConstraints
@@ -563,10 +624,13 @@ class Sampler:
         if k.when == "importance" and k.map_source == "q":
             raise ConfigError(f"the {kind!r} pattern samples the true Q map, which needs ground-truth depth; "
                               f"use kind='importance' (Q-hat from RGB)")
-        if k.two_pass:
-            raise ConfigError(f"the {kind!r} pattern needs the returns of a first pass, which the Sampler does not "
-                              f"take yet; kinds from RGB: {', '.join(self.kinds)}")
+        if k.two_pass and first is None:
+            raise ConfigError(f"the {kind!r} pattern needs first= (the depths measured at Sampler.first_pass's pixels)")
+        if first is not None and not k.two_pass:
+            raise ConfigError(f"first= is for two-pass kinds (twopass_rule), not {kind!r}")
         cons = _make_constraints(constraints, constraint_fields, SensorConstraints)
+        if k.two_pass and cons is not None:
+            raise ConfigError(f"the {kind!r} pattern does not take sensor constraints yet (its first pass is the grid)")
         if k.region == "valid":
             if valid is None:
                 raise ConfigError(f"the {kind!r} pattern needs valid= (a boolean mask of pixels with a return)")
@@ -580,7 +644,11 @@ class Sampler:
         elif not isinstance(rng, np.random.Generator):
             raise ConfigError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
         params = self.sampling_for((h, w), B, kind)
-        if k.when == "importance" and k.map_source == "rgb":  # a hand-made map of the RGB image (edges)
+        if k.two_pass:
+            t = time.perf_counter()
+            q = _two_pass_maps(k, rgb, first, B, params["grid_fraction"])
+            timings = {"map": time.perf_counter() - t}
+        elif k.when == "importance" and k.map_source == "rgb":  # a hand-made map of the RGB image (edges)
             t = time.perf_counter()
             q = np.stack([np.asarray(k.map_fn(rgb[i]), dtype=np.float32) for i in range(n)])
             timings = {"map": time.perf_counter() - t}
