@@ -48,7 +48,8 @@ def cmd_qmaps(args) -> int:
 
     get_metric(args.metric)
     splits = SPLITS if args.split == "all" else [args.split]
-    dsets = {s: load_reference_split(args.data, s, depth_scale=args.depth_scale) for s in splits}
+    dsets = {s: load_reference_split(args.data, s, depth_scale=args.depth_scale, scale_name="--depth-scale")
+             for s in splits}
     shape = dsets[splits[0]][0].shape
     budget = resolve_budget(args.budget, shape)
     if args.batch != "auto" and (not args.batch.isdigit() or int(args.batch) < 1):
@@ -313,7 +314,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="random patterns per frame (sampling.J)")
     s.add_argument("--metric", default="rmse", help="error measure (rmse, rel, mad, ...)")
     s.add_argument("--depth-threshold", type=float, default=100.0, help="DT in metres")
-    s.add_argument("--depth-scale", type=float, default=256.0, help="stored depth value per metre")
+    s.add_argument("--depth-scale", type=float, default=None,
+                   help="stored depth value per metre (default: the dataset's layout.json, else 256)")
     s.add_argument("--split", default="all", choices=["all", "train", "validation", "test"])
     s.add_argument("--qmap-region", "--region", dest="region", default="valid", choices=["valid", "frame"],
                    help="where random patterns are drawn (sampling.qmap_region)")

@@ -260,7 +260,7 @@ def cmd_simulate(args) -> int:
     from qguide.simulate import compare_results, simulate
 
     sampler = _sampler(args)
-    frames = load_reference_split(args.data, args.split, depth_scale=args.depth_scale)
+    frames = load_reference_split(args.data, args.split, depth_scale=args.depth_scale, scale_name="--depth-scale")
     if args.max_frames:
         from qguide.data.resize import evenly
 
@@ -429,7 +429,9 @@ def register(subparsers) -> None:
                    help="samples per frame (default: the model's training share of the frame)")
     p.add_argument("--kind", default="importance", help=_kinds_help())
     p.add_argument("--depth-threshold", type=float, default=None, help="DT in metres (default: the model's)")
-    p.add_argument("--depth-scale", type=float, default=256.0, help="stored depth value per metre")
+    p.add_argument("--depth-scale", type=float, default=None,
+                   help="stored depth value per metre (default: the dataset's layout.json, else 256); must agree "
+                        "with layout.json")
     p.add_argument("--max-frames", type=int, default=0, help="use this many frames, spread over the split (0 = all)")
     p.add_argument("--qhat-scale", type=float, default=None, metavar="S", help="RGB2Q resolution factor in (0, 1]")
     _add_completion(p)

@@ -120,8 +120,8 @@ def cmd_train_recon(args) -> int:
 
     cfg = settings_from_args(TrainConfig, args)
     get_metric(args.metric)
-    train = load_reference_split(args.data, "train", depth_scale=args.depth_scale)
-    val = load_reference_split(args.data, "validation", depth_scale=args.depth_scale)
+    train = load_reference_split(args.data, "train", depth_scale=args.depth_scale, scale_name="--depth-scale")
+    val = load_reference_split(args.data, "validation", depth_scale=args.depth_scale, scale_name="--depth-scale")
     shape = train[0].shape
     budget = resolve_budget(args.budget, shape)
     fixed = None
@@ -141,8 +141,8 @@ def cmd_train_rgb2q(args) -> int:
     from qguide.training import RGB2QConfig, train_rgb2q
 
     cfg = settings_from_args(RGB2QConfig, args)
-    train = load_reference_split(args.data, "train", depth_scale=args.depth_scale)
-    val = load_reference_split(args.data, "validation", depth_scale=args.depth_scale)
+    train = load_reference_split(args.data, "train", depth_scale=args.depth_scale, scale_name="--depth-scale")
+    val = load_reference_split(args.data, "validation", depth_scale=args.depth_scale, scale_name="--depth-scale")
     t = time.time()
     best = train_rgb2q(args.model, {"size": args.size}, train, val, _finder(args.qmaps, "q", "Q map", train[0].shape),
                        cfg, args.out, depth_threshold=args.depth_threshold)
@@ -158,7 +158,7 @@ def cmd_predict_q(args) -> int:
     from qguide.store import FrameStore
 
     model = load_rgb2q(args.model, device=args.device, batch_size=args.batch_size)
-    ds = load_reference_split(args.data, args.split, depth_scale=args.depth_scale)
+    ds = load_reference_split(args.data, args.split, depth_scale=args.depth_scale, scale_name="--depth-scale")
     store = FrameStore(args.out, "qhat")
     done = write_qhats(model, [(args.split, n) for n in ds.names], {args.split: ds}, store, overwrite=True)
     print(f"wrote {len(done)} Q-hat maps to {Path(args.out) / args.split}")
@@ -167,7 +167,8 @@ def cmd_predict_q(args) -> int:
 
 def _data_flags(p) -> None:
     p.add_argument("--data", required=True, help="dataset root in the reference layout ROOT/{train,validation,test}/{RGB,GT}")
-    p.add_argument("--depth-scale", type=float, default=256.0, help="stored depth values per metre")
+    p.add_argument("--depth-scale", type=float, default=None,
+                   help="stored depth value per metre (default: the dataset's layout.json, else 256)")
     p.add_argument("--out", required=True, help="output folder (checkpoints, log.csv, done.json); rerun to resume")
     p.add_argument("--size", default="cpu", help="model preset: tiny, cpu or paper")
 
@@ -216,7 +217,8 @@ def register(subparsers) -> None:
                               description="Write OUT/<split>/<name>.npz (array qhat) for every frame of a split.")
     p.add_argument("--model", required=True, help="RGB2Q checkpoint (.safetensors)")
     p.add_argument("--data", required=True)
-    p.add_argument("--depth-scale", type=float, default=256.0, help="stored depth values per metre")
+    p.add_argument("--depth-scale", type=float, default=None,
+                   help="stored depth value per metre (default: the dataset's layout.json, else 256)")
     p.add_argument("--split", default="test", choices=("train", "validation", "test"), help="which split")
     p.add_argument("--out", required=True)
     p.add_argument("--device", default="auto", help="auto (CUDA if available), cpu, cuda, cuda:N")

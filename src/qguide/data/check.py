@@ -344,8 +344,11 @@ def check_dataset(
     dt = float(depth_threshold)
     datasets: dict[str, Sequence] = {}
     if fmt == "reference":
-        scale = float(options.pop("depth_scale", None) or DEFAULT_DEPTH_SCALE)
-        invalid = tuple(options.pop("invalid_values", (0,)))
+        from qguide.data.encoding import resolve_encoding
+
+        enc = resolve_encoding(root, options.pop("depth_scale", None), options.pop("invalid_values", None),
+                               "--depth-scale", DEFAULT_DEPTH_SCALE)  # the dataset's own record first
+        scale, invalid = enc.depth_scale, enc.invalid_values
         if options:
             raise ConfigError(f"format reference: unknown option(s) {', '.join(sorted(options))}")
         for split, files in _reference_files(root, report).items():

@@ -2,8 +2,10 @@
 
 Every file is written atomically (temporary file + rename), RGB first and GT last, so a frame
 whose GT exists is complete; a re-run skips complete pairs and so resumes an interrupted
-conversion. ``OUT/layout.json`` records the depth scale (and the frame size when frames are
-resized with ``resize=(W, H)``); a re-run with another scale or size is refused. Frame names are
+conversion. ``OUT/layout.json`` records the depth scale and invalid codes (and the frame size when
+frames are resized with ``resize=(W, H)``), marked incomplete until the last frame is written
+(:mod:`qguide.data.encoding`: every reader refuses an incomplete dataset and takes the scale
+from the record); a re-run with another scale or size is refused. Frame names are
 sanitised so that no name can escape the output folder.
 """
 
@@ -19,6 +21,7 @@ import numpy as np
 
 from qguide._io import read_json, write_json_atomic
 from qguide.data.datasets import SPLITS
+from qguide.data.encoding import begin_encoding, finish_encoding
 from qguide.data.frame import Frame
 from qguide.data.io import DEFAULT_DEPTH_SCALE, write_depth, write_rgb
 from qguide.data.resize import ResizedFrames
@@ -171,7 +174,8 @@ def convert_dataset(
         meta["semi_dense"] = True
     if resize is not None:
         meta["size"] = list(resize)
-    write_json_atomic(out_dir / "layout.json", meta)
+    record = begin_encoding(out_dir, depth_scale, (0,), "convert",
+                            **{k: v for k, v in meta.items() if k not in ("format", "depth_scale", "invalid_values")})
     if len(intrinsics) == 1 and None not in intrinsics:
         (intr,) = intrinsics
         write_json_atomic(out_dir / "intrinsics.json", {k: float(v) for k, v in intr._asdict().items()})
@@ -228,4 +232,5 @@ def convert_dataset(
                 file=sys.stderr,
                 flush=True,
             )
+    finish_encoding(out_dir, record)  # readers refuse the dataset until here (qguide.data.encoding)
     return counts

@@ -100,19 +100,32 @@ def _list_images(folder: Path, suffixes: tuple[str, ...] = _IMAGE_EXT) -> dict[s
 def load_reference_split(
     root: str | os.PathLike,
     split: str,
-    depth_scale: float = DEFAULT_DEPTH_SCALE,
-    invalid_values: tuple[int, ...] = (0,),
+    depth_scale: float | None = None,
+    invalid_values: tuple[int, ...] | None = None,
     allow_unpaired: bool = False,
+    scale_name: str = "depth_scale",
 ) -> FrameDataset:
     """Open one split of the reference layout ``ROOT/SPLIT/{RGB,GT}/<name>.png``.
+
+    The depth scale and invalid codes are the ones ``ROOT/layout.json`` records
+    (:func:`qguide.data.encoding.resolve_encoding`); ``depth_scale`` / ``invalid_values``, when
+    given, must agree with that record (without a record they are used, default 256 and 0).
+    ``scale_name`` names the caller's depth scale in messages (``--depth-scale``).
 
     Raises
     ------
     DataError
         The split folder, ``RGB`` or ``GT`` is missing, it holds no frames, or an RGB file has no
-        GT of the same name (or the reverse) unless ``allow_unpaired``.
+        GT of the same name (or the reverse) unless ``allow_unpaired``; the dataset's record says
+        its conversion did not finish.
+    ConfigError
+        ``depth_scale`` or ``invalid_values`` contradict the record.
     """
+    from qguide.data.encoding import resolve_encoding
+
     root = Path(root)
+    enc = resolve_encoding(root, depth_scale, invalid_values, scale_name, DEFAULT_DEPTH_SCALE)
+    depth_scale, invalid_values = enc.depth_scale, enc.invalid_values
     if split not in SPLITS:
         raise DataError(f"unknown split {split!r}; expected one of {', '.join(SPLITS)}")
     base = root / split

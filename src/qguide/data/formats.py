@@ -389,9 +389,13 @@ class ReferenceFormat(Format):
     name = "reference"
     summary = "ROOT/{train,validation,test}/{RGB,GT}/<name>.png, uint16 metres x 256"
 
-    def load(self, root, depth_scale=None, split_preset=None, strict=True, invalid_values=(0,)):
+    def load(self, root, depth_scale=None, split_preset=None, strict=True, invalid_values=None):
+        from qguide.data.encoding import resolve_encoding
+
         self._preset(split_preset)
-        scale = self._scale(depth_scale)
+        enc = resolve_encoding(root, None if depth_scale is None else self._scale(depth_scale), invalid_values,
+                               "depth_scale", self.default_depth_scale)  # ROOT/layout.json's record first
+        scale, invalid_values = enc.depth_scale, enc.invalid_values
         intr = None
         ij = root / "intrinsics.json"
         if ij.is_file():

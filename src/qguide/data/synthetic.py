@@ -1189,10 +1189,14 @@ def write_synthetic_dataset(
     jobs = [(str(root), split, i, width, height, seed) for split in _SPLITS for i in splits[split]
             if not ((root / split / "RGB" / f"synth_{i:06d}.png").is_file()
                     and (root / split / "GT" / f"synth_{i:06d}.png").is_file())]
+    from qguide.data.encoding import begin_encoding, finish_encoding
+    from qguide.data.io import DEFAULT_DEPTH_SCALE
     from qguide.parallel import map_frames
 
+    record = begin_encoding(root, DEFAULT_DEPTH_SCALE, (0,), "synth")  # readers refuse it until finished
     # per-frame seeds: the same files whatever the number of workers
     map_frames(_write_one, jobs, workers=workers if len(jobs) > 4 else 1, desc="synthetic frames", progress=progress)
+    finish_encoding(root, record)
     return {split: len(splits[split]) for split in _SPLITS}
 
 

@@ -37,11 +37,13 @@ def stage_data(ctx) -> dict:
                 "description": f"synthetic urban scenes, {d.width}x{d.height} (qguide.data.synthetic)"}
     if src == "reference" and not d.resize and not d.max_frames:
         root = Path(d.root)
-        counts = {s: len(load_reference_split(root, s, depth_scale=float(d.depth_scale))) for s in SPLITS}
+        counts = {s: len(load_reference_split(root, s, depth_scale=float(d.depth_scale), scale_name="data.depth_scale"))
+                  for s in SPLITS}
         return {"root": str(root.resolve()), "counts": counts, "depth_scale": float(d.depth_scale), "source": src,
                 "description": f"reference layout at {root}"}
     if src == "reference":
-        dsets = {s: load_reference_split(d.root, s, depth_scale=float(d.depth_scale)) for s in SPLITS}
+        dsets = {s: load_reference_split(d.root, s, depth_scale=float(d.depth_scale), scale_name="data.depth_scale")
+                 for s in SPLITS}
     else:
         from qguide.data.formats import open_dataset
 
