@@ -114,6 +114,15 @@ def _read_safetensors(path: Path, device: str | torch.device = "cpu") -> dict[st
         raise QGuideError(f"{path}: corrupt or unreadable safetensors file ({str(exc).splitlines()[0] if str(exc) else type(exc).__name__})") from None
 
 
+def _check_finite(path: Path, weights: dict[str, torch.Tensor]) -> None:
+    """Refuse weights holding NaN or infinity (a diverged or damaged network), naming the tensor."""
+    for key, t in weights.items():
+        if t.is_floating_point() and not bool(torch.isfinite(t).all()):
+            n = int((~torch.isfinite(t)).sum())
+            raise QGuideError(f"{path}: tensor {key!r} holds {n} non-finite weight{'s' if n != 1 else ''} "
+                              f"(NaN or infinity): a diverged or damaged checkpoint, not loaded")
+
+
 def _state_of(obj):
     if obj is None:
         return None
@@ -216,7 +225,7 @@ def load_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu")
         The file or its sidecar is missing or corrupt, the sidecar names an unknown model or
         holds model arguments of the wrong type or out of range (one line naming the sidecar),
         or the weights belong to another architecture (missing / unexpected keys, shape
-        mismatch).
+        mismatch) or hold NaN or infinite values.
     """
     from qguide.nets import MODELS, create_model
 
@@ -231,6 +240,7 @@ def load_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu")
     except QGuideError as exc:
         raise QGuideError(f"{side}: cannot rebuild model {name!r} ({exc})") from None
     weights = _read_safetensors(path)
+    _check_finite(path, weights)
     try:
         model.load_state_dict(weights, strict=True)
     except RuntimeError as exc:
@@ -245,6 +255,7 @@ def load_weights(path: str | os.PathLike, model: nn.Module) -> nn.Module:
     """Load the weights file ``path`` into an existing ``model`` (strict); QGuideError on mismatch."""
     path = Path(path)
     weights = _read_safetensors(path)
+    _check_finite(path, weights)
     try:
         model.load_state_dict(weights, strict=True)
     except RuntimeError as exc:

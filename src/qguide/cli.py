@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 
 from qguide import __version__
+from qguide.cli_checks import SEED, count, number, seeds_list
 from qguide.errors import ConfigError, QGuideError
 from qguide.patterns._checks import parse_budget
 
@@ -205,9 +206,7 @@ def cmd_sweep(args) -> int:
     from qguide.evaluate import aggregate_markdown, aggregate_tables
     from qguide.pipeline import run_pipeline
 
-    seeds = [int(x) for x in str(args.seeds).split(",") if x.strip()]
-    if not seeds:
-        raise ConfigError("--seeds: give at least one seed, e.g. 0,1,2")
+    seeds = list(args.seeds)  # checked by seeds_list at parse time
     grid = []
     for item in args.grid:
         if "=" not in item or not item.split("=", 1)[1]:
@@ -298,9 +297,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = _parser(sub, "synth", help="write synthetic urban RGB-D frames in the reference layout")
     s.add_argument("--out", required=True, help="output folder (DIR/{train,validation,test}/{RGB,GT})")
-    s.add_argument("--frames", type=int, default=40, help="number of frames (70/15/15%% split)")
+    s.add_argument("--frames", type=count(3), default=40, help="number of frames (70/15/15%% split)")
     s.add_argument("--size", type=_size, default="320x192", help="WxH")
-    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--seed", type=SEED, default=0)
     s.add_argument("--quiet", action="store_true")
     s.set_defaults(func=cmd_synth)
 
@@ -310,17 +309,17 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--predictor", default="linear", help="predictor name (linear, nearest, fusionnet, ...)")
     s.add_argument("--checkpoint", default=None, help="checkpoint of a learned predictor")
     s.add_argument("--budget", type=parse_budget, default=0.01, help="samples: a count or a fraction of the frame")
-    s.add_argument("-J", "--J", "--iterations", dest="iterations", type=int, default=100,
+    s.add_argument("-J", "--J", "--iterations", dest="iterations", type=count(1), default=100,
                    help="random patterns per frame (sampling.J)")
     s.add_argument("--metric", default="rmse", help="error measure (rmse, rel, mad, ...)")
-    s.add_argument("--depth-threshold", type=float, default=100.0, help="DT in metres")
-    s.add_argument("--depth-scale", type=float, default=None,
+    s.add_argument("--depth-threshold", type=number(0, lo_open=True, unit="m"), default=100.0, help="DT in metres")
+    s.add_argument("--depth-scale", type=number(0, 1e9, lo_open=True, unit="per metre"), default=None,
                    help="stored depth value per metre (default: the dataset's layout.json, else 256)")
     s.add_argument("--split", default="all", choices=["all", "train", "validation", "test"])
     s.add_argument("--qmap-region", "--region", dest="region", default="valid", choices=["valid", "frame"],
                    help="where random patterns are drawn (sampling.qmap_region)")
-    s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--workers", type=int, default=0, help="worker processes (0 = all cores)")
+    s.add_argument("--seed", type=SEED, default=0)
+    s.add_argument("--workers", type=count(0), default=0, help="worker processes (0 = all cores)")
     s.add_argument("--device", default="auto", help="learned predictor: auto (CUDA if available), cpu, cuda[:N]")
     s.add_argument("--batch", default="auto",
                    help="learned predictor: patterns per forward pass, or auto (CPU caches / GPU memory)")
@@ -329,10 +328,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = _parser(sub, "toy1d", help="the paper's 1-D toy example (Fig. 2)")
     s.add_argument("--out", default=None, help="write the four-panel figure here (PNG)")
-    s.add_argument("--budget", type=int, default=15)
-    s.add_argument("--iterations", "-J", type=int, default=200)
-    s.add_argument("--sigma", type=float, default=6.0)
-    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--budget", type=count(1), default=15)
+    s.add_argument("--iterations", "-J", type=count(1), default=200)
+    s.add_argument("--sigma", type=number(0, lo_open=True), default=6.0)
+    s.add_argument("--seed", type=SEED, default=0)
     s.set_defaults(func=cmd_toy1d)
 
     s = _parser(sub, "run", help="run or resume the whole pipeline from a configuration")
@@ -362,7 +361,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = _parser(sub, "sweep", help="run a configuration over several seeds (and --grid values), aggregate Table 1")
     s.add_argument("config", help="a TOML configuration file or a preset name")
-    s.add_argument("--seeds", default="0,1,2", help="comma-separated run seeds (default: 0,1,2)")
+    s.add_argument("--seeds", type=seeds_list, default="0,1,2", help="comma-separated run seeds (default: 0,1,2)")
     s.add_argument("--grid", action="append", default=[], metavar="KEY=V1,V2",
                    help="also sweep a key over values (repeatable: the runs are the product)")
     s.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a configuration key")

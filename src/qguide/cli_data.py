@@ -21,6 +21,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from qguide.cli_checks import count, number
 from qguide.errors import ConfigError
 
 __all__ = ["register", "cmd_data_check", "cmd_data_fetch", "cmd_convert", "parse_options", "source_options"]
@@ -205,12 +206,12 @@ def register(subparsers) -> None:
     )
     chk.add_argument("dir", metavar="DIR", help="dataset folder (the .mat file for nyuv2)")
     chk.add_argument("--format", default="reference", metavar="NAME", help=f"layout: {_format_help()} (default reference)")
-    chk.add_argument("--depth-scale", type=float, default=None, metavar="S",
+    chk.add_argument("--depth-scale", type=number(0, 1e9, lo_open=True, unit="per metre"), default=None, metavar="S",
                      help="stored depth value per metre (default: the format's convention; 256 for reference)")
-    chk.add_argument("--depth-threshold", type=float, default=100.0, metavar="DT",
+    chk.add_argument("--depth-threshold", type=number(0, lo_open=True, unit="m"), default=100.0, metavar="DT",
                      help="DT in metres (sampling.depth_threshold): report the share of valid depth beyond it "
                      "(default 100)")
-    chk.add_argument("--max-frames", type=int, default=None, metavar="N",
+    chk.add_argument("--max-frames", type=count(1), default=None, metavar="N",
                      help="read at most N frames per split (evenly spaced); pairing is checked for all")
     chk.add_argument("-o", "--option", action="append", metavar="KEY=VALUE", help="format option (repeatable)")
     _add_source_flags(chk, convert=False)
@@ -235,8 +236,8 @@ def register(subparsers) -> None:
     fet.add_argument("--url", default=None, metavar="URL", help="download this URL instead (single-file datasets)")
     fet.add_argument("--sha256", action="append", metavar="[FILE=]HEX",
                      help="expected SHA-256 (replaces the registry's; FILE=HEX per file, repeatable)")
-    fet.add_argument("--timeout", type=float, default=60.0, metavar="S", help="network timeout in seconds (default 60)")
-    fet.add_argument("--retries", type=int, default=3, metavar="N",
+    fet.add_argument("--timeout", type=number(0, lo_open=True, unit="s"), default=60.0, metavar="S", help="network timeout in seconds (default 60)")
+    fet.add_argument("--retries", type=count(0), default=3, metavar="N",
                      help="resume an interrupted download up to N more times (default 3)")
     fet.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     fet.set_defaults(func=cmd_data_fetch, handler=cmd_data_fetch)
@@ -250,8 +251,8 @@ def register(subparsers) -> None:
     conv.add_argument("--from", dest="from_format", required=True, metavar="NAME", help=f"source format: {_format_help()}")
     conv.add_argument("src", metavar="SRC", help="source dataset folder (the .mat file or its folder for nyuv2)")
     conv.add_argument("--to", required=True, metavar="DIR", help="output folder (reference layout)")
-    conv.add_argument("--depth-scale", type=float, default=256.0, metavar="S", help="output GT value per metre (default 256)")
-    conv.add_argument("--source-depth-scale", type=float, default=None, metavar="S",
+    conv.add_argument("--depth-scale", type=number(0, 1e9, lo_open=True, unit="per metre"), default=256.0, metavar="S", help="output GT value per metre (default 256)")
+    conv.add_argument("--source-depth-scale", type=number(0, 1e9, lo_open=True, unit="per metre"), default=None, metavar="S",
                       help="override the source format's depth value per metre")
     conv.add_argument("--split-preset", default=None, metavar="P", help="source format's split preset (e.g. synthia: paper, time)")
     conv.add_argument("--split", default=None, choices=("train", "validation", "test"), help="convert only this split")

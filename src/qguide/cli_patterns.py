@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from qguide.cli_checks import SEED, count, number
 from qguide.errors import ConfigError, DataError
 
 __all__ = ["register", "cmd_pattern", "KINDS"]
@@ -37,8 +38,12 @@ def _budget(text: str):
 
 def _read_mask(path: str, shape, what: str) -> np.ndarray:
     """A PNG (or other image) as a boolean mask: nonzero (in any channel) = True."""
+    from pathlib import Path
+
     from qguide.data.formats import read_png_array
 
+    if not Path(path).is_file():
+        raise DataError(f"{path}: {what} not found")
     arr = read_png_array(path)
     if arr.ndim == 3:
         arr = arr.any(axis=2)
@@ -63,6 +68,10 @@ def _read_q(path: str, shape) -> np.ndarray:
         raise DataError(f"{path}: importance map is {q.shape}, the RGB image is {tuple(shape)} (HxW)")
     if not np.issubdtype(q.dtype, np.number):
         raise DataError(f"{path}: importance map must be numeric, got {q.dtype}")
+    bad = ~np.isfinite(q.astype(np.float64)) | (q < 0)
+    if bad.any():
+        raise DataError(f"{path} (--q): importance map must be finite and >= 0: {int(bad.sum())} value(s) are NaN, "
+                        f"infinite or negative")
     return q
 
 
@@ -89,8 +98,8 @@ def cmd_pattern(args: argparse.Namespace) -> int:
         raise ConfigError(f"--q is only used by --kind importance, not {args.kind}")
     if (args.column_bands is None) != (args.max_per_band is None):
         raise ConfigError("--column-bands and --max-per-band must be given together")
-    roi = _read_mask(args.roi, shape, "ROI mask") if args.roi else None
-    far = _read_mask(args.max_range_mask, shape, "max-range mask") if args.max_range_mask else None
+    roi = _read_mask(args.roi, shape, "--roi mask") if args.roi else None
+    far = _read_mask(args.max_range_mask, shape, "--max-range-mask mask") if args.max_range_mask else None
     cons = SensorConstraints(max_per_row=args.max_per_row, column_bands=args.column_bands,
                              max_per_band=args.max_per_band, min_distance=float(args.min_distance),
                              roi=roi, max_range_mask=far)
@@ -119,16 +128,16 @@ def register(subparsers) -> None:
     p.add_argument("--rgb", required=True, metavar="RGB.png", help="the frame's colour image (sets the size)")
     p.add_argument("--q", default=None, metavar="Q.npz", help="importance map (array q or qhat) for --kind importance")
     p.add_argument("--budget", required=True, type=_budget, metavar="B", help="samples: a count or a fraction (0.01)")
-    p.add_argument("--sigma", type=float, default=2.0, help="attenuation kernel width (Eq. 6), default 2")
-    p.add_argument("--smoothing", type=float, default=0.0, help="blur of the importance map in px, default 0")
-    p.add_argument("--grid-fraction", type=float, default=0.05, help="grid share alpha, default 0.05")
-    p.add_argument("--compactness", type=float, default=20.0, help="SLIC compactness for --kind superpixel")
-    p.add_argument("--seed", type=int, default=0, help="seed of --kind random, default 0")
+    p.add_argument("--sigma", type=number(0, lo_open=True, unit="px"), default=2.0, help="attenuation kernel width (Eq. 6), default 2")
+    p.add_argument("--smoothing", type=number(0, unit="px"), default=0.0, help="blur of the importance map in px, default 0")
+    p.add_argument("--grid-fraction", type=number(0, 1, hi_open=True), default=0.05, help="grid share alpha, default 0.05")
+    p.add_argument("--compactness", type=number(0, lo_open=True), default=20.0, help="SLIC compactness for --kind superpixel")
+    p.add_argument("--seed", type=SEED, default=0, help="seed of --kind random, default 0")
     g = p.add_argument_group("sensor constraints")
-    g.add_argument("--max-per-row", type=int, default=None, metavar="K", help="at most K samples per image row")
-    g.add_argument("--column-bands", type=int, default=None, metavar="N", help="split the columns into N bands")
-    g.add_argument("--max-per-band", type=int, default=None, metavar="K", help="at most K samples per column band")
-    g.add_argument("--min-distance", type=float, default=0.0, metavar="D", help="minimum distance between samples in px")
+    g.add_argument("--max-per-row", type=count(1), default=None, metavar="K", help="at most K samples per image row")
+    g.add_argument("--column-bands", type=count(1), default=None, metavar="N", help="split the columns into N bands")
+    g.add_argument("--max-per-band", type=count(1), default=None, metavar="K", help="at most K samples per column band")
+    g.add_argument("--min-distance", type=number(0, unit="px"), default=0.0, metavar="D", help="minimum distance between samples in px")
     g.add_argument("--roi", default=None, metavar="MASK.png", help="sample only where this mask is nonzero")
     g.add_argument("--max-range-mask", default=None, metavar="MASK.png",
                    help="sample only where this mask is nonzero (e.g. where depth is predicted within DT)")

@@ -18,16 +18,14 @@ Examples::
 
 from __future__ import annotations
 
-import csv
-import io
-import math
 from pathlib import Path
 from typing import Iterator
 
 import numpy as np
 
-from qguide._io import read_text
+from qguide.cli_checks import SEED, count, number
 from qguide.errors import ConfigError, DataError
+from qguide.sensor_files import read_samples_csv
 
 __all__ = ["IMAGE_SUFFIXES", "VIDEO_SUFFIXES", "cmd_complete", "cmd_export", "cmd_models", "cmd_sample",
            "cmd_simulate", "iter_frames", "read_samples_csv", "register"]
@@ -93,66 +91,6 @@ def _count_frames(source) -> int | None:
     return None if src.suffix.lower() in VIDEO_SUFFIXES else 1
 
 
-def read_samples_csv(path, shape) -> np.ndarray:
-    """Sparse depth (H, W) metres from a sampler CSV with a measured-depth column.
-
-    The CSV has the header of :func:`qguide.patterns.export.write_pattern_csv` (``row,col``,
-    optionally angles) plus a column ``depth_m`` (or ``depth``) in metres; an empty cell, 0 or
-    NaN means the sample returned nothing.
-
-    Raises
-    ------
-    DataError
-        Unreadable file, no depth column, a non-integer or out-of-frame pixel, a duplicate,
-        negative or infinite depth.
-    """
-    path = Path(path)
-    h, w = shape
-    text = read_text(path, "samples file", DataError)
-    rows = list(csv.reader(io.StringIO(text)))
-    if not rows:
-        raise DataError(f"{path}: empty samples file")
-    header = [c.strip().lower() for c in rows[0]]
-    if "row" not in header or "col" not in header:
-        raise DataError(f"{path}: CSV header must name the columns row and col, got {','.join(rows[0])}")
-    dcol = next((header.index(c) for c in ("depth_m", "depth") if c in header), None)
-    if dcol is None:
-        raise DataError(f"{path}: no measured-depth column (depth_m or depth, metres) beside row,col")
-    ir, ic = header.index("row"), header.index("col")
-    sparse = np.zeros((h, w), np.float32)
-    seen = np.zeros((h, w), bool)
-    for n, rec in enumerate(rows[1:], start=2):
-        if not rec or all(not c.strip() for c in rec):
-            continue
-        if len(rec) < len(header):
-            raise DataError(f"{path}: line {n}: {len(rec)} fields, expected {len(header)}")
-        try:
-            r, c = float(rec[ir]), float(rec[ic])
-        except ValueError:
-            raise DataError(f"{path}: line {n}: row/col {rec[ir]!r}, {rec[ic]!r} are not numbers") from None
-        if not (r.is_integer() and c.is_integer()):
-            raise DataError(f"{path}: line {n}: row/col must be integer pixel indices")
-        r, c = int(r), int(c)
-        if not (0 <= r < h and 0 <= c < w):
-            raise DataError(f"{path}: line {n}: pixel ({r}, {c}) is outside the {h}x{w} frame (rows x cols)")
-        if seen[r, c]:
-            raise DataError(f"{path}: line {n}: pixel ({r}, {c}) is listed twice")
-        seen[r, c] = True
-        cell = rec[dcol].strip()
-        if not cell:
-            continue
-        try:
-            d = float(cell)
-        except ValueError:
-            raise DataError(f"{path}: line {n}: depth {cell!r} is not a number") from None
-        if math.isnan(d):
-            continue
-        if math.isinf(d) or d < 0:
-            raise DataError(f"{path}: line {n}: depth {cell!r} must be finite metres >= 0")
-        sparse[r, c] = d
-    return sparse
-
-
 def _constraints(args, shape):
     from qguide.cli_patterns import _read_mask
 
@@ -165,9 +103,9 @@ def _constraints(args, shape):
     if args.min_distance:
         out["min_distance"] = float(args.min_distance)
     if args.roi:
-        out["roi"] = _read_mask(args.roi, shape, "ROI mask")
+        out["roi"] = _read_mask(args.roi, shape, "--roi mask")
     if args.max_range_mask:
-        out["max_range_mask"] = _read_mask(args.max_range_mask, shape, "max-range mask")
+        out["max_range_mask"] = _read_mask(args.max_range_mask, shape, "--max-range-mask mask")
     return out
 
 
@@ -180,6 +118,28 @@ def _sampler(args):
     if getattr(args, "completion", None) is not None:
         opts["completion"] = args.completion
     return load_sampler(args.model, **opts)
+
+
+def _check_sample_outputs(source, out: Path, fmt: str) -> None:
+    """Frames of a folder whose names differ only in the suffix (a.png, a.jpg) would write one
+    OUT/a_mask.png: refused before anything is written."""
+    from qguide.cli_checks import check_distinct_outputs
+
+    src = Path(source)
+    if src.is_dir():
+        files = sorted(p for p in src.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
+        check_distinct_outputs(((p.name, out / f"{p.stem}.{fmt}") for p in files), "--out")
+
+
+def _note_overrides(args, sampler) -> None:
+    """Say which given options another one makes moot (printed, not silently dropped)."""
+    from qguide.cli_checks import note
+
+    kind = getattr(args, "kind", "importance")
+    if getattr(args, "completion", None) == "linear" and kind != "importance":
+        note(f"--completion linear: interpolation completes every kind; --kind {kind} picks no network")
+    if getattr(args, "qhat_scale", None) is not None and kind != "importance":
+        note(f"--qhat-scale {args.qhat_scale:g} applies to importance patterns only; --kind {kind} does not use Q-hat")
 
 
 def _write_mask_png(path: Path, mask: np.ndarray) -> None:
@@ -202,7 +162,14 @@ def cmd_sample(args) -> int:
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise ConfigError(f"--out {out}: exists and is not a folder")
+    _check_sample_outputs(args.rgb, out, args.format)
+    from qguide.patterns.kinds import get_kind
+
+    if get_kind(args.kind).region == "valid":
+        raise ConfigError(f"--kind {args.kind}: samples only where the sensor returns, which sample cannot know "
+                          f"from RGB; use --kind random with --max-range-mask MASK.png (where it returns)")
     sampler = _sampler(args)
+    _note_overrides(args, sampler)
     frames = iter_frames(args.rgb)
     bar = tqdm(frames, total=_count_frames(args.rgb), desc="sample", unit="frame", disable=args.quiet, leave=False)
     n = 0
@@ -228,26 +195,22 @@ def cmd_sample(args) -> int:
 
 def cmd_complete(args) -> int:
     """``qguide complete``: dense depth (KITTI uint16 PNG, metres x scale) from RGB + samples."""
-    from qguide.data import read_depth, read_rgb, write_depth
+    from qguide.data import read_rgb
+    from qguide.sensor_files import read_sparse, write_dense
 
     out = Path(args.out)
     if out.suffix.lower() != ".png":
         raise ConfigError(f"--out {out}: must end in .png (uint16 depth, metres x {args.depth_scale:g})")
+    for flag in ("rgb", "sparse"):
+        if out.resolve() == Path(getattr(args, flag)).resolve():
+            raise ConfigError(f"--out {out}: is the --{flag} input; choose another file")
     rgb = read_rgb(args.rgb)
     shape = rgb.shape[:2]
-    sp_path = Path(args.sparse)
-    if sp_path.suffix.lower() == ".csv":
-        sparse = read_samples_csv(sp_path, shape)
-    else:
-        sparse = read_depth(sp_path, scale=args.depth_scale)
-        if sparse.shape != shape:
-            raise DataError(f"{sp_path}: sparse depth is {sparse.shape[1]}x{sparse.shape[0]}, the RGB image is "
-                            f"{shape[1]}x{shape[0]} (WxH)")
-    if not (sparse > 0).any():
-        raise DataError(f"{sp_path}: holds no sample with a depth")
+    sparse = read_sparse(args.sparse, shape, args.depth_scale)
     sampler = _sampler(args)
+    _note_overrides(args, sampler)
     dense = sampler.complete(rgb, sparse, args.kind)
-    write_depth(out, dense, scale=args.depth_scale)
+    write_dense(out, dense, args.depth_scale)
     print(f"wrote dense depth {shape[1]}x{shape[0]} from {int((sparse > 0).sum())} samples "
           f"({sampler.network_for(args.kind) or sampler.spec.predictor} network) to {out}")
     return 0
@@ -257,7 +220,8 @@ def cmd_simulate(args) -> int:
     """``qguide simulate``: the closed loop on a dataset in the reference layout."""
     from qguide.data import load_reference_split
     from qguide.patterns.kinds import get_kind
-    from qguide.simulate import compare_results, simulate
+    from qguide.cli_checks import check_distinct_outputs, note
+    from qguide.simulate import compare_results, frames_line, simulate
 
     sampler = _sampler(args)
     frames = load_reference_split(args.data, args.split, depth_scale=args.depth_scale, scale_name="--depth-scale")
@@ -276,13 +240,20 @@ def cmd_simulate(args) -> int:
     against = [k.strip() for k in (args.against or "").split(",") if k.strip()]
     for k in against:
         get_kind(k)  # an unknown kind fails before any simulation
+    if args.kind in against:
+        note(f"--against {args.kind}: is --kind itself; simulated once")
+    _note_overrides(args, sampler)
+    if args.out:
+        out = Path(args.out)
+        check_distinct_outputs([(args.kind, out)] + [(k, out.with_name(f"{out.stem}_{k}{out.suffix or '.csv'}"))
+                                                     for k in against if k != args.kind])
     results = {}
     for kind in [args.kind] + [k for k in against if k != args.kind]:
         results[kind] = simulate(sampler, frames, budget, kind, depth_threshold=args.depth_threshold,
                                  progress=not args.quiet, seed=args.seed, **cons)
     res = results[args.kind]
     s = res.summary
-    print(f"simulated {s['frames']} frames of {Path(args.data) / args.split}: {args.kind} patterns of {s['budget']} "
+    print(f"simulated {frames_line(s)} of {Path(args.data) / args.split}: {args.kind} patterns of {s['budget']} "
           f"samples, model {sampler.name}, DT {s['depth_threshold']:g} m"
           + (", completed by linear interpolation" if sampler.completion == "linear" else ""))
     print(res.describe())
@@ -290,7 +261,7 @@ def cmd_simulate(args) -> int:
         if kind == args.kind:
             continue
         c = compare_results(res, other, "rmse")
-        print(f"{kind}: {other.describe()}")
+        print(f"{kind}: {frames_line(other.summary)}; {other.describe()}")
         verdict = "better" if c["relative"] < 0 else "worse"
         print(f"{args.kind} vs {kind}: RMSE {c['relative']:+.1%} ({c['mean_a']:.4f} vs {c['mean_b']:.4f} m), "
               f"lower on {c['wins']:.0%} of {c['frames']} frames: {verdict} than {kind} on this data")
@@ -310,16 +281,24 @@ def cmd_models(args) -> int:
 
     from qguide.models import available_models, model_info
 
-    names = available_models()
-    if not names:
+    from qguide.errors import QGuideError
+
+    infos, broken = {}, {}
+    for n in available_models():
+        try:  # one broken folder of QGUIDE_MODEL_PATH does not hide the others
+            infos[n] = model_info(n)
+        except QGuideError as exc:
+            broken[n] = str(exc)
+    if not infos and not broken:
         print("no pretrained models are installed (a run folder works as --model too)", file=sys.stderr)
         return 0
-    infos = {n: model_info(n) for n in names}
-    for n in names:
+    for n in infos:
         print(n)
     print()
-    for n in names:
+    for n in infos:
         print(f"{n}: {infos[n].get('description', '')}")
+    for n, why in broken.items():
+        print(f"qguide: warning: model {n!r} is not usable and is not listed ({why})", file=sys.stderr)
     return 0
 
 
@@ -368,10 +347,10 @@ def _add_completion(p) -> None:
 
 def _add_constraints(p) -> None:
     g = p.add_argument_group("sensor constraints (as in qguide pattern)")
-    g.add_argument("--max-per-row", type=int, default=None, metavar="K", help="at most K samples per image row")
-    g.add_argument("--column-bands", type=int, default=None, metavar="N", help="split the columns into N bands")
-    g.add_argument("--max-per-band", type=int, default=None, metavar="K", help="at most K samples per column band")
-    g.add_argument("--min-distance", type=float, default=0.0, metavar="D",
+    g.add_argument("--max-per-row", type=count(1), default=None, metavar="K", help="at most K samples per image row")
+    g.add_argument("--column-bands", type=count(1), default=None, metavar="N", help="split the columns into N bands")
+    g.add_argument("--max-per-band", type=count(1), default=None, metavar="K", help="at most K samples per column band")
+    g.add_argument("--min-distance", type=number(0, unit="px"), default=0.0, metavar="D",
                    help="minimum distance between samples in px")
     g.add_argument("--roi", default=None, metavar="MASK.png", help="sample only where this mask is nonzero")
     g.add_argument("--max-range-mask", default=None, metavar="MASK.png",
@@ -395,8 +374,8 @@ def register(subparsers) -> None:
     p.add_argument("--budget", required=True, type=_budget, metavar="B", help="samples: a count or a fraction (0.01)")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
     p.add_argument("--kind", default="importance", help=_kinds_help())
-    p.add_argument("--seed", type=int, default=0, help="seed of random kinds (frame k uses seed + k)")
-    p.add_argument("--qhat-scale", type=float, default=None, metavar="S",
+    p.add_argument("--seed", type=SEED, default=0, help="seed of random kinds (frame k uses seed + k)")
+    p.add_argument("--qhat-scale", type=number(0, 1, lo_open=True), default=None, metavar="S",
                    help="RGB2Q resolution factor in (0, 1] (default: the model's)")
     p.add_argument("--format", default="csv", choices=["csv", "json"], help="sensor export format (default csv)")
     p.add_argument("--intrinsics", default=None, metavar="fx,fy,cx,cy", help="pinhole intrinsics: also write angles")
@@ -414,7 +393,7 @@ def register(subparsers) -> None:
     p.add_argument("--out", required=True, metavar="DENSE.png")
     p.add_argument("--kind", default="importance", help="the pattern kind of the samples (picks the network)")
     _add_completion(p)
-    p.add_argument("--depth-scale", type=float, default=256.0, help="PNG value per metre (default 256, KITTI)")
+    p.add_argument("--depth-scale", type=number(0, 1e9, lo_open=True, unit="per metre"), default=256.0, help="PNG value per metre (default 256, KITTI)")
     p.set_defaults(func=cmd_complete, handler=cmd_complete)
 
     p = subparsers.add_parser(
@@ -428,14 +407,14 @@ def register(subparsers) -> None:
     p.add_argument("--budget", type=_budget, default=None, metavar="B",
                    help="samples per frame (default: the model's training share of the frame)")
     p.add_argument("--kind", default="importance", help=_kinds_help())
-    p.add_argument("--depth-threshold", type=float, default=None, help="DT in metres (default: the model's)")
-    p.add_argument("--depth-scale", type=float, default=None,
+    p.add_argument("--depth-threshold", type=number(0, lo_open=True, unit="m"), default=None, help="DT in metres (default: the model's)")
+    p.add_argument("--depth-scale", type=number(0, 1e9, lo_open=True, unit="per metre"), default=None,
                    help="stored depth value per metre (default: the dataset's layout.json, else 256); must agree "
                         "with layout.json")
-    p.add_argument("--max-frames", type=int, default=0, help="use this many frames, spread over the split (0 = all)")
-    p.add_argument("--qhat-scale", type=float, default=None, metavar="S", help="RGB2Q resolution factor in (0, 1]")
+    p.add_argument("--max-frames", type=count(0), default=0, help="use this many frames, spread over the split (0 = all)")
+    p.add_argument("--qhat-scale", type=number(0, 1, lo_open=True), default=None, metavar="S", help="RGB2Q resolution factor in (0, 1]")
     _add_completion(p)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=SEED, default=0)
     p.add_argument("--out", default=None, metavar="ROWS.csv", help="write the per-frame rows here")
     p.add_argument("--against", default=None, metavar="KIND[,KIND]",
                    help="also simulate these kinds on the same frames and compare (e.g. grid: does the model's "

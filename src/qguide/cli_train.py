@@ -26,6 +26,7 @@ import typing
 from pathlib import Path
 
 from qguide._settings import field_types, range_text
+from qguide.cli_checks import count, number
 from qguide.patterns._checks import parse_budget
 
 
@@ -167,7 +168,7 @@ def cmd_predict_q(args) -> int:
 
 def _data_flags(p) -> None:
     p.add_argument("--data", required=True, help="dataset root in the reference layout ROOT/{train,validation,test}/{RGB,GT}")
-    p.add_argument("--depth-scale", type=float, default=None,
+    p.add_argument("--depth-scale", type=number(0, 1e9, lo_open=True, unit="per metre"), default=None,
                    help="stored depth value per metre (default: the dataset's layout.json, else 256)")
     p.add_argument("--out", required=True, help="output folder (checkpoints, log.csv, done.json); rerun to resume")
     p.add_argument("--size", default="cpu", help="model preset: tiny, cpu or paper")
@@ -197,7 +198,7 @@ def register(subparsers) -> None:
     r.add_argument("--patterns", default=None, help="folder of <split>/<name>.npz patterns for a fixed pattern")
     r.add_argument("--metric", default="rmse", help="error measure M the loss follows (rmse, rel, mad, ...)")
     r.add_argument("--budget", type=parse_budget, default=0.01, help="samples per frame: a count or a fraction")
-    r.add_argument("--depth-threshold", type=float, default=100.0, help="sensor range DT in metres")
+    r.add_argument("--depth-threshold", type=number(0, lo_open=True, unit="m"), default=100.0, help="sensor range DT in metres")
     r.add_argument("--model", default="fusionnet", help="fusionnet, penet or unet")
     r.add_argument("--init-checkpoint", default=None, help="start from these weights (e.g. the random-pattern network)")
     _run_flags(r, TrainConfig)
@@ -208,7 +209,7 @@ def register(subparsers) -> None:
     _data_flags(g)
     g.add_argument("--qmaps", required=True, help="folder of Q maps <split>/<name>.npz (array q)")
     g.add_argument("--model", default="pix2pixhd", help=f"translator: {', '.join(available_translators())}")
-    g.add_argument("--depth-threshold", type=float, default=100.0, help="DT for the validation correlation")
+    g.add_argument("--depth-threshold", type=number(0, lo_open=True, unit="m"), default=100.0, help="DT for the validation correlation")
     _run_flags(g, RGB2QConfig)
     g.set_defaults(func=cmd_train_rgb2q, handler=cmd_train_rgb2q)
 
@@ -217,10 +218,10 @@ def register(subparsers) -> None:
                               description="Write OUT/<split>/<name>.npz (array qhat) for every frame of a split.")
     p.add_argument("--model", required=True, help="RGB2Q checkpoint (.safetensors)")
     p.add_argument("--data", required=True)
-    p.add_argument("--depth-scale", type=float, default=None,
+    p.add_argument("--depth-scale", type=number(0, 1e9, lo_open=True, unit="per metre"), default=None,
                    help="stored depth value per metre (default: the dataset's layout.json, else 256)")
     p.add_argument("--split", default="test", choices=("train", "validation", "test"), help="which split")
     p.add_argument("--out", required=True)
     p.add_argument("--device", default="auto", help="auto (CUDA if available), cpu, cuda, cuda:N")
-    p.add_argument("--batch-size", type=int, default=4, help="frames per forward pass")
+    p.add_argument("--batch-size", type=count(1), default=4, help="frames per forward pass")
     p.set_defaults(func=cmd_predict_q, handler=cmd_predict_q)

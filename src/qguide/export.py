@@ -6,6 +6,7 @@ see there for what is exported, the tolerance and the files written.
 
 from __future__ import annotations
 
+import hashlib
 from pathlib import Path
 from typing import Callable
 
@@ -31,6 +32,19 @@ __all__ = ["MANIFEST", "OPSET", "TOLERANCE", "OnnxModule", "export_module", "exp
            "find_onnx", "onnx_network", "onnx_rgb2q", "record_forward", "require_onnxruntime"]
 
 
+def _with_identity(data: bytes, network: str, checkpoint_sha256: str) -> bytes:
+    """The ONNX model ``data`` with metadata naming its network and checkpoint (checked on load)."""
+    import onnx
+
+    from qguide.verify import ONNX_CHECKPOINT_KEY, ONNX_NETWORK_KEY
+
+    m = onnx.load_from_string(data)
+    for k, v in ((ONNX_NETWORK_KEY, network), (ONNX_CHECKPOINT_KEY, checkpoint_sha256)):
+        entry = m.metadata_props.add()
+        entry.key, entry.value = k, v
+    return m.SerializeToString()
+
+
 def export_onnx(model, out, shape: tuple[int, int] | None = None, opset: int = OPSET) -> dict[str, Path]:
     """Write ONNX files of a model's RGB2Q and completion networks, checked against PyTorch.
 
@@ -40,7 +54,9 @@ def export_onnx(model, out, shape: tuple[int, int] | None = None, opset: int = O
         A :class:`~qguide.sampler.Sampler`, a pretrained model name, a model folder or a run
         folder.
     out : path
-        Output folder: ``rgb2q.onnx``, ``recon_<kind>.onnx``, ``onnx.json``.
+        Output folder: ``rgb2q.onnx``, ``recon_<kind>.onnx``, ``onnx.json`` (with each file's
+        SHA-256; each file's metadata names its network and checkpoint, checked when the
+        onnxruntime backend loads it).
     shape : (int, int), optional
         (H, W) to trace at; default the model's training size.
     opset : int
@@ -84,9 +100,11 @@ def export_onnx(model, out, shape: tuple[int, int] | None = None, opset: int = O
     for key, ckpt, job in jobs:
         data, info = job()
         path = out / f"{key}.onnx"
+        digest = file_digest(ckpt)
+        data = _with_identity(data, key, digest)
         write_bytes_atomic(path, data)
-        files[key] = {"file": path.name, "checkpoint": Path(ckpt).name, "checkpoint_sha256": file_digest(ckpt),
-                      "bytes": len(data), **info}
+        files[key] = {"file": path.name, "checkpoint": Path(ckpt).name, "checkpoint_sha256": digest,
+                      "sha256": hashlib.sha256(data).hexdigest(), "bytes": len(data), **info}
         written[key] = path
     doc = {"format": FORMAT, "version": 1, "model": sampler.name, "opset": int(opset), "trace_shape": list(shape),
            "tolerance": TOLERANCE, "files": files}

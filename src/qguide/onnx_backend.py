@@ -320,7 +320,13 @@ def _install(predictor, found, export: Callable[[], tuple[bytes, dict]]):
         model = data
     else:
         model, info = found
-    predictor.model = OnnxModule(_session(ort, model, predictor.device), info, predictor.model)
+    sess = _session(ort, model, predictor.device)
+    if found is not None:  # the file says which network it is: the one the manifest lists for this checkpoint
+        from qguide.verify import check_onnx_identity
+
+        check_onnx_identity(sess.get_modelmeta().custom_metadata_map, model, info["network"],
+                            info["checkpoint_sha256"])
+    predictor.model = OnnxModule(sess, info, predictor.model)
     return predictor
 
 
@@ -338,10 +344,13 @@ def onnx_network(predictor, found=None, shape=(64, 64), depth_threshold=None):
 def find_onnx(folder, checkpoint) -> tuple[Path, dict] | None:
     """The ONNX file of ``folder``'s manifest exported from ``checkpoint`` (same SHA-256), or None.
 
+    The file is checked against the SHA-256 the manifest records for it
+    (:func:`qguide.verify.verify_onnx_entry`); the entry returned names its ``network``.
+
     Raises
     ------
     ConfigError
-        ``folder`` holds no readable manifest.
+        ``folder`` holds no readable manifest; the file is missing or differs from its record.
     """
     from qguide._io import read_json
     from qguide.store import file_digest
@@ -353,11 +362,14 @@ def find_onnx(folder, checkpoint) -> tuple[Path, dict] | None:
     doc = read_json(man)
     if not isinstance(doc, dict) or doc.get("format") != FORMAT or not isinstance(doc.get("files"), dict):
         raise ConfigError(f"{man}: not a qguide ONNX manifest")
+    from qguide.verify import verify_onnx_entry
+
     digest = file_digest(checkpoint)
-    for entry in doc["files"].values():
+    for key, entry in doc["files"].items():
         if isinstance(entry, dict) and entry.get("checkpoint_sha256") == digest:
             path = folder / str(entry["file"])
             if not path.is_file():
                 raise ConfigError(f"{path}: listed in {man} but missing")
-            return path, entry
+            verify_onnx_entry(path, entry, man)  # the file as exported
+            return path, {**entry, "network": str(key)}
     return None

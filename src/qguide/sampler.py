@@ -73,6 +73,10 @@ from qguide.sampler_spec import (
 )
 from qguide.sampler_spec import check_qhat_scale as _check_qhat_scale
 from qguide.sampler_spec import check_sampling as _check_sampling
+from qguide.sampler_spec import check_train_shape_budget
+from qguide.sampler_inputs import as_batch_rgb as _as_batch_rgb
+from qguide.sampler_inputs import as_batch_sparse as _as_batch_sparse
+from qguide.sampler_inputs import as_valid_mask, check_seed
 
 __all__ = ["SAMPLING_DEFAULTS", "SCALE_TOLERANCE", "Sampler", "SamplerSpec", "load_sampler", "scatter_sparse"]
 
@@ -86,40 +90,6 @@ def _constraint_fields() -> tuple[str, ...]:
     from qguide.patterns.constraints import SensorConstraints
 
     return tuple(f.name for f in dataclasses.fields(SensorConstraints))
-
-
-def _as_batch_rgb(rgb) -> tuple[np.ndarray, bool]:
-    """(N, H, W, 3) uint8 and whether a single frame was given."""
-    if not isinstance(rgb, np.ndarray):
-        rgb = np.asarray(rgb)
-    if rgb.dtype != np.uint8:
-        raise DataError(f"rgb must be uint8 (H, W, 3) or (N, H, W, 3), got dtype {rgb.dtype}")
-    single = rgb.ndim == 3
-    if single:
-        rgb = rgb[None]
-    if rgb.ndim != 4 or rgb.shape[-1] != 3:
-        raise DataError(f"rgb must be (H, W, 3) or (N, H, W, 3) uint8, got shape {rgb.shape}")
-    if rgb.shape[0] == 0 or rgb.shape[1] < 1 or rgb.shape[2] < 1:
-        raise DataError(f"rgb holds no frame or an empty frame (shape {rgb.shape})")
-    return rgb, single
-
-
-def _as_batch_sparse(sparse, shape: tuple[int, ...]) -> np.ndarray:
-    """(N, H, W) float32 metres (0 = no sample) matching ``shape`` (N, H, W)."""
-    sp = np.asarray(sparse)
-    if not (np.issubdtype(sp.dtype, np.floating) or np.issubdtype(sp.dtype, np.integer)):
-        raise DataError(f"sparse depth must be numeric metres, got dtype {sp.dtype}")
-    sp = sp.astype(np.float32)
-    if sp.ndim == 2:
-        sp = sp[None]
-    if sp.shape != tuple(shape):
-        raise DataError(f"sparse depth is {sp.shape}, the RGB frames are {tuple(shape)} (N, H, W)")
-    sp = np.nan_to_num(sp, nan=0.0)  # NaN: no return
-    if np.isinf(sp).any():
-        raise DataError("sparse depth holds infinite values")
-    if (sp < 0).any():
-        raise DataError("sparse depth holds negative values (metres; 0 = no sample)")
-    return sp
 
 
 def _resize(img: np.ndarray, size: tuple[int, int]) -> np.ndarray:
@@ -321,10 +291,9 @@ class Sampler:
                 raise ConfigError(f"{v}: checkpoint of the {k!r} network not found")
         if rgb2q is not None and not Path(rgb2q).is_file():
             raise ConfigError(f"{rgb2q}: RGB2Q checkpoint not found")
-        shape = None if train_shape is None else _check_shape(train_shape, "train_shape")
+        shape, budget = check_train_shape_budget(train_shape, train_budget)
         spec = SamplerSpec(Path(rgb2q) if rgb2q is not None else None, nets, _check_sampling(sampling),
-                           str(predictor).lower(), shape, None if train_budget is None else int(train_budget),
-                           source="checkpoints")
+                           str(predictor).lower(), shape, budget, source="checkpoints")
         return cls(spec, **options)
 
     # ---------------------------------------------------------------- description
@@ -371,6 +340,8 @@ class Sampler:
         ``kind``: an importance kind with its own chosen sigma and blur
         (:attr:`SamplerSpec.kind_sampling`, e.g. ``edges``) uses them instead of Q-hat's.
         """
+        if isinstance(budget, bool) or not isinstance(budget, (int, np.integer)) or budget < 1:
+            raise ConfigError(f"budget must be a sample count >= 1, got {budget!r}")
         p = dict(self.sampling)
         p.update(self.spec.kind_sampling.get(kind, {}))
         s = self.scale(shape)
@@ -476,6 +447,9 @@ class Sampler:
         small = rgb if size == (h, w) else np.stack([_resize(f, size) for f in rgb])
         t1 = time.perf_counter()
         q = model.predict_q(small).astype(np.float32, copy=False)
+        if not np.isfinite(q).all():
+            raise DataError(f"model {self.name}: RGB2Q ({self.spec.rgb2q}) predicted {int((~np.isfinite(q)).sum())} "
+                            f"non-finite Q-hat value(s) for these frames (NaN or infinity): no pattern from it")
         t2 = time.perf_counter()
         if size != (h, w):
             q = np.stack([np.maximum(_resize(x, (h, w)), 0.0) for x in q]).astype(np.float32)
@@ -498,12 +472,12 @@ class Sampler:
             or another registered kind: ``random`` (seeded), ``random_valid`` (needs
             ``valid``), ``grid``, ``superpixel``.
         seed : int, optional
-            Seed of ``random`` / ``random_valid`` (a batch draws its frames in turn from one
-            generator).
+            Seed of ``random`` / ``random_valid`` in [0, 2**63 - 1] (a batch draws its frames in
+            turn from one generator).
         rng : numpy.random.Generator, optional
             Used instead of ``seed``.
         valid : ndarray (H, W) or (N, H, W) bool, optional
-            Where ``random_valid`` may sample.
+            Where ``random_valid`` may sample (bool, or exactly 0/1; each frame with a valid pixel).
         constraints : SensorConstraints, optional
             Sensor constraints; or give their fields as keyword arguments instead.
         **constraint_fields
@@ -521,7 +495,8 @@ class Sampler:
             Unknown kind or constraint, a kind that needs more than RGB (oracle, gofer), a
             budget larger than the frame, infeasible constraints.
         DataError
-            Not an (N, H, W, 3) uint8 image.
+            Not an (N, H, W, 3) uint8 image; a ``valid`` mask that is not boolean, of another
+            shape or without a valid pixel.
         """
         from qguide.patterns import make_pattern, resolve_budget
         from qguide.patterns.constraints import SensorConstraints
@@ -541,11 +516,8 @@ class Sampler:
         if k.region == "valid":
             if valid is None:
                 raise ConfigError(f"the {kind!r} pattern needs valid= (a boolean mask of pixels with a return)")
-            valid = np.asarray(valid).astype(bool)
-            if valid.ndim == 2:
-                valid = np.broadcast_to(valid, (n, h, w))
-            if valid.shape != (n, h, w):
-                raise DataError(f"valid mask is {valid.shape}, the frames are {(n, h, w)}")
+            valid = as_valid_mask(valid, (n, h, w))
+        seed = check_seed(seed)
         if rng is None:
             rng = np.random.default_rng(0 if seed is None else seed)
         elif not isinstance(rng, np.random.Generator):
@@ -577,7 +549,8 @@ class Sampler:
         ----------
         rgb : ndarray (H, W, 3) or (N, H, W, 3) uint8
         sparse : ndarray (H, W) or (N, H, W)
-            Measured depth in metres at the sampled pixels, 0 (or NaN) elsewhere.
+            Measured depth in metres at the sampled pixels, 0 (or NaN) elsewhere: finite, in
+            [0, :data:`~qguide.sampler_inputs.MAX_SPARSE_DEPTH`], at least one sample per frame.
         kind : str
             The pattern kind the samples follow: completed by the network trained on that kind
             (:meth:`network_for`; the random network when the model has none, with a warning).
@@ -590,7 +563,8 @@ class Sampler:
         Raises
         ------
         DataError
-            Bad image, sparse depth of another size, negative or infinite depth.
+            Bad image, sparse depth of another size, negative, infinite or implausibly large
+            depth (the range is in the message), a frame without any sample.
         ConfigError
             Unknown kind, or a model without completion networks.
         """
@@ -622,15 +596,27 @@ class Sampler:
         from qguide.qmaps import sparse_from_mask
 
         dt = self.spec.depth_threshold if depth_threshold is None else depth_threshold
-        dt = float("inf") if dt is None else float(dt)
+        dt = float("inf") if dt is None else _check_dt(dt)
         depth = np.asarray(depth, dtype=np.float32)
         mask = np.asarray(mask, dtype=bool)
+        if depth.shape != mask.shape or depth.ndim not in (2, 3):
+            raise DataError(f"sense: depth {depth.shape} and mask {mask.shape} must be one (H, W) or (N, H, W) shape")
         if depth.ndim == 2:
             return sparse_from_mask(depth, mask, dt)
         return np.stack([sparse_from_mask(d, m, dt) for d, m in zip(depth, mask)])
 
 
 # -------------------------------------------------------------------- helpers
+def _check_dt(dt) -> float:
+    try:
+        f = float(dt)
+    except (TypeError, ValueError):
+        f = float("nan")
+    if not f > 0:  # NaN too; inf = no limit
+        raise ConfigError(f"depth_threshold must be metres > 0, got {dt!r}")
+    return f
+
+
 def _check_shape(shape, what: str) -> tuple[int, int]:
     try:
         h, w = (int(v) for v in shape)

@@ -18,7 +18,7 @@ from qguide.errors import ConfigError, QGuideError
 from qguide._defaults import PAPER_GRID_FRACTION, recorded_grid_fraction
 
 __all__ = ["SAMPLING_DEFAULTS", "SCALE_TOLERANCE", "SamplerSpec", "check_kind_sampling", "check_qhat_scale", "check_sampling",
-           "spec_from_run"]
+           "check_train_shape_budget", "spec_from_run"]
 
 #: sampling parameters a model carries, with the defaults of the pipeline's configuration
 SAMPLING_DEFAULTS: dict[str, float] = {"sigma": 2.0, "smoothing": 0.0, "grid_fraction": PAPER_GRID_FRACTION,
@@ -107,6 +107,37 @@ def check_kind_sampling(kind_sampling: Mapping[str, Any] | None) -> dict[str, di
     return out
 
 
+#: the smallest training frame side a model may record (the networks' smallest input)
+MIN_TRAIN_SIDE = 8
+
+
+def check_train_shape_budget(shape, budget, where: str = "") -> tuple[tuple[int, int] | None, int | None]:
+    """A model's (H0, W0) and B0: None, or integers with H0, W0 >= 8 and 1 <= B0 <= H0 * W0.
+
+    ``where`` (a file) prefixes the message.
+    """
+    pre = f"{where}: " if where else ""
+    if shape is not None:
+        try:
+            vals = [float(v) for v in shape]
+        except (TypeError, ValueError):
+            vals = []
+        if len(vals) != 2 or not all(math.isfinite(v) and v.is_integer() and v >= MIN_TRAIN_SIDE for v in vals):
+            raise ConfigError(f"{pre}train_shape must be [H, W], integers >= {MIN_TRAIN_SIDE}, got {shape!r}")
+        shape = (int(vals[0]), int(vals[1]))
+    if budget is not None:
+        try:
+            b = float(budget)
+        except (TypeError, ValueError):
+            b = float("nan")
+        top = shape[0] * shape[1] if shape is not None else math.inf
+        if isinstance(budget, bool) or not (math.isfinite(b) and b.is_integer() and 1 <= b <= top):
+            rng = f"[1, {top}] (the training frame's pixels)" if shape is not None else ">= 1"
+            raise ConfigError(f"{pre}train_budget must be an integer in {rng}, got {budget!r}")
+        budget = int(b)
+    return shape, budget
+
+
 def check_qhat_scale(v) -> float:
     try:
         f = float(v)
@@ -170,10 +201,19 @@ def spec_from_run(rundir) -> SamplerSpec:
                      if k.when == "importance" and k.map_source == "rgb" and isinstance(sig.get(name), dict)
                      and "sigma" in sig[name]}
     rgb2q = lay.rgb2q_checkpoint if lay.rgb2q_checkpoint.is_file() else None
+    _verify_used(rundir, lay, rgb2q, nets)
     shape, budget = _run_shape_budget(rundir, lay)
     return SamplerSpec(rgb2q, nets, check_sampling(sampling), predictor, shape, budget,
                        float(key("sampling.depth_threshold")), str(key("sampling.metric")), 1.0,
                        name=rundir.name, source=str(rundir), kind_sampling=check_kind_sampling(kind_sampling))
+
+
+def _verify_used(rundir: Path, lay, rgb2q, nets) -> None:
+    """The run's files the model loads, checked against the hashes their stages recorded."""
+    from qguide.verify import verify_run_files
+
+    ckpts = [p for p in (rgb2q, *nets.values()) if p is not None]
+    verify_run_files(rundir, [lay.sigma_file, *ckpts, *(Path(str(p) + ".json") for p in ckpts)])
 
 
 def _run_shape_budget(rundir: Path, lay) -> tuple[tuple[int, int] | None, int | None]:

@@ -27,9 +27,10 @@ from typing import Sequence
 
 import numpy as np
 
-from qguide.errors import ConfigError
+from qguide.data.frame import valid_mask
+from qguide.errors import ConfigError, DataError
 
-__all__ = ["SimulationResult", "compare_qhat_scales", "compare_results", "simulate"]
+__all__ = ["SimulationResult", "compare_qhat_scales", "compare_results", "frames_line", "simulate"]
 
 METRICS = ("rmse", "rel", "mad")
 
@@ -90,17 +91,25 @@ def compare_results(a: SimulationResult, b: SimulationResult, metric: str = "rms
     Raises
     ------
     ConfigError
-        The results cover different frames, or do not hold ``metric``.
+        The results cover different frames (two simulations of the same frames may each skip
+        some: then the frames both used are compared, ``frames``), or do not hold ``metric``.
     """
     fa = {r["frame"]: r for r in a.rows}
     fb = {r["frame"]: r for r in b.rows}
-    if set(fa) != set(fb) or not fa:
+    given = a.summary.get("frames_given"), b.summary.get("frames_given")
+    if set(fa) != set(fb) and (given[0] is None or given[0] != given[1]):  # not two runs over one set, some skipped
         raise ConfigError("compare_results: the two simulations cover different frames")
+    common = set(fa) & set(fb)
+    if not common:
+        raise ConfigError("compare_results: the two simulations share no frame")
+    fa = {n: fa[n] for n in common}
     if metric not in a.summary or metric not in b.summary:
         raise ConfigError(f"compare_results: metric {metric!r} is not in both results")
     ea = np.array([fa[n][metric] for n in sorted(fa)], dtype=np.float64)
     eb = np.array([fb[n][metric] for n in sorted(fa)], dtype=np.float64)
     ok = np.isfinite(ea) & np.isfinite(eb)
+    if not ok.any():
+        raise ConfigError(f"compare_results: no frame has a finite {metric} in both simulations")
     mean_a, mean_b = float(ea[ok].mean()), float(eb[ok].mean())
     return {"metric": metric, "a": a.summary.get("kind"), "b": b.summary.get("kind"), "mean_a": mean_a,
             "mean_b": mean_b, "relative": mean_a / mean_b - 1.0 if mean_b > 0 else float("nan"),
@@ -142,6 +151,10 @@ def simulate(sampler, frames: Sequence, budget, kind: str = "importance", depth_
     ------
     ConfigError
         No frames, an unknown metric, or any error of the sampler.
+    DataError
+        No frame is usable: frames without ground truth within DT, and frames where no sample
+        returned a depth, are skipped and counted in ``summary["skipped"]`` (reason -> count;
+        ``summary["frames"]`` is the frames used, ``frames_given`` all of them).
     """
     from tqdm.auto import tqdm
 
@@ -155,14 +168,21 @@ def simulate(sampler, frames: Sequence, budget, kind: str = "importance", depth_
     dt = float("inf") if dt is None else float(dt)
     rng = np.random.default_rng(seed)
     rows = []
+    skipped: dict[str, int] = {}
     total = 0.0
     for i in tqdm(range(len(frames)), desc="simulate", disable=not progress, leave=False):
         f = frames[i]
+        if not valid_mask(f.depth, dt).any():
+            _skip(skipped, f"no ground truth within DT {dt:g} m")
+            continue
         t0 = time.perf_counter()
-        mask = sampler.pattern(f.rgb, budget, kind, rng=rng, **pattern_options)
+        mask = sampler.pattern(f.rgb, budget, kind, rng=rng, **_valid_option(kind, f, dt), **pattern_options)
         t1 = time.perf_counter()
         sparse = sampler.sense(f.depth, mask, dt)
         t2 = time.perf_counter()
+        if not (sparse > 0).any():
+            _skip(skipped, "no sample returned a depth")
+            continue
         y = sampler.complete(f.rgb, sparse, kind)
         t3 = time.perf_counter()
         row = {"frame": f.name, "samples": int(mask.sum()), "returns": int((sparse > 0).sum())}
@@ -171,13 +191,41 @@ def simulate(sampler, frames: Sequence, budget, kind: str = "importance", depth_
         row.update(pattern_ms=(t1 - t0) * 1e3, complete_ms=(t3 - t2) * 1e3, fps=1.0 / max(t3 - t0 - (t2 - t1), 1e-9))
         total += t3 - t0 - (t2 - t1)
         rows.append(row)
-    summary = {"frames": len(rows), "kind": kind, "budget": rows[0]["samples"], "depth_threshold": dt}
+    if not rows:
+        raise DataError(f"simulate: none of the {len(frames)} frames is usable ({_why(skipped)}); nothing to average")
+    summary = {"frames": len(rows), "frames_given": len(frames), "skipped": skipped, "kind": kind,
+               "budget": rows[0]["samples"], "depth_threshold": dt}
     for m in metrics:
         summary[m] = float(np.nanmean([r[m] for r in rows]))
     summary["pattern_ms"] = float(np.mean([r["pattern_ms"] for r in rows]))
     summary["complete_ms"] = float(np.mean([r["complete_ms"] for r in rows]))
     summary["fps"] = len(rows) / max(total, 1e-9)
     return SimulationResult(rows, summary)
+
+
+def _valid_option(kind: str, frame, dt: float) -> dict:
+    """``valid=`` for kinds that sample only where the sensor returns (``random_valid``): the
+    pixels with ground truth within DT, which the simulated sensor knows."""
+    from qguide.patterns.kinds import get_kind
+
+    return {"valid": valid_mask(frame.depth, dt)} if get_kind(kind).region == "valid" else {}
+
+
+def _skip(skipped: dict[str, int], why: str) -> None:
+    skipped[why] = skipped.get(why, 0) + 1
+
+
+def _why(skipped: dict[str, int]) -> str:
+    return ", ".join(f"{n}: {why}" for why, n in skipped.items())
+
+
+def frames_line(summary: dict) -> str:
+    """``"8 of 10 frames (2 skipped: no ground truth within DT 4 m)"`` (``"10 frames"`` when none was
+    skipped) of a :func:`simulate` summary."""
+    sk = summary.get("skipped") or {}
+    n, given = summary["frames"], summary.get("frames_given", summary["frames"])
+    why = next(iter(sk)) if len(sk) == 1 else _why(sk)
+    return f"{n} of {given} frames ({sum(sk.values())} skipped: {why})" if sk else f"{n} frames"
 
 
 def compare_qhat_scales(rundir, scales: Sequence[float] = (1.0, 0.5), split: str = "test", backend: str = "torch",

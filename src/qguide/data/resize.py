@@ -10,13 +10,18 @@ from qguide.data.frame import Frame
 from qguide.errors import ConfigError
 
 
+#: the largest frame side and pixel count ``--size`` / ``--resize`` accept (8192x8192 RGB-D is 320 MB a frame)
+MAX_SIDE, MAX_PIXELS = 16384, 2**26
+
+
 def parse_size(text: str, minimum: int = 1) -> tuple[int, int]:
-    """``"WxH"`` -> ``(W, H)``, each at least ``minimum`` (for ``--size`` and ``--resize``).
+    """``"WxH"`` -> ``(W, H)``, each side in ``[minimum, MAX_SIDE]`` and ``W * H <= MAX_PIXELS``
+    (for ``--size`` and ``--resize``).
 
     Raises
     ------
     argparse.ArgumentTypeError
-        Not of the form WxH, or a side below ``minimum``.
+        Not of the form WxH, or a side or the pixel count out of range.
     """
     import argparse
 
@@ -26,6 +31,9 @@ def parse_size(text: str, minimum: int = 1) -> tuple[int, int]:
         raise argparse.ArgumentTypeError(f"size must be WxH, e.g. 320x240, got {text!r}") from None
     if w < minimum or h < minimum:
         raise argparse.ArgumentTypeError(f"size must be at least {minimum}x{minimum}, got {text!r}")
+    if w > MAX_SIDE or h > MAX_SIDE or w * h > MAX_PIXELS:
+        raise argparse.ArgumentTypeError(f"size must be at most {MAX_SIDE} a side and {MAX_PIXELS} pixels "
+                                         f"(8192x8192), got {text!r}")
     return w, h
 
 

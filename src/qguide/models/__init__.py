@@ -142,18 +142,19 @@ def model_info(name: str) -> dict:
 def spec_from_model_dir(folder):
     """The :class:`~qguide.sampler.SamplerSpec` of a model folder."""
     from qguide.sampler_spec import SamplerSpec
-    from qguide.sampler_spec import check_kind_sampling
+    from qguide.sampler_spec import check_kind_sampling, check_train_shape_budget
     from qguide.sampler_spec import check_sampling as _check_sampling
+
+    from qguide.verify import verify_model_folder
 
     folder = Path(folder)
     doc = read_model(folder)
+    verify_model_folder(folder, doc)  # every file as packaged, or one line naming the one that differs
     rgb2q = _file_in(folder, doc["rgb2q"], "rgb2q") if doc.get("rgb2q") else None
     nets = {str(k): _file_in(folder, v, f"network {k!r}") for k, v in doc["networks"].items()}
-    shape = doc.get("train_shape")
+    shape, budget = check_train_shape_budget(doc.get("train_shape"), doc.get("train_budget"), str(folder / "model.json"))
     onnx = folder / "onnx"
-    return SamplerSpec(rgb2q, nets, _check_sampling(doc["sampling"]), str(doc["predictor"]).lower(),
-                       tuple(int(v) for v in shape) if shape else None,
-                       int(doc["train_budget"]) if doc.get("train_budget") else None,
+    return SamplerSpec(rgb2q, nets, _check_sampling(doc["sampling"]), str(doc["predictor"]).lower(), shape, budget,
                        float(doc["depth_threshold"]) if doc.get("depth_threshold") else None,
                        doc.get("metric"), float(doc.get("qhat_scale", 1.0)), name=str(doc["name"]),
                        source=str(folder), onnx_dir=onnx if (onnx / "onnx.json").is_file() else None,
@@ -235,6 +236,7 @@ def package_run(rundir, out, name: str, description: str = "", card_from=None, q
     from qguide._io import read_json, write_json_atomic, write_text_atomic
     from qguide.sampler_spec import check_qhat_scale as _check_qhat_scale
     from qguide.sampler_spec import spec_from_run
+    from qguide.verify import HASH_KEY, model_hashes
 
     rundir, out = Path(rundir), Path(out)
     if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_-]*", name or ""):
@@ -283,6 +285,7 @@ def package_run(rundir, out, name: str, description: str = "", card_from=None, q
     out.mkdir(parents=True, exist_ok=True)
     for dst, src in files.items():
         shutil.copyfile(src, out / dst)
+    doc[HASH_KEY] = model_hashes(out, doc)  # verified on every load (qguide.verify)
     write_json_atomic(out / "model.json", doc)
     write_text_atomic(out / "card.md", card)
     return out
