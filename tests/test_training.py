@@ -389,7 +389,10 @@ def test_cli_flags_reach_every_setting():
     c = settings_from_args(RGB2QConfig, a)
     assert (c.flip, c.lr, c.epochs, c.progress, c.discriminator_layers, c.l1_weight, c.adversarial, c.amp, c.seed) == \
         (False, None, 3, False, 2, 0.5, False, True, 7)
-    a = _parser().parse_args(["train", "recon", "--data", "d", "--out", "o", "--epochs", "0"])
+    with pytest.raises(SystemExit):  # out of the setting's range: refused when the line is parsed
+        _parser().parse_args(["train", "recon", "--data", "d", "--out", "o", "--epochs", "0"])
+    a = _parser().parse_args(["train", "recon", "--data", "d", "--out", "o"])
+    a.epochs = 0  # and again when the settings are built
     with pytest.raises(ConfigError, match="epochs must be >= 1"):
         settings_from_args(TrainConfig, a)
 

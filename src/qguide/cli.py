@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 
 from qguide import __version__
-from qguide.cli_checks import SEED, count, number, seeds_list
+from qguide.cli_checks import SEED, OneLineParser, count, number, seeds_list
 from qguide.errors import ConfigError, QGuideError
 from qguide.patterns._checks import parse_budget
 
@@ -23,6 +23,9 @@ def _size(text: str) -> tuple[int, int]:
     from qguide.data.resize import parse_size
 
     return parse_size(text, minimum=16)
+
+
+_size.range = "WxH, each side in [16, 16384], at most 2**26 pixels"  # type: ignore[attr-defined]
 
 
 # ---- synth --------------------------------------------------------------------------------
@@ -288,7 +291,7 @@ def _parser(sub, name: str, **kw) -> argparse.ArgumentParser:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="qguide", description="RGB-guided adaptive depth sampling (Q maps, RGB2Q, "
+    p = OneLineParser(prog="qguide", description="RGB-guided adaptive depth sampling (Q maps, RGB2Q, "
                                 "Gaussian sampling) after Tcenov & Gilboa, CVPR 2022.")
     p.add_argument("--version", action="version", version=f"qguide {__version__}")
     p.add_argument("--debug", action="store_true", help="show tracebacks of errors")

@@ -1,8 +1,8 @@
 """Range-checked argparse types for every numeric flag of the CLI, and the output checks of commands.
 
 ``type=count(1)`` instead of ``type=int`` makes argparse refuse ``--max-frames -1`` at parse time
-with its one-line error (``argument --max-frames: must be an integer >= 1, got '-1'``, exit 2)
-instead of a traceback or a silently wrong run. :data:`SEED` is the seed type of every command
+with one line (``qguide: error: qguide simulate: argument --max-frames: must be an integer >= 0,
+got '-1'``, exit 2; :class:`OneLineParser`) instead of a traceback or a silently wrong run. :data:`SEED` is the seed type of every command
 (the range of ``run.seed``). :func:`check_distinct_outputs` refuses, before anything is written,
 outputs that two inputs would write to the same file; :func:`note` prints what one option
 overrides of another.
@@ -17,7 +17,16 @@ from typing import Callable, Iterable
 
 from qguide.errors import ConfigError
 
-__all__ = ["SEED", "check_distinct_outputs", "count", "number", "note", "seeds_list"]
+__all__ = ["SEED", "OneLineParser", "check_distinct_outputs", "count", "number", "note", "seeds_list"]
+
+class OneLineParser(argparse.ArgumentParser):
+    """argparse with its parse errors as one line: a :class:`~qguide.errors.ConfigError` naming the
+    command and the flag, which ``qguide``'s ``main`` prints as ``qguide: error: ...`` with exit
+    status 2 (the README's promise for every user error). Subcommand parsers inherit the class."""
+
+    def error(self, message: str):
+        raise ConfigError(f"{self.prog}: {message} (see {self.prog} --help)")
+
 
 #: the largest seed (that of ``run.seed``: numpy's and torch's generators take it)
 MAX_SEED = 2**63 - 1

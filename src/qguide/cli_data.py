@@ -22,7 +22,7 @@ import sys
 from pathlib import Path
 
 from qguide.cli_checks import count, number
-from qguide.errors import ConfigError
+from qguide.errors import ConfigError, DataError
 
 __all__ = ["register", "cmd_data_check", "cmd_data_fetch", "cmd_convert", "parse_options", "source_options"]
 
@@ -52,6 +52,9 @@ def _size(text: str) -> tuple[int, int]:
     from qguide.data.resize import parse_size
 
     return parse_size(text)
+
+
+_size.range = "WxH, each side in [1, 16384], at most 2**26 pixels"  # type: ignore[attr-defined]
 
 
 #: source-layout flags -> format option they set
@@ -115,6 +118,8 @@ def cmd_data_check(args: argparse.Namespace) -> int:
     """``qguide data check DIR``: print the report; 1 if there are problems, 0 if clean."""
     from qguide.data.check import check_dataset, format_report
 
+    if not Path(args.dir).is_dir():
+        raise DataError(f"{args.dir}: dataset folder not found")
     options = parse_options(getattr(args, "option", None))
     if args.depth_scale is not None:
         options["depth_scale"] = args.depth_scale

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from qguide.cli_checks import SEED, count, number
+from qguide.patterns._checks import parse_budget
 from qguide.errors import ConfigError, DataError
 
 __all__ = ["register", "cmd_pattern", "KINDS"]
@@ -27,13 +28,10 @@ KINDS = ("random", "grid", "superpixel", "importance")
 
 
 def _budget(text: str):
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"budget must be a count or a fraction, got {text!r}") from None
-    if v >= 1 and v.is_integer():
-        return int(v)
-    return v
+    return parse_budget(text)
+
+
+_budget.range = parse_budget.range  # type: ignore[attr-defined]
 
 
 def _read_mask(path: str, shape, what: str) -> np.ndarray:

@@ -331,6 +331,9 @@ def _budget(text: str):
     return parse_budget(text)
 
 
+_budget.range = "count >= 1, or fraction in (0, 1)"  # type: ignore[attr-defined]
+
+
 def _add_model(p, backend: bool = True) -> None:
     p.add_argument("--model", required=True, metavar="NAME_OR_DIR",
                    help="a pretrained model name (qguide models), a model folder or a run folder")

@@ -54,6 +54,27 @@ def _optional(convert):
     return parse
 
 
+def _ranged(kind, meta):
+    """``kind`` with the setting's declared bounds checked at parse time (``None`` passes through)."""
+    rng = range_text({k: meta.get(k) for k in ("ge", "gt", "le", "lt")})
+    if kind is None or not rng:
+        return kind
+
+    def parse(text: str):
+        v = kind(text)
+        if v is None or isinstance(v, str):
+            return v
+        lo_ok = (meta.get("ge") is None or v >= meta["ge"]) and (meta.get("gt") is None or v > meta["gt"])
+        hi_ok = (meta.get("le") is None or v <= meta["le"]) and (meta.get("lt") is None or v < meta["lt"])
+        if not (lo_ok and hi_ok and v == v):  # v == v: NaN is out of every range
+            raise argparse.ArgumentTypeError(f"must be in {rng}, got {text!r}")
+        return v
+
+    parse.__name__ = getattr(kind, "__name__", "value")
+    parse.range = rng  # type: ignore[attr-defined]
+    return parse
+
+
 def _flag_type(tp):
     """(argparse type, is_bool) of a settings annotation: int, float, str, bool, or X | None."""
     args = [a for a in typing.get_args(tp) if a is not type(None)]
@@ -67,8 +88,9 @@ def _flag_type(tp):
 def add_settings_flags(parser: argparse.ArgumentParser, cls) -> None:
     """Add one ``--name`` flag per field of the settings dataclass ``cls`` (defaults from it).
 
-    Booleans get ``--name/--no-name``; ``X | None`` fields accept ``none``. Values are
-    range-checked when the settings object is built (:func:`settings_from_args`).
+    Booleans get ``--name/--no-name``; ``X | None`` fields accept ``none``. Numeric values are
+    range-checked at parse time against the setting's declared bounds, and again when the
+    settings object is built (:func:`settings_from_args`).
     """
     hints = field_types(cls)
     group = parser.add_argument_group(f"training settings ({cls.__name__})")
@@ -82,8 +104,8 @@ def add_settings_flags(parser: argparse.ArgumentParser, cls) -> None:
             group.add_argument(flag, dest=f.name, action=argparse.BooleanOptionalAction, default=f.default,
                                help=help_text)
         else:
-            group.add_argument(flag, dest=f.name, type=kind, default=f.default, choices=meta.get("choices"),
-                               help=help_text, metavar=f.name.upper())
+            group.add_argument(flag, dest=f.name, type=_ranged(kind, meta), default=f.default,
+                               choices=meta.get("choices"), help=help_text, metavar=f.name.upper())
 
 
 def settings_from_args(cls, args):

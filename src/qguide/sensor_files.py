@@ -174,7 +174,7 @@ def write_dense(path, dense: np.ndarray, depth_scale: float, flag: str = "--dept
     from qguide.data import write_depth
 
     limit = max_depth_for(depth_scale)
-    clipped = int((np.nan_to_num(np.asarray(dense, np.float64)) * depth_scale > 65535.0 + 0.5).sum())
+    clipped = int((np.rint(np.nan_to_num(np.asarray(dense, np.float64)) * depth_scale) > 65535).sum())
     write_depth(path, dense, scale=depth_scale)
     if clipped:
         print(f"qguide: warning: {clipped} pixel(s) of dense depth beyond {limit:g} m, the most a uint16 PNG at "

@@ -28,11 +28,11 @@ def parse_size(text: str, minimum: int = 1) -> tuple[int, int]:
     try:
         w, h = (int(v) for v in str(text).lower().split("x"))
     except ValueError:
-        raise argparse.ArgumentTypeError(f"size must be WxH, e.g. 320x240, got {text!r}") from None
+        raise argparse.ArgumentTypeError(f"must be a size WxH, e.g. 320x240, got {text!r}") from None
     if w < minimum or h < minimum:
-        raise argparse.ArgumentTypeError(f"size must be at least {minimum}x{minimum}, got {text!r}")
+        raise argparse.ArgumentTypeError(f"must be a size of at least {minimum}x{minimum}, got {text!r}")
     if w > MAX_SIDE or h > MAX_SIDE or w * h > MAX_PIXELS:
-        raise argparse.ArgumentTypeError(f"size must be at most {MAX_SIDE} a side and {MAX_PIXELS} pixels "
+        raise argparse.ArgumentTypeError(f"must be a size of at most {MAX_SIDE} a side and {MAX_PIXELS} pixels "
                                          f"(8192x8192), got {text!r}")
     return w, h
 

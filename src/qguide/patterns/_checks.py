@@ -180,17 +180,24 @@ def resolve_budget(budget, shape) -> int:
 def parse_budget(text: str):
     """Parse a budget from the command line: ``"154"`` -> 154 samples, ``"0.01"`` -> 1% of the frame.
 
-    Range checks happen in :func:`resolve_budget`, which names the problem.
+    A count must be >= 1 and a fraction in (0, 1) (checked here, at parse time); whether a count
+    fits the frame is checked by :func:`resolve_budget`, which names the problem.
     """
     import argparse
 
     text = str(text).strip()
     try:
-        return int(text)
+        v = int(text)
     except ValueError:
-        pass
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"budget must be a count or a fraction, got {text!r}") from None
-    return int(v) if v >= 1 and v.is_integer() else v
+        try:
+            v = float(text)
+        except ValueError:
+            v = float("nan")
+        if math.isfinite(v) and v >= 1 and v.is_integer():
+            v = int(v)
+    if not (isinstance(v, int) and v >= 1) and not (isinstance(v, float) and 0 < v < 1):
+        raise argparse.ArgumentTypeError(f"must be a sample count of at least 1 or a fraction in (0, 1), got {text!r}")
+    return v
+
+
+parse_budget.range = "count >= 1, or fraction in (0, 1)"  # type: ignore[attr-defined]

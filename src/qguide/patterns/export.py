@@ -204,7 +204,7 @@ def read_pattern(path: str | os.PathLike, shape) -> np.ndarray:
     """
     path = Path(path)
     h, w = (int(s) for s in shape)
-    text = read_text(path, "pattern file", DataError)
+    text = read_text(path, "pattern file", DataError).removeprefix("\ufeff")  # Excel writes a BOM
     if path.suffix.lower() == ".json" or text.lstrip().startswith("{"):
         try:
             doc = json.loads(text)
