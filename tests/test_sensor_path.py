@@ -64,6 +64,20 @@ def test_finding1_synth_records_its_encoding(tmp_path):
     assert rec["depth_scale"] == 256 and rec["invalid_values"] == [0] and rec["complete"] and rec["written_by"] == "synth"
 
 
+def test_finding1_fetched_datasets_are_read_with_their_recorded_encoding(tmp_path):
+    from qguide.data.fetch import MARKER
+    from qguide.data.formats import open_dataset
+
+    _mm_folder(tmp_path / "f")
+    (tmp_path / "f" / MARKER).write_text(json.dumps({"name": "x", "format": "folder", "root": ".",
+                                                      "options": {"depth_scale": 500.0, "invalid_values": [0]}}))
+    assert open_dataset("folder", tmp_path / "f")["test"].depth_scale == 500  # not the format's default 1000
+    with pytest.raises(ConfigError, match=r"depth_scale 1000.* contradicts .*qguide-fetch.json \(depth_scale 500"):
+        open_dataset("folder", tmp_path / "f", depth_scale=1000)
+    assert qguide_main(["data", "check", str(tmp_path / "f"), "--format", "folder", "--depth-scale", "1000"]) == 2
+    assert open_dataset("folder", tmp_path / "f", depth_scale=500.0)["test"].depth_scale == 500
+
+
 # ---------------------------------------------------------------- finding 6: a failed convert
 class _Failing:
     """A split whose third frame cannot be read (as a corrupt source file would)."""
@@ -412,3 +426,40 @@ def test_finding2_from_run_checks_the_hashes_status_checks(tiny_run, tmp_path, c
     Image.fromarray(load_reference_split(tiny_run / "data", "test")[0].rgb).save(png)
     assert _rc(["sample", "--model", run, "--rgb", png, "--budget", "0.01", "--out", tmp_path / "p"]) == 2
     assert not (tmp_path / "p").exists()
+
+
+# ---------------------------------------------------------------- every numeric Sampler argument
+@pytest.mark.parametrize("option,value", [
+    ("qhat_scale", 0), ("qhat_scale", 1.5), ("qhat_scale", float("nan")), ("scale_tolerance", -0.1),
+    ("scale_tolerance", float("inf")), ("batch_size", 0), ("batch_size", 2.0), ("batch_size", True)])
+def test_sampler_options_are_range_checked(option, value):
+    from qguide.sampler import Sampler
+
+    with pytest.raises(ConfigError, match=option):
+        Sampler.from_pretrained("indoor", **{option: value})
+
+
+@pytest.mark.parametrize("kw,needle", [
+    ({"train_shape": (0, 0)}, "train_shape"), ({"train_shape": (120, 7)}, "train_shape"),
+    ({"train_shape": (12, 16), "train_budget": 193}, "train_budget"), ({"train_budget": 0}, "train_budget"),
+    ({"train_budget": 2.5}, "train_budget"), ({"sampling": {"sigma": 0}}, "sampling.sigma"),
+    ({"sampling": {"grid_fraction": 1.0}}, "sampling.grid_fraction"), ({"sampling": {"border": -1}}, "border"),
+    ({"sampling": {"smoothing": float("inf")}}, "sampling.smoothing"), ({"sampling": {"compactness": 0}}, "compact")])
+def test_from_checkpoints_arguments_are_range_checked(kw, needle):
+    from qguide.sampler import Sampler
+
+    with pytest.raises(ConfigError, match=needle):
+        Sampler.from_checkpoints(predictor="linear", **kw)
+
+
+def test_call_arguments_are_range_checked(indoor, frame):
+    for kw, needle in (({"budget": 0}, "budget"), ({"budget": 1.0 + 1e-9}, "fraction"),
+                       ({"budget": 100, "seed": 2**63}, "seed"), ({"budget": 100, "max_per_row": 0}, "max_per_row"),
+                       ({"budget": 100, "min_distance": -1.0}, "min_distance")):
+        with pytest.raises(ConfigError, match=needle):
+            indoor.pattern(frame.rgb, kind="random", **kw)
+    for dt in (0, -1.0, float("nan")):
+        with pytest.raises(ConfigError, match="depth_threshold"):
+            indoor.sense(frame.depth, np.ones(frame.shape, bool), dt)
+    with pytest.raises(ConfigError, match="budget"):
+        indoor.sampling_for(frame.shape, 0)

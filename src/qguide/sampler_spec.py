@@ -85,8 +85,10 @@ def check_sampling(sampling: Mapping[str, Any] | None) -> dict[str, float]:
             f = float(v)
         except (TypeError, ValueError):
             raise ConfigError(f"sampling.{k} must be a number, got {v!r}") from None
-        if not math.isfinite(f) or f < 0 or (k in ("sigma", "compactness") and f <= 0):
-            bound = "> 0" if k in ("sigma", "compactness") else ">= 0"
+        if not math.isfinite(f) or f < 0 or (k in ("sigma", "compactness") and f <= 0) \
+                or (k == "grid_fraction" and f >= 1) or (k == "border" and not f.is_integer()):
+            bound = {"sigma": "> 0", "compactness": "> 0", "grid_fraction": "in [0, 1)",
+                     "border": "(an integer) >= 0"}.get(k, ">= 0")
             raise ConfigError(f"sampling.{k} must be a finite number {bound}, got {v!r}")
         out[k] = int(f) if k == "border" else f
     return out

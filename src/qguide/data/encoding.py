@@ -14,6 +14,11 @@ are an error naming both, never a silent re-reading of the files. A record whose
 false (a conversion that was interrupted or failed) makes every reader refuse the dataset until
 the conversion is run again to the end. A folder without ``layout.json`` (made by hand, or by an
 older qguide) is read with the caller's encoding or the reference default (metres x 256, 0 = none).
+
+A dataset fetched in its native layout (``qguide data fetch``) has its record in the fetch marker
+``DIR/.qguide-fetch.json`` (format and options); :func:`fetched_options` gives every reader of
+that format (``data check``, ``convert``, ``open_dataset``) its recorded depth scale and invalid
+codes, and refuses options that contradict them.
 """
 
 from __future__ import annotations
@@ -26,7 +31,8 @@ from typing import Iterable
 
 from qguide.errors import ConfigError, DataError
 
-__all__ = ["ENCODING_FILE", "Encoding", "begin_encoding", "finish_encoding", "read_encoding", "resolve_encoding"]
+__all__ = ["ENCODING_FILE", "Encoding", "begin_encoding", "fetched_options", "finish_encoding", "read_encoding",
+           "resolve_encoding"]
 
 #: the record's file name under the dataset root
 ENCODING_FILE = "layout.json"
@@ -159,3 +165,56 @@ def finish_encoding(root, record: dict) -> None:
     from qguide._io import write_json_atomic
 
     write_json_atomic(Path(root) / ENCODING_FILE, {**record, "complete": True})
+
+
+#: the format options that say how depth is stored
+_ENCODING_OPTIONS = ("depth_scale", "invalid_values")
+
+
+def _codes_set(v):
+    try:
+        return frozenset(int(c) for c in (str(v).split(",") if isinstance(v, (str, int)) else v))
+    except (TypeError, ValueError):
+        return v
+
+
+def fetched_options(fmt: str, root, options: dict) -> dict:
+    """``options`` with the depth encoding that ``qguide data fetch`` recorded for ``root``.
+
+    The fetch marker of ``root`` (or of its parent, when the loader root is a sub-folder of the
+    fetched folder) is used when it records the same format; a recorded ``depth_scale`` or
+    ``invalid_values`` fills an option not given, and a given one that differs is an error.
+
+    Raises
+    ------
+    ConfigError
+        A given encoding option contradicts the fetch record.
+    """
+    import json
+
+    from qguide.data.fetch import MARKER
+
+    root = Path(root)
+    for base in (root, root.parent):
+        marker = base / MARKER
+        if not marker.is_file():
+            continue
+        try:
+            rec = json.loads(marker.read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            return options
+        if not isinstance(rec, dict) or rec.get("format") != fmt or (base / str(rec.get("root", "."))).resolve() \
+                != root.resolve():
+            return options
+        out = dict(options)
+        for key in _ENCODING_OPTIONS:
+            if key not in (rec.get("options") or {}):
+                continue
+            want = rec["options"][key]
+            if out.get(key) is None:
+                out[key] = want
+            elif (float(out[key]) != float(want)) if key == "depth_scale" else (_codes_set(out[key]) != _codes_set(want)):
+                raise ConfigError(f"{key} {out[key]} contradicts {marker} ({key} {want}, recorded by qguide data "
+                                  f"fetch for format {fmt}); omit it to read the dataset as recorded")
+        return out
+    return options

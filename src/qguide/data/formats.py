@@ -1043,6 +1043,9 @@ def _load(fmt: str, root, **options) -> tuple[dict[str, Sequence[Frame]], list[s
         hint = fetch_hint(fmt, root)
         raise DataError(f"{root}: not found" + (f"; {hint}" if hint else ""))
     options = {k: v for k, v in options.items() if v is not None}
+    from qguide.data.encoding import fetched_options
+
+    options = fetched_options(fmt, root, options)  # the encoding qguide data fetch recorded
     if isinstance(options.get("strict"), str):
         options["strict"] = options["strict"].strip().lower() in ("1", "true", "yes", "on")
     return f.load(root, **options)
