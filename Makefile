@@ -10,12 +10,13 @@ STAMP  := $(VENV)/.installed
 
 .PHONY: demo test venv clean bench chromium
 
-$(STAMP): pyproject.toml
+# every package at the version of constraints.txt (the library's own requirements stay ranges)
+$(STAMP): pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	# CPU build of PyTorch (an unpinned torch would pull a multi-GB CUDA build on Linux)
-	$(PY) -m pip install --quiet "torch==2.13.0"
-	$(PY) -m pip install --quiet -e ".[test]"
+	$(PY) -m pip install --quiet -c constraints.txt "torch==2.13.0"
+	$(PY) -m pip install --quiet -c constraints.txt -e ".[test]"
 	touch $(STAMP)
 
 venv: $(STAMP)
