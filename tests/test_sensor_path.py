@@ -463,3 +463,34 @@ def test_call_arguments_are_range_checked(indoor, frame):
             indoor.sense(frame.depth, np.ones(frame.shape, bool), dt)
     with pytest.raises(ConfigError, match="budget"):
         indoor.sampling_for(frame.shape, 0)
+
+
+def test_paper_names_of_keys_suggest_the_key(tmp_path):
+    from qguide.config import load_config
+
+    for paper, key in (("dt", "depth_threshold"), ("b", "budget"), ("DT", "depth_threshold"), ("alpha", "grid_fraction")):
+        with pytest.raises(ConfigError, match=rf"unknown key 'sampling.{paper}' \(did you mean 'sampling.{key}'\?\)"):
+            load_config("tiny", [f"sampling.{paper}=4"])
+    toml = tmp_path / "c.toml"
+    toml.write_text("[sampling]\ndt = 4\n")
+    with pytest.raises(ConfigError, match=r"did you mean 'sampling.depth_threshold'"):
+        load_config(str(toml))
+
+
+def test_convert_counts_what_it_drops_and_checks_names_first(tmp_path, capsys):
+    from qguide.data.synthetic import synthesize_frame
+
+    frames = [synthesize_frame(32, 16, seed=i, name=f"x{i}") for i in range(3)]  # the far street: beyond 65.5 m
+    far = sum(int((np.nan_to_num(f.depth) * 1000 > 65535.5).sum()) for f in frames)
+    assert far > 0
+    convert_dataset({"train": frames[:1], "validation": frames[:1], "test": frames}, tmp_path / "a", depth_scale=1000)
+    err = capsys.readouterr().err
+    n_test = sum(int((np.nan_to_num(f.depth) * 1000 > 65535.5).sum()) for f in frames)
+    assert f"convert test: {n_test} depth pixel(s) beyond 65.535 m" in err
+
+    class Named(list):
+        names = ["a/b", "a_b"]  # both sanitise to a_b
+
+    with pytest.raises(DataError, match="both map to file a_b.png \\(nothing was written\\)"):
+        convert_dataset({"test": Named(frames[:2])}, tmp_path / "b")
+    assert not (tmp_path / "b").exists()

@@ -217,10 +217,15 @@ class Config:
         return is_learned(self.predictor.name)
 
 
+#: the paper's symbols for keys of the sampling section (``sampling.dt`` -> ``sampling.depth_threshold``)
+PAPER_NAMES = {"dt": "depth_threshold", "b": "budget", "m": "metric", "j": "J", "alpha": "grid_fraction"}
+
+
 def _split_key(key: str, where: str) -> tuple[str, str]:
     sec, _, name = str(key).partition(".")
     if sec not in SECTIONS or not name or name not in {f.name for f in dataclasses.fields(SECTIONS[sec])}:
-        hint = difflib.get_close_matches(str(key), KEYS, n=1, cutoff=0.6)
+        paper = PAPER_NAMES.get(name.lower()) if sec == "sampling" else None
+        hint = [f"sampling.{paper}"] if paper else difflib.get_close_matches(str(key), KEYS, n=1, cutoff=0.6)
         raise ConfigError(f"{where}: unknown key {key!r}" + (f" (did you mean {hint[0]!r}?)" if hint else ""))
     return sec, name
 

@@ -112,6 +112,44 @@ def _check_size(size) -> tuple[int, int]:
     return w, h
 
 
+def _encodable(depth: np.ndarray, depth_scale: float) -> tuple[np.ndarray, int]:
+    """Depth (metres, NaN = none) with values beyond what uint16 at ``depth_scale`` holds set to 0
+    (no ground truth, never clipped), and how many were."""
+    d = np.nan_to_num(np.asarray(depth, np.float64), nan=0.0)
+    far = d * depth_scale > 65535.0 + 0.5
+    d[far] = 0.0
+    return d, int(far.sum())
+
+
+def _report_split(folder: Path, n: int, written: int, skipped: int, far: int, depth_scale: float,
+                  progress: bool) -> None:
+    """The progress line of a converted split, and a warning counting the depth dropped as beyond the encoding."""
+    max_depth = 65535.0 / depth_scale
+    if far:
+        print(f"qguide: warning: convert {folder.name}: {far} depth pixel(s) beyond {max_depth:g} m, the most a "
+              f"uint16 PNG at depth scale {depth_scale:g} holds, stored as no ground truth (lower --depth-scale to "
+              f"keep them)", file=sys.stderr, flush=True)
+    if progress:
+        print(f"convert {folder.name}: {n} frames ({written} written, {skipped} already present) -> {folder}; "
+              f"depth beyond {max_depth:.1f} m stored as no-GT", file=sys.stderr, flush=True)
+
+
+def _check_known_names(datasets, out_dir: Path) -> None:
+    """Refuse, before writing, two frame names of one split that sanitise to one file (when the
+    splits know their names; otherwise the loop below finds it)."""
+    for split, ds in datasets.items():
+        names = list(getattr(ds, "names", None) or [])
+        if len(names) != len(ds):
+            continue
+        seen: dict[str, str] = {}
+        for name in names:
+            f = safe_name(name)
+            if f in seen:
+                raise DataError(f"{out_dir / split}: frame names {seen[f]!r} and {name!r} both map to file {f}.png "
+                                f"(nothing was written)")
+            seen[f] = name
+
+
 def convert_dataset(
     datasets: dict[str, Sequence[Frame]],
     out_dir: str | os.PathLike,
@@ -164,8 +202,8 @@ def convert_dataset(
         resize = _check_size(resize)
         datasets = resize_datasets(datasets, resize)
     _check_layout(out_dir, depth_scale, resize)
+    _check_known_names(datasets, out_dir)  # before anything is written
     root_resolved = out_dir.resolve()
-    max_depth = 65535.0 / depth_scale
 
     intrinsics = {getattr(ds, "intrinsics", None) for ds in datasets.values()}
     meta = {"format": "reference", "depth_scale": depth_scale, "invalid_values": [0]}
@@ -188,7 +226,7 @@ def convert_dataset(
         if len(names) != n:
             names = [None] * n  # learn names from the frames themselves
         seen: dict[str, str] = {}
-        written = skipped = 0
+        written = skipped = far = 0
         bar = None
         if progress:
             from tqdm.auto import tqdm
@@ -215,8 +253,8 @@ def convert_dataset(
             else:
                 if frame is None:
                     frame = ds[i]
-                depth = np.nan_to_num(frame.depth.astype(np.float64), nan=0.0)
-                depth[depth * depth_scale > 65535.0 + 0.5] = 0.0
+                depth, n_far = _encodable(frame.depth, depth_scale)
+                far += n_far
                 write_rgb(rgb_path, frame.rgb)
                 write_depth(gt_path, depth, depth_scale)
                 written += 1
@@ -225,12 +263,6 @@ def convert_dataset(
         counts[split] = written + skipped
         if bar is not None:
             bar.close()
-        if progress:
-            print(
-                f"convert {split}: {counts[split]} frames ({written} written, {skipped} already present) "
-                f"-> {out_dir / split}; depth beyond {max_depth:.1f} m stored as no-GT",
-                file=sys.stderr,
-                flush=True,
-            )
+        _report_split(out_dir / split, counts[split], written, skipped, far, depth_scale, progress)
     finish_encoding(out_dir, record)  # readers refuse the dataset until here (qguide.data.encoding)
     return counts
