@@ -21,7 +21,7 @@ import numpy as np
 
 from qguide._io import read_json, write_json_atomic
 from qguide.data.datasets import SPLITS
-from qguide.data.encoding import begin_encoding, finish_encoding
+from qguide.data.encoding import begin_encoding, check_scale, finish_encoding
 from qguide.data.frame import Frame
 from qguide.data.io import DEFAULT_DEPTH_SCALE, write_depth, write_rgb
 from qguide.data.resize import ResizedFrames
@@ -192,12 +192,7 @@ def convert_dataset(
     bad = sorted(set(datasets) - set(SPLITS))
     if bad:
         raise ConfigError(f"unknown split(s) {', '.join(bad)}; expected {', '.join(SPLITS)}")
-    try:
-        depth_scale = float(depth_scale)
-    except (TypeError, ValueError):
-        raise ConfigError(f"depth scale must be a number, got {depth_scale!r}") from None
-    if not np.isfinite(depth_scale) or depth_scale <= 0:
-        raise ConfigError(f"depth scale must be positive, got {depth_scale}")
+    depth_scale = check_scale(depth_scale, "depth scale")
     if resize is not None:
         resize = _check_size(resize)
         datasets = resize_datasets(datasets, resize)

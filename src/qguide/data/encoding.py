@@ -31,8 +31,8 @@ from typing import Iterable
 
 from qguide.errors import ConfigError, DataError
 
-__all__ = ["ENCODING_FILE", "Encoding", "begin_encoding", "fetched_options", "finish_encoding", "read_encoding",
-           "resolve_encoding"]
+__all__ = ["ENCODING_FILE", "Encoding", "begin_encoding", "check_scale", "fetched_options", "finish_encoding",
+           "read_encoding", "resolve_encoding"]
 
 #: the record's file name under the dataset root
 ENCODING_FILE = "layout.json"
@@ -52,7 +52,8 @@ class Encoding:
     written_by: str = ""
 
 
-def _check_scale(v, what: str) -> float:
+def check_scale(v, what: str) -> float:
+    """``v`` as a finite depth scale > 0 (stored value per metre), or a ConfigError naming ``what``."""
     try:
         f = float(v)
     except (TypeError, ValueError):
@@ -124,17 +125,17 @@ def resolve_encoding(root, depth_scale=None, invalid_values: Iterable[int] | Non
     rec = read_encoding(root)
     path = root / ENCODING_FILE
     if rec is None:
-        scale = default_scale if depth_scale is None else _check_scale(depth_scale, scale_name)
+        scale = default_scale if depth_scale is None else check_scale(depth_scale, scale_name)
         codes = (0,) if invalid_values is None else _check_codes(invalid_values, "invalid_values")
         return Encoding(scale, codes)
     if rec.get("complete", True) is not True:
         writer = rec.get("written_by", "convert")
         raise DataError(f"{root}: an unfinished {writer} (layout.json records complete: false); run the same "
                         f"qguide {writer} command again to complete it before using the dataset")
-    rec_scale = _check_scale(rec.get("depth_scale", default_scale), f"{path}: depth_scale")
+    rec_scale = check_scale(rec.get("depth_scale", default_scale), f"{path}: depth_scale")
     rec_codes = _check_codes(rec.get("invalid_values", [0]), f"{path}: invalid_values")
     writer = str(rec.get("written_by", "convert"))
-    if depth_scale is not None and _check_scale(depth_scale, scale_name) != rec_scale:
+    if depth_scale is not None and check_scale(depth_scale, scale_name) != rec_scale:
         raise ConfigError(f"{scale_name} {float(depth_scale):g} contradicts {path} (depth scale {rec_scale:g}, "
                           f"recorded by {writer}); omit {scale_name} to read the dataset as recorded")
     if invalid_values is not None and set(_check_codes(invalid_values, "invalid_values")) != set(rec_codes):
@@ -152,7 +153,7 @@ def begin_encoding(root, depth_scale: float, invalid_values: Iterable[int] = (0,
     """
     from qguide._io import write_json_atomic
 
-    rec = {"format": "reference", "depth_scale": _check_scale(depth_scale, "depth_scale"),
+    rec = {"format": "reference", "depth_scale": check_scale(depth_scale, "depth_scale"),
            "invalid_values": list(_check_codes(invalid_values, "invalid_values")), **extra,
            "written_by": written_by, "complete": False}
     os.makedirs(root, exist_ok=True)
