@@ -26,6 +26,7 @@ import typing
 from pathlib import Path
 
 from qguide._settings import field_types, range_text
+from qguide.cli_checks import count, number
 from qguide.patterns._checks import parse_budget
 
 
@@ -53,6 +54,27 @@ def _optional(convert):
     return parse
 
 
+def _ranged(kind, meta):
+    """``kind`` with the setting's declared bounds checked at parse time (``None`` passes through)."""
+    rng = range_text({k: meta.get(k) for k in ("ge", "gt", "le", "lt")})
+    if kind is None or not rng:
+        return kind
+
+    def parse(text: str):
+        v = kind(text)
+        if v is None or isinstance(v, str):
+            return v
+        lo_ok = (meta.get("ge") is None or v >= meta["ge"]) and (meta.get("gt") is None or v > meta["gt"])
+        hi_ok = (meta.get("le") is None or v <= meta["le"]) and (meta.get("lt") is None or v < meta["lt"])
+        if not (lo_ok and hi_ok and v == v):  # v == v: NaN is out of every range
+            raise argparse.ArgumentTypeError(f"must be in {rng}, got {text!r}")
+        return v
+
+    parse.__name__ = getattr(kind, "__name__", "value")
+    parse.range = rng  # type: ignore[attr-defined]
+    return parse
+
+
 def _flag_type(tp):
     """(argparse type, is_bool) of a settings annotation: int, float, str, bool, or X | None."""
     args = [a for a in typing.get_args(tp) if a is not type(None)]
@@ -66,8 +88,9 @@ def _flag_type(tp):
 def add_settings_flags(parser: argparse.ArgumentParser, cls) -> None:
     """Add one ``--name`` flag per field of the settings dataclass ``cls`` (defaults from it).
 
-    Booleans get ``--name/--no-name``; ``X | None`` fields accept ``none``. Values are
-    range-checked when the settings object is built (:func:`settings_from_args`).
+    Booleans get ``--name/--no-name``; ``X | None`` fields accept ``none``. Numeric values are
+    range-checked at parse time against the setting's declared bounds, and again when the
+    settings object is built (:func:`settings_from_args`).
     """
     hints = field_types(cls)
     group = parser.add_argument_group(f"training settings ({cls.__name__})")
@@ -81,8 +104,8 @@ def add_settings_flags(parser: argparse.ArgumentParser, cls) -> None:
             group.add_argument(flag, dest=f.name, action=argparse.BooleanOptionalAction, default=f.default,
                                help=help_text)
         else:
-            group.add_argument(flag, dest=f.name, type=kind, default=f.default, choices=meta.get("choices"),
-                               help=help_text, metavar=f.name.upper())
+            group.add_argument(flag, dest=f.name, type=_ranged(kind, meta), default=f.default,
+                               choices=meta.get("choices"), help=help_text, metavar=f.name.upper())
 
 
 def settings_from_args(cls, args):
@@ -120,8 +143,8 @@ def cmd_train_recon(args) -> int:
 
     cfg = settings_from_args(TrainConfig, args)
     get_metric(args.metric)
-    train = load_reference_split(args.data, "train", depth_scale=args.depth_scale)
-    val = load_reference_split(args.data, "validation", depth_scale=args.depth_scale)
+    train = load_reference_split(args.data, "train", depth_scale=args.depth_scale, scale_name="--depth-scale")
+    val = load_reference_split(args.data, "validation", depth_scale=args.depth_scale, scale_name="--depth-scale")
     shape = train[0].shape
     budget = resolve_budget(args.budget, shape)
     fixed = None
@@ -141,8 +164,8 @@ def cmd_train_rgb2q(args) -> int:
     from qguide.training import RGB2QConfig, train_rgb2q
 
     cfg = settings_from_args(RGB2QConfig, args)
-    train = load_reference_split(args.data, "train", depth_scale=args.depth_scale)
-    val = load_reference_split(args.data, "validation", depth_scale=args.depth_scale)
+    train = load_reference_split(args.data, "train", depth_scale=args.depth_scale, scale_name="--depth-scale")
+    val = load_reference_split(args.data, "validation", depth_scale=args.depth_scale, scale_name="--depth-scale")
     t = time.time()
     best = train_rgb2q(args.model, {"size": args.size}, train, val, _finder(args.qmaps, "q", "Q map", train[0].shape),
                        cfg, args.out, depth_threshold=args.depth_threshold)
@@ -158,7 +181,7 @@ def cmd_predict_q(args) -> int:
     from qguide.store import FrameStore
 
     model = load_rgb2q(args.model, device=args.device, batch_size=args.batch_size)
-    ds = load_reference_split(args.data, args.split, depth_scale=args.depth_scale)
+    ds = load_reference_split(args.data, args.split, depth_scale=args.depth_scale, scale_name="--depth-scale")
     store = FrameStore(args.out, "qhat")
     done = write_qhats(model, [(args.split, n) for n in ds.names], {args.split: ds}, store, overwrite=True)
     print(f"wrote {len(done)} Q-hat maps to {Path(args.out) / args.split}")
@@ -167,7 +190,8 @@ def cmd_predict_q(args) -> int:
 
 def _data_flags(p) -> None:
     p.add_argument("--data", required=True, help="dataset root in the reference layout ROOT/{train,validation,test}/{RGB,GT}")
-    p.add_argument("--depth-scale", type=float, default=256.0, help="stored depth values per metre")
+    p.add_argument("--depth-scale", type=number(0, 1e9, lo_open=True, unit="per metre"), default=None,
+                   help="stored depth value per metre (default: the dataset's layout.json, else 256)")
     p.add_argument("--out", required=True, help="output folder (checkpoints, log.csv, done.json); rerun to resume")
     p.add_argument("--size", default="cpu", help="model preset: tiny, cpu or paper")
 
@@ -196,7 +220,7 @@ def register(subparsers) -> None:
     r.add_argument("--patterns", default=None, help="folder of <split>/<name>.npz patterns for a fixed pattern")
     r.add_argument("--metric", default="rmse", help="error measure M the loss follows (rmse, rel, mad, ...)")
     r.add_argument("--budget", type=parse_budget, default=0.01, help="samples per frame: a count or a fraction")
-    r.add_argument("--depth-threshold", type=float, default=100.0, help="sensor range DT in metres")
+    r.add_argument("--depth-threshold", type=number(0, lo_open=True, unit="m"), default=100.0, help="sensor range DT in metres")
     r.add_argument("--model", default="fusionnet", help="fusionnet, penet or unet")
     r.add_argument("--init-checkpoint", default=None, help="start from these weights (e.g. the random-pattern network)")
     _run_flags(r, TrainConfig)
@@ -207,7 +231,7 @@ def register(subparsers) -> None:
     _data_flags(g)
     g.add_argument("--qmaps", required=True, help="folder of Q maps <split>/<name>.npz (array q)")
     g.add_argument("--model", default="pix2pixhd", help=f"translator: {', '.join(available_translators())}")
-    g.add_argument("--depth-threshold", type=float, default=100.0, help="DT for the validation correlation")
+    g.add_argument("--depth-threshold", type=number(0, lo_open=True, unit="m"), default=100.0, help="DT for the validation correlation")
     _run_flags(g, RGB2QConfig)
     g.set_defaults(func=cmd_train_rgb2q, handler=cmd_train_rgb2q)
 
@@ -216,9 +240,10 @@ def register(subparsers) -> None:
                               description="Write OUT/<split>/<name>.npz (array qhat) for every frame of a split.")
     p.add_argument("--model", required=True, help="RGB2Q checkpoint (.safetensors)")
     p.add_argument("--data", required=True)
-    p.add_argument("--depth-scale", type=float, default=256.0, help="stored depth values per metre")
+    p.add_argument("--depth-scale", type=number(0, 1e9, lo_open=True, unit="per metre"), default=None,
+                   help="stored depth value per metre (default: the dataset's layout.json, else 256)")
     p.add_argument("--split", default="test", choices=("train", "validation", "test"), help="which split")
     p.add_argument("--out", required=True)
     p.add_argument("--device", default="auto", help="auto (CUDA if available), cpu, cuda, cuda:N")
-    p.add_argument("--batch-size", type=int, default=4, help="frames per forward pass")
+    p.add_argument("--batch-size", type=count(1), default=4, help="frames per forward pass")
     p.set_defaults(func=cmd_predict_q, handler=cmd_predict_q)

@@ -2,8 +2,10 @@
 
 Every file is written atomically (temporary file + rename), RGB first and GT last, so a frame
 whose GT exists is complete; a re-run skips complete pairs and so resumes an interrupted
-conversion. ``OUT/layout.json`` records the depth scale (and the frame size when frames are
-resized with ``resize=(W, H)``); a re-run with another scale or size is refused. Frame names are
+conversion. ``OUT/layout.json`` records the depth scale and invalid codes (and the frame size when
+frames are resized with ``resize=(W, H)``), marked incomplete until the last frame is written
+(:mod:`qguide.data.encoding`: every reader refuses an incomplete dataset and takes the scale
+from the record); a re-run with another scale or size is refused. Frame names are
 sanitised so that no name can escape the output folder.
 """
 
@@ -19,6 +21,7 @@ import numpy as np
 
 from qguide._io import read_json, write_json_atomic
 from qguide.data.datasets import SPLITS
+from qguide.data.encoding import begin_encoding, check_scale, finish_encoding
 from qguide.data.frame import Frame
 from qguide.data.io import DEFAULT_DEPTH_SCALE, write_depth, write_rgb
 from qguide.data.resize import ResizedFrames
@@ -109,6 +112,44 @@ def _check_size(size) -> tuple[int, int]:
     return w, h
 
 
+def _encodable(depth: np.ndarray, depth_scale: float) -> tuple[np.ndarray, int]:
+    """Depth (metres, NaN = none) with values beyond what uint16 at ``depth_scale`` holds set to 0
+    (no ground truth, never clipped), and how many were."""
+    d = np.nan_to_num(np.asarray(depth, np.float64), nan=0.0)
+    far = d * depth_scale > 65535.0 + 0.5
+    d[far] = 0.0
+    return d, int(far.sum())
+
+
+def _report_split(folder: Path, n: int, written: int, skipped: int, far: int, depth_scale: float,
+                  progress: bool) -> None:
+    """The progress line of a converted split, and a warning counting the depth dropped as beyond the encoding."""
+    max_depth = 65535.0 / depth_scale
+    if far:
+        print(f"qguide: warning: convert {folder.name}: {far} depth pixel(s) beyond {max_depth:g} m, the most a "
+              f"uint16 PNG at depth scale {depth_scale:g} holds, stored as no ground truth (lower --depth-scale to "
+              f"keep them)", file=sys.stderr, flush=True)
+    if progress:
+        print(f"convert {folder.name}: {n} frames ({written} written, {skipped} already present) -> {folder}; "
+              f"depth beyond {max_depth:.1f} m stored as no-GT", file=sys.stderr, flush=True)
+
+
+def _check_known_names(datasets, out_dir: Path) -> None:
+    """Refuse, before writing, two frame names of one split that sanitise to one file (when the
+    splits know their names; otherwise the loop below finds it)."""
+    for split, ds in datasets.items():
+        names = list(getattr(ds, "names", None) or [])
+        if len(names) != len(ds):
+            continue
+        seen: dict[str, str] = {}
+        for name in names:
+            f = safe_name(name)
+            if f in seen:
+                raise DataError(f"{out_dir / split}: frame names {seen[f]!r} and {name!r} both map to file {f}.png "
+                                f"(nothing was written)")
+            seen[f] = name
+
+
 def convert_dataset(
     datasets: dict[str, Sequence[Frame]],
     out_dir: str | os.PathLike,
@@ -151,18 +192,13 @@ def convert_dataset(
     bad = sorted(set(datasets) - set(SPLITS))
     if bad:
         raise ConfigError(f"unknown split(s) {', '.join(bad)}; expected {', '.join(SPLITS)}")
-    try:
-        depth_scale = float(depth_scale)
-    except (TypeError, ValueError):
-        raise ConfigError(f"depth scale must be a number, got {depth_scale!r}") from None
-    if not np.isfinite(depth_scale) or depth_scale <= 0:
-        raise ConfigError(f"depth scale must be positive, got {depth_scale}")
+    depth_scale = check_scale(depth_scale, "depth scale")
     if resize is not None:
         resize = _check_size(resize)
         datasets = resize_datasets(datasets, resize)
     _check_layout(out_dir, depth_scale, resize)
+    _check_known_names(datasets, out_dir)  # before anything is written
     root_resolved = out_dir.resolve()
-    max_depth = 65535.0 / depth_scale
 
     intrinsics = {getattr(ds, "intrinsics", None) for ds in datasets.values()}
     meta = {"format": "reference", "depth_scale": depth_scale, "invalid_values": [0]}
@@ -171,7 +207,8 @@ def convert_dataset(
         meta["semi_dense"] = True
     if resize is not None:
         meta["size"] = list(resize)
-    write_json_atomic(out_dir / "layout.json", meta)
+    record = begin_encoding(out_dir, depth_scale, (0,), "convert",
+                            **{k: v for k, v in meta.items() if k not in ("format", "depth_scale", "invalid_values")})
     if len(intrinsics) == 1 and None not in intrinsics:
         (intr,) = intrinsics
         write_json_atomic(out_dir / "intrinsics.json", {k: float(v) for k, v in intr._asdict().items()})
@@ -184,7 +221,7 @@ def convert_dataset(
         if len(names) != n:
             names = [None] * n  # learn names from the frames themselves
         seen: dict[str, str] = {}
-        written = skipped = 0
+        written = skipped = far = 0
         bar = None
         if progress:
             from tqdm.auto import tqdm
@@ -211,8 +248,8 @@ def convert_dataset(
             else:
                 if frame is None:
                     frame = ds[i]
-                depth = np.nan_to_num(frame.depth.astype(np.float64), nan=0.0)
-                depth[depth * depth_scale > 65535.0 + 0.5] = 0.0
+                depth, n_far = _encodable(frame.depth, depth_scale)
+                far += n_far
                 write_rgb(rgb_path, frame.rgb)
                 write_depth(gt_path, depth, depth_scale)
                 written += 1
@@ -221,11 +258,6 @@ def convert_dataset(
         counts[split] = written + skipped
         if bar is not None:
             bar.close()
-        if progress:
-            print(
-                f"convert {split}: {counts[split]} frames ({written} written, {skipped} already present) "
-                f"-> {out_dir / split}; depth beyond {max_depth:.1f} m stored as no-GT",
-                file=sys.stderr,
-                flush=True,
-            )
+        _report_split(out_dir / split, counts[split], written, skipped, far, depth_scale, progress)
+    finish_encoding(out_dir, record)  # readers refuse the dataset until here (qguide.data.encoding)
     return counts

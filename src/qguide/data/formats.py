@@ -389,9 +389,13 @@ class ReferenceFormat(Format):
     name = "reference"
     summary = "ROOT/{train,validation,test}/{RGB,GT}/<name>.png, uint16 metres x 256"
 
-    def load(self, root, depth_scale=None, split_preset=None, strict=True, invalid_values=(0,)):
+    def load(self, root, depth_scale=None, split_preset=None, strict=True, invalid_values=None):
+        from qguide.data.encoding import resolve_encoding
+
         self._preset(split_preset)
-        scale = self._scale(depth_scale)
+        enc = resolve_encoding(root, None if depth_scale is None else self._scale(depth_scale), invalid_values,
+                               "depth_scale", self.default_depth_scale)  # ROOT/layout.json's record first
+        scale, invalid_values = enc.depth_scale, enc.invalid_values
         intr = None
         ij = root / "intrinsics.json"
         if ij.is_file():
@@ -1039,6 +1043,9 @@ def _load(fmt: str, root, **options) -> tuple[dict[str, Sequence[Frame]], list[s
         hint = fetch_hint(fmt, root)
         raise DataError(f"{root}: not found" + (f"; {hint}" if hint else ""))
     options = {k: v for k, v in options.items() if v is not None}
+    from qguide.data.encoding import fetched_options
+
+    options = fetched_options(fmt, root, options)  # the encoding qguide data fetch recorded
     if isinstance(options.get("strict"), str):
         options["strict"] = options["strict"].strip().lower() in ("1", "true", "yes", "on")
     return f.load(root, **options)
