@@ -88,9 +88,9 @@ def test_export_writes_checked_files(exported):
 @pytest.mark.parametrize("shape", [SHAPE, (96, 128), (37, 53)], ids=["train", "2x", "odd"])
 def test_onnxruntime_equals_pytorch(ckpts, exported, shape):
     out, _ = exported
-    ref = Sampler.from_checkpoints(**ckpts)
-    for ort in (Sampler.from_checkpoints(**ckpts, backend="onnxruntime", onnx_dir=out),
-                Sampler.from_checkpoints(**ckpts, backend="onnxruntime")):  # from files / exported in memory
+    ref = Sampler.from_checkpoints(**ckpts, completion="network")  # the networks, not the self-check's pick
+    for ort in (Sampler.from_checkpoints(**ckpts, backend="onnxruntime", onnx_dir=out, completion="network"),
+                Sampler.from_checkpoints(**ckpts, backend="onnxruntime", completion="network")):  # from files / exported in memory
         rgb, depth = _frame(*shape)
         ok, diff = _close(ort.qhat(rgb), ref.qhat(rgb))
         assert ok, f"Q-hat differs by {diff}"

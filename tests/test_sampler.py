@@ -32,7 +32,7 @@ def run(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def sampler(run):
-    return Sampler.from_run(run)
+    return Sampler.from_run(run, completion="network")  # the self-check (default "auto"): tests/test_selfcheck.py
 
 
 @pytest.fixture(scope="module")
@@ -244,15 +244,24 @@ def test_double_size_frames(sampler, frames):
     mask = sampler.pattern(rgb, 0.01)
     assert mask.shape == (96, 128) and int(mask.sum()) == round(0.01 * 96 * 128)
     sparse = sampler.sense(depth, mask)
-    dense = sampler.complete(rgb, sparse)
+    dense = sampler.complete(rgb, sparse, budget=int(mask.sum()))
     assert dense.shape == (96, 128) and np.isfinite(dense).all()
-    # the documented rule: network at the training size on resized RGB and scattered samples
+    # the documented rule: the network where the samples have the training density (61 on 64x48),
+    # here sqrt(123 * 3072 / (61 * 12288)) = 0.71 of the frame, on resized RGB and scattered samples
     import cv2
 
+    from qguide.sampler_density import completion_size
+
+    size = completion_size(sparse, int(mask.sum()), (48, 64), 61, sampler.scale_tolerance)
+    assert 68 <= size[0] < 96 and 91 <= size[1] < 128  # 0.71 of the frame, more if samples would merge
     pred = sampler.predictor("importance")
-    small = pred.predict(cv2.resize(rgb, (64, 48), interpolation=cv2.INTER_AREA)[None],
-                         scatter_sparse(sparse, (48, 64))[None])[0]
+    small = pred.predict(cv2.resize(rgb, size[::-1], interpolation=cv2.INTER_AREA)[None],
+                         scatter_sparse(sparse, size)[None])[0]
     assert np.allclose(dense, cv2.resize(small, (128, 96), interpolation=cv2.INTER_LINEAR), atol=1e-5)
+    # at the training share of the pixels the network runs on the frame as it is
+    mask = sampler.pattern(rgb, 4 * 61)
+    sparse = sampler.sense(depth, mask)
+    assert np.array_equal(sampler.complete(rgb, sparse, budget=4 * 61), pred.predict(rgb[None], sparse[None])[0])
 
 
 def test_odd_and_small_frames(sampler, frames):
@@ -357,7 +366,7 @@ def test_models_registry_and_listing(fixture_models, monkeypatch, capsys):
 
 
 def test_packaged_model_equals_the_run(fixture_models, run, sampler, frames):
-    s = Sampler.from_pretrained(fixture_models / "tinyfixture")
+    s = Sampler.from_pretrained(fixture_models / "tinyfixture", completion="network")
     f = frames["test"][0]
     m = s.pattern(f.rgb, 61)
     assert np.array_equal(m, sampler.pattern(f.rgb, 61))
@@ -495,7 +504,8 @@ def test_sample_with_a_run_folder_and_complete_round_trip(run, frames, tmp_path,
             d = returned[int(x["row"]), int(x["col"])]
             wr.writerow([x["row"], x["col"], x["azimuth_deg"], x["elevation_deg"], repr(float(d)) if d > 0 else ""])
     dense_png = tmp_path / "dense.png"
-    r = _cli("complete", "--model", run, "--rgb", png, "--sparse", samples, "--out", dense_png)
+    r = _cli("complete", "--model", run, "--rgb", png, "--sparse", samples, "--out", dense_png, "--completion",
+             "network")
     assert r.returncode == 0, r.stderr
     dense = read_depth(dense_png)
     ref = sampler.complete(f.rgb, sampler.sense(f.depth, mask))
@@ -505,7 +515,8 @@ def test_sample_with_a_run_folder_and_complete_round_trip(run, frames, tmp_path,
 
     sp_png = tmp_path / "sparse.png"
     write_depth(sp_png, sampler.sense(f.depth, mask))
-    r = _cli("complete", "--model", run, "--rgb", png, "--sparse", sp_png, "--out", tmp_path / "dense2.png")
+    r = _cli("complete", "--model", run, "--rgb", png, "--sparse", sp_png, "--out", tmp_path / "dense2.png",
+             "--completion", "network")
     assert r.returncode == 0, r.stderr
     ref2 = sampler.complete(f.rgb, read_depth(sp_png))
     assert np.max(np.abs(read_depth(tmp_path / "dense2.png") - ref2)) <= 0.5 / 256 + 1e-6
@@ -534,6 +545,8 @@ def test_simulate_cli(run, tmp_path):
     rows = list(csv.DictReader(open(tmp_path / "rows.csv")))
     grid_rows = list(csv.DictReader(open(tmp_path / "rows_grid.csv")))
     assert len(rows) == 1 and int(rows[0]["samples"]) == 61 and int(grid_rows[0]["samples"]) == 61
+    assert rows[0]["completion"] in ("network", "linear")  # what the default self-check chose
+    assert f"completed by {rows[0]['completion']} on 1 of 1 frames (the self-check" in r.stdout
     imp, grd = float(rows[0]["rmse"]), float(grid_rows[0]["rmse"])
     line = next(ln for ln in r.stdout.splitlines() if ln.startswith("importance vs grid"))
     assert f"{imp / grd - 1:+.1%}" in line and ("better" if imp < grd else "worse") in line
@@ -557,7 +570,7 @@ def test_linear_completion_option(run, frames):
         assert np.array_equal(lin.complete(rgb, sparse), want)
         assert np.array_equal(lin.complete(rgb, sparse, kind="grid"), want)
     assert list(lin._nets) == [None]  # no network was loaded
-    with pytest.raises(ConfigError, match="completion must be one of network, linear"):
+    with pytest.raises(ConfigError, match="completion must be one of auto, network, linear"):
         Sampler.from_run(run, completion="nearest")
     r = _cli("simulate", "--model", run, "--data", run / "data", "--completion", "linear", "--quiet")
     assert r.returncode == 0, r.stderr

@@ -248,8 +248,14 @@ def cmd_complete(args) -> int:
     sampler = _sampler(args)
     dense = sampler.complete(rgb, sparse, args.kind)
     write_depth(out, dense, scale=args.depth_scale)
-    print(f"wrote dense depth {shape[1]}x{shape[0]} from {int((sparse > 0).sum())} samples "
-          f"({sampler.network_for(args.kind) or sampler.spec.predictor} network) to {out}")
+    used = sampler.last_choice[0]
+    how = (f"{sampler.network_for(args.kind)} network" if used == "network" else
+           "linear interpolation" if used == "linear" else f"{used} predictor")
+    if sampler.completion == "auto" and sampler.last_check[0] is not None and sampler.last_check[0].folds:
+        c = sampler.last_check[0]
+        how += (f"; self-check on {c.folds} folds of the samples: network {c.network:.4f}, interpolation "
+                f"{c.linear:.4f}")
+    print(f"wrote dense depth {shape[1]}x{shape[0]} from {int((sparse > 0).sum())} samples ({how}) to {out}")
     return 0
 
 
@@ -286,6 +292,8 @@ def cmd_simulate(args) -> int:
           f"samples, model {sampler.name}, DT {s['depth_threshold']:g} m"
           + (", completed by linear interpolation" if sampler.completion == "linear" else ""))
     print(res.describe())
+    print(res.describe_completions() + (" (the self-check of every frame on its own samples)"
+                                         if sampler.completion == "auto" else ""))
     for kind, other in results.items():
         if kind == args.kind:
             continue
@@ -361,9 +369,9 @@ def _add_model(p, backend: bool = True) -> None:
 
 
 def _add_completion(p) -> None:
-    p.add_argument("--completion", default="network", choices=["network", "linear"],
-                   help="complete with the model's network for the pattern kind, or with linear interpolation of "
-                        "the samples (where the model card or --against shows that its networks lose to it)")
+    p.add_argument("--completion", default="auto", choices=["auto", "network", "linear"],
+                   help="auto (default): per frame, the self-check on held-out samples picks the model's network "
+                        "or linear interpolation; network / linear: always that one")
 
 
 def _add_constraints(p) -> None:

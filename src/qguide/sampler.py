@@ -31,11 +31,16 @@ size (H, W):
   run's sigma times the ratio of mean sample spacings ``sqrt(H*W/B) / sqrt(H0*W0/B0)`` (the run
   chose it as a fraction of that spacing); the pre-blur and the border are widths in Q-hat
   pixels and scale with ``1 / s``. At the training size and budget all three are the run's.
-* Completion runs the network at ``round(s * (H, W))``: the RGB image is resized as for RGB2Q;
-  the sparse depth is *scattered*: every sample moves to the pixel that holds its centre, and
-  when several land on one pixel the one nearest that pixel's centre is kept (depth is never
-  averaged or interpolated across samples). The dense prediction is resized bilinearly back to
-  (H, W).
+* Completion keeps the training *density*, not the scale (:mod:`qguide.sampler_density`): the
+  network runs on the frame as it is when the budget's share of the pixels is the training share
+  (within ``tol``), else at the size ``f * (H, W)`` with ``f = sqrt(B H0 W0 / (B0 H W))`` that
+  restores the training density: the RGB image is resized as for RGB2Q, the sparse depth is
+  *scattered* (every sample moves to the pixel that holds its centre; depth is never averaged or
+  interpolated across samples), and a shrink that would put two samples on one pixel is made
+  smaller until none do. The dense prediction is resized bilinearly back to (H, W).
+* The self-check (``completion="auto"``, the default; :mod:`qguide.selfcheck`) then compares the
+  network with linear interpolation on the frame's own held-out samples and completes with the
+  better; :attr:`Sampler.last_choice` records which.
 
 The other pattern kinds of :mod:`qguide.patterns.kinds` (``random``, seeded; ``random_valid``
 with ``valid=``; ``grid``; ``superpixel``; ``edges``, Gaussian sampling of the image gradient
@@ -65,6 +70,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from qguide.errors import ConfigError, DataError
+from qguide.selfcheck import CHECK_FOLDS, CHECK_MARGIN
 from qguide.sampler_spec import (
     SAMPLING_DEFAULTS,
     SCALE_TOLERANCE,
@@ -79,7 +85,7 @@ __all__ = ["SAMPLING_DEFAULTS", "SCALE_TOLERANCE", "Sampler", "SamplerSpec", "lo
 #: the inference backends
 _BACKENDS = ("torch", "onnxruntime")
 #: what :meth:`Sampler.complete` completes with
-_COMPLETIONS = ("network", "linear")
+_COMPLETIONS = ("auto", "network", "linear")
 
 
 def _constraint_fields() -> tuple[str, ...]:
@@ -204,21 +210,31 @@ class Sampler:
     verbose : bool
         Warn (``warnings.warn``) when a kind is completed by another kind's network.
     completion : str
-        ``"network"`` (default): the model's network trained on the pattern kind; ``"linear"``:
-        linear interpolation of the samples at the frame's own size, for scenes where the
-        model's networks lose to it (check with ``qguide simulate --against grid``, see the
-        model card).
+        ``"auto"`` (default): the self-check (:mod:`qguide.selfcheck`) of every frame on its own
+        samples picks the model's network or linear interpolation; ``"network"``: always the
+        model's network trained on the pattern kind; ``"linear"``: always linear interpolation of
+        the samples at the frame's own size.
+    check_folds : int
+        Folds of the self-check (``completion="auto"``).
+    check_margin : float
+        Share by which the network must beat interpolation at the held-out samples
+        (:func:`qguide.selfcheck.choose_completion`).
 
     Attributes
     ----------
     timings : dict
         Seconds of each step of the last :meth:`pattern` (``rgb2q``, ``upsample``,
-        ``sampling``) or :meth:`complete` (``resize``, ``network``, ``upsample``) call.
+        ``sampling``) or :meth:`complete` (``network``, ``check``) call.
+    last_choice : list of str
+        What :meth:`complete` completed each frame of its last call with: ``"network"`` or
+        ``"linear"`` (interpolation; also for models without networks).
+    last_check : list of SelfCheck or None
+        The self-check of each frame of the last call (None where none ran).
     """
 
     def __init__(self, spec: SamplerSpec, device: str = "auto", backend: str = "torch", qhat_scale: float | None = None,
                  scale_tolerance: float = SCALE_TOLERANCE, batch_size: int = 1, onnx_dir=None, verbose: bool = True,
-                 completion: str = "network"):
+                 completion: str = "auto", check_folds: int = CHECK_FOLDS, check_margin: float = CHECK_MARGIN):
         from qguide.patterns.kinds import get_kind
 
         if backend not in _BACKENDS:
@@ -249,6 +265,13 @@ class Sampler:
         self.onnx_dir = Path(onnx_dir) if onnx_dir is not None else spec.onnx_dir
         self.verbose = bool(verbose)
         self.completion = completion
+        from qguide.selfcheck import _check_folds, choose_completion
+
+        self.check_folds = _check_folds(check_folds)
+        choose_completion(0.0, 0.0, float(check_margin))  # a margin outside [0, 1): one line
+        self.check_margin = float(check_margin)
+        self.last_choice: list[str] = []
+        self.last_check: list = []
         self.timings: dict[str, float] = {}
         self._rgb2q = None
         self._nets: dict[str, Any] = {}
@@ -570,8 +593,16 @@ class Sampler:
         return out[0] if single else out
 
     # ---------------------------------------------------------------- completion
-    def complete(self, rgb, sparse, kind: str = "importance") -> np.ndarray:
+    def complete(self, rgb, sparse, kind: str = "importance", budget=None) -> np.ndarray:
         """Dense depth from the RGB image and sparse samples (Step 5's network for ``kind``).
+
+        The network runs at the size where the samples have its training density
+        (:func:`qguide.sampler_density.completion_size`: the frame's own size when the budget's
+        share of the pixels is the training share). With ``completion="auto"`` (the default) the
+        self-check (:mod:`qguide.selfcheck`) holds out each fold of the frame's samples in turn,
+        completes from the rest with the network and with linear interpolation, and the frame is
+        completed with the one whose error at the held-out samples is lower;
+        :attr:`last_choice` says which.
 
         Parameters
         ----------
@@ -581,6 +612,9 @@ class Sampler:
         kind : str
             The pattern kind the samples follow: completed by the network trained on that kind
             (:meth:`network_for`; the random network when the model has none, with a warning).
+        budget : int, optional
+            The pattern's sample count B, samples without a return included (it sets the
+            density); default: the samples with a depth in each frame.
 
         Returns
         -------
@@ -598,21 +632,58 @@ class Sampler:
         n, h, w = rgb.shape[:3]
         sp = _as_batch_sparse(sparse, (n, h, w))
         pred = self.predictor(kind)
-        size = (h, w) if self.completion == "linear" else self._net_size((h, w), self.scale((h, w)))
-        t0 = time.perf_counter()
-        if size != (h, w):
-            rgb_s = np.stack([_resize(f, size) for f in rgb])
-            sp_s = np.stack([scatter_sparse(x, size) for x in sp])
-        else:
-            rgb_s, sp_s = rgb, sp
-        t1 = time.perf_counter()
-        y = pred.predict(rgb_s, sp_s)
-        t2 = time.perf_counter()
-        if size != (h, w):
-            y = np.stack([np.maximum(_resize(x, (h, w)), 0.0) for x in y])
-        y = np.asarray(y, dtype=np.float32)
-        self.timings = {"resize": t1 - t0, "network": t2 - t1, "upsample": time.perf_counter() - t2}
+        learned = self._network_for(kind)[0] is not None
+        self.timings = {"network": 0.0, "check": 0.0}
+        out, self.last_choice, self.last_check = [], [], []
+        for i in range(n):
+            if not learned:  # interpolation (forced, or a model without networks) at the frame's size
+                out.append(pred.predict(rgb[i:i + 1], sp[i:i + 1])[0])
+                self.last_choice.append("linear" if self.completion == "linear" else self.spec.predictor)
+                self.last_check.append(None)
+                continue
+            y, choice, chk = self._complete_one(pred, rgb[i], sp[i], budget)
+            out.append(y)
+            self.last_choice.append(choice)
+            self.last_check.append(chk)
+        y = np.stack(out).astype(np.float32, copy=False)
         return y[0] if single else y
+
+    def _network_pass(self, pred, rgb: np.ndarray, sparse: np.ndarray, size) -> np.ndarray:
+        """One frame through the network at ``size`` (resized RGB, scattered samples), back at (H, W)."""
+        h, w = sparse.shape
+        if tuple(size) == (h, w):
+            return pred.predict(rgb[None], sparse[None])[0]
+        y = pred.predict(_resize(rgb, size)[None], scatter_sparse(sparse, size)[None])[0]
+        return np.maximum(_resize(y, (h, w)), 0.0)
+
+    def _linear(self):
+        if "__linear__" not in self._nets:
+            from qguide.predictors import create_predictor
+
+            self._nets["__linear__"] = create_predictor("linear")
+        return self._nets["__linear__"]
+
+    def _complete_one(self, pred, rgb: np.ndarray, sparse: np.ndarray, budget):
+        """(dense, choice, SelfCheck or None) of one frame with a network."""
+        from qguide.sampler_density import completion_size
+        from qguide.selfcheck import self_check
+
+        b = int((sparse > 0).sum()) if budget is None else int(budget)
+        size = completion_size(sparse, b, self.spec.train_shape, self.spec.train_budget, self.scale_tolerance)
+        t0 = time.perf_counter()
+        y_net = self._network_pass(pred, rgb, sparse, size)
+        t1 = time.perf_counter()
+        self.timings["network"] += t1 - t0
+        if self.completion != "auto":
+            return y_net, "network", None
+        lin = self._linear()
+        dt = self.spec.depth_threshold
+        chk = self_check(lambda s: self._network_pass(pred, rgb, s, size), lambda s: lin.predict(rgb[None], s[None])[0],
+                         sparse, self.check_folds, 0, self.spec.metric or "rmse",
+                         math.inf if dt is None else float(dt), self.check_margin)
+        y = y_net if chk.choice == "network" else lin.predict(rgb[None], sparse[None])[0]
+        self.timings["check"] += time.perf_counter() - t1
+        return y, chk.choice, chk
 
     def sense(self, depth, mask, depth_threshold: float | None = None) -> np.ndarray:
         """What the sensor returns: ground truth at the pattern's pixels, 0 elsewhere and beyond DT.

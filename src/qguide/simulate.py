@@ -41,11 +41,13 @@ class SimulationResult:
     Attributes
     ----------
     rows : list of dict
-        ``frame``, ``samples``, ``returns`` (samples with a return), one entry per metric,
-        ``pattern_ms``, ``complete_ms``, ``fps``.
+        ``frame``, ``samples``, ``returns`` (samples with a return), ``completion`` (what
+        completed the frame: ``network`` or ``linear``, :attr:`Sampler.last_choice`), one entry
+        per metric, ``pattern_ms``, ``complete_ms``, ``fps``.
     summary : dict
         ``frames``, the mean of each metric, mean ``pattern_ms`` / ``complete_ms``, ``fps``
-        (frames over the total time), ``kind``, ``budget``.
+        (frames over the total time), ``kind``, ``budget``, ``completions`` (frames per
+        completion used).
     """
 
     rows: list[dict] = field(default_factory=list)
@@ -68,6 +70,12 @@ class SimulationResult:
         errs = "  ".join(f"{m.upper()} {s[m]:.4f}" for m in METRICS if m in s)
         return (f"{errs}   pattern {s['pattern_ms']:.1f} ms  completion {s['complete_ms']:.1f} ms  "
                 f"{s['fps']:.1f} frames/s")
+
+    def describe_completions(self) -> str:
+        """One line: how many frames each completion (network, linear interpolation) completed."""
+        s = self.summary
+        parts = [f"{c} on {k} of {s['frames']} frames" for c, k in s.get("completions", {}).items()]
+        return "completed by " + ", ".join(parts)
 
 
 def compare_results(a: SimulationResult, b: SimulationResult, metric: str = "rmse") -> dict:
@@ -163,15 +171,17 @@ def simulate(sampler, frames: Sequence, budget, kind: str = "importance", depth_
         t1 = time.perf_counter()
         sparse = sampler.sense(f.depth, mask, dt)
         t2 = time.perf_counter()
-        y = sampler.complete(f.rgb, sparse, kind)
+        y = sampler.complete(f.rgb, sparse, kind, budget=int(mask.sum()))
         t3 = time.perf_counter()
-        row = {"frame": f.name, "samples": int(mask.sum()), "returns": int((sparse > 0).sum())}
+        row = {"frame": f.name, "samples": int(mask.sum()), "returns": int((sparse > 0).sum()),
+               "completion": sampler.last_choice[0]}
         for m in metrics:
             row[m] = float(evaluate(m, f.depth, y, dt))
         row.update(pattern_ms=(t1 - t0) * 1e3, complete_ms=(t3 - t2) * 1e3, fps=1.0 / max(t3 - t0 - (t2 - t1), 1e-9))
         total += t3 - t0 - (t2 - t1)
         rows.append(row)
-    summary = {"frames": len(rows), "kind": kind, "budget": rows[0]["samples"], "depth_threshold": dt}
+    summary = {"frames": len(rows), "kind": kind, "budget": rows[0]["samples"], "depth_threshold": dt,
+               "completions": {c: sum(r["completion"] == c for r in rows) for c in sorted({r["completion"] for r in rows})}}
     for m in metrics:
         summary[m] = float(np.nanmean([r[m] for r in rows]))
     summary["pattern_ms"] = float(np.mean([r["pattern_ms"] for r in rows]))

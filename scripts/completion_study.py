@@ -1,0 +1,221 @@
+"""Completion of a model's samples on frames with ground truth: network, interpolation, self-check.
+
+    python scripts/completion_study.py --model indoor --data /tmp/kitchen640 --split test --out /tmp/cs/kitchen640
+    python scripts/completion_study.py --model indoor --motorcycle --out /tmp/cs/motorcycle
+
+For every frame and each of the importance pattern (Q-hat, paper Step 4) and the grid, both with
+exactly B samples (default: the model's training share of the frame): the sensor returns the ground
+truth at the samples (nothing beyond DT), and the samples are completed
+
+* ``network``: by the model's network at the size of the training density
+  (:mod:`qguide.sampler_density`, ``completion="network"``);
+* ``scaled``: by the same network at the training *scale* (the frame resized to the model's pixel
+  count, the samples scattered there), the rule before the density rule; only where the two
+  sizes differ;
+* ``linear``: by linear interpolation of the same samples at the frame's size;
+* ``auto``: by the default, the self-check of :mod:`qguide.selfcheck` (``completion="auto"``),
+  with what it chose and the ``oracle`` choice (the better of network and linear against the
+  ground truth).
+
+RMSE up to the model's DT against the frame's ground truth. Rows go to ``<out>/rows.csv`` after
+every frame (a rerun skips the frames there: resumable), the summary to ``<out>/summary.json``
+and ``<out>/summary.md``, all written atomically with the arguments that made them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import json
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "src"))
+
+PATTERNS = ("importance", "grid")
+
+
+def _frames(args, sampler):
+    if args.motorcycle:
+        sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+        from transfer_study import motorcycle_frames
+
+        H0, W0 = sampler.spec.train_shape
+        frames = motorcycle_frames((W0, H0))
+        return frames[:args.max_frames] if args.max_frames else frames
+    from qguide.data import load_reference_split
+
+    frames = load_reference_split(args.data, args.split, depth_scale=args.depth_scale)
+    if args.max_frames:
+        from qguide.data.resize import evenly
+
+        frames = evenly(frames, min(args.max_frames, len(frames)))
+    return frames
+
+
+def _scaled(sampler, rgb, sparse):
+    """The network at the training scale (the old rule), or None where that is the frame's size."""
+    from qguide.sampler import _resize, scatter_sparse
+
+    h, w = sparse.shape
+    size = sampler._net_size((h, w), sampler.scale((h, w)))
+    if size == (h, w):
+        return None
+    pred = sampler.predictor("importance")
+    y = pred.predict(_resize(rgb, size)[None], scatter_sparse(sparse, size)[None])[0]
+    return np.maximum(_resize(y, (h, w)), 0.0)
+
+
+def frame_rows(samplers, f, budget, dt, kinds=PATTERNS) -> list[dict]:
+    """The rows of one frame (one per pattern kind)."""
+    from qguide.metrics import evaluate
+
+    net, lin, auto = samplers
+    rows = []
+    for kind in kinds:
+        mask = net.pattern(f.rgb, budget, kind, seed=0)
+        sparse = net.sense(f.depth, mask, dt)
+        B = int(mask.sum())
+        e = {"network": evaluate("rmse", f.depth, net.complete(f.rgb, sparse, kind, budget=B), dt),
+             "linear": evaluate("rmse", f.depth, lin.complete(f.rgb, sparse, kind), dt)}
+        y_auto = auto.complete(f.rgb, sparse, kind, budget=B)
+        e["auto"] = evaluate("rmse", f.depth, y_auto, dt)
+        old = _scaled(net, f.rgb, sparse) if kind == "importance" else None
+        chk = auto.last_check[0]
+        rows.append({"frame": f.name, "kind": kind, "samples": B, "returns": int((sparse > 0).sum()),
+                     **{k: float(v) for k, v in e.items()},
+                     "scaled": float(evaluate("rmse", f.depth, old, dt)) if old is not None else "",
+                     "choice": auto.last_choice[0],
+                     "oracle": "network" if e["network"] < e["linear"] else "linear",
+                     "check_network": chk.network if chk else "", "check_linear": chk.linear if chk else ""})
+    return rows
+
+
+MARGINS = (0.0, 0.05, 0.1, 0.2)
+
+
+def margin_table(rows: list[dict]) -> dict:
+    """What other margins of :func:`qguide.selfcheck.choose_completion` would have given, from the rows'
+    held-out errors (same folds): mean RMSE of the chosen completion and the share choosing the network."""
+    from qguide.selfcheck import choose_completion
+
+    out = {}
+    for mg in MARGINS:
+        picks = [choose_completion(float(r["check_network"]), float(r["check_linear"]), mg)
+                 if r["check_network"] != "" else "network" for r in rows]
+        out[f"{mg:g}"] = {"rmse": float(np.mean([float(r[p]) for r, p in zip(rows, picks)])),
+                          "network_share": float(np.mean([p == "network" for p in picks]))}
+    return out
+
+
+def summarize(rows: list[dict]) -> dict:
+    """Means per pattern kind and completion, the relative differences the issue asks for, choices."""
+    out = {}
+    for kind in PATTERNS:
+        rs = [r for r in rows if r["kind"] == kind]
+        if not rs:
+            continue
+        m = {c: float(np.mean([float(r[c]) for r in rs])) for c in ("network", "linear", "auto")}
+        sc = [float(r["scaled"]) for r in rs if r["scaled"] != ""]
+        if sc:
+            m["scaled"] = float(np.mean(sc))
+        m["frames"] = len(rs)
+        m["auto_chose_network"] = float(np.mean([r["choice"] == "network" for r in rs]))
+        m["auto_chose_oracle"] = float(np.mean([r["choice"] == r["oracle"] for r in rs]))
+        m["auto_vs_linear"] = m["auto"] / m["linear"] - 1
+        m["auto_vs_better"] = m["auto"] / float(np.mean([min(float(r["network"]), float(r["linear"])) for r in rs])) - 1
+        m["margins"] = margin_table(rs)
+        out[kind] = m
+    if "importance" in out and "grid" in out:
+        imp, grd = out["importance"], out["grid"]
+        out["importance_auto_vs_grid_auto"] = imp["auto"] / grd["auto"] - 1
+        out["importance_auto_vs_grid_linear"] = imp["auto"] / grd["linear"] - 1
+        out["importance_network_vs_grid_network"] = imp["network"] / grd["network"] - 1
+    return out
+
+
+def markdown(summary: dict, meta: dict) -> str:
+    lines = [f"# Completion study: {meta['model']} on {meta['data']}", "", f"`{meta['command']}`", "",
+             "| pattern | frames | network | scaled (old rule) | linear | auto (self-check) | auto chose network "
+             "| auto = better of two | auto vs linear |", "|---|---|---|---|---|---|---|---|---|"]
+    for kind in PATTERNS:
+        m = summary.get(kind)
+        if m:
+            lines.append(f"| {kind} | {m['frames']} | {m['network']:.4f} | {m.get('scaled', float('nan')):.4f} | "
+                         f"{m['linear']:.4f} | {m['auto']:.4f} | {m['auto_chose_network']:.0%} | "
+                         f"{m['auto_chose_oracle']:.0%} | {m['auto_vs_linear']:+.1%} |")
+    lines += ["", "Other margins of the rule (mean RMSE of the chosen completion, share choosing the network):", ""]
+    for kind in PATTERNS:
+        if kind in summary:
+            lines.append(f"- {kind}: " + ", ".join(f"margin {k}: {v['rmse']:.4f} ({v['network_share']:.0%})"
+                                                  for k, v in summary[kind]["margins"].items()))
+    for k in ("importance_auto_vs_grid_auto", "importance_auto_vs_grid_linear", "importance_network_vs_grid_network"):
+        if k in summary:
+            lines.append(f"\n{k.replace('_', ' ')}: {summary[k]:+.1%}")
+    return "\n".join(lines) + "\n"
+
+
+def _write_rows(path: Path, rows: list[dict]) -> None:
+    from qguide._io import write_text_atomic
+
+    buf = io.StringIO()
+    wr = csv.DictWriter(buf, fieldnames=list(rows[0]), lineterminator="\n")
+    wr.writeheader()
+    wr.writerows(rows)
+    write_text_atomic(path, buf.getvalue())
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--model", default="indoor")
+    ap.add_argument("--data", default=None, help="a dataset in the reference layout")
+    ap.add_argument("--split", default="test")
+    ap.add_argument("--depth-scale", type=float, default=256.0)
+    ap.add_argument("--motorcycle", action="store_true", help="the five Middlebury Motorcycle frames instead")
+    ap.add_argument("--budget", type=float, default=None, help="a count or a fraction (default: the model's share)")
+    ap.add_argument("--max-frames", type=int, default=0)
+    ap.add_argument("--folds", type=int, default=5)
+    ap.add_argument("--margin", type=float, default=0.0)
+    ap.add_argument("--out", required=True)
+    args = ap.parse_args(argv)
+    if not args.motorcycle and not args.data:
+        ap.error("give --data DIR or --motorcycle")
+    from qguide._io import write_text_atomic
+    from qguide.sampler import load_sampler
+
+    opts = {"device": "cpu", "verbose": False}
+    samplers = (load_sampler(args.model, completion="network", **opts), load_sampler(args.model, completion="linear", **opts),
+                load_sampler(args.model, check_folds=args.folds, check_margin=args.margin, **opts))
+    spec = samplers[0].spec
+    frames = _frames(args, samplers[0])
+    h, w = frames[0].shape
+    budget = args.budget or spec.train_budget / (spec.train_shape[0] * spec.train_shape[1])
+    budget = int(budget) if budget >= 1 else budget
+    dt = float(spec.depth_threshold or np.inf)
+    out = Path(args.out)
+    rows_path = out / "rows.csv"
+    rows = list(csv.DictReader(open(rows_path))) if rows_path.is_file() else []
+    done = {r["frame"] for r in rows}
+    for i in range(len(frames)):
+        f = frames[i]
+        if f.name in done:
+            continue
+        rows += frame_rows(samplers, f, budget, dt)
+        _write_rows(rows_path, rows)
+        print(f"{i + 1}/{len(frames)} {f.name}", flush=True)
+    summary = summarize(rows)
+    meta = {"model": args.model, "data": "Middlebury Motorcycle (5 frames)" if args.motorcycle else f"{args.data} {args.split}",
+            "frame_size": [h, w], "budget": budget, "folds": args.folds, "margin": args.margin, "dt": dt,
+            "command": "python scripts/completion_study.py " + " ".join(argv if argv is not None else sys.argv[1:])}
+    write_text_atomic(out / "summary.json", json.dumps({"meta": meta, "summary": summary}, indent=2))
+    write_text_atomic(out / "summary.md", markdown(summary, meta))
+    print(markdown(summary, meta))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
