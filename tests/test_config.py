@@ -121,7 +121,7 @@ def _other_value(key: str, cfg: Config):
                "data.resize": [32, 24], "data.max_frames": [3, 2, 1], "sampling.sigma_grid": [1.5],
                "sampling.smoothing_grid": [0.5], "predictor.lr": 0.003, "rgb2q.lr": 0.003,
                "rgb2q.l1_weight": 2.0, "sampling.grid_fraction": 0.1, "sampling.grid_fraction_grid": [0.05, 0.5],
-               "sampling.qmap_predictor": "nearest"}
+               "sampling.qmap_predictor": "nearest", "data.sources": [{"format": "tum", "root": "/somewhere"}]}
     if key in special:
         return special[key]
     if isinstance(v, bool):

@@ -189,3 +189,24 @@ def test_completion_study_script_smoke(tmp_path):
     assert len(rows) == 3 and "choice" in rows[0]
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)
     assert r.returncode == 0 and "1/1" not in r.stdout  # resumed: the frame was not recomputed
+
+
+def test_complete_cli_says_what_the_self_check_chose(tmp_path, capsys):
+    from qguide.cli import main as qguide_main
+    from qguide.data import read_depth, write_depth, write_rgb
+
+    yy, xx = np.mgrid[:120, :160]
+    rgb, depth = _frame(1.0 + 0.01 * xx + 0.005 * yy)
+    s = _indoor()
+    sparse = s.sense(depth, s.pattern(rgb, 192, "grid"))
+    write_rgb(tmp_path / "f.png", rgb)
+    write_depth(tmp_path / "s.png", sparse)
+    args = ["complete", "--model", "indoor", "--rgb", str(tmp_path / "f.png"), "--sparse", str(tmp_path / "s.png"),
+            "--out", str(tmp_path / "d.png"), "--kind", "grid"]
+    assert qguide_main(args) == 0
+    out = capsys.readouterr().out
+    assert "self-check on 5 folds of the samples: network" in out
+    used = "linear interpolation" if "(linear interpolation;" in out else "network"
+    ref = _indoor(completion="linear" if used == "linear interpolation" else "network")
+    want = ref.complete(rgb, read_depth(tmp_path / "s.png"), "grid")
+    assert np.max(np.abs(read_depth(tmp_path / "d.png") - want)) <= 0.5 / 256 + 1e-6

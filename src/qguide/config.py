@@ -61,6 +61,8 @@ class DataSection:
     max_frames: list = setting([], "optional [train, validation, test] caps on frames per split (0 = no cap)",
                                items=(0, 10_000_000, None))
     on_bad_frame: str = setting("fail", "what a bad frame in the dataset does", choices=("fail", "skip"))
+    sources: list = setting([], "several datasets at once instead of source/root: a list of tables {format, root, "
+                                "name, depth_scale, split_preset, max_frames, options} (qguide.data.sources)", new=True)
 
 
 @dataclass
@@ -338,7 +340,11 @@ def validate(cfg: Config) -> None:
         raise ConfigError("sampling.smoothing_grid: must hold at least one blur when sampling.smoothing = 'auto'")
     if isinstance(cfg.predictor.qmap_batch, str) and cfg.predictor.qmap_batch != "auto":
         raise ConfigError(f"predictor.qmap_batch: must be a count >= 1 or 'auto', got {cfg.predictor.qmap_batch!r}")
-    if cfg.data.source == "synthetic":
+    if cfg.data.sources:
+        from qguide.data.sources import check_sources
+
+        check_sources(cfg.data.sources)
+    elif cfg.data.source == "synthetic":
         pass
     elif not cfg.data.root:
         raise ConfigError(f"data.root: required for data.source = {cfg.data.source!r}")
@@ -453,6 +459,8 @@ def _toml_value(v: Any) -> str:
         return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
     if isinstance(v, list):
         return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, dict):  # an inline table (the entries of data.sources)
+        return "{" + ", ".join(f"{k} = {_toml_value(x)}" for k, x in v.items()) + "}"
     if isinstance(v, float) and not math.isfinite(v):
         raise ConfigError(f"a non-finite value {v!r} cannot be written as TOML")
     if isinstance(v, numbers.Integral):

@@ -231,7 +231,7 @@ def compare_qhat_scales(rundir, scales: Sequence[float] = (1.0, 0.5), split: str
 
     rundir = Path(rundir)
     lay = RunLayout(rundir)
-    sampler = Sampler.from_run(rundir, backend=backend, verbose=False)
+    sampler = Sampler.from_run(rundir, backend=backend, verbose=False, completion="network")  # Table 1's networks
     metric = sampler.spec.metric or "rmse"
     frames = Run(rundir, load_config(lay.config_file), progress=False, log=lambda _m: None).split(split)
     budget = sampler.spec.train_budget

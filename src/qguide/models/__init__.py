@@ -50,7 +50,12 @@ WEIGHTS_LICENCE = "MIT (the licence of qguide)"
 DATA_LICENCES = {
     "7scenes": "trained on 7-Scenes (Microsoft Research licence terms apply to the data)",
     "synthetic": "trained on qguide's embedded synthetic street generator (no third-party data)",
+    "tum": "trained on TUM RGB-D (Creative Commons Attribution 4.0; Sturm et al., IROS 2012)",
 }
+
+
+def _data_licence(source: str) -> str:
+    return DATA_LICENCES.get(source, f"trained on {source} data (that dataset's licence terms apply to the data)")
 
 
 def _candidates() -> list[Path]:
@@ -259,9 +264,9 @@ def package_run(rundir, out, name: str, description: str = "", card_from=None, q
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise ConfigError(f"{out}: exists and is not an empty folder")
     data = cfg.get("data", {})
-    source = str(data.get("source", "synthetic"))
-    data_licence = DATA_LICENCES.get(source,
-                                     f"trained on {source} data (that dataset's licence terms apply to the data)")
+    sources = [str(x.get("format", "?")) for x in data.get("sources", [])]  # data.sources: several at once
+    source = "+".join(sources) if sources else str(data.get("source", "synthetic"))
+    data_licence = "; ".join(_data_licence(x) for x in dict.fromkeys(sources or [source]))
     h, w = spec.train_shape
     pred = cfg.get("predictor", {})
     r2q = cfg.get("rgb2q", {})
@@ -352,8 +357,9 @@ def _card(name, description, doc, cfg, table, files, card_from, retrain, compari
             raise ConfigError(f"{p}: --card-from file not found")
         lines += ["## About", "", p.read_text(encoding="utf-8").strip(), ""]
     root = data.get("root") or "(embedded generator)"
+    srcs = "; ".join(f"`{x.get('format')}` at `{x.get('root')}`" for x in data.get("sources", []))
     lines += ["## Training data", "",
-              f"- source: `{data.get('source', 'synthetic')}`, root `{root}`" + (
+              (f"- sources: {srcs}" if srcs else f"- source: `{data.get('source', 'synthetic')}`, root `{root}`") + (
                   f", resized to {data['resize'][0]}x{data['resize'][1]}" if data.get("resize") else ""),
               f"- frames of {w}x{h} pixels; caps per split (train, validation, test): "
               f"{data.get('max_frames') or 'none'}",

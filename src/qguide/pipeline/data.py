@@ -26,7 +26,7 @@ def stage_data(ctx) -> dict:
 
     d = ctx.cfg.data
     out = ctx.out
-    src = d.source
+    src = "sources" if d.sources else d.source
     if src == "synthetic":
         from qguide.data.synthetic import write_synthetic_dataset
 
@@ -40,7 +40,11 @@ def stage_data(ctx) -> dict:
         counts = {s: len(load_reference_split(root, s, depth_scale=float(d.depth_scale))) for s in SPLITS}
         return {"root": str(root.resolve()), "counts": counts, "depth_scale": float(d.depth_scale), "source": src,
                 "description": f"reference layout at {root}"}
-    if src == "reference":
+    if d.sources:
+        from qguide.data.sources import open_sources, sources_description
+
+        dsets = open_sources(d.sources)
+    elif src == "reference":
         dsets = {s: load_reference_split(d.root, s, depth_scale=float(d.depth_scale)) for s in SPLITS}
     else:
         from qguide.data.formats import open_dataset
@@ -57,7 +61,7 @@ def stage_data(ctx) -> dict:
     if d.resize:
         dsets = {s: ResizedFrames(v, tuple(d.resize)) for s, v in dsets.items()}
     counts = convert_dataset(dsets, out, progress=ctx.progress)
-    desc = f"{src} at {d.root}" + (f", resized to {d.resize[0]}x{d.resize[1]}" if d.resize else "")
+    desc = (sources_description(d.sources) if d.sources else f"{src} at {d.root}") + (f", resized to {d.resize[0]}x{d.resize[1]}" if d.resize else "")
     return {"root": str(out), "counts": counts, "depth_scale": DEFAULT_DEPTH_SCALE, "source": src,
             "description": desc}
 
