@@ -210,3 +210,16 @@ def test_complete_cli_says_what_the_self_check_chose(tmp_path, capsys):
     ref = _indoor(completion="linear" if used == "linear interpolation" else "network")
     want = ref.complete(rgb, read_depth(tmp_path / "s.png"), "grid")
     assert np.max(np.abs(read_depth(tmp_path / "d.png") - want)) <= 0.5 / 256 + 1e-6
+
+
+def test_bench_selfcheck_smoke():
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_selfcheck.py"
+    r = subprocess.run([sys.executable, str(script), "--quick"], capture_output=True, text=True, timeout=600,
+                       env=dict(os.environ, OMP_NUM_THREADS="1"))
+    assert r.returncode == 0, r.stderr
+    assert "auto / network" in r.stdout and "network / reference" in r.stdout
