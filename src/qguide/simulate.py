@@ -42,11 +42,13 @@ class SimulationResult:
     Attributes
     ----------
     rows : list of dict
-        ``frame``, ``samples``, ``returns`` (samples with a return), one entry per metric,
-        ``pattern_ms``, ``complete_ms``, ``fps``.
+        ``frame``, ``samples``, ``returns`` (samples with a return), ``completion`` (what
+        completed the frame: ``network`` or ``linear``, :attr:`Sampler.last_choice`), one entry
+        per metric, ``pattern_ms``, ``complete_ms``, ``fps``.
     summary : dict
         ``frames``, the mean of each metric, mean ``pattern_ms`` / ``complete_ms``, ``fps``
-        (frames over the total time), ``kind``, ``budget``.
+        (frames over the total time), ``kind``, ``budget``, ``completions`` (frames per
+        completion used).
     """
 
     rows: list[dict] = field(default_factory=list)
@@ -69,6 +71,12 @@ class SimulationResult:
         errs = "  ".join(f"{m.upper()} {s[m]:.4f}" for m in METRICS if m in s)
         return (f"{errs}   pattern {s['pattern_ms']:.1f} ms  completion {s['complete_ms']:.1f} ms  "
                 f"{s['fps']:.1f} frames/s")
+
+    def describe_completions(self) -> str:
+        """One line: how many frames each completion (network, linear interpolation) completed."""
+        s = self.summary
+        parts = [f"{c} on {k} of {s['frames']} frames" for c, k in s.get("completions", {}).items()]
+        return "completed by " + ", ".join(parts)
 
 
 def compare_results(a: SimulationResult, b: SimulationResult, metric: str = "rmse") -> dict:
@@ -183,9 +191,10 @@ def simulate(sampler, frames: Sequence, budget, kind: str = "importance", depth_
         if not (sparse > 0).any():
             _skip(skipped, "no sample returned a depth")
             continue
-        y = sampler.complete(f.rgb, sparse, kind)
+        y = sampler.complete(f.rgb, sparse, kind, budget=int(mask.sum()))
         t3 = time.perf_counter()
-        row = {"frame": f.name, "samples": int(mask.sum()), "returns": int((sparse > 0).sum())}
+        row = {"frame": f.name, "samples": int(mask.sum()), "returns": int((sparse > 0).sum()),
+               "completion": sampler.last_choice[0]}
         for m in metrics:
             row[m] = float(evaluate(m, f.depth, y, dt))
         row.update(pattern_ms=(t1 - t0) * 1e3, complete_ms=(t3 - t2) * 1e3, fps=1.0 / max(t3 - t0 - (t2 - t1), 1e-9))
@@ -194,7 +203,8 @@ def simulate(sampler, frames: Sequence, budget, kind: str = "importance", depth_
     if not rows:
         raise DataError(f"simulate: none of the {len(frames)} frames is usable ({_why(skipped)}); nothing to average")
     summary = {"frames": len(rows), "frames_given": len(frames), "skipped": skipped, "kind": kind,
-               "budget": rows[0]["samples"], "depth_threshold": dt}
+               "budget": rows[0]["samples"], "depth_threshold": dt,
+               "completions": {c: sum(r["completion"] == c for r in rows) for c in sorted({r["completion"] for r in rows})}}
     for m in metrics:
         summary[m] = float(np.nanmean([r[m] for r in rows]))
     summary["pattern_ms"] = float(np.mean([r["pattern_ms"] for r in rows]))
@@ -269,7 +279,7 @@ def compare_qhat_scales(rundir, scales: Sequence[float] = (1.0, 0.5), split: str
 
     rundir = Path(rundir)
     lay = RunLayout(rundir)
-    sampler = Sampler.from_run(rundir, backend=backend, verbose=False)
+    sampler = Sampler.from_run(rundir, backend=backend, verbose=False, completion="network")  # Table 1's networks
     metric = sampler.spec.metric or "rmse"
     frames = Run(rundir, load_config(lay.config_file), progress=False, log=lambda _m: None).split(split)
     budget = sampler.spec.train_budget
