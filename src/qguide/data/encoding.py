@@ -156,7 +156,12 @@ def begin_encoding(root, depth_scale: float, invalid_values: Iterable[int] = (0,
     rec = {"format": "reference", "depth_scale": check_scale(depth_scale, "depth_scale"),
            "invalid_values": list(_check_codes(invalid_values, "invalid_values")), **extra,
            "written_by": written_by, "complete": False}
-    os.makedirs(root, exist_ok=True)
+    try:
+        os.makedirs(root, exist_ok=True)
+    except OSError as exc:  # a file where a folder is needed, a read-only disk: one line naming the path
+        from qguide._io import _write_error
+
+        raise _write_error(Path(root) / ENCODING_FILE, exc) from None
     write_json_atomic(Path(root) / ENCODING_FILE, rec)
     return rec
 
