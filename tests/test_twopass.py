@@ -219,3 +219,66 @@ def test_sampler_two_pass_refuses_what_it_cannot_use():
         s.pattern(rgb, 96, "twopass_rule", first=stray)
     with pytest.raises(DataError):
         s.pattern(rgb, 96, "twopass_rule", first=np.zeros((10, 10)))
+
+
+def _cli(*args):
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    return subprocess.run([sys.executable, "-m", "qguide.cli", *map(str, args)], capture_output=True, text=True,
+                          timeout=300, env=env)
+
+
+@pytest.mark.skipif(not (SHARED / "7scenes-redkitchen").is_dir(), reason="the shared 7-Scenes frames are not here")
+def test_cli_two_pass_round_trip(tmp_path):
+    """qguide sample --kind twopass_rule writes the first pass; with --first the measured depths give the full B."""
+    import csv
+
+    from PIL import Image
+
+    from qguide.data.formats import open_dataset
+    from qguide.data.resize import resize_frame
+
+    f = resize_frame(open_dataset("7scenes", SHARED / "7scenes-redkitchen", split="test")["test"][0], (160, 120))
+    rgb = tmp_path / "frame.png"
+    Image.fromarray(f.rgb).save(rgb)
+    r = _cli("sample", "--model", "indoor", "--rgb", rgb, "--budget", 192, "--kind", "twopass_rule", "--out",
+             tmp_path / "p1", "--quiet")
+    assert r.returncode == 0, r.stderr
+    assert "first-pass pattern of 96 samples" in r.stdout and "--first" in r.stdout
+    with open(tmp_path / "p1" / "frame.csv") as fh:
+        pix = [(int(row["row"]), int(row["col"])) for row in csv.DictReader(fh)]
+    assert len(pix) == 96
+    measured = tmp_path / "measured.csv"
+    with open(measured, "w") as fh:  # what the sensor returned there (0: no return)
+        fh.write("row,col,depth_m\n" + "".join(f"{y},{x},{float(f.depth[y, x]):.4f}\n" for y, x in pix))
+    r = _cli("sample", "--model", "indoor", "--rgb", rgb, "--budget", 192, "--kind", "twopass_rule", "--out",
+             tmp_path / "p2", "--first", measured, "--quiet")
+    assert r.returncode == 0, r.stderr
+    full = np.asarray(Image.open(tmp_path / "p2" / "frame_mask.png")) > 0
+    assert full.sum() == 192 and all(full[y, x] for y, x in pix)
+    with open(measured, "a") as fh:
+        fh.write("0,0,1.5\n")  # a pixel outside the first pass
+    r = _cli("sample", "--model", "indoor", "--rgb", rgb, "--budget", 192, "--kind", "twopass_rule", "--out",
+             tmp_path / "p3", "--first", measured, "--quiet")
+    assert r.returncode == 2 and "outside the first pass" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "p3" / "frame.csv").exists()
+    r = _cli("sample", "--model", "indoor", "--rgb", rgb, "--budget", 192, "--kind", "grid", "--out",
+             tmp_path / "p4", "--first", measured, "--quiet")
+    assert r.returncode == 2 and "two-pass kinds" in r.stderr
+
+
+def test_simulate_runs_both_passes():
+    """simulate with a two-pass kind measures the first pass, then places the rest: exactly B per frame."""
+    from qguide.data.frame import Frame
+    from qguide.simulate import simulate
+
+    s = _linear_sampler()
+    frames = [Frame(rgb=np.zeros((60, 80, 3), np.uint8), depth=_scene(seed=k).astype(np.float32), name=f"f{k}")
+              for k in range(2)]
+    res = simulate(s, frames, 96, "twopass_rule", depth_threshold=4.0, progress=False)
+    assert res.summary["frames"] == 2 and all(r["samples"] == 96 for r in res.rows)
+    grid = simulate(s, frames, 96, "grid", depth_threshold=4.0, progress=False)
+    assert np.mean([r["rmse"] for r in res.rows]) < np.mean([r["rmse"] for r in grid.rows])

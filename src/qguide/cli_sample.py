@@ -168,6 +168,11 @@ def cmd_sample(args) -> int:
     if get_kind(args.kind).region == "valid":
         raise ConfigError(f"--kind {args.kind}: samples only where the sensor returns, which sample cannot know "
                           f"from RGB; use --kind random with --max-range-mask MASK.png (where it returns)")
+    two_pass = get_kind(args.kind).two_pass
+    if args.first is not None and not two_pass:
+        raise ConfigError(f"--first: is for two-pass kinds (--kind twopass_rule), not --kind {args.kind}")
+    if two_pass and args.first is not None and _count_frames(args.rgb) != 1:
+        raise ConfigError(f"--first {args.first}: holds one frame's first pass; --rgb {args.rgb} must be one image")
     sampler = _sampler(args)
     _note_overrides(args, sampler)
     frames = iter_frames(args.rgb)
@@ -179,7 +184,10 @@ def cmd_sample(args) -> int:
         shape = rgb.shape[:2]
         if shape not in cons_cache:
             cons_cache[shape] = _constraints(args, shape)
-        mask = sampler.pattern(rgb, args.budget, args.kind, seed=args.seed + n, **cons_cache[shape])
+        if two_pass:
+            mask = _two_pass_mask(sampler, args, rgb, cons_cache[shape])
+        else:
+            mask = sampler.pattern(rgb, args.budget, args.kind, seed=args.seed + n, **cons_cache[shape])
         budget_n = int(mask.sum())
         cons = {k: (v if not isinstance(v, np.ndarray) else "mask") for k, v in cons_cache[shape].items()}
         meta = {"kind": args.kind, "budget": budget_n, "model": str(args.model), "rgb": name,
@@ -188,9 +196,29 @@ def cmd_sample(args) -> int:
         write_pattern(out / f"{name}.{args.format}", mask, intr, meta)
         n += 1
     bar.close()
-    print(f"wrote {n} pattern{'s' if n != 1 else ''} of {budget_n} samples ({args.kind}, model {sampler.name}) "
+    what = "first-pass pattern" if two_pass and args.first is None else "pattern"
+    print(f"wrote {n} {what}{'s' if n != 1 else ''} of {budget_n} samples ({args.kind}, model {sampler.name}) "
           f"to {out}")
+    if two_pass and args.first is None:
+        print(f"measure them, then rerun with --first SAMPLES.csv for the full pattern of {args.budget} samples")
     return 0
+
+
+def _two_pass_mask(sampler, args, rgb, constraints) -> np.ndarray:
+    """A two-pass kind's mask: its first pass, or with ``--first`` the full pattern from those returns."""
+    from qguide.sensor_files import read_sparse
+
+    if constraints:
+        raise ConfigError(f"--kind {args.kind}: sensor constraints are not supported for two-pass kinds yet")
+    first = sampler.first_pass(rgb, args.budget, args.kind)
+    if args.first is None:
+        return first
+    measured = read_sparse(args.first, rgb.shape[:2], args.depth_scale, require_samples=False)
+    stray = (np.nan_to_num(measured) > 0) & ~first
+    if stray.any():
+        raise DataError(f"--first {args.first}: {int(stray.sum())} sample(s) lie outside the first pass of "
+                        f"{int(first.sum())} pixels (qguide sample --kind {args.kind} without --first writes it)")
+    return sampler.pattern(rgb, args.budget, args.kind, first=measured)
 
 
 def cmd_complete(args) -> int:
@@ -390,6 +418,11 @@ def register(subparsers) -> None:
                    help="RGB2Q resolution factor in (0, 1] (default: the model's)")
     p.add_argument("--format", default="csv", choices=["csv", "json"], help="sensor export format (default csv)")
     p.add_argument("--intrinsics", default=None, metavar="fx,fy,cx,cy", help="pinhole intrinsics: also write angles")
+    p.add_argument("--first", default=None, metavar="SAMPLES.csv|SPARSE.png",
+                   help="two-pass kinds: the depths measured at the first pass's pixels (which this command writes "
+                        "without --first); then the full pattern of --budget samples is written")
+    p.add_argument("--depth-scale", type=number(0, 1e9, lo_open=True, unit="per metre"), default=256.0,
+                   help="PNG value per metre of --first (default 256, KITTI)")
     _add_constraints(p)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_sample, handler=cmd_sample)

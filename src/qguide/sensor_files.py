@@ -136,14 +136,15 @@ def read_samples_json(path, shape, max_depth: float = math.inf) -> np.ndarray:
     return sparse
 
 
-def read_sparse(path, shape, depth_scale: float) -> np.ndarray:
+def read_sparse(path, shape, depth_scale: float, require_samples: bool = True) -> np.ndarray:
     """Sparse depth (H, W) metres from a samples CSV, the sampler's JSON or a depth image.
 
     Raises
     ------
     DataError
         Any problem of the file (named), depth beyond what ``depth_scale`` encodes, a size
-        other than ``shape``, or no sample with a depth.
+        other than ``shape``, or no sample with a depth (unless ``require_samples`` is False: a
+        two-pass kind's first pass may return nothing).
     """
     from qguide.data import read_depth
 
@@ -161,7 +162,7 @@ def read_sparse(path, shape, depth_scale: float) -> np.ndarray:
                             f"{shape[1]}x{shape[0]} (WxH)")
         if not np.isfinite(np.nan_to_num(sparse, nan=0.0)).all() or (np.nan_to_num(sparse) > limit).any():
             raise DataError(f"{path}: sparse depth must be finite metres in [0, {limit:g}]")
-    if not (np.nan_to_num(sparse) > 0).any():
+    if require_samples and not (np.nan_to_num(sparse) > 0).any():
         raise DataError(f"{path}: holds no sample with a depth")
     return sparse
 

@@ -167,6 +167,7 @@ def simulate(sampler, frames: Sequence, budget, kind: str = "importance", depth_
     from tqdm.auto import tqdm
 
     from qguide.metrics import evaluate, get_metric
+    from qguide.patterns.kinds import get_kind
 
     for m in metrics:
         get_metric(m)
@@ -184,7 +185,11 @@ def simulate(sampler, frames: Sequence, budget, kind: str = "importance", depth_
             _skip(skipped, f"no ground truth within DT {dt:g} m")
             continue
         t0 = time.perf_counter()
-        mask = sampler.pattern(f.rgb, budget, kind, rng=rng, **_valid_option(kind, f, dt), **pattern_options)
+        if get_kind(kind).two_pass:  # both passes: the first pass is measured before the rest is placed
+            first = sampler.sense(f.depth, sampler.first_pass(f.rgb, budget, kind), dt)
+            mask = sampler.pattern(f.rgb, budget, kind, first=first, **pattern_options)
+        else:
+            mask = sampler.pattern(f.rgb, budget, kind, rng=rng, **_valid_option(kind, f, dt), **pattern_options)
         t1 = time.perf_counter()
         sparse = sampler.sense(f.depth, mask, dt)
         t2 = time.perf_counter()
