@@ -596,6 +596,6 @@ def test_cli_data_check_prints_warnings_and_exit_codes(tmp_path, capsys):
     args = p.parse_args(["data", "check", str(root), "--depth-scale", "1000", "--depth-threshold", "50"])
     assert args.func(args) == 0
     assert "warning" not in capsys.readouterr().out
-    args = p.parse_args(["data", "check", str(root), "--max-frames", "0"])
-    with pytest.raises(ConfigError, match="max_frames"):
-        args.func(args)
+    with pytest.raises(SystemExit) as exc:  # a frame cap below 1 is refused when the line is parsed
+        p.parse_args(["data", "check", str(root), "--max-frames", "0"])
+    assert exc.value.code == 2 and "--max-frames: must be an integer >= 1" in capsys.readouterr().err
