@@ -4,8 +4,8 @@ The paper restricts M to a function of a sum of a pointwise term q over the N va
 (``0 < y <= DT``):
 
 * ``rmse``: q = (y - y_hat)^2,         M = sqrt(mean q)             (Eq. 2)
-* ``rel``:  q = |y - y_hat| / y,       M = mean q                   (Eq. 3)
-* ``mad``:  q = |y - y_hat|,           M = mean q
+* ``rel``:  q = ``|y - y_hat| / y``,   M = mean q                   (Eq. 3)
+* ``mad``:  q = ``|y - y_hat|``,       M = mean q
 
 A Q map (Eq. 5) is the expected q under random sampling, so choosing a metric chooses what Q
 measures. Users register their own measure with :func:`register_metric`::

@@ -50,7 +50,7 @@ __all__ = ["FORMAT", "MANIFEST", "OPSET", "TOLERANCE", "OnnxModule", "export_net
 MANIFEST = "onnx.json"
 #: ONNX opset of the exported graphs
 OPSET = 17
-#: allowed max |ONNX - PyTorch| relative to max(1, max |PyTorch output|)
+#: allowed ``max |ONNX - PyTorch|`` relative to ``max(1, max |PyTorch output|)``
 TOLERANCE = 1e-4
 FORMAT = "qguide-onnx"
 

@@ -8,18 +8,18 @@ with ``names``, ``intrinsics`` (an :class:`Intrinsics` ``(fx, fy, cx, cy)`` in p
 
 Formats (``FORMATS``; see ``docs/datasets.md`` for layouts and download pointers):
 
-=========  =====================================================  ==============================
-name       native layout                                          depth encoding (default scale)
-=========  =====================================================  ==============================
-reference  ``ROOT/{train,validation,test}/{RGB,GT}/<name>.png``   uint16, metres x 256
-synthia    ``SYNTHIA-SEQS-XX-SUMMER/{RGB,Depth}/Stereo_Left/...`` 16-bit, cm, first channel
-kitti      ``data_depth_annotated/{train,val}/<drive>/...``       uint16, metres x 256, 0 = no GT
-vkitti2    ``SceneXX/<variation>/frames/{rgb,depth}/Camera_N/``   uint16, cm, 65535 = sky
-nyuv2      ``nyu_depth_v2_labeled.mat`` (HDF5)                    float metres
-tum        ``rgb.txt`` + ``depth.txt`` (timestamps)               uint16, metres x 5000
-7scenes    ``frame-NNNNNN.color.jpg`` + ``frame-NNNNNN.depth.png`` uint16, mm, 0/65535 = none
+=========  ==========================================================  ===============================
+name       native layout                                               depth encoding (default scale)
+=========  ==========================================================  ===============================
+reference  ``ROOT/{train,validation,test}/{RGB,GT}/<name>.png``        uint16, metres x 256
+synthia    ``SYNTHIA-SEQS-XX-SUMMER/{RGB,Depth}/Stereo_Left/...``      16-bit, cm, first channel
+kitti      ``data_depth_annotated/{train,val}/<drive>/...``            uint16, metres x 256, 0 = no GT
+vkitti2    ``SceneXX/<variation>/frames/{rgb,depth}/Camera_N/``        uint16, cm, 65535 = sky
+nyuv2      ``nyu_depth_v2_labeled.mat`` (HDF5)                         float metres
+tum        ``rgb.txt`` + ``depth.txt`` (timestamps)                    uint16, metres x 5000
+7scenes    ``frame-NNNNNN.color.jpg`` + ``frame-NNNNNN.depth.png``     uint16, mm, 0/65535 = none
 folder     two globs (default ``rgb/*``, ``depth/*``), paired by name  uint16 / depth_scale (1000: mm)
-=========  =====================================================  ==============================
+=========  ==========================================================  ===============================
 
 Options common to every format: ``depth_scale`` (stored value per metre; overrides the format's
 convention), ``split_preset`` (format-specific, see each loader) and ``strict`` (default True:
@@ -48,7 +48,6 @@ from qguide.errors import ConfigError, DataError
 
 __all__ = [
     "FORMATS",
-    "FolderFormat",
     "Format",
     "H5Dataset",
     "Intrinsics",

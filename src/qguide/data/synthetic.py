@@ -1106,7 +1106,7 @@ def synthesize_frame(width: int = 320, height: int = 192, seed: int = 0, name: s
 
 
 def synthesize_split_names(n_frames: int) -> dict[str, list[int]]:
-    """Split frame indices ``0 .. n_frames-1`` into train / validation / test (70 / 15 / 15 %).
+    """Split frame indices ``range(n_frames)`` into train / validation / test (70 / 15 / 15 %).
 
     The split is contiguous and deterministic: the first indices are train, then validation,
     then test; validation and test each get ``max(1, round(0.15 * n_frames))`` frames.

@@ -365,7 +365,7 @@ _PARAMETERS_DOC = """
     q : ndarray, shape (H, W)
         Importance map (Q or Q-hat): integer or float, every value finite and >= 0.
     budget : int
-        Exact number of samples B, ``1 <= B <= `` the number of pixels allowed.
+        Exact number of samples B, ``1 <= B <=`` the number of pixels allowed.
     sigma : float
         Width of the attenuation kernel (Eq. 6), > 0. Any finite value is accepted: the window
         (Eq. 7, side ``2 round(2.5 sigma) + 1``) is cut to the offsets the frame can reach

@@ -24,12 +24,12 @@ Files of ``out_dir`` (rank 0 writes them; the other ranks wait at a barrier):
 * ``log.csv``: epoch, train loss, validation metric, learning rate, seconds;
 * ``tb/``: the same curves as TensorBoard event files, with ``tensorboard = True`` and the
   ``tensorboard`` package installed (:func:`tensorboard_writer`);
+* ``done.json``: written when the run is finished (the fingerprint, ``epochs_run``,
+  ``best_epoch``, ``best_val_<metric>``, ``stopped_early``, ``best``).
 
 Epochs are numbered from 1 everywhere a user sees them (the progress bar ``epoch 3/10``,
 ``log.csv``, the ``epoch`` of a checkpoint's sidecar, ``best_epoch`` of ``done.json``); epoch 0
 is the starting weights, before any training step.
-* ``done.json``: written when the run is finished (the fingerprint, ``epochs_run``,
-  ``best_epoch``, ``best_val_<metric>``, ``stopped_early``, ``best``).
 
 Every sidecar and ``done.json`` hold the run's *fingerprint*: the task, the model and its
 kwargs, the data (hashes of the frame names), the task's options and the training settings
