@@ -74,3 +74,20 @@ def test_readme_transfer_check_runs(tmp_path):
     verdict = [ln for ln in r.stdout.splitlines() if ln.startswith("importance vs grid: RMSE")]
     assert len(verdict) == 1 and ("better than grid" in verdict[0] or "worse than grid" in verdict[0])
     assert "simulated 2 frames" in r.stdout
+
+
+def test_readme_links_resolve():
+    """Every relative link of the README (into docs/, the figure) names a file of the checkout."""
+    text = README.read_text(encoding="utf-8")
+    links = [t.split("#")[0] for t in re.findall(r"\]\(([^)\s]+)\)", text) if "://" not in t]
+    assert any(t.startswith("docs/") for t in links)
+    missing = [t for t in links if t and not (README.parent / t).exists()]
+    assert not missing, missing
+
+
+def test_readme_stays_an_introduction():
+    """The README introduces (what it is, the two commands, the method, examples, headline results);
+    the manual is docs/ (issue 28: at most about 150 lines)."""
+    text = README.read_text(encoding="utf-8")
+    assert len(text.splitlines()) <= 150
+    assert text.index("make demo") < text.index("## ") and "make test" in text.split("## ")[0]
