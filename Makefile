@@ -1,6 +1,7 @@
 # The two commands a newcomer runs on a fresh machine:
 #   make demo   - synthetic data -> the quick pipeline -> runs/demo/report.html and Table 1
-#   make test   - the test suite
+#   make test   - the test suite (it builds the documentation too: tests/test_docs.py)
+# and the manual: make docs -> docs/_build/html/index.html
 # Both create the virtual environment .venv and install what is missing.
 
 PYTHON ?= python3
@@ -8,7 +9,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test venv clean bench chromium
+.PHONY: demo test venv clean bench chromium docs
 
 # every package at the version of constraints.txt (the library's own requirements stay ranges)
 $(STAMP): pyproject.toml constraints.txt
@@ -16,7 +17,7 @@ $(STAMP): pyproject.toml constraints.txt
 	$(PY) -m pip install --quiet --upgrade pip
 	# CPU build of PyTorch (an unpinned torch would pull a multi-GB CUDA build on Linux)
 	$(PY) -m pip install --quiet -c constraints.txt "torch==2.13.0"
-	$(PY) -m pip install --quiet -c constraints.txt -e ".[test]"
+	$(PY) -m pip install --quiet -c constraints.txt -e ".[test,docs]"
 	touch $(STAMP)
 
 venv: $(STAMP)
@@ -33,8 +34,13 @@ chromium:
 test: $(STAMP) chromium
 	$(PY) -m pytest tests src/qguide
 
+# the manual: docs/*.md and the API reference generated from the docstrings; a warning fails the build
+docs: $(STAMP)
+	$(PY) -m sphinx -W --keep-going -b html docs docs/_build/html
+	@echo "docs/_build/html/index.html"
+
 bench: $(STAMP)
 	$(PY) benchmarks/bench_gaussian.py
 
 clean:
-	rm -rf $(VENV) runs
+	rm -rf $(VENV) runs docs/_build docs/reference/api
