@@ -4,6 +4,7 @@
 """
 
 import importlib
+import importlib.util
 import os
 import pkgutil
 import re
