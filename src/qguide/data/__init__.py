@@ -12,8 +12,6 @@ from qguide.data.datasets import (
 from qguide.data.frame import Frame, valid_mask
 from qguide.data.io import read_depth, read_rgb, write_depth, write_rgb
 
-from qguide.data import folder as _folder  # noqa: E402,F401  registers the "folder" format
-
 __all__ = [
     "SPLITS",
     "Frame",

@@ -244,6 +244,16 @@ def read_depth(
     raw = raw.astype(np.float64)
     if np.any(raw < 0):
         raise DataError(f"{path}: depth holds negative values")
+    return decode_codes(raw, scale, invalid_values)
+
+
+def decode_codes(raw: np.ndarray, scale: float, invalid_values: Iterable[int] = (0,)) -> np.ndarray:
+    """Integer depth codes -> float32 metres: ``code / scale``, 0 where the code is in ``invalid_values``.
+
+    The one decoding rule every integer depth encoding shares (:func:`read_depth`, SYNTHIA's
+    first-channel PNGs); ``raw`` is float64 or integer, ``scale`` the stored value per metre.
+    """
+    raw = np.asarray(raw, dtype=np.float64)
     invalid = np.zeros(raw.shape, dtype=bool)
     for code in invalid_values:
         invalid |= raw == code
