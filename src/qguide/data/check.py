@@ -332,6 +332,48 @@ def check_dataset(
     """
     root = Path(root)
     get_format(fmt)
+    _check_limits(max_frames, max_depth, depth_threshold)
+    report = CheckReport(str(root), fmt, depth_threshold=float(depth_threshold))
+    datasets = _open_for_check(root, fmt, report, options)
+    tally = _Tally()
+    for split, ds in datasets.items():
+        n = len(ds)
+        report.counts[split] = n
+        report.semi_dense |= bool(getattr(ds, "semi_dense", False))
+        idx = list(range(n))
+        if max_frames is not None and n > max_frames:
+            idx = sorted(set(np.linspace(0, n - 1, int(max_frames)).round().astype(int).tolist()))
+            report.notes.append(f"{split}: read {len(idx)} of {n} frames (max_frames={max_frames})")
+        if getattr(ds, "files", None) is not None:
+            shapes = _check_file_frames(ds, idx, split, report, tally, max_depth)
+        else:  # array-backed (NYU HDF5): check the decoded frames
+            shapes = _check_array_frames(ds, idx, split, root, report, tally, max_depth)
+        _check_sizes(split, shapes, report.problems)
+    if len(tally.scales) == 1:
+        report.depth_scale = tally.scales.pop()
+    if tally.dmins:
+        report.depth_min, report.depth_max = float(min(tally.dmins)), float(max(tally.dmaxs))
+    tally.dist.finish(report)
+    if report.float_depth and report.depth_scale not in (None, 1.0):
+        report.notes.append(f"float depth files are read as metres (the depth scale {report.depth_scale:g} "
+                            "applies to integer codes only)")
+    if not datasets and not report.problems:
+        report.problems.append(f"{root}: no frames found")
+    return report
+
+
+@dataclass
+class _Tally:
+    """What :func:`check_dataset` gathers across splits: depth scales, depth ranges, the distribution."""
+
+    scales: set = field(default_factory=set)
+    dmins: list = field(default_factory=list)
+    dmaxs: list = field(default_factory=list)
+    dist: _Distribution = field(default_factory=_Distribution)
+
+
+def _check_limits(max_frames, max_depth, depth_threshold) -> None:
+    """ConfigError (or ConfigTypeError) for a bad ``max_frames``, ``max_depth`` or ``depth_threshold``."""
     for what, v in (("max_depth", max_depth), ("depth_threshold", depth_threshold)):
         if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
             raise ConfigTypeError(f"{what} must be a number of metres, got {v!r}")
@@ -340,8 +382,10 @@ def check_dataset(
     if max_frames is not None and (isinstance(max_frames, bool) or not isinstance(max_frames, (int, np.integer))
                                    or max_frames < 1):
         raise ConfigError(f"max_frames must be an integer >= 1, got {max_frames!r}")
-    report = CheckReport(str(root), fmt, depth_threshold=float(depth_threshold))
-    dt = float(depth_threshold)
+
+
+def _open_for_check(root: Path, fmt: str, report: CheckReport, options: dict) -> dict[str, Sequence]:
+    """Every split of the dataset, not stopping at unpaired files (they go to ``report.problems``)."""
     datasets: dict[str, Sequence] = {}
     if fmt == "reference":
         from qguide.data.encoding import resolve_encoding
@@ -359,75 +403,64 @@ def check_dataset(
             report.problems.extend(problems)
         except DataError as exc:
             report.problems.append(str(exc))
-    scales = set()
-    dmins, dmaxs = [], []
-    dist = _Distribution()
-    for split, ds in datasets.items():
-        n = len(ds)
-        report.counts[split] = n
-        report.semi_dense |= bool(getattr(ds, "semi_dense", False))
-        idx = list(range(n))
-        if max_frames is not None and n > max_frames:
-            idx = sorted(set(np.linspace(0, n - 1, int(max_frames)).round().astype(int).tolist()))
-            report.notes.append(f"{split}: read {len(idx)} of {n} frames (max_frames={max_frames})")
-        shapes: dict[tuple[int, int], list[str]] = {}
-        files = getattr(ds, "files", None)
-        if files is not None:
-            scale = float(ds.depth_scale)
-            scales.add(scale)
-            reader = getattr(ds, "depth_reader", None)
-            channel = None
-            if isinstance(reader, functools.partial):
-                channel = int(reader.keywords.get("channel", 0))
-            for i in idx:
-                res = _check_pair(files[i], scale, tuple(ds.invalid_values), channel, max_depth, report.problems, dt)
-                report.frames_checked += 1
-                if res is None:
-                    continue
-                shapes.setdefault(res.shape, []).append(str(files[i].depth))
-                report.float_depth |= res.is_float
-                report.valid_fractions[f"{split}/{files[i].name}"] = res.frac
-                if np.isfinite(res.dmin):
-                    dmins.append(res.dmin)
-                    dmaxs.append(res.dmax)
-                    dist.add(res, scale)
-        else:  # array-backed (NYU HDF5): check the decoded frames
-            names = ds.names
-            for i in idx:
-                report.frames_checked += 1
-                try:
-                    fr = ds[i]
-                except DataError as exc:
-                    report.problems.append(str(exc))
-                    continue
-                where = f"{getattr(ds, 'path', root)} [{names[i]}]"
-                shapes.setdefault(fr.shape, []).append(where)
-                v = fr.valid_mask()
-                frac = float(v.mean())
-                report.valid_fractions[f"{split}/{names[i]}"] = frac
-                if not v.any():
-                    report.problems.append(f"{where}: no valid depth")
-                    continue
-                metres = fr.depth[v]
-                dmin, dmax = float(metres.min()), float(metres.max())
-                if dmax > max_depth:
-                    report.problems.append(f"{where}: depth up to {dmax:.1f} m: beyond {max_depth:g} m")
-                dmins.append(dmin)
-                dmaxs.append(dmax)
-                n_beyond, sample = _metres_summary(metres, dt)
-                dist.add(_FrameResult(frac, dmin, dmax, fr.shape, True, int(v.sum()), n_beyond, sample), None)
-        _check_sizes(split, shapes, report.problems)
-    if len(scales) == 1:
-        report.depth_scale = scales.pop()
-    if dmins:
-        report.depth_min, report.depth_max = float(min(dmins)), float(max(dmaxs))
-    dist.finish(report)
-    if report.float_depth and report.depth_scale not in (None, 1.0):
-        report.notes.append(f"float depth files are read as metres (the depth scale {report.depth_scale:g} "
-                            "applies to integer codes only)")
-    if not datasets and not report.problems:
-        report.problems.append(f"{root}: no frames found")
-    return report
+    return datasets
+
+
+def _check_file_frames(ds, idx, split: str, report: CheckReport, tally: _Tally, max_depth: float) -> dict:
+    """Check the frames ``idx`` of a file-backed split; returns ``{(h, w): [depth files]}``."""
+    shapes: dict[tuple[int, int], list[str]] = {}
+    files = ds.files
+    scale = float(ds.depth_scale)
+    tally.scales.add(scale)
+    reader = getattr(ds, "depth_reader", None)
+    channel = None
+    if isinstance(reader, functools.partial):
+        channel = int(reader.keywords.get("channel", 0))
+    dt = report.depth_threshold
+    for i in idx:
+        res = _check_pair(files[i], scale, tuple(ds.invalid_values), channel, max_depth, report.problems, dt)
+        report.frames_checked += 1
+        if res is None:
+            continue
+        shapes.setdefault(res.shape, []).append(str(files[i].depth))
+        report.float_depth |= res.is_float
+        report.valid_fractions[f"{split}/{files[i].name}"] = res.frac
+        if np.isfinite(res.dmin):
+            tally.dmins.append(res.dmin)
+            tally.dmaxs.append(res.dmax)
+            tally.dist.add(res, scale)
+    return shapes
+
+
+def _check_array_frames(ds, idx, split: str, root: Path, report: CheckReport, tally: _Tally,
+                        max_depth: float) -> dict:
+    """Check the decoded frames ``idx`` of an array-backed split (NYU HDF5); returns ``{(h, w): [where]}``."""
+    shapes: dict[tuple[int, int], list[str]] = {}
+    names = ds.names
+    for i in idx:
+        report.frames_checked += 1
+        try:
+            fr = ds[i]
+        except DataError as exc:
+            report.problems.append(str(exc))
+            continue
+        where = f"{getattr(ds, 'path', root)} [{names[i]}]"
+        shapes.setdefault(fr.shape, []).append(where)
+        v = fr.valid_mask()
+        frac = float(v.mean())
+        report.valid_fractions[f"{split}/{names[i]}"] = frac
+        if not v.any():
+            report.problems.append(f"{where}: no valid depth")
+            continue
+        metres = fr.depth[v]
+        dmin, dmax = float(metres.min()), float(metres.max())
+        if dmax > max_depth:
+            report.problems.append(f"{where}: depth up to {dmax:.1f} m: beyond {max_depth:g} m")
+        tally.dmins.append(dmin)
+        tally.dmaxs.append(dmax)
+        n_beyond, sample = _metres_summary(metres, report.depth_threshold)
+        tally.dist.add(_FrameResult(frac, dmin, dmax, fr.shape, True, int(v.sum()), n_beyond, sample), None)
+    return shapes
 
 
 def format_report(report: CheckReport) -> str:

@@ -198,66 +198,75 @@ def convert_dataset(
         datasets = resize_datasets(datasets, resize)
     _check_layout(out_dir, depth_scale, resize)
     _check_known_names(datasets, out_dir)  # before anything is written
-    root_resolved = out_dir.resolve()
-
-    intrinsics = {getattr(ds, "intrinsics", None) for ds in datasets.values()}
-    meta = {"format": "reference", "depth_scale": depth_scale, "invalid_values": [0]}
-    semi = any(getattr(ds, "semi_dense", False) for ds in datasets.values())
-    if semi:
-        meta["semi_dense"] = True
-    if resize is not None:
-        meta["size"] = list(resize)
-    record = begin_encoding(out_dir, depth_scale, (0,), "convert",
-                            **{k: v for k, v in meta.items() if k not in ("format", "depth_scale", "invalid_values")})
-    if len(intrinsics) == 1 and None not in intrinsics:
-        (intr,) = intrinsics
-        write_json_atomic(out_dir / "intrinsics.json", {k: float(v) for k, v in intr._asdict().items()})
-
+    record = _begin_output(datasets, out_dir, depth_scale, resize)
     counts: dict[str, int] = {}
     for split, ds in datasets.items():
-        rgb_dir, gt_dir = out_dir / split / "RGB", out_dir / split / "GT"
-        names = list(getattr(ds, "names", None) or [])
         n = len(ds)
-        if len(names) != n:
-            names = [None] * n  # learn names from the frames themselves
-        seen: dict[str, str] = {}
-        written = skipped = far = 0
         bar = None
         if progress:
             from tqdm.auto import tqdm
 
             bar = tqdm(total=n, desc=f"convert {split}", unit="frame", leave=False, dynamic_ncols=True)
-        for i in range(n):
-            frame = None
-            name = names[i]
-            if name is None:
-                frame = ds[i]
-                name = frame.name
-            fname = safe_name(name)
-            if fname in seen:
-                raise DataError(
-                    f"{out_dir / split}: frame names {seen[fname]!r} and {name!r} both map to file {fname}.png"
-                )
-            seen[fname] = name
-            rgb_path, gt_path = rgb_dir / f"{fname}.png", gt_dir / f"{fname}.png"
-            for p in (rgb_path, gt_path):
-                if root_resolved not in p.resolve().parents:  # defence in depth
-                    raise DataError(f"{p}: frame name {name!r} would escape {out_dir}")
-            if rgb_path.is_file() and gt_path.is_file():
-                skipped += 1
-            else:
-                if frame is None:
-                    frame = ds[i]
-                depth, n_far = _encodable(frame.depth, depth_scale)
-                far += n_far
-                write_rgb(rgb_path, frame.rgb)
-                write_depth(gt_path, depth, depth_scale)
-                written += 1
-            if bar is not None:
-                bar.update(1)
+        written, skipped, far = _write_split(ds, out_dir, split, depth_scale, bar)
         counts[split] = written + skipped
         if bar is not None:
             bar.close()
         _report_split(out_dir / split, counts[split], written, skipped, far, depth_scale, progress)
     finish_encoding(out_dir, record)  # readers refuse the dataset until here (qguide.data.encoding)
     return counts
+
+
+def _begin_output(datasets, out_dir: Path, depth_scale: float, resize: tuple[int, int] | None) -> dict:
+    """Record the encoding being written (:func:`begin_encoding`) and the shared intrinsics; returns the record."""
+    intrinsics = {getattr(ds, "intrinsics", None) for ds in datasets.values()}
+    extra: dict = {}
+    if any(getattr(ds, "semi_dense", False) for ds in datasets.values()):
+        extra["semi_dense"] = True
+    if resize is not None:
+        extra["size"] = list(resize)
+    record = begin_encoding(out_dir, depth_scale, (0,), "convert", **extra)
+    if len(intrinsics) == 1 and None not in intrinsics:
+        (intr,) = intrinsics
+        write_json_atomic(out_dir / "intrinsics.json", {k: float(v) for k, v in intr._asdict().items()})
+    return record
+
+
+def _write_split(ds: Sequence[Frame], out_dir: Path, split: str, depth_scale: float, bar) -> tuple[int, int, int]:
+    """Write the frames of one split that are not there yet: ``(written, skipped, depth pixels dropped as far)``."""
+    rgb_dir, gt_dir = out_dir / split / "RGB", out_dir / split / "GT"
+    root_resolved = out_dir.resolve()
+    names = list(getattr(ds, "names", None) or [])
+    n = len(ds)
+    if len(names) != n:
+        names = [None] * n  # learn names from the frames themselves
+    seen: dict[str, str] = {}
+    written = skipped = far = 0
+    for i in range(n):
+        frame = None
+        name = names[i]
+        if name is None:
+            frame = ds[i]
+            name = frame.name
+        fname = safe_name(name)
+        if fname in seen:
+            raise DataError(
+                f"{out_dir / split}: frame names {seen[fname]!r} and {name!r} both map to file {fname}.png"
+            )
+        seen[fname] = name
+        rgb_path, gt_path = rgb_dir / f"{fname}.png", gt_dir / f"{fname}.png"
+        for p in (rgb_path, gt_path):
+            if root_resolved not in p.resolve().parents:  # defence in depth
+                raise DataError(f"{p}: frame name {name!r} would escape {out_dir}")
+        if rgb_path.is_file() and gt_path.is_file():
+            skipped += 1
+        else:
+            if frame is None:
+                frame = ds[i]
+            depth, n_far = _encodable(frame.depth, depth_scale)
+            far += n_far
+            write_rgb(rgb_path, frame.rgb)
+            write_depth(gt_path, depth, depth_scale)
+            written += 1
+        if bar is not None:
+            bar.update(1)
+    return written, skipped, far

@@ -44,6 +44,7 @@ from __future__ import annotations
 
 import contextlib
 import difflib
+import functools
 import hashlib
 import http.client
 import json
@@ -880,16 +881,9 @@ def fetch(
     to = Path(to)
     urls = resolve_urls(entry, url=url, mirror=mirror)
     expected = _expected(entry, sha256)
-    marker = _read_marker(to) if to.is_dir() else None
-    if marker is not None:
-        if marker.get("name") != entry.name:
-            raise ConfigError(f"{to}: holds the fetched dataset {marker.get('name')!r}, not {entry.name}; "
-                              "choose another --to folder")
-        files = [f for f in marker.get("files") or [] if isinstance(f, dict) and "filename" in f]
-        res = FetchResult(entry, to, {f["filename"]: str(f.get("sha256")) for f in files},
-                          {f["filename"]: bool(f.get("verified")) for f in files}, already=True)
-        echo(f"{entry.name}: already in {to} (fetched {marker.get('fetched_at', '?')}); nothing to do")
-        return res
+    already = _already_fetched(entry, to, echo)
+    if already is not None:
+        return already
     if to.exists() and (not to.is_dir() or any(to.iterdir())):
         raise ConfigError(f"{to}: exists and is not empty; give a new folder to --to (the dataset is unpacked "
                           "into it)")
@@ -900,6 +894,45 @@ def fetch(
     parent.mkdir(parents=True, exist_ok=True)
     staging = parent / f".{to.name}.fetch"
     staging.mkdir(exist_ok=True)
+    get = functools.partial(download, progress=progress, timeout=timeout, retries=retries, retry_wait=retry_wait)
+    digests = _download_all(entry, urls, expected, staging, get, echo)
+    _unpack_into(entry, urls, expected, digests, staging, to, echo)
+    shutil.rmtree(staging, ignore_errors=True)
+    result = FetchResult(entry, to, digests, {k: v is not None for k, v in expected.items()})
+    check, conv = result.commands()
+    n_ok = sum(result.verified.values())
+    echo(f"fetched {entry.name} -> {to} (format {entry.format}; {len(digests)} file(s), {n_ok} verified by SHA-256)")
+    echo(f"  check it:   {check}")
+    echo(f"  convert it: {conv}")
+    echo(f"licence: {entry.licence} <{entry.licence_url}>")
+    return result
+
+
+def _already_fetched(entry: FetchEntry, to: Path, echo: Callable[[str], None]) -> FetchResult | None:
+    """The result of an earlier fetch of ``entry`` into ``to`` (its marker), or None when there is none.
+
+    Raises ConfigError when ``to`` holds another fetched dataset.
+    """
+    marker = _read_marker(to) if to.is_dir() else None
+    if marker is None:
+        return None
+    if marker.get("name") != entry.name:
+        raise ConfigError(f"{to}: holds the fetched dataset {marker.get('name')!r}, not {entry.name}; "
+                          "choose another --to folder")
+    files = [f for f in marker.get("files") or [] if isinstance(f, dict) and "filename" in f]
+    res = FetchResult(entry, to, {f["filename"]: str(f.get("sha256")) for f in files},
+                      {f["filename"]: bool(f.get("verified")) for f in files}, already=True)
+    echo(f"{entry.name}: already in {to} (fetched {marker.get('fetched_at', '?')}); nothing to do")
+    return res
+
+
+def _download_all(entry: FetchEntry, urls: Sequence[str], expected: Mapping[str, str | None], staging: Path,
+                  get: Callable[..., str], echo: Callable[[str], None]) -> dict[str, str]:
+    """Download (or reuse a complete earlier download of) every file of ``entry`` into ``staging``.
+
+    Returns ``{file name: sha256}``. A checksum mismatch removes ``staging``; any other
+    interruption leaves ``staging/<file>.part`` for the next run to resume.
+    """
     digests: dict[str, str] = {}
     try:
         for res_, u in zip(entry.files, urls):
@@ -911,8 +944,7 @@ def fetch(
                     dest.unlink()
             if not dest.is_file():
                 echo(f"downloading {u}")
-                digest = download(u, dest, sha256=want, size=res_.size if want == res_.sha256 else None,
-                                  progress=progress, timeout=timeout, retries=retries, retry_wait=retry_wait)
+                digest = get(u, dest, sha256=want, size=res_.size if want == res_.sha256 else None)
             digests[res_.filename] = digest
             if want is None:
                 echo(f"sha256 {res_.filename}: {digest} (no published checksum to verify against; pin it with "
@@ -926,7 +958,16 @@ def fetch(
         with contextlib.suppress(OSError):
             staging.rmdir()  # only if empty
         raise
-    tmp = Path(tempfile.mkdtemp(prefix=f".{to.name}.unpack-", dir=parent))
+    return digests
+
+
+def _unpack_into(entry: FetchEntry, urls: Sequence[str], expected: Mapping[str, str | None],
+                 digests: Mapping[str, str], staging: Path, to: Path, echo: Callable[[str], None]) -> None:
+    """Unpack the downloads into a temporary sibling of ``to``, write the marker, then move it to ``to``.
+
+    Nothing is left behind on failure; an :class:`ArchiveError` also removes the downloads.
+    """
+    tmp = Path(tempfile.mkdtemp(prefix=f".{to.name}.unpack-", dir=to.parent))
     try:
         for res_ in entry.files:
             if res_.archive != "plain":
@@ -942,20 +983,9 @@ def fetch(
                     os.link(staging / res_.filename, target)
                 except OSError:
                     shutil.copy2(staging / res_.filename, target)
-        record = {
-            "name": entry.name,
-            "format": entry.format,
-            "root": entry.root,
-            "options": dict(entry.options),
-            "licence": entry.licence,
-            "licence_url": entry.licence_url,
-            "fetched_at": datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
-            "files": [{"filename": r.filename, "url": u, "sha256": digests[r.filename],
-                       "verified": expected[r.filename] is not None} for r, u in zip(entry.files, urls)],
-        }
         from qguide._io import write_json_atomic
 
-        write_json_atomic(tmp / MARKER, record)
+        write_json_atomic(tmp / MARKER, _marker_record(entry, urls, expected, digests))
         if to.is_dir():
             to.rmdir()  # empty (checked above)
         os.replace(tmp, to)
@@ -966,12 +996,19 @@ def fetch(
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    shutil.rmtree(staging, ignore_errors=True)
-    result = FetchResult(entry, to, digests, {k: v is not None for k, v in expected.items()})
-    check, conv = result.commands()
-    n_ok = sum(result.verified.values())
-    echo(f"fetched {entry.name} -> {to} (format {entry.format}; {len(digests)} file(s), {n_ok} verified by SHA-256)")
-    echo(f"  check it:   {check}")
-    echo(f"  convert it: {conv}")
-    echo(f"licence: {entry.licence} <{entry.licence_url}>")
-    return result
+
+
+def _marker_record(entry: FetchEntry, urls: Sequence[str], expected: Mapping[str, str | None],
+                   digests: Mapping[str, str]) -> dict:
+    """What the ``MARKER`` file records of a fetch: the entry, its format and options, the files, their hashes."""
+    return {
+        "name": entry.name,
+        "format": entry.format,
+        "root": entry.root,
+        "options": dict(entry.options),
+        "licence": entry.licence,
+        "licence_url": entry.licence_url,
+        "fetched_at": datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
+        "files": [{"filename": r.filename, "url": u, "sha256": digests[r.filename],
+                   "verified": expected[r.filename] is not None} for r, u in zip(entry.files, urls)],
+    }
