@@ -215,3 +215,40 @@ def test_render_preview(tmp_path):
     assert img.shape[0] > 40 and img.shape[1] > 128
     with pytest.raises(ConfigError):
         render_preview([], tmp_path / "empty.png")
+
+
+# SHA-256 of generated frames, computed on main at 68f475f (issue 28), when the generator was the one
+# module src/qguide/data/synthetic.py, by:
+#     f = synthesize_frame(w, h, seed)
+#     sha256(f.rgb.tobytes() + f.depth.tobytes() + repr((f.rgb.shape, f.rgb.dtype.str, f.depth.dtype.str)).encode())
+# The split into qguide/data/synthetic/ by scene part must render the very same bits.
+_FRAME_SHA256 = {
+    (64, 40, 0): "a06b8739bb1d4f9a02388b84f4a812bfb8608b628db1b499f0b853930a303ca6",
+    (160, 96, 7): "375dee78ffac95a0cc7e0c171f3eb33428bdddae4b35ca3cd541242b2c743238",
+    (320, 192, 3): "46edf59a4e9418dba98c897f29ae920c10dca8517eb9a9b97f9bdeb8fac5177c",
+    (97, 61, 123456): "6e99a156a69d8709baa2c5f3e485c289f4a11e6b0c7ba8a7d3f771adea123bf5",
+}
+# ... and of write_synthetic_dataset(out, 5, 48, 32, seed=2): every PNG in sorted path order, its
+# relative path + the decoded array (read_rgb for RGB/, read_depth(p, 256.0) for GT/).
+_DATASET_SHA256 = "3797a5dff87bf022883feb38e096e38ceb28b1e80b7ede67953f795db509f24e"
+
+
+@pytest.mark.parametrize("key", sorted(_FRAME_SHA256))
+def test_frames_bit_identical_to_the_single_module_generator(key):
+    import hashlib
+
+    w, h, seed = key
+    f = synthesize_frame(w, h, seed)
+    meta = repr((f.rgb.shape, f.rgb.dtype.str, f.depth.dtype.str)).encode()
+    assert hashlib.sha256(f.rgb.tobytes() + f.depth.tobytes() + meta).hexdigest() == _FRAME_SHA256[key]
+
+
+def test_dataset_bit_identical_to_the_single_module_generator(tmp_path):
+    import hashlib
+
+    assert write_synthetic_dataset(tmp_path, 5, 48, 32, seed=2, workers=1) == {"train": 3, "validation": 1, "test": 1}
+    digest = hashlib.sha256()
+    for p in sorted(tmp_path.rglob("*.png")):
+        arr = read_rgb(p) if p.parent.name == "RGB" else read_depth(p, 256.0)
+        digest.update(str(p.relative_to(tmp_path)).encode() + arr.tobytes())
+    assert digest.hexdigest() == _DATASET_SHA256
