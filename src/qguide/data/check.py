@@ -169,27 +169,9 @@ def _check_pair(
     except DataError as exc:
         problems.append(str(exc))
     path = ff.depth
-    try:
-        raw = read_depth_array(path)
-    except DataError as exc:
-        problems.append(str(exc))
+    raw = _raw_depth(ff, scale, channel, rgb_shape, problems)
+    if raw is None:
         return None
-    if raw.ndim == 3:
-        if channel is None or channel >= raw.shape[2]:
-            problems.append(f"{path}: depth image has {raw.shape[2]} channels, expected one 16-bit channel")
-            return None
-        raw = raw[..., channel]
-    if raw.ndim != 2:
-        problems.append(f"{path}: depth array has shape {raw.shape}, expected (H, W)")
-        return None
-    if raw.dtype == np.uint8 or raw.dtype == np.bool_:
-        problems.append(f"{path}: depth image is 8-bit; expected 16-bit depth (value = metres x {scale:g})")
-        return None
-    if rgb_shape is not None and rgb_shape != raw.shape:
-        problems.append(
-            f"{path}: depth is {raw.shape[1]}x{raw.shape[0]} but its RGB {ff.rgb.name} is "
-            f"{rgb_shape[1]}x{rgb_shape[0]}"
-        )
     is_float = is_float_depth(raw)
     r = raw.astype(np.float64)
     nonfinite = ~np.isfinite(r)
@@ -236,6 +218,36 @@ def _check_pair(
     n_beyond, sample = _metres_summary(metres, depth_threshold)
     return _FrameResult(frac, dmin, dmax, shape, is_float, nvalid, n_beyond, sample)
 
+
+
+def _raw_depth(ff: FrameFiles, scale: float, channel: int | None, rgb_shape, problems: list[str]) -> np.ndarray | None:
+    """The stored depth values of ``ff`` as one (H, W) channel, or None (with a problem) when unusable.
+
+    A size that differs from the RGB's is a problem too, but the values are still returned.
+    """
+    path = ff.depth
+    try:
+        raw = read_depth_array(path)
+    except DataError as exc:
+        problems.append(str(exc))
+        return None
+    if raw.ndim == 3:
+        if channel is None or channel >= raw.shape[2]:
+            problems.append(f"{path}: depth image has {raw.shape[2]} channels, expected one 16-bit channel")
+            return None
+        raw = raw[..., channel]
+    if raw.ndim != 2:
+        problems.append(f"{path}: depth array has shape {raw.shape}, expected (H, W)")
+        return None
+    if raw.dtype == np.uint8 or raw.dtype == np.bool_:
+        problems.append(f"{path}: depth image is 8-bit; expected 16-bit depth (value = metres x {scale:g})")
+        return None
+    if rgb_shape is not None and rgb_shape != raw.shape:
+        problems.append(
+            f"{path}: depth is {raw.shape[1]}x{raw.shape[0]} but its RGB {ff.rgb.name} is "
+            f"{rgb_shape[1]}x{rgb_shape[0]}"
+        )
+    return raw
 
 class _Distribution:
     """Depth statistics accumulated over the frames checked."""

@@ -458,31 +458,41 @@ def _attempt(url: str, part: Path, size: int | None, progress: bool, timeout: fl
         if mode == "wb":
             validator = resp.headers.get("ETag") or resp.headers.get("Last-Modified")
             _source_path(part).write_text(json.dumps({"url": url, "validator": validator}), encoding="utf-8")
-        from tqdm import tqdm
-
-        written = have
-        with tqdm(total=total, initial=have, unit="B", unit_scale=True, unit_divisor=1024, desc=part.name[:-5],
-                  disable=not progress, file=sys.stderr, dynamic_ncols=True) as bar:
-            try:
-                fh = open(part, mode)
-            except OSError as exc:
-                raise QGuideError(f"{part}: cannot write ({exc.strerror or exc})") from None
-            with fh:
-                while True:
-                    try:
-                        block = resp.read(_CHUNK)
-                    except (OSError, http.client.HTTPException) as exc:
-                        raise _Interrupted(f"{type(exc).__name__}: {exc}") from None
-                    if not block:
-                        break
-                    try:
-                        fh.write(block)
-                    except OSError as exc:
-                        raise QGuideError(f"{part}: cannot write ({exc.strerror or exc})") from None
-                    written += len(block)
-                    bar.update(len(block))
+        written = _copy_body(resp, part, mode, have, total, progress)
         if total is not None and written < total:
             raise _Interrupted(f"the connection closed after {written} of {total} bytes")
+
+
+def _copy_body(resp, part: Path, mode: str, have: int, total: int | None, progress: bool) -> int:
+    """Write the response body to ``part`` (``mode`` "ab" to append, "wb" to start over); returns its size now.
+
+    A read error is an _Interrupted (the caller retries from where the file ends); a write error
+    a QGuideError naming the file.
+    """
+    from tqdm import tqdm
+
+    written = have
+    with tqdm(total=total, initial=have, unit="B", unit_scale=True, unit_divisor=1024, desc=part.name[:-5],
+              disable=not progress, file=sys.stderr, dynamic_ncols=True) as bar:
+        try:
+            fh = open(part, mode)
+        except OSError as exc:
+            raise QGuideError(f"{part}: cannot write ({exc.strerror or exc})") from None
+        with fh:
+            while True:
+                try:
+                    block = resp.read(_CHUNK)
+                except (OSError, http.client.HTTPException) as exc:
+                    raise _Interrupted(f"{type(exc).__name__}: {exc}") from None
+                if not block:
+                    break
+                try:
+                    fh.write(block)
+                except OSError as exc:
+                    raise QGuideError(f"{part}: cannot write ({exc.strerror or exc})") from None
+                written += len(block)
+                bar.update(len(block))
+    return written
 
 
 def download(
@@ -634,33 +644,44 @@ def safe_extract(archive: str | os.PathLike, kind: str, dest: str | os.PathLike,
         temporary folder and deletes it).
     """
     archive, dest = Path(archive), Path(dest)
-    n = 0
     if kind == "zip":
-        try:
-            zf = zipfile.ZipFile(archive)
-        except (zipfile.BadZipFile, OSError) as exc:
-            raise _open_error(archive, kind, exc) from None
-        with zf:
-            for info in zf.infolist():
-                parts = _member_parts(info.filename, archive, strip)
-                mode = info.external_attr >> 16
-                if stat.S_ISLNK(mode):
-                    raise ArchiveError(f"{archive}: refusing member {info.filename!r}: a symbolic link")
-                if parts is None:
-                    continue
-                target = _target(dest, parts, archive, info.filename)
-                if info.is_dir():
-                    target.mkdir(parents=True, exist_ok=True)
-                    continue
-                try:
-                    with zf.open(info) as src:  # verifies the CRC
-                        _copy_member(src, target, archive, info.filename)
-                except (zipfile.BadZipFile, EOFError, zlib.error) as exc:
-                    raise ArchiveError(f"{archive}: member {info.filename!r} is corrupt ({exc})") from None
-                n += 1
-        return n
+        return _extract_zip(archive, dest, strip)
     if kind not in ("tar.gz", "tgz", "tar"):
         raise ConfigError(f"{archive}: cannot unpack archive type {kind!r}")
+    return _extract_tar(archive, kind, dest, strip)
+
+
+def _extract_zip(archive: Path, dest: Path, strip: str | None) -> int:
+    """:func:`safe_extract` of a zip file (symbolic links refused); returns the number of files written."""
+    n = 0
+    try:
+        zf = zipfile.ZipFile(archive)
+    except (zipfile.BadZipFile, OSError) as exc:
+        raise _open_error(archive, "zip", exc) from None
+    with zf:
+        for info in zf.infolist():
+            parts = _member_parts(info.filename, archive, strip)
+            mode = info.external_attr >> 16
+            if stat.S_ISLNK(mode):
+                raise ArchiveError(f"{archive}: refusing member {info.filename!r}: a symbolic link")
+            if parts is None:
+                continue
+            target = _target(dest, parts, archive, info.filename)
+            if info.is_dir():
+                target.mkdir(parents=True, exist_ok=True)
+                continue
+            try:
+                with zf.open(info) as src:  # verifies the CRC
+                    _copy_member(src, target, archive, info.filename)
+            except (zipfile.BadZipFile, EOFError, zlib.error) as exc:
+                raise ArchiveError(f"{archive}: member {info.filename!r} is corrupt ({exc})") from None
+            n += 1
+    return n
+
+
+def _extract_tar(archive: Path, kind: str, dest: Path, strip: str | None) -> int:
+    """:func:`safe_extract` of a (compressed) tar file (links checked to stay inside); returns files written."""
+    n = 0
     try:
         tf = tarfile.open(archive, "r:*")
     except (tarfile.TarError, OSError, EOFError) as exc:
