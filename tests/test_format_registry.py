@@ -170,3 +170,21 @@ def test_former_import_paths_still_work():
     assert Intrinsics(1, 2, 3, 4).as_dict() == {"fx": 1.0, "fy": 2.0, "cx": 3.0, "cy": 4.0}
     assert associate([0.0, 1.0], [0.01, 1.5]) == [(0.0, 0.01)]
     assert callable(read_png_array) and callable(read_synthia_depth)
+
+
+def test_split_assignments_shared_by_ranges_and_scenes():
+    from qguide.data.formats.base import _split_map, split_assignments
+    from qguide.data.formats.folder import _ranges
+
+    assert split_assignments("train=a,b; test=c", "scenes", "EX", "list") == {"train": "a,b", "test": "c"}
+    assert _split_map("train=Scene01,Scene18;validation=Scene06", "scenes") == {
+        "train": ["Scene01", "Scene18"], "validation": ["Scene06"]}
+    assert _ranges("train=0-9;test=10:12") == {"train": ("0", "9"), "test": ("10", "12")}
+    with pytest.raises(ConfigError, match=r"option scenes: expected 'train=A,B;validation=C;test=D', got 'Scene01'"):
+        _split_map("Scene01", "scenes")
+    with pytest.raises(ConfigError, match=r"option ranges: unknown split\(s\) val; expected train, validation, test"):
+        _ranges("train=0-9;val=10-12")
+    with pytest.raises(ConfigError, match=r"option ranges: expected a mapping split -> \(first, last\), got ''"):
+        _ranges("")
+    with pytest.raises(ConfigError, match=r"option scenes: expected a mapping split -> list, got 3"):
+        _split_map(3, "scenes")

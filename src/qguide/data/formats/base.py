@@ -15,7 +15,7 @@ import inspect
 import math
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any, Callable, NamedTuple, Sequence
+from typing import Any, Callable, Mapping, NamedTuple, Sequence
 
 import numpy as np
 
@@ -33,6 +33,7 @@ __all__ = [
     "get_format",
     "open_dataset",
     "register_format",
+    "split_assignments",
     "split_by_fractions",
 ]
 
@@ -100,23 +101,33 @@ def _as_list(value: Any, what: str) -> list[str]:
 
 
 
-def _split_map(value: Any, what: str) -> dict[str, list[str]]:
-    """``{"train": [...], ...}`` or ``"train=a,b;validation=c;test=d"``."""
+def split_assignments(value: Any, what: str, example: str, holds: str) -> Mapping[str, Any]:
+    """``{split: value}`` from a mapping or a ``"train=...;validation=...;test=..."`` string.
+
+    The string form gives each split's text unparsed; ConfigError names option ``what`` (with
+    ``example`` for a malformed string, ``holds`` for what a split maps to) and any unknown split.
+    """
     if isinstance(value, str):
-        out: dict[str, list[str]] = {}
+        out: dict[str, Any] = {}
         for part in value.split(";"):
             if not part.strip():
                 continue
             if "=" not in part:
-                raise ConfigError(f"option {what}: expected 'train=A,B;validation=C;test=D', got {value!r}")
+                raise ConfigError(f"option {what}: expected {example!r}, got {value!r}")
             k, v = part.split("=", 1)
-            out[k.strip()] = _as_list(v, what)
+            out[k.strip()] = v
         value = out
-    if not isinstance(value, dict):
-        raise ConfigError(f"option {what}: expected a mapping split -> list, got {value!r}")
+    if not isinstance(value, Mapping):
+        raise ConfigError(f"option {what}: expected a mapping split -> {holds}, got {value!r}")
     bad = sorted(set(value) - set(SPLITS))
     if bad:
         raise ConfigError(f"option {what}: unknown split(s) {', '.join(bad)}; expected {', '.join(SPLITS)}")
+    return value
+
+
+def _split_map(value: Any, what: str) -> dict[str, list[str]]:
+    """``{"train": [...], ...}`` or ``"train=a,b;validation=c;test=d"``."""
+    value = split_assignments(value, what, "train=A,B;validation=C;test=D", "list")
     return {k: _as_list(v, what) for k, v in value.items()}
 
 

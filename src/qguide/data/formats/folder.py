@@ -40,10 +40,10 @@ from __future__ import annotations
 import math
 import re
 from pathlib import Path, PurePosixPath
-from typing import Any, Mapping, Sequence
+from typing import Any, Sequence
 
 from qguide.data.datasets import _DEPTH_EXT, _IMAGE_EXT, SPLITS, FrameDataset, FrameFiles, split_by_ranges
-from qguide.data.formats.base import Format, Intrinsics, _make, _pair, register_format
+from qguide.data.formats.base import Format, Intrinsics, _make, _pair, register_format, split_assignments
 from qguide.errors import ConfigError, DataError
 
 __all__ = ["FolderFormat", "glob_regex", "load_folder", "match_files", "natural_key", "parse_range", "split_frames"]
@@ -154,22 +154,10 @@ def parse_range(value: Any, what: str) -> tuple[str, str]:
 
 
 def _ranges(value: Any) -> dict[str, tuple[str, str]]:
-    if isinstance(value, str):
-        items: dict[str, Any] = {}
-        for part in value.split(";"):
-            if not part.strip():
-                continue
-            if "=" not in part:
-                raise ConfigError(f"option ranges: expected 'train=A-B;validation=C-D;test=E-F', got {value!r}")
-            k, v = part.split("=", 1)
-            items[k.strip()] = v
-        value = items
-    if not isinstance(value, Mapping) or not value:
+    parsed = split_assignments(value, "ranges", "train=A-B;validation=C-D;test=E-F", "(first, last)")
+    if not parsed:
         raise ConfigError(f"option ranges: expected a mapping split -> (first, last), got {value!r}")
-    bad = sorted(set(value) - set(SPLITS))
-    if bad:
-        raise ConfigError(f"option ranges: unknown split(s) {', '.join(bad)}; expected {', '.join(SPLITS)}")
-    return {s: parse_range(v, f"ranges ({s})") for s, v in value.items()}
+    return {s: parse_range(v, f"ranges ({s})") for s, v in parsed.items()}
 
 
 def _fractions(value: Any) -> tuple[float, float, float]:
