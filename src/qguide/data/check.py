@@ -219,8 +219,8 @@ def _check_pair(
     return _FrameResult(frac, dmin, dmax, shape, is_float, nvalid, n_beyond, sample)
 
 
-
-def _raw_depth(ff: FrameFiles, scale: float, channel: int | None, rgb_shape, problems: list[str]) -> np.ndarray | None:
+def _raw_depth(ff: FrameFiles, scale: float, channel: int | None, rgb_shape,
+               problems: list[str]) -> np.ndarray | None:
     """The stored depth values of ``ff`` as one (H, W) channel, or None (with a problem) when unusable.
 
     A size that differs from the RGB's is a problem too, but the values are still returned.

@@ -55,7 +55,6 @@ class Intrinsics(NamedTuple):
 # --------------------------------------------------------------------------------------------
 
 
-
 @dataclass
 class NativeDataset(FrameDataset):
     """A :class:`FrameDataset` that also carries intrinsics, semi-density and a depth reader.
@@ -98,7 +97,6 @@ def _as_list(value: Any, what: str) -> list[str]:
         return [str(v) for v in value]
     except TypeError:
         raise ConfigError(f"option {what}: expected a list or a comma-separated string, got {value!r}") from None
-
 
 
 def split_assignments(value: Any, what: str, example: str, holds: str) -> Mapping[str, Any]:

@@ -339,4 +339,3 @@ class FolderFormat(Format):
         self._preset(split_preset)
         return load_folder(root, rgb, depth, self._scale(depth_scale), invalid_values, fractions, ranges,
                            range_by, semi_dense, intrinsics)
-

@@ -199,4 +199,3 @@ def _read_nyu_splits(path: Path, n: int) -> tuple[list[int], list[int]]:
     if bad:
         raise DataError(f"{path}: index {bad[0] + 1} outside 1..{n}")
     return train, test
-

@@ -96,4 +96,3 @@ class SevenScenesFormat(Format):
                 intr = _read_matrix_intrinsics(ip)
         out = {s: _make(f, scale, (0, 65535), intr, f"{root} [7scenes {s}]") for s, f in split_files.items() if f}
         return out, problems
-

@@ -123,4 +123,3 @@ def associate(first: Sequence[float], second: Sequence[float], max_difference: f
         used_b.add(t)
         pairs.append((a, t))
     return sorted(pairs)
-

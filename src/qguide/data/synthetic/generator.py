@@ -88,5 +88,3 @@ def synthesize_split_names(n_frames: int) -> dict[str, list[int]]:
         "validation": idx[n_train:n_train + n_val],
         "test": idx[n_train + n_val:],
     }
-
-

@@ -183,4 +183,3 @@ class _Scene(_StreetObjects):
             if b.lo[0] > 0 and b.lo[2] <= car.data["zc"] <= b.hi[2]:
                 b.data["colour"] = np.array([0.52, 0.52, 0.53])
                 b.data["shop"] = False
-

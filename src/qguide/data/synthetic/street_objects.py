@@ -134,4 +134,3 @@ class _StreetObjects:
                 xc = (lane + 0.5) * self.lane_w + float(rng.uniform(-0.25, 0.25))
                 self._add_vehicle(xc, zc, 1 if lane >= 0 else -1, self._car_colour(rng), rng, van=rng.random() < 0.15)
                 break
-
