@@ -6,9 +6,11 @@ each of exactly B samples, each fed to the network trained on that pattern type;
 DT return nothing. The functions here take frames, masks, predictors and per-frame rows; the
 pipeline's ``evaluate`` stage (:mod:`qguide.pipeline.evaluation`) feeds them. As extra columns every
 pattern is also fed to DepthReconRand, and random patterns restricted to the valid region are
-reported as a stronger, honest baseline. Table 1 gives mean RMSE, REL and MAD per pattern over
-test frames with bootstrap 95% confidence intervals, the relative change against random, and the
-paired per-frame win rate of the importance pattern over every baseline.
+reported as a stronger, honest baseline. Table 1 gives the mean of every column metric
+(:func:`qguide.metrics.table_metrics`: RMSE, REL, MAD and every metric registered since) per
+pattern over test frames with bootstrap 95% confidence intervals, the relative change against
+random, and the paired per-frame win rate of the importance pattern over every baseline. Headers,
+number formats and the columns that get comparisons come from the metric registry.
 """
 
 from __future__ import annotations
@@ -21,11 +23,10 @@ from typing import Sequence
 import numpy as np
 
 from qguide._io import write_text_atomic
-from qguide.metrics import depth_metrics
+from qguide.metrics import (comparison_metrics, depth_metrics, headline_metrics, in_table_order, metric_or_default,
+                            table_metrics)
 from qguide.patterns.kinds import KINDS
 from qguide.qmaps import sparse_from_mask
-
-REPORT_METRICS = ("rmse", "rel", "mad", "irmse", "delta1")
 
 
 def _rows() -> tuple[str, ...]:
@@ -50,7 +51,21 @@ def bootstrap_ci(values: Sequence[float], n_boot: int = 2000, seed: int = 0, lev
     return (float(np.quantile(means, a)), float(np.quantile(means, 1 - a)))
 
 
-def summarise(per_frame: list[dict], metrics=("rmse", "rel", "mad"), n_boot: int = 2000, seed: int = 0,
+def table_columns(table: dict) -> list[str]:
+    """The metric columns of a Table 1 (:func:`summarise` output or ``table1.json``), in table order."""
+    pats = table.get("patterns") or {}
+    first = next(iter(pats.values()), {})
+    return in_table_order(first)
+
+
+def table_comparisons(table: dict, metrics: Sequence[str]) -> list[str]:
+    """Which of ``metrics`` get the "vs random" and "wins" columns: the headline pair and every
+    metric that has a branch of its own in ``table["columns"]``."""
+    cols = table.get("columns") or {}
+    return comparison_metrics(metrics, [m for m, b in cols.items() if m == b])
+
+
+def summarise(per_frame: list[dict], metrics: Sequence[str] | None = None, n_boot: int = 2000, seed: int = 0,
               rows: Sequence[str] | None = None, column: str = "own") -> dict:
     """Table 1 from per-frame rows ``{"frame", "pattern", "network", metric: value}``.
 
@@ -58,7 +73,9 @@ def summarise(per_frame: list[dict], metrics=("rmse", "rel", "mad"), n_boot: int
     ----------
     per_frame : list of dict
         Rows of :func:`evaluate_frame`.
-    metrics : tuple of str
+    metrics : sequence of str, optional
+        The columns (default every Table 1 metric, :func:`qguide.metrics.table_metrics`, that
+        the rows hold).
     n_boot : int
         Bootstrap resamples of the 95% confidence intervals (over frames).
     seed : int
@@ -75,6 +92,8 @@ def summarise(per_frame: list[dict], metrics=("rmse", "rel", "mad"), n_boot: int
         over every other, per frame, paired), ``frames``.
     """
     rows = _rows() if rows is None else tuple(rows)
+    if metrics is None:
+        metrics = [m for m in table_metrics() if all(m in r for r in per_frame)]
     ours = _ours()
     out: dict = {"patterns": {}, "win_rate": {}, "relative_to_random": {}, "ci95": {}, "frames": 0}
     by = {}
@@ -102,28 +121,33 @@ def summarise(per_frame: list[dict], metrics=("rmse", "rel", "mad"), n_boot: int
     return out
 
 
-def table_markdown(table: dict, metrics=("rmse", "rel", "mad")) -> str:
+def table_markdown(table: dict, metrics: Sequence[str] | None = None) -> str:
     """Table 1 as Markdown: mean [95% CI] per metric, change against random and the method's
-    paired win rate for the first two metrics, and (when the table has it) linear interpolation
-    from the same samples beside the network. A first line names the branch of each column.
+    paired win rate for the compared metrics (:func:`table_comparisons`: RMSE and REL, and every
+    metric with a branch of its own), and (when the table has it) linear interpolation from the
+    same samples beside the network. A first line names the branch of each column.
 
-    Rows follow the pattern-kind registry's order (random, grid, superpixels, ..., importance,
-    oracle)."""
-    m0 = metrics[0].upper()
-    shown = metrics[:2]
+    Columns default to the table's metrics in registry order; headers and number formats are
+    the metrics' own (:class:`qguide.metrics.Metric`). Rows follow the pattern-kind registry's
+    order (random, grid, superpixels, ..., importance, oracle)."""
+    metrics = table_columns(table) if metrics is None else list(metrics)
+    spec = {m: metric_or_default(m) for m in metrics}
+    shown = table_comparisons(table, metrics)
     ours = _ours()
     lin = table.get("linear_column", {}).get("patterns", {})
-    head = "| pattern | " + " | ".join(f"{m.upper()} [95% CI]" for m in metrics) + " | " \
-        + " | ".join(f"vs random ({m.upper()})" for m in shown) + " | " \
-        + " | ".join(f"{ours} wins ({m.upper()})" for m in shown) + " |" \
-        + (f" linear interp., same samples ({m0}) | network vs linear |" if lin else "")
+    m0 = metrics[0]
+    head = "| pattern | " + " | ".join(f"{spec[m].header} [95% CI]" for m in metrics) + " | " \
+        + " | ".join(f"vs random ({spec[m].header})" for m in shown) + " | " \
+        + " | ".join(f"{ours} wins ({spec[m].header})" for m in shown) + " |" \
+        + (f" linear interp., same samples ({spec[m0].header}) | network vs linear |" if lin else "")
     lines = [columns_note(table), "", head, "|" + "---|" * (len(metrics) + 1 + 2 * len(shown) + (2 if lin else 0))]
     for p in ordered(table["patterns"]):
         v = table["patterns"][p]
         cells = []
         for m in metrics:
             lo, hi = table["ci95"][p][m]
-            cells.append(f"{v[m]:.4f} [{lo:.4f}, {hi:.4f}]")
+            f = spec[m].format
+            cells.append(f"{f(v[m])} [{f(lo)}, {f(hi)}]")
         for m in shown:
             cells.append(f"{table['relative_to_random'].get(p, {}).get(m, float('nan')) * 100:+.1f}%")
         for m in shown:
@@ -131,13 +155,13 @@ def table_markdown(table: dict, metrics=("rmse", "rel", "mad")) -> str:
             cells.append(f"{wr * 100:.0f}%" if wr is not None else "-")
         line = f"| {KINDS[p].label if p in KINDS else p} | " + " | ".join(cells) + " |"
         if lin:
-            lv = lin.get(p, {}).get(metrics[0], float("nan"))
-            line += f" {lv:.4f} | {(v[metrics[0]] / lv - 1) * 100:+.1f}% |"
+            lv = lin.get(p, {}).get(m0, float("nan"))
+            line += f" {spec[m0].format(lv)} | {(v[m0] / lv - 1) * 100:+.1f}% |"
         lines.append(line)
     return "\n".join(lines) + "\n"
 
 
-def combine_tables(tables: dict[str, dict], primary: str, metrics=("rmse", "rel", "mad")) -> dict:
+def combine_tables(tables: dict[str, dict], primary: str, metrics: Sequence[str] | None = None) -> dict:
     """Table 1 as the paper made it: each column from the pipeline branch of its metric.
 
     Parameters
@@ -147,8 +171,8 @@ def combine_tables(tables: dict[str, dict], primary: str, metrics=("rmse", "rel"
         extra columns the evaluate stage adds).
     primary : str
         The first branch (``sampling.metric``): columns without a branch of their own come from it.
-    metrics : tuple of str
-        The columns.
+    metrics : sequence of str, optional
+        The columns (default those of the primary table, :func:`table_columns`).
 
     Returns
     -------
@@ -165,6 +189,7 @@ def combine_tables(tables: dict[str, dict], primary: str, metrics=("rmse", "rel"
     import copy
 
     out = copy.deepcopy(tables[primary])
+    metrics = table_columns(out) if metrics is None else metrics
     columns = {m: (m if m in tables else primary) for m in metrics}
     for m, b in columns.items():
         if b == primary:
@@ -185,14 +210,16 @@ def combine_tables(tables: dict[str, dict], primary: str, metrics=("rmse", "rel"
     return out
 
 
-def aggregate_tables(tables: dict[str, dict], metrics=("rmse", "rel")) -> dict:
+def aggregate_tables(tables: dict[str, dict], metrics: Sequence[str] | None = None) -> dict:
     """Mean and spread of Table 1 over several runs (seeds, or a small grid of configurations).
 
     Parameters
     ----------
     tables : dict
         ``{run label: Table 1}`` (``table1.json`` of each run).
-    metrics : tuple of str
+    metrics : sequence of str, optional
+        Default the headline pair (:func:`qguide.metrics.headline_metrics`: RMSE and REL) of the
+        first table's columns.
 
     Returns
     -------
@@ -208,6 +235,8 @@ def aggregate_tables(tables: dict[str, dict], metrics=("rmse", "rel")) -> dict:
                 "min": float(v.min()), "max": float(v.max()), "values": [float(x) for x in v]}
 
     labels = list(tables)
+    if metrics is None:
+        metrics = headline_metrics(table_columns(next(iter(tables.values()))))
     kinds = [k for k in ordered(set().union(*[t["patterns"] for t in tables.values()]))
              if all(k in t["patterns"] for t in tables.values())]
     out: dict = {"runs": labels, "patterns": {}, "relative_to_random": {}}
@@ -218,14 +247,18 @@ def aggregate_tables(tables: dict[str, dict], metrics=("rmse", "rel")) -> dict:
     return out
 
 
-def aggregate_markdown(agg: dict, metrics=("rmse", "rel")) -> str:
-    """The aggregate of :func:`aggregate_tables` as Markdown: mean ± std (ddof 1) over runs."""
+def aggregate_markdown(agg: dict, metrics: Sequence[str] | None = None) -> str:
+    """The aggregate of :func:`aggregate_tables` as Markdown: mean ± std (ddof 1) over runs (the
+    metrics default to those of ``agg``)."""
     n = len(agg["runs"])
-    head = "| pattern | " + " | ".join(f"{m.upper()} (mean ± std)" for m in metrics) + " | " \
-        + " | ".join(f"{m.upper()} vs random (mean ± std, range)" for m in metrics) + " |"
+    if metrics is None:
+        metrics = in_table_order(next(iter(agg["patterns"].values()), {}))
+    head = "| pattern | " + " | ".join(f"{metric_or_default(m).header} (mean ± std)" for m in metrics) + " | " \
+        + " | ".join(f"{metric_or_default(m).header} vs random (mean ± std, range)" for m in metrics) + " |"
     lines = [f"Over {n} runs: {', '.join(agg['runs'])}.", "", head, "|" + "---|" * (1 + 2 * len(metrics))]
     for k in agg["patterns"]:
-        cells = [f"{agg['patterns'][k][m]['mean']:.4f} ± {agg['patterns'][k][m]['std']:.4f}" for m in metrics]
+        cells = [f"{metric_or_default(m).format(agg['patterns'][k][m]['mean'])} ± "
+                 f"{metric_or_default(m).format(agg['patterns'][k][m]['std'])}" for m in metrics]
         for m in metrics:
             r = agg["relative_to_random"][k][m]
             cells.append(f"{r['mean'] * 100:+.1f}% ± {r['std'] * 100:.1f} [{r['min'] * 100:+.1f}, {r['max'] * 100:+.1f}]")
@@ -237,9 +270,9 @@ def columns_note(table: dict) -> str:
     """One sentence saying which pipeline branch each column of ``table`` comes from."""
     cols = table.get("columns")
     if not cols:
-        return f"Every column from the pipeline run with M = {str(table.get('metric', '?')).upper()}."
-    order = [m for m in REPORT_METRICS if m in cols] + sorted(m for m in cols if m not in REPORT_METRICS)
-    return "Columns: " + ", ".join(f"{m.upper()} from the M = {cols[m].upper()} pipeline" for m in order) + "."
+        return f"Every column from the pipeline run with M = {metric_or_default(table.get('metric', '?')).header}."
+    return "Columns: " + ", ".join(f"{metric_or_default(m).header} from the M = {metric_or_default(cols[m]).header} "
+                                   "pipeline" for m in in_table_order(cols)) + "."
 
 
 def ordered(patterns) -> list[str]:

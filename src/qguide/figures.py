@@ -22,6 +22,7 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from qguide._io import atomic_path
+from qguide.metrics import metric_or_default
 from qguide.patterns.kinds import KINDS
 
 #: dots per inch of the PNGs: at the natural size in a browser (96 CSS px per inch) one point
@@ -39,9 +40,6 @@ Q_GAMMA = 0.25
 #: sample markers: red with a white edge, readable on dark and bright RGB
 MARK_FACE, MARK_EDGE = "#ff1f1f", "white"
 
-_Q_TERMS = {"rmse": ("squared error", "m²"), "rel": ("relative error |y − ŷ|/y", ""),
-            "mad": ("absolute error", "m")}
-_M_UNITS = {"rmse": "m", "mad": "m", "rel": ""}
 
 
 def _plt():
@@ -83,13 +81,18 @@ def _short(kind: str) -> str:
     return KINDS[kind].short if kind in KINDS else kind
 
 
+def _header(metric: str) -> str:
+    return metric_or_default(metric).header
+
+
 def _colour(kind: str) -> str:
     return KINDS[kind].colour if kind in KINDS else "tab:olive"
 
 
 # ------------------------------------------------------------------ units and scales
 def q_label(metric: str) -> str:
-    """Colour-bar label of a Q (or Q-hat) map of ``metric``: what q is, with its unit.
+    """Colour-bar label of a Q (or Q-hat) map of ``metric``: what q is, with its unit (the
+    metric's :meth:`~qguide.metrics.Metric.q_label`).
 
     Examples
     --------
@@ -98,18 +101,12 @@ def q_label(metric: str) -> str:
     >>> q_label("rel")
     'Q: expected relative error |y − ŷ|/y'
     """
-    m = str(metric).lower()
-    what, unit = _Q_TERMS.get(m, (f"pointwise error q of {m.upper()}", ""))
-    return f"Q: expected {what}" + (f" [{unit}]" if unit else "")
+    return metric_or_default(metric).q_label()
 
 
 def metric_label(metric: str, value: float | None = None) -> str:
-    """``"RMSE [m]"`` (axis label), or ``"RMSE 1.23 m"`` with a value."""
-    m = str(metric).lower()
-    unit = _M_UNITS.get(m, "")
-    if value is None:
-        return m.upper() + (f" [{unit}]" if unit else "")
-    return f"{m.upper()} {value:.3g}" + (f" {unit}" if unit else "")
+    """``"RMSE [m]"`` (axis label), or ``"RMSE 1.23 m"`` with a value (:meth:`~qguide.metrics.Metric.label`)."""
+    return metric_or_default(metric).label(value)
 
 
 def robust_max(arrays: Sequence[np.ndarray], percentile: float = 99.5) -> float:
@@ -249,10 +246,16 @@ def _image_height(shape, panel_width: float) -> float:
 
 # ------------------------------------------------------------------ the figures
 @_styled
-def scatter_figure(rows: list[dict], path, kinds: Sequence[str], metrics=("rmse", "rel")) -> None:
-    """Per-frame error of every pattern kind, frames sorted by the random pattern's error (Fig. 5)."""
+def scatter_figure(rows: list[dict], path, kinds: Sequence[str], metrics: Sequence[str] | None = None) -> None:
+    """Per-frame error of every pattern kind, frames sorted by the random pattern's error (Fig. 5);
+    one panel per metric, by default the headline pair of the rows' metrics (RMSE and REL,
+    :func:`qguide.metrics.headline_metrics`)."""
+    from qguide.metrics import headline_metrics, table_metrics
+
     plt = _plt()
     own = [r for r in rows if r["network"] == "own"]
+    if metrics is None:
+        metrics = headline_metrics([m for m in table_metrics() if own and m in own[0]])
     frames = sorted({r["frame"] for r in own})
     by = {(r["pattern"], r["frame"]): r for r in own}
     order = sorted(frames, key=lambda f: by.get(("random", f), {}).get(metrics[0], 0))
@@ -267,7 +270,7 @@ def scatter_figure(rows: list[dict], path, kinds: Sequence[str], metrics=("rmse"
         ax.xaxis.get_major_locator().set_params(integer=True)
         ax.set_xlabel("test frame (sorted by random-pattern error)")
         ax.set_ylabel(metric_label(m))
-        ax.set_title(f"per-frame {m.upper()}")
+        ax.set_title(f"per-frame {_header(m)}")
     handles, labels = np.atleast_1d(axes)[0].get_legend_handles_labels()
     if handles:
         fig.legend(handles, labels, loc="outside lower center", ncol=min(4, len(labels)))
@@ -342,8 +345,8 @@ def q_figure(items: Sequence[tuple], path, metric: str = "rmse", dt: float | Non
         axes = sf.subplots(1, 3)
         norm = _q_norm(robust_max([q, qh]))
         _show_rgb(axes[0], f.rgb, f"{f.name}: RGB")
-        im = _show_q(axes[1], q, norm, f"true Q (M = {metric.upper()})", valid=f.valid_mask(dt) if dt else None)
-        _show_q(axes[2], qh, norm, f"Q-hat (RGB2Q, M = {metric.upper()})")
+        im = _show_q(axes[1], q, norm, f"true Q (M = {_header(metric)})", valid=f.valid_mask(dt) if dt else None)
+        _show_q(axes[2], qh, norm, f"Q-hat (RGB2Q, M = {_header(metric)})")
         _colourbar(sf, im, list(axes[1:]), q_label(metric))
     _save(fig, path)
 
@@ -440,7 +443,7 @@ def qmap_comparison_figure(cmp: QMapComparison, path) -> None:
             im = None
             for r, ((p, b), q) in enumerate(zip(rows, col)):
                 ax = axes[r, c]
-                im = _show_q(ax, q, norm, f"M = {m.upper()}" if r == 0 else None,
+                im = _show_q(ax, q, norm, f"M = {_header(m)}" if r == 0 else None,
                              valid=f.valid_mask(cmp.dt) if cmp.dt else None)
                 if c == 0:
                     ax.set_ylabel(f"{p}\nB = {b} ({100 * b / n_px:.2g}%)")
@@ -483,10 +486,10 @@ def metric_comparison_figure(items: Sequence[tuple], path) -> None:
             ax.axis("off")
         for i, v in enumerate(views):
             aq, ap = axes[i // per_row, 2 * (i % per_row)], axes[i // per_row, 2 * (i % per_row) + 1]
-            im = _show_q(aq, v.qhat, _q_norm(robust_max([v.qhat])), f"Q-hat, M = {v.metric.upper()}")
+            im = _show_q(aq, v.qhat, _q_norm(robust_max([v.qhat])), f"Q-hat, M = {_header(v.metric)}")
             _colourbar(sf, im, [aq], q_label(v.metric).replace("Q:", "Q-hat:"), location="bottom")
             sig = "" if v.sigma is None else f", sigma {v.sigma:g} px"
-            _show_pattern(ap, f.rgb, v.mask, pw, f"importance pattern, M = {v.metric.upper()}\n"
+            _show_pattern(ap, f.rgb, v.mask, pw, f"importance pattern, M = {_header(v.metric)}\n"
                                                   f"{int(np.sum(v.mask))} samples{sig}")
     _save(fig, path)
 

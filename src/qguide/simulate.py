@@ -32,7 +32,17 @@ from qguide.errors import ConfigError, DataError
 
 __all__ = ["SimulationResult", "compare_qhat_scales", "compare_results", "frames_line", "simulate"]
 
-METRICS = ("rmse", "rel", "mad")
+
+def __getattr__(name):
+    if name == "METRICS":  # the old constant: now the registry's Table 1 columns
+        import warnings
+
+        from qguide.metrics import table_metrics
+
+        warnings.warn("qguide.simulate.METRICS is deprecated; use qguide.metrics.table_metrics()",
+                      DeprecationWarning, stacklevel=2)
+        return table_metrics()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 @dataclass
@@ -46,7 +56,7 @@ class SimulationResult:
         completed the frame: ``network`` or ``linear``, :attr:`Sampler.last_choice`), one entry
         per metric, ``pattern_ms``, ``complete_ms``, ``fps``.
     summary : dict
-        ``frames``, the mean of each metric, mean ``pattern_ms`` / ``complete_ms``, ``fps``
+        ``frames``, ``metrics`` (their names), the mean of each metric, mean ``pattern_ms`` / ``complete_ms``, ``fps``
         (frames over the total time), ``kind``, ``budget``, ``completions`` (frames per
         completion used).
     """
@@ -68,7 +78,10 @@ class SimulationResult:
     def describe(self) -> str:
         """One line: the mean errors, latencies and frame rate."""
         s = self.summary
-        errs = "  ".join(f"{m.upper()} {s[m]:.4f}" for m in METRICS if m in s)
+        from qguide.metrics import metric_or_default, table_metrics
+
+        errs = "  ".join(f"{metric_or_default(m).header} {metric_or_default(m).format(s[m])}"
+                         for m in s.get("metrics", table_metrics()) if m in s)
         return (f"{errs}   pattern {s['pattern_ms']:.1f} ms  completion {s['complete_ms']:.1f} ms  "
                 f"{s['fps']:.1f} frames/s")
 
@@ -125,7 +138,7 @@ def compare_results(a: SimulationResult, b: SimulationResult, metric: str = "rms
 
 
 def simulate(sampler, frames: Sequence, budget, kind: str = "importance", depth_threshold: float | None = None,
-             metrics: Sequence[str] = METRICS, progress: bool = False, seed: int = 0,
+             metrics: Sequence[str] | None = None, progress: bool = False, seed: int = 0,
              **pattern_options) -> SimulationResult:
     """Run RGB -> pattern -> sensor -> completion -> error on every frame.
 
@@ -142,8 +155,10 @@ def simulate(sampler, frames: Sequence, budget, kind: str = "importance", depth_
     depth_threshold : float, optional
         DT in metres: the sensor returns nothing beyond it, and errors are measured up to it
         (default the model's DT; no limit when it has none).
-    metrics : sequence of str
-        Registered metrics to report.
+    metrics : sequence of str, optional
+        Registered metrics to report (default every Table 1 column,
+        :func:`qguide.metrics.table_metrics`: a metric registered by the user gets a column of
+        the rows and of :meth:`SimulationResult.to_csv`).
     progress : bool
         Show a progress bar.
     seed : int
@@ -166,11 +181,10 @@ def simulate(sampler, frames: Sequence, budget, kind: str = "importance", depth_
     """
     from tqdm.auto import tqdm
 
-    from qguide.metrics import evaluate, get_metric
+    from qguide.metrics import evaluate
     from qguide.patterns.kinds import get_kind
 
-    for m in metrics:
-        get_metric(m)
+    metrics = _checked_metrics(metrics)
     if len(frames) == 0:
         raise ConfigError("simulate: no frames")
     dt = sampler.spec.depth_threshold if depth_threshold is None else float(depth_threshold)
@@ -208,6 +222,7 @@ def simulate(sampler, frames: Sequence, budget, kind: str = "importance", depth_
     if not rows:
         raise DataError(f"simulate: none of the {len(frames)} frames is usable ({_why(skipped)}); nothing to average")
     summary = {"frames": len(rows), "frames_given": len(frames), "skipped": skipped, "kind": kind,
+               "metrics": list(metrics),
                "budget": rows[0]["samples"], "depth_threshold": dt,
                "completions": {c: sum(r["completion"] == c for r in rows) for c in sorted({r["completion"] for r in rows})}}
     for m in metrics:
@@ -216,6 +231,16 @@ def simulate(sampler, frames: Sequence, budget, kind: str = "importance", depth_
     summary["complete_ms"] = float(np.mean([r["complete_ms"] for r in rows]))
     summary["fps"] = len(rows) / max(total, 1e-9)
     return SimulationResult(rows, summary)
+
+
+def _checked_metrics(metrics: Sequence[str] | None) -> tuple[str, ...]:
+    """The metrics to report: every Table 1 column by default; an unknown name raises ConfigError."""
+    from qguide.metrics import get_metric, table_metrics
+
+    names = table_metrics() if metrics is None else tuple(metrics)
+    for m in names:
+        get_metric(m)
+    return names
 
 
 def _valid_option(kind: str, frame, dt: float) -> dict:
@@ -266,7 +291,8 @@ def compare_qhat_scales(rundir, scales: Sequence[float] = (1.0, 0.5), split: str
     Returns
     -------
     dict
-        ``run``, ``split``, ``frames``, ``metric`` (M), ``table1_mean`` and ``table1_ci95`` (of
+        ``run``, ``split``, ``frames``, ``metric`` (M), ``metrics`` (every metric of the rows:
+        the Table 1 columns and M), ``table1_mean`` and ``table1_ci95`` (of
         the importance row), and ``rows``: per scale ``qhat_scale``, the mean of each metric,
         ``overlap`` (mean share of samples shared with the run's stored pattern),
         ``distance_px`` (mean distance of a sample to the nearest sample of the stored pattern),
@@ -277,7 +303,7 @@ def compare_qhat_scales(rundir, scales: Sequence[float] = (1.0, 0.5), split: str
 
     from qguide._io import read_json
     from qguide.config import load_config
-    from qguide.metrics import evaluate
+    from qguide.metrics import evaluate, table_metrics
     from qguide.pipeline.layout import RunLayout
     from qguide.pipeline.run import Run
     from qguide.sampler import Sampler, _check_qhat_scale
@@ -294,7 +320,7 @@ def compare_qhat_scales(rundir, scales: Sequence[float] = (1.0, 0.5), split: str
     mean = table.get("patterns", {}).get("importance", {}).get(metric)
     ci = table.get("ci95", {}).get("importance", {}).get(metric)
     todo = [1.0] + [_check_qhat_scale(s) for s in scales if float(s) != 1.0]
-    names = METRICS + ((metric,) if metric not in METRICS else ())
+    names = tuple(dict.fromkeys([*table_metrics(), metric]))
     rows = []
     from tqdm.auto import tqdm
 
@@ -322,5 +348,6 @@ def compare_qhat_scales(rundir, scales: Sequence[float] = (1.0, 0.5), split: str
         rows.append(row)
     h, w = frames[0].shape
     return {"run": str(rundir), "split": split, "frames": len(frames), "budget": budget, "metric": metric,
+            "metrics": list(names),
             "spacing_px": float(np.sqrt(h * w / budget)),
             "table1_mean": mean, "table1_ci95": ci, "rows": rows}

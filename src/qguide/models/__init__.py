@@ -399,18 +399,24 @@ def _card(name, description, doc, cfg, table, files, card_from, retrain, compari
 
 def comparison_markdown(cmp: dict) -> str:
     """The full- vs reduced-resolution Q-hat comparison as a Markdown table."""
+    from qguide.metrics import metric_or_default, table_metrics
+
     m = cmp.get("metric", "rmse")
     ci = cmp.get("table1_ci95")
-    cols = [c for c in ("rmse", "rel", "mad") if c != m]
-    head = (f"| qhat_scale | {m.upper()} (M) | " + " | ".join(c.upper() for c in cols) + " | samples at the same pixel "
-            "as full res. | distance to nearest full-res sample [px] | RGB2Q + resampling [ms/frame] | "
-            f"M inside Table 1's 95% interval{f' [{ci[0]:.4f}, {ci[1]:.4f}]' if ci else ''} |")
+    first = cmp["rows"][0] if cmp.get("rows") else {}
+    cols = [c for c in cmp.get("metrics", table_metrics()) if c != m and c in first]
+    spec = {c: metric_or_default(c) for c in [m, *cols]}
+    fm = spec[m].format
+    head = (f"| qhat_scale | {spec[m].header} (M) | " + " | ".join(spec[c].header for c in cols)
+            + " | samples at the same pixel as full res. | distance to nearest full-res sample [px] | "
+            "RGB2Q + resampling [ms/frame] | "
+            f"M inside Table 1's 95% interval{f' [{fm(ci[0])}, {fm(ci[1])}]' if ci else ''} |")
     lines = [head, "|" + "---|" * (7 + len(cols) - 1)]
     for r in cmp["rows"]:
-        lines.append(f"| {r['qhat_scale']:g} | {r[m]:.4f} | " + " | ".join(f"{r[c]:.4f}" for c in cols)
+        lines.append(f"| {r['qhat_scale']:g} | {fm(r[m])} | " + " | ".join(spec[c].format(r[c]) for c in cols)
                      + f" | {r['overlap'] * 100:.1f}% | {r['distance_px']:.2f} | {r['rgb2q_ms']:.1f} | "
                      + ("yes" if r["inside"] else "NO") + " |")
     tail = (f"\n{cmp['frames']} {cmp['split']} frames, B = {cmp['budget']}, mean sample spacing "
-            f"{cmp['spacing_px']:.1f} px; Table 1's mean {m.upper()} of the importance row: "
-            f"{cmp['table1_mean']:.4f}\n" if cmp.get("table1_mean") is not None else "")
+            f"{cmp['spacing_px']:.1f} px; Table 1's mean {spec[m].header} of the importance row: "
+            f"{fm(cmp['table1_mean'])}\n" if cmp.get("table1_mean") is not None else "")
     return "\n".join(lines) + "\n" + tail

@@ -147,8 +147,15 @@ def _figures(ctx, rows, kinds, preds, test, budget) -> list[str]:
 QMAP_FIGURE = "qmaps_bpm"
 #: test frames of the Q-map comparison (each costs len(P) x len(B) x len(M) Q maps of J patterns)
 QMAP_FIGURE_FRAMES = 2
-#: error measures of the Q-map comparison (the paper's), plus the run's own M if it is another
-QMAP_FIGURE_METRICS = ("rmse", "rel", "mad")
+
+
+def qmap_figure_metrics(run_metric: str) -> list[str]:
+    """Error measures of the Q-map comparison: every Table 1 column (the paper's RMSE, REL and MAD,
+    and every metric registered since, :func:`qguide.metrics.table_metrics`), plus the run's own M
+    if it is another."""
+    from qguide.metrics import table_metrics
+
+    return list(dict.fromkeys([*table_metrics(), run_metric]))
 
 
 def predictor_label(learned: bool, name: str) -> str:
@@ -221,7 +228,7 @@ def _qmap_comparison(ctx, frames, run_predictor, budget: int) -> None:
     predictors = {own: run_predictor}
     if c.predictor.name != "linear":
         predictors[predictor_label(False, "linear")] = create_predictor("linear")
-    metrics = list(dict.fromkeys([*QMAP_FIGURE_METRICS, c.sampling.metric]))
+    metrics = qmap_figure_metrics(c.sampling.metric)
     budgets = comparison_budgets(budget)
     cmp = qmap_comparison(frames, predictors, budgets, metrics, c.sampling.J, ctx.dt, ctx.seed, c.sampling.qmap_region)
     qmap_comparison_figure(cmp, ctx.layout.figure(QMAP_FIGURE))

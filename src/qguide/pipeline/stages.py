@@ -21,13 +21,17 @@
 ========================  ===============================================================
 
 Each stage lists the configuration keys it reads; its fingerprint is derived from them
-(:mod:`qguide.pipeline.engine`).
+(:mod:`qguide.pipeline.engine`) and from its salt: the pattern kinds it builds, and for
+``evaluate`` (and so ``table1``) and ``report`` the Table 1 column metrics
+(:func:`qguide.metrics.columns_salt`), so a newly registered metric reruns the evaluation and
+what follows it, not the training.
 """
 
 from __future__ import annotations
 
 import dataclasses
 
+from qguide.metrics import columns_salt
 from qguide.patterns.kinds import KINDS
 from qguide.pipeline.data import stage_check, stage_data
 from qguide.pipeline.engine import Stage
@@ -46,6 +50,9 @@ INFERENCE_KEYS = ("predictor.name", "predictor.size", "predictor.prior", "predic
                   "sampling.J")
 SAMPLE_KEYS = ("sampling.budget", "sampling.depth_threshold", "sampling.metric", "run.seed")
 
+
+#: what of a Table 1 metric shapes the evaluate stage's files (tables, CSV, figures) besides its name
+DISPLAY_FIELDS = ("header", "fmt", "relative", "unit", "q_term", "q_unit")
 
 #: stages with one instance per metric branch: everything whose result depends on M
 BRANCHED = ("recon_random", "qmaps", "rgb2q", "qhat", "sigma", "patterns_importance", "evaluate")
@@ -145,10 +152,11 @@ def _base_stages() -> tuple[Stage, ...]:
                     ("evaluation.random_patterns", "evaluation.bootstrap", "evaluation.figures", "sampling.qmap_region")
                     + switches
                     + SAMPLE_KEYS + INFERENCE_KEYS,
-                    stage_evaluate, "paper's protocol: Table 1", main_only=True, salt=tuple(KINDS)))
+                    stage_evaluate, "paper's protocol: Table 1", main_only=True,
+                    salt=(*KINDS, columns_salt(*DISPLAY_FIELDS))))
     st.append(Stage("table1", ("evaluate",), ("sampling.metric", "evaluation.metrics"), stage_table1,
                     "Table 1: each column from the branch of its metric", main_only=True))
     st.append(Stage("report", ("table1",), ("run.name", "evaluation.random_patterns", "gofer.K", "gofer.selection",
                                            "sampling.metric", "evaluation.metrics", "evaluation.figures"),
-                    stage_report, "HTML report", main_only=True))
+                    stage_report, "HTML report", main_only=True, salt=columns_salt("caption")))
     return tuple(st)

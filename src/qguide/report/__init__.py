@@ -16,7 +16,8 @@ from pathlib import Path
 from typing import Any
 
 from qguide._io import read_json, write_text_atomic
-from qguide.evaluate import ordered
+from qguide.evaluate import ordered, table_columns, table_comparisons
+from qguide.metrics import headline_metrics, metric_or_default
 from qguide.patterns.kinds import KINDS
 
 
@@ -199,30 +200,39 @@ def _scroll(table_html: str) -> str:
     return f"<div class='scroll'>{table_html}</div>"
 
 
-def _table1_html(table: dict, metrics=("rmse", "rel", "mad")) -> str:
+def _table1_html(table: dict, metrics: list[str] | None = None) -> str:
+    """Table 1 as HTML: the columns and comparisons of :func:`qguide.evaluate.table_markdown`."""
+    metrics = table_columns(table) if metrics is None else list(metrics)
+    spec = {m: metric_or_default(m) for m in metrics}
+    shown = table_comparisons(table, metrics)
+    m0 = metrics[0]
     lin = table.get("linear_column", {}).get("patterns", {})
     rows = ["<table id='table1'><thead><tr><th>pattern</th>"
-            + "".join(f"<th>{m.upper()}</th><th>95% CI</th>" for m in metrics)
-            + f"<th>{metrics[0].upper()} vs random</th><th>{metrics[1].upper()} vs random</th>"
-            + f"<th>importance wins ({metrics[0].upper()})</th><th>importance wins ({metrics[1].upper()})</th>"
-            + (f"<th>linear interp., same samples ({metrics[0].upper()})</th><th>network vs linear</th>"
+            + "".join(f"<th>{_e(spec[m].header)}</th><th>95% CI</th>" for m in metrics)
+            + "".join(f"<th>{_e(spec[m].header)} vs random</th>" for m in shown)
+            + "".join(f"<th>importance wins ({_e(spec[m].header)})</th>" for m in shown)
+            + (f"<th>linear interp., same samples ({_e(spec[m0].header)})</th><th>network vs linear</th>"
                if lin else "") + "</tr></thead><tbody>"]
     for p in ordered(table["patterns"]):
         v = table["patterns"][p]
         cls = " class='ours'" if p in KINDS and KINDS[p].ours else ""
-        cells = "".join(f"<td>{v[m]:.4f}</td><td>[{table['ci95'][p][m][0]:.4f}, {table['ci95'][p][m][1]:.4f}]</td>"
-                        for m in metrics)
+        cells = "".join(f"<td>{spec[m].format(v[m])}</td><td>[{spec[m].format(table['ci95'][p][m][0])}, "
+                        f"{spec[m].format(table['ci95'][p][m][1])}]</td>" for m in metrics)
         rel = table.get("relative_to_random", {}).get(p, {m: float("nan") for m in metrics})
-        wr = table.get("win_rate", {}).get(p, {}).get(metrics[0])
-        wr1 = table.get("win_rate", {}).get(p, {}).get(metrics[1])
+        wins = table.get("win_rate", {}).get(p, {})
+        cells += "".join(f"<td>{rel.get(m, float('nan')) * 100:+.1f}%</td>" for m in shown)
+        cells += "".join(f"<td>{'-' if wins.get(m) is None else f'{wins[m] * 100:.0f}%'}</td>" for m in shown)
         rows.append(f"<tr{cls}><td>{_e(KINDS[p].label if p in KINDS else p)}</td>{cells}"
-                    f"<td>{rel.get(metrics[0], float('nan')) * 100:+.1f}%</td>"
-                    f"<td>{rel.get(metrics[1], float('nan')) * 100:+.1f}%</td>"
-                    f"<td>{'-' if wr is None else f'{wr * 100:.0f}%'}</td>"
-                    f"<td>{'-' if wr1 is None else f'{wr1 * 100:.0f}%'}</td>"
-                    + (_linear_cells(v[metrics[0]], lin.get(p, {}).get(metrics[0])) if lin else "") + "</tr>")
+                    + (_linear_cells(v[m0], lin.get(p, {}).get(m0), spec[m0].format) if lin else "") + "</tr>")
     rows.append("</tbody></table>")
     return _scroll("".join(rows))
+
+
+def column_captions(table: dict) -> str:
+    """What each Table 1 column measures, from the metrics' own captions: ``"RMSE: root mean
+    squared error ... (Eq. 2); REL: ..."``."""
+    return "; ".join(f"{metric_or_default(m).header}: {metric_or_default(m).caption}"
+                     for m in table_columns(table)) + "."
 
 
 def _sampling_text(chosen: dict) -> str:
@@ -260,10 +270,10 @@ def report_warnings(table: dict, sigma: dict) -> list[str]:
     return out
 
 
-def _linear_cells(own: float, linear: float | None) -> str:
+def _linear_cells(own: float, linear: float | None, fmt=lambda v: f"{v:.4f}") -> str:
     if linear is None:
         return "<td>-</td><td>-</td>"
-    return f"<td>{linear:.4f}</td><td>{(own / linear - 1) * 100:+.1f}%</td>"
+    return f"<td>{fmt(linear)}</td><td>{(own / linear - 1) * 100:+.1f}%</td>"
 
 
 def _simple_table(rows: list[list], head: list[str]) -> str:
@@ -278,6 +288,11 @@ def reconstructed_by(table: dict) -> str:
     if table.get("learned", bool(table.get("linear_column"))):
         return "each pattern reconstructed by the network trained on that pattern type"
     return f"every pattern reconstructed by {table['predictor']} (no training)"
+
+
+def _h(metric: str) -> str:
+    """The column header of ``metric`` (``"RMSE"``)."""
+    return metric_or_default(metric).header
 
 
 def _q_term(metric: str) -> str:
@@ -298,14 +313,14 @@ def _fmt_list(xs) -> str:
 def figure_captions(table: dict, qmap_info: dict | None = None) -> dict[str, tuple[str, str]]:
     """``name -> (alt, caption)`` of the evaluation's figures (``evaluate/fig_<name>.png``): what
     each shows, for this run's metric M and predictor P."""
-    m = str(table.get("metric", "rmse")).upper()
+    m = _h(table.get("metric", "rmse"))
     learned = table.get("learned", bool(table.get("linear_column")))
     p_sweep = "DepthReconRand" if learned else str(table["predictor"])
     fed = reconstructed_by(table)
     caps = {
         "scatter": ("Per-frame error of every pattern (paper Fig. 5)",
-                    f"Per-frame RMSE and REL of every pattern (paper Fig. 5), {fed}; test frames sorted by the "
-                    "random pattern's error."),
+                    f"Per-frame {_fmt_list(_h(x) for x in headline_metrics(table_columns(table)))} of every "
+                    f"pattern (paper Fig. 5), {fed}; test frames sorted by the random pattern's error."),
         "qualitative": ("Patterns and reconstructions (paper Fig. 6)",
                         f"Patterns on RGB (red markers) above their reconstructions (paper Fig. 6), {fed}; panel "
                         f"titles give the frame's {m}; depth colour bar in metres, grey = no ground truth."),
@@ -328,7 +343,7 @@ def qmap_comparison_caption(info: dict) -> str:
     """Caption of the Q-map comparison over B, P and M (``evaluate/qmaps_bpm.json``)."""
     h, w = info["frame_shape"]
     bs = _fmt_list(f"B = {b} ({100 * b / (h * w):.2g}%)" for b in info["budgets"])
-    ms = _fmt_list(f"{x.upper()} (q = {_q_term(x)})" for x in info["metrics"])
+    ms = _fmt_list(f"{_h(x)} (q = {_q_term(x)})" for x in info["metrics"])
     ps = _fmt_list(f"{p} (this run's trained network)" if p in info.get("trained", []) else p
                    for p in info["predictors"])
     frames = _fmt_list(info["frames"])
@@ -342,9 +357,9 @@ def qmap_comparison_caption(info: dict) -> str:
 
 def metric_comparison_caption(branches, frames, budget: int, sigmas: dict) -> str:
     """Caption of the Q-hat / importance-pattern comparison across metric branches."""
-    per = _fmt_list(f"M = {b.upper()} ({_sampling_text(sigmas[b])})"
-                    if sigmas.get(b, {}).get("sigma") is not None else f"M = {b.upper()}" for b in branches)
-    return (f"Q-hat and the importance pattern for {_fmt_list(f'M = {b.upper()}' for b in branches)} side by side "
+    per = _fmt_list(f"M = {_h(b)} ({_sampling_text(sigmas[b])})"
+                    if sigmas.get(b, {}).get("sigma") is not None else f"M = {_h(b)}" for b in branches)
+    return (f"Q-hat and the importance pattern for {_fmt_list(f'M = {_h(b)}' for b in branches)} side by side "
             f"(the paper's comparison of Q-hat and s* across error measures), test {_frames_word(frames)} "
             f"{_fmt_list(frames)}: each branch's own RGB2Q predicts Q-hat from RGB, and Gaussian sampling with the "
             f"sigma (blur, grid share) chosen for that branch places B = {budget} samples: {per}. Q-hat colour bars in the unit of "
@@ -362,6 +377,31 @@ def training_caption(curves) -> str:
             "package installed, the same curves are also written as TensorBoard event files in each folder's tb/.")
 
 
+def _table1_section(table: dict, inp: ReportInputs, learned: bool) -> list[str]:
+    """The report's Table 1: how it was made, what each column measures (the metrics' captions,
+    :func:`column_captions`), which branch each column comes from, and the tables."""
+    from qguide.evaluate import columns_note
+
+    fed = ("each pattern fed to the network trained on that pattern type" if learned else
+           f"every pattern reconstructed by {_e(table['predictor'])} (no training)")
+    parts = ["<h2>Table 1: reconstruction error per sampling pattern</h2>",
+             "<p class='muted'>Mean over test frames (random rows: mean of the per-frame means of "
+             f"{_e(inp.random_patterns)} patterns), {fed}; 95% bootstrap confidence intervals over frames; "
+             "win rate = share of test frames where the importance pattern has the lower error, per column.</p>",
+             f"<p class='muted' id='columns'>{_e(column_captions(table))}</p>",
+             f"<p>{_e(columns_note(table))}</p>"]
+    if inp.differences:
+        parts.append("<p><b>This run's method differs from the paper's:</b></p><ul>"
+                     + "".join(f"<li>{_e(d)}</li>" for d in inp.differences) + "</ul>")
+    else:
+        parts.append("<p><b>This run is the paper's method</b> (no qguide addition switched on).</p>")
+    parts.append(_table1_html(table))
+    if table.get("depthreconrand_column") and learned:
+        parts.append("<h3>Every pattern fed to DepthReconRand</h3>")
+        parts.append(_table1_html({"relative_to_random": {}, **table["depthreconrand_column"], "win_rate": {}}))
+    return parts
+
+
 def write_report(path: str | Path, inp: ReportInputs) -> Path:
     """Write the self-contained HTML report of a run to ``path``; return ``path``."""
     table, lay = inp.table, inp.layout
@@ -375,30 +415,13 @@ def write_report(path: str | Path, inp: ReportInputs) -> Path:
     parts.append(f"<p class='muted'>RGB-guided adaptive depth sampling (Tcenov &amp; Gilboa, CVPR 2022). "
                  f"{table['frames']} test frames of {w}x{h} px, budget B = {table['budget']} samples "
                  f"({100 * table['budget'] / (w * h):.2f}% of the frame), DT = {table['depth_threshold']:g} m, "
-                 f"metric M = {_e(', '.join(c.upper() for c in dict.fromkeys((table.get('columns') or {'m': table['metric']}).values())))}, predictor P = {_e(table['predictor'])}, "
+                 f"metric M = {_e(', '.join(_h(c) for c in dict.fromkeys((table.get('columns') or {'m': table['metric']}).values())))}, predictor P = {_e(table['predictor'])}, "
                  f"Gaussian sampling: Q-hat {_sampling_text(table['sampling']['importance'])}; true Q "
                  f"{_sampling_text(table['sampling']['oracle'])}. Generated {_e(time.strftime('%Y-%m-%d %H:%M:%S'))}.</p>")
     for w_ in report_warnings(table, read_json(lay.sigma_file) if lay.sigma_file.is_file() else {}):
         parts.append(f"<p class='warn'>&#9888; {_e(w_)}</p>")
     learned = bool(table.get("learned", bool(table.get("linear_column"))))
-    parts.append("<h2>Table 1: reconstruction error per sampling pattern</h2>")
-    fed = ("each pattern fed to the network trained on that pattern type" if learned else
-           f"every pattern reconstructed by {_e(table['predictor'])} (no training)")
-    parts.append("<p class='muted'>Mean over test frames (random rows: mean of the per-frame means of "
-                 f"{_e(inp.random_patterns)} patterns), {fed}; 95% bootstrap confidence intervals over frames; "
-                 "win rate = share of test frames where the importance pattern has the lower error, per column.</p>")
-    from qguide.evaluate import columns_note
-
-    parts.append(f"<p>{_e(columns_note(table))}</p>")
-    if inp.differences:
-        parts.append("<p><b>This run's method differs from the paper's:</b></p><ul>"
-                     + "".join(f"<li>{_e(d)}</li>" for d in inp.differences) + "</ul>")
-    else:
-        parts.append("<p><b>This run is the paper's method</b> (no qguide addition switched on).</p>")
-    parts.append(_table1_html(table))
-    if table.get("depthreconrand_column") and learned:
-        parts.append("<h3>Every pattern fed to DepthReconRand</h3>")
-        parts.append(_table1_html({"relative_to_random": {}, **table["depthreconrand_column"], "win_rate": {}}))
+    parts += _table1_section(table, inp, learned)
     fid_path = lay.fidelity_file
     if fid_path.is_file():
         import numpy as np
@@ -414,7 +437,7 @@ def write_report(path: str | Path, inp: ReportInputs) -> Path:
             gain_o = t["random"][m] - t["oracle"][m]
             kept = (t["random"][m] - t["importance"][m]) / gain_o if gain_o else float("nan")
             parts.append(f"<p>The Q-hat pattern keeps {kept * 100:.0f}% of the oracle pattern's "
-                         f"{_e(m.upper())} gain over random.</p>")
+                         f"{_e(_h(m))} gain over random.</p>")
     gof = inp.gofer
     if gof.get("enabled"):
         parts.append("<h2>Gofer et al. 2021: cost</h2>")
@@ -432,7 +455,7 @@ def write_report(path: str | Path, inp: ReportInputs) -> Path:
                 + [f"{r[k]:.4f}" if k in r else "-" for k in skinds]
                 for r in list(sig.get("sweep") or []) + list(sig.get("sweep_shares") or [])]
         chosen = "; ".join(f"{_e(KINDS[k].short if k in KINDS else k)}: <b>{_sampling_text(sig[k])}</b>" for k in skinds)
-        parts.append(f"<p>Chosen on the validation split by {_e(sig['metric'].upper())} with {_e(p_sweep)} "
+        parts.append(f"<p>Chosen on the validation split by {_e(_h(sig['metric']))} with {_e(p_sweep)} "
                      f"(mean sample spacing {sig['spacing']:.1f} px; random patterns give {sig['random']:.4f}): "
                      f"{chosen}. Blur 0 is the paper's method.</p>")
         parts.append(_simple_table(rows, ["sigma [px]", "blur [px]", "grid share"]

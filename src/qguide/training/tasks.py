@@ -53,16 +53,12 @@ def loss_for_metric(metric) -> Callable[[torch.Tensor, torch.Tensor, torch.Tenso
     callable
         ``loss(pred, y, valid)``: the mean over the valid pixels of the whole batch; pixels
         outside ``valid`` get no gradient, and a batch without valid pixels gives a zero loss
-        (no NaN). ``loss.metric`` names the measure.
+        (no NaN): :meth:`qguide.metrics.Metric.loss`. ``loss.metric`` names the measure.
     """
     m = get_metric(metric)
 
     def loss(pred: torch.Tensor, y: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-        pred = pred.float()
-        y_safe = torch.where(valid, y.float(), torch.ones_like(pred))
-        q = m.pointwise(y_safe, pred)
-        q = torch.where(valid, q, torch.zeros_like(q))
-        return q.sum() / valid.sum().clamp_min(1)
+        return m.loss(pred, y, valid)
 
     loss.metric = m.name  # type: ignore[attr-defined]
     return loss
