@@ -302,7 +302,7 @@ def headline_metrics(names: Iterable[str]) -> list[str]:
 
     Examples
     --------
-    >>> headline_metrics(["rmse", "rel", "mad"])
+    >>> headline_metrics(table_metrics())
     ['rmse', 'rel']
     """
     names = in_table_order(names)

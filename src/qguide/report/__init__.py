@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from qguide._io import read_json, write_text_atomic
-from qguide.evaluate import ordered, table_columns, table_comparisons
+from qguide.evaluate import columns_note, ordered, table_columns, table_comparisons
 from qguide.metrics import headline_metrics, metric_or_default
 from qguide.patterns.kinds import KINDS
 
@@ -380,8 +380,6 @@ def training_caption(curves) -> str:
 def _table1_section(table: dict, inp: ReportInputs, learned: bool) -> list[str]:
     """The report's Table 1: how it was made, what each column measures (the metrics' captions,
     :func:`column_captions`), which branch each column comes from, and the tables."""
-    from qguide.evaluate import columns_note
-
     fed = ("each pattern fed to the network trained on that pattern type" if learned else
            f"every pattern reconstructed by {_e(table['predictor'])} (no training)")
     parts = ["<h2>Table 1: reconstruction error per sampling pattern</h2>",
