@@ -13,6 +13,7 @@ from torch import nn
 from qguide.data.frame import Frame
 from qguide.data.synthetic import synthesize_frame
 from qguide.errors import ConfigError, QGuideError
+from qguide.nets import registry
 from qguide.rgb2q import (
     TRANSLATORS,
     available_translators,
@@ -43,7 +44,8 @@ def _cfg(**kw) -> RGB2QConfig:
 
 
 def test_builtin_translators_and_their_flags():
-    assert {"pix2pixhd", "regression"} <= set(available_translators())
+    assert {"pix2pixhd", "regression"} <= set(available_translators()) == set(TRANSLATORS)
+    assert "unet" not in TRANSLATORS and TRANSLATORS["regression"].name == "regression"
     assert translator_spec("pix2pixhd").adversarial and translator_spec("pix2pixhd").discriminator is not None
     assert not translator_spec("Regression").adversarial and translator_spec("regression").discriminator is None
     for name in ("pix2pixhd", "regression"):
@@ -60,8 +62,10 @@ def test_registry_errors_name_the_problem():
         create_translator("nope")
     with pytest.raises(ConfigError, match="unknown size 'huge' for translator 'regression'"):
         create_translator("regression", size="huge")
-    with pytest.raises(ConfigError, match="bad parameters for translator 'regression'"):
+    with pytest.raises(ConfigError, match="model regression: unknown argument.s. depth"):
         create_translator("regression", size="tiny", depth=3)
+    with pytest.raises(ConfigError, match="model regression: levels must be <= 6, got 9"):
+        create_translator("regression", size="tiny", levels=9)
     with pytest.raises(ConfigError, match="needs adversarial=True"):
         register_translator("bad", adversarial=False, discriminator=lambda **kw: None)
     with pytest.raises(ConfigError, match="unknown RGB2Q translator 'unet'"):
@@ -92,7 +96,7 @@ class _TinyTranslator(nn.Module):
 
 @pytest.mark.parametrize("adversarial", [False, True])
 def test_a_new_translator_trains_through_train_rgb2q_and_reloads(tmp_path, monkeypatch, adversarial):
-    monkeypatch.setattr("qguide.rgb2q.translators.TRANSLATORS", dict(TRANSLATORS))  # undone after the test
+    monkeypatch.setattr("qguide.nets.registry._REGISTRY", dict(registry._REGISTRY))  # undone after the test
     register_translator("tiny_conv", adversarial=adversarial, presets={"tiny": {"width": 3}})(_TinyTranslator)
     assert "tiny_conv" in available_translators()
     train, val, qmaps = _data()

@@ -310,14 +310,14 @@ def _tamper(path: Path, **changes) -> None:
 
 
 @pytest.mark.parametrize("change,needle", [
-    ({"kw_width": -4}, "width must be in [1, 4096]"),
-    ({"kw_width": 10**7}, "width must be in [1, 4096]"),
+    ({"kw_width": -4}, "model unet: width must be >= 1, got -4"),
+    ({"kw_width": 10**7}, "width must be <= 4096"),
     ({"kw_width": 4.0}, "width must be an integer"),
     ({"kw_width": True}, "width must be an integer"),
     ({"kw_width": "8"}, "width must be an integer"),
-    ({"kw_levels": 10**6}, "levels must be in [0, 8]"),
-    ({"kw_prior": "yes"}, "prior must be one of none, pyramid, linear"),
-    ({"kw_depth_scale": -1}, "depth_scale must be in (0, 1e+06]"),
+    ({"kw_levels": 10**6}, "levels must be <= 8"),
+    ({"kw_prior": "yes"}, "prior must be one of 'none', 'pyramid', 'linear'"),
+    ({"kw_depth_scale": -1}, "depth_scale must be > 0"),
     ({"kw_colour": 3}, "unknown argument(s) colour"),
     ({"model_kwargs": [4, 2]}, "model_kwargs must be a JSON object, got a list"),
     ({"model_kwargs": None}, "model_kwargs must be a JSON object, got null"),
@@ -327,16 +327,19 @@ def _tamper(path: Path, **changes) -> None:
     ({"kw_width": 4096, "kw_levels": 8}, "weights with these arguments, more than the limit"),
 ])
 def test_tampered_sidecar_fails_before_building(tmp_path, monkeypatch, change, needle):
-    from qguide import nets
+    import dataclasses
+
     from qguide.checkpoint import load_checkpoint
+    from qguide.nets import registry
 
     ck = _checkpoint(tmp_path)
     _tamper(ck, **change)
     import torch
 
     built = []  # devices the network was built on
-    real = nets.MODELS["unet"]
-    monkeypatch.setitem(nets.MODELS, "unet", lambda **kw: built.append(torch.empty(0).device.type) or real(**kw))
+    spec = registry.model_spec("unet")
+    monkeypatch.setitem(registry._REGISTRY, "unet", dataclasses.replace(
+        spec, builder=lambda **kw: built.append(torch.empty(0).device.type) or spec.builder(**kw)))
     t = time.perf_counter()
     with pytest.raises(QGuideError) as e:
         load_checkpoint(ck)
@@ -351,28 +354,30 @@ def test_tampered_sidecar_fails_before_building(tmp_path, monkeypatch, change, n
 def test_penet_and_pix2pixhd_block_bounds(tmp_path):
     from qguide.checkpoint import load_checkpoint
 
-    for name, change, needle in (("penet", {"kw_n_blocks": 10**5}, "n_blocks must be in [1, 64]"),
-                                 ("penet", {"kw_refine_dilations": [1, 0]}, "refine_dilations[1]"),
-                                 ("penet", {"kw_refine_dilations": 2}, "list of integers"),
-                                 ("pix2pixhd", {"kw_n_blocks": 10**4}, "n_blocks must be in [0, 64]"),
-                                 ("pix2pixhd", {"kw_n_local_enhancers": 2}, "n_local_enhancers must be one of 0, 1")):
+    for name, change, needle in (("penet", {"kw_n_blocks": 10**5}, "n_blocks must be <= 64"),
+                                 ("penet", {"kw_refine_dilations": [1, 0]}, "refine_dilations: every item must be"),
+                                 ("penet", {"kw_refine_dilations": 2}, "refine_dilations must be a list"),
+                                 ("penet", {"kw_refine_dilations": [1.5]}, "non-empty list of integers"),
+                                 ("penet", {"kw_refine_dilations": [1] * 9}, "1 to 8 integers"),
+                                 ("pix2pixhd", {"kw_n_blocks": 10**4}, "n_blocks must be <= 64"),
+                                 ("pix2pixhd", {"kw_n_local_enhancers": 2}, "n_local_enhancers must be <= 1")):
         ck = _checkpoint(tmp_path / name, name)
         _tamper(ck, **change)
         with pytest.raises(QGuideError, match=None) as e:
             load_checkpoint(ck)
         assert needle in _one_line(e.value), e.value
     # the paper sizes stay buildable
-    from qguide.nets import MODEL_PRESETS, check_model_kwargs
+    from qguide.nets import available_models, check_model_kwargs, model_spec
 
-    for name, sizes in MODEL_PRESETS.items():
-        for kw in sizes.values():
+    for name in available_models():
+        for kw in model_spec(name).size_table().values():
             check_model_kwargs(name, kw)
 
 
 def test_create_model_checks_overrides():
     from qguide.nets import create_model
 
-    with pytest.raises(ConfigError, match="model unet: width must be in"):
+    with pytest.raises(ConfigError, match="^model unet: width must be >= 1, got 0$"):
         create_model("unet", "tiny", width=0)
     with pytest.raises(ConfigTypeError, match="model name must be a string"):
         create_model(["unet"])

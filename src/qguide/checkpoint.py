@@ -215,8 +215,9 @@ def load_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu")
     """Rebuild the model stored at ``path`` and load its weights; returns ``(model in eval mode, meta)``.
 
     Nothing is built before the sidecar has been checked: the model name must be registered and
-    every model argument must have its declared type and range (:data:`qguide.nets.MODEL_PARAMS`)
-    with a network of at most :data:`qguide.nets.MAX_PARAMETERS` weights. The weights are read
+    every model argument must have its declared type and range (the ``params`` it registered with,
+    :func:`qguide.nets.registry.register_model`) with a network of at most
+    :data:`qguide.nets.MAX_PARAMETERS` weights. The weights are read
     with safetensors (no pickle, no code executed).
 
     Raises
@@ -227,13 +228,13 @@ def load_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu")
         or the weights belong to another architecture (missing / unexpected keys, shape
         mismatch) or hold NaN or infinite values.
     """
-    from qguide.nets import MODELS, create_model
+    from qguide.nets.registry import create_model, model_task
 
     path = Path(path)
     meta = read_checkpoint_meta(path)
     side = sidecar_path(path)
     name = meta["model_name"]
-    if name not in MODELS:
+    if model_task(name) is None:
         raise QGuideError(f"{path}: unknown model {name!r} in the checkpoint sidecar")
     try:  # create_model checks every argument (and counts the weights on "meta") before building
         model = create_model(name, size=None, **meta["model_kwargs"])

@@ -28,11 +28,14 @@ Dense priors (the ``prior`` keyword of every depth network, :data:`PRIORS`):
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+from qguide._settings import setting
 
 
 def normalise_inputs(rgb: torch.Tensor, sparse: torch.Tensor, depth_scale: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -145,6 +148,32 @@ def dense_priors(s: torch.Tensor, valid: torch.Tensor, empty: float = 0.1) -> tu
 # ---------------------------------------------------------------- the linear-interpolation prior
 #: the dense first guesses a depth network can start from (its ``prior`` keyword)
 PRIORS = ("none", "pyramid", "linear")
+
+
+@dataclass(frozen=True)
+class DepthNetParams:
+    """The keywords every depth-completion network shares (declared once, :func:`qguide._settings.setting`)."""
+
+    depth_scale: float = setting(100.0, "metres that map to 1.0 inside the network", gt=0, le=1e6)
+    prior: str | bool = setting("none", "dense first guess: none (the original network), pyramid or linear "
+                                "(true / false in checkpoints older than linear: pyramid / none)", choices=PRIORS)
+    correction_bound: float = setting(1.0, "c of the linear prior's correction prior * exp(c * tanh(out))",
+                                      gt=0, le=20)
+
+
+@dataclass(frozen=True)
+class TranslatorParams:
+    """The keywords every RGB2Q translator shares (declared once, :func:`qguide._settings.setting`)."""
+
+    input_nc: int = setting(3, "input channels (3: RGB)", ge=1, le=64)
+    output_nc: int = setting(1, "output channels (1: the scaled Q target)", ge=1, le=64)
+
+
+def check_depth_kwargs(kwargs: dict, where: str) -> None:
+    """The ``check`` of the depth networks' registrations: ``prior`` true / false (older checkpoints)
+    normalised to ``"pyramid"`` / ``"none"`` in the checked kwargs."""
+    if isinstance(kwargs.get("prior"), bool):
+        kwargs["prior"] = prior_mode(kwargs["prior"])
 
 
 def prior_mode(prior) -> str:

@@ -30,11 +30,23 @@ per decoder stage (paper 2). The paper size has about 2.5M parameters.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from qguide.nets.common import LinearPrior, convbn, dense_priors, normalise_inputs, prior_mode
+from qguide._settings import setting
+from qguide.nets.common import (
+    DepthNetParams,
+    LinearPrior,
+    check_depth_kwargs,
+    convbn,
+    dense_priors,
+    normalise_inputs,
+    prior_mode,
+)
+from qguide.nets.registry import register_model
 
 
 class DownsamplerBlock(nn.Module):
@@ -161,6 +173,22 @@ def _relative(prior: torch.Tensor, correction: torch.Tensor) -> torch.Tensor:
     return prior * torch.exp(correction.clamp(-5.0, 5.0))
 
 
+@dataclass(frozen=True)
+class FusionNetParams(DepthNetParams):
+    """The keywords of :class:`FusionNet`."""
+
+    width: int = setting(16, "ERFNet base width (paper 16); the hourglasses have 2 * width channels", ge=1, le=4096)
+    n_enc_blocks: int = setting(5, "ERFNet encoder blocks (paper 5)", ge=0, le=64)
+    n_dilated_groups: int = setting(2, "ERFNet groups of dilated blocks (paper 2)", ge=0, le=64)
+    n_dec_blocks: int = setting(2, "ERFNet decoder blocks per stage (paper 2)", ge=0, le=64)
+    dropout: float = setting(0.0, "dropout of the dilated blocks (ERFNet 0.3)", ge=0, lt=1)
+
+
+@register_model("fusionnet", task="depth", check=check_depth_kwargs, params=FusionNetParams, sizes={
+    "tiny": {"width": 4, "n_enc_blocks": 1, "n_dilated_groups": 1, "n_dec_blocks": 1, "prior": "linear"},
+    "cpu": {"width": 8, "n_enc_blocks": 2, "n_dilated_groups": 1, "n_dec_blocks": 1, "prior": "linear"},
+    "paper": {"width": 16, "n_enc_blocks": 5, "n_dilated_groups": 2, "n_dec_blocks": 2, "dropout": 0.3},
+})
 class FusionNet(nn.Module):
     """FusionNet depth completion (global ERFNet + local stacked hourglasses + confidence fusion).
 

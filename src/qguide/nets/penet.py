@@ -46,19 +46,30 @@ depth and can be supervised like one (:attr:`PENet.aux_outputs`).
 
 Size: the original (``width=32, levels=5, n_blocks=2``) has 32-64-128-256-512-1024 channels
 at 1 .. 1/32 scale and 131.4M parameters with the refinement head (131.3M without), about the
-size of the original (``MODEL_PRESETS["penet"]["paper"]``); the 5x5 transposed convs of the
+size of the original (``model_kwargs("penet", "paper")``); the 5x5 transposed convs of the
 decoders hold much of it.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Sequence
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from qguide.nets.common import LinearPrior, dense_priors, normalise_inputs, prior_mode
+from qguide._settings import setting
+from qguide.errors import ConfigError
+from qguide.nets.common import (
+    DepthNetParams,
+    LinearPrior,
+    check_depth_kwargs,
+    dense_priors,
+    normalise_inputs,
+    prior_mode,
+)
+from qguide.nets.registry import register_model
 
 
 def _convbnrelu(cin: int, cout: int, k: int = 3, stride: int = 1) -> nn.Sequential:
@@ -154,6 +165,30 @@ class CSPNRefine(nn.Module):
         return d.to(depth.dtype)
 
 
+@dataclass(frozen=True)
+class PENetParams(DepthNetParams):
+    """The keywords of :class:`PENet`."""
+
+    width: int = setting(32, "channels of the full-resolution stem (original 32)", ge=1, le=4096)
+    n_blocks: int = setting(2, "basic blocks per encoder stage (original 2)", ge=1, le=64)
+    levels: int = setting(5, "encoder stages, stride-2 each (original 5; pad_multiple = 2**levels)", ge=1, le=8)
+    refine: bool = setting(False, "add the CSPN++-style refinement head")
+    refine_iters: int = setting(6, "propagation steps of the refinement (DA-CSPN++ 12)", ge=0, le=64)
+    refine_dilations: list[int] = setting([1, 2], "dilations of the 3x3 propagation kernels (1 to 8 of them)",
+                                          items=(1, 64, None))
+
+
+def _check_penet(kwargs: dict, where: str) -> None:
+    check_depth_kwargs(kwargs, where)
+    if len(kwargs.get("refine_dilations", ())) > 8:
+        raise ConfigError(f"{where}: refine_dilations must hold 1 to 8 integers, got {len(kwargs['refine_dilations'])}")
+
+
+@register_model("penet", task="depth", params=PENetParams, check=_check_penet, sizes={
+    "tiny": {"width": 4, "n_blocks": 1, "levels": 3, "refine": True, "refine_iters": 2, "prior": "linear"},
+    "cpu": {"width": 8, "n_blocks": 1, "levels": 4, "refine": True, "refine_iters": 4, "prior": "linear"},
+    "paper": {"width": 32, "n_blocks": 2, "levels": 5, "refine": True, "refine_iters": 12},
+})
 class PENet(nn.Module):
     """PENet depth completion: colour-dominant + depth-dominant branches, confidence fusion,
     optional CSPN++-style refinement (Hu et al., ICRA 2021).

@@ -13,13 +13,17 @@ the ``cpu`` and ``tiny`` presets are narrow and shallow.
 from __future__ import annotations
 
 import os
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
+from qguide._settings import setting
 from qguide.errors import QGuideError
+from qguide.nets.common import TranslatorParams
+from qguide.nets.registry import register_model
 
 
 def _norm(ch: int) -> nn.Module:
@@ -56,6 +60,23 @@ def _global_layers(input_nc: int, output_nc: int, ngf: int, n_downsampling: int,
     return layers
 
 
+@dataclass(frozen=True)
+class Pix2PixHDParams(TranslatorParams):
+    """The keywords of :class:`Pix2PixHDGenerator`."""
+
+    ngf: int = setting(64, "channels of the first layer (paper 64)", ge=1, le=4096)
+    n_downsampling: int = setting(4, "stride-2 stages of the global generator (paper 4)", ge=0, le=8)
+    n_blocks: int = setting(9, "residual blocks of the global generator (paper 9)", ge=0, le=64)
+    n_local_enhancers: int = setting(0, "local enhancers (0 or 1)", ge=0, le=1)
+    n_blocks_local: int = setting(3, "residual blocks of the local enhancer", ge=0, le=64)
+
+
+@register_model("pix2pixhd", task="rgb2q", params=Pix2PixHDParams, adversarial=True,
+                discriminator="multiscale_discriminator", sizes={
+                    "tiny": {"ngf": 4, "n_downsampling": 2, "n_blocks": 1},
+                    "cpu": {"ngf": 12, "n_downsampling": 3, "n_blocks": 3},
+                    "paper": {"ngf": 64, "n_downsampling": 4, "n_blocks": 9},
+                }, doc="Pix2PixHD global generator vs a multiscale PatchGAN (LSGAN + feature matching).")
 class Pix2PixHDGenerator(nn.Module):
     """Pix2PixHD global generator with an optional local enhancer.
 
@@ -126,6 +147,21 @@ class NLayerDiscriminator(nn.Module):
         return feats
 
 
+@dataclass(frozen=True)
+class MultiscaleDiscriminatorParams:
+    """The keywords of :class:`MultiscaleDiscriminator`."""
+
+    input_nc: int = setting(4, "input channels (4: RGB and the Q target)", ge=1, le=64)
+    ndf: int = setting(64, "channels of the first layer (paper 64)", ge=1, le=4096)
+    n_layers: int = setting(3, "stride-2 layers of each PatchGAN (paper 3)", ge=1, le=8)
+    num_D: int = setting(2, "PatchGANs, at scales 1, 1/2, 1/4 ... (paper 2)", ge=1, le=8)
+
+
+@register_model("multiscale_discriminator", task="discriminator", params=MultiscaleDiscriminatorParams, sizes={
+    "tiny": {"ndf": 4, "n_layers": 2, "num_D": 2},
+    "cpu": {"ndf": 12, "n_layers": 3, "num_D": 2},
+    "paper": {"ndf": 64, "n_layers": 3, "num_D": 2},
+})
 class MultiscaleDiscriminator(nn.Module):
     """``num_D`` PatchGANs at scales 1, 1/2, 1/4 on concatenated (RGB, Q) pairs.
 

@@ -14,10 +14,21 @@ linear interpolation of the samples exactly).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 from torch import nn
 
-from qguide.nets.common import LinearPrior, dense_priors, normalise_inputs, prior_mode
+from qguide._settings import setting
+from qguide.nets.common import (
+    DepthNetParams,
+    LinearPrior,
+    check_depth_kwargs,
+    dense_priors,
+    normalise_inputs,
+    prior_mode,
+)
+from qguide.nets.registry import register_model
 
 
 def _double_conv(cin: int, cout: int) -> nn.Sequential:
@@ -27,6 +38,19 @@ def _double_conv(cin: int, cout: int) -> nn.Sequential:
     )
 
 
+@dataclass(frozen=True)
+class UNetParams(DepthNetParams):
+    """The keywords of :class:`UNet`."""
+
+    width: int = setting(16, "channels of the finest level (doubled per level down)", ge=1, le=4096)
+    levels: int = setting(3, "poolings (pad_multiple = 2**levels)", ge=0, le=8)
+
+
+@register_model("unet", task="depth", check=check_depth_kwargs, params=UNetParams, sizes={
+    "tiny": {"width": 4, "levels": 2, "prior": "linear"},
+    "cpu": {"width": 24, "levels": 3, "prior": "linear"},
+    "paper": {"width": 32, "levels": 4},
+})
 class UNet(nn.Module):
     """RGB-guided U-Net: ``width`` base channels, ``levels`` downsamplings, ``depth_scale`` metres -> 1.
 

@@ -1,11 +1,14 @@
-"""Depth-completion predictors behind one registry.
+"""Depth-completion predictors: interpolation, and every depth network of the model registry.
 
 ``create_predictor(name, **options)`` builds one by name; ``create_predictor(name,
 checkpoint=PATH)`` rebuilds a trained network from its checkpoint alone. Built in: ``linear``
-and ``nearest`` interpolation (no training); the learned networks (``fusionnet``, ``unet``)
-register themselves from :mod:`qguide.predictors.learned`.
+and ``nearest`` interpolation (no training), registered here; the learned predictors are a view
+of the model registry (:mod:`qguide.nets.registry`): every model of task ``"depth"``
+(``fusionnet``, ``penet``, ``unet``, and any network that registers itself with
+``@register_model(name, task="depth", ...)``) is a predictor, served by
+:class:`qguide.predictors.learned.NetworkPredictor`.
 
-Register your own predictor::
+Register your own predictor that is not a network::
 
     from qguide.predictors import Predictor, register_predictor
 
@@ -16,10 +19,9 @@ Register your own predictor::
 
 from __future__ import annotations
 
-import importlib
 from typing import Callable
 
-from qguide.errors import ConfigError
+from qguide.nets.registry import available_models, model_task, unknown_model
 from qguide.predictors.base import Predictor
 from qguide.predictors.interpolation import (
     LinearInterpolation,
@@ -29,19 +31,21 @@ from qguide.predictors.interpolation import (
     nearest_interpolate,
 )
 
+#: name -> factory of the predictors that are not networks of the model registry
 PREDICTORS: dict[str, Callable[..., Predictor]] = {}
-#: names of predictors that are trained (networks); the others need no training
+#: names of registered factories that are trained (their factory accepts ``checkpoint=``, ``device=``, ``batch_size=``)
 TRAINABLE: set[str] = set()
-#: names whose factories live in modules imported on first use (torch is slow to import); all trainable
-_LAZY = {"fusionnet": "qguide.predictors.learned", "unet": "qguide.predictors.learned",
-         "penet": "qguide.predictors.learned"}
 
 
 def register_predictor(name: str, trainable: bool = False):
     """Decorator registering a factory ``(**options) -> Predictor`` under ``name``.
 
-    ``trainable``: the predictor is a network that the pipeline trains per pattern kind (its
-    factory then accepts ``checkpoint=``, ``device=`` and ``batch_size=``).
+    For predictors that are not networks (a network registers itself with
+    :func:`qguide.nets.registry.register_model` and is a predictor with no other step). A
+    factory registered under a network's name takes precedence over the network.
+
+    ``trainable``: the predictor is trained by the pipeline per pattern kind (its factory then
+    accepts ``checkpoint=``, ``device=`` and ``batch_size=``).
     """
 
     def deco(factory):
@@ -58,7 +62,9 @@ def register_predictor(name: str, trainable: bool = False):
 def is_learned(name: str) -> bool:
     """Whether predictor ``name`` is trained (a network) rather than used as it is."""
     key = str(name).lower()
-    return key in TRAINABLE or (key in _LAZY and key not in PREDICTORS)
+    if key in PREDICTORS:
+        return key in TRAINABLE
+    return model_task(key) == "depth"
 
 
 register_predictor("linear")(lambda **kw: LinearInterpolation(**kw))
@@ -66,17 +72,21 @@ register_predictor("nearest")(lambda **kw: NearestInterpolation(**kw))
 
 
 def available_predictors() -> list[str]:
-    return sorted(set(PREDICTORS) | set(_LAZY))
+    """The predictor names: the registered factories and the depth networks, sorted."""
+    return sorted(set(PREDICTORS) | set(available_models("depth")))
 
 
 def create_predictor(name: str, **options) -> Predictor:
-    """Build the predictor registered as ``name`` (options go to its factory)."""
+    """Build the predictor registered as ``name`` (options go to its factory; for a network,
+    :func:`qguide.predictors.learned.network_predictor`)."""
     key = str(name).lower()
-    if key not in PREDICTORS and key in _LAZY:
-        importlib.import_module(_LAZY[key])
-    if key not in PREDICTORS:
-        raise ConfigError(f"unknown predictor {name!r}; known: {', '.join(available_predictors())}")
-    return PREDICTORS[key](**options)
+    if key in PREDICTORS:
+        return PREDICTORS[key](**options)
+    if model_task(key) == "depth":
+        from qguide.predictors.learned import network_predictor
+
+        return network_predictor(key, **options)
+    raise unknown_model(name, "predictor", known=available_predictors())
 
 
 __all__ = [

@@ -1,4 +1,4 @@
-"""Learned depth-completion predictors (FusionNet, PENet, U-Net) behind the predictor registry.
+"""Learned depth-completion predictors: every ``"depth"`` network of the model registry.
 
 ``create_predictor("fusionnet", checkpoint=PATH, device="auto", batch_size=8)`` rebuilds a
 trained network from its checkpoint alone; without ``checkpoint`` it builds an *untrained*
@@ -19,8 +19,8 @@ from torch import nn
 
 from qguide.checkpoint import load_checkpoint, resolve_device
 from qguide.errors import ConfigError, QGuideError
-from qguide.nets import DEPTH_MODELS, create_model, forward_padded, linear_prior, uses_linear_prior
-from qguide.predictors import register_predictor
+from qguide.nets.common import forward_padded, linear_prior, uses_linear_prior
+from qguide.nets.registry import create_model, model_task
 from qguide.predictors.base import Predictor
 
 
@@ -122,22 +122,17 @@ def load_network_predictor(checkpoint, name: str | None = None, device="auto", b
     stored = meta["model_name"]
     if name is not None and stored != name:
         raise QGuideError(f"{checkpoint}: checkpoint holds a {stored!r} model, not {name!r}")
-    if not hasattr(model, "pad_multiple") or stored not in DEPTH_MODELS:
+    if not hasattr(model, "pad_multiple") or model_task(stored) != "depth":
         raise QGuideError(f"{checkpoint}: a {stored!r} model is not a depth-completion network")
     return NetworkPredictor(model, stored, device, batch_size, meta, trained=True)
 
 
-def _factory(name: str):
-    def make(checkpoint=None, device="auto", batch_size: int = 8, size: str = "cpu", **overrides) -> NetworkPredictor:
-        if checkpoint is not None:
-            if overrides:
-                raise ConfigError(f"{name}: model options {sorted(overrides)} cannot be combined with a checkpoint")
-            return load_network_predictor(checkpoint, name, device, batch_size)
-        model = create_model(name, size=size, **overrides)
-        return NetworkPredictor(model, name, device, batch_size, {}, trained=False)
-
-    return make
-
-
-for _name in ("fusionnet", "penet", "unet"):
-    register_predictor(_name, trainable=True)(_factory(_name))
+def network_predictor(name: str, checkpoint=None, device="auto", batch_size: int = 8, size: str = "cpu",
+                      **overrides) -> NetworkPredictor:
+    """The predictor of depth network ``name``: trained from ``checkpoint``, else untrained at ``size`` + ``overrides``."""
+    if checkpoint is not None:
+        if overrides:
+            raise ConfigError(f"{name}: model options {sorted(overrides)} cannot be combined with a checkpoint")
+        return load_network_predictor(checkpoint, name, device, batch_size)
+    model = create_model(name, size=size, **overrides)
+    return NetworkPredictor(model, name, device, batch_size, {}, trained=False)

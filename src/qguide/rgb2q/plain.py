@@ -9,11 +9,16 @@ reflect-pad to it).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 import torch.nn.functional as F
 from torch import nn
 
+from qguide._settings import setting
 from qguide.errors import ConfigError
+from qguide.nets.common import TranslatorParams
+from qguide.nets.registry import register_model
 
 #: size -> constructor kwargs
 PRESETS = {
@@ -23,11 +28,21 @@ PRESETS = {
 }
 
 
+@dataclass(frozen=True)
+class PlainTranslatorParams(TranslatorParams):
+    """The keywords of :class:`PlainTranslator`."""
+
+    width: int = setting(32, "channels of the finest level (doubled per level down, capped at 512)", ge=1, le=4096)
+    levels: int = setting(4, "stride-2 stages (pad_multiple = 2**levels)", ge=1, le=6)
+
+
 def _block(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
     return nn.Sequential(nn.Conv2d(cin, cout, 3, stride, 1, bias=False), nn.BatchNorm2d(cout), nn.ReLU(True),
                          nn.Conv2d(cout, cout, 3, 1, 1, bias=False), nn.BatchNorm2d(cout), nn.ReLU(True))
 
 
+@register_model("regression", task="rgb2q", params=PlainTranslatorParams, sizes=PRESETS,
+                doc="Plain U-Net translator trained by L1 regression (no discriminator).")
 class PlainTranslator(nn.Module):
     """U-Net RGB -> target translator.
 

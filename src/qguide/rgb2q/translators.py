@@ -1,10 +1,10 @@
-"""RGB2Q translators (paper Step 3) behind one registry, chosen by name.
+"""RGB2Q translators (paper Step 3), chosen by name: a view of the model registry.
 
 A translator is an image-to-image network ``forward(rgb (N,3,H,W) float 0..255) -> (N,1,H,W)``
 in [-1, 1] (the scaled target ``Q**power``, :func:`qguide.rgb2q.model.q_to_target`), with an
 integer ``pad_multiple`` (inputs are reflect-padded to a multiple of it; 1 when absent). Its
-registry entry says whether it trains adversarially and, if so, which discriminator it trains
-against; :func:`qguide.training.train_rgb2q` trains any registered translator and
+registry entry (a model of task ``"rgb2q"`` in :mod:`qguide.nets.registry`) says whether it
+trains adversarially and, if so, which discriminator it trains against; :func:`qguide.training.train_rgb2q` trains any registered translator and
 :func:`qguide.rgb2q.load_rgb2q` rebuilds any from its checkpoint.
 
 Built in:
@@ -15,29 +15,38 @@ Built in:
 * ``regression`` - a plain U-Net translator (:class:`qguide.rgb2q.plain.PlainTranslator`)
   trained by L1 regression only, no discriminator.
 
-Register your own (one module; this one needs no change)::
+Register your own in its own module, like any network (this module needs no change)::
 
-    from qguide.rgb2q import register_translator
+    from qguide.nets.registry import register_model
 
-    @register_translator("my_t", adversarial=False, presets={"tiny": {"width": 4}})
-    def my_translator(width: int = 16):
-        return MyNet(width)  # forward(rgb 0..255) -> (N,1,H,W) in [-1, 1]
+    @register_model("my_t", task="rgb2q", params=MyNetParams, sizes={"tiny": {"width": 4}})
+    class MyNet(nn.Module): ...  # forward(rgb 0..255) -> (N,1,H,W) in [-1, 1]
 
-This module imports no torch: the factories import their networks when first called.
+or, the older spelling, ``@register_translator("my_t", adversarial=False, presets=...)`` on a
+factory (no declared keywords). This module imports no torch.
 """
 
 from __future__ import annotations
 
-import copy
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Callable, Mapping
 
 from qguide.errors import ConfigError
+from qguide.nets.registry import (
+    ModelSpec,
+    available_models,
+    create_model,
+    model_kwargs,
+    model_spec,
+    register_model,
+)
+
+_WHAT = "RGB2Q translator"
 
 
 @dataclass(frozen=True)
 class TranslatorSpec:
-    """A registry entry.
+    """A translator's registry entry, as the RGB2Q training reads it.
 
     Attributes
     ----------
@@ -60,28 +69,47 @@ class TranslatorSpec:
     factory: Callable[..., Any]
     adversarial: bool
     discriminator: Callable[..., Any] | None = None
-    presets: Mapping[str, Mapping] | Callable[[], Mapping[str, Mapping]] = field(default_factory=dict)
+    presets: Mapping[str, Mapping] | Callable[[], Mapping[str, Mapping]] = None  # type: ignore[assignment]
     doc: str = ""
 
     def preset_table(self) -> Mapping[str, Mapping]:
         """The ``size -> kwargs`` presets."""
-        return self.presets() if callable(self.presets) else self.presets
+        return self.presets() if callable(self.presets) else (self.presets or {})
+
+    @classmethod
+    def of(cls, spec: ModelSpec) -> "TranslatorSpec":
+        """The view of a model of task ``"rgb2q"``."""
+        disc = spec.build_discriminator if spec.adversarial else None
+        return cls(spec.name, spec.builder, spec.adversarial, disc, spec.sizes, spec.doc)
 
 
-#: name -> entry
-TRANSLATORS: dict[str, TranslatorSpec] = {}
+class _Translators(Mapping):
+    """``name -> TranslatorSpec`` of every registered translator (a read-only view of the model registry)."""
+
+    def __getitem__(self, name):
+        if name not in available_models("rgb2q"):
+            raise KeyError(name)
+        return translator_spec(name)
+
+    def __iter__(self):
+        return iter(available_models("rgb2q"))
+
+    def __len__(self):
+        return len(available_models("rgb2q"))
 
 
-def _multiscale_discriminator(**kwargs):
-    from qguide.nets import MultiscaleDiscriminator
-
-    return MultiscaleDiscriminator(**kwargs)
+#: name -> entry (a view of the model registry)
+TRANSLATORS: Mapping[str, TranslatorSpec] = _Translators()
 
 
 def register_translator(name: str, *, adversarial: bool, discriminator: Callable[..., Any] | None = None,
                         presets: Mapping[str, Mapping] | Callable[[], Mapping[str, Mapping]] | None = None,
                         doc: str = ""):
     """Decorator registering a translator factory ``(**kwargs) -> nn.Module`` under ``name``.
+
+    The same as ``register_model(name, task="rgb2q", sizes=presets, adversarial=...,
+    discriminator=...)`` (:func:`qguide.nets.registry.register_model`) without declared
+    keywords; prefer that, with ``params=``, for a new network.
 
     Parameters
     ----------
@@ -108,44 +136,27 @@ def register_translator(name: str, *, adversarial: bool, discriminator: Callable
     ConfigError
         A discriminator given for a translator that is not adversarial.
     """
-    if discriminator is not None and not adversarial:
-        raise ConfigError(f"translator {name!r}: a discriminator needs adversarial=True")
-
-    def deco(factory):
-        line = doc or (factory.__doc__ or "").strip().split("\n")[0]
-        key = str(name).lower()
-        TRANSLATORS[key] = TranslatorSpec(key, factory, bool(adversarial),
-                                          (discriminator or _multiscale_discriminator) if adversarial else None,
-                                          presets if presets is not None else {}, line)
-        return factory
-
-    return deco
+    return register_model(name, task="rgb2q", sizes=presets, adversarial=adversarial, discriminator=discriminator,
+                          doc=doc)
 
 
 def available_translators() -> list[str]:
-    """The registered translator names, sorted."""
-    return sorted(TRANSLATORS)
+    """The registered translator names, sorted (imports no network module)."""
+    return available_models("rgb2q")
 
 
 def translator_spec(name: str) -> TranslatorSpec:
     """The registry entry of ``name``; ConfigError naming the known ones when there is none."""
-    key = str(name).lower()
-    if key not in TRANSLATORS:
-        raise ConfigError(f"unknown RGB2Q translator {name!r}; known: {', '.join(available_translators())}")
-    return TRANSLATORS[key]
+    return TranslatorSpec.of(model_spec(str(name), "rgb2q", _WHAT))
 
 
 def translator_kwargs(name: str, size: str | None = "cpu", **overrides) -> dict:
     """The factory kwargs of translator ``name`` at preset ``size`` with ``overrides`` (``size=None``: none)."""
-    spec = translator_spec(name)
-    kwargs: dict = {}
-    if size is not None:
-        table = spec.preset_table()
-        if size not in table:
-            raise ConfigError(f"unknown size {size!r} for translator {spec.name!r}; known: {', '.join(table) or 'none'}")
-        kwargs = copy.deepcopy(dict(table[size]))
-    kwargs.update(overrides)
-    return kwargs
+    spec = model_spec(str(name), "rgb2q", _WHAT)
+    try:
+        return model_kwargs(spec.name, size, **overrides)
+    except ConfigError as exc:
+        raise ConfigError(str(exc).replace("for model", "for translator", 1)) from None
 
 
 def create_translator(name: str, size: str | None = "cpu", **overrides):
@@ -159,7 +170,8 @@ def create_translator(name: str, size: str | None = "cpu", **overrides):
         A preset of the entry (``tiny``, ``cpu``, ``paper`` for the built-ins); None: the
         factory's defaults.
     **overrides
-        Factory keyword arguments (JSON-serialisable).
+        Factory keyword arguments (JSON-serialisable), checked against the translator's
+        declared keywords when it has them.
 
     Returns
     -------
@@ -170,48 +182,14 @@ def create_translator(name: str, size: str | None = "cpu", **overrides):
     Raises
     ------
     ConfigError
-        Unknown name or size, or keyword arguments the factory does not take.
+        Unknown name or size, or keyword arguments the translator does not take or out of range.
     """
-    spec = translator_spec(name)
+    spec = model_spec(str(name), "rgb2q", _WHAT)
     kwargs = translator_kwargs(spec.name, size, **overrides)
     try:
-        model = spec.factory(**kwargs)
-    except TypeError as exc:
-        raise ConfigError(f"bad parameters for translator {spec.name!r}: {exc}") from None
-    model.model_name = spec.name
-    model.init_kwargs = kwargs
-    if not hasattr(model, "pad_multiple"):
-        model.pad_multiple = 1
-    return model
-
-
-# ------------------------------------------------------------------ built-in translators
-def _pix2pixhd_presets():
-    from qguide.nets import MODEL_PRESETS
-
-    return MODEL_PRESETS["pix2pixhd"]
-
-
-@register_translator("pix2pixhd", adversarial=True, presets=_pix2pixhd_presets)
-def _pix2pixhd(**kwargs):
-    """Pix2PixHD global generator vs a multiscale PatchGAN (LSGAN + feature matching)."""
-    from qguide.nets import Pix2PixHDGenerator
-
-    return Pix2PixHDGenerator(**kwargs)
-
-
-def _plain_presets():
-    from qguide.rgb2q.plain import PRESETS
-
-    return PRESETS
-
-
-@register_translator("regression", adversarial=False, presets=_plain_presets)
-def _regression(**kwargs):
-    """Plain U-Net translator trained by L1 regression (no discriminator)."""
-    from qguide.rgb2q.plain import PlainTranslator
-
-    return PlainTranslator(**kwargs)
+        return create_model(spec.name, None, **kwargs)
+    except ConfigError as exc:
+        raise ConfigError(str(exc).replace("for model", "for translator", 1)) from None
 
 
 __all__ = ["TRANSLATORS", "TranslatorSpec", "available_translators", "create_translator", "register_translator",
