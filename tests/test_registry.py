@@ -234,3 +234,27 @@ def test_checkpoints_record_name_and_kwargs_and_refuse_unknown_names(tmp_path):
     (tmp_path / "u.safetensors.json").write_text(json.dumps(side))
     with pytest.raises(QGuideError, match="unknown model 'unet2' in the checkpoint sidecar"):
         load_checkpoint(path)
+
+
+def test_the_shipped_checkpoints_rebuild_through_the_registry_with_their_exact_weights():
+    from pathlib import Path
+
+    from safetensors.torch import load_file
+
+    from qguide.checkpoint import load_checkpoint, read_checkpoint_meta
+    from qguide.rgb2q import load_rgb2q
+
+    files = sorted((Path(registry.__file__).parents[1] / "models").glob("*/*.safetensors"))
+    assert len(files) >= 7
+    for path in files:
+        meta = read_checkpoint_meta(path)
+        name = meta["model_name"]
+        assert check_model_kwargs(name, meta["model_kwargs"]) is not None  # every stored keyword is declared
+        if model_spec(name).task == "rgb2q":
+            model = load_rgb2q(path, device="cpu").model
+        else:
+            model, _ = load_checkpoint(path)
+        assert isinstance(model, model_spec(name).builder), path
+        stored = load_file(str(path))
+        state = model.state_dict()
+        assert set(stored) == set(state) and all(torch.equal(stored[k], state[k]) for k in stored), path
