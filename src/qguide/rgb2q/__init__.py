@@ -1,8 +1,10 @@
 """RGB2Q (paper Step 3): Q-hat from RGB alone, and how faithful it is to Q.
 
-* translators by name (:mod:`qguide.rgb2q.translators`): :func:`register_translator`,
-  :func:`create_translator`, :func:`available_translators` - ``pix2pixhd`` (adversarial) and
-  ``regression`` built in; training is :func:`qguide.training.train_rgb2q`;
+* translators by name (:mod:`qguide.rgb2q.translators`, the ``"rgb2q"`` models of the one model
+  registry, :mod:`qguide.nets.registry`): :func:`create_translator`, :func:`available_translators`,
+  :func:`register_translator` - ``pix2pixhd`` (adversarial) and ``regression`` built in; a new
+  translator is one module with ``@register_model(name, task="rgb2q", ...)``; training is
+  :func:`qguide.training.train_rgb2q`;
 * :func:`load_rgb2q` / :class:`RGB2QPredictor` - inference with a trained translator
   (``predict_q(rgb) -> Q-hat``); :func:`save_ensemble` averages several in one checkpoint;
 * :func:`qfidelity` - Pearson / Spearman correlation of Q-hat with Q over valid pixels.

@@ -28,7 +28,7 @@ factory (no declared keywords). This module imports no torch.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping
 
 from qguide.errors import ConfigError
@@ -69,12 +69,12 @@ class TranslatorSpec:
     factory: Callable[..., Any]
     adversarial: bool
     discriminator: Callable[..., Any] | None = None
-    presets: Mapping[str, Mapping] | Callable[[], Mapping[str, Mapping]] = None  # type: ignore[assignment]
+    presets: Mapping[str, Mapping] | Callable[[], Mapping[str, Mapping]] = field(default_factory=dict)
     doc: str = ""
 
     def preset_table(self) -> Mapping[str, Mapping]:
         """The ``size -> kwargs`` presets."""
-        return self.presets() if callable(self.presets) else (self.presets or {})
+        return self.presets() if callable(self.presets) else self.presets
 
     @classmethod
     def of(cls, spec: ModelSpec) -> "TranslatorSpec":
