@@ -112,7 +112,9 @@ def test_a_network_in_one_file_is_built_trained_checkpointed_and_reloaded_by_nam
         ref = model(torch.from_numpy(frames[0].rgb).permute(2, 0, 1)[None].float(),
                     torch.from_numpy(sparse)[None, None])["depth"][0, 0].clamp_min(0).numpy()
     assert out.shape == (1, *frames[0].shape) and np.allclose(out[0], ref, atol=1e-5)
-    # the declarations check overrides and sidecars of the new network like the built-ins'
+    # the declarations document the new network and check its overrides and sidecars like the built-ins'
+    rows = {r["name"]: r for r in registry.describe_model("twoconv")}
+    assert rows["width"]["default"] == 8 and rows["width"]["range"] == "[1, 64]" and rows["width"]["doc"] == "hidden channels"
     with pytest.raises(ConfigError, match="^model twoconv: width must be <= 64, got 100$"):
         create_model("twoconv", "tiny", width=100)
 

@@ -51,7 +51,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
-from qguide._settings import coerce
+from qguide._settings import coerce, describe
 from qguide.errors import ConfigError, ConfigTypeError
 
 #: the tasks a model serves
@@ -336,6 +336,12 @@ def check_model_kwargs(name: str, kwargs: Any) -> dict:
     return out
 
 
+def describe_model(name: str) -> list[dict]:
+    """One row per keyword of model ``name``: name, type, default, range and meaning (its declarations)."""
+    spec = model_spec(name)
+    return describe(spec.params) if spec.params is not None else []
+
+
 def _type_ok(tp, value) -> bool:
     """Whether ``value`` has the declared type ``tp`` (an int is a float; a bool is no number)."""
     union = typing.get_origin(tp) in (typing.Union, types.UnionType)
@@ -417,5 +423,5 @@ def create_model(name: str, size: str | None = "cpu", **overrides):
 
 
 __all__ = ["DEFAULT_DISCRIMINATOR", "MAX_PARAMETERS", "ModelSpec", "SIZES", "TASKS", "available_models",
-           "check_model_kwargs", "count_parameters_of", "create_model", "model_kwargs", "model_spec", "model_task",
-           "register_model"]
+           "check_model_kwargs", "count_parameters_of", "create_model", "describe_model", "model_kwargs", "model_spec",
+           "model_task", "register_model", "unknown_model"]
