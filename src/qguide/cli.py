@@ -13,9 +13,9 @@ import time
 from pathlib import Path
 
 from qguide import __version__
-from qguide.cli_checks import SEED, OneLineParser, count, number, seeds_list
+from qguide.cli_checks import OneLineParser, count, number, seeds_list
+from qguide.cli_settings import add_setting_flag
 from qguide.errors import ConfigError, QGuideError
-from qguide.patterns._checks import parse_budget
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -39,70 +39,93 @@ def cmd_synth(args) -> int:
 
 
 # ---- qmaps --------------------------------------------------------------------------------
+#: what ``qguide qmaps`` sets from its flags: configuration key -> flag's dest
+_QMAP_KEYS = {"predictor.name": "predictor", "sampling.budget": "budget", "sampling.J": "iterations",
+              "sampling.metric": "metric", "sampling.depth_threshold": "depth_threshold",
+              "sampling.qmap_region": "region", "run.seed": "seed", "run.workers": "workers", "run.device": "device"}
+
+
+def _qmaps_config(args):
+    """The configuration of the flags (each checked against its declaration)."""
+    from qguide.config import defaults
+
+    cfg = defaults()
+    for key, dest in _QMAP_KEYS.items():
+        cfg.set(key, getattr(args, dest), where=f"--{dest.replace('_', '-')}")
+    return cfg
+
+
+def _qmaps_stage(args, dsets, shape, budget: int, pred):
+    """Stage ``qmaps`` of a dataset folder: Algorithm 1 with the flags' predictor, in ``--out``."""
+    from qguide.pipeline.engine import Stage
+    from qguide.pipeline.qmaps import QMapParams, write_qmaps
+    from qguide.qmaps import choose_batch_size
+    from qguide.store import FrameStore
+
+    frames = [(s, n) for s, ds in dsets.items() for n in ds.names]
+    salt = (("data", str(Path(args.data).resolve())), ("splits", tuple(dsets)), ("frame_shape", tuple(shape)),
+            ("depth_scale", tuple(ds.depth_scale for ds in dsets.values())),
+            ("checkpoint", str(Path(args.checkpoint).resolve()) if args.checkpoint else None))
+
+    def body(ctx) -> dict:
+        c = ctx.cfg
+        params = QMapParams(budget, c.sampling.J, c.sampling.metric, c.sampling.depth_threshold,
+                            c.sampling.qmap_region, c.run.seed)
+        store = FrameStore(args.out, "q")
+        if args.checkpoint and any(not store.has(s, n) for s, n in frames):  # learned P: batched on its device
+            pred.batch_size = (choose_batch_size(pred, shape, budget, params.J) if args.batch == "auto"
+                               else args.batch)
+            if ctx.progress:
+                print(f"{pred.device}: {pred.batch_size} patterns per forward pass")
+        n = write_qmaps(frames, args.data, dsets, store, params, c.predictor.name, pred if args.checkpoint else None,
+                        workers=c.run.workers, progress=ctx.progress)
+        return {"computed": n, "budget": budget, "budget_arg": args.budget, **dict(salt),
+                "engine": "device" if args.checkpoint else "host"}
+
+    reads = tuple(k for k in _QMAP_KEYS if k != "run.device" or args.checkpoint)
+    return Stage("qmaps", (), reads, body, f"Q maps of {len(frames)} frames (Algorithm 1)", salt=salt,
+                 per_frame=True)
+
+
 def cmd_qmaps(args) -> int:
-    """Q maps of a dataset folder, resumable: ``OUT/stage.json`` records the parameters (the same
-    manifest as a pipeline stage), and maps already written under them are kept."""
+    """Q maps of a dataset folder: stage ``qmaps`` run by the pipeline's engine in ``--out``, so the
+    folder resumes and is verified as a run's (``OUT/stage.json``: fingerprint, output hashes)."""
     from qguide.data import SPLITS, load_reference_split
     from qguide.metrics import get_metric
     from qguide.patterns import resolve_budget
-    from qguide.pipeline.qmaps import QMapParams, write_qmaps
+    from qguide.pipeline.engine import execute_in_folder
     from qguide.predictors import create_predictor, is_learned
-    from qguide.qmaps import choose_batch_size
-    from qguide.store import FrameStore, StageManifest, fingerprint
 
     get_metric(args.metric)
+    cfg = _qmaps_config(args)
     splits = SPLITS if args.split == "all" else [args.split]
     dsets = {s: load_reference_split(args.data, s, depth_scale=args.depth_scale, scale_name="--depth-scale")
              for s in splits}
     shape = dsets[splits[0]][0].shape
     budget = resolve_budget(args.budget, shape)
-    if args.batch != "auto" and (not args.batch.isdigit() or int(args.batch) < 1):
-        raise ConfigError(f"--batch: must be a count >= 1 or 'auto', got {args.batch!r}")
     if is_learned(args.predictor) and not args.checkpoint:
         raise ConfigError(f"--predictor {args.predictor}: a learned predictor needs --checkpoint")
     opts = {"checkpoint": args.checkpoint, "device": args.device} if args.checkpoint else {}
     pred = create_predictor(args.predictor, **opts)  # validates the name before any work
-    params = QMapParams(budget, args.iterations, args.metric, args.depth_threshold, args.region, args.seed)
-    record = {"predictor": args.predictor, "checkpoint": args.checkpoint, "budget_arg": args.budget,
-              **params.__dict__, "data": str(Path(args.data).resolve()), "frame_shape": list(shape),
-              "engine": "device" if args.checkpoint else "host"}
     out = Path(args.out)
     if (out / "qmaps.json").is_file() and not (out / "stage.json").is_file():
         raise ConfigError(f"{out}: holds Q maps of an older qguide (qmaps.json) whose parameters cannot be "
                           "checked; use another --out")
-    man = StageManifest(out)
-    fp = fingerprint(record)
-    old = man.read()
-    if old and old.get("fingerprint") != fp:
-        raise ConfigError(f"{man.path}: Q maps there were made with other parameters; use another --out")
-    if man.is_done(fp):
-        print(f"{out}: Q maps up to date")
-        return 0
-    fresh = not out.exists()
-    man.start(fp, record)
-    store = FrameStore(out, "q")
-    t = time.time()
-    frames = [(s, n) for s, ds in dsets.items() for n in ds.names]
-    network = None
+    stage = _qmaps_stage(args, dsets, shape, budget, pred)
+    fresh, t = not out.exists(), time.time()
     try:
-        if args.checkpoint:  # learned P: Algorithm 1 on the predictor's device (its own random stream)
-            network = pred
-            if any(not store.has(s, n) for s, n in frames):
-                pred.batch_size = (choose_batch_size(pred, shape, budget, args.iterations) if args.batch == "auto"
-                                   else int(args.batch))
-                if not args.quiet:
-                    print(f"{pred.device}: {pred.batch_size} patterns per forward pass")
-        n = write_qmaps(frames, args.data, dsets, store, params, args.predictor, network, workers=args.workers,
-                        progress=not args.quiet)
+        ran = execute_in_folder(out, stage, cfg, progress=not args.quiet, log=lambda _msg: None)
     except BaseException:
         if fresh and not any(p.is_file() and p.name != "stage.json" for p in out.rglob("*")):
             import shutil
 
             shutil.rmtree(out, ignore_errors=True)  # nothing was computed: leave nothing behind
         raise
-    man.finish(fp, record, {"computed": n}, time.time() - t)
-    print(f"Q maps of {len(frames)} frames (B={budget}, J={args.iterations}, {args.metric}) in {out} "
-          f"[{time.time() - t:.1f} s]")
+    if not ran:
+        print(f"{out}: Q maps up to date")
+        return 0
+    print(f"Q maps of {sum(len(ds) for ds in dsets.values())} frames (B={budget}, J={args.iterations}, "
+          f"{args.metric}) in {out} [{time.time() - t:.1f} s]")
     return 0
 
 
@@ -110,6 +133,8 @@ def cmd_qmaps(args) -> int:
 def cmd_toy1d(args) -> int:
     from qguide.toy1d import plot_toy, run_toy
 
+    if not isinstance(args.budget, int):
+        raise ConfigError(f"--budget {args.budget:g}: the 1-D toy takes a count of samples, not a fraction")
     r = run_toy(budget=args.budget, J=args.iterations, sigma=args.sigma, rng=args.seed)
     print(f"random patterns: mean RMSE {r.random_rmse:.3f}")
     print(f"Q-guided pattern: RMSE {r.adaptive_rmse:.3f}  ({r.random_rmse / r.adaptive_rmse:.1f}x lower)")
@@ -302,39 +327,39 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", required=True, help="output folder (DIR/{train,validation,test}/{RGB,GT})")
     s.add_argument("--frames", type=count(3), default=40, help="number of frames (70/15/15%% split)")
     s.add_argument("--size", type=_size, default="320x192", help="WxH")
-    s.add_argument("--seed", type=SEED, default=0)
+    add_setting_flag(s, "run.seed", note="the scenes derive from it")
     s.add_argument("--quiet", action="store_true")
     s.set_defaults(func=cmd_synth)
 
     s = _parser(sub, "qmaps", help="compute Q maps (Algorithm 1) for a dataset folder")
     s.add_argument("--data", required=True, help="dataset in the reference layout")
     s.add_argument("--out", required=True, help="output folder: OUT/<split>/<name>.npz (array q) + stage.json (parameters, hashes; rerun to resume)")
-    s.add_argument("--predictor", default="linear", help="predictor name (linear, nearest, fusionnet, ...)")
+    # linear, not the configuration's fusionnet: a network predictor needs --checkpoint, interpolation does not
+    add_setting_flag(s, "predictor.name", "--predictor", default="linear", note="a learned one needs --checkpoint")
     s.add_argument("--checkpoint", default=None, help="checkpoint of a learned predictor")
-    s.add_argument("--budget", type=parse_budget, default=0.01, help="samples: a count or a fraction of the frame")
-    s.add_argument("-J", "--J", "--iterations", dest="iterations", type=count(1), default=100,
-                   help="random patterns per frame (sampling.J)")
-    s.add_argument("--metric", default="rmse", help="error measure (rmse, rel, mad, ...)")
-    s.add_argument("--depth-threshold", type=number(0, lo_open=True, unit="m"), default=100.0, help="DT in metres")
+    add_setting_flag(s, "sampling.budget")
+    add_setting_flag(s, "sampling.J", "-J", "--J", "--iterations", dest="iterations")
+    add_setting_flag(s, "sampling.metric")
+    add_setting_flag(s, "sampling.depth_threshold")
     s.add_argument("--depth-scale", type=number(0, 1e9, lo_open=True, unit="per metre"), default=None,
                    help="stored depth value per metre (default: the dataset's layout.json, else 256)")
     s.add_argument("--split", default="all", choices=["all", "train", "validation", "test"])
-    s.add_argument("--qmap-region", "--region", dest="region", default="valid", choices=["valid", "frame"],
-                   help="where random patterns are drawn (sampling.qmap_region)")
-    s.add_argument("--seed", type=SEED, default=0)
-    s.add_argument("--workers", type=count(0), default=0, help="worker processes (0 = all cores)")
-    s.add_argument("--device", default="auto", help="learned predictor: auto (CUDA if available), cpu, cuda[:N]")
-    s.add_argument("--batch", default="auto",
-                   help="learned predictor: patterns per forward pass, or auto (CPU caches / GPU memory)")
+    add_setting_flag(s, "sampling.qmap_region", "--qmap-region", "--region", dest="region")
+    add_setting_flag(s, "run.seed")
+    add_setting_flag(s, "run.workers")
+    add_setting_flag(s, "run.device", note="of a learned predictor")
+    add_setting_flag(s, "predictor.qmap_batch", "--batch", note="of a learned predictor")
     s.add_argument("--quiet", action="store_true")
     s.set_defaults(func=cmd_qmaps)
 
     s = _parser(sub, "toy1d", help="the paper's 1-D toy example (Fig. 2)")
     s.add_argument("--out", default=None, help="write the four-panel figure here (PNG)")
-    s.add_argument("--budget", type=count(1), default=15)
-    s.add_argument("--iterations", "-J", type=count(1), default=200)
-    s.add_argument("--sigma", type=number(0, lo_open=True), default=6.0)
-    s.add_argument("--seed", type=SEED, default=0)
+    # the paper's Fig. 2 toy (a 1-D signal of its own): its B = 15, J = 200 and sigma = 6 are the figure's,
+    # not a frame's configuration; B is a count there (cmd_toy1d refuses a fraction)
+    add_setting_flag(s, "sampling.budget", default=15)
+    add_setting_flag(s, "sampling.J", "--iterations", "-J", default=200)
+    add_setting_flag(s, "sampling.sigma", default=6.0, words=False)
+    add_setting_flag(s, "run.seed")
     s.set_defaults(func=cmd_toy1d)
 
     s = _parser(sub, "run", help="run or resume the whole pipeline from a configuration")

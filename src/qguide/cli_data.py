@@ -22,6 +22,7 @@ import sys
 from pathlib import Path
 
 from qguide.cli_checks import count, number
+from qguide.cli_settings import add_setting_flag
 from qguide.errors import ConfigError, DataError
 
 __all__ = ["register", "cmd_data_check", "cmd_data_fetch", "cmd_convert", "parse_options", "source_options"]
@@ -213,9 +214,7 @@ def register(subparsers) -> None:
     chk.add_argument("--format", default="reference", metavar="NAME", help=f"layout: {_format_help()} (default reference)")
     chk.add_argument("--depth-scale", type=number(0, 1e9, lo_open=True, unit="per metre"), default=None, metavar="S",
                      help="stored depth value per metre (default: the format's convention; 256 for reference)")
-    chk.add_argument("--depth-threshold", type=number(0, lo_open=True, unit="m"), default=100.0, metavar="DT",
-                     help="DT in metres (sampling.depth_threshold): report the share of valid depth beyond it "
-                     "(default 100)")
+    add_setting_flag(chk, "sampling.depth_threshold", note="the report gives the share of valid depth beyond it")
     chk.add_argument("--max-frames", type=count(1), default=None, metavar="N",
                      help="read at most N frames per split (evenly spaced); pairing is checked for all")
     chk.add_argument("-o", "--option", action="append", metavar="KEY=VALUE", help="format option (repeatable)")

@@ -18,20 +18,13 @@ from pathlib import Path
 
 import numpy as np
 
-from qguide.cli_checks import SEED, count, number
-from qguide.patterns._checks import parse_budget
+from qguide.cli_checks import count, number
+from qguide.cli_settings import add_setting_flag
 from qguide.errors import ConfigError, DataError
 
 __all__ = ["register", "cmd_pattern", "KINDS"]
 
 KINDS = ("random", "grid", "superpixel", "importance")
-
-
-def _budget(text: str):
-    return parse_budget(text)
-
-
-_budget.range = parse_budget.range  # type: ignore[attr-defined]
 
 
 def _read_mask(path: str, shape, what: str) -> np.ndarray:
@@ -125,12 +118,14 @@ def register(subparsers) -> None:
     p.add_argument("--kind", required=True, choices=KINDS, help="pattern generator")
     p.add_argument("--rgb", required=True, metavar="RGB.png", help="the frame's colour image (sets the size)")
     p.add_argument("--q", default=None, metavar="Q.npz", help="importance map (array q or qhat) for --kind importance")
-    p.add_argument("--budget", required=True, type=_budget, metavar="B", help="samples: a count or a fraction (0.01)")
-    p.add_argument("--sigma", type=number(0, lo_open=True, unit="px"), default=2.0, help="attenuation kernel width (Eq. 6), default 2")
-    p.add_argument("--smoothing", type=number(0, unit="px"), default=0.0, help="blur of the importance map in px, default 0")
-    p.add_argument("--grid-fraction", type=number(0, 1, hi_open=True), default=0.05, help="grid share alpha, default 0.05")
-    p.add_argument("--compactness", type=number(0, lo_open=True), default=20.0, help="SLIC compactness for --kind superpixel")
-    p.add_argument("--seed", type=SEED, default=0, help="seed of --kind random, default 0")
+    add_setting_flag(p, "sampling.budget", required=True)
+    # one frame, no validation split to choose by: numbers instead of the configuration's "auto"
+    # (sigma 2 px, no blur, and the paper's grid share 0.05)
+    add_setting_flag(p, "sampling.sigma", default=2.0, words=False, note="the attenuation kernel of Eq. 6")
+    add_setting_flag(p, "sampling.smoothing", default=0.0, words=False)
+    add_setting_flag(p, "sampling.grid_fraction", default=0.05, words=False)
+    add_setting_flag(p, "sampling.compactness", note="--kind superpixel")
+    add_setting_flag(p, "run.seed", note="of --kind random")
     g = p.add_argument_group("sensor constraints")
     g.add_argument("--max-per-row", type=count(1), default=None, metavar="K", help="at most K samples per image row")
     g.add_argument("--column-bands", type=count(1), default=None, metavar="N", help="split the columns into N bands")

@@ -23,7 +23,8 @@ from typing import Iterator
 
 import numpy as np
 
-from qguide.cli_checks import SEED, count, number
+from qguide.cli_checks import count, number
+from qguide.cli_settings import add_setting_flag
 from qguide.errors import ConfigError, DataError
 from qguide.sensor_files import read_samples_csv
 
@@ -361,19 +362,10 @@ def cmd_export(args) -> int:
 
 
 # ------------------------------------------------------------------------- parser
-def _budget(text: str):
-    from qguide.patterns._checks import parse_budget
-
-    return parse_budget(text)
-
-
-_budget.range = "count >= 1, or fraction in (0, 1)"  # type: ignore[attr-defined]
-
-
 def _add_model(p, backend: bool = True) -> None:
     p.add_argument("--model", required=True, metavar="NAME_OR_DIR",
                    help="a pretrained model name (qguide models), a model folder or a run folder")
-    p.add_argument("--device", default="auto", help="auto (CUDA if available), cpu, cuda[:N]")
+    add_setting_flag(p, "run.device")
     if backend:
         p.add_argument("--backend", default="torch", choices=["torch", "onnxruntime"], help="inference backend")
 
@@ -410,10 +402,10 @@ def register(subparsers) -> None:
                     "pip install 'imageio[ffmpeg]'.")
     _add_model(p)
     p.add_argument("--rgb", required=True, metavar="IMAGE|FOLDER|VIDEO", help="the frames")
-    p.add_argument("--budget", required=True, type=_budget, metavar="B", help="samples: a count or a fraction (0.01)")
+    add_setting_flag(p, "sampling.budget", required=True)
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
     p.add_argument("--kind", default="importance", help=_kinds_help())
-    p.add_argument("--seed", type=SEED, default=0, help="seed of random kinds (frame k uses seed + k)")
+    add_setting_flag(p, "run.seed", note="of random kinds; frame k uses seed + k")
     p.add_argument("--qhat-scale", type=number(0, 1, lo_open=True), default=None, metavar="S",
                    help="RGB2Q resolution factor in (0, 1] (default: the model's)")
     p.add_argument("--format", default="csv", choices=["csv", "json"], help="sensor export format (default csv)")
@@ -448,17 +440,18 @@ def register(subparsers) -> None:
     _add_model(p)
     p.add_argument("--data", required=True, metavar="DIR", help="dataset in the reference layout")
     p.add_argument("--split", default="test", choices=["train", "validation", "test"])
-    p.add_argument("--budget", type=_budget, default=None, metavar="B",
-                   help="samples per frame (default: the model's training share of the frame)")
+    # None: the model's training share of the frame (a sensor model records the B it was trained for)
+    add_setting_flag(p, "sampling.budget", default=None, note="default: the model's training share of the frame")
     p.add_argument("--kind", default="importance", help=_kinds_help())
-    p.add_argument("--depth-threshold", type=number(0, lo_open=True, unit="m"), default=None, help="DT in metres (default: the model's)")
+    # None: the DT the model was trained with
+    add_setting_flag(p, "sampling.depth_threshold", default=None, note="default: the model's")
     p.add_argument("--depth-scale", type=number(0, 1e9, lo_open=True, unit="per metre"), default=None,
                    help="stored depth value per metre (default: the dataset's layout.json, else 256); must agree "
                         "with layout.json")
     p.add_argument("--max-frames", type=count(0), default=0, help="use this many frames, spread over the split (0 = all)")
     p.add_argument("--qhat-scale", type=number(0, 1, lo_open=True), default=None, metavar="S", help="RGB2Q resolution factor in (0, 1]")
     _add_completion(p)
-    p.add_argument("--seed", type=SEED, default=0)
+    add_setting_flag(p, "run.seed")
     p.add_argument("--out", default=None, metavar="ROWS.csv", help="write the per-frame rows here")
     p.add_argument("--against", default=None, metavar="KIND[,KIND]",
                    help="also simulate these kinds on the same frames and compare (e.g. grid: does the model's "

@@ -19,15 +19,12 @@ and progress): ``--epochs``, ``--batch-size``, ``--lr`` (``none``: the task's de
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import functools
 import time
-import typing
 from pathlib import Path
 
-from qguide._settings import field_types, range_text
 from qguide.cli_checks import count, number
-from qguide.patterns._checks import parse_budget
+from qguide.cli_settings import add_setting_flag, add_settings_flags, settings_from_args
 
 
 class _Help(argparse.ArgumentDefaultsHelpFormatter):
@@ -37,80 +34,6 @@ class _Help(argparse.ArgumentDefaultsHelpFormatter):
         if action.required:
             return action.help
         return super()._get_help_string(action)
-
-
-def _optional(convert):
-    """An argparse type: ``none`` (any case) or an empty string -> None, else ``convert(text)``."""
-
-    def parse(text: str):
-        if text.strip().lower() in ("", "none"):
-            return None
-        try:
-            return convert(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected a {convert.__name__} or 'none', got {text!r}") from None
-
-    parse.__name__ = f"{convert.__name__} or none"
-    return parse
-
-
-def _ranged(kind, meta):
-    """``kind`` with the setting's declared bounds checked at parse time (``None`` passes through)."""
-    rng = range_text({k: meta.get(k) for k in ("ge", "gt", "le", "lt")})
-    if kind is None or not rng:
-        return kind
-
-    def parse(text: str):
-        v = kind(text)
-        if v is None or isinstance(v, str):
-            return v
-        lo_ok = (meta.get("ge") is None or v >= meta["ge"]) and (meta.get("gt") is None or v > meta["gt"])
-        hi_ok = (meta.get("le") is None or v <= meta["le"]) and (meta.get("lt") is None or v < meta["lt"])
-        if not (lo_ok and hi_ok and v == v):  # v == v: NaN is out of every range
-            raise argparse.ArgumentTypeError(f"must be in {rng}, got {text!r}")
-        return v
-
-    parse.__name__ = getattr(kind, "__name__", "value")
-    parse.range = rng  # type: ignore[attr-defined]
-    return parse
-
-
-def _flag_type(tp):
-    """(argparse type, is_bool) of a settings annotation: int, float, str, bool, or X | None."""
-    args = [a for a in typing.get_args(tp) if a is not type(None)]
-    if args:  # X | None
-        return _optional(args[0]), False
-    if tp is bool:
-        return None, True
-    return tp, False
-
-
-def add_settings_flags(parser: argparse.ArgumentParser, cls) -> None:
-    """Add one ``--name`` flag per field of the settings dataclass ``cls`` (defaults from it).
-
-    Booleans get ``--name/--no-name``; ``X | None`` fields accept ``none``. Numeric values are
-    range-checked at parse time against the setting's declared bounds, and again when the
-    settings object is built (:func:`settings_from_args`).
-    """
-    hints = field_types(cls)
-    group = parser.add_argument_group(f"training settings ({cls.__name__})")
-    for f in dataclasses.fields(cls):
-        flag = "--" + f.name.replace("_", "-")
-        meta = f.metadata
-        rng = range_text(meta)
-        help_text = meta.get("doc", "").replace("%", "%%") + (f"; {rng}" if rng else "")
-        kind, is_bool = _flag_type(hints[f.name])
-        if is_bool:
-            group.add_argument(flag, dest=f.name, action=argparse.BooleanOptionalAction, default=f.default,
-                               help=help_text)
-        else:
-            group.add_argument(flag, dest=f.name, type=_ranged(kind, meta), default=f.default,
-                               choices=meta.get("choices"), help=help_text, metavar=f.name.upper())
-
-
-def settings_from_args(cls, args):
-    """``cls(**{field: args.<field>})``: the settings object of parsed flags (ConfigError if out of range)."""
-    return cls(**{f.name: getattr(args, f.name) for f in dataclasses.fields(cls)})
 
 
 def _finder(root, key: str, what: str, shape=None):
@@ -218,10 +141,10 @@ def register(subparsers) -> None:
     r.add_argument("--pattern", default="random",
                    help="random (a fresh pattern per epoch) or grid/superpixel/importance/oracle (with --patterns)")
     r.add_argument("--patterns", default=None, help="folder of <split>/<name>.npz patterns for a fixed pattern")
-    r.add_argument("--metric", default="rmse", help="error measure M the loss follows (rmse, rel, mad, ...)")
-    r.add_argument("--budget", type=parse_budget, default=0.01, help="samples per frame: a count or a fraction")
-    r.add_argument("--depth-threshold", type=number(0, lo_open=True, unit="m"), default=100.0, help="sensor range DT in metres")
-    r.add_argument("--model", default="fusionnet", help="fusionnet, penet or unet")
+    add_setting_flag(r, "sampling.metric", note="the loss follows it")
+    add_setting_flag(r, "sampling.budget", note="samples per frame")
+    add_setting_flag(r, "sampling.depth_threshold")
+    add_setting_flag(r, "predictor.name", "--model", note="a network: fusionnet, penet or unet")
     r.add_argument("--init-checkpoint", default=None, help="start from these weights (e.g. the random-pattern network)")
     _run_flags(r, TrainConfig)
     r.set_defaults(func=cmd_train_recon, handler=cmd_train_recon)
@@ -230,8 +153,8 @@ def register(subparsers) -> None:
                         description="Train RGB2Q on (RGB, Q) pairs; Q maps in QMAPS/<split>/<name>.npz (array q).")
     _data_flags(g)
     g.add_argument("--qmaps", required=True, help="folder of Q maps <split>/<name>.npz (array q)")
-    g.add_argument("--model", default="pix2pixhd", help=f"translator: {', '.join(available_translators())}")
-    g.add_argument("--depth-threshold", type=number(0, lo_open=True, unit="m"), default=100.0, help="DT for the validation correlation")
+    add_setting_flag(g, "rgb2q.name", "--model", note=", ".join(available_translators()))
+    add_setting_flag(g, "sampling.depth_threshold", note="for the validation correlation")
     _run_flags(g, RGB2QConfig)
     g.set_defaults(func=cmd_train_rgb2q, handler=cmd_train_rgb2q)
 
@@ -244,6 +167,6 @@ def register(subparsers) -> None:
                    help="stored depth value per metre (default: the dataset's layout.json, else 256)")
     p.add_argument("--split", default="test", choices=("train", "validation", "test"), help="which split")
     p.add_argument("--out", required=True)
-    p.add_argument("--device", default="auto", help="auto (CUDA if available), cpu, cuda, cuda:N")
+    add_setting_flag(p, "run.device")
     p.add_argument("--batch-size", type=count(1), default=4, help="frames per forward pass")
     p.set_defaults(func=cmd_predict_q, handler=cmd_predict_q)

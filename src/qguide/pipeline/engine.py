@@ -303,3 +303,55 @@ def _run_stage(run, st: Stage, force: bool, ctx, log) -> None:
     ctx.barrier()
     run.forget_cache()
     log(f"[{st.name}] done in {el:.1f} s")
+
+
+class _FolderRun:
+    """The services :func:`_run_stage` needs, for one stage whose folder is ``folder`` itself."""
+
+    def __init__(self, folder: Path, stage: Stage, cfg: Config, progress: bool):
+        if stage.deps:
+            raise ValueError(f"stage {stage.name}: a stage run in a folder of its own has no upstream stages")
+        self.rundir, self.cfg, self.progress = Path(folder), cfg, progress
+        self.fps = fingerprints(cfg, [stage])
+
+    def manifest(self, stage: str) -> StageManifest:
+        return StageManifest(self.rundir)
+
+    def inputs_of(self, stage: Stage) -> dict[str, str]:
+        return {}
+
+    def context(self, stage: Stage, view, log, progress) -> StageContext:
+        return StageContext(stage, view, self, log, progress)
+
+    def forget_cache(self) -> None:
+        pass
+
+
+def execute_in_folder(folder: str | Path, stage: Stage, cfg: Config, progress: bool = True,
+                      log: Callable[[str], None] = print) -> bool:
+    """Run (or resume) one stage without upstream stages whose outputs and ``stage.json`` are
+    ``folder`` itself: a command's output folder (``qguide qmaps --out``).
+
+    Done, resumed and verified as a stage of a run is: the fingerprint is derived from the keys
+    ``stage`` reads and its ``salt`` (what else shapes the outputs, e.g. the input folder), a
+    finished folder whose outputs are intact is skipped, damaged per-frame files are recomputed,
+    an interrupted one resumes. A folder that holds the outputs of another fingerprint is
+    refused rather than cleared (the user named it). Returns whether the stage ran.
+
+    Raises
+    ------
+    ConfigError
+        ``folder`` holds outputs made with other parameters.
+    """
+    from qguide import distributed as qdist
+
+    run = _FolderRun(Path(folder), stage, cfg, progress)
+    man = run.manifest(stage.name)
+    old = man.read()
+    if old and old.get("fingerprint") != run.fps[stage.name]:
+        raise ConfigError(f"{man.path}: its outputs were made with other parameters; use another folder")
+    if man.is_done(run.fps[stage.name]):
+        log(f"[{stage.name}] up to date, skipped")
+        return False
+    _run_stage(run, stage, False, qdist.get_context(), log)
+    return True
