@@ -74,9 +74,14 @@ def _check_bounds(cmd, act, meta) -> None:
     assert _refused(act.type, "nan") and _refused(act.type, "x"), (cmd, act.dest)
 
 
+#: flags that name a setting in some commands only (elsewhere --model is a file, --size a frame size)
+PROBLEM_FLAGS_OF = {"train recon": {"--model", "--size"}, "train rgb2q": {"--model", "--size"}}
+
+
 def test_every_problem_flag_is_derived_from_a_declaration():
     missing = [(cmd, max(a.option_strings, key=len)) for cmd, a in _flags()
-               if set(a.option_strings) & PROBLEM_FLAGS and not hasattr(a, "setting")]
+               if set(a.option_strings) & (PROBLEM_FLAGS | PROBLEM_FLAGS_OF.get(cmd, set()))
+               and not hasattr(a, "setting")]
     assert not missing, f"declared by hand: {missing}"
 
 

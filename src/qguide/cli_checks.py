@@ -2,8 +2,9 @@
 
 ``type=count(1)`` instead of ``type=int`` makes argparse refuse ``--max-frames -1`` at parse time
 with one line (``qguide: error: qguide simulate: argument --max-frames: must be an integer >= 0,
-got '-1'``, exit 2; :class:`OneLineParser`) instead of a traceback or a silently wrong run. :data:`SEED` is the seed type of every command
-(the range of ``run.seed``). :func:`check_distinct_outputs` refuses, before anything is written,
+got '-1'``, exit 2; :class:`OneLineParser`) instead of a traceback or a silently wrong run. :data:`SEED` is the type of the seeds of
+``qguide sweep --seeds`` (the range of ``run.seed``, from which every ``--seed`` flag is derived:
+:mod:`qguide.cli_settings`). :func:`check_distinct_outputs` refuses, before anything is written,
 outputs that two inputs would write to the same file; :func:`note` prints what one option
 overrides of another.
 """
@@ -84,7 +85,7 @@ def number(lo: float | None = None, hi: float | None = None, lo_open: bool = Fal
     return parse
 
 
-#: the type of every ``--seed`` flag
+#: the type of a seed of ``--seeds`` (``--seed`` flags: ``add_setting_flag(parser, "run.seed")``)
 SEED = count(0, MAX_SEED)
 
 

@@ -111,12 +111,12 @@ def cmd_predict_q(args) -> int:
     return 0
 
 
-def _data_flags(p) -> None:
+def _data_flags(p, size_key: str) -> None:
     p.add_argument("--data", required=True, help="dataset root in the reference layout ROOT/{train,validation,test}/{RGB,GT}")
     p.add_argument("--depth-scale", type=number(0, 1e9, lo_open=True, unit="per metre"), default=None,
                    help="stored depth value per metre (default: the dataset's layout.json, else 256)")
     p.add_argument("--out", required=True, help="output folder (checkpoints, log.csv, done.json); rerun to resume")
-    p.add_argument("--size", default="cpu", help="model preset: tiny, cpu or paper")
+    add_setting_flag(p, size_key)
 
 
 def _run_flags(p, config_cls) -> None:
@@ -137,7 +137,7 @@ def register(subparsers) -> None:
 
     r = tsub.add_parser("recon", help="train a depth-completion network P", formatter_class=_Help,
                         description="Train a depth-completion network on random or fixed sampling patterns.")
-    _data_flags(r)
+    _data_flags(r, "predictor.size")
     r.add_argument("--pattern", default="random",
                    help="random (a fresh pattern per epoch) or grid/superpixel/importance/oracle (with --patterns)")
     r.add_argument("--patterns", default=None, help="folder of <split>/<name>.npz patterns for a fixed pattern")
@@ -151,7 +151,7 @@ def register(subparsers) -> None:
 
     g = tsub.add_parser("rgb2q", help="train the RGB->Q translator", formatter_class=_Help,
                         description="Train RGB2Q on (RGB, Q) pairs; Q maps in QMAPS/<split>/<name>.npz (array q).")
-    _data_flags(g)
+    _data_flags(g, "rgb2q.size")
     g.add_argument("--qmaps", required=True, help="folder of Q maps <split>/<name>.npz (array q)")
     add_setting_flag(g, "rgb2q.name", "--model", note=", ".join(available_translators()))
     add_setting_flag(g, "sampling.depth_threshold", note="for the validation correlation")
