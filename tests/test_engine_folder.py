@@ -77,6 +77,18 @@ def test_folder_of_other_parameters_is_refused_not_cleared(tmp_path):
     assert not execute_in_folder(out, _stage(calls), base, log=lambda m: None)
 
 
+def test_folder_with_foreign_files_is_refused_and_kept(tmp_path):
+    out = tmp_path / "mine"
+    (out / "notes").mkdir(parents=True)
+    (out / "notes" / "keep.txt").write_text("mine")
+    with pytest.raises(ConfigError, match="no stage.json"):
+        execute_in_folder(out, _stage([]), defaults(), log=lambda m: None)
+    assert (out / "notes" / "keep.txt").read_text() == "mine" and not (out / "stage.json").exists()
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert execute_in_folder(empty, _stage([]), defaults(), log=lambda m: None)
+
+
 def test_folder_stage_reads_only_what_it_declares(tmp_path):
     with pytest.raises(UndeclaredRead, match="sampling.J"):
         execute_in_folder(tmp_path / "o", _stage([], reads=("run.seed",)), defaults(), log=lambda m: None)

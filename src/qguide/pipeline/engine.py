@@ -335,19 +335,23 @@ def execute_in_folder(folder: str | Path, stage: Stage, cfg: Config, progress: b
     Done, resumed and verified as a stage of a run is: the fingerprint is derived from the keys
     ``stage`` reads and its ``salt`` (what else shapes the outputs, e.g. the input folder), a
     finished folder whose outputs are intact is skipped, damaged per-frame files are recomputed,
-    an interrupted one resumes. A folder that holds the outputs of another fingerprint is
-    refused rather than cleared (the user named it). Returns whether the stage ran.
+    an interrupted one resumes. A folder that holds the outputs of another fingerprint, or
+    files without a ``stage.json``, is refused rather than cleared (the user named it). Returns
+    whether the stage ran.
 
     Raises
     ------
     ConfigError
-        ``folder`` holds outputs made with other parameters.
+        ``folder`` holds outputs made with other parameters, or files this stage did not write.
     """
     from qguide import distributed as qdist
 
     run = _FolderRun(Path(folder), stage, cfg, progress)
     man = run.manifest(stage.name)
     old = man.read()
+    if old is None and run.rundir.is_dir() and any(run.rundir.iterdir()):  # never clear what it did not write
+        raise ConfigError(f"{run.rundir}: holds files but no stage.json (not written by this command); "
+                          "use a new or empty folder")
     if old and old.get("fingerprint") != run.fps[stage.name]:
         raise ConfigError(f"{man.path}: its outputs were made with other parameters; use another folder")
     if man.is_done(run.fps[stage.name]):
