@@ -26,7 +26,7 @@ SRC = Path(qguide.__file__).parent
 #: the flags of the method's parameters (and of the run's seed, device, workers): never by hand
 PROBLEM_FLAGS = {"--budget", "--depth-threshold", "--seed", "--metric", "--J", "-J", "--iterations", "--sigma",
                  "--smoothing", "--grid-fraction", "--compactness", "--device", "--predictor", "--qmap-region",
-                 "--region", "--workers"}
+                 "--region", "--workers", "--depth-scale", "--source-depth-scale", "--batch"}
 
 
 def _commands(parser, prefix=()):

@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 
 from qguide import __version__
-from qguide.cli_checks import OneLineParser, count, number, seeds_list
+from qguide.cli_checks import OneLineParser, count, seeds_list
 from qguide.cli_settings import add_setting_flag
 from qguide.errors import ConfigError, QGuideError
 
@@ -341,8 +341,8 @@ def build_parser() -> argparse.ArgumentParser:
     add_setting_flag(s, "sampling.J", "-J", "--J", "--iterations", dest="iterations")
     add_setting_flag(s, "sampling.metric")
     add_setting_flag(s, "sampling.depth_threshold")
-    s.add_argument("--depth-scale", type=number(0, 1e9, lo_open=True, unit="per metre"), default=None,
-                   help="stored depth value per metre (default: the dataset's layout.json, else 256)")
+    # None: the scale the dataset's layout.json records (else the declared one)
+    add_setting_flag(s, "data.depth_scale", default=None, note="default: the dataset's layout.json, else {declared}")
     s.add_argument("--split", default="all", choices=["all", "train", "validation", "test"])
     add_setting_flag(s, "sampling.qmap_region", "--qmap-region", "--region", dest="region")
     add_setting_flag(s, "run.seed")

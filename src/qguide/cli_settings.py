@@ -53,10 +53,10 @@ def _int_type(meta) -> Callable[[str], int]:
     return count(int(lo) if lo is not None else -MAX_SEED - 1, None if hi is None else int(hi))
 
 
-def _float_type(meta) -> Callable[[str], float]:
+def _float_type(meta, unit: str = "") -> Callable[[str], float]:
     lo = meta.get("ge") if meta.get("ge") is not None else meta.get("gt")
     hi = meta.get("le") if meta.get("le") is not None else meta.get("lt")
-    return number(lo, hi, lo_open=meta.get("gt") is not None, hi_open=meta.get("lt") is not None)
+    return number(lo, hi, lo_open=meta.get("gt") is not None, hi_open=meta.get("lt") is not None, unit=unit)
 
 
 def _with_words(parse, words: tuple) -> Callable[[str], Any]:
@@ -86,6 +86,10 @@ def _budget_type(meta) -> Callable[[str], Any]:
     return _ranged(parse_budget, meta, parse_budget.range.replace(">= 1", f"in [1, {hi:g}]") if hi else None)
 
 
+#: the unit a number setting's range is given in (presentation only: the value is the declared one)
+_UNITS = {"sampling.depth_threshold": "m", "data.depth_scale": "per metre", "sampling.sigma": "px",
+          "sampling.smoothing": "px"}
+
 #: settings whose command-line form is richer than their declared type
 _CLI_TYPES: dict[str, Callable] = {"sampling.budget": _budget_type}
 
@@ -106,7 +110,7 @@ def setting_type(key: str, words: bool = True) -> Callable[[str], Any] | None:
     if int in allowed and bool not in allowed:
         parse = _int_type(meta)
     elif float in allowed:
-        parse = _float_type(meta)
+        parse = _float_type(meta, _UNITS.get(key, ""))
     elif allowed == [str]:
         return None
     else:
@@ -143,7 +147,8 @@ def add_setting_flag(parser, key: str, *flags: str, default: Any = FROM_SETTING,
         Accept the declared words of a number setting (``"auto"``); False where the command
         cannot choose the value itself.
     note : str
-        What the value means for this command, added to the declared help in parentheses.
+        What the value means for this command, added to the declared help in parentheses
+        (``{declared}`` there is replaced by the declared default).
     **kwargs
         ``dest`` and other :meth:`argparse.ArgumentParser.add_argument` options.
 
@@ -164,6 +169,7 @@ def add_setting_flag(parser, key: str, *flags: str, default: Any = FROM_SETTING,
     if not words and meta.get("choices") and kind is not None:
         note = "; ".join(filter(None, (note, f"a number here, not {'/'.join(map(repr, meta['choices']))}")))
     declared = default is FROM_SETTING
+    note = note.replace("{declared}", f"{_default(f):g}" if isinstance(_default(f), float) else str(_default(f)))
     opts = {"required": True} if required else {"default": _default(f) if declared else default}
     act = parser.add_argument(*flags, type=kind or str, help=_help(meta, note, getattr(kind, "range", None)),
                               **opts, **kwargs)

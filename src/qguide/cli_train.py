@@ -23,7 +23,7 @@ import functools
 import time
 from pathlib import Path
 
-from qguide.cli_checks import count, number
+from qguide.cli_checks import count
 from qguide.cli_settings import add_setting_flag, add_settings_flags, settings_from_args
 
 
@@ -113,8 +113,8 @@ def cmd_predict_q(args) -> int:
 
 def _data_flags(p, size_key: str) -> None:
     p.add_argument("--data", required=True, help="dataset root in the reference layout ROOT/{train,validation,test}/{RGB,GT}")
-    p.add_argument("--depth-scale", type=number(0, 1e9, lo_open=True, unit="per metre"), default=None,
-                   help="stored depth value per metre (default: the dataset's layout.json, else 256)")
+    # None: the scale the dataset's layout.json records (else the declared one)
+    add_setting_flag(p, "data.depth_scale", default=None, note="default: the dataset's layout.json, else {declared}")
     p.add_argument("--out", required=True, help="output folder (checkpoints, log.csv, done.json); rerun to resume")
     add_setting_flag(p, size_key)
 
@@ -163,8 +163,8 @@ def register(subparsers) -> None:
                               description="Write OUT/<split>/<name>.npz (array qhat) for every frame of a split.")
     p.add_argument("--model", required=True, help="RGB2Q checkpoint (.safetensors)")
     p.add_argument("--data", required=True)
-    p.add_argument("--depth-scale", type=number(0, 1e9, lo_open=True, unit="per metre"), default=None,
-                   help="stored depth value per metre (default: the dataset's layout.json, else 256)")
+    # None: the scale the dataset's layout.json records (else the declared one)
+    add_setting_flag(p, "data.depth_scale", default=None, note="default: the dataset's layout.json, else {declared}")
     p.add_argument("--split", default="test", choices=("train", "validation", "test"), help="which split")
     p.add_argument("--out", required=True)
     add_setting_flag(p, "run.device")
