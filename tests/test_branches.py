@@ -15,7 +15,7 @@ from qguide.pipeline import fingerprints, run_pipeline, stage_table
 
 LINEAR = ["predictor.name=linear", "data.frames=6", "data.width=64", "data.height=48", "sampling.J=3",
           "evaluation.figures=1", "evaluation.random_patterns=2", "evaluation.bootstrap=50",
-          "sampling.sigma_grid=[1.0, 2.0]", "sampling.smoothing_grid=[0.0]", "run.workers=1", "rgb2q.epochs=1"]
+          "sampling.sigma_grid=[1.0, 2.0]", "sampling.smoothing_grid=[0.0]", "run.workers=1", "train.rgb2q.epochs=1"]
 
 
 def _cfg(*extra):
@@ -163,15 +163,15 @@ def test_sweep_cli_runs_each_seed_and_aggregates(tmp_path):
 
 
 def test_further_branch_networks_start_from_the_first_branch(tmp_path):
-    """predictor.branch_finetune_epochs: recon_<kind>@rel starts from recon_<kind>'s weights, trains
-    that many epochs with M = REL, and depends on it; 0 keeps the branches independent."""
+    """train.recon_branch.warm_start: recon_<kind>@rel starts from recon_<kind>'s weights, trains
+    train.recon_branch.epochs with M = REL, and depends on it; off keeps the branches independent."""
     from qguide.pipeline.stages import build_stages
     from qguide.store import file_digest
 
-    net = ["predictor.name=unet", "predictor.size=tiny", "predictor.epochs=2", "predictor.finetune_epochs=1",
-           'evaluation.metrics=["rel"]']
+    net = ["predictor.name=unet", "predictor.size=tiny", "train.recon.epochs=2", "train.recon_finetune.epochs=1",
+           'evaluation.metrics=["rel"]', "train.recon_branch.epochs=1"]
     off = {s.name: s for s in build_stages(_cfg(*net))}
-    on_cfg = _cfg(*net, "predictor.branch_finetune_epochs=1")
+    on_cfg = _cfg(*net, "train.recon_branch.warm_start=true")
     on = {s.name: s for s in build_stages(on_cfg)}
     assert "recon_grid" not in off["recon_grid@rel"].deps and "recon_grid" in on["recon_grid@rel"].deps
     assert "recon_random" in on["recon_random@rel"].deps
@@ -182,7 +182,7 @@ def test_further_branch_networks_start_from_the_first_branch(tmp_path):
     first = run.layout_for(None).checkpoint("grid")
     branch = run.layout_for("rel").checkpoint("grid")
     done = json.loads((branch.parent / "done.json").read_text())
-    assert done["epochs_run"] == 1  # predictor.branch_finetune_epochs, not finetune_epochs or epochs
+    assert done["epochs_run"] == 1  # train.recon_branch.epochs (it equals recon_finetune's here)
     assert done["fingerprint"]["metric"] == "rel"
     # started from the first branch's grid network, not from DepthReconRand@rel
     assert done["fingerprint"]["init_from"] == file_digest(first)
@@ -194,28 +194,26 @@ def test_further_branch_networks_start_from_the_first_branch(tmp_path):
     assert "recon_random@rel" in on["recon_importance@rel"].deps
 
 
-def test_branch_importance_epochs_reach_only_the_branch_own_pattern_networks():
-    """predictor.branch_importance_epochs: the epochs of a further branch's importance networks
-    (started from the branch's DepthReconRand); 0 falls back to branch_finetune_epochs. Only those
+def test_branch_importance_recipe_reaches_only_the_branch_own_pattern_networks():
+    """train.recon_branch_importance: the recipe of a further branch's importance networks (started
+    from the branch's DepthReconRand); what it does not set is train.recon_branch's. Only those
     stages read it."""
-    from types import SimpleNamespace
+    from qguide.pipeline.recon import recon_role, train_config
 
-    from qguide.pipeline.recon import predictor_train_config
-
-    net = ["predictor.name=unet", "predictor.size=tiny", "predictor.epochs=5", "predictor.finetune_epochs=3",
-           'evaluation.metrics=["rel"]', "predictor.branch_finetune_epochs=1"]
-    base, more = _cfg(*net), _cfg(*net, "predictor.branch_importance_epochs=4")
+    net = ["predictor.name=unet", "predictor.size=tiny", "train.recon.epochs=5", "train.recon_finetune.epochs=3",
+           'evaluation.metrics=["rel"]', "train.recon_branch.warm_start=true", "train.recon_branch.epochs=1"]
+    base, more = _cfg(*net), _cfg(*net, "train.recon_branch_importance.epochs=4")
     a, b = fingerprints(base), fingerprints(more)
     changed = {k for k in a if a[k] != b[k]}
     assert {"recon_importance@rel", "recon_edges@rel"} <= changed
     assert not changed & {"recon_grid@rel", "recon_superpixel@rel", "recon_random@rel", "recon_importance",
                           "recon_grid", "sigma@rel", "qmaps@rel"}
 
-    def epochs(cfg, **kw):
-        ctx = SimpleNamespace(cfg=cfg, seed=0, progress=False)
-        return predictor_train_config(ctx, finetune=True, **kw).epochs
+    def epochs(cfg, kind, branch):
+        return train_config(cfg, recon_role(cfg, kind, branch), 0, "cpu", False).epochs
 
-    assert epochs(more, branch_start=True, own_patterns=True) == 4
-    assert epochs(more, branch_start=True, own_patterns=False) == 1
-    assert epochs(base, branch_start=True, own_patterns=True) == 1  # 0: branch_finetune_epochs
-    assert epochs(more) == 3  # the first branch: finetune_epochs
+    assert epochs(more, "importance", "rel") == 4
+    assert epochs(more, "grid", "rel") == 1
+    assert epochs(base, "importance", "rel") == 1  # not set: train.recon_branch's
+    assert epochs(more, "importance", None) == 3  # the first branch: train.recon_finetune
+    assert epochs(more, "random", None) == 5

@@ -3,7 +3,8 @@ import dataclasses
 import pytest
 
 from qguide._settings import describe
-from qguide.config import KEYS, SECTIONS, Config, describe_config, list_presets, load_config, parse_value, to_toml
+from qguide.config import (KEYS, SECTIONS, Config, describe_config, key_field, list_presets, load_config, parse_value,
+                           to_toml)
 from qguide.errors import ConfigError
 from qguide.pipeline import STAGE_NAMES, fingerprints, stage_table
 from qguide.pipeline.engine import INERT
@@ -55,9 +56,9 @@ def test_overrides_and_types(tmp_path):
     ("sampling.compactness=0", "sampling.compactness must be >"),
     ("sampling.smoothing_grid=[]", "smoothing_grid"),
     ("data.depth_scale=0", "data.depth_scale must be >"),
-    ("predictor.patience=-1", "predictor.patience must be >="),
+    ("train.recon.patience=-1", "train.recon.patience must be >="),
     ("evaluation.figures=-2", "evaluation.figures must be >="),
-    ("predictor.lr=nan", "predictor.lr must be finite"),
+    ("train.rgb2q.lr=nan", "train.rgb2q.lr must be finite"),
     ("sampling.J=1000000000", "sampling.J must be <="),
     ("data.frames=1000000000", "data.frames must be <="),
     ("sampling.sigma=1e6", "sampling.sigma must be <="),
@@ -82,13 +83,17 @@ def test_cuda_without_cuda_is_a_load_error():
 
 
 def test_every_training_setting_is_reachable():
-    from qguide.training.settings import ReconSettings, RGB2QSettings
+    """Every field of every recipe's class is a key ``train.<role>.<field>``; [train.base] reaches
+    every role that does not set the key itself."""
+    from qguide.config import RECIPES
 
-    for cls, sec in ((ReconSettings, "predictor"), (RGB2QSettings, "rgb2q")):
+    for role, (cls, _, _) in RECIPES.items():
         for f in dataclasses.fields(cls):
-            assert f"{sec}.{f.name}" in KEYS
-    cfg = load_config(preset="paper", overrides=["predictor.amp=true", "rgb2q.amp=true", "rgb2q.vgg_weight=5.0"])
-    assert cfg.predictor.amp and cfg.rgb2q.amp and cfg.rgb2q.vgg_weight == 5.0
+            assert f"train.{role}.{f.name}" in KEYS
+    cfg = load_config(preset="tiny", overrides=["train.base.amp=true", "train.rgb2q.vgg_weight=5.0",
+                                                "train.recon_importance.epochs=5"])
+    assert all(cfg[f"train.{r}.amp"] for r in RECIPES) and cfg["train.rgb2q.vgg_weight"] == 5.0
+    assert cfg["train.recon_importance.epochs"] == 5 and cfg["train.recon_finetune.epochs"] == 2
 
 
 def test_toml_roundtrip(tmp_path):
@@ -111,17 +116,17 @@ def test_describe_lists_every_key_with_doc():
 
 def _other_value(key: str, cfg: Config):
     """A valid value of ``key`` different from the current one."""
-    sec, name = key.split(".")
-    f = {f.name: f for f in dataclasses.fields(SECTIONS[sec])}[name]
-    m, v = f.metadata, cfg[key]
+    m, v = key_field(key).metadata, cfg[key]
     special = {"predictor.name": "unet", "rgb2q.name": "regression", "data.source": "reference",
                "data.root": "/somewhere", "sampling.metric": "mad", "run.device": "cpu", "run.name": "other",
-               "rgb2q.vgg_weights": "/vgg.pt", "predictor.size": "paper", "rgb2q.size": "paper",
+               "predictor.size": "paper", "rgb2q.size": "paper",
                "sampling.sigma": 2.5, "sampling.smoothing": 1.5, "predictor.qmap_batch": 3,
                "data.resize": [32, 24], "data.max_frames": [3, 2, 1], "sampling.sigma_grid": [1.5],
-               "sampling.smoothing_grid": [0.5], "predictor.lr": 0.003, "rgb2q.lr": 0.003,
-               "rgb2q.l1_weight": 2.0, "sampling.grid_fraction": 0.1, "sampling.grid_fraction_grid": [0.05, 0.5],
-               "sampling.qmap_predictor": "nearest", "data.sources": [{"format": "tum", "root": "/somewhere"}]}
+               "sampling.smoothing_grid": [0.5], "sampling.grid_fraction": 0.1, "sampling.grid_fraction_grid": [0.05, 0.5],
+               "data.sources": [{"format": "tum", "root": "/somewhere"}]}
+    field = key.rsplit(".", 1)[1]
+    special.update({key: {"lr": 0.003, "l1_weight": 2.0, "vgg_weights": "/vgg.pt"}[field]}
+                   if field in ("lr", "l1_weight", "vgg_weights") else {})
     if key in special:
         return special[key]
     if isinstance(v, bool):
@@ -156,18 +161,24 @@ def test_each_key_changes_exactly_the_stages_reading_it(preset):
             for name, ds in down.items():
                 if d in ds:
                     ds.add(s.name)
+    flat0 = base.flat()
     for key in KEYS:
         if key == "evaluation.metrics":  # adds stages (a metric branch): tests/test_branches.py
             continue
         cfg = base.copy()
         cfg.set(key, _other_value(key, cfg))
         changed = {s for s, fp in fingerprints(cfg).items() if fp != fp0[s]}
-        expected = set() if key in INERT else set().union(*[down[s] for s in readers[key]]) if readers[key] else set()
+        # a recipe key changes every role that inherits it: the resolved keys that moved
+        moved = {k for k, v in cfg.flat().items() if v != flat0[k] and k not in INERT}
+        assert key in moved or key in INERT, key
+        expected = set().union(*[down[s] for k in moved for s in readers[k]])
         assert changed == expected, (key, sorted(changed ^ expected))
     # the keys the issue names are read (and fingerprinted) where they change results
     assert "qmaps" in readers["predictor.qmap_batch"] and "evaluate" in readers["predictor.qmap_batch"]
     assert {"recon_random", "qmaps", "rgb2q", "qhat", "evaluate"} <= readers["run.device"]
     assert not readers["run.workers"] - {"data", "check", "qmaps", "patterns_fixed"} and "run.workers" in INERT
+    assert readers["train.recon.epochs"] == {"recon_random"} and "recon_importance" in readers["train.recon_importance.lr"]
+    assert readers["train.rgb2q.epochs"] == {"rgb2q"} and not readers["train.base.epochs"]
 
 
 def test_fingerprints_change_only_downstream():
@@ -185,32 +196,3 @@ def test_every_section_field_declared_with_doc():
             assert row["doc"], f"{sec}.{row['name']}"
 
 
-def test_new_settings_leave_fingerprints_alone_at_their_default():
-    """A setting declared ``new`` (rgb2q.ensemble) is left out of fingerprints at its default, so run folders
-    made before it existed stay valid; another value reruns rgb2q and what follows, nothing before."""
-    from qguide.pipeline.engine import NEW_DEFAULTS
-
-    assert NEW_DEFAULTS["rgb2q.ensemble"] == 1
-    a = fingerprints(load_config(preset="quick"))
-    assert fingerprints(load_config(preset="quick", overrides=["rgb2q.ensemble=1"])) == a
-    c = fingerprints(load_config(preset="quick", overrides=["rgb2q.ensemble=3"]))
-    changed = {s for s in STAGE_NAMES if a[s] != c[s]}
-    assert {"rgb2q", "qhat", "sigma", "patterns_importance", "recon_importance", "evaluate"} <= changed
-    assert not changed & {"data", "qmaps", "recon_random", "recon_grid", "patterns_fixed"}
-
-
-def test_qmap_predictor_is_new_and_checked():
-    """sampling.qmap_predictor: empty (P itself) leaves every fingerprint alone; an interpolation reruns the Q
-    maps and what follows, not DepthReconRand; a network or an unknown name is refused with the key named."""
-    from qguide.pipeline.engine import NEW_DEFAULTS
-
-    assert NEW_DEFAULTS["sampling.qmap_predictor"] == ""
-    a = fingerprints(load_config(preset="quick"))
-    c = fingerprints(load_config(preset="quick", overrides=["sampling.qmap_predictor=linear"]))
-    changed = {s for s in STAGE_NAMES if a[s] != c[s]}
-    assert {"qmaps", "rgb2q", "qhat", "sigma", "patterns_importance", "recon_importance", "evaluate"} <= changed
-    assert not changed & {"data", "recon_random", "recon_grid", "recon_superpixel", "patterns_fixed"}
-    with pytest.raises(ConfigError, match="sampling.qmap_predictor: 'unet' is a network"):
-        load_config(preset="quick", overrides=["sampling.qmap_predictor=unet"])
-    with pytest.raises(ConfigError, match="sampling.qmap_predictor: unknown predictor 'lineer'.*'linear'"):
-        load_config(preset="quick", overrides=["sampling.qmap_predictor=lineer"])

@@ -183,16 +183,11 @@ def test_paper_preset_is_the_papers_method_and_others_name_their_additions():
 
     assert paper_differences(load_config(preset="paper")) == []
     quick = " ".join(paper_differences(load_config(preset="quick")))
-    for needle in ("blurred", "linear interpolation", "init_from_rand", "branch_finetune_epochs", "grid_fraction",
+    for needle in ("blurred", "linear interpolation", "train.recon_finetune.from_rand", "train.recon_branch.warm_start",
+                   "grid_fraction",
                    "zoom + crop", "Pix2PixHD", "rgb2q.adversarial"):
         assert needle in quick, needle
     assert "train_oracle" not in quick  # the demo feeds oracle patterns to DepthReconQ, as the paper does
-    assert "rgb2q.ensemble" not in quick
-    assert any("mean of 3 RGB2Q translators" in d
-               for d in paper_differences(load_config(preset="paper", overrides=["rgb2q.ensemble=3"])))
-    assert "sampling.qmap_predictor" not in quick
-    assert any("those of linear interpolation (sampling.qmap_predictor)" in d
-               for d in paper_differences(load_config(preset="paper", overrides=["sampling.qmap_predictor=linear"])))
     assert "train_oracle" in " ".join(paper_differences(load_config(preset="quick",
                                                                     overrides=["predictor.train_oracle=true"])))
     assert "predictor.prior" not in quick and "the paper's P is the plain network" in quick

@@ -98,63 +98,6 @@ def test_changing_one_parameter_reruns_only_dependent_stages(reference_run, tmp_
     assert skipped == set(STAGE_NAMES) - ran
 
 
-def test_rgb2q_ensemble_run_resumes_with_its_members(reference_run, tmp_path):
-    """rgb2q.ensemble = 2 on a copy of a finished run: rgb2q trains two members (seeds run.seed, run.seed + 1;
-    member 0 is the single run's translator) into one checkpoint whose Q-hat is their mean, and the run
-    reruns from rgb2q on; the steps before it are kept."""
-    import numpy as np
-
-    from qguide.data import load_reference_split
-    from qguide.rgb2q import load_rgb2q
-
-    rundir, _ = reference_run
-    run = tmp_path / "ens"
-    ran, _ = _rerun_copy(rundir, run, "rgb2q.ensemble=2")
-    assert {"rgb2q", "qhat", "sigma", "recon_importance", "evaluate"} <= ran
-    assert not ran & {"data", "qmaps", "recon_random", "recon_grid", "patterns_fixed"}
-    members = [load_rgb2q(run / "rgb2q" / f"member{k}" / "best.safetensors", device="cpu") for k in range(2)]
-    ens = load_rgb2q(run / "rgb2q" / "best.safetensors", device="cpu")
-    single = load_rgb2q(rundir / "rgb2q" / "best.safetensors", device="cpu")
-    f = load_reference_split(run / "data", "test")[0]
-    q0, q1 = (m.predict_q(f.rgb) for m in members)
-    # member 0 is the single run's translator (up to the float summation order of another thread count)
-    assert np.allclose(q0, single.predict_q(f.rgb), rtol=1e-4, atol=1e-6 * float(q0.max()))
-    assert not np.allclose(q0, q1, rtol=1e-2)
-    assert np.allclose(ens.predict_q(f.rgb), 0.5 * (q0 + q1), rtol=1e-4, atol=1e-6 * float(q0.max()))
-    assert set(_table(run)) == set(_table(rundir))
-
-
-def test_qmap_predictor_linear_guides_with_interpolations_q(reference_run, tmp_path):
-    """sampling.qmap_predictor = linear on a copy of a finished run: the Q maps are those of linear
-    interpolation (Algorithm 1 on the host, the same random stream as ``qguide qmaps --predictor linear``),
-    DepthReconRand and the fixed kinds' networks are kept, and the importance rows are rebuilt from them."""
-    import numpy as np
-
-    from qguide.data import load_reference_split
-    from qguide.patterns._checks import resolve_budget
-    from qguide.predictors import create_predictor
-    from qguide.qmaps import compute_qmap
-    from qguide.seeding import derive_rng
-    from qguide.store import FrameStore
-
-    rundir, _ = reference_run
-    run = tmp_path / "guide"
-    ran, _ = _rerun_copy(rundir, run, "sampling.qmap_predictor=linear")
-    assert {"qmaps", "rgb2q", "qhat", "sigma", "recon_importance", "evaluate"} <= ran
-    assert not ran & {"data", "recon_random", "recon_grid", "recon_superpixel", "patterns_fixed"}
-    cfg = load_config("tiny", overrides=["data.frames=6"])
-    f = load_reference_split(run / "data", "test")[0]
-    q = FrameStore(run / "qmaps", "q").load("test", f.name)
-    budget = resolve_budget(cfg.sampling.budget, f.depth.shape)
-    want = compute_qmap(create_predictor("linear"), f.rgb, f.depth, budget, cfg.sampling.J, cfg.sampling.metric,
-                        cfg.sampling.depth_threshold, rng=derive_rng(cfg.run.seed, "qmap", f.name),
-                        region=cfg.sampling.qmap_region)
-    assert np.array_equal(q, want)
-    assert not np.array_equal(q, FrameStore(rundir / "qmaps", "q").load("test", f.name))
-    assert _table(run)["grid"] == _table(rundir)["grid"]
-    assert _table(run)["importance"] != _table(rundir)["importance"]
-
-
 def test_bad_config_exits_2(tmp_path):
     r = _qguide("run", "tiny", "--out", str(tmp_path / "x"), "--set", "sampling.metric=psnr")
     assert r.returncode == 2 and "unknown metric 'psnr'" in r.stderr and "Traceback" not in r.stderr

@@ -63,19 +63,13 @@ def test_grid_fraction_candidates():
         grid_fraction_candidates([1.0])
 
 
-def test_margin_keeps_the_first_share_unless_another_wins_by_more():
-    """``margin``: another share replaces the first only if its best error is lower by more than
-    the margin; the triple kept is the first share's own best."""
+def test_the_lowest_error_wins_over_shares():
+    """Several shares: the triple with the lowest mean error wins, whichever share it has."""
     frames = _frames()
     qs, predict, error = _corner_maps(frames), _interpolate, _rmse
 
     args = (frames, {"importance": qs}, predict, error, 60, [1.0, 2.0], [0.0], [0.05, 0.6], 0)
     free = choose_sampling(*args)
-    by_share = {a: min((r for r in free["sweep"] if r["grid_fraction"] == a), key=lambda r: r["importance"])
-                for a in (0.05, 0.6)}
-    gain = 1 - by_share[0.6]["importance"] / by_share[0.05]["importance"]
-    assert free["importance"]["grid_fraction"] == 0.6 and gain > 0.01
-    below = choose_sampling(*args, margin=gain * 0.9)
-    assert below["importance"]["grid_fraction"] == 0.6 and below["sweep"] == free["sweep"]
-    above = choose_sampling(*args, margin=min(0.99, gain * 1.1))
-    assert above["importance"] == {k: by_share[0.05][k] for k in ("sigma", "smoothing", "grid_fraction")}
+    best = min(free["sweep"], key=lambda r: r["importance"])
+    assert free["importance"] == {k: best[k] for k in ("sigma", "smoothing", "grid_fraction")}
+    assert free["importance"]["grid_fraction"] == 0.6

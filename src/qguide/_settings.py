@@ -25,7 +25,7 @@ _MISSING = dataclasses.MISSING
 
 def setting(default: Any, doc: str, *, ge: float | None = None, gt: float | None = None,
             le: float | None = None, lt: float | None = None, choices: tuple | None = None,
-            inert: bool = False, items: tuple | None = None, new: bool = False) -> Any:
+            inert: bool = False, items: tuple | None = None) -> Any:
     """Declare one setting of a settings dataclass.
 
     Parameters
@@ -45,13 +45,9 @@ def setting(default: Any, doc: str, *, ge: float | None = None, gt: float | None
     items : tuple, optional
         For list values: ``(lo, hi, length)`` bounds of every item (``None`` = unbounded) and
         the required length (``None`` = any).
-    new : bool
-        True for a setting added after run folders with its stage exist: at its default value it
-        is left out of stage fingerprints, so those folders stay valid (their results are what
-        the default gives); any other value is hashed as usual.
     """
     meta = {"doc": doc, "ge": ge, "gt": gt, "le": le, "lt": lt, "choices": choices, "inert": inert,
-            "items": items, "new": new}
+            "items": items}
     if isinstance(default, (list, dict)):
         return dataclasses.field(default_factory=lambda d=default: type(d)(d), metadata=meta)
     return dataclasses.field(default=default, metadata=meta)

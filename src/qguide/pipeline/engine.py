@@ -17,7 +17,6 @@ resumes. One process at a time works in a run folder (:class:`qguide.store.RunLo
 
 from __future__ import annotations
 
-import dataclasses
 import multiprocessing as mp
 import shutil
 import time
@@ -26,7 +25,7 @@ from pathlib import Path
 from typing import Any, Callable, Sequence
 
 from qguide._io import write_text_atomic
-from qguide.config import KEYS, SECTIONS, Config, to_toml
+from qguide.config import KEYS, SECTIONS, Config, check_run_folder, inert_keys, to_toml
 from qguide.errors import ConfigError, QGuideError
 from qguide.store import RunLock, StageManifest, fingerprint
 
@@ -46,7 +45,8 @@ class Stage:
     deps : tuple of str
         Upstream stages (their outputs are this stage's inputs).
     reads : tuple of str
-        Configuration keys (``"sampling.budget"``) or whole sections (``"gofer"``) the body reads.
+        Configuration keys (``"sampling.budget"``), whole sections (``"gofer"``) or whole training
+        recipes (``"train.recon"``, resolved) the body reads.
     body : callable
         ``body(ctx: StageContext) -> dict`` (the dict is stored as ``info`` in ``stage.json``).
     doc : str
@@ -82,40 +82,21 @@ class Stage:
         """Every configuration key the stage reads (sections expanded)."""
         out = []
         for r in self.reads:
-            if r in SECTIONS:
-                out += [k for k in KEYS if k.startswith(r + ".")]
-            elif r in KEYS:
-                out.append(r)
-            else:
-                raise ConfigError(f"stage {self.name}: reads unknown key or section {r!r}")
+            group = [r] if r in KEYS else [k for k in KEYS if k.startswith(r + ".")]
+            if not group:
+                raise ConfigError(f"stage {self.name}: reads unknown key, section or recipe {r!r}")
+            out += group
         return tuple(dict.fromkeys(out))
 
 
-def _marked(flag: str) -> dict[str, Any]:
-    """``section.key`` -> default of every setting whose declaration sets ``flag`` (``inert``, ``new``)."""
-    return {f"{sec}.{f.name}": f.default for sec, cls in SECTIONS.items() for f in dataclasses.fields(cls)
-            if f.metadata.get(flag)}
-
-
-INERT = frozenset(_marked("inert"))
-#: settings declared ``new`` and their defaults: left out of fingerprints at the default
-NEW_DEFAULTS = _marked("new")
-_ABSENT = object()
+INERT = inert_keys()
 
 
 def stage_config(cfg: Config, stage: Stage) -> dict[str, Any]:
-    """The values of the keys ``stage`` reads (its overrides applied), inert ones left out, and
-    settings declared ``new`` left out at their default: what its fingerprint hashes."""
+    """The values of the keys ``stage`` reads (its overrides applied, recipes resolved), inert
+    ones left out: what its fingerprint hashes."""
     over = dict(stage.overrides)
-    out = {}
-    for k in stage.keys():
-        if k in INERT:
-            continue
-        v = over.get(k, cfg[k])
-        if NEW_DEFAULTS.get(k, _ABSENT) == v:
-            continue
-        out[k] = v
-    return out
+    return {k: over.get(k, cfg[k]) for k in stage.keys() if k not in INERT}
 
 
 def fingerprints(cfg: Config, stages: Sequence[Stage]) -> dict[str, str]:
@@ -149,11 +130,6 @@ class _SectionView:
 
     def __setattr__(self, key, value):
         raise AttributeError("a stage's configuration is read-only")
-
-
-def section_type(section) -> type:
-    """The dataclass of a configuration section or of a stage's view of one."""
-    return type(section._sec) if isinstance(section, _SectionView) else type(section)
 
 
 class ConfigView:
@@ -234,6 +210,7 @@ def execute(run, stages: Sequence[Stage], selected: Sequence[str] | None = None,
     for s in chosen:
         if s not in by_name:
             raise ConfigError(f"unknown stage {s!r}; stages: {', '.join(by_name)}")
+    check_run_folder(run.rundir)  # every rank: none waits for a rank that refused
     lock = RunLock(run.rundir).acquire() if main else None
     try:
         if main:

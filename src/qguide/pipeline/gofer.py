@@ -2,7 +2,8 @@
 
 Trains the ensemble, samples every frame in K closed-loop phases (each phase sees only the
 depths sampled so far), trains the final network on the resulting patterns; the time of each
-part goes into the report.
+part goes into the report. The members train with the ``[train.gofer]`` recipe, the final network
+with ``[train.recon_finetune]`` (it starts from DepthReconRand like DepthReconGrid / SP / Q).
 """
 
 from __future__ import annotations
@@ -11,11 +12,12 @@ import functools
 import time
 
 from qguide.data.datasets import SPLITS
-from qguide.pipeline.recon import (FINETUNE_KEYS, PREDICTOR_TRAIN_KEYS, PROBLEM_KEYS, network_kwargs,
-                                   predictor_train_config)
+from qguide.pipeline.recon import PREDICTOR_KEYS, PROBLEM_KEYS, network_kwargs, train_config
 from qguide.seeding import derive_rng
 
-GOFER_READS = ("gofer", "predictor.qmap_batch", "sampling.J") + PREDICTOR_TRAIN_KEYS + PROBLEM_KEYS + FINETUNE_KEYS
+#: the method's own keys, P, the problem, and two recipes: the members' and the final network's
+GOFER_READS = (("gofer", "predictor.qmap_batch", "sampling.J") + PREDICTOR_KEYS + PROBLEM_KEYS
+               + ("train.gofer", "train.recon_finetune"))
 
 
 def stage_gofer(ctx) -> dict:
@@ -31,9 +33,7 @@ def stage_gofer(ctx) -> dict:
 
     g = c.gofer
     budget, out = ctx.budget(), ctx.out
-    tcfg = predictor_train_config(ctx, finetune=False)
-    if g.epochs:
-        tcfg.epochs = int(g.epochs)
+    tcfg = train_config(c, "gofer", ctx.seed, c.run.device, ctx.progress)
     t0 = time.time()
     paths = train_gofer_ensemble(c.predictor.name, network_kwargs(c.predictor), ctx.split("train"),
                                  ctx.split("validation"), budget, g.K, g.M, c.sampling.metric, ctx.dt, tcfg,
@@ -54,10 +54,11 @@ def stage_gofer(ctx) -> dict:
     t2 = time.time()
     fixed = functools.partial(store.find_mask, shape=ctx.frame_shape())
     kwargs = {}
-    if c.predictor.init_from_rand:
+    if c["train.recon_finetune.from_rand"]:
         kwargs["init_checkpoint"] = ctx.layout.checkpoint("random")
+    final = train_config(c, "recon_finetune", ctx.seed, c.run.device, ctx.progress)
     train_recon(c.predictor.name, network_kwargs(c.predictor), ctx.split("train"), ctx.split("validation"),
-                "gofer", budget, c.sampling.metric, ctx.dt, predictor_train_config(ctx, finetune=True), out / "final",
+                "gofer", budget, c.sampling.metric, ctx.dt, final, out / "final",
                 fixed_patterns=fixed, **kwargs)
     t3 = time.time()
     return {"enabled": True, "ensemble_seconds": t1 - t0, "pattern_seconds": t2 - t1, "final_seconds": t3 - t2,

@@ -112,8 +112,7 @@ def write_qmaps(frames: Sequence[tuple[str, str]], data_root: str | Path, datase
 
 
 def stage_qmaps(ctx) -> dict:
-    """True Q maps of every split (Algorithm 1 with DepthReconRand, or the untrained P, as P; or with
-    ``sampling.qmap_predictor``, an interpolation, when it is set)."""
+    """True Q maps of every split (Algorithm 1 with DepthReconRand, or the untrained P, as P)."""
     from qguide import distributed as qdist
 
     c = ctx.cfg
@@ -124,8 +123,8 @@ def stage_qmaps(ctx) -> dict:
     dist = qdist.get_context()
     datasets = {sp: ctx.split(sp) for sp in ("train", "validation", "test")}
     frames = qdist.shard([(sp, n) for sp, ds in datasets.items() for n in ds.names], dist)
-    guide = qmap_predictor(c)
-    on_device = ctx.learned and guide == c.predictor.name
+    guide = c.predictor.name
+    on_device = ctx.learned
     pred = ctx.predictor_for("random") if on_device else None
     n = write_qmaps(frames, ctx.run.data_root(), datasets, ctx.layout.qmaps(), params, guide, pred,
                     workers=qdist.workers_per_rank(c.run.workers, dist), progress=ctx.progress)
@@ -135,8 +134,3 @@ def stage_qmaps(ctx) -> dict:
         out["batch"] = ctx.inference_batch()
     return out
 
-
-def qmap_predictor(cfg) -> str:
-    """The predictor whose Q maps guide the sampling: ``sampling.qmap_predictor``, or P
-    (``predictor.name``, with DepthReconRand for a network: the paper's Step 2) when it is empty."""
-    return cfg.sampling.qmap_predictor or cfg.predictor.name

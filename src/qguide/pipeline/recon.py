@@ -3,8 +3,8 @@
 ``recon_random`` is DepthReconRand (Step 1, fresh uniformly random patterns every epoch); every
 other ``recon_<kind>`` trains on that kind's stored patterns (DepthReconGrid, DepthReconSP,
 DepthReconQ = ``recon_importance``, Step 5), optionally started from DepthReconRand's weights
-(``predictor.init_from_rand``). With an untrained P (interpolation) the stages record that
-nothing needs training.
+(``train.recon_finetune.from_rand``); each trains with its recipe (:func:`recon_role`). With an
+untrained P (interpolation) the stages record that nothing needs training.
 """
 
 from __future__ import annotations
@@ -13,18 +13,12 @@ import dataclasses
 import functools
 import time
 
-from qguide.training.settings import ReconSettings
-
-#: the predictor keys a training reads (every training setting, plus the architecture)
-PREDICTOR_TRAIN_KEYS = tuple(["predictor.name", "predictor.size", "predictor.prior"]
-                             + [f"predictor.{f.name}" for f in dataclasses.fields(ReconSettings)])
+#: the predictor keys a training reads (the architecture; how it trains is its recipe)
+PREDICTOR_KEYS = ("predictor.name", "predictor.size", "predictor.prior")
 #: what every depth-completion training reads besides the predictor section
 PROBLEM_KEYS = ("sampling.budget", "sampling.depth_threshold", "sampling.metric", "run.seed", "run.device")
-FINETUNE_KEYS = ("predictor.init_from_rand", "predictor.finetune_epochs")
-#: what a network of a further metric branch (``recon_<kind>@<m>``) reads besides
-BRANCH_KEYS = ("predictor.branch_finetune_epochs",)
-#: read, besides BRANCH_KEYS, by a further branch's networks of kinds whose patterns are the branch's own
-BRANCH_OWN_PATTERN_KEYS = ("predictor.branch_importance_epochs",)
+#: the switch of a further metric branch's warm start (read by every ``recon_<kind>@<m>``)
+WARM_START_KEY = "train.recon_branch.warm_start"
 
 
 def network_kwargs(predictor) -> dict:
@@ -36,34 +30,64 @@ def network_kwargs(predictor) -> dict:
     return kw
 
 
-def train_config(section, seed: int, device: str, progress: bool, epochs: int | None = None):
-    """The training configuration of a ``predictor`` or ``rgb2q`` section (or a stage's view of
-    one): :class:`qguide.training.TrainConfig` or :class:`qguide.training.RGB2QConfig`, every
-    training setting read through the view, plus seed, device and progress."""
-    from qguide.pipeline.engine import section_type
-    from qguide.training.settings import RGB2QConfig, RGB2QSettings, TrainConfig
+def train_config(cfg, role: str, seed: int = 0, device: str = "auto", progress: bool = True):
+    """The library training configuration of recipe ``train.<role>`` (:data:`qguide.config.RECIPES`).
 
-    base, cls = (RGB2QSettings, RGB2QConfig) if issubclass(section_type(section), RGB2QSettings) else \
-        (ReconSettings, TrainConfig)
-    kw = {f.name: getattr(section, f.name) for f in dataclasses.fields(base)}
-    if epochs:
-        kw["epochs"] = int(epochs)
+    Parameters
+    ----------
+    cfg : Config or a stage's view of one
+        Read key by key (``cfg["train.recon.epochs"]``), so a stage reads only what it declares.
+    role : str
+        A recipe role; ``rgb2q`` adds ``rgb2q.power`` and ``rgb2q.adversarial``.
+    seed, device, progress :
+        See :class:`qguide.training.settings.RunSettings`.
+
+    Returns
+    -------
+    TrainConfig or RGB2QConfig
+    """
+    from qguide.config import RECIPES
+    from qguide.training.settings import RGB2QConfig, RGB2QObjective, RGB2QTraining, ReconSettings, TrainConfig
+
+    if not isinstance(role, str):  # schema 1's train_config(section, seed, device, progress)
+        cfg, role, seed, device, progress = _section_as_config(cfg, role, seed, device)
+    rgb2q = issubclass(RECIPES[role][0], RGB2QTraining)
+    base, cls = (RGB2QTraining, RGB2QConfig) if rgb2q else (ReconSettings, TrainConfig)
+    kw = {f.name: cfg[f"train.{role}.{f.name}"] for f in dataclasses.fields(base)}
+    if rgb2q:
+        kw.update({f.name: cfg[f"rgb2q.{f.name}"] for f in dataclasses.fields(RGB2QObjective)})
     return cls(**kw, seed=int(seed), device=device, progress=progress)
 
 
-def predictor_train_config(ctx, finetune: bool, branch_start: bool = False, own_patterns: bool = False):
-    """Training settings of ``recon_*`` (``finetune``: a network started from DepthReconRand;
-    ``branch_start``: a further metric branch's network started from the closest one there is;
-    ``own_patterns``: of a kind whose patterns are that branch's own, started from the branch's
-    DepthReconRand: ``predictor.branch_importance_epochs`` when set)."""
-    p = ctx.cfg.predictor
-    epochs = None
-    if branch_start:
-        epochs = p.branch_importance_epochs if own_patterns and p.branch_importance_epochs else \
-            p.branch_finetune_epochs
-    elif finetune and p.init_from_rand and p.finetune_epochs:
-        epochs = p.finetune_epochs
-    return train_config(p, ctx.seed, ctx.cfg.run.device, ctx.progress, epochs)
+def _section_as_config(section, seed, device, progress):
+    """The deprecated call ``train_config(cfg.predictor or cfg.rgb2q, seed, device, progress)``:
+    the recipe ``recon`` (or ``rgb2q``) of the section's configuration."""
+    import warnings
+
+    from qguide.config import RGB2QSection
+
+    warnings.warn("train_config(section, seed, device, progress) is deprecated; use train_config(cfg, role, seed, "
+                  "device, progress) with a recipe role of qguide.config.RECIPES", DeprecationWarning, stacklevel=3)
+    role = "rgb2q" if isinstance(section, RGB2QSection) else "recon"
+    recipes = section._recipes
+
+    class _Keys:
+        def __getitem__(self, key):
+            head, _, rest = key.partition(".")
+            return recipes.get(*rest.split(".", 1)) if head == "train" else getattr(section, rest)
+
+    return _Keys(), role, seed, device, progress
+
+
+def recon_role(cfg, kind: str, branch: str | None) -> str:
+    """The recipe of ``recon_<kind>`` (``@branch``): ``recon`` for DepthReconRand, ``recon_finetune``
+    for the fixed kinds (grid, superpixels), ``recon_importance`` for the importance kinds; in a
+    further metric branch with ``train.recon_branch.warm_start``, ``recon_branch`` (patterns the
+    same in every branch) or ``recon_branch_importance``."""
+    same = same_patterns_in_every_branch(kind)
+    if branch_start(cfg, branch):
+        return "recon_branch" if same else "recon_branch_importance"
+    return "recon" if kind == "random" else ("recon_finetune" if same else "recon_importance")
 
 
 def same_patterns_in_every_branch(kind: str) -> bool:
@@ -86,22 +110,25 @@ def branch_start_checkpoint(ctx, kind: str):
 
 def branch_start(cfg, branch: str | None) -> bool:
     """Whether the networks of metric branch ``branch`` start from the first branch's network of
-    the same pattern kind (``predictor.branch_finetune_epochs`` > 0 and a further branch)."""
+    the same pattern kind (``train.recon_branch.warm_start`` and a further branch)."""
     from qguide.predictors import is_learned
 
-    return bool(branch) and int(cfg["predictor.branch_finetune_epochs"]) > 0 and is_learned(cfg.predictor.name)
+    return bool(branch) and bool(cfg[WARM_START_KEY]) and is_learned(cfg["predictor.name"])
 
 
-def recon_reads(kind: str) -> tuple[str, ...]:
+def recon_reads(kind: str, branch: str | None = None, cfg=None) -> tuple[str, ...]:
+    """The keys ``recon_<kind>`` reads: P, the problem, its recipe (and, in a further metric
+    branch of ``cfg``, the warm-start switch)."""
     from qguide.patterns.kinds import get_kind
 
-    keys = PREDICTOR_TRAIN_KEYS + PROBLEM_KEYS
-    if kind != "random":
-        keys += FINETUNE_KEYS
+    role = recon_role(cfg, kind, branch)
+    keys = PREDICTOR_KEYS + PROBLEM_KEYS + (f"train.{role}",)
+    if branch:
+        keys += (WARM_START_KEY,)
     k = get_kind(kind)
     if k.trained_if:
         keys += (k.trained_if,)
-    return keys
+    return tuple(dict.fromkeys(keys))
 
 
 def make_recon_body(kind: str):
@@ -125,15 +152,15 @@ def _train_recon(ctx, kind: str) -> dict:
     if kind != "random":
         fixed = functools.partial(ctx.layout.patterns(kind).find_mask, shape=ctx.frame_shape())
     start = branch_start(c, ctx.stage.branch)
+    role = recon_role(c, kind, ctx.stage.branch)
     kwargs = dict(model_name=c.predictor.name, model_kwargs=network_kwargs(c.predictor),
                   train_frames=ctx.split("train"), val_frames=ctx.split("validation"), pattern=kind,
                   budget=ctx.budget(), metric=c.sampling.metric, depth_threshold=ctx.dt,
-                  cfg=predictor_train_config(ctx, finetune=kind != "random", branch_start=start,
-                                             own_patterns=not same_patterns_in_every_branch(kind)), out_dir=ctx.out,
+                  cfg=train_config(c, role, ctx.seed, c.run.device, ctx.progress), out_dir=ctx.out,
                   fixed_patterns=fixed)
     if start:  # retrained with this branch's M from the closest network there is
         kwargs["init_checkpoint"] = branch_start_checkpoint(ctx, kind)
-    elif kind != "random" and c.predictor.init_from_rand:
+    elif kind != "random" and c[f"train.{role}.from_rand"]:
         kwargs["init_checkpoint"] = ctx.layout.checkpoint("random")
     t = time.time()
     best = train_recon(**kwargs)

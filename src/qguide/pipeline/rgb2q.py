@@ -5,7 +5,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import time
 from typing import Mapping, Sequence
@@ -16,37 +15,23 @@ from qguide._io import write_json_atomic
 from qguide.data.datasets import SPLITS, FrameDataset
 from qguide.data.frame import valid_mask
 from qguide.store import FrameStore
-from qguide.training.settings import RGB2QSettings
 
-RGB2Q_KEYS = tuple(["rgb2q.name", "rgb2q.size", "rgb2q.ensemble"]
-                   + [f"rgb2q.{f.name}" for f in dataclasses.fields(RGB2QSettings)])
+#: what stage ``rgb2q`` reads: the translator, its objective and its recipe
+RGB2Q_KEYS = ("rgb2q.name", "rgb2q.size", "rgb2q.power", "rgb2q.adversarial", "train.rgb2q")
 
 
 def stage_rgb2q(ctx) -> dict:
-    """Train RGB2Q on (RGB, Q) pairs of the training split (validation split for early stopping).
-
-    With ``rgb2q.ensemble = K > 1``, K translators are trained with seeds ``run.seed + k`` (each
-    in ``member<k>/``, resumable on its own) and saved as one checkpoint whose Q-hat is their
-    mean (:func:`qguide.rgb2q.save_ensemble`)."""
+    """Train RGB2Q on (RGB, Q) pairs of the training split (validation split for early stopping),
+    with the ``[train.rgb2q]`` recipe."""
     from qguide.pipeline.recon import train_config
     from qguide.training import train_rgb2q
 
     c = ctx.cfg
     qmap = functools.partial(ctx.layout.qmaps().find, shape=ctx.frame_shape())
     t = time.time()
-    K = int(c.rgb2q.ensemble)
-
-    def train(seed, out):
-        return train_rgb2q(c.rgb2q.name, {"size": c.rgb2q.size}, ctx.split("train"), ctx.split("validation"), qmap,
-                           train_config(c.rgb2q, seed, c.run.device, ctx.progress), out, depth_threshold=ctx.dt)
-
-    if K == 1:
-        return {"checkpoint": str(train(ctx.seed, ctx.out)), "seconds": time.time() - t}
-    from qguide.rgb2q import save_ensemble
-
-    members = [train(ctx.seed + k, ctx.out / f"member{k}") for k in range(K)]
-    best = save_ensemble(members, ctx.out / "best.safetensors")
-    return {"checkpoint": str(best), "members": [str(m) for m in members], "seconds": time.time() - t}
+    best = train_rgb2q(c.rgb2q.name, {"size": c.rgb2q.size}, ctx.split("train"), ctx.split("validation"), qmap,
+                       train_config(c, "rgb2q", ctx.seed, c.run.device, ctx.progress), ctx.out, depth_threshold=ctx.dt)
+    return {"checkpoint": str(best), "seconds": time.time() - t}
 
 
 def write_qhats(model, frames: Sequence[tuple[str, str]], datasets: Mapping[str, FrameDataset],

@@ -100,7 +100,7 @@ def choose_sampling(frames: Sequence, maps: Mapping[str, Sequence[np.ndarray] | 
                     evaluate_metric: Callable, budget: int, sigmas: Sequence[float], blurs: Sequence[float],
                     grid_fraction: float | Sequence[float], border: int,
                     log: Callable[[str], None] = lambda _m: None, metric_name: str = "M",
-                    margin: float = 0.0, kind_fractions: Mapping[str, Sequence[float]] | None = None) -> dict:
+                    kind_fractions: Mapping[str, Sequence[float]] | None = None) -> dict:
     """Sweep (blur, sigma, grid share) for each importance map and keep the triple with the lowest
     mean error.
 
@@ -122,14 +122,9 @@ def choose_sampling(frames: Sequence, maps: Mapping[str, Sequence[np.ndarray] | 
         Candidate sigmas of Eq. 6 and pre-blurs of the map.
     grid_fraction : float or sequence of float
         The coarse grid's share alpha of B (Step 4), or the candidate shares.
-    margin : float
-        With several shares: the first one (the paper's 0.05 in the default grid) is kept unless
-        the best triple of another share lowers the mean error by more than this fraction of
-        the first share's best (0: the lowest error wins). Validation differences of a percent
-        are within the noise of a few dozen frames; the margin keeps the paper's share there.
     kind_fractions : mapping kind -> sequence of float, optional
         Kinds that choose among shares of their own (two-pass kinds: the first pass's share);
-        their rows go to ``"sweep_shares"`` and the lowest error wins (no margin).
+        their rows go to ``"sweep_shares"`` and the lowest error wins.
 
     Returns
     -------
@@ -151,7 +146,7 @@ def choose_sampling(frames: Sequence, maps: Mapping[str, Sequence[np.ndarray] | 
         best = min(rows, key=lambda r: r[kind])
         if kind not in own:
             first = min((r for r in rows if r["grid_fraction"] == fractions[0]), key=lambda r: r[kind])
-            if not best[kind] < first[kind] * (1.0 - float(margin)):
+            if not best[kind] < first[kind]:  # a tie (or an undefined error) keeps the first share
                 best = first
         res[kind] = {"sigma": best["sigma"], "smoothing": best["smoothing"], "grid_fraction": best["grid_fraction"]}
     return res
@@ -229,7 +224,7 @@ def stage_sigma(ctx) -> dict:
         return evaluate_metric(c.metric, f.depth, y_hat, dt)
 
     res = {**head, **choose_sampling(frames, maps, predict, error, budget, sigmas, blurs, fractions, c.border,
-                                     ctx.log, c.metric, c.grid_fraction_margin, kind_fractions=own)}
+                                     ctx.log, c.metric, kind_fractions=own)}
     from qguide.patterns import random_pattern
 
     rnd_masks = [random_pattern(f.shape, budget, derive_rng(ctx.seed, "sigma-random", f.name)) for f in frames]

@@ -68,7 +68,7 @@ def build_stages(cfg=None) -> tuple[Stage, ...]:
             for m in extra:
                 for b in base:
                     if b.name in branched:
-                        out.append(_branch(b, m, branched, warm_start(cfg, b.name, m)))
+                        out.append(_branch(b, m, branched, warm_start(cfg, b.name, m), cfg))
     t1 = next(s for s in base if s.name == "table1")
     out.append(dataclasses.replace(t1, deps=t1.deps + tuple(f"evaluate@{m}" for m in extra)))
     out.append(next(s for s in base if s.name == "report"))
@@ -77,7 +77,7 @@ def build_stages(cfg=None) -> tuple[Stage, ...]:
 
 def warm_start(cfg, stage: str, metric: str) -> bool:
     """Whether stage ``stage`` of metric branch ``metric`` is a network started from the first
-    branch's ``stage`` (``predictor.branch_finetune_epochs``, a kind whose patterns are the same in
+    branch's ``stage`` (``train.recon_branch.warm_start``, a kind whose patterns are the same in
     every branch)."""
     from qguide.pipeline.recon import branch_start, same_patterns_in_every_branch
 
@@ -85,15 +85,11 @@ def warm_start(cfg, stage: str, metric: str) -> bool:
             and same_patterns_in_every_branch(stage[len("recon_"):]))
 
 
-def _branch(st: Stage, metric: str, branched: set[str], warm: bool = False) -> Stage:
+def _branch(st: Stage, metric: str, branched: set[str], warm: bool = False, cfg=None) -> Stage:
     deps = tuple(f"{d}@{metric}" if d in branched else d for d in st.deps)
     reads = st.reads + ("sampling.metric",)
-    if st.name.startswith("recon_"):
-        from qguide.pipeline.recon import BRANCH_KEYS, BRANCH_OWN_PATTERN_KEYS, same_patterns_in_every_branch
-
-        reads += BRANCH_KEYS
-        if not same_patterns_in_every_branch(st.name[len("recon_"):]):
-            reads += BRANCH_OWN_PATTERN_KEYS
+    if st.name.startswith("recon_"):  # the branch's recipe (warm start or not) instead of the first's
+        reads = recon_reads(st.name[len("recon_"):], metric, cfg) + ("sampling.metric",)
         if warm:  # started from the first branch's network of the same kind
             deps += (st.name,)
     return dataclasses.replace(st, name=f"{st.name}@{metric}", deps=deps,
@@ -115,7 +111,7 @@ def _base_stages() -> tuple[Stage, ...]:
         Stage("check", ("data",), ("data.on_bad_frame", "sampling.depth_threshold", "sampling.budget",
                                    "run.workers"), stage_check, "check every frame", main_only=True),
         Stage("recon_random", ("check",), recon_reads("random"), make_recon_body("random"), _NETWORK_DOCS["random"]),
-        Stage("qmaps", ("recon_random",), ("sampling.J", "sampling.qmap_region", "sampling.qmap_predictor", "run.workers")
+        Stage("qmaps", ("recon_random",), ("sampling.J", "sampling.qmap_region", "run.workers")
               + SAMPLE_KEYS + INFERENCE_KEYS, stage_qmaps, "Step 2: true Q maps", per_frame=True),
         Stage("rgb2q", ("qmaps",), RGB2Q_KEYS + ("sampling.depth_threshold", "run.seed", "run.device"),
               stage_rgb2q, "Step 3: train RGB2Q"),
@@ -124,7 +120,7 @@ def _base_stages() -> tuple[Stage, ...]:
         Stage("patterns_fixed", ("check",), ("sampling.budget", "sampling.compactness", "run.seed", "run.workers"),
               stage_patterns_fixed, " + ".join(fixed) + " patterns", salt=fixed, per_frame=True),
         Stage("sigma", ("qhat", "recon_random"), ("sampling.sigma", "sampling.sigma_grid", "sampling.grid_fraction",
-                                                  "sampling.grid_fraction_grid", "sampling.grid_fraction_margin",
+                                                  "sampling.grid_fraction_grid",
                                                   "sampling.border", "sampling.smoothing", "sampling.smoothing_grid")
               + SAMPLE_KEYS + INFERENCE_KEYS, stage_sigma, "choose sigma, blur and grid share on validation",
               main_only=True, salt=importance),

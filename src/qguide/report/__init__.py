@@ -104,10 +104,8 @@ def paper_differences(cfg) -> list[str]:
         out.append(f"Q and Q-hat are blurred before Gaussian sampling (sampling.smoothing = {s.smoothing!r}); "
                    "the paper samples the maps as they are")
     if s.grid_fraction == "auto":
-        keep = (f", the smallest kept unless another lowers the error by more than {s.grid_fraction_margin:.0%}"
-                if s.grid_fraction_margin > 0 else "")
         out.append("the coarse grid's share of B is chosen with sigma on the validation split by M "
-                   f"(sampling.grid_fraction = 'auto', from {s.grid_fraction_grid}{keep}); the paper fixes it at 0.05")
+                   f"(sampling.grid_fraction = 'auto', from {s.grid_fraction_grid}); the paper fixes it at 0.05")
     elif float(s.grid_fraction) != 0.05:
         out.append(f"the coarse grid takes {float(s.grid_fraction):g} of B (sampling.grid_fraction); the paper's "
                    "share is 0.05")
@@ -129,26 +127,23 @@ def paper_differences(cfg) -> list[str]:
             out.append(f"P ({p.name} '{p.size}') corrects a pyramid hole filling of the samples")
         if p.size != "paper":
             out.append(f"P is the small '{p.size}' size of {p.name}, not the paper's")
-        if p.init_from_rand:
-            out.append("DepthReconGrid / SP / Q start from DepthReconRand's weights (predictor.init_from_rand); "
+        if cfg["train.recon_finetune.from_rand"]:
+            out.append("DepthReconGrid / SP / Q start from DepthReconRand's weights (train.recon_finetune.from_rand); "
                        "the paper trains each from scratch")
-        if p.branch_finetune_epochs and len(list(dict.fromkeys([s.metric, *cfg.evaluation.metrics]))) > 1:
-            out.append(f"the networks of the further metric branches train {p.branch_finetune_epochs} epochs with "
+        if cfg["train.recon_branch.warm_start"] and len(list(dict.fromkeys([s.metric, *cfg.evaluation.metrics]))) > 1:
+            n = cfg["train.recon_branch.epochs"]
+            out.append(f"the networks of the further metric branches train {n} epochs with "
                        "their own M, DepthReconRand, DepthReconGrid and DepthReconSP from the first branch's "
                        "network of their kind, the importance networks from the branch's DepthReconRand "
-                       "(predictor.branch_finetune_epochs); the paper trains them separately")
+                       "(train.recon_branch.warm_start); the paper trains them separately")
         if p.train_oracle:
             out.append("the oracle row has its own network trained on oracle patterns (predictor.train_oracle); the "
                        "paper feeds oracle patterns to DepthReconQ")
-        aug = [n for n, on in (("zoom + crop", p.scale_aug > 1), ("colour jitter", p.colour_aug > 0)) if on]
+        aug = [n for n, on in (("zoom + crop", cfg["train.recon.scale_aug"] > 1),
+                               ("colour jitter", cfg["train.recon.colour_aug"] > 0)) if on]
         if aug:
             out.append(f"depth-completion training augments the frames: {', '.join(aug)} "
-                       "(predictor.scale_aug, predictor.colour_aug)")
-    guide = s.qmap_predictor
-    if guide and guide != p.name:
-        out.append(f"the Q maps that RGB2Q learns and the oracle row samples are those of {guide} interpolation "
-                   f"(sampling.qmap_predictor), not of P; P ({p.name}) completes every pattern. The paper's Q "
-                   "is P's own error")
+                       "(train.recon.scale_aug, train.recon.colour_aug)")
     if r.name != "pix2pixhd":
         out.append(f"RGB2Q is the '{r.name}' translator; the paper's is Pix2PixHD")
     elif r.size != "paper":
@@ -156,9 +151,6 @@ def paper_differences(cfg) -> list[str]:
     if r.name == "pix2pixhd" and not r.adversarial:
         out.append("RGB2Q's generator is trained as a plain L1 regression onto Q (rgb2q.adversarial = false), "
                    "without Pix2PixHD's discriminators")
-    if int(getattr(r, "ensemble", 1)) > 1:
-        out.append(f"Q-hat is the mean of {int(r.ensemble)} RGB2Q translators trained with seeds run.seed, "
-                   f"run.seed + 1, ... (rgb2q.ensemble); the paper trains one")
     return out
 
 
@@ -358,7 +350,7 @@ def training_caption(curves) -> str:
         fams.setdefault(c.family, []).append(c.label)
     what = "; ".join(f"{fam}: {_fmt_list(labels)}" for fam, labels in fams.items())
     return (f"Training curves from each training folder's log.csv: the mean training loss and the validation "
-            f"metric per epoch ({what}). With predictor.tensorboard / rgb2q.tensorboard = true and the tensorboard "
+            f"metric per epoch ({what}). With train.base.tensorboard = true and the tensorboard "
             "package installed, the same curves are also written as TensorBoard event files in each folder's tb/.")
 
 

@@ -6,9 +6,12 @@ numerical stack.
 * :class:`TrainSettings` - the settings of the shared loop (:mod:`qguide.training.loop`):
   epochs, batch, Adam, plateau learning rate, early stopping, precision, augmentation.
 * :class:`ReconSettings` - depth-completion networks P (paper Steps 1 and 5), with the
-  pipeline's ``[predictor]`` defaults.
-* :class:`RGB2QSettings` - the RGB2Q translator (paper Step 3), with the pipeline's ``[rgb2q]``
-  defaults and the translator's losses.
+  pipeline's ``[train.recon]`` defaults.
+* :class:`RGB2QTraining` / :class:`RGB2QSettings` - how the RGB2Q translator (paper Step 3) is
+  trained (the ``[train.rgb2q]`` recipe), and that plus what it learns (``power``,
+  ``adversarial``).
+* :class:`FinetuneRecipe` / :class:`BranchRecipe` - the recipes of the networks started from
+  other networks' weights (``[train.recon_finetune]``, ``[train.recon_branch]``).
 * :class:`TrainConfig` / :class:`RGB2QConfig` - the above plus what a library call needs
   besides: seed, device, progress bars.
 
@@ -88,7 +91,7 @@ class TrainSettings:
 class ReconSettings(TrainSettings):
     """Settings of a depth-completion network P (paper Step 1 DepthReconRand, Step 5 the others).
 
-    The defaults are the pipeline's ``[predictor]`` section.
+    The defaults are the pipeline's ``[train.recon]`` recipe (:mod:`qguide.config`).
 
     Attributes
     ----------
@@ -139,19 +142,14 @@ class ReconSettings(TrainSettings):
 
 
 @dataclass
-class RGB2QSettings(TrainSettings):
-    """Settings of the RGB2Q translator (paper Step 3).
+class RGB2QTraining(TrainSettings):
+    """How the RGB2Q translator (paper Step 3) is trained: the ``[train.rgb2q]`` recipe.
 
-    The defaults are the pipeline's ``[rgb2q]`` section.
+    :class:`RGB2QSettings` adds what the translator learns (``power``, ``adversarial``: method
+    keys of the ``[rgb2q]`` section).
 
     Attributes
     ----------
-    power : float
-        Targets are ``Q**power`` (0.25 in the paper), scaled to [-1, 1].
-    adversarial : bool
-        The Pix2PixHD objective (LSGAN + feature matching + optional VGG) for a translator
-        registered as adversarial; False: L1 regression. Translators registered without a
-        discriminator (``regression``) always train by regression.
     l1_weight : float or None
         Weight of an L1 term; None: 0 with the adversarial objective, 1 without.
     fm_weight, vgg_weight : float
@@ -172,8 +170,6 @@ class RGB2QSettings(TrainSettings):
     batch_size: int = setting(4, "global batch size (split over the ranks under torchrun)", ge=1, le=4096)
     lr: float | None = setting(2e-4, "Adam learning rate (none: 2e-4 adversarial, 1e-3 regression)", gt=0, le=10)
     patience: int = setting(10, "early stop after this many epochs without improvement", ge=1, le=_BIG)
-    power: float = setting(0.25, "train on Q**power (0.25 in the reference)", gt=0, le=10)
-    adversarial: bool = setting(True, "Pix2PixHD losses where the translator has a discriminator (false: L1 regression)")
     l1_weight: float | None = setting(None, "weight of the L1 term (none: 0 adversarial, 1 regression)", ge=0, le=1000)
     fm_weight: float = setting(10.0, "weight of the discriminator feature-matching loss", ge=0, le=1000)
     vgg_weight: float = setting(10.0, "weight of the VGG19 perceptual loss (with vgg_weights)", ge=0, le=1000)
@@ -185,6 +181,64 @@ class RGB2QSettings(TrainSettings):
                                ge=1, le=4)
     colour_aug: float = setting(0.0, "training augmentation: colour jitter strength of the RGB input (0 = off)",
                                 ge=0, lt=1)
+
+
+@dataclass
+class RGB2QObjective:
+    """What the RGB2Q translator learns (method keys of the ``[rgb2q]`` section).
+
+    Attributes
+    ----------
+    power : float
+        Targets are ``Q**power`` (0.25 in the paper), scaled to [-1, 1].
+    adversarial : bool
+        The Pix2PixHD objective (LSGAN + feature matching + optional VGG) for a translator
+        registered as adversarial; False: L1 regression. Translators registered without a
+        discriminator (``regression``) always train by regression.
+    """
+
+    power: float = setting(0.25, "train on Q**power (0.25 in the reference)", gt=0, le=10)
+    adversarial: bool = setting(True, "Pix2PixHD losses where the translator has a discriminator (false: L1 regression)")
+
+
+@dataclass
+class RGB2QSettings(RGB2QTraining, RGB2QObjective):
+    """Settings of the RGB2Q translator (paper Step 3): its training (:class:`RGB2QTraining`, the
+    pipeline's ``[train.rgb2q]`` recipe) and its objective (:class:`RGB2QObjective`, ``power``
+    and ``adversarial`` of the pipeline's ``[rgb2q]`` section)."""
+
+
+@dataclass
+class FinetuneRecipe(ReconSettings):
+    """The recipe of the networks that may start from DepthReconRand's weights (``[train.recon_finetune]``,
+    ``[train.recon_importance]``).
+
+    Attributes
+    ----------
+    from_rand : bool
+        Start DepthReconGrid / SP / Q (and the oracle's and Gofer's final network) from
+        DepthReconRand's weights; False: from scratch, as the paper trains them.
+    """
+
+    from_rand: bool = setting(True, "start from DepthReconRand's weights (false: from scratch, the paper's)")
+
+
+@dataclass
+class BranchRecipe(ReconSettings):
+    """The recipe of a further metric branch's networks (``[train.recon_branch]``).
+
+    Attributes
+    ----------
+    warm_start : bool
+        The networks of a further metric branch (``evaluation.metrics``) retrain from the
+        closest network there is: DepthReconRand, DepthReconGrid and DepthReconSP from the first
+        branch's network of their kind (with this recipe), the importance networks from the
+        branch's DepthReconRand (with ``[train.recon_branch_importance]``). False: every branch
+        trains its networks like the first (``[train.recon]``, ``[train.recon_finetune]``).
+    """
+
+    warm_start: bool = setting(False, "further metric branches retrain from the first branch's networks "
+                                      "(false: trained like the first branch's)")
 
 
 @dataclass
@@ -265,4 +319,4 @@ def loop_fields() -> tuple[str, ...]:
                  if not f.metadata.get("inert") and f.name not in RESUMABLE) + ("seed",)
 
 
-__all__ = ["RGB2QConfig", "RGB2QSettings", "ReconSettings", "RunSettings", "TrainConfig", "TrainSettings", "run_config"]
+__all__ = ["BranchRecipe", "FinetuneRecipe", "RGB2QConfig", "RGB2QObjective", "RGB2QSettings", "RGB2QTraining", "ReconSettings", "RunSettings", "TrainConfig", "TrainSettings", "run_config"]

@@ -488,12 +488,8 @@ class RGB2QTask:
         augment = Augment(flip=bool(cfg.flip), scale=float(options["scale_aug"]), colour=float(options["colour_aug"]))
         self.train_data = RGB2QDataset(train_frames, qmaps, power, scale, cfg.seed, True, cfg.flip, augment)
         self.val_data = RGB2QDataset(val_frames, qmaps, power, scale, cfg.seed, False, False)
-        # ``aux_weight``: fingerprints written before the settings were split held it for RGB2Q too
-        # (always the library default there); kept so that those runs resume
-        legacy = {"aux_weight": getattr(cfg, "aux_weight", ReconSettings.aux_weight)}
-        if augment.scale > 1.0 or augment.colour > 0.0:  # absent when off: earlier runs keep their fingerprint
-            legacy["augment"] = {"scale": augment.scale, "colour": augment.colour}
-        self.fingerprint = fingerprint("rgb2q", cfg, legacy, model_name=model_name, model_kwargs=kwargs, power=power,
+        augmentation = {"augment": {"scale": augment.scale, "colour": augment.colour}}
+        self.fingerprint = fingerprint("rgb2q", cfg, augmentation, model_name=model_name, model_kwargs=kwargs, power=power,
                                        adversarial=adversarial, depth_threshold=dt, discriminator=self.dk,
                                        l1_weight=self.l1w, fm_weight=self.fm_weight, vgg=obj["vgg"],
                                        vgg_weight=self.vgg_weight, train=names_hash(train_frames),
