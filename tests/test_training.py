@@ -622,6 +622,8 @@ def test_rgb2q_augmentation_reaches_the_training_fingerprint(tmp_path):
     train_rgb2q(*args, _rcfg(epochs=1, colour_aug=0.2), tmp_path / "b", depth_threshold=DT)
     fa = json.loads((tmp_path / "a" / "done.json").read_text())
     fb = json.loads((tmp_path / "b" / "done.json").read_text())
-    assert "augment" not in fa["fingerprint"]["config"] and fb["fingerprint"]["config"]["augment"] == {"scale": 1.0, "colour": 0.2}
+    assert fa["fingerprint"]["config"]["augment"] == {"scale": 1.0, "colour": 0.0}
+    assert fb["fingerprint"]["config"]["augment"] == {"scale": 1.0, "colour": 0.2}
+    assert "aux_weight" not in fa["fingerprint"]["config"]  # schema 1's legacy field is gone
     with pytest.raises(ConfigError, match="different configuration"):  # a finished folder refuses another configuration
         train_rgb2q(*args, _rcfg(epochs=1, colour_aug=0.3), tmp_path / "b", depth_threshold=DT)
