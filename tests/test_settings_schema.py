@@ -237,3 +237,15 @@ def test_method_keys_are_few_and_the_recipes_hold_the_training():
     training = {f.name for f in dataclasses.fields(TrainSettings)}
     assert not [k for k in METHOD_KEYS if k.split(".")[1] in training]
     assert all(issubclass(cls, TrainSettings) for cls, _, _ in RECIPES.values())
+
+
+def test_the_old_train_config_call_still_works():
+    """Scripts call pipeline.recon.train_config(section, seed, device, progress): deprecated, the same
+    settings as the recipe it stands for."""
+    from qguide.pipeline.recon import train_config
+
+    cfg = load_config(preset="quick")
+    with pytest.warns(DeprecationWarning, match=r"train_config\(section"):
+        old_recon, old_rgb2q = train_config(cfg.predictor, 3, "cpu", False), train_config(cfg.rgb2q, 3, "cpu", False)
+    assert old_recon == train_config(cfg, "recon", 3, "cpu", False) and old_recon.epochs == 16
+    assert old_rgb2q == train_config(cfg, "rgb2q", 3, "cpu", False) and old_rgb2q.adversarial is False
