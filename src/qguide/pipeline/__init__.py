@@ -24,7 +24,7 @@ from qguide.config import Config
 from qguide.pipeline.engine import Stage, execute, stage_config
 from qguide.pipeline.engine import fingerprints as _fingerprints
 from qguide.pipeline.layout import RunLayout
-from qguide.pipeline.run import Run
+from qguide.pipeline.run import Run, with_overrides
 from qguide.pipeline.sampling import sigma_candidates
 from qguide.pipeline.stages import build_stages
 
@@ -69,7 +69,8 @@ def run_pipeline(rundir: str | Path, cfg: Config, stages: Sequence[str] | None =
     Returns
     -------
     Run
-        The run folder's handle (``.status()``, ``.split()``, ``.predictor_for()``).
+        The run folder's handle (``.status()``, ``.split()``, ``.predictor_for()``, ``.table()``,
+        ``.variant()``).
 
     Raises
     ------
@@ -87,6 +88,8 @@ def run_pipeline(rundir: str | Path, cfg: Config, stages: Sequence[str] | None =
     main = ctx.is_main
     log = log if main else (lambda _msg: None)
     run = Run(Path(rundir), cfg, progress=progress and main, log=log, stages=build_stages(cfg))
+    if main:  # a variant's folder (Run.variant) first takes over its parent's unchanged stages
+        run.link_parent()
     execute(run, run.stages, stages, force=force, progress=progress, log=log)
     # the process group stays up for later calls in this process (a second init on the same
     # MASTER_PORT would race); it is left at exit (qguide.distributed registers that)
@@ -94,4 +97,4 @@ def run_pipeline(rundir: str | Path, cfg: Config, stages: Sequence[str] | None =
 
 
 __all__ = ["Run", "RunLayout", "STAGES", "STAGE_NAMES", "Stage", "fingerprints", "run_pipeline", "sigma_candidates",
-           "stage_config", "stage_table"]
+           "stage_config", "stage_table", "with_overrides"]
