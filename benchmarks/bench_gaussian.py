@@ -21,10 +21,8 @@ import time
 
 import numpy as np
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "src"))
-
-from qguide.patterns.constraints import SensorConstraints  # noqa: E402
-from qguide.patterns.gaussian import (  # noqa: E402
+from qguide.patterns.constraints import SensorConstraints
+from qguide.patterns.gaussian import (
     HAVE_NUMBA,
     gaussian_sampling,
     gaussian_sampling_batch,

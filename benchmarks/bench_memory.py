@@ -19,8 +19,6 @@ import tempfile
 import time
 from pathlib import Path
 
-SRC = str(Path(__file__).resolve().parents[1] / "src")
-
 STAGE = {
     "qmaps": "from qguide.cli import main; import sys; sys.exit(main(['qmaps', '--data', '{data}', '--out', '{out}', "
              "'-J', '8', '--workers', '1', '--quiet']))",
@@ -32,7 +30,7 @@ STAGE = {
 
 def peak_rss_mb(code: str) -> tuple[float, float]:
     """Run ``code`` in a fresh interpreter; return (peak RSS in MB, seconds)."""
-    env = dict(os.environ, PYTHONPATH=SRC, OMP_NUM_THREADS="1")
+    env = dict(os.environ, OMP_NUM_THREADS="1")  # qguide as this interpreter finds it (installed or PYTHONPATH)
     wrapper = (f"import resource, sys\n{code.replace('sys.exit(', 'rc=(')}\n"
                "print('RSS', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)\n")
     t = time.perf_counter()
@@ -43,13 +41,12 @@ def peak_rss_mb(code: str) -> tuple[float, float]:
     return kb / 1024.0, time.perf_counter() - t
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser()
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--small", type=int, default=10)
     ap.add_argument("--large", type=int, default=40)
     ap.add_argument("--size", default="160x96")
-    args = ap.parse_args()
-    sys.path.insert(0, SRC)
+    args = ap.parse_args(argv)
     from qguide.data.synthetic import write_synthetic_dataset
 
     w, h = (int(v) for v in args.size.split("x"))

@@ -55,8 +55,6 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "src"))
-
 
 def _untrained_model(folder: Path, train_shape=(120, 160), fraction=0.01):
     """Checkpoints of untrained cpu-size Pix2PixHD and FusionNet (timings do not depend on weights)."""

@@ -25,14 +25,12 @@ import tempfile
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-
-
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=6, help="synthetic 1280x760 frames in all (default 6)")
     ap.add_argument("--keep", default=None, help="run folder to keep (default: a temporary one)")
     ap.add_argument("--timeout", type=float, default=3600, help="seconds before giving up (default 3600)")
+    ap.add_argument("--preset", default="paper", help="the preset to run (default paper; tiny for a quick check)")
     args = ap.parse_args(argv)
     out = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="paper_smoke_")) / "run"
     sets = [f"data.frames={args.frames}", "predictor.epochs=1", "rgb2q.epochs=1", "gofer.epochs=1",
@@ -41,13 +39,13 @@ def main(argv=None) -> int:
     code = (
         "import json, resource, sys, torch\n"
         "from qguide.cli import main\n"
-        f"rc = main(['run', 'paper', '--out', {str(out)!r}, '--quiet'] + "
+        f"rc = main(['run', {args.preset!r}, '--out', {str(out)!r}, '--quiet'] + "
         f"sum((['--set', s] for s in {sets!r}), []))\n"
         "peak = torch.cuda.max_memory_allocated() if torch.cuda.is_available() else 0\n"
         "print('SMOKE', json.dumps({'rc': rc, 'rss_mb': resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, "
         "'cuda_peak_mb': peak / 2**20, 'device': torch.cuda.get_device_name(0) if torch.cuda.is_available() "
         "else 'cpu'}))\n")
-    env = dict(os.environ, PYTHONPATH=str(ROOT / "src"))
+    env = dict(os.environ)  # qguide as this interpreter finds it (installed, or PYTHONPATH=src)
     t0 = time.perf_counter()
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=args.timeout)
     wall = time.perf_counter() - t0
@@ -58,7 +56,7 @@ def main(argv=None) -> int:
         print(f"FAILED after {wall:.0f} s")
         return 1
     res = json.loads(lines[-1][len("SMOKE "):])
-    print(f"paper preset, {args.frames} synthetic frames of 1280x760, device {res['device']}: rc {res['rc']}, "
+    print(f"{args.preset} preset, {args.frames} synthetic frames, device {res['device']}: rc {res['rc']}, "
           f"{wall:.0f} s in all")
     print(f"peak host RSS {res['rss_mb']:.0f} MB" + (f", peak CUDA memory {res['cuda_peak_mb']:.0f} MB"
                                                      if res["cuda_peak_mb"] else ""))

@@ -28,17 +28,15 @@ import os
 import sys
 import time
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "src"))
+import numpy as np
+import torch
 
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
-
-from qguide.data.synthetic import synthesize_frame  # noqa: E402
-from qguide.predictors import create_predictor  # noqa: E402
-from qguide.predictors.base import Predictor  # noqa: E402
-from qguide.predictors.learned import NetworkPredictor  # noqa: E402
-from qguide.predictors.interpolation import linear_interpolate_reference  # noqa: E402
-from qguide.qmaps import choose_batch_size, compute_qmap, compute_qmap_device  # noqa: E402
+from qguide.data.synthetic import synthesize_frame
+from qguide.predictors import create_predictor
+from qguide.predictors.base import Predictor
+from qguide.predictors.learned import NetworkPredictor
+from qguide.predictors.interpolation import linear_interpolate_reference
+from qguide.qmaps import choose_batch_size, compute_qmap, compute_qmap_device
 
 
 class ReferenceLinear(Predictor):
@@ -46,7 +44,7 @@ class ReferenceLinear(Predictor):
         return np.stack([linear_interpolate_reference(s) for s in sparse])
 
 
-def main() -> int:
+def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--size", default="160x96")
     ap.add_argument("--model", default="fusionnet")
@@ -57,7 +55,7 @@ def main() -> int:
     ap.add_argument("--budget", type=float, default=0.01)
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0 = torch default)")
     ap.add_argument("--repeats", type=int, default=2, help="rounds; each figure is the best round")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
     w, h = (int(v) for v in args.size.split("x"))

@@ -13,13 +13,10 @@ figures from a loaded machine can be compared: ``network / reference`` and ``aut
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 import time
 
 import numpy as np
-
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "src"))
 
 
 def reference_seconds() -> float:

@@ -17,8 +17,6 @@ import os
 import pstats
 import sys
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "src"))
-
 
 def profile(sampler, rgb, depth, budget: int, calls: int, top: int) -> str:
     """cProfile text of ``calls`` pattern and complete calls on one frame, after a warm-up call."""

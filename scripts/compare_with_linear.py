@@ -16,7 +16,6 @@ from pathlib import Path
 
 import numpy as np
 
-from qguide.config import load_config
 from qguide.metrics import depth_metrics
 from qguide.patterns import random_pattern
 from qguide.pipeline import Run
@@ -25,13 +24,13 @@ from qguide.qmaps import sparse_from_mask
 from qguide.seeding import derive_rng
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser()
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("rundir")
     ap.add_argument("--patterns", type=int, default=10)
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     rd = Path(args.rundir)
-    run = Run(rd, load_config(rd / "config.toml"), progress=False)
+    run = Run.open(rd)
     test, B = run.split("test"), run.budget()
     preds = {"DepthReconRand (" + run.cfg["predictor.name"] + ")": run.predictor_for("random"),
              "linear interpolation": create_predictor("linear")}
@@ -50,7 +49,7 @@ def main() -> int:
     print("| predictor | RMSE [m] | REL |\n|---|---|---|")
     for name, r in res.items():
         print(f"| {name} | {np.mean(r['rmse']):.4f} | {np.mean(r['rel']):.4f} |")
-    fid = rd / "qhat" / "fidelity.json"
+    fid = run.layout.fidelity_file
     if fid.is_file():
         t = json.loads(fid.read_text())["test"]
         print(f"\nQ-hat vs true Q on test: mean Pearson {np.nanmean([x['pearson'] for x in t]):.3f}, "

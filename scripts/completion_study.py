@@ -28,21 +28,19 @@ import argparse
 import csv
 import io
 import json
-import os
 import sys
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "src"))
+from qguide.pipeline import write_text_atomic
 
 PATTERNS = ("importance", "grid")
 
 
 def _frames(args, sampler):
     if args.motorcycle:
-        sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-        from transfer_study import motorcycle_frames
+        from qguide.data.middlebury import motorcycle_frames
 
         H0, W0 = sampler.spec.train_shape
         frames = motorcycle_frames((W0, H0))
@@ -58,16 +56,20 @@ def _frames(args, sampler):
 
 
 def _scaled(sampler, rgb, sparse):
-    """The network at the training scale (the old rule), or None where that is the frame's size."""
-    from qguide.sampler import _resize, scatter_sparse
+    """The network at the training scale (the old rule: the frame resized by ``sampler.scale``,
+    area averaging down, bilinear up, at least 8 px), or None where that is the frame's size."""
+    import cv2
+
+    from qguide.sampler import scatter_sparse
 
     h, w = sparse.shape
-    size = sampler._net_size((h, w), sampler.scale((h, w)))
+    factor = sampler.scale((h, w))
+    size = (h, w) if factor == 1.0 else (max(8, int(round(h * factor))), max(8, int(round(w * factor))))
     if size == (h, w):
         return None
-    pred = sampler.predictor("importance")
-    y = pred.predict(_resize(rgb, size)[None], scatter_sparse(sparse, size)[None])[0]
-    return np.maximum(_resize(y, (h, w)), 0.0)
+    small = cv2.resize(rgb, size[::-1], interpolation=cv2.INTER_AREA if factor < 1 else cv2.INTER_LINEAR)
+    y = sampler.predictor("importance").predict(small[None], scatter_sparse(sparse, size)[None])[0]
+    return np.maximum(cv2.resize(y, (w, h), interpolation=cv2.INTER_LINEAR if factor < 1 else cv2.INTER_AREA), 0.0)
 
 
 def frame_rows(samplers, f, budget, dt, kinds=PATTERNS) -> list[dict]:
@@ -160,8 +162,6 @@ def markdown(summary: dict, meta: dict) -> str:
 
 
 def _write_rows(path: Path, rows: list[dict]) -> None:
-    from qguide._io import write_text_atomic
-
     buf = io.StringIO()
     wr = csv.DictWriter(buf, fieldnames=list(rows[0]), lineterminator="\n")
     wr.writeheader()
@@ -184,7 +184,6 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if not args.motorcycle and not args.data:
         ap.error("give --data DIR or --motorcycle")
-    from qguide._io import write_text_atomic
     from qguide.sampler import load_sampler
 
     opts = {"device": "cpu", "verbose": False}

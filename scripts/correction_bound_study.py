@@ -7,8 +7,8 @@ The completion networks predict a bounded relative correction of linear interpol
 default bound is 1, a factor in [0.37, 2.7]). This trains the run's DepthReconRand again
 (``predictor`` section of its configuration, seed 0, random patterns, early stopping on its
 validation frames) with ``correction_bound = BOUND``, and feeds 5 random patterns per frame of
-(1) the run's test frames and (2) the five Middlebury "Motorcycle" frames of
-``transfer_study.py`` to the run's own DepthReconRand, to the new one and to linear interpolation.
+(1) the run's test frames and (2) the five Middlebury "Motorcycle" frames
+(:func:`qguide.data.middlebury.motorcycle_frames`) to the run's own DepthReconRand, to the new one and to linear interpolation.
 It prints the mean RMSE of each and its difference to interpolation, and writes them to
 ``<out>/bound<BOUND>.json``. The trained network is cached in ``<out>/bound<BOUND>/`` (a rerun
 resumes).
@@ -18,20 +18,20 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "src"))
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from qguide.data.middlebury import motorcycle_frames
+from qguide.errors import ConfigError, QGuideError
+from qguide.evaluate import evaluate_frame
+from qguide.pipeline import Run, write_json_atomic
 
 
 def _scores(nets: dict, frames, budget: int, dt: float, seed: int) -> dict:
     from qguide.patterns import random_pattern
-    from transfer_study import rmse
 
     rng = np.random.default_rng(seed)
     res = {k: [] for k in nets}
@@ -39,21 +39,15 @@ def _scores(nets: dict, frames, budget: int, dt: float, seed: int) -> dict:
         for _ in range(5):
             mask = random_pattern(f.shape, budget, rng=rng)
             for k, p in nets.items():
-                res[k].append(rmse(f, p, mask, dt))
+                res[k].append(evaluate_frame(f, {"random": p}, {"random": mask}, dt)[0]["rmse"])
     lin = float(np.mean(res["linear"]))
     return {k: {"rmse": round(float(np.mean(v)), 5), "vs_linear": round(float(np.mean(v)) / lin - 1, 4)}
             for k, v in res.items()}
 
 
 def main(argv=None) -> int:
-    from qguide._io import write_json_atomic
-    from qguide.config import load_config
-    from qguide.errors import ConfigError, QGuideError
-    from qguide.pipeline.recon import network_kwargs, train_config
-    from qguide.pipeline.run import Run
     from qguide.predictors import create_predictor
     from qguide.training import train_recon
-    from transfer_study import motorcycle_frames
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--run", required=True, help="a finished run folder with a learned P (e.g. the 7scenes preset)")
@@ -64,16 +58,16 @@ def main(argv=None) -> int:
         if not args.bound > 0:
             raise ConfigError(f"--bound must be > 0, got {args.bound}")
         rundir, out = Path(args.run), Path(args.out)
-        cfg = load_config(rundir / "config.toml")
-        run = Run(rundir, cfg, progress=False, log=lambda s: None)
+        run = Run.open(rundir)
+        cfg = run.cfg
         if not run.learned():
             raise ConfigError(f"{rundir}: P is {cfg.predictor.name}, which has no correction to bound")
         t0 = time.time()
         best = train_recon(model_name=cfg.predictor.name,
-                           model_kwargs={**network_kwargs(cfg.predictor), "correction_bound": args.bound},
+                           model_kwargs={**run.network_kwargs(), "correction_bound": args.bound},
                            train_frames=run.split("train"), val_frames=run.split("validation"), pattern="random",
                            budget=run.budget(), metric=cfg.sampling.metric, depth_threshold=run.dt,
-                           cfg=train_config(cfg.predictor, run.seed, cfg.run.device, False),
+                           cfg=run.train_settings("predictor"),
                            out_dir=out / f"bound{args.bound:g}")
         seconds = time.time() - t0
         nets = {"run": run.predictor_for("random"), f"bound {args.bound:g}":

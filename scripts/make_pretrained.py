@@ -29,13 +29,10 @@ it was not" (measurements beyond the run's test split, e.g. ``scripts/transfer_s
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 from pathlib import Path
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "src"))
-
-from qguide.errors import ConfigError, QGuideError  # noqa: E402
+from qguide.errors import ConfigError, QGuideError
 
 
 def main(argv: list[str] | None = None) -> int:

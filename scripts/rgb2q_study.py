@@ -4,11 +4,13 @@
     python scripts/rgb2q_study.py --run runs/7scenes --name aug --set rgb2q.colour_aug=0.2 --set rgb2q.scale_aug=1.2
     python scripts/rgb2q_study.py --run runs/7scenes --name p2p --set rgb2q.name=pix2pixhd --set rgb2q.adversarial=false
 
-For each variant: train RGB2Q on the run's training frames and Q maps (validation frames for
-early stopping, as the ``rgb2q`` stage does, with the run's configuration and the ``--set``
-overrides), predict Q-hat on the test frames, sample importance patterns with the run's chosen
-sigma, blur and grid share (``sigma/sigma.json``), and feed them, and the run's grid patterns, to
-the run's DepthReconRand and to linear interpolation. It prints and appends to
+For each variant: a resumable variant of the run (:meth:`qguide.pipeline.Run.variant`, in
+``<run>/variants/<name>``, with the ``--set`` overrides) runs the pipeline's own ``rgb2q`` and
+``qhat`` stages (everything upstream is taken over from the run, not recomputed); then the study
+samples importance patterns of its Q-hat with the run's chosen sigma, blur and grid share
+(``sigma/sigma.json``), and feeds them, and the run's grid patterns, to the run's DepthReconRand
+and to linear interpolation. ``--target-blur`` (a target no stage has) trains the translator by
+hand instead, with the run's training settings, in ``<run>/rgb2q_study/<name>``. It prints and appends to
 ``<run>/rgb2q_study.json`` the test Spearman of Q-hat with Q, the RMSE of both patterns and the
 share of test frames where importance beats the grid, for Q-hat as predicted and averaged with
 the Q-hat of the mirrored frame (flip test-time augmentation). A proxy for the ``qhat`` ->
@@ -27,15 +29,49 @@ from pathlib import Path
 
 import numpy as np
 
+from qguide.config import parse_value
+from qguide.errors import ConfigError, QGuideError
+from qguide.pipeline import Run, write_json_atomic
+
+
+def _overrides(items: list[str]) -> dict:
+    """``--set KEY=VALUE`` items as a dict (values parsed as TOML, as ``qguide run --set`` does)."""
+    out = {}
+    for item in items:
+        k, sep, v = item.partition("=")
+        if not sep:
+            raise ConfigError(f"--set {item!r}: expected key=value")
+        out[k.strip()] = parse_value(v.strip())
+    return out
+
+
+def _translator(args, run: Run, overrides: dict) -> tuple[Path, float]:
+    """The RGB2Q checkpoint of the variant (trained, resumed or given) and its training seconds."""
+    from qguide.patterns.importance import smooth_map
+    from qguide.training import train_rgb2q
+
+    t0 = time.time()
+    if args.checkpoint:
+        return Path(args.checkpoint), 0.0
+    if args.target_blur <= 0:  # the pipeline's own stage on a variant of the run
+        variant = run.variant(overrides, name=args.name).execute(stages=["rgb2q"])
+        return variant.path("rgb2q"), time.time() - t0
+    v = Run(run.rundir, run.variant(overrides, name=args.name).cfg, progress=False, log=run.log)
+    find = functools.partial(v.layout.qmaps().find, shape=v.frame_shape())
+
+    def target(name):  # Q blurred (pixels without ground truth stay 0)
+        q = find(name)
+        qs = smooth_map(q, args.target_blur).astype(np.float32)
+        qs[~(q > 0)] = 0.0
+        return qs
+
+    best = train_rgb2q(v.cfg.rgb2q.name, {"size": v.cfg.rgb2q.size}, v.split("train"), v.split("validation"), target,
+                       v.train_settings("rgb2q"), run.rundir / "rgb2q_study" / args.name, depth_threshold=v.dt)
+    return best, time.time() - t0
+
 
 def main(argv=None) -> int:
-    from qguide._io import write_json_atomic
-    from qguide.config import load_config
-    from qguide.patterns.importance import smooth_map
-    from qguide.pipeline.recon import train_config
-    from qguide.pipeline.run import Run
     from qguide.rgb2q import load_rgb2q
-    from qguide.training import train_rgb2q
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--run", required=True, help="a finished run folder (qguide run)")
@@ -47,34 +83,23 @@ def main(argv=None) -> int:
                     help="sample Q-hat with these parameters instead of the run's choice (repeatable: one result each)")
     ap.add_argument("--checkpoint", default=None, help="evaluate this RGB2Q checkpoint instead of training one "
                     "(e.g. the run's own, <run>/rgb2q/best.safetensors)")
+    ap.add_argument("--max-frames", type=int, default=0, help="score only the first N test frames (0 = all)")
     args = ap.parse_args(argv)
     rundir = Path(args.run)
-    cfg = load_config(rundir / "config.toml", overrides=args.set)
-    run = Run(rundir, cfg, progress=False, log=lambda s: None)
-    train, val, test = run.split("train"), run.split("validation"), run.split("test")
-    out = rundir / "rgb2q_study" / args.name
-    qstore = run.layout.qmaps()
-    t0 = time.time()
-    find = functools.partial(qstore.find, shape=run.frame_shape())
-
-    def target(name):  # the training target: Q, or Q blurred (pixels without ground truth stay 0)
-        q = find(name)
-        if args.target_blur <= 0:
-            return q
-        qs = smooth_map(q, args.target_blur).astype(np.float32)
-        qs[~(q > 0)] = 0.0
-        return qs
-
-    best = Path(args.checkpoint) if args.checkpoint else train_rgb2q(cfg.rgb2q.name, {"size": cfg.rgb2q.size}, train, val,
-                       target,
-                       train_config(cfg.rgb2q, run.seed, cfg.run.device, False), out, depth_threshold=run.dt)
-    seconds = time.time() - t0
-    model = load_rgb2q(best, device=cfg.run.device)
-    settings = [dict(zip(("sigma", "smoothing", "grid_fraction"), (float(v) for v in t.split(":"))))
-                for t in args.sampling] or [dict(run.sampling_params("importance"))]
+    try:
+        run = Run.open(rundir, log=print)
+        best, seconds = _translator(args, run, _overrides(args.set))
+        model = load_rgb2q(best, device=run.cfg.run.device)
+        settings = [dict(zip(("sigma", "smoothing", "grid_fraction"), (float(v) for v in t.split(":"))))
+                    for t in args.sampling] or [dict(run.sampling_params("importance"))]
+    except (QGuideError, ValueError) as exc:
+        print(f"rgb2q_study: error: {exc}", file=sys.stderr)
+        return 2
+    test = run.split("test")
+    frames = [test[i] for i in range(len(test) if args.max_frames <= 0 else min(args.max_frames, len(test)))]
     for params in settings:
-        params["border"] = int(cfg.sampling.border)
-        res = _evaluate(args, run, model, params, seconds, test, qstore)
+        params["border"] = int(run.cfg.sampling.border)
+        res = _evaluate(args, run, model, params, seconds, frames)
         print(json.dumps(res))
         log = rundir / "rgb2q_study.json"
         prev = json.loads(log.read_text()) if log.is_file() else []
@@ -84,7 +109,7 @@ def main(argv=None) -> int:
     return 0
 
 
-def _evaluate(args, run, model, params, seconds, test, qstore) -> dict:
+def _evaluate(args, run, model, params, seconds, frames) -> dict:
     """Importance vs grid on the test frames for Q-hat as predicted and with flip averaging."""
     from qguide.data.frame import valid_mask
     from qguide.evaluate import evaluate_frame
@@ -92,12 +117,12 @@ def _evaluate(args, run, model, params, seconds, test, qstore) -> dict:
     from qguide.predictors import create_predictor
     from qguide.rgb2q.fidelity import qfidelity
 
+    qstore = run.layout.qmaps()
     rand = run.predictor_for("random")
     linear = create_predictor("linear")
     budget = run.budget()
     variants = {"plain": ([], []), "flip_tta": ([], [])}  # Q-hat as predicted / averaged with its mirror image
-    for i in range(len(test)):
-        f = test[i]
+    for f in frames:
         qh = model.predict_q(f.rgb)
         q_tta = 0.5 * (qh + model.predict_q(np.ascontiguousarray(f.rgb[:, ::-1]))[:, ::-1])
         grid = run.layout.patterns("grid").load_mask("test", f.name, f.shape)
@@ -121,6 +146,7 @@ def _evaluate(args, run, model, params, seconds, test, qstore) -> dict:
                 "importance_rmse": round(float(imp.mean()), 5), "grid_rmse": round(float(grd.mean()), 5),
                 "vs_grid": round(float(imp.mean() / grd.mean() - 1), 4), "wins": float((imp < grd).mean())}
     return res
+
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -31,12 +31,14 @@ import argparse
 import json
 import os
 import platform
-import subprocess
 import sys
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+from qguide.config import load_config, to_toml
+from qguide.errors import QGuideError
+from qguide.pipeline import run_pipeline
+
 KINDS = ("random", "grid", "superpixel", "importance", "oracle")
 
 
@@ -71,8 +73,6 @@ def points(args) -> list[dict]:
 
 
 def config_text(p: dict) -> str:
-    from qguide.config import load_config, to_toml
-
     return to_toml(load_config(p["preset"], p["sets"]))
 
 
@@ -86,16 +86,15 @@ def run_point(p: dict, out: Path, done: dict) -> float:
     same = done.setdefault(text, p["name"])
     if same != p["name"] and not (out / p["name"]).exists():
         shutil.copytree(out / same, out / p["name"], ignore=shutil.ignore_patterns(".lock"))
-    cmd = [sys.executable, "-m", "qguide.cli", "run", p["preset"], "--out", str(out / p["name"]), "--quiet"]
-    for s in p["sets"]:
-        cmd += ["--set", s]
-    print(" ".join(cmd[2:]), flush=True)
+    print(f"qguide run {p['preset']} --out {out / p['name']}" + "".join(f" --set {s}" for s in p["sets"]), flush=True)
     t = time.perf_counter()
-    env = dict(os.environ, PYTHONPATH=str(ROOT / "src") + os.pathsep + os.environ.get("PYTHONPATH", ""))
     with open(out / f"{p['name']}.log", "a", encoding="utf-8") as log:
-        r = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
-    if r.returncode != 0:
-        raise SystemExit(f"{p['name']}: qguide run failed (exit {r.returncode}); see {out / (p['name'] + '.log')}")
+        try:
+            run_pipeline(out / p["name"], load_config(p["preset"], p["sets"]), progress=False,
+                         log=lambda msg: print(msg, file=log, flush=True))
+        except QGuideError as exc:
+            print(f"error: {exc}", file=log)
+            raise SystemExit(f"{p['name']}: qguide run failed ({exc}); see {out / (p['name'] + '.log')}") from None
     return time.perf_counter() - t
 
 
@@ -191,6 +190,8 @@ def main(argv=None) -> int:
     ap.add_argument("--size-frames", type=int, default=60, help="frames per run of the size and levers axes")
     ap.add_argument("--frame-counts", default="30,60,120", help="frame counts of the frames axis")
     ap.add_argument("--report-only", action="store_true", help="only aggregate the runs that are finished")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="an override added to every point (repeatable; e.g. a quick check: --set rgb2q.epochs=1)")
     args = ap.parse_args(argv)
     args.axes = [a.strip() for a in args.axes.split(",") if a.strip()]
     unknown = set(args.axes) - {"size", "frames", "levers", "predictor"}
@@ -200,6 +201,7 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     res, done = [], {}
     for p in points(args):
+        p["sets"] = p["sets"] + args.set
         if not args.report_only:
             run_point(p, out, done)
         if (out / p["name"] / "evaluate" / "table1.json").is_file():

@@ -18,8 +18,8 @@ trains the run's RGB2Q (``rgb2q.*`` of its configuration) on:
 
 Every variant stops early on the run's kitchen validation frames, so none sees the test scene.
 Each is scored with the run's sampling parameters (``sigma/sigma.json``) on (1) the run's kitchen
-test frames and (2) the five Middlebury "Motorcycle" frames of ``transfer_study.py`` (another room
-and sensor): importance (Q-hat) against the grid and random patterns, all completed by
+test frames and (2) the five Middlebury "Motorcycle" frames (:mod:`qguide.data.middlebury`, another
+room and sensor): importance (Q-hat) against the grid and random patterns, all completed by
 interpolation, and the oracle of the true Q. Results go to ``<out>/transfer_mix.json`` and
 ``<out>/transfer_mix.md`` (atomic writes); Q maps and trained translators are cached under
 ``<out>`` so a rerun resumes.
@@ -29,15 +29,17 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "src"))
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from qguide.data.middlebury import motorcycle_frames
+from qguide.errors import ConfigError, QGuideError
+from qguide.evaluate import evaluate_frame
+from qguide.pipeline import Run, write_json_atomic, write_text_atomic
+from qguide.store import FrameStore
 
 VARIANTS = ("kitchen", "mix", "synthetic", "kitchen_aug")
 SYNTH_RANGE_M = 100.0  # the synthetic scenes' sensor range, mapped onto the run's DT
@@ -57,24 +59,17 @@ def synthetic_frames(n: int, size: tuple[int, int], dt: float, seed0: int):
     return out
 
 
-def qmaps_for(frames, path: Path, budget: int, J: int, dt: float, seed: int) -> dict:
-    """Q of linear interpolation for every frame (cached in ``path``, an .npz keyed by frame name)."""
-    from qguide._io import load_npz, write_npz_atomic
+def qmaps_for(frames, store: FrameStore, group: str, budget: int, J: int, dt: float, seed: int) -> dict:
+    """Q of linear interpolation for every frame (cached per frame in ``store`` under ``group``)."""
     from qguide.predictors import create_predictor
     from qguide.qmaps import compute_qmap
 
-    have = load_npz(path) if path.is_file() else {}
-    if all(f.name in have for f in frames):
-        return {f.name: have[f.name] for f in frames}
     P = create_predictor("linear")
-    out = dict(have)
     for i, f in enumerate(frames):
-        if f.name not in out:
-            out[f.name] = compute_qmap(P, f.rgb, f.depth, budget, J=J, metric="rmse", depth_threshold=dt,
-                                       rng=seed * 100003 + i).astype(np.float32)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    write_npz_atomic(path, **out)
-    return {f.name: out[f.name] for f in frames}
+        if not store.has(group, f.name):
+            store.save(group, f.name, compute_qmap(P, f.rgb, f.depth, budget, J=J, metric="rmse", depth_threshold=dt,
+                                                   rng=seed * 100003 + i).astype(np.float32))
+    return {f.name: store.load(group, f.name) for f in frames}
 
 
 def score(model, frames, q: dict, budget: int, dt: float, params: dict, seed: int) -> dict:
@@ -83,12 +78,11 @@ def score(model, frames, q: dict, budget: int, dt: float, params: dict, seed: in
     from qguide.patterns.kinds import PatternInputs, build_pattern
     from qguide.predictors import create_predictor
     from qguide.rgb2q.fidelity import qfidelity
-    from transfer_study import rmse as rmse_of
 
     P = create_predictor("linear")
 
     def rmse(f, m):
-        return rmse_of(f, P, m, dt)
+        return evaluate_frame(f, {"p": P}, {"p": m}, dt)[0]["rmse"]
 
     rows, spear = [], []
     rng = np.random.default_rng(seed)
@@ -123,14 +117,8 @@ def markdown(results: list[dict]) -> str:
 
 
 def main(argv=None) -> int:
-    from qguide._io import write_json_atomic, write_text_atomic
-    from qguide.config import load_config
-    from qguide.errors import ConfigError, QGuideError
-    from qguide.pipeline.recon import train_config
-    from qguide.pipeline.run import Run
     from qguide.rgb2q import load_rgb2q
     from qguide.training import train_rgb2q
-    from transfer_study import motorcycle_frames
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--run", required=True, help="a finished 7scenes run folder (its frames, config and sigma)")
@@ -145,9 +133,9 @@ def main(argv=None) -> int:
                 raise ConfigError(f"--variants: unknown variant {v!r}; known: {', '.join(VARIANTS)}")
         seeds = [int(s) for s in args.seeds.split(",")]
         rundir, out = Path(args.run), Path(args.out)
-        cfg = load_config(rundir / "config.toml")
-        aug_cfg = load_config(rundir / "config.toml", overrides=["rgb2q.colour_aug=0.2", "rgb2q.scale_aug=1.2"])
-        run = Run(rundir, cfg, progress=False, log=lambda s: None)
+        run = Run.open(rundir)
+        cfg = run.cfg
+        aug = Run.open(rundir, {"rgb2q.colour_aug": 0.2, "rgb2q.scale_aug": 1.2})
         train, val, test = (list(run.split(s)) for s in ("train", "validation", "test"))
         H, W = run.frame_shape()
         dt, budget, J = run.dt, run.budget(), int(cfg.sampling.J)
@@ -155,10 +143,10 @@ def main(argv=None) -> int:
         synth = synthetic_frames(len(train), (W, H), dt, seed0=10_000)
         moto = motorcycle_frames((W, H))
         t0 = time.time()
-        q = {}
+        q, store = {}, FrameStore(out / "qmaps", "q")
         for name, frames in (("kitchen_train", train), ("kitchen_val", val), ("kitchen_test", test),
                              ("synthetic", synth), ("motorcycle", moto)):
-            q.update(qmaps_for(frames, out / "qmaps" / f"{name}.npz", budget, J, dt, run.seed))
+            q.update(qmaps_for(frames, store, name, budget, J, dt, run.seed))
         print(f"Q maps: {time.time() - t0:.0f} s", flush=True)
         results = []
         log = out / "transfer_mix.json"
@@ -166,11 +154,10 @@ def main(argv=None) -> int:
         for seed in seeds:
             for v in variants:
                 frames = {"kitchen": train, "kitchen_aug": train, "mix": train + synth, "synthetic": synth}[v]
-                rcfg = (cfg if v != "kitchen_aug" else aug_cfg).rgb2q
+                trun = aug if v == "kitchen_aug" else run
                 t1 = time.time()
-                best = train_rgb2q(rcfg.name, {"size": rcfg.size}, frames, val, q.__getitem__,
-                                   train_config(rcfg, seed, cfg.run.device, False), out / f"{v}_s{seed}",
-                                   depth_threshold=dt)
+                best = train_rgb2q(trun.cfg.rgb2q.name, {"size": trun.cfg.rgb2q.size}, frames, val, q.__getitem__,
+                                   trun.train_settings("rgb2q", seed=seed), out / f"{v}_s{seed}", depth_threshold=dt)
                 model = load_rgb2q(best, device=cfg.run.device)
                 res = {"variant": v, "seed": seed, "train_frames": len(frames), "train_seconds": round(time.time() - t1, 1),
                        "kitchen": score(model, test, q, budget, dt, params, seed),

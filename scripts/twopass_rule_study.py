@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from qguide._io import write_text_atomic
+from qguide.pipeline import write_text_atomic
 from qguide.data.formats import open_dataset
 from qguide.data.resize import parse_size, resize_frame
 from qguide.errors import QGuideError

@@ -1,8 +1,11 @@
-"""Smoke tests of the benchmarks issue #30 touched: they run end to end on tiny sizes (never timed)."""
+"""Smoke tests of every benchmark: each runs end to end on tiny sizes (never timed) and prints its
+measurements; the tests check the lines and the identity checks, never the times."""
 
 from __future__ import annotations
 
 import importlib.util
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -46,3 +49,62 @@ def test_profile_online_smoke(capsys):
     assert mod.main(["--quick"]) == 0
     out = capsys.readouterr().out
     assert "Sampler.pattern, 2 calls" in out and "Sampler.complete, 2 calls" in out
+
+
+# ---- issue 28: a smoke test for every benchmark (the three above, bench_selfcheck in test_selfcheck.py) ----
+SMOKED_ELSEWHERE = {"bench_selfcheck": "test_selfcheck.py"}
+
+
+def test_every_benchmark_has_a_smoke_test():
+    here = Path(__file__).read_text(encoding="utf-8")
+    for path in BENCH.glob("*.py"):
+        other = SMOKED_ELSEWHERE.get(path.stem)
+        text = (Path(__file__).parent / other).read_text(encoding="utf-8") if other else here
+        assert f'"{path.stem}"' in text or f"{path.name}" in text, f"benchmarks/{path.name} has no smoke test"
+
+
+def test_bench_synthetic_smoke():
+    # a process of its own: its worker processes unpickle the frame function from the script
+    r = subprocess.run([sys.executable, str(BENCH / "bench_synthetic.py"), "--quick"], capture_output=True, text=True,
+                       timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    out = r.stdout
+    assert "| 64x48 |" in out and "| 160x96 |" in out and "4 frames at 64x48: 1 process" in out
+
+
+def test_bench_gaussian_smoke(capsys):
+    assert _load("bench_gaussian").main(["--quick", "--repeats", "1", "--ref-repeats", "1", "--frames", "2"]) == 0
+    out = capsys.readouterr().out  # the fast picks must be those of the plain reference (exit 1 otherwise)
+    assert "Gaussian sampling, 320x190" in out and "speed-up" in out and "workers=" in out and " NO" not in out
+
+
+def test_bench_qmaps_smoke(capsys):
+    assert _load("bench_qmaps").main(["--size", "48x32", "--model-size", "tiny", "--J", "4", "--frames", "1",
+                                      "--batch", "2", "--repeats", "1"]) == 0
+    out = capsys.readouterr().out  # exit 0: the rasteriser's Q map is find_simplex's
+    assert "| pipeline (device, batch 2, channels-last) |" in out and "vs pipeline" in out
+    assert "same Q map: yes" in out
+
+
+@pytest.mark.slow
+def test_bench_memory_smoke(capsys):
+    rc = _load("bench_memory").main(["--small", "3", "--large", "4", "--size", "32x24"])
+    out = capsys.readouterr().out  # tiny datasets measure the interpreter, flat or not: both are answers
+    assert rc in (0, 1) and "| qmaps |" in out and "| train |" in out
+    assert ("\nflat" in out) == (rc == 0)
+
+
+@pytest.mark.slow
+def test_bench_distributed_qmaps_smoke(capsys):
+    assert _load("bench_distributed_qmaps").main(["--frames", "3", "--size", "32", "24", "--J", "2",
+                                                  "--ranks", "2"]) == 0
+    out = capsys.readouterr().out  # exit 0: the maps of 1 and 2 ranks are identical
+    assert "1 rank(s) x 1 thread" in out and "2 rank(s) x 1 thread" in out and "maps identical: True" in out
+
+
+@pytest.mark.slow
+def test_bench_paper_smoke_on_tiny(tmp_path, capsys):
+    assert _load("bench_paper_smoke").main(["--preset", "tiny", "--frames", "4", "--keep", str(tmp_path / "run")]) == 0
+    out = capsys.readouterr().out
+    assert "tiny preset, 4 synthetic frames" in out and "peak host RSS" in out and "| random |" in out
+    assert (tmp_path / "run" / "table1" / "table1.json").is_file()

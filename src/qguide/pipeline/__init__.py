@@ -10,6 +10,12 @@
   :mod:`~qguide.pipeline.gofer` (a competitor), :mod:`~qguide.pipeline.evaluation` (Sec. 5);
 * :mod:`~qguide.pipeline.stages` - the stage table, derived from the pattern-kind registry.
 
+What a study script uses (nothing else of the package's modules): :class:`Run` (``Run.open``,
+``.variant``, ``.execute``, ``.table``, ``.stage_result``, ``.split``, ``.predictor_for``,
+``.train_settings``), :func:`run_pipeline`, :func:`fingerprints`, and the atomic writers every
+stage uses, :func:`write_json_atomic` and :func:`write_text_atomic` (a killed script leaves the
+old file or the new one, never half of one).
+
 A stage is skipped when its ``stage.json`` says it finished with the same fingerprint and its
 recorded outputs are intact; changing one parameter reruns exactly the stages that read it and
 those downstream; an interrupted stage resumes from the per-frame outputs it had written.
@@ -20,6 +26,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Callable, Sequence
 
+from qguide._io import write_json_atomic, write_text_atomic
 from qguide.config import Config
 from qguide.pipeline.engine import Stage, execute, stage_config
 from qguide.pipeline.engine import fingerprints as _fingerprints
@@ -97,4 +104,4 @@ def run_pipeline(rundir: str | Path, cfg: Config, stages: Sequence[str] | None =
 
 
 __all__ = ["Run", "RunLayout", "STAGES", "STAGE_NAMES", "Stage", "fingerprints", "run_pipeline", "sigma_candidates",
-           "stage_config", "stage_table", "with_overrides"]
+           "stage_config", "stage_table", "with_overrides", "write_json_atomic", "write_text_atomic"]

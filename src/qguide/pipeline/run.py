@@ -347,6 +347,24 @@ class Run:
         chosen["grid_fraction"] = recorded_grid_fraction(chosen, self.cfg.sampling.grid_fraction)
         return chosen
 
+    def train_settings(self, section: str = "predictor", seed: int | None = None, epochs: int | None = None):
+        """The training configuration the run's stages use for ``section`` (``"predictor"``:
+        :class:`qguide.training.TrainConfig`; ``"rgb2q"``: :class:`qguide.training.RGB2QConfig`),
+        with seed ``seed`` (default ``run.seed``) and optionally other ``epochs``, for a study
+        that trains a network by hand (``qguide.training.train_recon`` / ``train_rgb2q``)."""
+        from qguide.pipeline.recon import train_config
+
+        if section not in ("predictor", "rgb2q"):
+            raise ConfigError(f"train_settings: section must be 'predictor' or 'rgb2q', got {section!r}")
+        return train_config(getattr(self.cfg, section), self.seed if seed is None else int(seed), self.cfg.run.device,
+                            False, epochs)
+
+    def network_kwargs(self) -> dict:
+        """Constructor keywords of P as the ``recon_*`` stages build it (size preset, prior)."""
+        from qguide.pipeline.recon import network_kwargs
+
+        return network_kwargs(self.cfg.predictor)
+
     # ---- status ---------------------------------------------------------------------------
     def status(self) -> list[tuple[str, str, float]]:
         """``(stage, state, seconds)`` per stage; state is one of ``pending``, ``done``,

@@ -1,0 +1,136 @@
+"""Smoke tests of the study scripts that no other test runs (compare_with_linear, rgb2q_study,
+scaling_study) on a tiny run, and the rule that every script uses qguide's public API only.
+
+The other scripts have their smoke tests beside the code they study: make_pretrained,
+transfer_study, transfer_mix and correction_bound_study in test_sampler.py, completion_study in
+test_selfcheck.py, twopass_rule_study in test_twopass.py.
+"""
+
+from __future__ import annotations
+
+import ast
+import importlib.util
+import json
+import os
+from pathlib import Path
+
+import pytest
+
+from qguide.config import load_config
+from qguide.pipeline import Run, run_pipeline
+
+SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
+BENCHMARKS = SCRIPTS.parent / "benchmarks"
+SMOKED_ELSEWHERE = {"make_pretrained": "test_sampler.py", "transfer_study": "test_sampler.py",
+                    "transfer_mix": "test_sampler.py", "correction_bound_study": "test_sampler.py",
+                    "completion_study": "test_selfcheck.py", "twopass_rule_study": "test_twopass.py"}
+SMOKED_HERE = ("compare_with_linear", "rgb2q_study", "scaling_study")
+
+
+def _load(path: Path):
+    spec = importlib.util.spec_from_file_location(path.stem, path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _private_uses(path: Path) -> list[str]:
+    """Imports of private qguide code, of pipeline modules, of other scripts, and sys.path edits."""
+    tree = ast.parse(path.read_text(encoding="utf-8"))
+    local = {p.stem for p in SCRIPTS.glob("*.py")} | {p.stem for p in BENCHMARKS.glob("*.py")}
+    out = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom) and node.module:
+            mods, names = [node.module], [a.name for a in node.names]
+        elif isinstance(node, ast.Import):
+            mods, names = [a.name for a in node.names], []
+        elif isinstance(node, ast.Attribute) and isinstance(node.value, ast.Attribute) and \
+                getattr(node.value.value, "id", None) == "sys" and node.value.attr == "path":
+            out.append(f"line {node.lineno}: sys.path.{node.attr}")
+            continue
+        else:
+            continue
+        for m in mods:
+            parts = m.split(".")
+            if parts[0] in local:
+                out.append(f"line {node.lineno}: imports the script {m}")
+            elif parts[0] == "qguide" and (any(p.startswith("_") for p in parts) or parts[1:2] == ["pipeline"]
+                                           and len(parts) > 2):
+                out.append(f"line {node.lineno}: imports {m}")
+        out += [f"line {node.lineno}: imports {n}" for n in names if n.startswith("_") and node.module.startswith("qguide")]
+    return out
+
+
+@pytest.mark.parametrize("path", sorted(SCRIPTS.glob("*.py")) + sorted(BENCHMARKS.glob("*.py")), ids=lambda p: p.name)
+def test_public_api_only(path):
+    assert _private_uses(path) == []
+
+
+def test_the_rule_catches_private_uses(tmp_path):
+    bad = tmp_path / "bad.py"
+    bad.write_text("import sys\nsys.path.insert(0, 'x')\nfrom qguide._io import read_json\n"
+                   "from qguide.pipeline.recon import train_config\nfrom qguide.sampler import _resize\n"
+                   "import transfer_study\n")
+    assert len(_private_uses(bad)) == 5
+
+
+def test_every_script_has_a_smoke_test():
+    tests = Path(__file__).resolve().parent
+    for name in {p.stem for p in SCRIPTS.glob("*.py")}:
+        if name in SMOKED_HERE:
+            continue
+        assert name in SMOKED_ELSEWHERE, f"scripts/{name}.py has no smoke test"
+        assert f"{name}.py" in (tests / SMOKED_ELSEWHERE[name]).read_text(encoding="utf-8"), name
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    rundir = tmp_path_factory.mktemp("scripts") / "run"
+    run_pipeline(rundir, load_config("tiny", ["data.frames=6", "evaluation.figures=1", "run.workers=1"]),
+                 progress=False, log=lambda _m: None)
+    return rundir
+
+
+@pytest.mark.slow
+def test_compare_with_linear(tiny_run, capsys):
+    assert _load(SCRIPTS / "compare_with_linear.py").main([str(tiny_run), "--patterns", "2"]) == 0
+    out = capsys.readouterr().out
+    assert "x 2 random patterns" in out and "| DepthReconRand (fusionnet) |" in out
+    assert "| linear interpolation |" in out and "mean Spearman" in out
+
+
+@pytest.mark.slow
+def test_rgb2q_study_on_variants(tiny_run, capsys):
+    mod = _load(SCRIPTS / "rgb2q_study.py")
+    assert mod.main(["--run", str(tiny_run), "--name", "base", "--max-frames", "2"]) == 0
+    assert mod.main(["--run", str(tiny_run), "--name", "lr", "--set", "rgb2q.lr=0.001", "--max-frames", "2"]) == 0
+    rows = json.loads((tiny_run / "rgb2q_study.json").read_text())
+    assert [r["name"] for r in rows] == ["base", "lr"]
+    for r in rows:
+        for key in ("plain", "flip_tta"):
+            for net in ("depthreconrand", "linear"):
+                x = r[key][net]
+                assert x["vs_grid"] == pytest.approx(x["importance_rmse"] / x["grid_rmse"] - 1, abs=1e-3)
+    base, lr = (Run.open(tiny_run / "variants" / n) for n in ("base", "lr"))
+    # base: the run's own translator, taken over; lr: trained again, everything upstream taken over
+    assert os.stat(base.path("rgb2q")).st_ino == os.stat(tiny_run / "rgb2q" / "best.safetensors").st_ino
+    assert os.stat(lr.path("rgb2q")).st_ino != os.stat(tiny_run / "rgb2q" / "best.safetensors").st_ino
+    q = sorted(p.relative_to(tiny_run / "qmaps") for p in (tiny_run / "qmaps").rglob("*.npz"))
+    assert q and all(os.stat(lr.dir("qmaps") / p).st_ino == os.stat(tiny_run / "qmaps" / p).st_ino for p in q)
+    assert rows[0]["train_seconds"] < 60 and rows[1]["set"] == ["rgb2q.lr=0.001"]
+    assert mod.main(["--run", str(tiny_run), "--name", "bad", "--set", "rgb2q.nope=1"]) == 2
+    assert "rgb2q_study: error:" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_scaling_study_one_point(tmp_path, capsys):
+    sets = ["data.width=64", "data.height=48", "rgb2q.size=tiny", "rgb2q.epochs=1", "sampling.J=4",
+            "run.workers=1", "evaluation.bootstrap=20", "evaluation.figures=1", "sampling.sigma_grid=[2.0]"]
+    argv = ["--out", str(tmp_path), "--axes", "frames", "--frame-counts", "6"] + sum((["--set", s] for s in sets), [])
+    assert _load(SCRIPTS / "scaling_study.py").main(argv) == 0
+    assert "1 points ->" in capsys.readouterr().out
+    (point,) = json.loads((tmp_path / "scaling.json").read_text())["points"]
+    assert point["name"] == "frames_6" and point["m"]["frames"] and point["m"]["frame_shape"] == [48, 64]
+    assert set(point["m"]["rmse"]) >= {"random", "grid", "importance", "oracle"}
+    assert "frames_6" in (tmp_path / "scaling.md").read_text() or "6 frames" in (tmp_path / "scaling.md").read_text()
+    assert (tmp_path / "scaling.png").stat().st_size > 0
