@@ -3,14 +3,17 @@
     python scripts/rgb2q_study.py --run runs/7scenes --name base
     python scripts/rgb2q_study.py --run runs/7scenes --name aug --set rgb2q.colour_aug=0.2 --set rgb2q.scale_aug=1.2
     python scripts/rgb2q_study.py --run runs/7scenes --name p2p --set rgb2q.name=pix2pixhd --set rgb2q.adversarial=false
+    python scripts/rgb2q_study.py --run runs/7scenes --name ens3 --ensemble 3
 
 For each variant: a resumable variant of the run (:meth:`qguide.pipeline.Run.variant`, in
-``<run>/variants/<name>``, with the ``--set`` overrides) runs the pipeline's own ``rgb2q`` and
-``qhat`` stages (everything upstream is taken over from the run, not recomputed); then the study
+``<run>/variants/<name>``, with the ``--set`` overrides) runs the pipeline's own ``rgb2q`` stage
+(everything upstream is taken over from the run, not recomputed); then the study
 samples importance patterns of its Q-hat with the run's chosen sigma, blur and grid share
 (``sigma/sigma.json``), and feeds them, and the run's grid patterns, to the run's DepthReconRand
-and to linear interpolation. ``--target-blur`` (a target no stage has) trains the translator by
-hand instead, with the run's training settings, in ``<run>/rgb2q_study/<name>``. It prints and appends to
+and to linear interpolation. ``--target-blur`` (a target no stage has) and ``--seed`` (a training
+seed without changing the run's data) train the translator by hand instead, with the variant's
+training settings, in ``<run>/rgb2q_study/<name>/seed<S>``; ``--ensemble K`` averages the Q-hat of
+K translators trained with consecutive seeds (the study's own switch; no configuration key). It prints and appends to
 ``<run>/rgb2q_study.json`` the test Spearman of Q-hat with Q, the RMSE of both patterns and the
 share of test frames where importance beats the grid, for Q-hat as predicted and averaged with
 the Q-hat of the mirrored frame (flip test-time augmentation). A proxy for the ``qhat`` ->
@@ -45,29 +48,54 @@ def _overrides(items: list[str]) -> dict:
     return out
 
 
-def _translator(args, run: Run, overrides: dict) -> tuple[Path, float]:
-    """The RGB2Q checkpoint of the variant (trained, resumed or given) and its training seconds."""
+def _train_by_hand(args, run: Run, overrides: dict, seed: int) -> Path:
+    """RGB2Q trained with the variant's settings and training seed ``seed`` on Q (or Q blurred by
+    ``--target-blur``), in ``<run>/rgb2q_study/<name>/seed<seed>`` (a rerun resumes)."""
     from qguide.patterns.importance import smooth_map
     from qguide.training import train_rgb2q
 
-    t0 = time.time()
-    if args.checkpoint:
-        return Path(args.checkpoint), 0.0
-    if args.target_blur <= 0:  # the pipeline's own stage on a variant of the run
-        variant = run.variant(overrides, name=args.name).execute(stages=["rgb2q"])
-        return variant.path("rgb2q"), time.time() - t0
     v = Run(run.rundir, run.variant(overrides, name=args.name).cfg, progress=False, log=run.log)
     find = functools.partial(v.layout.qmaps().find, shape=v.frame_shape())
 
-    def target(name):  # Q blurred (pixels without ground truth stay 0)
+    def target(name):  # Q, or Q blurred (pixels without ground truth stay 0)
         q = find(name)
+        if args.target_blur <= 0:
+            return q
         qs = smooth_map(q, args.target_blur).astype(np.float32)
         qs[~(q > 0)] = 0.0
         return qs
 
-    best = train_rgb2q(v.cfg.rgb2q.name, {"size": v.cfg.rgb2q.size}, v.split("train"), v.split("validation"), target,
-                       v.train_settings("rgb2q"), run.rundir / "rgb2q_study" / args.name, depth_threshold=v.dt)
-    return best, time.time() - t0
+    return train_rgb2q(v.cfg.rgb2q.name, {"size": v.cfg.rgb2q.size}, v.split("train"), v.split("validation"), target,
+                       v.train_settings("rgb2q", seed=seed), run.rundir / "rgb2q_study" / args.name / f"seed{seed}",
+                       depth_threshold=v.dt)
+
+
+def _translator(args, run: Run, overrides: dict) -> tuple[Path, float]:
+    """The RGB2Q checkpoint of the variant (trained, resumed or given) and its training seconds.
+
+    Without ``--target-blur`` or ``--seed`` the first translator is the pipeline's own ``rgb2q``
+    stage on a variant of the run; ``--ensemble K`` adds K - 1 more trained with the seeds that
+    follow and averages their Q-hat (:func:`qguide.rgb2q.save_ensemble`).
+    """
+    from qguide.rgb2q import save_ensemble
+
+    t0 = time.time()
+    if args.checkpoint:
+        return Path(args.checkpoint), 0.0
+    if "run.seed" in overrides:
+        raise ConfigError("--set run.seed would change the run's data and every network: give the translator's "
+                          "training seed with --seed S")
+    seed = run.seed if args.seed is None else args.seed
+    if args.target_blur <= 0 and args.seed is None:
+        first = run.variant(overrides, name=args.name).execute(stages=["rgb2q"]).path("rgb2q")
+    else:
+        first = _train_by_hand(args, run, overrides, seed)
+    if args.ensemble <= 1:
+        return first, time.time() - t0
+    members = [first] + [_train_by_hand(args, run, overrides, seed + k) for k in range(1, args.ensemble)]
+    out = run.rundir / "rgb2q_study" / args.name / f"ensemble{args.ensemble}.safetensors"
+    save_ensemble(members, out)
+    return out, time.time() - t0
 
 
 def main(argv=None) -> int:
@@ -83,6 +111,10 @@ def main(argv=None) -> int:
                     help="sample Q-hat with these parameters instead of the run's choice (repeatable: one result each)")
     ap.add_argument("--checkpoint", default=None, help="evaluate this RGB2Q checkpoint instead of training one "
                     "(e.g. the run's own, <run>/rgb2q/best.safetensors)")
+    ap.add_argument("--seed", type=int, default=None, help="training seed of the translator (default run.seed; "
+                    "trained by hand, since run.seed would also change the run's data and networks)")
+    ap.add_argument("--ensemble", type=int, default=1, metavar="K",
+                    help="average the Q-hat of K translators trained with seeds SEED, SEED + 1, ... (default 1)")
     ap.add_argument("--max-frames", type=int, default=0, help="score only the first N test frames (0 = all)")
     args = ap.parse_args(argv)
     rundir = Path(args.run)
@@ -133,7 +165,8 @@ def _evaluate(args, run, model, params, seconds, frames) -> dict:
             mask = build_pattern("importance", PatternInputs(f.shape, qmap=m), budget, params)
             rows.extend(evaluate_frame(f, {"importance": rand, "grid": rand}, {"importance": mask, "grid": grid},
                                        run.dt, columns={"linear": linear}))
-    res = {"name": args.name, "set": args.set, "target_blur": args.target_blur, "train_seconds": round(seconds, 1),
+    res = {"name": args.name, "set": args.set, "target_blur": args.target_blur, "seed": args.seed,
+           "ensemble": args.ensemble, "train_seconds": round(seconds, 1),
            "sampling": params}
     for key, (rows, spearman) in variants.items():
         res[key] = {"test_spearman": float(np.nanmean(spearman))}

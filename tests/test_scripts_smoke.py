@@ -120,6 +120,14 @@ def test_rgb2q_study_on_variants(tiny_run, capsys):
     assert rows[0]["train_seconds"] < 60 and rows[1]["set"] == ["rgb2q.lr=0.001"]
     assert mod.main(["--run", str(tiny_run), "--name", "bad", "--set", "rgb2q.nope=1"]) == 2
     assert "rgb2q_study: error:" in capsys.readouterr().err
+    assert mod.main(["--run", str(tiny_run), "--name", "bad", "--set", "run.seed=1"]) == 2
+    assert "--seed S" in capsys.readouterr().err
+    # the ensemble switch of the study itself: the run's translator plus one trained with seed 1, averaged
+    assert mod.main(["--run", str(tiny_run), "--name", "ens", "--ensemble", "2", "--max-frames", "1"]) == 0
+    ens = tiny_run / "rgb2q_study" / "ens"
+    assert (ens / "ensemble2.safetensors").is_file() and (ens / "seed1" / "best.safetensors").is_file()
+    row = json.loads((tiny_run / "rgb2q_study.json").read_text())[-1]
+    assert row["name"] == "ens" and row["ensemble"] == 2 and "test_spearman" in row["plain"]
 
 
 @pytest.mark.slow
