@@ -95,10 +95,12 @@ def test_bench_memory_smoke(capsys):
 
 
 @pytest.mark.slow
-def test_bench_distributed_qmaps_smoke(capsys):
-    assert _load("bench_distributed_qmaps").main(["--frames", "3", "--size", "32", "24", "--J", "2",
-                                                  "--ranks", "2"]) == 0
-    out = capsys.readouterr().out  # exit 0: the maps of 1 and 2 ranks are identical
+def test_bench_distributed_qmaps_smoke():
+    # a process of its own: the spawned ranks unpickle the worker function from the script
+    r = subprocess.run([sys.executable, str(BENCH / "bench_distributed_qmaps.py"), "--frames", "3", "--size", "32",
+                        "24", "--J", "2", "--ranks", "2"], capture_output=True, text=True, timeout=1200)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]  # exit 0: the maps of 1 and 2 ranks are identical
+    out = r.stdout
     assert "1 rank(s) x 1 thread" in out and "2 rank(s) x 1 thread" in out and "maps identical: True" in out
 
 
@@ -106,5 +108,5 @@ def test_bench_distributed_qmaps_smoke(capsys):
 def test_bench_paper_smoke_on_tiny(tmp_path, capsys):
     assert _load("bench_paper_smoke").main(["--preset", "tiny", "--frames", "4", "--keep", str(tmp_path / "run")]) == 0
     out = capsys.readouterr().out
-    assert "tiny preset, 4 synthetic frames" in out and "peak host RSS" in out and "| random |" in out
+    assert "tiny preset, 4 synthetic frames" in out and "peak host RSS" in out and "| Random |" in out
     assert (tmp_path / "run" / "table1" / "table1.json").is_file()

@@ -98,7 +98,7 @@ def test_stage_result_of_a_stage_not_done(parent, tmp_path):
 def _execute(parent: Path, name: str, env_extra: dict) -> subprocess.CompletedProcess:
     code = ("import sys; from qguide.pipeline import Run; "
             f"Run.open(sys.argv[1]).variant({SIGMA!r}, name=sys.argv[2]).execute()")
-    env = dict(os.environ, OMP_NUM_THREADS="1")
+    env = dict(os.environ)  # the threads of this process (conftest): the same float sums as the in-process runs
     env.pop("QGUIDE_FAULT_KILL", None)
     env.update(env_extra)
     return subprocess.run([sys.executable, "-c", code, str(parent), name], capture_output=True, text=True, env=env,
