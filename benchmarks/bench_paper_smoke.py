@@ -5,7 +5,7 @@
 
 A few steps of every stage of ``qguide run paper`` (both metric branches, M = RMSE and M = REL)
 on synthetic 1280x760 frames: ``--frames`` frames in all, one epoch of every network at the
-preset's batch of 7 (split into micro-batches by memory, ``predictor.micro_batch = "auto"``,
+preset's batch of 7 (split into micro-batches by memory, ``train.recon.micro_batch = "auto"``,
 float16 autocast on CUDA), J = 2 patterns per Q map, one random pattern per test frame. It
 prints the wall time of every stage (from the run's ``qguide status``), the peak memory of the
 process (host RSS; on CUDA also ``torch.cuda.max_memory_allocated``) and the micro-batch chosen.
@@ -33,7 +33,7 @@ def main(argv=None) -> int:
     ap.add_argument("--preset", default="paper", help="the preset to run (default paper; tiny for a quick check)")
     args = ap.parse_args(argv)
     out = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="paper_smoke_")) / "run"
-    sets = [f"data.frames={args.frames}", "predictor.epochs=1", "rgb2q.epochs=1", "gofer.epochs=1",
+    sets = [f"data.frames={args.frames}", "train.recon.epochs=1", "train.rgb2q.epochs=1", "train.gofer.epochs=1",
             "sampling.J=2", "evaluation.random_patterns=1", "evaluation.bootstrap=20", "evaluation.figures=1",
             "sampling.sigma_grid=[2.0]"]
     code = (

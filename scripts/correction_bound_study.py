@@ -67,7 +67,7 @@ def main(argv=None) -> int:
                            model_kwargs={**run.network_kwargs(), "correction_bound": args.bound},
                            train_frames=run.split("train"), val_frames=run.split("validation"), pattern="random",
                            budget=run.budget(), metric=cfg.sampling.metric, depth_threshold=run.dt,
-                           cfg=run.train_settings("predictor"),
+                           cfg=run.train_settings("recon"),
                            out_dir=out / f"bound{args.bound:g}")
         seconds = time.time() - t0
         nets = {"run": run.predictor_for("random"), f"bound {args.bound:g}":

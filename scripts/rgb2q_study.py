@@ -1,7 +1,7 @@
 """RGB2Q variants on a finished run: how much each one's Q-hat helps, without rerunning the pipeline.
 
     python scripts/rgb2q_study.py --run runs/7scenes --name base
-    python scripts/rgb2q_study.py --run runs/7scenes --name aug --set rgb2q.colour_aug=0.2 --set rgb2q.scale_aug=1.2
+    python scripts/rgb2q_study.py --run runs/7scenes --name aug --set train.rgb2q.colour_aug=0.2 --set train.rgb2q.scale_aug=1.2
     python scripts/rgb2q_study.py --run runs/7scenes --name p2p --set rgb2q.name=pix2pixhd --set rgb2q.adversarial=false
     python scripts/rgb2q_study.py --run runs/7scenes --name ens3 --ensemble 3
 

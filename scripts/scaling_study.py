@@ -57,9 +57,9 @@ def points(args) -> list[dict]:
     if "levers" in args.axes:
         base = ["data.width=320", "data.height=192", f"data.frames={args.size_frames}"]
         for name, label, extra in (("base", "320x192 as is", []),
-                                   ("epochs", "RGB2Q 2x longer", ["rgb2q.epochs=30"]),
+                                   ("epochs", "RGB2Q 2x longer", ["train.rgb2q.epochs=30"]),
                                    ("regression", "RGB2Q L1 regression", ["rgb2q.adversarial=false",
-                                                                           "rgb2q.lr=0.001"])):
+                                                                           "train.rgb2q.lr=0.001"])):
             out.append({"axis": "levers", "name": f"lever_{name}", "label": label, "x": len(out), "preset": "linear",
                         "sets": base + extra})
     if "predictor" in args.axes:
@@ -191,7 +191,7 @@ def main(argv=None) -> int:
     ap.add_argument("--frame-counts", default="30,60,120", help="frame counts of the frames axis")
     ap.add_argument("--report-only", action="store_true", help="only aggregate the runs that are finished")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                    help="an override added to every point (repeatable; e.g. a quick check: --set rgb2q.epochs=1)")
+                    help="an override added to every point (repeatable; e.g. a quick check: --set train.rgb2q.epochs=1)")
     args = ap.parse_args(argv)
     args.axes = [a.strip() for a in args.axes.split(",") if a.strip()]
     unknown = set(args.axes) - {"size", "frames", "levers", "predictor"}

@@ -347,17 +347,23 @@ class Run:
         chosen["grid_fraction"] = recorded_grid_fraction(chosen, self.cfg.sampling.grid_fraction)
         return chosen
 
-    def train_settings(self, section: str = "predictor", seed: int | None = None, epochs: int | None = None):
-        """The training configuration the run's stages use for ``section`` (``"predictor"``:
-        :class:`qguide.training.TrainConfig`; ``"rgb2q"``: :class:`qguide.training.RGB2QConfig`),
-        with seed ``seed`` (default ``run.seed``) and optionally other ``epochs``, for a study
-        that trains a network by hand (``qguide.training.train_recon`` / ``train_rgb2q``)."""
+    def train_settings(self, role: str = "recon", seed: int | None = None, epochs: int | None = None):
+        """The training configuration the run's stages use for recipe ``train.<role>``
+        (:data:`qguide.config.RECIPES`; ``"recon"`` gives a :class:`qguide.training.TrainConfig`,
+        ``"rgb2q"`` a :class:`qguide.training.RGB2QConfig`), with seed ``seed`` (default
+        ``run.seed``) and optionally other ``epochs``, for a study that trains a network by hand
+        (``qguide.training.train_recon`` / ``train_rgb2q``). The section names of schema 1
+        (``"predictor"``) are accepted for ``"recon"``."""
+        import dataclasses
+
+        from qguide.config import RECIPES
         from qguide.pipeline.recon import train_config
 
-        if section not in ("predictor", "rgb2q"):
-            raise ConfigError(f"train_settings: section must be 'predictor' or 'rgb2q', got {section!r}")
-        return train_config(getattr(self.cfg, section), self.seed if seed is None else int(seed), self.cfg.run.device,
-                            False, epochs)
+        role = {"predictor": "recon"}.get(role, role)
+        if role not in RECIPES:
+            raise ConfigError(f"train_settings: role must be one of {', '.join(RECIPES)}, got {role!r}")
+        out = train_config(self.cfg, role, self.seed if seed is None else int(seed), self.cfg.run.device, False)
+        return out if epochs is None else dataclasses.replace(out, epochs=int(epochs))
 
     def network_kwargs(self) -> dict:
         """Constructor keywords of P as the ``recon_*`` stages build it (size preset, prior)."""
