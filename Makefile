@@ -9,7 +9,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test venv clean bench chromium docs
+.PHONY: demo test test-fast venv clean bench chromium docs
 
 # every package at the version of constraints.txt (the library's own requirements stay ranges)
 $(STAMP): pyproject.toml constraints.txt
@@ -33,6 +33,10 @@ chromium:
 
 test: $(STAMP) chromium
 	$(PY) -m pytest tests src/qguide
+
+# the same without the end-to-end pipeline runs (marked slow): a developer's quick loop
+test-fast: $(STAMP)
+	$(PY) -m pytest tests src/qguide -m "not slow"
 
 # the manual: docs/*.md and the API reference generated from the docstrings; a warning fails the build
 docs: $(STAMP)

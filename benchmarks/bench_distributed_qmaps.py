@@ -28,7 +28,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 def _worker(rundir: str, cfg: dict, out_json: str) -> None:
     import torch
 
-    from qguide import distributed as qdist
+    from qguide.core import distributed as qdist
     from qguide.pipeline import run_pipeline
 
     torch.set_num_threads(1)
@@ -47,10 +47,10 @@ def _worker(rundir: str, cfg: dict, out_json: str) -> None:
 def _prepare(root: Path, cfg: dict) -> Path:
     import torch
 
-    from qguide.checkpoint import save_checkpoint
+    from qguide.core.checkpoint import save_checkpoint
     from qguide.nets import create_model
     from qguide.pipeline import STAGES, Run, run_pipeline, stage_config
-    from qguide.store import StageManifest
+    from qguide.core.store import StageManifest
 
     by = {s.name: s for s in STAGES}
     need, todo = set(), list(by["recon_random"].deps)
@@ -81,8 +81,8 @@ def main(argv=None) -> int:
 
     import numpy as np
 
-    from qguide import distributed as qdist
-    from qguide.config import load_config
+    from qguide.core import distributed as qdist
+    from qguide.core.config import load_config
 
     w, h = args.size
     cfg = load_config(preset="tiny", overrides=[f"data.frames={args.frames}", f"data.width={w}", f"data.height={h}",

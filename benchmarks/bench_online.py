@@ -33,7 +33,7 @@ on the whole frame (no resolution rule).
 With ``--run RUNDIR`` it then compares, on the run's test frames, importance patterns and
 reconstruction errors from Q-hat predicted at full and reduced resolution
 (``--qhat-scales``, default 0.75 0.5) with the run's Table 1 interval
-(:func:`qguide.simulate.compare_qhat_scales`). When the run's frames were resized from a larger
+(:func:`qguide.sensor.simulate.compare_qhat_scales`). When the run's frames were resized from a larger
 source (``data.resize``, e.g. the 7scenes preset: 640x480 Kinect frames at 160x120), it also
 compares, on the source's test frames at their native size and against native ground truth,
 patterns from Q-hat at the training scale (what the Sampler does) with patterns from RGB2Q run
@@ -58,7 +58,7 @@ import numpy as np
 
 def _untrained_model(folder: Path, train_shape=(120, 160), fraction=0.01):
     """Checkpoints of untrained cpu-size Pix2PixHD and FusionNet (timings do not depend on weights)."""
-    from qguide.checkpoint import save_checkpoint
+    from qguide.core.checkpoint import save_checkpoint
     from qguide.nets import create_model, model_kwargs
 
     g_kw = model_kwargs("pix2pixhd", "cpu")
@@ -240,12 +240,12 @@ def native_comparison(rundir, max_frames: int = 0):
     """
     from dataclasses import replace
 
-    from qguide.config import load_config
+    from qguide.core.config import load_config
     from qguide.data import load_reference_split
     from qguide.data.resize import evenly
     from qguide.metrics import evaluate
     from qguide.patterns import make_pattern
-    from qguide.sampler import Sampler
+    from qguide.sensor.sampler import Sampler
 
     cfg = load_config(Path(rundir) / "config.toml")
     d = cfg.data
@@ -338,7 +338,7 @@ def _print_stage(label, steps, total, ref_ms, ref_cpu_ms):
 def _full_res_rgb2q(s, h, w, repeats):
     from dataclasses import replace
 
-    from qguide.sampler import Sampler
+    from qguide.sensor.sampler import Sampler
 
     full = Sampler(replace(s.spec, train_shape=None), device="cpu", verbose=False)  # same files
     rgb = _frame(h, w)[0]
@@ -425,7 +425,7 @@ def main(argv=None) -> int:
     import torch
 
     torch.set_num_threads(args.threads)
-    from qguide.sampler import Sampler, load_sampler
+    from qguide.sensor.sampler import Sampler, load_sampler
 
     sizes = [tuple(int(v) for v in s.split("x")) for s in args.sizes.split(",")]
     tmp = tempfile.TemporaryDirectory()
@@ -458,8 +458,8 @@ def main(argv=None) -> int:
             print(f"  {w}x{h}: identical patterns on {same}/{n} frames")
             ok &= same == n
     if args.run:
-        from qguide.models import comparison_markdown
-        from qguide.simulate import compare_qhat_scales
+        from qguide.sensor.models import comparison_markdown
+        from qguide.sensor.simulate import compare_qhat_scales
 
         print(f"\nQ-hat at reduced resolution on {args.run} (test split), qhat_scale 1 = the run's own patterns:\n")
         print(comparison_markdown(compare_qhat_scales(args.run, args.qhat_scales)))

@@ -4,7 +4,7 @@
     python benchmarks/bench_selfcheck.py --quick                             # one synthetic 160x120 frame
 
 For every frame: the model's importance pattern (1% by default), then ``Sampler.complete`` with
-``completion="network"`` and with the default ``"auto"`` (k-fold self-check, :mod:`qguide.selfcheck`),
+``completion="network"`` and with the default ``"auto"`` (k-fold self-check, :mod:`qguide.sensor.selfcheck`),
 each after a warm-up call. It prints the mean time of each and their ratio. A fixed reference
 computation (20 products of 400x400 matrices) is timed before and after in the same run, so that
 figures from a loaded machine can be compared: ``network / reference`` and ``auto / network``.
@@ -52,7 +52,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.quick:
         args.data, args.frames = None, 1
-    from qguide.sampler import load_sampler
+    from qguide.sensor.sampler import load_sampler
 
     net = load_sampler(args.model, completion="network", device="cpu", verbose=False)
     auto = load_sampler(args.model, device="cpu", verbose=False)

@@ -3,7 +3,7 @@
     python benchmarks/bench_synthetic.py
 
 Prints seconds per frame at 320x192 and 1280x760 on one core, and the dataset writer's
-frames per second with 1 process vs all cores (``qguide.parallel.map_frames``), with the ratio
+frames per second with 1 process vs all cores (``qguide.core.parallel.map_frames``), with the ratio
 measured in the same run.
 """
 
@@ -18,7 +18,7 @@ import time
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 from qguide.data.synthetic import synthesize_frame
-from qguide.parallel import map_frames, n_workers
+from qguide.core.parallel import map_frames, n_workers
 
 
 def _one(seed: int, size: tuple[int, int] = (320, 192)) -> int:

@@ -54,7 +54,7 @@ def main(argv=None) -> int:
 
     torch.set_num_threads(args.threads)
     from qguide.data.synthetic import synthesize_frame
-    from qguide.sampler import load_sampler
+    from qguide.sensor.sampler import load_sampler
 
     s = load_sampler(args.model, device="cpu", verbose=False)
     print(f"model {args.model}; torch threads {args.threads}; load average {os.getloadavg()[0]:.1f}")

@@ -21,7 +21,7 @@ from qguide.patterns import random_pattern
 from qguide.pipeline import Run
 from qguide.predictors import create_predictor
 from qguide.qmaps import sparse_from_mask
-from qguide.seeding import derive_rng
+from qguide.core.seeding import derive_rng
 
 
 def main(argv=None) -> int:

@@ -8,12 +8,12 @@ exactly B samples (default: the model's training share of the frame): the sensor
 truth at the samples (nothing beyond DT), and the samples are completed
 
 * ``network``: by the model's network at the size of the training density
-  (:mod:`qguide.sampler_density`, ``completion="network"``);
+  (:mod:`qguide.sensor.density`, ``completion="network"``);
 * ``scaled``: by the same network at the training *scale* (the frame resized to the model's pixel
   count, the samples scattered there), the rule before the density rule; only where the two
   sizes differ;
 * ``linear``: by linear interpolation of the same samples at the frame's size;
-* ``auto``: by the default, the self-check of :mod:`qguide.selfcheck` (``completion="auto"``),
+* ``auto``: by the default, the self-check of :mod:`qguide.sensor.selfcheck` (``completion="auto"``),
   with what it chose and the ``oracle`` choice (the better of network and linear against the
   ground truth).
 
@@ -60,7 +60,7 @@ def _scaled(sampler, rgb, sparse):
     area averaging down, bilinear up, at least 8 px), or None where that is the frame's size."""
     import cv2
 
-    from qguide.sampler import scatter_sparse
+    from qguide.sensor.sampler import scatter_sparse
 
     h, w = sparse.shape
     factor = sampler.scale((h, w))
@@ -101,9 +101,9 @@ MARGINS = (0.0, 0.05, 0.1, 0.2)
 
 
 def margin_table(rows: list[dict]) -> dict:
-    """What other margins of :func:`qguide.selfcheck.choose_completion` would have given, from the rows'
+    """What other margins of :func:`qguide.sensor.selfcheck.choose_completion` would have given, from the rows'
     held-out errors (same folds): mean RMSE of the chosen completion and the share choosing the network."""
-    from qguide.selfcheck import choose_completion
+    from qguide.sensor.selfcheck import choose_completion
 
     out = {}
     for mg in MARGINS:
@@ -184,7 +184,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if not args.motorcycle and not args.data:
         ap.error("give --data DIR or --motorcycle")
-    from qguide.sampler import load_sampler
+    from qguide.sensor.sampler import load_sampler
 
     opts = {"device": "cpu", "verbose": False}
     samplers = (load_sampler(args.model, completion="network", **opts), load_sampler(args.model, completion="linear", **opts),

@@ -25,8 +25,8 @@ from pathlib import Path
 import numpy as np
 
 from qguide.data.middlebury import motorcycle_frames
-from qguide.errors import ConfigError, QGuideError
-from qguide.evaluate import evaluate_frame
+from qguide.core.errors import ConfigError, QGuideError
+from qguide.evaluate.protocol import evaluate_frame
 from qguide.pipeline import Run, write_json_atomic
 
 

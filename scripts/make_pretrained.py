@@ -6,7 +6,7 @@
     python scripts/make_pretrained.py --update-card MODEL_DIR --validity WHERE.md
 
 Copies RGB2Q, every completion network the run trained (``recon_<kind>``), ``sigma/sigma.json``,
-the configuration and Table 1 out of RUNDIR into ``src/qguide/models/NAME/`` (or ``--out``),
+the configuration and Table 1 out of RUNDIR into ``src/qguide/sensor/models/NAME/`` (or ``--out``),
 checks that no file exceeds 5 MB, and writes ``model.json`` and the model card ``card.md``
 (training data, configuration, Table 1, the command that retrains it, licences: MIT for the
 weights; the dataset's terms for the data, e.g. "trained on 7-Scenes (Microsoft Research
@@ -14,7 +14,7 @@ licence terms apply to the data)").
 
 ``--qhat-scale S`` (< 1) makes RGB2Q run at S times the training resolution by default. It is
 accepted only when the importance row's mean error on the run's test split with that Q-hat
-stays inside Table 1's 95% interval (``qguide.simulate.compare_qhat_scales``; the comparison
+stays inside Table 1's 95% interval (``qguide.sensor.simulate.compare_qhat_scales``; the comparison
 goes into the card); ``--force`` records it anyway.
 
 ``--onnx`` also writes ONNX files of the networks into ``NAME/onnx/`` (``qguide export``), which
@@ -32,7 +32,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from qguide.errors import ConfigError, QGuideError
+from qguide.core.errors import ConfigError, QGuideError
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -43,7 +43,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--description", default="", help="one line for qguide models (default: from the configuration)")
     ap.add_argument("--qhat-scale", type=float, default=1.0, help="default RGB2Q resolution factor in (0, 1]")
     ap.add_argument("--retrain", default=None, help="the exact command that made the run (recorded in the card)")
-    ap.add_argument("--out", default=None, help="model folder (default src/qguide/models/NAME)")
+    ap.add_argument("--out", default=None, help="model folder (default src/qguide/sensor/models/NAME)")
     ap.add_argument("--kinds", default=None,
                     help="comma-separated pattern kinds whose networks to ship (random always; default: all)")
     ap.add_argument("--force", action="store_true", help="record --qhat-scale even outside Table 1's interval")
@@ -57,7 +57,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.update_card is None and (args.rundir is None or args.name is None):
         ap.error("RUNDIR and NAME are required (or --update-card MODEL_DIR --validity FILE)")
     try:
-        from qguide.models import MODELS_DIR, comparison_markdown, package_run, set_card_section
+        from qguide.sensor.models import MODELS_DIR, comparison_markdown, package_run, set_card_section
 
         if args.update_card is not None:
             if args.validity is None:
@@ -68,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
         out = Path(args.out) if args.out else MODELS_DIR / args.name
         comparison = None
         if args.qhat_scale != 1.0:
-            from qguide.simulate import compare_qhat_scales
+            from qguide.sensor.simulate import compare_qhat_scales
 
             comparison = compare_qhat_scales(args.rundir, [args.qhat_scale])
             print(comparison_markdown(comparison), end="")
@@ -79,8 +79,8 @@ def main(argv: list[str] | None = None) -> int:
                     qhat_scale=args.qhat_scale, retrain=args.retrain, comparison=comparison,
                     kinds=args.kinds.split(",") if args.kinds else None, validity=args.validity)
         if args.onnx:
-            from qguide.export import export_onnx
-            from qguide.models import MAX_FILE_BYTES
+            from qguide.sensor.onnx_export import export_onnx
+            from qguide.sensor.models import MAX_FILE_BYTES
 
             for p in export_onnx(out, out / "onnx").values():
                 if p.stat().st_size > MAX_FILE_BYTES:

@@ -32,8 +32,8 @@ from pathlib import Path
 
 import numpy as np
 
-from qguide.config import parse_value
-from qguide.errors import ConfigError, QGuideError
+from qguide.core.config import parse_value
+from qguide.core.errors import ConfigError, QGuideError
 from qguide.pipeline import Run, write_json_atomic
 
 
@@ -144,7 +144,7 @@ def main(argv=None) -> int:
 def _evaluate(args, run, model, params, seconds, frames) -> dict:
     """Importance vs grid on the test frames for Q-hat as predicted and with flip averaging."""
     from qguide.data.frame import valid_mask
-    from qguide.evaluate import evaluate_frame
+    from qguide.evaluate.protocol import evaluate_frame
     from qguide.patterns.kinds import PatternInputs, build_pattern
     from qguide.predictors import create_predictor
     from qguide.rgb2q.fidelity import qfidelity

@@ -35,8 +35,8 @@ import sys
 import time
 from pathlib import Path
 
-from qguide.config import load_config, to_toml
-from qguide.errors import QGuideError
+from qguide.core.config import load_config, to_toml
+from qguide.core.errors import QGuideError
 from qguide.pipeline import run_pipeline
 
 KINDS = ("random", "grid", "superpixel", "importance", "oracle")

@@ -36,10 +36,10 @@ from pathlib import Path
 import numpy as np
 
 from qguide.data.middlebury import motorcycle_frames
-from qguide.errors import ConfigError, QGuideError
-from qguide.evaluate import evaluate_frame
+from qguide.core.errors import ConfigError, QGuideError
+from qguide.evaluate.protocol import evaluate_frame
 from qguide.pipeline import Run, write_json_atomic, write_text_atomic
-from qguide.store import FrameStore
+from qguide.core.store import FrameStore
 
 VARIANTS = ("kitchen", "mix", "synthetic", "kitchen_aug")
 SYNTH_RANGE_M = 100.0  # the synthetic scenes' sensor range, mapped onto the run's DT

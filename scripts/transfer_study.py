@@ -42,7 +42,7 @@ from qguide.data.middlebury import crop_boxes, depth_from_disparity, motorcycle_
 
 def parse_variant(text: str) -> dict:
     """``NAME[:key=value,...]`` with keys ``rgb2q`` (checkpoint), ``qhat_scale``, ``grid_fraction``."""
-    from qguide.errors import ConfigError
+    from qguide.core.errors import ConfigError
 
     name, _, rest = text.partition(":")
     out = {"name": name.strip()}
@@ -138,9 +138,9 @@ def main(argv=None) -> int:
     from dataclasses import replace
 
     from qguide.pipeline import write_json_atomic, write_text_atomic
-    from qguide.errors import QGuideError
+    from qguide.core.errors import QGuideError
     from qguide.patterns import resolve_budget
-    from qguide.sampler import Sampler
+    from qguide.sensor.sampler import Sampler
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", default="indoor", help="pretrained model name or folder (default indoor)")

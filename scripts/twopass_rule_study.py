@@ -32,7 +32,7 @@ import numpy as np
 from qguide.pipeline import write_text_atomic
 from qguide.data.formats import open_dataset
 from qguide.data.resize import parse_size, resize_frame
-from qguide.errors import QGuideError
+from qguide.core.errors import QGuideError
 from qguide.patterns import grid_pattern, resolve_budget
 from qguide.patterns.twopass import twopass_rule_pattern
 from qguide.predictors.interpolation import linear_interpolate

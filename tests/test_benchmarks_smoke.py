@@ -36,7 +36,7 @@ def test_bench_online_identity_check_on_real_frames(capsys):
     if not (data / "frame-000700.color.jpg").is_file():
         pytest.skip("the kitchen frames are not here")
     mod = _load("bench_online")
-    from qguide.sampler import Sampler
+    from qguide.sensor.sampler import Sampler
 
     files = [data / "frame-000700.color.jpg", data / "frame-000750.color.jpg"]
     rows = mod.identity_check(Sampler.from_pretrained("indoor", device="cpu", verbose=False), files, [(320, 240)],

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from qguide.errors import ConfigError, DataError
+from qguide.core.errors import ConfigError, DataError
 from qguide.metrics import METRICS, depth_metrics, evaluate, get_metric, register_metric
 from qguide.predictors import create_predictor, linear_interpolate, nearest_interpolate
 from qguide.predictors.base import Predictor

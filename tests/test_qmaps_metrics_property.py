@@ -15,7 +15,7 @@ from hypothesis import HealthCheck, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 from hypothesis.extra import numpy as hnp  # noqa: E402
 
-from qguide.errors import QGuideError  # noqa: E402
+from qguide.core.errors import QGuideError  # noqa: E402
 from qguide.metrics import depth_metrics, evaluate  # noqa: E402
 from qguide.predictors import create_predictor  # noqa: E402
 from qguide.qmaps import compute_qmap, sparse_from_mask  # noqa: E402

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from qguide.config import load_config
+from qguide.core.config import load_config
 from qguide.pipeline import Run, run_pipeline
 
 SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
@@ -68,8 +68,8 @@ def test_public_api_only(path):
 
 def test_the_rule_catches_private_uses(tmp_path):
     bad = tmp_path / "bad.py"
-    bad.write_text("import sys\nsys.path.insert(0, 'x')\nfrom qguide._io import read_json\n"
-                   "from qguide.pipeline.recon import train_config\nfrom qguide.sampler import _resize\n"
+    bad.write_text("import sys\nsys.path.insert(0, 'x')\nfrom qguide.core.atomic import read_json\n"
+                   "from qguide.pipeline.recon_stages import train_config\nfrom qguide.sensor.sampler import _resize\n"
                    "import transfer_study\n")
     assert len(_private_uses(bad)) == 5
 

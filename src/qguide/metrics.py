@@ -53,7 +53,7 @@ from typing import Callable, Iterable
 import numpy as np
 
 from qguide.data.frame import valid_mask
-from qguide.errors import ConfigError, ConfigTypeError, DataError
+from qguide.core.errors import ConfigError, ConfigTypeError, DataError
 
 
 @dataclass(frozen=True)

@@ -17,7 +17,7 @@ import numbers
 import numpy as np
 
 from qguide.data.frame import valid_mask
-from qguide.errors import ConfigError, ConfigTypeError, DataError
+from qguide.core.errors import ConfigError, ConfigTypeError, DataError
 from qguide.metrics import get_metric
 from qguide.patterns._checks import check_budget
 
@@ -297,14 +297,14 @@ def compute_qmap_device(
 
     A predictor without ``predict_tensor`` (the ``linear`` and ``nearest`` interpolations) runs
     on the host instead: the result is ``compute_qmap(..., rng=numpy.random.default_rng(seed))``,
-    i.e. with a seed from :func:`qguide.seeding.derive_seed` the same map as the host pipeline's
-    (which seeds with :func:`qguide.seeding.derive_rng`).
+    i.e. with a seed from :func:`qguide.core.seeding.derive_seed` the same map as the host pipeline's
+    (which seeds with :func:`qguide.core.seeding.derive_rng`).
 
     Parameters
     ----------
     seed : int
         Seed of the device generator (derive it per frame, e.g. with
-        :func:`qguide.seeding.derive_seed`).
+        :func:`qguide.core.seeding.derive_seed`).
     accumulate_dtype : torch dtype, optional
         float64 by default on CPU, float32 on CUDA (float64 on the host fallback).
 

@@ -104,7 +104,7 @@ def plot_toy(result: ToyResult, path, n_show: int = 7) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from qguide._io import atomic_path
+    from qguide.core.atomic import atomic_path
 
     x = np.arange(result.y.size)
     fig, ax = plt.subplots(2, 2, figsize=(10, 6.5))

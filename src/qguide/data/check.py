@@ -24,9 +24,9 @@ from typing import Sequence
 import numpy as np
 
 from qguide.data.datasets import _DEPTH_EXT, SPLITS, FrameDataset, FrameFiles, _list_images
-from qguide.data.formats.base import _load, get_format
+from qguide.data.formats.dataset_format import _load, get_format
 from qguide.data.io import DEFAULT_DEPTH_SCALE, is_float_depth, read_depth_array, read_rgb
-from qguide.errors import ConfigError, ConfigTypeError, DataError
+from qguide.core.errors import ConfigError, ConfigTypeError, DataError
 
 __all__ = ["CheckReport", "check_dataset", "format_report"]
 

@@ -19,13 +19,13 @@ from typing import Sequence
 
 import numpy as np
 
-from qguide._io import read_json, write_json_atomic
+from qguide.core.atomic import read_json, write_json_atomic
 from qguide.data.datasets import SPLITS
 from qguide.data.encoding import begin_encoding, check_scale, finish_encoding
 from qguide.data.frame import Frame
 from qguide.data.io import DEFAULT_DEPTH_SCALE, write_depth, write_rgb
 from qguide.data.resize import ResizedFrames
-from qguide.errors import ConfigError, DataError
+from qguide.core.errors import ConfigError, DataError
 
 __all__ = ["convert_dataset", "resize_datasets", "safe_name"]
 

@@ -25,7 +25,7 @@ import numpy as np
 
 from qguide.data.frame import Frame
 from qguide.data.io import DEFAULT_DEPTH_SCALE, read_depth, read_rgb
-from qguide.errors import DataError
+from qguide.core.errors import DataError
 
 SPLITS = ("train", "validation", "test")
 _IMAGE_EXT = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")

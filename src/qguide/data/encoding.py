@@ -29,7 +29,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable
 
-from qguide.errors import ConfigError, DataError
+from qguide.core.errors import ConfigError, DataError
 
 __all__ = ["ENCODING_FILE", "Encoding", "begin_encoding", "check_scale", "fetched_options", "finish_encoding",
            "read_encoding", "resolve_encoding"]
@@ -81,7 +81,7 @@ def read_encoding(root) -> dict | None:
     DataError
         The record is unreadable, or is not a JSON object.
     """
-    from qguide._io import read_json
+    from qguide.core.atomic import read_json
 
     path = Path(root) / ENCODING_FILE
     if not path.is_file():
@@ -151,7 +151,7 @@ def begin_encoding(root, depth_scale: float, invalid_values: Iterable[int] = (0,
     A later :func:`finish_encoding` marks it complete. Until then every reader refuses the
     dataset (:func:`resolve_encoding`).
     """
-    from qguide._io import write_json_atomic
+    from qguide.core.atomic import write_json_atomic
 
     rec = {"format": "reference", "depth_scale": check_scale(depth_scale, "depth_scale"),
            "invalid_values": list(_check_codes(invalid_values, "invalid_values")), **extra,
@@ -159,7 +159,7 @@ def begin_encoding(root, depth_scale: float, invalid_values: Iterable[int] = (0,
     try:
         os.makedirs(root, exist_ok=True)
     except OSError as exc:  # a file where a folder is needed, a read-only disk: one line naming the path
-        from qguide._io import _write_error
+        from qguide.core.atomic import _write_error
 
         raise _write_error(Path(root) / ENCODING_FILE, exc) from None
     write_json_atomic(Path(root) / ENCODING_FILE, rec)
@@ -168,7 +168,7 @@ def begin_encoding(root, depth_scale: float, invalid_values: Iterable[int] = (0,
 
 def finish_encoding(root, record: dict) -> None:
     """Mark the record written by :func:`begin_encoding` complete (atomically)."""
-    from qguide._io import write_json_atomic
+    from qguide.core.atomic import write_json_atomic
 
     write_json_atomic(Path(root) / ENCODING_FILE, {**record, "complete": True})
 

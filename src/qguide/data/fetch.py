@@ -67,7 +67,7 @@ from typing import Callable, Mapping, Sequence
 from urllib.error import HTTPError, URLError
 from urllib.request import Request, urlopen
 
-from qguide.errors import ConfigError, DataError, QGuideError
+from qguide.core.errors import ConfigError, DataError, QGuideError
 
 __all__ = [
     "ENV_BASE_URL",
@@ -1004,7 +1004,7 @@ def _unpack_into(entry: FetchEntry, urls: Sequence[str], expected: Mapping[str, 
                     os.link(staging / res_.filename, target)
                 except OSError:
                     shutil.copy2(staging / res_.filename, target)
-        from qguide._io import write_json_atomic
+        from qguide.core.atomic import write_json_atomic
 
         write_json_atomic(tmp / MARKER, _marker_record(entry, urls, expected, digests))
         if to.is_dir():

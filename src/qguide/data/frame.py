@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from qguide.errors import DataError
+from qguide.core.errors import DataError
 
 
 @dataclass(frozen=True)

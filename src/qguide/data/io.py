@@ -21,8 +21,8 @@ from typing import Iterable
 import numpy as np
 from PIL import Image
 
-from qguide._io import atomic_path
-from qguide.errors import ConfigError, DataError
+from qguide.core.atomic import atomic_path
+from qguide.core.errors import ConfigError, DataError
 
 #: Depth scale of the reference layout (KITTI convention): uint16 PNG value = metres x 256.
 DEFAULT_DEPTH_SCALE = 256.0

@@ -51,7 +51,7 @@ def motorcycle_frames(size: tuple[int, int]):
     """
     from qguide.data.frame import Frame
     from qguide.data.resize import resize_frame
-    from qguide.errors import ConfigError
+    from qguide.core.errors import ConfigError
 
     try:
         from skimage.data import stereo_motorcycle

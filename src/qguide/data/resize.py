@@ -7,7 +7,7 @@ from typing import Sequence
 import numpy as np
 
 from qguide.data.frame import Frame
-from qguide.errors import ConfigError
+from qguide.core.errors import ConfigError
 
 
 #: the largest frame side and pixel count ``--size`` / ``--resize`` accept (8192x8192 RGB-D is 320 MB a frame)

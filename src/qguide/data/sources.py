@@ -26,7 +26,7 @@ from pathlib import Path
 
 from qguide.data.datasets import SPLITS
 from qguide.data.frame import Frame
-from qguide.errors import ConfigError, DataError
+from qguide.core.errors import ConfigError, DataError
 
 __all__ = ["SOURCE_KEYS", "ConcatFrames", "check_sources", "open_sources", "sources_description"]
 

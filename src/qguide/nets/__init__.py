@@ -2,11 +2,11 @@
 
 Every network registers itself once, in its own module, with
 :func:`qguide.nets.registry.register_model` (name, task, sizes, and its constructor keywords
-declared with :func:`qguide._settings.setting`); ``create_model(name, size="cpu", **overrides)``
+declared with :func:`qguide.core.settings.setting`); ``create_model(name, size="cpu", **overrides)``
 builds one from a size (``tiny`` for tests, ``cpu`` for CPU runs, ``paper`` for the paper's
 sizes) with keyword overrides. Every constructor keyword is JSON-serialisable, so a checkpoint
 stores ``model.init_kwargs`` and rebuilds the network from the file alone
-(:mod:`qguide.checkpoint`). The predictors (:mod:`qguide.predictors`) and the RGB2Q translators
+(:mod:`qguide.core.checkpoint`). The predictors (:mod:`qguide.predictors`) and the RGB2Q translators
 (:mod:`qguide.rgb2q.translators`) are views of the same registry.
 
 Depth-completion networks (task ``"depth"``: ``fusionnet``, ``penet``, ``unet``) share one

@@ -35,7 +35,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from qguide._settings import setting
+from qguide.core.settings import setting
 
 
 def normalise_inputs(rgb: torch.Tensor, sparse: torch.Tensor, depth_scale: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -152,7 +152,7 @@ PRIORS = ("none", "pyramid", "linear")
 
 @dataclass(frozen=True)
 class DepthNetParams:
-    """The keywords every depth-completion network shares (declared once, :func:`qguide._settings.setting`)."""
+    """The keywords every depth-completion network shares (declared once, :func:`qguide.core.settings.setting`)."""
 
     depth_scale: float = setting(100.0, "metres that map to 1.0 inside the network", gt=0, le=1e6)
     prior: str | bool = setting("none", "dense first guess: none (the original network), pyramid or linear "
@@ -163,7 +163,7 @@ class DepthNetParams:
 
 @dataclass(frozen=True)
 class TranslatorParams:
-    """The keywords every RGB2Q translator shares (declared once, :func:`qguide._settings.setting`)."""
+    """The keywords every RGB2Q translator shares (declared once, :func:`qguide.core.settings.setting`)."""
 
     input_nc: int = setting(3, "input channels (3: RGB)", ge=1, le=64)
     output_nc: int = setting(1, "output channels (1: the scaled Q target)", ge=1, le=64)

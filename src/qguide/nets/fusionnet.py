@@ -36,7 +36,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from qguide._settings import setting
+from qguide.core.settings import setting
 from qguide.nets.common import (
     DepthNetParams,
     LinearPrior,

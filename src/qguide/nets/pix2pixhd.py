@@ -20,8 +20,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from qguide._settings import setting
-from qguide.errors import QGuideError
+from qguide.core.settings import setting
+from qguide.core.errors import QGuideError
 from qguide.nets.common import TranslatorParams
 from qguide.nets.registry import register_model
 

@@ -3,7 +3,7 @@
 A network is a class (or a factory function) decorated in its own module::
 
     from dataclasses import dataclass
-    from qguide._settings import setting
+    from qguide.core.settings import setting
     from qguide.nets.registry import register_model
 
     @dataclass(frozen=True)
@@ -19,14 +19,14 @@ A network is a class (or a factory function) decorated in its own module::
 
 Nothing else changes: :func:`create_model` builds it by name, :func:`qguide.predictors.create_predictor`
 serves it as a predictor (task ``"depth"``), :func:`qguide.training.train_recon` trains it and
-:func:`qguide.checkpoint.load_checkpoint` rebuilds it from the ``name`` and ``kwargs`` its
+:func:`qguide.core.checkpoint.load_checkpoint` rebuilds it from the ``name`` and ``kwargs`` its
 checkpoint records. Tasks: ``"depth"`` (depth completion, the interface of
 :mod:`qguide.nets.common`), ``"rgb2q"`` (a translator, paper Step 3: ``forward(rgb 0..255) ->
 (N,1,H,W)`` in [-1, 1]; ``adversarial`` and ``discriminator`` say how it trains) and
 ``"discriminator"``.
 
 The constructor's keywords are declared once, as the fields of the ``params`` dataclass, with
-:func:`qguide._settings.setting` (type, default, range, meaning), exactly as the configuration
+:func:`qguide.core.settings.setting` (type, default, range, meaning), exactly as the configuration
 sections are; :func:`check_model_kwargs` checks overrides and checkpoint sidecars against it
 before anything is built, and the constructor's own defaults must agree with it (checked when
 the model registers).
@@ -51,8 +51,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
-from qguide._settings import coerce, describe
-from qguide.errors import ConfigError, ConfigTypeError
+from qguide.core.settings import coerce, describe
+from qguide.core.errors import ConfigError, ConfigTypeError
 
 #: the tasks a model serves
 TASKS = ("depth", "rgb2q", "discriminator")
@@ -79,7 +79,7 @@ class ModelSpec:
     builder : callable
         ``(**kwargs) -> nn.Module``: the class or factory that was decorated.
     params : type or None
-        A dataclass whose fields, declared with :func:`qguide._settings.setting`, are the
+        A dataclass whose fields, declared with :func:`qguide.core.settings.setting`, are the
         builder's keywords (type, default, range, meaning); None: no checks beyond the builder's.
     sizes : mapping or callable
         ``size -> kwargs`` (or a function returning it, read when first needed).
@@ -138,7 +138,7 @@ def register_model(name: str, *, task: str, sizes: Mapping[str, Mapping] | Calla
     sizes : mapping or callable, optional
         ``size -> kwargs`` for :func:`create_model` (``tiny``, ``cpu``, ``paper`` ...).
     params : dataclass type, optional
-        The keywords, declared with :func:`qguide._settings.setting`.
+        The keywords, declared with :func:`qguide.core.settings.setting`.
     adversarial : bool
         ``"rgb2q"`` only: trained with the Pix2PixHD objective against ``discriminator``.
     discriminator : str or callable, optional

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from qguide._settings import setting
+from qguide.core.settings import setting
 from qguide.nets.common import (
     DepthNetParams,
     LinearPrior,

@@ -8,7 +8,7 @@
 
 Each takes ``constraints=`` (a :class:`~qguide.patterns.constraints.SensorConstraints`: samples
 per row / column band, minimum distance, ROI and range masks) and then returns a pattern that
-satisfies them at the exact budget or raises a one-line :class:`~qguide.errors.ConfigError`.
+satisfies them at the exact budget or raises a one-line :class:`~qguide.core.errors.ConfigError`.
 :func:`make_pattern` builds any of them by name; :func:`check_pattern` lists what a mask violates.
 """
 
@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from qguide.errors import ConfigError
+from qguide.core.errors import ConfigError
 from qguide.patterns._checks import PatternTypeError, check_shape, resolve_budget
 from qguide.patterns.constraints import SensorConstraints, check_pattern
 from qguide.patterns.gaussian import attenuation_kernel, gaussian_sampling, gaussian_sampling_reference

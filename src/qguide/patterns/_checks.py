@@ -2,9 +2,9 @@
 
 A value of the wrong kind (a string budget, a complex map, an object mask) raises
 :class:`PatternTypeError`, which is both a :class:`TypeError` and a
-:class:`~qguide.errors.ConfigError` (so the CLI still reports it as one line); a value of the
-right kind outside its domain raises :class:`~qguide.errors.ConfigError` (parameters) or
-:class:`~qguide.errors.DataError` (the content of a map or image).
+:class:`~qguide.core.errors.ConfigError` (so the CLI still reports it as one line); a value of the
+right kind outside its domain raises :class:`~qguide.core.errors.ConfigError` (parameters) or
+:class:`~qguide.core.errors.DataError` (the content of a map or image).
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ import numbers
 
 import numpy as np
 
-from qguide.errors import ConfigError, DataError
+from qguide.core.errors import ConfigError, DataError
 
 
 class PatternTypeError(ConfigError, TypeError):

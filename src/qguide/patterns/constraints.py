@@ -8,7 +8,7 @@ describes those limits. Every pattern generator takes one as its ``constraints``
 :func:`~qguide.patterns.superpixel.superpixel_pattern`,
 :func:`~qguide.patterns.gaussian.gaussian_sampling`,
 :func:`~qguide.patterns.importance.importance_pattern`) and then returns **exactly** B pixels
-that satisfy all of them, or raises :class:`~qguide.errors.ConfigError` with a one-line message.
+that satisfy all of them, or raises :class:`~qguide.core.errors.ConfigError` with a one-line message.
 This module holds what they share: the constraints, the incremental feasibility check
 (:class:`Tracker`, also called from inside the compiled Gaussian kernel), the top-up and repair
 steps, and :func:`check_pattern`.
@@ -32,7 +32,7 @@ add one in that row, ...), which reaches B whenever B is feasible. :meth:`Sensor
 decides feasibility exactly for rows, bands and masks (a max-flow), and checks necessary bounds for
 the minimum distance (per-row and per-column 1-D packing, Oler's packing inequality); a minimum
 distance close to its packing limit can still make the greedy placement fail, which raises
-:class:`~qguide.errors.ConfigError` naming how many samples could be placed.
+:class:`~qguide.core.errors.ConfigError` naming how many samples could be placed.
 """
 
 from __future__ import annotations
@@ -44,7 +44,7 @@ from collections import deque
 
 import numpy as np
 
-from qguide.errors import ConfigError
+from qguide.core.errors import ConfigError
 from qguide.patterns._checks import PatternTypeError, check_budget, check_mask, check_shape
 
 try:  # numba is a declared dependency; without it the helpers run as plain Python
@@ -111,7 +111,7 @@ class SensorConstraints:
     >>> c.validate((4, 8), 9)
     Traceback (most recent call last):
     ...
-    qguide.errors.ConfigError: budget 9 is infeasible: at most 2 samples in each of 4 rows allow 8
+    qguide.core.errors.ConfigError: budget 9 is infeasible: at most 2 samples in each of 4 rows allow 8
     """
 
     max_per_row: int | None = None

@@ -31,7 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from qguide.errors import ConfigError
+from qguide.core.errors import ConfigError
 from qguide.patterns._checks import (
     PatternTypeError,
     check_border,

@@ -7,7 +7,7 @@ import math
 import numpy as np
 from scipy.ndimage import gaussian_filter
 
-from qguide.errors import ConfigError
+from qguide.core.errors import ConfigError
 from qguide.patterns._checks import (
     PatternTypeError,
     _is_real,

@@ -30,7 +30,7 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 
-from qguide.errors import ConfigError
+from qguide.core.errors import ConfigError
 
 #: when a kind's masks are made: drawn fresh at evaluation (``"drawn"``), once per frame from the
 #: frame itself (``"fixed"``, stage ``patterns_fixed``), by Gaussian sampling of an importance

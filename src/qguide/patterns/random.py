@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from qguide.errors import ConfigError
+from qguide.core.errors import ConfigError
 from qguide.patterns._checks import PatternTypeError, check_budget, check_mask, check_shape
 from qguide.patterns.constraints import check_constraints, _BIG, SensorConstraints, Tracker, finish
 

@@ -28,7 +28,7 @@ from collections import OrderedDict
 
 import numpy as np
 
-from qguide.errors import ConfigError
+from qguide.core.errors import ConfigError
 from qguide.patterns._checks import check_importance, check_shape
 
 try:  # numba is a declared dependency; without it the operator runs as two dense matrix products

@@ -7,7 +7,7 @@ import math
 import numpy as np
 from skimage.segmentation import slic
 
-from qguide.errors import ConfigError
+from qguide.core.errors import ConfigError
 from qguide.patterns._checks import PatternTypeError, _is_real, check_count, check_mask, check_rgb
 from qguide.patterns.constraints import check_constraints, SensorConstraints, Tracker, farthest_fill, finish
 

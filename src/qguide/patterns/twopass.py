@@ -31,7 +31,7 @@ import math
 import numpy as np
 from scipy.ndimage import gaussian_filter
 
-from qguide.errors import DataError
+from qguide.core.errors import DataError
 from qguide.patterns._checks import (
     check_budget,
     check_grid_fraction,
@@ -216,7 +216,7 @@ def second_pass(q2: np.ndarray, budget: int, sigma: float, share: float, border:
         Pixels at the frame's edge that the second pass leaves out.
     first : ndarray of bool, optional
         The first pass as measured; when given it must equal ``first_pass(shape, budget, share)``
-        (a :class:`~qguide.errors.DataError` otherwise), so a pattern cannot silently drop or
+        (a :class:`~qguide.core.errors.DataError` otherwise), so a pattern cannot silently drop or
         move a measured pixel.
 
     Returns

@@ -4,10 +4,10 @@
   manifests with output hashes, resume, ranks, the run-folder lock;
 * :mod:`~qguide.pipeline.layout` - every artifact path of a run folder;
 * :mod:`~qguide.pipeline.run` - a run folder's shared services (frames, budget, networks, status);
-* one module per paper step: :mod:`~qguide.pipeline.data` (data, check),
-  :mod:`~qguide.pipeline.recon` (Steps 1 and 5), :mod:`~qguide.pipeline.qmaps` (Step 2),
-  :mod:`~qguide.pipeline.rgb2q` (Step 3), :mod:`~qguide.pipeline.sampling` (Step 4),
-  :mod:`~qguide.pipeline.gofer` (a competitor), :mod:`~qguide.pipeline.evaluation` (Sec. 5);
+* one module per paper step: :mod:`~qguide.pipeline.data_stages` (data, check),
+  :mod:`~qguide.pipeline.recon_stages` (Steps 1 and 5), :mod:`~qguide.pipeline.qmap_stage` (Step 2),
+  :mod:`~qguide.pipeline.rgb2q_stages` (Step 3), :mod:`~qguide.pipeline.sampling_stages` (Step 4),
+  :mod:`~qguide.pipeline.gofer_stage` (a competitor), :mod:`~qguide.pipeline.evaluation_stages` (Sec. 5);
 * :mod:`~qguide.pipeline.stages` - the stage table, derived from the pattern-kind registry.
 
 What a study script uses (nothing else of the package's modules): :class:`Run` (``Run.open``,
@@ -26,13 +26,13 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Callable, Sequence
 
-from qguide._io import write_json_atomic, write_text_atomic
-from qguide.config import Config
+from qguide.core.atomic import write_json_atomic, write_text_atomic
+from qguide.core.config import Config
 from qguide.pipeline.engine import Stage, execute, stage_config
 from qguide.pipeline.engine import fingerprints as _fingerprints
 from qguide.pipeline.layout import RunLayout
 from qguide.pipeline.run import Run, with_overrides
-from qguide.pipeline.sampling import sigma_candidates
+from qguide.pipeline.sampling_stages import sigma_candidates
 from qguide.pipeline.stages import build_stages
 
 STAGES: tuple[Stage, ...] = build_stages()
@@ -59,13 +59,13 @@ def run_pipeline(rundir: str | Path, cfg: Config, stages: Sequence[str] | None =
     rundir : path
         The run folder; ``config.toml`` there records the configuration of the last call.
     cfg : Config
-        A validated configuration (:func:`qguide.config.load_config`).
+        A validated configuration (:func:`qguide.core.config.load_config`).
     stages : list of str, optional
         Run only these stages (their upstream stages must be done).
     force : bool
         Redo the selected stages even when they are up to date.
     distributed : bool
-        Join the torchrun job (:mod:`qguide.distributed`). A process launched by torchrun with
+        Join the torchrun job (:mod:`qguide.core.distributed`). A process launched by torchrun with
         ``WORLD_SIZE > 1`` joins it anyway; without torchrun the run is a single process.
         Per-frame stages shard the frames over the ranks (frame k to rank k % W, each output
         written atomically by its rank, then a barrier); training stages use DDP on all ranks;
@@ -84,8 +84,7 @@ def run_pipeline(rundir: str | Path, cfg: Config, stages: Sequence[str] | None =
     QGuideError
         Another process works in ``rundir``; a stage failed on bad input (one line).
     """
-    from qguide import distributed as qdist
-
+    from qguide.core import distributed as qdist
     if distributed or qdist.launched_distributed():
         ctx = qdist.init_distributed(cfg.run.device)
         if distributed and ctx.world_size == 1:
@@ -99,7 +98,7 @@ def run_pipeline(rundir: str | Path, cfg: Config, stages: Sequence[str] | None =
         run.link_parent()
     execute(run, run.stages, stages, force=force, progress=progress, log=log)
     # the process group stays up for later calls in this process (a second init on the same
-    # MASTER_PORT would race); it is left at exit (qguide.distributed registers that)
+    # MASTER_PORT would race); it is left at exit (qguide.core.distributed registers that)
     return run
 
 

@@ -7,12 +7,12 @@ that read it and everything downstream of them. A stage body receives a :class:`
 whose configuration view refuses any key the stage did not declare: a key cannot be read
 without being fingerprinted.
 
-A stage is *done* when its ``stage.json`` (:class:`qguide.store.StageManifest`) holds the same
+A stage is *done* when its ``stage.json`` (:class:`qguide.core.store.StageManifest`) holds the same
 fingerprint, every output file it recorded is present with the recorded content, and its
 upstream stages' output digests are those it was run on. Anything else reruns it: a changed
 configuration, a deleted or edited artifact, an upstream stage that was redone with another
 result. Per-frame outputs written under the same fingerprint are kept when an interrupted stage
-resumes. One process at a time works in a run folder (:class:`qguide.store.RunLock`).
+resumes. One process at a time works in a run folder (:class:`qguide.core.store.RunLock`).
 """
 
 from __future__ import annotations
@@ -24,10 +24,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
-from qguide._io import write_text_atomic
-from qguide.config import KEYS, SECTIONS, Config, check_run_folder, inert_keys, to_toml
-from qguide.errors import ConfigError, QGuideError
-from qguide.store import RunLock, StageManifest, fingerprint
+from qguide.core.atomic import write_text_atomic
+from qguide.core.config import KEYS, SECTIONS, Config, check_run_folder, inert_keys, to_toml
+from qguide.core.errors import ConfigError, QGuideError
+from qguide.core.store import RunLock, StageManifest, fingerprint
 
 
 class UndeclaredRead(RuntimeError):
@@ -200,8 +200,7 @@ def execute(run, stages: Sequence[Stage], selected: Sequence[str] | None = None,
     one-line :class:`QGuideError` naming the holder. Under torchrun every rank takes part; rank 0
     holds the lock, writes ``config.toml`` and every ``stage.json``.
     """
-    from qguide import distributed as qdist
-
+    from qguide.core import distributed as qdist
     _refuse_bootstrap_child()
     ctx = qdist.get_context()
     main = ctx.is_main
@@ -230,8 +229,7 @@ def execute(run, stages: Sequence[Stage], selected: Sequence[str] | None = None,
 
 
 def _run_stage(run, st: Stage, force: bool, ctx, log) -> None:
-    from qguide import distributed as qdist
-
+    from qguide.core import distributed as qdist
     main = ctx.is_main
     man, fp = run.manifest(st.name), run.fps[st.name]
     inputs = run.inputs_of(st)
@@ -321,8 +319,7 @@ def execute_in_folder(folder: str | Path, stage: Stage, cfg: Config, progress: b
     ConfigError
         ``folder`` holds outputs made with other parameters, or files this stage did not write.
     """
-    from qguide import distributed as qdist
-
+    from qguide.core import distributed as qdist
     run = _FolderRun(Path(folder), stage, cfg, progress)
     man = run.manifest(stage.name)
     old = man.read()

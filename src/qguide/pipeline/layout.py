@@ -21,7 +21,7 @@
       table1/{table1.json,table1.md}   Table 1, each column from the branch of its metric
       report/{report.html,table1.json}
 
-Frame file names come from :func:`qguide.naming.artifact_name` (unique and reversible).
+Frame file names come from :func:`qguide.core.naming.artifact_name` (unique and reversible).
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from qguide.patterns.kinds import get_kind
-from qguide.store import FrameStore, PatternStore
+from qguide.core.store import FrameStore, PatternStore
 
 
 class RunLayout:

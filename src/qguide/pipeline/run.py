@@ -18,15 +18,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
-from qguide._io import read_json, write_json_atomic
-from qguide.config import Config, load_config, validate
+from qguide.core.atomic import read_json, write_json_atomic
+from qguide.core.config import Config, load_config, validate
 from qguide.data.datasets import FrameDataset, load_reference_split
-from qguide.errors import ConfigError, DataError, QGuideError
+from qguide.core.errors import ConfigError, DataError, QGuideError
 from qguide.patterns import resolve_budget
 from qguide.patterns.kinds import network_of
 from qguide.pipeline.engine import Stage, StageContext
 from qguide.pipeline.layout import RunLayout
-from qguide.store import RunLock, StageManifest
+from qguide.core.store import RunLock, StageManifest
 
 
 @dataclass
@@ -305,7 +305,7 @@ class Run:
             return int(v)
         key = (c.predictor.name, c.predictor.size, c.run.device, c.sampling.J)
         if key not in self._batch:
-            from qguide.checkpoint import resolve_device
+            from qguide.core.checkpoint import resolve_device
             from qguide.predictors import create_predictor
             from qguide.qmaps import choose_batch_size, cpu_batch_size
 
@@ -341,7 +341,7 @@ class Run:
         """Chosen ``{"sigma", "smoothing", "grid_fraction"}`` for an importance kind (``importance``,
         ``oracle``, ``edges``); a ``sigma.json`` written before the grid share was chosen holds the
         configured share."""
-        from qguide._defaults import recorded_grid_fraction
+        from qguide.core.defaults import recorded_grid_fraction
 
         chosen = dict(read_json((layout or self.layout).sigma_file)[kind])
         chosen["grid_fraction"] = recorded_grid_fraction(chosen, self.cfg.sampling.grid_fraction)
@@ -349,15 +349,15 @@ class Run:
 
     def train_settings(self, role: str = "recon", seed: int | None = None, epochs: int | None = None):
         """The training configuration the run's stages use for recipe ``train.<role>``
-        (:data:`qguide.config.RECIPES`; ``"recon"`` gives a :class:`qguide.training.TrainConfig`,
+        (:data:`qguide.core.config.RECIPES`; ``"recon"`` gives a :class:`qguide.training.TrainConfig`,
         ``"rgb2q"`` a :class:`qguide.training.RGB2QConfig`), with seed ``seed`` (default
         ``run.seed``) and optionally other ``epochs``, for a study that trains a network by hand
         (``qguide.training.train_recon`` / ``train_rgb2q``). The section names of schema 1
         (``"predictor"``) are accepted for ``"recon"``."""
         import dataclasses
 
-        from qguide.config import RECIPES
-        from qguide.pipeline.recon import train_config
+        from qguide.core.config import RECIPES
+        from qguide.pipeline.recon_stages import train_config
 
         role = {"predictor": "recon"}.get(role, role)
         if role not in RECIPES:
@@ -367,7 +367,7 @@ class Run:
 
     def network_kwargs(self) -> dict:
         """Constructor keywords of P as the ``recon_*`` stages build it (size preset, prior)."""
-        from qguide.pipeline.recon import network_kwargs
+        from qguide.pipeline.recon_stages import network_kwargs
 
         return network_kwargs(self.cfg.predictor)
 

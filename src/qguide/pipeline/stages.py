@@ -33,14 +33,14 @@ import dataclasses
 
 from qguide.metrics import columns_salt
 from qguide.patterns.kinds import KINDS
-from qguide.pipeline.data import stage_check, stage_data
+from qguide.pipeline.data_stages import stage_check, stage_data
 from qguide.pipeline.engine import Stage
-from qguide.pipeline.evaluation import stage_evaluate, stage_report, stage_table1
-from qguide.pipeline.gofer import GOFER_READS, stage_gofer
-from qguide.pipeline.qmaps import stage_qmaps
-from qguide.pipeline.recon import make_recon_body, recon_reads
-from qguide.pipeline.rgb2q import RGB2Q_KEYS, stage_qhat, stage_rgb2q
-from qguide.pipeline.sampling import stage_patterns_fixed, stage_patterns_importance, stage_sigma
+from qguide.pipeline.evaluation_stages import stage_evaluate, stage_report, stage_table1
+from qguide.pipeline.gofer_stage import GOFER_READS, stage_gofer
+from qguide.pipeline.qmap_stage import stage_qmaps
+from qguide.pipeline.recon_stages import make_recon_body, recon_reads
+from qguide.pipeline.rgb2q_stages import RGB2Q_KEYS, stage_qhat, stage_rgb2q
+from qguide.pipeline.sampling_stages import stage_patterns_fixed, stage_patterns_importance, stage_sigma
 
 _NETWORK_DOCS = {"random": "Step 1: DepthReconRand", "grid": "DepthReconGrid (baseline network)",
                  "superpixel": "DepthReconSP (baseline network)", "importance": "Step 5: DepthReconQ",
@@ -86,7 +86,7 @@ def warm_start(cfg, stage: str, metric: str) -> bool:
     """Whether stage ``stage`` of metric branch ``metric`` is a network started from the first
     branch's ``stage`` (``train.recon_branch.warm_start``, a kind whose patterns are the same in
     every branch)."""
-    from qguide.pipeline.recon import branch_start, same_patterns_in_every_branch
+    from qguide.pipeline.recon_stages import branch_start, same_patterns_in_every_branch
 
     return (stage.startswith("recon_") and branch_start(cfg, metric)
             and same_patterns_in_every_branch(stage[len("recon_"):]))

@@ -6,7 +6,7 @@ import abc
 
 import numpy as np
 
-from qguide.errors import ConfigError
+from qguide.core.errors import ConfigError
 
 
 class Predictor(abc.ABC):

@@ -17,8 +17,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from qguide.checkpoint import load_checkpoint, resolve_device
-from qguide.errors import ConfigError, QGuideError
+from qguide.core.checkpoint import load_checkpoint, resolve_device
+from qguide.core.errors import ConfigError, QGuideError
 from qguide.nets.common import forward_padded, linear_prior, uses_linear_prior
 from qguide.nets.registry import create_model, model_task
 from qguide.predictors.base import Predictor

@@ -15,8 +15,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from qguide.checkpoint import load_weights, read_checkpoint_meta, resolve_device
-from qguide.errors import ConfigError, QGuideError
+from qguide.core.checkpoint import load_weights, read_checkpoint_meta, resolve_device
+from qguide.core.errors import ConfigError, QGuideError
 from qguide.nets.common import pad_to_multiple
 
 
@@ -145,7 +145,7 @@ def save_ensemble(member_paths, out_path):
     import hashlib
     from pathlib import Path
 
-    from qguide.checkpoint import save_checkpoint
+    from qguide.core.checkpoint import save_checkpoint
 
     members, scalings, desc = [], [], []
     for p in map(Path, member_paths):

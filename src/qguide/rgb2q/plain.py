@@ -15,8 +15,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from qguide._settings import setting
-from qguide.errors import ConfigError
+from qguide.core.settings import setting
+from qguide.core.errors import ConfigError
 from qguide.nets.common import TranslatorParams
 from qguide.nets.registry import register_model
 

@@ -31,7 +31,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping
 
-from qguide.errors import ConfigError
+from qguide.core.errors import ConfigError
 from qguide.nets.registry import (
     ModelSpec,
     available_models,

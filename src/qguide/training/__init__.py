@@ -10,7 +10,7 @@
 
 The parts:
 
-* :mod:`~qguide.training.settings` (torch-free) - :class:`TrainSettings`,
+* :mod:`~qguide.training.recipes` (torch-free) - :class:`TrainSettings`,
   :class:`ReconSettings`, :class:`RGB2QSettings`: every training setting with its default
   and range; :class:`TrainConfig` / :class:`RGB2QConfig` add seed, device and progress;
 * :mod:`~qguide.training.loop` - the one epoch / validation loop (:func:`fit`): checkpoints,
@@ -25,10 +25,10 @@ optimizer, scheduler, epoch and RNG state; ``log.csv``; ``done.json`` when finis
 with the same configuration returns at once when ``done.json`` says the run is finished, or
 resumes from the epoch after ``last``, bit-identically on CPU (data order and augmentation
 depend only on the seed and the epoch). A different configuration in an ``out_dir`` that holds
-a run raises :class:`~qguide.errors.ConfigError` (raising ``epochs`` or ``patience`` is allowed:
+a run raises :class:`~qguide.core.errors.ConfigError` (raising ``epochs`` or ``patience`` is allowed:
 the run continues).
 
-Multi-GPU / multi-node (launched by ``torchrun``, :mod:`qguide.distributed`): the networks run
+Multi-GPU / multi-node (launched by ``torchrun``, :mod:`qguide.core.distributed`): the networks run
 in ``DistributedDataParallel``, BatchNorm layers are synchronised across ranks, and
 ``batch_size`` stays the *global* batch: each epoch's seeded batches are split like
 ``DistributedSampler`` does (rank r takes items r, r+W, ...; per-rank batch = batch_size / W),
@@ -43,7 +43,7 @@ Validation: each rank validates its shard of the frames, the mean is over all fr
 
 from __future__ import annotations
 
-from qguide.training.settings import (
+from qguide.training.recipes import (
     RGB2QConfig,
     RGB2QSettings,
     ReconSettings,

@@ -21,9 +21,9 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 
 from qguide.data.frame import Frame, valid_mask
-from qguide.errors import DataError
+from qguide.core.errors import DataError
 from qguide.patterns import random_pattern
-from qguide.seeding import derive_rng, derive_seed
+from qguide.core.seeding import derive_rng, derive_seed
 
 
 def _collate(items):
@@ -210,7 +210,7 @@ class ReconDataset(Dataset):
     ``pattern == "random"``: training draws a fresh pattern of ``budget`` pixels per frame per
     epoch with ``derive_rng(seed, "train-pattern", epoch, name)``; validation a fixed one with
     ``derive_rng(seed, "val-pattern", name)``. ``pattern == "random_phases"`` (the members of a
-    Gofer et al. 2021 ensemble, :mod:`qguide.gofer`): the same, but the same stream first picks
+    Gofer et al. 2021 ensemble, :mod:`qguide.patterns.gofer`): the same, but the same stream first picks
     the number of samples uniformly from the ``phases`` phase counts ``{0, B/K, ..., (K-1)B/K}``
     (:func:`phase_counts`). Any other pattern reads ``fixed_patterns(name)``.
     Samples on pixels without a return (``y > DT`` or no ground truth) give sparse = 0.

@@ -33,7 +33,7 @@ is the starting weights, before any training step.
 
 Every sidecar and ``done.json`` hold the run's *fingerprint*: the task, the model and its
 kwargs, the data (hashes of the frame names), the task's options and the training settings
-that change results (:data:`qguide.training.settings.RESUMABLE` and inert ones left out).
+that change results (:data:`qguide.training.recipes.RESUMABLE` and inert ones left out).
 """
 
 from __future__ import annotations
@@ -52,9 +52,9 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from qguide import distributed as qdist
-from qguide._io import read_json, write_json_atomic, write_text_atomic
-from qguide.checkpoint import (
+from qguide.core import distributed as qdist
+from qguide.core.atomic import read_json, write_json_atomic, write_text_atomic
+from qguide.core.checkpoint import (
     load_train_state,
     load_weights,
     read_checkpoint_meta,
@@ -63,9 +63,9 @@ from qguide.checkpoint import (
     sidecar_path,
     train_state_path,
 )
-from qguide.errors import ConfigError, QGuideError
+from qguide.core.errors import ConfigError, QGuideError
 from qguide.training.data import rank_batches
-from qguide.training.settings import RunSettings, TrainSettings, loop_fields
+from qguide.training.recipes import RunSettings, TrainSettings, loop_fields
 
 
 # ------------------------------------------------------------------ the device and precision
@@ -81,7 +81,7 @@ class TrainEnv:
         float16 autocast (CUDA only).
     scaler : torch.amp.GradScaler or None
         Gradient scaling with ``amp``.
-    ctx : qguide.distributed.DistContext
+    ctx : qguide.core.distributed.DistContext
     """
 
     device: torch.device

@@ -6,7 +6,7 @@ the memory one frame needs in a training step from the network's own activations
 training size, and returns the largest micro-batch that fits a share of the device's free
 memory; :class:`~qguide.training.tasks.ReconTask` then accumulates the gradients of the
 micro-batches of every batch, so the optimizer step stays the batch's
-(``predictor.micro_batch``, :class:`~qguide.training.settings.ReconSettings`).
+(``predictor.micro_batch``, :class:`~qguide.training.recipes.ReconSettings`).
 """
 
 from __future__ import annotations

@@ -25,17 +25,17 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from qguide._settings import coerce
-from qguide.checkpoint import load_weights, read_checkpoint_meta, sidecar_path
+from qguide.core.settings import coerce
+from qguide.core.checkpoint import load_weights, read_checkpoint_meta, sidecar_path
 from qguide.data.frame import Frame, valid_mask
-from qguide.errors import ConfigError, DataError
+from qguide.core.errors import ConfigError, DataError
 from qguide.metrics import evaluate, get_metric
 from qguide.nets import DEPTH_MODELS, create_model, forward_padded, pad_to_multiple, uses_linear_prior
-from qguide.seeding import derive_rng, derive_seed
+from qguide.core.seeding import derive_rng, derive_seed
 from qguide.training.data import Augment, RGB2QDataset, ReconDataset, load_q
 from qguide.training.loop import Share, TrainEnv, WarmupCosine, config_record, fingerprint, fit, names_hash
 from qguide.training.memory import micro_slices
-from qguide.training.settings import ReconSettings, RGB2QSettings, own_fields
+from qguide.training.recipes import ReconSettings, RGB2QSettings, own_fields
 
 
 # ------------------------------------------------------------------ losses
@@ -120,7 +120,7 @@ class ReconTask:
         init_from = None
         if init_checkpoint is not None:
             # the starting weights' content, not their path: a copied or moved run folder resumes
-            from qguide.store import file_digest
+            from qguide.core.store import file_digest
 
             init_from = file_digest(init_checkpoint)
             if not (Path(out_dir) / "last.safetensors").is_file():
@@ -128,8 +128,7 @@ class ReconTask:
         # under torchrun: BatchNorm on the global batch, DDP averages the gradients (``net``); ``model``
         # stays the un-wrapped module that validates and goes to the checkpoints
         ctx = env.ctx
-        from qguide import distributed as qdist
-
+        from qguide.core import distributed as qdist
         model = qdist.convert_sync_batchnorm(model, ctx)
         self.net = qdist.wrap_ddp(model, ctx)
         self.model = model
@@ -183,8 +182,7 @@ class ReconTask:
         # share of them, sums to it (and its gradient to the batch's)
         scale = torch.ones((), dtype=torch.float64, device=dev)
         if share.distributed:
-            from qguide import distributed as qdist
-
+            from qguide.core import distributed as qdist
             gcnt = qdist.all_reduce_sum(cnt.detach())
             scale = share.world_size * cnt / gcnt.clamp_min(1)
         parts = micro_slices(rgb.shape[0], self._micro_batch(rgb, sparse, prior))
@@ -255,7 +253,7 @@ def train_recon(model_name: str, model_kwargs: dict, train_frames: Sequence[Fram
         pattern name (``grid``, ``superpixel``, ``importance``, ``oracle``) read from
         ``fixed_patterns(frame name) -> bool HxW``. ``random_phases``: a uniform pattern whose
         size is drawn per frame per epoch from the ``phases`` phase counts ``{0, B/K, ...,
-        (K-1)B/K}`` (Gofer et al. 2021 ensemble members, :mod:`qguide.gofer`).
+        (K-1)B/K}`` (Gofer et al. 2021 ensemble members, :mod:`qguide.patterns.gofer`).
     budget : int
         Samples per frame B (random patterns).
     metric : str
@@ -263,7 +261,7 @@ def train_recon(model_name: str, model_kwargs: dict, train_frames: Sequence[Fram
     depth_threshold : float
         DT in metres: samples and loss only where ``0 < y <= DT``.
     cfg : TrainConfig
-        :class:`~qguide.training.settings.ReconSettings` + seed, device, progress.
+        :class:`~qguide.training.recipes.ReconSettings` + seed, device, progress.
     out_dir : path
         Checkpoints, ``log.csv``, ``done.json`` (:mod:`qguide.training.loop`); rerun to resume.
     fixed_patterns : callable, optional
@@ -573,14 +571,14 @@ def train_rgb2q(model_name: str, model_kwargs: dict, train_frames: Sequence[Fram
     qmaps : callable
         ``qmaps(frame name) -> Q`` (float32 HxW, Q units).
     cfg : RGB2QConfig or TrainConfig
-        Training settings, seed, device; an :class:`~qguide.training.settings.RGB2QSettings`
+        Training settings, seed, device; an :class:`~qguide.training.recipes.RGB2QSettings`
         config also supplies the RGB2Q options below (with a TrainConfig they take the
         RGB2QSettings defaults).
     out_dir : path
         Checkpoints, ``log.csv``, ``done.json`` (:mod:`qguide.training.loop`); rerun to resume.
     power, adversarial, l1_weight, fm_weight, vgg_weights, vgg_weight : optional
         Override ``cfg``'s options when given (not None); see
-        :class:`~qguide.training.settings.RGB2QSettings`. Targets are ``Q**power`` (0.25 in
+        :class:`~qguide.training.recipes.RGB2QSettings`. Targets are ``Q**power`` (0.25 in
         the paper) scaled to [-1, 1] by the 99.5th percentile over up to 32 training maps
         (:func:`q_target_scale`; values above are clipped); the scale goes to the sidecar
         (``extra.q_power``, ``extra.q_scale``). Adversarial (a translator registered as

@@ -23,11 +23,11 @@ folder     two globs (default ``rgb/*``, ``depth/*``), paired by name  uint16 / 
 
 Options common to every format: ``depth_scale`` (stored value per metre; overrides the format's
 convention), ``split_preset`` (format-specific, see each loader) and ``strict`` (default True:
-a missing partner file raises :class:`~qguide.errors.DataError`; False skips the frame and
+a missing partner file raises :class:`~qguide.core.errors.DataError`; False skips the frame and
 records the problem, which ``qguide data check`` uses to list every problem at once).
 
 Adding a format is one module in this package: a :class:`Format` subclass decorated with
-:func:`register_format` (see :mod:`qguide.data.formats.base`). Every module here whose name
+:func:`register_format` (see :mod:`qguide.data.formats.dataset_format`). Every module here whose name
 does not start with ``_`` is imported with the package, the built-in ones first in the order
 of the table above, then the others by name.
 """
@@ -38,7 +38,7 @@ import importlib
 import pkgutil
 from typing import Iterable
 
-from qguide.data.formats.base import (
+from qguide.data.formats.dataset_format import (
     FORMATS,
     Format,
     Intrinsics,
@@ -58,10 +58,10 @@ def import_format_modules(paths: Iterable[str] | None = None) -> list[str]:
     """Import every format module of this package (``paths``: its ``__path__`` by default).
 
     Returns the names of the modules imported, built-in ones first; importing a module runs its
-    :func:`register_format` decorators. Modules named ``_*`` and ``base`` are not formats.
+    :func:`register_format` decorators. Modules named ``_*`` and ``dataset_format`` are not formats.
     """
     found = sorted(m.name for m in pkgutil.iter_modules(list(paths or __path__)) if not m.ispkg)
-    others = [n for n in found if n not in BUILTIN_MODULES and n != "base" and not n.startswith("_")]
+    others = [n for n in found if n not in BUILTIN_MODULES and n != "dataset_format" and not n.startswith("_")]
     names = [n for n in BUILTIN_MODULES if n in found] + others
     for name in names:
         importlib.import_module(f"{__name__}.{name}")

@@ -43,8 +43,8 @@ from pathlib import Path, PurePosixPath
 from typing import Any, Sequence
 
 from qguide.data.datasets import _DEPTH_EXT, _IMAGE_EXT, SPLITS, FrameDataset, FrameFiles, split_by_ranges
-from qguide.data.formats.base import Format, Intrinsics, _make, _pair, register_format, split_assignments
-from qguide.errors import ConfigError, DataError
+from qguide.data.formats.dataset_format import Format, Intrinsics, _make, _pair, register_format, split_assignments
+from qguide.core.errors import ConfigError, DataError
 
 __all__ = ["FolderFormat", "glob_regex", "load_folder", "match_files", "natural_key", "parse_range", "split_frames"]
 
@@ -280,8 +280,8 @@ def load_folder(
     """Open a folder of RGB and depth files: ``({split: NativeDataset}, problems)``.
 
     See the module docstring for the pairing and split rules; ``problems`` lists unpaired files
-    (one line each, naming the file). Raises :class:`~qguide.errors.DataError` when ``root`` is
-    not a folder or a pattern matches nothing, :class:`~qguide.errors.ConfigError` for bad options.
+    (one line each, naming the file). Raises :class:`~qguide.core.errors.DataError` when ``root`` is
+    not a folder or a pattern matches nothing, :class:`~qguide.core.errors.ConfigError` for bad options.
     """
     root = Path(root)
     if not root.is_dir():
@@ -319,7 +319,7 @@ class FolderFormat(Format):
 
     ``rgb`` and ``depth`` are glob patterns relative to ``ROOT`` (default ``rgb/*`` and
     ``depth/*``); a frame's name is the text the wildcards matched (joined by ``_``), and an RGB
-    file pairs with the depth file of the same name (see :mod:`qguide.data.folder`). Depth:
+    file pairs with the depth file of the same name (see :mod:`qguide.data.formats.folder`). Depth:
     integer codes / ``depth_scale`` (default 1000: millimetres), codes in ``invalid_values``
     (default ``0``; e.g. ``0,65535``) mean no return; float files (32-bit TIFF, ``.npy``) are
     metres. Splits: frames in natural name order, consecutively by ``fractions`` (default

@@ -5,10 +5,10 @@ from __future__ import annotations
 from pathlib import Path
 
 from qguide.data.datasets import SPLITS, FrameFiles
-from qguide.data.formats.base import (
+from qguide.data.formats.dataset_format import (
     Format, Intrinsics, _as_list, _list_files, _make, _pair, _require_dir, register_format,
 )
-from qguide.errors import ConfigError, DataError
+from qguide.core.errors import ConfigError, DataError
 
 
 @register_format

@@ -9,9 +9,9 @@ from typing import Any, Iterator, Sequence
 import numpy as np
 
 from qguide.data.encoding import check_scale
-from qguide.data.formats.base import Format, Intrinsics, register_format
+from qguide.data.formats.dataset_format import Format, Intrinsics, register_format
 from qguide.data.frame import Frame
-from qguide.errors import ConfigError, DataError
+from qguide.core.errors import ConfigError, DataError
 
 __all__ = ["H5Dataset", "NyuV2Format"]
 

@@ -5,9 +5,9 @@ from __future__ import annotations
 from typing import Sequence
 
 from qguide.data.datasets import SPLITS, load_reference_split
-from qguide.data.formats.base import Format, Intrinsics, _make, register_format
+from qguide.data.formats.dataset_format import Format, Intrinsics, _make, register_format
 from qguide.data.frame import Frame
-from qguide.errors import DataError
+from qguide.core.errors import DataError
 
 
 @register_format
@@ -32,7 +32,7 @@ class ReferenceFormat(Format):
         intr = None
         ij = root / "intrinsics.json"
         if ij.is_file():
-            from qguide._io import read_json
+            from qguide.core.atomic import read_json
 
             d = read_json(ij)
             try:

@@ -6,7 +6,7 @@ import re
 from pathlib import Path
 
 from qguide.data.datasets import SPLITS, FrameFiles
-from qguide.data.formats.base import (
+from qguide.data.formats.dataset_format import (
     Format,
     Intrinsics,
     _fractions,
@@ -18,7 +18,7 @@ from qguide.data.formats.base import (
     register_format,
     split_by_fractions,
 )
-from qguide.errors import ConfigError
+from qguide.core.errors import ConfigError
 
 
 @register_format

@@ -11,11 +11,11 @@ from typing import Iterable
 import numpy as np
 
 from qguide.data.datasets import SPLITS, FrameFiles
-from qguide.data.formats.base import (
+from qguide.data.formats.dataset_format import (
     Format, Intrinsics, _as_list, _fractions, _list_files, _make, _pair, register_format, split_by_fractions,
 )
 from qguide.data.io import decode_codes, read_png_array
-from qguide.errors import ConfigError, DataError
+from qguide.core.errors import ConfigError, DataError
 
 __all__ = ["SynthiaFormat", "read_synthia_depth"]
 

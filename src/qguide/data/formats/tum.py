@@ -7,10 +7,10 @@ from pathlib import Path
 from typing import Sequence
 
 from qguide.data.datasets import SPLITS, FrameFiles
-from qguide.data.formats.base import (
+from qguide.data.formats.dataset_format import (
     Format, Intrinsics, _fractions, _make, _require_dir, register_format, split_by_fractions,
 )
-from qguide.errors import DataError
+from qguide.core.errors import DataError
 
 __all__ = ["TumFormat", "associate"]
 

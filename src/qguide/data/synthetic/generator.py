@@ -7,7 +7,7 @@ import numpy as np
 from qguide.data.frame import Frame
 from qguide.data.synthetic.raycast import _Renderer
 from qguide.data.synthetic.street import _Scene
-from qguide.errors import ConfigError
+from qguide.core.errors import ConfigError
 
 #: Seed stride between frames of a dataset: frame ``i`` of dataset seed ``s`` uses ``s * 100003 + i``.
 SEED_STRIDE = 100003

@@ -10,7 +10,7 @@ import numpy as np
 
 from qguide.data.frame import Frame
 from qguide.data.synthetic.generator import SEED_STRIDE, _SPLITS, _check_int, synthesize_frame, synthesize_split_names
-from qguide.errors import ConfigError
+from qguide.core.errors import ConfigError
 
 
 def write_synthetic_dataset(
@@ -66,7 +66,7 @@ def write_synthetic_dataset(
                     and (root / split / "GT" / f"synth_{i:06d}.png").is_file())]
     from qguide.data.encoding import begin_encoding, finish_encoding
     from qguide.data.io import DEFAULT_DEPTH_SCALE
-    from qguide.parallel import map_frames
+    from qguide.core.parallel import map_frames
 
     record = begin_encoding(root, DEFAULT_DEPTH_SCALE, (0,), "synth")  # readers refuse it until finished
     # per-frame seeds: the same files whatever the number of workers

@@ -1,0 +1,79 @@
+"""Stages ``rgb2q`` and ``qhat`` (paper Step 3): train the RGB-to-Q translator, predict Q-hat.
+
+:func:`write_qhats` is what ``qguide predict-q`` calls too.
+"""
+
+from __future__ import annotations
+
+import functools
+import time
+from typing import Mapping, Sequence
+
+import numpy as np
+
+from qguide.core.atomic import write_json_atomic
+from qguide.data.datasets import SPLITS, FrameDataset
+from qguide.data.frame import valid_mask
+from qguide.core.store import FrameStore
+
+#: what stage ``rgb2q`` reads: the translator, its objective and its recipe
+RGB2Q_KEYS = ("rgb2q.name", "rgb2q.size", "rgb2q.power", "rgb2q.adversarial", "train.rgb2q")
+
+
+def stage_rgb2q(ctx) -> dict:
+    """Train RGB2Q on (RGB, Q) pairs of the training split (validation split for early stopping),
+    with the ``[train.rgb2q]`` recipe."""
+    from qguide.pipeline.recon_stages import train_config
+    from qguide.training import train_rgb2q
+
+    c = ctx.cfg
+    qmap = functools.partial(ctx.layout.qmaps().find, shape=ctx.frame_shape())
+    t = time.time()
+    best = train_rgb2q(c.rgb2q.name, {"size": c.rgb2q.size}, ctx.split("train"), ctx.split("validation"), qmap,
+                       train_config(c, "rgb2q", ctx.seed, c.run.device, ctx.progress), ctx.out, depth_threshold=ctx.dt)
+    return {"checkpoint": str(best), "seconds": time.time() - t}
+
+
+def write_qhats(model, frames: Sequence[tuple[str, str]], datasets: Mapping[str, FrameDataset],
+                store: FrameStore, overwrite: bool = False) -> list[tuple[str, str, np.ndarray]]:
+    """Q-hat of ``frames`` (``(split, name)`` pairs) into ``store`` (array ``qhat``).
+
+    Maps already stored are read back (a resumed stage), unless ``overwrite``. Returns
+    ``(split, name, qhat)`` in the order given."""
+    out = []
+    for sp, name in frames:
+        ds = datasets[sp]
+        f = ds[ds.names.index(name)]
+        if store.has(sp, name) and not overwrite:
+            qh = store.load(sp, name, f.shape)
+        else:
+            qh = model.predict_q(f.rgb[None])[0].astype(np.float32)
+            store.save(sp, name, qh)
+        out.append((sp, name, qh))
+    return out
+
+
+def stage_qhat(ctx) -> dict:
+    """Q-hat for every frame and its fidelity to the true Q (Pearson, Spearman over valid pixels)."""
+    from qguide.core import distributed as qdist
+    from qguide.rgb2q import load_rgb2q
+    from qguide.rgb2q.fidelity import qfidelity
+
+    model = load_rgb2q(ctx.layout.rgb2q_checkpoint, device=ctx.cfg.run.device)
+    datasets = {sp: ctx.split(sp) for sp in SPLITS}
+    items = [(sp, name) for sp in SPLITS for name in datasets[sp].names]
+    order = {it: k for k, it in enumerate(items)}
+    dist = qdist.get_context()  # frame k to rank k % W; fidelity rows gathered in frame order
+    qstore, dt = ctx.layout.qmaps(), ctx.dt
+    mine = []
+    for sp, name, qh in write_qhats(model, qdist.shard(items, dist), datasets, ctx.layout.qhats()):
+        f = datasets[sp][datasets[sp].names.index(name)]
+        r = qfidelity(qh, qstore.load(sp, name, f.shape), valid_mask(f.depth, dt))
+        mine.append((order[(sp, name)], sp, {"frame": name, **r}))
+    fid = {sp: [] for sp in SPLITS}
+    for _, sp, row in sorted((x for part in qdist.all_gather_object(mine) for x in part), key=lambda x: x[0]):
+        fid[sp].append(row)
+    if dist.is_main:
+        write_json_atomic(ctx.layout.fidelity_file, fid)
+    return {sp: {"pearson": float(np.nanmean([r["pearson"] for r in rows])),
+                 "spearman": float(np.nanmean([r["spearman"] for r in rows]))} for sp, rows in fid.items()}

@@ -1,0 +1,214 @@
+"""The Sampler's fast RGB -> pattern path and its sensor-loop stream (issue #30).
+
+:meth:`Sampler.pattern <qguide.sensor.sampler.Sampler.pattern>` of the ``importance`` kind on a frame
+larger than the training scale predicts Q-hat at the training scale, resamples it to the frame
+and pre-blurs it before Gaussian sampling (paper Steps 3-4). Here the resampling and the blur are
+one separable operator applied at Q-hat's resolution on one side
+(:func:`qguide.patterns.resample.upsample_smooth`, cached per frame geometry); the
+full-resolution Q-hat is never formed.
+
+:func:`stream` runs a sequence of frames through RGB -> pattern with the translator of frame
+``t + 1`` in a worker thread while frame ``t`` is being sampled (the sampling kernel and PyTorch
+both release the GIL), and reports per-frame latency percentiles (:class:`StreamStats`).
+
+References
+----------
+Tcenov & Gilboa, "How to Guide Adaptive Depth Sampling?", CVPR 2022, Steps 3-4.
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Iterable, Iterator
+
+import numpy as np
+
+
+def fused_size(small: tuple[int, int], frame: tuple[int, int]) -> bool:
+    """Whether Q-hat of shape ``small`` reaches ``frame`` by enlarging on both axes (the fused path)."""
+    return small != frame and small[0] <= frame[0] and small[1] <= frame[1]
+
+
+def importance_masks(q_small: np.ndarray, frame: tuple[int, int], budget: int, params: dict, constraints=None,
+                     timings: dict | None = None) -> tuple[np.ndarray, dict]:
+    """Importance patterns (Step 4 of the paper) from Q-hat at RGB2Q's resolution, (N, h, w).
+
+    The same rule as :func:`~qguide.patterns.importance.importance_pattern` of the bilinearly
+    resampled Q-hat (blur ``params["smoothing"]`` px, zero where the resampled Q-hat is 0, then
+    :func:`~qguide.patterns.gaussian.gaussian_sampling` with ``sigma``, ``grid_fraction``,
+    ``border``), with the resampling and the blur fused.
+
+    Returns
+    -------
+    masks : ndarray (N, H, W) bool
+        Exactly ``budget`` True each.
+    timings : dict
+        ``timings`` (RGB2Q's steps) with ``upsample`` grown by the fused map's seconds and
+        ``sampling`` the kernel's.
+    """
+    from qguide.patterns.gaussian import gaussian_sampling_of
+    from qguide.patterns.importance import check_smoothing
+    from qguide.patterns.resample import upsample_smooth
+
+    tm = dict(timings or {})
+    smoothing = check_smoothing(float(params["smoothing"]), frame)
+    out = np.empty((q_small.shape[0], *frame), dtype=bool)
+    t_map = t_all = 0.0
+    for i, q in enumerate(q_small):
+        def fill(view, q=q):  # the map straight into the sampling kernel's workspace (no full-frame copy)
+            nonlocal t_map
+            t = time.perf_counter()
+            upsample_smooth(q, frame, smoothing, out=view)
+            t_map += time.perf_counter() - t
+
+        t0 = time.perf_counter()
+        out[i] = gaussian_sampling_of(fill, frame, budget, float(params["sigma"]),
+                                      grid_fraction=float(params["grid_fraction"]), border=int(params["border"]),
+                                      constraints=constraints)
+        t_all += time.perf_counter() - t0
+    t_smp = t_all - t_map
+    tm["upsample"] = tm.get("upsample", 0.0) + t_map
+    tm["sampling"] = t_smp
+    return out, tm
+
+
+# -------------------------------------------------------------------- streaming
+def _percentiles(xs) -> dict[str, float]:
+    a = np.asarray(xs, dtype=np.float64) * 1e3
+    return {"p50": float(np.percentile(a, 50)), "p95": float(np.percentile(a, 95)), "max": float(a.max())}
+
+
+@dataclass
+class StreamStats:
+    """Per-frame seconds of a :func:`stream`, by step; :meth:`summary` gives milliseconds.
+
+    ``latency``: from the frame being taken from the iterator to its result being ready (the
+    pattern, and with ``sense`` the dense depth). ``interval``: between consecutive results (the
+    sustained frame time). ``rgb2q`` (the RGB resized to RGB2Q's size and its forward, in the
+    worker thread with overlap), ``sampling`` (the map and Gaussian sampling after RGB2Q) and
+    ``complete`` are the steps themselves.
+    """
+
+    latency: list[float] = field(default_factory=list)
+    interval: list[float] = field(default_factory=list)
+    rgb2q: list[float] = field(default_factory=list)
+    sampling: list[float] = field(default_factory=list)
+    complete: list[float] = field(default_factory=list)
+
+    def summary(self) -> dict[str, dict[str, float]]:
+        """``{step: {"p50", "p95", "max"}}`` in milliseconds, for the steps that ran."""
+        return {k: _percentiles(v) for k, v in vars(self).items() if v}
+
+
+@dataclass
+class StreamFrame:
+    """One frame's result of :func:`stream`: its index, pattern, dense depth (with ``sense``), seconds."""
+
+    index: int
+    mask: np.ndarray
+    dense: np.ndarray | None
+    latency: float
+
+
+_END = object()
+
+
+class _Ahead:
+    """Takes frames from the iterator and runs RGB2Q on them one frame ahead, in a worker thread.
+
+    The worker reads frame ``t + 1`` only once the consumer has taken frame ``t``: at most one
+    frame waits, so a slow consumer gets the camera's newer frames rather than a backlog.
+    """
+
+    def __init__(self, frames, prepare: Callable, threaded: bool):
+        self._it, self._prepare = iter(frames), prepare
+        self._threaded = threaded
+        if threaded:
+            self._q: queue.Queue = queue.Queue(maxsize=1)
+            self._taken = threading.Semaphore(0)
+            self._stop = threading.Event()
+            self._thread = threading.Thread(target=self._run, name="qguide-stream-rgb2q", daemon=True)
+            self._thread.start()
+
+    def _one(self):
+        frame = next(self._it, _END)
+        if frame is _END:
+            return _END
+        t = time.perf_counter()
+        return t, *self._prepare(frame)
+
+    def _run(self):
+        while not self._stop.is_set():
+            try:
+                item = self._one()
+            except BaseException as e:  # handed to the consumer, raised there
+                item = e
+            while not self._stop.is_set():
+                try:
+                    self._q.put(item, timeout=0.05)
+                    break
+                except queue.Full:
+                    continue
+            if item is _END or isinstance(item, BaseException):
+                return
+            while not self._stop.is_set() and not self._taken.acquire(timeout=0.05):
+                continue
+
+    def get(self):
+        if self._threaded:
+            item = self._q.get()
+            self._taken.release()
+        else:
+            item = self._one()
+        if isinstance(item, BaseException):
+            raise item
+        return item
+
+    def close(self):
+        if self._threaded:
+            self._stop.set()
+            self._thread.join()
+
+
+def stream(sampler, frames: Iterable, budget, prepare: Callable, *, kind: str = "importance",
+           sense: Callable | None = None, on_frame: Callable | None = None, overlap: bool = True,
+           stats: StreamStats | None = None, **pattern_options) -> Iterator[StreamFrame]:
+    """RGB -> pattern (-> dense depth) for a sequence of frames; see :meth:`Sampler.stream`.
+
+    ``prepare(frame) -> (batch, pre)``: the checked (1, H, W, 3) frame and its ``_qhat_lowres``
+    (or None), run in the worker thread with ``overlap``.
+    """
+    stats = StreamStats() if stats is None else stats
+    ahead = _Ahead(frames, prepare, overlap)
+    last, index = None, 0
+    try:
+        while True:
+            item = ahead.get()
+            if item is _END:
+                return
+            t_in, rgb, pre = item
+            mask = sampler._pattern_from(rgb, budget, pre, kind, **pattern_options)[0]
+            worker = sum(pre[1].values()) if pre is not None else 0.0  # RGB resized + RGB2Q's forward
+            if pre is not None:
+                stats.rgb2q.append(worker)
+            stats.sampling.append(sum(sampler.timings.values()) - worker)
+            dense = None
+            if sense is not None:
+                t = time.perf_counter()
+                dense = sampler.complete(rgb[0], sense(index, mask), kind=kind)
+                stats.complete.append(time.perf_counter() - t)
+            ready = time.perf_counter()
+            stats.latency.append(ready - t_in)
+            if last is not None:
+                stats.interval.append(ready - last)
+            last = ready
+            out = StreamFrame(index, mask, dense, ready - t_in)
+            if on_frame is not None:
+                on_frame(out)
+            yield out
+            index += 1
+    finally:
+        ahead.close()

@@ -1,0 +1,892 @@
+"""Online adaptive depth sampling with a trained model: RGB -> pattern -> sparse depth -> dense depth.
+
+A :class:`Sampler` holds what a finished run (or a pretrained model built from one) learnt: the
+RGB2Q translator (paper Step 3), the chosen parameters of Gaussian sampling with a coarse grid
+(Step 4: sigma, pre-blur, grid share, border), and the depth-completion networks trained per
+pattern kind (Steps 1 and 5). It then works on frames the run never saw, from RGB alone::
+
+    from qguide import Sampler
+
+    s = Sampler.from_pretrained("indoor")              # or Sampler.from_run("runs/q1")
+    mask = s.pattern(rgb, 0.01)                        # exactly 1% of the pixels, from Q-hat
+    mask = s.pattern(rgb, 614, max_per_row=4)          # under sensor constraints
+    dense = s.complete(rgb, sparse)                    # metres; the network trained on importance
+    for r in s.stream(frames, 0.01, sense=lidar):      # a sequence: RGB2Q one frame ahead, latency
+        ...                                            # percentiles in s.stream_stats.summary()
+
+Resolution rule
+---------------
+A model records the frame size (H0, W0) and the budget B0 it was trained with. For a frame of
+size (H, W):
+
+* its scale is ``s = sqrt(H0 * W0 / (H * W))``: the resize that gives the frame the training
+  pixel count at its own aspect ratio. When ``1 / (1 + tol) <= s <= 1 + tol`` (``tol`` =
+  ``scale_tolerance``, default 0.25) the frame counts as being at the training scale: ``s = 1``
+  and every network runs on the frame as it is, fully convolutionally (padded to the network's
+  multiple). The training size itself is such a frame, and there the Sampler reproduces the
+  run's own patterns and predictions exactly.
+* RGB2Q runs on the RGB image resized to ``round(s * qhat_scale * (H, W))`` (area averaging when
+  shrinking, bilinear when enlarging); Q-hat is resampled bilinearly back to (H, W).
+  ``qhat_scale < 1`` predicts Q-hat at a lower resolution for speed
+  (``benchmarks/bench_online.py`` measures what it costs in Table 1 terms).
+* Gaussian sampling runs on the frame's own grid and returns exactly B samples. Sigma is the
+  run's sigma times the ratio of mean sample spacings ``sqrt(H*W/B) / sqrt(H0*W0/B0)`` (the run
+  chose it as a fraction of that spacing); the pre-blur and the border are widths in Q-hat
+  pixels and scale with ``1 / s``. At the training size and budget all three are the run's.
+  When Q-hat is enlarged to the frame, its bilinear resampling and the pre-blur run as one
+  separable operator at Q-hat's resolution (:mod:`qguide.sensor.online`): the same rule, with
+  only float rounding changed (identical patterns on the kitchen's test frames at 640x480 and
+  1280x720).
+* Completion keeps the training *density*, not the scale (:mod:`qguide.sensor.density`): the
+  network runs on the frame as it is when the budget's share of the pixels is the training share
+  (within ``tol``), else at the size ``f * (H, W)`` with ``f = sqrt(B H0 W0 / (B0 H W))`` that
+  restores the training density: the RGB image is resized as for RGB2Q, the sparse depth is
+  *scattered* (every sample moves to the pixel that holds its centre; depth is never averaged or
+  interpolated across samples), and a shrink that would put two samples on one pixel is made
+  smaller until none do. The dense prediction is resized bilinearly back to (H, W).
+* The self-check (``completion="auto"``, the default; :mod:`qguide.sensor.selfcheck`) then compares the
+  network with linear interpolation on the frame's own held-out samples and completes with the
+  better; :attr:`Sampler.last_choice` records which.
+
+The other pattern kinds of :mod:`qguide.patterns.kinds` (``random``, seeded; ``random_valid``
+with ``valid=``; ``grid``; ``superpixel``; ``edges``, Gaussian sampling of the image gradient
+with the sigma the run chose for it) are built on the frame's own grid; the oracle (true Q)
+and closed-loop kinds (Gofer et al.) need more than the RGB image and are refused.
+
+Backends: ``backend="torch"`` runs the PyTorch networks on ``device`` (``"auto"``: CUDA when
+available); ``backend="onnxruntime"`` runs the same predictors with each network's forward
+replaced by an onnxruntime session (:mod:`qguide.sensor.onnx_backend`): every host-side step (padding, the
+inputs the predictor derives from the samples) is the PyTorch predictor's own code.
+
+References
+----------
+Tcenov & Gilboa, "How to Guide Adaptive Depth Sampling?", CVPR 2022, Steps 3-5.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import math
+import time
+import warnings
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+from qguide.core.errors import ConfigError, DataError
+from qguide.sensor.selfcheck import CHECK_FOLDS, CHECK_MARGIN
+from qguide.sensor.spec import (
+    SAMPLING_DEFAULTS,
+    SCALE_TOLERANCE,
+    SamplerSpec,
+    spec_from_run,
+)
+from qguide.sensor.spec import check_qhat_scale as _check_qhat_scale
+from qguide.sensor.spec import check_sampling as _check_sampling
+from qguide.sensor.spec import check_train_shape_budget
+from qguide.sensor.inputs import as_batch_rgb as _as_batch_rgb
+from qguide.sensor.inputs import as_batch_sparse as _as_batch_sparse
+from qguide.sensor.inputs import as_valid_mask, check_seed
+
+__all__ = ["SAMPLING_DEFAULTS", "SCALE_TOLERANCE", "Sampler", "SamplerSpec", "load_sampler", "scatter_sparse"]
+
+#: the inference backends
+_BACKENDS = ("torch", "onnxruntime")
+#: what :meth:`Sampler.complete` completes with
+_COMPLETIONS = ("auto", "network", "linear")
+
+
+def _constraint_fields() -> tuple[str, ...]:
+    from qguide.patterns.constraints import SensorConstraints
+
+    return tuple(f.name for f in dataclasses.fields(SensorConstraints))
+
+
+def _two_pass_maps(k, rgb: np.ndarray, first, budget: int, share: float) -> np.ndarray:
+    """A two-pass kind's maps of a batch from the first pass's returns (checked to lie on it)."""
+    from qguide.patterns.twopass import first_pass
+
+    n, h, w = rgb.shape[:3]
+    fp = _as_batch_sparse(first, (n, h, w), require_samples=False)  # a first pass may return nothing
+    expected = first_pass((h, w), budget, share)
+    stray = (fp > 0) & ~expected
+    if stray.any():
+        raise DataError(f"first= holds {int(stray.sum())} sample(s) outside the first pass of B = {budget} "
+                        f"(share {share:g}: {int(expected.sum())} grid pixels, Sampler.first_pass)")
+    return np.stack([np.asarray(k.map_fn(rgb[i], fp[i]), dtype=np.float32) for i in range(n)])
+
+
+def _resize(img: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """Resize an (H, W[, C]) image to ``size = (h, w)``: area averaging down, bilinear up."""
+    import cv2
+
+    h, w = size
+    if img.shape[:2] == (h, w):
+        return img
+    shrink = h * w < img.shape[0] * img.shape[1]
+    return cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+
+
+def _upsample_qhat(q: np.ndarray, size: tuple[int, int], timings: dict) -> np.ndarray:
+    """Q-hat (N, h, w) resampled to the frame's ``size`` (>= 0, float32); its seconds go to ``timings["upsample"]``."""
+    if q.shape[1:] == tuple(size):
+        return q
+    t = time.perf_counter()
+    q = np.stack([np.maximum(_resize(x, size), 0.0) for x in q]).astype(np.float32)
+    timings["upsample"] = timings.get("upsample", 0.0) + time.perf_counter() - t
+    return q
+
+
+def scatter_sparse(sparse: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """Move sparse samples of an (H, W) map onto an (h, w) grid without mixing depths.
+
+    Every sample (row r, column c) goes to the target pixel holding its centre,
+    ``(floor((r + 0.5) h / H), floor((c + 0.5) w / W))``. When several samples land on one
+    target pixel, the one whose centre is nearest that pixel's centre keeps it (ties: the first
+    in row-major order); depth is never averaged or interpolated across samples.
+
+    Parameters
+    ----------
+    sparse : ndarray (H, W) float
+        Metres at samples, 0 elsewhere.
+    size : (int, int)
+        Target (h, w).
+
+    Returns
+    -------
+    ndarray (h, w) float32
+
+    Examples
+    --------
+    >>> s = np.zeros((6, 6), np.float32); s[0, 0] = 2.0; s[1, 1] = 3.0
+    >>> float(scatter_sparse(s, (2, 2))[0, 0])  # (1, 1) is the centre of its 3x3 block
+    3.0
+    """
+    sparse = np.asarray(sparse, dtype=np.float32)
+    H, W = sparse.shape
+    h, w = (int(v) for v in size)
+    out = np.zeros((h, w), dtype=np.float32)
+    r, c = np.nonzero(sparse > 0)
+    if r.size == 0:
+        return out
+    fr, fc = (r + 0.5) * h / H, (c + 0.5) * w / W
+    tr, tc = np.minimum(fr.astype(np.int64), h - 1), np.minimum(fc.astype(np.int64), w - 1)
+    dist = (fr - tr - 0.5) ** 2 + (fc - tc - 0.5) ** 2
+    flat = tr * w + tc
+    order = np.lexsort((np.arange(r.size), dist, flat))  # by target, then distance, then row-major
+    first = np.ones(order.size, dtype=bool)
+    first[1:] = flat[order][1:] != flat[order][:-1]
+    keep = order[first]
+    out.ravel()[flat[keep]] = sparse[r[keep], c[keep]]
+    return out
+
+
+class Sampler:
+    """RGB -> sampling pattern -> dense depth with a trained model.
+
+    Build one with :meth:`from_pretrained`, :meth:`from_run` or :meth:`from_checkpoints`; the
+    networks are loaded on first use. See the module docstring for the resolution rule.
+
+    Parameters
+    ----------
+    spec : SamplerSpec
+    device : str
+        ``"auto"`` (CUDA when available, else CPU), ``"cpu"``, ``"cuda[:N]"``.
+    backend : str
+        ``"torch"`` or ``"onnxruntime"`` (needs ``pip install qguide[onnx]``).
+    qhat_scale : float, optional
+        Resolution factor of RGB2Q in (0, 1] relative to the training scale (default: the
+        model's, 1 for a run).
+    scale_tolerance : float
+        See the resolution rule.
+    batch_size : int
+        Frames per forward pass. 1 (default) makes a batch's results equal its frames' results
+        one by one, as in the pipeline's stages.
+    onnx_dir : path, optional
+        ONNX files written by :func:`qguide.sensor.onnx_export.export_onnx` for this model (onnxruntime
+        backend); networks without a matching file there are exported in memory on first use.
+    verbose : bool
+        Warn (``warnings.warn``) when a kind is completed by another kind's network.
+    completion : str
+        ``"auto"`` (default): the self-check (:mod:`qguide.sensor.selfcheck`) of every frame on its own
+        samples picks the model's network or linear interpolation; ``"network"``: always the
+        model's network trained on the pattern kind; ``"linear"``: always linear interpolation of
+        the samples at the frame's own size.
+    check_folds : int
+        Folds of the self-check (``completion="auto"``).
+    check_margin : float
+        Share by which the network must beat interpolation at the held-out samples
+        (:func:`qguide.sensor.selfcheck.choose_completion`).
+
+    Attributes
+    ----------
+    timings : dict
+        Seconds of each step of the last :meth:`pattern` (``rgb2q``, ``upsample``: RGB down to
+        RGB2Q's size and Q-hat up to the frame's, with the pre-blur when the two are fused,
+        ``sampling``) or :meth:`complete` (``network``, ``check``) call.
+    stream_stats : StreamStats or None
+        Per-frame seconds of the last :meth:`stream` (``summary()``: p50 / p95 / max in ms).
+    last_choice : list of str
+        What :meth:`complete` completed each frame of its last call with: ``"network"`` or
+        ``"linear"`` (interpolation; also for models without networks).
+    last_check : list of SelfCheck or None
+        The self-check of each frame of the last call (None where none ran).
+    """
+
+    def __init__(self, spec: SamplerSpec, device: str = "auto", backend: str = "torch", qhat_scale: float | None = None,
+                 scale_tolerance: float = SCALE_TOLERANCE, batch_size: int = 1, onnx_dir=None, verbose: bool = True,
+                 completion: str = "auto", check_folds: int = CHECK_FOLDS, check_margin: float = CHECK_MARGIN):
+        from qguide.patterns.kinds import get_kind
+
+        if backend not in _BACKENDS:
+            raise ConfigError(f"backend must be one of {', '.join(_BACKENDS)}, got {backend!r}")
+        if completion not in _COMPLETIONS:
+            raise ConfigError(f"completion must be one of {', '.join(_COMPLETIONS)}, got {completion!r}")
+        if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
+            raise ConfigError(f"batch_size must be an integer >= 1, got {batch_size!r}")
+        try:
+            tol = float(scale_tolerance)
+        except (TypeError, ValueError):
+            tol = float("nan")
+        if not math.isfinite(tol) or tol < 0:
+            raise ConfigError(f"scale_tolerance must be a number >= 0, got {scale_tolerance!r}")
+        for k in spec.networks:
+            get_kind(k)  # unknown kinds: one line listing the registered ones
+        if backend == "onnxruntime":
+            from qguide.sensor.onnx_backend import require_onnxruntime
+
+            require_onnxruntime()
+        self.spec = spec
+        self.sampling = _check_sampling(spec.sampling)
+        self.device = device
+        self.backend = backend
+        self.qhat_scale = _check_qhat_scale(spec.qhat_scale if qhat_scale is None else qhat_scale)
+        self.scale_tolerance = tol
+        self.batch_size = batch_size
+        self.onnx_dir = Path(onnx_dir) if onnx_dir is not None else spec.onnx_dir
+        self.verbose = bool(verbose)
+        self.completion = completion
+        from qguide.sensor.selfcheck import _check_folds, choose_completion
+
+        self.check_folds = _check_folds(check_folds)
+        choose_completion(0.0, 0.0, float(check_margin))  # a margin outside [0, 1): one line
+        self.check_margin = float(check_margin)
+        self.last_choice: list[str] = []
+        self.last_check: list = []
+        self.timings: dict[str, float] = {}
+        self.stream_stats = None
+        self._rgb2q = None
+        self._nets: dict[str, Any] = {}
+        self._warned: set[str] = set()
+
+    # ---------------------------------------------------------------- constructors
+    @classmethod
+    def from_pretrained(cls, name: str, **options) -> "Sampler":
+        """A model shipped with qguide (``qguide models`` lists them) or a model folder.
+
+        Parameters
+        ----------
+        name : str or path
+            A name of :func:`qguide.sensor.models.available_models`, or a folder holding ``model.json``.
+        **options
+            Passed to :class:`Sampler` (``device``, ``backend``, ``qhat_scale``, ...).
+
+        Raises
+        ------
+        ConfigError
+            Unknown name (with a "did you mean"), or a corrupt model folder.
+        """
+        from qguide.sensor.models import model_dir, spec_from_model_dir
+
+        p = Path(name)
+        folder = p if (p / "model.json").is_file() else model_dir(str(name))
+        return cls(spec_from_model_dir(folder), **options)
+
+    @classmethod
+    def from_run(cls, rundir, **options) -> "Sampler":
+        """The model of a finished run folder (``qguide run``): its RGB2Q, ``sigma/sigma.json``,
+        sampling configuration and every trained ``recon_<kind>`` network.
+
+        Raises
+        ------
+        ConfigError
+            Not a run folder, or one whose RGB2Q, sigma and network stages have not run.
+        """
+        return cls(spec_from_run(rundir), **options)
+
+    @classmethod
+    def from_checkpoints(cls, rgb2q=None, networks: Mapping[str, Any] | None = None,
+                         sampling: Mapping[str, float] | None = None, predictor: str = "fusionnet",
+                         train_shape: tuple[int, int] | None = None, train_budget: int | None = None,
+                         **options) -> "Sampler":
+        """A model from loose checkpoint files.
+
+        Parameters
+        ----------
+        rgb2q : path, optional
+            RGB2Q checkpoint.
+        networks : dict kind -> path, optional
+            Completion networks by the pattern kind they were trained on (``random`` is the
+            fallback of every kind).
+        sampling : dict, optional
+            ``sigma``, ``smoothing``, ``grid_fraction``, ``border``, ``compactness``.
+        predictor : str
+            Predictor registry name of the networks (or ``linear``/``nearest``: no networks).
+        train_shape, train_budget : optional
+            (H0, W0) and B0 of training, for the resolution rule; without them every frame runs
+            at its own size and sigma is used as given.
+        """
+        from qguide.predictors import available_predictors
+
+        if str(predictor).lower() not in available_predictors():
+            raise ConfigError(f"unknown predictor {predictor!r}; known: {', '.join(available_predictors())}")
+        nets = {str(k): Path(v) for k, v in dict(networks or {}).items()}
+        for k, v in nets.items():
+            if not v.is_file():
+                raise ConfigError(f"{v}: checkpoint of the {k!r} network not found")
+        if rgb2q is not None and not Path(rgb2q).is_file():
+            raise ConfigError(f"{rgb2q}: RGB2Q checkpoint not found")
+        shape, budget = check_train_shape_budget(train_shape, train_budget)
+        spec = SamplerSpec(Path(rgb2q) if rgb2q is not None else None, nets, _check_sampling(sampling),
+                           str(predictor).lower(), shape, budget, source="checkpoints")
+        return cls(spec, **options)
+
+    # ---------------------------------------------------------------- description
+    @property
+    def name(self) -> str:
+        return self.spec.name or self.spec.source
+
+    @property
+    def kinds(self) -> list[str]:
+        """Pattern kinds :meth:`pattern` can build from RGB alone (``importance`` needs RGB2Q)."""
+        from qguide.patterns.kinds import KINDS
+
+        out = []
+        for k in KINDS.values():
+            if k.when == "stage" or (k.when == "importance" and k.map_source in ("q", "first")):
+                continue
+            if k.when == "importance" and k.map_source == "qhat" and self.spec.rgb2q is None:
+                continue
+            out.append(k.name)
+        return out
+
+    def __repr__(self) -> str:
+        return (f"Sampler({self.name!r}, predictor={self.spec.predictor!r}, networks={sorted(self.spec.networks)}, "
+                f"backend={self.backend!r}, qhat_scale={self.qhat_scale:g}, completion={self.completion!r})")
+
+    def scale(self, shape) -> float:
+        """The factor frames of ``shape`` (H, W) are resized by for the networks (1: as they are)."""
+        h, w = _check_shape(shape, "frame shape")
+        if self.spec.train_shape is None:
+            return 1.0
+        H0, W0 = self.spec.train_shape
+        s = math.sqrt(H0 * W0 / (h * w))
+        return 1.0 if 1.0 / (1.0 + self.scale_tolerance) <= s <= 1.0 + self.scale_tolerance else s
+
+    def _net_size(self, shape, factor: float) -> tuple[int, int]:
+        h, w = shape
+        if factor == 1.0:
+            return int(h), int(w)
+        return max(8, int(round(h * factor))), max(8, int(round(w * factor)))
+
+    def sampling_for(self, shape, budget: int, kind: str = "importance") -> dict[str, float]:
+        """Sigma, blur, grid share and border of Gaussian sampling for a frame (resolution rule).
+
+        ``kind``: an importance kind with its own chosen sigma and blur
+        (:attr:`SamplerSpec.kind_sampling`, e.g. ``edges``) uses them instead of Q-hat's.
+        """
+        if isinstance(budget, bool) or not isinstance(budget, (int, np.integer)) or budget < 1:
+            raise ConfigError(f"budget must be a sample count >= 1, got {budget!r}")
+        p = dict(self.sampling)
+        p.update(self.spec.kind_sampling.get(kind, {}))
+        p["grid_fraction"] = self._share_of(kind, p["grid_fraction"])
+        s = self.scale(shape)
+        h, w = shape
+        if self.spec.train_shape is not None and self.spec.train_budget:
+            H0, W0 = self.spec.train_shape
+            p["sigma"] = p["sigma"] * math.sqrt(h * w / budget) / math.sqrt(H0 * W0 / self.spec.train_budget)
+        if s != 1.0:
+            p["smoothing"] = p["smoothing"] / s
+            p["border"] = int(round(p["border"] / s))
+        return p
+
+    def _share_of(self, kind: str, default: float) -> float:
+        """The grid share of ``kind``: a two-pass kind's first-pass share is its chosen one, or the
+        first of its candidate shares when the model did not choose one (a rule needs no training)."""
+        from qguide.patterns.kinds import get_kind
+
+        k = get_kind(kind)
+        if not k.two_pass:
+            return default
+        return float(self.spec.kind_sampling.get(kind, {}).get("grid_fraction", k.shares[0]))
+
+    def first_pass(self, shape, budget, kind: str = "twopass_rule") -> np.ndarray:
+        """The pixels to measure first for a two-pass kind: the coarse grid of its share (Step 4).
+
+        Measure them, then give their depths to :meth:`pattern` as ``first=``; the full pattern
+        it returns holds exactly ``budget`` pixels, these among them.
+
+        Parameters
+        ----------
+        shape : (int, int) or ndarray (H, W, 3)
+            The frame's size, or the frame itself.
+        budget : int or float
+            The frame's whole budget (both passes), as for :meth:`pattern`.
+        kind : str
+            A two-pass pattern kind (``twopass_rule``).
+
+        Returns
+        -------
+        ndarray of bool, (H, W)
+            ``floor(share * B)`` True, share = the kind's first-pass share.
+        """
+        from qguide.patterns import resolve_budget
+        from qguide.patterns.kinds import get_kind
+        from qguide.patterns.twopass import first_pass
+
+        if not get_kind(kind).two_pass:
+            raise ConfigError(f"first_pass: {kind!r} is not a two-pass kind (two-pass kinds: twopass_rule)")
+        if isinstance(shape, np.ndarray) and shape.ndim == 3:
+            shape = shape.shape[:2]
+        h, w = _check_shape(shape, "frame shape")
+        B = resolve_budget(budget, (h, w))
+        return first_pass((h, w), B, self.sampling_for((h, w), B, kind)["grid_fraction"])
+
+    # ---------------------------------------------------------------- networks
+    def _load_rgb2q(self):
+        if self._rgb2q is None:
+            if self.spec.rgb2q is None:
+                raise ConfigError(f"model {self.name}: has no RGB2Q translator, so no importance patterns "
+                                  f"(kinds available: {', '.join(self.kinds)})")
+            from qguide.rgb2q import load_rgb2q
+
+            pred = load_rgb2q(self.spec.rgb2q, device=self.device, batch_size=self.batch_size)
+            if self.backend == "onnxruntime":
+                from qguide.sensor.onnx_backend import onnx_rgb2q
+
+                onnx_rgb2q(pred, self._onnx_file(self.spec.rgb2q), self._trace_shape())
+            self._rgb2q = pred
+        return self._rgb2q
+
+    def _trace_shape(self) -> tuple[int, int]:
+        return tuple(self.spec.train_shape) if self.spec.train_shape else (64, 64)
+
+    def _onnx_file(self, checkpoint: Path):
+        if self.onnx_dir is None:
+            return None
+        from qguide.sensor.onnx_backend import find_onnx
+
+        return find_onnx(self.onnx_dir, checkpoint)
+
+    def network_for(self, kind: str) -> str | None:
+        """The pattern kind whose network completes patterns of ``kind`` (None: interpolation).
+
+        The kind's own network when the model has one; else the network the pattern-kind
+        registry names for it (``random_valid`` -> ``random``, ``oracle`` -> ``importance``);
+        else ``random`` (DepthReconRand), in which case :meth:`complete` says so with a warning.
+        """
+        return self._network_for(kind)[0]
+
+    def _network_for(self, kind: str) -> tuple[str | None, bool]:
+        from qguide.patterns.kinds import get_kind, network_of
+        from qguide.predictors import is_learned
+
+        get_kind(kind)
+        if self.completion == "linear" or not is_learned(self.spec.predictor):
+            return None, False
+        nets = self.spec.networks
+        for cand in (kind, network_of(kind)):
+            if cand in nets:
+                return cand, False
+        if "random" in nets:
+            return "random", True
+        raise ConfigError(f"model {self.name}: no completion network for {kind!r} patterns and no 'random' network "
+                          f"to fall back to (networks: {', '.join(sorted(nets)) or 'none'})")
+
+    def predictor(self, kind: str = "importance"):
+        """The :class:`~qguide.predictors.Predictor` that :meth:`complete` uses for ``kind``."""
+        from qguide.predictors import create_predictor
+
+        net, fallback = self._network_for(kind)
+        if net is None:  # interpolation: no training, no network
+            if None not in self._nets:
+                self._nets[None] = create_predictor("linear" if self.completion == "linear" else self.spec.predictor)
+            return self._nets[None]
+        if fallback and kind not in self._warned and self.verbose:
+            self._warned.add(kind)
+            warnings.warn(f"model {self.name} has no network trained on {kind!r} patterns; completing them with the "
+                          f"'random' network (DepthReconRand)", stacklevel=3)
+        if net not in self._nets:
+            path = self.spec.networks[net]
+            pred = create_predictor(self.spec.predictor, checkpoint=path, device=self.device,
+                                    batch_size=self.batch_size)
+            if self.backend == "onnxruntime":
+                from qguide.sensor.onnx_backend import onnx_network
+
+                onnx_network(pred, self._onnx_file(path), self._trace_shape(), self.spec.depth_threshold)
+            self._nets[net] = pred
+        return self._nets[net]
+
+    # ---------------------------------------------------------------- Q-hat and patterns
+    def qhat(self, rgb) -> np.ndarray:
+        """Q-hat (paper Step 3) at the frame's size: (H, W) or (N, H, W) float32 >= 0.
+
+        RGB2Q runs at ``scale(shape) * qhat_scale`` of the frame (resolution rule).
+        """
+        rgb, single = _as_batch_rgb(rgb)
+        q = self._qhat(rgb)
+        return q[0] if single else q
+
+    def _qhat(self, rgb: np.ndarray) -> np.ndarray:
+        q, self.timings = self._qhat_lowres(rgb)
+        return _upsample_qhat(q, rgb.shape[1:3], self.timings)
+
+    def _qhat_lowres(self, rgb: np.ndarray) -> tuple[np.ndarray, dict[str, float]]:
+        """Q-hat at RGB2Q's resolution (resolution rule) and the seconds of its two steps."""
+        model = self._load_rgb2q()
+        h, w = rgb.shape[1:3]
+        size = self._net_size((h, w), self.scale((h, w)) * self.qhat_scale)
+        t0 = time.perf_counter()
+        small = rgb if size == (h, w) else np.stack([_resize(f, size) for f in rgb])
+        t1 = time.perf_counter()
+        q = model.predict_q(small).astype(np.float32, copy=False)
+        if not np.isfinite(q).all():
+            raise DataError(f"model {self.name}: RGB2Q ({self.spec.rgb2q}) predicted {int((~np.isfinite(q)).sum())} "
+                            f"non-finite Q-hat value(s) for these frames (NaN or infinity): no pattern from it")
+        return q, {"rgb2q": time.perf_counter() - t1, "upsample": t1 - t0}
+
+    def pattern(self, rgb, budget, kind: str = "importance", *, seed: int | None = 0, rng=None, valid=None,
+                first=None, constraints=None, **constraint_fields) -> np.ndarray:
+        """A sampling pattern with exactly ``budget`` samples from the RGB image alone.
+
+        Parameters
+        ----------
+        rgb : ndarray (H, W, 3) or (N, H, W, 3) uint8
+            Frames of any size (resolution rule in the module docstring).
+        budget : int or float
+            Samples per frame: a count, or a fraction of the frame in (0, 1).
+        kind : str
+            ``importance`` (Gaussian sampling of Q-hat with the model's sigma and blur, Step 4)
+            or another registered kind: ``random`` (seeded), ``random_valid`` (needs
+            ``valid``), ``grid``, ``superpixel``.
+        seed : int, optional
+            Seed of ``random`` / ``random_valid`` in [0, 2**63 - 1] (a batch draws its frames in
+            turn from one generator).
+        rng : numpy.random.Generator, optional
+            Used instead of ``seed``.
+        valid : ndarray (H, W) or (N, H, W) bool, optional
+            Where ``random_valid`` may sample (bool, or exactly 0/1; each frame with a valid pixel).
+        first : ndarray (H, W) or (N, H, W), optional
+            For a two-pass kind (``twopass_rule``): metres the sensor returned at the pixels of
+            :meth:`first_pass` (0 or NaN: no return; nothing outside them). The pattern then
+            holds those pixels and places the rest.
+        constraints : SensorConstraints, optional
+            Sensor constraints; or give their fields as keyword arguments instead.
+        **constraint_fields
+            ``max_per_row``, ``column_bands``, ``max_per_band``, ``min_distance``, ``roi``,
+            ``max_range_mask`` (:class:`~qguide.patterns.SensorConstraints`).
+
+        Returns
+        -------
+        ndarray of bool, (H, W) or (N, H, W)
+            Exactly ``budget`` True per frame, satisfying the constraints.
+
+        Raises
+        ------
+        ConfigError
+            Unknown kind or constraint, a kind that needs more than RGB (oracle, gofer), a
+            budget larger than the frame, infeasible constraints.
+        DataError
+            Not an (N, H, W, 3) uint8 image; a ``valid`` mask that is not boolean, of another
+            shape or without a valid pixel.
+        """
+        return self._pattern_from(rgb, budget, None, kind, seed=seed, rng=rng, valid=valid, first=first,
+                                  constraints=constraints, **constraint_fields)
+
+    def _pattern_from(self, rgb, budget, pre, kind: str = "importance", *, seed: int | None = 0, rng=None,
+                      valid=None, first=None, constraints=None, **constraint_fields) -> np.ndarray:
+        """:meth:`pattern`, given ``pre``: ``_qhat_lowres(rgb)`` computed already (or None)."""
+        from qguide.patterns import make_pattern, resolve_budget
+        from qguide.patterns.constraints import SensorConstraints
+        from qguide.patterns.kinds import get_kind
+
+        rgb, single = _as_batch_rgb(rgb)
+        k = get_kind(kind)
+        n, h, w = rgb.shape[:3]
+        B = resolve_budget(budget, (h, w))
+        if k.when == "stage":
+            raise ConfigError(f"the {kind!r} pattern is built by its own closed-loop stage, not from one RGB frame; "
+                              f"kinds from RGB: {', '.join(self.kinds)}")
+        if k.when == "importance" and k.map_source == "q":
+            raise ConfigError(f"the {kind!r} pattern samples the true Q map, which needs ground-truth depth; "
+                              f"use kind='importance' (Q-hat from RGB)")
+        if k.two_pass and first is None:
+            raise ConfigError(f"the {kind!r} pattern needs first= (the depths measured at Sampler.first_pass's pixels)")
+        if first is not None and not k.two_pass:
+            raise ConfigError(f"first= is for two-pass kinds (twopass_rule), not {kind!r}")
+        cons = _make_constraints(constraints, constraint_fields, SensorConstraints)
+        if k.two_pass and cons is not None:
+            raise ConfigError(f"the {kind!r} pattern does not take sensor constraints yet (its first pass is the grid)")
+        if k.region == "valid":
+            if valid is None:
+                raise ConfigError(f"the {kind!r} pattern needs valid= (a boolean mask of pixels with a return)")
+            valid = as_valid_mask(valid, (n, h, w))
+        seed = check_seed(seed)
+        if rng is None:
+            rng = np.random.default_rng(0 if seed is None else seed)
+        elif not isinstance(rng, np.random.Generator):
+            raise ConfigError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
+        params = self.sampling_for((h, w), B, kind)
+        if k.two_pass:
+            t = time.perf_counter()
+            q = _two_pass_maps(k, rgb, first, B, params["grid_fraction"])
+            timings = {"map": time.perf_counter() - t}
+        elif k.when == "importance" and k.map_source == "rgb":  # a hand-made map of the RGB image (edges)
+            t = time.perf_counter()
+            q = np.stack([np.asarray(k.map_fn(rgb[i]), dtype=np.float32) for i in range(n)])
+            timings = {"map": time.perf_counter() - t}
+        elif k.when == "importance":
+            from qguide.sensor.online import fused_size, importance_masks
+
+            small, timings = self._qhat_lowres(rgb) if pre is None else (pre[0], dict(pre[1]))
+            if fused_size(small.shape[1:], (h, w)):  # resampling and pre-blur in one operator
+                out, self.timings = importance_masks(small, (h, w), B, params, cons, timings)
+                return out[0] if single else out
+            q = _upsample_qhat(small, (h, w), timings)
+        else:
+            q, timings = None, {}
+        t = time.perf_counter()
+        out = np.empty((n, h, w), dtype=bool)
+        for i in range(n):
+            out[i] = make_pattern(kind, (h, w), B, rng=rng, rgb=rgb[i], q=None if q is None else q[i],
+                                  valid=None if valid is None else valid[i], sigma=params["sigma"],
+                                  smoothing=params["smoothing"], grid_fraction=params["grid_fraction"],
+                                  border=int(params["border"]), compactness=params["compactness"], constraints=cons)
+        timings["sampling"] = time.perf_counter() - t
+        self.timings = timings
+        return out[0] if single else out
+
+    def stream(self, frames, budget, kind: str = "importance", *, sense=None, on_frame=None, overlap: bool = True,
+               stats=None, **pattern_options):
+        """Patterns (and dense depth) for a sequence of frames, RGB2Q running one frame ahead.
+
+        Parameters
+        ----------
+        frames : iterable of ndarray (H, W, 3) uint8
+            The camera's frames, one at a time (any sizes; a size seen before reuses its cached
+            operator and buffers). With ``overlap`` the iterator is read in a worker thread.
+        budget : int or float
+            Samples per frame, as for :meth:`pattern`.
+        kind : str
+            The pattern kind, as for :meth:`pattern`.
+        sense : callable ``(index, mask) -> sparse``, optional
+            The sensor: given frame ``index``'s pattern, its returns (metres, 0 = none); each
+            frame is then completed (:meth:`complete` with the kind's network).
+        on_frame : callable ``(StreamFrame) -> None``, optional
+            Called with every result before it is yielded.
+        overlap : bool
+            Run the RGB resize and RGB2Q of frame ``t + 1`` in a worker thread while frame ``t``
+            is sampled and completed (PyTorch and the sampling kernel release the GIL). On two
+            cores, ``torch.set_num_threads(1)`` gives each of the two a core.
+        stats : StreamStats, optional
+            Receives the per-frame seconds; by default a new one, kept as :attr:`stream_stats`.
+        **pattern_options
+            ``seed``, ``rng``, ``valid``, ``constraints`` or constraint fields, as for :meth:`pattern`
+            (the same for every frame: ``seed`` gives every frame the same draw, as calling
+            :meth:`pattern` on each would).
+
+        Yields
+        ------
+        StreamFrame
+            ``index``, ``mask`` (exactly ``budget`` samples, the same as :meth:`pattern` of the
+            frame), ``dense`` (with ``sense``), ``latency`` (seconds from the frame being read
+            to its result). Per-frame percentiles: ``sampler.stream_stats.summary()``.
+
+        Examples
+        --------
+        >>> s = Sampler.from_pretrained("indoor", device="cpu")          # doctest: +SKIP
+        >>> for r in s.stream(camera_frames(), 0.01, sense=lidar):       # doctest: +SKIP
+        ...     publish(r.dense)
+        >>> s.stream_stats.summary()["latency"]                           # doctest: +SKIP
+        {'p50': ..., 'p95': ..., 'max': ...}
+        """
+        from qguide.patterns.kinds import get_kind
+        from qguide.sensor.online import StreamStats, stream
+
+        k = get_kind(kind)
+        needs_q = k.when == "importance" and k.map_source == "qhat"
+
+        def prepare(frame):
+            rgb, single = _as_batch_rgb(frame)
+            if not single:
+                raise DataError(f"stream takes one (H, W, 3) frame at a time, got shape {rgb.shape}")
+            return rgb, (self._qhat_lowres(rgb) if needs_q else None)
+
+        self.stream_stats = StreamStats() if stats is None else stats
+        return stream(self, frames, budget, prepare, kind=kind, sense=sense, on_frame=on_frame, overlap=overlap,
+                      stats=self.stream_stats, **pattern_options)
+
+    # ---------------------------------------------------------------- completion
+    def complete(self, rgb, sparse, kind: str = "importance", budget=None) -> np.ndarray:
+        """Dense depth from the RGB image and sparse samples (Step 5's network for ``kind``).
+
+        The network runs at the size where the samples have its training density
+        (:func:`qguide.sensor.density.completion_size`: the frame's own size when the budget's
+        share of the pixels is the training share). With ``completion="auto"`` (the default) the
+        self-check (:mod:`qguide.sensor.selfcheck`) holds out each fold of the frame's samples in turn,
+        completes from the rest with the network and with linear interpolation, and the frame is
+        completed with the one whose error at the held-out samples is lower;
+        :attr:`last_choice` says which.
+
+        Parameters
+        ----------
+        rgb : ndarray (H, W, 3) or (N, H, W, 3) uint8
+        sparse : ndarray (H, W) or (N, H, W)
+            Measured depth in metres at the sampled pixels, 0 (or NaN) elsewhere: finite, in
+            [0, :data:`~qguide.sensor.inputs.MAX_SPARSE_DEPTH`], at least one sample per frame.
+        kind : str
+            The pattern kind the samples follow: completed by the network trained on that kind
+            (:meth:`network_for`; the random network when the model has none, with a warning).
+        budget : int, optional
+            The pattern's sample count B, samples without a return included (it sets the
+            density); default: the samples with a depth in each frame.
+
+        Returns
+        -------
+        ndarray (H, W) or (N, H, W) float32
+            Metres, >= 0.
+
+        Raises
+        ------
+        DataError
+            Bad image, sparse depth of another size, negative, infinite or implausibly large
+            depth (the range is in the message), a frame without any sample.
+        ConfigError
+            Unknown kind, or a model without completion networks.
+        """
+        rgb, single = _as_batch_rgb(rgb)
+        n, h, w = rgb.shape[:3]
+        sp = _as_batch_sparse(sparse, (n, h, w))
+        pred = self.predictor(kind)
+        learned = self._network_for(kind)[0] is not None
+        self.timings = {"network": 0.0, "check": 0.0}
+        out, self.last_choice, self.last_check = [], [], []
+        for i in range(n):
+            if not learned:  # interpolation (forced, or a model without networks) at the frame's size
+                out.append(pred.predict(rgb[i:i + 1], sp[i:i + 1])[0])
+                self.last_choice.append("linear" if self.completion == "linear" else self.spec.predictor)
+                self.last_check.append(None)
+                continue
+            y, choice, chk = self._complete_one(pred, rgb[i], sp[i], budget)
+            out.append(y)
+            self.last_choice.append(choice)
+            self.last_check.append(chk)
+        y = np.stack(out).astype(np.float32, copy=False)
+        return y[0] if single else y
+
+    def _network_pass(self, pred, rgb: np.ndarray, sparse: np.ndarray, size) -> np.ndarray:
+        """One frame through the network at ``size`` (resized RGB, scattered samples), back at (H, W)."""
+        h, w = sparse.shape
+        if tuple(size) == (h, w):
+            return pred.predict(rgb[None], sparse[None])[0]
+        y = pred.predict(_resize(rgb, size)[None], scatter_sparse(sparse, size)[None])[0]
+        return np.maximum(_resize(y, (h, w)), 0.0)
+
+    def _linear(self):
+        if "__linear__" not in self._nets:
+            from qguide.predictors import create_predictor
+
+            self._nets["__linear__"] = create_predictor("linear")
+        return self._nets["__linear__"]
+
+    def _complete_one(self, pred, rgb: np.ndarray, sparse: np.ndarray, budget):
+        """(dense, choice, SelfCheck or None) of one frame with a network."""
+        from qguide.sensor.density import completion_size
+        from qguide.sensor.selfcheck import self_check
+
+        b = int((sparse > 0).sum()) if budget is None else int(budget)
+        size = completion_size(sparse, b, self.spec.train_shape, self.spec.train_budget, self.scale_tolerance)
+        t0 = time.perf_counter()
+        y_net = self._network_pass(pred, rgb, sparse, size)
+        t1 = time.perf_counter()
+        self.timings["network"] += t1 - t0
+        if self.completion != "auto":
+            return y_net, "network", None
+        lin = self._linear()
+        dt = self.spec.depth_threshold
+        chk = self_check(lambda s: self._network_pass(pred, rgb, s, size), lambda s: lin.predict(rgb[None], s[None])[0],
+                         sparse, self.check_folds, 0, self.spec.metric or "rmse",
+                         math.inf if dt is None else float(dt), self.check_margin)
+        y = y_net if chk.choice == "network" else lin.predict(rgb[None], sparse[None])[0]
+        self.timings["check"] += time.perf_counter() - t1
+        return y, chk.choice, chk
+
+    def sense(self, depth, mask, depth_threshold: float | None = None) -> np.ndarray:
+        """What the sensor returns: ground truth at the pattern's pixels, 0 elsewhere and beyond DT.
+
+        ``depth_threshold`` defaults to the model's DT (no limit when it has none).
+        """
+        from qguide.qmaps import sparse_from_mask
+
+        dt = self.spec.depth_threshold if depth_threshold is None else depth_threshold
+        dt = float("inf") if dt is None else _check_dt(dt)
+        depth = np.asarray(depth, dtype=np.float32)
+        mask = np.asarray(mask, dtype=bool)
+        if depth.shape != mask.shape or depth.ndim not in (2, 3):
+            raise DataError(f"sense: depth {depth.shape} and mask {mask.shape} must be one (H, W) or (N, H, W) shape")
+        if depth.ndim == 2:
+            return sparse_from_mask(depth, mask, dt)
+        return np.stack([sparse_from_mask(d, m, dt) for d, m in zip(depth, mask)])
+
+
+# -------------------------------------------------------------------- helpers
+def _check_dt(dt) -> float:
+    try:
+        f = float(dt)
+    except (TypeError, ValueError):
+        f = float("nan")
+    if not f > 0:  # NaN too; inf = no limit
+        raise ConfigError(f"depth_threshold must be metres > 0, got {dt!r}")
+    return f
+
+
+def _check_shape(shape, what: str) -> tuple[int, int]:
+    try:
+        h, w = (int(v) for v in shape)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{what} must be (H, W), got {shape!r}") from None
+    if h < 1 or w < 1:
+        raise ConfigError(f"{what} must be positive, got {shape!r}")
+    return h, w
+
+
+def _make_constraints(constraints, fields: dict, cls):
+    if constraints is not None and fields:
+        raise ConfigError("give either constraints= or constraint keyword arguments, not both")
+    if constraints is not None:
+        if not isinstance(constraints, cls):
+            raise ConfigError(f"constraints must be a SensorConstraints, got {type(constraints).__name__}")
+        return constraints
+    if not fields:
+        return None
+    known = _constraint_fields()
+    for k in fields:
+        if k not in known:
+            hint = difflib.get_close_matches(k, known, n=1)
+            raise ConfigError(f"unknown pattern option {k!r}" + (f" (did you mean {hint[0]!r}?)" if hint else "")
+                              + f"; sensor constraints: {', '.join(known)}")
+    return cls(**fields)
+
+
+def load_sampler(model: str, **options) -> Sampler:
+    """A Sampler from a pretrained name, a model folder (``model.json``) or a run folder."""
+    p = Path(str(model))
+    if p.is_dir() and (p / "model.json").is_file():
+        return Sampler.from_pretrained(p, **options)
+    if p.is_dir() and (p / "config.toml").is_file():
+        return Sampler.from_run(p, **options)
+    if p.exists() or "/" in str(model) or str(model).startswith("."):
+        raise ConfigError(f"{model}: neither a run folder (config.toml) nor a model folder (model.json)")
+    return Sampler.from_pretrained(str(model), **options)

@@ -1,0 +1,125 @@
+"""One stage run by the engine in a folder of its own (``execute_in_folder``), and ``qguide qmaps`` on it.
+
+The folder resumes and is verified as a run's stage is: a finished folder is skipped, a damaged
+per-frame file is recomputed (and only it), an interrupted one keeps what it wrote, and a folder
+made with other parameters is refused rather than cleared.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from qguide.cli import main
+from qguide.core.config import defaults
+from qguide.data import write_depth, write_rgb
+from qguide.core.errors import ConfigError
+from qguide.pipeline.engine import Stage, UndeclaredRead, execute_in_folder
+from qguide.core.store import FrameStore
+
+NAMES = ("a", "b", "c")
+
+
+def _stage(calls: list, reads=("sampling.J", "run.seed"), salt=()):
+    def body(ctx):
+        store = FrameStore(ctx.run.rundir, "q")
+        done = []
+        for n in NAMES:
+            if not store.has("test", n):
+                store.save("test", n, np.full((2, 3), ctx.cfg.sampling.J + ctx.cfg.run.seed, np.float32))
+                done.append(n)
+        calls.append(done)
+        return {"computed": len(done)}
+
+    return Stage("toy", (), reads, body, "toy maps", per_frame=True, salt=salt)
+
+
+def test_folder_stage_is_skipped_verified_and_resumed(tmp_path):
+    calls: list = []
+    cfg, out = defaults(), tmp_path / "out"
+    assert execute_in_folder(out, _stage(calls), cfg, log=lambda m: None)
+    assert calls == [list(NAMES)]
+    man = json.loads((out / "stage.json").read_text())
+    assert man["status"] == "done" and set(man["outputs"]) == {f"test/{n}.npz" for n in NAMES}
+    assert man["config"] == {"sampling.J": 100, "run.seed": 0}
+    assert not execute_in_folder(out, _stage(calls), cfg, log=lambda m: None)  # up to date
+    assert len(calls) == 1
+    b = out / "test" / "b.npz"
+    keep_a = (out / "test" / "a.npz").stat().st_mtime_ns
+    b.write_bytes(b"damaged")
+    assert execute_in_folder(out, _stage(calls), cfg, log=lambda m: None)
+    assert calls[-1] == ["b"] and (out / "test" / "a.npz").stat().st_mtime_ns == keep_a
+    assert FrameStore(out, "q").load("test", "b")[0, 0] == 100
+    # interrupted: status running with the same fingerprint keeps the written maps
+    man = json.loads((out / "stage.json").read_text())
+    man["status"] = "running"
+    (out / "stage.json").write_text(json.dumps(man))
+    (out / "test" / "c.npz").unlink()
+    assert execute_in_folder(out, _stage(calls), cfg, log=lambda m: None)
+    assert calls[-1] == ["c"]
+
+
+def test_folder_of_other_parameters_is_refused_not_cleared(tmp_path):
+    calls: list = []
+    out = tmp_path / "out"
+    execute_in_folder(out, _stage(calls), defaults(), log=lambda m: None)
+    other = defaults()
+    other.set("sampling.J", 7)
+    with pytest.raises(ConfigError, match="stage.json.*other parameters"):
+        execute_in_folder(out, _stage(calls), other, log=lambda m: None)
+    with pytest.raises(ConfigError, match="other parameters"):  # the salt is part of the fingerprint too
+        execute_in_folder(out, _stage(calls, salt=(("data", "/elsewhere"),)), defaults(), log=lambda m: None)
+    assert len(list((out / "test").glob("*.npz"))) == 3 and len(calls) == 1
+    base = defaults()
+    base.set("run.workers", 3)  # inert: not part of the fingerprint
+    assert not execute_in_folder(out, _stage(calls), base, log=lambda m: None)
+
+
+def test_folder_with_foreign_files_is_refused_and_kept(tmp_path):
+    out = tmp_path / "mine"
+    (out / "notes").mkdir(parents=True)
+    (out / "notes" / "keep.txt").write_text("mine")
+    with pytest.raises(ConfigError, match="no stage.json"):
+        execute_in_folder(out, _stage([]), defaults(), log=lambda m: None)
+    assert (out / "notes" / "keep.txt").read_text() == "mine" and not (out / "stage.json").exists()
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert execute_in_folder(empty, _stage([]), defaults(), log=lambda m: None)
+
+
+def test_folder_stage_reads_only_what_it_declares(tmp_path):
+    with pytest.raises(UndeclaredRead, match="sampling.J"):
+        execute_in_folder(tmp_path / "o", _stage([], reads=("run.seed",)), defaults(), log=lambda m: None)
+    with pytest.raises(ValueError, match="upstream"):
+        execute_in_folder(tmp_path / "o2", Stage("x", ("data",), (), lambda c: {}, "x"), defaults())
+
+
+def _dataset(root, h=24, w=32):
+    for split, k in (("train", 2), ("validation", 1), ("test", 1)):
+        for i in range(k):
+            yy, xx = np.mgrid[:h, :w]
+            write_rgb(root / split / "RGB" / f"f{i}.png", np.stack([yy * 8, xx * 6, yy + xx], -1).astype(np.uint8))
+            write_depth(root / split / "GT" / f"f{i}.png", (5 + 0.2 * xx + (xx > 16) * 10).astype(np.float32))
+    return root
+
+
+def test_qmaps_command_resumes_through_the_engine(tmp_path, capsys):
+    d = _dataset(tmp_path / "d")
+    args = ["qmaps", "--data", d, "--out", tmp_path / "q", "-J", "2", "--workers", "1", "--quiet", "--budget", "20"]
+    assert main([str(a) for a in args]) == 0
+    man = json.loads((tmp_path / "q" / "stage.json").read_text())
+    assert man["status"] == "done" and man["info"]["computed"] == 4 and man["info"]["budget"] == 20
+    assert man["config"]["sampling.J"] == 2 and man["config"]["sampling.budget"] == 20.0
+    assert "run.device" not in man["config"]  # an interpolating predictor runs on the host
+    victim = tmp_path / "q" / "test" / "f0.npz"
+    want = victim.read_bytes()
+    victim.write_bytes(b"edited")
+    capsys.readouterr()
+    assert main([str(a) for a in args]) == 0
+    assert victim.read_bytes() == want
+    assert json.loads((tmp_path / "q" / "stage.json").read_text())["info"]["computed"] == 1
+    assert main([str(a) for a in args]) == 0 and "up to date" in capsys.readouterr().out
+    assert main([str(a) for a in [*args[:-2], "--budget", "21"]]) == 2
+    assert "other parameters" in capsys.readouterr().err

@@ -1,0 +1,225 @@
+"""The self-check (network or interpolation, from the frame's own samples) and completion at the
+training density, on the shipped indoor model (no run needed)."""
+
+import math
+
+import numpy as np
+import pytest
+
+from qguide.core.errors import ConfigError
+from qguide.predictors import create_predictor
+from qguide.sensor.sampler import Sampler
+from qguide.sensor.density import completion_size, merges
+from qguide.sensor.selfcheck import choose_completion, held_out_error, sample_folds, self_check
+
+
+class _Fake:
+    """A stand-in completion network: ``fn(rgb, sparse) -> dense``, recording what reaches it."""
+
+    def __init__(self, fn):
+        self.fn = fn
+        self.seen = []
+
+    def predict(self, rgb, sparse):
+        self.seen.append((rgb.shape, np.asarray(sparse).copy()))
+        return np.stack([self.fn(r, s) for r, s in zip(rgb, sparse)]).astype(np.float32)
+
+
+def _indoor(**kw):
+    return Sampler.from_pretrained("indoor", device="cpu", verbose=False, **kw)
+
+
+def _frame(depth, seed=0):
+    rgb = np.random.default_rng(seed).integers(0, 256, depth.shape + (3,), dtype=np.uint8)
+    return rgb, depth.astype(np.float32)
+
+
+# ------------------------------------------------------------------ pure functions
+def test_sample_folds_hold_out_every_sample_once(rng):
+    s = np.zeros((30, 40), np.float32)
+    idx = rng.choice(s.size, 123, replace=False)
+    s.ravel()[idx] = rng.uniform(0.5, 4, idx.size)
+    f = sample_folds(s, 5, rng=3)
+    assert ((f >= 0) == (s > 0)).all()
+    counts = np.bincount(f[f >= 0], minlength=5)
+    assert counts.sum() == 123 and counts.max() - counts.min() <= 1
+    assert np.array_equal(f, sample_folds(s, 5, rng=3)) and not np.array_equal(f, sample_folds(s, 5, rng=4))
+    with pytest.raises(ConfigError, match="folds must be an integer >= 2"):
+        sample_folds(s, 1)
+
+
+def test_held_out_error_reads_each_fold_from_the_others():
+    s = np.zeros((10, 10), np.float32)
+    s[::2, ::2] = 2.0
+    folds = sample_folds(s, 5, rng=0)
+    seen = []
+
+    def complete(sp):
+        seen.append(sp.copy())
+        return np.full(sp.shape, 2.5, np.float32)  # 0.5 m off everywhere
+
+    assert held_out_error(complete, s, folds) == pytest.approx(0.5)
+    assert len(seen) == 5
+    for j, sp in enumerate(seen):  # the fold's own samples were not given to the completion
+        assert not (sp[folds == j] > 0).any() and ((sp > 0) == ((s > 0) & (folds != j))).all()
+
+
+def test_choose_completion_rule():
+    assert choose_completion(0.09, 0.10) == "network"
+    assert choose_completion(0.10, 0.10) == "linear"  # ties: interpolation
+    assert choose_completion(0.095, 0.10, margin=0.1) == "linear"
+    assert choose_completion(math.nan, 0.1) == "linear" and choose_completion(0.1, math.nan) == "network"
+    with pytest.raises(ConfigError, match="margin"):
+        choose_completion(0.1, 0.1, margin=1.0)
+
+
+def test_self_check_too_few_samples_keeps_the_network():
+    s = np.zeros((10, 10), np.float32)
+    s[0, :5] = 1.0
+    got = self_check(lambda x: x, lambda x: x, s, k=5)
+    assert got.choice == "network" and got.folds == 0 and math.isnan(got.network)
+
+
+def test_completion_size_keeps_the_training_density():
+    z = np.zeros((480, 640), np.float32)
+    assert completion_size(z, 3072, (120, 160), 192, 0.25) == (480, 640)  # 1% at 1%: as it is
+    assert completion_size(z, 192, (120, 160), 192, 0.25) == (120, 160)  # back to 160x120
+    assert completion_size(z, 3072, None, None, 0.25) == (480, 640)
+    # 192 samples in a 20x20 block would merge at 160x120: the size grows until none do
+    c = np.zeros((480, 640), np.float32)
+    idx = np.random.default_rng(0).choice(400, 192, replace=False)
+    c[idx // 20, idx % 20] = 1.0
+    n = int((c > 0).sum())
+    size = completion_size(c, n, (120, 160), n, 0.25)
+    assert merges(c, (120, 160)) and not merges(c, size) and 120 < size[0] <= 480
+
+
+# ------------------------------------------------------------------ the Sampler
+def test_network_at_640x480_and_1pc_sees_the_training_density():
+    """What reaches the network: the frame's own 640x480 grid with its 3072 samples (1%, as at
+    160x120 with 192), not 3072 samples squeezed onto 160x120."""
+    s = _indoor(completion="network")
+    H0, W0 = s.spec.train_shape
+    B0 = s.spec.train_budget
+    real = s.predictor("importance")
+    spy = _Fake(lambda r, sp: real.predict(r[None], sp[None])[0])
+    s._nets["importance"] = spy
+    rgb, depth = _frame(np.full((480, 640), 2.0))
+    mask = s.pattern(rgb, 0.01, "grid")
+    assert int(mask.sum()) == 3072
+    dense = s.complete(rgb, s.sense(depth, mask), "importance", budget=3072)
+    (shape, sparse), = spy.seen
+    assert shape == (1, 480, 640, 3) and sparse.shape == (1, 480, 640)
+    assert (sparse > 0).sum() / sparse[0].size == pytest.approx(B0 / (H0 * W0))
+    assert dense.shape == (480, 640) and s.last_choice == ["network"]
+    # 192 samples on 640x480: the network sees them at 160x120, all of them
+    spy.seen.clear()
+    mask = s.pattern(rgb, B0, "grid")
+    s.complete(rgb, s.sense(depth, mask), "importance", budget=B0)
+    (shape, sparse), = spy.seen
+    assert shape == (1, H0, W0, 3) and int((sparse > 0).sum()) == B0
+
+
+def test_self_check_picks_interpolation_where_the_network_is_wrong():
+    s = _indoor()  # completion="auto", the default
+    yy, xx = np.mgrid[:120, :160]
+    rgb, depth = _frame(1.0 + 0.01 * xx + 0.005 * yy)  # a plane: interpolation is exact
+    s._nets["importance"] = _Fake(lambda r, sp: np.full(sp.shape, 3.0))  # the network is 1-2 m off
+    sparse = s.sense(depth, s.pattern(rgb, 192, "grid"))
+    dense = s.complete(rgb, sparse)
+    assert s.last_choice == ["linear"]
+    chk = s.last_check[0]
+    assert chk.folds == 5 and chk.linear < 0.05 * chk.network  # (nearest fill outside the hull: not 0)
+    assert np.array_equal(dense, create_predictor("linear").predict(rgb[None], sparse[None])[0])
+    # forced: completion="network" still uses the network
+    f = _indoor(completion="network")
+    f._nets["importance"] = s._nets["importance"]
+    assert np.all(f.complete(rgb, sparse) == 3.0) and f.last_choice == ["network"]
+
+
+def test_self_check_picks_the_network_where_interpolation_is_wrong():
+    s = _indoor()
+    yy, xx = np.mgrid[:120, :160]
+    depth = np.where((xx // 3 + yy // 3) % 2 == 0, 1.0, 3.0).astype(np.float32)  # a fine checkerboard
+    rgb, depth = _frame(depth)
+    s._nets["importance"] = _Fake(lambda r, sp: depth)  # the network knows the scene
+    sparse = s.sense(depth, s.pattern(rgb, 192))
+    dense = s.complete(rgb, sparse)
+    assert s.last_choice == ["network"]
+    assert s.last_check[0].network == 0.0 < s.last_check[0].linear
+    assert np.array_equal(dense, depth)
+    # per frame in a batch: the plane goes to interpolation, the checkerboard to the network
+    plane = (1.0 + 0.01 * xx).astype(np.float32)
+    s._nets["importance"] = _Fake(lambda r, sp: depth)
+    both = s.complete(np.stack([rgb, rgb]), np.stack([sparse, s.sense(plane, s.pattern(rgb, 192, "grid"))]))
+    assert s.last_choice == ["network", "linear"] and both.shape == (2, 120, 160)
+
+
+def test_linear_forced_and_bad_options():
+    s = _indoor(completion="linear")
+    rgb, depth = _frame(np.full((120, 160), 2.0))
+    s.complete(rgb, s.sense(depth, s.pattern(rgb, 192, "grid")))
+    assert s.last_choice == ["linear"] and s.last_check == [None]
+    with pytest.raises(ConfigError, match="completion must be one of auto, network, linear"):
+        _indoor(completion="best")
+    with pytest.raises(ConfigError, match="folds"):
+        _indoor(check_folds=1)
+    with pytest.raises(ConfigError, match="margin"):
+        _indoor(check_margin=-0.1)
+
+
+def test_completion_study_script_smoke(tmp_path):
+    """scripts/completion_study.py on one Motorcycle frame: rows, summary, a rerun that resumes."""
+    import json
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    pytest.importorskip("skimage")
+    script = Path(__file__).resolve().parents[2] / "scripts" / "completion_study.py"
+    cmd = [sys.executable, str(script), "--model", "indoor", "--motorcycle", "--max-frames", "1", "--out", str(tmp_path)]
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)
+    assert r.returncode == 0, r.stderr
+    doc = json.loads((tmp_path / "summary.json").read_text())
+    imp = doc["summary"]["importance"]
+    assert imp["frames"] == 1 and imp["auto"] in (imp["network"], imp["linear"])
+    rows = (tmp_path / "rows.csv").read_text().splitlines()
+    assert len(rows) == 3 and "choice" in rows[0]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)
+    assert r.returncode == 0 and "1/1" not in r.stdout  # resumed: the frame was not recomputed
+
+
+def test_complete_cli_says_what_the_self_check_chose(tmp_path, capsys):
+    from qguide.cli import main as qguide_main
+    from qguide.data import read_depth, write_depth, write_rgb
+
+    yy, xx = np.mgrid[:120, :160]
+    rgb, depth = _frame(1.0 + 0.01 * xx + 0.005 * yy)
+    s = _indoor()
+    sparse = s.sense(depth, s.pattern(rgb, 192, "grid"))
+    write_rgb(tmp_path / "f.png", rgb)
+    write_depth(tmp_path / "s.png", sparse)
+    args = ["complete", "--model", "indoor", "--rgb", str(tmp_path / "f.png"), "--sparse", str(tmp_path / "s.png"),
+            "--out", str(tmp_path / "d.png"), "--kind", "grid"]
+    assert qguide_main(args) == 0
+    out = capsys.readouterr().out
+    assert "self-check on 5 folds of the samples: network" in out
+    used = "linear interpolation" if "(linear interpolation;" in out else "network"
+    ref = _indoor(completion="linear" if used == "linear interpolation" else "network")
+    want = ref.complete(rgb, read_depth(tmp_path / "s.png"), "grid")
+    assert np.max(np.abs(read_depth(tmp_path / "d.png") - want)) <= 0.5 / 256 + 1e-6
+
+
+def test_bench_selfcheck_smoke():
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[2] / "benchmarks" / "bench_selfcheck.py"
+    r = subprocess.run([sys.executable, str(script), "--quick"], capture_output=True, text=True, timeout=600,
+                       env=dict(os.environ, OMP_NUM_THREADS="1"))
+    assert r.returncode == 0, r.stderr
+    assert "auto / network" in r.stdout and "network / reference" in r.stdout

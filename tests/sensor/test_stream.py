@@ -1,0 +1,96 @@
+"""Sampler.stream: a sequence of frames, RGB2Q one frame ahead; the same results as per-frame calls."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from qguide.data.synthetic import synthesize_frame
+from qguide.core.errors import DataError
+from qguide.sensor.sampler import Sampler
+from qguide.sensor.online import StreamStats
+
+
+@pytest.fixture(scope="module")
+def indoor():
+    return Sampler.from_pretrained("indoor", device="cpu", verbose=False)
+
+
+@pytest.fixture(scope="module")
+def frames():
+    # 320x240 (Q-hat enlarged: the fused path), then the training size 160x120 (no resampling)
+    return [synthesize_frame(320, 240, seed=i) for i in range(3)] + [synthesize_frame(160, 120, seed=9)]
+
+
+@pytest.mark.parametrize("overlap", [True, False])
+def test_stream_equals_per_frame_calls(indoor, frames, overlap):
+    got = list(indoor.stream((f.rgb for f in frames), 0.01, overlap=overlap))
+    assert [r.index for r in got] == list(range(len(frames)))
+    for r, f in zip(got, frames):
+        assert int(r.mask.sum()) == int(round(0.01 * f.shape[0] * f.shape[1]))
+        assert np.array_equal(r.mask, indoor.pattern(f.rgb, 0.01))
+        assert r.dense is None and r.latency > 0
+    st = indoor.stream_stats.summary()
+    assert set(st) == {"latency", "interval", "rgb2q", "sampling"}
+    assert len(indoor.stream_stats.latency) == len(frames) and len(indoor.stream_stats.interval) == len(frames) - 1
+    assert st["latency"]["p50"] <= st["latency"]["p95"] <= st["latency"]["max"]
+
+
+def test_stream_senses_and_completes(indoor, frames):
+    seen = []
+    stats = StreamStats()
+    sense = lambda i, m: indoor.sense(frames[i].depth, m)  # noqa: E731
+    out = list(indoor.stream([f.rgb for f in frames], 40, sense=sense, on_frame=seen.append, stats=stats))
+    assert [r.index for r in seen] == [r.index for r in out] and indoor.stream_stats is stats
+    assert len(stats.complete) == len(frames)
+    for r, f in zip(out, frames):
+        mask = indoor.pattern(f.rgb, 40)
+        assert np.array_equal(r.mask, mask) and int(r.mask.sum()) == 40
+        assert np.array_equal(r.dense, indoor.complete(f.rgb, indoor.sense(f.depth, mask)))
+
+
+def test_stream_is_deterministic_and_takes_pattern_options(indoor, frames):
+    rgbs = [f.rgb for f in frames[:2]]
+    a = [r.mask for r in indoor.stream(rgbs, 50, "random", seed=4)]
+    b = [r.mask for r in indoor.stream(rgbs, 50, "random", seed=4, overlap=False)]
+    assert all(np.array_equal(x, y) for x, y in zip(a, b))
+    assert np.array_equal(a[0], indoor.pattern(rgbs[0], 50, "random", seed=4))
+    c = [r.mask for r in indoor.stream(rgbs, 50, max_per_row=2)]
+    assert all(int(m.sum()) == 50 and int(m.sum(axis=1).max()) <= 2 for m in c)
+
+
+def test_stream_errors_and_early_stop(indoor, frames):
+    with pytest.raises(DataError, match="one \\(H, W, 3\\) frame"):
+        list(indoor.stream([np.stack([frames[0].rgb] * 2)], 10))
+    with pytest.raises(DataError, match="uint8"):
+        list(indoor.stream([frames[0].rgb.astype(np.float32)], 10))
+
+    def broken():
+        yield frames[0].rgb
+        raise RuntimeError("camera unplugged")
+
+    with pytest.raises(RuntimeError, match="camera unplugged"):
+        list(indoor.stream(broken(), 10))
+    before = threading.active_count()
+    it = indoor.stream((frames[0].rgb for _ in range(1000)), 10)
+    next(it)
+    it.close()  # the worker thread stops with the generator
+    assert threading.active_count() == before
+
+
+def test_stream_reads_at_most_one_frame_ahead(indoor, frames):
+    """The worker takes frame t + 1 from the camera only once frame t is being processed."""
+    read = []
+
+    def camera():
+        for i in range(6):
+            read.append(i)
+            yield frames[i % 2].rgb
+
+    for r in indoor.stream(camera(), 20):
+        time.sleep(0.05)  # a slow consumer: the worker must not run further ahead
+        assert len(read) <= r.index + 2, (r.index, len(read))
+    assert len(read) == 6
