@@ -53,7 +53,7 @@ def test_convert_sanitises_names(tmp_path):
 
 
 def test_report_escapes_strings(tmp_path):
-    from qguide.evaluate.protocol.report import _e, _simple_table
+    from qguide.evaluate.report import _e, _simple_table
 
     evil = "<script>alert(1)</script>"
     assert "<script>" not in _e(evil)

@@ -179,7 +179,7 @@ def test_metric_comparison_figure(drawn, tmp_path):
 
 def test_paper_preset_is_the_papers_method_and_others_name_their_additions():
     from qguide.core.config import load_config
-    from qguide.evaluate.protocol.report import paper_differences
+    from qguide.evaluate.report import paper_differences
 
     assert paper_differences(load_config(preset="paper")) == []
     quick = " ".join(paper_differences(load_config(preset="quick")))
