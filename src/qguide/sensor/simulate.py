@@ -181,9 +181,6 @@ def simulate(sampler, frames: Sequence, budget, kind: str = "importance", depth_
     """
     from tqdm.auto import tqdm
 
-    from qguide.metrics import evaluate
-    from qguide.patterns.kinds import get_kind
-
     metrics = _checked_metrics(metrics)
     if len(frames) == 0:
         raise ConfigError("simulate: no frames")
@@ -194,34 +191,52 @@ def simulate(sampler, frames: Sequence, budget, kind: str = "importance", depth_
     skipped: dict[str, int] = {}
     total = 0.0
     for i in tqdm(range(len(frames)), desc="simulate", disable=not progress, leave=False):
-        f = frames[i]
-        if not valid_mask(f.depth, dt).any():
-            _skip(skipped, f"no ground truth within DT {dt:g} m")
+        done = _simulate_frame(sampler, frames[i], budget, kind, dt, metrics, rng, skipped, pattern_options)
+        if done is None:
             continue
-        t0 = time.perf_counter()
-        if get_kind(kind).two_pass:  # both passes: the first pass is measured before the rest is placed
-            first = sampler.sense(f.depth, sampler.first_pass(f.rgb, budget, kind), dt)
-            mask = sampler.pattern(f.rgb, budget, kind, first=first, **pattern_options)
-        else:
-            mask = sampler.pattern(f.rgb, budget, kind, rng=rng, **_valid_option(kind, f, dt), **pattern_options)
-        t1 = time.perf_counter()
-        sparse = sampler.sense(f.depth, mask, dt)
-        t2 = time.perf_counter()
-        if not (sparse > 0).any():
-            _skip(skipped, "no sample returned a depth")
-            continue
-        y = sampler.complete(f.rgb, sparse, kind, budget=int(mask.sum()))
-        t3 = time.perf_counter()
-        row = {"frame": f.name, "samples": int(mask.sum()), "returns": int((sparse > 0).sum()),
-               "completion": sampler.last_choice[0]}
-        for m in metrics:
-            row[m] = float(evaluate(m, f.depth, y, dt))
-        row.update(pattern_ms=(t1 - t0) * 1e3, complete_ms=(t3 - t2) * 1e3, fps=1.0 / max(t3 - t0 - (t2 - t1), 1e-9))
-        total += t3 - t0 - (t2 - t1)
+        row, elapsed = done
+        total += elapsed
         rows.append(row)
     if not rows:
         raise DataError(f"simulate: none of the {len(frames)} frames is usable ({_why(skipped)}); nothing to average")
-    summary = {"frames": len(rows), "frames_given": len(frames), "skipped": skipped, "kind": kind,
+    return SimulationResult(rows, _simulation_summary(rows, len(frames), skipped, kind, metrics, dt, total))
+
+
+def _simulate_frame(sampler, f, budget, kind: str, dt: float, metrics: tuple[str, ...], rng, skipped: dict[str, int],
+                    pattern_options: dict) -> tuple[dict, float] | None:
+    """One frame of the loop: its row and its time without sensing, or None (counted in ``skipped``)."""
+    from qguide.metrics import evaluate
+    from qguide.patterns.kinds import get_kind
+
+    if not valid_mask(f.depth, dt).any():
+        _skip(skipped, f"no ground truth within DT {dt:g} m")
+        return None
+    t0 = time.perf_counter()
+    if get_kind(kind).two_pass:  # both passes: the first pass is measured before the rest is placed
+        first = sampler.sense(f.depth, sampler.first_pass(f.rgb, budget, kind), dt)
+        mask = sampler.pattern(f.rgb, budget, kind, first=first, **pattern_options)
+    else:
+        mask = sampler.pattern(f.rgb, budget, kind, rng=rng, **_valid_option(kind, f, dt), **pattern_options)
+    t1 = time.perf_counter()
+    sparse = sampler.sense(f.depth, mask, dt)
+    t2 = time.perf_counter()
+    if not (sparse > 0).any():
+        _skip(skipped, "no sample returned a depth")
+        return None
+    y = sampler.complete(f.rgb, sparse, kind, budget=int(mask.sum()))
+    t3 = time.perf_counter()
+    row = {"frame": f.name, "samples": int(mask.sum()), "returns": int((sparse > 0).sum()),
+           "completion": sampler.last_choice[0]}
+    for m in metrics:
+        row[m] = float(evaluate(m, f.depth, y, dt))
+    row.update(pattern_ms=(t1 - t0) * 1e3, complete_ms=(t3 - t2) * 1e3, fps=1.0 / max(t3 - t0 - (t2 - t1), 1e-9))
+    return row, t3 - t0 - (t2 - t1)
+
+
+def _simulation_summary(rows: list[dict], given: int, skipped: dict[str, int], kind: str, metrics: tuple[str, ...],
+                        dt: float, total: float) -> dict:
+    """The summary of :func:`simulate`: frame counts, the mean of each metric and the timings."""
+    summary = {"frames": len(rows), "frames_given": given, "skipped": skipped, "kind": kind,
                "metrics": list(metrics),
                "budget": rows[0]["samples"], "depth_threshold": dt,
                "completions": {c: sum(r["completion"] == c for r in rows) for c in sorted({r["completion"] for r in rows})}}
@@ -230,7 +245,7 @@ def simulate(sampler, frames: Sequence, budget, kind: str = "importance", depth_
     summary["pattern_ms"] = float(np.mean([r["pattern_ms"] for r in rows]))
     summary["complete_ms"] = float(np.mean([r["complete_ms"] for r in rows]))
     summary["fps"] = len(rows) / max(total, 1e-9)
-    return SimulationResult(rows, summary)
+    return summary
 
 
 def _checked_metrics(metrics: Sequence[str] | None) -> tuple[str, ...]:
@@ -299,11 +314,9 @@ def compare_qhat_scales(rundir, scales: Sequence[float] = (1.0, 0.5), split: str
         ``identical`` (frames whose pattern equals the stored one), ``rgb2q_ms`` (mean time of
         RGB2Q and resampling per frame), ``inside`` (the mean of M lies in Table 1's interval).
     """
-    from scipy.ndimage import distance_transform_edt
-
     from qguide.core.atomic import read_json
     from qguide.core.config import load_config
-    from qguide.metrics import evaluate, table_metrics
+    from qguide.metrics import table_metrics
     from qguide.pipeline.layout import RunLayout
     from qguide.pipeline.run import Run
     from qguide.sensor.sampler import Sampler, _check_qhat_scale
@@ -314,7 +327,6 @@ def compare_qhat_scales(rundir, scales: Sequence[float] = (1.0, 0.5), split: str
     metric = sampler.spec.metric or "rmse"
     frames = Run(rundir, load_config(lay.config_file), progress=False, log=lambda _m: None).split(split)
     budget = sampler.spec.train_budget
-    dt = sampler.spec.depth_threshold
     stored = lay.patterns("importance")
     table = read_json(lay.table1_json) if lay.table1_json.is_file() else {}
     mean = table.get("patterns", {}).get("importance", {}).get(metric)
@@ -322,28 +334,9 @@ def compare_qhat_scales(rundir, scales: Sequence[float] = (1.0, 0.5), split: str
     todo = [1.0] + [_check_qhat_scale(s) for s in scales if float(s) != 1.0]
     names = tuple(dict.fromkeys([*table_metrics(), metric]))
     rows = []
-    from tqdm.auto import tqdm
-
     for s in todo:
         sampler.qhat_scale = s
-        vals = {m: [] for m in names}
-        overlap, near, same, t_q = [], [], 0, []
-        for i in tqdm(range(len(frames)), desc=f"qhat_scale {s:g}", disable=not progress, leave=False):
-            f = frames[i]
-            mask = sampler.pattern(f.rgb, budget)
-            t_q.append(sampler.timings["rgb2q"] + sampler.timings["upsample"])
-            if stored.has(split, f.name):
-                ref = stored.load_mask(split, f.name, f.shape)
-                overlap.append(float((mask & ref).sum()) / budget)
-                near.append(float(distance_transform_edt(~ref)[mask].mean()))
-                same += bool(np.array_equal(mask, ref))
-            y = sampler.complete(f.rgb, sampler.sense(f.depth, mask, dt), "importance")
-            for m in names:
-                vals[m].append(float(evaluate(m, f.depth, y, dt)))
-        row = {"qhat_scale": s, **{m: float(np.nanmean(v)) for m, v in vals.items()},
-               "overlap": float(np.mean(overlap)) if overlap else float("nan"),
-               "distance_px": float(np.mean(near)) if near else float("nan"), "identical": same,
-               "rgb2q_ms": float(np.mean(t_q)) * 1e3}
+        row = _qhat_scale_row(sampler, s, frames, split, stored, names, progress)
         row["inside"] = bool(ci is not None and ci[0] - 1e-9 <= row[metric] <= ci[1] + 1e-9)
         rows.append(row)
     h, w = frames[0].shape
@@ -351,3 +344,31 @@ def compare_qhat_scales(rundir, scales: Sequence[float] = (1.0, 0.5), split: str
             "metrics": list(names),
             "spacing_px": float(np.sqrt(h * w / budget)),
             "table1_mean": mean, "table1_ci95": ci, "rows": rows}
+
+
+def _qhat_scale_row(sampler, s: float, frames, split: str, stored, names: tuple[str, ...], progress: bool) -> dict:
+    """One row of :func:`compare_qhat_scales`: every frame at ``qhat_scale`` s, against the stored patterns."""
+    from scipy.ndimage import distance_transform_edt
+    from tqdm.auto import tqdm
+
+    from qguide.metrics import evaluate
+
+    budget, dt = sampler.spec.train_budget, sampler.spec.depth_threshold
+    vals = {m: [] for m in names}
+    overlap, near, same, t_q = [], [], 0, []
+    for i in tqdm(range(len(frames)), desc=f"qhat_scale {s:g}", disable=not progress, leave=False):
+        f = frames[i]
+        mask = sampler.pattern(f.rgb, budget)
+        t_q.append(sampler.timings["rgb2q"] + sampler.timings["upsample"])
+        if stored.has(split, f.name):
+            ref = stored.load_mask(split, f.name, f.shape)
+            overlap.append(float((mask & ref).sum()) / budget)
+            near.append(float(distance_transform_edt(~ref)[mask].mean()))
+            same += bool(np.array_equal(mask, ref))
+        y = sampler.complete(f.rgb, sampler.sense(f.depth, mask, dt), "importance")
+        for m in names:
+            vals[m].append(float(evaluate(m, f.depth, y, dt)))
+    return {"qhat_scale": s, **{m: float(np.nanmean(v)) for m, v in vals.items()},
+            "overlap": float(np.mean(overlap)) if overlap else float("nan"),
+            "distance_px": float(np.mean(near)) if near else float("nan"), "identical": same,
+            "rgb2q_ms": float(np.mean(t_q)) * 1e3}
