@@ -315,13 +315,22 @@ def _parser(sub, name: str, **kw) -> argparse.ArgumentParser:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The ``qguide`` parser: every subcommand, this module's and those of the ``*_commands`` modules."""
     p = OneLineParser(prog="qguide", description="RGB-guided adaptive depth sampling (Q maps, RGB2Q, "
                                 "Gaussian sampling) after Tcenov & Gilboa, CVPR 2022.")
     p.add_argument("--version", action="version", version=f"qguide {__version__}")
     p.add_argument("--debug", action="store_true", help="show tracebacks of errors")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
+    _register_frame_commands(sub)
+    _register_run_commands(sub)
+    for mod in ("qguide.cli.data_commands", "qguide.cli.train_commands", "qguide.cli.pattern_commands", "qguide.cli.sensor_commands"):
+        __import__(mod, fromlist=["register"]).register(sub)
+    return p
 
+
+def _register_frame_commands(sub) -> None:
+    """Subcommands ``synth``, ``qmaps`` and ``toy1d``: synthetic frames, Q maps of a folder, the 1-D toy."""
     s = _parser(sub, "synth", help="write synthetic urban RGB-D frames in the reference layout")
     s.add_argument("--out", required=True, help="output folder (DIR/{train,validation,test}/{RGB,GT})")
     s.add_argument("--frames", type=count(3), default=40, help="number of frames (70/15/15%% split)")
@@ -361,6 +370,9 @@ def build_parser() -> argparse.ArgumentParser:
     add_setting_flag(s, "run.seed")
     s.set_defaults(func=cmd_toy1d)
 
+
+def _register_run_commands(sub) -> None:
+    """Subcommands of a pipeline run: ``run``, ``status``, ``evaluate``, ``demo``, ``sweep``, ``config``, ``presets``."""
     s = _parser(sub, "run", help="run or resume the whole pipeline from a configuration")
     s.add_argument("config", help="a TOML configuration file or a preset name (qguide presets)")
     s.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a configuration key")
@@ -404,10 +416,6 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = _parser(sub, "presets", help="list the shipped presets")
     s.set_defaults(func=cmd_presets)
-
-    for mod in ("qguide.cli.data_commands", "qguide.cli.train_commands", "qguide.cli.pattern_commands", "qguide.cli.sensor_commands"):
-        __import__(mod, fromlist=["register"]).register(sub)
-    return p
 
 
 def main(argv: list[str] | None = None) -> int:
