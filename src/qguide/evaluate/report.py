@@ -412,56 +412,10 @@ def write_report(path: str | Path, inp: ReportInputs) -> Path:
         parts.append(f"<p class='warn'>&#9888; {_e(w_)}</p>")
     learned = bool(table.get("learned", bool(table.get("linear_column"))))
     parts += _table1_section(table, inp, learned)
-    fid_path = lay.fidelity_file
-    if fid_path.is_file():
-        import numpy as np
-
-        fid = read_json(fid_path)
-        rows = [[sp, len(v), f"{np.nanmean([r['pearson'] for r in v]):.3f}",
-                 f"{np.nanmean([r['spearman'] for r in v]):.3f}"] for sp, v in fid.items()]
-        parts.append("<h2>Q-hat fidelity (RGB2Q vs true Q)</h2>")
-        parts.append(_simple_table(rows, ["split", "frames", "mean Pearson", "mean Spearman"]))
-        t = table["patterns"]
-        if all(k in t for k in ("random", "importance", "oracle")):
-            m = table["metric"]
-            gain_o = t["random"][m] - t["oracle"][m]
-            kept = (t["random"][m] - t["importance"][m]) / gain_o if gain_o else float("nan")
-            parts.append(f"<p>The Q-hat pattern keeps {kept * 100:.0f}% of the oracle pattern's "
-                         f"{_e(_h(m))} gain over random.</p>")
-    gof = inp.gofer
-    if gof.get("enabled"):
-        parts.append("<h2>Gofer et al. 2021: cost</h2>")
-        parts.append(f"<p>Ensemble of {gof['members']} networks trained in {gof['ensemble_seconds']:.0f} s, "
-                     f"closed-loop patterns ({_e(gof.get('K', '?'))} phases, {_e(gof.get('selection', '?'))} selection) for "
-                     f"every frame in {gof['pattern_seconds']:.0f} s, final network in {gof['final_seconds']:.0f} s. "
-                     "Unlike the importance pattern it needs the depths measured in earlier phases of the same "
-                     "frame, so it cannot plan a frame's pattern before the sensor scans it.</p>")
-    sig = read_json(lay.sigma_file)
-    p_sweep = "DepthReconRand" if learned else str(table["predictor"])
-    parts.append("<h2>Sigma and blur of Gaussian sampling</h2>")
-    skinds = sig.get("kinds") or [k for k in ("importance", "oracle") if k in sig]
-    if sig.get("sweep") or sig.get("sweep_shares"):  # two-pass kinds sweep shares of their own ("-": not swept)
-        rows = [[f"{r['sigma']:g}", f"{r['smoothing']:g}", f"{r.get('grid_fraction', 0.05):g}"]
-                + [f"{r[k]:.4f}" if k in r else "-" for k in skinds]
-                for r in list(sig.get("sweep") or []) + list(sig.get("sweep_shares") or [])]
-        chosen = "; ".join(f"{_e(KINDS[k].short if k in KINDS else k)}: <b>{_sampling_text(sig[k])}</b>" for k in skinds)
-        parts.append(f"<p>Chosen on the validation split by {_e(_h(sig['metric']))} with {_e(p_sweep)} "
-                     f"(mean sample spacing {sig['spacing']:.1f} px; random patterns give {sig['random']:.4f}): "
-                     f"{chosen}. Blur 0 is the paper's method.</p>")
-        parts.append(_simple_table(rows, ["sigma [px]", "blur [px]", "grid share"]
-                                   + [KINDS[k].short if k in KINDS else k for k in skinds]))
-    else:
-        k0 = skinds[0]
-        parts.append(f"<p>Fixed by the configuration: {_sampling_text(sig[k0])}.</p>")
-    parts.append("<h2>Figures</h2>")
-    qinfo_path = lay.evaluate_dir / "qmaps_bpm.json"  # the Q-map comparison's record (evaluate stage)
-    caps = figure_captions(table, read_json(qinfo_path) if qinfo_path.is_file() else None)
-    for name in ("scatter", "qualitative", "q", "qmaps_bpm"):
-        if name in caps:
-            parts.append(_img(lay.figure(name), *caps[name]))
-    for fig_path, alt, caption in inp.figures:
-        parts.append(_img(Path(fig_path), alt, caption))
-    parts.append(_img(lay.figure("sigma"), *caps["sigma"]))
+    parts += _fidelity_section(table, lay)
+    parts += _gofer_section(inp.gofer)
+    parts += _sigma_section(table, lay, learned)
+    parts += _figures_section(table, inp)
     parts.append("<h2>Stages</h2>")
     rows = [[name, state, f"{el:.1f}"] for name, state, el in inp.stages]
     parts.append(_simple_table(rows, ["stage", "status", "seconds"]))
@@ -479,3 +433,77 @@ def write_report(path: str | Path, inp: ReportInputs) -> Path:
     path = Path(path)
     write_text_atomic(path, "\n".join(parts))
     return path
+
+
+def _fidelity_section(table: dict, lay) -> list[str]:
+    """The Q-hat fidelity section (when the run recorded it): correlations and the share of the oracle gain kept."""
+    parts: list[str] = []
+    fid_path = lay.fidelity_file
+    if fid_path.is_file():
+        import numpy as np
+
+        fid = read_json(fid_path)
+        rows = [[sp, len(v), f"{np.nanmean([r['pearson'] for r in v]):.3f}",
+                 f"{np.nanmean([r['spearman'] for r in v]):.3f}"] for sp, v in fid.items()]
+        parts.append("<h2>Q-hat fidelity (RGB2Q vs true Q)</h2>")
+        parts.append(_simple_table(rows, ["split", "frames", "mean Pearson", "mean Spearman"]))
+        t = table["patterns"]
+        if all(k in t for k in ("random", "importance", "oracle")):
+            m = table["metric"]
+            gain_o = t["random"][m] - t["oracle"][m]
+            kept = (t["random"][m] - t["importance"][m]) / gain_o if gain_o else float("nan")
+            parts.append(f"<p>The Q-hat pattern keeps {kept * 100:.0f}% of the oracle pattern's "
+                         f"{_e(_h(m))} gain over random.</p>")
+    return parts
+
+
+def _gofer_section(gof: dict) -> list[str]:
+    """The cost of Gofer et al.'s closed-loop baseline (when the run trained it)."""
+    parts: list[str] = []
+    if gof.get("enabled"):
+        parts.append("<h2>Gofer et al. 2021: cost</h2>")
+        parts.append(f"<p>Ensemble of {gof['members']} networks trained in {gof['ensemble_seconds']:.0f} s, "
+                     f"closed-loop patterns ({_e(gof.get('K', '?'))} phases, {_e(gof.get('selection', '?'))} selection) for "
+                     f"every frame in {gof['pattern_seconds']:.0f} s, final network in {gof['final_seconds']:.0f} s. "
+                     "Unlike the importance pattern it needs the depths measured in earlier phases of the same "
+                     "frame, so it cannot plan a frame's pattern before the sensor scans it.</p>")
+    return parts
+
+
+def _sigma_section(table: dict, lay, learned: bool) -> list[str]:
+    """The sigma and blur of Gaussian sampling: the validation sweep and the choice, or the fixed values."""
+    parts: list[str] = []
+    sig = read_json(lay.sigma_file)
+    p_sweep = "DepthReconRand" if learned else str(table["predictor"])
+    parts.append("<h2>Sigma and blur of Gaussian sampling</h2>")
+    skinds = sig.get("kinds") or [k for k in ("importance", "oracle") if k in sig]
+    if sig.get("sweep") or sig.get("sweep_shares"):  # two-pass kinds sweep shares of their own ("-": not swept)
+        rows = [[f"{r['sigma']:g}", f"{r['smoothing']:g}", f"{r.get('grid_fraction', 0.05):g}"]
+                + [f"{r[k]:.4f}" if k in r else "-" for k in skinds]
+                for r in list(sig.get("sweep") or []) + list(sig.get("sweep_shares") or [])]
+        chosen = "; ".join(f"{_e(KINDS[k].short if k in KINDS else k)}: <b>{_sampling_text(sig[k])}</b>" for k in skinds)
+        parts.append(f"<p>Chosen on the validation split by {_e(_h(sig['metric']))} with {_e(p_sweep)} "
+                     f"(mean sample spacing {sig['spacing']:.1f} px; random patterns give {sig['random']:.4f}): "
+                     f"{chosen}. Blur 0 is the paper's method.</p>")
+        parts.append(_simple_table(rows, ["sigma [px]", "blur [px]", "grid share"]
+                                   + [KINDS[k].short if k in KINDS else k for k in skinds]))
+    else:
+        k0 = skinds[0]
+        parts.append(f"<p>Fixed by the configuration: {_sampling_text(sig[k0])}.</p>")
+    return parts
+
+
+def _figures_section(table: dict, inp: ReportInputs) -> list[str]:
+    """The figures: the evaluation's, the caller's, and the sigma sweep's."""
+    lay = inp.layout
+    parts: list[str] = []
+    parts.append("<h2>Figures</h2>")
+    qinfo_path = lay.evaluate_dir / "qmaps_bpm.json"  # the Q-map comparison's record (evaluate stage)
+    caps = figure_captions(table, read_json(qinfo_path) if qinfo_path.is_file() else None)
+    for name in ("scatter", "qualitative", "q", "qmaps_bpm"):
+        if name in caps:
+            parts.append(_img(lay.figure(name), *caps[name]))
+    for fig_path, alt, caption in inp.figures:
+        parts.append(_img(Path(fig_path), alt, caption))
+    parts.append(_img(lay.figure("sigma"), *caps["sigma"]))
+    return parts
