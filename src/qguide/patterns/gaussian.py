@@ -264,6 +264,34 @@ def _setup(q, budget, sigma, grid_fraction, border, allowed, constraints, padded
         budget = constraints.validate(shape, budget, region=allowed)
         tracker = Tracker(constraints, shape, region=allowed)
         allowed = None if tracker.allowed.all() else tracker.allowed
+    q, work, full, rebuild = _working_map(q, shape, padded, fill)
+    if border:
+        work[:border, :] = 0
+        work[-border:, :] = 0
+        work[:, :border] = 0
+        work[:, -border:] = 0
+    if allowed is not None:
+        work[~allowed] = 0
+    n_grid = int(math.floor(alpha * budget))
+    mask = None if tracker is not None else np.zeros(shape, dtype=bool)
+    order: list = []
+    if n_grid > 0:
+        rows, cols = _grid_points(shape, n_grid)
+        flat = rows * W + cols
+        if tracker is not None:
+            tracker.accept_in_order(flat, n_grid)
+        else:
+            if allowed is not None:
+                flat = flat[allowed.ravel()[flat]]
+            mask.flat[flat] = True
+            order.append(flat.astype(np.int64))
+        work[rows, cols] = 0.0  # rejected grid points stay out too (constraints are monotone)
+    return _Sampling(q, budget, allowed, work, full, tracker, mask, order, rebuild)
+
+
+def _working_map(q, shape: tuple[int, int], padded: bool, fill):
+    """The float64 working copy of Q (checked), or ``fill``'s map: ``(q, work, full, rebuild)`` of :func:`_setup`."""
+    H, W = shape
     rebuild = None
     if fill is not None:
         full, _ = _workspace(H, -(-W // 8) * 8)
@@ -293,28 +321,7 @@ def _setup(q, budget, sigma, grid_fraction, border, allowed, constraints, padded
             full[:, W:] = -1.0
             full[:, :W] = work
             work = full[:, :W]
-    if border:
-        work[:border, :] = 0
-        work[-border:, :] = 0
-        work[:, :border] = 0
-        work[:, -border:] = 0
-    if allowed is not None:
-        work[~allowed] = 0
-    n_grid = int(math.floor(alpha * budget))
-    mask = None if tracker is not None else np.zeros(shape, dtype=bool)
-    order: list = []
-    if n_grid > 0:
-        rows, cols = _grid_points(shape, n_grid)
-        flat = rows * W + cols
-        if tracker is not None:
-            tracker.accept_in_order(flat, n_grid)
-        else:
-            if allowed is not None:
-                flat = flat[allowed.ravel()[flat]]
-            mask.flat[flat] = True
-            order.append(flat.astype(np.int64))
-        work[rows, cols] = 0.0  # rejected grid points stay out too (constraints are monotone)
-    return _Sampling(q, budget, allowed, work, full, tracker, mask, order, rebuild)
+    return q, work, full, rebuild
 
 
 def _fill_order(q: np.ndarray, allowed: np.ndarray | None) -> np.ndarray:
