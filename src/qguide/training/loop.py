@@ -439,6 +439,84 @@ def is_done(out_dir, fingerprint: dict, epochs: int) -> bool:
     return bool(finished) and (out_dir / "best.safetensors").is_file()
 
 
+def _resume(task: Task, out_dir: Path, last_path: Path) -> tuple:
+    """Load ``last``'s weights and training state into ``task``; returns ``(start, best, best_epoch, bad, history)``."""
+    fp, modules = task.fingerprint, task.modules
+    meta = read_checkpoint_meta(last_path)
+    if meta["extra"].get("fingerprint") != fp:
+        raise ConfigError(f"{out_dir}: holds a run with a different configuration (model, data, pattern or "
+                          f"training settings); use another output folder or delete it")
+    ts = load_train_state(last_path)
+    st = ts["state"]
+    if int(st["epoch"]) + 1 != int(meta["extra"].get("epoch", -1)):
+        raise QGuideError(f"{train_state_path(last_path)}: training state (epoch {int(st['epoch']) + 1}) does not match "
+                          f"{last_path.name} (epoch {meta['extra'].get('epoch')}); delete both to restart")
+    load_weights(last_path, modules["model"])
+    for k, m in modules.items():
+        if k != "model":
+            m.load_state_dict(st["modules"][k])
+    for k, o in task.optimizers.items():
+        o.load_state_dict(ts["optimizer"][k])
+    for k, s in task.schedulers.items():
+        s.load_state_dict(ts["scheduler"][k])
+    scaler = task.env.scaler
+    if scaler is not None and st.get("scaler"):
+        scaler.load_state_dict(st["scaler"])
+    _set_rng_state(st["rng"])
+    return int(st["epoch"]) + 1, st["best"], int(st["best_epoch"]), int(st["bad"]), st["history"]
+
+
+def _validate_start(task: Task, cfg, best_path: Path) -> tuple:
+    """Validate the starting weights as epoch 0 (saved as ``best`` when finite); returns ``(best, best_epoch)``."""
+    # the starting weights are a candidate too (a network that starts at linear interpolation,
+    # or from DepthReconRand's weights): training can then only improve on them
+    ctx = task.env.ctx
+    val0 = float(validate(task, cfg))
+    if not math.isfinite(val0):
+        return None, -1
+    if ctx.is_main:
+        save_checkpoint(best_path, task.modules["model"], task.model_name, task.model_kwargs,
+                        extra={**task.extra, "fingerprint": task.fingerprint, "epoch": 0,
+                               f"val_{task.metric_name}": val0})
+    ctx.barrier()
+    return val0, 0
+
+
+def _step_epoch_schedulers(task: Task, val: float) -> None:
+    """Step the per-epoch schedulers on the validation metric (a non-finite one counts as the worst)."""
+    for s in task.schedulers.values():
+        if not _per_step(s):
+            s.step(val if math.isfinite(val) else (-math.inf if task.higher_better else math.inf))
+
+
+def _save_epoch(task: Task, out_dir: Path, ex: dict, improved: bool, state: dict) -> None:
+    """Rank 0's checkpoints of an epoch: ``best`` when it improved (or is missing), ``last`` with its training state."""
+    model = task.modules["model"]
+    best_path = out_dir / "best.safetensors"
+    if improved or not best_path.is_file():
+        save_checkpoint(best_path, model, task.model_name, task.model_kwargs, extra=ex)
+    state = {**state, "rng": _rng_state(), "scaler": task.env.scaler.state_dict() if task.env.scaler is not None else {},
+             "modules": {k: m.state_dict() for k, m in task.modules.items() if k != "model"}}
+    save_checkpoint(out_dir / "last.safetensors", model, task.model_name, task.model_kwargs, extra=ex,
+                    optimizer=task.optimizers, scheduler=task.schedulers, state=state)
+
+
+def _log_epoch(cfg, out_dir: Path, history: list[dict], metric_name: str, tb, tb_tried: bool, resumed: bool) -> tuple:
+    """Rank 0's ``log.csv`` and TensorBoard rows of an epoch; returns the writer and whether one was tried."""
+    _write_log(out_dir, history, metric_name)
+    if not tb_tried and getattr(cfg, "tensorboard", False):
+        # opened at the first epoch of this call; a resumed run writes its whole history
+        # again (TensorBoard drops the earlier writer's events from step 1 on)
+        tb_tried, new = True, history
+        tb = tensorboard_writer(out_dir, purge_step=1 if resumed else None)
+    else:
+        new = history[-1:]
+    if tb is not None:
+        for row in new:
+            log_tensorboard(tb, row, metric_name)
+    return tb, tb_tried
+
+
 def fit(task: Task, cfg, out_dir) -> Path:
     """Train ``task`` for up to ``cfg.epochs`` epochs in ``out_dir``; returns ``out_dir/best.safetensors``.
 
@@ -474,49 +552,16 @@ def fit(task: Task, cfg, out_dir) -> Path:
     if ctx.is_main:
         out_dir.mkdir(parents=True, exist_ok=True)
     ctx.barrier()
-    best_path, last_path, done_path = out_dir / "best.safetensors", out_dir / "last.safetensors", out_dir / "done.json"
-    fp, modules, optimizers, schedulers, scaler = (task.fingerprint, task.modules, task.optimizers, task.schedulers,
-                                                   task.env.scaler)
-    model = modules["model"]  # the un-wrapped module (not DDP): checkpoints load on any world size
+    best_path, last_path, fp = out_dir / "best.safetensors", out_dir / "last.safetensors", task.fingerprint
     if is_done(out_dir, fp, cfg.epochs):
         return best_path
-
     start, best, best_epoch, bad, history, stopped = 0, None, -1, 0, [], False
     if last_path.is_file() and sidecar_path(last_path).is_file():
-        meta = read_checkpoint_meta(last_path)
-        if meta["extra"].get("fingerprint") != fp:
-            raise ConfigError(f"{out_dir}: holds a run with a different configuration (model, data, pattern or "
-                              f"training settings); use another output folder or delete it")
-        ts = load_train_state(last_path)
-        st = ts["state"]
-        if int(st["epoch"]) + 1 != int(meta["extra"].get("epoch", -1)):
-            raise QGuideError(f"{train_state_path(last_path)}: training state (epoch {int(st['epoch']) + 1}) does not match "
-                              f"{last_path.name} (epoch {meta['extra'].get('epoch')}); delete both to restart")
-        load_weights(last_path, model)
-        for k, m in modules.items():
-            if k != "model":
-                m.load_state_dict(st["modules"][k])
-        for k, o in optimizers.items():
-            o.load_state_dict(ts["optimizer"][k])
-        for k, s in schedulers.items():
-            s.load_state_dict(ts["scheduler"][k])
-        if scaler is not None and st.get("scaler"):
-            scaler.load_state_dict(st["scaler"])
-        _set_rng_state(st["rng"])
-        start, best, best_epoch, bad, history = int(st["epoch"]) + 1, st["best"], int(st["best_epoch"]), int(st["bad"]), st["history"]
+        start, best, best_epoch, bad, history = _resume(task, out_dir, last_path)
         stopped = bad >= cfg.patience
-
     metric_name, higher_better = task.metric_name, task.higher_better
     if start == 0 and best is None and getattr(task, "validate_start", False):
-        # the starting weights are a candidate too (a network that starts at linear interpolation,
-        # or from DepthReconRand's weights): training can then only improve on them
-        val0 = float(validate(task, cfg))
-        if math.isfinite(val0):
-            best, best_epoch = val0, 0
-            if ctx.is_main:
-                save_checkpoint(best_path, model, task.model_name, task.model_kwargs,
-                                extra={**task.extra, "fingerprint": fp, "epoch": 0, f"val_{metric_name}": val0})
-            ctx.barrier()
+        best, best_epoch = _validate_start(task, cfg, best_path)
     last_val = history[-1]["val"] if history else (best if best is not None else float("nan"))
     tb, tb_tried = None, False  # the TensorBoard writer (rank 0, cfg.tensorboard)
     for epoch in range(start, cfg.epochs):
@@ -524,50 +569,31 @@ def fit(task: Task, cfg, out_dir) -> Path:
             break
         t0 = time.perf_counter()
         train_loss = float(train_epoch(task, cfg, epoch, last_val))
-        val = float(validate(task, cfg))
-        last_val = val
-        for s in schedulers.values():
-            if not _per_step(s):
-                s.step(val if math.isfinite(val) else (-math.inf if higher_better else math.inf))
+        val = last_val = float(validate(task, cfg))
+        _step_epoch_schedulers(task, val)
         improved = math.isfinite(val) and (best is None or (val > best if higher_better else val < best))
         if improved:
             best, best_epoch, bad = val, epoch + 1, 0
         else:
             bad += 1
-        lr = float(next(iter(optimizers.values())).param_groups[0]["lr"])
+        lr = float(next(iter(task.optimizers.values())).param_groups[0]["lr"])
         history.append({"epoch": epoch + 1, "train_loss": train_loss, "val": val, "lr": lr,
                         "seconds": time.perf_counter() - t0})
-        ex = {**task.extra, "fingerprint": fp, "epoch": epoch + 1, f"val_{metric_name}": val}
         if ctx.is_main:
-            if improved or not best_path.is_file():
-                save_checkpoint(best_path, model, task.model_name, task.model_kwargs, extra=ex)
-            state = {"epoch": epoch, "best": best, "best_epoch": best_epoch, "bad": bad, "history": history,
-                     "rng": _rng_state(), "scaler": scaler.state_dict() if scaler is not None else {},
-                     "modules": {k: m.state_dict() for k, m in modules.items() if k != "model"}}
-            save_checkpoint(last_path, model, task.model_name, task.model_kwargs, extra=ex,
-                            optimizer=optimizers, scheduler=schedulers, state=state)
-            _write_log(out_dir, history, metric_name)
-            if not tb_tried and getattr(cfg, "tensorboard", False):
-                # opened at the first epoch of this call; a resumed run writes its whole history
-                # again (TensorBoard drops the earlier writer's events from step 1 on)
-                tb_tried, new = True, history
-                tb = tensorboard_writer(out_dir, purge_step=1 if start else None)
-            else:
-                new = history[-1:]
-            if tb is not None:
-                for row in new:
-                    log_tensorboard(tb, row, metric_name)
+            ex = {**task.extra, "fingerprint": fp, "epoch": epoch + 1, f"val_{metric_name}": val}
+            state = {"epoch": epoch, "best": best, "best_epoch": best_epoch, "bad": bad, "history": history}
+            _save_epoch(task, out_dir, ex, improved, state)
+            tb, tb_tried = _log_epoch(cfg, out_dir, history, metric_name, tb, tb_tried, bool(start))
         ctx.barrier()
         if bad >= cfg.patience:
             stopped = True
             break
     if tb is not None:
         tb.close()
-    runs = history[-1]["epoch"] if history else 0
     if ctx.is_main:
-        write_json_atomic(done_path, {"fingerprint": fp, "epochs_run": runs, "best_epoch": best_epoch,
-                                      f"best_val_{metric_name}": best, "stopped_early": bool(stopped),
-                                      "best": best_path.name})
+        write_json_atomic(out_dir / "done.json", {
+            "fingerprint": fp, "epochs_run": history[-1]["epoch"] if history else 0, "best_epoch": best_epoch,
+            f"best_val_{metric_name}": best, "stopped_early": bool(stopped), "best": best_path.name})
     ctx.barrier()
     return best_path
 
