@@ -165,6 +165,38 @@ def _check_prediction(pred, n: int, h: int, w: int) -> np.ndarray:
     return pred
 
 
+def _check_host_args(predictor, metric: str, rng, dtype) -> tuple:
+    """Check :func:`compute_qmap`'s predictor, metric, rng and dtype; returns the metric and the Generator."""
+    if not callable(getattr(predictor, "predict", None)):
+        raise ConfigTypeError(f"predictor must have a predict(rgb, sparse) method, got {type(predictor).__name__}")
+    m = get_metric(metric)
+    rng = _check_rng(rng)
+    if np.dtype(dtype) not in (np.float64, np.float32):
+        raise ConfigError(f"dtype must be float64 or float32, got {dtype!r}")
+    return m, rng
+
+
+def _accumulate_q(predictor, m, rgb: np.ndarray, depth: np.ndarray, valid: np.ndarray, cand: np.ndarray,
+                  budget: int, J: int, dt: float, rng, batch_size: int, dtype) -> np.ndarray:
+    """Steps 2-4 of Algorithm 1 on the host: the sum over J random patterns of q at the valid pixels."""
+    h, w = depth.shape
+    y_valid = depth[valid].astype(np.float64)
+    acc = np.zeros(int(valid.sum()), dtype=dtype)
+    done = 0
+    while done < J:
+        n = min(batch_size, J - done)
+        masks = np.zeros((n, h * w), dtype=bool)
+        for i in range(n):
+            masks[i, cand[rng.choice(cand.size, size=budget, replace=False)]] = True
+        masks = masks.reshape(n, h, w)
+        sparse = _sparse(depth[None], masks, dt)
+        pred = _check_prediction(predictor.predict(np.broadcast_to(rgb, (n, h, w, 3)), sparse), n, h, w)
+        for i in range(n):
+            acc += m.pointwise(y_valid, pred[i][valid].astype(np.float64)).astype(dtype)
+        done += n
+    return acc
+
+
 def compute_qmap(
     predictor,
     rgb: np.ndarray,
@@ -234,31 +266,11 @@ def compute_qmap(
     >>> q.shape, float(q.max())
     ((8, 8), 0.0)
     """
-    if not callable(getattr(predictor, "predict", None)):
-        raise ConfigTypeError(f"predictor must have a predict(rgb, sparse) method, got {type(predictor).__name__}")
-    m = get_metric(metric)
-    rng = _check_rng(rng)
-    if np.dtype(dtype) not in (np.float64, np.float32):
-        raise ConfigError(f"dtype must be float64 or float32, got {dtype!r}")
+    m, rng = _check_host_args(predictor, metric, rng, dtype)
     rgb, depth, valid, cand = _prepare_frame(rgb, depth, budget, J, depth_threshold, region, batch_size)
-    dt = float(depth_threshold)
-    h, w = depth.shape
-    n_valid = int(valid.sum())
-    y_valid = depth[valid].astype(np.float64)
-    acc = np.zeros(n_valid, dtype=dtype)
-    done = 0
-    while done < J:
-        n = min(batch_size, J - done)
-        masks = np.zeros((n, h * w), dtype=bool)
-        for i in range(n):
-            masks[i, cand[rng.choice(cand.size, size=budget, replace=False)]] = True
-        masks = masks.reshape(n, h, w)
-        sparse = _sparse(depth[None], masks, dt)
-        pred = _check_prediction(predictor.predict(np.broadcast_to(rgb, (n, h, w, 3)), sparse), n, h, w)
-        for i in range(n):
-            acc += m.pointwise(y_valid, pred[i][valid].astype(np.float64)).astype(dtype)
-        done += n
-    q = np.zeros((h, w), dtype=np.float32)
+    acc = _accumulate_q(predictor, m, rgb, depth, valid, cand, budget, J, float(depth_threshold), rng,
+                        batch_size, dtype)
+    q = np.zeros(depth.shape, dtype=np.float32)
     with np.errstate(over="ignore"):
         q[valid] = (acc / J).astype(np.float32)
     _check_finite(q)
@@ -270,6 +282,34 @@ def _check_finite(q: np.ndarray) -> None:
     if bad.any():
         raise DataError(f"the Q map holds {int(bad.sum())} non-finite values: the predictor returned NaN or "
                         "infinite depths, or q overflows float32")
+
+
+def _host_dtype(accumulate_dtype) -> type:
+    """The NumPy accumulator of :func:`compute_qmap_device`'s host fallback for a torch ``accumulate_dtype``."""
+    if accumulate_dtype is None:
+        return np.float64
+    dtype = {"torch.float32": np.float32, "torch.float64": np.float64}.get(str(accumulate_dtype))
+    if dtype is None:
+        raise ConfigError(f"accumulate_dtype must be torch.float32 or torch.float64, got {accumulate_dtype!r}")
+    return dtype
+
+
+def _device_batch_q(predictor, m, rgb_t, returns, cand, y_valid, vidx, shape: tuple, budget: int, gen, dev,
+                    accumulate_dtype):
+    """One batch of Algorithm 1 on the device: q summed over ``shape[0]`` random B-subsets of ``cand``."""
+    import torch
+
+    n, h, w = shape
+    scores = torch.rand((n, cand.numel()), generator=gen, device=dev)
+    pick = cand[scores.topk(budget, dim=1).indices]  # (n, B) flat pixel indices
+    sparse = torch.zeros((n, h * w), dtype=torch.float32, device=dev)
+    sparse.scatter_(1, pick, returns[pick])
+    pred = predictor.predict_tensor(rgb_t.expand(n, h, w, 3), sparse.view(n, h, w))
+    if tuple(pred.shape) != (n, h, w):
+        raise ConfigError(f"the predictor returned shape {tuple(pred.shape)} for a batch of {n} frames of "
+                          f"{h}x{w}; expected {(n, h, w)}")
+    p_valid = pred.reshape(n, -1)[:, vidx].to(accumulate_dtype)
+    return m.pointwise(y_valid.expand(n, -1), p_valid).sum(dim=0)
 
 
 def compute_qmap_device(
@@ -314,14 +354,9 @@ def compute_qmap_device(
         raise ConfigTypeError(f"seed must be an integer, got {seed!r}")
     if not callable(getattr(predictor, "predict_tensor", None)) or getattr(predictor, "device", None) is None:
         if callable(getattr(predictor, "predict", None)):
-            dtype = np.float64
-            if accumulate_dtype is not None:
-                dtype = {"torch.float32": np.float32, "torch.float64": np.float64}.get(str(accumulate_dtype))
-                if dtype is None:
-                    raise ConfigError(f"accumulate_dtype must be torch.float32 or torch.float64, got {accumulate_dtype!r}")
             return compute_qmap(predictor, rgb, depth, budget, J, metric, depth_threshold,
                                 rng=np.random.default_rng(int(seed) & ((1 << 63) - 1)),
-                                batch_size=batch_size, region=region, dtype=dtype)
+                                batch_size=batch_size, region=region, dtype=_host_dtype(accumulate_dtype))
         raise ConfigTypeError(f"predictor must have predict_tensor() and device (or predict()), "
                               f"got {type(predictor).__name__}")
     import torch
@@ -349,16 +384,8 @@ def compute_qmap_device(
         done = 0
         while done < J:
             n = min(batch_size, J - done)
-            scores = torch.rand((n, cand.numel()), generator=gen, device=dev)
-            pick = cand[scores.topk(budget, dim=1).indices]  # (n, B) flat pixel indices
-            sparse = torch.zeros((n, h * w), dtype=torch.float32, device=dev)
-            sparse.scatter_(1, pick, returns[pick])
-            pred = predictor.predict_tensor(rgb_t.expand(n, h, w, 3), sparse.view(n, h, w))
-            if tuple(pred.shape) != (n, h, w):
-                raise ConfigError(f"the predictor returned shape {tuple(pred.shape)} for a batch of {n} frames of "
-                                  f"{h}x{w}; expected {(n, h, w)}")
-            p_valid = pred.reshape(n, -1)[:, vidx].to(accumulate_dtype)
-            acc += m.pointwise(y_valid.expand(n, -1), p_valid).sum(dim=0)
+            acc += _device_batch_q(predictor, m, rgb_t, returns, cand, y_valid, vidx, (n, h, w), budget, gen, dev,
+                                   accumulate_dtype)
             done += n
         q = torch.zeros(h * w, dtype=torch.float32, device=dev)
         q[vidx] = (acc / J).to(torch.float32)
