@@ -144,6 +144,42 @@ def _select_proportional(score: np.ndarray, cand: np.ndarray, n: int, rng: np.ra
     return idx[rng.choice(idx.size, size=n, replace=False, p=s / s.sum())]
 
 
+def _check_frame(rgb, depth) -> tuple[np.ndarray, np.ndarray]:
+    """``rgb`` and ``depth`` as arrays, checked to be (H, W, 3) and (H, W)."""
+    rgb = np.asarray(rgb)
+    depth = np.asarray(depth)
+    if rgb.ndim != 3 or rgb.shape[-1] != 3:
+        raise ConfigError(f"rgb must be (H, W, 3), got {rgb.shape}")
+    if depth.shape != rgb.shape[:2]:
+        raise ConfigError(f"depth {depth.shape} does not match rgb {rgb.shape}")
+    return rgb, depth
+
+
+def _check_allowed(allowed, budget, shape: tuple) -> tuple:
+    """The ``allowed`` mask as bool (or None) and the budget checked against the pixels it allows."""
+    if allowed is None:
+        return None, check_budget(budget, shape)
+    allowed = np.asarray(allowed, dtype=bool)
+    if allowed.shape != shape:
+        raise ConfigError(f"allowed mask is {allowed.shape}, the frame is {shape}")
+    return allowed, check_budget(budget, shape, region_size=int(allowed.sum()))
+
+
+def _phase_picks(rgb: np.ndarray, sparse: np.ndarray, ensemble: list, mask: np.ndarray, allowed, n: int,
+                 selection: str, nms_radius: int, rng) -> np.ndarray:
+    """One phase's ``n`` new flat pixel indices where the ensemble variance is high (not in ``mask``)."""
+    var = ensemble_variance(rgb, sparse, ensemble)
+    cand = ~mask if allowed is None else (~mask & allowed)
+    var = np.where(cand, var, 0.0)
+    if selection == "greedy":
+        picks = _select_greedy(var, cand, n, nms_radius, mask)
+    else:
+        picks = _select_proportional(var, cand, n, rng)
+    if mask.ravel()[picks].any() or np.unique(picks).size != n:  # pragma: no cover - internal invariant
+        raise AssertionError("gofer_pattern: a phase picked a pixel twice")
+    return picks
+
+
 def gofer_pattern(rgb: np.ndarray, depth: np.ndarray, budget: int, ensemble: Sequence[Predictor], K: int = 4,
                   depth_threshold: float = 100.0, selection: str = "greedy", rng=None,
                   allowed: np.ndarray | None = None, nms_radius: int = 0, return_phases: bool = False):
@@ -193,12 +229,7 @@ def gofer_pattern(rgb: np.ndarray, depth: np.ndarray, budget: int, ensemble: Seq
     phases : ndarray (H, W) uint8, only if ``return_phases``
         0 where not sampled, k (1..K) where sampled in phase k.
     """
-    rgb = np.asarray(rgb)
-    depth = np.asarray(depth)
-    if rgb.ndim != 3 or rgb.shape[-1] != 3:
-        raise ConfigError(f"rgb must be (H, W, 3), got {rgb.shape}")
-    if depth.shape != rgb.shape[:2]:
-        raise ConfigError(f"depth {depth.shape} does not match rgb {rgb.shape}")
+    rgb, depth = _check_frame(rgb, depth)
     shape = depth.shape
     ensemble = list(ensemble)
     if not ensemble:
@@ -206,13 +237,7 @@ def gofer_pattern(rgb: np.ndarray, depth: np.ndarray, budget: int, ensemble: Seq
     if selection not in SELECTIONS:
         raise ConfigError(f"selection must be one of {', '.join(SELECTIONS)}, got {selection!r}")
     nms_radius = _check_int(nms_radius, "nms_radius", 0)
-    if allowed is not None:
-        allowed = np.asarray(allowed, dtype=bool)
-        if allowed.shape != shape:
-            raise ConfigError(f"allowed mask is {allowed.shape}, the frame is {shape}")
-        budget = check_budget(budget, shape, region_size=int(allowed.sum()))
-    else:
-        budget = check_budget(budget, shape)
+    allowed, budget = _check_allowed(allowed, budget, shape)
     budgets = phase_budgets(budget, K)
     if selection == "proportional":
         rng = as_generator(rng)
@@ -225,17 +250,8 @@ def gofer_pattern(rgb: np.ndarray, depth: np.ndarray, budget: int, ensemble: Seq
     for k, n in enumerate(budgets, start=1):
         if n == 0:
             continue
-        var = ensemble_variance(rgb, sparse, ensemble)
-        cand = ~mask if allowed is None else (~mask & allowed)
-        var = np.where(cand, var, 0.0)
-        if selection == "greedy":
-            picks = _select_greedy(var, cand, n, nms_radius, mask)
-        else:
-            picks = _select_proportional(var, cand, n, rng)
-        flat = mask.ravel()
-        if flat[picks].any() or np.unique(picks).size != n:  # pragma: no cover - internal invariant
-            raise AssertionError("gofer_pattern: a phase picked a pixel twice")
-        flat[picks] = True
+        picks = _phase_picks(rgb, sparse, ensemble, mask, allowed, n, selection, nms_radius, rng)
+        mask.ravel()[picks] = True
         phase_map.ravel()[picks] = k
         sparse = sparse_from_mask(depth, mask, dt)  # measure: ground truth at the samples only
     if int(mask.sum()) != budget:  # pragma: no cover - internal invariant
