@@ -288,7 +288,7 @@ def _h(metric: str) -> str:
 
 
 def _q_term(metric: str) -> str:
-    from qguide.evaluate.protocol.figures import q_label
+    from qguide.evaluate.figures import q_label
 
     return q_label(metric).replace("Q: expected ", "")
 

@@ -107,7 +107,7 @@ def figure_frames(n_test: int, n: int, most: int = 3) -> list[int]:
 
 
 def _figures(ctx, rows, kinds, preds, test, budget) -> list[str]:
-    from qguide.evaluate.protocol.figures import FramePanel, q_figure, qualitative_figure, scatter_figure, sigma_figure
+    from qguide.evaluate.figures import FramePanel, q_figure, qualitative_figure, scatter_figure, sigma_figure
     from qguide.metrics import evaluate as evaluate_metric
 
     lay = ctx.layout
@@ -202,12 +202,12 @@ def qmap_comparison(frames, predictors: dict, budgets, metrics, J: int, dt: floa
 
     Returns
     -------
-    qguide.evaluate.protocol.figures.QMapComparison
+    qguide.evaluate.figures.QMapComparison
         With one map per (frame, predictor, budget, metric). At one budget every predictor and
         metric sees the same J patterns; the cell of the run's P, B and M is the map of stage
         ``qmaps``.
     """
-    from qguide.evaluate.protocol.figures import QMapComparison
+    from qguide.evaluate.figures import QMapComparison
 
     maps = {}
     for f in frames:
@@ -220,7 +220,7 @@ def qmap_comparison(frames, predictors: dict, budgets, metrics, J: int, dt: floa
 
 
 def _qmap_comparison(ctx, frames, run_predictor, budget: int) -> None:
-    from qguide.evaluate.protocol.figures import qmap_comparison_figure
+    from qguide.evaluate.figures import qmap_comparison_figure
     from qguide.predictors import create_predictor
 
     c = ctx.cfg
@@ -264,8 +264,8 @@ def report_figure(layout, name: str):
 def _metric_comparison(ctx, table: dict):
     """Q-hat and the importance pattern of each metric branch for the figure frames (the paper's
     RMSE vs REL comparison); None without a second branch or without figure frames."""
-    from qguide.evaluate.protocol.figures import BranchView, metric_comparison_figure
-    from qguide.evaluate.protocol.report import metric_comparison_caption
+    from qguide.evaluate.figures import BranchView, metric_comparison_figure
+    from qguide.evaluate.report import metric_comparison_caption
 
     c = ctx.cfg
     branches = list(dict.fromkeys([c.sampling.metric, *c.evaluation.metrics]))
@@ -289,8 +289,8 @@ def _metric_comparison(ctx, table: dict):
 
 def training_curves(run) -> list:
     """Every training folder's ``log.csv`` in the run (stage folders and their subfolders, e.g.
-    the Gofer members) as :class:`qguide.evaluate.protocol.figures.TrainingCurve`, in stage order."""
-    from qguide.evaluate.protocol.figures import TrainingCurve
+    the Gofer members) as :class:`qguide.evaluate.figures.TrainingCurve`, in stage order."""
+    from qguide.evaluate.figures import TrainingCurve
 
     out = []
     for st in run.stages:
@@ -314,8 +314,8 @@ def training_curves(run) -> list:
 def stage_report(ctx) -> dict:
     """The HTML report, plus copies of it and of Table 1 at the top of the run folder."""
     from qguide.core.config import to_toml
-    from qguide.evaluate.protocol.figures import training_figure
-    from qguide.evaluate.protocol.report import ReportInputs, paper_differences, training_caption, write_report
+    from qguide.evaluate.figures import training_figure
+    from qguide.evaluate.report import ReportInputs, paper_differences, training_caption, write_report
 
     lay = ctx.layout
     table = read_json(lay.stage_dir("table1") / "table1.json")
