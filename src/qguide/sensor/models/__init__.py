@@ -191,6 +191,41 @@ def _model_files(rundir: Path, spec, table_path: Path, max_file_bytes: int) -> d
     return files
 
 
+def _select_kinds(spec, kinds, rundir: Path):
+    """``spec`` with only the networks of ``kinds`` (and ``random``); ConfigError for a kind the run lacks."""
+    if kinds is None:
+        return spec
+    want = {"random", *map(str, kinds)}
+    missing = sorted(want - set(spec.networks))
+    if missing:
+        raise ConfigError(f"{rundir}: has no network for {', '.join(missing)} (networks: "
+                          f"{', '.join(sorted(spec.networks))})")
+    return dataclasses.replace(spec, networks={k: v for k, v in spec.networks.items() if k in want})
+
+
+def _model_doc(rundir: Path, spec, cfg: dict, name: str, description: str, qhat_scale: float,
+               kinds_selected: bool) -> dict:
+    """The ``model.json`` of a packaged run (without its hashes); the description derived when empty."""
+    data = cfg.get("data", {})
+    sources = [str(x.get("format", "?")) for x in data.get("sources", [])]  # data.sources: several at once
+    source = "+".join(sources) if sources else str(data.get("source", "synthetic"))
+    data_licence = "; ".join(_data_licence(x) for x in dict.fromkeys(sources or [source]))
+    h, w = spec.train_shape
+    pred = cfg.get("predictor", {})
+    r2q = cfg.get("rgb2q", {})
+    if not description:
+        description = (f"{pred.get('name', spec.predictor)} ({pred.get('size', '?')}) + RGB2Q "
+                       f"{r2q.get('name', '?')} ({r2q.get('size', '?')}), {w}x{h} frames of {source}, "
+                       f"B = {spec.train_budget}, DT = {spec.depth_threshold:g} m, M = {spec.metric}")
+    return {"format": FORMAT, "version": VERSION, "name": name, "description": description,
+            "predictor": spec.predictor, "rgb2q": "rgb2q.safetensors" if spec.rgb2q is not None else None,
+            "networks": {k: f"recon_{k}.safetensors" for k in spec.networks}, "sampling": dict(spec.sampling),
+            "kind_sampling": {k: dict(v) for k, v in spec.kind_sampling.items()},
+            "train_shape": [h, w], "train_budget": spec.train_budget, "depth_threshold": spec.depth_threshold,
+            "metric": spec.metric, "qhat_scale": qhat_scale, "licence": WEIGHTS_LICENCE,
+            "data_licence": data_licence, "source_run": str(rundir), "kinds_selected": kinds_selected}
+
+
 def package_run(rundir, out, name: str, description: str = "", card_from=None, qhat_scale: float = 1.0,
                 retrain: str | None = None, comparison: dict | None = None,
                 max_file_bytes: int = MAX_FILE_BYTES, kinds=None, validity=None) -> Path:
@@ -247,14 +282,7 @@ def package_run(rundir, out, name: str, description: str = "", card_from=None, q
     if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_-]*", name or ""):
         raise ConfigError(f"model name must be letters, digits, '-' and '_', got {name!r}")
     qhat_scale = _check_qhat_scale(qhat_scale)
-    spec = spec_from_run(rundir)
-    if kinds is not None:
-        want = {"random", *map(str, kinds)}
-        missing = sorted(want - set(spec.networks))
-        if missing:
-            raise ConfigError(f"{rundir}: has no network for {', '.join(missing)} (networks: "
-                              f"{', '.join(sorted(spec.networks))})")
-        spec = dataclasses.replace(spec, networks={k: v for k, v in spec.networks.items() if k in want})
+    spec = _select_kinds(spec_from_run(rundir), kinds, rundir)
     table_path = rundir / "evaluate" / "table1.json"
     if not table_path.is_file():
         raise ConfigError(f"{rundir}: not evaluated (no evaluate/table1.json); finish the run with qguide run first")
@@ -265,26 +293,10 @@ def package_run(rundir, out, name: str, description: str = "", card_from=None, q
     files = _model_files(rundir, spec, table_path, max_file_bytes)
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise ConfigError(f"{out}: exists and is not an empty folder")
-    data = cfg.get("data", {})
-    sources = [str(x.get("format", "?")) for x in data.get("sources", [])]  # data.sources: several at once
-    source = "+".join(sources) if sources else str(data.get("source", "synthetic"))
-    data_licence = "; ".join(_data_licence(x) for x in dict.fromkeys(sources or [source]))
-    h, w = spec.train_shape
-    pred = cfg.get("predictor", {})
-    r2q = cfg.get("rgb2q", {})
-    if not description:
-        description = (f"{pred.get('name', spec.predictor)} ({pred.get('size', '?')}) + RGB2Q "
-                       f"{r2q.get('name', '?')} ({r2q.get('size', '?')}), {w}x{h} frames of {source}, "
-                       f"B = {spec.train_budget}, DT = {spec.depth_threshold:g} m, M = {spec.metric}")
-    doc = {"format": FORMAT, "version": VERSION, "name": name, "description": description,
-           "predictor": spec.predictor, "rgb2q": "rgb2q.safetensors" if spec.rgb2q is not None else None,
-           "networks": {k: f"recon_{k}.safetensors" for k in spec.networks}, "sampling": dict(spec.sampling),
-           "kind_sampling": {k: dict(v) for k, v in spec.kind_sampling.items()},
-           "train_shape": [h, w], "train_budget": spec.train_budget, "depth_threshold": spec.depth_threshold,
-           "metric": spec.metric, "qhat_scale": qhat_scale, "licence": WEIGHTS_LICENCE, "data_licence": data_licence,
-           "source_run": str(rundir), "kinds_selected": kinds is not None}
+    doc = _model_doc(rundir, spec, cfg, name, description, qhat_scale, kinds is not None)
     table = read_json(table_path)
-    card = _card(name, description, doc, cfg, table, files, card_from, retrain, comparison, data_licence)
+    card = _card(name, doc["description"], doc, cfg, table, files, card_from, retrain, comparison,
+                 doc["data_licence"])
     if validity is not None:
         card = _with_section(card, VALIDITY_TITLE, _read_section(validity))
     out.mkdir(parents=True, exist_ok=True)
