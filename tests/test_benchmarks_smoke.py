@@ -59,7 +59,7 @@ def test_every_benchmark_has_a_smoke_test():
     here = Path(__file__).read_text(encoding="utf-8")
     for path in BENCH.glob("*.py"):
         other = SMOKED_ELSEWHERE.get(path.stem)
-        text = (Path(__file__).parent / other).read_text(encoding="utf-8") if other else here
+        text = next(Path(__file__).parent.rglob(other)).read_text(encoding="utf-8") if other else here
         assert f'"{path.stem}"' in text or f"{path.name}" in text, f"benchmarks/{path.name} has no smoke test"
 
 

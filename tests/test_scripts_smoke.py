@@ -68,7 +68,7 @@ def test_public_api_only(path):
 
 def test_the_rule_catches_private_uses(tmp_path):
     bad = tmp_path / "bad.py"
-    bad.write_text("import sys\nsys.path.insert(0, 'x')\nfrom qguide.core.atomic import read_json\n"
+    bad.write_text("import sys\nsys.path.insert(0, 'x')\nfrom qguide.core._hidden import read_json\n"
                    "from qguide.pipeline.recon_stages import train_config\nfrom qguide.sensor.sampler import _resize\n"
                    "import transfer_study\n")
     assert len(_private_uses(bad)) == 5
@@ -80,7 +80,8 @@ def test_every_script_has_a_smoke_test():
         if name in SMOKED_HERE:
             continue
         assert name in SMOKED_ELSEWHERE, f"scripts/{name}.py has no smoke test"
-        assert f"{name}.py" in (tests / SMOKED_ELSEWHERE[name]).read_text(encoding="utf-8"), name
+        found = list(tests.rglob(SMOKED_ELSEWHERE[name]))  # tests/ mirrors src/: the file is in a subfolder
+        assert len(found) == 1 and f"{name}.py" in found[0].read_text(encoding="utf-8"), name
 
 
 @pytest.fixture(scope="module")

@@ -221,8 +221,10 @@ def _table1_html(table: dict, metrics: list[str] | None = None) -> str:
 
 
 def column_captions(table: dict) -> str:
-    """What each Table 1 column measures, from the metrics' own captions: ``"RMSE: root mean
-    squared error ... (Eq. 2); REL: ..."``."""
+    """What each Table 1 column measures, from the metrics' own captions.
+
+    For example ``"RMSE: root mean squared error ... (Eq. 2); REL: ..."``.
+    """
     return "; ".join(f"{metric_or_default(m).header}: {metric_or_default(m).caption}"
                      for m in table_columns(table)) + "."
 
