@@ -470,10 +470,17 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
             raise ConfigError(f"--set {item!r}: expected key=value")
         k, v = item.split("=", 1)
         k = k.strip()
-        for key, value in _flatten(migrate(_nest(k, parse_value(v.strip())), f"--set {k}")).items():
+        for key, value in upgrade_key(k, parse_value(v.strip()), f"--set {k}").items():
             cfg.set(key, value, f"--set {k}")
     validate(cfg)
     return cfg
+
+
+def upgrade_key(key: str, value: Any, where: str) -> dict[str, Any]:
+    """One override ``key = value`` as schema :data:`SCHEMA` names it: ``{key: value}``, or the
+    keys :func:`migrate` maps an old key to (with its DeprecationWarning); a removed experiment
+    switch at a non-default value is a :class:`~qguide.core.errors.ConfigError` naming ``where``."""
+    return _flatten(migrate(_nest(key, value), where))
 
 
 def validate(cfg: Config) -> None:

@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
 from qguide.core.atomic import read_json, write_json_atomic
-from qguide.core.config import Config, load_config, validate
+from qguide.core.config import Config, load_config, upgrade_key, validate
 from qguide.data.datasets import FrameDataset, load_reference_split
 from qguide.core.errors import ConfigError, DataError, QGuideError
 from qguide.patterns import resolve_budget
@@ -409,8 +409,9 @@ def with_overrides(cfg: Config, overrides: Mapping[str, Any], where: str) -> Con
     """A validated copy of ``cfg`` with ``{"section.key": value}`` set (``where`` names the source
     in errors)."""
     out = cfg.copy()
-    for k, v in overrides.items():
-        out.set(k, v, f"{where}: {k}")
+    for k, v in overrides.items():  # a schema 1 key is upgraded (with a warning) as on the command line
+        for key, value in upgrade_key(k, v, f"{where}: {k}").items():
+            out.set(key, value, f"{where}: {k}")
     validate(out)
     return out
 
