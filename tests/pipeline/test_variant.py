@@ -124,6 +124,13 @@ def test_variant_killed_resumes_and_equals_a_fresh_run(parent, tmp_path):
     assert Run.open(parent / "variants" / "killed").table() == table
     fresh = run_pipeline(tmp_path / "fresh", load_config("tiny", SETS + [f"{k}={v}" for k, v in SIGMA.items()]),
                          progress=False, log=lambda _m: None)
-    assert fresh.table()["patterns"] == table["patterns"]
+    # the same numbers as a fresh run; to 1e-6 only, since the fresh run trains in this process, whose float
+    # sums (thread count) may differ from the subprocesses' (the killed and the reference variant agree exactly)
+    got, want = fresh.table()["patterns"], table["patterns"]
+    assert got.keys() == want.keys()
+    for kind in want:
+        assert got[kind].keys() == want[kind].keys()
+        for m, v in want[kind].items():
+            assert got[kind][m] == pytest.approx(v, rel=1e-6), (kind, m)
     assert table["patterns"] != Run.open(parent).table()["patterns"] or \
         Run.open(ref).stage_result("sigma") != Run.open(parent).stage_result("sigma")
