@@ -240,14 +240,7 @@ def load_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu")
         model = create_model(name, size=None, **meta["model_kwargs"])
     except QGuideError as exc:
         raise QGuideError(f"{side}: cannot rebuild model {name!r} ({exc})") from None
-    weights = _read_safetensors(path)
-    _check_finite(path, weights)
-    try:
-        model.load_state_dict(weights, strict=True)
-    except RuntimeError as exc:
-        lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
-        detail = lines[1] if len(lines) > 1 else (lines[0] if lines else "mismatch")
-        raise QGuideError(f"{path}: weights do not match the {name} architecture of its sidecar ({detail[:200]})") from None
+    _load_strict(path, model, f"the {name} architecture of its sidecar")
     dev = resolve_device(device)
     return model.to(dev).eval(), meta
 
@@ -255,14 +248,20 @@ def load_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu")
 def load_weights(path: str | os.PathLike, model: nn.Module) -> nn.Module:
     """Load the weights file ``path`` into an existing ``model`` (strict); QGuideError on mismatch."""
     path = Path(path)
+    _load_strict(path, model, "the model")
+    return model
+
+
+def _load_strict(path: Path, model: nn.Module, what: str) -> None:
+    """Read the finite weights of ``path`` into ``model`` (strict); a mismatch is one line naming ``what``."""
     weights = _read_safetensors(path)
     _check_finite(path, weights)
     try:
         model.load_state_dict(weights, strict=True)
     except RuntimeError as exc:
         lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
-        raise QGuideError(f"{path}: weights do not match the model ({(lines[1] if len(lines) > 1 else lines[0])[:200]})") from None
-    return model
+        detail = lines[1] if len(lines) > 1 else (lines[0] if lines else "mismatch")
+        raise QGuideError(f"{path}: weights do not match {what} ({detail[:200]})") from None
 
 
 def load_train_state(path: str | os.PathLike, device: str | torch.device = "cpu") -> dict:
