@@ -12,7 +12,7 @@ import qguide
 SRC = Path(qguide.__file__).resolve().parent
 TOP_PACKAGES = {"cli", "core", "data", "evaluate", "nets", "patterns", "pipeline", "predictors", "rgb2q", "sensor",
                 "training", "presets"}
-TOP_MODULES = {"__init__.py", "metrics.py", "qmaps.py", "toy1d.py"}
+TOP_MODULES = {"__init__.py", "__main__.py", "metrics.py", "qmaps.py", "toy1d.py"}
 
 
 def _modules():
@@ -52,3 +52,10 @@ def test_public_names_of_the_readme_keep_working():
     from qguide.sensor.sampler import Sampler as S2
 
     assert Sampler is S2 and callable(aggregate_tables)
+
+
+def test_python_dash_m_qguide_is_the_command_line():
+    import subprocess
+    r = subprocess.run([sys.executable, "-m", "qguide", "--version"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert qguide.__version__ in r.stdout + r.stderr

@@ -12,9 +12,8 @@ from pathlib import Path
 
 import pytest
 
-from qguide.core.config import load_config
 from qguide.core.errors import ConfigError, QGuideError
-from qguide.pipeline import Run, fingerprints, run_pipeline
+from qguide.pipeline import Run, fingerprints
 
 SETS = ["data.frames=6", "evaluation.figures=1", "run.workers=1"]
 SIGMA = {"sampling.sigma_grid": [1.0, 3.0]}  # changes sigma and what follows it, not the networks before
@@ -25,10 +24,26 @@ def _manifests(rundir: Path) -> dict[str, bytes]:
             if "variants" not in p.relative_to(rundir).parts}
 
 
+def _env(extra: dict | None = None) -> dict:
+    env = dict(os.environ)  # every run of this file is a subprocess with the same threads: the same float sums
+    env.pop("QGUIDE_FAULT_KILL", None)
+    env.update(extra or {})
+    return env
+
+
+def _run_tiny(rundir: Path, sets: list[str]) -> None:
+    """A fresh ``qguide run tiny`` in a subprocess (not in this process, whose torch threads other tests change)."""
+    args = [sys.executable, "-m", "qguide", "run", "tiny", "--out", str(rundir), "--quiet"]
+    for s in sets:
+        args += ["--set", s]
+    r = subprocess.run(args, capture_output=True, text=True, env=_env(), timeout=900)
+    assert r.returncode == 0, r.stderr[-2000:]
+
+
 @pytest.fixture(scope="module")
 def parent(tmp_path_factory):
     rundir = tmp_path_factory.mktemp("variant") / "parent"
-    run_pipeline(rundir, load_config("tiny", SETS), progress=False, log=lambda _m: None)
+    _run_tiny(rundir, SETS)
     before = _manifests(rundir)
     yield rundir
     assert _manifests(rundir) == before, "a variant wrote into its parent"
@@ -98,11 +113,8 @@ def test_stage_result_of_a_stage_not_done(parent, tmp_path):
 def _execute(parent: Path, name: str, env_extra: dict) -> subprocess.CompletedProcess:
     code = ("import sys; from qguide.pipeline import Run; "
             f"Run.open(sys.argv[1]).variant({SIGMA!r}, name=sys.argv[2]).execute()")
-    env = dict(os.environ)  # the threads of this process (conftest): the same float sums as the in-process runs
-    env.pop("QGUIDE_FAULT_KILL", None)
-    env.update(env_extra)
-    return subprocess.run([sys.executable, "-c", code, str(parent), name], capture_output=True, text=True, env=env,
-                          timeout=600)
+    return subprocess.run([sys.executable, "-c", code, str(parent), name], capture_output=True, text=True,
+                          env=_env(env_extra), timeout=600)
 
 
 @pytest.mark.slow
@@ -122,15 +134,8 @@ def test_variant_killed_resumes_and_equals_a_fresh_run(parent, tmp_path):
     assert r.returncode == 0, r.stderr[-2000:]
     table = Run.open(ref).table()
     assert Run.open(parent / "variants" / "killed").table() == table
-    fresh = run_pipeline(tmp_path / "fresh", load_config("tiny", SETS + [f"{k}={v}" for k, v in SIGMA.items()]),
-                         progress=False, log=lambda _m: None)
-    # the same numbers as a fresh run; to 1e-6 only, since the fresh run trains in this process, whose float
-    # sums (thread count) may differ from the subprocesses' (the killed and the reference variant agree exactly)
-    got, want = fresh.table()["patterns"], table["patterns"]
-    assert got.keys() == want.keys()
-    for kind in want:
-        assert got[kind].keys() == want[kind].keys()
-        for m, v in want[kind].items():
-            assert got[kind][m] == pytest.approx(v, rel=1e-6), (kind, m)
+    _run_tiny(tmp_path / "fresh", SETS + [f"{k}={v}" for k, v in SIGMA.items()])
+    # the same numbers, exactly, as a fresh run with the variant's settings (all runs here are subprocesses alike)
+    assert Run.open(tmp_path / "fresh").table()["patterns"] == table["patterns"]
     assert table["patterns"] != Run.open(parent).table()["patterns"] or \
         Run.open(ref).stage_result("sigma") != Run.open(parent).stage_result("sigma")
