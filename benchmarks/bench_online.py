@@ -211,8 +211,10 @@ def _plain_pattern(sampler, rgb, budget, repeats, mask, device):
     return ts, same
 
 
-def bench_stream(sampler, h, w, budget_fraction, n_frames: int, fps: float):
-    """``Sampler.stream`` over ``n_frames`` distinct frames arriving at ``fps``: its StreamStats summary."""
+def bench_stream(sampler, h, w, budget_fraction, n_frames: int, fps: float, check: str = "sequence"):
+    """``Sampler.stream`` over ``n_frames`` distinct frames arriving at ``fps`` with the self-check ``check``
+    (``"sequence"``: the running decision, ``"frame"``: every frame): its StreamStats summary and the
+    number of frames the self-check ran on."""
     frames = [_frame(h, w, seed=i) for i in range(n_frames)]
     budget = max(1, int(round(budget_fraction * h * w)))
     list(sampler.stream([f[0] for f in frames[:1]], budget))  # warm-up
@@ -226,9 +228,8 @@ def bench_stream(sampler, h, w, budget_fraction, n_frames: int, fps: float):
             yield rgb
 
     sense = lambda i, m: sampler.sense(frames[i][1], m)  # noqa: E731
-    for _ in sampler.stream(camera(), budget, sense=sense):
-        pass
-    return sampler.stream_stats.summary()
+    checked = sum(r.checked for r in sampler.stream(camera(), budget, sense=sense, check=check))
+    return sampler.stream_stats.summary(), checked
 
 
 def native_comparison(rundir, max_frames: int = 0):
@@ -374,11 +375,13 @@ def _one_size(make, backend, device, w, h, args) -> bool:
         print(f"  targets (p50 <= {tp:g} ms, {tc:g} ms): pattern {'met' if p <= tp else 'NOT met'} ({p:.1f}), "
               f"dense {'met' if c <= tc else 'NOT met'} ({c:.1f})")
     if args.stream_frames > 1:
-        st = bench_stream(s, h, w, args.budget, args.stream_frames, args.fps)
-        print(f"  Sampler.stream, {args.stream_frames} frames at {args.fps:g} fps, with completion "
-              "(RGB2Q one frame ahead):")
-        for k, v in st.items():
-            print(f"    {k:<10} p50 {v['p50']:8.2f} ms  p95 {v['p95']:8.2f} ms   ({v['p50'] / ref_ms:5.2f}x reference)")
+        for check in ("frame", "sequence"):
+            st, checked = bench_stream(s, h, w, args.budget, args.stream_frames, args.fps, check)
+            print(f"  Sampler.stream, {args.stream_frames} frames at {args.fps:g} fps, with completion "
+                  f"(RGB2Q one frame ahead), check={check!r}: self-check on {checked} of {args.stream_frames} frames")
+            for k, v in st.items():
+                print(f"    {k:<10} p50 {v['p50']:8.2f} ms  p95 {v['p95']:8.2f} ms   "
+                      f"({v['p50'] / ref_ms:5.2f}x reference)")
     if backend == "torch" and device == "cpu" and s.spec.train_shape is not None and args.full_res:
         _full_res_rgb2q(s, h, w, args.repeats)
     return good

@@ -26,7 +26,8 @@ def test_bench_online_smoke(capsys):
                      "--device", "cpu", "--stream-frames", "3", "--fps", "1000", "--no-full-res"]) == 0
     out = capsys.readouterr().out  # 320x240: Q-hat is enlarged, the fused resampling and blur run
     for needle in ("RGB -> pattern", "sparse -> dense", "reference computation", "Sampler.stream", "latency",
-                   "x reference", "patterns identical"):
+                   "x reference", "patterns identical", "check='frame': self-check on 3 of 3 frames",
+                   "check='sequence': self-check on 3 of 3 frames"):  # 3 frames: all in the warm-up
         assert needle in out, needle
 
 

@@ -10,7 +10,7 @@ from qguide.core.errors import ConfigError
 from qguide.predictors import create_predictor
 from qguide.sensor.sampler import Sampler
 from qguide.sensor.density import completion_size, merges
-from qguide.sensor.selfcheck import choose_completion, held_out_error, sample_folds, self_check
+from qguide.sensor.selfcheck import SelfCheck, SequenceCheck, choose_completion, held_out_error, sample_folds, self_check
 
 
 class _Fake:
@@ -71,6 +71,30 @@ def test_choose_completion_rule():
     assert choose_completion(math.nan, 0.1) == "linear" and choose_completion(0.1, math.nan) == "network"
     with pytest.raises(ConfigError, match="margin"):
         choose_completion(0.1, 0.1, margin=1.0)
+
+
+def test_sequence_check_schedule_and_running_decision():
+    seq = SequenceCheck(every=4, warmup=3, window=2)
+    assert [i for i in range(13) if seq.due(i)] == [0, 1, 2, 4, 8, 12]
+    assert seq.choice == "network"  # nothing checked yet: as a frame too small to check
+    seq.update(0, SelfCheck("network", 0.5, 1.0, 5))  # relative 0.5
+    seq.update(1, SelfCheck("linear", 1.4, 1.0, 5))  # relative 1.4: mean 0.95 -> network
+    assert seq.choice == "network"
+    seq.update(2, SelfCheck("linear", 2.4, 2.0, 5))  # window 2: (1.4 + 1.2) / 2 -> linear
+    assert seq.choice == "linear"
+    seq.update(4, SelfCheck("network", math.nan, math.nan, 0))  # not checked: the decision stays
+    assert seq.choice == "linear" and seq.checked == [0, 1, 2, 4]
+    seq.update(8, SelfCheck("network", 0.1, 1.0, 5))  # relative errors, not metres: (1.2 + 0.1) / 2
+    assert seq.choice == "network"
+    seq.update(12, SelfCheck("linear", math.nan, 1.0, 5))  # a NaN network counts against it
+    assert seq.choice == "linear"
+    assert SequenceCheck(every=1).due(7) and SequenceCheck(margin=0.5, window=1).choice == "network"
+    strict = SequenceCheck(margin=0.2, window=1)
+    strict.update(0, SelfCheck("network", 0.85, 1.0, 5))  # 15% better is not the 20% margin
+    assert strict.choice == "linear"
+    for bad in ({"every": 0}, {"warmup": 0}, {"window": 1.5}, {"margin": 1.0}):
+        with pytest.raises(ConfigError):
+            SequenceCheck(**bad)
 
 
 def test_self_check_too_few_samples_keeps_the_network():

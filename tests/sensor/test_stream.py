@@ -9,9 +9,10 @@ import numpy as np
 import pytest
 
 from qguide.data.synthetic import synthesize_frame
-from qguide.core.errors import DataError
+from qguide.core.errors import ConfigError, DataError
 from qguide.sensor.sampler import Sampler
 from qguide.sensor.online import StreamStats
+from qguide.sensor.selfcheck import SelfCheck, SequenceCheck
 
 
 @pytest.fixture(scope="module")
@@ -43,13 +44,49 @@ def test_stream_senses_and_completes(indoor, frames):
     seen = []
     stats = StreamStats()
     sense = lambda i, m: indoor.sense(frames[i].depth, m)  # noqa: E731
-    out = list(indoor.stream([f.rgb for f in frames], 40, sense=sense, on_frame=seen.append, stats=stats))
+    out = list(indoor.stream([f.rgb for f in frames], 40, sense=sense, on_frame=seen.append, stats=stats,
+                             check="frame"))
     assert [r.index for r in seen] == [r.index for r in out] and indoor.stream_stats is stats
-    assert len(stats.complete) == len(frames)
+    assert len(stats.complete) == len(frames) and indoor.stream_check is None
     for r, f in zip(out, frames):
         mask = indoor.pattern(f.rgb, 40)
         assert np.array_equal(r.mask, mask) and int(r.mask.sum()) == 40
         assert np.array_equal(r.dense, indoor.complete(f.rgb, indoor.sense(f.depth, mask)))
+        assert r.checked and r.choice == indoor.last_choice[0]
+
+
+def test_stream_checks_some_frames_and_completes_the_rest_with_the_running_decision(indoor, frames):
+    seq_frames = [frames[i % 3] for i in range(7)]
+    sense = lambda i, m: indoor.sense(seq_frames[i].depth, m)  # noqa: E731
+    check = SequenceCheck(every=3, warmup=2, window=2)
+    out = list(indoor.stream([f.rgb for f in seq_frames], 60, sense=sense, check=check))
+    assert indoor.stream_check is check
+    assert [r.index for r in out if r.checked] == check.checked == [0, 1, 3, 6]
+    running = SequenceCheck(every=3, warmup=2, window=2)
+    for r, f in zip(out, seq_frames):
+        sparse = indoor.sense(f.depth, r.mask)
+        if r.checked:  # a checked frame: exactly what complete() gives it, its own check's choice
+            assert np.array_equal(r.dense, indoor.complete(f.rgb, sparse)) and r.choice == indoor.last_choice[0]
+            running.update(r.index, indoor.last_check[0])
+        else:  # the others: one completion, with the decision of the frames checked before them
+            want = running.choice
+            assert r.choice == want
+            assert np.array_equal(r.dense, indoor.complete(f.rgb, sparse, completion=want))
+    with pytest.raises(ConfigError, match="check must be"):
+        indoor.stream([frames[0].rgb], 10, check="never")
+
+
+def test_complete_takes_a_completion_for_one_call(indoor, frames):
+    f = frames[0]
+    sparse = indoor.sense(f.depth, indoor.pattern(f.rgb, 60))
+    lin = Sampler.from_pretrained("indoor", device="cpu", verbose=False, completion="linear")
+    assert np.array_equal(indoor.complete(f.rgb, sparse, completion="linear"), lin.complete(f.rgb, sparse))
+    assert indoor.last_choice == ["linear"] and indoor.completion == "auto"
+    net = indoor.complete(f.rgb, sparse, completion="network")
+    assert indoor.last_choice == ["network"] and indoor.last_check == [None]
+    assert not np.array_equal(net, lin.complete(f.rgb, sparse))
+    with pytest.raises(ConfigError, match="completion must be one of"):
+        indoor.complete(f.rgb, sparse, completion="best")
 
 
 def test_stream_is_deterministic_and_takes_pattern_options(indoor, frames):

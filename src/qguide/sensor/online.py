@@ -105,12 +105,16 @@ class StreamStats:
 
 @dataclass
 class StreamFrame:
-    """One frame's result of :func:`stream`: its index, pattern, dense depth (with ``sense``), seconds."""
+    """One frame's result of :func:`stream`: its index, pattern, dense depth (with ``sense``), seconds,
+    and with ``sense`` what completed it (``choice``: ``"network"`` or ``"linear"``) and whether the
+    self-check ran on it (``checked``)."""
 
     index: int
     mask: np.ndarray
     dense: np.ndarray | None
     latency: float
+    choice: str | None = None
+    checked: bool = False
 
 
 _END = object()
@@ -173,13 +177,28 @@ class _Ahead:
             self._thread.join()
 
 
+def _complete(sampler, rgb: np.ndarray, sparse: np.ndarray, kind: str, index: int, check) -> tuple[np.ndarray, bool]:
+    """``(dense, checked)`` of one streamed frame: the sampler's own completion, or with ``check``
+    (a :class:`~qguide.sensor.selfcheck.SequenceCheck`, only for ``completion="auto"``) the
+    self-check on the frames it is due and its running decision on the others."""
+    if check is None or sampler.completion != "auto":
+        return sampler.complete(rgb, sparse, kind=kind), sampler.completion == "auto"
+    if check.due(index):
+        dense = sampler.complete(rgb, sparse, kind=kind)
+        if sampler.last_check[0] is not None:
+            check.update(index, sampler.last_check[0])
+        return dense, True
+    return sampler.complete(rgb, sparse, kind=kind, completion=check.choice), False
+
+
 def stream(sampler, frames: Iterable, budget, prepare: Callable, *, kind: str = "importance",
            sense: Callable | None = None, on_frame: Callable | None = None, overlap: bool = True,
-           stats: StreamStats | None = None, **pattern_options) -> Iterator[StreamFrame]:
+           stats: StreamStats | None = None, check=None, **pattern_options) -> Iterator[StreamFrame]:
     """RGB -> pattern (-> dense depth) for a sequence of frames; see :meth:`Sampler.stream`.
 
     ``prepare(frame) -> (batch, pre)``: the checked (1, H, W, 3) frame and its ``_qhat_lowres``
-    (or None), run in the worker thread with ``overlap``.
+    (or None), run in the worker thread with ``overlap``. ``check``: a
+    :class:`~qguide.sensor.selfcheck.SequenceCheck`, or None to check every frame.
     """
     stats = StreamStats() if stats is None else stats
     ahead = _Ahead(frames, prepare, overlap)
@@ -195,17 +214,18 @@ def stream(sampler, frames: Iterable, budget, prepare: Callable, *, kind: str = 
             if pre is not None:
                 stats.rgb2q.append(worker)
             stats.sampling.append(sum(sampler.timings.values()) - worker)
-            dense = None
+            dense, choice, checked = None, None, False
             if sense is not None:
                 t = time.perf_counter()
-                dense = sampler.complete(rgb[0], sense(index, mask), kind=kind)
+                dense, checked = _complete(sampler, rgb[0], sense(index, mask), kind, index, check)
+                choice = sampler.last_choice[0]
                 stats.complete.append(time.perf_counter() - t)
             ready = time.perf_counter()
             stats.latency.append(ready - t_in)
             if last is not None:
                 stats.interval.append(ready - last)
             last = ready
-            out = StreamFrame(index, mask, dense, ready - t_in)
+            out = StreamFrame(index, mask, dense, ready - t_in, choice, checked)
             if on_frame is not None:
                 on_frame(out)
             yield out

@@ -183,6 +183,19 @@ def scatter_sparse(sparse: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     return out
 
 
+def _sequence_check(check, margin: float):
+    """The :class:`~qguide.sensor.selfcheck.SequenceCheck` of :meth:`Sampler.stream`'s ``check``."""
+    from qguide.sensor.selfcheck import SequenceCheck
+
+    if isinstance(check, SequenceCheck):
+        return check
+    if check == "sequence":
+        return SequenceCheck(margin=margin)
+    if check == "frame":
+        return None
+    raise ConfigError(f"check must be 'sequence', 'frame' or a SequenceCheck, got {check!r}")
+
+
 class Sampler:
     """RGB -> sampling pattern -> dense depth with a trained model.
 
@@ -228,6 +241,9 @@ class Sampler:
         ``sampling``) or :meth:`complete` (``network``, ``check``) call.
     stream_stats : StreamStats or None
         Per-frame seconds of the last :meth:`stream` (``summary()``: p50 / p95 / max in ms).
+    stream_check : SequenceCheck or None
+        The running self-check of the last :meth:`stream` (``checked``: the frames it checked;
+        ``choice``: its decision); None with ``check="frame"``.
     last_choice : list of str
         What :meth:`complete` completed each frame of its last call with: ``"network"`` or
         ``"linear"`` (interpolation; also for models without networks).
@@ -277,6 +293,7 @@ class Sampler:
         self.last_check: list = []
         self.timings: dict[str, float] = {}
         self.stream_stats = None
+        self.stream_check = None
         self._rgb2q = None
         self._nets: dict[str, Any] = {}
         self._warned: set[str] = set()
@@ -489,12 +506,12 @@ class Sampler:
         """
         return self._network_for(kind)[0]
 
-    def _network_for(self, kind: str) -> tuple[str | None, bool]:
+    def _network_for(self, kind: str, completion: str | None = None) -> tuple[str | None, bool]:
         from qguide.patterns.kinds import get_kind, network_of
         from qguide.predictors import is_learned
 
         get_kind(kind)
-        if self.completion == "linear" or not is_learned(self.spec.predictor):
+        if (self.completion if completion is None else completion) == "linear" or not is_learned(self.spec.predictor):
             return None, False
         nets = self.spec.networks
         for cand in (kind, network_of(kind)):
@@ -505,15 +522,18 @@ class Sampler:
         raise ConfigError(f"model {self.name}: no completion network for {kind!r} patterns and no 'random' network "
                           f"to fall back to (networks: {', '.join(sorted(nets)) or 'none'})")
 
-    def predictor(self, kind: str = "importance"):
-        """The :class:`~qguide.predictors.Predictor` that :meth:`complete` uses for ``kind``."""
+    def predictor(self, kind: str = "importance", completion: str | None = None):
+        """The :class:`~qguide.predictors.Predictor` that :meth:`complete` uses for ``kind`` (with
+        ``completion``, default the sampler's)."""
         from qguide.predictors import create_predictor
 
-        net, fallback = self._network_for(kind)
+        net, fallback = self._network_for(kind, completion)
         if net is None:  # interpolation: no training, no network
-            if None not in self._nets:
-                self._nets[None] = create_predictor("linear" if self.completion == "linear" else self.spec.predictor)
-            return self._nets[None]
+            name = "linear" if (self.completion if completion is None else completion) == "linear" \
+                else self.spec.predictor
+            if (None, name) not in self._nets:
+                self._nets[(None, name)] = create_predictor(name)
+            return self._nets[(None, name)]
         if fallback and kind not in self._warned and self.verbose:
             self._warned.add(kind)
             warnings.warn(f"model {self.name} has no network trained on {kind!r} patterns; completing them with the "
@@ -669,7 +689,7 @@ class Sampler:
         return out[0] if single else out
 
     def stream(self, frames, budget, kind: str = "importance", *, sense=None, on_frame=None, overlap: bool = True,
-               stats=None, **pattern_options):
+               stats=None, check="sequence", **pattern_options):
         """Patterns (and dense depth) for a sequence of frames, RGB2Q running one frame ahead.
 
         Parameters
@@ -692,6 +712,13 @@ class Sampler:
             cores, ``torch.set_num_threads(1)`` gives each of the two a core.
         stats : StreamStats, optional
             Receives the per-frame seconds; by default a new one, kept as :attr:`stream_stats`.
+        check : str or SequenceCheck
+            How ``completion="auto"`` decides with ``sense``: ``"sequence"`` (default) checks the
+            first frames and then one in ten, completing the others with the running decision of
+            :class:`~qguide.sensor.selfcheck.SequenceCheck` (kept as :attr:`stream_check`), so that
+            most frames cost one completion instead of ``2 * check_folds + 1``; ``"frame"`` checks
+            every frame (the results of :meth:`complete` frame by frame); or a
+            :class:`~qguide.sensor.selfcheck.SequenceCheck` of your own schedule.
         **pattern_options
             ``seed``, ``rng``, ``valid``, ``constraints`` or constraint fields, as for :meth:`pattern`
             (the same for every frame: ``seed`` gives every frame the same draw, as calling
@@ -702,7 +729,8 @@ class Sampler:
         StreamFrame
             ``index``, ``mask`` (exactly ``budget`` samples, the same as :meth:`pattern` of the
             frame), ``dense`` (with ``sense``), ``latency`` (seconds from the frame being read
-            to its result). Per-frame percentiles: ``sampler.stream_stats.summary()``.
+            to its result), ``choice`` (what completed it) and ``checked`` (whether the
+            self-check ran on it). Per-frame percentiles: ``sampler.stream_stats.summary()``.
 
         Examples
         --------
@@ -725,11 +753,12 @@ class Sampler:
             return rgb, (self._qhat_lowres(rgb) if needs_q else None)
 
         self.stream_stats = StreamStats() if stats is None else stats
+        self.stream_check = _sequence_check(check, self.check_margin)
         return stream(self, frames, budget, prepare, kind=kind, sense=sense, on_frame=on_frame, overlap=overlap,
-                      stats=self.stream_stats, **pattern_options)
+                      stats=self.stream_stats, check=self.stream_check, **pattern_options)
 
     # ---------------------------------------------------------------- completion
-    def complete(self, rgb, sparse, kind: str = "importance", budget=None) -> np.ndarray:
+    def complete(self, rgb, sparse, kind: str = "importance", budget=None, completion: str | None = None) -> np.ndarray:
         """Dense depth from the RGB image and sparse samples (Step 5's network for ``kind``).
 
         The network runs at the size where the samples have its training density
@@ -752,6 +781,10 @@ class Sampler:
         budget : int, optional
             The pattern's sample count B, samples without a return included (it sets the
             density); default: the samples with a depth in each frame.
+        completion : str, optional
+            ``"auto"``, ``"network"`` or ``"linear"`` for this call only (default: the sampler's
+            ``completion``); :meth:`stream` uses it between the frames that its sequence check
+            (:class:`~qguide.sensor.selfcheck.SequenceCheck`) checks.
 
         Returns
         -------
@@ -766,20 +799,23 @@ class Sampler:
         ConfigError
             Unknown kind, or a model without completion networks.
         """
+        mode = self.completion if completion is None else completion
+        if mode not in _COMPLETIONS:
+            raise ConfigError(f"completion must be one of {', '.join(_COMPLETIONS)}, got {completion!r}")
         rgb, single = _as_batch_rgb(rgb)
         n, h, w = rgb.shape[:3]
         sp = _as_batch_sparse(sparse, (n, h, w))
-        pred = self.predictor(kind)
-        learned = self._network_for(kind)[0] is not None
+        pred = self.predictor(kind, completion=mode)
+        learned = self._network_for(kind, completion=mode)[0] is not None
         self.timings = {"network": 0.0, "check": 0.0}
         out, self.last_choice, self.last_check = [], [], []
         for i in range(n):
             if not learned:  # interpolation (forced, or a model without networks) at the frame's size
                 out.append(pred.predict(rgb[i:i + 1], sp[i:i + 1])[0])
-                self.last_choice.append("linear" if self.completion == "linear" else self.spec.predictor)
+                self.last_choice.append("linear" if mode == "linear" else self.spec.predictor)
                 self.last_check.append(None)
                 continue
-            y, choice, chk = self._complete_one(pred, rgb[i], sp[i], budget)
+            y, choice, chk = self._complete_one(pred, rgb[i], sp[i], budget, mode)
             out.append(y)
             self.last_choice.append(choice)
             self.last_check.append(chk)
@@ -801,7 +837,7 @@ class Sampler:
             self._nets["__linear__"] = create_predictor("linear")
         return self._nets["__linear__"]
 
-    def _complete_one(self, pred, rgb: np.ndarray, sparse: np.ndarray, budget):
+    def _complete_one(self, pred, rgb: np.ndarray, sparse: np.ndarray, budget, mode: str):
         """(dense, choice, SelfCheck or None) of one frame with a network."""
         from qguide.sensor.density import completion_size
         from qguide.sensor.selfcheck import self_check
@@ -812,7 +848,7 @@ class Sampler:
         y_net = self._network_pass(pred, rgb, sparse, size)
         t1 = time.perf_counter()
         self.timings["network"] += t1 - t0
-        if self.completion != "auto":
+        if mode != "auto":
             return y_net, "network", None
         lin = self._linear()
         dt = self.spec.depth_threshold

@@ -19,6 +19,15 @@ Folds and rule
   than ``margin`` (a share of interpolation's error), else interpolation. Ties and frames with too
   few samples to check (< ``min_samples``) are decided as documented there.
 
+A sequence
+----------
+The check completes every frame ``2 * k + 1`` times, which a 30 Hz loop cannot afford on a CPU.
+In a sequence the room changes slowly, so :class:`SequenceCheck` checks the first ``warmup``
+frames and then one frame in ``every``, and completes the frames in between with a running
+decision: :func:`choose_completion` of the held-out errors of the last ``window`` checked
+frames, each frame's error taken relative to its interpolation's (so that a far room does not
+outweigh a near one). A checked frame is completed with its own check's choice.
+
 References
 ----------
 Tcenov & Gilboa, "How to Guide Adaptive Depth Sampling?", CVPR 2022 (Eqs. 2-3 for M; Step 5 for
@@ -35,8 +44,8 @@ import numpy as np
 
 from qguide.core.errors import ConfigError
 
-__all__ = ["CHECK_FOLDS", "CHECK_MARGIN", "SelfCheck", "choose_completion", "held_out_error", "sample_folds",
-           "self_check"]
+__all__ = ["CHECK_FOLDS", "CHECK_MARGIN", "SelfCheck", "SequenceCheck", "choose_completion", "held_out_error",
+           "sample_folds", "self_check"]
 
 #: folds of the default self-check (a fifth of the samples held out at a time)
 CHECK_FOLDS = 5
@@ -194,3 +203,72 @@ def self_check(complete_network: Callable[[np.ndarray], np.ndarray], complete_li
     e_net = held_out_error(complete_network, sparse, folds, metric, depth_threshold)
     e_lin = held_out_error(complete_linear, sparse, folds, metric, depth_threshold)
     return SelfCheck(choose_completion(e_net, e_lin, margin), e_net, e_lin, k)
+
+
+def _count(value, name: str, low: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or int(value) < low:
+        raise ConfigError(f"{name} must be an integer >= {low}, got {value!r}")
+    return int(value)
+
+
+class SequenceCheck:
+    """The self-check of a sequence: a running decision, checked on some frames only.
+
+    Parameters
+    ----------
+    every : int
+        After the warm-up, the frames whose index is a multiple of ``every`` are checked (>= 1; 1
+        checks every frame, as :meth:`~qguide.sensor.sampler.Sampler.complete` does).
+    warmup : int
+        The first ``warmup`` frames are all checked (>= 1).
+    window : int
+        The decision pools the last ``window`` checked frames (>= 1), so that it follows a
+        sequence that moves into another room.
+    margin : float
+        :func:`choose_completion`'s margin.
+
+    Attributes
+    ----------
+    checked : list of int
+        Indices of the frames checked so far.
+
+    Examples
+    --------
+    >>> seq = SequenceCheck(every=10, warmup=2, window=3)
+    >>> [i for i in range(25) if seq.due(i)]
+    [0, 1, 10, 20]
+    >>> seq.update(0, SelfCheck("network", 0.08, 0.10, 5)); seq.update(1, SelfCheck("linear", 0.11, 0.10, 5))
+    >>> seq.choice      # mean relative error (0.8 + 1.1) / 2 = 0.95 < 1: the network
+    'network'
+    """
+
+    def __init__(self, every: int = 10, warmup: int = 3, window: int = 5, margin: float = CHECK_MARGIN):
+        self.every = _count(every, "sequence check every", 1)
+        self.warmup = _count(warmup, "sequence check warmup", 1)
+        self.window = _count(window, "sequence check window", 1)
+        choose_completion(0.0, 0.0, float(margin))  # a margin outside [0, 1): one line
+        self.margin = float(margin)
+        self.checked: list[int] = []
+        self._ratios: list[float] = []
+
+    def due(self, index: int) -> bool:
+        """Whether frame ``index`` (0-based position in the sequence) is checked."""
+        return index < self.warmup or index % self.every == 0
+
+    def update(self, index: int, check: SelfCheck) -> None:
+        """Record frame ``index``'s check; frames not checked (``folds == 0``) or without a finite
+        interpolation error leave the decision as it is; a NaN network error counts against it."""
+        self.checked.append(int(index))
+        if check.folds == 0 or not (math.isfinite(check.linear) and check.linear > 0):
+            return
+        r = check.network / check.linear if math.isfinite(check.network) else math.inf
+        self._ratios = (self._ratios + [r])[-self.window:]
+
+    @property
+    def choice(self) -> str:
+        """``"network"`` or ``"linear"`` for the frames between checks: :func:`choose_completion`
+        of the mean held-out error relative to interpolation's over the window (the network
+        until a frame has been checked, as :func:`self_check` does for a frame it cannot check)."""
+        if not self._ratios:
+            return "network"
+        return choose_completion(float(np.mean(self._ratios)), 1.0, self.margin)
