@@ -114,7 +114,29 @@ def margin_table(rows: list[dict]) -> dict:
     return out
 
 
-def summarize(rows: list[dict]) -> dict:
+def sequence_table(rows: list[dict], folds: int = 5) -> dict:
+    """What ``Sampler.stream``'s sequence check (:class:`qguide.sensor.selfcheck.SequenceCheck`,
+    default schedule) would have given on these rows taken as a sequence in their order: the
+    checked frames keep their own check's choice, the others the running decision of the checks
+    before them (the same held-out errors, so exact, not a re-run). ``passes``: network or
+    interpolation completions per frame, against ``2 * folds + 1`` for a check on every frame."""
+    from qguide.sensor.selfcheck import SelfCheck, SequenceCheck
+
+    seq, picks = SequenceCheck(), []
+    for i, r in enumerate(rows):
+        if seq.due(i):
+            picks.append(r["choice"])
+            if r["check_network"] != "":
+                seq.update(i, SelfCheck(r["choice"], float(r["check_network"]), float(r["check_linear"]), folds))
+        else:
+            picks.append(seq.choice)
+    n, checked = len(rows), len(seq.checked)
+    return {"rmse": float(np.mean([float(r[p]) for r, p in zip(rows, picks)])),
+            "network_share": float(np.mean([p == "network" for p in picks])), "checked": checked,
+            "passes": (checked * (2 * folds + 1) + (n - checked)) / n}
+
+
+def summarize(rows: list[dict], folds: int = 5) -> dict:
     """Means per pattern kind and completion, the relative differences the issue asks for, choices."""
     out = {}
     for kind in PATTERNS:
@@ -131,6 +153,7 @@ def summarize(rows: list[dict]) -> dict:
         m["auto_vs_linear"] = m["auto"] / m["linear"] - 1
         m["auto_vs_better"] = m["auto"] / float(np.mean([min(float(r["network"]), float(r["linear"])) for r in rs])) - 1
         m["margins"] = margin_table(rs)
+        m["sequence"] = sequence_table(rs, folds)
         out[kind] = m
     if "importance" in out and "grid" in out:
         imp, grd = out["importance"], out["grid"]
@@ -155,6 +178,15 @@ def markdown(summary: dict, meta: dict) -> str:
         if kind in summary:
             lines.append(f"- {kind}: " + ", ".join(f"margin {k}: {v['rmse']:.4f} ({v['network_share']:.0%})"
                                                   for k, v in summary[kind]["margins"].items()))
+    lines += ["", "The sequence check of `Sampler.stream` (frames in this order; the first 3, then one in 10, "
+              "deciding by the last 5 checks): mean RMSE, share on the network, frames checked, completions per "
+              "frame:", ""]
+    for kind in PATTERNS:
+        if kind in summary:
+            q = summary[kind]["sequence"]
+            lines.append(f"- {kind}: {q['rmse']:.4f} (per-frame check {summary[kind]['auto']:.4f}), network on "
+                         f"{q['network_share']:.0%}, {q['checked']} of {summary[kind]['frames']} frames checked, "
+                         f"{q['passes']:.1f} completions per frame")
     for k in ("importance_auto_vs_grid_auto", "importance_auto_vs_grid_linear", "importance_network_vs_grid_network"):
         if k in summary:
             lines.append(f"\n{k.replace('_', ' ')}: {summary[k]:+.1%}")
@@ -206,7 +238,7 @@ def main(argv=None) -> int:
         rows += frame_rows(samplers, f, budget, dt)
         _write_rows(rows_path, rows)
         print(f"{i + 1}/{len(frames)} {f.name}", flush=True)
-    summary = summarize(rows)
+    summary = summarize(rows, args.folds)
     meta = {"model": args.model, "data": "Middlebury Motorcycle (5 frames)" if args.motorcycle else f"{args.data} {args.split}",
             "frame_size": [h, w], "budget": budget, "folds": args.folds, "margin": args.margin, "dt": dt,
             "command": "python scripts/completion_study.py " + " ".join(argv if argv is not None else sys.argv[1:])}

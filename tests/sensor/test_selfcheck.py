@@ -192,6 +192,29 @@ def test_linear_forced_and_bad_options():
         _indoor(check_margin=-0.1)
 
 
+def test_completion_study_sequence_table_replays_the_stream_decision():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[2] / "scripts" / "completion_study.py"
+    spec = importlib.util.spec_from_file_location("completion_study", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+
+    def row(choice, cn, cl, net, lin):
+        return {"choice": choice, "check_network": cn, "check_linear": cl, "network": net, "linear": lin}
+
+    # frames 0-2 (checked): the network clearly better at the held-out samples; 3-9 follow it;
+    # frame 10 (checked): interpolation much better, so the window's mean turns and 11 follows it
+    rows = [row("network", 0.5, 1.0, 1.0, 2.0)] * 3 + [row("", "", "", 1.0, 2.0)] * 7 + \
+        [row("linear", 9.0, 1.0, 5.0, 3.0), row("", "", "", 7.0, 4.0)]
+    got = mod.sequence_table(rows, folds=5)
+    picks = ["network"] * 10 + ["linear", "linear"]  # mean relative error of the window: (3 * 0.5 + 9) / 4 > 1
+    want = np.mean([r[p] for r, p in zip(rows, picks)])
+    assert got["rmse"] == pytest.approx(want) and got["checked"] == 4
+    assert got["network_share"] == pytest.approx(10 / 12) and got["passes"] == pytest.approx((4 * 11 + 8) / 12)
+
+
 def test_completion_study_script_smoke(tmp_path):
     """scripts/completion_study.py on one Motorcycle frame: rows, summary, a rerun that resumes."""
     import json
@@ -211,6 +234,7 @@ def test_completion_study_script_smoke(tmp_path):
     assert imp["frames"] == 1 and imp["auto"] in (imp["network"], imp["linear"])
     rows = (tmp_path / "rows.csv").read_text().splitlines()
     assert len(rows) == 3 and "choice" in rows[0]
+    assert imp["sequence"]["checked"] == 1 and imp["sequence"]["rmse"] == imp["auto"]  # one frame: checked itself
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)
     assert r.returncode == 0 and "1/1" not in r.stdout  # resumed: the frame was not recomputed
 
