@@ -551,6 +551,9 @@ def test_simulate_cli(run, tmp_path):
     line = next(ln for ln in r.stdout.splitlines() if ln.startswith("importance vs grid"))
     assert f"{imp / grd - 1:+.1%}" in line and ("better" if imp < grd else "worse") in line
     _one_line_error(_cli("simulate", "--model", run, "--data", run / "data", "--against", "gird"), "gird")
+    r = _cli("simulate", "--model", run, "--data", run / "data", "--split", "test", "--quiet", "--check", "sequence")
+    assert r.returncode == 0, r.stderr
+    assert "(the frames as a sequence: the self-check on 1 of 1" in r.stdout
 
 
 def test_linear_completion_option(run, frames):

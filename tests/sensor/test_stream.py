@@ -131,3 +131,18 @@ def test_stream_reads_at_most_one_frame_ahead(indoor, frames):
         time.sleep(0.05)  # a slow consumer: the worker must not run further ahead
         assert len(read) <= r.index + 2, (r.index, len(read))
     assert len(read) == 6
+
+
+def test_simulate_as_a_sequence_checks_what_stream_checks(indoor, frames):
+    from qguide.sensor.simulate import simulate
+
+    seq_frames = [frames[3]] * 5  # the 160x120 frame five times: a still camera
+    per_frame = simulate(indoor, seq_frames, 60)
+    assert [r["checked"] for r in per_frame.rows] == [True] * 5 and per_frame.summary["checked"] == 5
+    res = simulate(indoor, seq_frames, 60, check="sequence")
+    assert [r["checked"] for r in res.rows] == [True, True, True, False, False] and res.summary["checked"] == 3
+    first = per_frame.rows[0]
+    assert [r["completion"] for r in res.rows] == [first["completion"]] * 5  # three agreeing checks decide
+    assert [r["rmse"] for r in res.rows] == [first["rmse"]] * 5
+    with pytest.raises(ConfigError, match="check must be"):
+        simulate(indoor, seq_frames, 60, check="often")

@@ -285,15 +285,17 @@ def cmd_simulate(args) -> int:
     results = {}
     for kind in [args.kind] + [k for k in against if k != args.kind]:
         results[kind] = simulate(sampler, frames, budget, kind, depth_threshold=args.depth_threshold,
-                                 progress=not args.quiet, seed=args.seed, **cons)
+                                 progress=not args.quiet, seed=args.seed, check=args.check, **cons)
     res = results[args.kind]
     s = res.summary
     print(f"simulated {frames_line(s)} of {Path(args.data) / args.split}: {args.kind} patterns of {s['budget']} "
           f"samples, model {sampler.name}, DT {s['depth_threshold']:g} m"
           + (", completed by linear interpolation" if sampler.completion == "linear" else ""))
     print(res.describe())
-    print(res.describe_completions() + (" (the self-check of every frame on its own samples)"
-                                         if sampler.completion == "auto" else ""))
+    seq = (f" (the frames as a sequence: the self-check on {s['checked']} of {s['frames']}, Sampler.stream's running "
+           "decision between)")
+    print(res.describe_completions() + ((" (the self-check of every frame on its own samples)" if args.check == "frame"
+                                         else seq) if sampler.completion == "auto" else ""))
     for kind, other in results.items():
         if kind == args.kind:
             continue
@@ -392,6 +394,40 @@ def _kinds_help() -> str:
     return "pattern kind: importance (Q-hat), edges (image gradient), random, random_valid, grid, superpixel"
 
 
+def _register_simulate(subparsers) -> None:
+    """``qguide simulate``'s parser."""
+    p = subparsers.add_parser(
+        "simulate", help="closed loop on a dataset: RGB -> pattern -> sensor (ground truth) -> completion -> error",
+        description="For every frame of a split in the reference layout: build the pattern from RGB, let the "
+                    "'sensor' return the ground truth at those pixels (nothing beyond DT), complete it, and "
+                    "report RMSE / REL / MAD and frames per second.")
+    _add_model(p)
+    p.add_argument("--data", required=True, metavar="DIR", help="dataset in the reference layout")
+    p.add_argument("--split", default="test", choices=["train", "validation", "test"])
+    # None: the model's training share of the frame (a sensor model records the B it was trained for)
+    add_setting_flag(p, "sampling.budget", default=None, note="default: the model's training share of the frame")
+    p.add_argument("--kind", default="importance", help=_kinds_help())
+    # None: the DT the model was trained with
+    add_setting_flag(p, "sampling.depth_threshold", default=None, note="default: the model's")
+    # None: the scale the dataset's layout.json records (else the declared one)
+    add_setting_flag(p, "data.depth_scale", default=None,
+                     note="default: the dataset's layout.json, else {declared}; must agree with layout.json")
+    p.add_argument("--max-frames", type=count(0), default=0, help="use this many frames, spread over the split (0 = all)")
+    p.add_argument("--qhat-scale", type=number(0, 1, lo_open=True), default=None, metavar="S", help="RGB2Q resolution factor in (0, 1]")
+    _add_completion(p)
+    p.add_argument("--check", default="frame", choices=["frame", "sequence"],
+                   help="with --completion auto: frame (default) checks every frame; sequence takes the frames in "
+                        "order as a camera's sequence and checks the first 3, then one in 10, as Sampler.stream does")
+    add_setting_flag(p, "run.seed")
+    p.add_argument("--out", default=None, metavar="ROWS.csv", help="write the per-frame rows here")
+    p.add_argument("--against", default=None, metavar="KIND[,KIND]",
+                   help="also simulate these kinds on the same frames and compare (e.g. grid: does the model's "
+                        "importance pattern beat the grid on this data?); their rows go to ROWS_<kind>.csv")
+    _add_constraints(p)
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_simulate, handler=cmd_simulate)
+
+
 def register(subparsers) -> None:
     """Add ``sample``, ``complete``, ``simulate``, ``models`` and ``export`` to an argparse ``subparsers``."""
     p = subparsers.add_parser(
@@ -431,33 +467,7 @@ def register(subparsers) -> None:
     add_setting_flag(p, "data.depth_scale", note="of the PNGs, KITTI's")
     p.set_defaults(func=cmd_complete, handler=cmd_complete)
 
-    p = subparsers.add_parser(
-        "simulate", help="closed loop on a dataset: RGB -> pattern -> sensor (ground truth) -> completion -> error",
-        description="For every frame of a split in the reference layout: build the pattern from RGB, let the "
-                    "'sensor' return the ground truth at those pixels (nothing beyond DT), complete it, and "
-                    "report RMSE / REL / MAD and frames per second.")
-    _add_model(p)
-    p.add_argument("--data", required=True, metavar="DIR", help="dataset in the reference layout")
-    p.add_argument("--split", default="test", choices=["train", "validation", "test"])
-    # None: the model's training share of the frame (a sensor model records the B it was trained for)
-    add_setting_flag(p, "sampling.budget", default=None, note="default: the model's training share of the frame")
-    p.add_argument("--kind", default="importance", help=_kinds_help())
-    # None: the DT the model was trained with
-    add_setting_flag(p, "sampling.depth_threshold", default=None, note="default: the model's")
-    # None: the scale the dataset's layout.json records (else the declared one)
-    add_setting_flag(p, "data.depth_scale", default=None,
-                     note="default: the dataset's layout.json, else {declared}; must agree with layout.json")
-    p.add_argument("--max-frames", type=count(0), default=0, help="use this many frames, spread over the split (0 = all)")
-    p.add_argument("--qhat-scale", type=number(0, 1, lo_open=True), default=None, metavar="S", help="RGB2Q resolution factor in (0, 1]")
-    _add_completion(p)
-    add_setting_flag(p, "run.seed")
-    p.add_argument("--out", default=None, metavar="ROWS.csv", help="write the per-frame rows here")
-    p.add_argument("--against", default=None, metavar="KIND[,KIND]",
-                   help="also simulate these kinds on the same frames and compare (e.g. grid: does the model's "
-                        "importance pattern beat the grid on this data?); their rows go to ROWS_<kind>.csv")
-    _add_constraints(p)
-    p.add_argument("--quiet", action="store_true")
-    p.set_defaults(func=cmd_simulate, handler=cmd_simulate)
+    _register_simulate(subparsers)
 
     p = subparsers.add_parser("models", help="list the pretrained models (names, then descriptions)",
                               description="One model name a line, a blank line, then 'name: description' lines.")

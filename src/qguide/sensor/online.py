@@ -177,18 +177,23 @@ class _Ahead:
             self._thread.join()
 
 
-def _complete(sampler, rgb: np.ndarray, sparse: np.ndarray, kind: str, index: int, check) -> tuple[np.ndarray, bool]:
-    """``(dense, checked)`` of one streamed frame: the sampler's own completion, or with ``check``
-    (a :class:`~qguide.sensor.selfcheck.SequenceCheck`, only for ``completion="auto"``) the
-    self-check on the frames it is due and its running decision on the others."""
+def complete_in_sequence(sampler, rgb: np.ndarray, sparse: np.ndarray, kind: str, index: int, check,
+                         budget=None) -> tuple[np.ndarray, bool]:
+    """``(dense, checked)`` of frame ``index`` of a sequence (one (H, W, 3) frame and its samples).
+
+    The sampler's own completion, or with ``check`` (a
+    :class:`~qguide.sensor.selfcheck.SequenceCheck`; only for ``completion="auto"``) the
+    self-check on the frames it is due, whose result it records, and its running decision on the
+    others (one completion). ``sampler.last_choice[0]`` says what completed the frame.
+    """
     if check is None or sampler.completion != "auto":
-        return sampler.complete(rgb, sparse, kind=kind), sampler.completion == "auto"
+        return sampler.complete(rgb, sparse, kind=kind, budget=budget), sampler.completion == "auto"
     if check.due(index):
-        dense = sampler.complete(rgb, sparse, kind=kind)
+        dense = sampler.complete(rgb, sparse, kind=kind, budget=budget)
         if sampler.last_check[0] is not None:
             check.update(index, sampler.last_check[0])
         return dense, True
-    return sampler.complete(rgb, sparse, kind=kind, completion=check.choice), False
+    return sampler.complete(rgb, sparse, kind=kind, budget=budget, completion=check.choice), False
 
 
 def stream(sampler, frames: Iterable, budget, prepare: Callable, *, kind: str = "importance",
@@ -217,7 +222,7 @@ def stream(sampler, frames: Iterable, budget, prepare: Callable, *, kind: str = 
             dense, choice, checked = None, None, False
             if sense is not None:
                 t = time.perf_counter()
-                dense, checked = _complete(sampler, rgb[0], sense(index, mask), kind, index, check)
+                dense, checked = complete_in_sequence(sampler, rgb[0], sense(index, mask), kind, index, check)
                 choice = sampler.last_choice[0]
                 stats.complete.append(time.perf_counter() - t)
             ready = time.perf_counter()

@@ -54,11 +54,12 @@ class SimulationResult:
     rows : list of dict
         ``frame``, ``samples``, ``returns`` (samples with a return), ``completion`` (what
         completed the frame: ``network`` or ``linear``, :attr:`Sampler.last_choice`), one entry
-        per metric, ``pattern_ms``, ``complete_ms``, ``fps``.
+        per metric, ``pattern_ms``, ``complete_ms``, ``fps``, ``checked`` (whether the self-check
+        ran on the frame).
     summary : dict
         ``frames``, ``metrics`` (their names), the mean of each metric, mean ``pattern_ms`` / ``complete_ms``, ``fps``
         (frames over the total time), ``kind``, ``budget``, ``completions`` (frames per
-        completion used).
+        completion used), ``checked`` (frames the self-check ran on).
     """
 
     rows: list[dict] = field(default_factory=list)
@@ -138,7 +139,7 @@ def compare_results(a: SimulationResult, b: SimulationResult, metric: str = "rms
 
 
 def simulate(sampler, frames: Sequence, budget, kind: str = "importance", depth_threshold: float | None = None,
-             metrics: Sequence[str] | None = None, progress: bool = False, seed: int = 0,
+             metrics: Sequence[str] | None = None, progress: bool = False, seed: int = 0, check="frame",
              **pattern_options) -> SimulationResult:
     """Run RGB -> pattern -> sensor -> completion -> error on every frame.
 
@@ -163,6 +164,11 @@ def simulate(sampler, frames: Sequence, budget, kind: str = "importance", depth_
         Show a progress bar.
     seed : int
         Seed of random patterns (one generator over all frames).
+    check : str or SequenceCheck
+        With ``completion="auto"``: ``"frame"`` (default) checks every frame on its own samples;
+        ``"sequence"`` takes the frames as a sequence in their order and checks some of them,
+        as :meth:`Sampler.stream` does (:class:`~qguide.sensor.selfcheck.SequenceCheck`): what a
+        streaming sensor gets. Each row says whether its frame was ``checked``.
     **pattern_options
         Sensor constraints for :meth:`Sampler.pattern` (``max_per_row=...``).
 
@@ -186,12 +192,16 @@ def simulate(sampler, frames: Sequence, budget, kind: str = "importance", depth_
         raise ConfigError("simulate: no frames")
     dt = sampler.spec.depth_threshold if depth_threshold is None else float(depth_threshold)
     dt = float("inf") if dt is None else float(dt)
+    from qguide.sensor.sampler import _sequence_check
+
     rng = np.random.default_rng(seed)
+    seq = _sequence_check(check, sampler.check_margin)
     rows = []
     skipped: dict[str, int] = {}
     total = 0.0
     for i in tqdm(range(len(frames)), desc="simulate", disable=not progress, leave=False):
-        done = _simulate_frame(sampler, frames[i], budget, kind, dt, metrics, rng, skipped, pattern_options)
+        done = _simulate_frame(sampler, frames[i], budget, kind, dt, metrics, rng, skipped, pattern_options,
+                               (seq, len(rows)))
         if done is None:
             continue
         row, elapsed = done
@@ -203,8 +213,11 @@ def simulate(sampler, frames: Sequence, budget, kind: str = "importance", depth_
 
 
 def _simulate_frame(sampler, f, budget, kind: str, dt: float, metrics: tuple[str, ...], rng, skipped: dict[str, int],
-                    pattern_options: dict) -> tuple[dict, float] | None:
-    """One frame of the loop: its row and its time without sensing, or None (counted in ``skipped``)."""
+                    pattern_options: dict, sequence=(None, 0)) -> tuple[dict, float] | None:
+    """One frame of the loop: its row and its time without sensing, or None (counted in ``skipped``).
+    ``sequence``: the (SequenceCheck or None, position among the frames used) of the frame."""
+    from qguide.sensor.online import complete_in_sequence
+
     from qguide.metrics import evaluate
     from qguide.patterns.kinds import get_kind
 
@@ -223,13 +236,14 @@ def _simulate_frame(sampler, f, budget, kind: str, dt: float, metrics: tuple[str
     if not (sparse > 0).any():
         _skip(skipped, "no sample returned a depth")
         return None
-    y = sampler.complete(f.rgb, sparse, kind, budget=int(mask.sum()))
+    y, checked = complete_in_sequence(sampler, f.rgb, sparse, kind, sequence[1], sequence[0], budget=int(mask.sum()))
     t3 = time.perf_counter()
     row = {"frame": f.name, "samples": int(mask.sum()), "returns": int((sparse > 0).sum()),
            "completion": sampler.last_choice[0]}
     for m in metrics:
         row[m] = float(evaluate(m, f.depth, y, dt))
-    row.update(pattern_ms=(t1 - t0) * 1e3, complete_ms=(t3 - t2) * 1e3, fps=1.0 / max(t3 - t0 - (t2 - t1), 1e-9))
+    row.update(pattern_ms=(t1 - t0) * 1e3, complete_ms=(t3 - t2) * 1e3, fps=1.0 / max(t3 - t0 - (t2 - t1), 1e-9),
+               checked=bool(checked))
     return row, t3 - t0 - (t2 - t1)
 
 
@@ -239,7 +253,8 @@ def _simulation_summary(rows: list[dict], given: int, skipped: dict[str, int], k
     summary = {"frames": len(rows), "frames_given": given, "skipped": skipped, "kind": kind,
                "metrics": list(metrics),
                "budget": rows[0]["samples"], "depth_threshold": dt,
-               "completions": {c: sum(r["completion"] == c for r in rows) for c in sorted({r["completion"] for r in rows})}}
+               "completions": {c: sum(r["completion"] == c for r in rows) for c in sorted({r["completion"] for r in rows})},
+               "checked": sum(bool(r.get("checked")) for r in rows)}
     for m in metrics:
         summary[m] = float(np.nanmean([r[m] for r in rows]))
     summary["pattern_ms"] = float(np.mean([r["pattern_ms"] for r in rows]))
