@@ -10,7 +10,7 @@ from qguide.core.errors import ConfigError
 from qguide.predictors import create_predictor
 from qguide.sensor.sampler import Sampler
 from qguide.sensor.density import completion_size, merges
-from qguide.sensor.selfcheck import choose_completion, held_out_error, sample_folds, self_check
+from qguide.sensor.selfcheck import SelfCheck, SequenceCheck, choose_completion, held_out_error, sample_folds, self_check
 
 
 class _Fake:
@@ -71,6 +71,30 @@ def test_choose_completion_rule():
     assert choose_completion(math.nan, 0.1) == "linear" and choose_completion(0.1, math.nan) == "network"
     with pytest.raises(ConfigError, match="margin"):
         choose_completion(0.1, 0.1, margin=1.0)
+
+
+def test_sequence_check_schedule_and_running_decision():
+    seq = SequenceCheck(every=4, warmup=3, window=2)
+    assert [i for i in range(13) if seq.due(i)] == [0, 1, 2, 4, 8, 12]
+    assert seq.choice == "network"  # nothing checked yet: as a frame too small to check
+    seq.update(0, SelfCheck("network", 0.5, 1.0, 5))  # relative 0.5
+    seq.update(1, SelfCheck("linear", 1.4, 1.0, 5))  # relative 1.4: mean 0.95 -> network
+    assert seq.choice == "network"
+    seq.update(2, SelfCheck("linear", 2.4, 2.0, 5))  # window 2: (1.4 + 1.2) / 2 -> linear
+    assert seq.choice == "linear"
+    seq.update(4, SelfCheck("network", math.nan, math.nan, 0))  # not checked: the decision stays
+    assert seq.choice == "linear" and seq.checked == [0, 1, 2, 4]
+    seq.update(8, SelfCheck("network", 0.1, 1.0, 5))  # relative errors, not metres: (1.2 + 0.1) / 2
+    assert seq.choice == "network"
+    seq.update(12, SelfCheck("linear", math.nan, 1.0, 5))  # a NaN network counts against it
+    assert seq.choice == "linear"
+    assert SequenceCheck(every=1).due(7) and SequenceCheck(margin=0.5, window=1).choice == "network"
+    strict = SequenceCheck(margin=0.2, window=1)
+    strict.update(0, SelfCheck("network", 0.85, 1.0, 5))  # 15% better is not the 20% margin
+    assert strict.choice == "linear"
+    for bad in ({"every": 0}, {"warmup": 0}, {"window": 1.5}, {"margin": 1.0}):
+        with pytest.raises(ConfigError):
+            SequenceCheck(**bad)
 
 
 def test_self_check_too_few_samples_keeps_the_network():
@@ -168,6 +192,29 @@ def test_linear_forced_and_bad_options():
         _indoor(check_margin=-0.1)
 
 
+def test_completion_study_sequence_table_replays_the_stream_decision():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[2] / "scripts" / "completion_study.py"
+    spec = importlib.util.spec_from_file_location("completion_study", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+
+    def row(choice, cn, cl, net, lin):
+        return {"choice": choice, "check_network": cn, "check_linear": cl, "network": net, "linear": lin}
+
+    # frames 0-2 (checked): the network clearly better at the held-out samples; 3-9 follow it;
+    # frame 10 (checked): interpolation much better, so the window's mean turns and 11 follows it
+    rows = [row("network", 0.5, 1.0, 1.0, 2.0)] * 3 + [row("", "", "", 1.0, 2.0)] * 7 + \
+        [row("linear", 9.0, 1.0, 5.0, 3.0), row("", "", "", 7.0, 4.0)]
+    got = mod.sequence_table(rows, folds=5)
+    picks = ["network"] * 10 + ["linear", "linear"]  # mean relative error of the window: (3 * 0.5 + 9) / 4 > 1
+    want = np.mean([r[p] for r, p in zip(rows, picks)])
+    assert got["rmse"] == pytest.approx(want) and got["checked"] == 4
+    assert got["network_share"] == pytest.approx(10 / 12) and got["passes"] == pytest.approx((4 * 11 + 8) / 12)
+
+
 def test_completion_study_script_smoke(tmp_path):
     """scripts/completion_study.py on one Motorcycle frame: rows, summary, a rerun that resumes."""
     import json
@@ -187,6 +234,7 @@ def test_completion_study_script_smoke(tmp_path):
     assert imp["frames"] == 1 and imp["auto"] in (imp["network"], imp["linear"])
     rows = (tmp_path / "rows.csv").read_text().splitlines()
     assert len(rows) == 3 and "choice" in rows[0]
+    assert imp["sequence"]["checked"] == 1 and imp["sequence"]["rmse"] == imp["auto"]  # one frame: checked itself
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)
     assert r.returncode == 0 and "1/1" not in r.stdout  # resumed: the frame was not recomputed
 
