@@ -23,7 +23,8 @@ SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
 BENCHMARKS = SCRIPTS.parent / "benchmarks"
 SMOKED_ELSEWHERE = {"make_pretrained": "test_sampler.py", "transfer_study": "test_sampler.py",
                     "transfer_mix": "test_sampler.py", "correction_bound_study": "test_sampler.py",
-                    "completion_study": "test_selfcheck.py", "twopass_rule_study": "test_twopass.py"}
+                    "completion_study": "test_selfcheck.py", "twopass_rule_study": "test_twopass.py",
+                    "video_prior_study": "test_twopass.py"}
 SMOKED_HERE = ("compare_with_linear", "rgb2q_study", "scaling_study")
 
 

@@ -282,3 +282,113 @@ def test_simulate_runs_both_passes():
     assert res.summary["frames"] == 2 and all(r["samples"] == 96 for r in res.rows)
     grid = simulate(s, frames, 96, "grid", depth_threshold=4.0, progress=False)
     assert np.mean([r["rmse"] for r in res.rows]) < np.mean([r["rmse"] for r in grid.rows])
+
+
+# ------------------------------------------------------------------ the video prior
+def test_previous_frame_importance_is_the_rule_of_a_dense_map():
+    from qguide.patterns.twopass import previous_frame_importance
+
+    d = _scene()
+    q = previous_frame_importance(d, blur=1.0)
+    assert q.shape == d.shape and np.isfinite(q).all() and (q > 0).all()
+    assert q[15:40, 8:12].mean() > 10 * q[45:, 35:45].mean()  # the box's edge against the floor's slope
+    np.testing.assert_allclose(q, previous_frame_importance(2.5 * d, blur=1.0))  # no room scale
+    holes = d.copy()
+    holes[:, :20] = 0.0  # unknown: each row takes its nearest known depth (column 20), no edge along the row
+    qh = previous_frame_importance(holes, blur=0.0)
+    assert np.isfinite(qh).all() and np.allclose(qh[:, :18], qh[:, :1])
+    assert (previous_frame_importance(np.zeros_like(d)) == 1).all()
+    with pytest.raises(DataError, match="blur"):
+        previous_frame_importance(d, blur=-1)
+    with pytest.raises(DataError, match="2-D"):
+        previous_frame_importance(d[None])
+
+
+def test_with_previous_adds_the_normalised_maps():
+    from qguide.patterns.twopass import previous_frame_importance, with_previous
+
+    d = _scene()
+    q1 = depth_edge_importance(np.where(first_pass(d.shape, 96, 0.5), d, 0.0), blur=1.0)
+    assert with_previous(q1, None) is not None and np.array_equal(with_previous(q1, None), q1)
+    qp = previous_frame_importance(np.roll(d, 3, axis=1), 1.0)
+    np.testing.assert_allclose(with_previous(q1, np.roll(d, 3, axis=1)), q1 / q1.mean() + qp / qp.mean())
+    with pytest.raises(DataError, match="differ in size"):
+        with_previous(q1, d[:30])
+
+
+def test_sampler_two_pass_with_the_previous_frame():
+    from qguide.core.errors import ConfigError
+
+    s = _linear_sampler()
+    d = _scene()
+    rgb = np.zeros(d.shape + (3,), np.uint8)
+    first = s.first_pass(rgb, 96, "twopass_rule")
+    measured = np.where(first, d, 0.0)
+    alone = s.pattern(rgb, 96, "twopass_rule", first=measured)
+    prev = np.roll(d, 2, axis=1)  # the camera moved two pixels
+    both = s.pattern(rgb, 96, "twopass_rule", first=measured, previous=prev)
+    assert both.sum() == 96 and not (first & ~both).any() and not np.array_equal(both, alone)
+    batch = s.pattern(np.stack([rgb, rgb]), 96, "twopass_rule", first=np.stack([measured] * 2),
+                      previous=np.stack([prev] * 2))
+    assert np.array_equal(batch[1], both)
+    with pytest.raises(ConfigError, match="previous= is for two-pass kinds"):
+        s.pattern(rgb, 96, "grid", previous=prev)
+    bad = prev.copy()
+    bad[0, 0] = -1.0
+    with pytest.raises(DataError, match="previous depth holds 1 negative"):
+        s.pattern(rgb, 96, "twopass_rule", first=measured, previous=bad)
+
+
+def test_simulate_with_the_previous_frame_chains_the_completions():
+    from qguide.core.errors import ConfigError
+    from qguide.data.frame import Frame
+    from qguide.sensor.simulate import simulate
+
+    s = _linear_sampler()
+    frames = [Frame(rgb=np.zeros((60, 80, 3), np.uint8), depth=np.roll(_scene(), k, axis=1).astype(np.float32),
+                    name=f"f{k}") for k in range(3)]  # a camera panning one pixel a frame
+    alone = simulate(s, frames, 96, "twopass_rule", depth_threshold=4.0)
+    chained = simulate(s, frames, 96, "twopass_rule", depth_threshold=4.0, previous=True)
+    assert all(r["samples"] == 96 for r in chained.rows)
+    assert chained.rows[0]["rmse"] == alone.rows[0]["rmse"]  # the first frame has no previous one
+    assert [r["rmse"] for r in chained.rows[1:]] != [r["rmse"] for r in alone.rows[1:]]
+    with pytest.raises(ConfigError, match="previous= is for two-pass kinds"):
+        simulate(s, frames, 96, "grid", previous=True)
+
+
+def test_video_prior_study_smoke(tmp_path):
+    import importlib.util
+    import json
+
+    from qguide.data import write_depth, write_rgb
+
+    for k in range(5):  # a camera panning two pixels a frame, in the reference layout
+        write_rgb(tmp_path / "seq" / "test" / "RGB" / f"{k:04d}.png", np.zeros((60, 80, 3), np.uint8))
+        write_depth(tmp_path / "seq" / "test" / "GT" / f"{k:04d}.png", np.roll(_scene(), 2 * k, axis=1))
+    path = Path(__file__).resolve().parents[2] / "scripts" / "video_prior_study.py"
+    spec = importlib.util.spec_from_file_location("video_prior_study", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    assert mod.main(["--data", str(tmp_path / "seq"), "--gaps", "1", "2", "--budget", "0.02",
+                     "--out", str(tmp_path / "out")]) == 0
+    doc = json.loads((tmp_path / "out" / "summary.json").read_text())
+    g1, g2 = doc["summary"]["1"], doc["summary"]["2"]
+    assert set(g1) == {"grid", "rule", "previous@0.05", "previous@0.5", "rule+previous"}
+    assert g1["grid"]["frames"] == 5 and g2["rule"]["frames"] == 3 and doc["meta"]["budget"] == 96
+    assert g1["grid"]["vs_grid"] == 0 and (tmp_path / "out" / "rows.csv").is_file()
+
+
+def test_simulate_cli_previous(tmp_path):
+    """qguide simulate --kind twopass_rule --previous chains the frames; --previous with another kind: one line."""
+    from qguide.data import write_depth, write_rgb
+
+    for k in range(3):
+        write_rgb(tmp_path / "seq" / "test" / "RGB" / f"{k:04d}.png", np.zeros((60, 80, 3), np.uint8))
+        write_depth(tmp_path / "seq" / "test" / "GT" / f"{k:04d}.png", np.roll(_scene(), 2 * k, axis=1))
+    r = _cli("simulate", "--model", "indoor", "--data", tmp_path / "seq", "--kind", "twopass_rule", "--previous",
+             "--budget", 96, "--completion", "linear", "--quiet", "--out", tmp_path / "rows.csv")
+    assert r.returncode == 0, r.stderr
+    assert "simulated 3 frames" in r.stdout and "also with the previous frame's completed depth" in r.stdout
+    r = _cli("simulate", "--model", "indoor", "--data", tmp_path / "seq", "--kind", "grid", "--previous", "--quiet")
+    assert r.returncode == 2 and "--previous is for two-pass kinds" in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1

@@ -275,6 +275,8 @@ def cmd_simulate(args) -> int:
     against = [k.strip() for k in (args.against or "").split(",") if k.strip()]
     for k in against:
         get_kind(k)  # an unknown kind fails before any simulation
+    if args.previous and not get_kind(args.kind).two_pass:
+        raise ConfigError(f"--previous is for two-pass kinds (twopass_rule), not --kind {args.kind}")
     if args.kind in against:
         note(f"--against {args.kind}: is --kind itself; simulated once")
     _note_overrides(args, sampler)
@@ -285,11 +287,13 @@ def cmd_simulate(args) -> int:
     results = {}
     for kind in [args.kind] + [k for k in against if k != args.kind]:
         results[kind] = simulate(sampler, frames, budget, kind, depth_threshold=args.depth_threshold,
-                                 progress=not args.quiet, seed=args.seed, check=args.check, **cons)
+                                 progress=not args.quiet, seed=args.seed, check=args.check,
+                                 previous=args.previous and get_kind(kind).two_pass, **cons)
     res = results[args.kind]
     s = res.summary
     print(f"simulated {frames_line(s)} of {Path(args.data) / args.split}: {args.kind} patterns of {s['budget']} "
           f"samples, model {sampler.name}, DT {s['depth_threshold']:g} m"
+          + (", each second pass also with the previous frame's completed depth" if args.previous else "")
           + (", completed by linear interpolation" if sampler.completion == "linear" else ""))
     print(res.describe())
     seq = (f" (the frames as a sequence: the self-check on {s['checked']} of {s['frames']}, Sampler.stream's running "
@@ -418,6 +422,9 @@ def _register_simulate(subparsers) -> None:
     p.add_argument("--check", default="frame", choices=["frame", "sequence"],
                    help="with --completion auto: frame (default) checks every frame; sequence takes the frames in "
                         "order as a camera's sequence and checks the first 3, then one in 10, as Sampler.stream does")
+    p.add_argument("--previous", action="store_true",
+                   help="two-pass kinds (twopass_rule): the frames as a sequence, each second pass also using the "
+                        "depth completed for the frame before (helps at a camera's full frame rate only)")
     add_setting_flag(p, "run.seed")
     p.add_argument("--out", default=None, metavar="ROWS.csv", help="write the per-frame rows here")
     p.add_argument("--against", default=None, metavar="KIND[,KIND]",

@@ -47,8 +47,10 @@ __all__ = [
     "first_pass",
     "first_pass_depth",
     "first_pass_size",
+    "previous_frame_importance",
     "second_pass",
     "twopass_rule_pattern",
+    "with_previous",
 ]
 
 
@@ -181,12 +183,99 @@ def depth_edge_importance(sparse: np.ndarray, blur: float = 1.0) -> np.ndarray:
     >>> bool(q[:, 25:35].mean() > 10 * q[:, :15].mean())
     True
     """
-    blur = float(blur)
-    if not math.isfinite(blur) or blur < 0:
-        raise DataError(f"blur must be a finite number >= 0, got {blur!r}")
+    blur = _check_blur(blur)
     logd = first_pass_depth(sparse)
     if logd is None:
         return np.ones(np.asarray(sparse).shape, dtype=np.float64)
+    return _log_gradient_map(logd, blur)
+
+
+def _check_blur(blur) -> float:
+    blur = float(blur)
+    if not math.isfinite(blur) or blur < 0:
+        raise DataError(f"blur must be a finite number >= 0, got {blur!r}")
+    return blur
+
+
+def previous_frame_importance(depth: np.ndarray, blur: float = 1.0) -> np.ndarray:
+    """The video prior: :func:`depth_edge_importance` of the previous frame's completed depth.
+
+    In a sequence, the dense depth completed for frame ``t - 1`` stands in for the first pass of
+    frame ``t``: its log-depth gradient says where interpolation errs, with no sample of frame
+    ``t`` measured yet, so all of B can be placed in one pass (the coarse grid share included,
+    Step 4). It is only as good as the camera is slow: a depth edge that moved by more than the
+    blur is sampled where it was.
+
+    Parameters
+    ----------
+    depth : ndarray, shape (H, W)
+        Metres, > 0 where known (0, NaN or inf: unknown; filled from the nearest known pixel).
+    blur : float
+        Gaussian filter sigma in pixels applied to the gradient magnitude (>= 0).
+
+    Returns
+    -------
+    ndarray of float64, shape (H, W)
+        As :func:`depth_edge_importance`; all ones when no pixel is known.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> d = np.full((40, 60), 2.0); d[:, 30:] = 4.0
+    >>> q = previous_frame_importance(d)
+    >>> bool(q[:, 25:35].mean() > 10 * q[:, :15].mean()), bool(np.allclose(q, previous_frame_importance(3 * d)))
+    (True, True)
+    """
+    from scipy.ndimage import distance_transform_edt
+
+    blur = _check_blur(blur)
+    d = np.asarray(depth, dtype=np.float64)
+    if d.ndim != 2 or d.shape[0] < 1 or d.shape[1] < 1:
+        raise DataError(f"previous depth must be a 2-D (H, W) array, got shape {d.shape}")
+    known = np.isfinite(d) & (d > 0)
+    if not known.any():
+        return np.ones(d.shape, dtype=np.float64)
+    logd = np.log(np.where(known, d, 1.0))
+    if not known.all():  # unknown pixels take the nearest known one's depth (no edge where nothing is known)
+        idx = distance_transform_edt(~known, return_distances=False, return_indices=True)
+        logd = logd[idx[0], idx[1]]
+    return _log_gradient_map(logd, blur)
+
+
+def with_previous(q_first: np.ndarray, previous: np.ndarray | None, blur: float = 1.0) -> np.ndarray:
+    """A second-pass map of this frame's first pass and the previous frame's completed depth.
+
+    Both maps are divided by their means and added: the first pass says where this frame's depth
+    edges are, coarsely; the previous frame's denser completion says where they were, finely. In
+    ``scripts/video_prior_study.py`` this was 1.5 points below the first pass alone (kitchen,
+    15 Hz). It was behind at a third or a quarter of that rate (docs/results/video_prior.md).
+
+    Parameters
+    ----------
+    q_first : ndarray, shape (H, W)
+        The first pass's map (:func:`depth_edge_importance`), finite and >= 0.
+    previous : ndarray, shape (H, W), or None
+        The previous frame's completed depth in metres (:func:`previous_frame_importance`);
+        None (the first frame of a sequence) returns ``q_first`` unchanged.
+    blur : float
+        Blur of the previous frame's map (>= 0).
+
+    Returns
+    -------
+    ndarray of float64, shape (H, W)
+    """
+    q = np.asarray(q_first, dtype=np.float64)
+    if previous is None:
+        return q
+    qp = previous_frame_importance(previous, blur)
+    if qp.shape != q.shape:
+        raise DataError(f"previous depth {qp.shape} and the frame {q.shape} differ in size")
+    mq, mp = float(q.mean()), float(qp.mean())
+    return (q / mq if mq > 0 else q) + (qp / mp if mp > 0 else qp)
+
+
+def _log_gradient_map(logd: np.ndarray, blur: float) -> np.ndarray:
+    """Blurred gradient magnitude of a dense log-depth map, floored at 1e-6 of its maximum (ones if flat)."""
     gy, gx = np.gradient(logd)
     mag = np.hypot(gy, gx)
     if blur > 0:

@@ -42,7 +42,7 @@ def as_batch_rgb(rgb) -> tuple[np.ndarray, bool]:
 
 
 def as_batch_sparse(sparse, shape: tuple[int, ...], max_depth: float = MAX_SPARSE_DEPTH,
-                    require_samples: bool = True) -> np.ndarray:
+                    require_samples: bool = True, what: str = "sparse depth") -> np.ndarray:
     """(N, H, W) float32 metres (0 = no sample) matching ``shape`` (N, H, W).
 
     NaN means no sample; every other value must be finite metres in ``[0, max_depth]`` (checked
@@ -51,26 +51,26 @@ def as_batch_sparse(sparse, shape: tuple[int, ...], max_depth: float = MAX_SPARS
     """
     sp = np.asarray(sparse)
     if sp.dtype == bool or not (np.issubdtype(sp.dtype, np.floating) or np.issubdtype(sp.dtype, np.integer)):
-        raise DataError(f"sparse depth must be numeric metres, got dtype {sp.dtype}")
+        raise DataError(f"{what} must be numeric metres, got dtype {sp.dtype}")
     if sp.ndim == 2:
         sp = sp[None]
     if sp.shape != tuple(shape):
-        raise DataError(f"sparse depth is {sp.shape}, the RGB frames are {tuple(shape)} (N, H, W)")
+        raise DataError(f"{what} is {sp.shape}, the RGB frames are {tuple(shape)} (N, H, W)")
     with np.errstate(invalid="ignore"):
         x = sp.astype(np.float64) if np.issubdtype(sp.dtype, np.floating) else sp
         given = ~np.isnan(x) if np.issubdtype(sp.dtype, np.floating) else np.ones(sp.shape, bool)
         if np.isinf(x).any():
-            raise DataError(f"sparse depth holds {int(np.isinf(x).sum())} infinite value(s); metres must be finite "
+            raise DataError(f"{what} holds {int(np.isinf(x).sum())} infinite value(s); metres must be finite "
                             f"in [0, {max_depth:g}] (NaN or 0 = no sample)")
         neg, far = given & (x < 0), given & (x > max_depth)
-    for bad, what in ((neg, "negative"), (far, f"beyond {max_depth:g} m")):
+    for bad, problem in ((neg, "negative"), (far, f"beyond {max_depth:g} m")):
         if bad.any():
-            raise DataError(f"sparse depth holds {int(bad.sum())} {what} value(s) (e.g. {float(x[bad].flat[0]):g}); "
+            raise DataError(f"{what} holds {int(bad.sum())} {problem} value(s) (e.g. {float(x[bad].flat[0]):g}); "
                             f"metres must be finite in [0, {max_depth:g}] (NaN or 0 = no sample)")
     out = np.where(given, x, 0).astype(np.float32)
     empty = [i for i in range(out.shape[0]) if not (out[i] > 0).any()]
     if empty and require_samples:
-        raise DataError(f"sparse depth of frame {empty[0]} holds no sample (all 0 or NaN): nothing to complete "
+        raise DataError(f"{what} of frame {empty[0]} holds no sample (all 0 or NaN): nothing to complete "
                         f"({len(empty)} such frame{'s' if len(empty) != 1 else ''})")
     return out
 

@@ -104,9 +104,10 @@ def _constraint_fields() -> tuple[str, ...]:
     return tuple(f.name for f in dataclasses.fields(SensorConstraints))
 
 
-def _two_pass_maps(k, rgb: np.ndarray, first, budget: int, share: float) -> np.ndarray:
-    """A two-pass kind's maps of a batch from the first pass's returns (checked to lie on it)."""
-    from qguide.patterns.twopass import first_pass
+def _two_pass_maps(k, rgb: np.ndarray, first, budget: int, share: float, previous=None) -> np.ndarray:
+    """A two-pass kind's maps of a batch from the first pass's returns (checked to lie on it), with
+    the previous frames' completed depth (:func:`qguide.patterns.twopass.with_previous`) when given."""
+    from qguide.patterns.twopass import first_pass, with_previous
 
     n, h, w = rgb.shape[:3]
     fp = _as_batch_sparse(first, (n, h, w), require_samples=False)  # a first pass may return nothing
@@ -115,7 +116,9 @@ def _two_pass_maps(k, rgb: np.ndarray, first, budget: int, share: float) -> np.n
     if stray.any():
         raise DataError(f"first= holds {int(stray.sum())} sample(s) outside the first pass of B = {budget} "
                         f"(share {share:g}: {int(expected.sum())} grid pixels, Sampler.first_pass)")
-    return np.stack([np.asarray(k.map_fn(rgb[i], fp[i]), dtype=np.float32) for i in range(n)])
+    prev = None if previous is None else _as_batch_sparse(previous, (n, h, w), require_samples=False, what="previous depth")
+    return np.stack([np.asarray(with_previous(k.map_fn(rgb[i], fp[i]), None if prev is None else prev[i], 0.0),
+                                dtype=np.float32) for i in range(n)])
 
 
 def _resize(img: np.ndarray, size: tuple[int, int]) -> np.ndarray:
@@ -578,7 +581,7 @@ class Sampler:
         return q, {"rgb2q": time.perf_counter() - t1, "upsample": t1 - t0}
 
     def pattern(self, rgb, budget, kind: str = "importance", *, seed: int | None = 0, rng=None, valid=None,
-                first=None, constraints=None, **constraint_fields) -> np.ndarray:
+                first=None, previous=None, constraints=None, **constraint_fields) -> np.ndarray:
         """A sampling pattern with exactly ``budget`` samples from the RGB image alone.
 
         Parameters
@@ -602,6 +605,11 @@ class Sampler:
             For a two-pass kind (``twopass_rule``): metres the sensor returned at the pixels of
             :meth:`first_pass` (0 or NaN: no return; nothing outside them). The pattern then
             holds those pixels and places the rest.
+        previous : ndarray (H, W) or (N, H, W), optional
+            For a two-pass kind in a sequence: the depth completed for the previous frame
+            (metres, 0 = unknown). The second pass's map then adds its depth edges to the first
+            pass's (:func:`qguide.patterns.twopass.with_previous`; it helped at a camera's full
+            frame rate and not at a third of it, ``docs/results/video_prior.md``).
         constraints : SensorConstraints, optional
             Sensor constraints; or give their fields as keyword arguments instead.
         **constraint_fields
@@ -623,10 +631,10 @@ class Sampler:
             shape or without a valid pixel.
         """
         return self._pattern_from(rgb, budget, None, kind, seed=seed, rng=rng, valid=valid, first=first,
-                                  constraints=constraints, **constraint_fields)
+                                  previous=previous, constraints=constraints, **constraint_fields)
 
     def _pattern_from(self, rgb, budget, pre, kind: str = "importance", *, seed: int | None = 0, rng=None,
-                      valid=None, first=None, constraints=None, **constraint_fields) -> np.ndarray:
+                      valid=None, first=None, previous=None, constraints=None, **constraint_fields) -> np.ndarray:
         """:meth:`pattern`, given ``pre``: ``_qhat_lowres(rgb)`` computed already (or None)."""
         from qguide.patterns import make_pattern, resolve_budget
         from qguide.patterns.constraints import SensorConstraints
@@ -644,8 +652,9 @@ class Sampler:
                               f"use kind='importance' (Q-hat from RGB)")
         if k.two_pass and first is None:
             raise ConfigError(f"the {kind!r} pattern needs first= (the depths measured at Sampler.first_pass's pixels)")
-        if first is not None and not k.two_pass:
-            raise ConfigError(f"first= is for two-pass kinds (twopass_rule), not {kind!r}")
+        if (first is not None or previous is not None) and not k.two_pass:
+            raise ConfigError(f"{'first' if first is not None else 'previous'}= is for two-pass kinds (twopass_rule), "
+                              f"not {kind!r}")
         cons = _make_constraints(constraints, constraint_fields, SensorConstraints)
         if k.two_pass and cons is not None:
             raise ConfigError(f"the {kind!r} pattern does not take sensor constraints yet (its first pass is the grid)")
@@ -661,7 +670,7 @@ class Sampler:
         params = self.sampling_for((h, w), B, kind)
         if k.two_pass:
             t = time.perf_counter()
-            q = _two_pass_maps(k, rgb, first, B, params["grid_fraction"])
+            q = _two_pass_maps(k, rgb, first, B, params["grid_fraction"], previous)
             timings = {"map": time.perf_counter() - t}
         elif k.when == "importance" and k.map_source == "rgb":  # a hand-made map of the RGB image (edges)
             t = time.perf_counter()

@@ -140,7 +140,7 @@ def compare_results(a: SimulationResult, b: SimulationResult, metric: str = "rms
 
 def simulate(sampler, frames: Sequence, budget, kind: str = "importance", depth_threshold: float | None = None,
              metrics: Sequence[str] | None = None, progress: bool = False, seed: int = 0, check="frame",
-             **pattern_options) -> SimulationResult:
+             previous: bool = False, **pattern_options) -> SimulationResult:
     """Run RGB -> pattern -> sensor -> completion -> error on every frame.
 
     Parameters
@@ -169,6 +169,9 @@ def simulate(sampler, frames: Sequence, budget, kind: str = "importance", depth_
         ``"sequence"`` takes the frames as a sequence in their order and checks some of them,
         as :meth:`Sampler.stream` does (:class:`~qguide.sensor.selfcheck.SequenceCheck`): what a
         streaming sensor gets. Each row says whether its frame was ``checked``.
+    previous : bool
+        For a two-pass kind, with the frames as a sequence: the second pass of each frame also
+        uses the depth completed for the frame before it (:meth:`Sampler.pattern`'s ``previous``).
     **pattern_options
         Sensor constraints for :meth:`Sampler.pattern` (``max_per_row=...``).
 
@@ -192,16 +195,20 @@ def simulate(sampler, frames: Sequence, budget, kind: str = "importance", depth_
         raise ConfigError("simulate: no frames")
     dt = sampler.spec.depth_threshold if depth_threshold is None else float(depth_threshold)
     dt = float("inf") if dt is None else float(dt)
+    from qguide.patterns.kinds import get_kind
     from qguide.sensor.sampler import _sequence_check
 
     rng = np.random.default_rng(seed)
     seq = _sequence_check(check, sampler.check_margin)
+    if previous and not get_kind(kind).two_pass:
+        raise ConfigError(f"simulate: previous= is for two-pass kinds (twopass_rule), not {kind!r}")
+    loop = {"check": seq, "index": 0, "previous": None if previous else False}
     rows = []
     skipped: dict[str, int] = {}
     total = 0.0
     for i in tqdm(range(len(frames)), desc="simulate", disable=not progress, leave=False):
-        done = _simulate_frame(sampler, frames[i], budget, kind, dt, metrics, rng, skipped, pattern_options,
-                               (seq, len(rows)))
+        loop["index"] = len(rows)
+        done = _simulate_frame(sampler, frames[i], budget, kind, dt, metrics, rng, skipped, pattern_options, loop)
         if done is None:
             continue
         row, elapsed = done
@@ -213,9 +220,10 @@ def simulate(sampler, frames: Sequence, budget, kind: str = "importance", depth_
 
 
 def _simulate_frame(sampler, f, budget, kind: str, dt: float, metrics: tuple[str, ...], rng, skipped: dict[str, int],
-                    pattern_options: dict, sequence=(None, 0)) -> tuple[dict, float] | None:
+                    pattern_options: dict, loop: dict | None = None) -> tuple[dict, float] | None:
     """One frame of the loop: its row and its time without sensing, or None (counted in ``skipped``).
-    ``sequence``: the (SequenceCheck or None, position among the frames used) of the frame."""
+    ``loop``: ``check`` (SequenceCheck or None), ``index`` (position among the frames used) and
+    ``previous`` (False: not used; else the last frame's completed depth or None), updated here."""
     from qguide.sensor.online import complete_in_sequence
 
     from qguide.metrics import evaluate
@@ -227,7 +235,8 @@ def _simulate_frame(sampler, f, budget, kind: str, dt: float, metrics: tuple[str
     t0 = time.perf_counter()
     if get_kind(kind).two_pass:  # both passes: the first pass is measured before the rest is placed
         first = sampler.sense(f.depth, sampler.first_pass(f.rgb, budget, kind), dt)
-        mask = sampler.pattern(f.rgb, budget, kind, first=first, **pattern_options)
+        prev = None if loop is None or loop["previous"] is False else loop["previous"]
+        mask = sampler.pattern(f.rgb, budget, kind, first=first, previous=prev, **pattern_options)
     else:
         mask = sampler.pattern(f.rgb, budget, kind, rng=rng, **_valid_option(kind, f, dt), **pattern_options)
     t1 = time.perf_counter()
@@ -236,7 +245,10 @@ def _simulate_frame(sampler, f, budget, kind: str, dt: float, metrics: tuple[str
     if not (sparse > 0).any():
         _skip(skipped, "no sample returned a depth")
         return None
-    y, checked = complete_in_sequence(sampler, f.rgb, sparse, kind, sequence[1], sequence[0], budget=int(mask.sum()))
+    loop = {"check": None, "index": 0, "previous": False} if loop is None else loop
+    y, checked = complete_in_sequence(sampler, f.rgb, sparse, kind, loop["index"], loop["check"], budget=int(mask.sum()))
+    if loop["previous"] is not False:
+        loop["previous"] = y
     t3 = time.perf_counter()
     row = {"frame": f.name, "samples": int(mask.sum()), "returns": int((sparse > 0).sum()),
            "completion": sampler.last_choice[0]}
