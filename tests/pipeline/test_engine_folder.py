@@ -77,6 +77,57 @@ def test_folder_of_other_parameters_is_refused_not_cleared(tmp_path):
     assert not execute_in_folder(out, _stage(calls), base, log=lambda m: None)
 
 
+def test_folder_continues_under_resumable_keys_only(tmp_path):
+    """A key named ``resumable`` continues the folder's outputs (the body gets them back); any
+    other change is still refused."""
+    calls: list = []
+    out = tmp_path / "out"
+    execute_in_folder(out, _stage(calls), defaults(), log=lambda m: None)
+    more = defaults()
+    more.set("sampling.J", 7)
+    assert execute_in_folder(out, _stage(calls), more, log=lambda m: None, resumable=("sampling.J",))
+    assert calls[-1] == []  # every map kept: the body resumed on them
+    man = json.loads((out / "stage.json").read_text())
+    assert man["status"] == "done" and man["config"]["sampling.J"] == 7
+    assert not execute_in_folder(out, _stage(calls), more, log=lambda m: None, resumable=("sampling.J",))
+    both = more.copy()
+    both.set("run.seed", 1)
+    with pytest.raises(ConfigError, match="other parameters"):
+        execute_in_folder(out, _stage(calls), both, log=lambda m: None, resumable=("sampling.J",))
+
+
+def test_folder_of_an_older_qguide_is_adopted_or_refused(tmp_path):
+    out = tmp_path / "old"
+    FrameStore(out, "q").save("test", "a", np.zeros((2, 3), np.float32))
+    calls: list = []
+    with pytest.raises(ConfigError, match="no stage.json"):
+        execute_in_folder(out, _stage(calls), defaults(), log=lambda m: None, adopt=lambda f: False)
+    assert execute_in_folder(out, _stage(calls), defaults(), log=lambda m: None, adopt=lambda f: True)
+    assert calls == [["b", "c"]] and json.loads((out / "stage.json").read_text())["status"] == "done"
+
+    def fails(ctx):
+        raise ConfigError("the body refuses these files")
+
+    other = tmp_path / "other"
+    FrameStore(other, "q").save("test", "a", np.zeros((2, 3), np.float32))
+    with pytest.raises(ConfigError, match="refuses"):  # left as it was found: no stage.json
+        execute_in_folder(other, Stage("toy", (), (), fails, "toy"), defaults(), adopt=lambda f: True)
+    assert not (other / "stage.json").exists() and (other / "test" / "a.npz").is_file()
+
+
+def test_folder_created_by_a_failed_stage_is_removed(tmp_path):
+    def fails(ctx):
+        raise ConfigError("bad input found late")
+
+    with pytest.raises(ConfigError, match="late"):
+        execute_in_folder(tmp_path / "new", Stage("toy", (), (), fails, "toy"), defaults(), log=lambda m: None)
+    assert not (tmp_path / "new").exists()
+    (tmp_path / "given").mkdir()  # a folder the user made is kept (only stage.json in it)
+    with pytest.raises(ConfigError, match="late"):
+        execute_in_folder(tmp_path / "given", Stage("toy", (), (), fails, "toy"), defaults(), log=lambda m: None)
+    assert (tmp_path / "given").is_dir()
+
+
 def test_folder_with_foreign_files_is_refused_and_kept(tmp_path):
     out = tmp_path / "mine"
     (out / "notes").mkdir(parents=True)

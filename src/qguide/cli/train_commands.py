@@ -14,6 +14,18 @@ in :mod:`qguide.training.recipes` (:class:`~qguide.training.recipes.ReconSetting
 ``recon``, :class:`~qguide.training.recipes.RGB2QSettings` for ``rgb2q``, plus seed, device
 and progress): ``--epochs``, ``--batch-size``, ``--lr`` (``none``: the task's default),
 ``--flip/--no-flip``, ... ``--help`` shows each default.
+
+Each command runs its pipeline stage through the engine
+(:func:`qguide.pipeline.engine.execute_in_folder`), with the flags as the configuration keys
+that stage declares: ``train recon`` is stage ``recon_<pattern>`` (``recon_random``,
+DepthReconRand, paper Step 1; a fixed kind with the recipe the pipeline gives it, e.g.
+``train.recon_finetune`` for ``grid``), ``train rgb2q`` is stage ``rgb2q`` and ``predict-q`` is
+stage ``qhat`` (Step 3). The same inputs and settings give the pipeline stage's files bit for
+bit. ``OUT/stage.json`` (``OUT/<split>/stage.json`` for ``predict-q``) records the fingerprint
+and the configuration: a rerun with the same flags resumes an interrupted run or says up to
+date, raising ``--epochs`` or ``--patience`` (or another ``--device``) continues a training run,
+and other flags or inputs are refused (exit 2) rather than mixed in. A training folder of an
+older qguide (no ``stage.json``) is taken over when its training loop's own fingerprint matches.
 """
 
 from __future__ import annotations
@@ -57,57 +69,209 @@ def _pattern_finder(root, shape):
     return functools.partial(PatternStore(root).find_mask, shape=shape)
 
 
-def cmd_train_recon(args) -> int:
+# ---- the flags as the configuration a pipeline stage reads ---------------------------------
+def _flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
+def _config(args, keys: dict[str, str], recipe: str, settings_cls):
+    """The configuration of a command's flags: ``keys`` (configuration key -> flag's dest) and
+    every field of ``settings_cls`` as recipe ``train.<recipe>`` (each value checked against its
+    declaration, errors naming the flag)."""
+    import dataclasses
+
+    from qguide.core.config import defaults
+
+    cfg = defaults()
+    for key, dest in keys.items():
+        cfg.set(key, getattr(args, dest), where=_flag(dest))
+    for f in dataclasses.fields(settings_cls):
+        cfg.set(f"train.{recipe}.{f.name}", getattr(args, f.name), where=_flag(f.name))
+    return cfg
+
+
+def _folder_id(path) -> tuple:
+    """An input folder in a fingerprint: its path, and the digest of its outputs when an engine
+    stage wrote it (``qguide qmaps --out``), so that other maps in the same place count as other inputs."""
+    from qguide.core.store import StageManifest
+
+    return str(Path(path).resolve()), StageManifest(path).digest()
+
+
+def _training_splits(args) -> dict:
+    """The training and validation frames of ``--data``."""
     from qguide.data import load_reference_split
+
+    return {s: load_reference_split(args.data, s, depth_scale=args.depth_scale, scale_name="--depth-scale")
+            for s in ("train", "validation")}
+
+
+def _data_salt(args, dsets) -> tuple:
+    """What of the data shapes a command's outputs: the folder, the splits, the depth scale, the frame size."""
+    return (("data", str(Path(args.data).resolve())), ("splits", tuple(dsets)),
+            ("depth_scale", tuple(ds.depth_scale for ds in dsets.values())),
+            ("frame_shape", tuple(next(iter(dsets.values()))[0].shape)))
+
+
+#: the files of a training folder (:mod:`qguide.training.loop`) that an older qguide wrote without stage.json
+_TRAINING_FILES = {"best.safetensors", "best.safetensors.json", "last.safetensors", "last.safetensors.json",
+                   "last.train.safetensors", "last.train.safetensors.json", "log.csv", "done.json", "tb"}
+
+
+def _training_folder(folder: Path) -> bool:
+    """Whether ``folder`` holds only a training run's files (the run's own fingerprint, checked
+    by the training loop, decides whether it resumes)."""
+    names = {p.name for p in folder.iterdir()}
+    return names <= _TRAINING_FILES and bool(names & {"done.json", "last.safetensors"})
+
+
+def _resumable(recipe: str) -> tuple[str, ...]:
+    """The keys a training folder continues under (:data:`qguide.training.recipes.RESUMABLE`):
+    raising ``epochs`` or ``patience`` continues the run, which resumes on any device."""
+    from qguide.training.recipes import RESUMABLE
+
+    return tuple("run.device" if k == "device" else f"train.{recipe}.{k}" for k in RESUMABLE)
+
+
+def _train_in_folder(args, stage, cfg, recipe: str) -> int:
+    """Run a training stage in ``--out`` and print its best checkpoint."""
+    from qguide.pipeline.engine import execute_in_folder
+
+    t = time.time()
+    execute_in_folder(args.out, stage, cfg, progress=args.progress, log=lambda _msg: None,
+                      resumable=_resumable(recipe), adopt=_training_folder)
+    print(f"best checkpoint: {Path(args.out) / 'best.safetensors'} ({time.time() - t:.1f} s)")
+    return 0
+
+
+#: what ``qguide train recon`` sets from its flags besides the recipe: configuration key -> flag's dest
+_RECON_KEYS = {"predictor.name": "model", "predictor.size": "size", "sampling.metric": "metric",
+               "sampling.budget": "budget", "sampling.depth_threshold": "depth_threshold", "run.seed": "seed",
+               "run.device": "device"}
+
+
+def _recon_stage(kind: str, body):
+    """Stage ``recon_<kind>`` as the pipeline declares it (for a kind that is not registered, a
+    network on fixed patterns read from files), with ``body``; and its recipe."""
+    from qguide.patterns.kinds import KINDS
+    from qguide.pipeline.engine import Stage
+    from qguide.pipeline.recon_stages import PREDICTOR_KEYS, PROBLEM_KEYS, recon_reads, recon_role
+
+    if kind in KINDS:
+        role, reads = recon_role(None, kind, None), recon_reads(kind)
+    else:
+        role = "recon_finetune"
+        reads = PREDICTOR_KEYS + PROBLEM_KEYS + (f"train.{role}",)
+    return Stage(f"recon_{kind}", (), reads, body, f"network on {kind} patterns"), role
+
+
+def cmd_train_recon(args) -> int:
+    """Stage ``recon_<pattern>`` (Step 1 DepthReconRand, or a network on fixed patterns) run by the
+    pipeline's engine in ``--out``: the pipeline's training with the flags' settings."""
+    import dataclasses
+
+    from qguide.core.config import RECIPES
     from qguide.core.errors import ConfigError
+    from qguide.core.store import file_digest
     from qguide.metrics import get_metric
     from qguide.patterns import resolve_budget
-    from qguide.training import TrainConfig, train_recon
+    from qguide.pipeline.recon_stages import train_recon_stage
+    from qguide.training import ReconSettings, TrainConfig
 
-    cfg = settings_from_args(TrainConfig, args)
+    settings_from_args(TrainConfig, args)
     get_metric(args.metric)
-    train = load_reference_split(args.data, "train", depth_scale=args.depth_scale, scale_name="--depth-scale")
-    val = load_reference_split(args.data, "validation", depth_scale=args.depth_scale, scale_name="--depth-scale")
-    shape = train[0].shape
-    budget = resolve_budget(args.budget, shape)
+    dsets = _training_splits(args)
+    shape = dsets["train"][0].shape
+    resolve_budget(args.budget, shape)
     fixed = None
     if args.pattern != "random":
         if not args.patterns:
             raise ConfigError(f"--pattern {args.pattern} needs --patterns DIR (per-frame pattern files)")
         fixed = _pattern_finder(args.patterns, shape)
-    t = time.time()
-    best = train_recon(args.model, {"size": args.size}, train, val, args.pattern, budget, args.metric,
-                       args.depth_threshold, cfg, args.out, fixed_patterns=fixed, init_checkpoint=args.init_checkpoint)
-    print(f"best checkpoint: {best} ({time.time() - t:.1f} s)")
-    return 0
+    salt = _data_salt(args, dsets) + (
+        ("patterns", _folder_id(args.patterns) if fixed else None),
+        ("init", file_digest(args.init_checkpoint) if args.init_checkpoint else None))
+
+    def body(ctx) -> dict:
+        c = ctx.cfg
+        return train_recon_stage(c, args.pattern, role, dsets["train"], dsets["validation"],
+                                 resolve_budget(c.sampling.budget, shape), args.out, fixed, args.init_checkpoint,
+                                 ctx.progress)
+
+    stage, role = _recon_stage(args.pattern, body)
+    cfg = _config(args, _RECON_KEYS, role, ReconSettings)
+    if "from_rand" in {f.name for f in dataclasses.fields(RECIPES[role][0])}:  # the pipeline's "from DepthReconRand"
+        cfg.set(f"train.{role}.from_rand", bool(args.init_checkpoint), where="--init-checkpoint")
+    return _train_in_folder(args, dataclasses.replace(stage, salt=salt), cfg, role)
+
+
+#: what ``qguide train rgb2q`` sets from its flags besides the recipe
+_RGB2Q_KEYS = {"rgb2q.name": "model", "rgb2q.size": "size", "rgb2q.power": "power",
+               "rgb2q.adversarial": "adversarial", "sampling.depth_threshold": "depth_threshold",
+               "run.seed": "seed", "run.device": "device"}
+
+
+def _pipeline_stage(name: str):
+    """The pipeline's declaration of stage ``name`` (its configuration keys)."""
+    from qguide.pipeline.stages import build_stages
+
+    return next(s for s in build_stages() if s.name == name)
 
 
 def cmd_train_rgb2q(args) -> int:
-    from qguide.data import load_reference_split
-    from qguide.training import RGB2QConfig, train_rgb2q
+    """Stage ``rgb2q`` (Step 3) run by the pipeline's engine in ``--out`` on the Q maps of ``--qmaps``."""
+    import dataclasses
 
-    cfg = settings_from_args(RGB2QConfig, args)
-    train = load_reference_split(args.data, "train", depth_scale=args.depth_scale, scale_name="--depth-scale")
-    val = load_reference_split(args.data, "validation", depth_scale=args.depth_scale, scale_name="--depth-scale")
-    t = time.time()
-    best = train_rgb2q(args.model, {"size": args.size}, train, val, _finder(args.qmaps, "q", "Q map", train[0].shape),
-                       cfg, args.out, depth_threshold=args.depth_threshold)
-    print(f"best checkpoint: {best} ({time.time() - t:.1f} s)")
-    return 0
+    from qguide.pipeline.rgb2q_stages import train_rgb2q_stage
+    from qguide.rgb2q.translators import translator_spec
+    from qguide.training import RGB2QConfig
+    from qguide.training.recipes import RGB2QTraining
+
+    settings_from_args(RGB2QConfig, args)
+    translator_spec(args.model)
+    dsets = _training_splits(args)
+    qmap = _finder(args.qmaps, "q", "Q map", dsets["train"][0].shape)
+
+    def body(ctx) -> dict:
+        return train_rgb2q_stage(ctx.cfg, dsets["train"], dsets["validation"], qmap, args.out, ctx.progress)
+
+    stage = dataclasses.replace(_pipeline_stage("rgb2q"), deps=(), body=body,
+                                salt=_data_salt(args, dsets) + (("qmaps", _folder_id(args.qmaps)),))
+    return _train_in_folder(args, stage, _config(args, _RGB2Q_KEYS, "rgb2q", RGB2QTraining), "rgb2q")
 
 
 def cmd_predict_q(args) -> int:
-    """Q-hat of one split (the pipeline's ``qhat`` stage calls the same :func:`write_qhats`)."""
+    """Q-hat of one split: the pipeline's ``qhat`` (:func:`write_qhats`) run by its engine in
+    ``--out/<split>`` (``stage.json`` there), so a rerun resumes or says up to date."""
+    from qguide.core.config import defaults
+    from qguide.core.store import FrameStore, file_digest
+    from qguide.core.checkpoint import sidecar_path
     from qguide.data import load_reference_split
+    from qguide.pipeline.engine import Stage, execute_in_folder
     from qguide.pipeline.rgb2q_stages import write_qhats
     from qguide.rgb2q import load_rgb2q
-    from qguide.core.store import FrameStore
 
+    cfg = defaults()
+    cfg.set("run.device", args.device, where="--device")
     model = load_rgb2q(args.model, device=args.device, batch_size=args.batch_size)
     ds = load_reference_split(args.data, args.split, depth_scale=args.depth_scale, scale_name="--depth-scale")
-    store = FrameStore(args.out, "qhat")
-    done = write_qhats(model, [(args.split, n) for n in ds.names], {args.split: ds}, store, overwrite=True)
-    print(f"wrote {len(done)} Q-hat maps to {Path(args.out) / args.split}")
+    folder = Path(args.out) / args.split
+    # maps of an older qguide (no stage.json): made by an unknown model, so all are made again
+    legacy = folder.is_dir() and not (folder / "stage.json").exists() and any(folder.iterdir()) and all(
+        p.suffix == ".npz" for p in folder.iterdir())
+
+    def body(ctx) -> dict:
+        done = write_qhats(model, [(args.split, n) for n in ds.names], {args.split: ds},
+                           FrameStore(args.out, "qhat"), overwrite=legacy)
+        return {"frames": len(done)}
+
+    salt = _data_salt(args, {args.split: ds}) + (
+        ("model", file_digest(args.model), file_digest(sidecar_path(Path(args.model)))),)
+    stage = Stage("qhat", (), ("run.device",), body, f"Q-hat of {len(ds)} frames", salt=salt, per_frame=True)
+    if not execute_in_folder(folder, stage, cfg, progress=False, log=lambda _msg: None, adopt=lambda _f: legacy):
+        print(f"{folder}: {len(ds)} Q-hat maps up to date")
+        return 0
+    print(f"wrote {len(ds)} Q-hat maps to {folder}")
     return 0
 
 

@@ -99,14 +99,18 @@ def stage_config(cfg: Config, stage: Stage) -> dict[str, Any]:
     return {k: over.get(k, cfg[k]) for k in stage.keys() if k not in INERT}
 
 
+def _fingerprint(st: Stage, config: dict[str, Any], deps: list[str]) -> str:
+    spec = {"stage": st.name, "config": config, "deps": deps}
+    if st.salt:
+        spec["salt"] = list(st.salt)
+    return fingerprint(spec)
+
+
 def fingerprints(cfg: Config, stages: Sequence[Stage]) -> dict[str, str]:
     """Fingerprint of every stage: its own keys' values plus its upstream stages' fingerprints."""
     fps: dict[str, str] = {}
     for st in stages:
-        spec = {"stage": st.name, "config": stage_config(cfg, st), "deps": [fps[d] for d in st.deps]}
-        if st.salt:
-            spec["salt"] = list(st.salt)
-        fps[st.name] = fingerprint(spec)
+        fps[st.name] = _fingerprint(st, stage_config(cfg, st), [fps[d] for d in st.deps])
     return fps
 
 
@@ -303,16 +307,41 @@ class _FolderRun:
 
 
 def execute_in_folder(folder: str | Path, stage: Stage, cfg: Config, progress: bool = True,
-                      log: Callable[[str], None] = print) -> bool:
+                      log: Callable[[str], None] = print, resumable: Sequence[str] = (),
+                      adopt: Callable[[Path], bool] | None = None) -> bool:
     """Run (or resume) one stage without upstream stages whose outputs and ``stage.json`` are
-    ``folder`` itself: a command's output folder (``qguide qmaps --out``).
+    ``folder`` itself: a command's output folder (``qguide qmaps --out``, ``qguide train recon --out``).
 
     Done, resumed and verified as a stage of a run is: the fingerprint is derived from the keys
     ``stage`` reads and its ``salt`` (what else shapes the outputs, e.g. the input folder), a
     finished folder whose outputs are intact is skipped, damaged per-frame files are recomputed,
     an interrupted one resumes. A folder that holds the outputs of another fingerprint, or
-    files without a ``stage.json``, is refused rather than cleared (the user named it). Returns
-    whether the stage ran.
+    files without a ``stage.json``, is refused rather than cleared (the user named it). A
+    folder this call created is removed again when the stage fails before writing any output
+    (no partial output). Returns whether the stage ran.
+
+    Parameters
+    ----------
+    folder : path
+        The stage's folder (created if missing).
+    stage : Stage
+        A stage without upstream stages.
+    cfg : Config
+        The configuration it reads (only the keys ``stage`` declares).
+    progress : bool
+        Progress bars.
+    log : callable
+        Receives the engine's one-line messages.
+    resumable : sequence of str
+        Keys whose change continues the stage's outputs instead of being refused: a folder
+        whose ``stage.json`` differs from this configuration in these keys alone is run again
+        with its files kept (a training run raising ``epochs`` continues from its last epoch;
+        the body must accept its earlier outputs).
+    adopt : callable, optional
+        ``adopt(folder) -> bool`` for a folder that holds files but no ``stage.json``: True when
+        they are this command's outputs of an older qguide that the body checks and resumes
+        itself (a training run's own fingerprint); they are kept and the stage runs on them.
+        If it then fails, the folder is left without a ``stage.json`` as it was found.
 
     Raises
     ------
@@ -321,15 +350,35 @@ def execute_in_folder(folder: str | Path, stage: Stage, cfg: Config, progress: b
     """
     from qguide.core import distributed as qdist
     run = _FolderRun(Path(folder), stage, cfg, progress)
-    man = run.manifest(stage.name)
-    old = man.read()
-    if old is None and run.rundir.is_dir() and any(run.rundir.iterdir()):  # never clear what it did not write
+    man, fp, ctx = run.manifest(stage.name), run.fps[stage.name], qdist.get_context()
+    old, fresh = man.read(), not run.rundir.exists()
+    adopted = old is None and not fresh and any(run.rundir.iterdir())
+    if adopted and not (adopt is not None and adopt(run.rundir)):  # never clear what it did not write
         raise ConfigError(f"{run.rundir}: holds files but no stage.json (not written by this command); "
                           "use a new or empty folder")
-    if old and old.get("fingerprint") != run.fps[stage.name]:
+    moved = bool(old) and old.get("fingerprint") != fp
+    if moved and not _continues(old.get("config", {}), stage, cfg, resumable, fp):
         raise ConfigError(f"{man.path}: its outputs were made with other parameters; use another folder")
-    if man.is_done(run.fps[stage.name]):
+    if man.is_done(fp):
         log(f"[{stage.name}] up to date, skipped")
         return False
-    _run_stage(run, stage, False, qdist.get_context(), log)
+    if (adopted or moved) and ctx.is_main:  # running under this fingerprint: _run_stage keeps the files
+        man.start(fp, stage_config(cfg, stage))
+    try:
+        _run_stage(run, stage, False, ctx, log)
+    except BaseException:
+        if ctx.is_main and adopted:
+            man.path.unlink(missing_ok=True)
+        elif ctx.is_main and fresh and not any(p.is_file() and p.name != "stage.json" for p in run.rundir.rglob("*")):
+            shutil.rmtree(run.rundir, ignore_errors=True)  # nothing was computed: leave nothing behind
+        raise
     return True
+
+
+def _continues(recorded: dict[str, Any], stage: Stage, cfg: Config, resumable: Sequence[str], fp: str) -> bool:
+    """Whether a folder stage recorded with configuration ``recorded`` differs from ``cfg`` in
+    ``resumable`` keys alone (``fp``: ``stage``'s fingerprint under ``cfg``)."""
+    if not resumable:
+        return False
+    now = stage_config(cfg, stage)
+    return _fingerprint(stage, {**recorded, **{k: now[k] for k in resumable if k in now}}, []) == fp

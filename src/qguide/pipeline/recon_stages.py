@@ -4,7 +4,8 @@
 other ``recon_<kind>`` trains on that kind's stored patterns (DepthReconGrid, DepthReconSP,
 DepthReconQ = ``recon_importance``, Step 5), optionally started from DepthReconRand's weights
 (``train.recon_finetune.from_rand``); each trains with its recipe (:func:`recon_role`). With an
-untrained P (interpolation) the stages record that nothing needs training.
+untrained P (interpolation) the stages record that nothing needs training. The training itself
+is :func:`train_recon_stage`, which ``qguide train recon`` runs through the engine too.
 """
 
 from __future__ import annotations
@@ -146,22 +147,58 @@ def _train_recon(ctx, kind: str) -> dict:
     if k.trained_if and not c[k.trained_if]:
         return {"trained": False, "note": f"patterns of {kind} are fed to the {k.fallback} network "
                                           f"({k.trained_if} = false)"}
-    from qguide.training import train_recon
-
     fixed = None
     if kind != "random":
         fixed = functools.partial(ctx.layout.patterns(kind).find_mask, shape=ctx.frame_shape())
     start = branch_start(c, ctx.stage.branch)
     role = recon_role(c, kind, ctx.stage.branch)
-    kwargs = dict(model_name=c.predictor.name, model_kwargs=network_kwargs(c.predictor),
-                  train_frames=ctx.split("train"), val_frames=ctx.split("validation"), pattern=kind,
-                  budget=ctx.budget(), metric=c.sampling.metric, depth_threshold=ctx.dt,
-                  cfg=train_config(c, role, ctx.seed, c.run.device, ctx.progress), out_dir=ctx.out,
-                  fixed_patterns=fixed)
+    init = None
     if start:  # retrained with this branch's M from the closest network there is
-        kwargs["init_checkpoint"] = branch_start_checkpoint(ctx, kind)
+        init = branch_start_checkpoint(ctx, kind)
     elif kind != "random" and c[f"train.{role}.from_rand"]:
-        kwargs["init_checkpoint"] = ctx.layout.checkpoint("random")
+        init = ctx.layout.checkpoint("random")
+    return train_recon_stage(c, kind, role, ctx.split("train"), ctx.split("validation"), ctx.budget(), ctx.out,
+                             fixed, init, ctx.progress)
+
+
+def train_recon_stage(c, kind: str, role: str, train, val, budget: int, out, fixed=None, init=None,
+                      progress: bool = True) -> dict:
+    """Train the network of stage ``recon_<kind>`` (paper Step 1 or 5) with recipe ``train.<role>``:
+    the training of the pipeline's stage and of ``qguide train recon`` alike.
+
+    Parameters
+    ----------
+    c : Config or a stage's view of one
+        P (:data:`PREDICTOR_KEYS`), the problem (:data:`PROBLEM_KEYS`: B, DT, M, seed, device)
+        and the recipe.
+    kind : str
+        ``random`` (a fresh uniform pattern per frame and epoch) or a stored pattern kind.
+    role : str
+        The recipe (:func:`recon_role`).
+    train, val : sequence of Frame
+        The training and validation frames.
+    budget : int
+        B in samples (``sampling.budget`` resolved for the frame size).
+    out : path
+        The stage's folder (checkpoints, ``log.csv``, ``done.json``).
+    fixed : callable, optional
+        ``name -> bool HxW`` pattern of a frame (a kind other than ``random``).
+    init : path, optional
+        Starting weights (DepthReconRand's, or the first branch's network).
+    progress : bool
+        Progress bars.
+
+    Returns
+    -------
+    dict
+        The stage's ``info``: ``trained``, ``checkpoint``, ``seconds``.
+    """
+    from qguide.training import train_recon
+
     t = time.time()
-    best = train_recon(**kwargs)
+    best = train_recon(model_name=c.predictor.name, model_kwargs=network_kwargs(c.predictor), train_frames=train,
+                       val_frames=val, pattern=kind, budget=budget, metric=c.sampling.metric,
+                       depth_threshold=float(c.sampling.depth_threshold),
+                       cfg=train_config(c, role, int(c.run.seed), c.run.device, progress), out_dir=out,
+                       fixed_patterns=fixed, init_checkpoint=init)
     return {"trained": True, "checkpoint": str(best), "seconds": time.time() - t}

@@ -1,6 +1,7 @@
 """Stages ``rgb2q`` and ``qhat`` (paper Step 3): train the RGB-to-Q translator, predict Q-hat.
 
-:func:`write_qhats` is what ``qguide predict-q`` calls too.
+The commands run the same code through the engine: ``qguide train rgb2q`` is
+:func:`train_rgb2q_stage`, ``qguide predict-q`` is :func:`write_qhats`.
 """
 
 from __future__ import annotations
@@ -23,14 +24,38 @@ RGB2Q_KEYS = ("rgb2q.name", "rgb2q.size", "rgb2q.power", "rgb2q.adversarial", "t
 def stage_rgb2q(ctx) -> dict:
     """Train RGB2Q on (RGB, Q) pairs of the training split (validation split for early stopping),
     with the ``[train.rgb2q]`` recipe."""
+    qmap = functools.partial(ctx.layout.qmaps().find, shape=ctx.frame_shape())
+    return train_rgb2q_stage(ctx.cfg, ctx.split("train"), ctx.split("validation"), qmap, ctx.out, ctx.progress)
+
+
+def train_rgb2q_stage(c, train, val, qmap, out, progress: bool = True) -> dict:
+    """Train the translator of stage ``rgb2q`` (paper Step 3): the training of the pipeline's
+    stage and of ``qguide train rgb2q`` alike.
+
+    Parameters
+    ----------
+    c : Config or a stage's view of one
+        Reads :data:`RGB2Q_KEYS`, ``sampling.depth_threshold`` (the validation correlation's
+        pixels), ``run.seed`` and ``run.device``.
+    train, val : sequence of Frame
+    qmap : callable
+        ``name -> Q`` (float32 HxW) of a frame.
+    out : path
+        The stage's folder (checkpoints, ``log.csv``, ``done.json``).
+    progress : bool
+
+    Returns
+    -------
+    dict
+        The stage's ``info``: ``checkpoint``, ``seconds``.
+    """
     from qguide.pipeline.recon_stages import train_config
     from qguide.training import train_rgb2q
 
-    c = ctx.cfg
-    qmap = functools.partial(ctx.layout.qmaps().find, shape=ctx.frame_shape())
     t = time.time()
-    best = train_rgb2q(c.rgb2q.name, {"size": c.rgb2q.size}, ctx.split("train"), ctx.split("validation"), qmap,
-                       train_config(c, "rgb2q", ctx.seed, c.run.device, ctx.progress), ctx.out, depth_threshold=ctx.dt)
+    best = train_rgb2q(c.rgb2q.name, {"size": c.rgb2q.size}, train, val, qmap,
+                       train_config(c, "rgb2q", int(c.run.seed), c.run.device, progress), out,
+                       depth_threshold=float(c.sampling.depth_threshold))
     return {"checkpoint": str(best), "seconds": time.time() - t}
 
 
