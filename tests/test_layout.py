@@ -59,3 +59,45 @@ def test_python_dash_m_qguide_is_the_command_line():
     r = subprocess.run([sys.executable, "-m", "qguide", "--version"], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     assert qguide.__version__ in r.stdout + r.stderr
+
+
+def _package_functions() -> dict[str, dict[str, object]]:
+    """``name -> {package: function}`` of the public functions every package's ``__init__`` exports."""
+    import inspect
+    import pkgutil
+
+    found: dict[str, dict[str, object]] = {}
+    packages = ["qguide", *(m.name for m in pkgutil.walk_packages(qguide.__path__, "qguide.") if m.ispkg)]
+    for pkg in packages:
+        if any(part.startswith("_") for part in pkg.split(".")):
+            continue
+        mod = importlib.import_module(pkg)
+        names = getattr(mod, "__all__", None) or [n for n in vars(mod) if not n.startswith("_")]
+        for name in names:
+            obj = inspect.getattr_static(mod, name, None)  # lazy torch-side names stay unloaded
+            if inspect.isfunction(obj):
+                found.setdefault(name, {})[pkg] = obj
+    return found
+
+
+def test_no_two_packages_export_a_function_of_the_same_name_and_another_meaning():
+    """A name exported by several packages is one function re-exported, never two functions
+    (``qguide.nets.available_models`` listed architectures, ``qguide.sensor.models.available_models``
+    the shipped pretrained models)."""
+    clashes = {name: sorted(by_pkg) for name, by_pkg in _package_functions().items()
+               if len({(f.__module__, f.__qualname__) for f in by_pkg.values()}) > 1}
+    assert not clashes, f"one name, several functions: {clashes}"
+    found = _package_functions()
+    assert set(found["available_networks"]) == {"qguide.nets"}
+    assert set(found["available_models"]) == {"qguide.sensor.models"}
+
+
+def test_the_old_name_of_available_networks_warns_and_still_works():
+    from qguide.nets import available_networks
+    from qguide.sensor.models import available_models as pretrained
+
+    for module in ("qguide.nets", "qguide.nets.registry"):
+        with pytest.warns(DeprecationWarning, match=f"{module}.available_networks"):
+            old = getattr(importlib.import_module(module), "available_models")
+        assert old("depth") == available_networks("depth") and "fusionnet" in old()
+    assert "fusionnet" not in pretrained()  # the pretrained models are another list

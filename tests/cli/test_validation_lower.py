@@ -367,9 +367,9 @@ def test_penet_and_pix2pixhd_block_bounds(tmp_path):
             load_checkpoint(ck)
         assert needle in _one_line(e.value), e.value
     # the paper sizes stay buildable
-    from qguide.nets import available_models, check_model_kwargs, model_spec
+    from qguide.nets import available_networks, check_model_kwargs, model_spec
 
-    for name in available_models():
+    for name in available_networks():
         for kw in model_spec(name).size_table().values():
             check_model_kwargs(name, kw)
 

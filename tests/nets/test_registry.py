@@ -15,7 +15,7 @@ from qguide.data.frame import Frame
 from qguide.core.errors import ConfigError, ConfigTypeError, QGuideError
 from qguide.nets import registry
 from qguide.nets.registry import (
-    available_models,
+    available_networks,
     check_model_kwargs,
     create_model,
     model_kwargs,
@@ -87,7 +87,7 @@ def test_a_network_in_one_file_is_built_trained_checkpointed_and_reloaded_by_nam
     from qguide.predictors import available_predictors, create_predictor, is_learned
     from qguide.training import TrainConfig, train_recon
 
-    assert "twoconv" in available_models("depth") and "twoconv" in available_predictors() and is_learned("twoconv")
+    assert "twoconv" in available_networks("depth") and "twoconv" in available_predictors() and is_learned("twoconv")
     m = create_model("twoconv", "tiny")
     assert isinstance(m, new_network.TwoConv) and m.net[0].out_channels == 3 and m.init_kwargs == {"width": 3}
     frames = _frames()
@@ -142,7 +142,7 @@ def test_a_new_translator_in_one_file_is_a_view_of_the_same_registry(monkeypatch
         def forward(self, rgb):
             return self.net(rgb / 127.5 - 1)
 
-    assert "oneconv" in available_translators() and "oneconv" not in available_models("depth")
+    assert "oneconv" in available_translators() and "oneconv" not in available_networks("depth")
     assert not translator_spec("oneconv").adversarial and translator_spec("oneconv").discriminator is None
     g = create_translator("oneconv", "tiny")
     assert g.pad_multiple == 1 and g.init_kwargs == {"width": 3}
@@ -204,19 +204,19 @@ def test_registration_refuses_a_default_that_disagrees_with_its_declaration(monk
         register_model("drift", task="segmentation")
     with pytest.raises(ConfigError, match="only an rgb2q translator trains against a discriminator"):
         register_model("drift", task="depth", adversarial=True)
-    assert "drift" not in available_models()
+    assert "drift" not in available_networks()
 
 
 def test_the_builtins_are_listed_without_importing_their_modules_and_match_their_registrations():
     import subprocess
 
-    code = ("import sys; from qguide.nets import available_models, DEPTH_MODELS; "
+    code = ("import sys; from qguide.nets import available_networks, DEPTH_MODELS; "
             "from qguide.predictors import available_predictors, is_learned; "
-            "assert available_models('depth') == ['fusionnet', 'penet', 'unet'] == list(DEPTH_MODELS); "
+            "assert available_networks('depth') == ['fusionnet', 'penet', 'unet'] == list(DEPTH_MODELS); "
             "assert is_learned('penet') and not is_learned('linear') and 'unet' in available_predictors(); "
             "assert 'torch' not in sys.modules, 'torch imported'")
     subprocess.run([sys.executable, "-c", code], check=True)
-    for name in available_models():  # what the source scan says is what registering says
+    for name in available_networks():  # what the source scan says is what registering says
         spec = model_spec(name)
         assert (spec.name, spec.task) == (name, registry._index()[name][1])
         for kw in spec.size_table().values():

@@ -26,7 +26,9 @@ build.
 
 Importing this package imports no torch: the network classes and helpers below load on first
 use. :data:`MODELS`, :data:`MODEL_PRESETS` and :data:`DEPTH_MODELS` are read-only views of the
-registry, kept for older code.
+registry, kept for older code. :func:`available_networks` lists the architectures (its old name
+``available_models`` still works, with a DeprecationWarning; the shipped pretrained models are
+:func:`qguide.sensor.models.available_models`).
 """
 
 from __future__ import annotations
@@ -38,13 +40,14 @@ from qguide.nets.registry import (
     MAX_PARAMETERS,
     SIZES,
     ModelSpec,
-    available_models,
+    available_networks,
     check_model_kwargs,
     count_parameters_of,
     create_model,
     model_kwargs,
     model_spec,
     register_model,
+    renamed,
 )
 
 #: where the torch-side names live (imported on first use)
@@ -63,15 +66,15 @@ class _View(Mapping):
         self._value, self._task = value, task
 
     def __getitem__(self, name):
-        if name not in available_models(self._task):
+        if name not in available_networks(self._task):
             raise KeyError(name)
         return self._value(model_spec(name))
 
     def __iter__(self):
-        return iter(available_models(self._task))
+        return iter(available_networks(self._task))
 
     def __len__(self):
-        return len(available_models(self._task))
+        return len(available_networks(self._task))
 
     def __repr__(self):
         return f"{type(self).__name__}({sorted(self)})"
@@ -84,13 +87,13 @@ class _Names(Sequence):
         self._task = task
 
     def __getitem__(self, i):
-        return available_models(self._task)[i]
+        return available_networks(self._task)[i]
 
     def __len__(self):
-        return len(available_models(self._task))
+        return len(available_networks(self._task))
 
     def __contains__(self, name):
-        return name in available_models(self._task)
+        return name in available_networks(self._task)
 
     def __repr__(self):
         return repr(tuple(self))
@@ -100,14 +103,14 @@ class _Names(Sequence):
 MODELS = _View(lambda spec: spec.builder)
 #: name -> size -> constructor kwargs (a view of the registry)
 MODEL_PRESETS = _View(lambda spec: spec.size_table())
-#: the depth-completion networks (``available_models("depth")``)
+#: the depth-completion networks (``available_networks("depth")``)
 DEPTH_MODELS = _Names("depth")
 
 
 def __getattr__(name):  # torch is imported only when a network or helper is needed
     if name in _LAZY:
         return getattr(importlib.import_module(f"qguide.nets.{_LAZY[name]}"), name)
-    raise AttributeError(f"module 'qguide.nets' has no attribute {name!r}")
+    return renamed(__name__, name, globals())  # an old name (available_models), with a DeprecationWarning
 
 
 __all__ = [
@@ -124,7 +127,7 @@ __all__ = [
     "SIZES",
     "UNet",
     "VGG19Features",
-    "available_models",
+    "available_networks",
     "bounded_relative",
     "check_model_kwargs",
     "count_parameters",

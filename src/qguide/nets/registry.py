@@ -33,7 +33,7 @@ the model registers).
 
 This module imports no torch. The built-in networks live in the modules of :data:`SEARCHED`;
 their names and tasks are read from the source (the ``@register_model`` lines) so that listing
-them (``available_models``, ``qguide config``) imports nothing, and a model's module is
+them (``available_networks``, ``qguide config``) imports nothing, and a model's module is
 imported on its first lookup.
 """
 
@@ -238,8 +238,12 @@ def _index() -> dict[str, tuple[str, str]]:
     return _INDEX
 
 
-def available_models(task: str | None = None) -> list[str]:
-    """The registered model names (of ``task`` when given), sorted; imports no network module."""
+def available_networks(task: str | None = None) -> list[str]:
+    """The registered network architectures (of ``task`` when given), sorted; imports no network module.
+
+    Not to be confused with :func:`qguide.sensor.models.available_models`, the shipped pretrained
+    models. ``available_models`` is this function's old name (deprecated).
+    """
     if task is not None and task not in TASKS:
         raise ConfigError(f"unknown model task {task!r}; known: {', '.join(TASKS)}")
     names = {n: t for n, (_, t) in _index().items()}
@@ -259,7 +263,7 @@ def model_task(name: str) -> str | None:
 def unknown_model(name: Any, what: str = "model", task: str | None = None,
                   known: list[str] | None = None) -> ConfigError:
     """The one-line error for an unknown name: the known ones (default: the models of ``task``) and the closest."""
-    known = available_models(task) if known is None else known
+    known = available_networks(task) if known is None else known
     hint = difflib.get_close_matches(str(name).lower(), known, n=1)
     return ConfigError(f"unknown {what} {name!r}; known: {', '.join(known)}"
                        + (f" (did you mean {hint[0]!r}?)" if hint else ""))
@@ -292,7 +296,7 @@ def check_model_kwargs(name: str, kwargs: Any) -> dict:
     Parameters
     ----------
     name : str
-        A registered model (:func:`available_models`).
+        A registered model (:func:`available_networks`).
     kwargs : dict
         Constructor keywords (a subset; missing ones take the declared defaults).
 
@@ -422,6 +426,28 @@ def create_model(name: str, size: str | None = "cpu", **overrides):
     return model
 
 
-__all__ = ["DEFAULT_DISCRIMINATOR", "MAX_PARAMETERS", "ModelSpec", "SIZES", "TASKS", "available_models",
+__all__ = ["DEFAULT_DISCRIMINATOR", "MAX_PARAMETERS", "ModelSpec", "SIZES", "TASKS", "available_networks",
            "check_model_kwargs", "count_parameters_of", "create_model", "describe_model", "model_kwargs", "model_spec",
            "model_task", "register_model", "unknown_model"]
+
+
+#: old names of this module's public functions, kept for one release: old -> new
+RENAMED = {"available_models": "available_networks"}
+
+
+def renamed(module: str, name: str, namespace: Mapping[str, Any]) -> Any:
+    """The function an old name of :data:`RENAMED` now has (from ``namespace``, the module
+    ``module``'s globals), with a :class:`DeprecationWarning`; AttributeError for any other name."""
+    import warnings
+
+    new = RENAMED.get(name)
+    if new is None:
+        raise AttributeError(f"module {module!r} has no attribute {name!r}")
+    warnings.warn(f"{module}.{name} is deprecated: use {module}.{new} (the network architectures; "
+                  f"qguide.sensor.models.available_models lists the shipped pretrained models)",
+                  DeprecationWarning, stacklevel=3)
+    return namespace[new]
+
+
+def __getattr__(name):
+    return renamed(__name__, name, globals())

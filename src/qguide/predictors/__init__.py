@@ -21,7 +21,7 @@ from __future__ import annotations
 
 from typing import Callable
 
-from qguide.nets.registry import available_models, model_task, unknown_model
+from qguide.nets.registry import available_networks, model_task, unknown_model
 from qguide.predictors.base import Predictor
 from qguide.predictors.interpolation import (
     LinearInterpolation,
@@ -73,7 +73,7 @@ register_predictor("nearest")(lambda **kw: NearestInterpolation(**kw))
 
 def available_predictors() -> list[str]:
     """The predictor names: the registered factories and the depth networks, sorted."""
-    return sorted(set(PREDICTORS) | set(available_models("depth")))
+    return sorted(set(PREDICTORS) | set(available_networks("depth")))
 
 
 def create_predictor(name: str, **options) -> Predictor:

@@ -34,7 +34,7 @@ from typing import Any, Callable, Mapping
 from qguide.core.errors import ConfigError
 from qguide.nets.registry import (
     ModelSpec,
-    available_models,
+    available_networks,
     create_model,
     model_kwargs,
     model_spec,
@@ -87,15 +87,15 @@ class _Translators(Mapping):
     """``name -> TranslatorSpec`` of every registered translator (a read-only view of the model registry)."""
 
     def __getitem__(self, name):
-        if name not in available_models("rgb2q"):
+        if name not in available_networks("rgb2q"):
             raise KeyError(name)
         return translator_spec(name)
 
     def __iter__(self):
-        return iter(available_models("rgb2q"))
+        return iter(available_networks("rgb2q"))
 
     def __len__(self):
-        return len(available_models("rgb2q"))
+        return len(available_networks("rgb2q"))
 
 
 #: name -> entry (a view of the model registry)
@@ -142,7 +142,7 @@ def register_translator(name: str, *, adversarial: bool, discriminator: Callable
 
 def available_translators() -> list[str]:
     """The registered translator names, sorted (imports no network module)."""
-    return available_models("rgb2q")
+    return available_networks("rgb2q")
 
 
 def translator_spec(name: str) -> TranslatorSpec:

@@ -80,7 +80,9 @@ def _registry() -> dict[str, Path]:
 
 
 def available_models() -> list[str]:
-    """Names of the installed pretrained models (sorted)."""
+    """Names of the installed pretrained models (sorted): what ``qguide models`` lists and
+    :class:`qguide.Sampler` loads by name. The network architectures they are built from are
+    :func:`qguide.nets.available_networks`."""
     return sorted(_registry())
 
 
