@@ -138,6 +138,17 @@ def test_unknown_names(tmp_path, capsys):
     _expect(["run", cfg, "--out", tmp_path / "r"], capsys, "c.toml", "sampling.budget")
 
 
+def test_train_commands_leave_no_output_on_bad_input(tmp_path, capsys):
+    """Found before the stage starts (a missing starting checkpoint) or by its body (not a network):
+    one line, exit 2, and no --out folder."""
+    d = _dataset(tmp_path / "d")
+    base = ["train", "recon", "--data", d, "--size", "tiny", "--epochs", "1", "--quiet"]
+    _expect([*base, "--out", tmp_path / "t1", "--init-checkpoint", tmp_path / "none.safetensors"], capsys,
+            "none.safetensors", "not found")
+    _expect([*base, "--out", tmp_path / "t2", "--model", "linear"], capsys, "'linear'", "depth-completion network")
+    assert not (tmp_path / "t1").exists() and not (tmp_path / "t2").exists()
+
+
 def test_bad_checkpoints(tmp_path, capsys):
     from qguide.core.checkpoint import save_checkpoint
     from qguide.nets import create_model, model_kwargs

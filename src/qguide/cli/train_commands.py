@@ -170,6 +170,7 @@ def cmd_train_recon(args) -> int:
     pipeline's engine in ``--out``: the pipeline's training with the flags' settings."""
     import dataclasses
 
+    from qguide.core.checkpoint import read_checkpoint_meta
     from qguide.core.config import RECIPES
     from qguide.core.errors import ConfigError
     from qguide.core.store import file_digest
@@ -188,6 +189,8 @@ def cmd_train_recon(args) -> int:
         if not args.patterns:
             raise ConfigError(f"--pattern {args.pattern} needs --patterns DIR (per-frame pattern files)")
         fixed = _pattern_finder(args.patterns, shape)
+    if args.init_checkpoint:
+        read_checkpoint_meta(args.init_checkpoint)  # a missing or corrupt file: one line naming it
     salt = _data_salt(args, dsets) + (
         ("patterns", _folder_id(args.patterns) if fixed else None),
         ("init", file_digest(args.init_checkpoint) if args.init_checkpoint else None))
