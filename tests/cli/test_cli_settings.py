@@ -190,3 +190,19 @@ def test_toy_flags_keep_the_figure_defaults():
             q.device) == ("linear", 0.01, 100, "rmse", 100.0, "valid", 0, 0, "auto")
     assert math.isclose(build_parser().parse_args(["pattern", "--kind", "grid", "--rgb", "x", "--budget", "0.01",
                                                    "--out", "o.csv"]).grid_fraction, 0.05)
+
+
+def test_a_number_or_word_setting_takes_both_on_the_command_line():
+    """``micro_batch: int | str`` (0, a count, or "auto"): every form parses; out of range is refused."""
+    import argparse
+
+    from qguide.cli.setting_flags import add_settings_flags, settings_from_args
+    from qguide.training.recipes import TrainConfig
+
+    p = argparse.ArgumentParser()
+    add_settings_flags(p, TrainConfig)
+    for text, want in (("0", 0), ("8", 8), ("auto", "auto")):
+        assert settings_from_args(TrainConfig, p.parse_args(["--micro-batch", text])).micro_batch == want
+    for bad in ("-1", "lots", "5000"):
+        with pytest.raises(SystemExit):
+            p.parse_args(["--micro-batch", bad])

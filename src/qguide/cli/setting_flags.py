@@ -238,12 +238,17 @@ def add_settings_flags(parser: argparse.ArgumentParser, cls) -> None:
         flag = "--" + f.name.replace("_", "-")
         meta = f.metadata
         kind, is_bool = _flag_type(hints[f.name])
+        choices = meta.get("choices")
+        allowed = [a for a in typing.get_args(hints[f.name]) if a is not type(None)]
+        if str in allowed and choices and (int in allowed or float in allowed):  # a number or a word: 0 or "auto"
+            kind = _with_words(_int_type(meta) if int in allowed else _float_type(meta), tuple(choices))
+            choices = None
         if is_bool:
             act = group.add_argument(flag, dest=f.name, action=argparse.BooleanOptionalAction, default=f.default,
                                      help=_help(meta))
         else:
             act = group.add_argument(flag, dest=f.name, type=_ranged(kind, meta), default=f.default,
-                                     choices=meta.get("choices"), help=_help(meta), metavar=f.name.upper())
+                                     choices=choices, help=_help(meta), metavar=f.name.upper())
         act.setting, act.setting_default = (cls, f.name), True  # type: ignore[attr-defined]
 
 
