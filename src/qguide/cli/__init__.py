@@ -112,15 +112,9 @@ def cmd_qmaps(args) -> int:
         raise ConfigError(f"{out}: holds Q maps of an older qguide (qmaps.json) whose parameters cannot be "
                           "checked; use another --out")
     stage = _qmaps_stage(args, dsets, shape, budget, pred)
-    fresh, t = not out.exists(), time.time()
-    try:
-        ran = execute_in_folder(out, stage, cfg, progress=not args.quiet, log=lambda _msg: None)
-    except BaseException:
-        if fresh and not any(p.is_file() and p.name != "stage.json" for p in out.rglob("*")):
-            import shutil
-
-            shutil.rmtree(out, ignore_errors=True)  # nothing was computed: leave nothing behind
-        raise
+    t = time.time()
+    # a folder this call created is removed by the engine when the stage fails before any output
+    ran = execute_in_folder(out, stage, cfg, progress=not args.quiet, log=lambda _msg: None)
     if not ran:
         print(f"{out}: Q maps up to date")
         return 0
