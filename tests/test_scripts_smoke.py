@@ -1,5 +1,5 @@
 """Smoke tests of the study scripts that no other test runs (compare_with_linear, rgb2q_study,
-scaling_study) on a tiny run, and the rule that every script uses qguide's public API only.
+scaling_study, leave_one_room_out) on a tiny run, and the rule that every script uses qguide's public API only.
 
 The other scripts have their smoke tests beside the code they study: make_pretrained,
 transfer_study, transfer_mix and correction_bound_study in test_sampler.py, completion_study in
@@ -24,7 +24,7 @@ BENCHMARKS = SCRIPTS.parent / "benchmarks"
 SMOKED_ELSEWHERE = {"make_pretrained": "test_sampler.py", "transfer_study": "test_sampler.py",
                     "transfer_mix": "test_sampler.py", "correction_bound_study": "test_sampler.py",
                     "completion_study": "test_selfcheck.py", "twopass_rule_study": "test_twopass.py"}
-SMOKED_HERE = ("compare_with_linear", "rgb2q_study", "scaling_study")
+SMOKED_HERE = ("compare_with_linear", "rgb2q_study", "scaling_study", "leave_one_room_out")
 
 
 def _load(path: Path):
@@ -143,3 +143,46 @@ def test_scaling_study_one_point(tmp_path, capsys):
     assert set(point["m"]["rmse"]) >= {"random", "grid", "importance", "oracle"}
     assert "frames_6" in (tmp_path / "scaling.md").read_text() or "6 frames" in (tmp_path / "scaling.md").read_text()
     assert (tmp_path / "scaling.png").stat().st_size > 0
+
+
+@pytest.mark.slow
+def test_leave_one_room_out_on_a_tiny_model(tiny_run, tmp_path, capsys):
+    """The tiny run packaged as a model, on its own test split as a room and at home: every measure
+    follows from completion_study's summary, the table names both, and a rerun resumes."""
+    from qguide.sensor.models import package_run
+
+    model = tmp_path / "tinymodel"
+    package_run(tiny_run, model, "tinymodel", description="tiny test model")
+    case = f"{model}@{tiny_run / 'data'}"
+    argv = ["--out", str(tmp_path / "loro"), "--max-frames", "2", "--row", f"tiny -> tiny={case}",
+            "--home", f"tiny at home={case}"]
+    mod = _load(SCRIPTS / "leave_one_room_out.py")
+    assert mod.main(argv) == 0
+    doc = json.loads((tmp_path / "loro" / "leave_one_room_out.json").read_text())
+    (row,), (home,) = doc["rows"], doc["home"]
+    summary = json.loads((tmp_path / "loro" / "0-tiny-tiny" / "summary.json").read_text())["summary"]
+    imp, grd = summary["importance"], summary["grid"]
+    m = row["measures"]
+    n = imp["frames"]
+    assert 1 <= n <= 2 and m["frames"] == n and m["importance"]["auto"] == imp["auto"]
+    assert m["a_auto_vs_linear"] == pytest.approx(imp["auto"] / imp["linear"] - 1)
+    assert m["b_importance_auto_vs_grid_linear"] == pytest.approx(imp["auto"] / grd["linear"] - 1)
+    assert m["c_importance_linear_vs_grid_linear"] == pytest.approx(imp["linear"] / grd["linear"] - 1)
+    assert m["d_network_share"]["importance"] == imp["auto_chose_network"]
+    assert home["measures"]["importance_network_vs_grid_network"] == pytest.approx(imp["network"] / grd["network"] - 1)
+    md = (tmp_path / "loro" / "leave_one_room_out.md").read_text()
+    assert f"| tiny -> tiny | {n} |" in md and f"| tiny at home | {n} |" in md and "of 1 rooms" in md
+    assert "python scripts/completion_study.py --model" in md
+    capsys.readouterr()
+    assert mod.main(argv) == 0  # resumed: completion_study finds its rows and recomputes no frame
+    assert json.loads((tmp_path / "loro" / "leave_one_room_out.json").read_text())["rows"] == doc["rows"]
+
+
+def test_leave_one_room_out_refuses_a_bad_case(tmp_path, capsys):
+    mod = _load(SCRIPTS / "leave_one_room_out.py")
+    assert mod.main(["--out", str(tmp_path), "--row", "no model here"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "LABEL=MODEL@DATA" in err[0]
+    assert mod.main(["--out", str(tmp_path)]) == 2
+    assert "at least one --row or --home" in capsys.readouterr().err
+    assert not any(tmp_path.iterdir())
