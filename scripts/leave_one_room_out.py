@@ -92,19 +92,27 @@ def _pct(x: float) -> str:
     return f"{x:+.1%}"
 
 
+def _row(r: dict, keys: tuple[str, ...]) -> str:
+    """One table row: label, frames, the RMSE of both patterns' three completions, ``keys`` as
+    relative differences, the self-check's share of the network."""
+    m = r["measures"]
+    i, g, d = m["importance"], m["grid"], m["d_network_share"]
+    return (f"| {r['label']} | {m['frames']} | {i['network']:.4f} / {i['linear']:.4f} / {i['auto']:.4f} | "
+            f"{g['network']:.4f} / {g['linear']:.4f} / {g['auto']:.4f} | " + " | ".join(_pct(m[k]) for k in keys)
+            + f" | {d['importance']:.0%}; {d['grid']:.0%} |")
+
+
+ROOM_KEYS = ("a_auto_vs_linear", "b_importance_auto_vs_grid_linear", "c_importance_linear_vs_grid_linear")
+HOME_KEYS = ("importance_network_vs_grid_network", "importance_auto_vs_grid_auto")
+
+
 def markdown(rows: list[dict], homes: list[dict]) -> str:
     """The two tables (rooms never seen; at home), the verdicts against the issue's targets, the commands."""
     out = ["## Rooms the model never saw", "",
            "| train -> test | frames | importance: network / linear / default | grid: network / linear / default "
            "| (a) default vs linear | (b) importance + default vs grid + linear | (c) importance vs grid, linear "
            "| (d) self-check kept the network (importance; grid) |", "|---|---|---|---|---|---|---|---|"]
-    for r in rows:
-        m = r["measures"]
-        i, g, d = m["importance"], m["grid"], m["d_network_share"]
-        out.append(f"| {r['label']} | {m['frames']} | {i['network']:.4f} / {i['linear']:.4f} / {i['auto']:.4f} | "
-                   f"{g['network']:.4f} / {g['linear']:.4f} / {g['auto']:.4f} | {_pct(m['a_auto_vs_linear'])} | "
-                   f"{_pct(m['b_importance_auto_vs_grid_linear'])} | {_pct(m['c_importance_linear_vs_grid_linear'])} | "
-                   f"{d['importance']:.0%}; {d['grid']:.0%} |")
+    out += [_row(r, ROOM_KEYS) for r in rows]
     if rows:
         a_ok = sum(r["measures"]["a_auto_vs_linear"] <= 0.03 for r in rows)
         b_ok = sum(r["measures"]["b_importance_auto_vs_grid_linear"] < 0 for r in rows)
@@ -116,13 +124,7 @@ def markdown(rows: list[dict], homes: list[dict]) -> str:
                 "| test | frames | importance: network / linear / default | grid: network / linear / default "
                 "| importance + networks vs grid + networks | importance + default vs grid + default "
                 "| self-check kept the network (importance; grid) |", "|---|---|---|---|---|---|---|"]
-        for r in homes:
-            m = r["measures"]
-            i, g, d = m["importance"], m["grid"], m["d_network_share"]
-            out.append(f"| {r['label']} | {m['frames']} | {i['network']:.4f} / {i['linear']:.4f} / {i['auto']:.4f} | "
-                       f"{g['network']:.4f} / {g['linear']:.4f} / {g['auto']:.4f} | "
-                       f"{_pct(m['importance_network_vs_grid_network'])} | {_pct(m['importance_auto_vs_grid_auto'])} | "
-                       f"{d['importance']:.0%}; {d['grid']:.0%} |")
+        out += [_row(r, HOME_KEYS) for r in homes]
     out += ["", "Commands (each row's `completion_study.py` run):", "", "```bash"]
     out += [f"python scripts/completion_study.py {shlex.join(r['args'])}" for r in rows + homes] + ["```"]
     return "\n".join(out) + "\n"
