@@ -108,12 +108,13 @@ HOME_KEYS = ("importance_network_vs_grid_network", "importance_auto_vs_grid_auto
 
 def markdown(rows: list[dict], homes: list[dict]) -> str:
     """The two tables (rooms never seen; at home), the verdicts against the issue's targets, the commands."""
-    out = ["## Rooms the model never saw", "",
-           "| train -> test | frames | importance: network / linear / default | grid: network / linear / default "
-           "| (a) default vs linear | (b) importance + default vs grid + linear | (c) importance vs grid, linear "
-           "| (d) self-check kept the network (importance; grid) |", "|---|---|---|---|---|---|---|---|"]
-    out += [_row(r, ROOM_KEYS) for r in rows]
+    out = []
     if rows:
+        out += ["## Rooms the model never saw", "",
+                "| train -> test | frames | importance: network / linear / default | grid: network / linear / default "
+                "| (a) default vs linear | (b) importance + default vs grid + linear | (c) importance vs grid, linear "
+                "| (d) self-check kept the network (importance; grid) |", "|---|---|---|---|---|---|---|---|"]
+        out += [_row(r, ROOM_KEYS) for r in rows]
         a_ok = sum(r["measures"]["a_auto_vs_linear"] <= 0.03 for r in rows)
         b_ok = sum(r["measures"]["b_importance_auto_vs_grid_linear"] < 0 for r in rows)
         out += ["", f"- (a) default completion at most 3% worse than interpolation: {a_ok} of {len(rows)} rooms.",

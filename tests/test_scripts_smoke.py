@@ -176,6 +176,9 @@ def test_leave_one_room_out_on_a_tiny_model(tiny_run, tmp_path, capsys):
     capsys.readouterr()
     assert mod.main(argv) == 0  # resumed: completion_study finds its rows and recomputes no frame
     assert json.loads((tmp_path / "loro" / "leave_one_room_out.json").read_text())["rows"] == doc["rows"]
+    assert mod.main(["--out", str(tmp_path / "home"), "--max-frames", "1", "--home", f"tiny at home={case}"]) == 0
+    md = (tmp_path / "home" / "leave_one_room_out.md").read_text()
+    assert "## At home" in md and "Rooms the model never saw" not in md  # no empty table
 
 
 def test_leave_one_room_out_refuses_a_bad_case(tmp_path, capsys):
