@@ -2,7 +2,7 @@
 
     python scripts/rgb2q_study.py --run runs/7scenes --name base
     python scripts/rgb2q_study.py --run runs/7scenes --name aug --set train.rgb2q.colour_aug=0.2 --set train.rgb2q.scale_aug=1.2
-    python scripts/rgb2q_study.py --run runs/7scenes --name p2p --set rgb2q.name=pix2pixhd --set rgb2q.adversarial=false
+    python scripts/rgb2q_study.py --run runs/7scenes --name p2p --set rgb2q.name=pix2pixhd --set train.rgb2q.adversarial=false
     python scripts/rgb2q_study.py --run runs/7scenes --name ens3 --ensemble 3
 
 For each variant: a resumable variant of the run (:meth:`qguide.pipeline.Run.variant`, in

@@ -87,7 +87,7 @@ def test_every_script_has_a_smoke_test():
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory):
     rundir = tmp_path_factory.mktemp("scripts") / "run"
-    run_pipeline(rundir, load_config("tiny", ["data.frames=6", "evaluation.figures=1", "run.workers=1"]),
+    run_pipeline(rundir, load_config("tiny", ["data.options.frames=6", "evaluation.figures=1", "run.workers=1"]),
                  progress=False, log=lambda _m: None)
     return rundir
 
@@ -104,7 +104,7 @@ def test_compare_with_linear(tiny_run, capsys):
 def test_rgb2q_study_on_variants(tiny_run, capsys):
     mod = _load(SCRIPTS / "rgb2q_study.py")
     assert mod.main(["--run", str(tiny_run), "--name", "base", "--max-frames", "2"]) == 0
-    assert mod.main(["--run", str(tiny_run), "--name", "lr", "--set", "rgb2q.lr=0.001", "--max-frames", "2"]) == 0
+    assert mod.main(["--run", str(tiny_run), "--name", "lr", "--set", "train.rgb2q.lr=0.001", "--max-frames", "2"]) == 0
     rows = json.loads((tiny_run / "rgb2q_study.json").read_text())
     assert [r["name"] for r in rows] == ["base", "lr"]
     for r in rows:
@@ -118,7 +118,7 @@ def test_rgb2q_study_on_variants(tiny_run, capsys):
     assert os.stat(lr.path("rgb2q")).st_ino != os.stat(tiny_run / "rgb2q" / "best.safetensors").st_ino
     q = sorted(p.relative_to(tiny_run / "qmaps") for p in (tiny_run / "qmaps").rglob("*.npz"))
     assert q and all(os.stat(lr.dir("qmaps") / p).st_ino == os.stat(tiny_run / "qmaps" / p).st_ino for p in q)
-    assert rows[0]["train_seconds"] < 60 and rows[1]["set"] == ["rgb2q.lr=0.001"]
+    assert rows[0]["train_seconds"] < 60 and rows[1]["set"] == ["train.rgb2q.lr=0.001"]
     assert mod.main(["--run", str(tiny_run), "--name", "bad", "--set", "rgb2q.nope=1"]) == 2
     assert "rgb2q_study: error:" in capsys.readouterr().err
     assert mod.main(["--run", str(tiny_run), "--name", "bad", "--set", "run.seed=1"]) == 2
@@ -133,8 +133,8 @@ def test_rgb2q_study_on_variants(tiny_run, capsys):
 
 @pytest.mark.slow
 def test_scaling_study_one_point(tmp_path, capsys):
-    sets = ["data.width=64", "data.height=48", "rgb2q.size=tiny", "rgb2q.epochs=1", "sampling.J=4",
-            "run.workers=1", "evaluation.bootstrap=20", "evaluation.figures=1", "sampling.sigma_grid=[2.0]"]
+    sets = ["data.options.width=64", "data.options.height=48", "rgb2q.size=tiny", "train.rgb2q.epochs=1", "sampling.J=4",
+            "run.workers=1", "evaluation.bootstrap=20", "evaluation.figures=1", "sampling.search.sigma=[2.0]"]
     argv = ["--out", str(tmp_path), "--axes", "frames", "--frame-counts", "6"] + sum((["--set", s] for s in sets), [])
     assert _load(SCRIPTS / "scaling_study.py").main(argv) == 0
     assert "1 points ->" in capsys.readouterr().out

@@ -25,8 +25,12 @@ from qguide.cli.setting_flags import add_setting_flag, declaration
 SRC = Path(qguide.__file__).parent
 #: the flags of the method's parameters (and of the run's seed, device, workers): never by hand
 PROBLEM_FLAGS = {"--budget", "--depth-threshold", "--seed", "--metric", "--J", "-J", "--iterations", "--sigma",
-                 "--smoothing", "--grid-fraction", "--compactness", "--device", "--predictor", "--qmap-region",
-                 "--region", "--workers", "--depth-scale", "--source-depth-scale", "--batch"}
+                 "--smoothing", "--grid-fraction", "--device", "--predictor", "--workers", "--depth-scale",
+                 "--source-depth-scale", "--batch"}
+#: flags of a function's keyword whose value a run fixes as a constant of the method (schema 3 made
+#: them constants: no setting declares them), each flag's default that constant
+CONSTANT_FLAGS = {("qmaps", "--qmap-region"): ("qguide.pipeline.qmap_stage", "QMAP_REGION"),
+                  ("pattern", "--compactness"): ("qguide.patterns.superpixel", "SLIC_COMPACTNESS")}
 
 
 def _commands(parser, prefix=()):
@@ -190,3 +194,12 @@ def test_toy_flags_keep_the_figure_defaults():
             q.device) == ("linear", 0.01, 100, "rmse", 100.0, "valid", 0, 0, "auto")
     assert math.isclose(build_parser().parse_args(["pattern", "--kind", "grid", "--rgb", "x", "--budget", "0.01",
                                                    "--out", "o.csv"]).grid_fraction, 0.05)
+
+
+def test_the_flags_of_the_method_constants_default_to_the_constants():
+    import importlib
+
+    acts = {(c, max(a.option_strings, key=len)): a for c, a in _flags()}
+    for (cmd, flag), (module, name) in CONSTANT_FLAGS.items():
+        act = acts[(cmd, flag)]
+        assert not hasattr(act, "setting") and act.default == getattr(importlib.import_module(module), name), flag

@@ -16,8 +16,9 @@ def test_presets_load():
         assert p in names
         load_config(preset=p)
     paper = load_config(preset="paper")
-    assert (paper.data.width, paper.data.height, paper.sampling.budget, paper.sampling.J) == (1280, 760, 9728, 100)
-    assert paper["data.width"] == 1280
+    assert (paper.data.options["width"], paper.data.options["height"], paper.sampling.budget, paper.sampling.J) == \
+        (1280, 760, 9728, 100)
+    assert paper["data.options"]["width"] == 1280
 
 
 def test_overrides_and_types(tmp_path):
@@ -53,14 +54,17 @@ def test_overrides_and_types(tmp_path):
 
 
 @pytest.mark.parametrize("item, match", [
-    ("sampling.compactness=0", "sampling.compactness must be >"),
-    ("sampling.smoothing_grid=[]", "smoothing_grid"),
+    ("sampling.search.smoothing=[]", "sampling.search.smoothing: must hold at least one blur"),
+    ("sampling.search.grid_fraction=[0.05, 1.5]", r"sampling.search.grid_fraction: every item must be a number in \[0, 0.99\]"),
+    ("sampling.search.sigmas=[1.0]", "sampling.search: unknown entry 'sigmas' \\(did you mean 'sigma'\\?\\)"),
+    ("sampling.search.sigma=2.0", "sampling.search.sigma must be a list"),
     ("data.depth_scale=0", "data.depth_scale must be >"),
     ("train.recon.patience=-1", "train.recon.patience must be >="),
     ("evaluation.figures=-2", "evaluation.figures must be >="),
     ("train.rgb2q.lr=nan", "train.rgb2q.lr must be finite"),
     ("sampling.J=1000000000", "sampling.J must be <="),
-    ("data.frames=1000000000", "data.frames must be <="),
+    ("data.options.frames=1000000000", "data.options.frames must be <="),
+    ("data.options.frame=10", "data.options: unknown option 'frame' of the synthetic source \\(did you mean 'frames'\\?\\)"),
     ("sampling.sigma=1e6", "sampling.sigma must be <="),
     ("sampling.smoothing=1e9", "sampling.smoothing must be <="),
     ("run.device=mps", "run.device: unsupported device 'mps'"),
@@ -121,8 +125,9 @@ def _other_value(key: str, cfg: Config):
                "data.root": "/somewhere", "sampling.metric": "mad", "run.device": "cpu", "run.name": "other",
                "predictor.size": "paper", "rgb2q.size": "paper",
                "sampling.sigma": 2.5, "sampling.smoothing": 1.5, "predictor.qmap_batch": 3,
-               "data.resize": [32, 24], "data.max_frames": [3, 2, 1], "sampling.sigma_grid": [1.5],
-               "sampling.smoothing_grid": [0.5], "sampling.grid_fraction": 0.1, "sampling.grid_fraction_grid": [0.05, 0.5],
+               "data.resize": [32, 24], "data.max_frames": [3, 2, 1], "data.options": {**cfg.data.options, "frames": 7},
+               "sampling.search": {"sigma": [1.5], "smoothing": [0.5], "grid_fraction": [0.05, 0.5]},
+               "sampling.grid_fraction": 0.1,
                "data.sources": [{"format": "tum", "root": "/somewhere"}]}
     field = key.rsplit(".", 1)[1]
     special.update({key: {"lr": 0.003, "l1_weight": 2.0, "vgg_weights": "/vgg.pt"}[field]}

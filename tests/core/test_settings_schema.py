@@ -1,4 +1,4 @@
-"""Training recipes, the configuration schema and its one migration (issue 28)."""
+"""Training recipes, the configuration schema and its one migration, 1 -> 3 and 2 -> 3 (issue 28)."""
 
 import dataclasses
 import tomllib
@@ -6,8 +6,8 @@ import warnings
 
 import pytest
 
-from qguide.core.config import (METHOD_KEYS, RECIPES, SCHEMA, list_presets, load_config, migrate, preset_text,
-                           to_toml)
+from qguide.core.config import (CONSTANT_IN_3, METHOD_KEYS, RECIPES, SCHEMA, Config, list_presets, load_config,
+                                migrate, preset_text, to_toml)
 from qguide.core.errors import ConfigError
 from qguide.pipeline import fingerprints
 
@@ -75,7 +75,7 @@ def test_quick_resolves_every_training_setting_as_before():
     assert (rq.adversarial, rq.power, rq.scale_aug, rq.colour_aug, rq.l1_weight) == (False, 0.25, 1.0, 0.0, None)
 
 
-def test_presets_and_shipped_models_are_schema_2():
+def test_presets_and_shipped_models_are_the_current_schema():
     from importlib import resources
 
     for name in list_presets():
@@ -115,11 +115,10 @@ def test_migrate_maps_every_old_key_and_names_it():
            "gofer": {"enabled": True, "epochs": 3}, "sampling": {"grid_fraction_margin": 0.0}}
     with pytest.warns(DeprecationWarning) as rec:
         new = migrate(old, "old.toml")
-    assert new == {"predictor": {"name": "unet"}, "rgb2q": {"name": "regression", "adversarial": False},
-                   "gofer": {"enabled": True},
+    assert new == {"predictor": {"name": "unet"}, "rgb2q": {"name": "regression"}, "gofer": {"enabled": True},
                    "train": {"recon": {"epochs": 6, "lr": 0.002}, "recon_finetune": {"epochs": 4, "from_rand": True},
-                             "recon_branch": {"epochs": 2, "warm_start": True}, "rgb2q": {"epochs": 10},
-                             "gofer": {"epochs": 3}}}
+                             "recon_branch": {"epochs": 2, "warm_start": True},
+                             "rgb2q": {"epochs": 10, "adversarial": False}, "gofer": {"epochs": 3}}}
     msg = str(rec[0].message)
     assert msg.startswith("old.toml: configuration schema 1")
     for pair in ("predictor.epochs -> train.recon.epochs", "rgb2q.epochs -> train.rgb2q.epochs",
@@ -167,8 +166,13 @@ epochs = 2
     ("sampling.qmap_predictor=linear", "sampling.qmap_predictor = 'linear' is no longer a setting"),
     ("rgb2q.ensemble=3", "rgb2q.ensemble = 3 is no longer a setting"),
     ("sampling.grid_fraction_margin=0.03", "sampling.grid_fraction_margin = 0.03 is no longer a setting"),
+    # schema 3's constants, at another value
+    ("sampling.qmap_region=frame", "sampling.qmap_region = 'frame' is no longer a setting \\(schema 3\\): Algorithm 1"),
+    ("sampling.compactness=10", "sampling.compactness = 10 is no longer a setting \\(schema 3\\): the superpixel"),
+    ("gofer.nms_radius=2", "gofer.nms_radius = 2 is no longer a setting \\(schema 3\\)"),
+    ("rgb2q.power=0.5", "rgb2q.power = 0.5 is no longer a setting \\(schema 3\\): RGB2Q learns Q\\*\\*0.25"),
 ])
-def test_a_removed_experiment_switch_is_refused_in_one_line(item, match):
+def test_a_removed_switch_or_constant_is_refused_in_one_line(item, match):
     with pytest.raises(ConfigError, match=match) as exc:
         load_config(preset="tiny", overrides=[item])
     assert "\n" not in str(exc.value) and str(exc.value).startswith("--set ")
@@ -204,9 +208,10 @@ def test_schema_is_written_and_checked(tmp_path):
         warnings.simplefilter("error", DeprecationWarning)
         assert load_config(p) == load_config(preset="quick")
     p.write_text(f"schema = {SCHEMA + 1}\n")
-    with pytest.raises(ConfigError, match=r"c\.toml: configuration schema 3 is newer than this qguide's \(2\)"):
+    with pytest.raises(ConfigError, match=rf"c\.toml: configuration schema {SCHEMA + 1} is newer than this qguide's "
+                                          rf"\({SCHEMA}\)"):
         load_config(p)
-    p.write_text(f"schema = {SCHEMA}\n[predictor]\nepochs = 3\n")  # an old key in a schema 2 file
+    p.write_text(f"schema = {SCHEMA}\n[predictor]\nepochs = 3\n")  # a schema 1 key in a current file
     with pytest.raises(ConfigError, match="since configuration schema 2 it is 'train.recon.epochs'"):
         load_config(p)
     p.write_text('schema = "two"\n')
@@ -214,26 +219,12 @@ def test_schema_is_written_and_checked(tmp_path):
         load_config(p)
 
 
-def test_an_old_run_folder_is_refused_with_one_line(tmp_path):
-    """A run folder of schema 1 (stages fingerprinted by the old key names) is not resumed: one line."""
-    from qguide.pipeline import run_pipeline
-
-    old = tmp_path / "old"
-    (old / "data").mkdir(parents=True)
-    (old / "data" / "stage.json").write_text("{}")
-    (old / "config.toml").write_text('[predictor]\nepochs = 2\n')
-    with pytest.raises(ConfigError, match="a run folder of configuration schema 1, this qguide's is 2") as exc:
-        run_pipeline(old, load_config(preset="tiny"), stages=["data"], progress=False, log=lambda _m: None)
-    assert "\n" not in str(exc.value)
-    assert (old / "config.toml").read_text() == '[predictor]\nepochs = 2\n'  # left as it was
-
-
 def test_method_keys_are_few_and_the_recipes_hold_the_training():
-    """The permanent surface: about 40 method keys (the issue's target is 20-30; see the report), no
+    """The permanent surface: 36 method keys (the issue's target is about 20; see the report), no
     training setting among them, and every recipe's class a training-settings class."""
     from qguide.training.recipes import TrainSettings
 
-    assert len(METHOD_KEYS) <= 46
+    assert len(METHOD_KEYS) <= 36
     training = {f.name for f in dataclasses.fields(TrainSettings)}
     assert not [k for k in METHOD_KEYS if k.split(".")[1] in training]
     assert all(issubclass(cls, TrainSettings) for cls, _, _ in RECIPES.values())
@@ -249,3 +240,117 @@ def test_the_old_train_config_call_still_works():
         old_recon, old_rgb2q = train_config(cfg.predictor, 3, "cpu", False), train_config(cfg.rgb2q, 3, "cpu", False)
     assert old_recon == train_config(cfg, "recon", 3, "cpu", False) and old_recon.epochs == 16
     assert old_rgb2q == train_config(cfg, "rgb2q", 3, "cpu", False) and old_rgb2q.adversarial is False
+
+
+# the tiny preset as schema 2 wrote it (qguide before the search table and the sources' options)
+TINY_2 = """schema = 2
+[run]
+name = "tiny"
+[data]
+source = "synthetic"
+seed = -1
+frames = 8
+width = 64
+height = 48
+[sampling]
+budget = 0.02
+J = 4
+qmap_region = "valid"
+sigma_grid = [1.0, 2.0]
+smoothing_grid = [0.0, 1.0, 2.0]
+grid_fraction_grid = [0.05, 0.15, 0.3, 0.5]
+compactness = 20.0
+[predictor]
+size = "tiny"
+[rgb2q]
+size = "tiny"
+power = 0.25
+adversarial = true
+[gofer]
+nms_radius = 0
+[evaluation]
+random_patterns = 2
+bootstrap = 100
+figures = 1
+[train.base]
+batch_size = 4
+patience = 2
+[train.recon]
+epochs = 2
+[train.rgb2q]
+epochs = 2
+"""
+
+
+def test_a_schema_2_file_loads_as_the_current_preset(tmp_path):
+    """Every schema 2 key is upgraded (or, at its fixed value, dropped), each named in one warning,
+    and the file gives the configuration, so the fingerprints, of today's preset."""
+    p = tmp_path / "old.toml"
+    p.write_text(TINY_2)
+    with pytest.warns(DeprecationWarning) as rec:
+        old = load_config(p)
+    msgs = [str(w.message) for w in rec if issubclass(w.category, DeprecationWarning)]
+    assert len(msgs) == 1 and msgs[0].startswith(f"{p}: configuration schema 2, upgraded to {SCHEMA}: ")
+    for pair in ("data.frames -> data.options.frames", "data.seed -> data.options.seed",
+                 "sampling.sigma_grid -> sampling.search.sigma", "sampling.smoothing_grid -> sampling.search.smoothing",
+                 "sampling.grid_fraction_grid -> sampling.search.grid_fraction",
+                 "rgb2q.adversarial -> train.rgb2q.adversarial", "sampling.qmap_region (removed",
+                 "sampling.compactness (removed", "rgb2q.power (removed", "gofer.nms_radius (removed"):
+        assert pair in msgs[0], pair
+    new = load_config(preset="tiny")
+    new.set("data.options.seed", -1)  # written out by schema 2, the default
+    assert old == new and fingerprints(old) == fingerprints(new)
+
+
+def test_migrate_2_drops_the_synthetic_keys_of_another_source():
+    raw = {"schema": 2, "data": {"source": "7scenes", "root": "x", "frames": 60, "width": 160, "height": 96},
+           "sampling": {"sigma_grid": [1.0]}}
+    with pytest.warns(DeprecationWarning, match=r"data.frames \(dropped: only the synthetic source read it\)"):
+        new = migrate(raw, "m.toml")
+    assert new == {"data": {"source": "7scenes", "root": "x"}, "sampling": {"search": {"sigma": [1.0]}}}
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", DeprecationWarning)  # schema 3: nothing to do
+        assert migrate({"schema": SCHEMA, **new}, "m.toml") == new
+
+
+@pytest.mark.parametrize("key", sorted(CONSTANT_IN_3))
+def test_a_key_made_constant_is_dropped_at_its_value(key):
+    value = CONSTANT_IN_3[key][0]
+    with pytest.warns(DeprecationWarning, match=f"{key} \\(removed; it was {value!r}, now a constant\\)"):
+        assert load_config(preset="tiny", overrides=[f"{key}={value!r}".replace("'", '"')]) == load_config(preset="tiny")
+
+
+def test_schema_2_set_keys_still_work_with_a_warning():
+    with pytest.warns(DeprecationWarning, match=r"data.frames -> data.options.frames"):
+        cfg = load_config(preset="tiny", overrides=["data.frames=6"])
+    assert cfg.data.options == {"frames": 6, "width": 64, "height": 48}
+    with pytest.warns(DeprecationWarning, match=r"sampling.sigma_grid -> sampling.search.sigma"):
+        cfg = load_config(preset="tiny", overrides=["sampling.sigma_grid=[1,3]"])
+    assert cfg.sampling.search == {"sigma": [1.0, 3.0], "smoothing": [0.0, 1.0, 2.0],
+                                   "grid_fraction": [0.05, 0.15, 0.3, 0.5]}
+    with pytest.warns(DeprecationWarning, match=r"rgb2q.adversarial -> train.rgb2q.adversarial"):
+        cfg = load_config(preset="tiny", overrides=["rgb2q.adversarial=false"])
+    assert cfg["train.rgb2q.adversarial"] is False
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", DeprecationWarning)  # the new names: no warning, the same values
+        new = load_config(preset="tiny", overrides=["sampling.search.sigma=[1,3]", "data.options.frames=6"])
+    assert new.sampling.search["sigma"] == [1.0, 3.0] and new.data.options["frames"] == 6
+    with pytest.raises(ConfigError, match="since configuration schema 3 it is 'sampling.search.sigma'"):
+        Config().set("sampling.sigma_grid", [1.0])  # the Python API takes the current names only
+
+
+@pytest.mark.parametrize("schema, text", [(1, "[predictor]\nepochs = 2\n"), (2, TINY_2)])
+def test_an_old_run_folder_is_refused_with_one_line(tmp_path, schema, text):
+    """A run folder of schema 1 or 2: its stages' fingerprints hash the old key names
+    (``predictor.epochs``, ``data.frames``, ...), so none would be found done; it is refused in one
+    line, and left as it was (its results stay readable)."""
+    from qguide.pipeline import run_pipeline
+
+    old = tmp_path / "old"
+    (old / "data").mkdir(parents=True)
+    (old / "data" / "stage.json").write_text("{}")
+    (old / "config.toml").write_text(text)
+    with pytest.raises(ConfigError, match=f"a run folder of configuration schema {schema}, this qguide's is {SCHEMA} "
+                                          r"\(its stages were fingerprinted by the old key names\)") as exc:
+        run_pipeline(old, load_config(preset="tiny"), stages=["data"], progress=False, log=lambda _m: None)
+    assert "\n" not in str(exc.value) and (old / "config.toml").read_text() == text

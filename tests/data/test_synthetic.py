@@ -252,3 +252,24 @@ def test_dataset_bit_identical_to_the_single_module_generator(tmp_path):
         arr = read_rgb(p) if p.parent.name == "RGB" else read_depth(p, 256.0)
         digest.update(str(p.relative_to(tmp_path)).encode() + arr.tobytes())
     assert digest.hexdigest() == _DATASET_SHA256
+
+
+def test_the_synthetic_source_declares_and_checks_its_options():
+    """data.options of the synthetic source (schema 3): declared by the source, one line naming a bad option."""
+    from qguide.core.config import load_config
+    from qguide.core.errors import ConfigError
+    from qguide.data.synthetic import SyntheticOptions, synthetic_options
+
+    assert synthetic_options({}) == SyntheticOptions(frames=60, width=160, height=96, seed=-1)
+    o = synthetic_options({"frames": 8, "seed": 3})
+    assert (o.frames, o.width, o.scene_seed(7), synthetic_options({}).scene_seed(7)) == (8, 160, 3, 7)
+    for bad, match in (({"fps": 3}, "data.options: unknown option 'fps' of the synthetic source; known: frames"),
+                       ({"width": 8}, "data.options.width must be >= 16"),
+                       ({"frames": "many"}, "data.options.frames must be an integer")):
+        with pytest.raises(ConfigError, match=match) as exc:
+            synthetic_options(bad)
+        assert "\n" not in str(exc.value)
+    with pytest.raises(ConfigError, match="data.options: the reference source takes no options"):
+        load_config(overrides=["data.source=reference", "data.root=/x", "data.options.frames=6"])
+    with pytest.raises(ConfigError, match="data.options: with data.sources, give each source its own options"):
+        load_config(overrides=['data.sources=[{format = "tum", root = "/x"}]', "data.options.frames=6"])

@@ -17,9 +17,9 @@ from qguide.pipeline import fingerprints, run_pipeline
 
 NAME = "phuber"
 CAPTION = "pseudo-Huber error sqrt(1 + e²) − 1 with a 1 m knee, robust to outliers of the completion"
-LINEAR = ["predictor.name=linear", "data.frames=6", "data.width=64", "data.height=48", "sampling.J=3",
+LINEAR = ["predictor.name=linear", "data.options.frames=6", "data.options.width=64", "data.options.height=48", "sampling.J=3",
           "evaluation.figures=1", "evaluation.random_patterns=2", "evaluation.bootstrap=50",
-          "sampling.sigma_grid=[2.0]", "sampling.smoothing_grid=[0.0]", "run.workers=1", "rgb2q.epochs=1"]
+          "sampling.search.sigma=[2.0]", "sampling.search.smoothing=[0.0]", "run.workers=1", "train.rgb2q.epochs=1"]
 
 
 def _phuber(y, p):

@@ -57,7 +57,7 @@ def test_a_misleading_map_makes_the_sweep_spend_more_on_the_grid():
 
 def test_grid_fraction_candidates():
     assert grid_fraction_candidates([0.5, 0.05, 0.5]) == [0.05, 0.5]
-    with pytest.raises(ConfigError, match="grid_fraction_grid is empty"):
+    with pytest.raises(ConfigError, match="sampling.search.grid_fraction is empty"):
         grid_fraction_candidates([])
     with pytest.raises(ConfigError):
         grid_fraction_candidates([1.0])

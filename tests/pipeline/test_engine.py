@@ -19,9 +19,9 @@ from qguide.core.naming import artifact_name, check_unique, frame_name
 from qguide.pipeline import Run, run_pipeline
 from qguide.core.store import RunLock
 
-LINEAR = ["data.frames=6", "data.width=64", "data.height=48", "sampling.J=3", "evaluation.figures=1",
-          "evaluation.random_patterns=2", "evaluation.bootstrap=50", "sampling.sigma_grid=[2.0]",
-          "sampling.smoothing_grid=[0.0]", "run.workers=1", "rgb2q.epochs=1"]
+LINEAR = ["data.options.frames=6", "data.options.width=64", "data.options.height=48", "sampling.J=3", "evaluation.figures=1",
+          "evaluation.random_patterns=2", "evaluation.bootstrap=50", "sampling.search.sigma=[2.0]",
+          "sampling.search.smoothing=[0.0]", "run.workers=1", "train.rgb2q.epochs=1"]
 
 
 def _cfg(*extra):
@@ -180,9 +180,9 @@ def test_run_pipeline_from_a_script_without_main_guard(tmp_path):
         from qguide.core.config import load_config
         from qguide.pipeline import run_pipeline
         cfg = load_config(preset="tiny", overrides=["predictor.name=linear", "run.workers=2",
-                                                    "data.frames=6", "sampling.J=2", "evaluation.figures=0",
-                                                    "sampling.sigma_grid=[2.0]", "sampling.smoothing_grid=[0.0]",
-                                                    "rgb2q.epochs=1"])
+                                                    "data.options.frames=6", "sampling.J=2", "evaluation.figures=0",
+                                                    "sampling.search.sigma=[2.0]", "sampling.search.smoothing=[0.0]",
+                                                    "train.rgb2q.epochs=1"])
         run_pipeline({str(tmp_path / 'run')!r}, cfg, progress=False, log=lambda m: None)
         print("finished")
     """))

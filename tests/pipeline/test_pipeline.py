@@ -16,7 +16,7 @@ from qguide.pipeline import STAGE_NAMES, run_pipeline
 
 pytestmark = pytest.mark.slow  # end-to-end runs of the pipeline; `make test` runs them, `make test-fast` skips them
 
-TINY = ["--set", "data.frames=6", "--set", "evaluation.figures=1"]
+TINY = ["--set", "data.options.frames=6", "--set", "evaluation.figures=1"]
 
 
 def _qguide(*args, timeout=300, **kw):
@@ -84,7 +84,7 @@ def test_sigkill_then_resume_gives_same_table(reference_run, tmp_path, kill_afte
 def _rerun_copy(rundir, run, override):
     """Copy a finished tiny run to ``run`` and resume it with one more override: (stages run, skipped)."""
     shutil.copytree(rundir, run)
-    cfg = load_config("tiny", overrides=["data.frames=6", "evaluation.figures=1", override])
+    cfg = load_config("tiny", overrides=["data.options.frames=6", "evaluation.figures=1", override])
     logs = []
     run_pipeline(run, cfg, progress=False, log=logs.append)
     return ({line.split("]")[0][1:] for line in logs if line.endswith("...")},
@@ -254,6 +254,7 @@ def test_qmap_comparison_cell_of_the_run_is_its_stored_q_map(linear_run, rel_run
 
     from qguide.pipeline import Run
     from qguide.pipeline.evaluation_stages import qmap_of
+    from qguide.pipeline.qmap_stage import QMAP_REGION
 
     for rundir, metric in ((linear_run, "rmse"), (rel_run, "rel")):
         info = json.loads((rundir / "evaluate" / "qmaps_bpm.json").read_text())
@@ -263,11 +264,11 @@ def test_qmap_comparison_cell_of_the_run_is_its_stored_q_map(linear_run, rel_run
         f = test[test.names.index(info["frames"][0])]
         stored = run.layout.qmaps().load("test", f.name, f.shape)
         q = qmap_of(run.predictor_for("random"), f, info["budgets"][0], cfg.sampling.J, metric, run.dt, run.seed,
-                    cfg.sampling.qmap_region)
+                    QMAP_REGION)
         assert np.array_equal(q, stored)
         assert info["run_metric"] == metric and info["metrics"] == ["rmse", "rel", "mad"]
         other = qmap_of(run.predictor_for("random"), f, info["budgets"][1], cfg.sampling.J, metric, run.dt,
-                        run.seed, cfg.sampling.qmap_region)
+                        run.seed, QMAP_REGION)
         assert not np.array_equal(other, stored)  # B/10 is another map
         assert (rundir / "evaluate" / "fig_qmaps_bpm.png").is_file()
         assert (rundir / "report" / "fig_training.png").is_file()

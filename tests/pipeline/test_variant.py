@@ -15,8 +15,8 @@ import pytest
 from qguide.core.errors import ConfigError, QGuideError
 from qguide.pipeline import Run, fingerprints
 
-SETS = ["data.frames=6", "evaluation.figures=1", "run.workers=1"]
-SIGMA = {"sampling.sigma_grid": [1.0, 3.0]}  # changes sigma and what follows it, not the networks before
+SETS = ["data.options.frames=6", "evaluation.figures=1", "run.workers=1"]
+SIGMA = {"sampling.search.sigma": [1.0, 3.0]}  # changes sigma and what follows it, not the networks before
 
 
 def _manifests(rundir: Path) -> dict[str, bytes]:

@@ -42,7 +42,7 @@ def cmd_synth(args) -> int:
 #: what ``qguide qmaps`` sets from its flags: configuration key -> flag's dest
 _QMAP_KEYS = {"predictor.name": "predictor", "sampling.budget": "budget", "sampling.J": "iterations",
               "sampling.metric": "metric", "sampling.depth_threshold": "depth_threshold",
-              "sampling.qmap_region": "region", "run.seed": "seed", "run.workers": "workers", "run.device": "device"}
+              "run.seed": "seed", "run.workers": "workers", "run.device": "device"}
 
 
 def _qmaps_config(args):
@@ -65,12 +65,12 @@ def _qmaps_stage(args, dsets, shape, budget: int, pred):
     frames = [(s, n) for s, ds in dsets.items() for n in ds.names]
     salt = (("data", str(Path(args.data).resolve())), ("splits", tuple(dsets)), ("frame_shape", tuple(shape)),
             ("depth_scale", tuple(ds.depth_scale for ds in dsets.values())),
-            ("checkpoint", str(Path(args.checkpoint).resolve()) if args.checkpoint else None))
+            ("checkpoint", str(Path(args.checkpoint).resolve()) if args.checkpoint else None), ("region", args.region))
 
     def body(ctx) -> dict:
         c = ctx.cfg
-        params = QMapParams(budget, c.sampling.J, c.sampling.metric, c.sampling.depth_threshold,
-                            c.sampling.qmap_region, c.run.seed)
+        params = QMapParams(budget, c.sampling.J, c.sampling.metric, c.sampling.depth_threshold, args.region,
+                            c.run.seed)
         store = FrameStore(args.out, "q")
         if args.checkpoint and any(not store.has(s, n) for s, n in frames):  # learned P: batched on its device
             pred.batch_size = (choose_batch_size(pred, shape, budget, params.J) if args.batch == "auto"
@@ -352,7 +352,10 @@ def _register_frame_commands(sub) -> None:
     # None: the scale the dataset's layout.json records (else the declared one)
     add_setting_flag(s, "data.depth_scale", default=None, note="default: the dataset's layout.json, else {declared}")
     s.add_argument("--split", default="all", choices=["all", "train", "validation", "test"])
-    add_setting_flag(s, "sampling.qmap_region", "--qmap-region", "--region", dest="region")
+    # Algorithm 1's keyword, not a setting: a run draws in the valid region (qmap_stage.QMAP_REGION)
+    s.add_argument("--qmap-region", "--region", dest="region", choices=("valid", "frame"), default="valid",
+                   help="where the random patterns are drawn: valid (0 < depth <= DT, the reference's) or the "
+                        "whole frame (default: valid)")
     add_setting_flag(s, "run.seed")
     add_setting_flag(s, "run.workers")
     add_setting_flag(s, "run.device", note="of a learned predictor")

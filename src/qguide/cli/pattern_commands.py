@@ -124,7 +124,9 @@ def register(subparsers) -> None:
     add_setting_flag(p, "sampling.sigma", default=2.0, words=False, note="the attenuation kernel of Eq. 6")
     add_setting_flag(p, "sampling.smoothing", default=0.0, words=False)
     add_setting_flag(p, "sampling.grid_fraction", default=0.05, words=False)
-    add_setting_flag(p, "sampling.compactness", note="--kind superpixel")
+    # superpixel_pattern's keyword, not a setting: a run uses the reference's SLIC_COMPACTNESS (20)
+    p.add_argument("--compactness", type=number(0, 1e4, lo_open=True), default=20.0, metavar="C",
+                   help="SLIC compactness of --kind superpixel, > 0 (default: 20, the reference's)")
     add_setting_flag(p, "run.seed", note="of --kind random")
     g = p.add_argument_group("sensor constraints")
     g.add_argument("--max-per-row", type=count(1), default=None, metavar="K", help="at most K samples per image row")

@@ -53,11 +53,10 @@ from typing import Any, Iterator
 
 from qguide.core.settings import coerce, describe, setting, validate_settings
 from qguide.core.errors import ConfigError
-from qguide.training.recipes import (BranchRecipe, FinetuneRecipe, ReconSettings, RGB2QObjective, RGB2QTraining,
-                                      TrainSettings)
+from qguide.training.recipes import BranchRecipe, FinetuneRecipe, ReconSettings, RGB2QTraining, TrainSettings
 
-#: the configuration schema this qguide writes (``schema = 2`` at the top of every config.toml)
-SCHEMA = 2
+#: the configuration schema this qguide writes (``schema = 3`` at the top of every config.toml)
+SCHEMA = 3
 
 
 @dataclass
@@ -79,20 +78,20 @@ class RunSection:
 class DataSection:
     """Where the frames come from (the ``data`` and ``check`` stages).
 
-    ``source`` / ``root`` (or ``sources``, several datasets at once) name the dataset and
-    ``depth_scale`` its depth unit; ``resize`` and ``max_frames`` fit it to a budget of compute;
-    ``on_bad_frame`` decides whether a damaged frame stops the run. ``seed``, ``frames``,
-    ``width`` and ``height`` define the embedded synthetic dataset (the tests' and demos' data).
+    ``source`` / ``root`` (or ``sources``, several datasets at once) name the dataset,
+    ``options`` the source's own options (the synthetic generator's ``frames``, ``width``,
+    ``height`` and ``seed``, :class:`qguide.data.synthetic.SyntheticOptions`; a format's, as an
+    item of ``sources`` carries them) and ``depth_scale`` its depth unit; ``resize`` and
+    ``max_frames`` fit it to a budget of compute; ``on_bad_frame`` decides whether a damaged
+    frame stops the run.
     """
 
     source: str = setting("synthetic", "synthetic | reference | a format name (7scenes, kitti, ...)")
     root: str = setting("", "dataset folder (not used for synthetic)")
     depth_scale: float = setting(256.0, "stored depth value per metre (reference layout)", gt=0, le=1e9)
-    seed: int = setting(-1, "synthetic: seed of the generated scenes (-1 = run.seed; fix it to vary only the "
-                            "training seed, e.g. in qguide sweep)", ge=-1, le=2**63 - 1)
-    frames: int = setting(60, "synthetic: number of frames (70/15/15 % train/validation/test)", ge=3, le=100_000)
-    width: int = setting(160, "synthetic: frame width", ge=16, le=8192)
-    height: int = setting(96, "synthetic: frame height", ge=16, le=8192)
+    options: dict = setting({}, "the source's own options, checked by the source: synthetic {frames, width, height, "
+                                "seed} (qguide.data.synthetic.SyntheticOptions), a format's (qguide.data.formats)",
+                            table=None)
     resize: list = setting([], "optional [W, H] to resize every frame to (nearest for depth)",
                            items=(16, 8192, 2))
     max_frames: list = setting([], "optional [train, validation, test] caps on frames per split (0 = no cap)",
@@ -106,32 +105,31 @@ class DataSection:
 class SamplingSection:
     """The sampling problem (B, DT, M) and the method's sampling parameters (Steps 2 and 4).
 
-    ``budget``, ``depth_threshold`` and ``metric`` are the paper's B, DT and M; ``J`` and
-    ``qmap_region`` are Algorithm 1's random patterns and where they are drawn; ``sigma``,
-    ``smoothing`` and ``grid_fraction`` are Gaussian sampling's sigma (Eq. 6), the map's blur and
-    the coarse grid's share alpha (Step 4), each fixed or chosen on validation from its
-    ``*_grid``; ``border`` is the Q-hat border the reference zeroes; ``compactness`` is SLIC's,
-    the superpixel baseline of Table 1.
+    ``budget``, ``depth_threshold`` and ``metric`` are the paper's B, DT and M; ``J`` is
+    Algorithm 1's number of random patterns (drawn in the valid region,
+    :data:`qguide.pipeline.qmap_stage.QMAP_REGION`); ``sigma``, ``smoothing`` and
+    ``grid_fraction`` are Gaussian sampling's sigma (Eq. 6), the map's blur and the coarse grid's
+    share alpha (Step 4), each fixed or chosen on validation from its list in ``search``;
+    ``border`` is the Q-hat border the reference zeroes. The superpixel baseline of Table 1 uses
+    SLIC at the reference's compactness (:data:`qguide.patterns.superpixel.SLIC_COMPACTNESS`).
     """
 
     budget: float = setting(0.01, "B: a count, or a fraction of the frame (0 < B < 1)", gt=0, le=1e9)
     depth_threshold: float = setting(100.0, "DT in metres: samples beyond return nothing", gt=0, le=1e6)
     metric: str = setting("rmse", "error measure M (rmse, rel, mad or a registered one)")
     J: int = setting(100, "random patterns per Q map (Algorithm 1)", ge=1, le=100_000)
-    qmap_region: str = setting("valid", "where Q-map random patterns are drawn", choices=("valid", "frame"))
     sigma: float | str = setting("auto", "Gaussian sampling sigma in px, or 'auto' (validation sweep)",
                                  gt=0, le=1024, choices=("auto",))
-    sigma_grid: list = setting([], "sigmas tried by 'auto'; default scales with sqrt(H*W/B)",
-                               items=(0.05, 1024, None))
     smoothing: float | str = setting("auto", "Gaussian pre-blur of Q/Q-hat in px (0 = paper), or 'auto'",
                                      ge=0, le=256, choices=("auto",))
-    smoothing_grid: list = setting([0.0, 1.0, 2.0], "blurs tried by 'auto'", items=(0, 256, None))
     grid_fraction: float | str = setting("auto", "alpha: share of B on the coarse grid (paper 0.05), or 'auto' "
                                          "(chosen with sigma on validation)", ge=0, lt=1, choices=("auto",))
-    grid_fraction_grid: list = setting([0.05, 0.15, 0.3, 0.5], "grid shares tried by 'auto'",
-                                       items=(0, 0.99, None))
+    search: dict = setting({"sigma": [], "smoothing": [0.0, 1.0, 2.0], "grid_fraction": [0.05, 0.15, 0.3, 0.5]},
+                           "what 'auto' tries, chosen together on validation: sigma (px; [] = scaled with "
+                           "sqrt(H*W/B)), smoothing (px), grid_fraction",
+                           table={"sigma": (0.05, 1024, None), "smoothing": (0, 256, None),
+                                  "grid_fraction": (0, 0.99, None)})
     border: int = setting(0, "pixels of Q-hat border zeroed before sampling", ge=0, le=4096)
-    compactness: float = setting(20.0, "SLIC compactness of the superpixel baseline", gt=0, le=1e4)
 
 
 @dataclass
@@ -155,12 +153,10 @@ class PredictorSection:
 
 
 @dataclass
-class RGB2QSection(RGB2QObjective):
-    """The RGB-to-Q translator (Step 3); how it is trained: ``[train.rgb2q]``.
-
-    ``name`` and ``size`` say which translator; ``power`` (the paper's Q**0.25 target) and
-    ``adversarial`` (Pix2PixHD's objective or L1 regression) what it learns.
-    """
+class RGB2QSection:
+    """The RGB-to-Q translator (Step 3): which one, by name and size; how it is trained (the
+    objective included): ``[train.rgb2q]``. It learns ``Q**0.25``, the reference's target
+    (:data:`qguide.training.recipes.Q_POWER`, recorded in its checkpoint)."""
 
     name: str = setting("pix2pixhd", "translator (qguide.rgb2q.available_translators())")
     size: str = setting("cpu", "translator size preset", choices=("tiny", "cpu", "paper"))
@@ -171,8 +167,9 @@ class GoferSection:
     """Gofer et al. 2021 (ensemble variance), a competitor row of Table 1; its members' training:
     ``[train.gofer]``.
 
-    ``enabled`` adds the row; ``K``, ``M``, ``selection`` and ``nms_radius`` are that method's own
-    parameters (phases, ensemble size, how variance picks samples).
+    ``enabled`` adds the row; ``K``, ``M`` and ``selection`` are that method's own parameters
+    (phases, ensemble size, how variance picks samples; greedy picks are not spaced apart,
+    :func:`qguide.patterns.gofer.gofer_pattern`'s ``nms_radius = 0``).
     """
 
     enabled: bool = setting(False, "add Gofer et al. 2021 (ensemble variance) as a row of Table 1")
@@ -180,7 +177,6 @@ class GoferSection:
     M: int = setting(5, "ensemble members, trained on disjoint subsets of the training split", ge=2, le=100)
     selection: str = setting("proportional", "how variance picks a phase's samples",
                              choices=("greedy", "proportional"))
-    nms_radius: int = setting(0, "greedy only: minimum spacing of a phase's picks in px", ge=0, le=4096)
 
 
 @dataclass
@@ -292,6 +288,9 @@ METHOD_KEYS: tuple[str, ...] = tuple(_keys())
 #: the recipe keys, resolved (``train.recon_finetune.epochs``)
 RECIPE_KEYS: tuple[str, ...] = tuple(_recipe_keys())
 KEYS: tuple[str, ...] = METHOD_KEYS + RECIPE_KEYS
+#: the method keys whose value is a table (``sampling.search``): ``key.entry`` sets one entry
+TABLE_KEYS: frozenset[str] = frozenset(f"{s}.{f.name}" for s, cls in SECTIONS.items() for f in dataclasses.fields(cls)
+                                       if isinstance(_default(f), dict))
 
 
 def key_field(key: str) -> dataclasses.Field:
@@ -338,7 +337,10 @@ class Config:
         return getattr(getattr(self, sec), name)
 
     def set(self, key: str, value: Any, where: str | None = None) -> None:
-        """Set one key, checked against its declaration (``where`` names the source in errors)."""
+        """Set one key, checked against its declaration (``where`` names the source in errors).
+
+        An entry of a table-valued key (``sampling.search.sigma``, ``data.options.frames``) sets
+        that entry and keeps the table's others."""
         sec, name = _split_key(key, where or key)
         label = f"{where + ': ' if where else ''}{key}"
         if sec == "train":
@@ -346,6 +348,10 @@ class Config:
             self.train.set(role, field, value, label)
             return
         section = getattr(self, sec)
+        name, _, entry = name.partition(".")
+        if entry:
+            value = {**getattr(section, name), entry: value}
+            label = label[: -len(entry) - 1]
         setattr(section, name, coerce(type(section), name, value, label))
 
     def keys(self) -> Iterator[str]:
@@ -387,10 +393,12 @@ def _split_key(key: str, where: str) -> tuple[str, str]:
             return sec, name
     elif sec in SECTIONS and name in _fields(SECTIONS[sec]):
         return sec, name
+    elif sec in SECTIONS and f"{sec}.{name.partition('.')[0]}" in TABLE_KEYS and name.partition(".")[2]:
+        return sec, name  # an entry of a table (sampling.search.sigma)
     paper = PAPER_NAMES.get(name.lower()) if sec == "sampling" else None
-    moved = _renamed_in_2(str(key))
-    if moved:
-        raise ConfigError(f"{where}: unknown key {key!r}: since configuration schema 2 it is {moved!r}")
+    old = _old_key(str(key))
+    if old:
+        raise ConfigError(f"{where}: unknown key {key!r}: {old}")
     hint = [f"sampling.{paper}"] if paper else difflib.get_close_matches(str(key), KEYS, n=1, cutoff=0.6)
     raise ConfigError(f"{where}: unknown key {key!r}" + (f" (did you mean {hint[0]!r}?)" if hint else ""))
 
@@ -513,21 +521,35 @@ def validate(cfg: Config) -> None:
     b = cfg.sampling.budget
     if b >= 1 and not float(b).is_integer():
         raise ConfigError(f"sampling.budget: must be a count >= 1 or a fraction in (0, 1), got {b!r}")
-    if cfg.sampling.smoothing == "auto" and not cfg.sampling.smoothing_grid:
-        raise ConfigError("sampling.smoothing_grid: must hold at least one blur when sampling.smoothing = 'auto'")
+    if cfg.sampling.smoothing == "auto" and not cfg.sampling.search["smoothing"]:
+        raise ConfigError("sampling.search.smoothing: must hold at least one blur when sampling.smoothing = 'auto'")
+    if cfg.sampling.grid_fraction == "auto" and not cfg.sampling.search["grid_fraction"]:
+        raise ConfigError("sampling.search.grid_fraction: must hold at least one share when "
+                          "sampling.grid_fraction = 'auto'")
     if isinstance(cfg.predictor.qmap_batch, str) and cfg.predictor.qmap_batch != "auto":
         raise ConfigError(f"predictor.qmap_batch: must be a count >= 1 or 'auto', got {cfg.predictor.qmap_batch!r}")
-    if cfg.data.sources:
+    _check_data(cfg.data)
+    check_device(cfg.run.device, "run.device")
+
+
+def _check_data(d: DataSection) -> None:
+    """The sources (and ``data.options``, checked by the source that takes them)."""
+    if d.sources:
         from qguide.data.sources import check_sources
 
-        check_sources(cfg.data.sources)
-    elif cfg.data.source == "synthetic":
-        pass
-    elif not cfg.data.root:
-        raise ConfigError(f"data.root: required for data.source = {cfg.data.source!r}")
+        if d.options:
+            raise ConfigError("data.options: with data.sources, give each source its own options")
+        check_sources(d.sources)
+    elif d.source == "synthetic":
+        from qguide.data.synthetic.options import synthetic_options
+
+        synthetic_options(d.options, "data.options")
+    elif d.source == "reference" and d.options:
+        raise ConfigError(f"data.options: the reference source takes no options, got {sorted(d.options)}")
+    elif not d.root:
+        raise ConfigError(f"data.root: required for data.source = {d.source!r}")
     else:
-        _check_source(cfg.data.source)
-    check_device(cfg.run.device, "run.device")
+        _check_source(d.source)
 
 
 def _check_predictor(name: str, key: str) -> None:
@@ -682,8 +704,36 @@ def _moved_1() -> dict[str, str]:
 MOVED_IN_2: dict[str, str] = {**_moved_1(), **_CASCADE_1}
 
 
-def _renamed_in_2(key: str) -> str | None:
-    return MOVED_IN_2.get(key)
+# ------------------------------------------------------------------ schema 2 -> 3
+#: schema 2's keys that schema 3 made constants of the code that uses them (no preset, document or
+#: study set them): key -> (the value, now fixed; where it lives)
+CONSTANT_IN_3: dict[str, tuple[Any, str]] = {
+    "sampling.qmap_region": ("valid", "Algorithm 1 draws its random patterns in the valid region "
+                                      "(qguide.pipeline.qmap_stage.QMAP_REGION; compute_qmap(region=...))"),
+    "sampling.compactness": (20.0, "the superpixel baseline uses SLIC at the reference's compactness 20 "
+                                   "(qguide.patterns.superpixel.SLIC_COMPACTNESS; superpixel_pattern(compactness=...))"),
+    "gofer.nms_radius": (0, "Gofer et al.'s greedy picks are not spaced apart (gofer_pattern(nms_radius=...))"),
+    "rgb2q.power": (0.25, "RGB2Q learns Q**0.25, the reference's target, recorded in its checkpoint "
+                          "(qguide.training.recipes.Q_POWER; train_rgb2q(power=...))"),
+}
+#: the synthetic generator's keys of schema 2, options of that source in schema 3
+_SYNTHETIC_2 = ("seed", "frames", "width", "height")
+#: schema 2's keys renamed by schema 3: old -> new
+MOVED_IN_3: dict[str, str] = {
+    "sampling.sigma_grid": "sampling.search.sigma", "sampling.smoothing_grid": "sampling.search.smoothing",
+    "sampling.grid_fraction_grid": "sampling.search.grid_fraction", "rgb2q.adversarial": "train.rgb2q.adversarial",
+    **{f"data.{k}": f"data.options.{k}" for k in _SYNTHETIC_2}}
+
+
+def _old_key(key: str) -> str | None:
+    """Why ``key`` is not a key of this schema, when an older schema had it."""
+    if key in MOVED_IN_3:
+        return f"since configuration schema 3 it is {MOVED_IN_3[key]!r}"
+    if key in CONSTANT_IN_3:
+        return f"no longer a setting since configuration schema 3: {CONSTANT_IN_3[key][1]}"
+    if key in MOVED_IN_2:
+        return f"since configuration schema 2 it is {MOVED_IN_2[key]!r}"
+    return None
 
 
 def _nest(key: str, value: Any) -> dict:
@@ -706,12 +756,12 @@ def _merge(into: dict, key: str, value: Any) -> None:
 
 
 def migrate(raw: dict, source: str) -> dict:
-    """Upgrade a configuration as TOML reads it to schema :data:`SCHEMA` (one migration, 1 -> 2).
+    """Upgrade a configuration as TOML reads it to schema :data:`SCHEMA` (1 -> 3 and 2 -> 3).
 
     Schema 1 (no ``schema`` key: presets, run folders and model folders made before the
     training recipes, or a ``--set`` with an old key name) held every training setting per
     network (``predictor.epochs``, ``rgb2q.lr``, ...) and an epoch cascade ("0 = fall back to
-    the previous"). Schema 2 moves them to the recipes (:data:`RECIPES`):
+    the previous"). Schema 2 moved them to the recipes (:data:`RECIPES`):
 
     * ``predictor.<loop or reconstruction setting>`` -> ``train.recon.<setting>``,
       ``rgb2q.<training setting>`` -> ``train.rgb2q.<setting>``, ``predictor.init_from_rand``
@@ -725,6 +775,16 @@ def migrate(raw: dict, source: str) -> dict:
     * the experiment switches of :data:`REMOVED_IN_2` are dropped at their default and refused
       at any other value (their code path is gone).
 
+    Schema 3 kept the method keys only (:data:`MOVED_IN_3`, :data:`CONSTANT_IN_3`):
+
+    * ``sampling.sigma_grid``, ``smoothing_grid``, ``grid_fraction_grid`` -> the entries
+      ``sigma``, ``smoothing``, ``grid_fraction`` of the table ``sampling.search``;
+    * ``data.seed``, ``frames``, ``width``, ``height`` -> ``data.options.<key>``, the synthetic
+      source's options (dropped where ``data.source`` is another source, which ignored them);
+    * ``rgb2q.adversarial`` -> ``train.rgb2q.adversarial`` (how RGB2Q is trained);
+    * ``sampling.qmap_region``, ``sampling.compactness``, ``gofer.nms_radius`` and ``rgb2q.power``
+      became constants of the code that uses them: dropped at that value, refused at another.
+
     Parameters
     ----------
     raw : dict
@@ -735,13 +795,13 @@ def migrate(raw: dict, source: str) -> dict:
     Returns
     -------
     dict
-        The same configuration in schema 2, without the ``schema`` key.
+        The same configuration in schema 3, without the ``schema`` key.
 
     Raises
     ------
     ConfigError
-        A removed switch at a value other than its default, a schema newer than this qguide's,
-        or a ``schema`` that is not a positive integer.
+        A removed switch or constant at a value other than its own, a schema newer than this
+        qguide's, or a ``schema`` that is not a positive integer.
 
     Warns
     -----
@@ -753,8 +813,8 @@ def migrate(raw: dict, source: str) -> dict:
     >>> import warnings
     >>> with warnings.catch_warnings():
     ...     warnings.simplefilter("ignore")
-    ...     migrate({"predictor": {"epochs": 16, "finetune_epochs": 8}}, "old.toml")
-    {'train': {'recon': {'epochs': 16}, 'recon_finetune': {'epochs': 8}}}
+    ...     migrate({"predictor": {"epochs": 16, "finetune_epochs": 8}, "data": {"frames": 8}}, "old.toml")
+    {'train': {'recon': {'epochs': 16}, 'recon_finetune': {'epochs': 8}}, 'data': {'options': {'frames': 8}}}
     """
     schema = raw.get("schema", 1)
     if isinstance(schema, bool) or not isinstance(schema, int) or schema < 1:
@@ -763,54 +823,80 @@ def migrate(raw: dict, source: str) -> dict:
         raise ConfigError(f"{source}: configuration schema {schema} is newer than this qguide's ({SCHEMA}); "
                           "upgrade qguide")
     flat = _flatten({k: v for k, v in raw.items() if k != "schema"})
-    if schema == SCHEMA:
-        out: dict = {}
-        for k, v in flat.items():
-            _merge(out, k, copy.deepcopy(v))
-        return out
-    return _migrate_1(flat, source)
-
-
-def _migrate_1(flat: dict[str, Any], source: str) -> dict:
-    """Schema 1 -> 2 of a flattened configuration (see :func:`migrate`)."""
+    notes: list[str] = []
+    if schema == 1:
+        flat = _migrate_1(flat, source, notes)
+    if schema <= 2:
+        flat = _migrate_2(flat, source, notes)
+    if notes:
+        warnings.warn(f"{source}: configuration schema {schema}, upgraded to {SCHEMA}: " + "; ".join(notes),
+                      DeprecationWarning, stacklevel=3)
     out: dict = {}
-    notes = []
+    for k, v in flat.items():
+        _merge(out, k, copy.deepcopy(v))
+    return out
+
+
+def _drop(key: str, value: Any, removed: dict, schema: int, source: str, notes: list[str], note: str) -> None:
+    """A key that ``schema`` removed: noted at the value it had to hold, refused at any other."""
+    kept, why = removed[key]
+    if value != kept:
+        raise ConfigError(f"{source}: {key} = {value!r} is no longer a setting (schema {schema}): {why}")
+    notes.append(f"{key} (removed; {note})")
+
+
+def _migrate_1(flat: dict[str, Any], source: str, notes: list[str]) -> dict[str, Any]:
+    """Schema 1 -> 2 of a flattened configuration (see :func:`migrate`); ``notes`` collects what moved."""
+    out: dict[str, Any] = {}
     from_rand = flat.get("predictor.init_from_rand", True)
     for k, v in flat.items():
         if k in REMOVED_IN_2:
-            default, why = REMOVED_IN_2[k]
-            if v != default:
-                raise ConfigError(f"{source}: {k} = {v!r} is no longer a setting (schema 2): {why}")
-            notes.append(f"{k} (removed; it was at its default)")
+            _drop(k, v, REMOVED_IN_2, 2, source, notes, "it was at its default")
         elif k in _CASCADE_1:
             new = _CASCADE_1[k]
             if not v or (k == "predictor.finetune_epochs" and not from_rand):
                 notes.append(f"{k} (dropped: {'0 = fall back, which' if not v else 'without init_from_rand it'} is "
                              f"what {new.rsplit('.', 1)[0]} inherits)")
                 continue
-            _merge(out, new, copy.deepcopy(v))
+            out[new] = v
             if k == "predictor.branch_finetune_epochs":
-                _merge(out, "train.recon_branch.warm_start", True)
+                out["train.recon_branch.warm_start"] = True
                 new += " + train.recon_branch.warm_start = true"
             notes.append(f"{k} -> {new}")
         elif k in MOVED_IN_2:
-            _merge(out, MOVED_IN_2[k], copy.deepcopy(v))
+            out[MOVED_IN_2[k]] = v
             notes.append(f"{k} -> {MOVED_IN_2[k]}")
         else:
-            _merge(out, k, copy.deepcopy(v))
-    if notes:
-        warnings.warn(f"{source}: configuration schema 1, upgraded to {SCHEMA}: " + "; ".join(notes),
-                      DeprecationWarning, stacklevel=3)
+            out[k] = v
+    return out
+
+
+def _migrate_2(flat: dict[str, Any], source: str, notes: list[str]) -> dict[str, Any]:
+    """Schema 2 -> 3 of a flattened configuration (see :func:`migrate`); ``notes`` collects what moved."""
+    out: dict[str, Any] = {}
+    other = flat.get("data.sources") or flat.get("data.source", "synthetic") != "synthetic"
+    for k, v in flat.items():
+        if k in CONSTANT_IN_3:
+            _drop(k, v, CONSTANT_IN_3, 3, source, notes, f"it was {CONSTANT_IN_3[k][0]!r}, now a constant")
+        elif k in MOVED_IN_3 and k.startswith("data.") and other:
+            notes.append(f"{k} (dropped: only the synthetic source read it)")
+        elif k in MOVED_IN_3:
+            out[MOVED_IN_3[k]] = v
+            notes.append(f"{k} -> {MOVED_IN_3[k]}")
+        else:
+            out[k] = v
     return out
 
 
 def check_run_folder(rundir) -> None:
     """Refuse to resume a run folder whose ``config.toml`` records another schema.
 
-    Its stages were fingerprinted by schema 1's key names (``predictor.epochs``, ...): under
-    schema 2 every training stage would rerun, so the folder is refused with one line instead.
-    Its results stay readable (``Sampler.from_run``, ``qguide sample``); a folder without any
-    finished stage, or without a ``config.toml``, passes.
+    Its stages were fingerprinted by that schema's key names (schema 1's ``predictor.epochs``,
+    schema 2's ``data.frames`` and ``sampling.sigma_grid``, ...), and a stage's fingerprint
+    hashes the names of the keys it reads: under schema 3 every stage from ``data`` on would
+    rerun over the old artifacts, so the folder is refused with one line instead. Its results
+    stay readable (``Sampler.from_run``, ``qguide sample``); a folder without any finished stage,
+    or without a ``config.toml``, passes.
 
     Raises
     ------
@@ -827,5 +913,5 @@ def check_run_folder(rundir) -> None:
         return  # not a configuration qguide wrote: the stages' fingerprints decide
     if schema != SCHEMA:
         raise ConfigError(f"{rundir}: a run folder of configuration schema {schema}, this qguide's is {SCHEMA} "
-                          "(training recipes): its stages cannot resume; run into a new folder (its results stay "
-                          "readable by qguide sample and Sampler.from_run)")
+                          "(its stages were fingerprinted by the old key names): its stages cannot resume; run into "
+                          "a new folder (its results stay readable by qguide sample and Sampler.from_run)")

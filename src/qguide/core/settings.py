@@ -12,7 +12,9 @@ the numerical stack.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
+import difflib
 import math
 import numbers
 import typing
@@ -25,7 +27,7 @@ _MISSING = dataclasses.MISSING
 
 def setting(default: Any, doc: str, *, ge: float | None = None, gt: float | None = None,
             le: float | None = None, lt: float | None = None, choices: tuple | None = None,
-            inert: bool = False, items: tuple | None = None) -> Any:
+            inert: bool = False, items: tuple | None = None, table: dict | None = None) -> Any:
     """Declare one setting of a settings dataclass.
 
     Parameters
@@ -45,11 +47,15 @@ def setting(default: Any, doc: str, *, ge: float | None = None, gt: float | None
     items : tuple, optional
         For list values: ``(lo, hi, length)`` bounds of every item (``None`` = unbounded) and
         the required length (``None`` = any).
+    table : dict, optional
+        For table (dict) values: entry name -> ``items`` bounds of that entry's list. A table
+        given with some entries keeps the default of the others; an unknown entry is an error.
+        ``None``: any entries (checked by the code that reads them).
     """
     meta = {"doc": doc, "ge": ge, "gt": gt, "le": le, "lt": lt, "choices": choices, "inert": inert,
-            "items": items}
+            "items": items, "table": table}
     if isinstance(default, (list, dict)):
-        return dataclasses.field(default_factory=lambda d=default: type(d)(d), metadata=meta)
+        return dataclasses.field(default_factory=lambda d=default: copy.deepcopy(d), metadata=meta)
     return dataclasses.field(default=default, metadata=meta)
 
 
@@ -67,6 +73,8 @@ def _allowed_types(tp) -> tuple:
         return out
     if origin is list or tp is list:
         return (list,)
+    if origin is dict or tp is dict:
+        return (dict,)
     if tp is type(None):
         return (type(None),)
     return (tp,)
@@ -74,7 +82,7 @@ def _allowed_types(tp) -> tuple:
 
 def _typename(types: tuple) -> str:
     names = {str: "a string", int: "an integer", float: "a number", bool: "true/false", list: "a list",
-             type(None): "none"}
+             dict: "a table", type(None): "none"}
     return " or ".join(dict.fromkeys(names.get(t, t.__name__) for t in types))
 
 
@@ -91,8 +99,28 @@ def coerce(cls, name: str, value: Any, where: str) -> Any:
         value = float(value)
     if not isinstance(value, types):
         raise ConfigError(f"{key} must be {_typename(types)}, got {value!r}")
+    if isinstance(value, dict):
+        return _check_table(fields[name], value, key)
     _check_range(fields[name].metadata, value, key)
     return value
+
+
+def _check_table(f: dataclasses.Field, value: dict, key: str) -> dict:
+    """A table value: its declared entries (the defaults of those not given), each checked."""
+    spec = f.metadata.get("table")
+    if spec is None:
+        return copy.deepcopy(value)
+    out = copy.deepcopy(f.default_factory())  # type: ignore[misc]
+    for name, v in value.items():
+        if name not in spec:
+            hint = difflib.get_close_matches(str(name), list(spec), n=1)
+            raise ConfigError(f"{key}: unknown entry {name!r}" + (f" (did you mean {hint[0]!r}?)" if hint else "")
+                              + f"; known: {', '.join(spec)}")
+        if not isinstance(v, list):
+            raise ConfigError(f"{key}.{name} must be a list, got {v!r}")
+        _check_range({"items": spec[name]}, v, f"{key}.{name}")
+        out[name] = copy.deepcopy(v)
+    return out
 
 
 def _check_range(meta, value: Any, key: str) -> None:
@@ -155,6 +183,8 @@ def range_text(meta) -> str:
     if meta.get("items"):
         lo, hi, n = meta["items"]
         parts.append(f"items in [{lo}, {hi}]" + (f", {n} values" if n else ""))
+    if meta.get("table"):
+        parts.append("entries " + ", ".join(meta["table"]))
     return ", ".join(parts)
 
 

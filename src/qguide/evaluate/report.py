@@ -106,13 +106,13 @@ def paper_differences(cfg) -> list[str]:
                    "the paper samples the maps as they are")
     if s.grid_fraction == "auto":
         out.append("the coarse grid's share of B is chosen with sigma on the validation split by M "
-                   f"(sampling.grid_fraction = 'auto', from {s.grid_fraction_grid}); the paper fixes it at 0.05")
+                   f"(sampling.grid_fraction = 'auto', from {s.search['grid_fraction']}); the paper fixes it at 0.05")
     elif float(s.grid_fraction) != 0.05:
         out.append(f"the coarse grid takes {float(s.grid_fraction):g} of B (sampling.grid_fraction); the paper's "
                    "share is 0.05")
-    if s.sigma == "auto" and [float(v) for v in (s.sigma_grid or [])] != [1.0, 2.0, 3.0]:
+    if s.sigma == "auto" and [float(v) for v in (s.search['sigma'] or [])] != [1.0, 2.0, 3.0]:
         out.append("sigma of Gaussian sampling is chosen on the validation split by M from a grid that scales with "
-                   "the mean sample spacing (sampling.sigma_grid); the reference swept {1, 2, 3} px")
+                   "the mean sample spacing (sampling.search.sigma); the reference swept {1, 2, 3} px")
     from qguide.predictors import is_learned
 
     learned = is_learned(p.name)
@@ -149,8 +149,8 @@ def paper_differences(cfg) -> list[str]:
         out.append(f"RGB2Q is the '{r.name}' translator; the paper's is Pix2PixHD")
     elif r.size != "paper":
         out.append(f"RGB2Q is Pix2PixHD at the small '{r.size}' size")
-    if r.name == "pix2pixhd" and not r.adversarial:
-        out.append("RGB2Q's generator is trained as a plain L1 regression onto Q (rgb2q.adversarial = false), "
+    if r.name == "pix2pixhd" and not cfg["train.rgb2q.adversarial"]:
+        out.append("RGB2Q's generator is trained as a plain L1 regression onto Q (train.rgb2q.adversarial = false), "
                    "without Pix2PixHD's discriminators")
     return out
 
@@ -253,14 +253,14 @@ def report_warnings(table: dict, sigma: dict) -> list[str]:
             if len(sig_grid) > 1 and ch.get("sigma") in (sig_grid[0], sig_grid[-1]):
                 out.append(f"{k}: sigma {ch['sigma']:g} px is at the edge of the searched grid "
                            f"({', '.join(f'{x:g}' for x in sig_grid)}); the best value may lie outside it "
-                           "(sampling.sigma_grid)")
+                           "(sampling.search.sigma)")
             if len(share_grid) > 1 and ch.get("grid_fraction") == share_grid[-1]:
                 out.append(f"{k}: grid share {ch['grid_fraction']:g} is the largest searched "
                            f"({', '.join(f'{x:g}' for x in share_grid)}); the best value may lie above it "
-                           "(sampling.grid_fraction_grid)")
+                           "(sampling.search.grid_fraction)")
             if len(blur_grid) > 1 and ch.get("smoothing") == blur_grid[-1] and blur_grid[-1] > 0:
                 out.append(f"{k}: blur {ch['smoothing']:g} px is the largest searched "
-                           "(sampling.smoothing_grid)")
+                           "(sampling.search.smoothing)")
     return out
 
 

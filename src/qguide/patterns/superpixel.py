@@ -11,6 +11,10 @@ from qguide.core.errors import ConfigError
 from qguide.patterns._checks import PatternTypeError, _is_real, check_count, check_mask, check_rgb
 from qguide.patterns.constraints import check_constraints, SensorConstraints, Tracker, farthest_fill, finish
 
+#: SLIC compactness of the superpixel baseline (Table 1's DepthReconSP): the reference's MATLAB
+#: ``superpixels(..., 'Compactness', 20)``; a constant of the method, not a setting
+SLIC_COMPACTNESS = 20.0
+
 
 def _centres(labels: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per superpixel: the flat index of its pixel nearest its centre of mass, and its size.
@@ -57,7 +61,7 @@ def _slic_centres(rgb, budget: int, compactness: float, allowed: np.ndarray, max
 def superpixel_pattern(
     rgb: np.ndarray,
     budget: int,
-    compactness: float = 20.0,
+    compactness: float = SLIC_COMPACTNESS,
     region: np.ndarray | None = None,
     max_tries: int = 4,
     constraints: SensorConstraints | None = None,

@@ -28,13 +28,13 @@ def stage_data(ctx) -> dict:
     out = ctx.out
     src = "sources" if d.sources else d.source
     if src == "synthetic":
-        from qguide.data.synthetic import write_synthetic_dataset
+        from qguide.data.synthetic import synthetic_options, write_synthetic_dataset
 
-        seed = ctx.seed if d.seed < 0 else int(d.seed)
-        counts = write_synthetic_dataset(out, d.frames, d.width, d.height, seed=seed, progress=ctx.progress,
-                                         workers=ctx.cfg.run.workers)
+        o = synthetic_options(d.options)
+        counts = write_synthetic_dataset(out, o.frames, o.width, o.height, seed=o.scene_seed(ctx.seed),
+                                         progress=ctx.progress, workers=ctx.cfg.run.workers)
         return {"root": str(out), "counts": counts, "depth_scale": DEFAULT_DEPTH_SCALE, "source": src,
-                "description": f"synthetic urban scenes, {d.width}x{d.height} (qguide.data.synthetic)"}
+                "description": f"synthetic urban scenes, {o.width}x{o.height} (qguide.data.synthetic)"}
     if src == "reference" and not d.resize and not d.max_frames:
         root = Path(d.root)
         counts = {s: len(load_reference_split(root, s, depth_scale=float(d.depth_scale), scale_name="data.depth_scale"))
@@ -51,7 +51,7 @@ def stage_data(ctx) -> dict:
     else:
         from qguide.data.formats import open_dataset
 
-        dsets = open_dataset(src, d.root)
+        dsets = open_dataset(src, d.root, **d.options)
     from qguide.data.resize import ResizedFrames, evenly
 
     caps = d.max_frames

@@ -15,6 +15,7 @@ import numpy as np
 from qguide.core.atomic import read_json, write_json_atomic, write_text_atomic
 from qguide.evaluate.protocol import combine_tables, evaluate_frame, summarise, table_markdown, write_csv
 from qguide.patterns.kinds import KINDS, PatternInputs, build_pattern
+from qguide.pipeline.qmap_stage import QMAP_REGION
 from qguide.qmaps import sparse_from_mask
 from qguide.core.seeding import derive_rng
 
@@ -230,13 +231,13 @@ def _qmap_comparison(ctx, frames, run_predictor, budget: int) -> None:
         predictors[predictor_label(False, "linear")] = create_predictor("linear")
     metrics = qmap_figure_metrics(c.sampling.metric)
     budgets = comparison_budgets(budget)
-    cmp = qmap_comparison(frames, predictors, budgets, metrics, c.sampling.J, ctx.dt, ctx.seed, c.sampling.qmap_region)
+    cmp = qmap_comparison(frames, predictors, budgets, metrics, c.sampling.J, ctx.dt, ctx.seed, QMAP_REGION)
     qmap_comparison_figure(cmp, ctx.layout.figure(QMAP_FIGURE))
     h, w = frames[0].shape
     write_json_atomic(ctx.layout.evaluate_dir / f"{QMAP_FIGURE}.json",
                       {"frames": [f.name for f in frames], "frame_shape": [h, w], "J": int(c.sampling.J),
                        "budgets": budgets, "predictors": list(predictors), "trained": [own] if ctx.learned else [],
-                       "metrics": metrics, "region": c.sampling.qmap_region, "run_metric": c.sampling.metric})
+                       "metrics": metrics, "region": QMAP_REGION, "run_metric": c.sampling.metric})
 
 
 def stage_table1(ctx) -> dict:

@@ -49,7 +49,7 @@ def stage_gofer(ctx) -> dict:
                 continue
             f = ds[i]
             mask = gofer_pattern(f.rgb, f.depth, budget, ens, K=g.K, depth_threshold=ctx.dt, selection=g.selection,
-                                 rng=derive_rng(ctx.seed, "gofer-pattern", name), nms_radius=g.nms_radius)
+                                 rng=derive_rng(ctx.seed, "gofer-pattern", name))
             store.save_mask(sp, name, mask)
     t2 = time.time()
     fixed = functools.partial(store.find_mask, shape=ctx.frame_shape())

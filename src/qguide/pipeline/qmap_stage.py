@@ -17,6 +17,11 @@ from qguide.data.datasets import FrameDataset, load_reference_split
 from qguide.core.seeding import derive_rng, derive_seed
 from qguide.core.store import FrameStore
 
+#: where Algorithm 1 draws its J random patterns of B samples: the valid region ``0 < y <= DT``
+#: (a sample beyond DT returns nothing), as the reference does; ``"frame"`` (the whole frame) is
+#: :func:`qguide.qmaps.compute_qmap`'s other choice, for a study, not a setting of the method
+QMAP_REGION = "valid"
+
 
 @dataclass(frozen=True)
 class QMapParams:
@@ -26,7 +31,7 @@ class QMapParams:
     J: int
     metric: str
     depth_threshold: float
-    region: str = "valid"
+    region: str = QMAP_REGION
     seed: int = 0
 
 
@@ -116,7 +121,7 @@ def stage_qmaps(ctx) -> dict:
     from qguide.core import distributed as qdist
     c = ctx.cfg
     t = time.time()
-    params = QMapParams(ctx.budget(), c.sampling.J, c.sampling.metric, ctx.dt, c.sampling.qmap_region, ctx.seed)
+    params = QMapParams(ctx.budget(), c.sampling.J, c.sampling.metric, ctx.dt, QMAP_REGION, ctx.seed)
     # under torchrun, frame k of the (split, index) list belongs to rank k % W whether or not it
     # is done already, so ownership never depends on timing
     dist = qdist.get_context()

@@ -38,7 +38,7 @@ def train_config(cfg, role: str, seed: int = 0, device: str = "auto", progress: 
     cfg : Config or a stage's view of one
         Read key by key (``cfg["train.recon.epochs"]``), so a stage reads only what it declares.
     role : str
-        A recipe role; ``rgb2q`` adds ``rgb2q.power`` and ``rgb2q.adversarial``.
+        A recipe role (``rgb2q``: trained at :data:`qguide.training.recipes.Q_POWER`).
     seed, device, progress :
         See :class:`qguide.training.recipes.RunSettings`.
 
@@ -47,15 +47,13 @@ def train_config(cfg, role: str, seed: int = 0, device: str = "auto", progress: 
     TrainConfig or RGB2QConfig
     """
     from qguide.core.config import RECIPES
-    from qguide.training.recipes import RGB2QConfig, RGB2QObjective, RGB2QTraining, ReconSettings, TrainConfig
+    from qguide.training.recipes import RGB2QConfig, RGB2QTraining, ReconSettings, TrainConfig
 
     if not isinstance(role, str):  # schema 1's train_config(section, seed, device, progress)
         cfg, role, seed, device, progress = _section_as_config(cfg, role, seed, device)
     rgb2q = issubclass(RECIPES[role][0], RGB2QTraining)
     base, cls = (RGB2QTraining, RGB2QConfig) if rgb2q else (ReconSettings, TrainConfig)
     kw = {f.name: cfg[f"train.{role}.{f.name}"] for f in dataclasses.fields(base)}
-    if rgb2q:
-        kw.update({f.name: cfg[f"rgb2q.{f.name}"] for f in dataclasses.fields(RGB2QObjective)})
     return cls(**kw, seed=int(seed), device=device, progress=progress)
 
 

@@ -17,7 +17,7 @@ from qguide.data.frame import valid_mask
 from qguide.core.store import FrameStore
 
 #: what stage ``rgb2q`` reads: the translator, its objective and its recipe
-RGB2Q_KEYS = ("rgb2q.name", "rgb2q.size", "rgb2q.power", "rgb2q.adversarial", "train.rgb2q")
+RGB2Q_KEYS = ("rgb2q.name", "rgb2q.size", "train.rgb2q")
 
 
 def stage_rgb2q(ctx) -> dict:

@@ -98,7 +98,7 @@ class Run:
         ----------
         overrides : dict
             ``{"section.key": value}``, checked like ``--set`` (for example the paper's
-            ``{"sampling.budget": 0.05}`` or a study's ``{"rgb2q.adversarial": False}``).
+            ``{"sampling.budget": 0.05}`` or a study's ``{"train.rgb2q.adversarial": False}``).
         name : str, optional
             Folder name of the variant (letters, digits, ``._-``); default: from the overrides.
 

@@ -61,7 +61,9 @@ def stage_patterns_fixed(ctx) -> dict:
 
     c = ctx.cfg
     kinds = tuple(kind_names("fixed"))
-    params = (("compactness", float(c.sampling.compactness)),)
+    from qguide.patterns.superpixel import SLIC_COMPACTNESS
+
+    params = (("compactness", SLIC_COMPACTNESS),)
     run = ctx.run
     jobs = [FixedJob(str(run.data_root()), sp, name, run.depth_scale(), ctx.budget(), kinds, params,
                      str(ctx.out), ctx.seed)
@@ -75,8 +77,8 @@ def stage_patterns_fixed(ctx) -> dict:
 
 
 def sigma_candidates(sigma_grid: Sequence[float], shape: tuple[int, int], budget: int) -> list[float]:
-    """Sigmas tried by ``sigma = "auto"``: ``sigma_grid``, or fractions of the mean sample
-    spacing ``sqrt(H*W/B)`` (0.1 to 0.7 of it, at least 0.5 px)."""
+    """Sigmas tried by ``sigma = "auto"``: ``sigma_grid`` (``sampling.search.sigma``), or
+    fractions of the mean sample spacing ``sqrt(H*W/B)`` (0.1 to 0.7 of it, at least 0.5 px)."""
     if sigma_grid:
         return [float(s) for s in sigma_grid]
     spacing = math.sqrt(shape[0] * shape[1] / budget)
@@ -92,7 +94,7 @@ def grid_fraction_candidates(grid: Sequence[float]) -> list[float]:
     if not out:
         from qguide.core.errors import ConfigError
 
-        raise ConfigError("sampling.grid_fraction_grid is empty: give the shares 'auto' chooses from")
+        raise ConfigError("sampling.search.grid_fraction is empty: give the shares 'auto' chooses from")
     return out
 
 
@@ -194,9 +196,10 @@ def stage_sigma(ctx) -> dict:
     val = ctx.split("validation")
     budget = ctx.budget()
     sig_auto, sm_auto, gf_auto = c.sigma == "auto", c.smoothing == "auto", c.grid_fraction == "auto"
-    sigmas = sigma_candidates(c.sigma_grid, ctx.frame_shape(), budget) if sig_auto else [float(c.sigma)]
-    blurs = [float(b) for b in c.smoothing_grid] if sm_auto else [float(c.smoothing)]
-    fractions = grid_fraction_candidates(c.grid_fraction_grid) if gf_auto else [float(c.grid_fraction)]
+    search = c.search
+    sigmas = sigma_candidates(search["sigma"], ctx.frame_shape(), budget) if sig_auto else [float(c.sigma)]
+    blurs = [float(b) for b in search["smoothing"]] if sm_auto else [float(c.smoothing)]
+    fractions = grid_fraction_candidates(search["grid_fraction"]) if gf_auto else [float(c.grid_fraction)]
     head = {"auto": sig_auto or sm_auto or gf_auto, "metric": c.metric, "kinds": kinds,
             "spacing": math.sqrt(np.prod(ctx.frame_shape()) / budget)}
     if len(sigmas) == 1 and len(blurs) == 1 and len(fractions) == 1:

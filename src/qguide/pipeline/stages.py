@@ -112,23 +112,22 @@ def _base_stages() -> tuple[Stage, ...]:
     trained = tuple(n for n, k in KINDS.items() if k.trains_own and k.when in ("fixed", "importance"))
     switches = tuple(dict.fromkeys(k.trained_if for k in KINDS.values() if k.trained_if))
     st = [
-        Stage("data", (), ("data.source", "data.root", "data.depth_scale", "data.seed", "data.frames", "data.width",
-                           "data.height", "data.resize", "data.max_frames", "data.sources", "run.seed", "run.workers"),
+        Stage("data", (), ("data.source", "data.root", "data.depth_scale", "data.options", "data.resize",
+                           "data.max_frames", "data.sources", "run.seed", "run.workers"),
               stage_data, "dataset in the reference layout", main_only=True),
         Stage("check", ("data",), ("data.on_bad_frame", "sampling.depth_threshold", "sampling.budget",
                                    "run.workers"), stage_check, "check every frame", main_only=True),
         Stage("recon_random", ("check",), recon_reads("random"), make_recon_body("random"), _NETWORK_DOCS["random"]),
-        Stage("qmaps", ("recon_random",), ("sampling.J", "sampling.qmap_region", "run.workers")
+        Stage("qmaps", ("recon_random",), ("sampling.J", "run.workers")
               + SAMPLE_KEYS + INFERENCE_KEYS, stage_qmaps, "Step 2: true Q maps", per_frame=True),
         Stage("rgb2q", ("qmaps",), RGB2Q_KEYS + ("sampling.depth_threshold", "run.seed", "run.device"),
               stage_rgb2q, "Step 3: train RGB2Q"),
         Stage("qhat", ("rgb2q",), ("run.device", "sampling.depth_threshold"), stage_qhat, "Step 3: predict Q-hat",
               per_frame=True),
-        Stage("patterns_fixed", ("check",), ("sampling.budget", "sampling.compactness", "run.seed", "run.workers"),
+        Stage("patterns_fixed", ("check",), ("sampling.budget", "run.seed", "run.workers"),
               stage_patterns_fixed, " + ".join(fixed) + " patterns", salt=fixed, per_frame=True),
-        Stage("sigma", ("qhat", "recon_random"), ("sampling.sigma", "sampling.sigma_grid", "sampling.grid_fraction",
-                                                  "sampling.grid_fraction_grid",
-                                                  "sampling.border", "sampling.smoothing", "sampling.smoothing_grid")
+        Stage("sigma", ("qhat", "recon_random"), ("sampling.sigma", "sampling.grid_fraction", "sampling.smoothing",
+                                                  "sampling.search", "sampling.border")
               + SAMPLE_KEYS + INFERENCE_KEYS, stage_sigma, "choose sigma, blur and grid share on validation",
               main_only=True, salt=importance),
         Stage("patterns_importance", ("sigma", "qmaps"), ("sampling.grid_fraction", "sampling.border",
@@ -145,7 +144,7 @@ def _base_stages() -> tuple[Stage, ...]:
                             "Gofer et al. 2021: ensemble, patterns, final network"))
     networks = tuple(s.name for s in st if s.name.startswith("recon_") and s.name != "recon_random")
     st.append(Stage("evaluate", networks + ("patterns_fixed", "patterns_importance") + stage_kinds,
-                    ("evaluation.random_patterns", "evaluation.bootstrap", "evaluation.figures", "sampling.qmap_region")
+                    ("evaluation.random_patterns", "evaluation.bootstrap", "evaluation.figures")
                     + switches
                     + SAMPLE_KEYS + INFERENCE_KEYS,
                     stage_evaluate, "paper's protocol: Table 1", main_only=True,

@@ -182,7 +182,7 @@ def spec_from_run(rundir) -> SamplerSpec:
     gf = recorded_grid_fraction(chosen, key("sampling.grid_fraction"))  # the share the sigma stage used
     sampling = {"sigma": chosen["sigma"], "smoothing": chosen.get("smoothing", 0.0),
                 "grid_fraction": gf, "border": key("sampling.border"),
-                "compactness": key("sampling.compactness")}
+                "compactness": raw.get("sampling", {}).get("compactness", SAMPLING_DEFAULTS["compactness"])}
     predictor = str(key("predictor.name")).lower()
     nets = {}
     if is_learned(predictor):

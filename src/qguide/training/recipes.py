@@ -8,8 +8,8 @@ numerical stack.
 * :class:`ReconSettings` - depth-completion networks P (paper Steps 1 and 5), with the
   pipeline's ``[train.recon]`` defaults.
 * :class:`RGB2QTraining` / :class:`RGB2QSettings` - how the RGB2Q translator (paper Step 3) is
-  trained (the ``[train.rgb2q]`` recipe), and that plus what it learns (``power``,
-  ``adversarial``).
+  trained (the ``[train.rgb2q]`` recipe, its objective included), and that plus the target's
+  ``power`` (:data:`Q_POWER`).
 * :class:`FinetuneRecipe` / :class:`BranchRecipe` - the recipes of the networks started from
   other networks' weights (``[train.recon_finetune]``, ``[train.recon_branch]``).
 * :class:`TrainConfig` / :class:`RGB2QConfig` - the above plus what a library call needs
@@ -29,6 +29,11 @@ from qguide.core.settings import setting, validate_settings
 from qguide.core.errors import ConfigError
 
 _BIG = 100_000  # upper bound of epoch and patience counts
+
+#: RGB2Q's targets are ``Q**Q_POWER`` scaled to [-1, 1]: the reference's 0.25 (paper Step 3). A
+#: property of the method, not a setting of a run; every RGB2Q checkpoint records the power it
+#: was trained with (``extra.q_power``), which inference inverts
+Q_POWER = 0.25
 
 
 @dataclass
@@ -145,11 +150,14 @@ class ReconSettings(TrainSettings):
 class RGB2QTraining(TrainSettings):
     """How the RGB2Q translator (paper Step 3) is trained: the ``[train.rgb2q]`` recipe.
 
-    :class:`RGB2QSettings` adds what the translator learns (``power``, ``adversarial``: method
-    keys of the ``[rgb2q]`` section).
+    :class:`RGB2QSettings` adds the target's power (:class:`RGB2QObjective`).
 
     Attributes
     ----------
+    adversarial : bool
+        The Pix2PixHD objective (LSGAN + feature matching + optional VGG) for a translator
+        registered as adversarial; False: L1 regression. Translators registered without a
+        discriminator (``regression``) always train by regression.
     l1_weight : float or None
         Weight of an L1 term; None: 0 with the adversarial objective, 1 without.
     fm_weight, vgg_weight : float
@@ -170,6 +178,7 @@ class RGB2QTraining(TrainSettings):
     batch_size: int = setting(4, "global batch size (split over the ranks under torchrun)", ge=1, le=4096)
     lr: float | None = setting(2e-4, "Adam learning rate (none: 2e-4 adversarial, 1e-3 regression)", gt=0, le=10)
     patience: int = setting(10, "early stop after this many epochs without improvement", ge=1, le=_BIG)
+    adversarial: bool = setting(True, "Pix2PixHD losses where the translator has a discriminator (false: L1 regression)")
     l1_weight: float | None = setting(None, "weight of the L1 term (none: 0 adversarial, 1 regression)", ge=0, le=1000)
     fm_weight: float = setting(10.0, "weight of the discriminator feature-matching loss", ge=0, le=1000)
     vgg_weight: float = setting(10.0, "weight of the VGG19 perceptual loss (with vgg_weights)", ge=0, le=1000)
@@ -185,27 +194,23 @@ class RGB2QTraining(TrainSettings):
 
 @dataclass
 class RGB2QObjective:
-    """What the RGB2Q translator learns (method keys of the ``[rgb2q]`` section).
+    """What the RGB2Q translator learns, for a library call (:func:`~qguide.training.train_rgb2q`);
+    a pipeline run trains at :data:`Q_POWER`.
 
     Attributes
     ----------
     power : float
-        Targets are ``Q**power`` (0.25 in the paper), scaled to [-1, 1].
-    adversarial : bool
-        The Pix2PixHD objective (LSGAN + feature matching + optional VGG) for a translator
-        registered as adversarial; False: L1 regression. Translators registered without a
-        discriminator (``regression``) always train by regression.
+        Targets are ``Q**power`` (:data:`Q_POWER`, the reference's 0.25), scaled to [-1, 1].
     """
 
-    power: float = setting(0.25, "train on Q**power (0.25 in the reference)", gt=0, le=10)
-    adversarial: bool = setting(True, "Pix2PixHD losses where the translator has a discriminator (false: L1 regression)")
+    power: float = setting(Q_POWER, "train on Q**power (0.25 in the reference)", gt=0, le=10)
 
 
 @dataclass
 class RGB2QSettings(RGB2QTraining, RGB2QObjective):
     """Settings of the RGB2Q translator (paper Step 3): its training (:class:`RGB2QTraining`, the
-    pipeline's ``[train.rgb2q]`` recipe) and its objective (:class:`RGB2QObjective`, ``power``
-    and ``adversarial`` of the pipeline's ``[rgb2q]`` section)."""
+    pipeline's ``[train.rgb2q]`` recipe, objective included) and its target's power
+    (:class:`RGB2QObjective`, :data:`Q_POWER` in a pipeline run)."""
 
 
 @dataclass
@@ -319,4 +324,4 @@ def loop_fields() -> tuple[str, ...]:
                  if not f.metadata.get("inert") and f.name not in RESUMABLE) + ("seed",)
 
 
-__all__ = ["BranchRecipe", "FinetuneRecipe", "RGB2QConfig", "RGB2QObjective", "RGB2QSettings", "RGB2QTraining", "ReconSettings", "RunSettings", "TrainConfig", "TrainSettings", "run_config"]
+__all__ = ["BranchRecipe", "FinetuneRecipe", "Q_POWER", "RGB2QConfig", "RGB2QObjective", "RGB2QSettings", "RGB2QTraining", "ReconSettings", "RunSettings", "TrainConfig", "TrainSettings", "run_config"]

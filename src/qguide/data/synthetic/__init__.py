@@ -23,19 +23,23 @@ The generator is split by scene part: :mod:`~qguide.data.synthetic.noise` (proce
 :mod:`~qguide.data.synthetic.street_objects` (lamps, signs, trees, cars),
 :mod:`~qguide.data.synthetic.materials` (textures and colours),
 :mod:`~qguide.data.synthetic.raycast` (visibility, lighting, shadows, haze, sky),
-:mod:`~qguide.data.synthetic.generator` (:func:`synthesize_frame`) and
-:mod:`~qguide.data.synthetic.writer` (:func:`write_synthetic_dataset`, :func:`render_preview`).
+:mod:`~qguide.data.synthetic.generator` (:func:`synthesize_frame`),
+:mod:`~qguide.data.synthetic.writer` (:func:`write_synthetic_dataset`, :func:`render_preview`) and
+:mod:`~qguide.data.synthetic.options` (:class:`SyntheticOptions`, the source's ``data.options``).
 """
 
 from qguide.data.synthetic.generator import SEED_STRIDE, synthesize_frame, synthesize_split_names
+from qguide.data.synthetic.options import SyntheticOptions, synthetic_options
 from qguide.data.synthetic.primitives import FOCAL_PER_WIDTH
 from qguide.data.synthetic.writer import render_preview, write_synthetic_dataset
 
 __all__ = [
     "FOCAL_PER_WIDTH",
     "SEED_STRIDE",
+    "SyntheticOptions",
     "render_preview",
     "synthesize_frame",
     "synthesize_split_names",
+    "synthetic_options",
     "write_synthetic_dataset",
 ]
