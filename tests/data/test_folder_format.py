@@ -194,7 +194,8 @@ def test_folder_as_data_source_of_a_run(tmp_path):
     write_folder(tmp_path / "mine", n=8, w=64, h=48)
     env = dict(os.environ, OMP_NUM_THREADS="1")
     r = subprocess.run([sys.executable, "-m", "qguide.cli", "run", "tiny", "--out", str(tmp_path / "run"), "--quiet",
-                        "--set", "data.source=folder", "--set", f"data.root={tmp_path / 'mine'}", "--stage", "data"],
+                        "--set", "data.source=folder", "--set", f"data.root={tmp_path / 'mine'}",
+                        "--set", "data.options={}", "--stage", "data"],
                        capture_output=True, text=True, timeout=120, env=env)
     assert r.returncode == 0, r.stderr[-2000:]
     gts = sorted((tmp_path / "run" / "data").glob("*/GT/*.png"))
@@ -221,7 +222,7 @@ def test_newcomer_folder_to_table1_on_the_cli(tmp_path):
     assert "OK: no problems found" in r.stdout
     run = tmp_path / "run"
     r = qguide("run", "tiny", "--out", str(run), "--quiet", "--set", "data.source=reference", "--set",
-               f"data.root={data}", "--set", "predictor.name=linear", "--set", "sampling.J=2")
+               f"data.root={data}", "--set", "data.options={}", "--set", "predictor.name=linear", "--set", "sampling.J=2")
     assert r.returncode == 0, r.stderr[-3000:]
     table = json.loads((run / "table1.json").read_text())
     assert {"random", "importance"} <= set(table["patterns"])

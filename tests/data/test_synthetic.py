@@ -269,7 +269,16 @@ def test_the_synthetic_source_declares_and_checks_its_options():
         with pytest.raises(ConfigError, match=match) as exc:
             synthetic_options(bad)
         assert "\n" not in str(exc.value)
-    with pytest.raises(ConfigError, match="data.options: the reference source takes no options"):
+    with pytest.raises(ConfigError, match=r"data.options: frames: not options of the reference source \(it takes none\); "
+                                          r"clear them with --set 'data.options=\{\}'"):
         load_config(overrides=["data.source=reference", "data.root=/x", "data.options.frames=6"])
+    # a preset's synthetic frames under another source: named, with how to clear them
+    with pytest.raises(ConfigError, match="frames, height, width: not options of the folder source"):
+        load_config(preset="tiny", overrides=["data.source=folder", "data.root=/x"])
+    cfg = load_config(preset="tiny", overrides=["data.source=folder", "data.root=/x", "data.options={}"])
+    assert cfg.data.options == {}
+    from qguide.core.config import _SYNTHETIC_OPTIONS
+
+    assert _SYNTHETIC_OPTIONS == {f.name for f in __import__("dataclasses").fields(SyntheticOptions)}
     with pytest.raises(ConfigError, match="data.options: with data.sources, give each source its own options"):
         load_config(overrides=['data.sources=[{format = "tum", root = "/x"}]', "data.options.frames=6"])

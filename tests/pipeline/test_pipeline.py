@@ -281,7 +281,8 @@ def test_bad_frame_fail_or_skip(tmp_path):
     write_synthetic_dataset(data, 6, 64, 48, seed=3, workers=1)
     bad = sorted((data / "train" / "GT").iterdir())[1]
     bad.write_bytes(bad.read_bytes()[:50])
-    common = ["--set", "data.source=reference", "--set", f"data.root={data}", "--set", "evaluation.figures=1",
+    common = ["--set", "data.source=reference", "--set", f"data.root={data}", "--set", "data.options={}",
+              "--set", "evaluation.figures=1",
               "--set", "predictor.name=linear", "--set", "run.name=<script>alert(1)</script>", "--quiet"]
     r = _qguide("run", "tiny", "--out", str(tmp_path / "fail"), *common)
     assert r.returncode == 2 and bad.name in r.stderr and "truncated" in r.stderr, r.stderr[-1500:]

@@ -288,6 +288,8 @@ METHOD_KEYS: tuple[str, ...] = tuple(_keys())
 #: the recipe keys, resolved (``train.recon_finetune.epochs``)
 RECIPE_KEYS: tuple[str, ...] = tuple(_recipe_keys())
 KEYS: tuple[str, ...] = METHOD_KEYS + RECIPE_KEYS
+#: the synthetic source's options (:class:`qguide.data.synthetic.SyntheticOptions`), which no format takes
+_SYNTHETIC_OPTIONS = frozenset(("frames", "width", "height", "seed"))
 #: the method keys whose value is a table (``sampling.search``): ``key.entry`` sets one entry
 TABLE_KEYS: frozenset[str] = frozenset(f"{s}.{f.name}" for s, cls in SECTIONS.items() for f in dataclasses.fields(cls)
                                        if isinstance(_default(f), dict))
@@ -409,10 +411,13 @@ def defaults() -> Config:
 
 
 def _flatten(d: dict, prefix: str = "") -> dict[str, Any]:
+    """``{"a": {"b": v}}`` -> ``{"a.b": v}``; an empty table-valued key (``data.options = {}``) is kept."""
     out = {}
     for k, v in d.items():
         key = f"{prefix}{k}"
-        if isinstance(v, dict):
+        if v == {} and key in TABLE_KEYS:
+            out[key] = {}
+        elif isinstance(v, dict):
             out.update(_flatten(v, key + "."))
         else:
             out[key] = v
@@ -544,8 +549,11 @@ def _check_data(d: DataSection) -> None:
         from qguide.data.synthetic.options import synthetic_options
 
         synthetic_options(d.options, "data.options")
-    elif d.source == "reference" and d.options:
-        raise ConfigError(f"data.options: the reference source takes no options, got {sorted(d.options)}")
+    elif d.options and (d.source == "reference" or set(d.options) & _SYNTHETIC_OPTIONS):
+        # typically a preset's synthetic frames with --set data.source=...: say so, and how to clear them
+        raise ConfigError(f"data.options: {', '.join(sorted(d.options))}: not options of the {d.source} source "
+                          f"({'it takes none' if d.source == 'reference' else 'the synthetic source takes those'}); "
+                          "clear them with --set 'data.options={}'")
     elif not d.root:
         raise ConfigError(f"data.root: required for data.source = {d.source!r}")
     else:
@@ -710,8 +718,8 @@ MOVED_IN_2: dict[str, str] = {**_moved_1(), **_CASCADE_1}
 CONSTANT_IN_3: dict[str, tuple[Any, str]] = {
     "sampling.qmap_region": ("valid", "Algorithm 1 draws its random patterns in the valid region "
                                       "(qguide.pipeline.qmap_stage.QMAP_REGION; compute_qmap(region=...))"),
-    "sampling.compactness": (20.0, "the superpixel baseline uses SLIC at the reference's compactness 20 "
-                                   "(qguide.patterns.superpixel.SLIC_COMPACTNESS; superpixel_pattern(compactness=...))"),
+    "sampling.compactness": (20.0, "the superpixel baseline uses SLIC at the reference's compactness 20 (qguide."
+                                   "patterns.superpixel.SLIC_COMPACTNESS; superpixel_pattern(compactness=...))"),
     "gofer.nms_radius": (0, "Gofer et al.'s greedy picks are not spaced apart (gofer_pattern(nms_radius=...))"),
     "rgb2q.power": (0.25, "RGB2Q learns Q**0.25, the reference's target, recorded in its checkpoint "
                           "(qguide.training.recipes.Q_POWER; train_rgb2q(power=...))"),
