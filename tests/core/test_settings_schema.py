@@ -354,3 +354,26 @@ def test_an_old_run_folder_is_refused_with_one_line(tmp_path, schema, text):
                                           r"\(its stages were fingerprinted by the old key names\)") as exc:
         run_pipeline(old, load_config(preset="tiny"), stages=["data"], progress=False, log=lambda _m: None)
     assert "\n" not in str(exc.value) and (old / "config.toml").read_text() == text
+
+
+def test_a_retuned_setting_is_one_declaration_with_another_default():
+    """The recipes' epochs / batch / lr / patience, RGB2Q's augmentation and the run's seed and device
+    are their base's declarations (meaning, range) with their own defaults, not second declarations."""
+    from qguide.core.config import RunSection
+    from qguide.core.settings import retune
+    from qguide.training.recipes import ReconSettings, RGB2QTraining, RunSettings, TrainSettings
+
+    def meta(cls, name):
+        return dict(next(f for f in dataclasses.fields(cls) if f.name == name).metadata)
+
+    pairs = [(ReconSettings, TrainSettings, n) for n in ("epochs", "batch_size", "lr", "patience")]
+    pairs += [(RGB2QTraining, TrainSettings, n) for n in ("epochs", "batch_size", "lr", "patience")]
+    pairs += [(RGB2QTraining, ReconSettings, n) for n in ("scale_aug", "colour_aug")]
+    pairs += [(RunSection, RunSettings, n) for n in ("seed", "device")]
+    for cls, base, name in pairs:
+        assert meta(cls, name) == meta(base, name), (cls.__name__, name)
+    assert (ReconSettings().epochs, RGB2QTraining().epochs, RGB2QTraining().scale_aug) == (20, 30, 1.0)
+    with pytest.raises(ConfigError, match="train.recon.epochs must be >= 1"):
+        load_config(overrides=["train.recon.epochs=0"])
+    with pytest.raises(KeyError, match="TrainSettings declares no setting 'epoch'"):
+        retune(TrainSettings, "epoch", 3)

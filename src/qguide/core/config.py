@@ -51,9 +51,10 @@ from importlib import resources
 from pathlib import Path
 from typing import Any, Iterator
 
-from qguide.core.settings import coerce, describe, setting, validate_settings
+from qguide.core.settings import coerce, describe, retune, setting, validate_settings
 from qguide.core.errors import ConfigError
-from qguide.training.recipes import BranchRecipe, FinetuneRecipe, ReconSettings, RGB2QTraining, TrainSettings
+from qguide.training.recipes import (BranchRecipe, FinetuneRecipe, ReconSettings, RGB2QTraining, RunSettings,
+                                      TrainSettings)
 
 #: the configuration schema this qguide writes (``schema = 3`` at the top of every config.toml)
 SCHEMA = 3
@@ -69,8 +70,8 @@ class RunSection:
     """
 
     name: str = setting("run", "name shown in the report title")
-    seed: int = setting(0, "run seed; every random stream derives from it and the frame name", ge=0, le=2**63 - 1)
-    device: str = setting("auto", "auto | cpu | cuda | cuda:N (checked when the configuration is loaded)")
+    seed: int = retune(RunSettings, "seed", 0)  # with the frame's name, the root of every per-frame stream
+    device: str = retune(RunSettings, "device", "auto")
     workers: int = setting(0, "worker processes for per-frame stages (0 = all cores)", ge=0, le=1024, inert=True)
 
 

@@ -59,6 +59,26 @@ def setting(default: Any, doc: str, *, ge: float | None = None, gt: float | None
     return dataclasses.field(default=default, metadata=meta)
 
 
+def retune(base, name: str, default: Any) -> Any:
+    """``base``'s declaration of ``name`` with another default: the same setting (meaning, range)
+    where a subclass, such as a training recipe, starts from another value.
+
+    Examples
+    --------
+    >>> from qguide.training.recipes import TrainSettings
+    >>> @dataclasses.dataclass
+    ... class Longer(TrainSettings):
+    ...     epochs: int = retune(TrainSettings, "epochs", 50)
+    >>> Longer().epochs, describe(Longer)[0]["doc"] == describe(TrainSettings)[0]["doc"]
+    (50, True)
+    """
+    f = next((f for f in dataclasses.fields(base) if f.name == name), None)
+    if f is None:
+        raise KeyError(f"{base.__name__} declares no setting {name!r}")
+    meta = dict(f.metadata)
+    return setting(default, meta.pop("doc"), **meta)
+
+
 def field_types(cls) -> dict[str, Any]:
     """Resolved type annotations of a settings dataclass."""
     return typing.get_type_hints(cls)

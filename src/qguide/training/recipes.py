@@ -25,7 +25,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
-from qguide.core.settings import setting, validate_settings
+from qguide.core.settings import retune, setting, validate_settings
 from qguide.core.errors import ConfigError
 
 _BIG = 100_000  # upper bound of epoch and patience counts
@@ -41,8 +41,9 @@ class TrainSettings:
     """Settings of the shared training loop (every network).
 
     These defaults serve a task without settings of its own; :class:`ReconSettings` and
-    :class:`RGB2QSettings` declare the pipeline's ``epochs``, ``batch_size``, ``lr`` and
-    ``patience`` for their networks.
+    :class:`RGB2QTraining` start ``epochs``, ``batch_size``, ``lr`` and ``patience`` of their
+    networks from other values, the same declarations retuned
+    (:func:`qguide.core.settings.retune`: one meaning and range, another default).
 
     Attributes
     ----------
@@ -129,10 +130,10 @@ class ReconSettings(TrainSettings):
         the free memory of the device (:func:`qguide.training.memory.auto_micro_batch`).
     """
 
-    epochs: int = setting(20, "training epochs per reconstruction network", ge=1, le=_BIG)
-    batch_size: int = setting(8, "global batch size (split over the ranks under torchrun)", ge=1, le=4096)
-    lr: float | None = setting(1e-3, "Adam learning rate (none: 1e-3)", gt=0, le=10)
-    patience: int = setting(8, "early stop after this many epochs without improvement", ge=1, le=_BIG)
+    epochs: int = retune(TrainSettings, "epochs", 20)
+    batch_size: int = retune(TrainSettings, "batch_size", 8)
+    lr: float | None = retune(TrainSettings, "lr", 1e-3)
+    patience: int = retune(TrainSettings, "patience", 8)
     aux_weight: float = setting(0.1, "weight of the auxiliary outputs (FusionNet) in the loss", ge=0, le=1000)
     lr_schedule: str = setting("cosine", "learning-rate schedule: cosine (warm-up, then cosine decay over the "
                                "epochs) or plateau (halve on a validation plateau)", choices=("cosine", "plateau"))
@@ -174,10 +175,10 @@ class RGB2QTraining(TrainSettings):
         depend on colour, so jitter teaches the translator to ignore it.
     """
 
-    epochs: int = setting(30, "training epochs", ge=1, le=_BIG)
-    batch_size: int = setting(4, "global batch size (split over the ranks under torchrun)", ge=1, le=4096)
-    lr: float | None = setting(2e-4, "Adam learning rate (none: 2e-4 adversarial, 1e-3 regression)", gt=0, le=10)
-    patience: int = setting(10, "early stop after this many epochs without improvement", ge=1, le=_BIG)
+    epochs: int = retune(TrainSettings, "epochs", 30)
+    batch_size: int = retune(TrainSettings, "batch_size", 4)
+    lr: float | None = retune(TrainSettings, "lr", 2e-4)
+    patience: int = retune(TrainSettings, "patience", 10)
     adversarial: bool = setting(True, "Pix2PixHD losses where the translator has a discriminator (false: L1 regression)")
     l1_weight: float | None = setting(None, "weight of the L1 term (none: 0 adversarial, 1 regression)", ge=0, le=1000)
     fm_weight: float = setting(10.0, "weight of the discriminator feature-matching loss", ge=0, le=1000)
@@ -186,10 +187,8 @@ class RGB2QTraining(TrainSettings):
     discriminator_width: int = setting(0, "discriminator ndf (0 = min(64, generator ngf))", ge=0, le=1024)
     discriminator_layers: int = setting(3, "PatchGAN layers per discriminator scale", ge=1, le=8)
     discriminator_scales: int = setting(2, "discriminator scales (1, 1/2, 1/4, ...)", ge=1, le=6)
-    scale_aug: float = setting(1.0, "training augmentation: largest zoom (resize + crop of RGB and Q; 1 = off)",
-                               ge=1, le=4)
-    colour_aug: float = setting(0.0, "training augmentation: colour jitter strength of the RGB input (0 = off)",
-                                ge=0, lt=1)
+    scale_aug: float = retune(ReconSettings, "scale_aug", 1.0)  # of RGB, Q and depth together
+    colour_aug: float = retune(ReconSettings, "colour_aug", 0.0)  # of the RGB input only
 
 
 @dataclass
@@ -261,8 +260,9 @@ class RunSettings:
         tqdm progress bars with the loss and the validation metric; inert.
     """
 
-    seed: int = setting(0, "seed of weights, data order, patterns and augmentation", ge=0)
-    device: str = setting("auto", "auto (CUDA if available), cpu, cuda, cuda:N")
+    seed: int = setting(0, "seed; every random stream (weights, data order, patterns, augmentation) derives from "
+                           "it", ge=0, le=2**63 - 1)
+    device: str = setting("auto", "auto (CUDA if available) | cpu | cuda | cuda:N (checked before anything runs)")
     progress: bool = setting(True, "progress bars", inert=True)
 
 
