@@ -19,7 +19,7 @@ from qguide.pipeline.layout import RunLayout
 from qguide.sensor.sampler import Sampler, scatter_sparse
 
 ROOT = Path(__file__).resolve().parents[2]
-TINY = ["--set", "data.frames=6", "--set", "evaluation.figures=0", "--set", "evaluation.bootstrap=50"]
+TINY = ["--set", "data.options.frames=6", "--set", "evaluation.figures=0", "--set", "evaluation.bootstrap=50"]
 
 
 @pytest.fixture(scope="module")
@@ -572,7 +572,7 @@ def test_linear_completion_option(run, frames):
         want = lp.predict(rgb[None], sparse[None])[0]
         assert np.array_equal(lin.complete(rgb, sparse), want)
         assert np.array_equal(lin.complete(rgb, sparse, kind="grid"), want)
-    assert list(lin._nets) == [None]  # no network was loaded
+    assert list(lin._nets) == [(None, "linear")]  # no network was loaded, only interpolation
     with pytest.raises(ConfigError, match="completion must be one of auto, network, linear"):
         Sampler.from_run(run, completion="nearest")
     r = _cli("simulate", "--model", run, "--data", run / "data", "--completion", "linear", "--quiet")
