@@ -17,7 +17,8 @@ from qguide.training.recipes import ReconSettings, RGB2QTraining
 
 pytestmark = pytest.mark.slow  # each test trains tiny networks; the module runs the pipeline once
 
-OVERRIDES = ["predictor.name=unet", "data.frames=6", "data.width=32", "data.height=24", "sampling.J=2",
+OVERRIDES = ["predictor.name=unet", "data.options.frames=6", "data.options.width=32", "data.options.height=24",
+             "sampling.J=2",
              "train.recon.epochs=1", "train.rgb2q.epochs=1", "run.workers=1", "run.device=cpu"]
 
 
@@ -144,9 +145,11 @@ def test_train_rgb2q_and_predict_q_are_the_pipelines_stages(run, tmp_path, capsy
     rundir, cfg = run
     out = tmp_path / "rgb2q"
     args = ["train", "rgb2q", "--data", rundir / "data", "--qmaps", rundir / "qmaps", "--model", cfg.rgb2q.name,
-            "--size", cfg.rgb2q.size, "--power", cfg.rgb2q.power, "--depth-threshold", cfg.sampling.depth_threshold,
+            "--size", cfg.rgb2q.size, "--depth-threshold", cfg.sampling.depth_threshold,
             "--seed", cfg.run.seed, "--device", cfg.run.device, "--quiet", "--out", out,
-            "--adversarial" if cfg.rgb2q.adversarial else "--no-adversarial", *_flags(cfg, "rgb2q", RGB2QTraining)]
+            *_flags(cfg, "rgb2q", RGB2QTraining)]  # train.rgb2q.adversarial among them where not the default
+    assert _main([*args, "--power", "0.5"]) == 2  # the target's power is the method's, not a flag's
+    assert "the target's power is the method's 0.25" in capsys.readouterr().err and not out.exists()
     assert _main(args) == 0
     assert (out / "best.safetensors").read_bytes() == (rundir / "rgb2q" / "best.safetensors").read_bytes()
     assert _manifest(out)["config"] == _manifest(rundir / "rgb2q")["config"]

@@ -209,8 +209,7 @@ def cmd_train_recon(args) -> int:
 
 
 #: what ``qguide train rgb2q`` sets from its flags besides the recipe
-_RGB2Q_KEYS = {"rgb2q.name": "model", "rgb2q.size": "size", "rgb2q.power": "power",
-               "rgb2q.adversarial": "adversarial", "sampling.depth_threshold": "depth_threshold",
+_RGB2Q_KEYS = {"rgb2q.name": "model", "rgb2q.size": "size", "sampling.depth_threshold": "depth_threshold",
                "run.seed": "seed", "run.device": "device"}
 
 
@@ -230,7 +229,14 @@ def cmd_train_rgb2q(args) -> int:
     from qguide.training import RGB2QConfig
     from qguide.training.recipes import RGB2QTraining
 
+    from qguide.core.errors import ConfigError
+    from qguide.training.recipes import Q_POWER
+
     settings_from_args(RGB2QConfig, args)
+    if args.power != Q_POWER:  # the stage trains the method's target; another power is a study's keyword
+        raise ConfigError(f"--power {args.power:g}: the target's power is the method's {Q_POWER:g} "
+                          "(qguide.training.recipes.Q_POWER); a study of another one calls "
+                          "qguide.training.train_rgb2q(..., power=...)")
     translator_spec(args.model)
     dsets = _training_splits(args)
     qmap = _finder(args.qmaps, "q", "Q map", dsets["train"][0].shape)
