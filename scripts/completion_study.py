@@ -26,14 +26,13 @@ from __future__ import annotations
 
 import argparse
 import csv
-import io
 import json
 import sys
 from pathlib import Path
 
 import numpy as np
 
-from qguide.pipeline import write_text_atomic
+from qguide.core.atomic import write_rows_atomic, write_text_atomic
 
 PATTERNS = ("importance", "grid")
 
@@ -193,13 +192,6 @@ def markdown(summary: dict, meta: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _write_rows(path: Path, rows: list[dict]) -> None:
-    buf = io.StringIO()
-    wr = csv.DictWriter(buf, fieldnames=list(rows[0]), lineterminator="\n")
-    wr.writeheader()
-    wr.writerows(rows)
-    write_text_atomic(path, buf.getvalue())
-
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -236,7 +228,7 @@ def main(argv=None) -> int:
         if f.name in done:
             continue
         rows += frame_rows(samplers, f, budget, dt)
-        _write_rows(rows_path, rows)
+        write_rows_atomic(rows_path, rows)
         print(f"{i + 1}/{len(frames)} {f.name}", flush=True)
     summary = summarize(rows, args.folds)
     meta = {"model": args.model, "data": "Middlebury Motorcycle (5 frames)" if args.motorcycle else f"{args.data} {args.split}",

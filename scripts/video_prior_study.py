@@ -37,15 +37,13 @@ motion), in halves. A rerun recomputes (a few seconds per frame at 160x120).
 from __future__ import annotations
 
 import argparse
-import csv
-import io
 import json
 import sys
 from pathlib import Path
 
 import numpy as np
 
-from qguide.core.atomic import write_text_atomic
+from qguide.core.atomic import write_rows_atomic, write_text_atomic
 
 
 def _sense(depth: np.ndarray, mask: np.ndarray, dt: float) -> np.ndarray:
@@ -143,13 +141,6 @@ def markdown(summary: dict, meta: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _write_rows(path: Path, rows: list[dict]) -> None:
-    buf = io.StringIO()
-    wr = csv.DictWriter(buf, fieldnames=list(rows[0]), lineterminator="\n")
-    wr.writeheader()
-    wr.writerows(rows)
-    write_text_atomic(path, buf.getvalue())
-
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -175,7 +166,7 @@ def main(argv=None) -> int:
     for gap in args.gaps:
         rows += sequence_rows(frames, budget, args.sigma, args.rule_share, args.shares, args.blur, args.dt, gap)
     out = Path(args.out)
-    _write_rows(out / "rows.csv", rows)
+    write_rows_atomic(out / "rows.csv", rows)
     summary = summarize(rows)
     meta = {"data": args.data, "split": args.split, "frame_size": [h, w], "budget": budget, "dt": args.dt,
             "sigma": args.sigma, "rule_share": args.rule_share, "shares": args.shares, "blur": args.blur,

@@ -7,6 +7,7 @@ interrupted stage never leaves a half-written artifact under its final name.
 from __future__ import annotations
 
 import contextlib
+import csv
 import errno
 import io
 import json
@@ -116,6 +117,26 @@ def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> None:
 def write_text_atomic(path: str | os.PathLike, text: str) -> None:
     """Write ``text`` (UTF-8) to ``path`` atomically."""
     write_bytes_atomic(path, text.encode("utf-8"))
+
+
+def write_rows_atomic(path: str | os.PathLike, rows: list[dict]) -> None:
+    """Write ``rows`` (dicts with the first row's keys) as CSV with a header to ``path`` atomically
+    (an empty file for no rows).
+
+    Examples
+    --------
+    >>> import tempfile, pathlib
+    >>> p = pathlib.Path(tempfile.mkdtemp()) / "rows.csv"
+    >>> write_rows_atomic(p, [{"frame": "a", "rmse": 0.5}, {"frame": "b", "rmse": 0.25}])
+    >>> p.read_text().splitlines()
+    ['frame,rmse', 'a,0.5', 'b,0.25']
+    """
+    buf = io.StringIO()
+    if rows:
+        wr = csv.DictWriter(buf, fieldnames=list(rows[0]), lineterminator="\n")
+        wr.writeheader()
+        wr.writerows(rows)
+    write_text_atomic(path, buf.getvalue())
 
 
 def write_json_atomic(path: str | os.PathLike, obj: Any) -> None:

@@ -18,8 +18,6 @@ interval of the importance row.
 
 from __future__ import annotations
 
-import csv
-import io
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -67,14 +65,9 @@ class SimulationResult:
 
     def to_csv(self, path) -> None:
         """Write the rows as CSV, atomically."""
-        from qguide.core.atomic import write_text_atomic
+        from qguide.core.atomic import write_rows_atomic
 
-        buf = io.StringIO()
-        if self.rows:
-            wr = csv.DictWriter(buf, fieldnames=list(self.rows[0]), lineterminator="\n")
-            wr.writeheader()
-            wr.writerows(self.rows)
-        write_text_atomic(path, buf.getvalue())
+        write_rows_atomic(path, self.rows)
 
     def describe(self) -> str:
         """One line: the mean errors, latencies and frame rate."""
