@@ -25,8 +25,9 @@ from typing import Sequence
 
 import numpy as np
 
-from qguide.data.frame import valid_mask
 from qguide.core.errors import ConfigError, DataError
+from qguide.data.frame import valid_mask
+from qguide.patterns.kinds import get_kind
 
 __all__ = ["SimulationResult", "compare_qhat_scales", "compare_results", "frames_line", "simulate"]
 
@@ -188,19 +189,17 @@ def simulate(sampler, frames: Sequence, budget, kind: str = "importance", depth_
         raise ConfigError("simulate: no frames")
     dt = sampler.spec.depth_threshold if depth_threshold is None else float(depth_threshold)
     dt = float("inf") if dt is None else float(dt)
-    from qguide.patterns.kinds import get_kind
     from qguide.sensor.sampler import _sequence_check
 
     rng = np.random.default_rng(seed)
-    seq = _sequence_check(check, sampler.check_margin)
     if previous and not get_kind(kind).two_pass:
         raise ConfigError(f"simulate: previous= is for two-pass kinds (twopass_rule), not {kind!r}")
-    loop = {"check": seq, "index": 0, "previous": None if previous else False}
+    loop = _Sequence(check=_sequence_check(check, sampler.check_margin), chain=bool(previous))
     rows = []
     skipped: dict[str, int] = {}
     total = 0.0
     for i in tqdm(range(len(frames)), desc="simulate", disable=not progress, leave=False):
-        loop["index"] = len(rows)
+        loop.index = len(rows)
         done = _simulate_frame(sampler, frames[i], budget, kind, dt, metrics, rng, skipped, pattern_options, loop)
         if done is None:
             continue
@@ -212,15 +211,24 @@ def simulate(sampler, frames: Sequence, budget, kind: str = "importance", depth_
     return SimulationResult(rows, _simulation_summary(rows, len(frames), skipped, kind, metrics, dt, total))
 
 
-def _simulate_frame(sampler, f, budget, kind: str, dt: float, metrics: tuple[str, ...], rng, skipped: dict[str, int],
-                    pattern_options: dict, loop: dict | None = None) -> tuple[dict, float] | None:
-    """One frame of the loop: its row and its time without sensing, or None (counted in ``skipped``).
-    ``loop``: ``check`` (SequenceCheck or None), ``index`` (position among the frames used) and
-    ``previous`` (False: not used; else the last frame's completed depth or None), updated here."""
-    from qguide.sensor.online import complete_in_sequence
+@dataclass
+class _Sequence:
+    """What a frame of :func:`simulate` takes from the frames before it: the running self-check
+    (a SequenceCheck, or None for a check of every frame), the frame's position among the frames
+    used, and with ``chain`` the last frame's completed depth for a two-pass kind's ``previous``."""
 
+    check: object = None
+    chain: bool = False
+    index: int = 0
+    previous: np.ndarray | None = None
+
+
+def _simulate_frame(sampler, f, budget, kind: str, dt: float, metrics: tuple[str, ...], rng, skipped: dict[str, int],
+                    pattern_options: dict, loop: _Sequence) -> tuple[dict, float] | None:
+    """One frame of the loop: its row and its time without sensing, or None (counted in ``skipped``);
+    ``loop`` is updated with the frame's completion."""
     from qguide.metrics import evaluate
-    from qguide.patterns.kinds import get_kind
+    from qguide.sensor.online import complete_in_sequence
 
     if not valid_mask(f.depth, dt).any():
         _skip(skipped, f"no ground truth within DT {dt:g} m")
@@ -228,8 +236,7 @@ def _simulate_frame(sampler, f, budget, kind: str, dt: float, metrics: tuple[str
     t0 = time.perf_counter()
     if get_kind(kind).two_pass:  # both passes: the first pass is measured before the rest is placed
         first = sampler.sense(f.depth, sampler.first_pass(f.rgb, budget, kind), dt)
-        prev = None if loop is None or loop["previous"] is False else loop["previous"]
-        mask = sampler.pattern(f.rgb, budget, kind, first=first, previous=prev, **pattern_options)
+        mask = sampler.pattern(f.rgb, budget, kind, first=first, previous=loop.previous, **pattern_options)
     else:
         mask = sampler.pattern(f.rgb, budget, kind, rng=rng, **_valid_option(kind, f, dt), **pattern_options)
     t1 = time.perf_counter()
@@ -238,10 +245,9 @@ def _simulate_frame(sampler, f, budget, kind: str, dt: float, metrics: tuple[str
     if not (sparse > 0).any():
         _skip(skipped, "no sample returned a depth")
         return None
-    loop = {"check": None, "index": 0, "previous": False} if loop is None else loop
-    y, checked = complete_in_sequence(sampler, f.rgb, sparse, kind, loop["index"], loop["check"], budget=int(mask.sum()))
-    if loop["previous"] is not False:
-        loop["previous"] = y
+    y, checked = complete_in_sequence(sampler, f.rgb, sparse, kind, loop.index, loop.check, budget=int(mask.sum()))
+    if loop.chain:
+        loop.previous = y
     t3 = time.perf_counter()
     row = {"frame": f.name, "samples": int(mask.sum()), "returns": int((sparse > 0).sum()),
            "completion": sampler.last_choice[0]}
@@ -281,8 +287,6 @@ def _checked_metrics(metrics: Sequence[str] | None) -> tuple[str, ...]:
 def _valid_option(kind: str, frame, dt: float) -> dict:
     """``valid=`` for kinds that sample only where the sensor returns (``random_valid``): the
     pixels with ground truth within DT, which the simulated sensor knows."""
-    from qguide.patterns.kinds import get_kind
-
     return {"valid": valid_mask(frame.depth, dt)} if get_kind(kind).region == "valid" else {}
 
 
