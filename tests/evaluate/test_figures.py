@@ -177,6 +177,28 @@ def test_metric_comparison_figure(drawn, tmp_path):
     assert any(t.startswith("importance pattern, M = REL") and "sigma 3 px" in t for t in texts)
 
 
+def test_two_pass_figure_shows_both_passes(drawn, tmp_path):
+    from qguide.patterns.twopass import depth_edge_importance, first_pass, second_pass
+
+    f = _frames(1)[0]
+    budget, share = 60, 0.5
+    first = first_pass(f.shape, budget, share)
+    returns = np.where(first, f.depth, 0.0)
+    qmap = depth_edge_importance(returns)
+    mask = second_pass(qmap, budget, 2.0, share, first=first)
+    view = F.TwoPassView("twopass_rule", first, returns, qmap, mask, share, 2.0)
+    F.two_pass_figure([(f, [view])], tmp_path / "t.png")
+    [(fig, size)] = drawn
+    texts = _check_readable(fig, size)
+    assert f"first pass: {int(first.sum())} samples\non the coarse grid (share 0.5)" in texts
+    assert f"full pattern: {budget} samples\n{budget - int(first.sum())} in the second pass, sigma 2 px" in texts
+    assert "depth [m]" in texts and "first pass" in texts and "second pass" in texts
+    # the full pattern's panel draws every sample once: the first pass in white, the rest in red
+    [ax] = [a for a in fig.get_axes() if a.get_title().startswith("full pattern")]
+    pts = [c for c in ax.collections if len(c.get_offsets())]
+    assert sorted(len(c.get_offsets()) for c in pts) == sorted([int(first.sum()), budget - int(first.sum())])
+
+
 def test_paper_preset_is_the_papers_method_and_others_name_their_additions():
     from qguide.core.config import load_config
     from qguide.evaluate.report import paper_differences

@@ -272,6 +272,9 @@ def test_qmap_comparison_cell_of_the_run_is_its_stored_q_map(linear_run, rel_run
         assert not np.array_equal(other, stored)  # B/10 is another map
         assert (rundir / "evaluate" / "fig_qmaps_bpm.png").is_file()
         assert (rundir / "report" / "fig_training.png").is_file()
+        # the two passes of the two-pass rule, drawn by the report and embedded in it
+        assert (rundir / "report" / "fig_twopass.png").is_file()
+        assert "The two passes of Two-pass rule" in (rundir / "report.html").read_text(encoding="utf-8")
 
 
 def test_bad_frame_fail_or_skip(tmp_path):

@@ -495,6 +495,98 @@ def metric_comparison_figure(items: Sequence[tuple], path) -> None:
 
 
 @dataclass
+class TwoPassView:
+    """What a two-pass kind did with one frame (paper Step 4, split in two passes).
+
+    Attributes
+    ----------
+    kind : str
+        The pattern kind (``twopass_rule``, ``twopass``, ...).
+    first : ndarray of bool (H, W)
+        The first pass: the coarse grid of its share, measured before anything else.
+    returns : ndarray (H, W)
+        Metres the first pass returned (0: no return, e.g. beyond DT).
+    qmap : ndarray (H, W)
+        The second pass's map, as Gaussian sampling saw it (after its pre-blur).
+    mask : ndarray of bool (H, W)
+        The full pattern: exactly B samples, the first pass among them.
+    share, sigma : float, optional
+        The first pass's share of B and the second pass's sigma (px), for the titles.
+    """
+
+    kind: str
+    first: np.ndarray
+    returns: np.ndarray
+    qmap: np.ndarray
+    mask: np.ndarray
+    share: float | None = None
+    sigma: float | None = None
+
+
+#: first-pass markers: white with a blue edge (the second pass's are :data:`MARK_FACE`)
+FIRST_FACE, FIRST_EDGE = "white", "#1f3fff"
+
+
+def _markers(ax, mask, panel_width: float, n_scale: int, face: str, edge: str, label: str | None = None):
+    yy, xx = np.nonzero(mask)
+    d = marker_size(np.shape(mask), n_scale, panel_width)
+    ax.scatter(xx, yy, s=d * d, c=face, edgecolors=edge, linewidths=max(0.3, 0.15 * d), marker="o", label=label)
+    h, w = np.shape(mask)
+    ax.set_xlim(-0.5, w - 0.5)
+    ax.set_ylim(h - 0.5, -0.5)
+
+
+def _first_pass_dense(returns: np.ndarray) -> np.ndarray:
+    """The first pass's interpolated depth in metres (0 where it returned nothing at all)."""
+    from qguide.patterns.twopass import first_pass_depth
+
+    logd = first_pass_depth(returns)
+    return np.zeros(np.shape(returns)) if logd is None else np.exp(logd)
+
+
+@_styled
+def two_pass_figure(items: Sequence[tuple], path) -> None:
+    """The two passes of each two-pass kind (issue 27): ``items`` of ``(frame, [TwoPassView, ...])``.
+
+    Per frame and kind a row of four panels: the first pass on the RGB image (the coarse grid,
+    measured first); the depth it returns, interpolated (what the second pass knows, metres);
+    the map the second pass samples (drawn on a power scale; its unit is the kind's own, so the
+    colour bar is relative); and the full pattern, the first pass in white and the second pass
+    in red. Every panel of a row shares the frame's pixel grid.
+    """
+    plt = _plt()
+    if not items:
+        return
+    shape = items[0][0].shape
+    rows = [(f, v) for f, views in items for v in views]
+    pw = (WIDTH - 0.6) / 4
+    fig = plt.figure(figsize=(WIDTH, len(rows) * (_image_height(shape, pw) + 1.5) + 0.3), layout="constrained")
+    subs = np.atleast_1d(fig.subfigures(len(rows), 1))
+    for sf, (f, v) in zip(subs, rows):
+        n_all, n_first = int(np.sum(v.mask)), int(np.sum(v.first))
+        share = "" if v.share is None else f" (share {v.share:g})"
+        sf.suptitle(f"{_label(v.kind)}, test frame {f.name}")
+        a0, a1, a2, a3 = sf.subplots(1, 4, squeeze=True)
+        _show_rgb(a0, f.rgb, f"first pass: {n_first} samples\non the coarse grid{share}", dim=0.6)
+        _markers(a0, v.first, pw, n_all, FIRST_FACE, FIRST_EDGE)
+        dense = _first_pass_dense(v.returns)
+        im = _show_depth(a1, dense, depth_max(dense),
+                         f"its depth, interpolated\n({int(np.sum(v.returns > 0))} returns)")
+        _colourbar(sf, im, [a1], "depth [m]", location="bottom")
+        qm = np.asarray(v.qmap, dtype=np.float64)
+        top = robust_max([qm])
+        im = _show_q(a2, qm / top if top > 0 else qm, _q_norm(1.0), "the map it gives\n(second pass)")
+        _colourbar(sf, im, [a2], "map / its 99.5th percentile", location="bottom")
+        second = np.asarray(v.mask, dtype=bool) & ~np.asarray(v.first, dtype=bool)
+        sig = "" if v.sigma is None else f", sigma {v.sigma:g} px"
+        _show_rgb(a3, f.rgb, f"full pattern: {n_all} samples\n{int(second.sum())} in the second pass{sig}", dim=0.6)
+        _markers(a3, v.first, pw, n_all, FIRST_FACE, FIRST_EDGE, "first pass")
+        _markers(a3, second, pw, n_all, MARK_FACE, MARK_EDGE, "second pass")
+        a3.legend(loc="upper center", bbox_to_anchor=(0.5, -0.01), ncols=2, frameon=False, markerscale=1.5)
+    _save(fig, path)
+
+
+@dataclass
 class TrainingCurve:
     """One training folder's ``log.csv``: the mean training loss and the validation metric per
     epoch (epochs numbered from 1)."""

@@ -360,6 +360,20 @@ def metric_comparison_caption(branches, frames, budget: int, sigmas: dict) -> st
             "each metric's q (power scale Q^0.25).")
 
 
+def two_pass_caption(kinds, frames, budget: int, depth_threshold: float) -> str:
+    """Caption of the two-pass figure: what each of its four panels shows."""
+    from qguide.patterns.kinds import KINDS
+
+    named = _fmt_list(f"{KINDS[k].label if k in KINDS else k}" for k in kinds)
+    return (f"The two passes of {named}, test {_frames_word(frames)} {_fmt_list(frames)}. Left to right: the first "
+            f"pass, the coarse grid of the kind's share of B = {budget}, measured before anything else; the depth "
+            f"it returned (nothing beyond DT = {depth_threshold:g} m), interpolated, which is all the second pass "
+            "knows of the frame's depth; the map the second pass samples, made from that depth (and, for a learned "
+            "kind, from the RGB image), after its pre-blur, drawn on a power scale relative to its 99.5th "
+            "percentile; the full pattern: the first pass (white) and the samples Gaussian sampling placed on the "
+            "map (red), exactly B together.")
+
+
 def training_caption(curves) -> str:
     """Caption of the training curves: which networks trained, from which log files."""
     fams: dict[str, list[str]] = {}

@@ -4,8 +4,10 @@
 (and, as an extra column, to DepthReconRand), writes the per-frame CSV, Table 1 (JSON and
 Markdown) and the figures; the first branch's also draws the Q-map comparison over B, P and M
 (:func:`qmap_comparison`, Algorithm 1 on a few figure frames). ``report`` renders the HTML page
-from those files, with two figures of its own: Q-hat and the importance pattern side by side
-for each metric branch, and the training curves of every network (each folder's ``log.csv``).
+from those files, with figures of its own: Q-hat and the importance pattern side by side for
+each metric branch, the two passes of each two-pass kind (first pass, its interpolated depth,
+the map it gives, the full pattern), and the training curves of every network (each folder's
+``log.csv``).
 """
 
 from __future__ import annotations
@@ -254,7 +256,7 @@ def stage_table1(ctx) -> dict:
 
 
 #: file stems of the report stage's own figures (``report/fig_<stem>.png``)
-METRICS_FIGURE, TRAINING_FIGURE = "metrics", "training"
+METRICS_FIGURE, TRAINING_FIGURE, TWO_PASS_FIGURE = "metrics", "training", "twopass"
 
 
 def report_figure(layout, name: str):
@@ -286,6 +288,51 @@ def _metric_comparison(ctx, table: dict):
     metric_comparison_figure(items, path)
     return (path, "Q-hat and importance patterns per error measure M",
             metric_comparison_caption(branches, [f.name for f, _ in items], table["budget"], sig))
+
+
+def _two_pass_views(ctx, table: dict):
+    """The two passes of every two-pass kind in Table 1 for the figure frames (first pass, its
+    interpolated depth, the map it gives, the full pattern); None without such a kind or frame."""
+    from qguide.evaluate.figures import TwoPassView
+    from qguide.patterns.importance import smooth_map
+    from qguide.patterns.twopass import first_pass
+    from qguide.pipeline.sampling_stages import first_pass_map
+
+    kinds = [k for k in table["patterns"] if k in KINDS and KINDS[k].two_pass]
+    test = ctx.split("test")
+    idx = figure_frames(len(test), ctx.cfg.evaluation.figures, most=2)
+    if not kinds or not idx:
+        return None
+    budget, dt = int(table["budget"]), float(table["depth_threshold"])
+    items = []
+    for i in idx:
+        f, views = test[i], []
+        for k in kinds:
+            s = table["sampling"][k]
+            first = first_pass(f.shape, budget, float(s["grid_fraction"]))
+            qmap = first_pass_map(k, f, budget, float(s["grid_fraction"]), dt)
+            if float(s["smoothing"]) > 0:
+                qmap = smooth_map(qmap, float(s["smoothing"]))
+            views.append(TwoPassView(k, first, sparse_from_mask(f.depth, first, dt), qmap,
+                                     ctx.layout.patterns(k).load_mask("test", f.name, f.shape),
+                                     float(s["grid_fraction"]), float(s["sigma"])))
+        items.append((f, views))
+    return items
+
+
+def _two_pass_figure(ctx, table: dict):
+    """``(path, alt, caption)`` of the two-pass figure, or None (no two-pass kind in the run)."""
+    from qguide.evaluate.figures import two_pass_figure
+    from qguide.evaluate.report import two_pass_caption
+
+    items = _two_pass_views(ctx, table)
+    if items is None:
+        return None
+    path = report_figure(ctx.layout, TWO_PASS_FIGURE)
+    two_pass_figure(items, path)
+    kinds = [v.kind for v in items[0][1]]
+    return path, "The two passes of a two-pass pattern", two_pass_caption(kinds, [f.name for f, _ in items],
+                                                                           table["budget"], table["depth_threshold"])
 
 
 def training_curves(run) -> list:
@@ -332,6 +379,9 @@ def stage_report(ctx) -> dict:
     cmp = _metric_comparison(ctx, table)
     if cmp is not None:
         figures.append(cmp)
+    two = _two_pass_figure(ctx, table)
+    if two is not None:
+        figures.append(two)
     curves = training_curves(ctx.run)
     if training_figure(curves, report_figure(lay, TRAINING_FIGURE)):
         figures.append((report_figure(lay, TRAINING_FIGURE), "Training curves", training_caption(curves)))
