@@ -8,8 +8,9 @@
 
 For 640x480 and 1280x720 frames, 1% of the pixels, it times per frame (p50 and p95 of
 ``--repeats`` after a warm-up call) RGB -> pattern split into its steps (``Sampler.timings``:
-RGB2Q, resampling with the fused pre-blur, Gaussian sampling; and ``plain``, the same pattern
-by the steps of before issue #30, timed in the same run and checked to be identical) and
+RGB2Q, the pre-blur at Q-hat's resolution with the resampling, Gaussian sampling; and ``plain``,
+the same rule by plain steps: scipy's blur, cv2's resize and Gaussian sampling of the full-size
+map, timed in the same run and checked to give the identical pattern) and
 sparse -> dense (the whole
 ``Sampler.complete`` call, with every step its ``timings`` reports and the network's forward
 measured by hooks: whatever the completion does, the same code times it). ``pattern cpu`` and
@@ -190,16 +191,20 @@ def bench(sampler, h, w, budget_fraction, repeats, device: str = "cpu"):
 
 
 def _plain_pattern(sampler, rgb, budget, repeats, mask, device):
-    """Seconds of the pattern by the plain steps of before issue #30 (Q-hat resampled to the frame,
-    ``smooth_map``, Gaussian sampling), and whether its pattern is the Sampler's."""
+    """Seconds of the pattern by plain steps (Q-hat blurred at its own resolution by scipy, resized
+    to the frame by cv2 into a full-size map, Gaussian sampling), and whether it is the Sampler's."""
     from qguide.patterns import make_pattern
+    from qguide.patterns.resample import upsample_smooth_reference
 
     h, w = rgb.shape[:2]
     p = sampler.sampling_for((h, w), budget)
 
     def plain():
-        return make_pattern("importance", (h, w), budget, q=sampler.qhat(rgb), sigma=p["sigma"],
-                            smoothing=p["smoothing"], grid_fraction=p["grid_fraction"], border=int(p["border"]))
+        small = sampler._qhat_lowres(rgb[None])[0][0]
+        q = small if small.shape == (h, w) else upsample_smooth_reference(small, (h, w), p["smoothing"])
+        return make_pattern("importance", (h, w), budget, q=q, sigma=p["sigma"],
+                            smoothing=p["smoothing"] if small.shape == (h, w) else 0.0,
+                            grid_fraction=p["grid_fraction"], border=int(p["border"]))
 
     same = bool(np.array_equal(plain(), mask))
     ts = []
@@ -299,7 +304,7 @@ def _print_native(res):
 
 def identity_check(sampler, files, sizes, budget_fraction) -> list[tuple[int, int, int, int]]:
     """On real RGB files, resized to each (W, H) unless already that size: how many frames give the
-    same importance pattern by ``Sampler.pattern`` and by the plain steps of before issue #30.
+    same importance pattern by ``Sampler.pattern`` and by the plain steps (:func:`_plain_pattern`).
 
     Returns ``[(W, H, identical, frames), ...]``.
     """
@@ -363,7 +368,7 @@ def _one_size(make, backend, device, w, h, args) -> bool:
     qh, qw = s._net_size((h, w), net * s.qhat_scale)
     print(f"\n[{backend}, {device}] {w}x{h}, B = {budget}; RGB2Q at {qw}x{qh}; reference computation "
           f"p50 {ref_ms:.2f} ms (p95 {_pct(ref)[1]:.2f}; CPU p50 {ref_cpu_ms:.2f} ms)")
-    _print_stage("RGB -> pattern (plain: the steps of before issue #30, timed in the same run; patterns "
+    _print_stage("RGB -> pattern (plain: the same rule by plain steps, timed in the same run; patterns "
                  f"{'identical' if res['same'] else 'DIFFERENT'})", res["pattern"], "pattern", ref_ms, ref_cpu_ms)
     _print_stage("sparse -> dense (Sampler.complete; forward: the network's own)", res["complete"], "complete",
                  ref_ms, ref_cpu_ms)

@@ -1,5 +1,5 @@
 """Smoke tests of the study scripts that no other test runs (compare_with_linear, rgb2q_study,
-scaling_study, leave_one_room_out) on a tiny run, and the rule that every script uses qguide's public API only.
+scaling_study, leave_one_room_out, blur_order_study) on a tiny run, and the rule that every script uses qguide's public API only.
 
 The other scripts have their smoke tests beside the code they study: make_pretrained,
 transfer_study, transfer_mix and correction_bound_study in test_sampler.py, completion_study in
@@ -14,6 +14,7 @@ import json
 import os
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from qguide.core.config import load_config
@@ -25,7 +26,7 @@ SMOKED_ELSEWHERE = {"make_pretrained": "test_sampler.py", "transfer_study": "tes
                     "transfer_mix": "test_sampler.py", "correction_bound_study": "test_sampler.py",
                     "completion_study": "test_selfcheck.py", "twopass_rule_study": "test_twopass.py",
                     "video_prior_study": "test_twopass.py"}
-SMOKED_HERE = ("compare_with_linear", "rgb2q_study", "scaling_study", "leave_one_room_out")
+SMOKED_HERE = ("compare_with_linear", "rgb2q_study", "scaling_study", "leave_one_room_out", "blur_order_study")
 
 
 def _load(path: Path):
@@ -190,3 +191,32 @@ def test_leave_one_room_out_refuses_a_bad_case(tmp_path, capsys):
     assert mod.main(["--out", str(tmp_path)]) == 2
     assert "at least one --row or --home" in capsys.readouterr().err
     assert not any(tmp_path.iterdir())
+
+
+def test_blur_order_study_on_a_frame_twice_the_models_size(tiny_run, tmp_path, capsys):
+    """Both blur orders on a 7-Scenes-layout frame at twice the tiny model's size: the Sampler's
+    pattern is the Q-hat-resolution order's (the script checks it), every RMSE is written."""
+    import cv2
+
+    from qguide.data.synthetic import synthesize_frame
+    from qguide.sensor.models import package_run
+
+    model = tmp_path / "tinymodel"
+    package_run(tiny_run, model, "tinymodel", description="tiny test model")
+    f = synthesize_frame(128, 96, seed=11)
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    cv2.imwrite(str(frames / "frame-000000.color.jpg"), cv2.cvtColor(f.rgb, cv2.COLOR_RGB2BGR))
+    mm = np.where(np.isfinite(f.depth) & (f.depth > 0), np.round(f.depth * 1000.0), 0).clip(0, 65534)
+    cv2.imwrite(str(frames / "frame-000000.depth.png"), mm.astype(np.uint16))
+    mod = _load(SCRIPTS / "blur_order_study.py")
+    out = tmp_path / "blur.json"
+    assert mod.main(["--model", str(model), "--frames", str(frames / "*.color.jpg"), "--out", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    (row,) = doc["rows"]
+    assert row["budget"] == round(0.01 * 128 * 96) and 0 <= row["shared_samples"] <= row["budget"]
+    for k in ("frame", "qhat", "grid"):
+        for c in ("linear", "network"):
+            assert np.isfinite(row[f"{k}_{c}"]) and row[f"{k}_{c}"] > 0
+    assert "blur at frame res" in capsys.readouterr().out
+    assert mod.main(["--model", str(model), "--frames", str(tmp_path / "none*.jpg"), "--out", str(out)]) == 2

@@ -94,7 +94,8 @@ def indoor():
 
 
 def test_sampler_pattern_equals_the_plain_two_steps(indoor):
-    """Above the training scale the Sampler's fused path gives the plain path's patterns, exactly B."""
+    """Above the training scale the Sampler's fused path gives the plain steps' patterns (Q-hat at
+    RGB2Q's resolution blurred there, resampled, sampled), exactly B."""
     from qguide.data.synthetic import synthesize_frame
 
     h, w = 240, 320  # twice the indoor model's 160x120 per side: Q-hat is resampled and blurred 4 px
@@ -104,7 +105,10 @@ def test_sampler_pattern_equals_the_plain_two_steps(indoor):
     mask = indoor.pattern(rgb, B)
     assert int(mask.sum()) == B and set(indoor.timings) == {"rgb2q", "upsample", "sampling"}
     p = indoor.sampling_for((h, w), B)
-    ref = make_pattern("importance", (h, w), B, q=indoor.qhat(rgb), sigma=p["sigma"], smoothing=p["smoothing"],
+    small = indoor._qhat_lowres(rgb[None])[0][0]
+    assert small.shape == (120, 160)
+    plain = upsample_smooth_reference(small, (h, w), p["smoothing"])
+    ref = make_pattern("importance", (h, w), B, q=plain, sigma=p["sigma"], smoothing=0.0,
                        grid_fraction=p["grid_fraction"], border=int(p["border"]))
     assert np.array_equal(mask, ref)
     batch = indoor.pattern(np.stack([rgb, rgb[::-1].copy()]), B)

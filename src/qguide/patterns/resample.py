@@ -1,20 +1,27 @@
-"""Q-hat upsampling and pre-blur in one separable linear operator (paper Step 4's input map).
+"""Q-hat upsampling and pre-blur for a frame larger than RGB2Q's (paper Step 4's input map).
 
-At a frame larger than the training scale the Sampler predicts Q-hat at the training scale,
-resamples it bilinearly to the frame (``cv2.resize``, ``INTER_LINEAR``) and blurs the result
-with a Gaussian of ``smoothing`` frame pixels (:func:`~qguide.patterns.importance.smooth_map`,
-``scipy.ndimage.gaussian_filter``, ``mode="nearest"``). Both steps are separable and linear, so
-together they are ``A @ q @ B.T`` with ``A = G_H U_H`` (H x h) and ``B = G_W U_W`` (W x w): the
-bilinear resampling matrices ``U`` (built by ``cv2.resize`` itself, so they hold cv2's own
-weights) filtered by scipy's own 1-D Gaussian with nearest padding. The product runs at Q-hat's
-resolution on one side, in two matrix products of a few tens of megaflops, instead of a
-113-tap filter over every frame pixel (sigma 13.9 px at 1280x720).
+At a frame larger than the training scale the Sampler predicts Q-hat at the training scale
+(h, w) and Gaussian sampling needs a map at the frame's (H, W), blurred by the model's pre-blur
+``smoothing`` (given in frame pixels). The blur is done where it is cheapest, at Q-hat's own
+resolution, with the sigma scaled to it per axis (``smoothing * h / H`` and ``smoothing * w /
+W``, scipy's Gaussian with nearest padding, as :func:`~qguide.patterns.importance.smooth_map`);
+the blurred map is then resampled bilinearly to the frame (``cv2.resize``, ``INTER_LINEAR``)
+and set to exactly 0 where the resampled Q-hat itself is 0 (beyond DT, as ``smooth_map`` keeps
+it). Every step is separable and linear, so :class:`UpsampleSmooth` holds, once per geometry,
+the 1-D operators as banded matrices (scipy's own Gaussian weights, cv2's own bilinear weights)
+and applies them with a banded Numba kernel straight into the sampling kernel's workspace: the
+blur costs ``h w`` times its taps instead of ``H W`` times (16x fewer at 640x480 from 160x120),
+and the resampling two taps per frame pixel.
 
-The operator is the same as the plain two-step computation in exact arithmetic; only the float
-rounding differs (cv2 resamples in float32, scipy filters in float64 in another order), so the
-maps agree to about 1e-6 relative and the greedy picks of :func:`gaussian_sampling` on them can
-differ where two pixels are that close. :func:`upsample_smooth_reference` is the two-step
-specification, tested against :class:`UpsampleSmooth`.
+Until issue 30 the blur ran after the resampling, at the frame's resolution (a 113-tap filter
+over every pixel at 1280x720). Both orders give nearly the same map (largest difference 5% of
+its maximum on the kitchen's test frames) and the same quality of pattern: on the 50 test
+frames of the 7-Scenes kitchen at their native 640x480 (B = 3072, shipped ``indoor`` model)
+the blur at Q-hat's resolution gives RMSE -0.6% (interpolation) and -0.3% (the model's network)
+against the blur at the frame's, lower on 26 and 23 of the 50 frames (``docs/results/online.md``).
+
+:func:`upsample_smooth_reference` is the plain specification (scipy blur, cv2 resize, re-zero),
+tested against :class:`UpsampleSmooth`.
 
 References
 ----------
@@ -100,17 +107,20 @@ if HAVE_NUMBA:
                     o[x] += c * t[x]
 
 
-def _axis_operator(n_in: int, n_out: int, smoothing: float) -> np.ndarray:
+def _blur_operator(n: int, sigma: float) -> np.ndarray | None:
+    """The (n, n) matrix of scipy's 1-D Gaussian (nearest padding) along one axis; None for sigma 0."""
     from scipy.ndimage import gaussian_filter1d
 
-    u = bilinear_matrix(n_in, n_out)
-    if smoothing == 0:
-        return u
-    return gaussian_filter1d(u, smoothing, axis=0, mode="nearest")
+    if sigma == 0:
+        return None
+    return gaussian_filter1d(np.eye(n), sigma, axis=0, mode="nearest")
 
 
 class UpsampleSmooth:
-    """``smooth_map(max(resize(q, size), 0), smoothing)`` as ``A @ q @ B.T`` for one geometry.
+    """Q-hat blurred at its own resolution, resampled bilinearly to the frame, for one geometry.
+
+    ``resize(gaussian_filter(q, (smoothing h/H, smoothing w/W)), size)``, exactly 0 where
+    ``resize(q, size)`` is 0, as the banded products ``U_H (G_h q G_w^T) U_W^T``.
 
     Parameters
     ----------
@@ -119,12 +129,12 @@ class UpsampleSmooth:
     size : (int, int)
         The frame's (H, W), with ``H >= h`` and ``W >= w`` (bilinear enlargement on both axes).
     smoothing : float
-        Blur sigma in frame pixels (0: resampling only).
+        Blur sigma in frame pixels (0: resampling only); it is applied at Q-hat's resolution.
 
     Notes
     -----
     Build once per frame geometry (:func:`upsample_smooth` keeps the last few); the operator
-    matrices take ``(H h + W w) * 8`` bytes (1.2 MB at 1280x720 from 185x104).
+    matrices take ``(H h + W w + h^2 + w^2) * 8`` bytes (1.6 MB at 1280x720 from 213x120).
     """
 
     def __init__(self, small, size, smoothing: float):
@@ -136,16 +146,17 @@ class UpsampleSmooth:
         if not np.isfinite(smoothing) or smoothing < 0:
             raise ConfigError(f"smoothing must be a finite number >= 0, got {smoothing!r}")
         self.small, self.size, self.smoothing = (h, w), (H, W), smoothing
-        self.a = _axis_operator(h, H, smoothing)  # (H, h)
-        self.b = _axis_operator(w, W, smoothing)  # (W, w)
-        self.bt = np.ascontiguousarray(self.b.T)  # (w, W)
-        self._alo, self._ahi = _band(self.a)
-        self._blo, self._bhi = _band(self.bt)
-        self._tmp = threading.local()
-        self._uy = bilinear_matrix(h, H) if smoothing else self.a
-        self._uxt = np.ascontiguousarray(bilinear_matrix(w, W).T) if smoothing else self.bt
+        self.sigmas = (smoothing * h / H, smoothing * w / W)  # the blur at Q-hat's resolution, per axis
+        self._uy = bilinear_matrix(h, H)  # (H, h)
+        self._uxt = np.ascontiguousarray(bilinear_matrix(w, W).T)  # (w, W)
         self._uylo, self._uyhi = _band(self._uy)
         self._uxlo, self._uxhi = _band(self._uxt)
+        gy, gx = _blur_operator(h, self.sigmas[0]), _blur_operator(w, self.sigmas[1])
+        self._blur = None
+        if gy is not None:
+            gxt = np.ascontiguousarray(gx.T)
+            self._blur = (gy, *_band(gy), gxt, *_band(gxt))
+        self._tmp = threading.local()
 
     def __call__(self, q: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """The (H, W) float64 map: blurred where the resampled Q-hat is > 0, exactly 0 elsewhere.
@@ -163,23 +174,31 @@ class UpsampleSmooth:
         elif not isinstance(out, np.ndarray) or out.shape != (H, W) or out.dtype != np.float64 or out.strides[1] != 8:
             raise ConfigError(f"out must be an ({H}, {W}) float64 array with contiguous rows, got "
                               f"{getattr(out, 'shape', type(out).__name__)} {getattr(out, 'dtype', '')}")
-        res = self._apply(q, self.a, self._alo, self._ahi, self.bt, self._blo, self._bhi, out)
+        small = q
+        if self._blur is not None:
+            small = self._scratch("small", self.small)
+            self._apply(q, *self._blur, small)
+        res = self._apply(small, self._uy, self._uylo, self._uyhi, self._uxt, self._uxlo, self._uxhi, out)
         if not (q > 0).all():  # the resampled map is 0 where every neighbour it mixes is 0
-            reach = getattr(self._tmp, "reach", None)
-            if reach is None:
-                reach = self._tmp.reach = np.empty((H, W), dtype=np.float64)
+            reach = self._scratch("reach", (H, W))
             ind = (q > 0).astype(np.float64)
             self._apply(ind, self._uy, self._uylo, self._uyhi, self._uxt, self._uxlo, self._uxhi, reach)
             res[reach <= 0] = 0.0
         return res
 
+    def _scratch(self, name: str, shape) -> np.ndarray:
+        """This thread's float64 buffer ``name`` of ``shape`` (made on first use)."""
+        buf = getattr(self._tmp, name, None)
+        if buf is None or buf.shape != tuple(shape):
+            buf = np.empty(shape, dtype=np.float64)
+            setattr(self._tmp, name, buf)
+        return buf
+
     def _apply(self, q, a, alo, ahi, bt, blo, bhi, out):
         """``out = a @ q @ bt`` (banded with Numba; this thread's scratch row buffer)."""
         if not HAVE_NUMBA:  # pragma: no cover - numba is a declared dependency
             return np.matmul(a, q @ bt, out=out)
-        tmp = getattr(self._tmp, "buf", None)
-        if tmp is None:
-            tmp = self._tmp.buf = np.empty((self.small[0], self.size[1]), dtype=np.float64)
+        tmp = self._scratch(f"buf{q.shape[0]}x{bt.shape[1]}", (q.shape[0], bt.shape[1]))
         _banded_apply(q, a, alo, ahi, bt, blo, bhi, tmp, out)
         return out
 
@@ -191,7 +210,7 @@ CACHE_SIZE = 8
 
 
 def upsample_smooth(q: np.ndarray, size, smoothing: float, out: np.ndarray | None = None) -> np.ndarray:
-    """Bilinear resampling of Q-hat to ``size`` and the pre-blur in one step (cached operator).
+    """The pre-blur at Q-hat's resolution and bilinear resampling to ``size`` (cached operator).
 
     Parameters
     ----------
@@ -200,7 +219,7 @@ def upsample_smooth(q: np.ndarray, size, smoothing: float, out: np.ndarray | Non
     size : (int, int)
         The frame's (H, W), not smaller than ``q`` on either axis.
     smoothing : float
-        Blur sigma in frame pixels.
+        Blur sigma in frame pixels (applied at Q-hat's resolution, scaled to it).
     out : ndarray (H, W) float64, optional
 
     Returns
@@ -231,14 +250,17 @@ def upsample_smooth(q: np.ndarray, size, smoothing: float, out: np.ndarray | Non
 
 
 def upsample_smooth_reference(q: np.ndarray, size, smoothing: float) -> np.ndarray:
-    """The plain two steps: ``cv2`` bilinear resize (float32), clip at 0, ``smooth_map``, re-zero.
-
-    What the Sampler computed before the fused operator: the specification it is tested against.
-    """
-    from qguide.patterns.importance import smooth_map
+    """The plain steps: ``gaussian_filter`` at Q-hat's resolution (sigma ``smoothing`` scaled to it
+    per axis, nearest padding), ``cv2`` bilinear resize (float32), clip at 0, 0 where the resized
+    Q-hat is 0. The specification :class:`UpsampleSmooth` is tested against."""
+    from scipy.ndimage import gaussian_filter
 
     q = check_importance(q, "q")
-    up = np.maximum(_resize_linear(np.asarray(q, dtype=np.float32), tuple(int(v) for v in size)), 0.0)
-    qs = smooth_map(up, smoothing)
-    qs[~(up > 0)] = 0.0
-    return qs
+    h, w = q.shape
+    H, W = (int(v) for v in size)
+    qs = np.asarray(q, dtype=np.float64)
+    if float(smoothing) > 0:
+        qs = gaussian_filter(qs, (float(smoothing) * h / H, float(smoothing) * w / W), mode="nearest")
+    out = np.maximum(_resize_linear(qs.astype(np.float32), (H, W)), 0.0).astype(np.float64)
+    out[~(_resize_linear(np.asarray(q, dtype=np.float32), (H, W)) > 0)] = 0.0
+    return out

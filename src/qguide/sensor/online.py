@@ -1,11 +1,11 @@
 """The Sampler's fast RGB -> pattern path and its sensor-loop stream (issue #30).
 
 :meth:`Sampler.pattern <qguide.sensor.sampler.Sampler.pattern>` of the ``importance`` kind on a frame
-larger than the training scale predicts Q-hat at the training scale, resamples it to the frame
-and pre-blurs it before Gaussian sampling (paper Steps 3-4). Here the resampling and the blur are
-one separable operator applied at Q-hat's resolution on one side
-(:func:`qguide.patterns.resample.upsample_smooth`, cached per frame geometry); the
-full-resolution Q-hat is never formed.
+larger than the training scale predicts Q-hat at the training scale, pre-blurs it there (the
+sigma scaled to Q-hat's pixels) and resamples it bilinearly to the frame before Gaussian
+sampling (paper Steps 3-4), as banded separable operators written straight into the sampling
+kernel's workspace (:func:`qguide.patterns.resample.upsample_smooth`, cached per frame
+geometry); no other full-resolution copy of Q-hat is formed.
 
 :func:`stream` runs a sequence of frames through RGB -> pattern with the translator of frame
 ``t + 1`` in a worker thread while frame ``t`` is being sampled (the sampling kernel and PyTorch
@@ -36,10 +36,11 @@ def importance_masks(q_small: np.ndarray, frame: tuple[int, int], budget: int, p
                      timings: dict | None = None) -> tuple[np.ndarray, dict]:
     """Importance patterns (Step 4 of the paper) from Q-hat at RGB2Q's resolution, (N, h, w).
 
-    The same rule as :func:`~qguide.patterns.importance.importance_pattern` of the bilinearly
-    resampled Q-hat (blur ``params["smoothing"]`` px, zero where the resampled Q-hat is 0, then
+    Q-hat blurred at its own resolution (``params["smoothing"]`` frame pixels, scaled to Q-hat's),
+    resampled bilinearly to the frame, zero where the resampled Q-hat is 0
+    (:func:`~qguide.patterns.resample.upsample_smooth_reference`), then
     :func:`~qguide.patterns.gaussian.gaussian_sampling` with ``sigma``, ``grid_fraction``,
-    ``border``), with the resampling and the blur fused.
+    ``border``.
 
     Returns
     -------

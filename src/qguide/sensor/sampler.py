@@ -33,10 +33,11 @@ size (H, W):
   run's sigma times the ratio of mean sample spacings ``sqrt(H*W/B) / sqrt(H0*W0/B0)`` (the run
   chose it as a fraction of that spacing); the pre-blur and the border are widths in Q-hat
   pixels and scale with ``1 / s``. At the training size and budget all three are the run's.
-  When Q-hat is enlarged to the frame, its bilinear resampling and the pre-blur run as one
-  separable operator at Q-hat's resolution (:mod:`qguide.sensor.online`): the same rule, with
-  only float rounding changed (identical patterns on the kitchen's test frames at 640x480 and
-  1280x720).
+  When Q-hat is enlarged to the frame, the pre-blur runs first, at Q-hat's own resolution (its
+  sigma scaled to Q-hat's pixels), then the bilinear resampling (:mod:`qguide.sensor.online`,
+  :func:`qguide.patterns.resample.upsample_smooth`): 16x fewer filter taps at 640x480 than
+  blurring the full-size map, with the same pattern quality on the kitchen's test frames at
+  640x480 (``docs/results/online.md``).
 * Completion keeps the training *density*, not the scale (:mod:`qguide.sensor.density`): the
   network runs on the frame as it is when the budget's share of the pixels is the training share
   (within ``tol``), else at the size ``f * (H, W)`` with ``f = sqrt(B H0 W0 / (B0 H W))`` that
@@ -553,13 +554,26 @@ class Sampler:
         return self._nets[net]
 
     # ---------------------------------------------------------------- Q-hat and patterns
-    def qhat(self, rgb) -> np.ndarray:
-        """Q-hat (paper Step 3) at the frame's size: (H, W) or (N, H, W) float32 >= 0.
+    def qhat(self, rgb, at: str = "frame") -> np.ndarray:
+        """Q-hat (paper Step 3): (H, W) or (N, H, W) float32 >= 0.
 
         RGB2Q runs at ``scale(shape) * qhat_scale`` of the frame (resolution rule).
+
+        Parameters
+        ----------
+        rgb : ndarray (H, W, 3) or (N, H, W, 3) uint8
+        at : str
+            ``"frame"``: resampled bilinearly to the frame's size (H, W); ``"rgb2q"``: at RGB2Q's
+            own resolution, as the importance pattern starts from it (it pre-blurs there, then
+            resamples: :func:`qguide.patterns.resample.upsample_smooth`).
         """
+        if at not in ("frame", "rgb2q"):
+            raise ConfigError(f"at must be 'frame' or 'rgb2q', got {at!r}")
         rgb, single = _as_batch_rgb(rgb)
-        q = self._qhat(rgb)
+        if at == "rgb2q":
+            q, self.timings = self._qhat_lowres(rgb)
+        else:
+            q = self._qhat(rgb)
         return q[0] if single else q
 
     def _qhat(self, rgb: np.ndarray) -> np.ndarray:
