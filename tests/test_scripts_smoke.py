@@ -215,6 +215,7 @@ def test_blur_order_study_on_a_frame_twice_the_models_size(tiny_run, tmp_path, c
     doc = json.loads(out.read_text())
     (row,) = doc["rows"]
     assert row["budget"] == round(0.01 * 128 * 96) and 0 <= row["shared_samples"] <= row["budget"]
+    assert row["sampler_is_plain"] is True  # on this frame no near-tie flips a pick
     for k in ("frame", "qhat", "grid"):
         for c in ("linear", "network"):
             assert np.isfinite(row[f"{k}_{c}"]) and row[f"{k}_{c}"] > 0
