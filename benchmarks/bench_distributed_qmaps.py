@@ -85,7 +85,7 @@ def main(argv=None) -> int:
     from qguide.core.config import load_config
 
     w, h = args.size
-    cfg = load_config(preset="tiny", overrides=[f"data.options.frames={args.frames}", f"data.options.width={w}", f"data.options.height={h}",
+    cfg = load_config(preset="tiny", overrides=[f"data.sources.0.options.frames={args.frames}", f"data.sources.0.options.width={w}", f"data.sources.0.options.height={h}",
                                                 "predictor.name=fusionnet", "predictor.size=cpu",
                                                 f"sampling.J={args.J}", "run.device=cpu", "run.workers=1",
                                                 "predictor.qmap_batch=10"])

@@ -33,7 +33,7 @@ def main(argv=None) -> int:
     ap.add_argument("--preset", default="paper", help="the preset to run (default paper; tiny for a quick check)")
     args = ap.parse_args(argv)
     out = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="paper_smoke_")) / "run"
-    sets = [f"data.options.frames={args.frames}", "train.recon.epochs=1", "train.rgb2q.epochs=1", "train.gofer.epochs=1",
+    sets = [f"data.sources.0.options.frames={args.frames}", "train.recon.epochs=1", "train.rgb2q.epochs=1", "train.gofer.epochs=1",
             "sampling.J=2", "evaluation.random_patterns=1", "evaluation.bootstrap=20", "evaluation.figures=1",
             "sampling.search.sigma=[2.0]"]
     code = (

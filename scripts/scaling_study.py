@@ -49,13 +49,13 @@ def points(args) -> list[dict]:
         for s in args.sizes.split(","):
             w, h = (int(v) for v in s.lower().split("x"))
             out.append({"axis": "size", "name": f"size_{w}x{h}", "label": f"{w}x{h}", "x": w * h, "preset": "linear",
-                        "sets": [f"data.options.width={w}", f"data.options.height={h}", f"data.options.frames={args.size_frames}"]})
+                        "sets": [f"data.sources.0.options.width={w}", f"data.sources.0.options.height={h}", f"data.sources.0.options.frames={args.size_frames}"]})
     if "frames" in args.axes:
         for n in (int(v) for v in args.frame_counts.split(",")):
             out.append({"axis": "frames", "name": f"frames_{n}", "label": f"{n} frames", "x": n, "preset": "linear",
-                        "sets": [f"data.options.frames={n}"]})
+                        "sets": [f"data.sources.0.options.frames={n}"]})
     if "levers" in args.axes:
-        base = ["data.options.width=320", "data.options.height=192", f"data.options.frames={args.size_frames}"]
+        base = ["data.sources.0.options.width=320", "data.sources.0.options.height=192", f"data.sources.0.options.frames={args.size_frames}"]
         for name, label, extra in (("base", "320x192 as is", []),
                                    ("epochs", "RGB2Q 2x longer", ["train.rgb2q.epochs=30"]),
                                    ("regression", "RGB2Q L1 regression", ["train.rgb2q.adversarial=false",

@@ -88,7 +88,7 @@ def test_every_script_has_a_smoke_test():
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory):
     rundir = tmp_path_factory.mktemp("scripts") / "run"
-    run_pipeline(rundir, load_config("tiny", ["data.options.frames=6", "evaluation.figures=1", "run.workers=1"]),
+    run_pipeline(rundir, load_config("tiny", ["data.sources.0.options.frames=6", "evaluation.figures=1", "run.workers=1"]),
                  progress=False, log=lambda _m: None)
     return rundir
 
@@ -134,7 +134,7 @@ def test_rgb2q_study_on_variants(tiny_run, capsys):
 
 @pytest.mark.slow
 def test_scaling_study_one_point(tmp_path, capsys):
-    sets = ["data.options.width=64", "data.options.height=48", "rgb2q.size=tiny", "train.rgb2q.epochs=1", "sampling.J=4",
+    sets = ["data.sources.0.options.width=64", "data.sources.0.options.height=48", "rgb2q.size=tiny", "train.rgb2q.epochs=1", "sampling.J=4",
             "run.workers=1", "evaluation.bootstrap=20", "evaluation.figures=1", "sampling.search.sigma=[2.0]"]
     argv = ["--out", str(tmp_path), "--axes", "frames", "--frame-counts", "6"] + sum((["--set", s] for s in sets), [])
     assert _load(SCRIPTS / "scaling_study.py").main(argv) == 0

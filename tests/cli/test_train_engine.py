@@ -17,7 +17,7 @@ from qguide.training.recipes import ReconSettings, RGB2QTraining
 
 pytestmark = pytest.mark.slow  # each test trains tiny networks; the module runs the pipeline once
 
-OVERRIDES = ["predictor.name=unet", "data.options.frames=6", "data.options.width=32", "data.options.height=24",
+OVERRIDES = ["predictor.name=unet", "data.sources.0.options.frames=6", "data.sources.0.options.width=32", "data.sources.0.options.height=24",
              "sampling.J=2",
              "train.recon.epochs=1", "train.rgb2q.epochs=1", "run.workers=1", "run.device=cpu"]
 

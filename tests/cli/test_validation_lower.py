@@ -552,7 +552,7 @@ def test_check_reports_distribution_and_warns_on_millimetres(tmp_path):
     assert rep.ok, text  # a warning, not a problem
     assert 54 < rep.depth_percentiles["p50"] < 75 and rep.beyond_dt_fraction == 0.0
     assert "depth distribution [m]: p1" in text and "beyond DT 100 m: 0.0 %" in text
-    assert any("looks like millimetres" in w and "data.depth_scale = 1000" in w for w in rep.warnings), text
+    assert any("looks like millimetres" in w and "depth_scale = 1000 in its data.sources item" in w for w in rep.warnings), text
     good = check_dataset(root, depth_scale=1000)
     assert not good.warnings and 14 <= good.depth_percentiles["p50"] <= 19
     beyond = check_dataset(root, depth_threshold=10)

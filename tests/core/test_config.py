@@ -16,9 +16,9 @@ def test_presets_load():
         assert p in names
         load_config(preset=p)
     paper = load_config(preset="paper")
-    assert (paper.data.options["width"], paper.data.options["height"], paper.sampling.budget, paper.sampling.J) == \
-        (1280, 760, 9728, 100)
-    assert paper["data.options"]["width"] == 1280
+    opts = paper.data.sources[0]["options"]
+    assert (opts["width"], opts["height"], paper.sampling.budget, paper.sampling.J) == (1280, 760, 9728, 100)
+    assert paper["data.sources"] == [{"format": "synthetic", "options": {"frames": 3000, "width": 1280, "height": 760}}]
 
 
 def test_overrides_and_types(tmp_path):
@@ -58,13 +58,15 @@ def test_overrides_and_types(tmp_path):
     ("sampling.search.grid_fraction=[0.05, 1.5]", r"sampling.search.grid_fraction: every item must be a number in \[0, 0.99\]"),
     ("sampling.search.sigmas=[1.0]", "sampling.search: unknown entry 'sigmas' \\(did you mean 'sigma'\\?\\)"),
     ("sampling.search.sigma=2.0", "sampling.search.sigma must be a list"),
-    ("data.depth_scale=0", "data.depth_scale must be >"),
+    ("data.sources.0.depth_scale=0", r"data.sources\[0\].depth_scale must be >"),
     ("train.recon.patience=-1", "train.recon.patience must be >="),
     ("evaluation.figures=-2", "evaluation.figures must be >="),
     ("train.rgb2q.lr=nan", "train.rgb2q.lr must be finite"),
     ("sampling.J=1000000000", "sampling.J must be <="),
-    ("data.options.frames=1000000000", "data.options.frames must be <="),
-    ("data.options.frame=10", "data.options: unknown option 'frame' of the synthetic source \\(did you mean 'frames'\\?\\)"),
+    ("data.sources.0.options.frames=1000000000", r"data.sources\[0\].options.frames must be <="),
+    ("data.sources.0.options.frame=10", r"data.sources\[0\].options: unknown option 'frame' of the synthetic source \(did you mean 'frames'\?\)"),
+    ("data.sources.0.fromat=tum", r"data.sources\[0\]: unknown key 'fromat' \(did you mean 'format'\?\)"),
+    ("data.sources=[]", "data.sources must be a list of at least one table"),
     ("sampling.sigma=1e6", "sampling.sigma must be <="),
     ("sampling.smoothing=1e9", "sampling.smoothing must be <="),
     ("run.device=mps", "run.device: unsupported device 'mps'"),
@@ -121,11 +123,10 @@ def test_describe_lists_every_key_with_doc():
 def _other_value(key: str, cfg: Config):
     """A valid value of ``key`` different from the current one."""
     m, v = key_field(key).metadata, cfg[key]
-    special = {"predictor.name": "unet", "rgb2q.name": "regression", "data.source": "reference",
-               "data.root": "/somewhere", "sampling.metric": "mad", "run.device": "cpu", "run.name": "other",
+    special = {"predictor.name": "unet", "rgb2q.name": "regression", "sampling.metric": "mad", "run.device": "cpu", "run.name": "other",
                "predictor.size": "paper", "rgb2q.size": "paper",
                "sampling.sigma": 2.5, "sampling.smoothing": 1.5, "predictor.qmap_batch": 3,
-               "data.resize": [32, 24], "data.max_frames": [3, 2, 1], "data.options": {**cfg.data.options, "frames": 7},
+               "data.resize": [32, 24],
                "sampling.search": {"sigma": [1.5], "smoothing": [0.5], "grid_fraction": [0.05, 0.5]},
                "sampling.grid_fraction": 0.1,
                "data.sources": [{"format": "tum", "root": "/somewhere"}]}

@@ -39,7 +39,7 @@ def _upto(stage: str) -> list[str]:
 
 
 def _cfg(predictor: str) -> dict:
-    return load_config(preset="tiny", overrides=["data.options.frames=6", f"predictor.name={predictor}", "sampling.J=3",
+    return load_config(preset="tiny", overrides=["data.sources.0.options.frames=6", f"predictor.name={predictor}", "sampling.J=3",
                                                  "run.workers=1", "run.device=cpu", "predictor.qmap_batch=3"])
 
 

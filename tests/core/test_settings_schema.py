@@ -1,4 +1,4 @@
-"""Training recipes, the configuration schema and its one migration, 1 -> 3 and 2 -> 3 (issue 28)."""
+"""Training recipes, the configuration schema and its one migration, 1, 2 or 3 -> 4 (issue 28)."""
 
 import dataclasses
 import tomllib
@@ -282,6 +282,20 @@ epochs = 2
 """
 
 
+# A schema 3 file as a run folder recorded it (to_toml writes every key): the single-source keys.
+TINY_3 = """schema = 3
+[data]
+source = "synthetic"
+root = ""
+depth_scale = 256.0
+options = {seed = -1, frames = 8, width = 64, height = 48}
+resize = []
+max_frames = []
+on_bad_frame = "fail"
+sources = []
+"""
+
+
 def test_a_schema_2_file_loads_as_the_current_preset(tmp_path):
     """Every schema 2 key is upgraded (or, at its fixed value, dropped), each named in one warning,
     and the file gives the configuration, so the fingerprints, of today's preset."""
@@ -291,14 +305,14 @@ def test_a_schema_2_file_loads_as_the_current_preset(tmp_path):
         old = load_config(p)
     msgs = [str(w.message) for w in rec if issubclass(w.category, DeprecationWarning)]
     assert len(msgs) == 1 and msgs[0].startswith(f"{p}: configuration schema 2, upgraded to {SCHEMA}: ")
-    for pair in ("data.frames -> data.options.frames", "data.seed -> data.options.seed",
+    for pair in ("data.frames -> data.options.frames", "data.seed -> data.options.seed", "-> data.sources = [",
                  "sampling.sigma_grid -> sampling.search.sigma", "sampling.smoothing_grid -> sampling.search.smoothing",
                  "sampling.grid_fraction_grid -> sampling.search.grid_fraction",
                  "rgb2q.adversarial -> train.rgb2q.adversarial", "sampling.qmap_region (removed",
                  "sampling.compactness (removed", "rgb2q.power (removed", "gofer.nms_radius (removed"):
         assert pair in msgs[0], pair
     new = load_config(preset="tiny")
-    new.set("data.options.seed", -1)  # written out by schema 2, the default
+    new.set("data.sources.0.options.seed", -1)  # written out by schema 2, the default
     assert old == new and fingerprints(old) == fingerprints(new)
 
 
@@ -307,9 +321,9 @@ def test_migrate_2_drops_the_synthetic_keys_of_another_source():
            "sampling": {"sigma_grid": [1.0]}}
     with pytest.warns(DeprecationWarning, match=r"data.frames \(dropped: only the synthetic source read it\)"):
         new = migrate(raw, "m.toml")
-    assert new == {"data": {"source": "7scenes", "root": "x"}, "sampling": {"search": {"sigma": [1.0]}}}
+    assert new == {"data": {"sources": [{"format": "7scenes", "root": "x"}]}, "sampling": {"search": {"sigma": [1.0]}}}
     with warnings.catch_warnings():
-        warnings.simplefilter("error", DeprecationWarning)  # schema 3: nothing to do
+        warnings.simplefilter("error", DeprecationWarning)  # schema 4: nothing to do
         assert migrate({"schema": SCHEMA, **new}, "m.toml") == new
 
 
@@ -321,9 +335,10 @@ def test_a_key_made_constant_is_dropped_at_its_value(key):
 
 
 def test_schema_2_set_keys_still_work_with_a_warning():
-    with pytest.warns(DeprecationWarning, match=r"data.frames -> data.options.frames"):
+    with pytest.warns(DeprecationWarning, match=r"data.frames -> data.options.frames; data.options.frames -> "
+                                                r"data.sources.0.options.frames"):
         cfg = load_config(preset="tiny", overrides=["data.frames=6"])
-    assert cfg.data.options == {"frames": 6, "width": 64, "height": 48}
+    assert cfg.data.sources == [{"format": "synthetic", "options": {"frames": 6, "width": 64, "height": 48}}]
     with pytest.warns(DeprecationWarning, match=r"sampling.sigma_grid -> sampling.search.sigma"):
         cfg = load_config(preset="tiny", overrides=["sampling.sigma_grid=[1,3]"])
     assert cfg.sampling.search == {"sigma": [1.0, 3.0], "smoothing": [0.0, 1.0, 2.0],
@@ -333,16 +348,16 @@ def test_schema_2_set_keys_still_work_with_a_warning():
     assert cfg["train.rgb2q.adversarial"] is False
     with warnings.catch_warnings():
         warnings.simplefilter("error", DeprecationWarning)  # the new names: no warning, the same values
-        new = load_config(preset="tiny", overrides=["sampling.search.sigma=[1,3]", "data.options.frames=6"])
-    assert new.sampling.search["sigma"] == [1.0, 3.0] and new.data.options["frames"] == 6
+        new = load_config(preset="tiny", overrides=["sampling.search.sigma=[1,3]", "data.sources.0.options.frames=6"])
+    assert new.sampling.search["sigma"] == [1.0, 3.0] and new.data.sources[0]["options"]["frames"] == 6
     with pytest.raises(ConfigError, match="since configuration schema 3 it is 'sampling.search.sigma'"):
         Config().set("sampling.sigma_grid", [1.0])  # the Python API takes the current names only
 
 
-@pytest.mark.parametrize("schema, text", [(1, "[predictor]\nepochs = 2\n"), (2, TINY_2)])
+@pytest.mark.parametrize("schema, text", [(1, "[predictor]\nepochs = 2\n"), (2, TINY_2), (3, TINY_3)])
 def test_an_old_run_folder_is_refused_with_one_line(tmp_path, schema, text):
-    """A run folder of schema 1 or 2: its stages' fingerprints hash the old key names
-    (``predictor.epochs``, ``data.frames``, ...), so none would be found done; it is refused in one
+    """A run folder of schema 1, 2 or 3: its stages' fingerprints hash the old key names
+    (``predictor.epochs``, ``data.frames``, ``data.source``, ...), so none would be found done; it is refused in one
     line, and left as it was (its results stay readable)."""
     from qguide.pipeline import run_pipeline
 
@@ -377,3 +392,58 @@ def test_a_retuned_setting_is_one_declaration_with_another_default():
         load_config(overrides=["train.recon.epochs=0"])
     with pytest.raises(KeyError, match="TrainSettings declares no setting 'epoch'"):
         retune(TrainSettings, "epoch", 3)
+
+
+
+def test_a_schema_3_file_names_its_one_source_in_data_sources(tmp_path):
+    """Schema 3's data.source / root / depth_scale / options / max_frames: one item of data.sources,
+    named in one warning; the data stage's fingerprint is today's preset's."""
+    p = tmp_path / "old.toml"
+    p.write_text(TINY_3)
+    with pytest.warns(DeprecationWarning) as rec:
+        old = load_config(p, preset="tiny")
+    msgs = [str(w.message) for w in rec if issubclass(w.category, DeprecationWarning)]
+    assert len(msgs) == 1 and msgs[0].startswith(f"{p}: configuration schema 3, upgraded to {SCHEMA}: data.source, "
+                                                 "data.root, data.depth_scale, data.options.seed")
+    assert old.data.sources == [{"format": "synthetic", "options": {"seed": -1, "frames": 8, "width": 64, "height": 48}}]
+    new = load_config(preset="tiny")
+    new.set("data.sources.0.options.seed", -1)
+    assert fingerprints(old)["data"] == fingerprints(new)["data"]
+
+
+@pytest.mark.parametrize("data, sources", [
+    # a format: depth_scale was read by the reference layout only, the defaults are left out, caps padded
+    ({"source": "7scenes", "root": "k", "depth_scale": 256.0, "options": {}, "max_frames": [3]},
+     [{"format": "7scenes", "root": "k", "max_frames": [3, 0, 0]}]),
+    ({"source": "reference", "root": "r", "depth_scale": 1000.0}, [{"format": "reference", "root": "r",
+                                                                     "depth_scale": 1000.0}]),
+    ({"source": "tum", "root": "t", "options": {"max_difference": 0.01}},
+     [{"format": "tum", "root": "t", "options": {"max_difference": 0.01}}]),
+    # beside schema 3's data.sources the single-source keys were unused; one item keeps its frames' prefix
+    ({"source": "synthetic", "sources": [{"format": "tum", "root": "a/rpy"}]},
+     [{"format": "tum", "root": "a/rpy", "name": "rpy"}]),
+])
+def test_migrate_3_single_source_keys(data, sources):
+    with pytest.warns(DeprecationWarning, match="configuration schema 3, upgraded to 4"):
+        assert migrate({"schema": 3, "data": data}, "m.toml")["data"] == {"sources": sources}
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", DeprecationWarning)  # schema 3's data.sources alone: nothing to do
+        two = [{"format": "tum", "root": "a/x"}, {"format": "tum", "root": "b/y"}]
+        assert migrate({"schema": 3, "data": {"sources": two}}, "m.toml")["data"] == {"sources": two}
+
+
+def test_old_single_source_set_keys_make_one_source():
+    """--set data.source=... --set data.root=... still work (a warning each) and combine into one source."""
+    with pytest.warns(DeprecationWarning) as rec:
+        cfg = load_config(preset="7scenes", overrides=["data.source=tum", "data.root=/x/rpy", "data.max_frames=[4,2,2]"])
+    assert cfg.data.sources == [{"format": "tum", "root": "/x/rpy", "max_frames": [4, 2, 2]}]
+    assert [str(w.message).rsplit(": ", 1)[1] for w in rec] == [
+        "data.source -> data.sources.0.format", "data.root -> data.sources.0.root",
+        "data.max_frames -> data.sources.0.max_frames"]
+    with pytest.warns(DeprecationWarning) as rec:
+        cfg = load_config(preset="tiny", overrides=["data.source=reference", "data.root=/d", "data.options={}"])
+    assert cfg.data.sources == [{"format": "reference", "root": "/d", "options": {}}]
+    assert str(rec[-1].message).endswith("data.options -> data.sources.0.options")
+    with pytest.raises(ConfigError, match="since configuration schema 4 it is the key 'root' of an item of "
+                                          "'data.sources'"):
+        Config().set("data.root", "/x")  # the Python API takes the current names only

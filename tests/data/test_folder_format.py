@@ -190,12 +190,12 @@ def test_convert_resize_scales_intrinsics(tmp_path):
 
 
 def test_folder_as_data_source_of_a_run(tmp_path):
-    """data.source = "folder" passes the configuration check and the data stage reads rgb/ + depth/."""
+    """A data.sources item of format "folder" passes the configuration check and the data stage reads rgb/ + depth/."""
     write_folder(tmp_path / "mine", n=8, w=64, h=48)
     env = dict(os.environ, OMP_NUM_THREADS="1")
     r = subprocess.run([sys.executable, "-m", "qguide.cli", "run", "tiny", "--out", str(tmp_path / "run"), "--quiet",
-                        "--set", "data.source=folder", "--set", f"data.root={tmp_path / 'mine'}",
-                        "--set", "data.options={}", "--stage", "data"],
+                        "--set", "data.sources.0.format=folder", "--set", f"data.sources.0.root={tmp_path / 'mine'}",
+                        "--set", "data.sources.0.options={}", "--stage", "data"],
                        capture_output=True, text=True, timeout=120, env=env)
     assert r.returncode == 0, r.stderr[-2000:]
     gts = sorted((tmp_path / "run" / "data").glob("*/GT/*.png"))
@@ -221,8 +221,8 @@ def test_newcomer_folder_to_table1_on_the_cli(tmp_path):
     assert r.returncode == 0, r.stdout + r.stderr
     assert "OK: no problems found" in r.stdout
     run = tmp_path / "run"
-    r = qguide("run", "tiny", "--out", str(run), "--quiet", "--set", "data.source=reference", "--set",
-               f"data.root={data}", "--set", "data.options={}", "--set", "predictor.name=linear", "--set", "sampling.J=2")
+    r = qguide("run", "tiny", "--out", str(run), "--quiet", "--set", "data.sources.0.format=reference", "--set",
+               f"data.sources.0.root={data}", "--set", "data.sources.0.options={}", "--set", "predictor.name=linear", "--set", "sampling.J=2")
     assert r.returncode == 0, r.stderr[-3000:]
     table = json.loads((run / "table1.json").read_text())
     assert {"random", "importance"} <= set(table["patterns"])

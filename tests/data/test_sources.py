@@ -60,9 +60,9 @@ def test_check_sources_errors():
         check_sources([{"format": "tum", "root": "x", "depth_scal": 5000}])
     with pytest.raises(ConfigError, match=r"data.sources\[1\].name: 'a' names two sources"):
         check_sources([{"format": "tum", "root": "x/a"}, {"format": "7scenes", "root": "y/a"}])
-    with pytest.raises(ConfigError, match=r"max_frames must be \[train, validation, test\]"):
+    with pytest.raises(ConfigError, match=r"data.sources\[0\].max_frames must be a list of 3 values"):
         check_sources([{"format": "tum", "root": "x", "max_frames": [1, 2]}])
-    with pytest.raises(ConfigError, match=r"depth_scale must be a number > 0"):
+    with pytest.raises(ConfigError, match=r"data.sources\[0\].depth_scale must be > 0"):
         check_sources([{"format": "tum", "root": "x", "depth_scale": 0}])
     with pytest.raises(DataError, match="not found"):
         open_sources([{"format": "tum", "root": "/nonexistent/tum"}])
@@ -87,3 +87,20 @@ def test_concat_frames_indexing():
     assert len(c) == 3 and [c[i].name for i in range(3)] == ["a_0", "a_1", "b_0"] and c[-1].name == "b_0"
     with pytest.raises(IndexError):
         c[3]
+
+
+@needs_data
+def test_one_source_keeps_its_frames_names_a_named_one_is_prefixed():
+    """A list of one without a name is the dataset as its format gives it (the frames the single-source
+    keys of schema 3 gave, byte for byte); a name prefixes every frame as with several sources."""
+    from qguide.data.formats import open_dataset
+    from qguide.data.resize import evenly
+
+    one = open_sources([{"format": "7scenes", "root": str(KITCHEN), "max_frames": [6, 2, 2]}])
+    native = open_dataset("7scenes", KITCHEN)
+    for i, s in enumerate(("train", "validation", "test")):
+        want = evenly(native[s], [6, 2, 2][i])
+        assert [f.name for f in one[s]] == [f.name for f in want]
+        assert np.array_equal(one[s][0].depth, want[0].depth) and np.array_equal(one[s][-1].rgb, want[-1].rgb)
+    named = open_sources([{"format": "7scenes", "root": str(KITCHEN), "name": "k", "max_frames": [6, 2, 2]}])
+    assert [f.name for f in named["test"]] == ["k_" + f.name for f in one["test"]]

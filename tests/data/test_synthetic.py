@@ -255,7 +255,7 @@ def test_dataset_bit_identical_to_the_single_module_generator(tmp_path):
 
 
 def test_the_synthetic_source_declares_and_checks_its_options():
-    """data.options of the synthetic source (schema 3): declared by the source, one line naming a bad option."""
+    """The options of the synthetic source: declared by the source, one line naming a bad option."""
     from qguide.core.config import load_config
     from qguide.core.errors import ConfigError
     from qguide.data.synthetic import SyntheticOptions, synthetic_options
@@ -263,22 +263,23 @@ def test_the_synthetic_source_declares_and_checks_its_options():
     assert synthetic_options({}) == SyntheticOptions(frames=60, width=160, height=96, seed=-1)
     o = synthetic_options({"frames": 8, "seed": 3})
     assert (o.frames, o.width, o.scene_seed(7), synthetic_options({}).scene_seed(7)) == (8, 160, 3, 7)
-    for bad, match in (({"fps": 3}, "data.options: unknown option 'fps' of the synthetic source; known: frames"),
-                       ({"width": 8}, "data.options.width must be >= 16"),
-                       ({"frames": "many"}, "data.options.frames must be an integer")):
+    for bad, match in (({"fps": 3}, "options: unknown option 'fps' of the synthetic source; known: frames"),
+                       ({"width": 8}, "options.width must be >= 16"),
+                       ({"frames": "many"}, "options.frames must be an integer")):
         with pytest.raises(ConfigError, match=match) as exc:
             synthetic_options(bad)
         assert "\n" not in str(exc.value)
-    with pytest.raises(ConfigError, match=r"data.options: frames: not options of the reference source \(it takes none\); "
-                                          r"clear them with --set 'data.options=\{\}'"):
-        load_config(overrides=["data.source=reference", "data.root=/x", "data.options.frames=6"])
+    with pytest.raises(ConfigError, match=r"data.sources\[0\].options: frames: not options of the reference source "
+                                          r"\(it takes none\); clear them with --set 'data.sources.0.options=\{\}'"):
+        load_config(overrides=['data.sources=[{format = "reference", root = "/x"}]', "data.sources.0.options.frames=6"])
     # a preset's synthetic frames under another source: named, with how to clear them
     with pytest.raises(ConfigError, match="frames, height, width: not options of the folder source"):
-        load_config(preset="tiny", overrides=["data.source=folder", "data.root=/x"])
-    cfg = load_config(preset="tiny", overrides=["data.source=folder", "data.root=/x", "data.options={}"])
-    assert cfg.data.options == {}
-    from qguide.core.config import _SYNTHETIC_OPTIONS
+        load_config(preset="tiny", overrides=["data.sources.0.format=folder", "data.sources.0.root=/x"])
+    cfg = load_config(preset="tiny", overrides=["data.sources.0.format=folder", "data.sources.0.root=/x",
+                                                "data.sources.0.options={}"])
+    assert cfg.data.sources == [{"format": "folder", "root": "/x", "options": {}}]
+    from qguide.data.sources import _SYNTHETIC_OPTIONS
 
     assert _SYNTHETIC_OPTIONS == {f.name for f in __import__("dataclasses").fields(SyntheticOptions)}
-    with pytest.raises(ConfigError, match="data.options: with data.sources, give each source its own options"):
-        load_config(overrides=['data.sources=[{format = "tum", root = "/x"}]', "data.options.frames=6"])
+    with pytest.raises(ConfigError, match=r"data.sources\[1\].format: the synthetic source is a run's only source"):
+        load_config(overrides=['data.sources=[{format = "tum", root = "/x"}, {format = "synthetic"}]'])

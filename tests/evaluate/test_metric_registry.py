@@ -17,7 +17,7 @@ from qguide.pipeline import fingerprints, run_pipeline
 
 NAME = "phuber"
 CAPTION = "pseudo-Huber error sqrt(1 + e²) − 1 with a 1 m knee, robust to outliers of the completion"
-LINEAR = ["predictor.name=linear", "data.options.frames=6", "data.options.width=64", "data.options.height=48", "sampling.J=3",
+LINEAR = ["predictor.name=linear", "data.sources.0.options.frames=6", "data.sources.0.options.width=64", "data.sources.0.options.height=48", "sampling.J=3",
           "evaluation.figures=1", "evaluation.random_patterns=2", "evaluation.bootstrap=50",
           "sampling.search.sigma=[2.0]", "sampling.search.smoothing=[0.0]", "run.workers=1", "train.rgb2q.epochs=1"]
 

@@ -191,7 +191,7 @@ def test_predictor_prior_setting_reaches_the_pipeline_networks(tmp_path):
     from qguide.pipeline import run_pipeline
     from qguide.pipeline.recon_stages import network_kwargs
 
-    base = ["data.options.frames=6", "data.options.width=64", "data.options.height=48", "predictor.name=unet", "train.recon.epochs=1"]
+    base = ["data.sources.0.options.frames=6", "data.sources.0.options.width=64", "data.sources.0.options.height=48", "predictor.name=unet", "train.recon.epochs=1"]
     for prior, want in (("none", "none"), ("auto", "linear")):
         cfg = load_config(preset="tiny", overrides=[*base, f"predictor.prior={prior}"])
         assert network_kwargs(cfg.predictor) == ({"size": "tiny"} if prior == "auto" else

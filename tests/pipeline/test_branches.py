@@ -15,7 +15,7 @@ from qguide.pipeline import fingerprints, run_pipeline, stage_table
 
 pytestmark = pytest.mark.slow  # end-to-end runs of the pipeline; `make test` runs them, `make test-fast` skips them
 
-LINEAR = ["predictor.name=linear", "data.options.frames=6", "data.options.width=64", "data.options.height=48", "sampling.J=3",
+LINEAR = ["predictor.name=linear", "data.sources.0.options.frames=6", "data.sources.0.options.width=64", "data.sources.0.options.height=48", "sampling.J=3",
           "evaluation.figures=1", "evaluation.random_patterns=2", "evaluation.bootstrap=50",
           "sampling.search.sigma=[1.0, 2.0]", "sampling.search.smoothing=[0.0]", "run.workers=1", "train.rgb2q.epochs=1"]
 
@@ -151,7 +151,7 @@ def test_aggregate_tables_mean_and_spread():
 def test_sweep_cli_runs_each_seed_and_aggregates(tmp_path):
     env = dict(os.environ, OMP_NUM_THREADS="1")
     args = [sys.executable, "-m", "qguide.cli", "sweep", "tiny", "--seeds", "0,1", "--out", str(tmp_path / "sw"),
-            "--quiet", "--set", "data.options.seed=0"] + [a for x in LINEAR for a in ("--set", x)]
+            "--quiet", "--set", "data.sources.0.options.seed=0"] + [a for x in LINEAR for a in ("--set", x)]
     r = subprocess.run(args, capture_output=True, text=True, timeout=900, env=env)
     assert r.returncode == 0, r.stderr[-2000:]
     agg = json.loads((tmp_path / "sw" / "sweep.json").read_text())["all"]

@@ -19,7 +19,7 @@ from qguide.core.naming import artifact_name, check_unique, frame_name
 from qguide.pipeline import Run, run_pipeline
 from qguide.core.store import RunLock
 
-LINEAR = ["data.options.frames=6", "data.options.width=64", "data.options.height=48", "sampling.J=3",
+LINEAR = ["data.sources.0.options.frames=6", "data.sources.0.options.width=64", "data.sources.0.options.height=48", "sampling.J=3",
           "evaluation.figures=1",
           "evaluation.random_patterns=2", "evaluation.bootstrap=50", "sampling.search.sigma=[2.0]",
           "sampling.search.smoothing=[0.0]", "run.workers=1", "train.rgb2q.epochs=1"]
@@ -79,7 +79,7 @@ def test_non_ascii_frame_names_get_their_own_artifacts(linear_run, tmp_path):
     test_names = sorted(p.stem for p in (linear_run / "data" / "test" / "RGB").glob("*.png"))
     uni = {n: u for n, u in zip(test_names, ["帧一", "帧二", "帧三", "帧四"])}
     data = _renamed_dataset(linear_run, tmp_path / "data", uni)
-    run_pipeline(tmp_path / "run", _cfg("data.source=reference", f"data.root={data}", "data.options={}"),
+    run_pipeline(tmp_path / "run", _cfg("data.sources.0.format=reference", f"data.sources.0.root={data}", "data.sources.0.options={}"),
                  progress=False, log=lambda _m: None)
     files = sorted((tmp_path / "run" / "patterns_importance" / "importance" / "test").glob("*.npz"))
     assert sorted(frame_name(f.stem) for f in files) == sorted(uni.values())
@@ -181,7 +181,7 @@ def test_run_pipeline_from_a_script_without_main_guard(tmp_path):
         from qguide.core.config import load_config
         from qguide.pipeline import run_pipeline
         cfg = load_config(preset="tiny", overrides=["predictor.name=linear", "run.workers=2",
-                                                    "data.options.frames=6", "sampling.J=2", "evaluation.figures=0",
+                                                    "data.sources.0.options.frames=6", "sampling.J=2", "evaluation.figures=0",
                                                     "sampling.search.sigma=[2.0]", "sampling.search.smoothing=[0.0]",
                                                     "train.rgb2q.epochs=1"])
         run_pipeline({str(tmp_path / 'run')!r}, cfg, progress=False, log=lambda m: None)
@@ -249,7 +249,7 @@ def test_frames_of_different_sizes_fail_the_check_stage(linear_run, tmp_path):
     gt = data / "test" / "GT" / victim.name
     Image.open(gt).resize((60, 40), Image.NEAREST).save(gt)
     with pytest.raises(DataError, match=r"frame is 60x40 but .* is 64x48; every frame of a run must have one size"):
-        run_pipeline(tmp_path / "run", _cfg("data.source=reference", f"data.root={data}", "data.options={}"),
+        run_pipeline(tmp_path / "run", _cfg("data.sources.0.format=reference", f"data.sources.0.root={data}", "data.sources.0.options={}"),
                      progress=False, log=lambda _m: None)
     assert not (tmp_path / "run" / "qmaps").exists()
 

@@ -19,7 +19,7 @@ from qguide.pipeline import STAGE_NAMES
 
 pytestmark = pytest.mark.slow  # end-to-end runs of the pipeline; `make test` runs them, `make test-fast` skips them
 
-ARGS = ["run", "tiny", "--quiet", "--set", "data.options.frames=6", "--set", "evaluation.figures=1", "--set", "run.workers=1"]
+ARGS = ["run", "tiny", "--quiet", "--set", "data.sources.0.options.frames=6", "--set", "evaluation.figures=1", "--set", "run.workers=1"]
 
 
 def _run(out, env_extra=None):

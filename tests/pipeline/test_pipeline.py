@@ -16,7 +16,7 @@ from qguide.pipeline import STAGE_NAMES, run_pipeline
 
 pytestmark = pytest.mark.slow  # end-to-end runs of the pipeline; `make test` runs them, `make test-fast` skips them
 
-TINY = ["--set", "data.options.frames=6", "--set", "evaluation.figures=1"]
+TINY = ["--set", "data.sources.0.options.frames=6", "--set", "evaluation.figures=1"]
 
 
 def _qguide(*args, timeout=300, **kw):
@@ -84,7 +84,7 @@ def test_sigkill_then_resume_gives_same_table(reference_run, tmp_path, kill_afte
 def _rerun_copy(rundir, run, override):
     """Copy a finished tiny run to ``run`` and resume it with one more override: (stages run, skipped)."""
     shutil.copytree(rundir, run)
-    cfg = load_config("tiny", overrides=["data.options.frames=6", "evaluation.figures=1", override])
+    cfg = load_config("tiny", overrides=["data.sources.0.options.frames=6", "evaluation.figures=1", override])
     logs = []
     run_pipeline(run, cfg, progress=False, log=logs.append)
     return ({line.split("]")[0][1:] for line in logs if line.endswith("...")},
@@ -281,7 +281,7 @@ def test_bad_frame_fail_or_skip(tmp_path):
     write_synthetic_dataset(data, 6, 64, 48, seed=3, workers=1)
     bad = sorted((data / "train" / "GT").iterdir())[1]
     bad.write_bytes(bad.read_bytes()[:50])
-    common = ["--set", "data.source=reference", "--set", f"data.root={data}", "--set", "data.options={}",
+    common = ["--set", "data.sources.0.format=reference", "--set", f"data.sources.0.root={data}", "--set", "data.sources.0.options={}",
               "--set", "evaluation.figures=1",
               "--set", "predictor.name=linear", "--set", "run.name=<script>alert(1)</script>", "--quiet"]
     r = _qguide("run", "tiny", "--out", str(tmp_path / "fail"), *common)

@@ -15,7 +15,7 @@ import pytest
 from qguide.core.errors import ConfigError, QGuideError
 from qguide.pipeline import Run, fingerprints
 
-SETS = ["data.options.frames=6", "evaluation.figures=1", "run.workers=1"]
+SETS = ["data.sources.0.options.frames=6", "evaluation.figures=1", "run.workers=1"]
 SIGMA = {"sampling.search.sigma": [1.0, 3.0]}  # changes sigma and what follows it, not the networks before
 
 

@@ -19,7 +19,7 @@ from qguide.pipeline.layout import RunLayout
 from qguide.sensor.sampler import Sampler, scatter_sparse
 
 ROOT = Path(__file__).resolve().parents[2]
-TINY = ["--set", "data.options.frames=6", "--set", "evaluation.figures=0", "--set", "evaluation.bootstrap=50"]
+TINY = ["--set", "data.sources.0.options.frames=6", "--set", "evaluation.figures=0", "--set", "evaluation.bootstrap=50"]
 
 
 @pytest.fixture(scope="module")

@@ -389,7 +389,7 @@ def test_unclear_messages_made_clear(tmp_path, frame, indoor_copy, capsys, monke
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory):
     rundir = tmp_path_factory.mktemp("run29") / "run"
-    assert qguide_main(["run", "tiny", "--out", str(rundir), "--quiet", "--set", "data.options.frames=6",
+    assert qguide_main(["run", "tiny", "--out", str(rundir), "--quiet", "--set", "data.sources.0.options.frames=6",
                         "--set", "evaluation.figures=0", "--set", "evaluation.bootstrap=50"]) == 0
     return rundir
 

@@ -343,8 +343,8 @@ def _register_frame_commands(sub) -> None:
     add_setting_flag(s, "sampling.J", "-J", "--J", "--iterations", dest="iterations")
     add_setting_flag(s, "sampling.metric")
     add_setting_flag(s, "sampling.depth_threshold")
-    # None: the scale the dataset's layout.json records (else the declared one)
-    add_setting_flag(s, "data.depth_scale", default=None, note="default: the dataset's layout.json, else {declared}")
+    # the declared None: the scale the dataset's layout.json records (else 256)
+    add_setting_flag(s, "data.sources.depth_scale", note="default: the dataset's layout.json, else 256")
     s.add_argument("--split", default="all", choices=["all", "train", "validation", "test"])
     # Algorithm 1's keyword, not a setting: a run draws in the valid region (qmap_stage.QMAP_REGION)
     s.add_argument("--qmap-region", "--region", dest="region", choices=("valid", "frame"), default="valid",

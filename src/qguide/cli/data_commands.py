@@ -212,9 +212,9 @@ def register(subparsers) -> None:
     )
     chk.add_argument("dir", metavar="DIR", help="dataset folder (the .mat file for nyuv2)")
     chk.add_argument("--format", default="reference", metavar="NAME", help=f"layout: {_format_help()} (default reference)")
-    # None: the format's own convention (the declared one for the reference layout)
-    add_setting_flag(chk, "data.depth_scale", default=None,
-                     note="default: the format's convention; {declared} for reference")
+    # the declared None: the format's own convention (256 for the reference layout)
+    add_setting_flag(chk, "data.sources.depth_scale",
+                     note="default: the format's convention; 256 for reference")
     add_setting_flag(chk, "sampling.depth_threshold", note="the report gives the share of valid depth beyond it")
     chk.add_argument("--max-frames", type=count(1), default=None, metavar="N",
                      help="read at most N frames per split (evenly spaced); pairing is checked for all")
@@ -256,9 +256,10 @@ def register(subparsers) -> None:
     conv.add_argument("--from", dest="from_format", required=True, metavar="NAME", help=f"source format: {_format_help()}")
     conv.add_argument("src", metavar="SRC", help="source dataset folder (the .mat file or its folder for nyuv2)")
     conv.add_argument("--to", required=True, metavar="DIR", help="output folder (reference layout)")
-    add_setting_flag(conv, "data.depth_scale", note="of the output GT")
-    # None: the source format's own convention
-    add_setting_flag(conv, "data.depth_scale", "--source-depth-scale", default=None,
+    # 256: the reference layout's (a source's depth_scale defaults to its format's, this is the output's)
+    add_setting_flag(conv, "data.sources.depth_scale", default=256.0, note="of the output GT")
+    # the declared None: the source format's own convention
+    add_setting_flag(conv, "data.sources.depth_scale", "--source-depth-scale",
                      note="of the source, instead of its format's convention")
     conv.add_argument("--split-preset", default=None, metavar="P", help="source format's split preset (e.g. synthia: paper, time)")
     conv.add_argument("--split", default=None, choices=("train", "validation", "test"), help="convert only this split")

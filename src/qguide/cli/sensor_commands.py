@@ -413,9 +413,9 @@ def _register_simulate(subparsers) -> None:
     p.add_argument("--kind", default="importance", help=_kinds_help())
     # None: the DT the model was trained with
     add_setting_flag(p, "sampling.depth_threshold", default=None, note="default: the model's")
-    # None: the scale the dataset's layout.json records (else the declared one)
-    add_setting_flag(p, "data.depth_scale", default=None,
-                     note="default: the dataset's layout.json, else {declared}; must agree with layout.json")
+    # the declared None: the scale the dataset's layout.json records (else 256)
+    add_setting_flag(p, "data.sources.depth_scale",
+                     note="default: the dataset's layout.json, else 256; must agree with layout.json")
     p.add_argument("--max-frames", type=count(0), default=0, help="use this many frames, spread over the split (0 = all)")
     p.add_argument("--qhat-scale", type=number(0, 1, lo_open=True), default=None, metavar="S", help="RGB2Q resolution factor in (0, 1]")
     _add_completion(p)
@@ -456,7 +456,8 @@ def register(subparsers) -> None:
     p.add_argument("--first", default=None, metavar="SAMPLES.csv|SPARSE.png",
                    help="two-pass kinds: the depths measured at the first pass's pixels (which this command writes "
                         "without --first); then the full pattern of --budget samples is written")
-    add_setting_flag(p, "data.depth_scale", note="of a --first PNG, KITTI's")
+    # 256: KITTI's and the reference layout's (a source's depth_scale defaults to its format's)
+    add_setting_flag(p, "data.sources.depth_scale", default=256.0, note="of a --first PNG, KITTI's")
     _add_constraints(p)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_sample, handler=cmd_sample)
@@ -471,7 +472,8 @@ def register(subparsers) -> None:
     p.add_argument("--out", required=True, metavar="DENSE.png")
     p.add_argument("--kind", default="importance", help="the pattern kind of the samples (picks the network)")
     _add_completion(p)
-    add_setting_flag(p, "data.depth_scale", note="of the PNGs, KITTI's")
+    # 256: KITTI's and the reference layout's (a source's depth_scale defaults to its format's)
+    add_setting_flag(p, "data.sources.depth_scale", default=256.0, note="of the PNGs, KITTI's")
     p.set_defaults(func=cmd_complete, handler=cmd_complete)
 
     _register_simulate(subparsers)

@@ -32,11 +32,16 @@ FROM_SETTING: Any = object()
 
 
 def declaration(key: str) -> tuple[type, dataclasses.Field]:
-    """``(section dataclass, field)`` of a configuration key such as ``"sampling.budget"``."""
+    """``(section dataclass, field)`` of a configuration key such as ``"sampling.budget"``, or of a
+    key of a source, ``"data.sources.depth_scale"`` (:class:`qguide.data.sources.Source`)."""
     from qguide.core.config import SECTIONS
 
     sec, _, name = key.partition(".")
     cls = SECTIONS.get(sec)
+    if key.startswith("data.sources."):
+        from qguide.data.sources import Source
+
+        cls, name = Source, key[len("data.sources."):]
     fields = {f.name: f for f in dataclasses.fields(cls)} if cls is not None else {}
     if name not in fields:
         raise KeyError(f"no setting {key!r} is declared (qguide config lists them)")
@@ -87,7 +92,7 @@ def _budget_type(meta) -> Callable[[str], Any]:
 
 
 #: the unit a number setting's range is given in (presentation only: the value is the declared one)
-_UNITS = {"sampling.depth_threshold": "m", "data.depth_scale": "per metre", "sampling.sigma": "px",
+_UNITS = {"sampling.depth_threshold": "m", "data.sources.depth_scale": "per metre", "sampling.sigma": "px",
           "sampling.smoothing": "px"}
 
 #: settings whose command-line form is richer than their declared type

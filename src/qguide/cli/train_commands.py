@@ -286,8 +286,8 @@ def cmd_predict_q(args) -> int:
 
 def _data_flags(p, size_key: str) -> None:
     p.add_argument("--data", required=True, help="dataset root in the reference layout ROOT/{train,validation,test}/{RGB,GT}")
-    # None: the scale the dataset's layout.json records (else the declared one)
-    add_setting_flag(p, "data.depth_scale", default=None, note="default: the dataset's layout.json, else {declared}")
+    # the declared None: the scale the dataset's layout.json records (else 256)
+    add_setting_flag(p, "data.sources.depth_scale", note="default: the dataset's layout.json, else 256")
     p.add_argument("--out", required=True, help="output folder (checkpoints, log.csv, done.json); rerun to resume")
     add_setting_flag(p, size_key)
 
@@ -336,8 +336,8 @@ def register(subparsers) -> None:
                               description="Write OUT/<split>/<name>.npz (array qhat) for every frame of a split.")
     p.add_argument("--model", required=True, help="RGB2Q checkpoint (.safetensors)")
     p.add_argument("--data", required=True)
-    # None: the scale the dataset's layout.json records (else the declared one)
-    add_setting_flag(p, "data.depth_scale", default=None, note="default: the dataset's layout.json, else {declared}")
+    # the declared None: the scale the dataset's layout.json records (else 256)
+    add_setting_flag(p, "data.sources.depth_scale", note="default: the dataset's layout.json, else 256")
     p.add_argument("--split", default="test", choices=("train", "validation", "test"), help="which split")
     p.add_argument("--out", required=True)
     add_setting_flag(p, "run.device")

@@ -27,10 +27,48 @@ inherits from its parent (:data:`RECIPES`) and overrides what differs::
 A key a table does not set is its parent's value (resolved: ``cfg["train.recon_finetune.lr"]``),
 so ``--set train.recon.lr=0.002`` changes every reconstruction network that does not set its own.
 
-Every ``config.toml`` a run writes records ``schema = 2`` (:data:`SCHEMA`); a file without one
+Every ``config.toml`` a run writes records ``schema = 4`` (:data:`SCHEMA`); a file without one
 (schema 1: per-network keys such as ``predictor.epochs`` and the epoch cascade
 ``predictor.finetune_epochs``) is upgraded by :func:`migrate`, with a DeprecationWarning naming
 each old key and its new one, or refused with one line where it set a removed experiment switch.
+
+The schemas, each of which :func:`migrate` upgrades to :data:`SCHEMA`. Schema 1 (no ``schema`` key: presets, run folders and model folders made before the
+training recipes, or a ``--set`` with an old key name) held every training setting per
+network (``predictor.epochs``, ``rgb2q.lr``, ...) and an epoch cascade ("0 = fall back to
+the previous"). Schema 2 moved them to the recipes (:data:`RECIPES`):
+
+* ``predictor.<loop or reconstruction setting>`` -> ``train.recon.<setting>``,
+  ``rgb2q.<training setting>`` -> ``train.rgb2q.<setting>``, ``predictor.init_from_rand``
+  -> ``train.recon_finetune.from_rand``;
+* ``predictor.finetune_epochs = N`` -> ``train.recon_finetune.epochs = N`` (with
+  ``init_from_rand``: without, schema 1 ignored it); ``predictor.branch_finetune_epochs = N``
+  -> ``train.recon_branch.warm_start = true`` and ``train.recon_branch.epochs = N``;
+  ``predictor.branch_importance_epochs = N`` -> ``train.recon_branch_importance.epochs = N``;
+  ``gofer.epochs = N`` -> ``train.gofer.epochs = N``; a 0 (fall back) is dropped, which is
+  what the recipes' inheritance gives;
+* the experiment switches of :data:`REMOVED_IN_2` are dropped at their default and refused
+  at any other value (their code path is gone).
+
+Schema 3 kept the method keys only (:data:`MOVED_IN_3`, :data:`CONSTANT_IN_3`):
+
+* ``sampling.sigma_grid``, ``smoothing_grid``, ``grid_fraction_grid`` -> the entries
+  ``sigma``, ``smoothing``, ``grid_fraction`` of the table ``sampling.search``;
+* ``data.seed``, ``frames``, ``width``, ``height`` -> ``data.options.<key>``, the synthetic
+  source's options (dropped where ``data.source`` is another source, which ignored them);
+* ``rgb2q.adversarial`` -> ``train.rgb2q.adversarial`` (how RGB2Q is trained);
+* ``sampling.qmap_region``, ``sampling.compactness``, ``gofer.nms_radius`` and ``rgb2q.power``
+  became constants of the code that uses them: dropped at that value, refused at another.
+
+Schema 4 names the data one way, ``data.sources`` (:data:`SOURCE_IN_4`):
+
+* ``data.source``, ``root``, ``depth_scale``, ``options`` and ``max_frames`` -> the one item
+  ``data.sources = [{format, root, depth_scale, options, max_frames}]`` (the keys at their
+  defaults left out; ``depth_scale``, which only the reference layout read, dropped for a
+  format; a partial ``max_frames`` padded with 0 = no cap). Beside a schema 3 ``data.sources``
+  they were unused and are dropped; its single item without a ``name`` gets its root folder's
+  name, which schema 3 prefixed its frames with. With ``partial`` (one ``--set`` key,
+  :func:`upgrade_key`) each becomes the key of the first source (``data.sources.0.root``), so
+  that ``--set data.source=7scenes --set data.root=DIR`` make one source.
 
 Unknown keys, wrong types and out-of-range values are :class:`~qguide.core.errors.ConfigError` with
 one line naming the key (and, for a misspelt key, the nearest known one), raised when the
@@ -57,7 +95,7 @@ from qguide.training.recipes import (BranchRecipe, FinetuneRecipe, ReconSettings
                                       TrainSettings)
 
 #: the configuration schema this qguide writes (``schema = 3`` at the top of every config.toml)
-SCHEMA = 3
+SCHEMA = 4
 
 
 @dataclass
@@ -79,27 +117,19 @@ class RunSection:
 class DataSection:
     """Where the frames come from (the ``data`` and ``check`` stages).
 
-    ``source`` / ``root`` (or ``sources``, several datasets at once) name the dataset,
-    ``options`` the source's own options (the synthetic generator's ``frames``, ``width``,
-    ``height`` and ``seed``, :class:`qguide.data.synthetic.SyntheticOptions`; a format's, as an
-    item of ``sources`` carries them) and ``depth_scale`` its depth unit; ``resize`` and
-    ``max_frames`` fit it to a budget of compute; ``on_bad_frame`` decides whether a damaged
-    frame stops the run.
+    ``sources`` names the datasets, one way for one or several (:mod:`qguide.data.sources`: each
+    a table ``{format, root, name, depth_scale, split_preset, max_frames, options}``, declared by
+    :class:`qguide.data.sources.Source`; the default, the embedded synthetic generator with its
+    :class:`~qguide.data.synthetic.SyntheticOptions`); ``resize`` fits every frame to a budget of
+    compute; ``on_bad_frame`` decides whether a damaged frame stops the run.
     """
 
-    source: str = setting("synthetic", "synthetic | reference | a format name (7scenes, kitti, ...)")
-    root: str = setting("", "dataset folder (not used for synthetic)")
-    depth_scale: float = setting(256.0, "stored depth value per metre (reference layout)", gt=0, le=1e9)
-    options: dict = setting({}, "the source's own options, checked by the source: synthetic {frames, width, height, "
-                                "seed} (qguide.data.synthetic.SyntheticOptions), a format's (qguide.data.formats)",
-                            table=None)
+    sources: list = setting([{"format": "synthetic", "options": {}}],
+                            "the datasets: a list of tables {format, root, name, depth_scale, split_preset, "
+                            "max_frames, options} (qguide.data.sources; one source is a list of one)")
     resize: list = setting([], "optional [W, H] to resize every frame to (nearest for depth)",
                            items=(16, 8192, 2))
-    max_frames: list = setting([], "optional [train, validation, test] caps on frames per split (0 = no cap)",
-                               items=(0, 10_000_000, None))
     on_bad_frame: str = setting("fail", "what a bad frame in the dataset does", choices=("fail", "skip"))
-    sources: list = setting([], "several datasets at once instead of source/root: a list of tables {format, root, "
-                                "name, depth_scale, split_preset, max_frames, options} (qguide.data.sources)")
 
 
 @dataclass
@@ -289,8 +319,6 @@ METHOD_KEYS: tuple[str, ...] = tuple(_keys())
 #: the recipe keys, resolved (``train.recon_finetune.epochs``)
 RECIPE_KEYS: tuple[str, ...] = tuple(_recipe_keys())
 KEYS: tuple[str, ...] = METHOD_KEYS + RECIPE_KEYS
-#: the synthetic source's options (:class:`qguide.data.synthetic.SyntheticOptions`), which no format takes
-_SYNTHETIC_OPTIONS = frozenset(("frames", "width", "height", "seed"))
 #: the method keys whose value is a table (``sampling.search``): ``key.entry`` sets one entry
 TABLE_KEYS: frozenset[str] = frozenset(f"{s}.{f.name}" for s, cls in SECTIONS.items() for f in dataclasses.fields(cls)
                                        if isinstance(_default(f), dict))
@@ -342,8 +370,9 @@ class Config:
     def set(self, key: str, value: Any, where: str | None = None) -> None:
         """Set one key, checked against its declaration (``where`` names the source in errors).
 
-        An entry of a table-valued key (``sampling.search.sigma``, ``data.options.frames``) sets
-        that entry and keeps the table's others."""
+        An entry of a table-valued key (``sampling.search.sigma``) sets that entry and keeps the
+        table's others; ``data.sources.0.root`` (``data.sources.0.options.frames``) sets one key
+        (option) of one source and keeps the rest."""
         sec, name = _split_key(key, where or key)
         label = f"{where + ': ' if where else ''}{key}"
         if sec == "train":
@@ -352,7 +381,10 @@ class Config:
             return
         section = getattr(self, sec)
         name, _, entry = name.partition(".")
-        if entry:
+        if entry and key.startswith("data.sources."):
+            value = _set_source_key(self.data.sources, entry, value, label)
+            label = "data.sources"
+        elif entry:
             value = {**getattr(section, name), entry: value}
             label = label[: -len(entry) - 1]
         setattr(section, name, coerce(type(section), name, value, label))
@@ -384,6 +416,26 @@ class Config:
         return is_learned(self.predictor.name)
 
 
+def _set_source_key(sources: list, entry: str, value: Any, where: str) -> list:
+    """``sources`` with one key of one source set: ``entry`` is ``0.root`` or ``0.options.frames``
+    (an index one past the end adds a source; :mod:`qguide.data.sources` checks the keys)."""
+    idx, _, key = entry.partition(".")
+    out = copy.deepcopy(sources)
+    if int(idx) > len(out):
+        raise ConfigError(f"{where}: data.sources has {len(out)} source(s); index {idx} is not the next one")
+    if int(idx) == len(out):
+        out.append({})
+    src = out[int(idx)]
+    key, _, option = key.partition(".")
+    if option:
+        opts = src.get(key, {})
+        if not isinstance(opts, dict):
+            raise ConfigError(f"{where}: data.sources[{idx}].{key} is not a table")
+        value = {**opts, option: value}
+    src[key] = value
+    return out
+
+
 #: the paper's symbols for keys of the sampling section (``sampling.dt`` -> ``sampling.depth_threshold``)
 PAPER_NAMES = {"dt": "depth_threshold", "b": "budget", "m": "metric", "j": "J", "alpha": "grid_fraction"}
 
@@ -398,6 +450,8 @@ def _split_key(key: str, where: str) -> tuple[str, str]:
         return sec, name
     elif sec in SECTIONS and f"{sec}.{name.partition('.')[0]}" in TABLE_KEYS and name.partition(".")[2]:
         return sec, name  # an entry of a table (sampling.search.sigma)
+    elif _is_source_key(str(key)):
+        return sec, name  # a key of one source (data.sources.0.root, data.sources.0.options.frames)
     paper = PAPER_NAMES.get(name.lower()) if sec == "sampling" else None
     old = _old_key(str(key))
     if old:
@@ -412,17 +466,23 @@ def defaults() -> Config:
 
 
 def _flatten(d: dict, prefix: str = "") -> dict[str, Any]:
-    """``{"a": {"b": v}}`` -> ``{"a.b": v}``; an empty table-valued key (``data.options = {}``) is kept."""
+    """``{"a": {"b": v}}`` -> ``{"a.b": v}``; an empty table-valued key (``sampling.search = {}``) is kept."""
     out = {}
     for k, v in d.items():
         key = f"{prefix}{k}"
-        if v == {} and key in TABLE_KEYS:
+        if v == {} and (key in TABLE_KEYS or key in SOURCE_IN_4 or _is_source_key(key)):
             out[key] = {}
         elif isinstance(v, dict):
             out.update(_flatten(v, key + "."))
         else:
             out[key] = v
     return out
+
+
+def _is_source_key(key: str) -> bool:
+    """Whether ``key`` names one key of one source (``data.sources.0.options``)."""
+    parts = key.split(".")
+    return len(parts) > 3 and parts[:2] == ["data", "sources"] and parts[2].isdigit()
 
 
 def parse_value(text: str) -> Any:
@@ -494,7 +554,7 @@ def upgrade_key(key: str, value: Any, where: str) -> dict[str, Any]:
     """One override ``key = value`` as schema :data:`SCHEMA` names it: ``{key: value}``, or the
     keys :func:`migrate` maps an old key to (with its DeprecationWarning); a removed experiment
     switch at a non-default value is a :class:`~qguide.core.errors.ConfigError` naming ``where``."""
-    return _flatten(migrate(_nest(key, value), where))
+    return _flatten(migrate(_nest(key, value), where, partial=True))
 
 
 def validate(cfg: Config) -> None:
@@ -539,26 +599,10 @@ def validate(cfg: Config) -> None:
 
 
 def _check_data(d: DataSection) -> None:
-    """The sources (and ``data.options``, checked by the source that takes them)."""
-    if d.sources:
-        from qguide.data.sources import check_sources
+    """The sources, each checked against its declaration and by the source that takes its options."""
+    from qguide.data.sources import check_sources
 
-        if d.options:
-            raise ConfigError("data.options: with data.sources, give each source its own options")
-        check_sources(d.sources)
-    elif d.source == "synthetic":
-        from qguide.data.synthetic.options import synthetic_options
-
-        synthetic_options(d.options, "data.options")
-    elif d.options and (d.source == "reference" or set(d.options) & _SYNTHETIC_OPTIONS):
-        # typically a preset's synthetic frames with --set data.source=...: say so, and how to clear them
-        raise ConfigError(f"data.options: {', '.join(sorted(d.options))}: not options of the {d.source} source "
-                          f"({'it takes none' if d.source == 'reference' else 'the synthetic source takes those'}); "
-                          "clear them with --set 'data.options={}'")
-    elif not d.root:
-        raise ConfigError(f"data.root: required for data.source = {d.source!r}")
-    else:
-        _check_source(d.source)
+    d.sources = check_sources(d.sources)
 
 
 def _check_predictor(name: str, key: str) -> None:
@@ -570,17 +614,6 @@ def _check_predictor(name: str, key: str) -> None:
         hint = difflib.get_close_matches(name.lower(), known, n=1)
         raise ConfigError(f"{key}: unknown predictor {name!r}; known: {', '.join(known)}"
                           + (f" (did you mean {hint[0]!r}?)" if hint else ""))
-
-
-def _check_source(source: str) -> None:
-    if source == "reference":
-        return
-    from qguide.data.formats import FORMATS
-
-    if source not in FORMATS:
-        hint = difflib.get_close_matches(source, list(FORMATS) + ["synthetic", "reference"], n=1)
-        raise ConfigError(f"data.source: unknown source {source!r}; known: synthetic, reference, "
-                          f"{', '.join(FORMATS)}" + (f" (did you mean {hint[0]!r}?)" if hint else ""))
 
 
 def check_device(device: str, where: str = "device") -> None:
@@ -633,7 +666,7 @@ def _toml_lines(rows, values: dict, comments: bool) -> list[str]:
 
 
 def to_toml(cfg: Config, comments: bool = False) -> str:
-    """Render a configuration as TOML: ``schema = 2``, one table per section, then the recipes.
+    """Render a configuration as TOML: ``schema = 4``, one table per section, then the recipes.
 
     ``[train.base]`` holds every loop setting; every other role's table the values that differ
     from its parent's (so the file reloads to the same resolved recipes). ``comments``: each
@@ -734,8 +767,16 @@ MOVED_IN_3: dict[str, str] = {
     **{f"data.{k}": f"data.options.{k}" for k in _SYNTHETIC_2}}
 
 
+# ------------------------------------------------------------------ schema 3 -> 4
+#: schema 3's keys of a single source, the keys of the one item of ``data.sources`` in schema 4
+SOURCE_IN_4: dict[str, str] = {"data.source": "format", "data.root": "root", "data.depth_scale": "depth_scale",
+                               "data.options": "options", "data.max_frames": "max_frames"}
+
+
 def _old_key(key: str) -> str | None:
     """Why ``key`` is not a key of this schema, when an older schema had it."""
+    if key in SOURCE_IN_4:
+        return f"since configuration schema 4 it is the key {SOURCE_IN_4[key]!r} of an item of 'data.sources'"
     if key in MOVED_IN_3:
         return f"since configuration schema 3 it is {MOVED_IN_3[key]!r}"
     if key in CONSTANT_IN_3:
@@ -764,35 +805,11 @@ def _merge(into: dict, key: str, value: Any) -> None:
     d[parts[-1]] = value
 
 
-def migrate(raw: dict, source: str) -> dict:
-    """Upgrade a configuration as TOML reads it to schema :data:`SCHEMA` (1 -> 3 and 2 -> 3).
+def migrate(raw: dict, source: str, partial: bool = False) -> dict:
+    """Upgrade a configuration as TOML reads it to schema :data:`SCHEMA` (1, 2 or 3 -> 4).
 
-    Schema 1 (no ``schema`` key: presets, run folders and model folders made before the
-    training recipes, or a ``--set`` with an old key name) held every training setting per
-    network (``predictor.epochs``, ``rgb2q.lr``, ...) and an epoch cascade ("0 = fall back to
-    the previous"). Schema 2 moved them to the recipes (:data:`RECIPES`):
-
-    * ``predictor.<loop or reconstruction setting>`` -> ``train.recon.<setting>``,
-      ``rgb2q.<training setting>`` -> ``train.rgb2q.<setting>``, ``predictor.init_from_rand``
-      -> ``train.recon_finetune.from_rand``;
-    * ``predictor.finetune_epochs = N`` -> ``train.recon_finetune.epochs = N`` (with
-      ``init_from_rand``: without, schema 1 ignored it); ``predictor.branch_finetune_epochs = N``
-      -> ``train.recon_branch.warm_start = true`` and ``train.recon_branch.epochs = N``;
-      ``predictor.branch_importance_epochs = N`` -> ``train.recon_branch_importance.epochs = N``;
-      ``gofer.epochs = N`` -> ``train.gofer.epochs = N``; a 0 (fall back) is dropped, which is
-      what the recipes' inheritance gives;
-    * the experiment switches of :data:`REMOVED_IN_2` are dropped at their default and refused
-      at any other value (their code path is gone).
-
-    Schema 3 kept the method keys only (:data:`MOVED_IN_3`, :data:`CONSTANT_IN_3`):
-
-    * ``sampling.sigma_grid``, ``smoothing_grid``, ``grid_fraction_grid`` -> the entries
-      ``sigma``, ``smoothing``, ``grid_fraction`` of the table ``sampling.search``;
-    * ``data.seed``, ``frames``, ``width``, ``height`` -> ``data.options.<key>``, the synthetic
-      source's options (dropped where ``data.source`` is another source, which ignored them);
-    * ``rgb2q.adversarial`` -> ``train.rgb2q.adversarial`` (how RGB2Q is trained);
-    * ``sampling.qmap_region``, ``sampling.compactness``, ``gofer.nms_radius`` and ``rgb2q.power``
-      became constants of the code that uses them: dropped at that value, refused at another.
+    What each schema changed: the module's docstring; in short, 1 -> 2 the training
+    recipes, 2 -> 3 the method keys only, 3 -> 4 the data as ``data.sources``.
 
     Parameters
     ----------
@@ -800,11 +817,13 @@ def migrate(raw: dict, source: str) -> dict:
         The parsed TOML (nested tables); not modified.
     source : str
         The file, preset or ``--set`` item, named in warnings and errors.
+    partial : bool
+        ``raw`` sets some keys over another configuration (an override), not a whole one.
 
     Returns
     -------
     dict
-        The same configuration in schema 3, without the ``schema`` key.
+        The same configuration in schema 4, without the ``schema`` key.
 
     Raises
     ------
@@ -823,7 +842,7 @@ def migrate(raw: dict, source: str) -> dict:
     >>> with warnings.catch_warnings():
     ...     warnings.simplefilter("ignore")
     ...     migrate({"predictor": {"epochs": 16, "finetune_epochs": 8}, "data": {"frames": 8}}, "old.toml")
-    {'train': {'recon': {'epochs': 16}, 'recon_finetune': {'epochs': 8}}, 'data': {'options': {'frames': 8}}}
+    {'train': {'recon': {'epochs': 16}, 'recon_finetune': {'epochs': 8}}, 'data': {'sources': [{'format': 'synthetic', 'options': {'frames': 8}}]}}
     """
     schema = raw.get("schema", 1)
     if isinstance(schema, bool) or not isinstance(schema, int) or schema < 1:
@@ -837,6 +856,8 @@ def migrate(raw: dict, source: str) -> dict:
         flat = _migrate_1(flat, source, notes)
     if schema <= 2:
         flat = _migrate_2(flat, source, notes)
+    if schema <= 3:
+        flat = _migrate_3(flat, notes, partial)
     if notes:
         warnings.warn(f"{source}: configuration schema {schema}, upgraded to {SCHEMA}: " + "; ".join(notes),
                       DeprecationWarning, stacklevel=3)
@@ -897,13 +918,61 @@ def _migrate_2(flat: dict[str, Any], source: str, notes: list[str]) -> dict[str,
     return out
 
 
+def _migrate_3(flat: dict[str, Any], notes: list[str], partial: bool) -> dict[str, Any]:
+    """Schema 3 -> 4 of a flattened configuration (see :func:`migrate`): the single-source keys
+    -> one item of ``data.sources``; ``notes`` collects what moved."""
+    old = {k: v for k, v in flat.items() if k in SOURCE_IN_4 or k.startswith("data.options.")}
+    out = {k: v for k, v in flat.items() if k not in old}
+    if partial:  # an override: each sets its key of the first source
+        for k, v in old.items():
+            new = "data.sources.0." + SOURCE_IN_4.get(k, k[len("data."):])
+            out[new] = v
+            notes.append(f"{k} -> {new}")
+        return out
+    srcs = out.get("data.sources")
+    if isinstance(srcs, list) and len(srcs) == 1 and isinstance(srcs[0], dict) and not srcs[0].get("name") \
+            and srcs[0].get("root"):  # schema 3 prefixed its frames with the root folder's name
+        out["data.sources"] = [{**srcs[0], "name": Path(str(srcs[0]["root"])).name}]
+        notes.append(f"data.sources[0].name = {out['data.sources'][0]['name']!r} (the prefix of its frame names)")
+    if not old:
+        return out
+    named = ", ".join(old)
+    if srcs:
+        notes.append(f"{named} (dropped: unused beside data.sources)")
+        return out
+    entry = _source_entry(old)
+    out["data.sources"] = [entry]
+    notes.append(f"{named} -> data.sources = [{_toml_value(entry)}]")
+    return out
+
+
+def _source_entry(old: dict[str, Any]) -> dict[str, Any]:
+    """The one ``data.sources`` item of schema 3's single-source keys (flattened; see :func:`migrate`)."""
+    fmt = old.get("data.source", "synthetic")
+    entry: dict[str, Any] = {"format": fmt}
+    if old.get("data.root"):
+        entry["root"] = old["data.root"]
+    scale = old.get("data.depth_scale")
+    if fmt == "reference" and scale is not None and scale != 256.0:  # 256: the reference layout's default
+        entry["depth_scale"] = scale
+    opts = dict(old.get("data.options") or {})
+    opts.update({k[len("data.options."):]: v for k, v in old.items() if k.startswith("data.options.")})
+    if opts or fmt == "synthetic":
+        entry["options"] = opts
+    caps = old.get("data.max_frames") or []
+    if isinstance(caps, list) and any(caps):
+        entry["max_frames"] = (list(caps) + [0, 0, 0])[:3]
+    return entry
+
+
 def check_run_folder(rundir) -> None:
     """Refuse to resume a run folder whose ``config.toml`` records another schema.
 
     Its stages were fingerprinted by that schema's key names (schema 1's ``predictor.epochs``,
-    schema 2's ``data.frames`` and ``sampling.sigma_grid``, ...), and a stage's fingerprint
-    hashes the names of the keys it reads: under schema 3 every stage from ``data`` on would
-    rerun over the old artifacts, so the folder is refused with one line instead. Its results
+    schema 2's ``data.frames`` and ``sampling.sigma_grid``, schema 3's ``data.source`` and
+    ``data.root``, ...), and a stage's fingerprint hashes the names of the keys it reads: under
+    schema 4 every stage from ``data`` on would rerun over the old artifacts, so the folder is
+    refused with one line instead. Its results
     stay readable (``Sampler.from_run``, ``qguide sample``); a folder without any finished stage,
     or without a ``config.toml``, passes.
 

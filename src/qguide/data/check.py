@@ -291,7 +291,7 @@ class _Distribution:
             if abs(scale - 1000.0) > 1e-9 and median > 50.0 and 0.2 <= median_mm <= 20.0:
                 report.warnings.append(
                     f"median depth {median:.1f} m at depth scale {scale:g} looks like millimetres (as millimetres "
-                    f"it would be {median_mm:.2f} m): set data.depth_scale = 1000 (--depth-scale 1000)")
+                    f"it would be {median_mm:.2f} m): set depth_scale = 1000 in its data.sources item (--depth-scale 1000)")
 
 
 def _check_sizes(split: str, shapes: dict[tuple[int, int], list[str]], problems: list[str]) -> None:

@@ -4,7 +4,7 @@ The data stage records where the frames are and how their depth is encoded (``ro
 ``depth_scale``); every later stage reads those from its record, so the depth-scale rule lives
 here only: frames written by qguide (synthesised, converted, resized) are stored at
 :data:`qguide.data.convert.DEFAULT_DEPTH_SCALE`; a reference-layout folder used in place keeps
-``data.depth_scale``.
+its own (the source's ``depth_scale``, else its ``layout.json``'s, else 256).
 """
 
 from __future__ import annotations
@@ -21,49 +21,37 @@ from qguide.patterns import resolve_budget
 
 
 def stage_data(ctx) -> dict:
-    """Synthesise, convert (resize, cap) or adopt the dataset; record its root and depth encoding."""
+    """Synthesise, convert (resize, cap) or adopt the dataset of ``data.sources``; record its root and
+    depth encoding."""
     from qguide.data.convert import DEFAULT_DEPTH_SCALE, convert_dataset
+    from qguide.data.sources import open_sources, single_source, sources_description
 
     d = ctx.cfg.data
     out = ctx.out
-    src = "sources" if d.sources else d.source
+    one = single_source(d.sources)
+    src = one["format"] if one is not None else "sources"
     if src == "synthetic":
         from qguide.data.synthetic import synthetic_options, write_synthetic_dataset
 
-        o = synthetic_options(d.options)
+        o = synthetic_options(one.get("options", {}), "data.sources[0].options")
         counts = write_synthetic_dataset(out, o.frames, o.width, o.height, seed=o.scene_seed(ctx.seed),
                                          progress=ctx.progress, workers=ctx.cfg.run.workers)
         return {"root": str(out), "counts": counts, "depth_scale": DEFAULT_DEPTH_SCALE, "source": src,
                 "description": f"synthetic urban scenes, {o.width}x{o.height} (qguide.data.synthetic)"}
-    if src == "reference" and not d.resize and not d.max_frames:
-        root = Path(d.root)
-        counts = {s: len(load_reference_split(root, s, depth_scale=float(d.depth_scale), scale_name="data.depth_scale"))
-                  for s in SPLITS}
-        return {"root": str(root.resolve()), "counts": counts, "depth_scale": float(d.depth_scale), "source": src,
+    if src == "reference" and not d.resize and not one.get("max_frames"):
+        root = Path(one["root"])
+        dsets = {s: load_reference_split(root, s, depth_scale=one.get("depth_scale"),
+                                         scale_name="data.sources[0].depth_scale") for s in SPLITS}
+        return {"root": str(root.resolve()), "counts": {s: len(v) for s, v in dsets.items()},
+                "depth_scale": float(dsets["train"].depth_scale), "source": src,
                 "description": f"reference layout at {root}"}
-    if d.sources:
-        from qguide.data.sources import open_sources, sources_description
+    from qguide.data.resize import ResizedFrames
 
-        dsets = open_sources(d.sources)
-    elif src == "reference":
-        dsets = {s: load_reference_split(d.root, s, depth_scale=float(d.depth_scale), scale_name="data.depth_scale")
-                 for s in SPLITS}
-    else:
-        from qguide.data.formats import open_dataset
-
-        dsets = open_dataset(src, d.root, **d.options)
-    from qguide.data.resize import ResizedFrames, evenly
-
-    caps = d.max_frames
-    for i, s in enumerate(SPLITS):
-        if s not in dsets:
-            raise DataError(f"{d.root}: format {src!r} gives no {s!r} split")
-        if caps and i < len(caps) and caps[i] and len(dsets[s]) > caps[i]:
-            dsets[s] = evenly(dsets[s], int(caps[i]))
+    dsets = open_sources(d.sources)
     if d.resize:
         dsets = {s: ResizedFrames(v, tuple(d.resize)) for s, v in dsets.items()}
     counts = convert_dataset(dsets, out, progress=ctx.progress)
-    desc = (sources_description(d.sources) if d.sources else f"{src} at {d.root}") + (f", resized to {d.resize[0]}x{d.resize[1]}" if d.resize else "")
+    desc = sources_description(d.sources) + (f", resized to {d.resize[0]}x{d.resize[1]}" if d.resize else "")
     return {"root": str(out), "counts": counts, "depth_scale": DEFAULT_DEPTH_SCALE, "source": src,
             "description": desc}
 

@@ -112,8 +112,7 @@ def _base_stages() -> tuple[Stage, ...]:
     trained = tuple(n for n, k in KINDS.items() if k.trains_own and k.when in ("fixed", "importance"))
     switches = tuple(dict.fromkeys(k.trained_if for k in KINDS.values() if k.trained_if))
     st = [
-        Stage("data", (), ("data.source", "data.root", "data.depth_scale", "data.options", "data.resize",
-                           "data.max_frames", "data.sources", "run.seed", "run.workers"),
+        Stage("data", (), ("data.sources", "data.resize", "run.seed", "run.workers"),
               stage_data, "dataset in the reference layout", main_only=True),
         Stage("check", ("data",), ("data.on_bad_frame", "sampling.depth_threshold", "sampling.budget",
                                    "run.workers"), stage_check, "check every frame", main_only=True),

@@ -251,7 +251,7 @@ def register_format(cls: type[Format]) -> type[Format]:
     A new dataset format is one module in :mod:`qguide.data.formats` (found and imported when
     the package is) or anywhere else that is imported before use; its name then works in
     :func:`open_dataset`, ``qguide data convert --from NAME``, ``qguide data check`` and
-    ``data.source`` / ``data.sources``.
+    an item of ``data.sources``.
 
     Raises
     ------

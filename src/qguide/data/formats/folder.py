@@ -31,7 +31,7 @@ left out; ranges may not overlap.
 
 :func:`qguide.data.datasets.load_paired_glob` pairs by the same rule from Python, but takes
 absolute patterns, looks at the file name only and joins several wildcard matches without a
-separator; this module is what ``qguide convert --from folder`` and ``data.source = "folder"``
+separator; this module is what ``qguide convert --from folder`` and a ``data.sources`` item ``{format = "folder", ...}``
 use.
 """
 

@@ -25,7 +25,7 @@ The generator is split by scene part: :mod:`~qguide.data.synthetic.noise` (proce
 :mod:`~qguide.data.synthetic.raycast` (visibility, lighting, shadows, haze, sky),
 :mod:`~qguide.data.synthetic.generator` (:func:`synthesize_frame`),
 :mod:`~qguide.data.synthetic.writer` (:func:`write_synthetic_dataset`, :func:`render_preview`) and
-:mod:`~qguide.data.synthetic.options` (:class:`SyntheticOptions`, the source's ``data.options``).
+:mod:`~qguide.data.synthetic.options` (:class:`SyntheticOptions`, the options of its ``data.sources`` item).
 """
 
 from qguide.data.synthetic.generator import SEED_STRIDE, synthesize_frame, synthesize_split_names

@@ -1,13 +1,12 @@
-"""The synthetic source's options (``data.options`` where ``data.source = "synthetic"``).
+"""The synthetic source's options (the ``options`` of a ``data.sources`` item of format ``synthetic``).
 
 The embedded generator is one source among the dataset formats; what it generates (how many
 frames, their size, the scenes' seed) are its options, declared here once with
 :func:`qguide.core.settings.setting` and checked when the configuration is loaded, as a format
-checks the ``options`` of an item of ``data.sources``::
+checks the ``options`` of its item of ``data.sources``::
 
     [data]
-    source = "synthetic"
-    options = {frames = 8, width = 64, height = 48}   # seed = -1: the run's seed
+    sources = [{format = "synthetic", options = {frames = 8, width = 64, height = 48}}]   # seed = -1: the run's seed
 """
 
 from __future__ import annotations
@@ -46,13 +45,13 @@ class SyntheticOptions:
         return int(run_seed) if self.seed < 0 else int(self.seed)
 
 
-def synthetic_options(options: Mapping[str, Any], where: str = "data.options") -> SyntheticOptions:
+def synthetic_options(options: Mapping[str, Any], where: str = "options") -> SyntheticOptions:
     """The synthetic source's options from a table (the defaults of those it does not give).
 
     Parameters
     ----------
     options : mapping
-        ``data.options`` (or a part of it).
+        The ``options`` of a synthetic ``data.sources`` item (or a part of them).
     where : str
         Named in errors.
 

@@ -46,7 +46,7 @@ FORMAT = "qguide-model"
 VERSION = 1
 
 WEIGHTS_LICENCE = "MIT (the licence of qguide)"
-#: data licence statements by configuration ``data.source``
+#: data licence statements by the ``format`` of a configuration's ``data.sources``
 DATA_LICENCES = {
     "7scenes": "trained on 7-Scenes (Microsoft Research licence terms apply to the data)",
     "synthetic": "trained on qguide's embedded synthetic street generator (no third-party data)",
@@ -205,13 +205,20 @@ def _select_kinds(spec, kinds, rundir: Path):
     return dataclasses.replace(spec, networks={k: v for k, v in spec.networks.items() if k in want})
 
 
+def _run_sources(cfg: dict) -> list[dict]:
+    """The ``data.sources`` of a run's configuration as TOML reads it (schema 3 and older: its
+    ``data.source`` / ``root`` / ``max_frames`` as one source)."""
+    data = cfg.get("data", {})
+    return data.get("sources") or [{"format": data.get("source", "synthetic"), "root": data.get("root", ""),
+                                    "max_frames": data.get("max_frames", [])}]
+
+
 def _model_doc(rundir: Path, spec, cfg: dict, name: str, description: str, qhat_scale: float,
                kinds_selected: bool) -> dict:
     """The ``model.json`` of a packaged run (without its hashes); the description derived when empty."""
-    data = cfg.get("data", {})
-    sources = [str(x.get("format", "?")) for x in data.get("sources", [])]  # data.sources: several at once
-    source = "+".join(sources) if sources else str(data.get("source", "synthetic"))
-    data_licence = "; ".join(_data_licence(x) for x in dict.fromkeys(sources or [source]))
+    sources = [str(x.get("format", "?")) for x in _run_sources(cfg)]
+    source = "+".join(sources)
+    data_licence = "; ".join(_data_licence(x) for x in dict.fromkeys(sources))
     h, w = spec.train_shape
     pred = cfg.get("predictor", {})
     r2q = cfg.get("rgb2q", {})
@@ -373,13 +380,14 @@ def _card(name, description, doc, cfg, table, files, card_from, retrain, compari
         if not p.is_file():
             raise ConfigError(f"{p}: --card-from file not found")
         lines += ["## About", "", p.read_text(encoding="utf-8").strip(), ""]
-    root = data.get("root") or "(embedded generator)"
-    srcs = "; ".join(f"`{x.get('format')}` at `{x.get('root')}`" for x in data.get("sources", []))
+    srcs = _run_sources(cfg)
+    one = srcs[0] if len(srcs) == 1 and not srcs[0].get("name") else None
     lines += ["## Training data", "",
-              (f"- sources: {srcs}" if srcs else f"- source: `{data.get('source', 'synthetic')}`, root `{root}`") + (
+              (f"- source: `{one.get('format')}`, root `{one.get('root') or '(embedded generator)'}`" if one else
+               "- sources: " + "; ".join(f"`{x.get('format')}` at `{x.get('root')}`" for x in srcs)) + (
                   f", resized to {data['resize'][0]}x{data['resize'][1]}" if data.get("resize") else ""),
               f"- frames of {w}x{h} pixels; caps per split (train, validation, test): "
-              f"{data.get('max_frames') or 'none'}",
+              f"{(one or {}).get('max_frames') or 'none'}",
               f"- {data_licence}", "",
               "## Configuration", "",
               f"- completion networks: `{pred.get('name', doc['predictor'])}` size `{pred.get('size', '?')}`, "
@@ -398,7 +406,7 @@ def _card(name, description, doc, cfg, table, files, card_from, retrain, compari
         lines += ["## Reduced-resolution Q-hat (test split)", "", comparison_markdown(comparison).strip(), ""]
     cmd = retrain or f"qguide run config.toml --out runs/{name}"
     lines += ["## Retraining", "",
-              "From the folder where the configuration's `data.root` resolves, with this model's `config.toml`:", "",
+              "From the folder where the configuration's `data.sources` roots resolve, with this model's `config.toml`:", "",
               "```bash", cmd,
               f"python scripts/make_pretrained.py runs/{name} {name}" + (" --card-from CARD.md" if card_from else "")
               + (f" --qhat-scale {doc['qhat_scale']:g}" if doc["qhat_scale"] != 1 else "")
