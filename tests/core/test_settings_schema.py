@@ -6,8 +6,8 @@ import warnings
 
 import pytest
 
-from qguide.core.config import (CONSTANT_IN_3, METHOD_KEYS, RECIPES, SCHEMA, Config, list_presets, load_config,
-                                migrate, preset_text, to_toml)
+from qguide.core.config import (CONSTANT_IN_3, CONSTANT_IN_4, METHOD_KEYS, RECIPES, SCHEMA, Config, list_presets,
+                                load_config, migrate, preset_text, to_toml)
 from qguide.core.errors import ConfigError
 from qguide.pipeline import fingerprints
 
@@ -220,11 +220,14 @@ def test_schema_is_written_and_checked(tmp_path):
 
 
 def test_method_keys_are_few_and_the_recipes_hold_the_training():
-    """The permanent surface: 36 method keys (the issue's target is about 20; see the report), no
+    """The permanent surface: 28 method keys (the issue's target is about 20; see the report), no
     training setting among them, and every recipe's class a training-settings class."""
+    from collections import Counter
+
     from qguide.training.recipes import TrainSettings
 
-    assert len(METHOD_KEYS) <= 36
+    assert Counter(k.split(".")[0] for k in METHOD_KEYS) == {"run": 4, "data": 3, "sampling": 9, "predictor": 5,
+                                                           "rgb2q": 2, "gofer": 1, "evaluation": 4}
     training = {f.name for f in dataclasses.fields(TrainSettings)}
     assert not [k for k in METHOD_KEYS if k.split(".")[1] in training]
     assert all(issubclass(cls, TrainSettings) for cls, _, _ in RECIPES.values())
@@ -327,9 +330,9 @@ def test_migrate_2_drops_the_synthetic_keys_of_another_source():
         assert migrate({"schema": SCHEMA, **new}, "m.toml") == new
 
 
-@pytest.mark.parametrize("key", sorted(CONSTANT_IN_3))
+@pytest.mark.parametrize("key", sorted(CONSTANT_IN_3) + sorted(CONSTANT_IN_4))
 def test_a_key_made_constant_is_dropped_at_its_value(key):
-    value = CONSTANT_IN_3[key][0]
+    value = {**CONSTANT_IN_3, **CONSTANT_IN_4}[key][0]
     with pytest.warns(DeprecationWarning, match=f"{key} \\(removed; it was {value!r}, now a constant\\)"):
         assert load_config(preset="tiny", overrides=[f"{key}={value!r}".replace("'", '"')]) == load_config(preset="tiny")
 
@@ -447,3 +450,16 @@ def test_old_single_source_set_keys_make_one_source():
     with pytest.raises(ConfigError, match="since configuration schema 4 it is the key 'root' of an item of "
                                           "'data.sources'"):
         Config().set("data.root", "/x")  # the Python API takes the current names only
+
+
+def test_gofer_parameters_are_the_stage_constants():
+    """gofer.K / M / selection (schema 3) are Gofer et al.'s own values, constants of the gofer stage:
+    another value is refused in one line saying where the constant lives."""
+    from qguide.pipeline.gofer_stage import GOFER_K, GOFER_M, GOFER_SELECTION
+
+    assert (GOFER_K, GOFER_M, GOFER_SELECTION) == tuple(CONSTANT_IN_4[k][0] for k in ("gofer.K", "gofer.M",
+                                                                                    "gofer.selection"))
+    with pytest.raises(ConfigError, match=r"gofer.M = 3 is no longer a setting \(schema 4\): Gofer et al.'s ensemble "
+                                          r"size \(qguide.pipeline.gofer_stage.GOFER_M"):
+        load_config(preset="quick", overrides=["gofer.M=3"])
+    assert "gofer.K" not in METHOD_KEYS and "gofer.enabled" in METHOD_KEYS

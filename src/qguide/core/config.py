@@ -59,7 +59,8 @@ Schema 3 kept the method keys only (:data:`MOVED_IN_3`, :data:`CONSTANT_IN_3`):
 * ``sampling.qmap_region``, ``sampling.compactness``, ``gofer.nms_radius`` and ``rgb2q.power``
   became constants of the code that uses them: dropped at that value, refused at another.
 
-Schema 4 names the data one way, ``data.sources`` (:data:`SOURCE_IN_4`):
+Schema 4 names the data one way, ``data.sources`` (:data:`SOURCE_IN_4`), and fixes Gofer et
+al.'s parameters (:data:`CONSTANT_IN_4`):
 
 * ``data.source``, ``root``, ``depth_scale``, ``options`` and ``max_frames`` -> the one item
   ``data.sources = [{format, root, depth_scale, options, max_frames}]`` (the keys at their
@@ -68,7 +69,10 @@ Schema 4 names the data one way, ``data.sources`` (:data:`SOURCE_IN_4`):
   they were unused and are dropped; its single item without a ``name`` gets its root folder's
   name, which schema 3 prefixed its frames with. With ``partial`` (one ``--set`` key,
   :func:`upgrade_key`) each becomes the key of the first source (``data.sources.0.root``), so
-  that ``--set data.source=7scenes --set data.root=DIR`` make one source.
+  that ``--set data.source=7scenes --set data.root=DIR`` make one source;
+* ``gofer.K``, ``gofer.M`` and ``gofer.selection`` (4, 5, ``"proportional"``: Gofer et al.'s
+  own, which no preset or study changed) became constants of the gofer stage: dropped at that
+  value, refused at another.
 
 Unknown keys, wrong types and out-of-range values are :class:`~qguide.core.errors.ConfigError` with
 one line naming the key (and, for a misspelt key, the nearest known one), raised when the
@@ -196,18 +200,11 @@ class RGB2QSection:
 @dataclass
 class GoferSection:
     """Gofer et al. 2021 (ensemble variance), a competitor row of Table 1; its members' training:
-    ``[train.gofer]``.
-
-    ``enabled`` adds the row; ``K``, ``M`` and ``selection`` are that method's own parameters
-    (phases, ensemble size, how variance picks samples; greedy picks are not spaced apart,
-    :func:`qguide.patterns.gofer.gofer_pattern`'s ``nms_radius = 0``).
+    ``[train.gofer]``. ``enabled`` adds the row; that method's own parameters are its authors'
+    (:data:`qguide.pipeline.gofer_stage.GOFER_K`, ``GOFER_M``, ``GOFER_SELECTION``).
     """
 
     enabled: bool = setting(False, "add Gofer et al. 2021 (ensemble variance) as a row of Table 1")
-    K: int = setting(4, "phases of B/K samples", ge=1, le=1000)
-    M: int = setting(5, "ensemble members, trained on disjoint subsets of the training split", ge=2, le=100)
-    selection: str = setting("proportional", "how variance picks a phase's samples",
-                             choices=("greedy", "proportional"))
 
 
 @dataclass
@@ -773,8 +770,20 @@ SOURCE_IN_4: dict[str, str] = {"data.source": "format", "data.root": "root", "da
                                "data.options": "options", "data.max_frames": "max_frames"}
 
 
+#: schema 3's keys that schema 4 made constants of the code that uses them (no preset, study or
+#: document set another value): key -> (the value, now fixed; where it lives)
+CONSTANT_IN_4: dict[str, tuple[Any, str]] = {
+    "gofer.K": (4, "Gofer et al.'s phases (qguide.pipeline.gofer_stage.GOFER_K; gofer_pattern(K=...))"),
+    "gofer.M": (5, "Gofer et al.'s ensemble size (qguide.pipeline.gofer_stage.GOFER_M; train_gofer_ensemble(M=...))"),
+    "gofer.selection": ("proportional", "Gofer et al.'s selection (qguide.pipeline.gofer_stage.GOFER_SELECTION; "
+                                        "gofer_pattern(selection=...))"),
+}
+
+
 def _old_key(key: str) -> str | None:
     """Why ``key`` is not a key of this schema, when an older schema had it."""
+    if key in CONSTANT_IN_4:
+        return f"no longer a setting since configuration schema 4: {CONSTANT_IN_4[key][1]}"
     if key in SOURCE_IN_4:
         return f"since configuration schema 4 it is the key {SOURCE_IN_4[key]!r} of an item of 'data.sources'"
     if key in MOVED_IN_3:
@@ -857,7 +866,7 @@ def migrate(raw: dict, source: str, partial: bool = False) -> dict:
     if schema <= 2:
         flat = _migrate_2(flat, source, notes)
     if schema <= 3:
-        flat = _migrate_3(flat, notes, partial)
+        flat = _migrate_3(flat, source, notes, partial)
     if notes:
         warnings.warn(f"{source}: configuration schema {schema}, upgraded to {SCHEMA}: " + "; ".join(notes),
                       DeprecationWarning, stacklevel=3)
@@ -918,9 +927,12 @@ def _migrate_2(flat: dict[str, Any], source: str, notes: list[str]) -> dict[str,
     return out
 
 
-def _migrate_3(flat: dict[str, Any], notes: list[str], partial: bool) -> dict[str, Any]:
+def _migrate_3(flat: dict[str, Any], source: str, notes: list[str], partial: bool) -> dict[str, Any]:
     """Schema 3 -> 4 of a flattened configuration (see :func:`migrate`): the single-source keys
-    -> one item of ``data.sources``; ``notes`` collects what moved."""
+    -> one item of ``data.sources``, Gofer et al.'s parameters constants; ``notes`` collects what moved."""
+    for k in [k for k in flat if k in CONSTANT_IN_4]:
+        _drop(k, flat[k], CONSTANT_IN_4, 4, source, notes, f"it was {CONSTANT_IN_4[k][0]!r}, now a constant")
+    flat = {k: v for k, v in flat.items() if k not in CONSTANT_IN_4}
     old = {k: v for k, v in flat.items() if k in SOURCE_IN_4 or k.startswith("data.options.")}
     out = {k: v for k, v in flat.items() if k not in old}
     if partial:  # an override: each sets its key of the first source

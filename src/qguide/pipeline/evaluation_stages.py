@@ -322,7 +322,9 @@ def stage_report(ctx) -> dict:
     table = read_json(lay.stage_dir("table1") / "table1.json")
     gofer = dict(ctx.info("gofer"))
     if gofer.get("enabled"):
-        gofer.update({"K": ctx.cfg.gofer.K, "selection": ctx.cfg.gofer.selection})
+        from qguide.pipeline.gofer_stage import GOFER_K, GOFER_SELECTION
+
+        gofer.update({"K": GOFER_K, "selection": GOFER_SELECTION})
     stages = [(name, "done" if name == "report" else state, el) for name, state, el in ctx.run.status()]
     info = ctx.info("data")
     data = info.get("description") or info.get("root", "")

@@ -150,7 +150,7 @@ def _base_stages() -> tuple[Stage, ...]:
                     salt=(*KINDS, columns_salt(*DISPLAY_FIELDS))))
     st.append(Stage("table1", ("evaluate",), ("sampling.metric", "evaluation.metrics"), stage_table1,
                     "Table 1: each column from the branch of its metric", main_only=True))
-    st.append(Stage("report", ("table1",), ("run.name", "evaluation.random_patterns", "gofer.K", "gofer.selection",
+    st.append(Stage("report", ("table1",), ("run.name", "evaluation.random_patterns", "gofer.enabled",
                                            "sampling.metric", "evaluation.metrics", "evaluation.figures"),
                     stage_report, "HTML report", main_only=True, salt=columns_salt("caption")))
     return tuple(st)
