@@ -63,7 +63,7 @@ def _manifest(folder):
 
 
 def _mtimes(folder):
-    return {p.name: p.stat().st_mtime_ns for p in folder.iterdir() if p.name != "stage.json"}
+    return {p.name: p.stat().st_mtime_ns for p in folder.iterdir() if p.name not in ("stage.json", ".lock")}  # the lock: the engine's
 
 
 def test_train_recon_is_the_pipelines_recon_random(run, tmp_path, capsys):

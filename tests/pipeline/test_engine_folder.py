@@ -174,3 +174,80 @@ def test_qmaps_command_resumes_through_the_engine(tmp_path, capsys):
     assert main([str(a) for a in args]) == 0 and "up to date" in capsys.readouterr().out
     assert main([str(a) for a in [*args[:-2], "--budget", "21"]]) == 2
     assert "other parameters" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------- lock
+#: a second process: runs the toy stage in OUT, its body waiting until GO exists (signalled by READY)
+_HOLDER = """
+import sys, time
+from pathlib import Path
+import numpy as np
+from qguide.core.config import defaults
+from qguide.core.store import FrameStore
+from qguide.pipeline.engine import Stage, execute_in_folder
+
+out, ready, go = map(Path, sys.argv[1:4])
+
+def body(ctx):
+    FrameStore(ctx.run.rundir, "q").save("test", "a", np.zeros((2, 3), np.float32))
+    ready.write_text("in the body")
+    while not go.exists():
+        time.sleep(0.05)
+    return {"computed": 1}
+
+execute_in_folder(out, Stage("toy", (), ("sampling.J", "run.seed"), body, "toy", per_frame=True), defaults(),
+                  progress=False, log=lambda m: None)
+"""
+
+
+def _start_holder(tmp_path, out):
+    import os
+    import subprocess
+    import sys
+    import time
+
+    ready, go = tmp_path / "ready", tmp_path / "go"
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
+    p = subprocess.Popen([sys.executable, "-c", _HOLDER, str(out), str(ready), str(go)], env=env)
+    while not ready.exists():  # the holder is inside its stage, lock held
+        assert p.poll() is None, "the holding process ended early"
+        time.sleep(0.05)
+    return p, go
+
+
+def test_a_second_process_on_the_same_folder_is_refused_at_once_and_writes_nothing(tmp_path, capsys):
+    """execute_in_folder locks its folder: while one process runs a stage there, another (here the
+    test's, and a command on the same --out) fails in one line naming the folder and changes nothing."""
+    out = tmp_path / "out"
+    p, go = _start_holder(tmp_path, out)
+    try:
+        before = sorted((q.relative_to(out).as_posix(), q.stat().st_mtime_ns) for q in out.rglob("*"))
+        calls: list = []
+        with pytest.raises(ConfigError, match=f"{out}: in use by pid {p.pid} ") as exc:
+            execute_in_folder(out, _stage(calls), defaults(), log=lambda m: None)
+        assert "\n" not in str(exc.value) and calls == []
+        data = tmp_path / "data"
+        _dataset(data)
+        assert main(["qmaps", "--data", str(data), "--out", str(out), "--quiet"]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and f"{out}: in use by pid {p.pid}" in err[0], err
+        assert sorted((q.relative_to(out).as_posix(), q.stat().st_mtime_ns) for q in out.rglob("*")) == before
+    finally:
+        go.write_text("go")
+        assert p.wait(timeout=120) == 0
+    # released on exit: the folder is the holder's finished stage again, whose lock file is no output
+    stage = json.loads((out / "stage.json").read_text())
+    assert ".lock" not in stage["outputs"] and (out / ".lock").is_file()
+
+
+def test_the_lock_of_a_killed_process_dies_with_it(tmp_path):
+    """kill -9 inside the stage: flock is released by the kernel, the next call resumes the folder."""
+    import signal
+
+    out = tmp_path / "out"
+    p, _ = _start_holder(tmp_path, out)
+    p.send_signal(signal.SIGKILL)
+    p.wait(timeout=60)
+    calls: list = []
+    assert execute_in_folder(out, _stage(calls), defaults(), log=lambda m: None)
+    assert calls == [["b", "c"]]  # "a", written before the kill under the same fingerprint, is kept

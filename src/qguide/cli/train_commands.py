@@ -121,7 +121,9 @@ _TRAINING_FILES = {"best.safetensors", "best.safetensors.json", "last.safetensor
 def _training_folder(folder: Path) -> bool:
     """Whether ``folder`` holds only a training run's files (the run's own fingerprint, checked
     by the training loop, decides whether it resumes)."""
-    names = {p.name for p in folder.iterdir()}
+    from qguide.core.store import LOCK_NAME
+
+    names = {p.name for p in folder.iterdir()} - {LOCK_NAME}  # the lock: this command's, held while it runs
     return names <= _TRAINING_FILES and bool(names & {"done.json", "last.safetensors"})
 
 
@@ -266,8 +268,10 @@ def cmd_predict_q(args) -> int:
     ds = load_reference_split(args.data, args.split, depth_scale=args.depth_scale, scale_name="--depth-scale")
     folder = Path(args.out) / args.split
     # maps of an older qguide (no stage.json): made by an unknown model, so all are made again
-    legacy = folder.is_dir() and not (folder / "stage.json").exists() and any(folder.iterdir()) and all(
-        p.suffix == ".npz" for p in folder.iterdir())
+    from qguide.core.store import LOCK_NAME
+
+    found = [p for p in folder.iterdir() if p.name != LOCK_NAME] if folder.is_dir() else []  # lock: the engine's
+    legacy = not (folder / "stage.json").exists() and bool(found) and all(p.suffix == ".npz" for p in found)
 
     def body(ctx) -> dict:
         done = write_qhats(model, [(args.split, n) for n in ds.names], {args.split: ds},

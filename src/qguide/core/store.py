@@ -15,7 +15,7 @@ import numpy as np
 
 from qguide import __version__
 from qguide.core.atomic import load_npz, read_json, write_json_atomic, write_npz_atomic
-from qguide.core.errors import DataError, QGuideError
+from qguide.core.errors import ConfigError, DataError, QGuideError
 from qguide.core.naming import artifact_name
 
 #: the file name of a frame's artifacts (unique and reversible, see :mod:`qguide.core.naming`)
@@ -110,7 +110,7 @@ def file_digest(path: str | Path, chunk: int = 1 << 20) -> str:
 def scan_outputs(folder: str | Path, previous: dict | None = None) -> dict[str, dict]:
     """``{relative path: {"size", "mtime_ns", "sha256"}}`` of every file under ``folder``.
 
-    ``stage.json`` and temporary files are left out. A file whose size and modification time
+    ``stage.json``, temporary files and a folder's lock file (:data:`LOCK_NAME`) are left out. A file whose size and modification time
     match ``previous`` keeps its recorded hash (no re-read).
     """
     folder = Path(folder)
@@ -119,7 +119,7 @@ def scan_outputs(folder: str | Path, previous: dict | None = None) -> dict[str, 
         return out
     prev = previous or {}
     for p in sorted(folder.rglob("*")):
-        if not p.is_file() or p.name == "stage.json" or p.name.endswith(".tmp"):
+        if not p.is_file() or p.name in ("stage.json", LOCK_NAME) or p.name.endswith(".tmp"):
             continue
         rel = p.relative_to(folder).as_posix()
         st = p.stat()
@@ -231,6 +231,10 @@ class StageManifest:
                                       "digest": outputs_digest(outputs), "info": info or {}})
 
 
+#: the lock file of a folder a process works in (:class:`RunLock`); never a stage's output
+LOCK_NAME = ".lock"
+
+
 class RunLock:
     """An exclusive lock on a run folder (``RUNDIR/.lock``), held while a process works in it.
 
@@ -241,7 +245,7 @@ class RunLock:
 
     def __init__(self, rundir: str | Path):
         self.rundir = Path(rundir)
-        self.path = self.rundir / ".lock"
+        self.path = self.rundir / LOCK_NAME
         self._fh = None
 
     def acquire(self) -> "RunLock":
@@ -259,8 +263,8 @@ class RunLock:
             holder = fh.read().strip() or "another process"
             fh.close()
             if exc.errno in (errno.EAGAIN, errno.EACCES, errno.EWOULDBLOCK):
-                raise QGuideError(f"{self.rundir}: in use by {holder}; wait for it to finish or use another "
-                                  "run folder") from None
+                raise ConfigError(f"{self.rundir}: in use by {holder}; wait for it to finish or use another "
+                                  "folder") from None
             raise QGuideError(f"{self.path}: cannot lock ({exc.strerror or exc})") from None
         fh.seek(0)
         fh.truncate()
@@ -290,7 +294,7 @@ class RunLock:
         """Whether some live process holds the lock of ``rundir`` (this one included)."""
         import fcntl
 
-        p = Path(rundir) / ".lock"
+        p = Path(rundir) / LOCK_NAME
         if not p.is_file():
             return False
         with open(p, "a+", encoding="utf-8") as fh:

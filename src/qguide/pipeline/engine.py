@@ -27,7 +27,7 @@ from typing import Any, Callable, Sequence
 from qguide.core.atomic import write_text_atomic
 from qguide.core.config import KEYS, SECTIONS, Config, check_run_folder, inert_keys, to_toml
 from qguide.core.errors import ConfigError, QGuideError
-from qguide.core.store import RunLock, StageManifest, fingerprint
+from qguide.core.store import LOCK_NAME, RunLock, StageManifest, fingerprint
 
 
 class UndeclaredRead(RuntimeError):
@@ -180,7 +180,7 @@ def _clear_stage(folder: Path, keep: set[str]) -> None:
     if not folder.is_dir():
         return
     for p in folder.iterdir():
-        if p.name in keep:
+        if p.name in keep or p.name == LOCK_NAME:  # the lock of the process working here
             continue
         if p.is_dir():
             shutil.rmtree(p)
@@ -318,7 +318,10 @@ def execute_in_folder(folder: str | Path, stage: Stage, cfg: Config, progress: b
     an interrupted one resumes. A folder that holds the outputs of another fingerprint, or
     files without a ``stage.json``, is refused rather than cleared (the user named it). A
     folder this call created is removed again when the stage fails before writing any output
-    (no partial output). Returns whether the stage ran.
+    (no partial output). The folder is locked for the whole call (``FOLDER/.lock``,
+    :class:`~qguide.core.store.RunLock`: ``flock``, dropped by the kernel when the process exits
+    or is killed): a second command writing into it at the same time fails at once, writing
+    nothing. Returns whether the stage ran.
 
     Parameters
     ----------
@@ -346,13 +349,33 @@ def execute_in_folder(folder: str | Path, stage: Stage, cfg: Config, progress: b
     Raises
     ------
     ConfigError
-        ``folder`` holds outputs made with other parameters, or files this stage did not write.
+        ``folder`` holds outputs made with other parameters, or files this stage did not write,
+        or another process works in it.
     """
     from qguide.core import distributed as qdist
     run = _FolderRun(Path(folder), stage, cfg, progress)
-    man, fp, ctx = run.manifest(stage.name), run.fps[stage.name], qdist.get_context()
-    old, fresh = man.read(), not run.rundir.exists()
-    adopted = old is None and not fresh and any(run.rundir.iterdir())
+    ctx = qdist.get_context()
+    fresh, had_lock = not run.rundir.exists(), (run.rundir / LOCK_NAME).exists()
+    lock = RunLock(run.rundir).acquire() if ctx.is_main else None  # held by another: refused, nothing written
+    try:
+        return _execute_locked(run, stage, cfg, log, resumable, adopt, fresh, ctx)
+    except BaseException:
+        if fresh and lock is not None and not any(p.is_file() and p.name not in ("stage.json", LOCK_NAME)
+                                             for p in run.rundir.rglob("*")):
+            shutil.rmtree(run.rundir, ignore_errors=True)  # nothing was computed: leave nothing behind
+        elif lock is not None and not had_lock:
+            lock.path.unlink(missing_ok=True)  # refused or failed: not even the lock file stays
+        raise
+    finally:
+        if lock is not None:
+            lock.release()
+
+
+def _execute_locked(run, stage: Stage, cfg: Config, log, resumable, adopt, fresh: bool, ctx) -> bool:
+    """:func:`execute_in_folder` once the folder is locked."""
+    man, fp = run.manifest(stage.name), run.fps[stage.name]
+    old = man.read()
+    adopted = old is None and not fresh and any(p.name != LOCK_NAME for p in run.rundir.iterdir())
     if adopted and not (adopt is not None and adopt(run.rundir)):  # never clear what it did not write
         raise ConfigError(f"{run.rundir}: holds files but no stage.json (not written by this command); "
                           "use a new or empty folder")
@@ -369,8 +392,6 @@ def execute_in_folder(folder: str | Path, stage: Stage, cfg: Config, progress: b
     except BaseException:
         if ctx.is_main and adopted:
             man.path.unlink(missing_ok=True)
-        elif ctx.is_main and fresh and not any(p.is_file() and p.name != "stage.json" for p in run.rundir.rglob("*")):
-            shutil.rmtree(run.rundir, ignore_errors=True)  # nothing was computed: leave nothing behind
         raise
     return True
 
