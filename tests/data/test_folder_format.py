@@ -170,7 +170,7 @@ def test_convert_cli_folder_splits_resize_and_refusals(tmp_path, capsys):
     assert main(args) == 0  # resumable: a rerun at the same size is fine
     assert main(args[:-3] + ["--resize", "4x3", "-q"]) == 2
     err = capsys.readouterr().err
-    assert "already holds frames resized to 8x6" in err and err.count("\n") == 1
+    assert "its outputs were made with other parameters" in err and err.count("\n") == 1  # the engine's stage.json
     # flags the source format does not have are refused by name
     assert main(["convert", "--from", "7scenes", str(src), "--to", str(tmp_path / "o2"), "--rgb", "x"]) == 2
     assert "--rgb: format 7scenes has no option 'rgb'" in capsys.readouterr().err

@@ -29,12 +29,63 @@ _size.range = "WxH, each side in [16, 16384], at most 2**26 pixels"  # type: ign
 
 
 # ---- synth --------------------------------------------------------------------------------
+def _synth_stage(out: Path):
+    """The pipeline's synthetic data stage in ``out`` (``data_stages.write_synthetic_source``)."""
+    from qguide.pipeline.data_stages import write_synthetic_source
+    from qguide.pipeline.engine import Stage
+
+    def body(ctx) -> dict:
+        c = ctx.cfg
+        return write_synthetic_source(out, c.data.sources[0], c.run.seed, c.run.workers, ctx.progress)
+
+    return Stage("data", (), ("data.sources", "run.seed", "run.workers"), body, "synthetic frames", per_frame=True)
+
+
+def _old_synth_folder(out: Path, source: dict, seed: int) -> bool:
+    """Whether ``out`` (no stage.json) holds the frames an older ``qguide synth`` wrote with these
+    flags: only its layout.json and frames named as these flags name them, and its first frame's
+    files the same bytes as that frame rendered again."""
+    import tempfile
+
+    from qguide.core.atomic import read_json
+    from qguide.data.synthetic import synthetic_options, synthesize_split_names
+    from qguide.data.synthetic.writer import write_synthetic_frame
+
+    o = synthetic_options(source["options"])
+    names = synthesize_split_names(o.frames)
+    want = {f"{s}/{d}/synth_{i:06d}.png" for s, idx in names.items() for i in idx for d in ("RGB", "GT")}
+    have = {p.relative_to(out).as_posix() for p in out.rglob("*") if p.is_file() and p.name != ".lock"}
+    if "layout.json" not in have or not (have - {"layout.json"}) <= want or len(have) < 3 \
+            or read_json(out / "layout.json").get("written_by") != "synth":
+        return False
+    split, i = next((s, i) for s, idx in names.items() for i in idx if f"{s}/RGB/synth_{i:06d}.png" in have)
+    with tempfile.TemporaryDirectory() as tmp:
+        write_synthetic_frame(tmp, split, i, o.width, o.height, seed)
+        return all((Path(tmp) / split / d / f"synth_{i:06d}.png").read_bytes()
+                   == (out / split / d / f"synth_{i:06d}.png").read_bytes() for d in ("RGB", "GT"))
+
+
 def cmd_synth(args) -> int:
-    from qguide.data.synthetic import write_synthetic_dataset
+    """``qguide synth``: the pipeline's data stage of a synthetic source, run by its engine in
+    ``--out`` (resumable; a rerun with the same flags is up to date, other flags are refused)."""
+    from qguide.core.atomic import read_json
+    from qguide.core.config import defaults
+    from qguide.pipeline.engine import execute_in_folder
 
     w, h = args.size
-    counts = write_synthetic_dataset(args.out, args.frames, w, h, seed=args.seed, progress=not args.quiet)
-    print(f"wrote {sum(counts.values())} frames to {args.out}: " + ", ".join(f"{k} {v}" for k, v in counts.items()))
+    cfg = defaults()
+    cfg.set("data.sources", [{"format": "synthetic", "options": {"frames": args.frames, "width": w, "height": h}}],
+            "--frames/--size")
+    cfg.set("run.seed", args.seed, "--seed")
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {out}: exists and is not a folder")
+    ran = execute_in_folder(out, _synth_stage(out), cfg, progress=not args.quiet, log=lambda _msg: None,
+                            adopt=lambda d: _old_synth_folder(d, cfg.data.sources[0], args.seed))
+    counts = read_json(out / "stage.json")["info"]["counts"]
+    counts = {s: counts[s] for s in ("train", "validation", "test") if s in counts}  # stage.json sorts its keys
+    print(f"{out}: {sum(counts.values())} synthetic frames up to date" if not ran else
+          f"wrote {sum(counts.values())} frames to {out}: " + ", ".join(f"{k} {v}" for k, v in counts.items()))
     return 0
 
 
@@ -326,7 +377,8 @@ def build_parser() -> argparse.ArgumentParser:
 def _register_frame_commands(sub) -> None:
     """Subcommands ``synth``, ``qmaps`` and ``toy1d``: synthetic frames, Q maps of a folder, the 1-D toy."""
     s = _parser(sub, "synth", help="write synthetic urban RGB-D frames in the reference layout")
-    s.add_argument("--out", required=True, help="output folder (DIR/{train,validation,test}/{RGB,GT})")
+    s.add_argument("--out", required=True, help="output folder (DIR/{train,validation,test}/{RGB,GT}, and "
+                   "stage.json: the pipeline's data stage; rerun to resume, other flags are refused)")
     s.add_argument("--frames", type=count(3), default=40, help="number of frames (70/15/15%% split)")
     s.add_argument("--size", type=_size, default="320x192", help="WxH")
     add_setting_flag(s, "run.seed", note="the scenes derive from it")

@@ -139,10 +139,29 @@ def cmd_data_check(args: argparse.Namespace) -> int:
     return 0 if report.ok else 1
 
 
+def _old_convert_folder(dst: Path, depth_scale: float, resize) -> bool:
+    """Whether ``dst`` (no stage.json) is what an older ``qguide convert`` wrote with this output
+    encoding: its layout.json is convert's, at this depth scale and size, beside frame PNGs of the
+    splits (and intrinsics.json) only. Its complete frames are kept (convert's resume rule)."""
+    from qguide.core.atomic import read_json
+    from qguide.data.datasets import SPLITS
+
+    rec = read_json(dst / "layout.json") if (dst / "layout.json").is_file() else {}
+    files = [p.relative_to(dst).parts for p in dst.rglob("*") if p.is_file() and p.name != ".lock"]
+    frames = all(len(f) == 3 and f[0] in SPLITS and f[1] in ("RGB", "GT") and f[2].endswith(".png")
+                 for f in files if f[0] not in ("layout.json", "intrinsics.json"))
+    return (rec.get("written_by") == "convert" and float(rec.get("depth_scale", 0)) == float(depth_scale)
+            and rec.get("size") == (list(resize) if resize else None) and frames)
+
+
 def cmd_convert(args: argparse.Namespace) -> int:
-    """``qguide convert --from NAME SRC --to DIR``: write the reference layout (resumable)."""
+    """``qguide convert --from NAME SRC --to DIR``: write the reference layout, run by the engine
+    in ``--to`` as a stage whose fingerprint is the flags (resumable; a rerun with the same flags is
+    up to date, other flags are refused; :func:`qguide.pipeline.engine.execute_in_folder`)."""
+    from qguide.core.config import defaults
     from qguide.data.convert import convert_dataset
     from qguide.data.formats import open_dataset
+    from qguide.pipeline.engine import Stage, execute_in_folder
 
     options = parse_options(getattr(args, "option", None))
     if args.split_preset is not None:
@@ -154,11 +173,25 @@ def cmd_convert(args: argparse.Namespace) -> int:
     if dst.resolve() == src.resolve():
         raise ConfigError(f"--to {dst}: must differ from the source folder")
     datasets = open_dataset(args.from_format, src, args.split, **options)
-    counts = convert_dataset(datasets, dst, depth_scale=args.depth_scale, progress=not args.quiet,
-                             resize=args.resize)
+
+    def body(ctx) -> dict:
+        return {"counts": convert_dataset(datasets, dst, depth_scale=args.depth_scale, progress=ctx.progress,
+                                          resize=args.resize)}
+
+    salt = (("from", args.from_format), ("src", str(src.resolve())), ("split", args.split),
+            ("options", tuple(sorted((k, repr(v)) for k, v in options.items()))),
+            ("depth_scale", float(args.depth_scale)), ("resize", tuple(args.resize or ())))
+    stage = Stage("convert", (), (), body, "dataset in the reference layout", salt=salt, per_frame=True)
+    ran = execute_in_folder(dst, stage, defaults(), progress=not args.quiet, log=lambda _msg: None,
+                            adopt=lambda d: _old_convert_folder(d, args.depth_scale, args.resize))
+    from qguide.core.atomic import read_json
+
+    counts = read_json(dst / "stage.json")["info"]["counts"]
+    counts = {s: counts[s] for s in ("train", "validation", "test") if s in counts}  # stage.json sorts its keys
     total = sum(counts.values())
     size = f" at {args.resize[0]}x{args.resize[1]}" if args.resize else ""
-    print(f"converted {args.from_format} {src} -> {dst}{size}: " + ", ".join(f"{s} {n}" for s, n in counts.items())
+    print(f"{dst}: up to date (total {total} frames)" if not ran else
+          f"converted {args.from_format} {src} -> {dst}{size}: " + ", ".join(f"{s} {n}" for s, n in counts.items())
           + f" (total {total}); check it with: qguide data check {dst}")
     return 0
 
@@ -251,7 +284,9 @@ def register(subparsers) -> None:
         "convert",
         help="convert a dataset to the reference layout",
         description="Read a dataset in its native layout and write OUT/{train,validation,test}/{RGB,GT}/<name>.png "
-        "(GT uint16 = metres x depth scale). Atomic and resumable: complete frames are skipped on a re-run.",
+        "(GT uint16 = metres x depth scale), and OUT/stage.json (the flags, output hashes): a stage run by the "
+        "pipeline's engine, so a re-run with the same flags resumes (complete frames kept, damaged ones rewritten) "
+        "or is up to date, and other flags are refused.",
     )
     conv.add_argument("--from", dest="from_format", required=True, metavar="NAME", help=f"source format: {_format_help()}")
     conv.add_argument("src", metavar="SRC", help="source dataset folder (the .mat file or its folder for nyuv2)")

@@ -20,6 +20,19 @@ from qguide.core.naming import check_unique
 from qguide.patterns import resolve_budget
 
 
+def write_synthetic_source(out, source: dict, run_seed: int, workers: int, progress: bool) -> dict:
+    """The frames of a synthetic ``data.sources`` item written into ``out`` (resumable: frames
+    present are kept); returns the data stage's record. ``qguide synth`` runs this too."""
+    from qguide.data.convert import DEFAULT_DEPTH_SCALE
+    from qguide.data.synthetic import synthetic_options, write_synthetic_dataset
+
+    o = synthetic_options(source.get("options", {}), "data.sources[0].options")
+    counts = write_synthetic_dataset(out, o.frames, o.width, o.height, seed=o.scene_seed(run_seed),
+                                     progress=progress, workers=workers)
+    return {"root": str(out), "counts": counts, "depth_scale": DEFAULT_DEPTH_SCALE, "source": "synthetic",
+            "description": f"synthetic urban scenes, {o.width}x{o.height} (qguide.data.synthetic)"}
+
+
 def stage_data(ctx) -> dict:
     """Synthesise, convert (resize, cap) or adopt the dataset of ``data.sources``; record its root and
     depth encoding."""
@@ -31,13 +44,7 @@ def stage_data(ctx) -> dict:
     one = single_source(d.sources)
     src = one["format"] if one is not None else "sources"
     if src == "synthetic":
-        from qguide.data.synthetic import synthetic_options, write_synthetic_dataset
-
-        o = synthetic_options(one.get("options", {}), "data.sources[0].options")
-        counts = write_synthetic_dataset(out, o.frames, o.width, o.height, seed=o.scene_seed(ctx.seed),
-                                         progress=ctx.progress, workers=ctx.cfg.run.workers)
-        return {"root": str(out), "counts": counts, "depth_scale": DEFAULT_DEPTH_SCALE, "source": src,
-                "description": f"synthetic urban scenes, {o.width}x{o.height} (qguide.data.synthetic)"}
+        return write_synthetic_source(out, one, ctx.seed, ctx.cfg.run.workers, ctx.progress)
     if src == "reference" and not d.resize and not one.get("max_frames"):
         root = Path(one["root"])
         dsets = {s: load_reference_split(root, s, depth_scale=one.get("depth_scale"),

@@ -77,9 +77,14 @@ def write_synthetic_dataset(
 
 def _write_one(job) -> str:
     """Render and write one frame (GT first, RGB last: a frame counts as present only when both are)."""
+    return write_synthetic_frame(*job)
+
+
+def write_synthetic_frame(root, split: str, i: int, width: int, height: int, seed: int) -> str:
+    """Frame ``i`` of :func:`write_synthetic_dataset` (dataset seed ``seed``) written into
+    ``root/split/{GT,RGB}/synth_{i:06d}.png``, GT first; returns its name."""
     from qguide.data.io import write_depth, write_rgb
 
-    root, split, i, width, height, seed = job
     name = f"synth_{i:06d}"
     frame = synthesize_frame(width, height, seed * SEED_STRIDE + i, name=name)
     write_depth(Path(root) / split / "GT" / f"{name}.png", frame.depth)
