@@ -105,7 +105,7 @@ def resolve_encoding(root, depth_scale=None, invalid_values: Iterable[int] | Non
     invalid_values : iterable of int, optional
         Likewise for the no-return codes.
     scale_name : str
-        How the caller's depth scale is named in messages (``--depth-scale``, ``data.depth_scale``).
+        How the caller's depth scale is named in messages (``--depth-scale``, ``data.sources[0].depth_scale``).
     default_scale : float
         Used when neither the record nor the caller gives a scale.
 

@@ -1,4 +1,4 @@
-"""Resizing frames and subsampling datasets (``data.resize``, ``data.max_frames``)."""
+"""Resizing frames and subsampling datasets (``data.resize``, a source's ``max_frames``)."""
 
 from __future__ import annotations
 
