@@ -121,7 +121,9 @@ _TRAINING_FILES = {"best.safetensors", "best.safetensors.json", "last.safetensor
 def _training_folder(folder: Path) -> bool:
     """Whether ``folder`` holds only a training run's files (the run's own fingerprint, checked
     by the training loop, decides whether it resumes)."""
-    names = {p.name for p in folder.iterdir()}
+    from qguide.core.store import LOCK_NAME
+
+    names = {p.name for p in folder.iterdir()} - {LOCK_NAME}  # the lock: this command's, held while it runs
     return names <= _TRAINING_FILES and bool(names & {"done.json", "last.safetensors"})
 
 
@@ -266,8 +268,10 @@ def cmd_predict_q(args) -> int:
     ds = load_reference_split(args.data, args.split, depth_scale=args.depth_scale, scale_name="--depth-scale")
     folder = Path(args.out) / args.split
     # maps of an older qguide (no stage.json): made by an unknown model, so all are made again
-    legacy = folder.is_dir() and not (folder / "stage.json").exists() and any(folder.iterdir()) and all(
-        p.suffix == ".npz" for p in folder.iterdir())
+    from qguide.core.store import LOCK_NAME
+
+    found = [p for p in folder.iterdir() if p.name != LOCK_NAME] if folder.is_dir() else []  # lock: the engine's
+    legacy = not (folder / "stage.json").exists() and bool(found) and all(p.suffix == ".npz" for p in found)
 
     def body(ctx) -> dict:
         done = write_qhats(model, [(args.split, n) for n in ds.names], {args.split: ds},
@@ -286,8 +290,8 @@ def cmd_predict_q(args) -> int:
 
 def _data_flags(p, size_key: str) -> None:
     p.add_argument("--data", required=True, help="dataset root in the reference layout ROOT/{train,validation,test}/{RGB,GT}")
-    # None: the scale the dataset's layout.json records (else the declared one)
-    add_setting_flag(p, "data.depth_scale", default=None, note="default: the dataset's layout.json, else {declared}")
+    # the declared None: the scale the dataset's layout.json records (else 256)
+    add_setting_flag(p, "data.sources.depth_scale", note="default: the dataset's layout.json, else 256")
     p.add_argument("--out", required=True, help="output folder (checkpoints, log.csv, done.json); rerun to resume")
     add_setting_flag(p, size_key)
 
@@ -336,8 +340,8 @@ def register(subparsers) -> None:
                               description="Write OUT/<split>/<name>.npz (array qhat) for every frame of a split.")
     p.add_argument("--model", required=True, help="RGB2Q checkpoint (.safetensors)")
     p.add_argument("--data", required=True)
-    # None: the scale the dataset's layout.json records (else the declared one)
-    add_setting_flag(p, "data.depth_scale", default=None, note="default: the dataset's layout.json, else {declared}")
+    # the declared None: the scale the dataset's layout.json records (else 256)
+    add_setting_flag(p, "data.sources.depth_scale", note="default: the dataset's layout.json, else 256")
     p.add_argument("--split", default="test", choices=("train", "validation", "test"), help="which split")
     p.add_argument("--out", required=True)
     add_setting_flag(p, "run.device")
