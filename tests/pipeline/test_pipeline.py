@@ -42,7 +42,7 @@ def test_tiny_pipeline_end_to_end(reference_run):
     rundir, _ = reference_run  # its time is a benchmark's business (benchmarks/), not a unit test's
     table = json.loads((rundir / "table1.json").read_text())
     assert set(table["patterns"]) == {"random", "random_valid", "grid", "superpixel", "edges", "importance", "oracle",
-                                      "twopass_rule"}
+                                      "twopass_rule", "twopass"}
     for row in table["patterns"].values():
         assert set(row) >= {"rmse", "rel", "mad"} and all(v > 0 for v in row.values())
     assert (rundir / "report.html").is_file()
@@ -95,7 +95,7 @@ def test_changing_one_parameter_reruns_only_dependent_stages(reference_run, tmp_
     rundir, _ = reference_run
     ran, skipped = _rerun_copy(rundir, tmp_path / "copy", "sampling.grid_fraction=0.2")
     assert ran == {"sigma", "patterns_importance", "recon_edges", "recon_importance", "recon_oracle", "recon_twopass_rule",
-                   "evaluate", "table1",
+                   "sigma_rgbd2q", "patterns_rgbd2q", "recon_twopass", "evaluate", "table1",
                    "report"}
     assert skipped == set(STAGE_NAMES) - ran
 
@@ -315,3 +315,44 @@ def test_two_pass_rule_patterns_hold_their_first_pass(reference_run):
         mask = store.load_mask(f.parent.name, f.stem, shape)
         assert mask.sum() == budget
         assert not (first_pass(shape, budget, share) & ~mask).any()
+
+
+def test_two_pass_learned_patterns_hold_their_first_pass(reference_run):
+    """Every stored twopass pattern has exactly B pixels, the coarse grid of its chosen share among
+    them (so the second pass re-measures none of them)."""
+    import numpy as np
+
+    from qguide.patterns.twopass import first_pass
+    from qguide.pipeline.layout import RunLayout
+
+    rundir, _ = reference_run
+    table = json.loads((rundir / "table1.json").read_text())
+    chosen = json.loads((rundir / "sigma_rgbd2q" / "sigma.json").read_text())["twopass"]
+    assert chosen["grid_fraction"] in (0.5, 0.3, 0.7)
+    store = RunLayout(rundir).patterns("twopass")
+    files = sorted((rundir / "patterns_rgbd2q" / "twopass").rglob("*.npz"))
+    assert len(files) == 6
+    shape, budget = tuple(table["frame_shape"]), table["budget"]
+    for f in files:
+        mask = store.load_mask(f.parent.name, f.stem, shape)
+        first = first_pass(shape, budget, chosen["grid_fraction"])
+        assert mask.sum() == budget and not (first & ~mask).any()
+        assert (mask & ~first).sum() == budget - first.sum()
+
+
+def test_the_twopass_kind_changes_nothing_else_in_the_run(reference_run, tmp_path):
+    """Without the twopass kind, a copy of the run reruns only the evaluation (no other stage's
+    fingerprint depends on it) and every other row of Table 1 is the same, number for number."""
+    from qguide.patterns.kinds import KINDS, register_kind, unregister_kind
+
+    rundir, _ = reference_run
+    kind = KINDS["twopass"]
+    unregister_kind("twopass")
+    try:
+        ran, _ = _rerun_copy(rundir, tmp_path / "without", "evaluation.figures=1")
+    finally:
+        register_kind(kind)
+    assert ran == {"evaluate", "table1", "report"}
+    with_it, without = _table(rundir), _table(tmp_path / "without")
+    assert set(with_it) - set(without) == {"twopass"}
+    assert {k: v for k, v in with_it.items() if k != "twopass"} == without

@@ -54,7 +54,7 @@ from typing import Any, Iterator
 from qguide.core.settings import coerce, describe, retune, setting, validate_settings
 from qguide.core.errors import ConfigError
 from qguide.training.recipes import (BranchRecipe, FinetuneRecipe, ReconSettings, RGB2QTraining, RunSettings,
-                                      TrainSettings)
+                                      RGBD2QTraining, TrainSettings)
 
 #: the configuration schema this qguide writes (``schema = 3`` at the top of every config.toml)
 SCHEMA = 3
@@ -215,6 +215,7 @@ RECIPES: dict[str, tuple[type, str | None, str]] = {
                                                                "DepthReconRand"),
     "gofer": (ReconSettings, "recon", "the members of Gofer et al.'s ensemble (stage gofer)"),
     "rgb2q": (RGB2QTraining, "base", "the RGB2Q translator (Step 3, stage rgb2q)"),
+    "rgbd2q": (RGBD2QTraining, "base", "the two-pass translator rgbd2q (stage rgbd2q, the twopass kind)"),
 }
 
 

@@ -62,7 +62,7 @@ SIZES = ("tiny", "cpu", "paper")
 #: Pix2PixHD with a local enhancer has 0.73e9.
 MAX_PARAMETERS = 1_000_000_000
 #: where the built-in networks register themselves: every module of these packages, and these modules
-SEARCHED = (("qguide.nets", None), ("qguide.rgb2q", "plain"))
+SEARCHED = (("qguide.nets", None), ("qguide.rgb2q", "plain"), ("qguide.rgb2q", "rgbd2q"))
 #: the default discriminator of an adversarial translator
 DEFAULT_DISCRIMINATOR = "multiscale_discriminator"
 
@@ -93,6 +93,10 @@ class ModelSpec:
         (it may normalise the checked kwargs in place, e.g. an older spelling of a value).
     doc : str
         One line for listings.
+    inputs : tuple of str
+        For ``"rgb2q"``: what the translator sees, ``("rgb",)`` (paper Step 3) or ``("rgb",
+        "first")`` (a two-pass translator: the RGB image and the returns of a first pass,
+        :mod:`qguide.rgb2q.rgbd2q`).
     """
 
     name: str
@@ -104,6 +108,7 @@ class ModelSpec:
     discriminator: str | Callable[..., Any] | None = None
     check: Callable[[dict, str], None] | None = None
     doc: str = ""
+    inputs: tuple[str, ...] = ("rgb",)
 
     def size_table(self) -> Mapping[str, Mapping]:
         """The ``size -> kwargs`` presets."""
@@ -126,7 +131,8 @@ _INDEX: dict[str, tuple[str, str]] | None = None
 def register_model(name: str, *, task: str, sizes: Mapping[str, Mapping] | Callable | None = None,
                    params: type | None = None, adversarial: bool = False,
                    discriminator: str | Callable[..., Any] | None = None,
-                   check: Callable[[dict, str], None] | None = None, doc: str = ""):
+                   check: Callable[[dict, str], None] | None = None, doc: str = "",
+                   inputs: tuple[str, ...] = ("rgb",)):
     """Decorator registering a network class or factory ``(**kwargs) -> nn.Module`` under ``name``.
 
     Parameters
@@ -147,6 +153,8 @@ def register_model(name: str, *, task: str, sizes: Mapping[str, Mapping] | Calla
         ``(kwargs, where) -> None`` raising ConfigError for combinations the declarations cannot say.
     doc : str
         One line for listings (default: the first line of the builder's docstring).
+    inputs : tuple of str
+        ``"rgb2q"`` only: ``("rgb",)`` or ``("rgb", "first")`` (see :class:`ModelSpec`).
 
     Returns
     -------
@@ -156,7 +164,7 @@ def register_model(name: str, *, task: str, sizes: Mapping[str, Mapping] | Calla
     Raises
     ------
     ConfigError
-        An unknown task, a discriminator for a model that is not an adversarial translator,
+        Unknown inputs, an unknown task, a discriminator for a model that is not an adversarial translator,
         ``params`` that is not a dataclass, or a constructor default that disagrees with its
         declaration in ``params``.
     """
@@ -167,6 +175,10 @@ def register_model(name: str, *, task: str, sizes: Mapping[str, Mapping] | Calla
         raise ConfigError(f"model {key!r}: only an rgb2q translator trains against a discriminator")
     if discriminator is not None and not adversarial:
         raise ConfigError(f"translator {key!r}: a discriminator needs adversarial=True")
+    inputs = tuple(inputs)
+    if inputs not in (("rgb",), ("rgb", "first")) or (task != "rgb2q" and inputs != ("rgb",)):
+        raise ConfigError(f"model {key!r}: inputs must be ('rgb',) or, for a translator, ('rgb', 'first'); "
+                          f"got {inputs!r}")
     if params is not None and not dataclasses.is_dataclass(params):
         raise ConfigError(f"model {key!r}: params must be a dataclass declared with setting(), got {params!r}")
 
@@ -176,7 +188,7 @@ def register_model(name: str, *, task: str, sizes: Mapping[str, Mapping] | Calla
         line = doc or (builder.__doc__ or "").strip().split("\n")[0]
         _REGISTRY[key] = ModelSpec(key, task, builder, params, sizes if sizes is not None else {},
                                    bool(adversarial), (discriminator or DEFAULT_DISCRIMINATOR) if adversarial else None,
-                                   check, line)
+                                   check, line, inputs)
         return builder
 
     return deco

@@ -110,6 +110,13 @@ class PatternKind:
         For ``map_source = "first"``: the first-pass shares of B that the ``sigma`` stage chooses
         from (with sigma and the pre-blur) on validation, instead of the run's grid shares; the
         first is the default, used when nothing is swept.
+    translator : str, optional
+        For ``map_source = "first"``: the stage (and translator) whose trained network the map
+        needs (``"rgbd2q"``); then ``map_fn(rgb, first_sparse, translator)`` gets the loaded
+        :class:`~qguide.rgb2q.rgbd2q.RGBD2QPredictor`, and the kind's sigma and patterns are
+        chosen and built by stages of their own (``sigma_<translator>``,
+        ``patterns_<translator>``), after that network is trained, so that the other kinds'
+        stages are unchanged by it.
     draws : str, optional
         For drawn kinds: the configuration key giving how many patterns a test frame gets.
     seed_key : str
@@ -134,6 +141,7 @@ class PatternKind:
     map_source: str | None = None
     map_fn: Callable[..., np.ndarray] | None = None
     shares: tuple[float, ...] | None = None
+    translator: str | None = None
     draws: str | None = None
     seed_key: str = ""
     region: str = "frame"
@@ -152,6 +160,8 @@ class PatternKind:
             raise ConfigError(f"pattern kind {self.name!r}: map_source {self.map_source!r} needs a map_fn")
         if self.map_source == "first" and not self.shares:
             raise ConfigError(f"pattern kind {self.name!r}: map_source 'first' needs its candidate first-pass shares")
+        if self.translator is not None and self.map_source != "first":
+            raise ConfigError(f"pattern kind {self.name!r}: a translator is for map_source 'first' only")
 
     @property
     def trains_own(self) -> bool:
@@ -162,6 +172,12 @@ class PatternKind:
     def two_pass(self) -> bool:
         """Whether the kind's map needs the returns of a first pass (``map_source = "first"``)."""
         return self.when == "importance" and self.map_source == "first"
+
+    @property
+    def learned_map(self) -> bool:
+        """Whether the kind's map needs a trained translator (stages ``sigma_<translator>``,
+        ``patterns_<translator>``) rather than the ``sigma`` and ``patterns_importance`` stages."""
+        return self.translator is not None
 
     @property
     def stored(self) -> bool:
@@ -329,3 +345,17 @@ register_kind(PatternKind("twopass_rule", "Two-pass rule (depth edges of a first
                           "importance", _gaussian, map_source="first", map_fn=_depth_edges, shares=(0.5, 0.3, 0.7),
                           description="a first pass on the coarse grid is measured; the rest is placed by Gaussian "
                                       "sampling of the gradient of its interpolated log depth (no learning, no RGB)"))
+
+
+def _learned_first(rgb, first_sparse, translator=None):
+    if translator is None:
+        raise ConfigError("the twopass pattern needs the rgbd2q network (stage rgbd2q of a run)")
+    return translator.predict_map(rgb, first_sparse)  # the rule's map, corrected (the sigma stage blurs it)
+
+
+register_kind(PatternKind("twopass", "Two-pass (ours, RGB-D Q-hat)", "Two-pass (RGB-D Q-hat)", "tab:pink",
+                          "importance", _gaussian, map_source="first", map_fn=_learned_first, shares=(0.5, 0.3, 0.7),
+                          translator="rgbd2q",
+                          description="a first pass on the coarse grid is measured; the rest is placed by Gaussian "
+                                      "sampling of the rgbd2q translator's map of the RGB image and the first pass "
+                                      "(a learned, bounded correction of the two-pass rule's map)"))

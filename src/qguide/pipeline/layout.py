@@ -15,6 +15,8 @@
       patterns_fixed/<kind>/<split>/<frame>.npz        grid, superpixel, ...
       sigma/sigma.json             the chosen sigma and blur per importance kind
       patterns_importance/<kind>/<split>/<frame>.npz   importance, oracle
+      rgbd2q/best.safetensors      the two-pass translator (kind twopass)
+      sigma_rgbd2q/sigma.json, patterns_rgbd2q/twopass/<split>/<frame>.npz   its sampling
       gofer/{ensemble,patterns,final}/
       evaluate/{per_frame.csv,table1.json,table1.md,fig_*.png}
       M_<metric>/<stage>/          the stages of a further metric branch (evaluation.metrics)
@@ -71,6 +73,12 @@ class RunLayout:
     def sigma_file(self) -> Path:
         return self.stage_dir("sigma") / "sigma.json"
 
+    def sigma_file_of(self, kind: str) -> Path:
+        """The ``sigma.json`` holding ``kind``'s chosen sampling: the ``sigma`` stage's, or for a
+        kind whose map needs a translator, its ``sigma_<translator>`` stage's."""
+        t = get_kind(kind).translator
+        return self.sigma_file if t is None else self.stage_dir(f"sigma_{t}") / "sigma.json"
+
     @property
     def fidelity_file(self) -> Path:
         return self.stage_dir("qhat") / "fidelity.json"
@@ -119,8 +127,10 @@ class RunLayout:
 
     def pattern_stage(self, kind: str) -> str:
         """The stage that writes the stored patterns of ``kind``."""
-        when = get_kind(kind).when
-        return {"fixed": "patterns_fixed", "importance": "patterns_importance", "stage": kind}[when]
+        k = get_kind(kind)
+        if k.translator is not None:
+            return f"patterns_{k.translator}"
+        return {"fixed": "patterns_fixed", "importance": "patterns_importance", "stage": kind}[k.when]
 
     def patterns(self, kind: str) -> PatternStore:
         k = get_kind(kind)

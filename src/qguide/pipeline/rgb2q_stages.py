@@ -59,6 +59,32 @@ def train_rgb2q_stage(c, train, val, qmap, out, progress: bool = True) -> dict:
     return {"checkpoint": str(best), "seconds": time.time() - t}
 
 
+#: what stage ``rgbd2q`` reads: the translator's size, its recipe, and what its first passes are
+RGBD2Q_KEYS = ("rgb2q.size", "train.rgbd2q", "sampling.budget", "sampling.depth_threshold", "run.seed", "run.device")
+
+
+def stage_rgbd2q(ctx) -> dict:
+    """Train the two-pass translator ``rgbd2q`` (:mod:`qguide.rgb2q.rgbd2q`) on the training
+    split's true Q maps with the ``[train.rgbd2q]`` recipe: RGB2Q's loop and target, its inputs
+    a first pass of a share drawn per item from the shares of the kinds that use it."""
+    from qguide.patterns.kinds import get_kind
+    from qguide.pipeline.recon_stages import train_config
+    from qguide.pipeline.sampling_stages import importance_kinds
+    from qguide.training import train_rgb2q
+    from qguide.training.data import FirstPass
+
+    c = ctx.cfg
+    name = ctx.stage.name.partition("@")[0]
+    shares = tuple(sorted({a for k in importance_kinds(name) for a in get_kind(k).shares}))
+    dt = float(c.sampling.depth_threshold)
+    qmap = functools.partial(ctx.layout.qmaps().find, shape=ctx.frame_shape())
+    t = time.time()
+    best = train_rgb2q(name, {"size": c.rgb2q.size}, ctx.split("train"), ctx.split("validation"), qmap,
+                       train_config(c, name, int(c.run.seed), c.run.device, ctx.progress), ctx.out,
+                       depth_threshold=dt, first=FirstPass(ctx.budget(), shares, dt))
+    return {"checkpoint": str(best), "seconds": time.time() - t, "shares": list(shares)}
+
+
 def write_qhats(model, frames: Sequence[tuple[str, str]], datasets: Mapping[str, FrameDataset],
                 store: FrameStore, overwrite: bool = False) -> list[tuple[str, str, np.ndarray]]:
     """Q-hat of ``frames`` (``(split, name)`` pairs) into ``store`` (array ``qhat``).

@@ -343,7 +343,7 @@ class Run:
         configured share."""
         from qguide.core.defaults import recorded_grid_fraction
 
-        chosen = dict(read_json((layout or self.layout).sigma_file)[kind])
+        chosen = dict(read_json((layout or self.layout).sigma_file_of(kind))[kind])
         chosen["grid_fraction"] = recorded_grid_fraction(chosen, self.cfg.sampling.grid_fraction)
         return chosen
 

@@ -10,6 +10,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from dataclasses import dataclass
@@ -175,24 +176,52 @@ def _sweep(maps, fractions, frames, predict, evaluate_metric, budget, sigmas, bl
     return rows
 
 
-def first_pass_map(kind: str, frame, budget: int, share: float, depth_threshold: float) -> np.ndarray:
+def first_pass_map(kind: str, frame, budget: int, share: float, depth_threshold: float,
+                   translator=None) -> np.ndarray:
     """A two-pass kind's map for one frame: its first pass (``floor(share * B)`` grid pixels)
-    measured from the frame's depth (nothing beyond DT), then ``map_fn(rgb, returns)``."""
+    measured from the frame's depth (nothing beyond DT), then ``map_fn(rgb, returns)`` (with the
+    loaded ``translator`` for a kind whose map is learned)."""
     from qguide.patterns.twopass import first_pass
     from qguide.qmaps import sparse_from_mask
 
+    k = get_kind(kind)
     first = first_pass(frame.shape, budget, share)
-    return get_kind(kind).map_fn(frame.rgb, sparse_from_mask(frame.depth, first, depth_threshold))
+    returns = sparse_from_mask(frame.depth, first, depth_threshold)
+    return k.map_fn(frame.rgb, returns, translator) if k.learned_map else k.map_fn(frame.rgb, returns)
+
+
+def importance_kinds(translator: str | None = None) -> list[str]:
+    """The importance kinds whose map needs ``translator`` (None: those that need none, the
+    kinds of the ``sigma`` and ``patterns_importance`` stages)."""
+    return [k for k in kind_names("importance") if get_kind(k).translator == translator]
+
+
+def translator_stages() -> list[str]:
+    """The translators some importance kind's map needs (``rgbd2q``), in registration order."""
+    return list(dict.fromkeys(get_kind(k).translator for k in kind_names("importance") if get_kind(k).learned_map))
 
 
 def stage_sigma(ctx) -> dict:
     """Choose sigma (and the pre-blur) of Gaussian sampling on the validation split, for Q-hat
     (importance) and true Q (oracle) separately, by the mean metric M of DepthReconRand."""
+    return _choose_sigma(ctx, importance_kinds(), ctx.layout.sigma_file)
+
+
+def stage_sigma_learned(ctx, translator: str) -> dict:
+    """Stage ``sigma_<translator>``: :func:`stage_sigma` for the kinds whose map needs the
+    translator trained by stage ``translator`` (``twopass``: its sigma, blur and first-pass share)."""
+    from qguide.rgb2q.rgbd2q import load_rgbd2q
+
+    model = load_rgbd2q(ctx.layout.stage_dir(translator) / "best.safetensors", device=ctx.cfg.run.device)
+    return _choose_sigma(ctx, importance_kinds(translator), ctx.out / "sigma.json", model)
+
+
+def _choose_sigma(ctx, kinds: list[str], out_file, translator=None) -> dict:
+    """The body of the sigma stages: choose and write ``out_file`` for ``kinds``."""
     from qguide.metrics import evaluate as evaluate_metric
     from qguide.qmaps import sparse_from_mask
 
     c = ctx.cfg.sampling
-    kinds = kind_names("importance")
     val = ctx.split("validation")
     budget = ctx.budget()
     sig_auto, sm_auto, gf_auto = c.sigma == "auto", c.smoothing == "auto", c.grid_fraction == "auto"
@@ -206,12 +235,12 @@ def stage_sigma(ctx) -> dict:
         res = {**head, "sweep": [], **{k: {"sigma": sigmas[0], "smoothing": blurs[0],
                                            "grid_fraction": get_kind(k).shares[0] if get_kind(k).two_pass
                                            else fractions[0]} for k in kinds}}
-        write_json_atomic(ctx.layout.sigma_file, res)
+        write_json_atomic(out_file, res)
         return {k: res[k] for k in kinds}
     pred = ctx.predictor_for("random")
     dt = ctx.dt
     frames = [val[i] for i in range(len(val))]
-    maps = {k: (_two_pass_maps(k, frames, budget, dt) if get_kind(k).two_pass
+    maps = {k: (_two_pass_maps(k, frames, budget, dt, translator) if get_kind(k).two_pass
                 else [_frame_map(ctx.layout, k, "validation", f) for f in frames]) for k in kinds}
     own = {k: get_kind(k).shares for k in kinds if get_kind(k).two_pass}
 
@@ -233,13 +262,13 @@ def stage_sigma(ctx) -> dict:
     rnd_masks = [random_pattern(f.shape, budget, derive_rng(ctx.seed, "sigma-random", f.name)) for f in frames]
     rnd = [error(f, y) for f, y in zip(frames, predict(frames, rnd_masks))]
     res["random"] = float(np.nanmean(rnd))
-    write_json_atomic(ctx.layout.sigma_file, res)
+    write_json_atomic(out_file, res)
     return {k: res[k] for k in kinds}
 
 
-def _two_pass_maps(kind: str, frames, budget: int, dt: float) -> Callable:
+def _two_pass_maps(kind: str, frames, budget: int, dt: float, translator=None) -> Callable:
     """``share -> [map per frame]`` of a two-pass kind (the first pass depends on the share)."""
-    return lambda share: [first_pass_map(kind, f, budget, share, dt) for f in frames]
+    return lambda share: [first_pass_map(kind, f, budget, share, dt, translator) for f in frames]
 
 
 def _frame_map(layout, kind: str, split: str, frame) -> np.ndarray:
@@ -266,11 +295,21 @@ class ImportanceJob:
     data_root: str = ""
     depth_scale: float = 256.0
     depth_threshold: float = 0.0  # DT: what a two-pass kind's first pass returns
+    translator: str = ""  # the checkpoint of the translator a learned map needs ("": none)
+    device: str = "cpu"
+
+
+@functools.lru_cache(maxsize=2)
+def _translator(path: str, device: str):
+    from qguide.rgb2q.rgbd2q import load_rgbd2q
+
+    return load_rgbd2q(path, device=device)
 
 
 def importance_job(job: ImportanceJob) -> str:
     """Gaussian sampling with a coarse grid (Eqs. 6-7) of one frame's map for each kind."""
     frame = None
+    translator = _translator(job.translator, job.device) if job.translator else None
     for kind, src, (_, sigma, smoothing, alpha) in zip(job.kinds, job.maps, job.params):
         out = PatternStore(Path(job.out_root) / kind)
         if out.has(job.split, job.name):
@@ -280,7 +319,7 @@ def importance_job(job: ImportanceJob) -> str:
                 ds = load_reference_split(job.data_root, job.split, depth_scale=job.depth_scale)
                 frame = ds[ds.names.index(job.name)]
             k = get_kind(kind)
-            q = (first_pass_map(kind, frame, job.budget, alpha, job.depth_threshold) if k.two_pass
+            q = (first_pass_map(kind, frame, job.budget, alpha, job.depth_threshold, translator) if k.two_pass
                  else k.map_fn(frame.rgb))
         else:
             q = FrameStore(src[0], src[1]).load(job.split, job.name, job.shape)
@@ -290,11 +329,21 @@ def importance_job(job: ImportanceJob) -> str:
 
 
 def stage_patterns_importance(ctx) -> dict:
+    return _importance_patterns(ctx, tuple(importance_kinds()))
+
+
+def stage_patterns_learned(ctx, translator: str) -> dict:
+    """Stage ``patterns_<translator>``: :func:`stage_patterns_importance` for the kinds whose
+    map needs the translator trained by stage ``translator`` (``twopass``)."""
+    ckpt = ctx.layout.stage_dir(translator) / "best.safetensors"
+    return _importance_patterns(ctx, tuple(importance_kinds(translator)), str(ckpt))
+
+
+def _importance_patterns(ctx, kinds: tuple[str, ...], translator: str = "") -> dict:
     from qguide.core import distributed as qdist
     from qguide.core.parallel import map_frames
 
     c = ctx.cfg.sampling
-    kinds = tuple(kind_names("importance"))
     chosen = {k: ctx.sampling_params(k) for k in kinds}
     stores = [None if get_kind(k).map_source in ("rgb", "first") else ctx.layout.importance_map(get_kind(k).map_source)
               for k in kinds]
@@ -303,7 +352,8 @@ def stage_patterns_importance(ctx) -> dict:
                    for k in kinds)
     shape = ctx.frame_shape()
     jobs = [ImportanceJob(sp, name, shape, ctx.budget(), kinds, roots, params, int(c.border),
-                          str(ctx.out), str(ctx.run.data_root()), ctx.run.depth_scale(), float(ctx.dt))
+                          str(ctx.out), str(ctx.run.data_root()), ctx.run.depth_scale(), float(ctx.dt),
+                          translator, str(ctx.cfg.run.device) if translator else "cpu")
             for sp in SPLITS for name in ctx.split(sp).names]
     t = time.time()
     # frame k to rank k % W (a job skips patterns already written); in-process on each rank

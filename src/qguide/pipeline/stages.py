@@ -10,6 +10,9 @@
 ``patterns_fixed``        patterns built from the frame alone (grid, SLIC superpixels, ...)
 ``sigma``                 choose sigma (and blur) of Gaussian sampling on the validation split
 ``patterns_importance``   Step 4: importance (Q-hat) and oracle (Q) patterns, coarse grid
+``rgbd2q``                train the two-pass translator (kind ``twopass``) after ``qmaps``
+``sigma_rgbd2q``          sigma, blur and first-pass share of ``twopass`` on validation
+``patterns_rgbd2q``       ``twopass`` patterns: a first pass, then its learned map's
 ``recon_<kind>``          a network per stored kind: DepthReconGrid, DepthReconSP,
                           DepthReconQ (``recon_importance``, Step 5), the oracle's
 ``gofer``                 Gofer et al. 2021: ensemble, closed-loop patterns, final network
@@ -30,6 +33,7 @@ what follows it, not the training.
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 from qguide.metrics import columns_salt
 from qguide.patterns.kinds import KINDS
@@ -39,8 +43,16 @@ from qguide.pipeline.evaluation_stages import stage_evaluate, stage_report, stag
 from qguide.pipeline.gofer_stage import GOFER_READS, stage_gofer
 from qguide.pipeline.qmap_stage import stage_qmaps
 from qguide.pipeline.recon_stages import make_recon_body, recon_reads
-from qguide.pipeline.rgb2q_stages import RGB2Q_KEYS, stage_qhat, stage_rgb2q
-from qguide.pipeline.sampling_stages import stage_patterns_fixed, stage_patterns_importance, stage_sigma
+from qguide.pipeline.rgb2q_stages import RGB2Q_KEYS, RGBD2Q_KEYS, stage_qhat, stage_rgb2q, stage_rgbd2q
+from qguide.pipeline.sampling_stages import (
+    importance_kinds,
+    stage_patterns_fixed,
+    stage_patterns_importance,
+    stage_patterns_learned,
+    stage_sigma,
+    stage_sigma_learned,
+    translator_stages,
+)
 
 _NETWORK_DOCS = {"random": "Step 1: DepthReconRand", "grid": "DepthReconGrid (baseline network)",
                  "superpixel": "DepthReconSP (baseline network)", "importance": "Step 5: DepthReconQ",
@@ -49,6 +61,11 @@ _NETWORK_DOCS = {"random": "Step 1: DepthReconRand", "grid": "DepthReconGrid (ba
 INFERENCE_KEYS = ("predictor.name", "predictor.size", "predictor.prior", "predictor.qmap_batch", "run.device",
                   "sampling.J")
 SAMPLE_KEYS = ("sampling.budget", "sampling.depth_threshold", "sampling.metric", "run.seed")
+
+#: what the sigma stages read besides SAMPLE_KEYS and INFERENCE_KEYS
+SIGMA_KEYS = ("sampling.sigma", "sampling.grid_fraction", "sampling.smoothing", "sampling.search", "sampling.border")
+#: what the stages building importance patterns read
+PATTERN_KEYS = ("sampling.grid_fraction", "sampling.border", "sampling.budget", "sampling.depth_threshold")
 
 
 #: what of a Table 1 metric shapes the evaluate stage's files (tables, CSV, figures) besides its name
@@ -65,7 +82,7 @@ def build_stages(cfg=None) -> tuple[Stage, ...]:
     extra = [m for m in (cfg.branches[1:] if cfg is not None else [])]
     if not extra:
         return base
-    branched = set(BRANCHED) | {s.name for s in base if s.name.startswith("recon_")}
+    branched = set(BRANCHED) | {s.name for s in base if s.name.startswith("recon_")} | set(learned_stages())
     out = []
     for st in base:
         if st.name in ("table1", "report"):
@@ -80,6 +97,12 @@ def build_stages(cfg=None) -> tuple[Stage, ...]:
     out.append(dataclasses.replace(t1, deps=t1.deps + tuple(f"evaluate@{m}" for m in extra)))
     out.append(next(s for s in base if s.name == "report"))
     return tuple(out)
+
+
+def learned_stages() -> list[str]:
+    """The stages of the kinds whose map needs a translator (``rgbd2q``, ``sigma_rgbd2q``,
+    ``patterns_rgbd2q``), each with one instance per metric branch like ``rgb2q``."""
+    return [f"{p}{t}" for t in translator_stages() for p in ("", "sigma_", "patterns_")]
 
 
 def warm_start(cfg, stage: str, metric: str) -> bool:
@@ -107,7 +130,7 @@ def _branch(st: Stage, metric: str, branched: set[str], warm: bool = False, cfg=
 
 def _base_stages() -> tuple[Stage, ...]:
     fixed = tuple(n for n, k in KINDS.items() if k.when == "fixed")
-    importance = tuple(n for n, k in KINDS.items() if k.when == "importance")
+    importance = tuple(importance_kinds())  # those whose map needs no translator
     stage_kinds = tuple(n for n, k in KINDS.items() if k.when == "stage")
     trained = tuple(n for n, k in KINDS.items() if k.trains_own and k.when in ("fixed", "importance"))
     switches = tuple(dict.fromkeys(k.trained_if for k in KINDS.values() if k.trained_if))
@@ -126,16 +149,15 @@ def _base_stages() -> tuple[Stage, ...]:
               per_frame=True),
         Stage("patterns_fixed", ("check",), ("sampling.budget", "run.seed", "run.workers"),
               stage_patterns_fixed, " + ".join(fixed) + " patterns", salt=fixed, per_frame=True),
-        Stage("sigma", ("qhat", "recon_random"), ("sampling.sigma", "sampling.grid_fraction", "sampling.smoothing",
-                                                  "sampling.search", "sampling.border")
-              + SAMPLE_KEYS + INFERENCE_KEYS, stage_sigma, "choose sigma, blur and grid share on validation",
+        Stage("sigma", ("qhat", "recon_random"), SIGMA_KEYS + SAMPLE_KEYS + INFERENCE_KEYS, stage_sigma, "choose sigma, blur and grid share on validation",
               main_only=True, salt=importance),
-        Stage("patterns_importance", ("sigma", "qmaps"), ("sampling.grid_fraction", "sampling.border",
-                                                          "sampling.budget", "sampling.depth_threshold"),
-              stage_patterns_importance, "Step 4: Gaussian sampling + coarse grid", salt=importance, per_frame=True),
+        Stage("patterns_importance", ("sigma", "qmaps"), PATTERN_KEYS, stage_patterns_importance, "Step 4: Gaussian sampling + coarse grid", salt=importance, per_frame=True),
     ]
+    st += _learned_map_stages()
     for kind in trained:
         src = "patterns_fixed" if KINDS[kind].when == "fixed" else "patterns_importance"
+        if KINDS[kind].learned_map:
+            src = f"patterns_{KINDS[kind].translator}"
         st.append(Stage(f"recon_{kind}", (src, "recon_random"), recon_reads(kind), make_recon_body(kind),
                         _NETWORK_DOCS.get(kind, f"network trained on {kind} patterns")))
     for kind in stage_kinds:
@@ -143,7 +165,8 @@ def _base_stages() -> tuple[Stage, ...]:
             st.append(Stage("gofer", ("recon_random",), GOFER_READS, stage_gofer,
                             "Gofer et al. 2021: ensemble, patterns, final network"))
     networks = tuple(s.name for s in st if s.name.startswith("recon_") and s.name != "recon_random")
-    st.append(Stage("evaluate", networks + ("patterns_fixed", "patterns_importance") + stage_kinds,
+    learned = tuple(f"patterns_{t}" for t in translator_stages())
+    st.append(Stage("evaluate", networks + ("patterns_fixed", "patterns_importance") + learned + stage_kinds,
                     ("evaluation.random_patterns", "evaluation.bootstrap", "evaluation.figures")
                     + switches
                     + SAMPLE_KEYS + INFERENCE_KEYS,
@@ -155,3 +178,23 @@ def _base_stages() -> tuple[Stage, ...]:
                                            "sampling.metric", "evaluation.metrics", "evaluation.figures"),
                     stage_report, "HTML report", main_only=True, salt=columns_salt("caption")))
     return tuple(st)
+
+
+def _learned_map_stages() -> list[Stage]:
+    """Per translator ``t`` that an importance kind's map needs: ``t`` (train it, after the Q
+    maps), ``sigma_t`` and ``patterns_t`` (as ``sigma`` and ``patterns_importance``, for its kinds
+    only, so that the other kinds' stages and fingerprints do not depend on it)."""
+    out = []
+    for t in translator_stages():
+        kinds = tuple(importance_kinds(t))
+        out += [
+            Stage(t, ("qmaps",), RGBD2Q_KEYS, stage_rgbd2q, f"train the two-pass translator {t}"),
+            Stage(f"sigma_{t}", (t, "recon_random"), SIGMA_KEYS + SAMPLE_KEYS + INFERENCE_KEYS,
+                  functools.partial(stage_sigma_learned, translator=t),
+                  f"choose sigma, blur and first-pass share of {' + '.join(kinds)} on validation",
+                  main_only=True, salt=kinds),
+            Stage(f"patterns_{t}", (f"sigma_{t}", t), PATTERN_KEYS + ("run.device",),
+                  functools.partial(stage_patterns_learned, translator=t),
+                  f"two passes: {' + '.join(kinds)} patterns", salt=kinds, per_frame=True),
+        ]
+    return out

@@ -178,6 +178,7 @@ def load_rgb2q(path, device="auto", batch_size: int = 4) -> RGB2QPredictor:
     Returns
     -------
     RGB2QPredictor
+        An :class:`~qguide.rgb2q.rgbd2q.RGBD2QPredictor` for a two-pass translator (``rgbd2q``).
 
     Raises
     ------
@@ -199,7 +200,9 @@ def load_rgb2q(path, device="auto", batch_size: int = 4) -> RGB2QPredictor:
     except QGuideError as exc:
         raise QGuideError(f"{path}: cannot rebuild translator {name!r} ({exc})") from None
     load_weights(path, model)
-    return RGB2QPredictor(model, extra["q_power"], extra["q_scale"], device, batch_size, meta)
+    # a translator may name its own predictor (rgbd2q: a map of RGB and a first pass)
+    cls = getattr(type(model), "predictor", RGB2QPredictor)
+    return cls(model, extra["q_power"], extra["q_scale"], device, batch_size, meta)
 
 
 def _load_ensemble(path, meta: dict, device, batch_size: int) -> RGB2QPredictor:

@@ -68,7 +68,11 @@ class PlainTranslator(nn.Module):
         self.head = nn.Conv2d(chans[0], output_nc, 1)
 
     def forward(self, rgb: torch.Tensor) -> torch.Tensor:
-        x = self.inc(rgb / 127.5 - 1.0)
+        return torch.tanh(self.raw(rgb / 127.5 - 1.0))
+
+    def raw(self, x: torch.Tensor) -> torch.Tensor:
+        """The U-Net on an input already normalised (about [-1, 1]), before the final tanh."""
+        x = self.inc(x)
         skips = [x]
         for d in self.down:
             x = d(x)
@@ -77,7 +81,7 @@ class PlainTranslator(nn.Module):
         for u in self.up:
             s = skips.pop()
             x = u(torch.cat([F.interpolate(x, size=s.shape[-2:], mode="bilinear", align_corners=False), s], 1))
-        return torch.tanh(self.head(x))
+        return self.head(x)
 
 
 __all__ = ["PRESETS", "PlainTranslator"]

@@ -63,6 +63,9 @@ class TranslatorSpec:
         ``size -> kwargs`` (or a function returning that mapping, read when first needed).
     doc : str
         One line for listings.
+    inputs : tuple of str
+        ``("rgb",)`` (paper Step 3) or ``("rgb", "first")``: a two-pass translator that also sees
+        a first pass's returns (:mod:`qguide.rgb2q.rgbd2q`).
     """
 
     name: str
@@ -71,6 +74,12 @@ class TranslatorSpec:
     discriminator: Callable[..., Any] | None = None
     presets: Mapping[str, Mapping] | Callable[[], Mapping[str, Mapping]] = field(default_factory=dict)
     doc: str = ""
+    inputs: tuple[str, ...] = ("rgb",)
+
+    @property
+    def two_pass(self) -> bool:
+        """Whether the translator also sees a first pass (``inputs = ("rgb", "first")``)."""
+        return "first" in self.inputs
 
     def preset_table(self) -> Mapping[str, Mapping]:
         """The ``size -> kwargs`` presets."""
@@ -80,7 +89,7 @@ class TranslatorSpec:
     def of(cls, spec: ModelSpec) -> "TranslatorSpec":
         """The view of a model of task ``"rgb2q"``."""
         disc = spec.build_discriminator if spec.adversarial else None
-        return cls(spec.name, spec.builder, spec.adversarial, disc, spec.sizes, spec.doc)
+        return cls(spec.name, spec.builder, spec.adversarial, disc, spec.sizes, spec.doc, spec.inputs)
 
 
 class _Translators(Mapping):

@@ -2,7 +2,8 @@
 
 * :class:`ReconDataset` - (rgb, sparse, target[, prior]) for depth completion (paper Steps 1
   and 5), with seeded augmentation (:class:`Augment`, :class:`FrameTransform`);
-* :class:`RGB2QDataset` - (rgb, target, q, depth) for RGB2Q (paper Step 3);
+* :class:`RGB2QDataset` - (rgb, target, q, depth) for RGB2Q (paper Step 3); with a
+  :class:`FirstPass`, the two-pass translator's input instead of the RGB image;
 * :func:`global_batches` / :func:`rank_batches` - an epoch's batches, the same on any world
   size: a permutation seeded by the seed and the epoch, split over ranks like
   ``DistributedSampler``.
@@ -288,12 +289,62 @@ class ReconDataset(Dataset):
         return tuple(items)
 
 
-class RGB2QDataset(Dataset):
-    """Lazy (rgb, target, q, depth) items; target = Q**power scaled to [-1, 1] (:func:`qguide.rgb2q.q_to_target`)."""
+@dataclass(frozen=True)
+class FirstPass:
+    """The first passes a two-pass translator (``rgbd2q``) is trained on.
 
-    def __init__(self, frames, qmaps, power, scale, seed, train, flip, augment: Augment | None = None):
+    Attributes
+    ----------
+    budget : int
+        B of the frames (both passes).
+    shares : tuple of float
+        The first-pass shares of B; each item draws one uniformly (seeded by the run's seed, the
+        epoch and the frame's name), so one network serves every share the sigma stage tries.
+    depth_threshold : float
+        DT: a first-pass pixel returns its ground-truth depth when ``0 < y <= DT``, else 0
+        (:func:`qguide.qmaps.sparse_from_mask`).
+    """
+
+    budget: int
+    shares: tuple[float, ...]
+    depth_threshold: float
+
+    def share(self, seed: int, epoch: int | None, name: str) -> float:
+        """The share of frame ``name`` in ``epoch`` (None: validation, fixed per frame)."""
+        rng = derive_rng(seed, "rgbd2q-share", name) if epoch is None else derive_rng(seed, "rgbd2q-share",
+                                                                                       epoch, name)
+        return float(self.shares[int(rng.integers(len(self.shares)))])
+
+    def record(self) -> dict:
+        return {"budget": int(self.budget), "shares": [float(a) for a in self.shares],
+                "depth_threshold": float(self.depth_threshold)}
+
+
+def first_pass_input(first: FirstPass, rgb: np.ndarray, depth: np.ndarray, share: float, power: float) -> np.ndarray:
+    """A two-pass translator's input (H, W, 6) float32 for a frame as the sensor sees it: the
+    coarse grid of ``floor(share * B)`` pixels measured from ``depth`` (:func:`qguide.rgb2q.rgbd2q.rgbd2q_inputs`)."""
+    from qguide.patterns.twopass import first_pass
+    from qguide.qmaps import sparse_from_mask
+    from qguide.rgb2q.rgbd2q import rgbd2q_inputs
+
+    mask = first_pass(depth.shape, first.budget, share)
+    return rgbd2q_inputs(rgb, sparse_from_mask(depth, mask, first.depth_threshold), power)[0]
+
+
+class RGB2QDataset(Dataset):
+    """Lazy (rgb, target, q, depth) items; target = Q**power scaled to [-1, 1] (:func:`qguide.rgb2q.q_to_target`).
+
+    With ``first`` (a two-pass translator, :class:`FirstPass`) the first item is the
+    translator's (H, W, 6) float32 input instead of the RGB image: a first pass of a drawn share
+    measured on the frame after its augmentation (the lattice stays the sensor's, the depth it
+    returns moves with the frame, as Q and the RGB image do).
+    """
+
+    def __init__(self, frames, qmaps, power, scale, seed, train, flip, augment: Augment | None = None,
+                 first: FirstPass | None = None):
         self.frames, self.qmaps, self.power, self.scale = frames, qmaps, power, scale
         self.seed, self.train, self.flip = seed, train, flip
+        self.first = first
         # zoom and colour jitter (``rgb2q.scale_aug`` / ``rgb2q.colour_aug``); without them the
         # flips are drawn as before, so that runs made before the options resume unchanged
         self.augment = augment if augment is not None and (augment.scale > 1.0 or augment.colour > 0.0) else None
@@ -316,6 +367,9 @@ class RGB2QDataset(Dataset):
                 rgb, t, q, depth = tr.image(rgb), tr.nearest(t), tr.nearest(q), tr.nearest(depth)
         elif self.train and self.flip and _flip(self.seed, self.epoch, f.name):
             rgb, t, q, depth = rgb[:, ::-1], t[:, ::-1], q[:, ::-1], depth[:, ::-1]
+        if self.first is not None:
+            share = self.first.share(self.seed, self.epoch if self.train else None, f.name)
+            rgb = first_pass_input(self.first, rgb, np.ascontiguousarray(depth), share, self.power)
         return tuple(torch.from_numpy(np.array(a, order="C")) for a in (rgb, t, q, depth))
 
 
@@ -366,4 +420,4 @@ def rank_batches(ds: Dataset, batch_size: int, seed: int, epoch: int, shuffle: b
         yield tensors, m, len(b)
 
 
-__all__ = ["Augment", "FrameTransform", "LATTICE_PATTERNS", "RGB2QDataset", "ReconDataset", "global_batches", "load_q", "loader", "phase_counts", "rank_batches"]
+__all__ = ["Augment", "FirstPass", "FrameTransform", "LATTICE_PATTERNS", "RGB2QDataset", "ReconDataset", "global_batches", "load_q", "loader", "phase_counts", "rank_batches"]

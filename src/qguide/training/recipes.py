@@ -213,6 +213,16 @@ class RGB2QSettings(RGB2QTraining, RGB2QObjective):
 
 
 @dataclass
+class RGBD2QTraining(RGB2QTraining):
+    """How the two-pass translator ``rgbd2q`` is trained (``[train.rgbd2q]``): RGB2Q's loop and L1
+    regression onto the same targets (:mod:`qguide.rgb2q.rgbd2q`; it has no discriminator)."""
+
+    adversarial: bool = retune(RGB2QTraining, "adversarial", False)
+    lr: float | None = retune(RGB2QTraining, "lr", 1e-3)
+    epochs: int = retune(RGB2QTraining, "epochs", 10)
+
+
+@dataclass
 class FinetuneRecipe(ReconSettings):
     """The recipe of the networks that may start from DepthReconRand's weights (``[train.recon_finetune]``,
     ``[train.recon_importance]``).
@@ -324,4 +334,4 @@ def loop_fields() -> tuple[str, ...]:
                  if not f.metadata.get("inert") and f.name not in RESUMABLE) + ("seed",)
 
 
-__all__ = ["BranchRecipe", "FinetuneRecipe", "Q_POWER", "RGB2QConfig", "RGB2QObjective", "RGB2QSettings", "RGB2QTraining", "ReconSettings", "RunSettings", "TrainConfig", "TrainSettings", "run_config"]
+__all__ = ["BranchRecipe", "FinetuneRecipe", "Q_POWER", "RGB2QConfig", "RGB2QObjective", "RGB2QSettings", "RGB2QTraining", "RGBD2QTraining", "ReconSettings", "RunSettings", "TrainConfig", "TrainSettings", "run_config"]

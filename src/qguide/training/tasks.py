@@ -32,7 +32,7 @@ from qguide.core.errors import ConfigError, DataError
 from qguide.metrics import evaluate, get_metric
 from qguide.nets import DEPTH_MODELS, create_model, forward_padded, pad_to_multiple, uses_linear_prior
 from qguide.core.seeding import derive_rng, derive_seed
-from qguide.training.data import Augment, RGB2QDataset, ReconDataset, load_q
+from qguide.training.data import Augment, FirstPass, RGB2QDataset, ReconDataset, load_q
 from qguide.training.loop import Share, TrainEnv, WarmupCosine, config_record, fingerprint, fit, names_hash
 from qguide.training.memory import micro_slices
 from qguide.training.recipes import ReconSettings, RGB2QSettings, own_fields
@@ -430,11 +430,16 @@ class RGB2QTask:
 
     def __init__(self, model_name: str, model_kwargs: dict, train_frames: Sequence[Frame], val_frames: Sequence[Frame],
                  qmaps: Callable[[str], np.ndarray], cfg, env: TrainEnv, out_dir, options: dict,
-                 depth_threshold: float = np.inf, discriminator_kwargs: dict | None = None):
+                 depth_threshold: float = np.inf, discriminator_kwargs: dict | None = None,
+                 first: FirstPass | None = None):
         from qguide.nets.pix2pixhd import VGG19Features
         from qguide.rgb2q.translators import create_translator, translator_spec
 
         spec = translator_spec(model_name)
+        if spec.two_pass != (first is not None):
+            raise ConfigError(f"translator {spec.name!r} " + ("sees a first pass: give its first passes (first=)"
+                                                              if spec.two_pass else "sees RGB only: first= is not for it"))
+        self.label = "rgbd2q" if first is not None else "rgb2q"
         self.cfg, self.env = cfg, env
         self.model_name = model_name = spec.name
         self.dt = dt = float(depth_threshold)
@@ -480,16 +485,19 @@ class RGB2QTask:
             scale = q_target_scale(qmaps, train_frames, power, cfg.seed)
         self.scale = scale
         augment = Augment(flip=bool(cfg.flip), scale=float(options["scale_aug"]), colour=float(options["colour_aug"]))
-        self.train_data = RGB2QDataset(train_frames, qmaps, power, scale, cfg.seed, True, cfg.flip, augment)
-        self.val_data = RGB2QDataset(val_frames, qmaps, power, scale, cfg.seed, False, False)
+        self.train_data = RGB2QDataset(train_frames, qmaps, power, scale, cfg.seed, True, cfg.flip, augment, first)
+        self.val_data = RGB2QDataset(val_frames, qmaps, power, scale, cfg.seed, False, False, first=first)
         augmentation = {"augment": {"scale": augment.scale, "colour": augment.colour}}
+        if first is not None:  # (an RGB-only translator's fingerprint is unchanged)
+            augmentation["first_pass"] = first.record()
         self.fingerprint = fingerprint("rgb2q", cfg, augmentation, model_name=model_name, model_kwargs=kwargs, power=power,
                                        adversarial=adversarial, depth_threshold=dt, discriminator=self.dk,
                                        l1_weight=self.l1w, fm_weight=self.fm_weight, vgg=obj["vgg"],
                                        vgg_weight=self.vgg_weight, train=names_hash(train_frames),
                                        val=names_hash(val_frames))
         self.extra = {"task": "rgb2q", "q_power": power, "q_scale": float(scale), "adversarial": adversarial,
-                      "depth_threshold": dt, "discriminator_kwargs": self.dk, "train_config": config_record(cfg)}
+                      "depth_threshold": dt, "discriminator_kwargs": self.dk, "train_config": config_record(cfg),
+                      **({"first_pass": first.record()} if first is not None else {})}
 
     def training_step(self, batch: tuple, share: Share) -> torch.Tensor:
         """One generator step (and, adversarially, one discriminator step); returns the generator loss.
@@ -557,7 +565,7 @@ def train_rgb2q(model_name: str, model_kwargs: dict, train_frames: Sequence[Fram
                 qmaps: Callable[[str], np.ndarray], cfg, out_dir, power: float | None = None,
                 adversarial: bool | None = None, depth_threshold: float = np.inf, discriminator_kwargs: dict | None = None,
                 l1_weight: float | None = None, fm_weight: float | None = None, vgg_weights=None,
-                vgg_weight: float | None = None) -> Path:
+                vgg_weight: float | None = None, first: FirstPass | None = None) -> Path:
     """Train an RGB2Q translator on (RGB, Q) pairs (paper Step 3); returns the best checkpoint path.
 
     Parameters
@@ -591,6 +599,10 @@ def train_rgb2q(model_name: str, model_kwargs: dict, train_frames: Sequence[Fram
     discriminator_kwargs : dict, optional
         Extra discriminator kwargs over ``input_nc=4``, ``ndf``, ``n_layers``, ``num_D`` of the
         options (default ``ndf = min(64, ngf)``, 3 layers, 2 scales).
+    first : FirstPass, optional
+        For a two-pass translator (``rgbd2q``, :mod:`qguide.rgb2q.rgbd2q`), required there and
+        refused elsewhere: the first passes its inputs are made of
+        (:class:`~qguide.training.data.FirstPass`); the target, loss and loop are RGB2Q's.
 
     Returns
     -------
@@ -615,7 +627,7 @@ def train_rgb2q(model_name: str, model_kwargs: dict, train_frames: Sequence[Fram
                             vgg_weights=vgg_weights, vgg_weight=vgg_weight)
     env = TrainEnv.setup(cfg)
     task = RGB2QTask(spec.name, model_kwargs, train_frames, val_frames, qmaps, cfg, env, out_dir, options,
-                     depth_threshold=depth_threshold, discriminator_kwargs=discriminator_kwargs)
+                     depth_threshold=depth_threshold, discriminator_kwargs=discriminator_kwargs, first=first)
     return fit(task, cfg, out_dir)
 
 

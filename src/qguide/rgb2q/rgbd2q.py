@@ -1,0 +1,198 @@
+"""The learned two-pass translator ``rgbd2q``: Q-hat from the RGB image and a first pass.
+
+The two-pass kinds (:mod:`qguide.patterns.twopass`) measure a first pass, the coarse grid share
+of Step 4, before placing the rest. ``twopass_rule`` places the rest on the depth edges of the
+first pass (:func:`~qguide.patterns.twopass.depth_edge_importance`, map ``r``); ``twopass``
+places it on this translator's map, which **contains the rule**:
+
+* input (:func:`rgbd2q_inputs`, 6 channels): the RGB image (0..255); the first pass's
+  interpolated log depth minus the median log depth of its returns (a room's scale does not
+  matter; 0 everywhere when nothing returned); the mask of its returns; and the rule's map in
+  RGB2Q's target space, ``u = (r / max r) ** power`` (normalised per frame, in [0, 1]);
+* output: a bounded correction of the rule in that target space,
+  ``t = 2 clip(u + bound tanh(z), 0, 1) - 1`` (``z`` a U-Net's output, :class:`RGBD2Q`), trained
+  by L1 onto the same targets as RGB2Q (paper Step 3: ``Q**power`` scaled to [-1, 1], same P,
+  same M), so it learns where the rule is wrong (sky, distant facades) and keeps it elsewhere;
+* the last layer starts at zero, so an untrained translator's correction is exactly 0 and its
+  map (:meth:`RGBD2QPredictor.predict_map`, ``r * ((u + c) / u) ** (1 / power)``) is the
+  rule's map bit for bit: ``twopass`` then places exactly ``twopass_rule``'s pattern.
+
+Why a correction and not the rule as one more input: a network that merely sees ``u`` starts
+from noise and must relearn the rule from the few rooms it is trained on (the issue's check:
+behind the rule away from home); a bounded correction starts at the rule and can move only
+``bound`` away from it in the target space.
+
+References
+----------
+Tcenov & Gilboa, "How to Guide Adaptive Depth Sampling?", CVPR 2022, Step 3 (the translator and
+its target) and Step 4 (the coarse grid, here the first pass).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from qguide.core.errors import ConfigError
+from qguide.core.settings import setting
+from qguide.nets.registry import register_model
+from qguide.rgb2q.model import RGB2QPredictor
+from qguide.rgb2q.plain import PlainTranslator
+from qguide.training.recipes import Q_POWER
+
+#: channels of the translator's input (RGB, normalised log depth, return mask, rule map)
+INPUT_CHANNELS = 6
+
+#: size -> constructor kwargs (the backbone of the ``regression`` translator)
+PRESETS = {
+    "tiny": {"width": 4, "levels": 2},
+    "cpu": {"width": 12, "levels": 3},
+    "paper": {"width": 32, "levels": 4},
+}
+
+
+def rgbd2q_inputs(rgb: np.ndarray, first_sparse: np.ndarray, power: float = Q_POWER):
+    """The translator's input for one frame and the rule's map it corrects.
+
+    Parameters
+    ----------
+    rgb : ndarray (H, W, 3) uint8
+    first_sparse : ndarray (H, W)
+        Metres at the first-pass pixels that returned, 0 elsewhere (``sparse_from_mask``).
+    power : float
+        RGB2Q's target power (:data:`~qguide.training.recipes.Q_POWER`).
+
+    Returns
+    -------
+    x : ndarray (H, W, 6) float32
+        RGB (0..255), log depth minus the median log depth of the returns (0 without a return),
+        the returns' mask (0/1), ``u = (r / max r) ** power``.
+    r : ndarray (H, W) float64
+        The rule's map, :func:`~qguide.patterns.twopass.depth_edge_importance` with no blur
+        (the sigma stage chooses the blur, as for ``twopass_rule``).
+    """
+    from qguide.patterns.twopass import depth_edge_importance, first_pass_depth
+
+    rgb = np.asarray(rgb)
+    sp = np.nan_to_num(np.asarray(first_sparse, dtype=np.float64), nan=0.0)
+    if rgb.ndim != 3 or rgb.shape[-1] != 3 or rgb.shape[:2] != sp.shape:
+        raise ConfigError(f"rgbd2q: the RGB image {rgb.shape} and the first pass {sp.shape} do not match")
+    r = depth_edge_importance(sp, blur=0.0)
+    u = (r / float(r.max())) ** float(power)
+    logd = first_pass_depth(sp)
+    if logd is None:
+        logd = np.zeros(sp.shape)
+    else:
+        logd = logd - float(np.median(np.log(sp[sp > 0])))
+    x = np.concatenate([rgb.astype(np.float32), logd[..., None].astype(np.float32),
+                        (sp > 0)[..., None].astype(np.float32), u[..., None].astype(np.float32)], axis=-1)
+    return x, r
+
+
+@dataclass(frozen=True)
+class RGBD2QParams:
+    """The keywords of :class:`RGBD2Q`."""
+
+    width: int = setting(32, "channels of the finest level of the U-Net (doubled per level down)", ge=1, le=4096)
+    levels: int = setting(4, "stride-2 stages (pad_multiple = 2**levels)", ge=1, le=6)
+    bound: float = setting(0.5, "largest correction of the rule's map in the target space [0, 1]", gt=0, le=1)
+
+
+@register_model("rgbd2q", task="rgb2q", params=RGBD2QParams, sizes=PRESETS, inputs=("rgb", "first"),
+                doc="Two-pass translator: a bounded correction of the depth-edge rule from RGB + a first pass.")
+class RGBD2Q(nn.Module):
+    """``forward(x (N, 6, H, W)) -> t (N, 1, H, W)`` in [-1, 1]: the rule corrected (module notes).
+
+    Parameters
+    ----------
+    width, levels : int
+        The U-Net backbone (:class:`~qguide.rgb2q.plain.PlainTranslator`, 6 input channels).
+    bound : float
+        The correction's bound in the target space ``u`` in [0, 1].
+    """
+
+    def __init__(self, width: int = 32, levels: int = 4, bound: float = 0.5):
+        super().__init__()
+        self.body = PlainTranslator(INPUT_CHANNELS, 1, width, levels)
+        nn.init.zeros_(self.body.head.weight)  # an untrained translator gives the rule exactly
+        nn.init.zeros_(self.body.head.bias)
+        self.pad_multiple = self.body.pad_multiple
+        self.bound = float(bound)
+
+    def correction(self, x: torch.Tensor) -> torch.Tensor:
+        """``bound * tanh(z)`` (N, 1, H, W): what is added to the rule's ``u``."""
+        feats = torch.cat([x[:, :3] / 127.5 - 1.0, x[:, 3:4], x[:, 4:6] * 2.0 - 1.0], 1)
+        return self.bound * torch.tanh(self.body.raw(feats))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        u = x[:, 5:6]
+        return 2.0 * (u + self.correction(x)).clamp(0.0, 1.0) - 1.0
+
+
+class RGBD2QPredictor(RGB2QPredictor):
+    """A trained (or untrained) ``rgbd2q`` translator: the map of the ``twopass`` kind.
+
+    Loaded by :func:`qguide.rgb2q.load_rgb2q` (or :func:`load_rgbd2q`) from a checkpoint of
+    :func:`qguide.training.train_rgb2q`; weights only (safetensors), no pickled code.
+    """
+
+    def predict_q(self, rgb: np.ndarray) -> np.ndarray:
+        raise ConfigError(f"translator {self.meta.get('model_name', 'rgbd2q')!r} needs a first pass: "
+                          "use predict_map(rgb, first_sparse)")
+
+    def predict_map(self, rgb: np.ndarray, first_sparse: np.ndarray) -> np.ndarray:
+        """The second pass's map of one frame: the rule's map ``r`` times the correction's factor.
+
+        Parameters
+        ----------
+        rgb : ndarray (H, W, 3) uint8
+        first_sparse : ndarray (H, W)
+            The first pass's returns in metres (0 elsewhere).
+
+        Returns
+        -------
+        ndarray (H, W) float64
+            ``r * (clip(u + c, 0, 1) / u) ** (1 / power)``: finite, >= 0; ``r`` exactly where
+            the correction ``c`` is 0 (an untrained translator). Gaussian sampling does not
+            depend on a map's scale, so the map keeps the rule's units.
+        """
+        from qguide.nets.common import pad_to_multiple
+
+        x, r = rgbd2q_inputs(rgb, first_sparse, self.power)
+        h, w = r.shape
+        xt = torch.from_numpy(x).permute(2, 0, 1)[None].to(self.device)
+        with torch.inference_mode():
+            c = self.model.correction(pad_to_multiple(xt, int(self.model.pad_multiple), "reflect"))
+            c = c[0, 0, :h, :w].float().cpu().numpy()
+        u = x[..., 5]
+        factor = (np.clip(u + c, 0.0, 1.0) / u) ** np.float32(1.0 / self.power)
+        return r * factor.astype(np.float64)
+
+
+#: what :func:`qguide.rgb2q.load_rgb2q` returns for an rgbd2q checkpoint
+RGBD2Q.predictor = RGBD2QPredictor
+
+
+def untrained_rgbd2q(size: str = "tiny", power: float = Q_POWER, device="cpu") -> RGBD2QPredictor:
+    """An ``rgbd2q`` predictor with fresh weights (its map is the rule's exactly)."""
+    from qguide.rgb2q.translators import create_translator
+
+    return RGBD2QPredictor(create_translator("rgbd2q", size=size), power, 1.0, device)
+
+
+def load_rgbd2q(path, device="auto") -> RGBD2QPredictor:
+    """:func:`qguide.rgb2q.load_rgb2q` for a two-pass translator; ConfigError for any other."""
+    from qguide.rgb2q.model import load_rgb2q
+
+    pred = load_rgb2q(path, device=device)
+    if not isinstance(pred, RGBD2QPredictor):
+        raise ConfigError(f"{path}: translator {pred.meta.get('model_name')!r} is not a two-pass translator "
+                          f"(an rgbd2q checkpoint is needed)")
+    return pred
+
+
+__all__ = ["INPUT_CHANNELS", "RGBD2Q", "RGBD2QParams", "RGBD2QPredictor", "load_rgbd2q", "rgbd2q_inputs",
+           "untrained_rgbd2q"]
