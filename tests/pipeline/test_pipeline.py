@@ -356,3 +356,25 @@ def test_the_twopass_kind_changes_nothing_else_in_the_run(reference_run, tmp_pat
     with_it, without = _table(rundir), _table(tmp_path / "without")
     assert set(with_it) - set(without) == {"twopass"}
     assert {k: v for k, v in with_it.items() if k != "twopass"} == without
+
+
+def test_the_run_as_a_sensor_places_its_twopass_patterns(reference_run):
+    """Sampler.from_run finds the run's rgbd2q network and chosen share: the first pass, then the
+    full pattern of a test frame from its returns, is the pattern the run stored for it."""
+    import numpy as np
+
+    from qguide import Sampler
+    from qguide.data.datasets import load_reference_split
+    from qguide.pipeline.layout import RunLayout
+    from qguide.qmaps import sparse_from_mask
+
+    rundir, _ = reference_run
+    table = json.loads((rundir / "table1.json").read_text())
+    s = Sampler.from_run(rundir, device="cpu")
+    assert set(s.spec.translators) == {"rgbd2q"}
+    f = load_reference_split(rundir / "data", "test")[0]
+    budget = table["budget"]
+    first = s.first_pass(f.rgb, budget, "twopass")
+    mask = s.pattern(f.rgb, budget, "twopass", first=sparse_from_mask(f.depth, first, 100.0))
+    assert mask.sum() == budget and not (first & ~mask).any()
+    np.testing.assert_array_equal(mask, RunLayout(rundir).patterns("twopass").load_mask("test", f.name, f.shape))

@@ -104,9 +104,11 @@ def _constraint_fields() -> tuple[str, ...]:
     return tuple(f.name for f in dataclasses.fields(SensorConstraints))
 
 
-def _two_pass_maps(k, rgb: np.ndarray, first, budget: int, share: float, previous=None) -> np.ndarray:
+def _two_pass_maps(k, rgb: np.ndarray, first, budget: int, share: float, previous=None,
+                   translator=None) -> np.ndarray:
     """A two-pass kind's maps of a batch from the first pass's returns (checked to lie on it), with
-    the previous frames' completed depth (:func:`qguide.patterns.twopass.with_previous`) when given."""
+    the previous frames' completed depth (:func:`qguide.patterns.twopass.with_previous`) when given;
+    ``translator``: the loaded two-pass translator a learned kind (``twopass``) maps with."""
     from qguide.patterns.twopass import first_pass, with_previous
 
     n, h, w = rgb.shape[:3]
@@ -117,7 +119,8 @@ def _two_pass_maps(k, rgb: np.ndarray, first, budget: int, share: float, previou
         raise DataError(f"first= holds {int(stray.sum())} sample(s) outside the first pass of B = {budget} "
                         f"(share {share:g}: {int(expected.sum())} grid pixels, Sampler.first_pass)")
     prev = None if previous is None else _as_batch_sparse(previous, (n, h, w), require_samples=False, what="previous depth")
-    return np.stack([np.asarray(with_previous(k.map_fn(rgb[i], fp[i]), None if prev is None else prev[i], 0.0),
+    args = (translator,) if k.learned_map else ()
+    return np.stack([np.asarray(with_previous(k.map_fn(rgb[i], fp[i], *args), None if prev is None else prev[i], 0.0),
                                 dtype=np.float32) for i in range(n)])
 
 
@@ -298,6 +301,7 @@ class Sampler:
         self.stream_stats = None
         self.stream_check = None
         self._rgb2q = None
+        self._translators: dict = {}
         self._nets: dict[str, Any] = {}
         self._warned: set[str] = set()
 
@@ -490,6 +494,21 @@ class Sampler:
             self._rgb2q = pred
         return self._rgb2q
 
+    def _translator(self, kind: str):
+        """The loaded two-pass translator of a learned two-pass kind (``twopass``: ``rgbd2q``)."""
+        from qguide.patterns.kinds import get_kind
+
+        name = get_kind(kind).translator
+        path = dict(getattr(self.spec, "translators", {}) or {}).get(name)
+        if path is None:
+            raise ConfigError(f"model {self.name}: has no {name} network, which the {kind!r} pattern needs "
+                              f"(a run with stage {name}; kind 'twopass_rule' needs none)")
+        if name not in self._translators:
+            from qguide.rgb2q.rgbd2q import load_rgbd2q
+
+            self._translators[name] = load_rgbd2q(path, device=self.device)
+        return self._translators[name]
+
     def _trace_shape(self) -> tuple[int, int]:
         return tuple(self.spec.train_shape) if self.spec.train_shape else (64, 64)
 
@@ -670,7 +689,8 @@ class Sampler:
         params = self.sampling_for((h, w), B, kind)
         if k.two_pass:
             t = time.perf_counter()
-            q = _two_pass_maps(k, rgb, first, B, params["grid_fraction"], previous)
+            tr = self._translator(kind) if k.learned_map else None
+            q = _two_pass_maps(k, rgb, first, B, params["grid_fraction"], previous, tr)
             timings = {"map": time.perf_counter() - t}
         elif k.when == "importance" and k.map_source == "rgb":  # a hand-made map of the RGB image (edges)
             t = time.perf_counter()

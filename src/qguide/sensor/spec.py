@@ -56,6 +56,9 @@ class SamplerSpec:
         ``sigma``, ``smoothing`` (and ``grid_fraction``) chosen for other importance kinds whose
         map is made from RGB alone (``edges``: the image gradient), each tuned by the run's sigma
         stage like ``importance``'s; a kind or key missing here uses ``sampling``'s.
+    translators : dict name -> Path, optional
+        The two-pass translators (``rgbd2q``) a learned two-pass kind (``twopass``) needs, by
+        name; a model without one has no such kind.
     """
 
     rgb2q: Path | None
@@ -72,6 +75,7 @@ class SamplerSpec:
     onnx_dir: Path | None = None
     extra: dict = field(default_factory=dict, compare=False)
     kind_sampling: Mapping[str, Mapping[str, float]] = field(default_factory=dict)
+    translators: Mapping[str, Path] = field(default_factory=dict)
 
 
 def check_sampling(sampling: Mapping[str, Any] | None) -> dict[str, float]:
@@ -202,20 +206,44 @@ def spec_from_run(rundir) -> SamplerSpec:
                      for name, k in KINDS.items()
                      if k.when == "importance" and k.map_source in ("rgb", "first") and isinstance(sig.get(name), dict)
                      and "sigma" in sig[name]}
+    translators = _run_translators(lay, kind_sampling)
     rgb2q = lay.rgb2q_checkpoint if lay.rgb2q_checkpoint.is_file() else None
-    _verify_used(rundir, lay, rgb2q, nets)
+    _verify_used(rundir, lay, rgb2q, nets, translators)
     shape, budget = _run_shape_budget(rundir, lay)
     return SamplerSpec(rgb2q, nets, check_sampling(sampling), predictor, shape, budget,
                        float(key("sampling.depth_threshold")), str(key("sampling.metric")), 1.0,
-                       name=rundir.name, source=str(rundir), kind_sampling=check_kind_sampling(kind_sampling))
+                       name=rundir.name, source=str(rundir), kind_sampling=check_kind_sampling(kind_sampling),
+                       translators=translators)
 
 
-def _verify_used(rundir: Path, lay, rgb2q, nets) -> None:
+def _run_translators(lay, kind_sampling: dict) -> dict:
+    """The run's two-pass translators (stage ``rgbd2q``) whose kinds' sampling was chosen; their
+    kinds' chosen sampling (``sigma_rgbd2q``) is added to ``kind_sampling``."""
+    from qguide.core.atomic import read_json
+    from qguide.patterns.kinds import KINDS
+
+    out = {}
+    for name, k in KINDS.items():
+        ckpt = lay.stage_dir(str(k.translator)) / "best.safetensors" if k.learned_map else None
+        sig = lay.sigma_file_of(name) if k.learned_map else None
+        if ckpt is None or not ckpt.is_file() or not sig.is_file():
+            continue
+        chosen = read_json(sig).get(name)
+        if isinstance(chosen, dict) and "sigma" in chosen:
+            kind_sampling[name] = {"sigma": float(chosen["sigma"]), "smoothing": float(chosen.get("smoothing", 0.0)),
+                                   "grid_fraction": float(chosen["grid_fraction"])}
+            out[str(k.translator)] = ckpt
+    return out
+
+
+def _verify_used(rundir: Path, lay, rgb2q, nets, translators=None) -> None:
     """The run's files the model loads, checked against the hashes their stages recorded."""
     from qguide.sensor.verify import verify_run_files
 
-    ckpts = [p for p in (rgb2q, *nets.values()) if p is not None]
-    verify_run_files(rundir, [lay.sigma_file, *ckpts, *(Path(str(p) + ".json") for p in ckpts)])
+    ckpts = [p for p in (rgb2q, *nets.values(), *(translators or {}).values()) if p is not None]
+    sigmas = [lay.sigma_file] + [p.parent.parent / f"sigma_{p.parent.name}" / "sigma.json"
+                                 for p in (translators or {}).values()]
+    verify_run_files(rundir, [*sigmas, *ckpts, *(Path(str(p) + ".json") for p in ckpts)])
 
 
 def _run_shape_budget(rundir: Path, lay) -> tuple[tuple[int, int] | None, int | None]:
