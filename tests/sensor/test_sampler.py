@@ -723,7 +723,8 @@ def test_export_cli_on_a_run(run, tmp_path):
     assert r.returncode == 0, r.stderr
     names = sorted(p.name for p in (tmp_path / "onnx").iterdir())
     assert names == ["onnx.json", "recon_edges.onnx", "recon_grid.onnx", "recon_importance.onnx",
-                     "recon_random.onnx", "recon_superpixel.onnx", "recon_twopass_rule.onnx", "rgb2q.onnx"]
+                     "recon_random.onnx", "recon_superpixel.onnx", "recon_twopass.onnx", "recon_twopass_rule.onnx",
+                     "rgb2q.onnx"]
     s = Sampler.from_run(run, backend="onnxruntime", onnx_dir=tmp_path / "onnx")
     t = Sampler.from_run(run)
     rgb = np.repeat(np.repeat(load_reference_split(run / "data", "test")[0].rgb, 2, 0), 2, 1)
