@@ -274,7 +274,8 @@ def test_qmap_comparison_cell_of_the_run_is_its_stored_q_map(linear_run, rel_run
         assert (rundir / "report" / "fig_training.png").is_file()
         # the two passes of the two-pass rule, drawn by the report and embedded in it
         assert (rundir / "report" / "fig_twopass.png").is_file()
-        assert "The two passes of Two-pass rule" in (rundir / "report.html").read_text(encoding="utf-8")
+        html = (rundir / "report.html").read_text(encoding="utf-8")
+        assert "The two passes of Two-pass rule (depth edges of a first pass) and Two-pass (ours, RGB-D Q-hat)" in html
 
 
 def test_bad_frame_fail_or_skip(tmp_path):

@@ -298,19 +298,24 @@ def _two_pass_views(ctx, table: dict):
     from qguide.patterns.twopass import first_pass
     from qguide.pipeline.sampling_stages import first_pass_map
 
-    kinds = [k for k in table["patterns"] if k in KINDS and KINDS[k].two_pass]
+    kinds = [k for k in KINDS if k in table["patterns"] and KINDS[k].two_pass]  # registration order
     test = ctx.split("test")
     idx = figure_frames(len(test), ctx.cfg.evaluation.figures, most=2)
     if not kinds or not idx:
         return None
     budget, dt = int(table["budget"]), float(table["depth_threshold"])
+    translators = {k: _translator_of(ctx, k) for k in kinds}
+    kinds = [k for k in kinds if k in table.get("sampling", {}) and (translators[k] is not None
+                                                                      or not KINDS[k].learned_map)]
+    if not kinds:
+        return None
     items = []
     for i in idx:
         f, views = test[i], []
         for k in kinds:
             s = table["sampling"][k]
             first = first_pass(f.shape, budget, float(s["grid_fraction"]))
-            qmap = first_pass_map(k, f, budget, float(s["grid_fraction"]), dt)
+            qmap = first_pass_map(k, f, budget, float(s["grid_fraction"]), dt, translators[k])
             if float(s["smoothing"]) > 0:
                 qmap = smooth_map(qmap, float(s["smoothing"]))
             views.append(TwoPassView(k, first, sparse_from_mask(f.depth, first, dt), qmap,
@@ -318,6 +323,20 @@ def _two_pass_views(ctx, table: dict):
                                      float(s["grid_fraction"]), float(s["sigma"])))
         items.append((f, views))
     return items
+
+
+def _translator_of(ctx, kind: str):
+    """The trained translator a learned two-pass kind's map needs (this branch's), None otherwise
+    or when the run has none (a kind unregistered since, a stage skipped)."""
+    t = KINDS[kind].translator
+    if t is None:
+        return None
+    path = ctx.layout.stage_dir(t) / "best.safetensors"
+    if not path.is_file():
+        return None
+    from qguide.rgb2q.rgbd2q import load_rgbd2q
+
+    return load_rgbd2q(path, device=ctx.cfg.run.device)
 
 
 def _two_pass_figure(ctx, table: dict):
