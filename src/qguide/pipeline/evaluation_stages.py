@@ -336,7 +336,7 @@ def _translator_of(ctx, kind: str):
         return None
     from qguide.rgb2q.rgbd2q import load_rgbd2q
 
-    return load_rgbd2q(path, device=ctx.cfg.run.device)
+    return load_rgbd2q(path, device="cpu")  # two figure frames; the report reads no device setting
 
 
 def _two_pass_figure(ctx, table: dict):
