@@ -116,6 +116,27 @@ def test_resume_is_bit_identical(tmp_path, name):
     assert _weights(a / "last.train.safetensors").keys() == _weights(b / "last.train.safetensors").keys()
 
 
+def test_a_save_interrupted_between_its_two_files_restarts_and_gives_the_same_weights(tmp_path):
+    """Killed between the renames of last.train.* (epoch 2) and last.* (still epoch 1): the pair
+    cannot resume, so training restarts from epoch 1 (with a warning) and ends where an
+    uninterrupted run does."""
+    import shutil
+
+    frames, val = [_frame(i) for i in range(3)], [_frame(7)]
+    kw = model_kwargs("unet", "tiny")
+    a, b = tmp_path / "a", tmp_path / "b"
+    train_recon("unet", kw, frames, val, "random", 120, "rmse", DT, _cfg(epochs=2), a)
+    train_recon("unet", kw, frames, val, "random", 120, "rmse", DT, _cfg(epochs=1), b)
+    for name in ("last.train.safetensors", "last.train.safetensors.json"):  # the newer half of epoch 2's save
+        if (a / name).is_file():
+            shutil.copy(a / name, b / name)
+    with pytest.warns(RuntimeWarning, match="restarts from epoch 1"):
+        train_recon("unet", kw, frames, val, "random", 120, "rmse", DT, _cfg(epochs=2), b)
+    wa, wb = _weights(a / "last.safetensors"), _weights(b / "last.safetensors")
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
+    assert len((b / "log.csv").read_text().splitlines()) == 3  # epochs 1 and 2, once each
+
+
 def test_done_json_makes_rerun_a_noop_and_config_change_refused(tmp_path, monkeypatch):
     frames = [_frame(0), _frame(1)]
     kw = model_kwargs("unet", "tiny")

@@ -366,7 +366,8 @@ def training_curves(run) -> list:
             continue
         logs = [folder / "log.csv", *sorted(folder.glob("*/log.csv")), *sorted(folder.glob("*/*/log.csv"))]
         base = st.name.partition("@")[0]
-        family = "RGB2Q translator (Step 3)" if base == "rgb2q" else "depth-completion networks"
+        family = {"rgb2q": "RGB2Q translator (Step 3)",
+                  "rgbd2q": "two-pass translator (rgbd2q)"}.get(base, "depth-completion networks")
         for log in logs:
             if not log.is_file():
                 continue

@@ -44,6 +44,7 @@ import io
 import json
 import math
 import time
+import warnings
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Protocol, Sequence
@@ -439,8 +440,10 @@ def is_done(out_dir, fingerprint: dict, epochs: int) -> bool:
     return bool(finished) and (out_dir / "best.safetensors").is_file()
 
 
-def _resume(task: Task, out_dir: Path, last_path: Path) -> tuple:
-    """Load ``last``'s weights and training state into ``task``; returns ``(start, best, best_epoch, bad, history)``."""
+def _resume(task: Task, out_dir: Path, last_path: Path) -> tuple | None:
+    """Load ``last``'s weights and training state into ``task``; returns ``(start, best, best_epoch, bad, history)``,
+    or None (start afresh, with a warning) when the two files are of different epochs (a save interrupted
+    between its two renames)."""
     fp, modules = task.fingerprint, task.modules
     meta = read_checkpoint_meta(last_path)
     if meta["extra"].get("fingerprint") != fp:
@@ -449,8 +452,13 @@ def _resume(task: Task, out_dir: Path, last_path: Path) -> tuple:
     ts = load_train_state(last_path)
     st = ts["state"]
     if int(st["epoch"]) + 1 != int(meta["extra"].get("epoch", -1)):
-        raise QGuideError(f"{train_state_path(last_path)}: training state (epoch {int(st['epoch']) + 1}) does not match "
-                          f"{last_path.name} (epoch {meta['extra'].get('epoch')}); delete both to restart")
+        # killed between the two renames of an epoch's checkpoint: the pair is of two epochs and
+        # neither can go on; training restarts from its first epoch, which is deterministic, so
+        # the rerun gives the uninterrupted run's result (it only costs the epochs done)
+        warnings.warn(f"{train_state_path(last_path)}: training state (epoch {int(st['epoch']) + 1}) does not match "
+                      f"{last_path.name} (epoch {meta['extra'].get('epoch')}), an interrupted save; training "
+                      f"restarts from epoch 1", RuntimeWarning, stacklevel=2)
+        return None
     load_weights(last_path, modules["model"])
     for k, m in modules.items():
         if k != "model":
@@ -556,8 +564,9 @@ def fit(task: Task, cfg, out_dir) -> Path:
     if is_done(out_dir, fp, cfg.epochs):
         return best_path
     start, best, best_epoch, bad, history, stopped = 0, None, -1, 0, [], False
-    if last_path.is_file() and sidecar_path(last_path).is_file():
-        start, best, best_epoch, bad, history = _resume(task, out_dir, last_path)
+    resumed = _resume(task, out_dir, last_path) if last_path.is_file() and sidecar_path(last_path).is_file() else None
+    if resumed is not None:
+        start, best, best_epoch, bad, history = resumed
         stopped = bad >= cfg.patience
     metric_name, higher_better = task.metric_name, task.higher_better
     if start == 0 and best is None and getattr(task, "validate_start", False):
