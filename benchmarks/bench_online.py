@@ -200,7 +200,7 @@ def _plain_pattern(sampler, rgb, budget, repeats, mask, device):
     p = sampler.sampling_for((h, w), budget)
 
     def plain():
-        small = sampler._qhat_lowres(rgb[None])[0][0]
+        small = sampler.qhat(rgb, at="rgb2q")
         q = small if small.shape == (h, w) else upsample_smooth_reference(small, (h, w), p["smoothing"])
         return make_pattern("importance", (h, w), budget, q=q, sigma=p["sigma"],
                             smoothing=p["smoothing"] if small.shape == (h, w) else 0.0,

@@ -105,7 +105,7 @@ def test_sampler_pattern_equals_the_plain_two_steps(indoor):
     mask = indoor.pattern(rgb, B)
     assert int(mask.sum()) == B and set(indoor.timings) == {"rgb2q", "upsample", "sampling"}
     p = indoor.sampling_for((h, w), B)
-    small = indoor._qhat_lowres(rgb[None])[0][0]
+    small = indoor.qhat(rgb, at="rgb2q")
     assert small.shape == (120, 160)
     plain = upsample_smooth_reference(small, (h, w), p["smoothing"])
     ref = make_pattern("importance", (h, w), B, q=plain, sigma=p["sigma"], smoothing=0.0,
