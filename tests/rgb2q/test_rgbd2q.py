@@ -162,3 +162,96 @@ def test_registry_refuses_unknown_inputs():
         register_model("x_bad", task="rgb2q", inputs=("rgb", "depth"))
     with pytest.raises(ConfigError, match="inputs must be"):
         register_model("x_bad", task="depth", inputs=("rgb", "first"))
+
+
+def _guided(guide_model=None, gain: float = 1.0):
+    """A tiny guided rgbd2q predictor (its guide a tiny ``regression`` translator)."""
+    from qguide.rgb2q.translators import create_translator
+    from qguide.training.recipes import Q_POWER
+
+    net = create_translator("rgbd2q", size="tiny", guide="regression", guide_size="tiny")
+    if guide_model is not None:
+        net.load_guide(guide_model, gain)
+    return RGBD2QPredictor(net, Q_POWER, 1.0, "cpu")
+
+
+def test_an_untrained_guided_rgbd2q_is_still_exactly_the_rule():
+    """Both heads start at zero: the gate is shut (a = 0), the correction 0, the map the rule's."""
+    import torch
+
+    from qguide.rgb2q.translators import create_translator
+
+    torch.manual_seed(3)
+    guide = create_translator("regression", size="tiny")
+    for p in guide.parameters():  # a guide that says something
+        p.data.normal_(0, 0.3)
+    pred = _guided(guide)
+    f = _frame(2)
+    sp = sparse_from_mask(f.depth, first_pass(f.shape, 61, 0.5), 100.0)
+    assert np.array_equal(pred.predict_map(f.rgb, sp), depth_edge_importance(sp, blur=0.0))
+
+
+def test_an_open_gate_gives_the_guides_map_and_the_guide_stays_frozen():
+    """With the gate open (a = 1) and no correction, the map is the guide's (in the rule's units:
+    ``max r * g ** (1 / power)``); the guide's weights get no gradient and stay in eval mode."""
+    import torch
+
+    from qguide.nets.common import pad_to_multiple
+    from qguide.rgb2q.translators import create_translator
+
+    torch.manual_seed(4)
+    guide = create_translator("regression", size="tiny").eval()  # batch norm: its running statistics
+    for p in guide.parameters():
+        p.data.normal_(0, 0.3)
+    pred = _guided(guide, gain=0.8)
+    net = pred.model
+    net.body.head.bias.data[:] = torch.tensor([0.0, 5.0])  # z = 0, z_a = 5 -> a = 1
+    f = _frame(1)
+    sp = sparse_from_mask(f.depth, first_pass(f.shape, 61, 0.5), 100.0)
+    x, r = rgbd2q_inputs(f.rgb, sp)
+    xt = pad_to_multiple(torch.from_numpy(x).permute(2, 0, 1)[None], int(net.pad_multiple), "reflect")
+    g = net.guide_map(xt)[0, 0, :f.shape[0], :f.shape[1]].numpy()
+    with torch.no_grad():
+        t = guide(xt[:, :3])[0, 0, :f.shape[0], :f.shape[1]].numpy()
+    np.testing.assert_allclose(g, np.clip((t + 1) / 2 * 0.8, 0, 1), atol=1e-6)
+    want = r.max() * g.astype(np.float64) ** (1.0 / pred.power)
+    np.testing.assert_allclose(pred.predict_map(f.rgb, sp), want, rtol=2e-4, atol=1e-9)
+    # training mode leaves the guide in eval mode, and a loss reaches only the body
+    net.train()
+    assert net.training and not net.guide.training
+    net(xt).sum().backward()
+    assert all(p.grad is None for p in net.guide.parameters())
+    assert net.body.head.weight.grad is not None
+
+
+def test_training_a_guided_rgbd2q_loads_the_guide_and_keeps_it(tmp_path):
+    """``FirstPass(guide=checkpoint)``: the trained RGB-only translator's weights ride inside,
+    unchanged by training, in the checkpoint (a self-contained network); a guide of another
+    architecture, or a guided translator without a guide, is refused in one line."""
+    import torch
+
+    from qguide.training import train_rgb2q
+    from qguide.training.data import FirstPass
+    from qguide.training.recipes import RGB2QConfig
+
+    frames = [_frame(k) for k in range(4)]
+    rng = np.random.default_rng(7)
+    qs = {f.name: rng.random(f.shape).astype(np.float32) * (1 + (f.depth > 3)) for f in frames}
+    cfg = RGB2QConfig(epochs=2, batch_size=2, patience=5, lr=1e-2, adversarial=False, device="cpu", progress=False)
+    g_ck = train_rgb2q("regression", {"size": "tiny"}, frames[:3], frames[3:], qs.__getitem__, cfg, tmp_path / "g",
+                       depth_threshold=100.0)
+    kw = {"size": "tiny", "guide": "regression", "guide_size": "tiny"}
+    best = train_rgb2q("rgbd2q", kw, frames[:3], frames[3:], qs.__getitem__, cfg, tmp_path / "t",
+                       depth_threshold=100.0, first=FirstPass(61, (0.5,), 100.0, guide=str(g_ck)))
+    pred, guide = load_rgbd2q(best, device="cpu"), load_rgb2q(g_ck, device="cpu")
+    for k, v in guide.model.state_dict().items():
+        assert torch.equal(pred.model.guide.state_dict()[k], v), k
+    assert float(pred.model.guide_gain) == pytest.approx(1.0)  # the same training maps: the same scale
+    meta = json.loads(best.with_name(best.name + ".json").read_text())
+    assert len(meta["extra"]["first_pass"]["guide_sha256"]) == 64
+    with pytest.raises(ConfigError, match="built without one"):
+        train_rgb2q("rgbd2q", {"size": "tiny"}, frames[:3], frames[3:], qs.__getitem__, cfg, tmp_path / "u",
+                    depth_threshold=100.0, first=FirstPass(61, (0.5,), 100.0, guide=str(g_ck)))
+    with pytest.raises(ConfigError, match="not the"):
+        train_rgb2q("rgbd2q", {**kw, "guide": "pix2pixhd"}, frames[:3], frames[3:], qs.__getitem__, cfg,
+                    tmp_path / "v", depth_threshold=100.0, first=FirstPass(61, (0.5,), 100.0, guide=str(g_ck)))

@@ -59,14 +59,17 @@ def train_rgb2q_stage(c, train, val, qmap, out, progress: bool = True) -> dict:
     return {"checkpoint": str(best), "seconds": time.time() - t}
 
 
-#: what stage ``rgbd2q`` reads: the translator's size, its recipe, and what its first passes are
-RGBD2Q_KEYS = ("rgb2q.size", "train.rgbd2q", "sampling.budget", "sampling.depth_threshold", "run.seed", "run.device")
+#: what stage ``rgbd2q`` reads: the translator's size and its guide (the run's RGB2Q), its recipe, and
+#: what its first passes are
+RGBD2Q_KEYS = ("rgb2q.name", "rgb2q.size", "train.rgbd2q", "sampling.budget", "sampling.depth_threshold", "run.seed",
+               "run.device")
 
 
 def stage_rgbd2q(ctx) -> dict:
     """Train the two-pass translator ``rgbd2q`` (:mod:`qguide.rgb2q.rgbd2q`) on the training
     split's true Q maps with the ``[train.rgbd2q]`` recipe: RGB2Q's loop and target, its inputs
-    a first pass of a share drawn per item from the shares of the kinds that use it."""
+    a first pass of a share drawn per item from the shares of the kinds that use it, the branch's
+    trained RGB2Q riding inside it, frozen, as its guide (``RGBD2Q(guide=...)``)."""
     from qguide.patterns.kinds import get_kind
     from qguide.pipeline.recon_stages import train_config
     from qguide.pipeline.sampling_stages import importance_kinds
@@ -79,10 +82,12 @@ def stage_rgbd2q(ctx) -> dict:
     dt = float(c.sampling.depth_threshold)
     qmap = functools.partial(ctx.layout.qmaps().find, shape=ctx.frame_shape())
     t = time.time()
-    best = train_rgb2q(name, {"size": c.rgb2q.size}, ctx.split("train"), ctx.split("validation"), qmap,
+    kwargs = {"size": c.rgb2q.size, "guide": c.rgb2q.name, "guide_size": c.rgb2q.size}
+    first = FirstPass(ctx.budget(), shares, dt, guide=str(ctx.layout.rgb2q_checkpoint))
+    best = train_rgb2q(name, kwargs, ctx.split("train"), ctx.split("validation"), qmap,
                        train_config(c, name, int(c.run.seed), c.run.device, ctx.progress), ctx.out,
-                       depth_threshold=dt, first=FirstPass(ctx.budget(), shares, dt))
-    return {"checkpoint": str(best), "seconds": time.time() - t, "shares": list(shares)}
+                       depth_threshold=dt, first=first)
+    return {"checkpoint": str(best), "seconds": time.time() - t, "shares": list(shares), "guide": c.rgb2q.name}
 
 
 def write_qhats(model, frames: Sequence[tuple[str, str]], datasets: Mapping[str, FrameDataset],

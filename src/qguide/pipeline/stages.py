@@ -187,7 +187,7 @@ def _learned_map_stages() -> list[Stage]:
     for t in translator_stages():
         kinds = tuple(importance_kinds(t))
         out += [
-            Stage(t, ("qmaps",), RGBD2Q_KEYS, stage_rgbd2q, f"train the two-pass translator {t}"),
+            Stage(t, ("qmaps", "rgb2q"), RGBD2Q_KEYS, stage_rgbd2q, f"train the two-pass translator {t}, guided by RGB2Q"),
             Stage(f"sigma_{t}", (t, "recon_random"), SIGMA_KEYS + SAMPLE_KEYS + INFERENCE_KEYS,
                   functools.partial(stage_sigma_learned, translator=t),
                   f"choose sigma, blur and first-pass share of {' + '.join(kinds)} on validation",

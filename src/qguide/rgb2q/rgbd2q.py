@@ -17,6 +17,14 @@ places it on this translator's map, which **contains the rule**:
   map (:meth:`RGBD2QPredictor.predict_map`, ``r * ((u + c) / u) ** (1 / power)``) is the
   rule's map bit for bit: ``twopass`` then places exactly ``twopass_rule``'s pattern.
 
+**Guided by RGB2Q** (``guide``, what the pipeline trains): the run's trained RGB-only translator
+rides inside the network, frozen, and its map ``g`` (the same target space) is one more feature
+and a second, gated base: the correction is ``a (g - u) + bound tanh(z)`` with the gate
+``a = clip(z_a, 0, 1)`` per pixel, so the translator can take RGB2Q's map where RGB knows better
+(sky, distant facades of a street) and the rule where the depth does (a room it never saw). Both
+heads start at zero, so ``a = 0`` and a guided translator also starts at the rule exactly. The
+guide's weights are part of the checkpoint (one self-contained network, one ONNX graph).
+
 Why a correction and not the rule as one more input: a network that merely sees ``u`` starts
 from noise and must relearn the rule from the few rooms it is trained on (the issue's check:
 behind the rule away from home); a bounded correction starts at the rule and can move only
@@ -99,6 +107,9 @@ class RGBD2QParams:
     width: int = setting(32, "channels of the finest level of the U-Net (doubled per level down)", ge=1, le=4096)
     levels: int = setting(4, "stride-2 stages (pad_multiple = 2**levels)", ge=1, le=6)
     bound: float = setting(0.5, "largest correction of the rule's map in the target space [0, 1]", gt=0, le=1)
+    guide: str = setting("none", "an RGB-only translator (a registered name) riding inside, frozen, whose map the "
+                         "gate may take instead of the rule's; none: the rule alone")
+    guide_size: str = setting("cpu", "the guide's size preset")
 
 
 @register_model("rgbd2q", task="rgb2q", params=RGBD2QParams, sizes=PRESETS, inputs=("rgb", "first"),
@@ -114,18 +125,58 @@ class RGBD2Q(nn.Module):
         The correction's bound in the target space ``u`` in [0, 1].
     """
 
-    def __init__(self, width: int = 32, levels: int = 4, bound: float = 0.5):
+    def __init__(self, width: int = 32, levels: int = 4, bound: float = 0.5, guide: str = "none",
+                 guide_size: str = "cpu"):
         super().__init__()
-        self.body = PlainTranslator(INPUT_CHANNELS, 1, width, levels)
+        guided = str(guide) != "none"
+        self.body = PlainTranslator(INPUT_CHANNELS + guided, 1 + guided, width, levels)
         nn.init.zeros_(self.body.head.weight)  # an untrained translator gives the rule exactly
         nn.init.zeros_(self.body.head.bias)
         self.pad_multiple = self.body.pad_multiple
         self.bound = float(bound)
+        self.guide = None
+        if guided:
+            from qguide.rgb2q.translators import create_translator, translator_spec
+
+            if translator_spec(str(guide)).two_pass:
+                raise ConfigError(f"rgbd2q: its guide must be an RGB-only translator, not {guide!r}")
+            self.guide = create_translator(str(guide), size=str(guide_size)).requires_grad_(False).eval()
+            self.pad_multiple = max(self.pad_multiple, int(self.guide.pad_multiple))  # powers of two: the lcm
+            # the guide's target scale over this translator's (set by load_guide; 1: the same maps)
+            self.register_buffer("guide_gain", torch.ones(()))
+
+    def train(self, mode: bool = True):
+        """As :meth:`torch.nn.Module.train`, the frozen guide always in evaluation mode."""
+        super().train(mode)
+        if self.guide is not None:
+            self.guide.eval()
+        return self
+
+    def load_guide(self, model: nn.Module, gain: float = 1.0) -> "RGBD2Q":
+        """Copy a trained RGB-only translator's weights into the guide (frozen); ``gain`` = its
+        target scale over this translator's (``Q**power / scale`` of one is ``gain`` x the other's)."""
+        if self.guide is None:
+            raise ConfigError("rgbd2q: this translator was built without a guide (guide='none')")
+        self.guide.load_state_dict(model.state_dict())
+        self.guide_gain.fill_(float(gain))
+        return self
+
+    def guide_map(self, x: torch.Tensor) -> torch.Tensor:
+        """The guide's map of the RGB channels in this translator's target space [0, 1] (N, 1, H, W)."""
+        with torch.no_grad():
+            t = self.guide(x[:, :3])[:, :1].clamp(-1.0, 1.0)
+        return ((t + 1.0) * 0.5 * self.guide_gain).clamp(0.0, 1.0)
 
     def correction(self, x: torch.Tensor) -> torch.Tensor:
-        """``bound * tanh(z)`` (N, 1, H, W): what is added to the rule's ``u``."""
-        feats = torch.cat([x[:, :3] / 127.5 - 1.0, x[:, 3:4], x[:, 4:6] * 2.0 - 1.0], 1)
-        return self.bound * torch.tanh(self.body.raw(feats))
+        """What is added to the rule's ``u`` (N, 1, H, W): ``bound * tanh(z)``, plus
+        ``clip(z_a, 0, 1) * (g - u)`` with a guide's map ``g``."""
+        feats = [x[:, :3] / 127.5 - 1.0, x[:, 3:4], x[:, 4:6] * 2.0 - 1.0]
+        if self.guide is None:
+            return self.bound * torch.tanh(self.body.raw(torch.cat(feats, 1)))
+        g = self.guide_map(x)
+        z = self.body.raw(torch.cat([*feats, g * 2.0 - 1.0], 1))
+        u = x[:, 5:6]
+        return z[:, 1:2].clamp(0.0, 1.0) * (g - u) + self.bound * torch.tanh(z[:, :1])
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         u = x[:, 5:6]
@@ -168,8 +219,12 @@ class RGBD2QPredictor(RGB2QPredictor):
             c = self.model.correction(pad_to_multiple(xt, int(self.model.pad_multiple), "reflect"))
             c = c[0, 0, :h, :w].float().cpu().numpy()
         u = x[..., 5]
-        factor = (np.clip(u + c, 0.0, 1.0) / u) ** np.float32(1.0 / self.power)
-        return r * factor.astype(np.float64)
+        out = np.clip(u + c, 0.0, 1.0)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            factor = (out / u) ** np.float32(1.0 / self.power)
+        # where the rule is 0 (u = 0) the map is the corrected u in the rule's units
+        top = float(r.max())
+        return np.where(u > 0, r * factor.astype(np.float64), top * out.astype(np.float64) ** (1.0 / self.power))
 
 
 #: what :func:`qguide.rgb2q.load_rgb2q` returns for an rgbd2q checkpoint

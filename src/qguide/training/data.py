@@ -303,11 +303,15 @@ class FirstPass:
     depth_threshold : float
         DT: a first-pass pixel returns its ground-truth depth when ``0 < y <= DT``, else 0
         (:func:`qguide.qmaps.sparse_from_mask`).
+    guide : str or None
+        The checkpoint of a trained RGB-only translator whose weights go into a guided
+        translator's frozen guide (``RGBD2Q(guide=...)``) before training; recorded by its SHA-256.
     """
 
     budget: int
     shares: tuple[float, ...]
     depth_threshold: float
+    guide: str | None = None
 
     def share(self, seed: int, epoch: int | None, name: str) -> float:
         """The share of frame ``name`` in ``epoch`` (None: validation, fixed per frame)."""
@@ -316,8 +320,13 @@ class FirstPass:
         return float(self.shares[int(rng.integers(len(self.shares)))])
 
     def record(self) -> dict:
-        return {"budget": int(self.budget), "shares": [float(a) for a in self.shares],
-                "depth_threshold": float(self.depth_threshold)}
+        rec = {"budget": int(self.budget), "shares": [float(a) for a in self.shares],
+               "depth_threshold": float(self.depth_threshold)}
+        if self.guide is not None:  # (an unguided translator's record is unchanged)
+            from qguide.core.store import file_digest
+
+            rec["guide_sha256"] = file_digest(self.guide)
+        return rec
 
 
 def first_pass_input(first: FirstPass, rgb: np.ndarray, depth: np.ndarray, share: float, power: float) -> np.ndarray:

@@ -484,6 +484,8 @@ class RGB2QTask:
         if scale is None:
             scale = q_target_scale(qmaps, train_frames, power, cfg.seed)
         self.scale = scale
+        if first is not None and first.guide is not None:
+            _attach_guide(G, first.guide, power, scale)
         augment = Augment(flip=bool(cfg.flip), scale=float(options["scale_aug"]), colour=float(options["colour_aug"]))
         self.train_data = RGB2QDataset(train_frames, qmaps, power, scale, cfg.seed, True, cfg.flip, augment, first)
         self.val_data = RGB2QDataset(val_frames, qmaps, power, scale, cfg.seed, False, False, first=first)
@@ -559,6 +561,23 @@ class RGB2QTask:
         out = self.model(pad_to_multiple(rgb, self.mult, "reflect"))[:, 0, :h, :w].float()
         qhat = target_to_q(out, self.power, self.scale).cpu().numpy()
         return [qfidelity(qh, qq, valid_mask(d, self.dt))["spearman"] for qh, qq, d in zip(qhat, q.numpy(), depth.numpy())]
+
+
+def _attach_guide(model, path, power: float, scale: float) -> None:
+    """Load the RGB-only translator of checkpoint ``path`` into a guided two-pass translator's
+    frozen guide (:meth:`qguide.rgb2q.rgbd2q.RGBD2Q.load_guide`), its target mapped to ``scale``."""
+    from qguide.rgb2q.model import load_rgb2q
+
+    if getattr(model, "guide", None) is None:
+        raise ConfigError(f"{path}: a guide was given, but translator {getattr(model, 'model_name', '?')!r} "
+                          "was built without one (guide='none')")
+    guide = load_rgb2q(path, device="cpu")
+    if abs(float(guide.power) - float(power)) > 1e-9:
+        raise ConfigError(f"{path}: the guide's target power {guide.power} is not this translator's {power}")
+    if type(guide.model) is not type(model.guide):
+        raise ConfigError(f"{path}: the guide is a {guide.meta.get('model_name')!r} translator, "
+                          f"not the {type(model.guide).__name__} this translator was built with")
+    model.load_guide(guide.model, float(guide.scale) / float(scale))
 
 
 def train_rgb2q(model_name: str, model_kwargs: dict, train_frames: Sequence[Frame], val_frames: Sequence[Frame],
