@@ -381,6 +381,68 @@ def test_packaged_model_equals_the_run(fixture_models, run, sampler, frames):
     assert (folder / "sigma.json").is_file() and (folder / "config.toml").is_file()
 
 
+@pytest.fixture(scope="module")
+def twopass_model(run, tmp_path_factory):
+    """The tiny run packaged with only its two-pass kinds (make_pretrained --kinds twopass,twopass_rule)."""
+    from qguide.sensor.models import package_run
+
+    return package_run(run, tmp_path_factory.mktemp("models2") / "tp", "tp", kinds=["twopass", "twopass_rule"])
+
+
+def test_packaged_twopass_model_places_the_runs_twopass_patterns(twopass_model, run, frames):
+    """A model packaged with --kinds twopass carries rgbd2q (weights, sidecar, its sigma stage's
+    choice) and recon_twopass: from its first pass, every test frame's full pattern is the one the
+    run stored, exactly B pixels, the first pass among them; twopass_rule needs no translator."""
+    from qguide.qmaps import sparse_from_mask
+
+    doc = json.loads((twopass_model / "model.json").read_text())
+    assert doc["translators"] == {"rgbd2q": "rgbd2q.safetensors"}
+    assert set(doc["networks"]) == {"random", "twopass", "twopass_rule"}
+    lay = RunLayout(run)
+    chosen = json.loads(lay.sigma_file_of("twopass").read_text())["twopass"]
+    assert doc["kind_sampling"]["twopass"] == {k: chosen[k] for k in ("sigma", "smoothing", "grid_fraction")}
+    assert (twopass_model / "sigma_rgbd2q.json").read_bytes() == lay.sigma_file_of("twopass").read_bytes()
+    assert "two-pass translator `rgbd2q`" in (twopass_model / "card.md").read_text()
+    s = Sampler.from_pretrained(twopass_model, completion="network")
+    B = s.spec.train_budget
+    for kind in ("twopass", "twopass_rule"):
+        assert s.network_for(kind) == kind
+        for f in frames["test"]:
+            first = s.first_pass(f.rgb, B, kind)
+            mask = s.pattern(f.rgb, B, kind, first=sparse_from_mask(f.depth, first, s.spec.depth_threshold))
+            assert mask.sum() == B and not (first & ~mask).any(), (kind, f.name)
+            assert np.array_equal(mask, lay.patterns(kind).load_mask("test", f.name, f.shape)), (kind, f.name)
+
+
+def test_packaged_translator_is_verified_and_a_model_without_it_says_so(twopass_model, run, frames, tmp_path):
+    import shutil
+
+    from qguide.qmaps import sparse_from_mask
+    from qguide.sensor.models import _select_kinds, package_run
+    from qguide.sensor.spec import spec_from_run
+
+    bad = tmp_path / "bad"
+    shutil.copytree(twopass_model, bad)
+    data = bytearray((bad / "rgbd2q.safetensors").read_bytes())
+    data[-1] ^= 1
+    (bad / "rgbd2q.safetensors").write_bytes(bytes(data))
+    with pytest.raises(ConfigError, match=r"rgbd2q\.safetensors: content differs"):
+        Sampler.from_pretrained(bad)
+    plain = Sampler.from_pretrained(package_run(run, tmp_path / "imp", "imp", kinds=["importance"]))
+    assert not plain.spec.translators and not (tmp_path / "imp" / "rgbd2q.safetensors").exists()
+    f = frames["test"][0]
+    B = plain.spec.train_budget
+    first = sparse_from_mask(f.depth, plain.first_pass(f.rgb, B, "twopass"), 100.0)
+    with pytest.raises(ConfigError, match="model imp: has no rgbd2q network, which the 'twopass' pattern needs"):
+        plain.pattern(f.rgb, B, "twopass", first=first)
+    import dataclasses
+
+    lacking = dataclasses.replace(spec_from_run(run), translators={})
+    with pytest.raises(ConfigError, match="has no rgbd2q network, which the 'twopass' pattern needs") as e:
+        _select_kinds(lacking, ["twopass"], run)
+    assert "\n" not in str(e.value)
+
+
 def test_make_pretrained_script(run, tmp_path):
     about = tmp_path / "about.md"
     about.write_text("Frames of the embedded generator, for tests.\n")

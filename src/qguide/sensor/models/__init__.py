@@ -13,6 +13,9 @@ complete depth from RGB alone, copied out of a finished run folder by
     table1.json                   the run's Table 1
     rgb2q.safetensors(.json)      RGB2Q (paper Step 3)
     recon_<kind>.safetensors(.json)  the network trained on patterns of <kind> (Steps 1, 5)
+    rgbd2q.safetensors(.json)     the two-pass translator of kind ``twopass`` (when shipped)
+    sigma_rgbd2q.json             its sigma stage's sigma.json (the chosen sigma, blur and
+                                  first-pass share, also in model.json's ``kind_sampling``)
     card.md                       the model card
 
 Every file is at most :data:`MAX_FILE_BYTES`; weights are safetensors with JSON sidecars (no
@@ -159,6 +162,10 @@ def spec_from_model_dir(folder):
     verify_model_folder(folder, doc)  # every file as packaged, or one line naming the one that differs
     rgb2q = _file_in(folder, doc["rgb2q"], "rgb2q") if doc.get("rgb2q") else None
     nets = {str(k): _file_in(folder, v, f"network {k!r}") for k, v in doc["networks"].items()}
+    translators = doc.get("translators") or {}
+    if not isinstance(translators, dict):
+        raise ConfigError(f"{folder / 'model.json'}: 'translators' must be a JSON object")
+    translators = {str(k): _file_in(folder, v, f"translator {k!r}") for k, v in translators.items()}
     shape, budget = check_train_shape_budget(doc.get("train_shape"), doc.get("train_budget"), str(folder / "model.json"))
     onnx = folder / "onnx"
     return SamplerSpec(rgb2q, nets, _check_sampling(doc["sampling"]), str(doc["predictor"]).lower(), shape, budget,
@@ -166,7 +173,7 @@ def spec_from_model_dir(folder):
                        doc.get("metric"), float(doc.get("qhat_scale", 1.0)), name=str(doc["name"]),
                        source=str(folder), onnx_dir=onnx if (onnx / "onnx.json").is_file() else None,
                        extra={"description": doc.get("description", "")},
-                       kind_sampling=check_kind_sampling(doc.get("kind_sampling")))
+                       kind_sampling=check_kind_sampling(doc.get("kind_sampling")), translators=translators)
 
 
 # ------------------------------------------------------------------------- packaging
@@ -183,6 +190,9 @@ def _model_files(rundir: Path, spec, table_path: Path, max_file_bytes: int) -> d
         files["rgb2q.safetensors"] = spec.rgb2q
     for kind, p in spec.networks.items():
         files[f"recon_{kind}.safetensors"] = p
+    for name, p in spec.translators.items():  # two-pass translators: weights, then their sigma stage's choice
+        files[f"{name}.safetensors"] = p
+        files[f"sigma_{name}.json"] = p.parent.parent / f"sigma_{name}" / "sigma.json"
     for dst in [k for k in files if k.endswith(".safetensors")]:
         files[dst + ".json"] = Path(str(files[dst]) + ".json")
     for dst, src in files.items():
@@ -194,7 +204,11 @@ def _model_files(rundir: Path, spec, table_path: Path, max_file_bytes: int) -> d
 
 
 def _select_kinds(spec, kinds, rundir: Path):
-    """``spec`` with only the networks of ``kinds`` (and ``random``); ConfigError for a kind the run lacks."""
+    """``spec`` with only the networks of ``kinds`` (and ``random``) and the two-pass translators
+    they need (``twopass``: ``rgbd2q``; ``twopass_rule`` needs none); ConfigError for a kind the
+    run lacks a network or translator for."""
+    from qguide.patterns.kinds import get_kind
+
     if kinds is None:
         return spec
     want = {"random", *map(str, kinds)}
@@ -202,7 +216,13 @@ def _select_kinds(spec, kinds, rundir: Path):
     if missing:
         raise ConfigError(f"{rundir}: has no network for {', '.join(missing)} (networks: "
                           f"{', '.join(sorted(spec.networks))})")
-    return dataclasses.replace(spec, networks={k: v for k, v in spec.networks.items() if k in want})
+    need = {str(get_kind(k).translator): k for k in sorted(want) if get_kind(k).learned_map}
+    lacking = sorted(t for t in need if t not in spec.translators)
+    if lacking:
+        raise ConfigError(f"{rundir}: has no {lacking[0]} network, which the {need[lacking[0]]!r} pattern needs "
+                          f"(stage {lacking[0]} has not run)")
+    return dataclasses.replace(spec, networks={k: v for k, v in spec.networks.items() if k in want},
+                               translators={t: p for t, p in spec.translators.items() if t in need})
 
 
 def _run_sources(cfg: dict) -> list[dict]:
@@ -229,6 +249,7 @@ def _model_doc(rundir: Path, spec, cfg: dict, name: str, description: str, qhat_
     return {"format": FORMAT, "version": VERSION, "name": name, "description": description,
             "predictor": spec.predictor, "rgb2q": "rgb2q.safetensors" if spec.rgb2q is not None else None,
             "networks": {k: f"recon_{k}.safetensors" for k in spec.networks}, "sampling": dict(spec.sampling),
+            "translators": {t: f"{t}.safetensors" for t in spec.translators},
             "kind_sampling": {k: dict(v) for k, v in spec.kind_sampling.items()},
             "train_shape": [h, w], "train_budget": spec.train_budget, "depth_threshold": spec.depth_threshold,
             "metric": spec.metric, "qhat_scale": qhat_scale, "licence": WEIGHTS_LICENCE,
@@ -393,6 +414,7 @@ def _card(name, description, doc, cfg, table, files, card_from, retrain, compari
               f"- completion networks: `{pred.get('name', doc['predictor'])}` size `{pred.get('size', '?')}`, "
               f"trained per pattern kind: {', '.join(doc['networks']) or 'none'}",
               f"- RGB2Q: `{r2q.get('name', '?')}` size `{r2q.get('size', '?')}`",
+              *_translator_lines(doc, cfg),
               f"- budget B = {doc['train_budget']} samples ({samp.get('budget')} of the frame), "
               f"DT = {doc['depth_threshold']:g} m, metric M = {doc['metric']}, J = {samp.get('J')}",
               "- Gaussian sampling (chosen on the validation split): "
@@ -417,6 +439,22 @@ def _card(name, description, doc, cfg, table, files, card_from, retrain, compari
               f"- weights: {WEIGHTS_LICENCE}",
               f"- data: {data_licence}", ""]
     return "\n".join(lines)
+
+
+def _translator_lines(doc: dict, cfg: dict) -> list[str]:
+    """The card's lines on the two-pass translators a model ships and their kinds' chosen sampling."""
+    from qguide.patterns.kinds import KINDS
+
+    out = []
+    for t in doc.get("translators") or {}:
+        for name, k in KINDS.items():
+            chosen = doc.get("kind_sampling", {}).get(name)
+            if k.translator == t and chosen:
+                out.append(f"- two-pass translator `{t}` size `{cfg.get('rgb2q', {}).get('size', '?')}` (kind "
+                           f"`{name}`): sigma = {chosen['sigma']:g}, smoothing = {chosen.get('smoothing', 0.0):g}, "
+                           f"first-pass share = {chosen.get('grid_fraction', k.shares[0]):g} (chosen on the "
+                           "validation split)")
+    return out
 
 
 def comparison_markdown(cmp: dict) -> str:
