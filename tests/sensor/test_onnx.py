@@ -199,3 +199,56 @@ def test_rgb2q_ensemble_exports_and_equals_pytorch(ckpts, tmp_path):
     got = Sampler.from_checkpoints(**spec, backend="onnxruntime").qhat(rgb)
     ok, diff = _close(got, want)
     assert ok, diff
+
+
+# ---- issue 27: the two-pass translator rgbd2q (its input: RGB and the first pass) ----
+@pytest.fixture(scope="module")
+def twopass_spec(ckpts, tmp_path_factory):
+    """The checkpoints above plus a perturbed rgbd2q (an untrained one's correction is exactly 0)."""
+    import dataclasses
+
+    from qguide.rgb2q.translators import create_translator
+
+    d = tmp_path_factory.mktemp("onnx_rgbd2q")
+    model = _perturbed(create_translator("rgbd2q", size="tiny"), 11)
+    ck = save_checkpoint(d / "rgbd2q.safetensors", model, "rgbd2q", model.init_kwargs,
+                         extra={"q_power": 0.25, "q_scale": 1.0})
+    chosen = {"sigma": 2.0, "smoothing": 1.0, "grid_fraction": 0.5}
+    return dataclasses.replace(Sampler.from_checkpoints(**ckpts).spec, translators={"rgbd2q": ck},
+                               kind_sampling={"twopass": chosen})
+
+
+def test_rgbd2q_exports_and_runs_in_onnxruntime(twopass_spec, tmp_path):
+    """export_onnx writes rgbd2q.onnx (input: the 6-channel stack of RGB and the first pass; output:
+    the rule's correction); Sampler(backend="onnxruntime") runs it, from the file or exported in
+    memory. The correction is within TOLERANCE of PyTorch's. The pattern is compared by near-equality,
+    not equality: the map goes through (u + c) ** (1 / power) and Gaussian sampling's greedy argmax,
+    so a correction ~1e-7 off may swap two picks whose map values tie to that precision (and every
+    later pick near them); on these frames the patterns come out identical."""
+    from qguide.core.atomic import read_json
+    from qguide.rgb2q.rgbd2q import rgbd2q_inputs
+
+    files = export_onnx(Sampler(twopass_spec, device="cpu"), tmp_path)
+    assert "rgbd2q" in files and files["rgbd2q"].name == "rgbd2q.onnx"
+    entry = read_json(tmp_path / "onnx.json")["files"]["rgbd2q"]
+    assert entry["inputs"] == ["x"] and entry["constants"] == {"output": "correction"}
+    assert entry["max_abs_diff"] <= TOLERANCE * max(1.0, entry["reference_max"])
+    ref = Sampler(twopass_spec, device="cpu")
+    for ort in (Sampler(twopass_spec, device="cpu", backend="onnxruntime", onnx_dir=tmp_path),
+                Sampler(twopass_spec, device="cpu", backend="onnxruntime")):
+        for shape in (SHAPE, (96, 128), (37, 53)):
+            rgb, depth = _frame(*shape, seed=5)
+            B = max(20, shape[0] * shape[1] // 50)
+            first = ref.first_pass(rgb, B, "twopass")
+            measured = np.where(first, depth, 0.0)
+            x = torch.from_numpy(rgbd2q_inputs(rgb, measured)[0]).permute(2, 0, 1)[None]
+            with torch.no_grad():
+                want = ref._translator("twopass").model(x, output="correction").numpy()
+                got = ort._translator("twopass").model(x, output="correction").numpy()
+            assert not np.array_equal(want, np.zeros_like(want))  # a real correction, not the untrained 0
+            ok, diff = _close(got, want)
+            assert ok, f"{shape}: the correction differs by {diff}"
+            mask, other = ref.pattern(rgb, B, "twopass", first=measured), ort.pattern(rgb, B, "twopass", first=measured)
+            assert mask.sum() == other.sum() == B and not (first & ~other).any()
+            assert (other & mask).sum() >= 0.9 * B, shape
+    assert find_onnx(tmp_path, twopass_spec.translators["rgbd2q"])[0].name == "rgbd2q.onnx"

@@ -786,11 +786,19 @@ def test_export_cli_on_a_run(run, tmp_path):
     names = sorted(p.name for p in (tmp_path / "onnx").iterdir())
     assert names == ["onnx.json", "recon_edges.onnx", "recon_grid.onnx", "recon_importance.onnx",
                      "recon_random.onnx", "recon_superpixel.onnx", "recon_twopass.onnx", "recon_twopass_rule.onnx",
-                     "rgb2q.onnx"]
+                     "rgb2q.onnx", "rgbd2q.onnx"]
     s = Sampler.from_run(run, backend="onnxruntime", onnx_dir=tmp_path / "onnx")
     t = Sampler.from_run(run)
     rgb = np.repeat(np.repeat(load_reference_split(run / "data", "test")[0].rgb, 2, 0), 2, 1)
     assert np.allclose(s.qhat(rgb), t.qhat(rgb), atol=1e-4 * max(1.0, float(t.qhat(rgb).max())))
+    from qguide.qmaps import sparse_from_mask
+
+    f = load_reference_split(run / "data", "test")[0]  # rgbd2q.onnx: the run's twopass pattern of a test frame
+    B = t.spec.train_budget
+    first = sparse_from_mask(f.depth, t.first_pass(f.rgb, B, "twopass"), 100.0)
+    stored = RunLayout(run).patterns("twopass").load_mask("test", f.name, f.shape)
+    got = s.pattern(f.rgb, B, "twopass", first=first)
+    assert got.sum() == B and (got & stored).sum() >= 0.9 * B  # near-equality: see test_onnx.py (rgbd2q)
 
 
 @pytest.mark.parametrize("name", ["indoor", "street"])

@@ -127,7 +127,14 @@ class RGBD2Q(nn.Module):
         feats = torch.cat([x[:, :3] / 127.5 - 1.0, x[:, 3:4], x[:, 4:6] * 2.0 - 1.0], 1)
         return self.bound * torch.tanh(self.body.raw(feats))
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, output: str = "target") -> torch.Tensor:
+        """``output="target"``: ``t`` (training, Step 3's L1 target space); ``"correction"``: the
+        correction alone (:meth:`correction`, what :meth:`RGBD2QPredictor.predict_map` needs; a
+        constant of the ONNX export, :mod:`qguide.sensor.onnx_backend`)."""
+        if output == "correction":
+            return self.correction(x)
+        if output != "target":
+            raise ConfigError(f"rgbd2q: output must be 'target' or 'correction', got {output!r}")
         u = x[:, 5:6]
         return 2.0 * (u + self.correction(x)).clamp(0.0, 1.0) - 1.0
 
@@ -165,7 +172,7 @@ class RGBD2QPredictor(RGB2QPredictor):
         h, w = r.shape
         xt = torch.from_numpy(x).permute(2, 0, 1)[None].to(self.device)
         with torch.inference_mode():
-            c = self.model.correction(pad_to_multiple(xt, int(self.model.pad_multiple), "reflect"))
+            c = self.model(pad_to_multiple(xt, int(self.model.pad_multiple), "reflect"), output="correction")
             c = c[0, 0, :h, :w].float().cpu().numpy()
         u = x[..., 5]
         factor = (np.clip(u + c, 0.0, 1.0) / u) ** np.float32(1.0 / self.power)

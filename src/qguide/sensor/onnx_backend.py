@@ -26,7 +26,9 @@ shape-dependent Python branches of a network (the pyramid prior stops pooling at
 that size, so outputs at other sizes may differ from PyTorch where such a branch would go
 another way (for the built-in networks only at frames smaller than 2^levels pixels).
 
-Files written by :func:`export_onnx`: ``rgb2q.onnx``, ``recon_<kind>.onnx`` and ``onnx.json``
+Files written by :func:`export_onnx`: ``rgb2q.onnx``, ``recon_<kind>.onnx``, ``rgbd2q.onnx`` (the
+two-pass translator, when the model has one: its forward with ``output="correction"``, traced
+through ``predict_map`` on a synthetic first pass) and ``onnx.json``
 (inputs, outputs, the SHA-256 of the checkpoint each file was exported from, the measured
 difference), which ``Sampler(..., backend="onnxruntime", onnx_dir=DIR)`` reads.
 """
@@ -43,8 +45,9 @@ import numpy as np
 
 from qguide.core.errors import ConfigError, QGuideError
 
-__all__ = ["FORMAT", "MANIFEST", "OPSET", "TOLERANCE", "OnnxModule", "export_network", "export_rgb2q", "find_onnx",
-           "onnx_network", "onnx_rgb2q", "record_forward", "require_onnxruntime"]
+__all__ = ["FORMAT", "MANIFEST", "OPSET", "TOLERANCE", "OnnxModule", "export_network", "export_rgb2q",
+           "export_rgbd2q", "find_onnx", "onnx_network", "onnx_rgb2q", "onnx_rgbd2q", "record_forward",
+           "require_onnxruntime"]
 
 #: the manifest of an export folder
 MANIFEST = "onnx.json"
@@ -237,6 +240,28 @@ def export_rgb2q(predictor, shape, opset: int = OPSET) -> tuple[bytes, dict]:
     return export_module(predictor.model, lambda: predictor.predict_q(rgb), opset)
 
 
+def _dummy_first_pass(shape, seed: int = 0):
+    """A synthetic (H, W, 3) uint8 image and the returns (metres) of a first pass on the coarse grid
+    of half of a 2% budget (:func:`qguide.patterns.twopass.first_pass`), to trace a two-pass
+    translator with."""
+    from qguide.patterns.twopass import first_pass
+
+    rgb, _ = _dummy_frame(shape, seed=seed)
+    h, w = rgb.shape[1:3]
+    grid = first_pass((h, w), max(8, h * w // 50), 0.5)
+    depth = np.random.default_rng(seed + 1).uniform(0.5, 10.0, (h, w)).astype(np.float32)
+    return rgb[0], np.where(grid, depth, 0.0).astype(np.float32)
+
+
+def export_rgbd2q(predictor, shape, opset: int = OPSET) -> tuple[bytes, dict]:
+    """ONNX of a two-pass translator's network (:class:`~qguide.rgb2q.rgbd2q.RGBD2Q`), traced on an
+    (H, W) frame and a first pass through ``predict_map``: its input is the 6-channel stack of
+    :func:`~qguide.rgb2q.rgbd2q.rgbd2q_inputs` (RGB, the first pass's normalised log depth, its
+    mask, the rule's map), its output the correction of the rule (``output="correction"``)."""
+    rgb, first = _dummy_first_pass(shape)
+    return export_module(predictor.model, lambda: predictor.predict_map(rgb, first), opset)
+
+
 def export_network(predictor, shape, depth_threshold=None, opset: int = OPSET) -> tuple[bytes, dict]:
     """ONNX of a depth-completion predictor's network, traced on an (H, W) frame through ``predict``."""
     rgb, sp = _dummy_frame(shape, depth_threshold)
@@ -334,6 +359,11 @@ def onnx_rgb2q(predictor, found=None, shape=(64, 64)):
     """Run an RGB2Q predictor's network in onnxruntime (``found``: ``(path, info)`` from
     :func:`find_onnx`, or None to export in memory at ``shape``). Returns the predictor."""
     return _install(predictor, found, lambda: export_rgb2q(predictor, shape))
+
+
+def onnx_rgbd2q(predictor, found=None, shape=(64, 64)):
+    """Run a two-pass translator's network in onnxruntime (see :func:`onnx_rgb2q`)."""
+    return _install(predictor, found, lambda: export_rgbd2q(predictor, shape))
 
 
 def onnx_network(predictor, found=None, shape=(64, 64), depth_threshold=None):

@@ -21,15 +21,18 @@ from qguide.sensor.onnx_backend import (
     export_module,
     export_network,
     export_rgb2q,
+    export_rgbd2q,
     find_onnx,
     onnx_network,
     onnx_rgb2q,
+    onnx_rgbd2q,
     record_forward,
     require_onnxruntime,
 )
 
 __all__ = ["MANIFEST", "OPSET", "TOLERANCE", "OnnxModule", "export_module", "export_network", "export_onnx", "export_rgb2q",
-           "find_onnx", "onnx_network", "onnx_rgb2q", "record_forward", "require_onnxruntime"]
+           "export_rgbd2q", "find_onnx", "onnx_network", "onnx_rgb2q", "onnx_rgbd2q", "record_forward",
+           "require_onnxruntime"]
 
 
 def _with_identity(data: bytes, network: str, checkpoint_sha256: str) -> bytes:
@@ -46,7 +49,8 @@ def _with_identity(data: bytes, network: str, checkpoint_sha256: str) -> bytes:
 
 
 def export_onnx(model, out, shape: tuple[int, int] | None = None, opset: int = OPSET) -> dict[str, Path]:
-    """Write ONNX files of a model's RGB2Q and completion networks, checked against PyTorch.
+    """Write ONNX files of a model's RGB2Q, completion networks and two-pass translators, checked
+    against PyTorch.
 
     Parameters
     ----------
@@ -54,7 +58,8 @@ def export_onnx(model, out, shape: tuple[int, int] | None = None, opset: int = O
         A :class:`~qguide.sensor.sampler.Sampler`, a pretrained model name, a model folder or a run
         folder.
     out : path
-        Output folder: ``rgb2q.onnx``, ``recon_<kind>.onnx``, ``onnx.json`` (with each file's
+        Output folder: ``rgb2q.onnx``, ``recon_<kind>.onnx``, ``rgbd2q.onnx`` (a two-pass
+        translator), ``onnx.json`` (with each file's
         SHA-256; each file's metadata names its network and checkpoint, checked when the
         onnxruntime backend loads it).
     shape : (int, int), optional
@@ -65,7 +70,7 @@ def export_onnx(model, out, shape: tuple[int, int] | None = None, opset: int = O
     Returns
     -------
     dict name -> Path
-        The files written (``rgb2q``, ``recon_<kind>``, ``manifest``).
+        The files written (``rgb2q``, ``recon_<kind>``, ``rgbd2q``, ``manifest``).
 
     Raises
     ------
@@ -94,6 +99,8 @@ def export_onnx(model, out, shape: tuple[int, int] | None = None, opset: int = O
     for kind, path in sampler.spec.networks.items():
         jobs.append((f"recon_{kind}", path, lambda k=kind: export_network(sampler.predictor(k), shape,
                                                                            sampler.spec.depth_threshold, opset)))
+    for name, path in sampler.spec.translators.items():  # two-pass translators (rgbd2q): their first-pass input
+        jobs.append((name, path, lambda n=name: export_rgbd2q(sampler._translator_named(n), shape, opset)))
     if not jobs:
         raise ConfigError(f"model {sampler.name}: no RGB2Q and no completion network to export")
     files, written = {}, {}

@@ -499,7 +499,10 @@ class Sampler:
         """The loaded two-pass translator of a learned two-pass kind (``twopass``: ``rgbd2q``)."""
         from qguide.patterns.kinds import get_kind
 
-        name = get_kind(kind).translator
+        return self._translator_named(str(get_kind(kind).translator), kind)
+
+    def _translator_named(self, name: str, kind: str = "twopass"):
+        """The loaded two-pass translator ``name`` (onnxruntime backend: its network runs there)."""
         path = dict(getattr(self.spec, "translators", {}) or {}).get(name)
         if path is None:
             raise ConfigError(f"model {self.name}: has no {name} network, which the {kind!r} pattern needs "
@@ -507,7 +510,12 @@ class Sampler:
         if name not in self._translators:
             from qguide.rgb2q.rgbd2q import load_rgbd2q
 
-            self._translators[name] = load_rgbd2q(path, device=self.device)
+            pred = load_rgbd2q(path, device=self.device)
+            if self.backend == "onnxruntime":
+                from qguide.sensor.onnx_backend import onnx_rgbd2q
+
+                onnx_rgbd2q(pred, self._onnx_file(path), self._trace_shape())
+            self._translators[name] = pred
         return self._translators[name]
 
     def _trace_shape(self) -> tuple[int, int]:
