@@ -25,8 +25,14 @@ timed before every frame size, and each figure is also given as a ratio to its p
 machine, or under other load, the ratios compare where the milliseconds do not. On a CUDA
 machine (``--device auto``, the default) every size is timed on the CPU and on the GPU.
 
+The learned two-pass kind (``twopass``, issue #27) is timed too: the first pass
+(``Sampler.first_pass``), then from its returns the second pass (``Sampler.pattern(kind="twopass",
+first=...)``: the interpolation of the first pass and the rule's map, the ``rgbd2q`` translator's
+forward, Gaussian sampling of the rest), with the model's translator or, when it has none, an
+untrained ``cpu``-size one (``--no-twopass`` skips it).
+
 Targets of issue #30 (p50, 2 cores): RGB -> pattern <= 15 ms at 640x480 and <= 33 ms at
-1280x720; sparse -> dense <= 33 ms and <= 66 ms. Without ``--run``/``--model`` ... see
+1280x720; sparse -> dense <= 33 ms and <= 66 ms. Issue #27: the second pass <= 50 ms at 640x480. Without ``--run``/``--model`` ... see
 ``--untrained``: untrained ``cpu``-size Pix2PixHD and FusionNet with a training size of 160x120
 (timings do not depend on the weights). A row "full-resolution RGB2Q" shows what RGB2Q costs
 on the whole frame (no resolution rule).
@@ -216,6 +222,61 @@ def _plain_pattern(sampler, rgb, budget, repeats, mask, device):
     return ts, same
 
 
+def twopass_sampler(sampler, folder: Path, backend: str, device: str):
+    """A Sampler of the same model for the learned two-pass kind, and where its translator comes from.
+
+    A model without an ``rgbd2q`` translator gets an untrained ``cpu``-size one (timings do not
+    depend on the weights) and twopass's sampling of the issue (sigma of Q-hat's, blur 1 px, a
+    first pass of half of B)."""
+    from dataclasses import replace
+
+    from qguide.sensor.sampler import Sampler
+
+    spec = sampler.spec
+    if "rgbd2q" in spec.translators:
+        return Sampler(spec, backend=backend, device=device, verbose=False), "the model's rgbd2q"
+    ck = folder / "rgbd2q.safetensors"
+    if not ck.is_file():
+        from qguide.core.checkpoint import save_checkpoint
+        from qguide.rgb2q.translators import create_translator
+
+        model = create_translator("rgbd2q", size="cpu")
+        save_checkpoint(ck, model, "rgbd2q", model.init_kwargs, extra={"q_power": 0.25, "q_scale": 1.0})
+    chosen = {"sigma": float(sampler.sampling["sigma"]), "smoothing": 1.0, "grid_fraction": 0.5}
+    spec = replace(spec, translators={"rgbd2q": ck}, kind_sampling={**spec.kind_sampling, "twopass": chosen})
+    return Sampler(spec, backend=backend, device=device, verbose=False), "an untrained cpu-size rgbd2q"
+
+
+def bench_twopass(sampler, h, w, budget_fraction, repeats, device: str = "cpu") -> dict:
+    """Per-frame seconds of the two passes of ``twopass``: ``first pass`` (:meth:`Sampler.first_pass`),
+    then the second pass from its returns (``Sampler.pattern(kind="twopass", first=...)``: the
+    interpolation of the first pass and the rule's map, ``rgbd2q`` the translator's forward, the
+    map's factor, ``sampling`` the blur and Gaussian sampling of the rest)."""
+    rgb, depth = _frame(h, w)
+    budget = max(1, int(round(budget_fraction * h * w)))
+    measured = sampler.sense(depth, sampler.first_pass(rgb, budget, "twopass"))
+    sampler.pattern(rgb, budget, "twopass", first=measured)  # warm-up: loads the translator
+    timer = _NetTimer(sampler._translator("twopass").model, device)
+    out: dict[str, list] = {"second pass": [], "second pass cpu": [], "first pass": []}
+    for _ in range(repeats):
+        t = time.perf_counter()
+        first = sampler.first_pass(rgb, budget, "twopass")
+        out["first pass"].append(time.perf_counter() - t)
+        measured = sampler.sense(depth, first)  # the sensor's part: not timed
+        timer.total = 0.0
+        t, c = time.perf_counter(), time.process_time()
+        mask = sampler.pattern(rgb, budget, "twopass", first=measured)
+        _sync(device)
+        out["second pass"].append(time.perf_counter() - t)
+        out["second pass cpu"].append(time.process_time() - c)
+        out.setdefault("interpolation + rule map", []).append(sampler.timings["map"] - timer.total)
+        out.setdefault("rgbd2q", []).append(timer.total)
+        out.setdefault("sampling", []).append(sampler.timings["sampling"])
+    timer.close()
+    assert int(mask.sum()) == budget and not (first & ~mask).any()
+    return out
+
+
 def bench_stream(sampler, h, w, budget_fraction, n_frames: int, fps: float, check: str = "sequence"):
     """``Sampler.stream`` over ``n_frames`` distinct frames arriving at ``fps`` with the self-check ``check``
     (``"sequence"``: the running decision, ``"frame"``: every frame): its StreamStats summary and the
@@ -326,6 +387,8 @@ def identity_check(sampler, files, sizes, budget_fraction) -> list[tuple[int, in
 
 #: issue #30's targets, p50 ms on 2 cores: (RGB -> pattern, sparse -> dense) by frame (W, H)
 TARGETS = {(640, 480): (15.0, 33.0), (1280, 720): (33.0, 66.0)}
+#: issue #27's target, p50 ms on 2 cores: the second pass of ``twopass`` by frame (W, H)
+TWOPASS_TARGETS = {(640, 480): 50.0}
 
 
 def _row(name, xs, ref_ms):
@@ -361,6 +424,9 @@ def _one_size(make, backend, device, w, h, args) -> bool:
     s = make(backend=backend, device=device)
     ref, ref_cpu = reference_seconds(args.ref_repeats), reference_seconds(args.ref_repeats, time.process_time)
     res, budget = bench(s, h, w, args.budget, args.repeats, device)
+    if args.twopass:
+        tp, tp_source = twopass_sampler(s, Path(args.tmp), backend, device)
+        res["twopass"] = bench_twopass(tp, h, w, args.budget, args.repeats, device)
     ref += reference_seconds(args.ref_repeats)  # before and after: the load the figures saw
     ref_cpu += reference_seconds(args.ref_repeats, time.process_time)
     ref_ms, ref_cpu_ms = _pct(ref)[0], _pct(ref_cpu)[0]
@@ -373,6 +439,14 @@ def _one_size(make, backend, device, w, h, args) -> bool:
     _print_stage("sparse -> dense (Sampler.complete; forward: the network's own)", res["complete"], "complete",
                  ref_ms, ref_cpu_ms)
     good = True
+    if args.twopass:
+        _print_stage(f"first pass -> second pass of twopass ({tp_source}; from the first pass's returns: "
+                     "interpolation, rgbd2q, Gaussian sampling of the rest)", res["twopass"], "second pass",
+                     ref_ms, ref_cpu_ms)
+        if (w, h) in TWOPASS_TARGETS and device == "cpu":
+            t2, p2 = TWOPASS_TARGETS[(w, h)], _pct(res["twopass"]["second pass"])[0]
+            good &= p2 <= t2
+            print(f"  target (p50 <= {t2:g} ms): second pass {'met' if p2 <= t2 else 'NOT met'} ({p2:.1f})")
     if (w, h) in TARGETS and device == "cpu":
         tp, tc = TARGETS[(w, h)]
         p, c = _pct(res["pattern"]["pattern"])[0], _pct(res["complete"]["complete"])[0]
@@ -415,6 +489,8 @@ def _parse(argv):
     ap.add_argument("--stream-frames", type=int, default=20, help="frames through Sampler.stream (0: skip)")
     ap.add_argument("--fps", type=float, default=30.0, help="frame rate of the simulated camera of the stream")
     ap.add_argument("--no-full-res", dest="full_res", action="store_false", help="skip the full-resolution RGB2Q row")
+    ap.add_argument("--no-twopass", dest="twopass", action="store_false",
+                    help="skip the second pass of the learned two-pass kind (twopass)")
     ap.add_argument("--identity-frames", default=None,
                     help="a glob of RGB files (e.g. the kitchen's frame-0007*.color.jpg): check that the fused and "
                          "the plain steps give the same patterns on them at every size")
@@ -437,6 +513,7 @@ def main(argv=None) -> int:
 
     sizes = [tuple(int(v) for v in s.split("x")) for s in args.sizes.split(",")]
     tmp = tempfile.TemporaryDirectory()
+    args.tmp = tmp.name
     if args.untrained and not args.run:
         ck = _untrained_model(Path(tmp.name))
         source = "untrained cpu-size Pix2PixHD + FusionNet, training size 160x120"

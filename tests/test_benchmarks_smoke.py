@@ -27,7 +27,9 @@ def test_bench_online_smoke(capsys):
     out = capsys.readouterr().out  # 320x240: Q-hat is enlarged, the fused resampling and blur run
     for needle in ("RGB -> pattern", "sparse -> dense", "reference computation", "Sampler.stream", "latency",
                    "x reference", "patterns identical", "check='frame': self-check on 3 of 3 frames",
-                   "check='sequence': self-check on 3 of 3 frames"):  # 3 frames: all in the warm-up
+                   "check='sequence': self-check on 3 of 3 frames",  # 3 frames: all in the warm-up
+                   "second pass of twopass (an untrained cpu-size rgbd2q", "second pass  p50", "first pass   p50",
+                   "rgbd2q       p50"):  # the indoor model has no rgbd2q: an untrained one is timed
         assert needle in out, needle
 
 

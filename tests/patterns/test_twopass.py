@@ -97,6 +97,15 @@ def test_bad_first_pass_depth_is_one_line_error(bad):
         depth_edge_importance(sp)
 
 
+def test_rule_given_the_interpolated_first_pass_is_the_same_map():
+    """rgbd2q's inputs interpolate the first pass once and hand it to the rule: the same map, bit for bit."""
+    d = _scene(seed=2)
+    for blur in (0.0, 1.5):
+        sp = np.where(first_pass(d.shape, 96, 0.5), d, 0.0)
+        np.testing.assert_array_equal(depth_edge_importance(sp, blur, logd=first_pass_depth(sp)),
+                                      depth_edge_importance(sp, blur))
+
+
 def test_rule_is_deterministic():
     d = _scene(seed=1)
     a = twopass_rule_pattern(d, 120, 3.0, 0.5, 1.0)

@@ -154,7 +154,7 @@ def first_pass_depth(sparse: np.ndarray) -> np.ndarray | None:
     return dense.astype(np.float64) - shift
 
 
-def depth_edge_importance(sparse: np.ndarray, blur: float = 1.0) -> np.ndarray:
+def depth_edge_importance(sparse: np.ndarray, blur: float = 1.0, logd: np.ndarray | None = None) -> np.ndarray:
     """The hand-made second-pass map: blurred gradient magnitude of the first pass's log depth.
 
     Where depth changes fast, interpolation of a coarse grid errs most; the log makes a depth
@@ -167,6 +167,9 @@ def depth_edge_importance(sparse: np.ndarray, blur: float = 1.0) -> np.ndarray:
         The first pass's returns in metres (> 0), 0 or NaN elsewhere.
     blur : float
         Gaussian filter sigma in pixels applied to the gradient magnitude (>= 0; 0: none).
+    logd : ndarray (H, W), optional
+        :func:`first_pass_depth` of ``sparse`` when the caller has it already (the same map,
+        without interpolating twice).
 
     Returns
     -------
@@ -184,7 +187,8 @@ def depth_edge_importance(sparse: np.ndarray, blur: float = 1.0) -> np.ndarray:
     True
     """
     blur = _check_blur(blur)
-    logd = first_pass_depth(sparse)
+    if logd is None:
+        logd = first_pass_depth(sparse)
     if logd is None:
         return np.ones(np.asarray(sparse).shape, dtype=np.float64)
     return _log_gradient_map(logd, blur)

@@ -80,9 +80,9 @@ def rgbd2q_inputs(rgb: np.ndarray, first_sparse: np.ndarray, power: float = Q_PO
     sp = np.nan_to_num(np.asarray(first_sparse, dtype=np.float64), nan=0.0)
     if rgb.ndim != 3 or rgb.shape[-1] != 3 or rgb.shape[:2] != sp.shape:
         raise ConfigError(f"rgbd2q: the RGB image {rgb.shape} and the first pass {sp.shape} do not match")
-    r = depth_edge_importance(sp, blur=0.0)
+    logd = first_pass_depth(sp)  # interpolated once: the rule's map and the depth channel share it
+    r = depth_edge_importance(sp, blur=0.0, logd=logd)
     u = (r / float(r.max())) ** float(power)
-    logd = first_pass_depth(sp)
     if logd is None:
         logd = np.zeros(sp.shape)
     else:
