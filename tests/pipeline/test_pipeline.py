@@ -344,6 +344,22 @@ def test_two_pass_learned_patterns_hold_their_first_pass(reference_run):
         assert (mask & ~first).sum() == budget - first.sum()
 
 
+def test_the_report_names_the_two_pass_kinds_chosen_sampling(reference_run):
+    """The report's "chosen" line gives every two-pass kind's sigma, blur and first-pass share:
+    twopass_rule's from the sigma stage, twopass's from its own (sigma_rgbd2q)."""
+    from qguide.patterns.kinds import KINDS
+    from qguide.pipeline.layout import RunLayout
+
+    rundir, _ = reference_run
+    html = (rundir / "report.html").read_text(encoding="utf-8")
+    line = next(ln for ln in html.splitlines() if "Chosen on the validation split" in ln)
+    for kind in ("twopass_rule", "twopass"):
+        c = json.loads(RunLayout(rundir).sigma_file_of(kind).read_text())[kind]
+        assert (f"{KINDS[kind].short}: <b>sigma {c['sigma']:g} px, blur {c['smoothing']:g} px, "
+                f"first-pass share {c['grid_fraction']:g}</b>") in line, kind
+    assert "Importance (Q-hat): <b>sigma" in line and "px, grid share" in line  # the one-pass kinds as before
+
+
 def test_the_twopass_kind_changes_nothing_else_in_the_run(reference_run, tmp_path):
     """Without the twopass kind, a copy of the run reruns only the evaluation (no other stage's
     fingerprint depends on it) and every other row of Table 1 is the same, number for number."""

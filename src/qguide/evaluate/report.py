@@ -229,10 +229,26 @@ def column_captions(table: dict) -> str:
                      for m in table_columns(table)) + "."
 
 
-def _sampling_text(chosen: dict) -> str:
-    """``sigma 2.4 px, blur 0 px, grid share 0.3`` of a chosen sampling record."""
+def _sampling_text(chosen: dict, kind: str | None = None) -> str:
+    """``sigma 2.4 px, blur 0 px, grid share 0.3`` of a chosen sampling record (a two-pass
+    ``kind``'s share is its first pass's: ``first-pass share 0.5``)."""
+    two_pass = kind in KINDS and KINDS[kind].two_pass
     return (f"sigma {chosen['sigma']:g} px, blur {chosen.get('smoothing', 0.0):g} px, "
-            f"grid share {chosen.get('grid_fraction', 0.05):g}")
+            f"{'first-pass' if two_pass else 'grid'} share {chosen.get('grid_fraction', 0.05):g}")
+
+
+def _chosen_sampling(table: dict, lay, sig: dict, skinds) -> str:
+    """The chosen sampling of every importance kind of the run: those of ``sigma/sigma.json``
+    (``skinds``), then those whose map needs a translator (``twopass``: stage ``sigma_rgbd2q``)."""
+    chosen = {k: sig[k] for k in skinds}
+    for name, k in KINDS.items():
+        path = lay.sigma_file_of(name) if k.learned_map else None
+        if path is not None and name in table.get("patterns", {}) and path.is_file():
+            rec = read_json(path).get(name)
+            if isinstance(rec, dict) and "sigma" in rec:
+                chosen[name] = rec
+    return "; ".join(f"{_e(KINDS[k].short if k in KINDS else k)}: <b>{_sampling_text(v, k)}</b>"
+                     for k, v in chosen.items())
 
 
 def report_warnings(table: dict, sigma: dict) -> list[str]:
@@ -497,7 +513,7 @@ def _sigma_section(table: dict, lay, learned: bool) -> list[str]:
         rows = [[f"{r['sigma']:g}", f"{r['smoothing']:g}", f"{r.get('grid_fraction', 0.05):g}"]
                 + [f"{r[k]:.4f}" if k in r else "-" for k in skinds]
                 for r in list(sig.get("sweep") or []) + list(sig.get("sweep_shares") or [])]
-        chosen = "; ".join(f"{_e(KINDS[k].short if k in KINDS else k)}: <b>{_sampling_text(sig[k])}</b>" for k in skinds)
+        chosen = _chosen_sampling(table, lay, sig, skinds)
         parts.append(f"<p>Chosen on the validation split by {_e(_h(sig['metric']))} with {_e(p_sweep)} "
                      f"(mean sample spacing {sig['spacing']:.1f} px; random patterns give {sig['random']:.4f}): "
                      f"{chosen}. Blur 0 is the paper's method.</p>")
