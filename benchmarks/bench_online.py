@@ -32,7 +32,8 @@ forward, Gaussian sampling of the rest), with the model's translator or, when it
 untrained ``cpu``-size one (``--no-twopass`` skips it).
 
 Targets of issue #30 (p50, 2 cores): RGB -> pattern <= 15 ms at 640x480 and <= 33 ms at
-1280x720; sparse -> dense <= 33 ms and <= 66 ms. Issue #27: the second pass <= 50 ms at 640x480. Without ``--run``/``--model`` ... see
+1280x720; sparse -> dense <= 33 ms and <= 66 ms; issue #27: the second pass <= 50 ms at 640x480.
+Without ``--run``/``--model`` ... see
 ``--untrained``: untrained ``cpu``-size Pix2PixHD and FusionNet with a training size of 160x120
 (timings do not depend on the weights). A row "full-resolution RGB2Q" shows what RGB2Q costs
 on the whole frame (no resolution rule).

@@ -125,6 +125,13 @@ def _two_pass_maps(k, rgb: np.ndarray, first, budget: int, share: float, previou
                                 dtype=np.float32) for i in range(n)])
 
 
+def _two_pass_names() -> str:
+    """The registered two-pass kinds, for messages (``twopass_rule, twopass``)."""
+    from qguide.patterns.kinds import KINDS
+
+    return ", ".join(k.name for k in KINDS.values() if k.two_pass)
+
+
 def _resize(img: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     """Resize an (H, W[, C]) image to ``size = (h, w)``: area averaging down, bilinear up."""
     import cv2
@@ -460,7 +467,8 @@ class Sampler:
         budget : int or float
             The frame's whole budget (both passes), as for :meth:`pattern`.
         kind : str
-            A two-pass pattern kind (``twopass_rule``).
+            A two-pass pattern kind (``twopass_rule``; ``twopass``, whose model needs an ``rgbd2q``
+            translator for :meth:`pattern`).
 
         Returns
         -------
@@ -472,7 +480,7 @@ class Sampler:
         from qguide.patterns.twopass import first_pass
 
         if not get_kind(kind).two_pass:
-            raise ConfigError(f"first_pass: {kind!r} is not a two-pass kind (two-pass kinds: twopass_rule)")
+            raise ConfigError(f"first_pass: {kind!r} is not a two-pass kind (two-pass kinds: {_two_pass_names()})")
         if isinstance(shape, np.ndarray) and shape.ndim == 3:
             shape = shape.shape[:2]
         h, w = _check_shape(shape, "frame shape")
@@ -643,7 +651,7 @@ class Sampler:
         valid : ndarray (H, W) or (N, H, W) bool, optional
             Where ``random_valid`` may sample (bool, or exactly 0/1; each frame with a valid pixel).
         first : ndarray (H, W) or (N, H, W), optional
-            For a two-pass kind (``twopass_rule``): metres the sensor returned at the pixels of
+            For a two-pass kind (``twopass_rule``, ``twopass``): metres the sensor returned at the pixels of
             :meth:`first_pass` (0 or NaN: no return; nothing outside them). The pattern then
             holds those pixels and places the rest.
         previous : ndarray (H, W) or (N, H, W), optional
@@ -694,8 +702,8 @@ class Sampler:
         if k.two_pass and first is None:
             raise ConfigError(f"the {kind!r} pattern needs first= (the depths measured at Sampler.first_pass's pixels)")
         if (first is not None or previous is not None) and not k.two_pass:
-            raise ConfigError(f"{'first' if first is not None else 'previous'}= is for two-pass kinds (twopass_rule), "
-                              f"not {kind!r}")
+            raise ConfigError(f"{'first' if first is not None else 'previous'}= is for two-pass kinds "
+                              f"({_two_pass_names()}), not {kind!r}")
         cons = _make_constraints(constraints, constraint_fields, SensorConstraints)
         if k.two_pass and cons is not None:
             raise ConfigError(f"the {kind!r} pattern does not take sensor constraints yet (its first pass is the grid)")
