@@ -5,8 +5,9 @@
                                       [--validity WHERE.md]
     python scripts/make_pretrained.py --update-card MODEL_DIR --validity WHERE.md
 
-Copies RGB2Q, every completion network the run trained (``recon_<kind>``), ``sigma/sigma.json``,
-the configuration and Table 1 out of RUNDIR into ``src/qguide/sensor/models/NAME/`` (or ``--out``),
+Copies RGB2Q, every completion network the run trained (``recon_<kind>``), the two-pass
+translator ``rgbd2q`` with its sigma stage's choice (``sigma_rgbd2q.json``; what kind ``twopass``
+needs), ``sigma/sigma.json``, the configuration and Table 1 out of RUNDIR into ``src/qguide/sensor/models/NAME/`` (or ``--out``),
 checks that no file exceeds 5 MB, and writes ``model.json`` and the model card ``card.md``
 (training data, configuration, Table 1, the command that retrains it, licences: MIT for the
 weights; the dataset's terms for the data, e.g. "trained on 7-Scenes (Microsoft Research
@@ -45,7 +46,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--retrain", default=None, help="the exact command that made the run (recorded in the card)")
     ap.add_argument("--out", default=None, help="model folder (default src/qguide/sensor/models/NAME)")
     ap.add_argument("--kinds", default=None,
-                    help="comma-separated pattern kinds whose networks to ship (random always; default: all)")
+                    help="comma-separated pattern kinds whose networks (and two-pass translators: twopass needs "
+                         "rgbd2q) to ship (random always; default: all)")
     ap.add_argument("--force", action="store_true", help="record --qhat-scale even outside Table 1's interval")
     ap.add_argument("--onnx", action="store_true",
                     help="also write ONNX files into NAME/onnx/ (used by the onnxruntime backend; needs qguide[onnx])")
