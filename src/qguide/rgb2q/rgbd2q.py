@@ -88,9 +88,9 @@ def rgbd2q_inputs(rgb: np.ndarray, first_sparse: np.ndarray, power: float = Q_PO
     sp = np.nan_to_num(np.asarray(first_sparse, dtype=np.float64), nan=0.0)
     if rgb.ndim != 3 or rgb.shape[-1] != 3 or rgb.shape[:2] != sp.shape:
         raise ConfigError(f"rgbd2q: the RGB image {rgb.shape} and the first pass {sp.shape} do not match")
-    r = depth_edge_importance(sp, blur=0.0)
+    logd = first_pass_depth(sp)  # interpolated once: the rule's map and the depth channel share it
+    r = depth_edge_importance(sp, blur=0.0, logd=logd)
     u = (r / float(r.max())) ** float(power)
-    logd = first_pass_depth(sp)
     if logd is None:
         logd = np.zeros(sp.shape)
     else:
@@ -178,7 +178,14 @@ class RGBD2Q(nn.Module):
         u = x[:, 5:6]
         return z[:, 1:2].clamp(0.0, 1.0) * (g - u) + self.bound * torch.tanh(z[:, :1])
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, output: str = "target") -> torch.Tensor:
+        """``output="target"``: ``t`` (training, Step 3's L1 target space); ``"correction"``: the
+        correction alone (:meth:`correction`, what :meth:`RGBD2QPredictor.predict_map` needs; a
+        constant of the ONNX export, :mod:`qguide.sensor.onnx_backend`)."""
+        if output == "correction":
+            return self.correction(x)
+        if output != "target":
+            raise ConfigError(f"rgbd2q: output must be 'target' or 'correction', got {output!r}")
         u = x[:, 5:6]
         return 2.0 * (u + self.correction(x)).clamp(0.0, 1.0) - 1.0
 
@@ -216,7 +223,7 @@ class RGBD2QPredictor(RGB2QPredictor):
         h, w = r.shape
         xt = torch.from_numpy(x).permute(2, 0, 1)[None].to(self.device)
         with torch.inference_mode():
-            c = self.model.correction(pad_to_multiple(xt, int(self.model.pad_multiple), "reflect"))
+            c = self.model(pad_to_multiple(xt, int(self.model.pad_multiple), "reflect"), output="correction")
             c = c[0, 0, :h, :w].float().cpu().numpy()
         u = x[..., 5]
         out = np.clip(u + c, 0.0, 1.0)
