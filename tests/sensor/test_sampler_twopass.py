@@ -68,3 +68,134 @@ def test_simulate_runs_both_passes_of_twopass(tmp_path):
     rule = simulate(s, frames, 96, "twopass_rule", depth_threshold=4.0, progress=False)
     assert res.summary["frames"] == 2 and all(r["samples"] == 96 for r in res.rows)
     assert [r["rmse"] for r in res.rows] == [r["rmse"] for r in rule.rows]
+
+
+# ---------------------------------------------------------------- the map at the training scale (issues 27, 30)
+TRAIN_SHAPE, TRAIN_B, SHARE = (60, 80), 48, 0.3
+
+
+def _scaled_samplers(tmp_path, **options):
+    """A Sampler trained at 60x80 with B0 = 48 (untrained tiny rgbd2q), twopass and twopass_rule at share 0.3."""
+    from qguide import Sampler
+    from qguide.core.checkpoint import save_checkpoint
+    from qguide.rgb2q.translators import create_translator
+
+    model = create_translator("rgbd2q", size="tiny")
+    ckpt = save_checkpoint(tmp_path / "rgbd2q.safetensors", model, "rgbd2q", model.init_kwargs,
+                           extra={"q_power": 0.25, "q_scale": 1.0})
+    plain = Sampler.from_checkpoints(predictor="linear", sampling={"sigma": 2.0, "smoothing": 1.0, "grid_fraction": 0.05},
+                                     train_shape=TRAIN_SHAPE, train_budget=TRAIN_B)
+    chosen = {"sigma": 2.0, "smoothing": 1.0, "grid_fraction": SHARE}
+    spec = dataclasses.replace(plain.spec, translators={"rgbd2q": ckpt},
+                               kind_sampling={"twopass": chosen, "twopass_rule": chosen})
+    return Sampler(spec, device="cpu", **options)
+
+
+class _Recording:
+    """Wraps a two-pass translator and keeps what reaches it."""
+
+    def __init__(self, inner):
+        self.inner, self.calls = inner, []
+
+    def predict_map(self, rgb, first_sparse):
+        self.calls.append((np.array(rgb), np.array(first_sparse)))
+        return self.inner.predict_map(rgb, first_sparse)
+
+
+def _frame(shape, seed=1):
+    d = _scene(shape)
+    d[: shape[0] // 2, : shape[1] // 4] = 0.0  # no return there
+    rgb = np.random.default_rng(seed).integers(0, 256, shape + (3,), dtype=np.uint8)
+    return rgb, d
+
+
+@pytest.mark.parametrize("kind", ["twopass", "twopass_rule"])
+def test_at_four_times_the_training_scale_the_pattern_is_exactly_b_keeps_its_first_pass_and_is_deterministic(
+        tmp_path, kind):
+    s = _scaled_samplers(tmp_path)
+    rgb, d = _frame((240, 320))
+    B = 768  # the training density: 48 / (60 * 80)
+    assert s.two_pass_size((240, 320)) == TRAIN_SHAPE
+    first = s.first_pass(rgb, B, kind)
+    measured = np.where(first, d, 0.0)
+    mask = s.pattern(rgb, B, kind, first=measured)
+    assert mask.shape == (240, 320) and int(mask.sum()) == B
+    assert not (first & ~mask).any() and int((mask & ~first).sum()) == B - int(first.sum())
+    np.testing.assert_array_equal(mask, s.pattern(rgb, B, kind, first=measured))
+    full = _scaled_samplers(tmp_path, twopass_at="frame").pattern(rgb, B, kind, first=measured)
+    assert int(full.sum()) == B and not np.array_equal(full, mask)  # the map was made elsewhere
+
+
+def test_the_translator_sees_the_first_pass_at_the_training_scale_and_density(tmp_path):
+    from qguide.patterns.twopass import first_pass_size
+
+    s = _scaled_samplers(tmp_path)
+    rgb, d = _frame((240, 320))
+    B = 768
+    first = s.first_pass(rgb, B, "twopass")
+    rec = _Recording(s._translator("twopass"))
+    s._translators["rgbd2q"] = rec
+    s.pattern(rgb, B, "twopass", first=np.where(first, d, 0.0))
+    (x, fp), = rec.calls
+    assert x.shape == TRAIN_SHAPE + (3,) and fp.shape == TRAIN_SHAPE
+    lo = first_pass(TRAIN_SHAPE, TRAIN_B, SHARE)  # the training scale's first pass of B0 = 48
+    assert int(lo.sum()) == first_pass_size(TRAIN_B, SHARE) and not ((fp > 0) & ~lo).any()
+    # every first-pass pixel that returned took a measured depth; where nothing returned it stays 0
+    assert set(np.unique(fp[lo & (fp > 0)]).tolist()) <= set(np.unique(d[first].astype(np.float32)).tolist())
+    assert (fp[lo] == 0).any() and (fp[lo] > 0).sum() > lo.sum() // 2
+
+
+@pytest.mark.parametrize("shape", [TRAIN_SHAPE, (64, 84)])  # the training size, and one within the tolerance
+@pytest.mark.parametrize("kind", ["twopass", "twopass_rule"])
+def test_at_the_training_scale_the_picks_are_the_frame_size_maps_bit_for_bit(tmp_path, kind, shape):
+    from qguide.patterns import make_pattern
+    from qguide.patterns.twopass import depth_edge_importance
+
+    s = _scaled_samplers(tmp_path)
+    rgb, d = _frame(shape)
+    B = 48
+    assert s.two_pass_size(shape) == shape
+    measured = np.where(s.first_pass(rgb, B, kind), d, 0.0).astype(np.float32)  # the sensor's float32 metres
+    mask = s.pattern(rgb, B, kind, first=measured)
+    p = s.sampling_for(shape, B, kind)
+    q = s._translator(kind).predict_map(rgb, measured) if kind == "twopass" else depth_edge_importance(measured, 0.0)
+    plain = make_pattern(kind, shape, B, q=q.astype(np.float32),
+                         sigma=p["sigma"], smoothing=p["smoothing"], grid_fraction=p["grid_fraction"],
+                         border=int(p["border"]))
+    np.testing.assert_array_equal(mask, plain)
+    np.testing.assert_array_equal(mask, _scaled_samplers(tmp_path, twopass_at="frame").pattern(rgb, B, kind,
+                                                                                              first=measured))
+
+
+def test_a_frame_below_the_training_scale_keeps_exactly_b_and_its_first_pass(tmp_path):
+    s = _scaled_samplers(tmp_path)
+    rgb, d = _frame((30, 40))
+    first = s.first_pass(rgb, 12, "twopass_rule")
+    mask = s.pattern(rgb, 12, "twopass_rule", first=np.where(first, d, 0.0))
+    assert s.two_pass_size((30, 40)) == TRAIN_SHAPE and int(mask.sum()) == 12 and not (first & ~mask).any()
+
+
+def test_twopass_at_must_be_known(tmp_path):
+    with pytest.raises(ConfigError, match="twopass_at must be one of training, frame, got 'low'") as e:
+        _scaled_samplers(tmp_path, twopass_at="low")
+    assert "\n" not in str(e.value)
+
+
+def test_lowres_first_pass_takes_the_nearest_return_and_zero_where_none_is_near():
+    from qguide.sensor.twopass_scale import lowres_budget, lowres_first_pass
+
+    m = first_pass((48, 64), 192, 0.5)
+    depth = np.where(m, np.arange(48 * 64, dtype=float).reshape(48, 64) + 1.0, 0.0)
+    lo = lowres_first_pass(depth, m, (12, 16), 192, 0.5)
+    lo_mask = first_pass((12, 16), lowres_budget(192, (48, 64), (12, 16)), 0.5)
+    r, c = np.nonzero(m)
+    for i, j in zip(*np.nonzero(lo_mask)):
+        y, x = (i + 0.5) * 4 - 0.5, (j + 0.5) * 4 - 0.5
+        k = np.argmin((r - y) ** 2 + (c - x) ** 2)
+        assert lo[i, j] == depth[r[k], c[k]]
+    assert int((lo > 0).sum()) == int(lo_mask.sum())
+    one = np.zeros_like(m)
+    one[0, 0] = True  # a single measured pixel: only the low-res pixels within its spacing take it
+    lo1 = lowres_first_pass(np.where(one, 2.0, 0.0), one, (12, 16), 192, 0.5)
+    assert 0 < int((lo1 > 0).sum()) < int(lo_mask.sum())
+    assert not lowres_first_pass(np.zeros((48, 64)), m, (12, 16), 192, 0.5).any()

@@ -38,6 +38,12 @@ size (H, W):
   :func:`qguide.patterns.resample.upsample_smooth`): 16x fewer filter taps at 640x480 than
   blurring the full-size map, with the same pattern quality on the kitchen's test frames at
   640x480 (``docs/results/online.md``).
+* The two-pass kinds (``twopass_rule``, ``twopass``) measure their first pass on the frame's own
+  grid, but compute the second pass's map at the training scale, from a first pass of the
+  training density (each of its pixels takes the depth of the nearest measured one), with the
+  RGB image resized as for RGB2Q; the map is then pre-blurred and resampled to the frame as
+  Q-hat is, and Gaussian sampling on the frame places the rest (:mod:`qguide.sensor.twopass_scale`;
+  ``twopass_at="frame"`` maps the frame as it is). At the training scale the map is the frame's.
 * Completion keeps the training *density*, not the scale (:mod:`qguide.sensor.density`): the
   network runs on the frame as it is when the budget's share of the pixels is the training share
   (within ``tol``), else at the size ``f * (H, W)`` with ``f = sqrt(B H0 W0 / (B0 H W))`` that
@@ -97,6 +103,8 @@ __all__ = ["SAMPLING_DEFAULTS", "SCALE_TOLERANCE", "Sampler", "SamplerSpec", "lo
 _BACKENDS = ("torch", "onnxruntime")
 #: what :meth:`Sampler.complete` completes with
 _COMPLETIONS = ("auto", "network", "linear")
+#: where the two-pass kinds compute their second pass's map (:meth:`Sampler.two_pass_size`)
+_TWOPASS_AT = ("training", "frame")
 
 
 def _constraint_fields() -> tuple[str, ...]:
@@ -106,10 +114,14 @@ def _constraint_fields() -> tuple[str, ...]:
 
 
 def _two_pass_maps(k, rgb: np.ndarray, first, budget: int, share: float, previous=None,
-                   translator=None) -> np.ndarray:
+                   translator=None, small: tuple[int, int] | None = None) -> np.ndarray:
     """A two-pass kind's maps of a batch from the first pass's returns (checked to lie on it), with
     the previous frames' completed depth (:func:`qguide.patterns.twopass.with_previous`) when given;
-    ``translator``: the loaded two-pass translator a learned kind (``twopass``) maps with."""
+    ``translator``: the loaded two-pass translator a learned kind (``twopass``) maps with.
+
+    ``small``: compute the maps at that (h0, w0), the training scale, from the first pass of the
+    training density (:func:`qguide.sensor.twopass_scale.lowres_first_pass`), the RGB image resized
+    as for RGB2Q and the previous depth by nearest neighbour; None: at the frame's size."""
     from qguide.patterns.twopass import first_pass, with_previous
 
     n, h, w = rgb.shape[:3]
@@ -120,6 +132,15 @@ def _two_pass_maps(k, rgb: np.ndarray, first, budget: int, share: float, previou
         raise DataError(f"first= holds {int(stray.sum())} sample(s) outside the first pass of B = {budget} "
                         f"(share {share:g}: {int(expected.sum())} grid pixels, Sampler.first_pass)")
     prev = None if previous is None else _as_batch_sparse(previous, (n, h, w), require_samples=False, what="previous depth")
+    if small is not None and tuple(small) != (h, w):
+        import cv2
+
+        from qguide.sensor.twopass_scale import lowres_first_pass
+
+        fp = np.stack([lowres_first_pass(x, expected, small, budget, share) for x in fp])
+        rgb = np.stack([_resize(x, small) for x in rgb])
+        if prev is not None:
+            prev = np.stack([cv2.resize(x, small[::-1], interpolation=cv2.INTER_NEAREST) for x in prev])
     args = (translator,) if k.learned_map else ()
     return np.stack([np.asarray(with_previous(k.map_fn(rgb[i], fp[i], *args), None if prev is None else prev[i], 0.0),
                                 dtype=np.float32) for i in range(n)])
@@ -246,6 +267,11 @@ class Sampler:
     check_margin : float
         Share by which the network must beat interpolation at the held-out samples
         (:func:`qguide.sensor.selfcheck.choose_completion`).
+    twopass_at : str
+        Where the two-pass kinds compute the second pass's map (:meth:`two_pass_size`):
+        ``"training"`` (default): at the training scale, from a first pass of the training
+        density, resampled to the frame as Q-hat is (:mod:`qguide.sensor.twopass_scale`);
+        ``"frame"``: at the frame's own size (slower at a camera's resolution; for comparison).
 
     Attributes
     ----------
@@ -267,13 +293,16 @@ class Sampler:
 
     def __init__(self, spec: SamplerSpec, device: str = "auto", backend: str = "torch", qhat_scale: float | None = None,
                  scale_tolerance: float = SCALE_TOLERANCE, batch_size: int = 1, onnx_dir=None, verbose: bool = True,
-                 completion: str = "auto", check_folds: int = CHECK_FOLDS, check_margin: float = CHECK_MARGIN):
+                 completion: str = "auto", check_folds: int = CHECK_FOLDS, check_margin: float = CHECK_MARGIN,
+                 twopass_at: str = "training"):
         from qguide.patterns.kinds import get_kind
 
         if backend not in _BACKENDS:
             raise ConfigError(f"backend must be one of {', '.join(_BACKENDS)}, got {backend!r}")
         if completion not in _COMPLETIONS:
             raise ConfigError(f"completion must be one of {', '.join(_COMPLETIONS)}, got {completion!r}")
+        if twopass_at not in _TWOPASS_AT:
+            raise ConfigError(f"twopass_at must be one of {', '.join(_TWOPASS_AT)}, got {twopass_at!r}")
         if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
             raise ConfigError(f"batch_size must be an integer >= 1, got {batch_size!r}")
         try:
@@ -298,6 +327,7 @@ class Sampler:
         self.onnx_dir = Path(onnx_dir) if onnx_dir is not None else spec.onnx_dir
         self.verbose = bool(verbose)
         self.completion = completion
+        self.twopass_at = twopass_at
         from qguide.sensor.selfcheck import _check_folds, choose_completion
 
         self.check_folds = _check_folds(check_folds)
@@ -718,10 +748,10 @@ class Sampler:
             raise ConfigError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
         params = self.sampling_for((h, w), B, kind)
         if k.two_pass:
-            t = time.perf_counter()
-            tr = self._translator(kind) if k.learned_map else None
-            q = _two_pass_maps(k, rgb, first, B, params["grid_fraction"], previous, tr)
-            timings = {"map": time.perf_counter() - t}
+            out, q, timings = self._two_pass(k, rgb, first, B, params, previous)
+            if out is not None:
+                self.timings = timings
+                return out[0] if single else out
         elif k.when == "importance" and k.map_source == "rgb":  # a hand-made map of the RGB image (edges)
             t = time.perf_counter()
             q = np.stack([np.asarray(k.map_fn(rgb[i]), dtype=np.float32) for i in range(n)])
@@ -746,6 +776,35 @@ class Sampler:
         timings["sampling"] = time.perf_counter() - t
         self.timings = timings
         return out[0] if single else out
+
+    def two_pass_size(self, shape) -> tuple[int, int]:
+        """Where a two-pass kind's second-pass map is computed for frames of ``shape`` (H, W).
+
+        The training scale (RGB2Q's size at ``qhat_scale`` 1, :meth:`scale`) with
+        ``twopass_at="training"`` (the default), so that the map's first pass has the training
+        density (:mod:`qguide.sensor.twopass_scale`); the frame's own size at the training scale,
+        for a model without a training size, or with ``twopass_at="frame"``.
+        """
+        h, w = _check_shape(shape, "frame shape")
+        if self.twopass_at == "frame":
+            return h, w
+        return self._net_size((h, w), self.scale((h, w)))
+
+    def _two_pass(self, k, rgb: np.ndarray, first, B: int, params: dict, previous):
+        """(masks or None, map or None, timings) of a two-pass kind: the masks when the map was made at
+        the training scale and resampled to the frame (the fused path of Q-hat); else the frame-size map."""
+        from qguide.sensor.online import fused_size, importance_masks
+
+        h, w = rgb.shape[1:3]
+        small = self.two_pass_size((h, w))
+        t = time.perf_counter()
+        tr = self._translator(k.name) if k.learned_map else None
+        q = _two_pass_maps(k, rgb, first, B, params["grid_fraction"], previous, tr, small)
+        timings = {"map": time.perf_counter() - t}
+        if fused_size(small, (h, w)):  # the map at the training scale: blurred there, resampled, sampled
+            out, timings = importance_masks(q, (h, w), B, params, None, timings)
+            return out, None, timings
+        return None, _upsample_qhat(q, (h, w), timings), timings
 
     def stream(self, frames, budget, kind: str = "importance", *, sense=None, on_frame=None, overlap: bool = True,
                stats=None, check="sequence", **pattern_options):
