@@ -199,3 +199,19 @@ def test_lowres_first_pass_takes_the_nearest_return_and_zero_where_none_is_near(
     lo1 = lowres_first_pass(np.where(one, 2.0, 0.0), one, (12, 16), 192, 0.5)
     assert 0 < int((lo1 > 0).sum()) < int(lo_mask.sum())
     assert not lowres_first_pass(np.zeros((48, 64)), m, (12, 16), 192, 0.5).any()
+
+
+def test_the_rule_maps_every_return_at_the_training_scale(tmp_path, monkeypatch):
+    import qguide.patterns.twopass as tp
+    from qguide.sensor.sampler import scatter_sparse
+
+    seen, rule = [], tp.depth_edge_importance
+    monkeypatch.setattr(tp, "depth_edge_importance", lambda sp, *a, **k: seen.append(np.array(sp)) or rule(sp, *a, **k))
+    s = _scaled_samplers(tmp_path)
+    rgb, d = _frame((240, 320))
+    first = s.first_pass(rgb, 768, "twopass_rule")
+    measured = np.where(first, d, 0.0).astype(np.float32)
+    s.pattern(rgb, 768, "twopass_rule", first=measured)
+    (sp,) = seen
+    assert sp.shape == TRAIN_SHAPE and int((sp > 0).sum()) == int((measured > 0).sum())  # no return lost or mixed
+    np.testing.assert_array_equal(sp, scatter_sparse(measured, TRAIN_SHAPE))

@@ -39,11 +39,13 @@ size (H, W):
   blurring the full-size map, with the same pattern quality on the kitchen's test frames at
   640x480 (``docs/results/online.md``).
 * The two-pass kinds (``twopass_rule``, ``twopass``) measure their first pass on the frame's own
-  grid, but compute the second pass's map at the training scale, from a first pass of the
-  training density (each of its pixels takes the depth of the nearest measured one), with the
-  RGB image resized as for RGB2Q; the map is then pre-blurred and resampled to the frame as
-  Q-hat is, and Gaussian sampling on the frame places the rest (:mod:`qguide.sensor.twopass_scale`;
-  ``twopass_at="frame"`` maps the frame as it is). At the training scale the map is the frame's.
+  grid, but compute the second pass's map at the training scale, with the RGB image resized as
+  for RGB2Q: the ``rgbd2q`` translator of ``twopass`` from a first pass of the training density
+  (each of its pixels takes the depth of the nearest measured one), the rule of ``twopass_rule``
+  from every return, scattered as for completion. The map is then pre-blurred and resampled to
+  the frame as Q-hat is, and Gaussian sampling on the frame places the rest
+  (:mod:`qguide.sensor.twopass_scale`; ``twopass_at="frame"`` maps the frame as it is). At the
+  training scale the map is the frame's.
 * Completion keeps the training *density*, not the scale (:mod:`qguide.sensor.density`): the
   network runs on the frame as it is when the budget's share of the pixels is the training share
   (within ``tol``), else at the size ``f * (H, W)`` with ``f = sqrt(B H0 W0 / (B0 H W))`` that
@@ -119,9 +121,11 @@ def _two_pass_maps(k, rgb: np.ndarray, first, budget: int, share: float, previou
     the previous frames' completed depth (:func:`qguide.patterns.twopass.with_previous`) when given;
     ``translator``: the loaded two-pass translator a learned kind (``twopass``) maps with.
 
-    ``small``: compute the maps at that (h0, w0), the training scale, from the first pass of the
-    training density (:func:`qguide.sensor.twopass_scale.lowres_first_pass`), the RGB image resized
-    as for RGB2Q and the previous depth by nearest neighbour; None: at the frame's size."""
+    ``small``: compute the maps at that (h0, w0), the training scale, with the RGB image resized as
+    for RGB2Q and the previous depth by nearest neighbour, from the first pass of the training
+    density for a learned kind (:func:`qguide.sensor.twopass_scale.lowres_first_pass`) and from
+    every return, scattered (:func:`scatter_sparse`), for a hand-made rule, which has no training
+    density; None: at the frame's size."""
     from qguide.patterns.twopass import first_pass, with_previous
 
     n, h, w = rgb.shape[:3]
@@ -137,7 +141,10 @@ def _two_pass_maps(k, rgb: np.ndarray, first, budget: int, share: float, previou
 
         from qguide.sensor.twopass_scale import lowres_first_pass
 
-        fp = np.stack([lowres_first_pass(x, expected, small, budget, share) for x in fp])
+        if k.learned_map:
+            fp = np.stack([lowres_first_pass(x, expected, small, budget, share) for x in fp])
+        else:
+            fp = np.stack([scatter_sparse(x, small) for x in fp])
         rgb = np.stack([_resize(x, small) for x in rgb])
         if prev is not None:
             prev = np.stack([cv2.resize(x, small[::-1], interpolation=cv2.INTER_NEAREST) for x in prev])

@@ -8,14 +8,20 @@ frame exactly as Q-hat is (the pre-blur at the map's own resolution, then biline
 
 1. the first pass is measured at the frame's size, ``floor(share * B)`` grid pixels
    (:func:`qguide.patterns.twopass.first_pass`);
-2. the map's first pass is the one of the training scale and the training *density*:
-   ``first_pass((h0, w0), B0, share)`` with ``B0`` the same share of the low-resolution frame
-   as ``B`` is of the frame (:func:`lowres_budget`); each of its pixels takes the depth of the
-   nearest pixel of the measured first pass (0 when that pixel returned nothing or when none lies
-   within the measured grid's spacing: :func:`lowres_first_pass`). No depth is averaged, and the
-   translator never sees more samples in fewer pixels than it was trained on;
-3. the rule (and for ``twopass`` the ``rgbd2q`` translator) maps that first pass with the RGB
-   image resized to ``(h0, w0)``;
+2. for the learned ``twopass``, the translator's first pass is the one of the training scale and
+   the training *density*: ``first_pass((h0, w0), B0, share)`` with ``B0`` the same share of the
+   low-resolution frame as ``B`` is of the frame (:func:`lowres_budget`); each of its pixels takes
+   the depth of the nearest pixel of the measured first pass (0 when that pixel returned nothing
+   or when none lies within the measured grid's spacing: :func:`lowres_first_pass`). No depth is
+   averaged, and the translator never sees more samples in fewer pixels than it was trained on.
+   The hand-made rule of ``twopass_rule`` has no training density: it maps every return, each
+   moved to the low-resolution pixel holding its centre
+   (:func:`qguide.sensor.sampler.scatter_sparse`, no depth mixed). On 20 of the kitchen's test
+   frames at 640x480 the rule of the density-matched first pass (a sixteenth of the returns) was
+   11.6% behind the frame-size map on RMSE, the rule of every return 0.5% behind it
+   (``docs/results/online.md``);
+3. the rule (or the ``rgbd2q`` translator) maps that first pass with the RGB image resized to
+   ``(h0, w0)``;
 4. Gaussian sampling (Eqs. 6-7) at the frame's size with the kind's sigma and grid share places
    the other ``B - floor(share * B)`` pixels; its grid share *is* the measured first pass, so the
    pattern holds exactly B pixels and never re-measures one.
