@@ -28,7 +28,8 @@ machine (``--device auto``, the default) every size is timed on the CPU and on t
 The learned two-pass kind (``twopass``, issue #27) is timed too: the first pass
 (``Sampler.first_pass``), then from its returns the second pass (``Sampler.pattern(kind="twopass",
 first=...)``: the interpolation of the first pass and the rule's map, the ``rgbd2q`` translator's
-forward, Gaussian sampling of the rest), with the model's translator or, when it has none, an
+forward, both at the training scale when the frame is larger, the map's blur and resampling to the
+frame, Gaussian sampling of the rest), with the model's translator or, when it has none, an
 untrained ``cpu``-size one (``--no-twopass`` skips it).
 
 Targets of issue #30 (p50, 2 cores): RGB -> pattern <= 15 ms at 640x480 and <= 33 ms at
@@ -252,7 +253,10 @@ def bench_twopass(sampler, h, w, budget_fraction, repeats, device: str = "cpu") 
     """Per-frame seconds of the two passes of ``twopass``: ``first pass`` (:meth:`Sampler.first_pass`),
     then the second pass from its returns (``Sampler.pattern(kind="twopass", first=...)``: the
     interpolation of the first pass and the rule's map, ``rgbd2q`` the translator's forward, the
-    map's factor, ``sampling`` the blur and Gaussian sampling of the rest)."""
+    map's factor, all at the training scale when the frame is larger
+    (:mod:`qguide.sensor.twopass_scale`); ``blur + resample`` the map's pre-blur at its own
+    resolution and its resampling to the frame (0 at the training scale); ``sampling`` Gaussian
+    sampling of the rest, with the pre-blur at the training scale)."""
     rgb, depth = _frame(h, w)
     budget = max(1, int(round(budget_fraction * h * w)))
     measured = sampler.sense(depth, sampler.first_pass(rgb, budget, "twopass"))
@@ -272,6 +276,7 @@ def bench_twopass(sampler, h, w, budget_fraction, repeats, device: str = "cpu") 
         out["second pass cpu"].append(time.process_time() - c)
         out.setdefault("interpolation + rule map", []).append(sampler.timings["map"] - timer.total)
         out.setdefault("rgbd2q", []).append(timer.total)
+        out.setdefault("blur + resample", []).append(sampler.timings.get("upsample", 0.0))
         out.setdefault("sampling", []).append(sampler.timings["sampling"])
     timer.close()
     assert int(mask.sum()) == budget and not (first & ~mask).any()
@@ -451,7 +456,7 @@ def _one_size(make, backend, device, w, h, args) -> bool:
     if (w, h) in TARGETS and device == "cpu":
         tp, tc = TARGETS[(w, h)]
         p, c = _pct(res["pattern"]["pattern"])[0], _pct(res["complete"]["complete"])[0]
-        good = p <= tp and c <= tc
+        good &= p <= tp and c <= tc  # and the second pass's target above
         print(f"  targets (p50 <= {tp:g} ms, {tc:g} ms): pattern {'met' if p <= tp else 'NOT met'} ({p:.1f}), "
               f"dense {'met' if c <= tc else 'NOT met'} ({c:.1f})")
     if args.stream_frames > 1:

@@ -26,7 +26,8 @@ SMOKED_ELSEWHERE = {"make_pretrained": "test_sampler.py", "transfer_study": "tes
                     "transfer_mix": "test_sampler.py", "correction_bound_study": "test_sampler.py",
                     "completion_study": "test_selfcheck.py", "twopass_rule_study": "test_twopass.py",
                     "video_prior_study": "test_twopass.py"}
-SMOKED_HERE = ("compare_with_linear", "rgb2q_study", "scaling_study", "leave_one_room_out", "blur_order_study")
+SMOKED_HERE = ("compare_with_linear", "rgb2q_study", "scaling_study", "leave_one_room_out", "blur_order_study",
+               "twopass_scale_study")
 
 
 def _load(path: Path):
@@ -193,9 +194,8 @@ def test_leave_one_room_out_refuses_a_bad_case(tmp_path, capsys):
     assert not any(tmp_path.iterdir())
 
 
-def test_blur_order_study_on_a_frame_twice_the_models_size(tiny_run, tmp_path, capsys):
-    """Both blur orders on a 7-Scenes-layout frame at twice the tiny model's size: the Sampler's
-    pattern is the Q-hat-resolution order's (the script checks it), every RMSE is written."""
+def _seven_scenes_frame_and_model(tiny_run, tmp_path):
+    """The tiny run packaged as a model, and one 7-Scenes-layout frame at twice its size."""
     import cv2
 
     from qguide.data.synthetic import synthesize_frame
@@ -209,6 +209,13 @@ def test_blur_order_study_on_a_frame_twice_the_models_size(tiny_run, tmp_path, c
     cv2.imwrite(str(frames / "frame-000000.color.jpg"), cv2.cvtColor(f.rgb, cv2.COLOR_RGB2BGR))
     mm = np.where(np.isfinite(f.depth) & (f.depth > 0), np.round(f.depth * 1000.0), 0).clip(0, 65534)
     cv2.imwrite(str(frames / "frame-000000.depth.png"), mm.astype(np.uint16))
+    return model, frames
+
+
+def test_blur_order_study_on_a_frame_twice_the_models_size(tiny_run, tmp_path, capsys):
+    """Both blur orders on a 7-Scenes-layout frame at twice the tiny model's size: the Sampler's
+    pattern is the Q-hat-resolution order's (the script checks it), every RMSE is written."""
+    model, frames = _seven_scenes_frame_and_model(tiny_run, tmp_path)
     mod = _load(SCRIPTS / "blur_order_study.py")
     out = tmp_path / "blur.json"
     assert mod.main(["--model", str(model), "--frames", str(frames / "*.color.jpg"), "--out", str(out)]) == 0
@@ -221,3 +228,20 @@ def test_blur_order_study_on_a_frame_twice_the_models_size(tiny_run, tmp_path, c
             assert np.isfinite(row[f"{k}_{c}"]) and row[f"{k}_{c}"] > 0
     assert "blur at frame res" in capsys.readouterr().out
     assert mod.main(["--model", str(model), "--frames", str(tmp_path / "none*.jpg"), "--out", str(out)]) == 2
+
+
+def test_twopass_scale_study_on_a_frame_twice_the_models_size(tiny_run, tmp_path, capsys):
+    """twopass_rule's map on the frame and at the training scale, on a 7-Scenes-layout frame at twice
+    the tiny model's size: both patterns hold exactly B with their first pass (the script checks it),
+    every RMSE is written; a glob that matches nothing exits 2."""
+    model, frames = _seven_scenes_frame_and_model(tiny_run, tmp_path)
+    mod = _load(SCRIPTS / "twopass_scale_study.py")
+    out = tmp_path / "twopass_scale.json"
+    assert mod.main(["--model", str(model), "--frames", str(frames / "*.color.jpg"), "--out", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    (row,) = doc["rows"]
+    assert doc["kind"] == "twopass_rule" and row["budget"] == round(0.01 * 128 * 96)
+    assert 0 <= row["shared_samples"] <= row["budget"]
+    assert all(np.isfinite(row[f"{k}_rmse"]) and row[f"{k}_rmse"] > 0 for k in ("frame", "training", "grid"))
+    assert "at the training scale" in capsys.readouterr().out
+    assert mod.main(["--model", str(model), "--frames", str(tmp_path / "none*.color.jpg"), "--out", str(out)]) == 2

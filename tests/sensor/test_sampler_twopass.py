@@ -186,7 +186,7 @@ def test_lowres_first_pass_takes_the_nearest_return_and_zero_where_none_is_near(
 
     m = first_pass((48, 64), 192, 0.5)
     depth = np.where(m, np.arange(48 * 64, dtype=float).reshape(48, 64) + 1.0, 0.0)
-    lo = lowres_first_pass(depth, m, (12, 16), 192, 0.5)
+    lo = lowres_first_pass(depth, np.nonzero(m), (12, 16), 192, 0.5)
     lo_mask = first_pass((12, 16), lowres_budget(192, (48, 64), (12, 16)), 0.5)
     r, c = np.nonzero(m)
     for i, j in zip(*np.nonzero(lo_mask)):
@@ -196,9 +196,9 @@ def test_lowres_first_pass_takes_the_nearest_return_and_zero_where_none_is_near(
     assert int((lo > 0).sum()) == int(lo_mask.sum())
     one = np.zeros_like(m)
     one[0, 0] = True  # a single measured pixel: only the low-res pixels within its spacing take it
-    lo1 = lowres_first_pass(np.where(one, 2.0, 0.0), one, (12, 16), 192, 0.5)
+    lo1 = lowres_first_pass(np.where(one, 2.0, 0.0), np.nonzero(one), (12, 16), 192, 0.5)
     assert 0 < int((lo1 > 0).sum()) < int(lo_mask.sum())
-    assert not lowres_first_pass(np.zeros((48, 64)), m, (12, 16), 192, 0.5).any()
+    assert not lowres_first_pass(np.zeros((48, 64)), np.nonzero(m), (12, 16), 192, 0.5).any()
 
 
 def test_the_rule_maps_every_return_at_the_training_scale(tmp_path, monkeypatch):

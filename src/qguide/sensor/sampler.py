@@ -142,7 +142,12 @@ def _two_pass_maps(k, rgb: np.ndarray, first, budget: int, share: float, previou
         from qguide.sensor.twopass_scale import lowres_first_pass
 
         if k.learned_map:
-            fp = np.stack([lowres_first_pass(x, expected, small, budget, share) for x in fp])
+            from qguide.patterns.grid import grid_points
+            from qguide.patterns.twopass import first_pass_size
+
+            n_first = first_pass_size(budget, share)
+            pts = grid_points((h, w), n_first) if n_first else (np.zeros(0, np.int64),) * 2  # the grid's pixels
+            fp = np.stack([lowres_first_pass(x, pts, small, budget, share) for x in fp])
         else:
             fp = np.stack([scatter_sparse(x, small) for x in fp])
         rgb = np.stack([_resize(x, small) for x in rgb])

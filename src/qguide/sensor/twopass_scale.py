@@ -60,15 +60,17 @@ def lowres_budget(budget: int, frame, small) -> int:
     return int(min(h0 * w0, max(1, round(int(budget) * h0 * w0 / (H * W)))))
 
 
-def lowres_first_pass(first_sparse: np.ndarray, measured: np.ndarray, small, budget: int, share: float) -> np.ndarray:
+def lowres_first_pass(first_sparse: np.ndarray, measured, small, budget: int, share: float) -> np.ndarray:
     """The first pass of the ``small`` grid at the frame's density, its depths from the measured one.
 
     Parameters
     ----------
     first_sparse : ndarray (H, W)
         Metres the sensor returned at the frame's first pass (0: no return), finite, >= 0.
-    measured : ndarray of bool (H, W)
-        The frame's first pass (:func:`~qguide.patterns.twopass.first_pass` of ``(H, W)``, B, share).
+    measured : (ndarray, ndarray)
+        Rows and columns of the frame's first pass (``np.nonzero`` of
+        :func:`~qguide.patterns.twopass.first_pass` of ``(H, W)``, B, share, or
+        :func:`~qguide.patterns.grid.grid_points` of its size).
     small : (int, int)
         The training scale's ``(h0, w0)``.
     budget : int
@@ -81,14 +83,14 @@ def lowres_first_pass(first_sparse: np.ndarray, measured: np.ndarray, small, bud
     ndarray (h0, w0) float32
         At the pixels of ``first_pass((h0, w0), lowres_budget(B, (H, W), small), share)`` the
         depth of the nearest measured pixel (frame coordinates of the pixels' centres; a tie goes
-        the same way every call, :class:`scipy.spatial.cKDTree`) when it lies within the measured grid's spacing
-        ``sqrt(H W / |measured|)``, 0 there otherwise and everywhere else.
+        the same way every call, :class:`scipy.spatial.cKDTree`) when it lies within the measured
+        grid's spacing ``sqrt(H W / n)`` (``n`` measured pixels), 0 there otherwise and everywhere else.
 
     Examples
     --------
     >>> from qguide.patterns.twopass import first_pass
     >>> m = first_pass((48, 64), 192, 0.5)
-    >>> lo = lowres_first_pass(np.where(m, 2.0, 0.0), m, (12, 16), 192, 0.5)
+    >>> lo = lowres_first_pass(np.where(m, 2.0, 0.0), np.nonzero(m), (12, 16), 192, 0.5)
     >>> int((lo > 0).sum()), int(first_pass((12, 16), 12, 0.5).sum())
     (6, 6)
     """
@@ -96,16 +98,14 @@ def lowres_first_pass(first_sparse: np.ndarray, measured: np.ndarray, small, bud
 
     from qguide.patterns.twopass import first_pass
 
-    sp = np.asarray(first_sparse, dtype=np.float64)
-    measured = np.asarray(measured, dtype=bool)
-    if sp.shape != measured.shape or sp.ndim != 2:
-        raise DataError(f"first pass depth {sp.shape} and its mask {measured.shape} must be one (H, W) shape")
+    sp = np.asarray(first_sparse)
+    r, c = (np.asarray(v, dtype=np.int64) for v in measured)
+    if sp.ndim != 2 or r.shape != c.shape or r.ndim != 1:
+        raise DataError(f"first pass depth {sp.shape} must be (H, W) and its pixels two index arrays of one length")
     H, W = sp.shape
     h0, w0 = (int(v) for v in small)
-    lo_mask = first_pass((h0, w0), lowres_budget(budget, (H, W), (h0, w0)), share)
+    lr, lc = np.nonzero(first_pass((h0, w0), lowres_budget(budget, (H, W), (h0, w0)), share))
     out = np.zeros((h0, w0), dtype=np.float32)
-    r, c = np.nonzero(measured)
-    lr, lc = np.nonzero(lo_mask)
     if r.size == 0 or lr.size == 0:
         return out
     centres = np.column_stack([(lr + 0.5) * H / h0 - 0.5, (lc + 0.5) * W / w0 - 0.5])
