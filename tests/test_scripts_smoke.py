@@ -212,14 +212,20 @@ def _seven_scenes_frame_and_model(tiny_run, tmp_path):
     return model, frames
 
 
+def _study_on_one_frame(tiny_run, tmp_path, script: str):
+    """``script`` run on :func:`_seven_scenes_frame_and_model`'s frame (exit 0): its module, the model,
+    the JSON path and its content."""
+    model, frames = _seven_scenes_frame_and_model(tiny_run, tmp_path)
+    mod = _load(SCRIPTS / f"{script}.py")
+    out = tmp_path / f"{script}.json"
+    assert mod.main(["--model", str(model), "--frames", str(frames / "*.color.jpg"), "--out", str(out)]) == 0
+    return mod, model, out, json.loads(out.read_text())
+
+
 def test_blur_order_study_on_a_frame_twice_the_models_size(tiny_run, tmp_path, capsys):
     """Both blur orders on a 7-Scenes-layout frame at twice the tiny model's size: the Sampler's
     pattern is the Q-hat-resolution order's (the script checks it), every RMSE is written."""
-    model, frames = _seven_scenes_frame_and_model(tiny_run, tmp_path)
-    mod = _load(SCRIPTS / "blur_order_study.py")
-    out = tmp_path / "blur.json"
-    assert mod.main(["--model", str(model), "--frames", str(frames / "*.color.jpg"), "--out", str(out)]) == 0
-    doc = json.loads(out.read_text())
+    mod, model, out, doc = _study_on_one_frame(tiny_run, tmp_path, "blur_order_study")
     (row,) = doc["rows"]
     assert row["budget"] == round(0.01 * 128 * 96) and 0 <= row["shared_samples"] <= row["budget"]
     assert row["sampler_is_plain"] is True  # on this frame no near-tie flips a pick
@@ -234,11 +240,7 @@ def test_twopass_scale_study_on_a_frame_twice_the_models_size(tiny_run, tmp_path
     """twopass_rule's map on the frame and at the training scale, on a 7-Scenes-layout frame at twice
     the tiny model's size: both patterns hold exactly B with their first pass (the script checks it),
     every RMSE is written; a glob that matches nothing exits 2."""
-    model, frames = _seven_scenes_frame_and_model(tiny_run, tmp_path)
-    mod = _load(SCRIPTS / "twopass_scale_study.py")
-    out = tmp_path / "twopass_scale.json"
-    assert mod.main(["--model", str(model), "--frames", str(frames / "*.color.jpg"), "--out", str(out)]) == 0
-    doc = json.loads(out.read_text())
+    mod, model, out, doc = _study_on_one_frame(tiny_run, tmp_path, "twopass_scale_study")
     (row,) = doc["rows"]
     assert doc["kind"] == "twopass_rule" and row["budget"] == round(0.01 * 128 * 96)
     assert 0 <= row["shared_samples"] <= row["budget"]
