@@ -1,9 +1,14 @@
 """SIGKILL at a write inside every stage of a tiny run, rerun, same Table 1, nothing corrupt left.
 
 The kill points come from the atomic writer's fault hook (``QGUIDE_FAULT_KILL``): an uninterrupted
-run logs the target of every atomic write; for each stage folder the test kills a fresh run at
-the middle write of that stage (alternately just before and just after the rename), reruns it
-without the hook, and compares the final Table 1 with the uninterrupted run's.
+run logs the target of every atomic write; for each stage folder the test picks the middle write of
+that stage (alternately just before and just after the rename). One run folder is killed at the
+first stage's point, resumed and killed at the next stage's (the hook names the file, so the
+resumed process dies inside that stage whatever it redid first), and so on through every stage;
+after each kill nothing is corrupt, and the run that finishes gives the uninterrupted run's Table 1.
+A run that survives every stage's kill is also a run that survives one; the chain costs about two
+runs instead of one per stage. One kill on a fresh run (at a stage's N-th write, counted from the
+start) is kept as its own test.
 """
 
 import json
@@ -58,8 +63,11 @@ def test_every_stage_has_a_kill_point(reference):
     assert stages == set(STAGE_NAMES)  # every stage writes at least its manifest
 
 
-def _check_no_corrupt(run: Path):
-    assert not list(run.rglob(".*.tmp")), "temporary files left behind"
+def _check_no_corrupt(run: Path, finished: bool = True):
+    """Every JSON and npz file reads; a finished run has no temporary file left (a killed one may
+    hold the one it was writing, which the next run clears)."""
+    if finished:
+        assert not list(run.rglob(".*.tmp")), "temporary files left behind"
     for f in run.rglob("*.json"):
         json.loads(f.read_text())
     for f in run.rglob("*.npz"):
@@ -70,17 +78,27 @@ def _check_no_corrupt(run: Path):
 
 def test_sigkill_in_every_stage_resumes_to_same_table(reference):
     base, writes, table = reference
-    points = _kill_points(writes)
-    results = []
+    points = sorted(_kill_points(writes), key=lambda p: p[1])  # in the order the run reaches them
+    out = base / "kill_chain"
     for stage, n, when in points:
-        out = base / f"kill_{stage}"
-        r = _run(out, {"QGUIDE_FAULT_KILL": f"{n}:{when}"})
-        assert r.returncode == -9, (stage, r.returncode, r.stderr[-1000:])  # really killed
-        r = _run(out)
-        assert r.returncode == 0, (stage, r.stderr[-2000:])
-        _check_no_corrupt(out)
-        same = json.loads((out / "table1.json").read_text())["patterns"] == table
-        results.append((stage, n, when, same))
-    print("\n".join(f"kill in {s} at write {n} ({w} rename): {'same table' if ok else 'DIFFERENT'}"
-                    for s, n, w, ok in results))
-    assert all(ok for *_, ok in results), results
+        target = writes[n - 1].as_posix()
+        r = _run(out, {"QGUIDE_FAULT_KILL": f"{target}:{when}"})
+        assert r.returncode == -9, (stage, target, r.returncode, r.stderr[-1000:])  # really killed in it
+        _check_no_corrupt(out, finished=False)
+    r = _run(out)
+    assert r.returncode == 0, r.stderr[-2000:]
+    _check_no_corrupt(out)
+    assert json.loads((out / "table1.json").read_text())["patterns"] == table
+
+
+def test_sigkill_of_a_fresh_run_at_its_nth_write_resumes_to_same_table(reference):
+    """The count form of the hook on a fresh run: killed at the middle write of the middle stage."""
+    base, writes, table = reference
+    stage, n, when = _kill_points(writes)[len(_kill_points(writes)) // 2]
+    out = base / f"kill_{stage}"
+    r = _run(out, {"QGUIDE_FAULT_KILL": f"{n}:{when}"})
+    assert r.returncode == -9, (stage, r.returncode, r.stderr[-1000:])
+    r = _run(out)
+    assert r.returncode == 0, (stage, r.stderr[-2000:])
+    _check_no_corrupt(out)
+    assert json.loads((out / "table1.json").read_text())["patterns"] == table

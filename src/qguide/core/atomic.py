@@ -28,6 +28,9 @@ os.umask(_UMASK)
 #   QGUIDE_FAULT_LOG=FILE          append the target of every atomic write to FILE
 #   QGUIDE_FAULT_KILL=N:before|after  SIGKILL this process at its N-th atomic write (1-based),
 #                                  just before or just after the rename
+#   QGUIDE_FAULT_KILL=REL:before|after  the same at its first atomic write of a file whose path
+#                                  ends with the relative path REL (a stage's file, whatever the
+#                                  writes before it: a resumed run is killed in a given stage)
 _FAULT_COUNT = 0
 
 
@@ -43,8 +46,12 @@ def _fault_point(path: Path, phase: str) -> None:
             with open(logf, "a", encoding="utf-8") as fh:
                 fh.write(f"{path}\n")
     if spec:
-        n, when = spec.split(":")
-        if int(n) == _FAULT_COUNT and when == phase:
+        target, when = spec.rsplit(":", 1)
+        if when != phase:
+            return
+        hit = (int(target) == _FAULT_COUNT if target.isdigit()
+               else Path(path).as_posix().endswith("/" + target.strip("/")))
+        if hit:
             import signal
 
             os.kill(os.getpid(), signal.SIGKILL)
