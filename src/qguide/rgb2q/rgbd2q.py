@@ -225,13 +225,9 @@ class RGBD2QPredictor(RGB2QPredictor):
         with torch.inference_mode():
             c = self.model(pad_to_multiple(xt, int(self.model.pad_multiple), "reflect"), output="correction")
             c = c[0, 0, :h, :w].float().cpu().numpy()
-        u = x[..., 5]
-        out = np.clip(u + c, 0.0, 1.0)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            factor = (out / u) ** np.float32(1.0 / self.power)
-        # where the rule is 0 (u = 0) the map is the corrected u in the rule's units
-        top = float(r.max())
-        return np.where(u > 0, r * factor.astype(np.float64), top * out.astype(np.float64) ** (1.0 / self.power))
+        u = x[..., 5]  # > 0: the rule's map has a floor (depth_edge_importance)
+        factor = (np.clip(u + c, 0.0, 1.0) / u) ** np.float32(1.0 / self.power)
+        return r * factor.astype(np.float64)
 
 
 #: what :func:`qguide.rgb2q.load_rgb2q` returns for an rgbd2q checkpoint

@@ -142,11 +142,7 @@ def _two_pass_maps(k, rgb: np.ndarray, first, budget: int, share: float, previou
         from qguide.sensor.twopass_scale import lowres_first_pass
 
         if k.learned_map:
-            from qguide.patterns.grid import grid_points
-            from qguide.patterns.twopass import first_pass_size
-
-            n_first = first_pass_size(budget, share)
-            pts = grid_points((h, w), n_first) if n_first else (np.zeros(0, np.int64),) * 2  # the grid's pixels
+            pts = np.nonzero(expected)  # the measured grid's pixels
             fp = np.stack([lowres_first_pass(x, pts, small, budget, share) for x in fp])
         else:
             fp = np.stack([scatter_sparse(x, small) for x in fp])

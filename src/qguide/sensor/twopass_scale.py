@@ -18,7 +18,7 @@ frame exactly as Q-hat is (the pre-blur at the map's own resolution, then biline
    moved to the low-resolution pixel holding its centre
    (:func:`qguide.sensor.sampler.scatter_sparse`, no depth mixed). On 20 of the kitchen's test
    frames at 640x480 the rule of the density-matched first pass (a sixteenth of the returns) was
-   11.6% behind the frame-size map on RMSE, the rule of every return 0.5% behind it
+   11.6% behind the frame-size map on RMSE, the rule of every return 1.4% behind it
    (``docs/results/online.md``);
 3. the rule (or the ``rgbd2q`` translator) maps that first pass with the RGB image resized to
    ``(h0, w0)``;

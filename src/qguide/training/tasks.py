@@ -490,8 +490,9 @@ class RGB2QTask:
         self.train_data = RGB2QDataset(train_frames, qmaps, power, scale, cfg.seed, True, cfg.flip, augment, first)
         self.val_data = RGB2QDataset(val_frames, qmaps, power, scale, cfg.seed, False, False, first=first)
         augmentation = {"augment": {"scale": augment.scale, "colour": augment.colour}}
+        first_record = first.record() if first is not None else None  # (hashes a guide's checkpoint: once)
         if first is not None:  # (an RGB-only translator's fingerprint is unchanged)
-            augmentation["first_pass"] = first.record()
+            augmentation["first_pass"] = first_record
         self.fingerprint = fingerprint("rgb2q", cfg, augmentation, model_name=model_name, model_kwargs=kwargs, power=power,
                                        adversarial=adversarial, depth_threshold=dt, discriminator=self.dk,
                                        l1_weight=self.l1w, fm_weight=self.fm_weight, vgg=obj["vgg"],
@@ -499,7 +500,7 @@ class RGB2QTask:
                                        val=names_hash(val_frames))
         self.extra = {"task": "rgb2q", "q_power": power, "q_scale": float(scale), "adversarial": adversarial,
                       "depth_threshold": dt, "discriminator_kwargs": self.dk, "train_config": config_record(cfg),
-                      **({"first_pass": first.record()} if first is not None else {})}
+                      **({"first_pass": first_record} if first is not None else {})}
 
     def training_step(self, batch: tuple, share: Share) -> torch.Tensor:
         """One generator step (and, adversarially, one discriminator step); returns the generator loss.
