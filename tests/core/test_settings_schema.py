@@ -357,19 +357,19 @@ def test_schema_2_set_keys_still_work_with_a_warning():
         Config().set("sampling.sigma_grid", [1.0])  # the Python API takes the current names only
 
 
-@pytest.mark.parametrize("schema, text", [(1, "[predictor]\nepochs = 2\n"), (2, TINY_2), (3, TINY_3)])
-def test_an_old_run_folder_is_refused_with_one_line(tmp_path, schema, text):
-    """A run folder of schema 1, 2 or 3: its stages' fingerprints hash the old key names
-    (``predictor.epochs``, ``data.frames``, ``data.source``, ...), so none would be found done; it is refused in one
-    line, and left as it was (its results stay readable)."""
+@pytest.mark.parametrize("schema", [5, "four"])
+def test_a_newer_run_folder_is_refused_with_one_line(tmp_path, schema):
+    """A run folder of a schema this qguide does not know is refused in one line, and left as it
+    was (an older one resumes: tests/pipeline/test_upgrade.py)."""
     from qguide.pipeline import run_pipeline
 
-    old = tmp_path / "old"
+    old = tmp_path / "new"
     (old / "data").mkdir(parents=True)
     (old / "data" / "stage.json").write_text("{}")
+    text = f"schema = {schema!r}\n".replace("'", '"')
     (old / "config.toml").write_text(text)
-    with pytest.raises(ConfigError, match=f"a run folder of configuration schema {schema}, this qguide's is {SCHEMA} "
-                                          r"\(its stages were fingerprinted by the old key names\)") as exc:
+    with pytest.raises(ConfigError, match=f"a run folder of configuration schema .*{schema}.*, which this "
+                                          rf"qguide \(schema {SCHEMA}\) cannot read") as exc:
         run_pipeline(old, load_config(preset="tiny"), stages=["data"], progress=False, log=lambda _m: None)
     assert "\n" not in str(exc.value) and (old / "config.toml").read_text() == text
 

@@ -877,6 +877,38 @@ def migrate(raw: dict, source: str, partial: bool = False) -> dict:
     return out
 
 
+def migrate_recorded(recorded: dict[str, Any], schema: int, source: str) -> dict[str, Any] | None:
+    """The keys one stage recorded under configuration schema ``schema`` (a flat ``{key: value}``,
+    as ``stage.json`` holds them), upgraded to schema :data:`SCHEMA`, flat again.
+
+    The stage recorded every key it read, so the dict is upgraded as a whole configuration would
+    be (not as an override): schema 3's single-source keys beside a ``data.sources`` are dropped,
+    a removed constant at its own value is dropped. Used to keep a run folder's finished stages
+    across an upgrade of qguide (:func:`qguide.pipeline.upgrade.carry_over`).
+
+    Returns
+    -------
+    dict or None
+        The upgraded keys, or None where the recorded values cannot be upgraded (a removed switch
+        at another value: that stage's outputs mean something schema :data:`SCHEMA` cannot say).
+
+    Examples
+    --------
+    >>> migrate_recorded({"data.sources": [{"format": "tum", "root": "r", "name": "tum"}],
+    ...                   "data.source": "synthetic", "data.root": "", "data.resize": None}, 3, "stage.json")
+    {'data.sources': [{'format': 'tum', 'root': 'r', 'name': 'tum'}], 'data.resize': None}
+    """
+    raw: dict = {"schema": int(schema)}
+    for k, v in recorded.items():
+        _merge(raw, k, copy.deepcopy(v))
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", DeprecationWarning)
+            return _flatten(migrate(raw, source))
+    except ConfigError:
+        return None
+
+
 def _drop(key: str, value: Any, removed: dict, schema: int, source: str, notes: list[str], note: str) -> None:
     """A key that ``schema`` removed: noted at the value it had to hold, refused at any other."""
     kept, why = removed[key]
@@ -979,20 +1011,19 @@ def _source_entry(old: dict[str, Any]) -> dict[str, Any]:
 
 
 def check_run_folder(rundir) -> None:
-    """Refuse to resume a run folder whose ``config.toml`` records another schema.
+    """Refuse to resume a run folder whose ``config.toml`` records a schema newer than this qguide's.
 
-    Its stages were fingerprinted by that schema's key names (schema 1's ``predictor.epochs``,
-    schema 2's ``data.frames`` and ``sampling.sigma_grid``, schema 3's ``data.source`` and
-    ``data.root``, ...), and a stage's fingerprint hashes the names of the keys it reads: under
-    schema 4 every stage from ``data`` on would rerun over the old artifacts, so the folder is
-    refused with one line instead. Its results
-    stay readable (``Sampler.from_run``, ``qguide sample``); a folder without any finished stage,
-    or without a ``config.toml``, passes.
+    A folder of an older schema resumes: its stages were fingerprinted by that schema's key names
+    (schema 3's ``data.source`` and ``data.root``, ...), so the engine first upgrades what each
+    stage recorded and keeps the ones whose settings did not change
+    (:func:`qguide.pipeline.upgrade.carry_over`); the others are redone. A newer schema's keys
+    cannot be read, so such a folder is refused with one line (a folder without any finished
+    stage, or without a ``config.toml``, passes).
 
     Raises
     ------
     ConfigError
-        The folder holds stages of another schema.
+        The folder holds stages of a newer schema.
     """
     rundir = Path(rundir)
     p = rundir / "config.toml"
@@ -1002,7 +1033,6 @@ def check_run_folder(rundir) -> None:
         schema = tomllib.loads(p.read_text(encoding="utf-8")).get("schema", 1)
     except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
         return  # not a configuration qguide wrote: the stages' fingerprints decide
-    if schema != SCHEMA:
-        raise ConfigError(f"{rundir}: a run folder of configuration schema {schema}, this qguide's is {SCHEMA} "
-                          "(its stages were fingerprinted by the old key names): its stages cannot resume; run into "
-                          "a new folder (its results stay readable by qguide sample and Sampler.from_run)")
+    if not isinstance(schema, int) or isinstance(schema, bool) or schema > SCHEMA:
+        raise ConfigError(f"{rundir}: a run folder of configuration schema {schema!r}, which this qguide (schema {SCHEMA}) "
+                          "cannot read: its stages cannot resume here; upgrade qguide or run into a new folder")

@@ -28,6 +28,7 @@ from qguide.core.atomic import write_text_atomic
 from qguide.core.config import KEYS, SECTIONS, Config, check_run_folder, inert_keys, to_toml
 from qguide.core.errors import ConfigError, QGuideError
 from qguide.core.store import LOCK_NAME, RunLock, StageManifest, fingerprint
+from qguide.pipeline.upgrade import carry_over
 
 
 class UndeclaredRead(RuntimeError):
@@ -217,6 +218,7 @@ def execute(run, stages: Sequence[Stage], selected: Sequence[str] | None = None,
     lock = RunLock(run.rundir).acquire() if main else None
     try:
         if main:
+            carry_over(run, log)  # before config.toml is rewritten: it reads the folder's schema
             write_text_atomic(run.rundir / "config.toml", to_toml(run.cfg))
         ctx.barrier()
         for st in stages:

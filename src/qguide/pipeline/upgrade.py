@@ -1,0 +1,89 @@
+"""Keep a run folder's finished stages across an upgrade of qguide's configuration schema.
+
+A stage is done when its fingerprint (the hash of the keys it reads and of its upstream stages'
+fingerprints) matches the one recorded in its ``stage.json``. When a new schema renames or drops
+keys (schema 3 -> 4: the single-source ``data.*`` keys dropped beside ``data.sources``), every
+fingerprint of an old folder changes although no setting did, and a rerun would redo hours of
+work (the ``indoor`` preset's Q maps alone: 7845 s on 2 cores). :func:`carry_over` upgrades what
+each stage recorded to the current schema and, where it is the current configuration of that
+stage and every upstream stage is current too, records the stage under its new fingerprint; its
+outputs, their hashes and its upstream digests are untouched, so every other check of the engine
+(outputs intact, upstream outputs unchanged) still applies. A stage whose settings really differ
+stays stale and is redone, as before.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+from typing import Callable
+
+from qguide.core.atomic import write_json_atomic
+from qguide.core.config import SCHEMA, migrate_recorded
+
+__all__ = ["folder_schema", "carry_over"]
+
+
+def folder_schema(rundir: str | Path) -> int | None:
+    """The schema of the ``config.toml`` a run folder holds (1 where it has no ``schema`` key),
+    or None where it has no readable one (a new folder)."""
+    path = Path(rundir) / "config.toml"
+    try:
+        raw = tomllib.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
+        return None
+    schema = raw.get("schema", 1)
+    return schema if isinstance(schema, int) and not isinstance(schema, bool) else None
+
+
+def carry_over(run, log: Callable[[str], None] = print) -> list[str]:
+    """Record under their current fingerprints the stages of ``run``'s folder that an older schema
+    made with the settings the current configuration gives them.
+
+    Call it before the folder's ``config.toml`` is rewritten (it reads that file's schema). Stages
+    are taken in pipeline order; one is carried when its ``stage.json`` has another fingerprint,
+    the keys it recorded, upgraded (:func:`qguide.core.config.migrate_recorded`), equal the ones
+    it reads now, and all its upstream stages are current. A stage left running by an
+    interruption is carried as running (its partial outputs then resume).
+
+    Parameters
+    ----------
+    run : qguide.pipeline.run.Run
+        The run whose folder to look at.
+    log : callable
+        Receives one line naming the carried stages, when there are any.
+
+    Returns
+    -------
+    list of str
+        The stages carried.
+    """
+    from qguide.pipeline.engine import stage_config
+
+    schema = folder_schema(run.rundir)
+    if schema is None or schema >= SCHEMA:
+        return []
+    current: set[str] = set()
+    carried: list[str] = []
+    for st in run.stages:
+        man = run.manifest(st.name)
+        m = man.read()
+        if m is None:
+            continue
+        fp = run.fps[st.name]
+        if m.get("fingerprint") == fp:
+            current.add(st.name)
+            continue
+        if m.get("status") not in ("done", "running") or not all(d in current for d in st.deps):
+            continue
+        now = stage_config(run.cfg, st)
+        then = migrate_recorded(m.get("config", {}), schema, str(man.path))
+        if then is None or then != migrate_recorded(now, SCHEMA, str(man.path)):
+            continue
+        write_json_atomic(man.path, {**m, "fingerprint": fp, "config": now, "carried_from_schema": schema})
+        current.add(st.name)
+        carried.append(st.name)
+    if carried:
+        log(f"[upgrade] {run.rundir}: made under configuration schema {schema}, now {SCHEMA}: "
+            f"{len(carried)} stage(s) with unchanged settings kept ({', '.join(carried)})")
+    return carried
