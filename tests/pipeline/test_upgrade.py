@@ -8,6 +8,7 @@ import pytest
 
 from qguide.core.config import load_config, migrate_recorded
 from qguide.pipeline import Run, run_pipeline
+from qguide.pipeline.engine import stage_config
 from qguide.pipeline.upgrade import carry_over, folder_schema
 
 LINEAR = ["data.sources.0.options.frames=6", "data.sources.0.options.width=64", "data.sources.0.options.height=48",
@@ -72,7 +73,7 @@ def test_a_changed_setting_is_not_carried(linear_run, tmp_path):
     rundir = shutil.copytree(linear_run, tmp_path / "run")
     _as_schema_3(rundir, {"frames": 5, "width": 64, "height": 48})  # the data stage made 5 frames, not 6
     run = Run(rundir, _cfg())
-    assert carry_over(run, log=lambda _m: None) == []  # not the data stage, so nothing downstream of it
+    assert carry_over(run, stage_config, log=lambda _m: None) == []  # not the data stage, so nothing downstream of it
     assert [st for _n, st, _s in run.status()] == ["stale (configuration changed)"] * len(run.stages)
 
 
@@ -80,6 +81,6 @@ def test_a_current_folder_is_left_alone(linear_run, tmp_path):
     rundir = shutil.copytree(linear_run, tmp_path / "run")
     stamps = {p: p.read_bytes() for p in rundir.rglob("stage.json")}
     assert folder_schema(rundir) == 4
-    assert carry_over(Run(rundir, _cfg()), log=lambda _m: None) == []
+    assert carry_over(Run(rundir, _cfg()), stage_config, log=lambda _m: None) == []
     assert {p: p.read_bytes() for p in stamps} == stamps
     assert folder_schema(tmp_path / "new") is None

@@ -218,7 +218,7 @@ def execute(run, stages: Sequence[Stage], selected: Sequence[str] | None = None,
     lock = RunLock(run.rundir).acquire() if main else None
     try:
         if main:
-            carry_over(run, log)  # before config.toml is rewritten: it reads the folder's schema
+            carry_over(run, stage_config, log)  # before config.toml is rewritten: it reads the folder's schema
             write_text_atomic(run.rundir / "config.toml", to_toml(run.cfg))
         ctx.barrier()
         for st in stages:

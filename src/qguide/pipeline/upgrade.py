@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import tomllib
 from pathlib import Path
-from typing import Callable
+from typing import Any, Callable
 
 from qguide.core.atomic import write_json_atomic
 from qguide.core.config import SCHEMA, migrate_recorded
@@ -36,7 +36,7 @@ def folder_schema(rundir: str | Path) -> int | None:
     return schema if isinstance(schema, int) and not isinstance(schema, bool) else None
 
 
-def carry_over(run, log: Callable[[str], None] = print) -> list[str]:
+def carry_over(run, settings: Callable[[Any, Any], dict], log: Callable[[str], None] = print) -> list[str]:
     """Record under their current fingerprints the stages of ``run``'s folder that an older schema
     made with the settings the current configuration gives them.
 
@@ -50,6 +50,9 @@ def carry_over(run, log: Callable[[str], None] = print) -> list[str]:
     ----------
     run : qguide.pipeline.run.Run
         The run whose folder to look at.
+    settings : callable
+        ``settings(cfg, stage)``: the keys a stage reads and their values under ``cfg``, as its
+        fingerprint hashes them (:func:`qguide.pipeline.engine.stage_config`).
     log : callable
         Receives one line naming the carried stages, when there are any.
 
@@ -58,8 +61,6 @@ def carry_over(run, log: Callable[[str], None] = print) -> list[str]:
     list of str
         The stages carried.
     """
-    from qguide.pipeline.engine import stage_config
-
     schema = folder_schema(run.rundir)
     if schema is None or schema >= SCHEMA:
         return []
@@ -76,7 +77,7 @@ def carry_over(run, log: Callable[[str], None] = print) -> list[str]:
             continue
         if m.get("status") not in ("done", "running") or not all(d in current for d in st.deps):
             continue
-        now = stage_config(run.cfg, st)
+        now = settings(run.cfg, st)
         then = migrate_recorded(m.get("config", {}), schema, str(man.path))
         if then is None or then != migrate_recorded(now, SCHEMA, str(man.path)):
             continue
