@@ -277,6 +277,8 @@ def cmd_simulate(args) -> int:
         get_kind(k)  # an unknown kind fails before any simulation
     if args.previous and not get_kind(args.kind).two_pass:
         raise ConfigError(f"--previous is for two-pass kinds (twopass_rule), not --kind {args.kind}")
+    if args.pattern_check != "off" and args.kind != "importance":
+        raise ConfigError(f"--pattern-check is for --kind importance (the pattern Q-hat places), not --kind {args.kind}")
     if args.kind in against:
         note(f"--against {args.kind}: is --kind itself; simulated once")
     _note_overrides(args, sampler)
@@ -288,7 +290,8 @@ def cmd_simulate(args) -> int:
     for kind in [args.kind] + [k for k in against if k != args.kind]:
         results[kind] = simulate(sampler, frames, budget, kind, depth_threshold=args.depth_threshold,
                                  progress=not args.quiet, seed=args.seed, check=args.check,
-                                 previous=args.previous and get_kind(kind).two_pass, **cons)
+                                 previous=args.previous and get_kind(kind).two_pass,
+                                 pattern_check=args.pattern_check if kind == "importance" else None, **cons)
     res = results[args.kind]
     s = res.summary
     print(f"simulated {frames_line(s)} of {Path(args.data) / args.split}: {args.kind} patterns of {s['budget']} "
@@ -300,6 +303,13 @@ def cmd_simulate(args) -> int:
            "decision between)")
     print(res.describe_completions() + ((" (the self-check of every frame on its own samples)" if args.check == "frame"
                                          else seq) if sampler.completion == "auto" else ""))
+    if "pattern_check" in s:
+        from qguide.sensor.patterncheck import AGREEMENT_THRESHOLD
+
+        pc = s["pattern_check"]
+        print(f"pattern check: {pc['at_model_share']} of {s['frames']} frames at the model's grid share, mean share "
+              f"{pc['mean_grid_share']:.2f} (Q-hat's agreement with the held-out interpolation error: "
+              f"{pc['agreement']:.3f}; below {AGREEMENT_THRESHOLD:g} the grid share grows)")
     for kind, other in results.items():
         if kind == args.kind:
             continue
@@ -422,6 +432,10 @@ def _register_simulate(subparsers) -> None:
     p.add_argument("--check", default="frame", choices=["frame", "sequence"],
                    help="with --completion auto: frame (default) checks every frame; sequence takes the frames in "
                         "order as a camera's sequence and checks the first 3, then one in 10, as Sampler.stream does")
+    p.add_argument("--pattern-check", default="off", choices=["off", "sequence"],
+                   help="--kind importance, the frames as a sequence: sequence grows the coarse grid's share of the "
+                        "next frames when Q-hat does not rank the held-out interpolation errors of the frames so far "
+                        "(a room its RGB2Q never saw); off (default): the model's share on every frame")
     p.add_argument("--previous", action="store_true",
                    help="two-pass kinds (twopass_rule): the frames as a sequence, each second pass also using the "
                         "depth completed for the frame before (helps at a camera's full frame rate only)")

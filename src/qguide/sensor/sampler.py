@@ -668,7 +668,8 @@ class Sampler:
         return q, {"rgb2q": time.perf_counter() - t1, "upsample": t1 - t0}
 
     def pattern(self, rgb, budget, kind: str = "importance", *, seed: int | None = 0, rng=None, valid=None,
-                first=None, previous=None, constraints=None, **constraint_fields) -> np.ndarray:
+                first=None, previous=None, grid_fraction: float | None = None, constraints=None,
+                **constraint_fields) -> np.ndarray:
         """A sampling pattern with exactly ``budget`` samples from the RGB image alone.
 
         Parameters
@@ -697,6 +698,10 @@ class Sampler:
             (metres, 0 = unknown). The second pass's map then adds its depth edges to the first
             pass's (:func:`qguide.patterns.twopass.with_previous`; it helped at a camera's full
             frame rate and not at a third of it, ``docs/results/video_prior.md``).
+        grid_fraction : float, optional
+            For ``importance`` and the other one-pass importance kinds: the coarse grid's share
+            alpha of Step 4 for this call, in [0, 1) (default: the model's chosen one). The
+            pattern check of a sequence sets it (:mod:`qguide.sensor.patterncheck`).
         constraints : SensorConstraints, optional
             Sensor constraints; or give their fields as keyword arguments instead.
         **constraint_fields
@@ -718,10 +723,12 @@ class Sampler:
             shape or without a valid pixel.
         """
         return self._pattern_from(rgb, budget, None, kind, seed=seed, rng=rng, valid=valid, first=first,
-                                  previous=previous, constraints=constraints, **constraint_fields)
+                                  previous=previous, grid_fraction=grid_fraction, constraints=constraints,
+                                  **constraint_fields)
 
     def _pattern_from(self, rgb, budget, pre, kind: str = "importance", *, seed: int | None = 0, rng=None,
-                      valid=None, first=None, previous=None, constraints=None, **constraint_fields) -> np.ndarray:
+                      valid=None, first=None, previous=None, grid_fraction: float | None = None, constraints=None,
+                      **constraint_fields) -> np.ndarray:
         """:meth:`pattern`, given ``pre``: ``_qhat_lowres(rgb)`` computed already (or None)."""
         from qguide.patterns import make_pattern, resolve_budget
         from qguide.patterns.constraints import SensorConstraints
@@ -755,6 +762,12 @@ class Sampler:
         elif not isinstance(rng, np.random.Generator):
             raise ConfigError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
         params = self.sampling_for((h, w), B, kind)
+        if grid_fraction is not None:
+            if k.when != "importance" or k.two_pass:
+                raise ConfigError(f"grid_fraction= is for one-pass importance kinds, not {kind!r}")
+            from qguide.patterns._checks import check_grid_fraction
+
+            params["grid_fraction"] = check_grid_fraction(grid_fraction)
         if k.two_pass:
             out, q, timings = self._two_pass(k, rgb, first, B, params, previous)
             if out is not None:

@@ -134,7 +134,7 @@ def compare_results(a: SimulationResult, b: SimulationResult, metric: str = "rms
 
 def simulate(sampler, frames: Sequence, budget, kind: str = "importance", depth_threshold: float | None = None,
              metrics: Sequence[str] | None = None, progress: bool = False, seed: int = 0, check="frame",
-             previous: bool = False, **pattern_options) -> SimulationResult:
+             previous: bool = False, pattern_check=None, **pattern_options) -> SimulationResult:
     """Run RGB -> pattern -> sensor -> completion -> error on every frame.
 
     Parameters
@@ -166,6 +166,12 @@ def simulate(sampler, frames: Sequence, budget, kind: str = "importance", depth_
     previous : bool
         For a two-pass kind, with the frames as a sequence: the second pass of each frame also
         uses the depth completed for the frame before it (:meth:`Sampler.pattern`'s ``previous``).
+    pattern_check : None, str or PatternCheck
+        For ``kind="importance"``, with the frames as a sequence: ``"sequence"`` (or a
+        :class:`~qguide.sensor.patterncheck.PatternCheck`) grows the coarse grid's share of the next
+        frames when Q-hat does not agree with the held-out interpolation error of the frames so far
+        (:mod:`qguide.sensor.patterncheck`); each row then says its ``grid_share`` and, where it was
+        measured, its ``qhat_agreement``. None or ``"off"`` (default): the model's share on every frame.
     **pattern_options
         Sensor constraints for :meth:`Sampler.pattern` (``max_per_row=...``).
 
@@ -194,7 +200,8 @@ def simulate(sampler, frames: Sequence, budget, kind: str = "importance", depth_
     rng = np.random.default_rng(seed)
     if previous and not get_kind(kind).two_pass:
         raise ConfigError(f"simulate: previous= is for two-pass kinds (twopass_rule), not {kind!r}")
-    loop = _Sequence(check=_sequence_check(check, sampler.check_margin), chain=bool(previous))
+    loop = _Sequence(check=_sequence_check(check, sampler.check_margin), chain=bool(previous),
+                     pattern=_pattern_check(pattern_check, kind))
     rows = []
     skipped: dict[str, int] = {}
     total = 0.0
@@ -221,6 +228,43 @@ class _Sequence:
     chain: bool = False
     index: int = 0
     previous: np.ndarray | None = None
+    pattern: object = None
+
+
+def _pattern_check(pattern_check, kind: str):
+    """The PatternCheck of :func:`simulate`'s ``pattern_check`` (None: off)."""
+    from qguide.sensor.patterncheck import PatternCheck
+
+    if pattern_check is None or (isinstance(pattern_check, str) and pattern_check == "off"):
+        return None
+    if isinstance(pattern_check, str) and pattern_check == "sequence":
+        pattern_check = PatternCheck()
+    if not isinstance(pattern_check, PatternCheck):
+        raise ConfigError(f"simulate: pattern_check must be 'off', 'sequence' or a PatternCheck, got {pattern_check!r}")
+    k = get_kind(kind)
+    if not (k.when == "importance" and k.map_source == "qhat"):
+        raise ConfigError(f"simulate: the pattern check is for kinds placed by Q-hat (importance), not {kind!r}")
+    return pattern_check
+
+
+def _checked_share(sampler, f, budget, kind: str, loop: _Sequence) -> tuple[float, float]:
+    """(grid share of this frame, the model's) under the loop's pattern check."""
+    from qguide.patterns import resolve_budget
+
+    B = resolve_budget(budget, f.depth.shape)
+    base = float(sampler.sampling_for(f.depth.shape, B, kind)["grid_fraction"])
+    return loop.pattern.share(loop.index, base), base
+
+
+def _measure_agreement(sampler, f, mask: np.ndarray, sparse: np.ndarray, share: float) -> float:
+    """:func:`~qguide.sensor.patterncheck.qhat_agreement` of a frame sampled at ``share``."""
+    from qguide.patterns.twopass import first_pass
+    from qguide.sensor.patterncheck import qhat_agreement
+
+    placed = mask & ~first_pass(mask.shape, int(mask.sum()), share)
+    lin = sampler._linear()
+    return qhat_agreement(sampler.qhat(f.rgb), sparse, placed, lambda s: lin.predict(f.rgb[None], s[None])[0],
+                          sampler.check_folds)
 
 
 def _simulate_frame(sampler, f, budget, kind: str, dt: float, metrics: tuple[str, ...], rng, skipped: dict[str, int],
@@ -238,7 +282,9 @@ def _simulate_frame(sampler, f, budget, kind: str, dt: float, metrics: tuple[str
         first = sampler.sense(f.depth, sampler.first_pass(f.rgb, budget, kind), dt)
         mask = sampler.pattern(f.rgb, budget, kind, first=first, previous=loop.previous, **pattern_options)
     else:
-        mask = sampler.pattern(f.rgb, budget, kind, rng=rng, **_valid_option(kind, f, dt), **pattern_options)
+        share, base = _checked_share(sampler, f, budget, kind, loop) if loop.pattern is not None else (None, None)
+        mask = sampler.pattern(f.rgb, budget, kind, rng=rng, grid_fraction=share, **_valid_option(kind, f, dt),
+                               **pattern_options)
     t1 = time.perf_counter()
     sparse = sampler.sense(f.depth, mask, dt)
     t2 = time.perf_counter()
@@ -248,9 +294,15 @@ def _simulate_frame(sampler, f, budget, kind: str, dt: float, metrics: tuple[str
     y, checked = complete_in_sequence(sampler, f.rgb, sparse, kind, loop.index, loop.check, budget=int(mask.sum()))
     if loop.chain:
         loop.previous = y
+    extra = {}
+    if loop.pattern is not None:
+        agreement = _measure_agreement(sampler, f, mask, sparse, share) if share == base else float("nan")
+        if share == base:
+            loop.pattern.update(agreement)
+        extra = {"grid_share": share, "qhat_agreement": agreement}
     t3 = time.perf_counter()
     row = {"frame": f.name, "samples": int(mask.sum()), "returns": int((sparse > 0).sum()),
-           "completion": sampler.last_choice[0]}
+           "completion": sampler.last_choice[0], **extra}
     for m in metrics:
         row[m] = float(evaluate(m, f.depth, y, dt))
     row.update(pattern_ms=(t1 - t0) * 1e3, complete_ms=(t3 - t2) * 1e3, fps=1.0 / max(t3 - t0 - (t2 - t1), 1e-9),
@@ -266,6 +318,12 @@ def _simulation_summary(rows: list[dict], given: int, skipped: dict[str, int], k
                "budget": rows[0]["samples"], "depth_threshold": dt,
                "completions": {c: sum(r["completion"] == c for r in rows) for c in sorted({r["completion"] for r in rows})},
                "checked": sum(bool(r.get("checked")) for r in rows)}
+    if "grid_share" in rows[0]:  # the pattern check: how much of the sequence kept the model's share
+        shares = np.array([r["grid_share"] for r in rows], dtype=np.float64)
+        summary["pattern_check"] = {"at_model_share": int((shares == shares.min()).sum()),
+                                    "mean_grid_share": float(shares.mean()),
+                                    "agreement": float(np.nanmean([r["qhat_agreement"] for r in rows]))
+                                    if np.isfinite([r["qhat_agreement"] for r in rows]).any() else float("nan")}
     for m in metrics:
         summary[m] = float(np.nanmean([r[m] for r in rows]))
     summary["pattern_ms"] = float(np.mean([r["pattern_ms"] for r in rows]))
