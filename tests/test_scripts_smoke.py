@@ -3,7 +3,7 @@ scaling_study, leave_one_room_out, blur_order_study) on a tiny run, and the rule
 
 The other scripts have their smoke tests beside the code they study: make_pretrained,
 transfer_study, transfer_mix and correction_bound_study in test_sampler.py, completion_study in
-test_selfcheck.py, twopass_rule_study in test_twopass.py.
+test_selfcheck.py, twopass_rule_study in test_twopass.py, pattern_check_study in test_patterncheck.py.
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ BENCHMARKS = SCRIPTS.parent / "benchmarks"
 SMOKED_ELSEWHERE = {"make_pretrained": "test_sampler.py", "transfer_study": "test_sampler.py",
                     "transfer_mix": "test_sampler.py", "correction_bound_study": "test_sampler.py",
                     "completion_study": "test_selfcheck.py", "twopass_rule_study": "test_twopass.py",
-                    "video_prior_study": "test_twopass.py"}
+                    "video_prior_study": "test_twopass.py", "pattern_check_study": "test_patterncheck.py"}
 SMOKED_HERE = ("compare_with_linear", "rgb2q_study", "scaling_study", "leave_one_room_out", "blur_order_study",
                "twopass_scale_study")
 

@@ -172,3 +172,23 @@ def test_simulate_cli_says_what_the_pattern_check_did(tmp_path):
     r = subprocess.run(cmd[:-2] + ["--kind", "grid"], capture_output=True, text=True, timeout=300)
     assert r.returncode != 0 and "--pattern-check is for --kind importance" in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1
+
+
+def test_pattern_check_study_script(tmp_path, capsys):
+    import importlib.util
+    import json
+    from pathlib import Path
+
+    from qguide.data.convert import convert_dataset
+
+    path = Path(__file__).resolve().parents[2] / "scripts" / "pattern_check_study.py"
+    spec = importlib.util.spec_from_file_location("pattern_check_study", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    convert_dataset({"test": _noise_frames(3)}, tmp_path / "data")
+    assert mod.main(["--model", "indoor", "--data", str(tmp_path / "data"), "--out", str(tmp_path / "out")]) == 0
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    rows = list(csv.DictReader((tmp_path / "out" / "rows.csv").open()))
+    assert summary["frames"] == len(rows) == 3 and all(int(r["samples"]) == 192 for r in rows)
+    assert math.isclose(summary["agreement_mean"], float(np.mean([float(r["agreement"]) for r in rows])), rel_tol=1e-6)
+    assert "Q-hat agreement" in capsys.readouterr().out

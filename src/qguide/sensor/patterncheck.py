@@ -6,8 +6,8 @@ no better than chance, and then the pattern loses to the plain grid (the shipped
 +18% on a TUM office, +12% on Middlebury's Motorcycle, both completed by interpolation). The
 samples say so without ground truth: hold out each fold of a frame's samples in turn, interpolate
 the rest, and rank the held-out errors against Q-hat at the same pixels. Where Q-hat knows where
-interpolation fails, the two agree (Spearman rho 0.18 on the shipped model's kitchen test frames);
-where it does not, rho is about 0 (-0.01 on the TUM office, -0.03 on Motorcycle;
+interpolation fails, the two agree (a mean Spearman rho of 0.14 on the shipped model's kitchen test frames);
+where it does not, rho is about 0 (-0.01 on the TUM office, -0.04 on Motorcycle;
 ``docs/results/pattern_check.md``).
 
 Rule
@@ -172,7 +172,7 @@ class PatternCheck:
         The decision takes the mean agreement of the last ``window`` measured frames (>= 1).
     warmup : int
         The first ``warmup`` measured frames are all sampled at the model's share (>= 1): one frame's
-        agreement is too noisy to act on (its spread over the kitchen's test frames: 0.07).
+        agreement is too noisy to act on (its spread over a room's frames: 0.10-0.14).
     probe_every : int
         Once the share has grown, the frames whose index is a multiple of ``probe_every`` are sampled
         at the model's share again and measured (>= 1).
