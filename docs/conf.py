@@ -31,7 +31,7 @@ source_suffix = {".rst": "restructuredtext", ".md": "markdown"}
 root_doc = "index"
 # models/*_validity.md: sections that scripts/make_pretrained.py --validity writes into the cards,
 # which the site shows whole (models/indoor.md, models/street.md)
-exclude_patterns = ["_build", "_ext", "**/*.txt", "models/*_validity.md"]
+exclude_patterns = ["_build", "_ext", "**/*.txt", "models/*_validity.md", "models/*_about.md"]
 myst_heading_anchors = 3
 myst_enable_extensions = ["dollarmath"]
 

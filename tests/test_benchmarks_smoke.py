@@ -28,8 +28,8 @@ def test_bench_online_smoke(capsys):
     for needle in ("RGB -> pattern", "sparse -> dense", "reference computation", "Sampler.stream", "latency",
                    "x reference", "patterns identical", "check='frame': self-check on 3 of 3 frames",
                    "check='sequence': self-check on 3 of 3 frames",  # 3 frames: all in the warm-up
-                   "second pass of twopass (an untrained cpu-size rgbd2q", "second pass  p50", "first pass   p50",
-                   "rgbd2q       p50"):  # the indoor model has no rgbd2q: an untrained one is timed
+                   "second pass of twopass (the model's rgbd2q", "second pass  p50", "first pass   p50",
+                   "rgbd2q       p50"):  # the indoor model ships its rgbd2q
         assert needle in out, needle
 
 

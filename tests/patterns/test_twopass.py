@@ -256,10 +256,14 @@ def test_cli_two_pass_round_trip(tmp_path):
     r = _cli("sample", "--model", "indoor", "--rgb", rgb, "--budget", 192, "--kind", "twopass_rule", "--out",
              tmp_path / "p1", "--quiet")
     assert r.returncode == 0, r.stderr
-    assert "first-pass pattern of 96 samples" in r.stdout and "--first" in r.stdout
+    from qguide import Sampler
+
+    n_first = int(Sampler.from_pretrained("indoor", verbose=False).first_pass((120, 160), 192).sum())
+    assert 0 < n_first < 192  # the model's chosen first-pass share of B
+    assert f"first-pass pattern of {n_first} samples" in r.stdout and "--first" in r.stdout
     with open(tmp_path / "p1" / "frame.csv") as fh:
         pix = [(int(row["row"]), int(row["col"])) for row in csv.DictReader(fh)]
-    assert len(pix) == 96
+    assert len(pix) == n_first
     measured = tmp_path / "measured.csv"
     with open(measured, "w") as fh:  # what the sensor returned there (0: no return)
         fh.write("row,col,depth_m\n" + "".join(f"{y},{x},{float(f.depth[y, x]):.4f}\n" for y, x in pix))

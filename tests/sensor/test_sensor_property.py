@@ -206,3 +206,16 @@ def test_dense_png_round_trip_and_clip_warning(tmp_path_factory, shape, data, sc
     kept = ~over & (np.rint(dense.astype(np.float64) * scale) > 0)
     assert np.all(np.abs(got[kept] - dense[kept]) <= 0.5 / scale + 1e-5 * dense[kept])  # one code of rounding
     assert np.all(got[over] == pytest.approx(limit))
+
+
+def test_a_valid_mask_of_another_size_is_one_line():
+    """Found by the property test above: a 2-D ``valid=`` of another size than the frame raised numpy's
+    broadcasting ValueError instead of naming the two sizes."""
+    from qguide.core.errors import DataError
+    from qguide.sensor.sampler import Sampler
+
+    s = Sampler.from_checkpoints(predictor="linear")
+    rgb = np.zeros((12, 16, 3), np.uint8)
+    with pytest.raises(DataError, match=r"valid mask is \(13, 16\), the frames are \(1, 12, 16\)"):
+        s.pattern(rgb, 10, "random_valid", valid=np.ones((13, 16), bool))
+    assert s.pattern(rgb, 10, "random_valid", valid=np.ones((12, 16), bool)).sum() == 10

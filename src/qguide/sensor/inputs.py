@@ -91,7 +91,7 @@ def as_valid_mask(valid, shape: tuple[int, int, int]) -> np.ndarray:
                             f"such as {v[~ok].flat[0]!r}")
         v = v == 1
     n, h, w = shape
-    if v.ndim == 2:
+    if v.ndim == 2 and v.shape == (h, w):
         v = np.broadcast_to(v, (n, h, w))
     if v.shape != (n, h, w):
         raise DataError(f"valid mask is {v.shape}, the frames are {(n, h, w)}")
