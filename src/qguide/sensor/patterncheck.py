@@ -44,6 +44,7 @@ from typing import Callable
 import numpy as np
 
 from qguide.core.errors import ConfigError
+from qguide.sensor.selfcheck import _count
 
 __all__ = ["AGREEMENT_THRESHOLD", "MAX_SHARE", "PatternCheck", "grid_share_for", "held_out_log_error",
            "qhat_agreement"]
@@ -153,12 +154,6 @@ def grid_share_for(agreement: float, base: float, threshold: float = AGREEMENT_T
         return float(base)
     top = max(float(base), MAX_SHARE)
     return float(base + (top - base) * min(1.0, 1.0 - agreement / threshold))
-
-
-def _count(value, name: str, low: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or int(value) < low:
-        raise ConfigError(f"{name} must be an integer >= {low}, got {value!r}")
-    return int(value)
 
 
 class PatternCheck:

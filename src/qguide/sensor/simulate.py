@@ -167,11 +167,9 @@ def simulate(sampler, frames: Sequence, budget, kind: str = "importance", depth_
         For a two-pass kind, with the frames as a sequence: the second pass of each frame also
         uses the depth completed for the frame before it (:meth:`Sampler.pattern`'s ``previous``).
     pattern_check : None, str or PatternCheck
-        For ``kind="importance"``, with the frames as a sequence: ``"sequence"`` (or a
-        :class:`~qguide.sensor.patterncheck.PatternCheck`) grows the coarse grid's share of the next
-        frames when Q-hat does not agree with the held-out interpolation error of the frames so far
-        (:mod:`qguide.sensor.patterncheck`); each row then says its ``grid_share`` and, where it was
-        measured, its ``qhat_agreement``. None or ``"off"`` (default): the model's share on every frame.
+        ``kind="importance"``, the frames as a sequence: ``"sequence"`` (a default
+        :class:`~qguide.sensor.patterncheck.PatternCheck`) grows the grid share of the next frames where
+        Q-hat disagrees with the samples; rows get ``grid_share`` and ``qhat_agreement``. None / ``"off"``.
     **pattern_options
         Sensor constraints for :meth:`Sampler.pattern` (``max_per_row=...``).
 
@@ -193,18 +191,16 @@ def simulate(sampler, frames: Sequence, budget, kind: str = "importance", depth_
     metrics = _checked_metrics(metrics)
     if len(frames) == 0:
         raise ConfigError("simulate: no frames")
-    dt = sampler.spec.depth_threshold if depth_threshold is None else float(depth_threshold)
-    dt = float("inf") if dt is None else float(dt)
     from qguide.sensor.sampler import _sequence_check
 
+    dt = sampler.spec.depth_threshold if depth_threshold is None else float(depth_threshold)
+    dt = float("inf") if dt is None else float(dt)
     rng = np.random.default_rng(seed)
     if previous and not get_kind(kind).two_pass:
         raise ConfigError(f"simulate: previous= is for two-pass kinds (twopass_rule), not {kind!r}")
     loop = _Sequence(check=_sequence_check(check, sampler.check_margin), chain=bool(previous),
                      pattern=_pattern_check(pattern_check, kind))
-    rows = []
-    skipped: dict[str, int] = {}
-    total = 0.0
+    rows, skipped, total = [], {}, 0.0
     for i in tqdm(range(len(frames)), desc="simulate", disable=not progress, leave=False):
         loop.index = len(rows)
         done = _simulate_frame(sampler, frames[i], budget, kind, dt, metrics, rng, skipped, pattern_options, loop)
