@@ -192,3 +192,20 @@ def test_pattern_check_study_script(tmp_path, capsys):
     assert summary["frames"] == len(rows) == 3 and all(int(r["samples"]) == 192 for r in rows)
     assert math.isclose(summary["agreement_mean"], float(np.mean([float(r["agreement"]) for r in rows])), rel_tol=1e-6)
     assert "Q-hat agreement" in capsys.readouterr().out
+
+
+def test_stream_takes_the_pattern_check_as_simulate_does(indoor):
+    """Sampler.stream with pattern_check: the same grid shares, frame by frame, as simulate over the
+    same frames (both sense the ground truth), exact budgets, and one line without sense=."""
+    frames = _noise_frames()
+    dt = indoor.spec.depth_threshold
+    ref = simulate(indoor, frames, 192, "importance", pattern_check="sequence")
+    got = list(indoor.stream([f.rgb for f in frames], 192, sense=lambda i, m: indoor.sense(frames[i].depth, m, dt),
+                             pattern_check="sequence", overlap=False))
+    assert [r.grid_share for r in got] == [r["grid_share"] for r in ref.rows]
+    assert all(r.mask.sum() == 192 for r in got)
+    assert indoor.stream_pattern_check.agreements == pytest.approx(
+        [r["qhat_agreement"] for r in ref.rows if r["grid_share"] == got[0].grid_share], nan_ok=True)
+    assert [r.grid_share for r in indoor.stream([f.rgb for f in frames[:2]], 192, overlap=False)] == [None, None]
+    with pytest.raises(ConfigError, match="pattern_check needs sense="):
+        indoor.stream([f.rgb for f in frames], 192, pattern_check="sequence")

@@ -107,8 +107,8 @@ class StreamStats:
 @dataclass
 class StreamFrame:
     """One frame's result of :func:`stream`: its index, pattern, dense depth (with ``sense``), seconds,
-    and with ``sense`` what completed it (``choice``: ``"network"`` or ``"linear"``) and whether the
-    self-check ran on it (``checked``)."""
+    and with ``sense`` what completed it (``choice``: ``"network"`` or ``"linear"``), whether the
+    self-check ran on it (``checked``) and, with a pattern check, its grid share (``grid_share``)."""
 
     index: int
     mask: np.ndarray
@@ -116,6 +116,7 @@ class StreamFrame:
     latency: float
     choice: str | None = None
     checked: bool = False
+    grid_share: float | None = None
 
 
 _END = object()
@@ -199,12 +200,14 @@ def complete_in_sequence(sampler, rgb: np.ndarray, sparse: np.ndarray, kind: str
 
 def stream(sampler, frames: Iterable, budget, prepare: Callable, *, kind: str = "importance",
            sense: Callable | None = None, on_frame: Callable | None = None, overlap: bool = True,
-           stats: StreamStats | None = None, check=None, **pattern_options) -> Iterator[StreamFrame]:
+           stats: StreamStats | None = None, check=None, pattern_check=None,
+           **pattern_options) -> Iterator[StreamFrame]:
     """RGB -> pattern (-> dense depth) for a sequence of frames; see :meth:`Sampler.stream`.
 
     ``prepare(frame) -> (batch, pre)``: the checked (1, H, W, 3) frame and its ``_qhat_lowres``
     (or None), run in the worker thread with ``overlap``. ``check``: a
     :class:`~qguide.sensor.selfcheck.SequenceCheck`, or None to check every frame.
+    ``pattern_check``: a :class:`~qguide.sensor.patterncheck.PatternCheck` (with ``sense``), or None.
     """
     stats = StreamStats() if stats is None else stats
     ahead = _Ahead(frames, prepare, overlap)
@@ -215,7 +218,9 @@ def stream(sampler, frames: Iterable, budget, prepare: Callable, *, kind: str = 
             if item is _END:
                 return
             t_in, rgb, pre = item
-            mask = sampler._pattern_from(rgb, budget, pre, kind, **pattern_options)[0]
+            share, base = (pattern_check.shares_for(sampler, index, rgb.shape[1:3], budget, kind)
+                           if pattern_check is not None and sense is not None else (None, None))
+            mask = sampler._pattern_from(rgb, budget, pre, kind, grid_fraction=share, **pattern_options)[0]
             worker = sum(pre[1].values()) if pre is not None else 0.0  # RGB resized + RGB2Q's forward
             if pre is not None:
                 stats.rgb2q.append(worker)
@@ -223,15 +228,18 @@ def stream(sampler, frames: Iterable, budget, prepare: Callable, *, kind: str = 
             dense, choice, checked = None, None, False
             if sense is not None:
                 t = time.perf_counter()
-                dense, checked = complete_in_sequence(sampler, rgb[0], sense(index, mask), kind, index, check)
+                sparse = sense(index, mask)
+                dense, checked = complete_in_sequence(sampler, rgb[0], sparse, kind, index, check)
                 choice = sampler.last_choice[0]
+                if share is not None and share == base:
+                    pattern_check.measure(sampler, rgb[0], mask, np.asarray(sparse, dtype=np.float32), share)
                 stats.complete.append(time.perf_counter() - t)
             ready = time.perf_counter()
             stats.latency.append(ready - t_in)
             if last is not None:
                 stats.interval.append(ready - last)
             last = ready
-            out = StreamFrame(index, mask, dense, ready - t_in, choice, checked)
+            out = StreamFrame(index, mask, dense, ready - t_in, choice, checked, share)
             if on_frame is not None:
                 on_frame(out)
             yield out

@@ -27,8 +27,9 @@ Rule
   a room where Q-hat helps gets the importance pattern back.
 
 A frame's pattern depends on the frames before it, so this is a sequence's option
-(:func:`~qguide.sensor.simulate.simulate`, ``qguide simulate --pattern-check``), not one of
-:meth:`~qguide.sensor.sampler.Sampler.pattern`, which stays a function of its frame.
+(:meth:`~qguide.sensor.sampler.Sampler.stream`, :func:`~qguide.sensor.simulate.simulate`,
+``qguide simulate --pattern-check``), not one of :meth:`~qguide.sensor.sampler.Sampler.pattern`,
+which stays a function of its frame.
 
 References
 ----------
@@ -46,8 +47,8 @@ import numpy as np
 from qguide.core.errors import ConfigError
 from qguide.sensor.selfcheck import _count
 
-__all__ = ["AGREEMENT_THRESHOLD", "MAX_SHARE", "PatternCheck", "grid_share_for", "held_out_log_error",
-           "qhat_agreement"]
+__all__ = ["AGREEMENT_THRESHOLD", "MAX_SHARE", "PatternCheck", "as_pattern_check", "grid_share_for",
+           "held_out_log_error", "qhat_agreement"]
 
 #: the agreement (Spearman rho) at and above which the model's own grid share is kept
 AGREEMENT_THRESHOLD = 0.05
@@ -210,3 +211,51 @@ class PatternCheck:
     def update(self, agreement: float) -> None:
         """Record a frame sampled at the model's share (:func:`qhat_agreement`; NaN: no evidence)."""
         self.agreements.append(float(agreement))
+
+    def shares_for(self, sampler, index: int, shape, budget, kind: str = "importance") -> tuple[float, float]:
+        """``(share, base)``: the grid share of frame ``index`` and the model's own, for a frame of
+        ``shape`` (H, W) with ``budget`` samples, under ``sampler``'s sampling parameters."""
+        from qguide.patterns import resolve_budget
+
+        base = float(sampler.sampling_for(tuple(shape), resolve_budget(budget, tuple(shape)), kind)["grid_fraction"])
+        return self.share(index, base), base
+
+    def measure(self, sampler, rgb: np.ndarray, mask: np.ndarray, sparse: np.ndarray, share: float,
+                qhat: np.ndarray | None = None) -> float:
+        """Record the agreement of a frame sampled at the model's share ``share`` and return it.
+
+        ``rgb`` (H, W, 3), its pattern ``mask``, the sensor's returns ``sparse``; ``qhat`` at the
+        frame's size, or None to ask ``sampler``. The coarse grid of ``share`` is left out (its
+        places do not depend on Q-hat); the held-out errors are interpolation's."""
+        from qguide.patterns.twopass import first_pass
+        from qguide.predictors import create_predictor
+
+        placed = mask & ~first_pass(mask.shape, int(mask.sum()), share)
+        lin = create_predictor("linear")
+        q = sampler.qhat(rgb) if qhat is None else qhat
+        a = qhat_agreement(q, sparse, placed, lambda s: lin.predict(rgb[None], s[None])[0], sampler.check_folds)
+        self.update(a)
+        return a
+
+
+def as_pattern_check(value, kind: str, where: str) -> PatternCheck | None:
+    """The :class:`PatternCheck` of a ``pattern_check=`` argument: None or ``"off"`` (None),
+    ``"sequence"`` (a default one) or a PatternCheck; ``where`` names the caller in errors.
+
+    Raises
+    ------
+    ConfigError
+        Another value, or a ``kind`` that Q-hat does not place (the check ranks Q-hat).
+    """
+    from qguide.patterns.kinds import get_kind
+
+    if value is None or (isinstance(value, str) and value == "off"):
+        return None
+    if isinstance(value, str) and value == "sequence":
+        value = PatternCheck()
+    if not isinstance(value, PatternCheck):
+        raise ConfigError(f"{where}: pattern_check must be 'off', 'sequence' or a PatternCheck, got {value!r}")
+    k = get_kind(kind)
+    if not (k.when == "importance" and k.map_source == "qhat"):
+        raise ConfigError(f"{where}: the pattern check is for kinds placed by Q-hat (importance), not {kind!r}")
+    return value

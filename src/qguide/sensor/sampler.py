@@ -292,6 +292,9 @@ class Sampler:
     stream_check : SequenceCheck or None
         The running self-check of the last :meth:`stream` (``checked``: the frames it checked;
         ``choice``: its decision); None with ``check="frame"``.
+    stream_pattern_check : PatternCheck or None
+        The pattern check of the last :meth:`stream` (``agreements``: Q-hat's agreement with the
+        samples of each frame it measured); None without ``pattern_check``.
     last_choice : list of str
         What :meth:`complete` completed each frame of its last call with: ``"network"`` or
         ``"linear"`` (interpolation; also for models without networks).
@@ -346,6 +349,7 @@ class Sampler:
         self.timings: dict[str, float] = {}
         self.stream_stats = None
         self.stream_check = None
+        self.stream_pattern_check = None
         self._rgb2q = None
         self._translators: dict = {}
         self._nets: dict[str, Any] = {}
@@ -828,7 +832,7 @@ class Sampler:
         return None, _upsample_qhat(q, (h, w), timings), timings
 
     def stream(self, frames, budget, kind: str = "importance", *, sense=None, on_frame=None, overlap: bool = True,
-               stats=None, check="sequence", **pattern_options):
+               stats=None, check="sequence", pattern_check=None, **pattern_options):
         """Patterns (and dense depth) for a sequence of frames, RGB2Q running one frame ahead.
 
         Parameters
@@ -858,6 +862,12 @@ class Sampler:
             most frames cost one completion instead of ``2 * check_folds + 1``; ``"frame"`` checks
             every frame (the results of :meth:`complete` frame by frame); or a
             :class:`~qguide.sensor.selfcheck.SequenceCheck` of your own schedule.
+        pattern_check : None, str or PatternCheck
+            With ``sense`` and ``kind="importance"``: ``"sequence"`` (or a
+            :class:`~qguide.sensor.patterncheck.PatternCheck`, kept as :attr:`stream_pattern_check`)
+            grows the coarse grid's share of the next frames where Q-hat does not agree with the
+            held-out errors of the samples so far (a room its RGB2Q never saw); each result says its
+            ``grid_share``. None (default): the model's share on every frame.
         **pattern_options
             ``seed``, ``rng``, ``valid``, ``constraints`` or constraint fields, as for :meth:`pattern`
             (the same for every frame: ``seed`` gives every frame the same draw, as calling
@@ -893,8 +903,14 @@ class Sampler:
 
         self.stream_stats = StreamStats() if stats is None else stats
         self.stream_check = _sequence_check(check, self.check_margin)
+        from qguide.sensor.patterncheck import as_pattern_check
+
+        self.stream_pattern_check = as_pattern_check(pattern_check, kind, "stream")
+        if self.stream_pattern_check is not None and sense is None:
+            raise ConfigError("stream: pattern_check needs sense= (it reads the samples the sensor returned)")
         return stream(self, frames, budget, prepare, kind=kind, sense=sense, on_frame=on_frame, overlap=overlap,
-                      stats=self.stream_stats, check=self.stream_check, **pattern_options)
+                      stats=self.stream_stats, check=self.stream_check, pattern_check=self.stream_pattern_check,
+                      **pattern_options)
 
     # ---------------------------------------------------------------- completion
     def complete(self, rgb, sparse, kind: str = "importance", budget=None, completion: str | None = None) -> np.ndarray:

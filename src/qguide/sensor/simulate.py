@@ -28,6 +28,7 @@ import numpy as np
 from qguide.core.errors import ConfigError, DataError
 from qguide.data.frame import valid_mask
 from qguide.patterns.kinds import get_kind
+from qguide.sensor.patterncheck import as_pattern_check
 
 __all__ = ["SimulationResult", "compare_qhat_scales", "compare_results", "frames_line", "simulate"]
 
@@ -199,7 +200,7 @@ def simulate(sampler, frames: Sequence, budget, kind: str = "importance", depth_
     if previous and not get_kind(kind).two_pass:
         raise ConfigError(f"simulate: previous= is for two-pass kinds (twopass_rule), not {kind!r}")
     loop = _Sequence(check=_sequence_check(check, sampler.check_margin), chain=bool(previous),
-                     pattern=_pattern_check(pattern_check, kind))
+                     pattern=as_pattern_check(pattern_check, kind, "simulate"))
     rows, skipped, total = [], {}, 0.0
     for i in tqdm(range(len(frames)), desc="simulate", disable=not progress, leave=False):
         loop.index = len(rows)
@@ -227,42 +228,6 @@ class _Sequence:
     pattern: object = None
 
 
-def _pattern_check(pattern_check, kind: str):
-    """The PatternCheck of :func:`simulate`'s ``pattern_check`` (None: off)."""
-    from qguide.sensor.patterncheck import PatternCheck
-
-    if pattern_check is None or (isinstance(pattern_check, str) and pattern_check == "off"):
-        return None
-    if isinstance(pattern_check, str) and pattern_check == "sequence":
-        pattern_check = PatternCheck()
-    if not isinstance(pattern_check, PatternCheck):
-        raise ConfigError(f"simulate: pattern_check must be 'off', 'sequence' or a PatternCheck, got {pattern_check!r}")
-    k = get_kind(kind)
-    if not (k.when == "importance" and k.map_source == "qhat"):
-        raise ConfigError(f"simulate: the pattern check is for kinds placed by Q-hat (importance), not {kind!r}")
-    return pattern_check
-
-
-def _checked_share(sampler, f, budget, kind: str, loop: _Sequence) -> tuple[float, float]:
-    """(grid share of this frame, the model's) under the loop's pattern check."""
-    from qguide.patterns import resolve_budget
-
-    B = resolve_budget(budget, f.depth.shape)
-    base = float(sampler.sampling_for(f.depth.shape, B, kind)["grid_fraction"])
-    return loop.pattern.share(loop.index, base), base
-
-
-def _measure_agreement(sampler, f, mask: np.ndarray, sparse: np.ndarray, share: float) -> float:
-    """:func:`~qguide.sensor.patterncheck.qhat_agreement` of a frame sampled at ``share``."""
-    from qguide.patterns.twopass import first_pass
-    from qguide.sensor.patterncheck import qhat_agreement
-
-    placed = mask & ~first_pass(mask.shape, int(mask.sum()), share)
-    lin = sampler._linear()
-    return qhat_agreement(sampler.qhat(f.rgb), sparse, placed, lambda s: lin.predict(f.rgb[None], s[None])[0],
-                          sampler.check_folds)
-
-
 def _simulate_frame(sampler, f, budget, kind: str, dt: float, metrics: tuple[str, ...], rng, skipped: dict[str, int],
                     pattern_options: dict, loop: _Sequence) -> tuple[dict, float] | None:
     """One frame of the loop: its row and its time without sensing, or None (counted in ``skipped``);
@@ -278,7 +243,8 @@ def _simulate_frame(sampler, f, budget, kind: str, dt: float, metrics: tuple[str
         first = sampler.sense(f.depth, sampler.first_pass(f.rgb, budget, kind), dt)
         mask = sampler.pattern(f.rgb, budget, kind, first=first, previous=loop.previous, **pattern_options)
     else:
-        share, base = _checked_share(sampler, f, budget, kind, loop) if loop.pattern is not None else (None, None)
+        share, base = (loop.pattern.shares_for(sampler, loop.index, f.depth.shape, budget, kind)
+                       if loop.pattern is not None else (None, None))
         mask = sampler.pattern(f.rgb, budget, kind, rng=rng, grid_fraction=share, **_valid_option(kind, f, dt),
                                **pattern_options)
     t1 = time.perf_counter()
@@ -292,9 +258,7 @@ def _simulate_frame(sampler, f, budget, kind: str, dt: float, metrics: tuple[str
         loop.previous = y
     extra = {}
     if loop.pattern is not None:
-        agreement = _measure_agreement(sampler, f, mask, sparse, share) if share == base else float("nan")
-        if share == base:
-            loop.pattern.update(agreement)
+        agreement = loop.pattern.measure(sampler, f.rgb, mask, sparse, share) if share == base else float("nan")
         extra = {"grid_share": share, "qhat_agreement": agreement}
     t3 = time.perf_counter()
     row = {"frame": f.name, "samples": int(mask.sum()), "returns": int((sparse > 0).sum()),
