@@ -1010,6 +1010,15 @@ def _source_entry(old: dict[str, Any]) -> dict[str, Any]:
     return entry
 
 
+def folder_schema(rundir) -> Any:
+    """The ``schema`` of the ``config.toml`` in run folder ``rundir`` as written (1 where the file
+    has no ``schema`` key), or None where there is no readable one (a new folder)."""
+    try:
+        return tomllib.loads((Path(rundir) / "config.toml").read_text(encoding="utf-8")).get("schema", 1)
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
+        return None
+
+
 def check_run_folder(rundir) -> None:
     """Refuse to resume a run folder whose ``config.toml`` records a schema newer than this qguide's.
 
@@ -1026,13 +1035,11 @@ def check_run_folder(rundir) -> None:
         The folder holds stages of a newer schema.
     """
     rundir = Path(rundir)
-    p = rundir / "config.toml"
-    if not p.is_file() or not any(rundir.glob("*/stage.json")):
+    if not any(rundir.glob("*/stage.json")):
         return
-    try:
-        schema = tomllib.loads(p.read_text(encoding="utf-8")).get("schema", 1)
-    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
-        return  # not a configuration qguide wrote: the stages' fingerprints decide
+    schema = folder_schema(rundir)
+    if schema is None:
+        return  # no configuration qguide wrote: the stages' fingerprints decide
     if not isinstance(schema, int) or isinstance(schema, bool) or schema > SCHEMA:
         raise ConfigError(f"{rundir}: a run folder of configuration schema {schema!r}, which this qguide (schema {SCHEMA}) "
                           "cannot read: its stages cannot resume here; upgrade qguide or run into a new folder")

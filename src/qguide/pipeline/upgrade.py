@@ -14,26 +14,12 @@ stays stale and is redone, as before.
 
 from __future__ import annotations
 
-import tomllib
-from pathlib import Path
 from typing import Any, Callable
 
 from qguide.core.atomic import write_json_atomic
-from qguide.core.config import SCHEMA, migrate_recorded
+from qguide.core.config import SCHEMA, folder_schema, migrate_recorded
 
 __all__ = ["folder_schema", "carry_over"]
-
-
-def folder_schema(rundir: str | Path) -> int | None:
-    """The schema of the ``config.toml`` a run folder holds (1 where it has no ``schema`` key),
-    or None where it has no readable one (a new folder)."""
-    path = Path(rundir) / "config.toml"
-    try:
-        raw = tomllib.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
-        return None
-    schema = raw.get("schema", 1)
-    return schema if isinstance(schema, int) and not isinstance(schema, bool) else None
 
 
 def carry_over(run, settings: Callable[[Any, Any], dict], log: Callable[[str], None] = print) -> list[str]:
@@ -62,8 +48,8 @@ def carry_over(run, settings: Callable[[Any, Any], dict], log: Callable[[str], N
         The stages carried.
     """
     schema = folder_schema(run.rundir)
-    if schema is None or schema >= SCHEMA:
-        return []
+    if not isinstance(schema, int) or isinstance(schema, bool) or schema >= SCHEMA:
+        return []  # a new folder, a current one, or one that check_run_folder refuses
     current: set[str] = set()
     carried: list[str] = []
     for st in run.stages:
@@ -79,6 +65,7 @@ def carry_over(run, settings: Callable[[Any, Any], dict], log: Callable[[str], N
             continue
         now = settings(run.cfg, st)
         then = migrate_recorded(m.get("config", {}), schema, str(man.path))
+        # the current keys through the same nest-and-flatten, so that the two compare alike
         if then is None or then != migrate_recorded(now, SCHEMA, str(man.path)):
             continue
         write_json_atomic(man.path, {**m, "fingerprint": fp, "config": now, "carried_from_schema": schema})

@@ -219,7 +219,7 @@ def stream(sampler, frames: Iterable, budget, prepare: Callable, *, kind: str = 
                 return
             t_in, rgb, pre = item
             share, base = (pattern_check.shares_for(sampler, index, rgb.shape[1:3], budget, kind)
-                           if pattern_check is not None and sense is not None else (None, None))
+                           if pattern_check is not None else (None, None))
             mask = sampler._pattern_from(rgb, budget, pre, kind, grid_fraction=share, **pattern_options)[0]
             worker = sum(pre[1].values()) if pre is not None else 0.0  # RGB resized + RGB2Q's forward
             if pre is not None:
@@ -231,8 +231,9 @@ def stream(sampler, frames: Iterable, budget, prepare: Callable, *, kind: str = 
                 sparse = sense(index, mask)
                 dense, checked = complete_in_sequence(sampler, rgb[0], sparse, kind, index, check)
                 choice = sampler.last_choice[0]
-                if share is not None and share == base:
-                    pattern_check.measure(sampler, rgb[0], mask, np.asarray(sparse, dtype=np.float32), share)
+                if share is not None and share == base:  # with the Q-hat its pattern used, not a second RGB2Q pass
+                    pattern_check.measure(sampler, rgb[0], mask, np.asarray(sparse, dtype=np.float32), share,
+                                          sampler._qhat(rgb, pre)[0])
                 stats.complete.append(time.perf_counter() - t)
             ready = time.perf_counter()
             stats.latency.append(ready - t_in)

@@ -228,10 +228,9 @@ class PatternCheck:
         frame's size, or None to ask ``sampler``. The coarse grid of ``share`` is left out (its
         places do not depend on Q-hat); the held-out errors are interpolation's."""
         from qguide.patterns.twopass import first_pass
-        from qguide.predictors import create_predictor
 
         placed = mask & ~first_pass(mask.shape, int(mask.sum()), share)
-        lin = create_predictor("linear")
+        lin = sampler._linear()
         q = sampler.qhat(rgb) if qhat is None else qhat
         a = qhat_agreement(q, sparse, placed, lambda s: lin.predict(rgb[None], s[None])[0], sampler.check_folds)
         self.update(a)

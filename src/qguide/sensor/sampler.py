@@ -653,8 +653,9 @@ class Sampler:
             q = self._qhat(rgb)
         return q[0] if single else q
 
-    def _qhat(self, rgb: np.ndarray) -> np.ndarray:
-        q, self.timings = self._qhat_lowres(rgb)
+    def _qhat(self, rgb: np.ndarray, pre=None) -> np.ndarray:
+        """Q-hat of the (N, H, W, 3) frames at their size; ``pre``: their ``_qhat_lowres`` computed already."""
+        q, self.timings = self._qhat_lowres(rgb) if pre is None else (pre[0], dict(pre[1]))
         return _upsample_qhat(q, rgb.shape[1:3], self.timings)
 
     def _qhat_lowres(self, rgb: np.ndarray) -> tuple[np.ndarray, dict[str, float]]:
