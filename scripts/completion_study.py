@@ -13,9 +13,11 @@ truth at the samples (nothing beyond DT), and the samples are completed
   count, the samples scattered there), the rule before the density rule; only where the two
   sizes differ;
 * ``linear``: by linear interpolation of the same samples at the frame's size;
-* ``auto``: by the default, the self-check of :mod:`qguide.sensor.selfcheck` (``completion="auto"``),
-  with what it chose and the ``oracle`` choice (the better of network and linear against the
-  ground truth).
+* ``auto``: by the default, the self-check of :mod:`qguide.sensor.selfcheck` (``completion="auto"``):
+  the blend ``w * network + (1 - w) * linear`` with the lowest error at the held-out samples, with
+  the weight it chose, its held-out error curve, the ground-truth error of every blend it compared
+  (``blends``) and ``binary``, what the rule before the blend (network or linear,
+  :func:`~qguide.sensor.selfcheck.choose_completion`) would have given on the same folds.
 
 RMSE up to the model's DT against the frame's ground truth. Rows go to ``<out>/rows.csv`` after
 every frame (a rerun skips the frames there: resumable), the summary to ``<out>/summary.json``
@@ -75,41 +77,73 @@ def frame_rows(samplers, f, budget, dt, kinds=PATTERNS) -> list[dict]:
     """The rows of one frame (one per pattern kind)."""
     from qguide.metrics import evaluate
 
+    from qguide.sensor.selfcheck import choose_completion
+
     net, lin, auto = samplers
     rows = []
     for kind in kinds:
         mask = net.pattern(f.rgb, budget, kind, seed=0)
         sparse = net.sense(f.depth, mask, dt)
         B = int(mask.sum())
-        e = {"network": evaluate("rmse", f.depth, net.complete(f.rgb, sparse, kind, budget=B), dt),
-             "linear": evaluate("rmse", f.depth, lin.complete(f.rgb, sparse, kind), dt)}
+        y_net, y_lin = net.complete(f.rgb, sparse, kind, budget=B), lin.complete(f.rgb, sparse, kind)
+        e = {"network": evaluate("rmse", f.depth, y_net, dt), "linear": evaluate("rmse", f.depth, y_lin, dt)}
         y_auto = auto.complete(f.rgb, sparse, kind, budget=B)
         e["auto"] = evaluate("rmse", f.depth, y_auto, dt)
         old = _scaled(net, f.rgb, sparse) if kind == "importance" else None
         chk = auto.last_check[0]
+        blends = [float(evaluate("rmse", f.depth, (w * y_net + (1 - w) * y_lin).astype(np.float32), dt))
+                  for w in auto.check_weights]
+        binary = choose_completion(chk.network, chk.linear) if chk and chk.folds else "network"
         rows.append({"frame": f.name, "kind": kind, "samples": B, "returns": int((sparse > 0).sum()),
                      **{k: float(v) for k, v in e.items()},
                      "scaled": float(evaluate("rmse", f.depth, old, dt)) if old is not None else "",
-                     "choice": auto.last_choice[0],
+                     "choice": auto.last_choice[0], "weight": auto.last_weight[0],
                      "oracle": "network" if e["network"] < e["linear"] else "linear",
-                     "check_network": chk.network if chk else "", "check_linear": chk.linear if chk else ""})
+                     "binary": float(e[binary]),
+                     "check_network": chk.network if chk else "", "check_linear": chk.linear if chk else "",
+                     "check_errors": json.dumps(list(chk.errors)) if chk and chk.errors else "",
+                     "blends": json.dumps(blends)})
     return rows
+
+
+def _at(row: dict, weight: float) -> float:
+    """The ground-truth RMSE of the blend of ``weight`` on a row (``network`` / ``linear`` for a row
+    without the blends' column, which knows only those two)."""
+    from qguide.sensor.selfcheck import CHECK_WEIGHTS
+
+    if row.get("blends"):
+        return float(json.loads(row["blends"])[CHECK_WEIGHTS.index(weight)])
+    return float(row["network"] if weight == 1.0 else row["linear"])
+
+
+def _record(row: dict, folds: int):
+    """The row's self-check as a :class:`~qguide.sensor.selfcheck.SelfCheck` (None: not checked)."""
+    from qguide.sensor.selfcheck import CHECK_WEIGHTS, SelfCheck
+
+    if row["check_network"] == "":
+        return None
+    errors = tuple(json.loads(row["check_errors"])) if row.get("check_errors") else ()
+    weight = float(row["weight"]) if row.get("weight") not in (None, "") else None
+    return SelfCheck(row["choice"], float(row["check_network"]), float(row["check_linear"]), folds, weight,
+                     CHECK_WEIGHTS if errors else (), errors)
 
 
 MARGINS = (0.0, 0.05, 0.1, 0.2)
 
 
-def margin_table(rows: list[dict]) -> dict:
-    """What other margins of :func:`qguide.sensor.selfcheck.choose_completion` would have given, from the rows'
-    held-out errors (same folds): mean RMSE of the chosen completion and the share choosing the network."""
-    from qguide.sensor.selfcheck import choose_completion
+def margin_table(rows: list[dict], folds: int = 5) -> dict:
+    """What other margins of :func:`qguide.sensor.selfcheck.choose_weight` would have given, from the rows'
+    held-out errors (same folds): mean RMSE of the chosen blend and the share on the network alone."""
+    from qguide.sensor.selfcheck import choose_weight
 
     out = {}
     for mg in MARGINS:
-        picks = [choose_completion(float(r["check_network"]), float(r["check_linear"]), mg)
-                 if r["check_network"] != "" else "network" for r in rows]
-        out[f"{mg:g}"] = {"rmse": float(np.mean([float(r[p]) for r, p in zip(rows, picks)])),
-                          "network_share": float(np.mean([p == "network" for p in picks]))}
+        picks = []
+        for r in rows:
+            rec = _record(r, folds)
+            picks.append(1.0 if rec is None else choose_weight(rec.curve()[1], rec.curve()[0], mg))
+        out[f"{mg:g}"] = {"rmse": float(np.mean([_at(r, w) for r, w in zip(rows, picks)])),
+                          "network_share": float(np.mean([w == 1.0 for w in picks]))}
     return out
 
 
@@ -119,20 +153,21 @@ def sequence_table(rows: list[dict], folds: int = 5) -> dict:
     checked frames keep their own check's choice, the others the running decision of the checks
     before them (the same held-out errors, so exact, not a re-run). ``passes``: network or
     interpolation completions per frame, against ``2 * folds + 1`` for a check on every frame."""
-    from qguide.sensor.selfcheck import SelfCheck, SequenceCheck
+    from qguide.sensor.selfcheck import SequenceCheck
 
     seq, picks = SequenceCheck(), []
     for i, r in enumerate(rows):
         if seq.due(i):
-            picks.append(r["choice"])
-            if r["check_network"] != "":
-                seq.update(i, SelfCheck(r["choice"], float(r["check_network"]), float(r["check_linear"]), folds))
+            rec = _record(r, folds)
+            picks.append(rec.weight if rec is not None else 1.0)
+            if rec is not None:
+                seq.update(i, rec)
         else:
-            picks.append(seq.choice)
+            picks.append(seq.weight)
     n, checked = len(rows), len(seq.checked)
-    return {"rmse": float(np.mean([float(r[p]) for r, p in zip(rows, picks)])),
-            "network_share": float(np.mean([p == "network" for p in picks])), "checked": checked,
-            "passes": (checked * (2 * folds + 1) + (n - checked)) / n}
+    return {"rmse": float(np.mean([_at(r, w) for r, w in zip(rows, picks)])),
+            "network_share": float(np.mean([w == 1.0 for w in picks])), "weight": float(np.mean(picks)),
+            "checked": checked, "passes": (checked * (2 * folds + 1) + (n - checked)) / n}
 
 
 def summarize(rows: list[dict], folds: int = 5) -> dict:
@@ -143,15 +178,22 @@ def summarize(rows: list[dict], folds: int = 5) -> dict:
         if not rs:
             continue
         m = {c: float(np.mean([float(r[c]) for r in rs])) for c in ("network", "linear", "auto")}
+        if all(r.get("binary") not in (None, "") for r in rs):
+            m["binary"] = float(np.mean([float(r["binary"]) for r in rs]))
         sc = [float(r["scaled"]) for r in rs if r["scaled"] != ""]
         if sc:
             m["scaled"] = float(np.mean(sc))
         m["frames"] = len(rs)
         m["auto_chose_network"] = float(np.mean([r["choice"] == "network" for r in rs]))
-        m["auto_chose_oracle"] = float(np.mean([r["choice"] == r["oracle"] for r in rs]))
+        m["auto_chose_blend"] = float(np.mean([r["choice"] == "blend" for r in rs]))
+        m["auto_weight"] = float(np.mean([float(r["weight"]) if r.get("weight") not in (None, "") else
+                                          float(r["choice"] == "network") for r in rs]))
+        # auto no worse than the better of network and interpolation on the frame
+        m["auto_chose_oracle"] = float(np.mean([float(r["auto"]) <= min(float(r["network"]), float(r["linear"])) + 1e-9
+                                                for r in rs]))
         m["auto_vs_linear"] = m["auto"] / m["linear"] - 1
         m["auto_vs_better"] = m["auto"] / float(np.mean([min(float(r["network"]), float(r["linear"])) for r in rs])) - 1
-        m["margins"] = margin_table(rs)
+        m["margins"] = margin_table(rs, folds)
         m["sequence"] = sequence_table(rs, folds)
         out[kind] = m
     if "importance" in out and "grid" in out:
@@ -164,15 +206,17 @@ def summarize(rows: list[dict], folds: int = 5) -> dict:
 
 def markdown(summary: dict, meta: dict) -> str:
     lines = [f"# Completion study: {meta['model']} on {meta['data']}", "", f"`{meta['command']}`", "",
-             "| pattern | frames | network | scaled (old rule) | linear | auto (self-check) | auto chose network "
-             "| auto = better of two | auto vs linear |", "|---|---|---|---|---|---|---|---|---|"]
+             "| pattern | frames | network | scaled (old rule) | linear | binary check (network or linear) "
+             "| auto (self-check, blend) | auto: network alone / a blend | network's mean weight "
+             "| auto <= better of two | auto vs linear |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     for kind in PATTERNS:
         m = summary.get(kind)
         if m:
             lines.append(f"| {kind} | {m['frames']} | {m['network']:.4f} | {m.get('scaled', float('nan')):.4f} | "
-                         f"{m['linear']:.4f} | {m['auto']:.4f} | {m['auto_chose_network']:.0%} | "
+                         f"{m['linear']:.4f} | {m.get('binary', float('nan')):.4f} | {m['auto']:.4f} | "
+                         f"{m['auto_chose_network']:.0%} / {m['auto_chose_blend']:.0%} | {m['auto_weight']:.2f} | "
                          f"{m['auto_chose_oracle']:.0%} | {m['auto_vs_linear']:+.1%} |")
-    lines += ["", "Other margins of the rule (mean RMSE of the chosen completion, share choosing the network):", ""]
+    lines += ["", "Other margins of the rule (mean RMSE of the chosen blend, share on the network alone):", ""]
     for kind in PATTERNS:
         if kind in summary:
             lines.append(f"- {kind}: " + ", ".join(f"margin {k}: {v['rmse']:.4f} ({v['network_share']:.0%})"
@@ -183,8 +227,9 @@ def markdown(summary: dict, meta: dict) -> str:
     for kind in PATTERNS:
         if kind in summary:
             q = summary[kind]["sequence"]
-            lines.append(f"- {kind}: {q['rmse']:.4f} (per-frame check {summary[kind]['auto']:.4f}), network on "
-                         f"{q['network_share']:.0%}, {q['checked']} of {summary[kind]['frames']} frames checked, "
+            lines.append(f"- {kind}: {q['rmse']:.4f} (per-frame check {summary[kind]['auto']:.4f}), network alone on "
+                         f"{q['network_share']:.0%}, mean weight {q.get('weight', float('nan')):.2f}, "
+                         f"{q['checked']} of {summary[kind]['frames']} frames checked, "
                          f"{q['passes']:.1f} completions per frame")
     for k in ("importance_auto_vs_grid_auto", "importance_auto_vs_grid_linear", "importance_network_vs_grid_network"):
         if k in summary:
@@ -222,6 +267,7 @@ def main(argv=None) -> int:
     out = Path(args.out)
     rows_path = out / "rows.csv"
     rows = list(csv.DictReader(open(rows_path))) if rows_path.is_file() else []
+    rows = [r for r in rows if r.get("blends")]  # rows of the binary check (before the blend): recomputed
     done = {r["frame"] for r in rows}
     for i in range(len(frames)):
         f = frames[i]

@@ -607,7 +607,8 @@ def test_simulate_cli(run, tmp_path):
     rows = list(csv.DictReader(open(tmp_path / "rows.csv")))
     grid_rows = list(csv.DictReader(open(tmp_path / "rows_grid.csv")))
     assert len(rows) == 1 and int(rows[0]["samples"]) == 61 and int(grid_rows[0]["samples"]) == 61
-    assert rows[0]["completion"] in ("network", "linear")  # what the default self-check chose
+    assert rows[0]["completion"] in ("network", "linear", "blend")  # what the default self-check chose
+    assert 0.0 <= float(rows[0]["network_weight"]) <= 1.0
     assert f"completed by {rows[0]['completion']} on 1 of 1 frames (the self-check" in r.stdout
     imp, grd = float(rows[0]["rmse"]), float(grid_rows[0]["rmse"])
     line = next(ln for ln in r.stdout.splitlines() if ln.startswith("importance vs grid"))

@@ -10,7 +10,8 @@ from qguide.core.errors import ConfigError
 from qguide.predictors import create_predictor
 from qguide.sensor.sampler import Sampler
 from qguide.sensor.density import completion_size, merges
-from qguide.sensor.selfcheck import SelfCheck, SequenceCheck, choose_completion, held_out_error, sample_folds, self_check
+from qguide.sensor.selfcheck import (CHECK_WEIGHTS, SelfCheck, SequenceCheck, blend_errors, check_weights,
+                                     choose_completion, choose_weight, held_out_error, sample_folds, self_check)
 
 
 class _Fake:
@@ -95,6 +96,70 @@ def test_sequence_check_schedule_and_running_decision():
     for bad in ({"every": 0}, {"warmup": 0}, {"window": 1.5}, {"margin": 1.0}):
         with pytest.raises(ConfigError):
             SequenceCheck(**bad)
+
+
+def test_blend_errors_and_the_weight_rule():
+    rng = np.random.default_rng(1)
+    t = rng.uniform(1, 4, 200)
+    net, lin = t + rng.normal(0, 0.2, 200), t - rng.normal(0, 0.2, 200)
+    e = blend_errors(t, net, lin)
+    for w, got in zip(CHECK_WEIGHTS, e):  # each blend, read off the same two predictions
+        assert got == pytest.approx(np.sqrt(np.mean((w * net + (1 - w) * lin - t) ** 2)), rel=1e-5)
+    assert e.argmin() not in (0, len(e) - 1)  # independent errors: a mixture beats both
+    assert choose_weight(e) == CHECK_WEIGHTS[int(e.argmin())]
+    assert choose_weight([0.1, 0.1, 0.1], (0, 0.5, 1)) == 0.0  # ties: interpolation's side
+    assert choose_weight([0.1, 0.09, 0.09], (0, 0.5, 1)) == 0.5  # ... and the lower weight
+    assert choose_weight([0.1, 0.095, 0.2], (0, 0.5, 1), margin=0.1) == 0.0
+    assert choose_weight([math.nan, math.nan, 0.2], (0, 0.5, 1)) == 1.0  # no interpolation: the network
+    assert choose_weight([0.1, math.nan, math.nan], (0, 0.5, 1)) == 0.0  # a NaN network loses
+    assert np.isnan(blend_errors(t, np.full(200, np.nan), lin, (0, 0.5, 1))[1:]).all()
+    # with the weights (0, 1) the rule is the binary one, on any pair of errors
+    for a, b in rng.uniform(0.05, 0.2, (50, 2)):
+        want = choose_completion(a, b)
+        assert choose_weight([b, a], (0, 1)) == (1.0 if want == "network" else 0.0)
+    for bad in ((0.5, 1.0), (0.0, 0.5), (0.0, 0.6, 0.4, 1.0), "ab", (0.0,)):
+        with pytest.raises(ConfigError, match="weights"):
+            check_weights(bad)
+    with pytest.raises(ConfigError, match="2 errors for 3 weights"):
+        choose_weight([0.1, 0.2], (0, 0.5, 1))
+
+
+def test_self_check_blends_where_network_and_interpolation_err_apart():
+    """A network whose error mirrors interpolation's: the half-half blend is exact, and the check
+    finds it from the held-out samples alone; with the weights (0, 1) it picks one of the two."""
+    s = _indoor()
+    yy, xx = np.mgrid[:120, :160]
+    rgb, depth = _frame(np.where((xx // 3 + yy // 3) % 2 == 0, 1.0, 3.0))
+    lin = create_predictor("linear")
+    s._nets["importance"] = _Fake(lambda r, sp: 2 * depth - lin.predict(r[None], sp[None])[0])
+    sparse = s.sense(depth, s.pattern(rgb, 192))
+    dense = s.complete(rgb, sparse)
+    chk = s.last_check[0]
+    assert s.last_choice == ["blend"] and s.last_weight == [0.5] and chk.weight == 0.5
+    assert min(chk.errors) == chk.errors[CHECK_WEIGHTS.index(0.5)] < 0.01 * min(chk.network, chk.linear)
+    np.testing.assert_allclose(dense, depth, atol=1e-4)
+    binary = _indoor(check_weights=(0, 1))
+    binary._nets["importance"] = s._nets["importance"]
+    binary.complete(rgb, sparse)
+    c = binary.last_check[0]
+    assert binary.last_choice == [choose_completion(c.network, c.linear)] and c.weights == (0.0, 1.0)
+    assert c.network == pytest.approx(chk.network) and c.linear == pytest.approx(chk.linear)
+    with pytest.raises(ConfigError, match="weights"):
+        _indoor(check_weights=(0.2, 1.0))
+
+
+def test_sequence_check_pools_the_blend_curves():
+    w = (0.0, 0.5, 1.0)
+    seq = SequenceCheck(window=2, weights=w)
+    seq.update(0, SelfCheck("blend", 0.12, 0.10, 5, 0.5, w, (0.10, 0.08, 0.12)))   # relative 1, 0.8, 1.2
+    assert seq.weight == 0.5 and seq.choice == "blend"
+    seq.update(1, SelfCheck("network", 0.05, 0.20, 5, 1.0, w, (0.20, 0.18, 0.05)))  # 1, 0.9, 0.25
+    assert seq.weight == 1.0  # mean (1, 0.85, 0.725)
+    seq.update(2, SelfCheck("linear", 0.30, 0.10, 5))  # a binary record: its end points, 1 and 3
+    assert seq.weight == 0.0  # mean of the last two: (1, 1.45, 1.625), lowest at interpolation
+    fine = SequenceCheck(window=1)  # the default weights: a record of three read off by interpolation
+    fine.update(0, SelfCheck("blend", 0.12, 0.10, 5, 0.5, w, (0.10, 0.08, 0.12)))
+    assert fine.weight == 0.5
 
 
 def test_self_check_too_few_samples_keeps_the_network():
@@ -231,9 +296,18 @@ def test_completion_study_script_smoke(tmp_path):
     assert r.returncode == 0, r.stderr
     doc = json.loads((tmp_path / "summary.json").read_text())
     imp = doc["summary"]["importance"]
-    assert imp["frames"] == 1 and imp["auto"] in (imp["network"], imp["linear"])
-    rows = (tmp_path / "rows.csv").read_text().splitlines()
-    assert len(rows) == 3 and "choice" in rows[0]
+    import csv
+
+    from qguide.sensor.selfcheck import CHECK_WEIGHTS
+
+    assert imp["frames"] == 1
+    rows = list(csv.DictReader(open(tmp_path / "rows.csv")))
+    assert len(rows) == 2 and {r["kind"] for r in rows} == {"importance", "grid"}
+    for r in rows:  # the default completion is the blend of the weight the check chose
+        blends = json.loads(r["blends"])
+        assert float(r["auto"]) == pytest.approx(blends[CHECK_WEIGHTS.index(float(r["weight"]))], rel=1e-5)
+        assert blends[0] == pytest.approx(float(r["linear"]), rel=1e-5)
+        assert blends[-1] == pytest.approx(float(r["network"]), rel=1e-5)
     assert imp["sequence"]["checked"] == 1 and imp["sequence"]["rmse"] == imp["auto"]  # one frame: checked itself
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)
     assert r.returncode == 0 and "1/1" not in r.stdout  # resumed: the frame was not recomputed

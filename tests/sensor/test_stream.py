@@ -12,7 +12,7 @@ from qguide.data.synthetic import synthesize_frame
 from qguide.core.errors import ConfigError, DataError
 from qguide.sensor.sampler import Sampler
 from qguide.sensor.online import StreamStats
-from qguide.sensor.selfcheck import SelfCheck, SequenceCheck
+from qguide.sensor.selfcheck import SelfCheck, SequenceCheck, choice_name
 
 
 @pytest.fixture(scope="module")
@@ -69,8 +69,8 @@ def test_stream_checks_some_frames_and_completes_the_rest_with_the_running_decis
             assert np.array_equal(r.dense, indoor.complete(f.rgb, sparse)) and r.choice == indoor.last_choice[0]
             running.update(r.index, indoor.last_check[0])
         else:  # the others: one completion, with the decision of the frames checked before them
-            want = running.choice
-            assert r.choice == want
+            want = running.weight  # the network's weight in [0, 1]: network, interpolation or a blend
+            assert r.choice == choice_name(want) and r.network_weight == want
             assert np.array_equal(r.dense, indoor.complete(f.rgb, sparse, completion=want))
     with pytest.raises(ConfigError, match="check must be"):
         indoor.stream([frames[0].rgb], 10, check="never")
@@ -85,8 +85,13 @@ def test_complete_takes_a_completion_for_one_call(indoor, frames):
     net = indoor.complete(f.rgb, sparse, completion="network")
     assert indoor.last_choice == ["network"] and indoor.last_check == [None]
     assert not np.array_equal(net, lin.complete(f.rgb, sparse))
-    with pytest.raises(ConfigError, match="completion must be one of"):
-        indoor.complete(f.rgb, sparse, completion="best")
+    half = indoor.complete(f.rgb, sparse, completion=0.5)  # a fixed blend
+    assert indoor.last_choice == ["blend"] and indoor.last_weight == [0.5]
+    np.testing.assert_allclose(half, 0.5 * net + 0.5 * lin.complete(f.rgb, sparse), rtol=1e-6, atol=1e-6)
+    assert np.array_equal(indoor.complete(f.rgb, sparse, completion=1.0), net) and indoor.last_choice == ["network"]
+    for bad in ("best", 1.5, -0.1, True, float("nan")):
+        with pytest.raises(ConfigError, match="completion must be one of"):
+            indoor.complete(f.rgb, sparse, completion=bad)
 
 
 def test_stream_is_deterministic_and_takes_pattern_options(indoor, frames):

@@ -241,12 +241,15 @@ def cmd_complete(args) -> int:
     dense = sampler.complete(rgb, sparse, args.kind)
     write_dense(out, dense, args.depth_scale)
     used = sampler.last_choice[0]
+    w = sampler.last_weight[0]
     how = (f"{sampler.network_for(args.kind)} network" if used == "network" else
-           "linear interpolation" if used == "linear" else f"{used} predictor")
+           "linear interpolation" if used == "linear" else
+           f"{w:.1f} x {sampler.network_for(args.kind)} network + {1 - w:.1f} x linear interpolation" if used == "blend"
+           else f"{used} predictor")
     if sampler.completion == "auto" and sampler.last_check[0] is not None and sampler.last_check[0].folds:
         c = sampler.last_check[0]
         how += (f"; self-check on {c.folds} folds of the samples: network {c.network:.4f}, interpolation "
-                f"{c.linear:.4f}")
+                f"{c.linear:.4f}" + (f", the blend {min(c.errors):.4f}" if used == "blend" else ""))
     print(f"wrote dense depth {shape[1]}x{shape[0]} from {int((sparse > 0).sum())} samples ({how}) to {out}")
     return 0
 
@@ -388,8 +391,9 @@ def _add_model(p, backend: bool = True) -> None:
 
 def _add_completion(p) -> None:
     p.add_argument("--completion", default="auto", choices=["auto", "network", "linear"],
-                   help="auto (default): per frame, the self-check on held-out samples picks the model's network "
-                        "or linear interpolation; network / linear: always that one")
+                   help="auto (default): per frame, the self-check on held-out samples picks the network's weight w "
+                        "and completes with w x the model's network + (1 - w) x linear interpolation (w = 1: the "
+                        "network, 0: interpolation); network / linear: always that one")
 
 
 def _add_constraints(p) -> None:

@@ -107,8 +107,9 @@ class StreamStats:
 @dataclass
 class StreamFrame:
     """One frame's result of :func:`stream`: its index, pattern, dense depth (with ``sense``), seconds,
-    and with ``sense`` what completed it (``choice``: ``"network"`` or ``"linear"``), whether the
-    self-check ran on it (``checked``) and, with a pattern check, its grid share (``grid_share``)."""
+    and with ``sense`` what completed it (``choice``: ``"network"``, ``"linear"`` or ``"blend"``; the
+    network's weight in it: ``network_weight``), whether the self-check ran on it (``checked``) and,
+    with a pattern check, its grid share (``grid_share``)."""
 
     index: int
     mask: np.ndarray
@@ -117,6 +118,7 @@ class StreamFrame:
     choice: str | None = None
     checked: bool = False
     grid_share: float | None = None
+    network_weight: float | None = None
 
 
 _END = object()
@@ -186,7 +188,8 @@ def complete_in_sequence(sampler, rgb: np.ndarray, sparse: np.ndarray, kind: str
     The sampler's own completion, or with ``check`` (a
     :class:`~qguide.sensor.selfcheck.SequenceCheck`; only for ``completion="auto"``) the
     self-check on the frames it is due, whose result it records, and its running decision on the
-    others (one completion). ``sampler.last_choice[0]`` says what completed the frame.
+    others (one completion, with its running weight). ``sampler.last_choice[0]`` and
+    ``sampler.last_weight[0]`` say what completed the frame.
     """
     if check is None or sampler.completion != "auto":
         return sampler.complete(rgb, sparse, kind=kind, budget=budget), sampler.completion == "auto"
@@ -195,7 +198,7 @@ def complete_in_sequence(sampler, rgb: np.ndarray, sparse: np.ndarray, kind: str
         if sampler.last_check[0] is not None:
             check.update(index, sampler.last_check[0])
         return dense, True
-    return sampler.complete(rgb, sparse, kind=kind, budget=budget, completion=check.choice), False
+    return sampler.complete(rgb, sparse, kind=kind, budget=budget, completion=check.weight), False
 
 
 def stream(sampler, frames: Iterable, budget, prepare: Callable, *, kind: str = "importance",
@@ -225,12 +228,12 @@ def stream(sampler, frames: Iterable, budget, prepare: Callable, *, kind: str = 
             if pre is not None:
                 stats.rgb2q.append(worker)
             stats.sampling.append(sum(sampler.timings.values()) - worker)
-            dense, choice, checked = None, None, False
+            dense, choice, checked, weight = None, None, False, None
             if sense is not None:
                 t = time.perf_counter()
                 sparse = sense(index, mask)
                 dense, checked = complete_in_sequence(sampler, rgb[0], sparse, kind, index, check)
-                choice = sampler.last_choice[0]
+                choice, weight = sampler.last_choice[0], sampler.last_weight[0]
                 if share is not None and share == base:  # with the Q-hat its pattern used, not a second RGB2Q pass
                     pattern_check.measure(sampler, rgb[0], mask, np.asarray(sparse, dtype=np.float32), share,
                                           sampler._qhat(rgb, pre)[0])
@@ -240,7 +243,7 @@ def stream(sampler, frames: Iterable, budget, prepare: Callable, *, kind: str = 
             if last is not None:
                 stats.interval.append(ready - last)
             last = ready
-            out = StreamFrame(index, mask, dense, ready - t_in, choice, checked, share)
+            out = StreamFrame(index, mask, dense, ready - t_in, choice, checked, share, weight)
             if on_frame is not None:
                 on_frame(out)
             yield out

@@ -85,7 +85,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from qguide.core.errors import ConfigError, DataError
-from qguide.sensor.selfcheck import CHECK_FOLDS, CHECK_MARGIN
+from qguide.sensor.selfcheck import CHECK_FOLDS, CHECK_MARGIN, CHECK_WEIGHTS, choice_name
 from qguide.sensor.spec import (
     SAMPLING_DEFAULTS,
     SCALE_TOLERANCE,
@@ -226,14 +226,14 @@ def scatter_sparse(sparse: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     return out
 
 
-def _sequence_check(check, margin: float):
+def _sequence_check(check, margin: float, weights=CHECK_WEIGHTS):
     """The :class:`~qguide.sensor.selfcheck.SequenceCheck` of :meth:`Sampler.stream`'s ``check``."""
     from qguide.sensor.selfcheck import SequenceCheck
 
     if isinstance(check, SequenceCheck):
         return check
     if check == "sequence":
-        return SequenceCheck(margin=margin)
+        return SequenceCheck(margin=margin, weights=weights)
     if check == "frame":
         return None
     raise ConfigError(f"check must be 'sequence', 'frame' or a SequenceCheck, got {check!r}")
@@ -265,16 +265,21 @@ class Sampler:
         backend); networks without a matching file there are exported in memory on first use.
     verbose : bool
         Warn (``warnings.warn``) when a kind is completed by another kind's network.
-    completion : str
+    completion : str or float
         ``"auto"`` (default): the self-check (:mod:`qguide.sensor.selfcheck`) of every frame on its own
-        samples picks the model's network or linear interpolation; ``"network"``: always the
-        model's network trained on the pattern kind; ``"linear"``: always linear interpolation of
-        the samples at the frame's own size.
+        samples picks the network's weight ``w`` and the frame is completed by ``w * network +
+        (1 - w) * linear interpolation`` (``w`` = 1: the network alone, 0: interpolation alone);
+        ``"network"``: always the model's network trained on the pattern kind; ``"linear"``: always
+        linear interpolation of the samples at the frame's own size; a number in [0, 1]: always
+        that weight.
     check_folds : int
         Folds of the self-check (``completion="auto"``).
     check_margin : float
-        Share by which the network must beat interpolation at the held-out samples
-        (:func:`qguide.sensor.selfcheck.choose_completion`).
+        Share by which the chosen blend must beat interpolation at the held-out samples
+        (:func:`qguide.sensor.selfcheck.choose_weight`).
+    check_weights : sequence of float
+        The network's weights the self-check compares (:data:`~qguide.sensor.selfcheck.CHECK_WEIGHTS`:
+        0, 0.1, ..., 1); ``(0, 1)`` picks the network or interpolation, never a blend.
     twopass_at : str
         Where the two-pass kinds compute the second pass's map (:meth:`two_pass_size`):
         ``"training"`` (default): at the training scale, from a first pass of the training
@@ -296,22 +301,24 @@ class Sampler:
         The pattern check of the last :meth:`stream` (``agreements``: Q-hat's agreement with the
         samples of each frame it measured); None without ``pattern_check``.
     last_choice : list of str
-        What :meth:`complete` completed each frame of its last call with: ``"network"`` or
-        ``"linear"`` (interpolation; also for models without networks).
+        What :meth:`complete` completed each frame of its last call with: ``"network"``,
+        ``"linear"`` (interpolation; also for models without networks) or ``"blend"`` (both).
+    last_weight : list of float
+        The network's weight in each frame's completion of the last call (1: the network, 0:
+        interpolation).
     last_check : list of SelfCheck or None
         The self-check of each frame of the last call (None where none ran).
     """
 
     def __init__(self, spec: SamplerSpec, device: str = "auto", backend: str = "torch", qhat_scale: float | None = None,
                  scale_tolerance: float = SCALE_TOLERANCE, batch_size: int = 1, onnx_dir=None, verbose: bool = True,
-                 completion: str = "auto", check_folds: int = CHECK_FOLDS, check_margin: float = CHECK_MARGIN,
-                 twopass_at: str = "training"):
+                 completion: str | float = "auto", check_folds: int = CHECK_FOLDS,
+                 check_margin: float = CHECK_MARGIN, twopass_at: str = "training", check_weights=CHECK_WEIGHTS):
         from qguide.patterns.kinds import get_kind
 
         if backend not in _BACKENDS:
             raise ConfigError(f"backend must be one of {', '.join(_BACKENDS)}, got {backend!r}")
-        if completion not in _COMPLETIONS:
-            raise ConfigError(f"completion must be one of {', '.join(_COMPLETIONS)}, got {completion!r}")
+        completion = _completion_mode(completion)
         if twopass_at not in _TWOPASS_AT:
             raise ConfigError(f"twopass_at must be one of {', '.join(_TWOPASS_AT)}, got {twopass_at!r}")
         if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
@@ -339,12 +346,14 @@ class Sampler:
         self.verbose = bool(verbose)
         self.completion = completion
         self.twopass_at = twopass_at
-        from qguide.sensor.selfcheck import _check_folds, choose_completion
+        from qguide.sensor.selfcheck import _check_folds, check_weights as _weights, choose_completion
 
         self.check_folds = _check_folds(check_folds)
+        self.check_weights = _weights(check_weights)
         choose_completion(0.0, 0.0, float(check_margin))  # a margin outside [0, 1): one line
         self.check_margin = float(check_margin)
         self.last_choice: list[str] = []
+        self.last_weight: list[float] = []
         self.last_check: list = []
         self.timings: dict[str, float] = {}
         self.stream_stats = None
@@ -903,7 +912,7 @@ class Sampler:
             return rgb, (self._qhat_lowres(rgb) if needs_q else None)
 
         self.stream_stats = StreamStats() if stats is None else stats
-        self.stream_check = _sequence_check(check, self.check_margin)
+        self.stream_check = _sequence_check(check, self.check_margin, self.check_weights)
         from qguide.sensor.patterncheck import as_pattern_check
 
         self.stream_pattern_check = as_pattern_check(pattern_check, kind, "stream")
@@ -922,8 +931,9 @@ class Sampler:
         share of the pixels is the training share). With ``completion="auto"`` (the default) the
         self-check (:mod:`qguide.sensor.selfcheck`) holds out each fold of the frame's samples in turn,
         completes from the rest with the network and with linear interpolation, and the frame is
-        completed with the one whose error at the held-out samples is lower;
-        :attr:`last_choice` says which.
+        completed with the blend ``w * network + (1 - w) * interpolation`` whose error at the
+        held-out samples is lowest (``w`` in :attr:`check_weights`); :attr:`last_choice` and
+        :attr:`last_weight` say which.
 
         Parameters
         ----------
@@ -937,10 +947,11 @@ class Sampler:
         budget : int, optional
             The pattern's sample count B, samples without a return included (it sets the
             density); default: the samples with a depth in each frame.
-        completion : str, optional
-            ``"auto"``, ``"network"`` or ``"linear"`` for this call only (default: the sampler's
-            ``completion``); :meth:`stream` uses it between the frames that its sequence check
-            (:class:`~qguide.sensor.selfcheck.SequenceCheck`) checks.
+        completion : str or float, optional
+            ``"auto"``, ``"network"``, ``"linear"`` or the network's weight in [0, 1] for this call
+            only (default: the sampler's ``completion``); :meth:`stream` gives the running weight of
+            its sequence check (:class:`~qguide.sensor.selfcheck.SequenceCheck`) between the frames
+            it checks.
 
         Returns
         -------
@@ -955,25 +966,25 @@ class Sampler:
         ConfigError
             Unknown kind, or a model without completion networks.
         """
-        mode = self.completion if completion is None else completion
-        if mode not in _COMPLETIONS:
-            raise ConfigError(f"completion must be one of {', '.join(_COMPLETIONS)}, got {completion!r}")
+        mode = self.completion if completion is None else _completion_mode(completion)
         rgb, single = _as_batch_rgb(rgb)
         n, h, w = rgb.shape[:3]
         sp = _as_batch_sparse(sparse, (n, h, w))
         pred = self.predictor(kind, completion=mode)
         learned = self._network_for(kind, completion=mode)[0] is not None
         self.timings = {"network": 0.0, "check": 0.0}
-        out, self.last_choice, self.last_check = [], [], []
+        out, self.last_choice, self.last_weight, self.last_check = [], [], [], []
         for i in range(n):
             if not learned:  # interpolation (forced, or a model without networks) at the frame's size
                 out.append(pred.predict(rgb[i:i + 1], sp[i:i + 1])[0])
                 self.last_choice.append("linear" if mode == "linear" else self.spec.predictor)
+                self.last_weight.append(0.0 if mode == "linear" else 1.0)
                 self.last_check.append(None)
                 continue
-            y, choice, chk = self._complete_one(pred, rgb[i], sp[i], budget, mode)
+            y, weight, chk = self._complete_one(pred, rgb[i], sp[i], budget, mode)
             out.append(y)
-            self.last_choice.append(choice)
+            self.last_choice.append(choice_name(weight))
+            self.last_weight.append(weight)
             self.last_check.append(chk)
         y = np.stack(out).astype(np.float32, copy=False)
         return y[0] if single else y
@@ -993,8 +1004,8 @@ class Sampler:
             self._nets["__linear__"] = create_predictor("linear")
         return self._nets["__linear__"]
 
-    def _complete_one(self, pred, rgb: np.ndarray, sparse: np.ndarray, budget, mode: str):
-        """(dense, choice, SelfCheck or None) of one frame with a network."""
+    def _complete_one(self, pred, rgb: np.ndarray, sparse: np.ndarray, budget, mode):
+        """(dense, the network's weight, SelfCheck or None) of one frame with a network."""
         from qguide.sensor.density import completion_size
         from qguide.sensor.selfcheck import self_check
 
@@ -1004,16 +1015,17 @@ class Sampler:
         y_net = self._network_pass(pred, rgb, sparse, size)
         t1 = time.perf_counter()
         self.timings["network"] += t1 - t0
-        if mode != "auto":
-            return y_net, "network", None
         lin = self._linear()
+        if mode != "auto":
+            w = 1.0 if mode == "network" else float(mode)
+            return _blend(y_net, w, lambda: lin.predict(rgb[None], sparse[None])[0]), w, None
         dt = self.spec.depth_threshold
         chk = self_check(lambda s: self._network_pass(pred, rgb, s, size), lambda s: lin.predict(rgb[None], s[None])[0],
                          sparse, self.check_folds, 0, self.spec.metric or "rmse",
-                         math.inf if dt is None else float(dt), self.check_margin)
-        y = y_net if chk.choice == "network" else lin.predict(rgb[None], sparse[None])[0]
+                         math.inf if dt is None else float(dt), self.check_margin, self.check_weights)
+        y = _blend(y_net, chk.weight, lambda: lin.predict(rgb[None], sparse[None])[0])
         self.timings["check"] += time.perf_counter() - t1
-        return y, chk.choice, chk
+        return y, chk.weight, chk
 
     def sense(self, depth, mask, depth_threshold: float | None = None) -> np.ndarray:
         """What the sensor returns: ground truth at the pattern's pixels, 0 elsewhere and beyond DT.
@@ -1034,6 +1046,30 @@ class Sampler:
 
 
 # -------------------------------------------------------------------- helpers
+def _completion_mode(value):
+    """``"auto"``, ``"network"``, ``"linear"``, or the network's weight in [0, 1] (0 and 1 are
+    ``"linear"`` and ``"network"``)."""
+    if isinstance(value, str):
+        if value in _COMPLETIONS:
+            return value
+    elif not isinstance(value, bool) and isinstance(value, (int, float, np.integer, np.floating)):
+        w = float(value)
+        if 0.0 <= w <= 1.0:
+            return "linear" if w == 0.0 else "network" if w == 1.0 else w
+    raise ConfigError(f"completion must be one of {', '.join(_COMPLETIONS)} or the network's weight in [0, 1], "
+                      f"got {value!r}")
+
+
+def _blend(y_net: np.ndarray, weight: float, linear) -> np.ndarray:
+    """``weight * y_net + (1 - weight) * linear()``; ``linear`` (a thunk) runs only when needed."""
+    if weight >= 1.0:
+        return y_net
+    y_lin = np.asarray(linear(), dtype=np.float32)
+    if weight <= 0.0:
+        return y_lin
+    return (weight * np.asarray(y_net, np.float32) + (1.0 - weight) * y_lin).astype(np.float32)
+
+
 def _check_dt(dt) -> float:
     try:
         f = float(dt)

@@ -15,18 +15,33 @@ Folds and rule
   the completion at the fold's samples; the metric (RMSE by default) is pooled over all held-out
   samples of all folds (the same aggregate M the model was trained for, paper Eqs. 2-3, measured
   at the samples instead of the dense ground truth).
-* :func:`choose_completion`: the network when its held-out error is below interpolation's by more
-  than ``margin`` (a share of interpolation's error), else interpolation. Ties and frames with too
-  few samples to check (< ``min_samples``) are decided as documented there.
+* :func:`blend_errors`: the metric at the held-out samples of the blends ``w * network + (1 - w) *
+  interpolation`` for the weights ``w`` of :data:`CHECK_WEIGHTS` (0, 0.1, ..., 1: interpolation,
+  nine mixtures, the network). Both completions of every fold are computed once; each weight only
+  re-reads them, so the blend costs no network pass beyond the binary check's.
+* :func:`choose_weight`: the weight with the lowest held-out error (ties to the lower weight, the
+  side of interpolation), kept only when it is below interpolation's error by more than
+  ``margin`` (a share of it), else 0. With the weights (0, 1) it is the binary rule of
+  :func:`choose_completion`: the network or interpolation. Frames with too few samples to check
+  keep the network, as documented at :func:`self_check`.
+
+Why a blend: where the network and interpolation err in different places, a mixture is better than
+either. Measured with the shipped ``indoor`` model (``docs/results/completion.md``, section "The
+blend"): at 640x480 in the kitchen the network alone loses to interpolation and the binary rule kept
+it on 15 of 50 frames (+1.3% against interpolation); the blend, mostly about 0.3 network, is below
+interpolation. In rooms the model never saw it is below both the binary rule and interpolation; at
+home, where the network wins, the weight stays at or next to 1.
 
 A sequence
 ----------
 The check completes every frame ``2 * k + 1`` times, which a 30 Hz loop cannot afford on a CPU.
 In a sequence the room changes slowly, so :class:`SequenceCheck` checks the first ``warmup``
 frames and then one frame in ``every``, and completes the frames in between with a running
-decision: :func:`choose_completion` of the held-out errors of the last ``window`` checked
-frames, each frame's error taken relative to its interpolation's (so that a far room does not
-outweigh a near one). A checked frame is completed with its own check's choice.
+decision: :func:`choose_weight` of the mean of the last ``window`` checked frames' held-out error
+curves, each taken relative to its frame's interpolation error (so that a far room does not outweigh
+a near one). A checked frame is completed with its own check's weight. Pooling steadies the weight:
+it is what a sequence should use where it can (below the per-frame blend in both rooms the model
+never saw, equal at home).
 
 References
 ----------
@@ -44,8 +59,9 @@ import numpy as np
 
 from qguide.core.errors import ConfigError
 
-__all__ = ["CHECK_FOLDS", "CHECK_MARGIN", "SelfCheck", "SequenceCheck", "choose_completion", "held_out_error",
-           "sample_folds", "self_check"]
+__all__ = ["CHECK_FOLDS", "CHECK_MARGIN", "CHECK_WEIGHTS", "SelfCheck", "SequenceCheck", "blend_errors",
+           "check_weights", "choice_name", "choose_completion", "choose_weight", "held_out_error",
+           "held_out_predictions", "sample_folds", "self_check"]
 
 #: folds of the default self-check (a fifth of the samples held out at a time)
 CHECK_FOLDS = 5
@@ -53,6 +69,8 @@ CHECK_FOLDS = 5
 CHECK_MARGIN = 0.0
 #: fewer samples than this per fold: no check, the frame keeps the network
 MIN_PER_FOLD = 4
+#: the network's weights in the blends the check compares (0: interpolation, 1: the network)
+CHECK_WEIGHTS = tuple(i / 10 for i in range(11))
 
 
 @dataclass(frozen=True)
@@ -62,17 +80,35 @@ class SelfCheck:
     Attributes
     ----------
     choice : str
-        ``"network"`` or ``"linear"``.
+        ``"network"``, ``"linear"`` or ``"blend"`` (:func:`choice_name` of ``weight``).
     network, linear : float
         The metric at the held-out samples (NaN when the frame had too few samples to check).
     folds : int
         Folds used (0: not checked).
+    weight : float
+        The network's weight in the completion the check chose (1: the network, 0: interpolation).
+    weights, errors : tuple of float
+        The weights compared and the held-out metric of each blend (empty when not checked, or for
+        a record made with the two errors only, which counts as the weights (0, 1)).
     """
 
     choice: str
     network: float
     linear: float
     folds: int
+    weight: float | None = None
+    weights: tuple = ()
+    errors: tuple = ()
+
+    def __post_init__(self):
+        if self.weight is None:  # a record of the binary rule: the weight its choice stands for
+            object.__setattr__(self, "weight", 0.0 if self.choice == "linear" else 1.0)
+
+    def curve(self) -> tuple[tuple, tuple]:
+        """``(weights, errors)`` of the check; the two end points for a record without a curve."""
+        if self.errors:
+            return tuple(self.weights), tuple(self.errors)
+        return (0.0, 1.0), (self.linear, self.network)
 
 
 def _check_folds(k) -> int:
@@ -115,6 +151,52 @@ def sample_folds(sparse: np.ndarray, k: int = CHECK_FOLDS, rng=0) -> np.ndarray:
     return out
 
 
+def check_weights(weights) -> tuple[float, ...]:
+    """Validate the weights of the blends the check compares: increasing numbers in [0, 1] that
+    include 0 (interpolation, the reference of the margin) and 1 (the network)."""
+    try:
+        w = tuple(float(v) for v in weights)
+    except (TypeError, ValueError):
+        raise ConfigError(f"self-check weights must be numbers in [0, 1], got {weights!r}") from None
+    if (len(w) < 2 or w[0] != 0.0 or w[-1] != 1.0 or any(b <= a for a, b in zip(w, w[1:]))):
+        raise ConfigError(f"self-check weights must increase from 0 (interpolation) to 1 (the network), got {weights!r}")
+    return w
+
+
+def choice_name(weight: float) -> str:
+    """``"network"`` for weight 1, ``"linear"`` for 0, ``"blend"`` in between."""
+    return "network" if weight >= 1.0 else "linear" if weight <= 0.0 else "blend"
+
+
+def held_out_predictions(complete: Callable[[np.ndarray], np.ndarray], sparse: np.ndarray,
+                         folds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(truth, prediction)`` at every sample, each predicted from the folds it is not in.
+
+    Parameters
+    ----------
+    complete : callable
+        Maps an (H, W) sparse map (metres, 0 = none) to an (H, W) dense prediction.
+    sparse : ndarray (H, W)
+        All the frame's samples.
+    folds : ndarray (H, W) int
+        :func:`sample_folds` of ``sparse``.
+
+    Returns
+    -------
+    truth, prediction : ndarray (n,) float32
+        Fold by fold, in the same order for any ``complete``.
+    """
+    sparse = np.asarray(sparse, dtype=np.float32)
+    k = int(folds.max()) + 1
+    truth, pred = [], []
+    for j in range(k):
+        held = folds == j
+        y = complete(np.where(held, 0.0, sparse).astype(np.float32))
+        truth.append(sparse[held])
+        pred.append(np.asarray(y, dtype=np.float32)[held])
+    return np.concatenate(truth), np.concatenate(pred)
+
+
 def held_out_error(complete: Callable[[np.ndarray], np.ndarray], sparse: np.ndarray, folds: np.ndarray,
                    metric: str = "rmse", depth_threshold: float = math.inf) -> float:
     """The metric of a completion at held-out samples, pooled over the folds (k-fold cross-check).
@@ -139,15 +221,73 @@ def held_out_error(complete: Callable[[np.ndarray], np.ndarray], sparse: np.ndar
     """
     from qguide.metrics import evaluate
 
-    sparse = np.asarray(sparse, dtype=np.float32)
-    k = int(folds.max()) + 1
-    truth, pred = [], []
-    for j in range(k):
-        held = folds == j
-        y = complete(np.where(held, 0.0, sparse).astype(np.float32))
-        truth.append(sparse[held])
-        pred.append(np.asarray(y, dtype=np.float32)[held])
-    return float(evaluate(metric, np.concatenate(truth), np.concatenate(pred), depth_threshold))
+    truth, pred = held_out_predictions(complete, sparse, folds)
+    return float(evaluate(metric, truth, pred, depth_threshold))
+
+
+def blend_errors(truth: np.ndarray, network: np.ndarray, linear: np.ndarray, weights=CHECK_WEIGHTS,
+                 metric: str = "rmse", depth_threshold: float = math.inf) -> np.ndarray:
+    """The metric of each blend ``w * network + (1 - w) * linear`` at the held-out samples.
+
+    Parameters
+    ----------
+    truth, network, linear : ndarray (n,)
+        :func:`held_out_predictions` of the two completions (the same folds).
+    weights : sequence of float
+        The network's weights (:func:`check_weights`).
+    metric, depth_threshold
+        M of paper Eqs. 2-3 at the samples, as :func:`held_out_error`.
+
+    Returns
+    -------
+    ndarray (len(weights),) float64
+        NaN where the blend is not finite (a network or an interpolation that returned NaN).
+
+    Examples
+    --------
+    >>> t = np.array([1.0, 2.0, 3.0]); net = t + 0.2; lin = t - 0.2
+    >>> blend_errors(t, net, lin, (0.0, 0.5, 1.0)).round(3).tolist()
+    [0.2, 0.0, 0.2]
+    """
+    from qguide.metrics import evaluate
+
+    out = []
+    for w in check_weights(weights):
+        y = (np.asarray(network, np.float64) * w + np.asarray(linear, np.float64) * (1.0 - w)) if 0 < w < 1 else (
+            network if w == 1.0 else linear)
+        y = np.asarray(y, np.float32)
+        out.append(float(evaluate(metric, truth, y, depth_threshold)) if np.isfinite(y).all() else math.nan)
+    return np.asarray(out, dtype=np.float64)
+
+
+def choose_weight(errors, weights=CHECK_WEIGHTS, margin: float = CHECK_MARGIN) -> float:
+    """The rule of the self-check: the weight of the lowest error, if it beats interpolation.
+
+    ``errors[i]`` is the held-out error of weight ``weights[i]`` (:func:`blend_errors`). The lowest
+    error wins (ties: the lower weight, interpolation's side); it is kept only when it is below
+    ``(1 - margin)`` times interpolation's error (weight 0), else the weight is 0. A NaN error counts
+    as losing, except that with interpolation's error NaN (and so every blend) the network is kept
+    when its own error is finite, as :func:`choose_completion` does. With ``weights = (0, 1)`` this
+    is :func:`choose_completion`.
+
+    Examples
+    --------
+    >>> choose_weight([0.10, 0.08, 0.09], (0.0, 0.5, 1.0)), choose_weight([0.10, 0.10, 0.11], (0.0, 0.5, 1.0))
+    (0.5, 0.0)
+    >>> choose_weight([0.10, 0.095, 0.099], (0.0, 0.5, 1.0), margin=0.1)
+    0.0
+    """
+    w = check_weights(weights)
+    e = np.asarray(errors, dtype=np.float64)
+    if e.shape != (len(w),):
+        raise ConfigError(f"self-check: {e.size} errors for {len(w)} weights")
+    if not 0 <= margin < 1:
+        raise ConfigError(f"self-check margin must be in [0, 1), got {margin!r}")
+    if math.isnan(e[0]):
+        return 1.0 if math.isfinite(e[-1]) else 0.0
+    finite = np.where(np.isnan(e), np.inf, e)
+    best = int(np.argmin(finite))  # the first minimum: the lowest weight among ties
+    return float(w[best]) if finite[best] < (1.0 - margin) * e[0] else 0.0
 
 
 def choose_completion(network_error: float, linear_error: float, margin: float = CHECK_MARGIN) -> str:
@@ -173,8 +313,8 @@ def choose_completion(network_error: float, linear_error: float, margin: float =
 
 def self_check(complete_network: Callable[[np.ndarray], np.ndarray], complete_linear: Callable[[np.ndarray], np.ndarray],
                sparse: np.ndarray, k: int = CHECK_FOLDS, seed: int = 0, metric: str = "rmse",
-               depth_threshold: float = math.inf, margin: float = CHECK_MARGIN) -> SelfCheck:
-    """Check one frame: network or interpolation, from its own samples (see the module docstring).
+               depth_threshold: float = math.inf, margin: float = CHECK_MARGIN, weights=CHECK_WEIGHTS) -> SelfCheck:
+    """Check one frame: the network's weight in its completion, from its own samples (module docstring).
 
     Parameters
     ----------
@@ -187,7 +327,10 @@ def self_check(complete_network: Callable[[np.ndarray], np.ndarray], complete_li
     metric, depth_threshold
         The measure compared (:func:`held_out_error`).
     margin : float
-        :func:`choose_completion`.
+        :func:`choose_weight`.
+    weights : sequence of float
+        The network's weights compared (:func:`check_weights`; ``(0, 1)``: the network or
+        interpolation, no blend).
 
     Returns
     -------
@@ -196,13 +339,17 @@ def self_check(complete_network: Callable[[np.ndarray], np.ndarray], complete_li
         ``folds=0``.
     """
     k = _check_folds(k)
+    w = check_weights(weights)
     n = int((np.asarray(sparse) > 0).sum())
     if n < k * MIN_PER_FOLD:
         return SelfCheck("network", math.nan, math.nan, 0)
     folds = sample_folds(sparse, k, seed)
-    e_net = held_out_error(complete_network, sparse, folds, metric, depth_threshold)
-    e_lin = held_out_error(complete_linear, sparse, folds, metric, depth_threshold)
-    return SelfCheck(choose_completion(e_net, e_lin, margin), e_net, e_lin, k)
+    truth, y_net = held_out_predictions(complete_network, sparse, folds)
+    _, y_lin = held_out_predictions(complete_linear, sparse, folds)
+    errors = blend_errors(truth, y_net, y_lin, w, metric, depth_threshold)
+    chosen = choose_weight(errors, w, margin)
+    return SelfCheck(choice_name(chosen), float(errors[-1]), float(errors[0]), k, chosen, w,
+                     tuple(float(e) for e in errors))
 
 
 def _count(value, name: str, low: int) -> int:
@@ -225,7 +372,11 @@ class SequenceCheck:
         The decision pools the last ``window`` checked frames (>= 1), so that it follows a
         sequence that moves into another room.
     margin : float
-        :func:`choose_completion`'s margin.
+        :func:`choose_weight`'s margin.
+    weights : sequence of float
+        The network's weights the running decision chooses from (:func:`check_weights`). A checked
+        frame's curve at other weights is read off it by linear interpolation in the weight (a
+        record of the binary rule has only its two end points).
 
     Attributes
     ----------
@@ -240,16 +391,21 @@ class SequenceCheck:
     >>> seq.update(0, SelfCheck("network", 0.08, 0.10, 5)); seq.update(1, SelfCheck("linear", 0.11, 0.10, 5))
     >>> seq.choice      # mean relative error (0.8 + 1.1) / 2 = 0.95 < 1: the network
     'network'
+    >>> seq.update(2, SelfCheck("blend", 0.12, 0.10, 5, 0.5, (0.0, 0.5, 1.0), (0.10, 0.07, 0.12)))
+    >>> seq.weight, seq.choice  # the mean curve is lowest at w = 0.5
+    (0.5, 'blend')
     """
 
-    def __init__(self, every: int = 10, warmup: int = 3, window: int = 5, margin: float = CHECK_MARGIN):
+    def __init__(self, every: int = 10, warmup: int = 3, window: int = 5, margin: float = CHECK_MARGIN,
+                 weights=CHECK_WEIGHTS):
         self.every = _count(every, "sequence check every", 1)
         self.warmup = _count(warmup, "sequence check warmup", 1)
         self.window = _count(window, "sequence check window", 1)
         choose_completion(0.0, 0.0, float(margin))  # a margin outside [0, 1): one line
         self.margin = float(margin)
+        self.weights = check_weights(weights)
         self.checked: list[int] = []
-        self._ratios: list[float] = []
+        self._curves: list[np.ndarray] = []
 
     def due(self, index: int) -> bool:
         """Whether frame ``index`` (0-based position in the sequence) is checked."""
@@ -257,18 +413,25 @@ class SequenceCheck:
 
     def update(self, index: int, check: SelfCheck) -> None:
         """Record frame ``index``'s check; frames not checked (``folds == 0``) or without a finite
-        interpolation error leave the decision as it is; a NaN network error counts against it."""
+        interpolation error leave the decision as it is; a NaN error of a blend counts against it."""
         self.checked.append(int(index))
         if check.folds == 0 or not (math.isfinite(check.linear) and check.linear > 0):
             return
-        r = check.network / check.linear if math.isfinite(check.network) else math.inf
-        self._ratios = (self._ratios + [r])[-self.window:]
+        w, e = (np.asarray(v, dtype=np.float64) for v in check.curve())
+        rel = np.where(np.isfinite(e), e / check.linear, np.inf)
+        curve = np.interp(self.weights, w, np.where(np.isfinite(rel), rel, 1e300))
+        self._curves = (self._curves + [np.where(curve >= 1e300, np.inf, curve)])[-self.window:]
+
+    @property
+    def weight(self) -> float:
+        """The network's weight for the frames between checks: :func:`choose_weight` of the mean
+        held-out error curve relative to interpolation's over the window (the network until a frame
+        has been checked, as :func:`self_check` does for a frame it cannot check)."""
+        if not self._curves:
+            return 1.0
+        return choose_weight(np.mean(self._curves, axis=0), self.weights, self.margin)
 
     @property
     def choice(self) -> str:
-        """``"network"`` or ``"linear"`` for the frames between checks: :func:`choose_completion`
-        of the mean held-out error relative to interpolation's over the window (the network
-        until a frame has been checked, as :func:`self_check` does for a frame it cannot check)."""
-        if not self._ratios:
-            return "network"
-        return choose_completion(float(np.mean(self._ratios)), 1.0, self.margin)
+        """:func:`choice_name` of :attr:`weight`: ``"network"``, ``"linear"`` or ``"blend"``."""
+        return choice_name(self.weight)

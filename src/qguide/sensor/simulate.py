@@ -53,13 +53,15 @@ class SimulationResult:
     ----------
     rows : list of dict
         ``frame``, ``samples``, ``returns`` (samples with a return), ``completion`` (what
-        completed the frame: ``network`` or ``linear``, :attr:`Sampler.last_choice`), one entry
+        completed the frame: ``network``, ``linear`` or ``blend``, :attr:`Sampler.last_choice`),
+        ``network_weight`` (the network's weight in it, :attr:`Sampler.last_weight`), one entry
         per metric, ``pattern_ms``, ``complete_ms``, ``fps``, ``checked`` (whether the self-check
         ran on the frame).
     summary : dict
         ``frames``, ``metrics`` (their names), the mean of each metric, mean ``pattern_ms`` / ``complete_ms``, ``fps``
         (frames over the total time), ``kind``, ``budget``, ``completions`` (frames per
-        completion used), ``checked`` (frames the self-check ran on).
+        completion used), ``network_weight`` (its mean over the frames), ``checked`` (frames the
+        self-check ran on).
     """
 
     rows: list[dict] = field(default_factory=list)
@@ -82,10 +84,14 @@ class SimulationResult:
                 f"{s['fps']:.1f} frames/s")
 
     def describe_completions(self) -> str:
-        """One line: how many frames each completion (network, linear interpolation) completed."""
+        """One line: how many frames each completion (network, linear interpolation, a blend of
+        both) completed, and the network's mean weight where a frame was blended."""
         s = self.summary
         parts = [f"{c} on {k} of {s['frames']} frames" for c, k in s.get("completions", {}).items()]
-        return "completed by " + ", ".join(parts)
+        line = "completed by " + ", ".join(parts)
+        if "blend" in s.get("completions", {}) and "network_weight" in s:
+            line += f" (the network's mean weight {s['network_weight']:.2f})"
+        return line
 
 
 def compare_results(a: SimulationResult, b: SimulationResult, metric: str = "rmse") -> dict:
@@ -199,7 +205,7 @@ def simulate(sampler, frames: Sequence, budget, kind: str = "importance", depth_
     rng = np.random.default_rng(seed)
     if previous and not get_kind(kind).two_pass:
         raise ConfigError(f"simulate: previous= is for two-pass kinds (twopass_rule), not {kind!r}")
-    loop = _Sequence(check=_sequence_check(check, sampler.check_margin), chain=bool(previous),
+    loop = _Sequence(check=_sequence_check(check, sampler.check_margin, sampler.check_weights), chain=bool(previous),
                      pattern=as_pattern_check(pattern_check, kind, "simulate"))
     rows, skipped, total = [], {}, 0.0
     for i in tqdm(range(len(frames)), desc="simulate", disable=not progress, leave=False):
@@ -262,7 +268,7 @@ def _simulate_frame(sampler, f, budget, kind: str, dt: float, metrics: tuple[str
         extra = {"grid_share": share, "qhat_agreement": agreement}
     t3 = time.perf_counter()
     row = {"frame": f.name, "samples": int(mask.sum()), "returns": int((sparse > 0).sum()),
-           "completion": sampler.last_choice[0], **extra}
+           "completion": sampler.last_choice[0], "network_weight": sampler.last_weight[0], **extra}
     for m in metrics:
         row[m] = float(evaluate(m, f.depth, y, dt))
     row.update(pattern_ms=(t1 - t0) * 1e3, complete_ms=(t3 - t2) * 1e3, fps=1.0 / max(t3 - t0 - (t2 - t1), 1e-9),
@@ -277,6 +283,7 @@ def _simulation_summary(rows: list[dict], given: int, skipped: dict[str, int], k
                "metrics": list(metrics),
                "budget": rows[0]["samples"], "depth_threshold": dt,
                "completions": {c: sum(r["completion"] == c for r in rows) for c in sorted({r["completion"] for r in rows})},
+               "network_weight": float(np.mean([r["network_weight"] for r in rows])),
                "checked": sum(bool(r.get("checked")) for r in rows)}
     if "grid_share" in rows[0]:  # the pattern check: how much of the sequence kept the model's share
         shares = np.array([r["grid_share"] for r in rows], dtype=np.float64)
