@@ -22,7 +22,9 @@ A room the model never saw (``--row``) gets the four measures of issue 26:
 * (b) importance + default completion against grid + interpolation (target: below on at least
   two of three rooms);
 * (c) importance against the grid, both completed by interpolation (the pattern alone);
-* (d) the share of frames on which the self-check kept the network (importance; grid).
+* (d) the network's mean weight in the default completion (the self-check's blend of the network and
+  interpolation, 1 = the network alone) and the share of frames on the network alone (importance;
+  grid).
 
 At home (``--home``): importance + the model's networks against grid + networks (target: at
 least 10% below) and importance + default completion against grid + default completion.
@@ -83,6 +85,8 @@ def measures(summary: dict) -> dict:
             "b_importance_auto_vs_grid_linear": imp["auto"] / grd["linear"] - 1,
             "c_importance_linear_vs_grid_linear": imp["linear"] / grd["linear"] - 1,
             "d_network_share": {"importance": imp["auto_chose_network"], "grid": grd["auto_chose_network"]},
+            "d_network_weight": {"importance": imp.get("auto_weight", imp["auto_chose_network"]),
+                                 "grid": grd.get("auto_weight", grd["auto_chose_network"])},
             "network_vs_linear": imp["network"] / imp["linear"] - 1,
             "importance_network_vs_grid_network": imp["network"] / grd["network"] - 1,
             "importance_auto_vs_grid_auto": imp["auto"] / grd["auto"] - 1}
@@ -94,12 +98,13 @@ def _pct(x: float) -> str:
 
 def _row(r: dict, keys: tuple[str, ...]) -> str:
     """One table row: label, frames, the RMSE of both patterns' three completions, ``keys`` as
-    relative differences, the self-check's share of the network."""
+    relative differences, the network's mean weight and the share on it alone."""
     m = r["measures"]
     i, g, d = m["importance"], m["grid"], m["d_network_share"]
+    wt = m.get("d_network_weight", d)
     return (f"| {r['label']} | {m['frames']} | {i['network']:.4f} / {i['linear']:.4f} / {i['auto']:.4f} | "
             f"{g['network']:.4f} / {g['linear']:.4f} / {g['auto']:.4f} | " + " | ".join(_pct(m[k]) for k in keys)
-            + f" | {d['importance']:.0%}; {d['grid']:.0%} |")
+            + f" | {wt['importance']:.2f} ({d['importance']:.0%}); {wt['grid']:.2f} ({d['grid']:.0%}) |")
 
 
 ROOM_KEYS = ("a_auto_vs_linear", "b_importance_auto_vs_grid_linear", "c_importance_linear_vs_grid_linear")
@@ -113,7 +118,7 @@ def markdown(rows: list[dict], homes: list[dict]) -> str:
         out += ["## Rooms the model never saw", "",
                 "| train -> test | frames | importance: network / linear / default | grid: network / linear / default "
                 "| (a) default vs linear | (b) importance + default vs grid + linear | (c) importance vs grid, linear "
-                "| (d) self-check kept the network (importance; grid) |", "|---|---|---|---|---|---|---|---|"]
+                "| (d) network's mean weight (network alone) (importance; grid) |", "|---|---|---|---|---|---|---|---|"]
         out += [_row(r, ROOM_KEYS) for r in rows]
         a_ok = sum(r["measures"]["a_auto_vs_linear"] <= 0.03 for r in rows)
         b_ok = sum(r["measures"]["b_importance_auto_vs_grid_linear"] < 0 for r in rows)
@@ -124,7 +129,7 @@ def markdown(rows: list[dict], homes: list[dict]) -> str:
         out += ["", "## At home", "",
                 "| test | frames | importance: network / linear / default | grid: network / linear / default "
                 "| importance + networks vs grid + networks | importance + default vs grid + default "
-                "| self-check kept the network (importance; grid) |", "|---|---|---|---|---|---|---|"]
+                "| network's mean weight (network alone) (importance; grid) |", "|---|---|---|---|---|---|---|"]
         out += [_row(r, HOME_KEYS) for r in homes]
     out += ["", "Commands (each row's `completion_study.py` run):", "", "```bash"]
     out += [f"python scripts/completion_study.py {shlex.join(r['args'])}" for r in rows + homes] + ["```"]
