@@ -9,6 +9,9 @@ default bound is 1, a factor in [0.37, 2.7]). This trains the run's DepthReconRa
 validation frames) with ``correction_bound = BOUND``, and feeds 5 random patterns per frame of
 (1) the run's test frames and (2) the five Middlebury "Motorcycle" frames
 (:func:`qguide.data.middlebury.motorcycle_frames`) to the run's own DepthReconRand, to the new one and to linear interpolation.
+With ``--room NAME=DIR`` (repeatable) it also scores them on the test split of another room (a
+dataset in the reference layout at the run's frame size, e.g. from ``qguide convert``): the bound is
+then chosen on rooms the run never saw, not at home.
 It prints the mean RMSE of each and its difference to interpolation, and writes them to
 ``<out>/bound<BOUND>.json``. The trained network is cached in ``<out>/bound<BOUND>/`` (a rerun
 resumes).
@@ -53,10 +56,20 @@ def main(argv=None) -> int:
     ap.add_argument("--run", required=True, help="a finished run folder with a learned P (e.g. the 7scenes preset)")
     ap.add_argument("--bound", type=float, required=True, help="correction bound of the new network (> 0)")
     ap.add_argument("--out", required=True)
+    ap.add_argument("--room", action="append", default=[], metavar="NAME=DIR",
+                    help="also score on the test split of this dataset (repeatable): a room the run never saw")
     args = ap.parse_args(argv)
     try:
         if not args.bound > 0:
             raise ConfigError(f"--bound must be > 0, got {args.bound}")
+        rooms = {}
+        for text in args.room:
+            name, sep, folder = text.partition("=")
+            if not sep or not name.strip() or not folder.strip():
+                raise ConfigError(f"--room {text!r}: expected NAME=DIR")
+            from qguide.data import load_reference_split
+
+            rooms[name.strip()] = load_reference_split(folder.strip(), "test")
         rundir, out = Path(args.run), Path(args.out)
         run = Run.open(rundir)
         cfg = run.cfg
@@ -76,7 +89,8 @@ def main(argv=None) -> int:
         H, W = run.frame_shape()
         res = {"bound": args.bound, "train_seconds": round(seconds, 1),
                "test": _scores(nets, list(run.split("test")), run.budget(), run.dt, run.seed),
-               "motorcycle": _scores(nets, motorcycle_frames((W, H)), run.budget(), run.dt, run.seed)}
+               "motorcycle": _scores(nets, motorcycle_frames((W, H)), run.budget(), run.dt, run.seed),
+               **{f"room {k}": _scores(nets, v, run.budget(), run.dt, run.seed) for k, v in rooms.items()}}
     except QGuideError as exc:
         print(f"correction_bound_study: error: {exc}", file=sys.stderr)
         return 2

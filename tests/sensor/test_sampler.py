@@ -843,10 +843,11 @@ def test_transfer_mix_and_correction_bound_scripts(run, tmp_path):
                           str(tmp_path / "x"), "--variants", "kitchn"], capture_output=True, text=True, timeout=300)
     assert bad.returncode == 2 and "unknown variant 'kitchn'" in bad.stderr
     r = subprocess.run([sys.executable, str(ROOT / "scripts" / "correction_bound_study.py"), "--run", str(run),
-                        "--bound", "0.25", "--out", str(tmp_path / "b")], capture_output=True, text=True, timeout=600,
-                       env=env)
+                        "--bound", "0.25", "--out", str(tmp_path / "b"), "--room", f"own={run / 'data'}"],
+                       capture_output=True, text=True, timeout=600, env=env)
     assert r.returncode == 0, r.stderr[-2000:]
     res = json.loads((tmp_path / "b" / "bound0.25.json").read_text())
+    assert res["room own"] == res["test"]  # the run's own test split read as a room: the same frames, scores
     for scene in ("test", "motorcycle"):
         assert set(res[scene]) == {"run", "bound 0.25", "linear"} and res[scene]["linear"]["vs_linear"] == 0
     meta = json.loads((tmp_path / "b" / "bound0.25" / "best.safetensors.json").read_text())
