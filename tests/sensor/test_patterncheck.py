@@ -149,8 +149,12 @@ def test_simulate_replays_the_rule_and_keeps_the_budget(indoor):
     assert [r["grid_share"] for r in res.rows[3:]] == [MAX_SHARE] * 3  # noise RGB: Q-hat does not help, the grid
     pc = res.summary["pattern_check"]
     assert pc["at_model_share"] == sum(r["grid_share"] == base for r in res.rows)
-    off = simulate(indoor, frames, 192, "importance")
+    off = simulate(indoor, frames, 192, "importance", pattern_check="off")
     assert "grid_share" not in off.rows[0] and "pattern_check" not in off.summary
+    default = simulate(indoor, frames, 192, "importance")  # "auto": on for importance ...
+    assert [r["grid_share"] for r in default.rows] == [r["grid_share"] for r in res.rows]
+    grid = simulate(indoor, frames, 192, "grid")  # ... and nothing for a kind Q-hat does not place
+    assert "grid_share" not in grid.rows[0] and "pattern_check" not in grid.summary
     with pytest.raises(ConfigError, match="pattern check is for kinds placed by Q-hat"):
         simulate(indoor, frames, 192, "grid", pattern_check="sequence")
     with pytest.raises(ConfigError, match="pattern_check must be"):
@@ -172,6 +176,12 @@ def test_simulate_cli_says_what_the_pattern_check_did(tmp_path):
     r = subprocess.run(cmd[:-2] + ["--kind", "grid"], capture_output=True, text=True, timeout=300)
     assert r.returncode != 0 and "--pattern-check is for --kind importance" in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1
+    default = [a for a in cmd if a not in ("--pattern-check", "sequence")]  # auto: on for importance only
+    r = subprocess.run(default[:-2] + ["--against", "grid"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert "pattern check: " in r.stdout
+    r = subprocess.run(default[:-2] + ["--kind", "grid"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0 and "pattern check" not in r.stdout
 
 
 def test_pattern_check_study_script(tmp_path, capsys):
@@ -207,5 +217,10 @@ def test_stream_takes_the_pattern_check_as_simulate_does(indoor):
     assert indoor.stream_pattern_check.agreements == pytest.approx(
         [r["qhat_agreement"] for r in ref.rows if r["grid_share"] == got[0].grid_share], nan_ok=True)
     assert [r.grid_share for r in indoor.stream([f.rgb for f in frames[:2]], 192, overlap=False)] == [None, None]
+    auto = list(indoor.stream([f.rgb for f in frames], 192, sense=lambda i, m: indoor.sense(frames[i].depth, m, dt),
+                              overlap=False))  # the default, "auto": on with sense= ...
+    assert [r.grid_share for r in auto] == [r.grid_share for r in got]
+    assert [r.grid_share for r in indoor.stream([f.rgb for f in frames[:2]], 192, "grid", overlap=False,
+                                                sense=lambda i, m: indoor.sense(frames[i].depth, m, dt))] == [None, None]
     with pytest.raises(ConfigError, match="pattern_check needs sense="):
         indoor.stream([f.rgb for f in frames], 192, pattern_check="sequence")

@@ -280,7 +280,7 @@ def cmd_simulate(args) -> int:
         get_kind(k)  # an unknown kind fails before any simulation
     if args.previous and not get_kind(args.kind).two_pass:
         raise ConfigError(f"--previous is for two-pass kinds (twopass_rule), not --kind {args.kind}")
-    if args.pattern_check != "off" and args.kind != "importance":
+    if args.pattern_check == "sequence" and args.kind != "importance":
         raise ConfigError(f"--pattern-check is for --kind importance (the pattern Q-hat places), not --kind {args.kind}")
     if args.kind in against:
         note(f"--against {args.kind}: is --kind itself; simulated once")
@@ -294,7 +294,7 @@ def cmd_simulate(args) -> int:
         results[kind] = simulate(sampler, frames, budget, kind, depth_threshold=args.depth_threshold,
                                  progress=not args.quiet, seed=args.seed, check=args.check,
                                  previous=args.previous and get_kind(kind).two_pass,
-                                 pattern_check=args.pattern_check if kind == "importance" else None, **cons)
+                                 pattern_check=args.pattern_check if kind == "importance" else "off", **cons)
     res = results[args.kind]
     s = res.summary
     print(f"simulated {frames_line(s)} of {Path(args.data) / args.split}: {args.kind} patterns of {s['budget']} "
@@ -436,10 +436,11 @@ def _register_simulate(subparsers) -> None:
     p.add_argument("--check", default="frame", choices=["frame", "sequence"],
                    help="with --completion auto: frame (default) checks every frame; sequence takes the frames in "
                         "order as a camera's sequence and checks the first 3, then one in 10, as Sampler.stream does")
-    p.add_argument("--pattern-check", default="off", choices=["off", "sequence"],
+    p.add_argument("--pattern-check", default="auto", choices=["auto", "off", "sequence"],
                    help="--kind importance, the frames as a sequence: sequence grows the coarse grid's share of the "
                         "next frames when Q-hat does not rank the held-out interpolation errors of the frames so far "
-                        "(a room its RGB2Q never saw); off (default): the model's share on every frame")
+                        "(a room its RGB2Q never saw); auto (default): sequence for --kind importance, off for the "
+                        "other kinds; off: the model's share on every frame")
     p.add_argument("--previous", action="store_true",
                    help="two-pass kinds (twopass_rule): the frames as a sequence, each second pass also using the "
                         "depth completed for the frame before (helps at a camera's full frame rate only)")

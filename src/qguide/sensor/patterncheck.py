@@ -29,7 +29,11 @@ Rule
 A frame's pattern depends on the frames before it, so this is a sequence's option
 (:meth:`~qguide.sensor.sampler.Sampler.stream`, :func:`~qguide.sensor.simulate.simulate`,
 ``qguide simulate --pattern-check``), not one of :meth:`~qguide.sensor.sampler.Sampler.pattern`,
-which stays a function of its frame.
+which stays a function of its frame. It is on by default there (``"auto"``: for the kinds Q-hat
+places, and in a stream only with ``sense``): with the shipped ``indoor`` model it kept the model's
+share on all 50 kitchen test frames (nothing lost at home), and in a room the model never saw it
+took importance + default completion from 0.161 to 0.141 m (a TUM-only model in the kitchen; the
+grid + interpolation 0.137) and from 0.186 to 0.166 m (the kitchen-only model in the TUM office; 0.157).
 
 References
 ----------
@@ -237,24 +241,33 @@ class PatternCheck:
         return a
 
 
+def applies_to(kind: str) -> bool:
+    """Whether the pattern check can act on ``kind``: a kind whose pattern Q-hat places (importance)."""
+    from qguide.patterns.kinds import get_kind
+
+    k = get_kind(kind)
+    return k.when == "importance" and k.map_source == "qhat"
+
+
 def as_pattern_check(value, kind: str, where: str) -> PatternCheck | None:
     """The :class:`PatternCheck` of a ``pattern_check=`` argument: None or ``"off"`` (None),
-    ``"sequence"`` (a default one) or a PatternCheck; ``where`` names the caller in errors.
+    ``"sequence"`` (a default one), ``"auto"`` (a default one where it applies, :func:`applies_to`;
+    None elsewhere) or a PatternCheck; ``where`` names the caller in errors.
 
     Raises
     ------
     ConfigError
-        Another value, or a ``kind`` that Q-hat does not place (the check ranks Q-hat).
+        Another value, or ``"sequence"`` / a PatternCheck with a ``kind`` that Q-hat does not place
+        (the check ranks Q-hat).
     """
-    from qguide.patterns.kinds import get_kind
-
     if value is None or (isinstance(value, str) and value == "off"):
         return None
+    if isinstance(value, str) and value == "auto":
+        return PatternCheck() if applies_to(kind) else None
     if isinstance(value, str) and value == "sequence":
         value = PatternCheck()
     if not isinstance(value, PatternCheck):
-        raise ConfigError(f"{where}: pattern_check must be 'off', 'sequence' or a PatternCheck, got {value!r}")
-    k = get_kind(kind)
-    if not (k.when == "importance" and k.map_source == "qhat"):
+        raise ConfigError(f"{where}: pattern_check must be 'auto', 'off', 'sequence' or a PatternCheck, got {value!r}")
+    if not applies_to(kind):
         raise ConfigError(f"{where}: the pattern check is for kinds placed by Q-hat (importance), not {kind!r}")
     return value

@@ -842,7 +842,7 @@ class Sampler:
         return None, _upsample_qhat(q, (h, w), timings), timings
 
     def stream(self, frames, budget, kind: str = "importance", *, sense=None, on_frame=None, overlap: bool = True,
-               stats=None, check="sequence", pattern_check=None, **pattern_options):
+               stats=None, check="sequence", pattern_check="auto", **pattern_options):
         """Patterns (and dense depth) for a sequence of frames, RGB2Q running one frame ahead.
 
         Parameters
@@ -877,7 +877,8 @@ class Sampler:
             :class:`~qguide.sensor.patterncheck.PatternCheck`, kept as :attr:`stream_pattern_check`)
             grows the coarse grid's share of the next frames where Q-hat does not agree with the
             held-out errors of the samples so far (a room its RGB2Q never saw); each result says its
-            ``grid_share``. None (default): the model's share on every frame.
+            ``grid_share``. ``"auto"`` (default): that, where it applies (with ``sense``, for a kind
+            Q-hat places), else nothing. None / ``"off"``: the model's share on every frame.
         **pattern_options
             ``seed``, ``rng``, ``valid``, ``constraints`` or constraint fields, as for :meth:`pattern`
             (the same for every frame: ``seed`` gives every frame the same draw, as calling
@@ -915,7 +916,8 @@ class Sampler:
         self.stream_check = _sequence_check(check, self.check_margin, self.check_weights)
         from qguide.sensor.patterncheck import as_pattern_check
 
-        self.stream_pattern_check = as_pattern_check(pattern_check, kind, "stream")
+        self.stream_pattern_check = (None if sense is None and pattern_check == "auto"
+                                     else as_pattern_check(pattern_check, kind, "stream"))
         if self.stream_pattern_check is not None and sense is None:
             raise ConfigError("stream: pattern_check needs sense= (it reads the samples the sensor returned)")
         return stream(self, frames, budget, prepare, kind=kind, sense=sense, on_frame=on_frame, overlap=overlap,

@@ -141,7 +141,7 @@ def compare_results(a: SimulationResult, b: SimulationResult, metric: str = "rms
 
 def simulate(sampler, frames: Sequence, budget, kind: str = "importance", depth_threshold: float | None = None,
              metrics: Sequence[str] | None = None, progress: bool = False, seed: int = 0, check="frame",
-             previous: bool = False, pattern_check=None, **pattern_options) -> SimulationResult:
+             previous: bool = False, pattern_check="auto", **pattern_options) -> SimulationResult:
     """Run RGB -> pattern -> sensor -> completion -> error on every frame.
 
     Parameters
@@ -176,7 +176,9 @@ def simulate(sampler, frames: Sequence, budget, kind: str = "importance", depth_
     pattern_check : None, str or PatternCheck
         ``kind="importance"``, the frames as a sequence: ``"sequence"`` (a default
         :class:`~qguide.sensor.patterncheck.PatternCheck`) grows the grid share of the next frames where
-        Q-hat disagrees with the samples; rows get ``grid_share`` and ``qhat_agreement``. None / ``"off"``.
+        Q-hat disagrees with the samples; rows get ``grid_share`` and ``qhat_agreement``. ``"auto"``
+        (default): that for the kinds Q-hat places, nothing for the others. None / ``"off"``: the
+        model's share on every frame.
     **pattern_options
         Sensor constraints for :meth:`Sampler.pattern` (``max_per_row=...``).
 
