@@ -328,9 +328,11 @@ def test_complete_cli_says_what_the_self_check_chose(tmp_path, capsys):
     assert qguide_main(args) == 0
     out = capsys.readouterr().out
     assert "self-check on 5 folds of the samples: network" in out
-    used = "linear interpolation" if "(linear interpolation;" in out else "network"
-    ref = _indoor(completion="linear" if used == "linear interpolation" else "network")
+    ref = _indoor()  # the same default check on the same (written and read back) samples
     want = ref.complete(rgb, read_depth(tmp_path / "s.png"), "grid")
+    said = {"linear": "(linear interpolation;", "network": "network; self-check",
+            "blend": f"({ref.last_weight[0]:.1f} x "}[ref.last_choice[0]]
+    assert said in out
     assert np.max(np.abs(read_depth(tmp_path / "d.png") - want)) <= 0.5 / 256 + 1e-6
 
 
