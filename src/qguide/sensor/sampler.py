@@ -877,8 +877,7 @@ class Sampler:
             :class:`~qguide.sensor.patterncheck.PatternCheck`, kept as :attr:`stream_pattern_check`)
             grows the coarse grid's share of the next frames where Q-hat does not agree with the
             held-out errors of the samples so far (a room its RGB2Q never saw); each result says its
-            ``grid_share``. ``"auto"`` (default): that, where it applies (with ``sense``, for a kind
-            Q-hat places), else nothing. None / ``"off"``: the model's share on every frame.
+            ``grid_share``. ``"auto"`` (default): that where it applies; None / ``"off"``: never.
         **pattern_options
             ``seed``, ``rng``, ``valid``, ``constraints`` or constraint fields, as for :meth:`pattern`
             (the same for every frame: ``seed`` gives every frame the same draw, as calling
@@ -902,6 +901,7 @@ class Sampler:
         """
         from qguide.patterns.kinds import get_kind
         from qguide.sensor.online import StreamStats, stream
+        from qguide.sensor.patterncheck import as_pattern_check
 
         k = get_kind(kind)
         needs_q = k.when == "importance" and k.map_source == "qhat"
@@ -914,10 +914,8 @@ class Sampler:
 
         self.stream_stats = StreamStats() if stats is None else stats
         self.stream_check = _sequence_check(check, self.check_margin, self.check_weights)
-        from qguide.sensor.patterncheck import as_pattern_check
-
-        self.stream_pattern_check = (None if sense is None and pattern_check == "auto"
-                                     else as_pattern_check(pattern_check, kind, "stream"))
+        self.stream_pattern_check = as_pattern_check("off" if sense is None and pattern_check == "auto"
+                                                     else pattern_check, kind, "stream")
         if self.stream_pattern_check is not None and sense is None:
             raise ConfigError("stream: pattern_check needs sense= (it reads the samples the sensor returned)")
         return stream(self, frames, budget, prepare, kind=kind, sense=sense, on_frame=on_frame, overlap=overlap,

@@ -203,12 +203,8 @@ def held_out_error(complete: Callable[[np.ndarray], np.ndarray], sparse: np.ndar
 
     Parameters
     ----------
-    complete : callable
-        Maps an (H, W) sparse map (metres, 0 = none) to an (H, W) dense prediction.
-    sparse : ndarray (H, W)
-        All the frame's samples.
-    folds : ndarray (H, W) int
-        :func:`sample_folds` of ``sparse``.
+    complete, sparse, folds
+        As :func:`held_out_predictions`: the completion, the frame's samples and their folds.
     metric : str
         A registered metric (M of paper Eqs. 2-3) evaluated at the held-out samples.
     depth_threshold : float

@@ -174,11 +174,9 @@ def simulate(sampler, frames: Sequence, budget, kind: str = "importance", depth_
         For a two-pass kind, with the frames as a sequence: the second pass of each frame also
         uses the depth completed for the frame before it (:meth:`Sampler.pattern`'s ``previous``).
     pattern_check : None, str or PatternCheck
-        ``kind="importance"``, the frames as a sequence: ``"sequence"`` (a default
-        :class:`~qguide.sensor.patterncheck.PatternCheck`) grows the grid share of the next frames where
-        Q-hat disagrees with the samples; rows get ``grid_share`` and ``qhat_agreement``. ``"auto"``
-        (default): that for the kinds Q-hat places, nothing for the others. None / ``"off"``: the
-        model's share on every frame.
+        The frames as a sequence: ``"sequence"`` (a :class:`~qguide.sensor.patterncheck.PatternCheck`) grows
+        the grid share of the next frames where Q-hat disagrees with the samples (rows get ``grid_share``,
+        ``qhat_agreement``); ``"auto"`` (default): that for kinds Q-hat places; None / ``"off"``: never.
     **pattern_options
         Sensor constraints for :meth:`Sampler.pattern` (``max_per_row=...``).
 
