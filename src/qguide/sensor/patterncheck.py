@@ -33,7 +33,7 @@ which stays a function of its frame. It is on by default there (``"auto"``: for 
 places, and in a stream only with ``sense``): with the shipped ``indoor`` model it kept the model's
 share on all 50 kitchen test frames (nothing lost at home), and in a room the model never saw it
 took importance + default completion from 0.161 to 0.141 m (a TUM-only model in the kitchen; the
-grid + interpolation 0.137) and from 0.186 to 0.166 m (the kitchen-only model in the TUM office; 0.157).
+grid + interpolation 0.137) and from 0.196 to 0.161 m (a kitchen-only model in the TUM office; 0.157).
 
 References
 ----------
