@@ -77,7 +77,7 @@ def frame_rows(samplers, f, budget, dt, kinds=PATTERNS) -> list[dict]:
     """The rows of one frame (one per pattern kind)."""
     from qguide.metrics import evaluate
 
-    from qguide.sensor.selfcheck import choose_completion
+    from qguide.sensor.selfcheck import blend, choose_completion
 
     net, lin, auto = samplers
     rows = []
@@ -91,8 +91,7 @@ def frame_rows(samplers, f, budget, dt, kinds=PATTERNS) -> list[dict]:
         e["auto"] = evaluate("rmse", f.depth, y_auto, dt)
         old = _scaled(net, f.rgb, sparse) if kind == "importance" else None
         chk = auto.last_check[0]
-        blends = [float(evaluate("rmse", f.depth, (w * y_net + (1 - w) * y_lin).astype(np.float32), dt))
-                  for w in auto.check_weights]
+        blends = [float(evaluate("rmse", f.depth, blend(y_net, y_lin, w), dt)) for w in auto.check_weights]
         binary = choose_completion(chk.network, chk.linear) if chk and chk.folds else "network"
         rows.append({"frame": f.name, "kind": kind, "samples": B, "returns": int((sparse > 0).sum()),
                      **{k: float(v) for k, v in e.items()},

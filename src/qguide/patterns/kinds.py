@@ -174,6 +174,11 @@ class PatternKind:
         return self.when == "importance" and self.map_source == "first"
 
     @property
+    def from_qhat(self) -> bool:
+        """Whether Q-hat, RGB2Q's map of the image, places the kind (``map_source = "qhat"``)."""
+        return self.when == "importance" and self.map_source == "qhat"
+
+    @property
     def learned_map(self) -> bool:
         """Whether the kind's map needs a trained translator (stages ``sigma_<translator>``,
         ``patterns_<translator>``) rather than the ``sigma`` and ``patterns_importance`` stages."""

@@ -241,18 +241,11 @@ class PatternCheck:
         return a
 
 
-def applies_to(kind: str) -> bool:
-    """Whether the pattern check can act on ``kind``: a kind whose pattern Q-hat places (importance)."""
-    from qguide.patterns.kinds import get_kind
-
-    k = get_kind(kind)
-    return k.when == "importance" and k.map_source == "qhat"
-
-
 def as_pattern_check(value, kind: str, where: str) -> PatternCheck | None:
     """The :class:`PatternCheck` of a ``pattern_check=`` argument: None or ``"off"`` (None),
-    ``"sequence"`` (a default one), ``"auto"`` (a default one where it applies, :func:`applies_to`;
-    None elsewhere) or a PatternCheck; ``where`` names the caller in errors.
+    ``"sequence"`` (a default one), ``"auto"`` (a default one for a kind that Q-hat places,
+    :attr:`~qguide.patterns.kinds.PatternKind.from_qhat`; None for the others) or a PatternCheck;
+    ``where`` names the caller in errors.
 
     Raises
     ------
@@ -260,14 +253,16 @@ def as_pattern_check(value, kind: str, where: str) -> PatternCheck | None:
         Another value, or ``"sequence"`` / a PatternCheck with a ``kind`` that Q-hat does not place
         (the check ranks Q-hat).
     """
+    from qguide.patterns.kinds import get_kind
+
     if value is None or (isinstance(value, str) and value == "off"):
         return None
     if isinstance(value, str) and value == "auto":
-        return PatternCheck() if applies_to(kind) else None
+        return PatternCheck() if get_kind(kind).from_qhat else None
     if isinstance(value, str) and value == "sequence":
         value = PatternCheck()
     if not isinstance(value, PatternCheck):
         raise ConfigError(f"{where}: pattern_check must be 'auto', 'off', 'sequence' or a PatternCheck, got {value!r}")
-    if not applies_to(kind):
+    if not get_kind(kind).from_qhat:
         raise ConfigError(f"{where}: the pattern check is for kinds placed by Q-hat (importance), not {kind!r}")
     return value

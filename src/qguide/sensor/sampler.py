@@ -450,7 +450,7 @@ class Sampler:
         for k in KINDS.values():
             if k.when == "stage" or (k.when == "importance" and k.map_source in ("q", "first")):
                 continue
-            if k.when == "importance" and k.map_source == "qhat" and self.spec.rgb2q is None:
+            if k.from_qhat and self.spec.rgb2q is None:
                 continue
             out.append(k.name)
         return out
@@ -904,7 +904,7 @@ class Sampler:
         from qguide.sensor.patterncheck import as_pattern_check
 
         k = get_kind(kind)
-        needs_q = k.when == "importance" and k.map_source == "qhat"
+        needs_q = k.from_qhat
 
         def prepare(frame):
             rgb, single = _as_batch_rgb(frame)
@@ -1016,14 +1016,18 @@ class Sampler:
         t1 = time.perf_counter()
         self.timings["network"] += t1 - t0
         lin = self._linear()
+
+        def linear(s):
+            return lin.predict(rgb[None], s[None])[0]
+
         if mode != "auto":
             w = 1.0 if mode == "network" else float(mode)
-            return _blend(y_net, w, lambda: lin.predict(rgb[None], sparse[None])[0]), w, None
+            return _blend(y_net, w, lambda: linear(sparse)), w, None
         dt = self.spec.depth_threshold
-        chk = self_check(lambda s: self._network_pass(pred, rgb, s, size), lambda s: lin.predict(rgb[None], s[None])[0],
-                         sparse, self.check_folds, 0, self.spec.metric or "rmse",
-                         math.inf if dt is None else float(dt), self.check_margin, self.check_weights)
-        y = _blend(y_net, chk.weight, lambda: lin.predict(rgb[None], sparse[None])[0])
+        chk = self_check(lambda s: self._network_pass(pred, rgb, s, size), linear, sparse, self.check_folds, 0,
+                         self.spec.metric or "rmse", math.inf if dt is None else float(dt), self.check_margin,
+                         self.check_weights)
+        y = _blend(y_net, chk.weight, lambda: linear(sparse))
         self.timings["check"] += time.perf_counter() - t1
         return y, chk.weight, chk
 
@@ -1061,13 +1065,11 @@ def _completion_mode(value):
 
 
 def _blend(y_net: np.ndarray, weight: float, linear) -> np.ndarray:
-    """``weight * y_net + (1 - weight) * linear()``; ``linear`` (a thunk) runs only when needed."""
-    if weight >= 1.0:
-        return y_net
-    y_lin = np.asarray(linear(), dtype=np.float32)
-    if weight <= 0.0:
-        return y_lin
-    return (weight * np.asarray(y_net, np.float32) + (1.0 - weight) * y_lin).astype(np.float32)
+    """:func:`~qguide.sensor.selfcheck.blend` of ``y_net`` and ``linear()``; ``linear`` (a thunk)
+    runs only when the weight needs it."""
+    from qguide.sensor.selfcheck import blend
+
+    return y_net if weight >= 1.0 else blend(y_net, np.asarray(linear(), dtype=np.float32), weight)
 
 
 def _check_dt(dt) -> float:

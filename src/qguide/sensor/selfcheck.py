@@ -59,7 +59,7 @@ import numpy as np
 
 from qguide.core.errors import ConfigError
 
-__all__ = ["CHECK_FOLDS", "CHECK_MARGIN", "CHECK_WEIGHTS", "SelfCheck", "SequenceCheck", "blend_errors",
+__all__ = ["CHECK_FOLDS", "CHECK_MARGIN", "CHECK_WEIGHTS", "SelfCheck", "SequenceCheck", "blend", "blend_errors",
            "check_weights", "choice_name", "choose_completion", "choose_weight", "held_out_error",
            "held_out_predictions", "sample_folds", "self_check"]
 
@@ -163,6 +163,23 @@ def check_weights(weights) -> tuple[float, ...]:
     return w
 
 
+def blend(network: np.ndarray, linear: np.ndarray, weight: float) -> np.ndarray:
+    """``weight * network + (1 - weight) * linear`` in float32 (mixed in float64): the completion of
+    the self-check's weight, for held-out samples and for a frame alike.
+
+    Examples
+    --------
+    >>> blend(np.array([2.0]), np.array([1.0]), 0.3).tolist(), blend(np.array([2.0]), np.array([1.0]), 1.0).tolist()
+    ([1.2999999523162842], [2.0])
+    """
+    if weight >= 1.0:
+        return np.asarray(network, dtype=np.float32)
+    if weight <= 0.0:
+        return np.asarray(linear, dtype=np.float32)
+    w = float(weight)
+    return (np.asarray(network, np.float64) * w + np.asarray(linear, np.float64) * (1.0 - w)).astype(np.float32)
+
+
 def choice_name(weight: float) -> str:
     """``"network"`` for weight 1, ``"linear"`` for 0, ``"blend"`` in between."""
     return "network" if weight >= 1.0 else "linear" if weight <= 0.0 else "blend"
@@ -249,9 +266,7 @@ def blend_errors(truth: np.ndarray, network: np.ndarray, linear: np.ndarray, wei
 
     out = []
     for w in check_weights(weights):
-        y = (np.asarray(network, np.float64) * w + np.asarray(linear, np.float64) * (1.0 - w)) if 0 < w < 1 else (
-            network if w == 1.0 else linear)
-        y = np.asarray(y, np.float32)
+        y = blend(network, linear, w)
         out.append(float(evaluate(metric, truth, y, depth_threshold)) if np.isfinite(y).all() else math.nan)
     return np.asarray(out, dtype=np.float64)
 
@@ -263,8 +278,7 @@ def choose_weight(errors, weights=CHECK_WEIGHTS, margin: float = CHECK_MARGIN) -
     error wins (ties: the lower weight, interpolation's side); it is kept only when it is below
     ``(1 - margin)`` times interpolation's error (weight 0), else the weight is 0. A NaN error counts
     as losing, except that with interpolation's error NaN (and so every blend) the network is kept
-    when its own error is finite, as :func:`choose_completion` does. With ``weights = (0, 1)`` this
-    is :func:`choose_completion`.
+    when its own error is finite. With ``weights = (0, 1)`` this is :func:`choose_completion`.
 
     Examples
     --------
@@ -291,20 +305,14 @@ def choose_completion(network_error: float, linear_error: float, margin: float =
 
     Ties go to interpolation (it needs no training, so it is the safer of two equals); a NaN error
     of the network (no valid held-out sample, or a network that returns NaN) picks interpolation,
-    a NaN of interpolation alone keeps the network.
+    a NaN of interpolation alone keeps the network: :func:`choose_weight` with the weights (0, 1).
 
     Examples
     --------
     >>> choose_completion(0.09, 0.10), choose_completion(0.10, 0.10), choose_completion(0.095, 0.10, 0.1)
     ('network', 'linear', 'linear')
     """
-    if not 0 <= margin < 1:
-        raise ConfigError(f"self-check margin must be in [0, 1), got {margin!r}")
-    if math.isnan(network_error):
-        return "linear"
-    if math.isnan(linear_error):
-        return "network"
-    return "network" if network_error < (1.0 - margin) * linear_error else "linear"
+    return choice_name(choose_weight([linear_error, network_error], (0.0, 1.0), margin))
 
 
 def self_check(complete_network: Callable[[np.ndarray], np.ndarray], complete_linear: Callable[[np.ndarray], np.ndarray],
@@ -414,8 +422,8 @@ class SequenceCheck:
         if check.folds == 0 or not (math.isfinite(check.linear) and check.linear > 0):
             return
         w, e = (np.asarray(v, dtype=np.float64) for v in check.curve())
-        rel = np.where(np.isfinite(e), e / check.linear, np.inf)
-        curve = np.interp(self.weights, w, np.where(np.isfinite(rel), rel, 1e300))
+        # a NaN error as a huge finite one (np.interp of inf gives NaN next to it), then back to inf
+        curve = np.interp(self.weights, w, np.where(np.isfinite(e), e / check.linear, 1e300))
         self._curves = (self._curves + [np.where(curve >= 1e300, np.inf, curve)])[-self.window:]
 
     @property
