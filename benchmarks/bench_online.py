@@ -26,11 +26,13 @@ machine, or under other load, the ratios compare where the milliseconds do not. 
 machine (``--device auto``, the default) every size is timed on the CPU and on the GPU.
 
 The learned two-pass kind (``twopass``, issue #27) is timed too: the first pass
-(``Sampler.first_pass``), then from its returns the second pass (``Sampler.pattern(kind="twopass",
-first=...)``: the interpolation of the first pass and the rule's map, the ``rgbd2q`` translator's
-forward, both at the training scale when the frame is larger, the map's blur and resampling to the
-frame, Gaussian sampling of the rest), with the model's translator or, when it has none, an
-untrained ``cpu``-size one (``--no-twopass`` skips it).
+(``Sampler.first_pass``, which starts the translator's RGB-only guide in a worker thread), the
+sensor measuring it (simulated: the first pass's share of a frame time at ``--fps``), then from its
+returns the second pass (``Sampler.pattern(kind="twopass", first=...)``: what is left of the guide,
+the interpolation of the first pass and the rule's map, the ``rgbd2q`` translator's forward, both at
+the training scale when the frame is larger, the map's blur and resampling to the frame, Gaussian
+sampling of the rest), and the same second pass with the guide inside it (not started ahead), with
+the model's translator or, when it has none, an untrained ``cpu``-size one (``--no-twopass`` skips it).
 
 Targets of issue #30 (p50, 2 cores): RGB -> pattern <= 15 ms at 640x480 and <= 33 ms at
 1280x720; sparse -> dense <= 33 ms and <= 66 ms; issue #27: the second pass <= 50 ms at 640x480.
@@ -249,37 +251,62 @@ def twopass_sampler(sampler, folder: Path, backend: str, device: str):
     return Sampler(spec, backend=backend, device=device, verbose=False), "an untrained cpu-size rgbd2q"
 
 
-def bench_twopass(sampler, h, w, budget_fraction, repeats, device: str = "cpu") -> dict:
-    """Per-frame seconds of the two passes of ``twopass``: ``first pass`` (:meth:`Sampler.first_pass`),
-    then the second pass from its returns (``Sampler.pattern(kind="twopass", first=...)``: the
-    interpolation of the first pass and the rule's map, ``rgbd2q`` the translator's forward, the
-    map's factor, all at the training scale when the frame is larger
-    (:mod:`qguide.sensor.twopass_scale`); ``blur + resample`` the map's pre-blur at its own
-    resolution and its resampling to the frame (0 at the training scale); ``sampling`` Gaussian
-    sampling of the rest, with the pre-blur at the training scale)."""
+def bench_twopass(sampler, h, w, budget_fraction, repeats, device: str = "cpu", fps: float = 30.0) -> dict:
+    """Per-frame seconds of the two passes of ``twopass``, as a scanning sensor runs them.
+
+    ``first pass``: :meth:`Sampler.first_pass` given the frame, which starts the RGB-only guide of
+    the translator in a worker thread (:mod:`qguide.sensor.guide_ahead`). The sensor then measures
+    the first pass; it is simulated as taking the first pass's share of a frame time at ``fps``
+    (``share / fps``: the points of the frame measured at an even rate; ``sensor`` below), and the
+    guide runs in that time. ``second pass``: from the returns to the full pattern
+    (``Sampler.pattern(kind="twopass", first=...)``), with its steps: ``guide wait`` what was left of
+    the guide when the returns came, ``interpolation + rule map`` the interpolation of the first
+    pass, the rule's map and the map's factor, ``rgbd2q`` the translator's forward (its body; the
+    guide's map given), all at the training scale when the frame is larger
+    (:mod:`qguide.sensor.twopass_scale`); ``blur + resample`` the map's pre-blur at its own resolution
+    and its resampling to the frame (0 at the training scale); ``sampling`` Gaussian sampling of the
+    rest. ``second pass, guide inside``: the same call when the guide is not started ahead
+    (``first_pass(..., ahead=False)``, or a sensor that returns the first pass at once); its
+    pattern is checked to be the same."""
+    from qguide.patterns.kinds import get_kind
+
     rgb, depth = _frame(h, w)
     budget = max(1, int(round(budget_fraction * h * w)))
+    sensor_s = sampler.sampling_for((h, w), budget, "twopass")["grid_fraction"] / float(fps)
     measured = sampler.sense(depth, sampler.first_pass(rgb, budget, "twopass"))
     sampler.pattern(rgb, budget, "twopass", first=measured)  # warm-up: loads the translator
     timer = _NetTimer(sampler._translator("twopass").model, device)
-    out: dict[str, list] = {"second pass": [], "second pass cpu": [], "first pass": []}
-    for _ in range(repeats):
-        t = time.perf_counter()
-        first = sampler.first_pass(rgb, budget, "twopass")
-        out["first pass"].append(time.perf_counter() - t)
-        measured = sampler.sense(depth, first)  # the sensor's part: not timed
-        timer.total = 0.0
-        t, c = time.perf_counter(), time.process_time()
-        mask = sampler.pattern(rgb, budget, "twopass", first=measured)
-        _sync(device)
-        out["second pass"].append(time.perf_counter() - t)
-        out["second pass cpu"].append(time.process_time() - c)
-        out.setdefault("interpolation + rule map", []).append(sampler.timings["map"] - timer.total)
-        out.setdefault("rgbd2q", []).append(timer.total)
-        out.setdefault("blur + resample", []).append(sampler.timings.get("upsample", 0.0))
-        out.setdefault("sampling", []).append(sampler.timings["sampling"])
+    out: dict[str, list] = {"second pass": [], "second pass cpu": [], "first pass": [], "sensor": []}
+    masks = {}
+    for ahead in (False, True):
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            first = sampler.first_pass(rgb, budget, "twopass", ahead=ahead)
+            t1 = time.perf_counter()
+            measured = sampler.sense(depth, first)  # the sensor's part: not timed
+            if ahead:
+                time.sleep(max(0.0, t0 + sensor_s - time.perf_counter()))
+            timer.total = 0.0
+            t, c = time.perf_counter(), time.process_time()
+            mask = sampler.pattern(rgb, budget, "twopass", first=measured)
+            _sync(device)
+            if not ahead:
+                out.setdefault("second pass, guide inside", []).append(time.perf_counter() - t)
+                continue
+            out["second pass"].append(time.perf_counter() - t)
+            out["second pass cpu"].append(time.process_time() - c)
+            out["first pass"].append(t1 - t0)
+            out["sensor"].append(t - t1)
+            waited = sampler.timings.get("guide wait", 0.0)
+            out.setdefault("guide wait", []).append(waited)
+            out.setdefault("interpolation + rule map", []).append(sampler.timings["map"] - timer.total - waited)
+            out.setdefault("rgbd2q", []).append(timer.total)
+            out.setdefault("blur + resample", []).append(sampler.timings.get("upsample", 0.0))
+            out.setdefault("sampling", []).append(sampler.timings["sampling"])
+        masks[ahead] = mask
     timer.close()
     assert int(mask.sum()) == budget and not (first & ~mask).any()
+    assert np.array_equal(masks[False], masks[True]), "the guide computed ahead changed the pattern"
     return out
 
 
@@ -432,7 +459,7 @@ def _one_size(make, backend, device, w, h, args) -> bool:
     res, budget = bench(s, h, w, args.budget, args.repeats, device)
     if args.twopass:
         tp, tp_source = twopass_sampler(s, Path(args.tmp), backend, device)
-        res["twopass"] = bench_twopass(tp, h, w, args.budget, args.repeats, device)
+        res["twopass"] = bench_twopass(tp, h, w, args.budget, args.repeats, device, args.fps)
     ref += reference_seconds(args.ref_repeats)  # before and after: the load the figures saw
     ref_cpu += reference_seconds(args.ref_repeats, time.process_time)
     ref_ms, ref_cpu_ms = _pct(ref)[0], _pct(ref_cpu)[0]
@@ -447,8 +474,9 @@ def _one_size(make, backend, device, w, h, args) -> bool:
     good = True
     if args.twopass:
         _print_stage(f"first pass -> second pass of twopass ({tp_source}; from the first pass's returns: "
-                     "interpolation, rgbd2q, Gaussian sampling of the rest)", res["twopass"], "second pass",
-                     ref_ms, ref_cpu_ms)
+                     "interpolation, rgbd2q, Gaussian sampling of the rest; the guide started by first_pass "
+                     f"while the sensor measures the first pass, simulated as its share of a frame at "
+                     f"{args.fps:g} Hz)", res["twopass"], "second pass", ref_ms, ref_cpu_ms)
         if (w, h) in TWOPASS_TARGETS and device == "cpu":
             t2, p2 = TWOPASS_TARGETS[(w, h)], _pct(res["twopass"]["second pass"])[0]
             good &= p2 <= t2

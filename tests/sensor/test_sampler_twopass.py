@@ -215,3 +215,91 @@ def test_the_rule_maps_every_return_at_the_training_scale(tmp_path, monkeypatch)
     (sp,) = seen
     assert sp.shape == TRAIN_SHAPE and int((sp > 0).sum()) == int((measured > 0).sum())  # no return lost or mixed
     np.testing.assert_array_equal(sp, scatter_sparse(measured, TRAIN_SHAPE))
+
+
+# ---------------------------------------------------------------- the guide started by first_pass (issue 27)
+def _guided_sampler(tmp_path, **options):
+    """A Sampler trained at 60x80 whose rgbd2q has a guide and random heads (its guide matters)."""
+    import torch
+
+    from qguide import Sampler
+    from qguide.core.checkpoint import save_checkpoint
+    from qguide.rgb2q.translators import create_translator
+
+    torch.manual_seed(5)
+    model = create_translator("rgbd2q", size="tiny", guide="regression", guide_size="tiny").eval()
+    for p in model.parameters():
+        p.data.normal_(0, 0.3)
+    ckpt = save_checkpoint(tmp_path / "rgbd2q_guided.safetensors", model, "rgbd2q", model.init_kwargs,
+                           extra={"q_power": 0.25, "q_scale": 1.0})
+    base = _scaled_samplers(tmp_path)
+    return Sampler(dataclasses.replace(base.spec, translators={"rgbd2q": ckpt}), device="cpu", **options)
+
+
+@pytest.mark.parametrize("shape", [TRAIN_SHAPE, (240, 320)])
+def test_the_guide_started_by_first_pass_gives_the_same_pattern_and_is_used_once(tmp_path, shape):
+    s = _guided_sampler(tmp_path)
+    assert s._translator("twopass").guided
+    rgb, d = _frame(shape)
+    B = TRAIN_B * (shape[0] * shape[1]) // (TRAIN_SHAPE[0] * TRAIN_SHAPE[1])
+    want = s.pattern(rgb, B, "twopass", first=np.where(s.first_pass(rgb, B, "twopass", ahead=False), d, 0.0))
+    assert not s._guide_ahead.pending and "guide wait" not in s.timings  # ahead=False starts nothing
+    first = s.first_pass(rgb, B, "twopass")
+    assert s._guide_ahead.pending
+    mask = s.pattern(rgb, B, "twopass", first=np.where(first, d, 0.0))
+    np.testing.assert_array_equal(mask, want)
+    assert not s._guide_ahead.pending and s.timings["guide wait"] >= 0.0  # taken: it served this pass
+    # the same untrained-guide translator gives another map without a guide: the guide is in the map
+    rule = s.pattern(rgb, B, "twopass_rule", first=np.where(first, d, 0.0))
+    assert int(rule.sum()) == B and not np.array_equal(rule, want)
+
+
+def test_a_guide_started_for_one_frame_is_not_used_for_another_or_a_refilled_buffer(tmp_path):
+    s = _guided_sampler(tmp_path)
+    a, d = _frame(TRAIN_SHAPE, seed=1)
+    b, _ = _frame(TRAIN_SHAPE, seed=2)
+    B = TRAIN_B
+    first = s.first_pass(a, B, "twopass", ahead=False)
+    measured = np.where(first, d, 0.0)
+    want_b = s.pattern(b, B, "twopass", first=measured)
+    s.first_pass(a, B, "twopass")  # the guide of frame a ...
+    np.testing.assert_array_equal(s.pattern(b, B, "twopass", first=measured), want_b)  # ... not taken for b
+    assert "guide wait" not in s.timings and not s._guide_ahead.pending
+    buf = a.copy()
+    s.first_pass(buf, B, "twopass")
+    buf[:] = b  # a camera refilled its buffer before the second pass
+    np.testing.assert_array_equal(s.pattern(buf, B, "twopass", first=measured), want_b)
+    s.first_pass(a, B, "twopass")
+    assert int(s.pattern(a, B, "twopass_rule", first=measured).sum()) == B  # another kind drops it too
+    assert not s._guide_ahead.pending
+
+
+def test_first_pass_starts_nothing_without_a_guide_or_a_frame(tmp_path):
+    s = _scaled_samplers(tmp_path)  # an rgbd2q without a guide
+    rgb, _ = _frame(TRAIN_SHAPE)
+    s.first_pass(rgb, TRAIN_B, "twopass")
+    assert not s._translator("twopass").guided and not s._guide_ahead.pending
+    g = _guided_sampler(tmp_path)
+    g.first_pass(TRAIN_SHAPE, TRAIN_B, "twopass")  # a shape: no frame to guide
+    g.first_pass(rgb, TRAIN_B, "twopass_rule")  # the rule has no translator
+    assert not g._guide_ahead.pending
+    with pytest.raises(Exception, match="uint8"):
+        g.first_pass(rgb.astype(np.float32), TRAIN_B, "twopass")  # a frame is checked as pattern() checks it
+
+
+def test_predict_map_with_the_guide_computed_ahead_is_the_same_bit_for_bit(tmp_path):
+    import torch
+
+    s = _guided_sampler(tmp_path)
+    tr = s._translator("twopass")
+    rgb, d = _frame(TRAIN_SHAPE)
+    sp = np.where(first_pass(TRAIN_SHAPE, TRAIN_B, SHARE), d, 0.0)
+    g = tr.guide_map(rgb)
+    m = int(tr.model.pad_multiple)
+    assert tuple(g.shape) == (1, 1, -(-60 // m) * m, -(-80 // m) * m)  # the frame padded as predict_map pads it
+    g2 = _guided_sampler(tmp_path)._translator("twopass").guide_map(rgb[:58, :78])
+    assert tuple(g2.shape) == (1, 1, -(-58 // m) * m, -(-78 // m) * m) and m > 1
+    np.testing.assert_array_equal(tr.predict_map(rgb, sp, guide=g), tr.predict_map(rgb, sp))
+    with pytest.raises(ConfigError, match="guide map of shape") as e:
+        tr.predict_map(rgb, sp, guide=torch.zeros(1, 1, 8, 8))
+    assert "\n" not in str(e.value)

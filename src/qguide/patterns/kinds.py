@@ -352,10 +352,12 @@ register_kind(PatternKind("twopass_rule", "Two-pass rule (depth edges of a first
                                       "sampling of the gradient of its interpolated log depth (no learning, no RGB)"))
 
 
-def _learned_first(rgb, first_sparse, translator=None):
+def _learned_first(rgb, first_sparse, translator=None, guide=None):
     if translator is None:
         raise ConfigError("the twopass pattern needs the rgbd2q network (stage rgbd2q of a run)")
-    return translator.predict_map(rgb, first_sparse)  # the rule's map, corrected (the sigma stage blurs it)
+    # the rule's map, corrected (the sigma stage blurs it); guide: its RGB-only part computed already
+    return translator.predict_map(rgb, first_sparse) if guide is None else \
+        translator.predict_map(rgb, first_sparse, guide=guide)
 
 
 register_kind(PatternKind("twopass", "Two-pass (ours, RGB-D Q-hat)", "Two-pass (RGB-D Q-hat)", "tab:pink",

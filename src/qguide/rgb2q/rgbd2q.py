@@ -167,27 +167,35 @@ class RGBD2Q(nn.Module):
             t = self.guide(x[:, :3])[:, :1].clamp(-1.0, 1.0)
         return ((t + 1.0) * 0.5 * self.guide_gain).clamp(0.0, 1.0)
 
-    def correction(self, x: torch.Tensor) -> torch.Tensor:
+    def correction(self, x: torch.Tensor, g: torch.Tensor | None = None) -> torch.Tensor:
         """What is added to the rule's ``u`` (N, 1, H, W): ``bound * tanh(z)``, plus
-        ``clip(z_a, 0, 1) * (g - u)`` with a guide's map ``g``."""
+        ``clip(z_a, 0, 1) * (g - u)`` with a guide's map ``g``.
+
+        ``g``: the guide's map of these RGB channels (:meth:`guide_map`), computed already (while
+        the sensor measured the first pass, :class:`qguide.sensor.guide_ahead.GuideAhead`); None:
+        computed here. Ignored without a guide."""
         feats = [x[:, :3] / 127.5 - 1.0, x[:, 3:4], x[:, 4:6] * 2.0 - 1.0]
         if self.guide is None:
             return self.bound * torch.tanh(self.body.raw(torch.cat(feats, 1)))
-        g = self.guide_map(x)
+        if g is None:
+            g = self.guide_map(x)
+        elif g.shape != (x.shape[0], 1, *x.shape[-2:]):
+            raise ConfigError(f"rgbd2q: a guide map of shape {tuple(g.shape)} for an input of {tuple(x.shape)}")
         z = self.body.raw(torch.cat([*feats, g * 2.0 - 1.0], 1))
         u = x[:, 5:6]
         return z[:, 1:2].clamp(0.0, 1.0) * (g - u) + self.bound * torch.tanh(z[:, :1])
 
-    def forward(self, x: torch.Tensor, output: str = "target") -> torch.Tensor:
+    def forward(self, x: torch.Tensor, output: str = "target", g: torch.Tensor | None = None) -> torch.Tensor:
         """``output="target"``: ``t`` (training, Step 3's L1 target space); ``"correction"``: the
         correction alone (:meth:`correction`, what :meth:`RGBD2QPredictor.predict_map` needs; a
-        constant of the ONNX export, :mod:`qguide.sensor.onnx_backend`)."""
+        constant of the ONNX export, :mod:`qguide.sensor.onnx_backend`). ``g``: the guide's map
+        computed ahead (:meth:`correction`); the ONNX export never passes it, its graph holds the guide."""
         if output == "correction":
-            return self.correction(x)
+            return self.correction(x, g)
         if output != "target":
             raise ConfigError(f"rgbd2q: output must be 'target' or 'correction', got {output!r}")
         u = x[:, 5:6]
-        return 2.0 * (u + self.correction(x)).clamp(0.0, 1.0) - 1.0
+        return 2.0 * (u + self.correction(x, g)).clamp(0.0, 1.0) - 1.0
 
 
 class RGBD2QPredictor(RGB2QPredictor):
@@ -201,7 +209,43 @@ class RGBD2QPredictor(RGB2QPredictor):
         raise ConfigError(f"translator {self.meta.get('model_name', 'rgbd2q')!r} needs a first pass: "
                           "use predict_map(rgb, first_sparse)")
 
-    def predict_map(self, rgb: np.ndarray, first_sparse: np.ndarray) -> np.ndarray:
+    @property
+    def guided(self) -> bool:
+        """Whether :meth:`guide_map` gives a map: a guided translator whose network runs in PyTorch."""
+        return isinstance(self.model, RGBD2Q) and self.model.guide is not None
+
+    def guide_map(self, rgb: np.ndarray) -> torch.Tensor | None:
+        """The guide's map of one frame, the part of :meth:`predict_map` that sees the RGB image alone.
+
+        It does not depend on the first pass, so it can run while the sensor measures it
+        (:class:`qguide.sensor.guide_ahead.GuideAhead`) and be given to :meth:`predict_map` as
+        ``guide=``; the map is then the same, bit for bit.
+
+        Parameters
+        ----------
+        rgb : ndarray (H, W, 3) uint8
+            The frame :meth:`predict_map` will be given (at the translator's scale).
+
+        Returns
+        -------
+        torch.Tensor (1, 1, H', W') or None
+            The guide's map in the target space on the padded frame (H', W' multiples of the
+            network's ``pad_multiple``); None for a translator without a guide, or one whose network
+            runs outside PyTorch (onnxruntime: its graph holds the guide).
+        """
+        from qguide.nets.common import pad_to_multiple
+
+        if not self.guided:
+            return None
+        model = self.model
+        rgb = np.asarray(rgb)
+        if rgb.ndim != 3 or rgb.shape[-1] != 3:
+            raise ConfigError(f"rgbd2q: the guide needs one (H, W, 3) RGB image, got shape {rgb.shape}")
+        xt = torch.from_numpy(rgb.astype(np.float32)).permute(2, 0, 1)[None].to(self.device)
+        with torch.inference_mode():
+            return model.guide_map(pad_to_multiple(xt, int(model.pad_multiple), "reflect"))
+
+    def predict_map(self, rgb: np.ndarray, first_sparse: np.ndarray, guide: torch.Tensor | None = None) -> np.ndarray:
         """The second pass's map of one frame: the rule's map ``r`` times the correction's factor.
 
         Parameters
@@ -209,6 +253,8 @@ class RGBD2QPredictor(RGB2QPredictor):
         rgb : ndarray (H, W, 3) uint8
         first_sparse : ndarray (H, W)
             The first pass's returns in metres (0 elsewhere).
+        guide : torch.Tensor, optional
+            :meth:`guide_map` of ``rgb``, computed already (None: computed here, inside the forward).
 
         Returns
         -------
@@ -223,7 +269,8 @@ class RGBD2QPredictor(RGB2QPredictor):
         h, w = r.shape
         xt = torch.from_numpy(x).permute(2, 0, 1)[None].to(self.device)
         with torch.inference_mode():
-            c = self.model(pad_to_multiple(xt, int(self.model.pad_multiple), "reflect"), output="correction")
+            kw = {} if guide is None else {"g": guide.to(self.device)}
+            c = self.model(pad_to_multiple(xt, int(self.model.pad_multiple), "reflect"), output="correction", **kw)
             c = c[0, 0, :h, :w].float().cpu().numpy()
         u = x[..., 5]  # > 0: the rule's map has a floor (depth_edge_importance)
         factor = (np.clip(u + c, 0.0, 1.0) / u) ** np.float32(1.0 / self.power)

@@ -116,7 +116,7 @@ def _constraint_fields() -> tuple[str, ...]:
 
 
 def _two_pass_maps(k, rgb: np.ndarray, first, budget: int, share: float, previous=None,
-                   translator=None, small: tuple[int, int] | None = None) -> np.ndarray:
+                   translator=None, small: tuple[int, int] | None = None, guides=None) -> np.ndarray:
     """A two-pass kind's maps of a batch from the first pass's returns (checked to lie on it), with
     the previous frames' completed depth (:func:`qguide.patterns.twopass.with_previous`) when given;
     ``translator``: the loaded two-pass translator a learned kind (``twopass``) maps with.
@@ -125,7 +125,8 @@ def _two_pass_maps(k, rgb: np.ndarray, first, budget: int, share: float, previou
     for RGB2Q and the previous depth by nearest neighbour, from the first pass of the training
     density for a learned kind (:func:`qguide.sensor.twopass_scale.lowres_first_pass`) and from
     every return, scattered (:func:`scatter_sparse`), for a hand-made rule, which has no training
-    density; None: at the frame's size."""
+    density; None: at the frame's size. ``guides``: per frame, the learned translator's guide map
+    computed ahead (:mod:`qguide.sensor.guide_ahead`), or None."""
     from qguide.patterns.twopass import first_pass, with_previous
 
     n, h, w = rgb.shape[:3]
@@ -150,8 +151,13 @@ def _two_pass_maps(k, rgb: np.ndarray, first, budget: int, share: float, previou
         if prev is not None:
             prev = np.stack([cv2.resize(x, small[::-1], interpolation=cv2.INTER_NEAREST) for x in prev])
     args = (translator,) if k.learned_map else ()
-    return np.stack([np.asarray(with_previous(k.map_fn(rgb[i], fp[i], *args), None if prev is None else prev[i], 0.0),
-                                dtype=np.float32) for i in range(n)])
+
+    def one(i):
+        kw = {} if guides is None or guides[i] is None else {"guide": guides[i]}
+        return np.asarray(with_previous(k.map_fn(rgb[i], fp[i], *args, **kw), None if prev is None else prev[i], 0.0),
+                          dtype=np.float32)
+
+    return np.stack([one(i) for i in range(n)])
 
 
 def _two_pass_names() -> str:
@@ -363,6 +369,9 @@ class Sampler:
         self._translators: dict = {}
         self._nets: dict[str, Any] = {}
         self._warned: set[str] = set()
+        from qguide.sensor.guide_ahead import GuideAhead
+
+        self._guide_ahead = GuideAhead()  # first_pass(frame) -> the second pass of the same frame
 
     # ---------------------------------------------------------------- constructors
     @classmethod
@@ -505,7 +514,7 @@ class Sampler:
             return default
         return float(self.spec.kind_sampling.get(kind, {}).get("grid_fraction", k.shares[0]))
 
-    def first_pass(self, shape, budget, kind: str = "twopass_rule") -> np.ndarray:
+    def first_pass(self, shape, budget, kind: str = "twopass_rule", *, ahead: bool = True) -> np.ndarray:
         """The pixels to measure first for a two-pass kind: the coarse grid of its share (Step 4).
 
         Measure them, then give their depths to :meth:`pattern` as ``first=``; the full pattern
@@ -520,6 +529,12 @@ class Sampler:
         kind : str
             A two-pass pattern kind (``twopass_rule``; ``twopass``, whose model needs an ``rgbd2q``
             translator for :meth:`pattern`).
+        ahead : bool
+            Given the frame itself and a kind whose translator has an RGB-only guide (``twopass``
+            of the shipped models): start the guide's map of the frame in a worker thread, so that
+            it runs while the sensor measures these pixels and :meth:`pattern` of the same frame
+            does not wait for it (:mod:`qguide.sensor.guide_ahead`; the pattern is the same
+            either way). False: :meth:`pattern` computes it.
 
         Returns
         -------
@@ -530,13 +545,20 @@ class Sampler:
         from qguide.patterns.kinds import get_kind
         from qguide.patterns.twopass import first_pass
 
-        if not get_kind(kind).two_pass:
+        k = get_kind(kind)
+        if not k.two_pass:
             raise ConfigError(f"first_pass: {kind!r} is not a two-pass kind (two-pass kinds: {_two_pass_names()})")
+        frame = None
         if isinstance(shape, np.ndarray) and shape.ndim == 3:
-            shape = shape.shape[:2]
+            frame, shape = shape, shape.shape[:2]
         h, w = _check_shape(shape, "frame shape")
         B = resolve_budget(budget, (h, w))
-        return first_pass((h, w), B, self.sampling_for((h, w), B, kind)["grid_fraction"])
+        mask = first_pass((h, w), B, self.sampling_for((h, w), B, kind)["grid_fraction"])
+        if ahead and frame is not None and k.learned_map and str(k.translator) in dict(self.spec.translators or {}):
+            rgb = _as_batch_rgb(frame)[0][0]
+            small = self.two_pass_size((h, w))
+            self._guide_ahead.start(k.name, rgb, self._translator(k.name), lambda x: _resize(x, small))
+        return mask
 
     # ---------------------------------------------------------------- networks
     def _load_rgb2q(self):
@@ -830,12 +852,16 @@ class Sampler:
         the training scale and resampled to the frame (the fused path of Q-hat); else the frame-size map."""
         from qguide.sensor.online import fused_size, importance_masks
 
-        h, w = rgb.shape[1:3]
+        n, h, w = rgb.shape[:3]
         small = self.two_pass_size((h, w))
         t = time.perf_counter()
         tr = self._translator(k.name) if k.learned_map else None
-        q = _two_pass_maps(k, rgb, first, B, params["grid_fraction"], previous, tr, small)
+        g = self._guide_ahead.take(k.name, rgb[0]) if n == 1 else None  # a pending guide serves one second pass
+        q = _two_pass_maps(k, rgb, first, B, params["grid_fraction"], previous, tr, small,
+                           None if g is None else [g])
         timings = {"map": time.perf_counter() - t}
+        if g is not None:  # the guide's map came from first_pass: what was left of it when the returns came
+            timings["guide wait"] = self._guide_ahead.waited
         if fused_size(small, (h, w)):  # the map at the training scale: blurred there, resampled, sampled
             out, timings = importance_masks(q, (h, w), B, params, None, timings)
             return out, None, timings
