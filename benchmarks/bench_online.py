@@ -265,9 +265,9 @@ def bench_twopass(sampler, h, w, budget_fraction, repeats, device: str = "cpu", 
     guide's map given), all at the training scale when the frame is larger
     (:mod:`qguide.sensor.twopass_scale`); ``blur + resample`` the map's pre-blur at its own resolution
     and its resampling to the frame (0 at the training scale); ``sampling`` Gaussian sampling of the
-    rest. ``second pass, guide inside``: the same call when the guide is not started ahead
-    (``first_pass(..., ahead=False)``, or a sensor that returns the first pass at once); its
-    pattern is checked to be the same."""
+    rest. ``second pass, guide inside``: the same call, after the same simulated sensor, when the
+    guide is not started ahead (``first_pass(..., ahead=False)``); its pattern is checked to be the
+    same."""
     from qguide.patterns.kinds import get_kind
 
     rgb, depth = _frame(h, w)
@@ -284,8 +284,7 @@ def bench_twopass(sampler, h, w, budget_fraction, repeats, device: str = "cpu", 
             first = sampler.first_pass(rgb, budget, "twopass", ahead=ahead)
             t1 = time.perf_counter()
             measured = sampler.sense(depth, first)  # the sensor's part: not timed
-            if ahead:
-                time.sleep(max(0.0, t0 + sensor_s - time.perf_counter()))
+            time.sleep(max(0.0, t0 + sensor_s - time.perf_counter()))  # both ways: the same idle time before
             timer.total = 0.0
             t, c = time.perf_counter(), time.process_time()
             mask = sampler.pattern(rgb, budget, "twopass", first=measured)

@@ -151,3 +151,80 @@ def test_simulate_as_a_sequence_checks_what_stream_checks(indoor, frames):
     assert [r["rmse"] for r in res.rows] == [first["rmse"]] * 5
     with pytest.raises(ConfigError, match="check must be"):
         simulate(indoor, seq_frames, 60, check="often")
+
+
+def _replay_background(indoor, seq_frames, masks, every, warmup, window, lag):
+    """The network weight each frame of a stream with a background check should get: the warm-up
+    frames their own check's, the others the running decision of the checks recorded by then (a
+    check after the warm-up only from frame index + lag on)."""
+    running = SequenceCheck(every=every, warmup=warmup, window=window)
+    pending, want = [], []
+    for j, (f, m) in enumerate(zip(seq_frames, masks)):
+        while pending and pending[0][0] + lag <= j:
+            running.update(*pending.pop(0))
+        sparse = indoor.sense(f.depth, m)
+        chk = indoor.check(f.rgb, sparse)  # the stream gives no budget: the returns set the density
+        if j < warmup:
+            running.update(j, chk)
+            want.append(chk.weight)
+            continue
+        want.append(running.weight)
+        if running.due(j):
+            pending.append((j, chk))
+    return want
+
+
+def test_a_background_check_applies_lag_frames_later_and_the_stream_stays_deterministic(indoor, frames):
+    # the own checks' weights of these frames differ (frame 1's against frame 3's), so the lag shows
+    seq_frames = [frames[i] for i in (3, 0, 1, 2, 1, 0, 0, 1, 3)]
+    sense = lambda i, m: indoor.sense(seq_frames[i].depth, m)  # noqa: E731
+    runs = []
+    for _ in range(2):
+        check = SequenceCheck(every=3, warmup=2, window=1, lag=2)  # window 1: the last check recorded decides
+        runs.append(list(indoor.stream([f.rgb for f in seq_frames], 200, sense=sense, check=check)))
+        assert check.checked == [0, 1, 3, 6]  # every check recorded, the last ones when the stream ended
+    out = runs[0]
+    assert [r.checked for r in out] == [True, True, False, True, False, False, True, False, False]
+    masks = [r.mask for r in out]
+    want = _replay_background(indoor, seq_frames, masks, 3, 2, 1, 2)
+    assert [r.network_weight for r in out] == want
+    assert want != _replay_background(indoor, seq_frames, masks, 3, 2, 1, 1)  # the lag shows in the weights
+    for r, f, w in zip(out, seq_frames, want):
+        sparse = indoor.sense(f.depth, r.mask)
+        assert np.array_equal(r.dense, indoor.complete(f.rgb, sparse, completion=w)), r.index
+    assert all(np.array_equal(a.dense, b.dense) and a.network_weight == b.network_weight for a, b in zip(*runs))
+
+
+def test_check_background_is_the_sequence_schedule_with_a_lag_of_ten_and_simulate_replays_it(indoor, frames):
+    from qguide.sensor.online import complete_in_sequence
+    from qguide.sensor.simulate import simulate
+
+    list(indoor.stream([frames[3].rgb], 60, sense=lambda i, m: indoor.sense(frames[3].depth, m), check="background"))
+    c = indoor.stream_check
+    assert (c.every, c.warmup, c.lag) == (10, 3, 10) and c.checked == [0]
+    # 12 frames at the training size (simulate and the stream give the same density): frame 10's
+    # check runs in the background
+    seq_frames = [synthesize_frame(160, 120, seed=10 + k % 3) for k in range(12)]
+    sense = lambda i, m: indoor.sense(seq_frames[i].depth, m)  # noqa: E731
+    out = list(indoor.stream([f.rgb for f in seq_frames], 60, sense=sense, check="background", pattern_check="off"))
+    res = simulate(indoor, seq_frames, 60, check="background", pattern_check="off")
+    assert [r["checked"] for r in res.rows] == [r.checked for r in out] == [True] * 3 + [False] * 7 + [True, False]
+    assert [r["network_weight"] for r in res.rows] == [r.network_weight for r in out]
+    with pytest.raises(ConfigError, match="lag must be an integer >= 0"):
+        SequenceCheck(lag=-1)
+    f = frames[3]
+    sparse = indoor.sense(f.depth, indoor.pattern(f.rgb, 60))
+    with pytest.raises(ConfigError, match="needs background=") as e:
+        complete_in_sequence(indoor, f.rgb, sparse, "importance", 5, SequenceCheck(lag=1))
+    assert "\n" not in str(e.value)
+
+
+def test_check_is_the_self_check_that_complete_decides_on(indoor, frames):
+    f = frames[0]
+    sparse = indoor.sense(f.depth, indoor.pattern(f.rgb, 200))
+    indoor.complete(f.rgb, sparse)
+    chk = indoor.check(f.rgb, sparse)
+    assert chk == indoor.last_check[0] and chk.folds == indoor.check_folds
+    assert Sampler.from_checkpoints(predictor="linear").check(f.rgb, sparse) is None  # interpolation: nothing to check
+    with pytest.raises(DataError, match="one \\(H, W, 3\\) frame"):
+        indoor.check(np.stack([f.rgb, f.rgb]), np.stack([sparse, sparse]))

@@ -433,9 +433,11 @@ def _register_simulate(subparsers) -> None:
     p.add_argument("--max-frames", type=count(0), default=0, help="use this many frames, spread over the split (0 = all)")
     p.add_argument("--qhat-scale", type=number(0, 1, lo_open=True), default=None, metavar="S", help="RGB2Q resolution factor in (0, 1]")
     _add_completion(p)
-    p.add_argument("--check", default="frame", choices=["frame", "sequence"],
+    p.add_argument("--check", default="frame", choices=["frame", "sequence", "background"],
                    help="with --completion auto: frame (default) checks every frame; sequence takes the frames in "
-                        "order as a camera's sequence and checks the first 3, then one in 10, as Sampler.stream does")
+                        "order as a camera's sequence and checks the first 3, then one in 10, as Sampler.stream does; "
+                        "background: as Sampler.stream(check='background'), each later check's result used from "
+                        "10 frames on")
     p.add_argument("--pattern-check", default="auto", choices=["auto", "off", "sequence"],
                    help="--kind importance, the frames as a sequence: sequence grows the coarse grid's share of the "
                         "next frames when Q-hat does not rank the held-out interpolation errors of the frames so far "

@@ -21,10 +21,13 @@ from __future__ import annotations
 import queue
 import threading
 import time
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Callable, Iterable, Iterator
+from typing import Any, Callable, Iterable, Iterator
 
 import numpy as np
+
+from qguide.core.errors import ConfigError
 
 
 def fused_size(small: tuple[int, int], frame: tuple[int, int]) -> bool:
@@ -181,18 +184,75 @@ class _Ahead:
             self._thread.join()
 
 
+class BackgroundChecks:
+    """The self-checks of a sequence that run in the background (a :class:`SequenceCheck` with ``lag``).
+
+    :meth:`start` begins frame ``index``'s check (in a worker thread, or at once with
+    ``threaded=False``, as :func:`~qguide.sensor.simulate.simulate` replays a stream);
+    :meth:`record_due` records, in frame order, every check whose frame is ``lag`` or more frames
+    back, waiting for those still running. So each frame's completion depends on the same checks
+    whether they ran in a thread or not.
+    """
+
+    def __init__(self, threaded: bool = True):
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="qguide-check") if threaded else None
+        self._pending: list[tuple[int, Any]] = []
+        #: seconds the sequence waited for checks that had not finished
+        self.waited = 0.0
+
+    def start(self, index: int, run: Callable[[], Any]) -> None:
+        """Begin the check of frame ``index`` (``run() -> SelfCheck or None``)."""
+        self._pending.append((int(index), run() if self._pool is None else self._pool.submit(run)))
+
+    def record_due(self, check, index: int) -> None:
+        """Record into ``check`` each pending check of a frame ``<= index - check.lag``, oldest first."""
+        while self._pending and self._pending[0][0] + check.lag <= index:
+            i, item = self._pending.pop(0)
+            if isinstance(item, Future):
+                t = time.perf_counter()
+                item = item.result()  # a check that failed raises here, in the sequence's thread
+                self.waited += time.perf_counter() - t
+            if item is not None:
+                check.update(i, item)
+
+    def close(self, check) -> None:
+        """Record the checks still pending (the sequence's last frames; one that failed is dropped:
+        no frame is left to use it) and stop the worker."""
+        for i, item in self._pending:
+            try:
+                item = item.result() if isinstance(item, Future) else item
+            except Exception:  # noqa: BLE001 - nothing depends on it any more
+                continue
+            if item is not None:
+                check.update(i, item)
+        self._pending = []
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
+
+
 def complete_in_sequence(sampler, rgb: np.ndarray, sparse: np.ndarray, kind: str, index: int, check,
-                         budget=None) -> tuple[np.ndarray, bool]:
+                         budget=None, background: BackgroundChecks | None = None) -> tuple[np.ndarray, bool]:
     """``(dense, checked)`` of frame ``index`` of a sequence (one (H, W, 3) frame and its samples).
 
     The sampler's own completion, or with ``check`` (a
     :class:`~qguide.sensor.selfcheck.SequenceCheck`; only for ``completion="auto"``) the
     self-check on the frames it is due, whose result it records, and its running decision on the
-    others (one completion, with its running weight). ``sampler.last_choice[0]`` and
-    ``sampler.last_weight[0]`` say what completed the frame.
+    others (one completion, with its running weight). With ``check.lag >= 1`` the checks after the
+    warm-up go to ``background`` (:class:`BackgroundChecks`): the frame is completed with the
+    running decision, and its check is recorded ``lag`` frames later. ``sampler.last_choice[0]``
+    and ``sampler.last_weight[0]`` say what completed the frame.
     """
     if check is None or sampler.completion != "auto":
         return sampler.complete(rgb, sparse, kind=kind, budget=budget), sampler.completion == "auto"
+    if check.lag > 0:
+        if background is None:
+            raise ConfigError("a SequenceCheck with lag >= 1 needs background= (BackgroundChecks)")
+        background.record_due(check, index)
+    if check.in_background(index):
+        frame, samples = np.array(rgb, copy=True), np.array(sparse, dtype=np.float32, copy=True)
+        background.start(index, lambda: sampler.check(frame, samples, kind=kind, budget=budget))
+        return sampler.complete(rgb, sparse, kind=kind, budget=budget, completion=check.weight), True
     if check.due(index):
         dense = sampler.complete(rgb, sparse, kind=kind, budget=budget)
         if sampler.last_check[0] is not None:
@@ -214,6 +274,7 @@ def stream(sampler, frames: Iterable, budget, prepare: Callable, *, kind: str = 
     """
     stats = StreamStats() if stats is None else stats
     ahead = _Ahead(frames, prepare, overlap)
+    background = BackgroundChecks(threaded=True) if check is not None and check.lag > 0 else None
     last, index = None, 0
     try:
         while True:
@@ -232,7 +293,8 @@ def stream(sampler, frames: Iterable, budget, prepare: Callable, *, kind: str = 
             if sense is not None:
                 t = time.perf_counter()
                 sparse = sense(index, mask)
-                dense, checked = complete_in_sequence(sampler, rgb[0], sparse, kind, index, check)
+                dense, checked = complete_in_sequence(sampler, rgb[0], sparse, kind, index, check,
+                                                      background=background)
                 choice, weight = sampler.last_choice[0], sampler.last_weight[0]
                 if share is not None and share == base:  # with the Q-hat its pattern used, not a second RGB2Q pass
                     pattern_check.measure(sampler, rgb[0], mask, np.asarray(sparse, dtype=np.float32), share,
@@ -250,3 +312,5 @@ def stream(sampler, frames: Iterable, budget, prepare: Callable, *, kind: str = 
             index += 1
     finally:
         ahead.close()
+        if background is not None:
+            background.close(check)

@@ -234,15 +234,17 @@ def scatter_sparse(sparse: np.ndarray, size: tuple[int, int]) -> np.ndarray:
 
 def _sequence_check(check, margin: float, weights=CHECK_WEIGHTS):
     """The :class:`~qguide.sensor.selfcheck.SequenceCheck` of :meth:`Sampler.stream`'s ``check``."""
-    from qguide.sensor.selfcheck import SequenceCheck
+    from qguide.sensor.selfcheck import SEQUENCE_EVERY, SequenceCheck
 
     if isinstance(check, SequenceCheck):
         return check
     if check == "sequence":
         return SequenceCheck(margin=margin, weights=weights)
+    if check == "background":
+        return SequenceCheck(margin=margin, weights=weights, lag=SEQUENCE_EVERY)
     if check == "frame":
         return None
-    raise ConfigError(f"check must be 'sequence', 'frame' or a SequenceCheck, got {check!r}")
+    raise ConfigError(f"check must be 'sequence', 'background', 'frame' or a SequenceCheck, got {check!r}")
 
 
 class Sampler:
@@ -895,9 +897,12 @@ class Sampler:
             How ``completion="auto"`` decides with ``sense``: ``"sequence"`` (default) checks the
             first frames and then one in ten, completing the others with the running decision of
             :class:`~qguide.sensor.selfcheck.SequenceCheck` (kept as :attr:`stream_check`), so that
-            most frames cost one completion instead of ``2 * check_folds + 1``; ``"frame"`` checks
-            every frame (the results of :meth:`complete` frame by frame); or a
-            :class:`~qguide.sensor.selfcheck.SequenceCheck` of your own schedule.
+            most frames cost one completion instead of ``2 * check_folds + 1``; ``"background"``
+            the same schedule with the checks after the warm-up in a worker thread, each frame
+            completed at once with the running decision and a check's result used from ten frames
+            on (``SequenceCheck(lag=10)``: no frame waits for a check unless one takes longer than
+            ten frames); ``"frame"`` checks every frame (the results of :meth:`complete` frame by
+            frame); or a :class:`~qguide.sensor.selfcheck.SequenceCheck` of your own schedule.
         pattern_check : None, str or PatternCheck
             With ``sense`` and ``kind="importance"``: ``"sequence"`` (or a
             :class:`~qguide.sensor.patterncheck.PatternCheck`, kept as :attr:`stream_pattern_check`)
@@ -1033,7 +1038,6 @@ class Sampler:
     def _complete_one(self, pred, rgb: np.ndarray, sparse: np.ndarray, budget, mode):
         """(dense, the network's weight, SelfCheck or None) of one frame with a network."""
         from qguide.sensor.density import completion_size
-        from qguide.sensor.selfcheck import self_check
 
         b = int((sparse > 0).sum()) if budget is None else int(budget)
         size = completion_size(sparse, b, self.spec.train_shape, self.spec.train_budget, self.scale_tolerance)
@@ -1049,13 +1053,55 @@ class Sampler:
         if mode != "auto":
             w = 1.0 if mode == "network" else float(mode)
             return _blend(y_net, w, lambda: linear(sparse)), w, None
-        dt = self.spec.depth_threshold
-        chk = self_check(lambda s: self._network_pass(pred, rgb, s, size), linear, sparse, self.check_folds, 0,
-                         self.spec.metric or "rmse", math.inf if dt is None else float(dt), self.check_margin,
-                         self.check_weights)
+        chk = self._check_one(pred, rgb, sparse, size)
         y = _blend(y_net, chk.weight, lambda: linear(sparse))
         self.timings["check"] += time.perf_counter() - t1
         return y, chk.weight, chk
+
+    def _check_one(self, pred, rgb: np.ndarray, sparse: np.ndarray, size):
+        """The :func:`~qguide.sensor.selfcheck.self_check` of one frame, its network at ``size``
+        (touches no state of the sampler but its loaded networks: a worker thread may run it)."""
+        from qguide.sensor.selfcheck import self_check
+
+        lin = self._linear()
+        dt = self.spec.depth_threshold
+        return self_check(lambda s: self._network_pass(pred, rgb, s, size), lambda s: lin.predict(rgb[None], s[None])[0],
+                          sparse, self.check_folds, 0, self.spec.metric or "rmse",
+                          math.inf if dt is None else float(dt), self.check_margin, self.check_weights)
+
+    def check(self, rgb, sparse, kind: str = "importance", budget=None):
+        """The self-check of one frame on its own samples, without completing it.
+
+        What ``completion="auto"`` decides on (:meth:`complete`, :mod:`qguide.sensor.selfcheck`):
+        each fold of the samples held out in turn, the rest completed by the network and by
+        interpolation, the blends compared at the held-out samples. :meth:`stream` runs it in a
+        worker thread with a background :class:`~qguide.sensor.selfcheck.SequenceCheck` (``lag``).
+
+        Parameters
+        ----------
+        rgb : ndarray (H, W, 3) uint8
+        sparse : ndarray (H, W)
+            The frame's samples, as for :meth:`complete`.
+        kind, budget
+            As for :meth:`complete`.
+
+        Returns
+        -------
+        SelfCheck or None
+            None when the model completes ``kind`` by interpolation (nothing to check).
+        """
+        from qguide.sensor.density import completion_size
+
+        rgb, single = _as_batch_rgb(rgb)
+        if not single:
+            raise DataError(f"check takes one (H, W, 3) frame, got shape {rgb.shape}")
+        sp = _as_batch_sparse(sparse, rgb.shape[:3])[0]
+        if self._network_for(kind, completion="auto")[0] is None:
+            return None
+        pred = self.predictor(kind, completion="auto")
+        b = int((sp > 0).sum()) if budget is None else int(budget)
+        size = completion_size(sp, b, self.spec.train_shape, self.spec.train_budget, self.scale_tolerance)
+        return self._check_one(pred, rgb[0], sp, size)
 
     def sense(self, depth, mask, depth_threshold: float | None = None) -> np.ndarray:
         """What the sensor returns: ground truth at the pattern's pixels, 0 elsewhere and beyond DT.

@@ -71,6 +71,8 @@ CHECK_MARGIN = 0.0
 MIN_PER_FOLD = 4
 #: the network's weights in the blends the check compares (0: interpolation, 1: the network)
 CHECK_WEIGHTS = tuple(i / 10 for i in range(11))
+#: a sequence's frames checked after its warm-up: one in this many (:class:`SequenceCheck`)
+SEQUENCE_EVERY = 10
 
 
 @dataclass(frozen=True)
@@ -381,6 +383,15 @@ class SequenceCheck:
         The network's weights the running decision chooses from (:func:`check_weights`). A checked
         frame's curve at other weights is read off it by linear interpolation in the weight (a
         record of the binary rule has only its two end points).
+    lag : int
+        0 (default): each check is made before its frame is completed, and the frame completed
+        with its result. ``lag >= 1``: the checks after the warm-up run in the background
+        (:meth:`~qguide.sensor.sampler.Sampler.stream` gives them a worker thread) while the
+        sequence goes on; a checked frame is completed with the running decision like the others,
+        and its check is recorded just before frame ``index + lag`` is completed (the stream waits
+        for it there if it has not finished). Frame ``j`` then depends only on the warm-up and on
+        the checks of frames ``<= j - lag``: the results do not depend on timing. With
+        ``lag = every`` a check has until the next one to finish.
 
     Attributes
     ----------
@@ -400,11 +411,12 @@ class SequenceCheck:
     (0.5, 'blend')
     """
 
-    def __init__(self, every: int = 10, warmup: int = 3, window: int = 5, margin: float = CHECK_MARGIN,
-                 weights=CHECK_WEIGHTS):
+    def __init__(self, every: int = SEQUENCE_EVERY, warmup: int = 3, window: int = 5, margin: float = CHECK_MARGIN,
+                 weights=CHECK_WEIGHTS, lag: int = 0):
         self.every = _count(every, "sequence check every", 1)
         self.warmup = _count(warmup, "sequence check warmup", 1)
         self.window = _count(window, "sequence check window", 1)
+        self.lag = _count(lag, "sequence check lag", 0)
         choose_completion(0.0, 0.0, float(margin))  # a margin outside [0, 1): one line
         self.margin = float(margin)
         self.weights = check_weights(weights)
@@ -414,6 +426,10 @@ class SequenceCheck:
     def due(self, index: int) -> bool:
         """Whether frame ``index`` (0-based position in the sequence) is checked."""
         return index < self.warmup or index % self.every == 0
+
+    def in_background(self, index: int) -> bool:
+        """Whether frame ``index``'s check runs in the background (due, after the warm-up, ``lag >= 1``)."""
+        return self.lag > 0 and index >= self.warmup and self.due(index)
 
     def update(self, index: int, check: SelfCheck) -> None:
         """Record frame ``index``'s check; frames not checked (``folds == 0``) or without a finite

@@ -169,7 +169,9 @@ def simulate(sampler, frames: Sequence, budget, kind: str = "importance", depth_
         With ``completion="auto"``: ``"frame"`` (default) checks every frame on its own samples;
         ``"sequence"`` takes the frames as a sequence in their order and checks some of them,
         as :meth:`Sampler.stream` does (:class:`~qguide.sensor.selfcheck.SequenceCheck`): what a
-        streaming sensor gets. Each row says whether its frame was ``checked``.
+        streaming sensor gets; ``"background"``: the stream's background check (each check's result
+        used from ten frames on), replayed here without a thread. Each row says whether its frame
+        was ``checked``.
     previous : bool
         For a two-pass kind, with the frames as a sequence: the second pass of each frame also
         uses the depth completed for the frame before it (:meth:`Sampler.pattern`'s ``previous``).
@@ -205,8 +207,11 @@ def simulate(sampler, frames: Sequence, budget, kind: str = "importance", depth_
     rng = np.random.default_rng(seed)
     if previous and not get_kind(kind).two_pass:
         raise ConfigError(f"simulate: previous= is for two-pass kinds (twopass_rule), not {kind!r}")
-    loop = _Sequence(check=_sequence_check(check, sampler.check_margin, sampler.check_weights), chain=bool(previous),
-                     pattern=as_pattern_check(pattern_check, kind, "simulate"))
+    from qguide.sensor.online import BackgroundChecks
+
+    seq_check = _sequence_check(check, sampler.check_margin, sampler.check_weights)
+    loop = _Sequence(check=seq_check, chain=bool(previous), pattern=as_pattern_check(pattern_check, kind, "simulate"),
+                     background=BackgroundChecks(threaded=False) if seq_check is not None and seq_check.lag else None)
     rows, skipped, total = [], {}, 0.0
     for i in tqdm(range(len(frames)), desc="simulate", disable=not progress, leave=False):
         loop.index = len(rows)
@@ -232,6 +237,7 @@ class _Sequence:
     index: int = 0
     previous: np.ndarray | None = None
     pattern: object = None
+    background: object = None  # BackgroundChecks (computed at once) of a check with lag >= 1
 
 
 def _simulate_frame(sampler, f, budget, kind: str, dt: float, metrics: tuple[str, ...], rng, skipped: dict[str, int],
@@ -259,7 +265,8 @@ def _simulate_frame(sampler, f, budget, kind: str, dt: float, metrics: tuple[str
     if not (sparse > 0).any():
         _skip(skipped, "no sample returned a depth")
         return None
-    y, checked = complete_in_sequence(sampler, f.rgb, sparse, kind, loop.index, loop.check, budget=int(mask.sum()))
+    y, checked = complete_in_sequence(sampler, f.rgb, sparse, kind, loop.index, loop.check, budget=int(mask.sum()),
+                                      background=loop.background)
     if loop.chain:
         loop.previous = y
     extra = {}
