@@ -311,7 +311,8 @@ def bench_twopass(sampler, h, w, budget_fraction, repeats, device: str = "cpu", 
 
 def bench_stream(sampler, h, w, budget_fraction, n_frames: int, fps: float, check: str = "sequence"):
     """``Sampler.stream`` over ``n_frames`` distinct frames arriving at ``fps`` with the self-check ``check``
-    (``"sequence"``: the running decision, ``"frame"``: every frame): its StreamStats summary and the
+    (``"sequence"``: the running decision, ``"background"``: the same with the later checks in a
+    worker thread, ``"frame"``: every frame): its StreamStats summary and the
     number of frames the self-check ran on."""
     frames = [_frame(h, w, seed=i) for i in range(n_frames)]
     budget = max(1, int(round(budget_fraction * h * w)))
@@ -487,7 +488,7 @@ def _one_size(make, backend, device, w, h, args) -> bool:
         print(f"  targets (p50 <= {tp:g} ms, {tc:g} ms): pattern {'met' if p <= tp else 'NOT met'} ({p:.1f}), "
               f"dense {'met' if c <= tc else 'NOT met'} ({c:.1f})")
     if args.stream_frames > 1:
-        for check in ("frame", "sequence"):
+        for check in ("frame", "sequence", "background"):
             st, checked = bench_stream(s, h, w, args.budget, args.stream_frames, args.fps, check)
             print(f"  Sampler.stream, {args.stream_frames} frames at {args.fps:g} fps, with completion "
                   f"(RGB2Q one frame ahead), check={check!r}: self-check on {checked} of {args.stream_frames} frames")

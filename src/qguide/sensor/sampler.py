@@ -889,20 +889,17 @@ class Sampler:
             Called with every result before it is yielded.
         overlap : bool
             Run the RGB resize and RGB2Q of frame ``t + 1`` in a worker thread while frame ``t``
-            is sampled and completed (PyTorch and the sampling kernel release the GIL). On two
-            cores, ``torch.set_num_threads(1)`` gives each of the two a core.
+            is sampled and completed (PyTorch and the sampling kernel release the GIL).
         stats : StreamStats, optional
             Receives the per-frame seconds; by default a new one, kept as :attr:`stream_stats`.
         check : str or SequenceCheck
             How ``completion="auto"`` decides with ``sense``: ``"sequence"`` (default) checks the
             first frames and then one in ten, completing the others with the running decision of
             :class:`~qguide.sensor.selfcheck.SequenceCheck` (kept as :attr:`stream_check`), so that
-            most frames cost one completion instead of ``2 * check_folds + 1``; ``"background"``
-            the same schedule with the checks after the warm-up in a worker thread, each frame
-            completed at once with the running decision and a check's result used from ten frames
-            on (``SequenceCheck(lag=10)``: no frame waits for a check unless one takes longer than
-            ten frames); ``"frame"`` checks every frame (the results of :meth:`complete` frame by
-            frame); or a :class:`~qguide.sensor.selfcheck.SequenceCheck` of your own schedule.
+            most frames cost one completion instead of ``2 * check_folds + 1``; ``"background"``:
+            the checks after the warm-up in a worker thread, each used from ten frames on
+            (``SequenceCheck(lag=10)``), every frame completed at once; ``"frame"`` checks every
+            frame (:meth:`complete` frame by frame); or a ``SequenceCheck`` of your own.
         pattern_check : None, str or PatternCheck
             With ``sense`` and ``kind="importance"``: ``"sequence"`` (or a
             :class:`~qguide.sensor.patterncheck.PatternCheck`, kept as :attr:`stream_pattern_check`)

@@ -200,18 +200,12 @@ def simulate(sampler, frames: Sequence, budget, kind: str = "importance", depth_
     metrics = _checked_metrics(metrics)
     if len(frames) == 0:
         raise ConfigError("simulate: no frames")
-    from qguide.sensor.sampler import _sequence_check
-
     dt = sampler.spec.depth_threshold if depth_threshold is None else float(depth_threshold)
     dt = float("inf") if dt is None else float(dt)
     rng = np.random.default_rng(seed)
     if previous and not get_kind(kind).two_pass:
         raise ConfigError(f"simulate: previous= is for two-pass kinds (twopass_rule), not {kind!r}")
-    from qguide.sensor.online import BackgroundChecks
-
-    seq_check = _sequence_check(check, sampler.check_margin, sampler.check_weights)
-    loop = _Sequence(check=seq_check, chain=bool(previous), pattern=as_pattern_check(pattern_check, kind, "simulate"),
-                     background=BackgroundChecks(threaded=False) if seq_check is not None and seq_check.lag else None)
+    loop = _Sequence.of(sampler, check, bool(previous), as_pattern_check(pattern_check, kind, "simulate"))
     rows, skipped, total = [], {}, 0.0
     for i in tqdm(range(len(frames)), desc="simulate", disable=not progress, leave=False):
         loop.index = len(rows)
@@ -238,6 +232,16 @@ class _Sequence:
     previous: np.ndarray | None = None
     pattern: object = None
     background: object = None  # BackgroundChecks (computed at once) of a check with lag >= 1
+
+    @classmethod
+    def of(cls, sampler, check, chain: bool, pattern) -> "_Sequence":
+        """The loop's state before the first frame, ``check`` as :meth:`Sampler.stream` takes it."""
+        from qguide.sensor.online import BackgroundChecks
+        from qguide.sensor.sampler import _sequence_check
+
+        seq = _sequence_check(check, sampler.check_margin, sampler.check_weights)
+        lagged = seq is not None and seq.lag > 0
+        return cls(check=seq, chain=chain, pattern=pattern, background=BackgroundChecks(threaded=False) if lagged else None)
 
 
 def _simulate_frame(sampler, f, budget, kind: str, dt: float, metrics: tuple[str, ...], rng, skipped: dict[str, int],
