@@ -31,12 +31,15 @@ chromium:
 	  (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null) || \
 	  echo "chromium not installed: the browser test will be skipped"; }
 
+# one worker process per core (pytest-xdist), each test file in one worker (its fixtures built once)
+XDIST  := -n auto --dist loadfile
+
 test: $(STAMP) chromium
-	$(PY) -m pytest tests src/qguide
+	$(PY) -m pytest tests src/qguide $(XDIST)
 
 # the same without the end-to-end pipeline runs (marked slow): a developer's quick loop
 test-fast: $(STAMP)
-	$(PY) -m pytest tests src/qguide -m "not slow"
+	$(PY) -m pytest tests src/qguide -m "not slow" $(XDIST)
 
 # the manual: docs/*.md and the API reference generated from the docstrings; a warning fails the build
 docs: $(STAMP)

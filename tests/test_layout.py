@@ -44,6 +44,7 @@ def test_old_module_paths_still_import_with_a_warning(old, new):
         mod = importlib.import_module(old)
     assert mod is importlib.import_module(new)
     assert any(issubclass(w.category, DeprecationWarning) and new in str(w.message) for w in caught)
+    assert mod.__spec__.name == new  # the new module keeps its own spec (a package stays one)
 
 
 def test_public_names_of_the_readme_keep_working():

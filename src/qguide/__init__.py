@@ -93,10 +93,14 @@ class _MovedModuleLoader:
 
         warnings.warn(f"{spec.name} moved to {self.new}; the old name goes in the next release",
                       DeprecationWarning, stacklevel=3)
-        return importlib.import_module(self.new)
+        module = importlib.import_module(self.new)
+        self._spec = module.__spec__
+        return module
 
     def exec_module(self, module):
-        pass
+        # importlib has just set the old name's spec on the module: give it back its own, or the
+        # new module would stop being a package (importlib.resources.files of it fails)
+        module.__spec__ = self._spec
 
 
 import sys as _sys  # noqa: E402
