@@ -29,7 +29,18 @@ def test_bench_online_smoke(capsys):
                    "x reference", "patterns identical", "check='frame': self-check on 3 of 3 frames",
                    "check='sequence': self-check on 3 of 3 frames",  # 3 frames: all in the warm-up
                    "second pass of twopass (the model's rgbd2q", "second pass  p50", "first pass   p50",
-                   "rgbd2q       p50"):  # the indoor model ships its rgbd2q
+                   "rgbd2q       p50",  # the indoor model ships its rgbd2q
+                   "second pass, guide inside p50", "guide wait", "sensor       p50",  # the guide ahead, and not
+                   "check='background': self-check on 3 of 3 frames"):
+        assert needle in out, needle
+
+
+def test_bench_stream_check_smoke(capsys):
+    mod = _load("bench_stream_check")
+    assert mod.main(["--size", "64x48", "--frames", "12", "--rounds", "1"]) == 0
+    out = capsys.readouterr().out  # 12 frames: frame 10 is checked, in the sequence or in the background
+    for needle in ("64x48, B = 31, 12 frames", "sequence   after the warm-up", "background after the warm-up",
+                   "checked frames [10]", "reference computation p50"):
         assert needle in out, needle
 
 
