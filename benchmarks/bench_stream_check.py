@@ -18,12 +18,22 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import time
 
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-import bench_online as b  # noqa: E402
+def reference_ms(repeats: int = 5) -> list[float]:
+    """bench_online.py's fixed reference computation (a sigma-8 Gaussian filter of a fixed 480x640 map), ms."""
+    from scipy.ndimage import gaussian_filter
+
+    ref = np.random.default_rng(30).random((480, 640))
+    out = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        gaussian_filter(ref, 8.0, mode="nearest")
+        out.append((time.perf_counter() - t) * 1e3)
+    return out
 
 
 def main(argv=None) -> int:
@@ -38,15 +48,17 @@ def main(argv=None) -> int:
 
     from qguide.sensor.sampler import Sampler
 
+    from qguide.data.synthetic import synthesize_frame
+
     torch.set_num_threads(args.threads)
     w, h = (int(v) for v in args.size.lower().split("x"))
     n = max(4, args.frames)
     s = Sampler.from_pretrained(args.model, device="cpu", verbose=False)
-    frames = [b._frame(h, w, seed=i) for i in range(n)]
+    frames = [(f.rgb, f.depth) for f in (synthesize_frame(w, h, seed=i) for i in range(n))]
     budget = max(1, int(round(0.01 * h * w)))
     sense = lambda i, m: s.sense(frames[i][1], m)  # noqa: E731
     list(s.stream([frames[0][0]], budget, sense=sense))  # warm-up: loads the networks
-    ref = b.reference_seconds(5)
+    ref = reference_ms()
     print(f"{w}x{h}, B = {budget}, {n} frames, {args.threads} threads, load average {os.getloadavg()[0]:.1f}")
     for _ in range(max(1, args.rounds)):
         for check in ("sequence", "background"):
@@ -57,8 +69,8 @@ def main(argv=None) -> int:
             print(f"  {check:<10} after the warm-up: complete p50 {np.median(c):7.1f} ms, p95 "
                   f"{np.percentile(c, 95):7.1f}, max {c.max():7.1f}; checked frames {idx}: {at} ms; "
                   f"weights {sorted(set(r.network_weight for r in out))}")
-    ref += b.reference_seconds(5)
-    print(f"  reference computation p50 {1e3 * float(np.median(ref)):.2f} ms")
+    ref += reference_ms()
+    print(f"  reference computation p50 {float(np.median(ref)):.2f} ms")
     return 0
 
 
