@@ -616,7 +616,11 @@ def test_simulate_cli(run, tmp_path):
     _one_line_error(_cli("simulate", "--model", run, "--data", run / "data", "--against", "gird"), "gird")
     r = _cli("simulate", "--model", run, "--data", run / "data", "--split", "test", "--quiet", "--check", "sequence")
     assert r.returncode == 0, r.stderr
-    assert "(the frames as a sequence: the self-check on 1 of 1" in r.stdout
+    assert "(the frames as a sequence: the self-check on 1 of 1" in r.stdout and "background" not in r.stdout
+    r = _cli("simulate", "--model", run, "--data", run / "data", "--split", "test", "--quiet", "--check", "background")
+    assert r.returncode == 0, r.stderr
+    assert "decision between; the checks after the warm-up in the background, each used from 10 frames later)" \
+        in r.stdout
 
 
 def test_linear_completion_option(run, frames):

@@ -303,7 +303,8 @@ def cmd_simulate(args) -> int:
           + (", completed by linear interpolation" if sampler.completion == "linear" else ""))
     print(res.describe())
     seq = (f" (the frames as a sequence: the self-check on {s['checked']} of {s['frames']}, Sampler.stream's running "
-           "decision between)")
+           "decision between" + ("; the checks after the warm-up in the background, each used from 10 frames later"
+                                 if args.check == "background" else "") + ")")
     print(res.describe_completions() + ((" (the self-check of every frame on its own samples)" if args.check == "frame"
                                          else seq) if sampler.completion == "auto" else ""))
     if "pattern_check" in s:
