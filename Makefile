@@ -31,8 +31,9 @@ chromium:
 	  (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null) || \
 	  echo "chromium not installed: the browser test will be skipped"; }
 
-# one worker process per core (pytest-xdist), each test file in one worker (its fixtures built once)
-XDIST  := -n auto --dist loadfile
+# one worker process per core, at most 4 (pytest-xdist; each builds its own tiny runs), each test file
+# in one worker (its fixtures built once)
+XDIST  := -n auto --maxprocesses 4 --dist loadfile
 
 test: $(STAMP) chromium
 	$(PY) -m pytest tests src/qguide $(XDIST)
