@@ -106,10 +106,3 @@ class GuideAhead:
     def pending(self) -> bool:
         """Whether a guide map has been started and not taken."""
         return self._pending is not None
-
-    def close(self) -> None:
-        """Drop the pending map and stop the worker thread."""
-        self._pending = None
-        if self._pool is not None:
-            self._pool.shutdown(wait=True)
-            self._pool = None

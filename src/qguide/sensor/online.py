@@ -197,8 +197,6 @@ class BackgroundChecks:
     def __init__(self, threaded: bool = True):
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="qguide-check") if threaded else None
         self._pending: list[tuple[int, Any]] = []
-        #: seconds the sequence waited for checks that had not finished
-        self.waited = 0.0
 
     def start(self, index: int, run: Callable[[], Any]) -> None:
         """Begin the check of frame ``index`` (``run() -> SelfCheck or None``)."""
@@ -209,9 +207,7 @@ class BackgroundChecks:
         while self._pending and self._pending[0][0] + check.lag <= index:
             i, item = self._pending.pop(0)
             if isinstance(item, Future):
-                t = time.perf_counter()
-                item = item.result()  # a check that failed raises here, in the sequence's thread
-                self.waited += time.perf_counter() - t
+                item = item.result()  # waits if need be; a check that failed raises here, in the sequence's thread
             if item is not None:
                 check.update(i, item)
 

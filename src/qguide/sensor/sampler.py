@@ -150,11 +150,10 @@ def _two_pass_maps(k, rgb: np.ndarray, first, budget: int, share: float, previou
         rgb = np.stack([_resize(x, small) for x in rgb])
         if prev is not None:
             prev = np.stack([cv2.resize(x, small[::-1], interpolation=cv2.INTER_NEAREST) for x in prev])
-    args = (translator,) if k.learned_map else ()
 
     def one(i):
-        kw = {} if guides is None or guides[i] is None else {"guide": guides[i]}
-        return np.asarray(with_previous(k.map_fn(rgb[i], fp[i], *args, **kw), None if prev is None else prev[i], 0.0),
+        args = (translator, None if guides is None else guides[i]) if k.learned_map else ()
+        return np.asarray(with_previous(k.map_fn(rgb[i], fp[i], *args), None if prev is None else prev[i], 0.0),
                           dtype=np.float32)
 
     return np.stack([one(i) for i in range(n)])
@@ -1034,10 +1033,7 @@ class Sampler:
 
     def _complete_one(self, pred, rgb: np.ndarray, sparse: np.ndarray, budget, mode):
         """(dense, the network's weight, SelfCheck or None) of one frame with a network."""
-        from qguide.sensor.density import completion_size
-
-        b = int((sparse > 0).sum()) if budget is None else int(budget)
-        size = completion_size(sparse, b, self.spec.train_shape, self.spec.train_budget, self.scale_tolerance)
+        size = self._completion_size(sparse, budget)
         t0 = time.perf_counter()
         y_net = self._network_pass(pred, rgb, sparse, size)
         t1 = time.perf_counter()
@@ -1087,18 +1083,21 @@ class Sampler:
         SelfCheck or None
             None when the model completes ``kind`` by interpolation (nothing to check).
         """
-        from qguide.sensor.density import completion_size
-
         rgb, single = _as_batch_rgb(rgb)
         if not single:
             raise DataError(f"check takes one (H, W, 3) frame, got shape {rgb.shape}")
         sp = _as_batch_sparse(sparse, rgb.shape[:3])[0]
         if self._network_for(kind, completion="auto")[0] is None:
             return None
-        pred = self.predictor(kind, completion="auto")
-        b = int((sp > 0).sum()) if budget is None else int(budget)
-        size = completion_size(sp, b, self.spec.train_shape, self.spec.train_budget, self.scale_tolerance)
-        return self._check_one(pred, rgb[0], sp, size)
+        return self._check_one(self.predictor(kind, completion="auto"), rgb[0], sp, self._completion_size(sp, budget))
+
+    def _completion_size(self, sparse: np.ndarray, budget) -> tuple[int, int]:
+        """Where the network completes one frame's samples: :func:`~qguide.sensor.density.completion_size`
+        for the budget (default: the samples with a depth)."""
+        from qguide.sensor.density import completion_size
+
+        b = int((sparse > 0).sum()) if budget is None else int(budget)
+        return completion_size(sparse, b, self.spec.train_shape, self.spec.train_budget, self.scale_tolerance)
 
     def sense(self, depth, mask, depth_threshold: float | None = None) -> np.ndarray:
         """What the sensor returns: ground truth at the pattern's pixels, 0 elsewhere and beyond DT.
