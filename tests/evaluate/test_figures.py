@@ -206,7 +206,7 @@ def test_paper_preset_is_the_papers_method_and_others_name_their_additions():
     assert paper_differences(load_config(preset="paper")) == []
     quick = " ".join(paper_differences(load_config(preset="quick")))
     for needle in ("blurred", "linear interpolation", "train.recon_finetune.from_rand", "train.recon_branch.warm_start",
-                   "grid_fraction",
+                   "grid_fraction", "train.rgbd2q_branch",
                    "zoom + crop", "Pix2PixHD", "train.rgb2q.adversarial"):
         assert needle in quick, needle
     assert "train_oracle" not in quick  # the demo feeds oracle patterns to DepthReconQ, as the paper does

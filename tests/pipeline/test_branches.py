@@ -196,6 +196,38 @@ def test_further_branch_networks_start_from_the_first_branch(tmp_path):
     assert "recon_random@rel" in on["recon_importance@rel"].deps
 
 
+def test_further_branch_translators_start_from_the_first_branch(tmp_path):
+    """With train.recon_branch.warm_start, rgb2q@rel and rgbd2q@rel start from the first branch's
+    translators (recipes train.rgb2q_branch / train.rgbd2q_branch, the branch's own Q maps) and
+    depend on them; the first branch is untouched, and off keeps the branches apart."""
+    from qguide.core.store import file_digest
+    from qguide.pipeline.stages import build_stages
+
+    common = ['evaluation.metrics=["rel"]', "train.rgb2q_branch.epochs=1", "train.rgbd2q.epochs=2",
+              "train.rgbd2q_branch.epochs=1"]
+    off_cfg, on_cfg = _cfg(*common), _cfg(*common, "train.recon_branch.warm_start=true")
+    off = {s.name: s for s in build_stages(off_cfg)}
+    on = {s.name: s for s in build_stages(on_cfg)}
+    for t in ("rgb2q", "rgbd2q"):
+        assert t not in off[f"{t}@rel"].deps and t in on[f"{t}@rel"].deps
+        assert f"train.{t}_branch" in on[f"{t}@rel"].reads and f"train.{t}_branch" not in off[f"{t}@rel"].reads
+    a, b = fingerprints(off_cfg), fingerprints(on_cfg)
+    assert all(a[s] == b[s] for s in ("rgb2q", "rgbd2q", "qmaps")) and a["rgb2q@rel"] != b["rgb2q@rel"]
+    more = fingerprints(_cfg(*common, "train.recon_branch.warm_start=true", "train.rgbd2q_branch.epochs=3"))
+    changed = {k for k in b if b[k] != more[k]}
+    assert "rgbd2q@rel" in changed and not changed & {"rgb2q", "rgbd2q", "rgb2q@rel", "qmaps@rel", "sigma@rel"}
+    wanted = ["data", "check", "recon_random", "qmaps", "rgb2q", "rgbd2q", "recon_random@rel", "qmaps@rel",
+              "rgb2q@rel", "rgbd2q@rel"]
+    run = run_pipeline(tmp_path / "run", on_cfg, stages=wanted, progress=False, log=lambda _m: None)
+    for t in ("rgb2q", "rgbd2q"):
+        first = run.layout_for(None).stage_dir(t) / "best.safetensors"
+        done = json.loads((run.layout_for("rel").stage_dir(t) / "done.json").read_text())
+        assert done["fingerprint"]["init_from"] == file_digest(first)  # the first branch's weights
+        assert done["epochs_run"] == 1  # train.<t>_branch.epochs
+        first_done = json.loads((first.parent / "done.json").read_text())
+        assert "init_from" not in first_done["fingerprint"]
+
+
 def test_branch_importance_recipe_reaches_only_the_branch_own_pattern_networks():
     """train.recon_branch_importance: the recipe of a further branch's importance networks (started
     from the branch's DepthReconRand); what it does not set is train.recon_branch's. Only those

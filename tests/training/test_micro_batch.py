@@ -75,3 +75,23 @@ def test_auto_micro_batch_trains_with_little_memory(tmp_path, monkeypatch, capsy
     assert best.is_file()
     assert "micro-batches of 1 frames" in capsys.readouterr().out
     assert np.isfinite(float((tmp_path / "log.csv").read_text().splitlines()[1].split(",")[1]))
+
+
+def test_cpu_training_lays_weights_out_channels_last_and_checkpoints_stay_contiguous(tmp_path):
+    """On the CPU a task's network trains channels-last (oneDNN's faster layout); a step changes
+    nothing of that, and the checkpoint it writes is contiguous and loads into a plain network."""
+    from qguide.core.checkpoint import load_weights, save_checkpoint
+
+    task = _task(tmp_path, 0)
+    assert task.env.memory_format == torch.channels_last
+    convs = [p for p in task.model.parameters() if p.dim() == 4]
+    assert convs and all(p.is_contiguous(memory_format=torch.channels_last) for p in convs)
+    assert any(not p.is_contiguous() for p in convs)  # (a 1x1 or one-channel kernel is both)
+    batch = next(iter(torch.utils.data.DataLoader(task.train_data, batch_size=4)))
+    task.training_step(batch, Share(1, None, 4))
+    assert all(p.is_contiguous(memory_format=torch.channels_last) for p in convs)
+    path = save_checkpoint(tmp_path / "w.safetensors", task.model, "fusionnet", task.model_kwargs)
+    plain = create_model("fusionnet", None, **task.model_kwargs)
+    load_weights(path, plain)
+    for (k, a), (_, b) in zip(task.model.state_dict().items(), plain.state_dict().items()):
+        assert torch.equal(a, b), k

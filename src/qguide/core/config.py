@@ -243,6 +243,10 @@ RECIPES: dict[str, tuple[type, str | None, str]] = {
     "gofer": (ReconSettings, "recon", "the members of Gofer et al.'s ensemble (stage gofer)"),
     "rgb2q": (RGB2QTraining, "base", "the RGB2Q translator (Step 3, stage rgb2q)"),
     "rgbd2q": (RGBD2QTraining, "base", "the two-pass translator rgbd2q (stage rgbd2q, the twopass kind)"),
+    "rgb2q_branch": (RGB2QTraining, "rgb2q", "with recon_branch.warm_start: a further metric branch's RGB2Q, "
+                                             "retrained from the first branch's (rgb2q@<m>)"),
+    "rgbd2q_branch": (RGBD2QTraining, "rgbd2q", "with recon_branch.warm_start: a further metric branch's two-pass "
+                                                "translator, retrained from the first branch's (rgbd2q@<m>)"),
 }
 
 

@@ -21,14 +21,35 @@ from qguide.core.store import FrameStore
 RGB2Q_KEYS = ("rgb2q.name", "rgb2q.size", "train.rgb2q")
 
 
+def translator_branch_start(cfg, stage: str, branch: str | None) -> bool:
+    """Whether translator stage ``stage`` (``rgb2q``, ``rgbd2q``) of metric branch ``branch`` starts
+    from the first branch's translator: ``train.recon_branch.warm_start`` in a further branch,
+    with the recipe ``train.<stage>_branch``. The branch's Q maps (its targets) are its own: only
+    the starting weights are shared."""
+    from qguide.core.config import RECIPES
+    from qguide.pipeline.recon_stages import WARM_START_KEY
+
+    return bool(branch) and f"{stage}_branch" in RECIPES and bool(cfg[WARM_START_KEY])
+
+
+def _branch_start(ctx, name: str) -> tuple[str, object]:
+    """The recipe role and starting checkpoint (or None) of translator stage ``name`` in ``ctx``'s branch."""
+    if ctx.stage.branch and name in ctx.stage.deps:  # warm: it waits for the first branch's translator
+        return f"{name}_branch", ctx.run.layout_for(None).stage_dir(name) / "best.safetensors"
+    return name, None
+
+
 def stage_rgb2q(ctx) -> dict:
     """Train RGB2Q on (RGB, Q) pairs of the training split (validation split for early stopping),
-    with the ``[train.rgb2q]`` recipe."""
+    with the ``[train.rgb2q]`` recipe (in a further metric branch with a warm start: from the first
+    branch's RGB2Q, with ``[train.rgb2q_branch]``)."""
     qmap = functools.partial(ctx.layout.qmaps().find, shape=ctx.frame_shape())
-    return train_rgb2q_stage(ctx.cfg, ctx.split("train"), ctx.split("validation"), qmap, ctx.out, ctx.progress)
+    role, init = _branch_start(ctx, "rgb2q")
+    return train_rgb2q_stage(ctx.cfg, ctx.split("train"), ctx.split("validation"), qmap, ctx.out, ctx.progress,
+                             role=role, init=init)
 
 
-def train_rgb2q_stage(c, train, val, qmap, out, progress: bool = True) -> dict:
+def train_rgb2q_stage(c, train, val, qmap, out, progress: bool = True, role: str = "rgb2q", init=None) -> dict:
     """Train the translator of stage ``rgb2q`` (paper Step 3): the training of the pipeline's
     stage and of ``qguide train rgb2q`` alike.
 
@@ -43,20 +64,24 @@ def train_rgb2q_stage(c, train, val, qmap, out, progress: bool = True) -> dict:
     out : path
         The stage's folder (checkpoints, ``log.csv``, ``done.json``).
     progress : bool
+    role : str
+        The recipe (``rgb2q``; ``rgb2q_branch`` for a further branch's warm start).
+    init : path, optional
+        Starting weights (the first branch's RGB2Q).
 
     Returns
     -------
     dict
-        The stage's ``info``: ``checkpoint``, ``seconds``.
+        The stage's ``info``: ``checkpoint``, ``seconds`` (and ``started_from``).
     """
     from qguide.pipeline.recon_stages import train_config
     from qguide.training import train_rgb2q
 
     t = time.time()
     best = train_rgb2q(c.rgb2q.name, {"size": c.rgb2q.size}, train, val, qmap,
-                       train_config(c, "rgb2q", int(c.run.seed), c.run.device, progress), out,
-                       depth_threshold=float(c.sampling.depth_threshold))
-    return {"checkpoint": str(best), "seconds": time.time() - t}
+                       train_config(c, role, int(c.run.seed), c.run.device, progress), out,
+                       depth_threshold=float(c.sampling.depth_threshold), init_checkpoint=init)
+    return {"checkpoint": str(best), "seconds": time.time() - t, **({"started_from": str(init)} if init else {})}
 
 
 #: what stage ``rgbd2q`` reads: the translator's size and its guide (the run's RGB2Q), its recipe, and
@@ -69,7 +94,9 @@ def stage_rgbd2q(ctx) -> dict:
     """Train the two-pass translator ``rgbd2q`` (:mod:`qguide.rgb2q.rgbd2q`) on the training
     split's true Q maps with the ``[train.rgbd2q]`` recipe: RGB2Q's loop and target, its inputs
     a first pass of a share drawn per item from the shares of the kinds that use it, the branch's
-    trained RGB2Q riding inside it, frozen, as its guide (``RGBD2Q(guide=...)``)."""
+    trained RGB2Q riding inside it, frozen, as its guide (``RGBD2Q(guide=...)``). In a further
+    metric branch with a warm start it starts from the first branch's translator (its own guide
+    loaded over that one's), with ``[train.rgbd2q_branch]``."""
     from qguide.patterns.kinds import get_kind
     from qguide.pipeline.recon_stages import train_config
     from qguide.pipeline.sampling_stages import importance_kinds
@@ -84,10 +111,12 @@ def stage_rgbd2q(ctx) -> dict:
     t = time.time()
     kwargs = {"size": c.rgb2q.size, "guide": c.rgb2q.name, "guide_size": c.rgb2q.size}
     first = FirstPass(ctx.budget(), shares, dt, guide=str(ctx.layout.rgb2q_checkpoint))
+    role, init = _branch_start(ctx, name)
     best = train_rgb2q(name, kwargs, ctx.split("train"), ctx.split("validation"), qmap,
-                       train_config(c, name, int(c.run.seed), c.run.device, ctx.progress), ctx.out,
-                       depth_threshold=dt, first=first)
-    return {"checkpoint": str(best), "seconds": time.time() - t, "shares": list(shares), "guide": c.rgb2q.name}
+                       train_config(c, role, int(c.run.seed), c.run.device, ctx.progress), ctx.out,
+                       depth_threshold=dt, first=first, init_checkpoint=init)
+    return {"checkpoint": str(best), "seconds": time.time() - t, "shares": list(shares), "guide": c.rgb2q.name,
+            **({"started_from": str(init)} if init else {})}
 
 
 def write_qhats(model, frames: Sequence[tuple[str, str]], datasets: Mapping[str, FrameDataset],

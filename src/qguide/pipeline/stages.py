@@ -107,12 +107,16 @@ def learned_stages() -> list[str]:
 
 def warm_start(cfg, stage: str, metric: str) -> bool:
     """Whether stage ``stage`` of metric branch ``metric`` is a network started from the first
-    branch's ``stage`` (``train.recon_branch.warm_start``, a kind whose patterns are the same in
-    every branch)."""
+    branch's ``stage`` (``train.recon_branch.warm_start``): a depth-completion network of a kind
+    whose patterns are the same in every branch, or a translator (``rgb2q``, ``rgbd2q``: its
+    target is the branch's own Q, its start the first branch's translator, its recipe
+    ``train.<stage>_branch``)."""
     from qguide.pipeline.recon_stages import branch_start, same_patterns_in_every_branch
+    from qguide.pipeline.rgb2q_stages import translator_branch_start
 
-    return (stage.startswith("recon_") and branch_start(cfg, metric)
-            and same_patterns_in_every_branch(stage[len("recon_"):]))
+    if stage.startswith("recon_"):
+        return branch_start(cfg, metric) and same_patterns_in_every_branch(stage[len("recon_"):])
+    return stage in ("rgb2q", *translator_stages()) and translator_branch_start(cfg, stage, metric)
 
 
 def _branch(st: Stage, metric: str, branched: set[str], warm: bool = False, cfg=None) -> Stage:
@@ -122,6 +126,11 @@ def _branch(st: Stage, metric: str, branched: set[str], warm: bool = False, cfg=
         reads = recon_reads(st.name[len("recon_"):], metric, cfg) + ("sampling.metric",)
         if warm:  # started from the first branch's network of the same kind
             deps += (st.name,)
+    elif warm:  # a translator started from the first branch's, with the branch recipe
+        from qguide.pipeline.recon_stages import WARM_START_KEY
+
+        reads += (f"train.{st.name}_branch", WARM_START_KEY)
+        deps += (st.name,)
     return dataclasses.replace(st, name=f"{st.name}@{metric}", deps=deps,
                                doc=f"{st.doc} [M = {metric}]" + (" (from the first branch's)" if warm else ""),
                                branch=metric, reads=tuple(dict.fromkeys(reads)),

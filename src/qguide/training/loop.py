@@ -133,6 +133,21 @@ class TrainEnv:
             loss.backward()
             opt.step()
 
+    @property
+    def memory_format(self) -> torch.memory_format:
+        """How the networks' weights (and so their activations) are laid out while they train.
+
+        Channels-last on the CPU, where oneDNN's convolutions run faster on it (a training step
+        of the demo's FusionNet 1.2x, its forward 1.5x, on 2 cores of an AMD EPYC); contiguous on
+        CUDA, as before. Checkpoints are written contiguous either way, so this changes no file
+        format, only the order of float sums inside a convolution.
+        """
+        return torch.channels_last if self.device.type == "cpu" else torch.contiguous_format
+
+    def place(self, module: torch.nn.Module) -> torch.nn.Module:
+        """``module`` on the device, its 4-D weights in :attr:`memory_format`."""
+        return module.to(self.device, memory_format=self.memory_format)
+
     def wrap(self, module: torch.nn.Module) -> torch.nn.Module:
         """``module`` with synchronised BatchNorm in DistributedDataParallel under torchrun (else as is)."""
         return qdist.wrap_ddp(qdist.convert_sync_batchnorm(module, self.ctx), self.ctx)

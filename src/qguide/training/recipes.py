@@ -247,8 +247,11 @@ class BranchRecipe(ReconSettings):
         The networks of a further metric branch (``evaluation.metrics``) retrain from the
         closest network there is: DepthReconRand, DepthReconGrid and DepthReconSP from the first
         branch's network of their kind (with this recipe), the importance networks from the
-        branch's DepthReconRand (with ``[train.recon_branch_importance]``). False: every branch
-        trains its networks like the first (``[train.recon]``, ``[train.recon_finetune]``).
+        branch's DepthReconRand (with ``[train.recon_branch_importance]``), and the translators
+        (RGB2Q, the two-pass ``rgbd2q``) from the first branch's, on the branch's own Q maps
+        (with ``[train.rgb2q_branch]``, ``[train.rgbd2q_branch]``). False: every branch trains
+        its networks like the first (``[train.recon]``, ``[train.recon_finetune]``,
+        ``[train.rgb2q]``, ``[train.rgbd2q]``).
     """
 
     warm_start: bool = setting(False, "further metric branches retrain from the first branch's networks "

@@ -76,6 +76,19 @@ def _build(name: str, model_kwargs: dict):
 
 
 # ------------------------------------------------------------------ reconstruction
+def _start_from(init_checkpoint, model, out_dir) -> str | None:
+    """Load the starting weights ``init_checkpoint`` into ``model`` unless ``out_dir`` holds a run
+    to resume; returns their content digest for the fingerprint (None without a start): their
+    content, not their path, so that a copied or moved run folder resumes."""
+    if init_checkpoint is None:
+        return None
+    from qguide.core.store import file_digest
+
+    if not (Path(out_dir) / "last.safetensors").is_file():
+        load_weights(init_checkpoint, model)
+    return file_digest(init_checkpoint)
+
+
 class ReconTask:
     """Depth completion: ``P(RGB, sparse) -> depth`` with the loss of error measure M.
 
@@ -112,19 +125,11 @@ class ReconTask:
         self.metric_name = self.metric.name
         self.dt = float(depth_threshold)
         self.model_name = self.label = model_name
-        dev = env.device
 
         torch.manual_seed(derive_seed(cfg.seed, "init", model_name))
-        model = _build(model_name, model_kwargs).to(dev)
+        model = env.place(_build(model_name, model_kwargs))
         self.model_kwargs = model.init_kwargs
-        init_from = None
-        if init_checkpoint is not None:
-            # the starting weights' content, not their path: a copied or moved run folder resumes
-            from qguide.core.store import file_digest
-
-            init_from = file_digest(init_checkpoint)
-            if not (Path(out_dir) / "last.safetensors").is_file():
-                load_weights(init_checkpoint, model)
+        init_from = _start_from(init_checkpoint, model, out_dir)
         # under torchrun: BatchNorm on the global batch, DDP averages the gradients (``net``); ``model``
         # stays the un-wrapped module that validates and goes to the checkpoints
         ctx = env.ctx
@@ -431,7 +436,7 @@ class RGB2QTask:
     def __init__(self, model_name: str, model_kwargs: dict, train_frames: Sequence[Frame], val_frames: Sequence[Frame],
                  qmaps: Callable[[str], np.ndarray], cfg, env: TrainEnv, out_dir, options: dict,
                  depth_threshold: float = np.inf, discriminator_kwargs: dict | None = None,
-                 first: FirstPass | None = None):
+                 first: FirstPass | None = None, init_checkpoint=None):
         from qguide.nets.pix2pixhd import VGG19Features
         from qguide.rgb2q.translators import create_translator, translator_spec
 
@@ -443,12 +448,13 @@ class RGB2QTask:
         self.cfg, self.env = cfg, env
         self.model_name = model_name = spec.name
         self.dt = dt = float(depth_threshold)
-        dev = env.device
 
         torch.manual_seed(derive_seed(cfg.seed, "init", model_name))
         kw = dict(model_kwargs or {})
-        G = create_translator(model_name, size=kw.pop("size", None), **kw).to(dev)
+        G = env.place(create_translator(model_name, size=kw.pop("size", None), **kw))
         self.model_kwargs = kwargs = G.init_kwargs
+        init_from = _start_from(init_checkpoint, G, out_dir)
+        self.validate_start = init_from is not None  # the starting weights compete for best (epoch 0)
         obj = rgb2q_objective(options, spec.adversarial, kwargs, discriminator_kwargs)
         self.power = power = obj["power"]
         self.adversarial = adversarial = obj["adversarial"]
@@ -462,7 +468,7 @@ class RGB2QTask:
         optimizers = {"model": torch.optim.Adam(G.parameters(), lr=lr, betas=betas, weight_decay=cfg.weight_decay)}
         if adversarial:
             try:
-                D = spec.discriminator(**self.dk).to(dev)
+                D = env.place(spec.discriminator(**self.dk))
             except TypeError as exc:
                 raise ConfigError(f"bad parameters for the discriminator of {model_name!r}: {exc}") from None
             modules["discriminator"] = D
@@ -470,7 +476,7 @@ class RGB2QTask:
         schedulers = {k: torch.optim.lr_scheduler.ReduceLROnPlateau(o, mode="max", factor=cfg.lr_factor,
                                                                     patience=cfg.lr_patience, min_lr=cfg.min_lr)
                       for k, o in optimizers.items()}
-        self.vgg = VGG19Features.from_file(options["vgg_weights"]).to(dev) if obj["vgg"] else None
+        self.vgg = env.place(VGG19Features.from_file(options["vgg_weights"])) if obj["vgg"] else None
         # under torchrun: generator and discriminator in DDP (their gradients averaged over ranks);
         # ``modules`` keeps the un-wrapped networks for validation and checkpoints. Pix2PixHD uses
         # InstanceNorm (per sample), so there is no BatchNorm to synchronise (converted anyway).
@@ -497,7 +503,7 @@ class RGB2QTask:
                                        adversarial=adversarial, depth_threshold=dt, discriminator=self.dk,
                                        l1_weight=self.l1w, fm_weight=self.fm_weight, vgg=obj["vgg"],
                                        vgg_weight=self.vgg_weight, train=names_hash(train_frames),
-                                       val=names_hash(val_frames))
+                                       val=names_hash(val_frames), **({"init_from": init_from} if init_from else {}))
         self.extra = {"task": "rgb2q", "q_power": power, "q_scale": float(scale), "adversarial": adversarial,
                       "depth_threshold": dt, "discriminator_kwargs": self.dk, "train_config": config_record(cfg),
                       **({"first_pass": first_record} if first is not None else {})}
@@ -585,7 +591,7 @@ def train_rgb2q(model_name: str, model_kwargs: dict, train_frames: Sequence[Fram
                 qmaps: Callable[[str], np.ndarray], cfg, out_dir, power: float | None = None,
                 adversarial: bool | None = None, depth_threshold: float = np.inf, discriminator_kwargs: dict | None = None,
                 l1_weight: float | None = None, fm_weight: float | None = None, vgg_weights=None,
-                vgg_weight: float | None = None, first: FirstPass | None = None) -> Path:
+                vgg_weight: float | None = None, first: FirstPass | None = None, init_checkpoint=None) -> Path:
     """Train an RGB2Q translator on (RGB, Q) pairs (paper Step 3); returns the best checkpoint path.
 
     Parameters
@@ -623,6 +629,10 @@ def train_rgb2q(model_name: str, model_kwargs: dict, train_frames: Sequence[Fram
         For a two-pass translator (``rgbd2q``, :mod:`qguide.rgb2q.rgbd2q`), required there and
         refused elsewhere: the first passes its inputs are made of
         (:class:`~qguide.training.data.FirstPass`); the target, loss and loop are RGB2Q's.
+    init_checkpoint : path, optional
+        Start from this checkpoint of the same translator (a further metric branch's warm start;
+        a guide given by ``first`` is loaded over the one it holds); the starting weights compete
+        for ``best.safetensors`` as epoch 0, and their content enters the fingerprint.
 
     Returns
     -------
@@ -647,7 +657,8 @@ def train_rgb2q(model_name: str, model_kwargs: dict, train_frames: Sequence[Fram
                             vgg_weights=vgg_weights, vgg_weight=vgg_weight)
     env = TrainEnv.setup(cfg)
     task = RGB2QTask(spec.name, model_kwargs, train_frames, val_frames, qmaps, cfg, env, out_dir, options,
-                     depth_threshold=depth_threshold, discriminator_kwargs=discriminator_kwargs, first=first)
+                     depth_threshold=depth_threshold, discriminator_kwargs=discriminator_kwargs, first=first,
+                     init_checkpoint=init_checkpoint)
     return fit(task, cfg, out_dir)
 
 
