@@ -197,15 +197,17 @@ def test_further_branch_networks_start_from_the_first_branch(tmp_path):
 
 
 def test_further_branch_translators_start_from_the_first_branch(tmp_path):
-    """With train.recon_branch.warm_start, rgb2q@rel and rgbd2q@rel start from the first branch's
+    """With train.<t>_branch.warm_start, rgb2q@rel and rgbd2q@rel start from the first branch's
     translators (recipes train.rgb2q_branch / train.rgbd2q_branch, the branch's own Q maps) and
-    depend on them; the first branch is untouched, and off keeps the branches apart."""
+    depend on them; the first branch is untouched; off (and the depth networks' switch alone)
+    keeps the branches apart."""
     from qguide.core.store import file_digest
     from qguide.pipeline.stages import build_stages
 
     common = ['evaluation.metrics=["rel"]', "train.rgb2q_branch.epochs=1", "train.rgbd2q.epochs=2",
               "train.rgbd2q_branch.epochs=1"]
-    off_cfg, on_cfg = _cfg(*common), _cfg(*common, "train.recon_branch.warm_start=true")
+    switches = ("train.rgb2q_branch.warm_start=true", "train.rgbd2q_branch.warm_start=true")
+    off_cfg, on_cfg = _cfg(*common, "train.recon_branch.warm_start=true"), _cfg(*common, *switches)
     off = {s.name: s for s in build_stages(off_cfg)}
     on = {s.name: s for s in build_stages(on_cfg)}
     for t in ("rgb2q", "rgbd2q"):
@@ -213,7 +215,9 @@ def test_further_branch_translators_start_from_the_first_branch(tmp_path):
         assert f"train.{t}_branch" in on[f"{t}@rel"].reads and f"train.{t}_branch" not in off[f"{t}@rel"].reads
     a, b = fingerprints(off_cfg), fingerprints(on_cfg)
     assert all(a[s] == b[s] for s in ("rgb2q", "rgbd2q", "qmaps")) and a["rgb2q@rel"] != b["rgb2q@rel"]
-    more = fingerprints(_cfg(*common, "train.recon_branch.warm_start=true", "train.rgbd2q_branch.epochs=3"))
+    paper_protocol = {s.name: s for s in build_stages(load_config(preset="7scenes"))}  # it sets no translator switch
+    assert "rgb2q" not in paper_protocol["rgb2q@rel"].deps and "rgbd2q" not in paper_protocol["rgbd2q@rel"].deps
+    more = fingerprints(_cfg(*common, *switches, "train.rgbd2q_branch.epochs=3"))
     changed = {k for k in b if b[k] != more[k]}
     assert "rgbd2q@rel" in changed and not changed & {"rgb2q", "rgbd2q", "rgb2q@rel", "qmaps@rel", "sigma@rel"}
     wanted = ["data", "check", "recon_random", "qmaps", "rgb2q", "rgbd2q", "recon_random@rel", "qmaps@rel",

@@ -23,13 +23,12 @@ RGB2Q_KEYS = ("rgb2q.name", "rgb2q.size", "train.rgb2q")
 
 def translator_branch_start(cfg, stage: str, branch: str | None) -> bool:
     """Whether translator stage ``stage`` (``rgb2q``, ``rgbd2q``) of metric branch ``branch`` starts
-    from the first branch's translator: ``train.recon_branch.warm_start`` in a further branch,
-    with the recipe ``train.<stage>_branch``. The branch's Q maps (its targets) are its own: only
-    the starting weights are shared."""
+    from the first branch's translator: ``train.<stage>_branch.warm_start`` in a further branch,
+    trained with that recipe. The branch's Q maps (its targets) are its own: only the starting
+    weights are shared."""
     from qguide.core.config import RECIPES
-    from qguide.pipeline.recon_stages import WARM_START_KEY
 
-    return bool(branch) and f"{stage}_branch" in RECIPES and bool(cfg[WARM_START_KEY])
+    return bool(branch) and f"{stage}_branch" in RECIPES and bool(cfg[f"train.{stage}_branch.warm_start"])
 
 
 def _branch_start(ctx, name: str) -> tuple[str, object]:

@@ -247,15 +247,45 @@ class BranchRecipe(ReconSettings):
         The networks of a further metric branch (``evaluation.metrics``) retrain from the
         closest network there is: DepthReconRand, DepthReconGrid and DepthReconSP from the first
         branch's network of their kind (with this recipe), the importance networks from the
-        branch's DepthReconRand (with ``[train.recon_branch_importance]``), and the translators
-        (RGB2Q, the two-pass ``rgbd2q``) from the first branch's, on the branch's own Q maps
-        (with ``[train.rgb2q_branch]``, ``[train.rgbd2q_branch]``). False: every branch trains
-        its networks like the first (``[train.recon]``, ``[train.recon_finetune]``,
-        ``[train.rgb2q]``, ``[train.rgbd2q]``).
+        branch's DepthReconRand (with ``[train.recon_branch_importance]``). False: every branch
+        trains its networks like the first (``[train.recon]``, ``[train.recon_finetune]``). The
+        translators have switches of their own (:class:`RGB2QBranchRecipe`).
     """
 
     warm_start: bool = setting(False, "further metric branches retrain from the first branch's networks "
                                       "(false: trained like the first branch's)")
+
+
+@dataclass
+class RGB2QBranchRecipe(RGB2QTraining):
+    """The recipe of a further metric branch's RGB2Q (``[train.rgb2q_branch]``).
+
+    Attributes
+    ----------
+    warm_start : bool
+        RGB2Q of a further metric branch (``evaluation.metrics``) retrains on the branch's own Q
+        maps from the first branch's RGB2Q, with this recipe (what it does not set is
+        ``[train.rgb2q]``'s). False: it trains from scratch with ``[train.rgb2q]``, as the first.
+    """
+
+    warm_start: bool = setting(False, "a further metric branch's RGB2Q retrains from the first branch's "
+                                      "(false: from scratch, like the first branch's)")
+
+
+@dataclass
+class RGBD2QBranchRecipe(RGBD2QTraining):
+    """The recipe of a further metric branch's two-pass translator (``[train.rgbd2q_branch]``).
+
+    Attributes
+    ----------
+    warm_start : bool
+        ``rgbd2q`` of a further metric branch retrains on the branch's own Q maps from the first
+        branch's, the branch's own RGB2Q loaded over the guide it carried, with this recipe (what
+        it does not set is ``[train.rgbd2q]``'s). False: from scratch with ``[train.rgbd2q]``.
+    """
+
+    warm_start: bool = setting(False, "a further metric branch's two-pass translator retrains from the first "
+                                      "branch's (false: from scratch, like the first branch's)")
 
 
 @dataclass
@@ -337,4 +367,4 @@ def loop_fields() -> tuple[str, ...]:
                  if not f.metadata.get("inert") and f.name not in RESUMABLE) + ("seed",)
 
 
-__all__ = ["BranchRecipe", "FinetuneRecipe", "Q_POWER", "RGB2QConfig", "RGB2QObjective", "RGB2QSettings", "RGB2QTraining", "RGBD2QTraining", "ReconSettings", "RunSettings", "TrainConfig", "TrainSettings", "run_config"]
+__all__ = ["BranchRecipe", "FinetuneRecipe", "RGB2QBranchRecipe", "RGBD2QBranchRecipe", "Q_POWER", "RGB2QConfig", "RGB2QObjective", "RGB2QSettings", "RGB2QTraining", "RGBD2QTraining", "ReconSettings", "RunSettings", "TrainConfig", "TrainSettings", "run_config"]
