@@ -197,7 +197,7 @@ def test_further_branch_networks_start_from_the_first_branch(tmp_path):
 
 
 def test_further_branch_translators_start_from_the_first_branch(tmp_path):
-    """With train.<t>_branch.warm_start, rgb2q@rel and rgbd2q@rel start from the first branch's
+    """With train.rgb2q_branch.warm_start, rgb2q@rel and rgbd2q@rel start from the first branch's
     translators (recipes train.rgb2q_branch / train.rgbd2q_branch, the branch's own Q maps) and
     depend on them; the first branch is untouched; off (and the depth networks' switch alone)
     keeps the branches apart."""
@@ -206,7 +206,7 @@ def test_further_branch_translators_start_from_the_first_branch(tmp_path):
 
     common = ['evaluation.metrics=["rel"]', "train.rgb2q_branch.epochs=1", "train.rgbd2q.epochs=2",
               "train.rgbd2q_branch.epochs=1"]
-    switches = ("train.rgb2q_branch.warm_start=true", "train.rgbd2q_branch.warm_start=true")
+    switches = ("train.rgb2q_branch.warm_start=true",)
     off_cfg, on_cfg = _cfg(*common, "train.recon_branch.warm_start=true"), _cfg(*common, *switches)
     off = {s.name: s for s in build_stages(off_cfg)}
     on = {s.name: s for s in build_stages(on_cfg)}

@@ -96,7 +96,7 @@ from typing import Any, Iterator
 from qguide.core.settings import coerce, describe, retune, setting, validate_settings
 from qguide.core.errors import ConfigError
 from qguide.training.recipes import (BranchRecipe, FinetuneRecipe, ReconSettings, RGB2QBranchRecipe, RGB2QTraining,
-                                      RGBD2QBranchRecipe, RGBD2QTraining, RunSettings, TrainSettings)
+                                      RGBD2QTraining, RunSettings, TrainSettings)
 
 #: the configuration schema this qguide writes (``schema = 3`` at the top of every config.toml)
 SCHEMA = 4
@@ -244,9 +244,9 @@ RECIPES: dict[str, tuple[type, str | None, str]] = {
     "rgb2q": (RGB2QTraining, "base", "the RGB2Q translator (Step 3, stage rgb2q)"),
     "rgbd2q": (RGBD2QTraining, "base", "the two-pass translator rgbd2q (stage rgbd2q, the twopass kind)"),
     "rgb2q_branch": (RGB2QBranchRecipe, "rgb2q", "with warm_start: a further metric branch's RGB2Q, retrained "
-                                                 "from the first branch's (rgb2q@<m>)"),
-    "rgbd2q_branch": (RGBD2QBranchRecipe, "rgbd2q", "with warm_start: a further metric branch's two-pass "
-                                                    "translator, retrained from the first branch's (rgbd2q@<m>)"),
+                                                 "from the first branch's (rgb2q@<m>); the switch of both translators"),
+    "rgbd2q_branch": (RGBD2QTraining, "rgbd2q", "with rgb2q_branch.warm_start: a further metric branch's two-pass "
+                                                "translator, retrained from the first branch's (rgbd2q@<m>)"),
 }
 
 

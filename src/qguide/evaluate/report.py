@@ -152,12 +152,11 @@ def paper_differences(cfg) -> list[str]:
     if r.name == "pix2pixhd" and not cfg["train.rgb2q.adversarial"]:
         out.append("RGB2Q's generator is trained as a plain L1 regression onto Q (train.rgb2q.adversarial = false), "
                    "without Pix2PixHD's discriminators")
-    warm = [f"{what} {cfg[f'train.{role}.epochs']} epochs (train.{role})"
-            for role, what in (("rgb2q_branch", "RGB2Q"), ("rgbd2q_branch", "the two-pass translator"))
-            if cfg[f"train.{role}.warm_start"]]
-    if warm and len(list(dict.fromkeys([s.metric, *cfg.evaluation.metrics]))) > 1:
+    if cfg["train.rgb2q_branch.warm_start"] and len(list(dict.fromkeys([s.metric, *cfg.evaluation.metrics]))) > 1:
         out.append("the translators of the further metric branches retrain on their branch's own Q maps from the "
-                   f"first branch's: {', '.join(warm)}; the paper trains RGB2Q for each M from scratch")
+                   f"first branch's (train.rgb2q_branch.warm_start): RGB2Q {cfg['train.rgb2q_branch.epochs']} epochs "
+                   f"(train.rgb2q_branch), the two-pass translator {cfg['train.rgbd2q_branch.epochs']} "
+                   "(train.rgbd2q_branch); the paper trains RGB2Q for each M from scratch")
     return out
 
 

@@ -21,14 +21,18 @@ from qguide.core.store import FrameStore
 RGB2Q_KEYS = ("rgb2q.name", "rgb2q.size", "train.rgb2q")
 
 
+#: the switch of a further metric branch's translators (:class:`~qguide.training.recipes.RGB2QBranchRecipe`)
+TRANSLATOR_WARM_START_KEY = "train.rgb2q_branch.warm_start"
+
+
 def translator_branch_start(cfg, stage: str, branch: str | None) -> bool:
     """Whether translator stage ``stage`` (``rgb2q``, ``rgbd2q``) of metric branch ``branch`` starts
-    from the first branch's translator: ``train.<stage>_branch.warm_start`` in a further branch,
-    trained with that recipe. The branch's Q maps (its targets) are its own: only the starting
-    weights are shared."""
+    from the first branch's translator: :data:`TRANSLATOR_WARM_START_KEY` in a further branch,
+    trained with the recipe ``train.<stage>_branch``. The branch's Q maps (its targets) are its
+    own: only the starting weights are shared."""
     from qguide.core.config import RECIPES
 
-    return bool(branch) and f"{stage}_branch" in RECIPES and bool(cfg[f"train.{stage}_branch.warm_start"])
+    return bool(branch) and f"{stage}_branch" in RECIPES and bool(cfg[TRANSLATOR_WARM_START_KEY])
 
 
 def _branch_start(ctx, name: str) -> tuple[str, object]:

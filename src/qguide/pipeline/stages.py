@@ -109,7 +109,7 @@ def warm_start(cfg, stage: str, metric: str) -> bool:
     """Whether stage ``stage`` of metric branch ``metric`` is a network started from the first
     branch's ``stage``: a depth-completion network of a kind whose patterns are the same in every
     branch (``train.recon_branch.warm_start``), or a translator (``rgb2q``, ``rgbd2q``) with
-    ``train.<stage>_branch.warm_start`` (its target the branch's own Q, its start the first
+    ``train.rgb2q_branch.warm_start`` (its target the branch's own Q, its start the first
     branch's translator, its recipe ``train.<stage>_branch``)."""
     from qguide.pipeline.recon_stages import branch_start, same_patterns_in_every_branch
     from qguide.pipeline.rgb2q_stages import translator_branch_start
@@ -126,8 +126,10 @@ def _branch(st: Stage, metric: str, branched: set[str], warm: bool = False, cfg=
         reads = recon_reads(st.name[len("recon_"):], metric, cfg) + ("sampling.metric",)
         if warm:  # started from the first branch's network of the same kind
             deps += (st.name,)
-    elif warm:  # a translator started from the first branch's, with the branch recipe (its switch included)
-        reads += (f"train.{st.name}_branch",)
+    elif warm:  # a translator started from the first branch's, with the branch recipe
+        from qguide.pipeline.rgb2q_stages import TRANSLATOR_WARM_START_KEY
+
+        reads += (f"train.{st.name}_branch", TRANSLATOR_WARM_START_KEY)
         deps += (st.name,)
     return dataclasses.replace(st, name=f"{st.name}@{metric}", deps=deps,
                                doc=f"{st.doc} [M = {metric}]" + (" (from the first branch's)" if warm else ""),

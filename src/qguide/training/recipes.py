@@ -258,34 +258,21 @@ class BranchRecipe(ReconSettings):
 
 @dataclass
 class RGB2QBranchRecipe(RGB2QTraining):
-    """The recipe of a further metric branch's RGB2Q (``[train.rgb2q_branch]``).
+    """The recipe of a further metric branch's RGB2Q (``[train.rgb2q_branch]``), and the switch of
+    the branch's translators.
 
     Attributes
     ----------
     warm_start : bool
-        RGB2Q of a further metric branch (``evaluation.metrics``) retrains on the branch's own Q
-        maps from the first branch's RGB2Q, with this recipe (what it does not set is
-        ``[train.rgb2q]``'s). False: it trains from scratch with ``[train.rgb2q]``, as the first.
+        The translators of a further metric branch (``evaluation.metrics``) retrain on the
+        branch's own Q maps from the first branch's: RGB2Q with this recipe (what it does not set
+        is ``[train.rgb2q]``'s), the two-pass ``rgbd2q`` with ``[train.rgbd2q_branch]`` (the
+        branch's own RGB2Q loaded over the guide it carried). False: both train from scratch like
+        the first branch's.
     """
 
-    warm_start: bool = setting(False, "a further metric branch's RGB2Q retrains from the first branch's "
-                                      "(false: from scratch, like the first branch's)")
-
-
-@dataclass
-class RGBD2QBranchRecipe(RGBD2QTraining):
-    """The recipe of a further metric branch's two-pass translator (``[train.rgbd2q_branch]``).
-
-    Attributes
-    ----------
-    warm_start : bool
-        ``rgbd2q`` of a further metric branch retrains on the branch's own Q maps from the first
-        branch's, the branch's own RGB2Q loaded over the guide it carried, with this recipe (what
-        it does not set is ``[train.rgbd2q]``'s). False: from scratch with ``[train.rgbd2q]``.
-    """
-
-    warm_start: bool = setting(False, "a further metric branch's two-pass translator retrains from the first "
-                                      "branch's (false: from scratch, like the first branch's)")
+    warm_start: bool = setting(False, "a further metric branch's translators (RGB2Q, rgbd2q) retrain from the "
+                                      "first branch's (false: from scratch, like the first branch's)")
 
 
 @dataclass
@@ -367,4 +354,4 @@ def loop_fields() -> tuple[str, ...]:
                  if not f.metadata.get("inert") and f.name not in RESUMABLE) + ("seed",)
 
 
-__all__ = ["BranchRecipe", "FinetuneRecipe", "RGB2QBranchRecipe", "RGBD2QBranchRecipe", "Q_POWER", "RGB2QConfig", "RGB2QObjective", "RGB2QSettings", "RGB2QTraining", "RGBD2QTraining", "ReconSettings", "RunSettings", "TrainConfig", "TrainSettings", "run_config"]
+__all__ = ["BranchRecipe", "FinetuneRecipe", "RGB2QBranchRecipe", "Q_POWER", "RGB2QConfig", "RGB2QObjective", "RGB2QSettings", "RGB2QTraining", "RGBD2QTraining", "ReconSettings", "RunSettings", "TrainConfig", "TrainSettings", "run_config"]
