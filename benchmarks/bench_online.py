@@ -275,7 +275,7 @@ def bench_twopass(sampler, h, w, budget_fraction, repeats, device: str = "cpu", 
     sensor_s = sampler.sampling_for((h, w), budget, "twopass")["grid_fraction"] / float(fps)
     measured = sampler.sense(depth, sampler.first_pass(rgb, budget, "twopass"))
     sampler.pattern(rgb, budget, "twopass", first=measured)  # warm-up: loads the translator
-    timer = _NetTimer(sampler._translator("twopass").model, device)
+    timer = _NetTimer(sampler._translator("twopass").net, device)  # what runs the forward passes
     out: dict[str, list] = {"second pass": [], "second pass cpu": [], "first pass": [], "sensor": []}
     masks = {}
     for ahead in (False, True):

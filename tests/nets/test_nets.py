@@ -227,3 +227,34 @@ def test_meta_parameter_count_matches_the_built_network():
             b = MODELS[name](**sizes[size])
             assert n == count_parameters(a)
             assert all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), b.state_dict().values()))
+
+
+def test_fold_batch_norms_is_the_eval_network_and_leaves_training_ones_alone():
+    """nets.common.fold_batch_norms: a Conv2d + BatchNorm2d pair of a Sequential becomes one convolution with
+    the same outputs in eval mode; a norm after anything else stays; the original is untouched; a network in
+    training mode, or one with nothing to fold, is returned as it is."""
+    from torch import nn
+
+    from qguide.nets.common import fold_batch_norms
+
+    torch.manual_seed(0)
+    net = nn.Sequential(nn.Conv2d(3, 8, 3, padding=1, bias=False), nn.BatchNorm2d(8), nn.ReLU(),
+                        nn.Sequential(nn.Conv2d(8, 4, 3, padding=1), nn.BatchNorm2d(4)), nn.BatchNorm2d(4))
+    with torch.no_grad():
+        for m in net.modules():
+            if isinstance(m, nn.BatchNorm2d):
+                m.running_mean.normal_(0.0, 0.3)
+                m.running_var.uniform_(0.5, 1.5)
+                m.weight.uniform_(0.5, 1.5)
+                m.bias.normal_(0.0, 0.1)
+    net.eval()
+    folded = fold_batch_norms(net)
+    assert folded is not net and not folded.training
+    assert sum(isinstance(m, nn.BatchNorm2d) for m in folded.modules()) == 1  # the one after a Sequential
+    assert sum(isinstance(m, nn.BatchNorm2d) for m in net.modules()) == 3
+    x = torch.randn(2, 3, 9, 11)
+    with torch.no_grad():
+        assert torch.allclose(folded(x), net(x), atol=1e-5)
+    assert fold_batch_norms(net.train()) is net
+    plain = nn.Sequential(nn.Conv2d(3, 3, 1), nn.ReLU()).eval()
+    assert fold_batch_norms(plain) is plain

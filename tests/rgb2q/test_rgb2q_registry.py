@@ -170,3 +170,53 @@ def test_ensemble_is_the_mean_of_its_members(tmp_path):
     (tmp_path / "ens.safetensors.json").write_text(json.dumps(meta))
     with pytest.raises(QGuideError, match="cannot rebuild member 1 .*unknown translator 'nope'"):
         load_rgb2q(ens, device="cpu")
+
+
+def _with_norm_statistics(net, seed: int):
+    """Random running statistics and affine parameters in every BatchNorm2d: a trained net's, not the identity."""
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for m in net.modules():
+            if isinstance(m, nn.BatchNorm2d):
+                m.running_mean.copy_(0.3 * torch.randn(m.running_mean.shape, generator=g))
+                m.running_var.copy_(0.5 + torch.rand(m.running_var.shape, generator=g))
+                m.weight.copy_(0.5 + torch.rand(m.weight.shape, generator=g))
+                m.bias.copy_(0.1 * torch.randn(m.bias.shape, generator=g))
+    return net
+
+
+def test_a_translator_runs_folded_and_channels_last_and_keeps_the_checkpoint_network(tmp_path):
+    """RGB2QPredictor: its forward passes run a copy with batch norms folded into the convolutions, in
+    channels-last; the maps are the checkpoint network's up to rounding, ``model`` keeps the checkpoint's
+    architecture (ensembles and exports are made of it), and a replaced ``model`` is what runs next."""
+    import copy
+
+    from qguide.core.checkpoint import save_checkpoint
+    from qguide.nets.common import pad_to_multiple
+    from qguide.rgb2q.model import target_to_q
+
+    torch.manual_seed(0)
+    g = _with_norm_statistics(create_translator("regression", size="tiny"), 1).eval()
+    path = save_checkpoint(tmp_path / "t.safetensors", g, "regression", g.init_kwargs,
+                           extra={"q_scale": 2.0, "q_power": 0.25})
+    pred = load_rgb2q(path, device="cpu")
+    assert any(isinstance(m, nn.BatchNorm2d) for m in pred.model.modules())
+    assert not any(isinstance(m, nn.BatchNorm2d) for m in pred.net.modules())
+    assert set(pred.model.state_dict()) == set(g.state_dict())
+    convs = [p for p in pred.net.parameters() if p.dim() == 4]
+    assert convs and all(p.is_contiguous(memory_format=torch.channels_last) for p in convs)
+    rgb = (np.random.default_rng(0).random((2, 37, 50, 3)) * 255).astype(np.uint8)  # not a multiple of 16
+    x = pad_to_multiple(torch.from_numpy(rgb).permute(0, 3, 1, 2).float().contiguous(), g.pad_multiple, "reflect")
+
+    def plain(net):
+        with torch.inference_mode():
+            return target_to_q(copy.deepcopy(net).eval()(x)[:, 0, :37, :50], 0.25, 2.0).numpy()
+
+    ref = plain(g)
+    got = pred.predict_q(rgb)
+    assert got.shape == ref.shape and np.allclose(got, ref, rtol=1e-4, atol=1e-6 * ref.max())
+    assert not np.allclose(got, plain(_with_norm_statistics(copy.deepcopy(g), 5)), rtol=1e-3)  # the norms matter
+    other = _with_norm_statistics(create_translator("regression", size="tiny"), 2).eval()
+    pred.model = other
+    ref2 = plain(other)
+    assert np.allclose(pred.predict_q(rgb), ref2, rtol=1e-4, atol=1e-6 * ref2.max())

@@ -27,6 +27,7 @@ Dense priors (the ``prior`` keyword of every depth network, :data:`PRIORS`):
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass
 
@@ -91,6 +92,46 @@ def count_parameters(model: nn.Module, trainable_only: bool = False) -> int:
 def convbn(cin: int, cout: int, k: int = 3, stride: int = 1, pad: int = 1, dilation: int = 1) -> nn.Sequential:
     """Conv (no bias) + BatchNorm."""
     return nn.Sequential(nn.Conv2d(cin, cout, k, stride, pad, dilation=dilation, bias=False), nn.BatchNorm2d(cout))
+
+
+def fold_batch_norms(model: nn.Module) -> nn.Module:
+    """An inference copy of ``model`` with every ``Conv2d`` followed by a ``BatchNorm2d`` in an
+    ``nn.Sequential`` folded into one convolution (the norm's running statistics and affine
+    scale moved into the convolution's weight and bias; the norm becomes ``nn.Identity``).
+
+    The copy computes what ``model`` computes in eval mode, up to float rounding (one multiply
+    and add fewer per element: ~1e-6 of the outputs' range), in one pass over each activation
+    fewer. Its weights are another set (the convolutions gain biases), so it is not for training
+    or for checkpoints: those keep ``model``. ``model`` itself is returned when nothing folds
+    (no such pair, or a module in training mode).
+
+    Parameters
+    ----------
+    model : nn.Module
+
+    Returns
+    -------
+    nn.Module
+        A deep copy in eval mode, or ``model``.
+    """
+    from torch.nn.utils.fusion import fuse_conv_bn_eval
+
+    def pairs(root):
+        for seq in root.modules():
+            if isinstance(seq, nn.Sequential):
+                kids = list(seq._modules.items())
+                for (na, a), (nb, b) in zip(kids, kids[1:]):
+                    if (type(a) is nn.Conv2d and type(b) is nn.BatchNorm2d and b.track_running_stats
+                            and b.running_mean is not None):
+                        yield seq, na, nb
+
+    if model.training or next(pairs(model), None) is None:
+        return model
+    folded = copy.deepcopy(model).eval()
+    for seq, na, nb in list(pairs(folded)):
+        seq._modules[na] = fuse_conv_bn_eval(seq._modules[na], seq._modules[nb])
+        seq._modules[nb] = nn.Identity()
+    return folded.requires_grad_(False)
 
 
 def densify(sparse: torch.Tensor, valid: torch.Tensor, levels: int = 7) -> torch.Tensor:

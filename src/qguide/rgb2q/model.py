@@ -17,7 +17,7 @@ from torch import nn
 
 from qguide.core.checkpoint import load_weights, read_checkpoint_meta, resolve_device
 from qguide.core.errors import ConfigError, QGuideError
-from qguide.nets.common import pad_to_multiple
+from qguide.nets.common import fold_batch_norms, pad_to_multiple
 
 
 def q_to_target(q, power: float, scale: float):
@@ -48,17 +48,37 @@ class RGB2QPredictor:
     batch_size : int
     meta : dict
         The checkpoint sidecar.
+    memory_format : torch.memory_format
+        The network's layout: channels-last (NHWC) unless ``channels_last=False``. Its maps are
+        the NCHW network's up to float rounding (convolutions sum in another order: ~3e-6 of the
+        largest value), and its forward on CPU is 1.8x as fast (oneDNN; the shipped ``indoor``
+        translator at 160x120, batch 1, 2 threads: 16 -> 9 ms, ``benchmarks/bench_online.py``).
     """
 
-    def __init__(self, model: nn.Module, power: float, scale: float, device="auto", batch_size: int = 4, meta: dict | None = None):
+    def __init__(self, model: nn.Module, power: float, scale: float, device="auto", batch_size: int = 4,
+                 meta: dict | None = None, channels_last: bool = True):
         if int(batch_size) < 1:
             raise ConfigError(f"batch_size must be >= 1, got {batch_size}")
         self.device = resolve_device(device)
-        self.model = model.to(self.device).eval()
+        self.memory_format = torch.channels_last if channels_last else torch.contiguous_format
+        self.model = model.to(self.device).eval().to(memory_format=self.memory_format)
+        self._net = self._net_of = None
         self.power = float(power)
         self.scale = float(scale)
         self.batch_size = int(batch_size)
         self.meta = meta or {}
+
+    @property
+    def net(self) -> nn.Module:
+        """What runs the forward passes: :attr:`model` with its convolutions and batch norms
+        folded into one (:func:`qguide.nets.common.fold_batch_norms`; maps equal to the
+        model's up to float rounding), made again whenever :attr:`model` is replaced (an
+        onnxruntime session, :mod:`qguide.sensor.onnx_backend`, is used as it is).
+        :attr:`model` stays the checkpoint's network: exports and ensembles are made of it."""
+        if self._net_of is not self.model:
+            self._net = fold_batch_norms(self.model).to(memory_format=self.memory_format)
+            self._net_of = self.model
+        return self._net
 
     def predict_q_tensor(self, rgb_u8: torch.Tensor) -> torch.Tensor:
         """(N,H,W,3) uint8 tensor -> (N,H,W) float32 Q-hat tensor on the device."""
@@ -68,7 +88,8 @@ class RGB2QPredictor:
         with torch.inference_mode():
             for i in range(0, rgb_u8.shape[0], self.batch_size):
                 x = rgb_u8[i:i + self.batch_size].to(self.device).permute(0, 3, 1, 2).float()
-                y = self.model(pad_to_multiple(x, m, "reflect"))[:, 0, :h, :w].float()
+                x = pad_to_multiple(x, m, "reflect").contiguous(memory_format=self.memory_format)
+                y = self.net(x)[:, 0, :h, :w].float()
                 outs.append(target_to_q(y, self.power, self.scale))
         return torch.cat(outs, 0)
 

@@ -237,13 +237,14 @@ class RGBD2QPredictor(RGB2QPredictor):
 
         if not self.guided:
             return None
-        model = self.model
+        model = self.net
         rgb = np.asarray(rgb)
         if rgb.ndim != 3 or rgb.shape[-1] != 3:
             raise ConfigError(f"rgbd2q: the guide needs one (H, W, 3) RGB image, got shape {rgb.shape}")
         xt = torch.from_numpy(rgb.astype(np.float32)).permute(2, 0, 1)[None].to(self.device)
         with torch.inference_mode():
-            return model.guide_map(pad_to_multiple(xt, int(model.pad_multiple), "reflect"))
+            xt = pad_to_multiple(xt, int(model.pad_multiple), "reflect").contiguous(memory_format=self.memory_format)
+            return model.guide_map(xt)
 
     def predict_map(self, rgb: np.ndarray, first_sparse: np.ndarray, guide: torch.Tensor | None = None) -> np.ndarray:
         """The second pass's map of one frame: the rule's map ``r`` times the correction's factor.
@@ -270,7 +271,8 @@ class RGBD2QPredictor(RGB2QPredictor):
         xt = torch.from_numpy(x).permute(2, 0, 1)[None].to(self.device)
         with torch.inference_mode():
             kw = {} if guide is None else {"g": guide.to(self.device)}
-            c = self.model(pad_to_multiple(xt, int(self.model.pad_multiple), "reflect"), output="correction", **kw)
+            xt = pad_to_multiple(xt, int(self.model.pad_multiple), "reflect").contiguous(memory_format=self.memory_format)
+            c = self.net(xt, output="correction", **kw)
             c = c[0, 0, :h, :w].float().cpu().numpy()
         u = x[..., 5]  # > 0: the rule's map has a floor (depth_edge_importance)
         factor = (np.clip(u + c, 0.0, 1.0) / u) ** np.float32(1.0 / self.power)
