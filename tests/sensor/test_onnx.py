@@ -252,3 +252,14 @@ def test_rgbd2q_exports_and_runs_in_onnxruntime(twopass_spec, tmp_path):
             assert mask.sum() == other.sum() == B and not (first & ~other).any()
             assert (other & mask).sum() >= 0.9 * B, shape
     assert find_onnx(tmp_path, twopass_spec.translators["rgbd2q"])[0].name == "rgbd2q.onnx"
+
+
+def test_onnxruntime_sessions_do_not_spin_between_runs(ckpts):
+    """The Sampler interleaves its own PyTorch ops with onnxruntime's runs on the same cores: its sessions'
+    worker threads wait asleep, so that a spinning pool does not take those cores between two runs."""
+    s = Sampler.from_checkpoints(**ckpts, backend="onnxruntime", completion="network")
+    rgb, depth = _frame(*SHAPE)
+    s.complete(rgb, s.sense(depth, s.pattern(rgb, 30)))  # loads the translator and a depth network
+    sessions = [s._load_rgb2q().model.session, s.predictor("importance").model.session]
+    for sess in sessions:
+        assert sess.get_session_options().get_session_config_entry("session.intra_op.allow_spinning") == "0"

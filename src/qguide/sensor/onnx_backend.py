@@ -275,6 +275,10 @@ def _session(ort, model, device):
     so = ort.SessionOptions()
     so.intra_op_num_threads = max(1, torch.get_num_threads())
     so.inter_op_num_threads = 1
+    # Its worker threads wait asleep, not spinning: between two runs the Sampler's own PyTorch ops
+    # (resizing, padding, the Q scaling) need those cores, and a spinning pool took them (the shipped
+    # translator's predict_q at 160x120 on 2 cores: 20-31 ms spinning, 13-16 ms not; docs/results/online.md)
+    so.add_session_config_entry("session.intra_op.allow_spinning", "0")
     providers = ["CPUExecutionProvider"]
     if getattr(device, "type", "cpu") == "cuda" and "CUDAExecutionProvider" in ort.get_available_providers():
         providers.insert(0, "CUDAExecutionProvider")
