@@ -347,3 +347,28 @@ def test_bench_selfcheck_smoke():
                        env=dict(os.environ, OMP_NUM_THREADS="1"))
     assert r.returncode == 0, r.stderr
     assert "auto / network" in r.stdout and "network / reference" in r.stdout
+
+
+def test_the_self_check_triangulates_each_sample_set_once_and_completes_as_before(monkeypatch):
+    """With the self-check a frame's samples and each fold's are interpolated once (5 folds and the frame: 6
+    triangulations, shared by the network's linear prior and the blend, not 12), and the dense depth is the
+    network's (with its own prior) and the interpolation's, computed apart and blended with the chosen weight."""
+    import qguide.predictors.interpolation as interpolation
+    from qguide.sensor.selfcheck import blend
+
+    s = _indoor()
+    pred = s.predictor("importance")
+    assert pred.linear_prior
+    yy, xx = np.mgrid[:120, :160]
+    rgb, depth = _frame(1.5 + 0.01 * xx + 0.3 * ((xx // 20 + yy // 20) % 2))
+    sparse = s.sense(depth, s.pattern(rgb, 192))
+    real = interpolation.linear_interpolate
+    calls = []
+    monkeypatch.setattr(interpolation, "linear_interpolate", lambda sp: calls.append(1) or real(sp))
+    dense = s.complete(rgb, sparse)
+    assert len(calls) == s.check_folds + 1
+    monkeypatch.setattr(interpolation, "linear_interpolate", real)
+    w = s.last_weight[0]
+    y_net = pred.predict(rgb[None], sparse[None])[0]
+    expected = y_net if w >= 1.0 else blend(y_net, real(sparse), w)
+    assert np.array_equal(dense, expected)

@@ -102,15 +102,26 @@ class NetworkPredictor(Predictor):
                 outs.append(forward_padded(self.model, rgb, sp, pr)["depth"][:, 0].float().clamp_min_(0.0))
         return torch.cat(outs, 0) if outs else torch.zeros(sparse.shape, dtype=torch.float32, device=self.device)
 
-    def predict(self, rgb: np.ndarray, sparse: np.ndarray) -> np.ndarray:
+    def predict(self, rgb: np.ndarray, sparse: np.ndarray, priors: np.ndarray | None = None) -> np.ndarray:
+        """Dense depth (N, H, W) float32 of a batch (:class:`~qguide.predictors.base.Predictor`).
+
+        ``priors``: :meth:`priors` of ``sparse`` computed already ((N, H, W) float32: a caller that
+        interpolates the same samples anyway, such as the Sampler's self-check, passes them so they
+        are triangulated once); None: computed here. Ignored by networks without the linear prior.
+        """
         rgb, sparse = self.check_batch(rgb, sparse)
         rgb = np.array(rgb, dtype=np.uint8, order="C")  # a writable copy (frames may be read-only)
         sparse = np.nan_to_num(np.array(sparse, dtype=np.float32, order="C"), nan=0.0)
+        if priors is not None and self.linear_prior:
+            priors = np.asarray(priors, dtype=np.float32)
+            if priors.shape != sparse.shape:
+                raise ConfigError(f"priors of shape {priors.shape} for sparse depth of shape {sparse.shape}")
         out = np.empty(sparse.shape, dtype=np.float32)
         for i in range(0, rgb.shape[0], self.batch_size):
             r = torch.from_numpy(rgb[i:i + self.batch_size]).to(self.device)
             s = torch.from_numpy(sparse[i:i + self.batch_size]).to(self.device)
-            pr = self.priors(sparse[i:i + self.batch_size])
+            pr = (self.priors(sparse[i:i + self.batch_size]) if priors is None
+                  else np.ascontiguousarray(priors[i:i + self.batch_size]))
             pr = None if pr is None else torch.from_numpy(pr).to(self.device)
             out[i:i + self.batch_size] = self.predict_tensor(r, s, pr).cpu().numpy()
         return out

@@ -1016,13 +1016,18 @@ class Sampler:
         y = np.stack(out).astype(np.float32, copy=False)
         return y[0] if single else y
 
-    def _network_pass(self, pred, rgb: np.ndarray, sparse: np.ndarray, size) -> np.ndarray:
-        """One frame through the network at ``size`` (resized RGB, scattered samples), back at (H, W)."""
+    def _network_pass(self, pred, rgb: np.ndarray, sparse: np.ndarray, size, interp=None) -> np.ndarray:
+        """One frame through the network at ``size`` (resized RGB, scattered samples), back at (H, W);
+        ``interp``: the frame's :class:`_Interpolations`, whose interpolation of these samples is the
+        network's linear prior (None: the network computes its own)."""
         h, w = sparse.shape
-        if tuple(size) == (h, w):
-            return pred.predict(rgb[None], sparse[None])[0]
-        y = pred.predict(_resize(rgb, size)[None], scatter_sparse(sparse, size)[None])[0]
-        return np.maximum(_resize(y, (h, w)), 0.0)
+        if tuple(size) != (h, w):
+            rgb, sparse = _resize(rgb, size), scatter_sparse(sparse, size)
+        pr = None
+        if interp is not None and getattr(pred, "linear_prior", False) and (sparse > 0).any():
+            pr = interp(sparse)[None]  # == nets.common.linear_prior of samples >= 0 with at least one
+        y = pred.predict(rgb[None], sparse[None]) if pr is None else pred.predict(rgb[None], sparse[None], priors=pr)
+        return y[0] if tuple(size) == (h, w) else np.maximum(_resize(y[0], (h, w)), 0.0)
 
     def _linear(self):
         if "__linear__" not in self._nets:
@@ -1034,31 +1039,28 @@ class Sampler:
     def _complete_one(self, pred, rgb: np.ndarray, sparse: np.ndarray, budget, mode):
         """(dense, the network's weight, SelfCheck or None) of one frame with a network."""
         size = self._completion_size(sparse, budget)
+        interp = _Interpolations()
         t0 = time.perf_counter()
-        y_net = self._network_pass(pred, rgb, sparse, size)
+        y_net = self._network_pass(pred, rgb, sparse, size, interp)
         t1 = time.perf_counter()
         self.timings["network"] += t1 - t0
-        lin = self._linear()
-
-        def linear(s):
-            return lin.predict(rgb[None], s[None])[0]
-
         if mode != "auto":
             w = 1.0 if mode == "network" else float(mode)
-            return _blend(y_net, w, lambda: linear(sparse)), w, None
-        chk = self._check_one(pred, rgb, sparse, size)
-        y = _blend(y_net, chk.weight, lambda: linear(sparse))
+            return _blend(y_net, w, lambda: interp(sparse)), w, None
+        chk = self._check_one(pred, rgb, sparse, size, interp)
+        y = _blend(y_net, chk.weight, lambda: interp(sparse))
         self.timings["check"] += time.perf_counter() - t1
         return y, chk.weight, chk
 
-    def _check_one(self, pred, rgb: np.ndarray, sparse: np.ndarray, size):
+    def _check_one(self, pred, rgb: np.ndarray, sparse: np.ndarray, size, interp=None):
         """The :func:`~qguide.sensor.selfcheck.self_check` of one frame, its network at ``size``
-        (touches no state of the sampler but its loaded networks: a worker thread may run it)."""
+        (touches no state of the sampler but its loaded networks: a worker thread may run it).
+        ``interp``: the frame's :class:`_Interpolations` (None: a new one)."""
         from qguide.sensor.selfcheck import self_check
 
-        lin = self._linear()
+        interp = _Interpolations() if interp is None else interp
         dt = self.spec.depth_threshold
-        return self_check(lambda s: self._network_pass(pred, rgb, s, size), lambda s: lin.predict(rgb[None], s[None])[0],
+        return self_check(lambda s: self._network_pass(pred, rgb, s, size, interp), interp,
                           sparse, self.check_folds, 0, self.spec.metric or "rmse",
                           math.inf if dt is None else float(dt), self.check_margin, self.check_weights)
 
@@ -1118,6 +1120,34 @@ class Sampler:
 
 
 # -------------------------------------------------------------------- helpers
+class _Interpolations:
+    """Linear interpolation of one frame's sample sets, each triangulated once.
+
+    The self-check interpolates every fold twice (the network's linear prior and the interpolation
+    it is blended with), and the frame's full samples twice again; a call with samples seen
+    before returns the array computed then (the same values: the result depends on the samples
+    alone). :func:`qguide.predictors.interpolation.linear_interpolate` of (H, W) float32 samples,
+    as :class:`~qguide.predictors.interpolation.LinearInterpolation` computes it. One frame's
+    worth: make one per frame.
+    """
+
+    def __init__(self):
+        self._memo: dict = {}
+        self.computed = 0
+
+    def __call__(self, sparse: np.ndarray) -> np.ndarray:
+        from qguide.predictors.interpolation import linear_interpolate
+
+        s = np.asarray(sparse, dtype=np.float32)
+        at = np.flatnonzero(s)
+        key = (s.shape, at.tobytes(), s.ravel()[at].tobytes())
+        y = self._memo.get(key)
+        if y is None:
+            y = self._memo[key] = linear_interpolate(s)
+            self.computed += 1
+        return y
+
+
 def _completion_mode(value):
     """``"auto"``, ``"network"``, ``"linear"``, or the network's weight in [0, 1] (0 and 1 are
     ``"linear"`` and ``"network"``)."""
