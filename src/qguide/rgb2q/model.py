@@ -49,10 +49,11 @@ class RGB2QPredictor:
     meta : dict
         The checkpoint sidecar.
     memory_format : torch.memory_format
-        The network's layout: channels-last (NHWC) unless ``channels_last=False``. Its maps are
-        the NCHW network's up to float rounding (convolutions sum in another order: ~3e-6 of the
-        largest value), and its forward on CPU is 1.8x as fast (oneDNN; the shipped ``indoor``
-        translator at 160x120, batch 1, 2 threads: 16 -> 9 ms, ``benchmarks/bench_online.py``).
+        The layout :attr:`net` runs in: channels-last (NHWC) unless ``channels_last=False``. Its
+        maps are the NCHW network's up to float rounding (convolutions sum in another order:
+        ~3e-6 of the largest value); on CPU (oneDNN) the shipped ``indoor`` translator's forward
+        at 160x128, batch 1, 2 threads, takes 9 ms against 16 ms contiguous
+        (``docs/results/online.md``).
     """
 
     def __init__(self, model: nn.Module, power: float, scale: float, device="auto", batch_size: int = 4,
@@ -61,7 +62,7 @@ class RGB2QPredictor:
             raise ConfigError(f"batch_size must be >= 1, got {batch_size}")
         self.device = resolve_device(device)
         self.memory_format = torch.channels_last if channels_last else torch.contiguous_format
-        self.model = model.to(self.device).eval().to(memory_format=self.memory_format)
+        self.model = model.to(self.device).eval()
         self._net = self._net_of = None
         self.power = float(power)
         self.scale = float(scale)

@@ -1023,10 +1023,10 @@ class Sampler:
         h, w = sparse.shape
         if tuple(size) != (h, w):
             rgb, sparse = _resize(rgb, size), scatter_sparse(sparse, size)
-        pr = None
+        kw = {}
         if interp is not None and getattr(pred, "linear_prior", False) and (sparse > 0).any():
-            pr = interp(sparse)[None]  # == nets.common.linear_prior of samples >= 0 with at least one
-        y = pred.predict(rgb[None], sparse[None]) if pr is None else pred.predict(rgb[None], sparse[None], priors=pr)
+            kw["priors"] = interp(sparse)[None]  # == nets.common.linear_prior of samples >= 0 with at least one
+        y = pred.predict(rgb[None], sparse[None], **kw)
         return y[0] if tuple(size) == (h, w) else np.maximum(_resize(y[0], (h, w)), 0.0)
 
     def _linear(self):
@@ -1133,7 +1133,6 @@ class _Interpolations:
 
     def __init__(self):
         self._memo: dict = {}
-        self.computed = 0
 
     def __call__(self, sparse: np.ndarray) -> np.ndarray:
         from qguide.predictors.interpolation import linear_interpolate
@@ -1144,7 +1143,6 @@ class _Interpolations:
         y = self._memo.get(key)
         if y is None:
             y = self._memo[key] = linear_interpolate(s)
-            self.computed += 1
         return y
 
 
