@@ -27,7 +27,7 @@ SMOKED_ELSEWHERE = {"make_pretrained": "test_sampler.py", "transfer_study": "tes
                     "completion_study": "test_selfcheck.py", "twopass_rule_study": "test_twopass.py",
                     "video_prior_study": "test_twopass.py", "pattern_check_study": "test_patterncheck.py"}
 SMOKED_HERE = ("compare_with_linear", "rgb2q_study", "scaling_study", "leave_one_room_out", "blur_order_study",
-               "twopass_scale_study")
+               "twopass_scale_study", "learned_map_check")
 
 
 def _load(path: Path):
@@ -247,3 +247,27 @@ def test_twopass_scale_study_on_a_frame_twice_the_models_size(tiny_run, tmp_path
     assert all(np.isfinite(row[f"{k}_rmse"]) and row[f"{k}_rmse"] > 0 for k in ("frame", "training", "grid"))
     assert "at the training scale" in capsys.readouterr().out
     assert mod.main(["--model", str(model), "--frames", str(tmp_path / "none*.color.jpg"), "--out", str(out)]) == 2
+
+
+@pytest.mark.slow
+def test_learned_map_check_on_a_tiny_model(tiny_run, tmp_path, capsys):
+    """scripts/learned_map_check.py on the tiny run's own splits: every pattern and completion per
+    frame, the means, and the run's check of the learned map against the rule per completion."""
+    from qguide.sensor.models import package_run
+
+    model = tmp_path / "tinymodel"
+    package_run(tiny_run, model, "tinymodel", description="tiny test model")
+    out = tmp_path / "lmc"
+    mod = _load(SCRIPTS / "learned_map_check.py")
+    assert mod.main(["--model", str(model), "--data", str(tiny_run / "data"), "--out", str(out)]) == 0
+    res = json.loads((out / "learned_map_check.json").read_text())
+    assert set(res["summary"]) == {"validation", "test"}
+    for split, s in res["summary"].items():
+        rows = res["frames"][split]
+        assert s["frames"] == len(rows) >= 1
+        assert set(s["mean"]) == {f"{p}/{c}" for p in mod.PATTERNS for c in mod.COMPLETIONS}
+        assert s["mean"]["twopass/rand"] == pytest.approx(np.mean([r["twopass/rand"] for r in rows]))
+        for ch in s["check"].values():
+            assert ch["map"] == ("learned" if ch["bound"] < 0 else "rule")
+    assert "| validation | rand |" in (out / "learned_map_check.md").read_text()
+    assert mod.main(["--model", str(model), "--data", str(tmp_path / "nothing"), "--out", str(out)]) == 2

@@ -73,3 +73,39 @@ def test_the_lowest_error_wins_over_shares():
     best = min(free["sweep"], key=lambda r: r["importance"])
     assert free["importance"] == {k: best[k] for k in ("sigma", "smoothing", "grid_fraction")}
     assert free["importance"]["grid_fraction"] == 0.6
+
+
+def test_the_learned_two_pass_map_is_kept_only_where_validation_shows_it_beats_the_rule():
+    """learned_map_check: a learned map lower on nearly every frame is kept; one that is as good on
+    average (noise), or worse, gives way to the rule; pairs with a NaN are dropped; the same seed
+    gives the same decision and bound."""
+    import numpy as np
+
+    from qguide.patterns.twopass import learned_map_check
+
+    rng = np.random.default_rng(0)
+    rule = 0.12 + 0.02 * rng.random(60)
+    better = learned_map_check(rule - 0.004 + 0.002 * rng.standard_normal(60), rule, np.random.default_rng(1))
+    assert better["map"] == "learned" and better["bound"] < 0 and better["frames"] == 60
+    assert better["learned_better"] > 0.9
+    noise = rule + 0.004 * rng.standard_normal(60)
+    noise -= noise.mean() - rule.mean() + 0.0002  # 0.0002 lower on average, within the frames' noise
+    even = learned_map_check(noise, rule, np.random.default_rng(1))
+    assert even["map"] == "rule" and even["mean_difference"] < 0 < even["bound"]
+    assert learned_map_check(rule + 0.003, rule, np.random.default_rng(1))["map"] == "rule"
+    with_nan = np.where(np.arange(60) < 5, np.nan, rule - 0.01)
+    assert learned_map_check(with_nan, rule, np.random.default_rng(1))["frames"] == 55
+    assert learned_map_check(noise, rule, np.random.default_rng(3)) == learned_map_check(noise, rule,
+                                                                                         np.random.default_rng(3))
+    assert learned_map_check([np.nan], [0.1], np.random.default_rng(0))["map"] == "rule"
+
+
+def test_rule_kind_is_the_rule_a_learned_two_pass_kind_corrects():
+    import pytest
+
+    from qguide.core.errors import ConfigError
+    from qguide.patterns.kinds import rule_kind
+
+    assert rule_kind("twopass") == "twopass_rule"
+    with pytest.raises(ConfigError, match="'importance' is not a learned two-pass kind"):
+        rule_kind("importance")

@@ -355,9 +355,75 @@ def test_the_report_names_the_two_pass_kinds_chosen_sampling(reference_run):
     line = next(ln for ln in html.splitlines() if "Chosen on the validation split" in ln)
     for kind in ("twopass_rule", "twopass"):
         c = json.loads(RunLayout(rundir).sigma_file_of(kind).read_text())[kind]
+        rule = ", the rule's map (the learned one did not beat it on validation)" if c.get("map") == "rule" else ""
         assert (f"{KINDS[kind].short}: <b>sigma {c['sigma']:g} px, blur {c['smoothing']:g} px, "
-                f"first-pass share {c['grid_fraction']:g}</b>") in line, kind
+                f"first-pass share {c['grid_fraction']:g}{rule}</b>") in line, kind
     assert "Importance (Q-hat): <b>sigma" in line and "px, grid share" in line  # the one-pass kinds as before
+
+
+def test_the_learned_map_is_checked_against_the_rule_on_validation(reference_run):
+    """sigma_rgbd2q records the paired check of the learned map against twopass_rule's at the rule's
+    chosen sampling; where it keeps the rule, twopass takes the rule's sampling and its stored
+    patterns are twopass_rule's; where it keeps the learned map, the sampling is the sweep's best."""
+    import numpy as np
+
+    from qguide.pipeline.layout import RunLayout
+
+    rundir, _ = reference_run
+    res = json.loads((rundir / "sigma_rgbd2q" / "sigma.json").read_text())
+    check, chosen = res["twopass_map_check"], res["twopass"]
+    rule = json.loads((rundir / "sigma" / "sigma.json").read_text())["twopass_rule"]
+    assert check["rule"] == "twopass_rule" and check["frames"] == 1 and check["map"] in ("learned", "rule")
+    assert check["rule_sampling"] == {k: rule[k] for k in ("sigma", "smoothing", "grid_fraction")}
+    assert (check["map"] == "learned") == (check["bound"] < 0)
+    lay = RunLayout(rundir)
+    if check["map"] == "rule":
+        assert chosen == {**check["rule_sampling"], "map": "rule"}
+        for f in sorted((rundir / "patterns_rgbd2q" / "twopass").rglob("*.npz")):
+            shape = tuple(json.loads((rundir / "table1.json").read_text())["frame_shape"])
+            np.testing.assert_array_equal(lay.patterns("twopass").load_mask(f.parent.name, f.stem, shape),
+                                          lay.patterns("twopass_rule").load_mask(f.parent.name, f.stem, shape))
+    else:
+        assert chosen == check["learned_sampling"]
+
+
+def test_a_twopass_that_kept_its_rule_stores_the_rules_patterns_and_the_sensor_agrees(reference_run, tmp_path,
+                                                                                     monkeypatch):
+    """The rule's side of the check, whichever side the tiny run took: where the check keeps the
+    rule, sigma_rgbd2q gives twopass the rule's sampling, patterns_rgbd2q stores twopass_rule's
+    patterns, and the run as a sensor places the same pattern without its translator's map."""
+    import numpy as np
+
+    from qguide import Sampler
+    from qguide.data.datasets import load_reference_split
+    from qguide.pipeline import sampling_stages
+    from qguide.pipeline.layout import RunLayout
+    from qguide.qmaps import sparse_from_mask
+
+    check = sampling_stages.learned_map_check
+    monkeypatch.setattr(sampling_stages, "learned_map_check", lambda *a, **k: {**check(*a, **k), "map": "rule"})
+    rundir, _ = reference_run
+    run = tmp_path / "rule"
+    shutil.copytree(rundir, run)
+    cfg = load_config("tiny", overrides=["data.sources.0.options.frames=6", "evaluation.figures=1"])
+    run_pipeline(run, cfg, stages=["sigma_rgbd2q", "patterns_rgbd2q"], progress=False, log=lambda _m: None, force=True)
+    rule = json.loads((run / "sigma" / "sigma.json").read_text())["twopass_rule"]
+    chosen = json.loads((run / "sigma_rgbd2q" / "sigma.json").read_text())["twopass"]
+    assert chosen == {**{k: rule[k] for k in ("sigma", "smoothing", "grid_fraction")}, "map": "rule"}
+    lay = RunLayout(run)
+    shape = tuple(json.loads((run / "table1.json").read_text())["frame_shape"])
+    files = sorted((run / "patterns_rgbd2q" / "twopass").rglob("*.npz"))
+    assert len(files) == 6
+    for f in files:
+        np.testing.assert_array_equal(lay.patterns("twopass").load_mask(f.parent.name, f.stem, shape),
+                                      lay.patterns("twopass_rule").load_mask(f.parent.name, f.stem, shape))
+    s = Sampler.from_run(run, device="cpu")
+    assert s.spec.kind_sampling["twopass"]["map"] == "rule" and s.map_kind("twopass").name == "twopass_rule"
+    f = load_reference_split(run / "data", "test")[0]
+    budget = json.loads((run / "table1.json").read_text())["budget"]
+    first = s.first_pass(f.rgb, budget, "twopass")
+    mask = s.pattern(f.rgb, budget, "twopass", first=sparse_from_mask(f.depth, first, 100.0))
+    np.testing.assert_array_equal(mask, lay.patterns("twopass").load_mask("test", f.name, f.shape))
 
 
 def test_the_twopass_kind_changes_nothing_else_in_the_run(reference_run, tmp_path):

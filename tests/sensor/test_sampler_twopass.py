@@ -303,3 +303,51 @@ def test_predict_map_with_the_guide_computed_ahead_is_the_same_bit_for_bit(tmp_p
     with pytest.raises(ConfigError, match="guide map of shape") as e:
         tr.predict_map(rgb, sp, guide=torch.zeros(1, 1, 8, 8))
     assert "\n" not in str(e.value)
+
+
+def test_a_model_that_kept_the_rule_maps_twopass_with_it_and_never_loads_the_translator(tmp_path):
+    """kind_sampling.twopass.map = "rule" (a run whose validation frames did not show the learned map
+    beating the rule's): the twopass pattern is twopass_rule's at the same sampling, and the
+    translator, here one whose map differs from the rule's, is not even read."""
+    import torch
+
+    from qguide import Sampler
+    from qguide.core.checkpoint import save_checkpoint
+    from qguide.rgb2q.translators import create_translator
+
+    model = create_translator("rgbd2q", size="tiny")
+    with torch.no_grad():  # a correction that is not 0: the learned map differs from the rule's
+        model.body.head.bias.fill_(0.4)
+        model.body.head.weight.normal_(0.0, 0.5, generator=torch.Generator().manual_seed(0))
+    ckpt = save_checkpoint(tmp_path / "rgbd2q.safetensors", model, "rgbd2q", model.init_kwargs,
+                           extra={"q_power": 0.25, "q_scale": 1.0})
+    plain = Sampler.from_checkpoints(predictor="linear", sampling={"sigma": 2.0, "smoothing": 1.0,
+                                                                   "grid_fraction": 0.05})
+    chosen = {"sigma": 2.0, "smoothing": 1.0, "grid_fraction": 0.3}
+    learned = Sampler(dataclasses.replace(plain.spec, translators={"rgbd2q": ckpt},
+                                          kind_sampling={"twopass": chosen, "twopass_rule": chosen}), device="cpu")
+    missing = tmp_path / "nothing-here.safetensors"  # the rule's model: its translator is never opened
+    rule = Sampler(dataclasses.replace(plain.spec, translators={"rgbd2q": missing},
+                                       kind_sampling={"twopass": {**chosen, "map": "rule"}, "twopass_rule": chosen}),
+                   device="cpu")
+    assert rule.map_kind("twopass").name == "twopass_rule" and learned.map_kind("twopass").name == "twopass"
+    assert rule.sampling_for((60, 80), 96, "twopass") == learned.sampling_for((60, 80), 96, "twopass")
+    d = _scene()
+    rgb = np.random.default_rng(1).integers(0, 256, d.shape + (3,), dtype=np.uint8)
+    first = rule.first_pass(rgb, 96, "twopass")
+    np.testing.assert_array_equal(first, first_pass(d.shape, 96, 0.3))
+    measured = np.where(first, d, 0.0)
+    mask = rule.pattern(rgb, 96, "twopass", first=measured)
+    assert mask.sum() == 96 and not (first & ~mask).any()
+    np.testing.assert_array_equal(mask, rule.pattern(rgb, 96, "twopass_rule", first=measured))
+    assert not (learned.pattern(rgb, 96, "twopass", first=measured) == mask).all()  # the learned map places others
+
+
+def test_kind_sampling_map_must_be_learned_or_rule():
+    from qguide.sensor.spec import check_kind_sampling
+
+    assert check_kind_sampling({"twopass": {"sigma": 2.0, "map": "learned"}}) == {"twopass": {"sigma": 2.0,
+                                                                                           "smoothing": 0.0}}
+    assert check_kind_sampling({"twopass": {"sigma": 2.0, "map": "rule"}})["twopass"]["map"] == "rule"
+    with pytest.raises(ConfigError, match="kind_sampling.twopass.map must be one of learned, rule, got 'both'"):
+        check_kind_sampling({"twopass": {"sigma": 2.0, "map": "both"}})

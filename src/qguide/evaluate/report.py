@@ -238,8 +238,9 @@ def _sampling_text(chosen: dict, kind: str | None = None) -> str:
     """``sigma 2.4 px, blur 0 px, grid share 0.3`` of a chosen sampling record (a two-pass
     ``kind``'s share is its first pass's: ``first-pass share 0.5``)."""
     two_pass = kind in KINDS and KINDS[kind].two_pass
+    rule = ", the rule's map (the learned one did not beat it on validation)" if chosen.get("map") == "rule" else ""
     return (f"sigma {chosen['sigma']:g} px, blur {chosen.get('smoothing', 0.0):g} px, "
-            f"{'first-pass' if two_pass else 'grid'} share {chosen.get('grid_fraction', 0.05):g}")
+            f"{'first-pass' if two_pass else 'grid'} share {chosen.get('grid_fraction', 0.05):g}{rule}")
 
 
 def _chosen_sampling(table: dict, lay, sig: dict, skinds) -> str:

@@ -366,3 +366,12 @@ register_kind(PatternKind("twopass", "Two-pass (ours, RGB-D Q-hat)", "Two-pass (
                           description="a first pass on the coarse grid is measured; the rest is placed by Gaussian "
                                       "sampling of the rgbd2q translator's map of the RGB image and the first pass "
                                       "(a learned, bounded correction of the two-pass rule's map)"))
+
+
+def rule_kind(kind: str) -> str:
+    """The hand-made two-pass kind that a learned one corrects (``twopass`` -> ``twopass_rule``):
+    the one registered two-pass kind whose map needs no training."""
+    rules = [n for n in kind_names("importance") if get_kind(n).two_pass and not get_kind(n).learned_map]
+    if not get_kind(kind).learned_map or len(rules) != 1:
+        raise ConfigError(f"{kind!r} is not a learned two-pass kind with one rule (rules: {', '.join(rules)})")
+    return rules[0]

@@ -17,6 +17,8 @@ known before the last ones are placed. Two-pass sampling makes that explicit:
 :func:`depth_edge_importance` is the hand-made map of the second pass (the ``twopass_rule``
 baseline): the blurred gradient magnitude of the interpolated log depth. It needs no training and
 no RGB; where the frame has no return at all it falls back to a uniform map.
+:func:`learned_map_check` decides, on a run's validation frames, whether a learned map (the
+``twopass`` kind's) beats that rule, or the kind keeps the rule's.
 
 References
 ----------
@@ -27,11 +29,12 @@ Gaussian sampling, Eqs. 6-7), extended here to a second pass.
 from __future__ import annotations
 
 import math
+from typing import Sequence
 
 import numpy as np
 from scipy.ndimage import gaussian_filter
 
-from qguide.core.errors import DataError
+from qguide.core.errors import ConfigError, DataError
 from qguide.patterns._checks import (
     check_budget,
     check_grid_fraction,
@@ -47,6 +50,7 @@ __all__ = [
     "first_pass",
     "first_pass_depth",
     "first_pass_size",
+    "learned_map_check",
     "previous_frame_importance",
     "second_pass",
     "twopass_rule_pattern",
@@ -363,3 +367,54 @@ def twopass_rule_pattern(depth: np.ndarray, budget: int, sigma: float = 3.0, sha
         ret &= d <= float(depth_threshold)
     q2 = depth_edge_importance(np.where(ret, d, 0.0), blur=blur)
     return second_pass(q2, budget, sigma, share, border=border, first=first)
+
+
+#: bootstrap resamples of :func:`learned_map_check`, and the one-sided level it keeps a learned map at
+MAP_CHECK_RESAMPLES = 2000
+MAP_CHECK_LEVEL = 0.95
+
+
+def learned_map_check(learned: Sequence[float], rule: Sequence[float], rng: np.random.Generator,
+                      resamples: int = MAP_CHECK_RESAMPLES, level: float = MAP_CHECK_LEVEL) -> dict:
+    """Whether a learned two-pass map (``twopass``) places the second pass better than the rule it
+    corrects (``twopass_rule``), from their errors on the same validation frames.
+
+    The learned translator contains the rule (:mod:`qguide.rgb2q.rgbd2q`): it can only be worth its
+    cost where it lowers the error. Its correction is fitted to Q maps of a few rooms, and the rule
+    holds in rooms it never saw (issue 27's measurements), so the learned map is kept only when the
+    validation frames show it is better: the upper end of a one-sided ``level`` paired bootstrap
+    bound on the mean per-frame difference (learned minus rule) is below 0. Otherwise the kind
+    keeps the rule's map, with the rule's chosen sigma, blur and share.
+
+    Parameters
+    ----------
+    learned, rule : sequence of float
+        Per-frame error (the metric M) of each kind at its chosen sampling, frame for frame; pairs
+        with a NaN are dropped.
+    rng : numpy.random.Generator
+        Draws the resamples (seeded by the caller: the run's seed).
+    resamples : int
+        Bootstrap resamples of the frames.
+    level : float
+        The one-sided confidence level of the bound.
+
+    Returns
+    -------
+    dict
+        ``{"map": "learned" | "rule", "frames", "mean_difference", "bound", "learned_better"}``:
+        ``bound`` the upper ``level`` bound of the mean difference, ``learned_better`` the share of
+        frames where the learned map's error is lower. With no usable pair the rule is kept.
+    """
+    a = np.asarray(learned, dtype=np.float64)
+    b = np.asarray(rule, dtype=np.float64)
+    if a.shape != b.shape or a.ndim != 1:
+        raise ConfigError(f"learned_map_check: {a.shape} learned errors against {b.shape} of the rule")
+    ok = np.isfinite(a) & np.isfinite(b)
+    d = a[ok] - b[ok]
+    if d.size == 0:
+        return {"map": "rule", "frames": 0, "mean_difference": float("nan"), "bound": float("nan"),
+                "learned_better": float("nan")}
+    means = d[rng.integers(0, d.size, size=(int(resamples), d.size))].mean(axis=1)
+    bound = float(np.quantile(means, float(level)))
+    return {"map": "learned" if bound < 0.0 else "rule", "frames": int(d.size), "mean_difference": float(d.mean()),
+            "bound": bound, "learned_better": float(np.mean(d < 0.0))}

@@ -21,9 +21,10 @@ import numpy as np
 
 from qguide.core.atomic import write_json_atomic
 from qguide.data.datasets import SPLITS, load_reference_split
-from qguide.patterns.kinds import PatternInputs, build_pattern, get_kind, kind_names
+from qguide.patterns.kinds import PatternInputs, build_pattern, get_kind, kind_names, rule_kind
 from qguide.core.seeding import derive_rng
 from qguide.core.store import FrameStore, PatternStore
+from qguide.patterns.twopass import MAP_CHECK_LEVEL, learned_map_check
 
 
 @dataclass(frozen=True)
@@ -209,7 +210,11 @@ def stage_sigma(ctx) -> dict:
 
 def stage_sigma_learned(ctx, translator: str) -> dict:
     """Stage ``sigma_<translator>``: :func:`stage_sigma` for the kinds whose map needs the
-    translator trained by stage ``translator`` (``twopass``: its sigma, blur and first-pass share)."""
+    translator trained by stage ``translator`` (``twopass``: its sigma, blur and first-pass share),
+    then the check of each learned map against its rule at the rule's chosen sampling (stage
+    ``sigma``) on the same validation frames (:func:`~qguide.patterns.twopass.learned_map_check`):
+    a kind whose learned map does not beat the rule keeps the rule's map and sampling
+    (``"map": "rule"``), which ``patterns_<translator>`` and the Sampler then use."""
     from qguide.rgb2q.rgbd2q import load_rgbd2q
 
     model = load_rgbd2q(ctx.layout.stage_dir(translator) / "best.safetensors", device=ctx.cfg.run.device)
@@ -257,6 +262,9 @@ def _choose_sigma(ctx, kinds: list[str], out_file, translator=None) -> dict:
 
     res = {**head, **choose_sampling(frames, maps, predict, error, budget, sigmas, blurs, fractions, c.border,
                                      ctx.log, c.metric, kind_fractions=own)}
+    for k in kinds:
+        if get_kind(k).learned_map:
+            _check_learned_map(ctx, res, k, frames, predict, error, budget, translator)
     from qguide.patterns import random_pattern
 
     rnd_masks = [random_pattern(f.shape, budget, derive_rng(ctx.seed, "sigma-random", f.name)) for f in frames]
@@ -264,6 +272,36 @@ def _choose_sigma(ctx, kinds: list[str], out_file, translator=None) -> dict:
     res["random"] = float(np.nanmean(rnd))
     write_json_atomic(out_file, res)
     return {k: res[k] for k in kinds}
+
+
+def _check_learned_map(ctx, res: dict, kind: str, frames, predict, error, budget: int, translator) -> None:
+    """Keep ``kind``'s learned map only where the validation frames show it beats its rule
+    (:func:`learned_map_check`); else ``res[kind]`` becomes the rule's chosen sampling with
+    ``"map": "rule"``. The check's figures go to ``res[kind + "_map_check"]``."""
+    from qguide.core.atomic import read_json
+    from qguide.patterns import importance_pattern
+
+    rule = rule_kind(kind)
+    border = int(ctx.cfg.sampling.border)
+
+    def errors(k, p, tr):
+        qs = [first_pass_map(k, f, budget, p["grid_fraction"], ctx.dt, tr) for f in frames]
+        masks = [importance_pattern(q, budget, p["sigma"], smoothing=p["smoothing"], grid_fraction=p["grid_fraction"],
+                                    border=border) for q in qs]
+        return [error(f, y) for f, y in zip(frames, predict(frames, masks))]
+
+    mine = dict(res[kind])
+    theirs = {key: float(v) for key, v in read_json(ctx.layout.sigma_file)[rule].items()
+              if key in ("sigma", "smoothing", "grid_fraction")}
+    check = learned_map_check(errors(kind, mine, translator), errors(rule, theirs, None),
+                              derive_rng(ctx.seed, "learned-map-check", kind))
+    check.update({"rule": rule, "learned_sampling": mine, "rule_sampling": theirs})
+    res[f"{kind}_map_check"] = check
+    if check["map"] == "rule":
+        res[kind] = {**theirs, "map": "rule"}
+    ctx.log(f"  {kind}: the learned map against {rule} on {check['frames']} validation frames: mean difference "
+            f"{check['mean_difference']:+.4g} (upper {MAP_CHECK_LEVEL:.0%} bound {check['bound']:+.4g}), lower on "
+            f"{check['learned_better']:.0%} of them: {'keeps the learned map' if check['map'] == 'learned' else 'keeps the rule'}")
 
 
 def _two_pass_maps(kind: str, frames, budget: int, dt: float, translator=None) -> Callable:
@@ -297,6 +335,7 @@ class ImportanceJob:
     depth_threshold: float = 0.0  # DT: what a two-pass kind's first pass returns
     translator: str = ""  # the checkpoint of the translator a learned map needs ("": none)
     device: str = "cpu"
+    map_kinds: tuple[str, ...] = ()  # whose map each kind samples (a learned kind that kept its rule's); (): its own
 
 
 @functools.lru_cache(maxsize=2)
@@ -310,7 +349,8 @@ def importance_job(job: ImportanceJob) -> str:
     """Gaussian sampling with a coarse grid (Eqs. 6-7) of one frame's map for each kind."""
     frame = None
     translator = _translator(job.translator, job.device) if job.translator else None
-    for kind, src, (_, sigma, smoothing, alpha) in zip(job.kinds, job.maps, job.params):
+    for kind, map_kind, src, (_, sigma, smoothing, alpha) in zip(job.kinds, job.map_kinds or job.kinds, job.maps,
+                                                                  job.params):
         out = PatternStore(Path(job.out_root) / kind)
         if out.has(job.split, job.name):
             continue
@@ -318,9 +358,9 @@ def importance_job(job: ImportanceJob) -> str:
             if frame is None:
                 ds = load_reference_split(job.data_root, job.split, depth_scale=job.depth_scale)
                 frame = ds[ds.names.index(job.name)]
-            k = get_kind(kind)
-            q = (first_pass_map(kind, frame, job.budget, alpha, job.depth_threshold, translator) if k.two_pass
-                 else k.map_fn(frame.rgb))
+            k = get_kind(map_kind)
+            q = (first_pass_map(map_kind, frame, job.budget, alpha, job.depth_threshold,
+                                translator if k.learned_map else None) if k.two_pass else k.map_fn(frame.rgb))
         else:
             q = FrameStore(src[0], src[1]).load(job.split, job.name, job.shape)
         params = {"sigma": sigma, "smoothing": smoothing, "grid_fraction": alpha, "border": job.border}
@@ -351,9 +391,10 @@ def _importance_patterns(ctx, kinds: tuple[str, ...], translator: str = "") -> d
     params = tuple((k, float(chosen[k]["sigma"]), float(chosen[k]["smoothing"]), float(chosen[k]["grid_fraction"]))
                    for k in kinds)
     shape = ctx.frame_shape()
+    map_kinds = tuple(rule_kind(k) if chosen[k].get("map") == "rule" else k for k in kinds)
     jobs = [ImportanceJob(sp, name, shape, ctx.budget(), kinds, roots, params, int(c.border),
                           str(ctx.out), str(ctx.run.data_root()), ctx.run.depth_scale(), float(ctx.dt),
-                          translator, str(ctx.cfg.run.device) if translator else "cpu")
+                          translator, str(ctx.cfg.run.device) if translator else "cpu", map_kinds)
             for sp in SPLITS for name in ctx.split(sp).names]
     t = time.time()
     # frame k to rank k % W (a job skips patterns already written); in-process on each rank

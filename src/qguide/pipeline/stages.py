@@ -11,7 +11,8 @@
 ``sigma``                 choose sigma (and blur) of Gaussian sampling on the validation split
 ``patterns_importance``   Step 4: importance (Q-hat) and oracle (Q) patterns, coarse grid
 ``rgbd2q``                train the two-pass translator (kind ``twopass``) after ``qmaps``
-``sigma_rgbd2q``          sigma, blur and first-pass share of ``twopass`` on validation
+``sigma_rgbd2q``          sigma, blur and first-pass share of ``twopass`` on validation, and whether
+                          its learned map beats the rule's (else it keeps the rule's)
 ``patterns_rgbd2q``       ``twopass`` patterns: a first pass, then its learned map's
 ``recon_<kind>``          a network per stored kind: DepthReconGrid, DepthReconSP,
                           DepthReconQ (``recon_importance``, Step 5), the oracle's
@@ -197,9 +198,11 @@ def _learned_map_stages() -> list[Stage]:
         kinds = tuple(importance_kinds(t))
         out += [
             Stage(t, ("qmaps", "rgb2q"), RGBD2Q_KEYS, stage_rgbd2q, f"train the two-pass translator {t}, guided by RGB2Q"),
-            Stage(f"sigma_{t}", (t, "recon_random"), SIGMA_KEYS + SAMPLE_KEYS + INFERENCE_KEYS,
+            # after ``sigma``: a learned map is kept only where it beats its rule at the rule's chosen sampling
+            Stage(f"sigma_{t}", (t, "recon_random", "sigma"), SIGMA_KEYS + SAMPLE_KEYS + INFERENCE_KEYS,
                   functools.partial(stage_sigma_learned, translator=t),
-                  f"choose sigma, blur and first-pass share of {' + '.join(kinds)} on validation",
+                  f"choose sigma, blur and first-pass share of {' + '.join(kinds)} on validation, "
+                  "and whether the learned map beats the rule's",
                   main_only=True, salt=kinds),
             Stage(f"patterns_{t}", (f"sigma_{t}", t), PATTERN_KEYS + ("run.device",),
                   functools.partial(stage_patterns_learned, translator=t),

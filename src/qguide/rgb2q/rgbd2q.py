@@ -25,6 +25,12 @@ and a second, gated base: the correction is ``a (g - u) + bound tanh(z)`` with t
 heads start at zero, so ``a = 0`` and a guided translator also starts at the rule exactly. The
 guide's weights are part of the checkpoint (one self-contained network, one ONNX graph).
 
+**Kept only where it helps.** The correction is fitted to the Q maps of the rooms a run trains on;
+the rule holds in rooms it never saw. So the run's ``sigma_rgbd2q`` stage compares the learned map
+with the rule's on its validation frames, frame for frame
+(:func:`qguide.patterns.twopass.learned_map_check`), and ``twopass`` keeps the rule's map where the
+learned one is not shown to be better (the shipped ``indoor`` model; the demo keeps its learned map).
+
 Why a correction and not the rule as one more input: a network that merely sees ``u`` starts
 from noise and must relearn the rule from the few rooms it is trained on (the issue's check:
 behind the rule away from home); a bounded correction starts at the rule and can move only

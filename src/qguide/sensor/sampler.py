@@ -494,6 +494,7 @@ class Sampler:
             raise ConfigError(f"budget must be a sample count >= 1, got {budget!r}")
         p = dict(self.sampling)
         p.update(self.spec.kind_sampling.get(kind, {}))
+        p.pop("map", None)  # what the kind maps with (map_kind), not a parameter of the sampling
         p["grid_fraction"] = self._share_of(kind, p["grid_fraction"])
         s = self.scale(shape)
         h, w = shape
@@ -504,6 +505,19 @@ class Sampler:
             p["smoothing"] = p["smoothing"] / s
             p["border"] = int(round(p["border"] / s))
         return p
+
+    def map_kind(self, kind: str):
+        """The registered kind whose map a pattern of ``kind`` samples: ``kind`` itself, or the rule
+        a learned two-pass kind corrects (``twopass`` -> ``twopass_rule``) where the model's run kept
+        the rule's map because the learned one did not beat it on validation
+        (``kind_sampling.<kind>.map = "rule"``; :func:`qguide.pipeline.sampling_stages.learned_map_check`).
+        The kind keeps its own sampling and completion network either way."""
+        from qguide.patterns.kinds import get_kind, rule_kind
+
+        k = get_kind(kind)
+        if k.learned_map and self.spec.kind_sampling.get(kind, {}).get("map") == "rule":
+            return get_kind(rule_kind(kind))
+        return k
 
     def _share_of(self, kind: str, default: float) -> float:
         """The grid share of ``kind``: a two-pass kind's first-pass share is its chosen one, or the
@@ -555,6 +569,7 @@ class Sampler:
         h, w = _check_shape(shape, "frame shape")
         B = resolve_budget(budget, (h, w))
         mask = first_pass((h, w), B, self.sampling_for((h, w), B, kind)["grid_fraction"])
+        k = self.map_kind(kind)
         if ahead and frame is not None and k.learned_map and str(k.translator) in dict(self.spec.translators or {}):
             rgb = _as_batch_rgb(frame)[0][0]
             small = self.two_pass_size((h, w))
@@ -806,7 +821,7 @@ class Sampler:
 
             params["grid_fraction"] = check_grid_fraction(grid_fraction)
         if k.two_pass:
-            out, q, timings = self._two_pass(k, rgb, first, B, params, previous)
+            out, q, timings = self._two_pass(self.map_kind(kind), rgb, first, B, params, previous)
             if out is not None:
                 self.timings = timings
                 return out[0] if single else out

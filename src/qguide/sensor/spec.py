@@ -17,7 +17,7 @@ from typing import Any, Mapping
 from qguide.core.errors import ConfigError, QGuideError
 from qguide.core.defaults import PAPER_GRID_FRACTION, recorded_grid_fraction
 
-__all__ = ["SAMPLING_DEFAULTS", "SCALE_TOLERANCE", "SamplerSpec", "check_kind_sampling", "check_qhat_scale", "check_sampling",
+__all__ = ["KIND_MAPS", "SAMPLING_DEFAULTS", "SCALE_TOLERANCE", "SamplerSpec", "check_kind_sampling", "check_qhat_scale", "check_sampling",
            "check_train_shape_budget", "spec_from_run"]
 
 #: sampling parameters a model carries, with the defaults of the pipeline's configuration
@@ -55,7 +55,9 @@ class SamplerSpec:
     kind_sampling : dict kind -> dict, optional
         ``sigma``, ``smoothing`` (and ``grid_fraction``) chosen for other importance kinds whose
         map is made from RGB alone (``edges``: the image gradient), each tuned by the run's sigma
-        stage like ``importance``'s; a kind or key missing here uses ``sampling``'s.
+        stage like ``importance``'s; a kind or key missing here uses ``sampling``'s. A learned
+        two-pass kind whose run found on validation that its map does not beat its rule's holds
+        ``map = "rule"`` (with the rule's sigma, blur and share): it then maps with the rule.
     translators : dict name -> Path, optional
         The two-pass translators (``rgbd2q``) a learned two-pass kind (``twopass``) needs, by
         name; a model without one has no such kind.
@@ -74,7 +76,7 @@ class SamplerSpec:
     source: str = ""
     onnx_dir: Path | None = None
     extra: dict = field(default_factory=dict, compare=False)
-    kind_sampling: Mapping[str, Mapping[str, float]] = field(default_factory=dict)
+    kind_sampling: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
     translators: Mapping[str, Path] = field(default_factory=dict)
 
 
@@ -98,18 +100,28 @@ def check_sampling(sampling: Mapping[str, Any] | None) -> dict[str, float]:
     return out
 
 
-def check_kind_sampling(kind_sampling: Mapping[str, Any] | None) -> dict[str, dict[str, float]]:
+#: what a learned two-pass kind may map with (``kind_sampling.<kind>.map``; absent: ``learned``)
+KIND_MAPS = ("learned", "rule")
+
+
+def check_kind_sampling(kind_sampling: Mapping[str, Any] | None) -> dict[str, dict[str, Any]]:
     """Validated :attr:`SamplerSpec.kind_sampling`: kind -> {``sigma`` > 0, ``smoothing`` >= 0,
-    optionally ``grid_fraction`` in [0, 1)}."""
+    optionally ``grid_fraction`` in [0, 1) and, for a learned two-pass kind whose run kept its
+    rule's map (``qguide.pipeline.sampling_stages.learned_map_check``), ``map = "rule"``}."""
     out = {}
     for kind, v in dict(kind_sampling or {}).items():
-        if not isinstance(v, Mapping) or set(v) - {"sigma", "smoothing", "grid_fraction"} or "sigma" not in v:
-            raise ConfigError(f"kind_sampling.{kind} must be a table of sigma (and smoothing, grid_fraction), "
+        if not isinstance(v, Mapping) or set(v) - {"sigma", "smoothing", "grid_fraction", "map"} or "sigma" not in v:
+            raise ConfigError(f"kind_sampling.{kind} must be a table of sigma (and smoothing, grid_fraction, map), "
                               f"got {v!r}")
-        got = check_sampling(v)
+        got = check_sampling({key: x for key, x in v.items() if key != "map"})
         out[str(kind)] = {"sigma": got["sigma"], "smoothing": got["smoothing"] if "smoothing" in v else 0.0}
         if "grid_fraction" in v:
             out[str(kind)]["grid_fraction"] = got["grid_fraction"]
+        if "map" in v:
+            if v["map"] not in KIND_MAPS:
+                raise ConfigError(f"kind_sampling.{kind}.map must be one of {', '.join(KIND_MAPS)}, got {v['map']!r}")
+            if v["map"] == "rule":  # (learned: the default, not written)
+                out[str(kind)]["map"] = "rule"
     return out
 
 
@@ -231,7 +243,8 @@ def _run_translators(lay, kind_sampling: dict) -> dict:
         chosen = read_json(sig).get(name)
         if isinstance(chosen, dict) and "sigma" in chosen:
             kind_sampling[name] = {"sigma": float(chosen["sigma"]), "smoothing": float(chosen.get("smoothing", 0.0)),
-                                   "grid_fraction": float(chosen["grid_fraction"])}
+                                   "grid_fraction": float(chosen["grid_fraction"]),
+                                   **({"map": "rule"} if chosen.get("map") == "rule" else {})}
             out[str(k.translator)] = ckpt
     return out
 

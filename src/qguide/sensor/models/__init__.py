@@ -443,7 +443,7 @@ def _card(name, description, doc, cfg, table, files, card_from, retrain, compari
 
 def _translator_lines(doc: dict, cfg: dict) -> list[str]:
     """The card's lines on the two-pass translators a model ships and their kinds' chosen sampling."""
-    from qguide.patterns.kinds import KINDS
+    from qguide.patterns.kinds import KINDS, rule_kind
 
     out = []
     for t in doc.get("translators") or {}:
@@ -453,7 +453,9 @@ def _translator_lines(doc: dict, cfg: dict) -> list[str]:
                 out.append(f"- two-pass translator `{t}` size `{cfg.get('rgb2q', {}).get('size', '?')}` (kind "
                            f"`{name}`): sigma = {chosen['sigma']:g}, smoothing = {chosen.get('smoothing', 0.0):g}, "
                            f"first-pass share = {chosen.get('grid_fraction', k.shares[0]):g} (chosen on the "
-                           "validation split)")
+                           "validation split)" + (f"; it maps with the rule `{rule_kind(name)}`, whose sampling these "
+                                                  "are: on the validation split the learned map did not beat it"
+                                                  if chosen.get("map") == "rule" else ""))
     return out
 
 
