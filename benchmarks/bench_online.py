@@ -231,13 +231,22 @@ def twopass_sampler(sampler, folder: Path, backend: str, device: str):
 
     A model without an ``rgbd2q`` translator gets an untrained ``cpu``-size one (timings do not
     depend on the weights) and twopass's sampling of the issue (sigma of Q-hat's, blur 1 px, a
-    first pass of half of B)."""
+    first pass of half of B). A model whose run kept the rule's map for ``twopass`` (the shipped
+    ``indoor``: ``map = "rule"``) is timed with its learned map, at the sampling its check recorded
+    for it: the second pass that runs the translator is what this benchmark times."""
     from dataclasses import replace
 
+    from qguide.core.atomic import read_json
     from qguide.sensor.sampler import Sampler
 
     spec = sampler.spec
     if "rgbd2q" in spec.translators:
+        mine = dict(spec.kind_sampling.get("twopass", {}))
+        if mine.pop("map", None) == "rule":
+            rec = Path(str(spec.source)) / "sigma_rgbd2q.json"
+            learned = read_json(rec).get("twopass_map_check", {}).get("learned_sampling") if rec.is_file() else None
+            spec = replace(spec, kind_sampling={**spec.kind_sampling, "twopass": learned or mine})
+            return Sampler(spec, backend=backend, device=device, verbose=False), "the model's rgbd2q, its learned map"
         return Sampler(spec, backend=backend, device=device, verbose=False), "the model's rgbd2q"
     ck = folder / "rgbd2q.safetensors"
     if not ck.is_file():

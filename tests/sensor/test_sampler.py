@@ -400,7 +400,8 @@ def test_packaged_twopass_model_places_the_runs_twopass_patterns(twopass_model, 
     assert set(doc["networks"]) == {"random", "twopass", "twopass_rule"}
     lay = RunLayout(run)
     chosen = json.loads(lay.sigma_file_of("twopass").read_text())["twopass"]
-    assert doc["kind_sampling"]["twopass"] == {k: chosen[k] for k in ("sigma", "smoothing", "grid_fraction")}
+    assert doc["kind_sampling"]["twopass"] == {k: chosen[k] for k in ("sigma", "smoothing", "grid_fraction", "map")
+                                               if k in chosen}  # (map: only where its run kept the rule)
     assert (twopass_model / "sigma_rgbd2q.json").read_bytes() == lay.sigma_file_of("twopass").read_bytes()
     assert "two-pass translator `rgbd2q`" in (twopass_model / "card.md").read_text()
     s = Sampler.from_pretrained(twopass_model, completion="network")
