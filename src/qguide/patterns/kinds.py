@@ -375,3 +375,13 @@ def rule_kind(kind: str) -> str:
     if not get_kind(kind).learned_map or len(rules) != 1:
         raise ConfigError(f"{kind!r} is not a learned two-pass kind with one rule (rules: {', '.join(rules)})")
     return rules[0]
+
+
+def map_kind(kind: str, chosen: Mapping[str, Any] | None) -> str:
+    """The kind whose map a pattern of ``kind`` samples, given its chosen sampling ``chosen`` (a
+    run's sigma record or a model's ``kind_sampling`` entry): :func:`rule_kind` for a learned
+    two-pass kind whose run kept the rule's map (``"map": "rule"``,
+    :func:`qguide.patterns.twopass.learned_map_check`), else ``kind``."""
+    if get_kind(kind).learned_map and (chosen or {}).get("map") == "rule":
+        return rule_kind(kind)
+    return kind

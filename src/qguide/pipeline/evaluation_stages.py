@@ -296,7 +296,7 @@ def _two_pass_views(ctx, table: dict):
     from qguide.evaluate.figures import TwoPassView
     from qguide.patterns.importance import smooth_map
     from qguide.patterns.twopass import first_pass
-    from qguide.patterns.kinds import rule_kind
+    from qguide.patterns.kinds import map_kind
     from qguide.pipeline.sampling_stages import first_pass_map
 
     kinds = [k for k in KINDS if k in table["patterns"] and KINDS[k].two_pass]  # registration order
@@ -316,7 +316,7 @@ def _two_pass_views(ctx, table: dict):
         for k in kinds:
             s = table["sampling"][k]
             first = first_pass(f.shape, budget, float(s["grid_fraction"]))
-            mk = rule_kind(k) if s.get("map") == "rule" else k  # a learned kind that kept its rule's map
+            mk = map_kind(k, s)  # a learned kind that kept its rule's map samples the rule's
             qmap = first_pass_map(mk, f, budget, float(s["grid_fraction"]), dt, translators[k] if mk == k else None)
             if float(s["smoothing"]) > 0:
                 qmap = smooth_map(qmap, float(s["smoothing"]))

@@ -21,7 +21,7 @@ import numpy as np
 
 from qguide.core.atomic import write_json_atomic
 from qguide.data.datasets import SPLITS, load_reference_split
-from qguide.patterns.kinds import PatternInputs, build_pattern, get_kind, kind_names, rule_kind
+from qguide.patterns.kinds import PatternInputs, build_pattern, get_kind, kind_names, map_kind, rule_kind
 from qguide.core.seeding import derive_rng
 from qguide.core.store import FrameStore, PatternStore
 from qguide.patterns.twopass import MAP_CHECK_LEVEL, learned_map_check
@@ -278,7 +278,6 @@ def _check_learned_map(ctx, res: dict, kind: str, frames, predict, error, budget
     """Keep ``kind``'s learned map only where the validation frames show it beats its rule
     (:func:`learned_map_check`); else ``res[kind]`` becomes the rule's chosen sampling with
     ``"map": "rule"``. The check's figures go to ``res[kind + "_map_check"]``."""
-    from qguide.core.atomic import read_json
     from qguide.patterns import importance_pattern
 
     rule = rule_kind(kind)
@@ -291,8 +290,7 @@ def _check_learned_map(ctx, res: dict, kind: str, frames, predict, error, budget
         return [error(f, y) for f, y in zip(frames, predict(frames, masks))]
 
     mine = dict(res[kind])
-    theirs = {key: float(v) for key, v in read_json(ctx.layout.sigma_file)[rule].items()
-              if key in ("sigma", "smoothing", "grid_fraction")}
+    theirs = {key: float(ctx.sampling_params(rule)[key]) for key in ("sigma", "smoothing", "grid_fraction")}
     check = learned_map_check(errors(kind, mine, translator), errors(rule, theirs, None),
                               derive_rng(ctx.seed, "learned-map-check", kind))
     check.update({"rule": rule, "learned_sampling": mine, "rule_sampling": theirs})
@@ -349,7 +347,7 @@ def importance_job(job: ImportanceJob) -> str:
     """Gaussian sampling with a coarse grid (Eqs. 6-7) of one frame's map for each kind."""
     frame = None
     translator = _translator(job.translator, job.device) if job.translator else None
-    for kind, map_kind, src, (_, sigma, smoothing, alpha) in zip(job.kinds, job.map_kinds or job.kinds, job.maps,
+    for kind, source_kind, src, (_, sigma, smoothing, alpha) in zip(job.kinds, job.map_kinds or job.kinds, job.maps,
                                                                   job.params):
         out = PatternStore(Path(job.out_root) / kind)
         if out.has(job.split, job.name):
@@ -358,8 +356,8 @@ def importance_job(job: ImportanceJob) -> str:
             if frame is None:
                 ds = load_reference_split(job.data_root, job.split, depth_scale=job.depth_scale)
                 frame = ds[ds.names.index(job.name)]
-            k = get_kind(map_kind)
-            q = (first_pass_map(map_kind, frame, job.budget, alpha, job.depth_threshold,
+            k = get_kind(source_kind)
+            q = (first_pass_map(source_kind, frame, job.budget, alpha, job.depth_threshold,
                                 translator if k.learned_map else None) if k.two_pass else k.map_fn(frame.rgb))
         else:
             q = FrameStore(src[0], src[1]).load(job.split, job.name, job.shape)
@@ -391,7 +389,7 @@ def _importance_patterns(ctx, kinds: tuple[str, ...], translator: str = "") -> d
     params = tuple((k, float(chosen[k]["sigma"]), float(chosen[k]["smoothing"]), float(chosen[k]["grid_fraction"]))
                    for k in kinds)
     shape = ctx.frame_shape()
-    map_kinds = tuple(rule_kind(k) if chosen[k].get("map") == "rule" else k for k in kinds)
+    map_kinds = tuple(map_kind(k, chosen[k]) for k in kinds)
     jobs = [ImportanceJob(sp, name, shape, ctx.budget(), kinds, roots, params, int(c.border),
                           str(ctx.out), str(ctx.run.data_root()), ctx.run.depth_scale(), float(ctx.dt),
                           translator, str(ctx.cfg.run.device) if translator else "cpu", map_kinds)

@@ -510,14 +510,12 @@ class Sampler:
         """The registered kind whose map a pattern of ``kind`` samples: ``kind`` itself, or the rule
         a learned two-pass kind corrects (``twopass`` -> ``twopass_rule``) where the model's run kept
         the rule's map because the learned one did not beat it on validation
-        (``kind_sampling.<kind>.map = "rule"``; :func:`qguide.pipeline.sampling_stages.learned_map_check`).
+        (``kind_sampling.<kind>.map = "rule"``; :func:`qguide.patterns.kinds.map_kind`).
         The kind keeps its own sampling and completion network either way."""
-        from qguide.patterns.kinds import get_kind, rule_kind
+        from qguide.patterns.kinds import get_kind
+        from qguide.patterns.kinds import map_kind as map_kind_of
 
-        k = get_kind(kind)
-        if k.learned_map and self.spec.kind_sampling.get(kind, {}).get("map") == "rule":
-            return get_kind(rule_kind(kind))
-        return k
+        return get_kind(map_kind_of(kind, self.spec.kind_sampling.get(kind)))
 
     def _share_of(self, kind: str, default: float) -> float:
         """The grid share of ``kind``: a two-pass kind's first-pass share is its chosen one, or the

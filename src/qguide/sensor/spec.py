@@ -107,7 +107,7 @@ KIND_MAPS = ("learned", "rule")
 def check_kind_sampling(kind_sampling: Mapping[str, Any] | None) -> dict[str, dict[str, Any]]:
     """Validated :attr:`SamplerSpec.kind_sampling`: kind -> {``sigma`` > 0, ``smoothing`` >= 0,
     optionally ``grid_fraction`` in [0, 1) and, for a learned two-pass kind whose run kept its
-    rule's map (``qguide.pipeline.sampling_stages.learned_map_check``), ``map = "rule"``}."""
+    rule's map (``qguide.patterns.twopass.learned_map_check``), ``map = "rule"``}."""
     out = {}
     for kind, v in dict(kind_sampling or {}).items():
         if not isinstance(v, Mapping) or set(v) - {"sigma", "smoothing", "grid_fraction", "map"} or "sigma" not in v:
