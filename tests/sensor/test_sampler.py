@@ -658,10 +658,29 @@ def test_compare_results():
     c = compare_results(res("importance", [1.0, 2.0, 3.0, 2.0]), res("grid", [2.0, 1.0, 4.0, 3.0]))
     assert c["a"] == "importance" and c["b"] == "grid" and c["frames"] == 4
     assert c["relative"] == pytest.approx(8 / 10 - 1) and c["wins"] == 0.75
+    assert c["ties"] == 0.0
     with pytest.raises(ConfigError, match="different frames"):
         compare_results(res("importance", [1.0, 2.0]), res("grid", [1.0]))
     with pytest.raises(ConfigError, match="metric 'rel'"):
         compare_results(res("importance", [1.0]), res("grid", [1.0]), "rel")
+
+
+def test_simulate_verdict_says_equal_patterns_are_the_same():
+    """Two kinds that give one pattern (twopass keeping the rule's map) are reported equal, not "worse"."""
+    from qguide.cli.sensor_commands import _verdict
+    from qguide.sensor.simulate import SimulationResult, compare_results
+
+    def res(kind, errs):
+        return SimulationResult([{"frame": f"f{i}", "rmse": e} for i, e in enumerate(errs)],
+                                {"kind": kind, "rmse": float(np.mean(errs))})
+
+    same = _verdict(compare_results(res("twopass", [1.0, 2.0]), res("twopass_rule", [1.0, 2.0])),
+                    "twopass", "twopass_rule")
+    assert same.startswith("equal on all 2 frames") and "worse" not in same
+    part = _verdict(compare_results(res("twopass", [1.0, 2.0, 3.0, 4.0]), res("grid", [1.0, 2.5, 3.5, 3.9])),
+                    "twopass", "grid")
+    assert part == "lower on 50% of 4 frames, equal on 25%: better than grid on this data"
+    assert _verdict(compare_results(res("a", [2.0]), res("b", [1.0])), "a", "b").endswith("worse than b on this data")
 
 
 def _transfer_study():

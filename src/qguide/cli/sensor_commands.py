@@ -254,6 +254,17 @@ def cmd_complete(args) -> int:
     return 0
 
 
+def _verdict(c: dict, kind: str, other: str) -> str:
+    """The end of simulate's line comparing ``kind`` with ``other`` (:func:`compare_results`' dict)."""
+    n = c["frames"]
+    if c["ties"] == 1.0:
+        return f"equal on all {n} frames: {kind} gives the same samples as {other} here"
+    ties = f", equal on {c['ties']:.0%}" if c["ties"] > 0 else ""
+    verdict = f"better than {other}" if c["relative"] < 0 else f"worse than {other}" if c["relative"] > 0 \
+        else f"level with {other}"
+    return f"lower on {c['wins']:.0%} of {n} frames{ties}: {verdict} on this data"
+
+
 def cmd_simulate(args) -> int:
     """``qguide simulate``: the closed loop on a dataset in the reference layout."""
     from qguide.data import load_reference_split
@@ -319,9 +330,8 @@ def cmd_simulate(args) -> int:
             continue
         c = compare_results(res, other, "rmse")
         print(f"{kind}: {frames_line(other.summary)}; {other.describe()}")
-        verdict = "better" if c["relative"] < 0 else "worse"
         print(f"{args.kind} vs {kind}: RMSE {c['relative']:+.1%} ({c['mean_a']:.4f} vs {c['mean_b']:.4f} m), "
-              f"lower on {c['wins']:.0%} of {c['frames']} frames: {verdict} than {kind} on this data")
+              + _verdict(c, args.kind, kind))
     if args.out:
         res.to_csv(args.out)
         out = Path(args.out)

@@ -109,7 +109,8 @@ def compare_results(a: SimulationResult, b: SimulationResult, metric: str = "rms
     dict
         ``metric``, ``a`` and ``b`` (the kinds), ``mean_a``, ``mean_b``, ``relative`` (``mean_a /
         mean_b - 1``: negative when ``a`` is better), ``wins`` (share of frames where ``a``'s error
-        is lower), ``frames``.
+        is lower), ``ties`` (share of frames where the two errors are equal, as when two kinds give
+        the same pattern), ``frames``.
 
     Raises
     ------
@@ -136,7 +137,8 @@ def compare_results(a: SimulationResult, b: SimulationResult, metric: str = "rms
     mean_a, mean_b = float(ea[ok].mean()), float(eb[ok].mean())
     return {"metric": metric, "a": a.summary.get("kind"), "b": b.summary.get("kind"), "mean_a": mean_a,
             "mean_b": mean_b, "relative": mean_a / mean_b - 1.0 if mean_b > 0 else float("nan"),
-            "wins": float((ea[ok] < eb[ok]).mean()), "frames": int(ok.sum())}
+            "wins": float((ea[ok] < eb[ok]).mean()), "ties": float((ea[ok] == eb[ok]).mean()),
+            "frames": int(ok.sum())}
 
 
 def simulate(sampler, frames: Sequence, budget, kind: str = "importance", depth_threshold: float | None = None,
