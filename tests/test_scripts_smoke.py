@@ -1,5 +1,5 @@
 """Smoke tests of the study scripts that no other test runs (compare_with_linear, rgb2q_study,
-scaling_study, leave_one_room_out, blur_order_study) on a tiny run, and the rule that every script uses qguide's public API only.
+scaling_study, leave_one_room_out, blur_order_study, native_completion_study, ...) on a tiny run, and the rule that every script uses qguide's public API only.
 
 The other scripts have their smoke tests beside the code they study: make_pretrained,
 transfer_study, transfer_mix and correction_bound_study in test_sampler.py, completion_study in
@@ -27,7 +27,7 @@ SMOKED_ELSEWHERE = {"make_pretrained": "test_sampler.py", "transfer_study": "tes
                     "completion_study": "test_selfcheck.py", "twopass_rule_study": "test_twopass.py",
                     "video_prior_study": "test_twopass.py", "pattern_check_study": "test_patterncheck.py"}
 SMOKED_HERE = ("compare_with_linear", "rgb2q_study", "scaling_study", "leave_one_room_out", "blur_order_study",
-               "twopass_scale_study", "learned_map_check")
+               "twopass_scale_study", "learned_map_check", "native_completion_study")
 
 
 def _load(path: Path):
@@ -271,3 +271,29 @@ def test_learned_map_check_on_a_tiny_model(tiny_run, tmp_path, capsys):
             assert ch["map"] == ("learned" if ch["bound"] < 0 else "rule")
     assert "| validation | rand |" in (out / "learned_map_check.md").read_text()
     assert mod.main(["--model", str(model), "--data", str(tmp_path / "nothing"), "--out", str(out)]) == 2
+
+
+@pytest.mark.slow
+def test_native_completion_study_on_a_tiny_run(tiny_run, tmp_path, capsys):
+    """scripts/native_completion_study.py: trains the unshuffled U-Net on the frames at their own size,
+    completes the model's patterns with it, interpolation and the model's network, and resumes."""
+    mod = _load(SCRIPTS / "native_completion_study.py")
+    out = tmp_path / "native"
+    args = ["--out", str(out), "--source", f"reference:{tiny_run / 'data'}", "--max-frames", "0,0,0",
+            "--size", "tiny", "--epochs", "1", "--room", f"again=reference:{tiny_run / 'data'}", "--model-network"]
+    assert mod.main(args) == 0
+    res = json.loads((out / "results.json").read_text())
+    assert res["network"] == {"size": "tiny", "unshuffle": 4, "prior": "linear"}
+    assert set(res["scores"]) == {"test", "again"}
+    for sc in res["scores"].values():
+        for kind in ("importance", "grid"):
+            k = sc[kind]
+            assert set(k) == {"linear", "native", "model", "native_vs_linear", "native_lower_on"}
+            assert k["native_vs_linear"] == pytest.approx(k["native"] / k["linear"] - 1, abs=1e-3)
+    assert "| test (" in capsys.readouterr().out
+    assert mod.main(args) == 0  # resumes: the finished network is kept
+    again = json.loads((out / "results.json").read_text())["scores"]
+    for name, sc in res["scores"].items():  # the same errors; only the latency differs
+        assert {k: v for k, v in again[name].items() if k != "forward_ms_p50"} == \
+            {k: v for k, v in sc.items() if k != "forward_ms_p50"}
+    assert mod.main(["--out", str(tmp_path / "bad"), "--source", "nothing"]) == 2

@@ -258,3 +258,45 @@ def test_fold_batch_norms_is_the_eval_network_and_leaves_training_ones_alone():
     assert fold_batch_norms(net.train()) is net
     plain = nn.Sequential(nn.Conv2d(3, 3, 1), nn.ReLU()).eval()
     assert fold_batch_norms(plain) is plain
+
+
+def test_unet_unshuffle_keeps_every_sample_at_the_frame_density():
+    """A U-Net with unshuffle=4 given a 640x480 frame at 1% runs at 160x120 inside, and what reaches its
+    first convolution holds every one of the B samples in its own channel (none merged, none lost)."""
+    from qguide.predictors.interpolation import linear_interpolate
+
+    torch.manual_seed(0)
+    net = create_model("unet", size="cpu", unshuffle=4).eval()
+    assert net.pad_multiple == 4 * 2**net.levels
+    rng = np.random.default_rng(0)
+    h, w, B = 480, 640, 3072
+    sparse = np.zeros((h, w), np.float32)
+    sparse.flat[rng.choice(h * w, B, replace=False)] = rng.uniform(0.5, 4.0, B)
+    rgb = torch.from_numpy(rng.integers(0, 256, (1, 3, h, w)).astype(np.float32))
+    seen = {}
+    hook = net.inc.register_forward_pre_hook(lambda m, args: seen.setdefault("x", args[0].detach()))
+    with torch.no_grad():
+        out = forward_padded(net, rgb, torch.from_numpy(sparse)[None, None])["depth"]
+    hook.remove()
+    x = seen["x"]
+    assert x.shape == (1, 6 * 16, h // 4, w // 4)  # [rgb, sparse, validity, log prior] x 16 sub-pixels
+    validity = x[0, 4 * 16:5 * 16]  # pixel_unshuffle puts channel c's r*r sub-pixels at c*16 .. c*16 + 15
+    assert int(validity.sum()) == B and int(validity.max()) == 1
+    assert int((validity.sum(0) > 0).sum()) == np.unique(np.argwhere(sparse > 0) // 4, axis=0).shape[0]
+    # untrained (zero last layer): exactly the interpolation of the samples, at the frame's size
+    assert out.shape == (1, 1, h, w)
+    np.testing.assert_allclose(out[0, 0].numpy(), linear_interpolate(sparse), rtol=1e-5, atol=1e-5)
+
+
+def test_unet_unshuffle_1_is_the_plain_unet():
+    """unshuffle=1 (the default) builds the same layers as before the option, so older checkpoints load."""
+    a, b = create_model("unet", size="cpu"), create_model("unet", size="cpu", unshuffle=1)
+    assert {k: v.shape for k, v in a.state_dict().items()} == {k: v.shape for k, v in b.state_dict().items()}
+    assert a.inc[0].in_channels == 6 and a.out.out_channels == 1
+    s4 = create_model("unet", size="cpu", unshuffle=4)
+    assert s4.inc[0].in_channels == 96 and s4.out.out_channels == 16
+    for h, w in ((37, 50), (120, 161)):  # any size: padded to the multiple, cropped back
+        rgb, sp = torch.rand(1, 3, h, w) * 255, torch.zeros(1, 1, h, w)
+        sp[0, 0, ::7, ::5] = 2.0
+        with torch.no_grad():
+            assert forward_padded(s4.eval(), rgb, sp)["depth"].shape == (1, 1, h, w)

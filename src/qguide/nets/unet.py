@@ -10,6 +10,13 @@ With ``prior="linear"`` the input holds ``[rgb/255 - 0.5, sparse / m, validity, 
 (``m``: the frame's mean prior) and the output is ``prior * exp(c * tanh(out))``
 (:func:`qguide.nets.common.bounded_relative`, zero-initialised: an untrained U-Net returns the
 linear interpolation of the samples exactly).
+
+With ``unshuffle=r`` (> 1) the U-Net runs at 1/r of the frame's size: its input is first folded by
+``pixel_unshuffle(r)`` (each r x r block of the frame becomes r*r channels of one cell, so every
+sample keeps its own channel and no two are merged) and its output unfolded by
+``pixel_shuffle(r)``. A network trained so on camera frames sees the samples at the camera's own
+density (the completion side of the resolution rule, :mod:`qguide.sensor.density`) at about the
+cost of the plain U-Net on a frame r times smaller; ``pad_multiple`` is ``r * 2**levels``.
 """
 
 from __future__ import annotations
@@ -17,6 +24,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from qguide.core.settings import setting
@@ -44,6 +52,8 @@ class UNetParams(DepthNetParams):
 
     width: int = setting(16, "channels of the finest level (doubled per level down)", ge=1, le=4096)
     levels: int = setting(3, "poolings (pad_multiple = 2**levels)", ge=0, le=8)
+    unshuffle: int = setting(1, "r: run at 1/r of the frame through pixel_unshuffle(r), every sample kept "
+                             "in its own channel (1: at the frame's size)", ge=1, le=16)
 
 
 @register_model("unet", task="depth", check=check_depth_kwargs, params=UNetParams, sizes={
@@ -61,20 +71,21 @@ class UNet(nn.Module):
     """
 
     def __init__(self, width: int = 16, levels: int = 3, depth_scale: float = 100.0, prior: str | bool = "none",
-                 correction_bound: float = 1.0):
+                 correction_bound: float = 1.0, unshuffle: int = 1):
         super().__init__()
         self.depth_scale = float(depth_scale)
         self.prior = prior_mode(prior)
         self.levels = int(levels)
-        self.pad_multiple = 2 ** self.levels
+        self.unshuffle = r = int(unshuffle)
+        self.pad_multiple = r * 2 ** self.levels
         chans = [width * 2**i for i in range(levels + 1)]
         self.linear = LinearPrior(self.depth_scale, correction_bound) if self.prior == "linear" else None
-        self.inc = _double_conv({"none": 5, "pyramid": 7, "linear": 6}[self.prior], chans[0])
+        self.inc = _double_conv({"none": 5, "pyramid": 7, "linear": 6}[self.prior] * r * r, chans[0])
         self.down = nn.ModuleList([_double_conv(chans[i], chans[i + 1]) for i in range(levels)])
         self.pool = nn.MaxPool2d(2)
         self.up = nn.ModuleList([nn.ConvTranspose2d(chans[i + 1], chans[i], 2, stride=2) for i in reversed(range(levels))])
         self.dec = nn.ModuleList([_double_conv(2 * chans[i], chans[i]) for i in reversed(range(levels))])
-        self.out = nn.Conv2d(chans[0], 1, 1)
+        self.out = nn.Conv2d(chans[0], r * r, 1)
         if self.prior != "none":  # start exactly at the prior
             nn.init.zeros_(self.out.weight)
             nn.init.zeros_(self.out.bias)
@@ -83,10 +94,11 @@ class UNet(nn.Module):
         rgb_n, s, valid = normalise_inputs(rgb, sparse, self.depth_scale)
         if self.prior == "linear":
             prior, m = self.linear.resolve(sparse, prior)
-            x = self.inc(torch.cat([rgb_n, sparse / m, valid, self.linear.log_ratio(prior, m)], 1))
+            x = torch.cat([rgb_n, sparse / m, valid, self.linear.log_ratio(prior, m)], 1)
         else:
             pa, p = dense_priors(s, valid) if self.prior == "pyramid" else (None, None)
-            x = self.inc(torch.cat([rgb_n, s, valid] + ([pa, p] if self.prior == "pyramid" else []), 1))
+            x = torch.cat([rgb_n, s, valid] + ([pa, p] if self.prior == "pyramid" else []), 1)
+        x = self.inc(self.fold(x))
         skips = [x]
         for down in self.down:
             x = down(self.pool(x))
@@ -94,7 +106,15 @@ class UNet(nn.Module):
         skips.pop()
         for up, dec in zip(self.up, self.dec):
             x = dec(torch.cat([up(x), skips.pop()], 1))
+        x = self.out(x)
+        if self.unshuffle > 1:
+            x = F.pixel_shuffle(x, self.unshuffle)
         if self.prior == "linear":
-            return {"depth": self.linear.relative(prior, self.out(x))}
-        out = self.out(x) + p if self.prior == "pyramid" else self.out(x)
+            return {"depth": self.linear.relative(prior, x)}
+        out = x + p if self.prior == "pyramid" else x
         return {"depth": out * self.depth_scale}
+
+    def fold(self, x: torch.Tensor) -> torch.Tensor:
+        """The input as the first convolution sees it: (N, C, H, W) as it is, or with ``unshuffle=r``
+        (N, C*r*r, H/r, W/r), each r x r block of pixels in the channels of one cell."""
+        return F.pixel_unshuffle(x, self.unshuffle) if self.unshuffle > 1 else x

@@ -315,6 +315,10 @@ class Sampler:
         interpolation).
     last_check : list of SelfCheck or None
         The self-check of each frame of the last call (None where none ran).
+    last_network : list of str or None
+        The network that completed each frame of the last call: ``"native"`` (the model's
+        native-resolution network, :attr:`SamplerSpec.native`), the pattern kind whose network it
+        was (:meth:`network_for`), or None (interpolation alone).
     """
 
     def __init__(self, spec: SamplerSpec, device: str = "auto", backend: str = "torch", qhat_scale: float | None = None,
@@ -362,6 +366,7 @@ class Sampler:
         self.last_choice: list[str] = []
         self.last_weight: list[float] = []
         self.last_check: list = []
+        self.last_network: list[str | None] = []
         self.timings: dict[str, float] = {}
         self.stream_stats = None
         self.stream_check = None
@@ -968,7 +973,11 @@ class Sampler:
 
         The network runs at the size where the samples have its training density
         (:func:`qguide.sensor.density.completion_size`: the frame's own size when the budget's
-        share of the pixels is the training share). With ``completion="auto"`` (the default) the
+        share of the pixels is the training share). A model with a native-resolution network
+        (:attr:`SamplerSpec.native`, :func:`qguide.sensor.models.add_native_network`) completes
+        frames of its training size and density with it instead, for every kind: it runs at 1/r
+        of the frame with every sample in its own channel (:class:`qguide.nets.unet.UNet`'s
+        ``unshuffle``); :attr:`last_network` says which network completed each frame. With ``completion="auto"`` (the default) the
         self-check (:mod:`qguide.sensor.selfcheck`) holds out each fold of the frame's samples in turn,
         completes from the rest with the network and with linear interpolation, and the frame is
         completed with the blend ``w * network + (1 - w) * interpolation`` whose error at the
@@ -1014,14 +1023,18 @@ class Sampler:
         learned = self._network_for(kind, completion=mode)[0] is not None
         self.timings = {"network": 0.0, "check": 0.0}
         out, self.last_choice, self.last_weight, self.last_check = [], [], [], []
+        self.last_network = []
         for i in range(n):
             if not learned:  # interpolation (forced, or a model without networks) at the frame's size
                 out.append(pred.predict(rgb[i:i + 1], sp[i:i + 1])[0])
                 self.last_choice.append("linear" if mode == "linear" else self.spec.predictor)
                 self.last_weight.append(0.0 if mode == "linear" else 1.0)
                 self.last_check.append(None)
+                self.last_network.append(None)
                 continue
-            y, weight, chk = self._complete_one(pred, rgb[i], sp[i], budget, mode)
+            net, size, which = self._completion_net(pred, kind, sp[i], budget)
+            y, weight, chk = self._complete_one(net, rgb[i], sp[i], size, mode)
+            self.last_network.append(which)
             out.append(y)
             self.last_choice.append(choice_name(weight))
             self.last_weight.append(weight)
@@ -1049,9 +1062,8 @@ class Sampler:
             self._nets["__linear__"] = create_predictor("linear")
         return self._nets["__linear__"]
 
-    def _complete_one(self, pred, rgb: np.ndarray, sparse: np.ndarray, budget, mode):
-        """(dense, the network's weight, SelfCheck or None) of one frame with a network."""
-        size = self._completion_size(sparse, budget)
+    def _complete_one(self, pred, rgb: np.ndarray, sparse: np.ndarray, size, mode):
+        """(dense, the network's weight, SelfCheck or None) of one frame with a network at ``size``."""
         interp = _Interpolations()
         t0 = time.perf_counter()
         y_net = self._network_pass(pred, rgb, sparse, size, interp)
@@ -1104,7 +1116,31 @@ class Sampler:
         sp = _as_batch_sparse(sparse, rgb.shape[:3])[0]
         if self._network_for(kind, completion="auto")[0] is None:
             return None
-        return self._check_one(self.predictor(kind, completion="auto"), rgb[0], sp, self._completion_size(sp, budget))
+        net, size, _ = self._completion_net(self.predictor(kind, completion="auto"), kind, sp, budget)
+        return self._check_one(net, rgb[0], sp, size)
+
+    def _completion_net(self, pred, kind: str, sparse: np.ndarray, budget):
+        """(network, size, name) that completes one frame's samples: the model's native network at the
+        frame's size when the frame is its training size and density (:func:`~qguide.sensor.spec.native_matches`),
+        else ``pred`` (the kind's network) at :meth:`_completion_size`."""
+        from qguide.sensor.spec import native_matches
+
+        b = int((sparse > 0).sum()) if budget is None else int(budget)
+        if native_matches(self.spec.native, sparse.shape, b, self.scale_tolerance):
+            return self.native_predictor(), tuple(sparse.shape), "native"
+        return pred, self._completion_size(sparse, budget), self._network_for(kind, completion="auto")[0]
+
+    def native_predictor(self):
+        """The model's native-resolution completion network as a :class:`~qguide.predictors.Predictor`
+        (:attr:`SamplerSpec.native`; it runs with torch under either backend), None when it has none."""
+        if not self.spec.native:
+            return None
+        if "__native__" not in self._nets:
+            from qguide.predictors import create_predictor
+
+            self._nets["__native__"] = create_predictor(self.spec.predictor, checkpoint=self.spec.native["file"],
+                                                        device=self.device, batch_size=self.batch_size)
+        return self._nets["__native__"]
 
     def _completion_size(self, sparse: np.ndarray, budget) -> tuple[int, int]:
         """Where the network completes one frame's samples: :func:`~qguide.sensor.density.completion_size`

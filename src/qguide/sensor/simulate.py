@@ -54,7 +54,8 @@ class SimulationResult:
     rows : list of dict
         ``frame``, ``samples``, ``returns`` (samples with a return), ``completion`` (what
         completed the frame: ``network``, ``linear`` or ``blend``, :attr:`Sampler.last_choice`),
-        ``network_weight`` (the network's weight in it, :attr:`Sampler.last_weight`), one entry
+        ``network_weight`` (the network's weight in it, :attr:`Sampler.last_weight`), ``network``
+        (which network: ``native``, a kind's, or empty for none, :attr:`Sampler.last_network`), one entry
         per metric, ``pattern_ms``, ``complete_ms``, ``fps``, ``checked`` (whether the self-check
         ran on the frame).
     summary : dict
@@ -91,6 +92,8 @@ class SimulationResult:
         line = "completed by " + ", ".join(parts)
         if "blend" in s.get("completions", {}) and "network_weight" in s:
             line += f" (the network's mean weight {s['network_weight']:.2f})"
+        if s.get("native"):
+            line += f"; the network was the model's native-resolution one on {s['native']} of {s['frames']} frames"
         return line
 
 
@@ -281,7 +284,8 @@ def _simulate_frame(sampler, f, budget, kind: str, dt: float, metrics: tuple[str
         extra = {"grid_share": share, "qhat_agreement": agreement}
     t3 = time.perf_counter()
     row = {"frame": f.name, "samples": int(mask.sum()), "returns": int((sparse > 0).sum()),
-           "completion": sampler.last_choice[0], "network_weight": sampler.last_weight[0], **extra}
+           "completion": sampler.last_choice[0], "network_weight": sampler.last_weight[0],
+           "network": (sampler.last_network or [None])[0] or "", **extra}
     for m in metrics:
         row[m] = float(evaluate(m, f.depth, y, dt))
     row.update(pattern_ms=(t1 - t0) * 1e3, complete_ms=(t3 - t2) * 1e3, fps=1.0 / max(t3 - t0 - (t2 - t1), 1e-9),
@@ -297,6 +301,7 @@ def _simulation_summary(rows: list[dict], given: int, skipped: dict[str, int], k
                "budget": rows[0]["samples"], "depth_threshold": dt,
                "completions": {c: sum(r["completion"] == c for r in rows) for c in sorted({r["completion"] for r in rows})},
                "network_weight": float(np.mean([r["network_weight"] for r in rows])),
+               "native": sum(r.get("network") == "native" for r in rows),
                "checked": sum(bool(r.get("checked")) for r in rows)}
     if "grid_share" in rows[0]:  # the pattern check: how much of the sequence kept the model's share
         shares = np.array([r["grid_share"] for r in rows], dtype=np.float64)

@@ -61,6 +61,11 @@ class SamplerSpec:
     translators : dict name -> Path, optional
         The two-pass translators (``rgbd2q``) a learned two-pass kind (``twopass``) needs, by
         name; a model without one has no such kind.
+    native : dict, optional
+        A completion network trained at a camera's own resolution (a U-Net with ``unshuffle``,
+        :class:`qguide.nets.unet.UNet`): ``{"file": Path, "shape": (H, W), "budget": B}``, the
+        frames and sample count it was trained on. :meth:`Sampler.complete` uses it, for every
+        kind, on frames of that size at that density (:func:`native_matches`); empty: none.
     """
 
     rgb2q: Path | None
@@ -78,6 +83,7 @@ class SamplerSpec:
     extra: dict = field(default_factory=dict, compare=False)
     kind_sampling: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
     translators: Mapping[str, Path] = field(default_factory=dict)
+    native: Mapping[str, Any] = field(default_factory=dict)
 
 
 def check_sampling(sampling: Mapping[str, Any] | None) -> dict[str, float]:
@@ -275,3 +281,40 @@ def _run_shape_budget(rundir: Path, lay) -> tuple[tuple[int, int] | None, int | 
         return run.frame_shape(), run.budget()
     except QGuideError:
         return None, None
+
+
+def check_native(entry, folder: Path) -> dict:
+    """The checked ``native_network`` entry of a model folder's ``model.json`` (see
+    :class:`SamplerSpec`): ``{}`` when absent, else ``{"file": Path, "shape": (H, W), "budget": B}``."""
+    where = str(Path(folder) / "model.json")
+    if entry is None:
+        return {}
+    if not isinstance(entry, Mapping) or set(entry) != {"file", "shape", "budget"}:
+        raise ConfigError(f"{where}: native_network must be an object with file, shape and budget, got {entry!r}")
+    rel = str(entry["file"])
+    path = Path(folder) / rel
+    if not rel or "/" in rel or "\\" in rel or not path.is_file():
+        raise ConfigError(f"{path}: the native network listed in model.json is missing")
+    shape, budget = check_train_shape_budget(entry["shape"], entry["budget"], f"{where}: native_network")
+    return {"file": path, "shape": shape, "budget": budget}
+
+
+def native_matches(native: Mapping, shape, budget: int, tolerance: float) -> bool:
+    """Whether a model's native network (``SamplerSpec.native``) completes a frame of ``shape`` with
+    ``budget`` samples: the frame is its training size and the samples its training density, each
+    within a factor ``1 + tolerance`` (the Sampler's ``scale_tolerance``).
+
+    Examples
+    --------
+    >>> nat = {"file": None, "shape": (480, 640), "budget": 3072}
+    >>> native_matches(nat, (480, 640), 3072, 0.25), native_matches(nat, (120, 160), 192, 0.25)
+    (True, False)
+    >>> native_matches(nat, (480, 640), 768, 0.25)  # a quarter of the density
+    False
+    """
+    if not native or budget < 1:
+        return False
+    (h, w), (H, W) = shape, native["shape"]
+    lo, hi = 1.0 / (1.0 + tolerance), 1.0 + tolerance
+    density = (budget / (h * w)) / (native["budget"] / (H * W))
+    return lo <= h / H <= hi and lo <= w / W <= hi and lo <= math.sqrt(density) <= hi

@@ -36,8 +36,8 @@ from typing import Any
 
 from qguide.core.errors import ConfigError
 
-__all__ = ["ENV_PATH", "MAX_FILE_BYTES", "MODELS_DIR", "available_models", "model_dir", "model_info",
-           "package_run", "read_model", "set_card_section", "spec_from_model_dir", "VALIDITY_TITLE"]
+__all__ = ["ENV_PATH", "MAX_FILE_BYTES", "MODELS_DIR", "NATIVE_FILE", "add_native_network", "available_models",
+           "model_dir", "model_info", "package_run", "read_model", "set_card_section", "spec_from_model_dir", "VALIDITY_TITLE"]
 
 #: the folder of the shipped models
 MODELS_DIR = Path(__file__).resolve().parent
@@ -45,6 +45,8 @@ MODELS_DIR = Path(__file__).resolve().parent
 ENV_PATH = "QGUIDE_MODEL_PATH"
 #: the largest file a model folder may hold (keeps the package small)
 MAX_FILE_BYTES = 5 * 1024 * 1024
+#: the file name of a model's native-resolution completion network (:func:`add_native_network`)
+NATIVE_FILE = "recon_native.safetensors"
 FORMAT = "qguide-model"
 VERSION = 1
 
@@ -152,7 +154,7 @@ def model_info(name: str) -> dict:
 def spec_from_model_dir(folder):
     """The :class:`~qguide.sensor.sampler.SamplerSpec` of a model folder."""
     from qguide.sensor.spec import SamplerSpec
-    from qguide.sensor.spec import check_kind_sampling, check_train_shape_budget
+    from qguide.sensor.spec import check_kind_sampling, check_native, check_train_shape_budget
     from qguide.sensor.spec import check_sampling as _check_sampling
 
     from qguide.sensor.verify import verify_model_folder
@@ -173,10 +175,70 @@ def spec_from_model_dir(folder):
                        doc.get("metric"), float(doc.get("qhat_scale", 1.0)), name=str(doc["name"]),
                        source=str(folder), onnx_dir=onnx if (onnx / "onnx.json").is_file() else None,
                        extra={"description": doc.get("description", "")},
-                       kind_sampling=check_kind_sampling(doc.get("kind_sampling")), translators=translators)
+                       kind_sampling=check_kind_sampling(doc.get("kind_sampling")), translators=translators,
+                       native=check_native(doc.get("native_network"), folder))
 
 
 # ------------------------------------------------------------------------- packaging
+def add_native_network(model_folder, checkpoint, shape, budget: int | None = None) -> Path:
+    """Add a completion network trained at a camera's own resolution to a model folder.
+
+    The checkpoint (a depth network of the model's predictor, for example the U-Net with
+    ``unshuffle=4`` that ``scripts/native_completion_study.py`` trains on 640x480 frames) and its
+    sidecar are copied in as :data:`NATIVE_FILE`; ``model.json`` records it as ``native_network``
+    with the frame size and budget it was trained on, and the folder's hashes are rewritten.
+    :meth:`qguide.Sampler.complete` then uses it on frames of that size at that density, for every
+    pattern kind (the self-check still weighs it against interpolation).
+
+    Parameters
+    ----------
+    model_folder : path
+        A model folder (``model.json``); it is changed in place.
+    checkpoint : path
+        ``.safetensors`` with its ``.json`` sidecar.
+    shape : (int, int)
+        (H, W) of the frames it was trained on.
+    budget : int, optional
+        Samples per frame it was trained with; default the sidecar's ``budget``.
+
+    Returns
+    -------
+    Path
+        ``model.json``.
+
+    Raises
+    ------
+    ConfigError
+        Not a model folder, a checkpoint that is not a depth network of the model's predictor,
+        a file over :data:`MAX_FILE_BYTES`, or a bad shape or budget.
+    QGuideError
+        A missing checkpoint or sidecar.
+    """
+    from qguide.core.atomic import read_json, write_json_atomic
+    from qguide.core.checkpoint import read_checkpoint_meta
+    from qguide.sensor.spec import check_train_shape_budget
+    from qguide.sensor.verify import write_model_hashes
+
+    folder, ck = Path(model_folder), Path(checkpoint)
+    doc = read_model(folder)
+    meta = read_checkpoint_meta(ck)  # QGuideError, one line, for a missing or bad sidecar
+    if str(meta.get("model_name", "")).lower() != str(doc["predictor"]).lower():
+        raise ConfigError(f"{ck}: a {meta.get('model_name')!r} network, the model's predictor is {doc['predictor']!r}")
+    size = ck.stat().st_size
+    if size > MAX_FILE_BYTES:
+        raise ConfigError(f"{ck}: {_size_mb(size)}, more than {_size_mb(MAX_FILE_BYTES)} per file of a model")
+    budget = (meta.get("extra") or {}).get("budget") if budget is None else budget
+    shape, budget = check_train_shape_budget(shape, budget, f"{ck}")
+    for src, dst in ((ck, NATIVE_FILE), (Path(str(ck) + ".json"), NATIVE_FILE + ".json")):
+        tmp = folder / f".{dst}.tmp"
+        shutil.copyfile(src, tmp)
+        os.replace(tmp, folder / dst)
+    doc = read_json(folder / "model.json")
+    doc["native_network"] = {"file": NATIVE_FILE, "shape": list(shape), "budget": int(budget)}
+    write_json_atomic(folder / "model.json", doc)
+    return write_model_hashes(folder)
+
+
 def _size_mb(n: int) -> str:
     return f"{n / 1024 / 1024:.2f} MB" if n >= 1024 * 1024 else f"{n / 1024:.1f} kB"
 
