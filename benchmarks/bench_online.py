@@ -178,15 +178,16 @@ def bench(sampler, h, w, budget_fraction, repeats, device: str = "cpu"):
             pat.setdefault(k, []).append(v)
     plain, same = _plain_pattern(sampler, rgb, budget, repeats, mask, device)
     sparse = sampler.sense(depth, mask)
-    model = getattr(sampler.predictor("importance"), "model", None)
-    sampler.complete(rgb, sparse)
+    sampler.complete(rgb, sparse, budget=budget)
+    net = sampler.native_predictor() if sampler.last_network[:1] == ["native"] else sampler.predictor("importance")
+    model = getattr(net, "model", None)
     timer = _NetTimer(model, device) if model is not None else None
     comp: dict[str, list] = {"complete": [], "complete cpu": []}
     for _ in range(repeats):
         if timer is not None:
             timer.total = 0.0
         t, c = time.perf_counter(), time.process_time()
-        sampler.complete(rgb, sparse)
+        sampler.complete(rgb, sparse, budget=budget)
         _sync(device)
         comp["complete"].append(time.perf_counter() - t)
         comp["complete cpu"].append(time.process_time() - c)

@@ -184,15 +184,24 @@ def test_completion_size_keeps_the_training_density():
 
 
 # ------------------------------------------------------------------ the Sampler
-def test_network_at_640x480_and_1pc_sees_the_training_density():
+@pytest.mark.parametrize("native", [True, False], ids=["native network", "160x120 network"])
+def test_network_at_640x480_and_1pc_sees_the_training_density(native):
     """What reaches the network: the frame's own 640x480 grid with its 3072 samples (1%, as at
-    160x120 with 192), not 3072 samples squeezed onto 160x120."""
+    160x120 with 192), not 3072 samples squeezed onto 160x120. The shipped model completes it with
+    its native network (trained at 640x480); a model without one, with the kind's network run at
+    the frame's size."""
+    import dataclasses
+
     s = _indoor(completion="network")
     H0, W0 = s.spec.train_shape
     B0 = s.spec.train_budget
-    real = s.predictor("importance")
+    assert s.spec.native["shape"] == (480, 640) and s.spec.native["budget"] == 3072
+    if not native:
+        s.spec = dataclasses.replace(s.spec, native={})
+    key = "__native__" if native else "importance"
+    real = s.native_predictor() if native else s.predictor("importance")
     spy = _Fake(lambda r, sp: real.predict(r[None], sp[None])[0])
-    s._nets["importance"] = spy
+    s._nets[key] = spy
     rgb, depth = _frame(np.full((480, 640), 2.0))
     mask = s.pattern(rgb, 0.01, "grid")
     assert int(mask.sum()) == 3072
@@ -201,6 +210,9 @@ def test_network_at_640x480_and_1pc_sees_the_training_density():
     assert shape == (1, 480, 640, 3) and sparse.shape == (1, 480, 640)
     assert (sparse > 0).sum() / sparse[0].size == pytest.approx(B0 / (H0 * W0))
     assert dense.shape == (480, 640) and s.last_choice == ["network"]
+    assert s.last_network == ["native" if native else "importance"]
+    if native:
+        return
     # 192 samples on 640x480: the network sees them at 160x120, all of them
     spy.seen.clear()
     mask = s.pattern(rgb, B0, "grid")
