@@ -119,6 +119,7 @@ def _parse(argv):
     ap.add_argument("--model", default="indoor", help="the model whose patterns are completed")
     ap.add_argument("--preset", default="indoor", help="the preset whose train.recon recipe trains the network")
     ap.add_argument("--size", default="cpu", help="the U-Net's size preset (tiny, cpu, paper)")
+    ap.add_argument("--width", type=int, default=None, help="the U-Net's base channels (default: the size's)")
     ap.add_argument("--unshuffle", type=int, default=4, help="r: the network runs at 1/r of the frame")
     ap.add_argument("--epochs", type=int, default=None, help="default: the recipe's")
     ap.add_argument("--budget", type=float, default=0.01, help="samples as a share of the frame's pixels")
@@ -158,7 +159,8 @@ def main(argv=None) -> int:
         run = Run(out / "config", load_config(preset=a.preset), progress=True)
         h, w = train[0].depth.shape
         budget = max(1, int(round(a.budget * h * w)))
-        kwargs = {"size": a.size, "unshuffle": a.unshuffle, "prior": "linear"}
+        kwargs = {"size": a.size, "unshuffle": a.unshuffle, "prior": "linear",
+                  **({"width": a.width} if a.width else {})}
         t0 = time.time()
         best = train_recon("unet", kwargs, train, val, "random", budget, "rmse", a.depth_threshold,
                            run.train_settings("recon", epochs=a.epochs), out / "network")

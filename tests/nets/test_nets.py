@@ -300,3 +300,12 @@ def test_unet_unshuffle_1_is_the_plain_unet():
         sp[0, 0, ::7, ::5] = 2.0
         with torch.no_grad():
             assert forward_padded(s4.eval(), rgb, sp)["depth"].shape == (1, 1, h, w)
+
+
+def test_unet_fold_of_a_channels_last_input_is_pixel_unshuffle():
+    """The channels-last fast path folds exactly as pixel_unshuffle does (the fast kernel against the plain one)."""
+    net = create_model("unet", size="tiny", unshuffle=4)
+    x = torch.rand(2, 6, 32, 48)
+    fast = net.fold(x.contiguous(memory_format=torch.channels_last))
+    assert fast.is_contiguous(memory_format=torch.channels_last)
+    assert torch.equal(fast, torch.nn.functional.pixel_unshuffle(x, 4)) and torch.equal(net.fold(x), fast)
