@@ -1020,7 +1020,8 @@ class Sampler:
         n, h, w = rgb.shape[:3]
         sp = _as_batch_sparse(sparse, (n, h, w))
         pred = self.predictor(kind, completion=mode)
-        learned = self._network_for(kind, completion=mode)[0] is not None
+        name = self._network_for(kind, completion=mode)[0]
+        learned = name is not None
         self.timings = {"network": 0.0, "check": 0.0}
         out, self.last_choice, self.last_weight, self.last_check = [], [], [], []
         self.last_network = []
@@ -1032,7 +1033,7 @@ class Sampler:
                 self.last_check.append(None)
                 self.last_network.append(None)
                 continue
-            net, size, which = self._completion_net(pred, kind, sp[i], budget)
+            net, size, which = self._completion_net(pred, name, sp[i], budget)
             y, weight, chk = self._complete_one(net, rgb[i], sp[i], size, mode)
             self.last_network.append(which)
             out.append(y)
@@ -1114,21 +1115,22 @@ class Sampler:
         if not single:
             raise DataError(f"check takes one (H, W, 3) frame, got shape {rgb.shape}")
         sp = _as_batch_sparse(sparse, rgb.shape[:3])[0]
-        if self._network_for(kind, completion="auto")[0] is None:
+        name = self._network_for(kind, completion="auto")[0]
+        if name is None:
             return None
-        net, size, _ = self._completion_net(self.predictor(kind, completion="auto"), kind, sp, budget)
+        net, size, _ = self._completion_net(self.predictor(kind, completion="auto"), name, sp, budget)
         return self._check_one(net, rgb[0], sp, size)
 
-    def _completion_net(self, pred, kind: str, sparse: np.ndarray, budget):
+    def _completion_net(self, pred, name: str, sparse: np.ndarray, budget):
         """(network, size, name) that completes one frame's samples: the model's native network at the
         frame's size when the frame is its training size and density (:func:`~qguide.sensor.spec.native_matches`),
-        else ``pred`` (the kind's network) at :meth:`_completion_size`."""
+        else ``pred`` (the network of kind ``name``) at :meth:`_completion_size`."""
         from qguide.sensor.spec import native_matches
 
         b = int((sparse > 0).sum()) if budget is None else int(budget)
         if native_matches(self.spec.native, sparse.shape, b, self.scale_tolerance):
             return self.native_predictor(), tuple(sparse.shape), "native"
-        return pred, self._completion_size(sparse, budget), self._network_for(kind, completion="auto")[0]
+        return pred, self._completion_size(sparse, b), name
 
     def native_predictor(self):
         """The model's native-resolution completion network as a :class:`~qguide.predictors.Predictor`

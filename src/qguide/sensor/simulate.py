@@ -285,7 +285,7 @@ def _simulate_frame(sampler, f, budget, kind: str, dt: float, metrics: tuple[str
     t3 = time.perf_counter()
     row = {"frame": f.name, "samples": int(mask.sum()), "returns": int((sparse > 0).sum()),
            "completion": sampler.last_choice[0], "network_weight": sampler.last_weight[0],
-           "network": (sampler.last_network or [None])[0] or "", **extra}
+           "network": sampler.last_network[0] or "", **extra}
     for m in metrics:
         row[m] = float(evaluate(m, f.depth, y, dt))
     row.update(pattern_ms=(t1 - t0) * 1e3, complete_ms=(t3 - t2) * 1e3, fps=1.0 / max(t3 - t0 - (t2 - t1), 1e-9),

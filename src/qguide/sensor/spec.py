@@ -65,7 +65,8 @@ class SamplerSpec:
         A completion network trained at a camera's own resolution (a U-Net with ``unshuffle``,
         :class:`qguide.nets.unet.UNet`): ``{"file": Path, "shape": (H, W), "budget": B}``, the
         frames and sample count it was trained on. :meth:`Sampler.complete` uses it, for every
-        kind, on frames of that size at that density (:func:`native_matches`); empty: none.
+        kind, on frames of that size at that density (:func:`native_matches`); empty: none
+        (``model.json``'s ``native_network``, checked by :func:`qguide.sensor.models.spec_from_model_dir`).
     """
 
     rgb2q: Path | None
@@ -283,22 +284,6 @@ def _run_shape_budget(rundir: Path, lay) -> tuple[tuple[int, int] | None, int | 
         return None, None
 
 
-def check_native(entry, folder: Path) -> dict:
-    """The checked ``native_network`` entry of a model folder's ``model.json`` (see
-    :class:`SamplerSpec`): ``{}`` when absent, else ``{"file": Path, "shape": (H, W), "budget": B}``."""
-    where = str(Path(folder) / "model.json")
-    if entry is None:
-        return {}
-    if not isinstance(entry, Mapping) or set(entry) != {"file", "shape", "budget"}:
-        raise ConfigError(f"{where}: native_network must be an object with file, shape and budget, got {entry!r}")
-    rel = str(entry["file"])
-    path = Path(folder) / rel
-    if not rel or "/" in rel or "\\" in rel or not path.is_file():
-        raise ConfigError(f"{path}: the native network listed in model.json is missing")
-    shape, budget = check_train_shape_budget(entry["shape"], entry["budget"], f"{where}: native_network")
-    return {"file": path, "shape": shape, "budget": budget}
-
-
 def native_matches(native: Mapping, shape, budget: int, tolerance: float) -> bool:
     """Whether a model's native network (``SamplerSpec.native``) completes a frame of ``shape`` with
     ``budget`` samples: the frame is its training size and the samples its training density, each
@@ -312,9 +297,11 @@ def native_matches(native: Mapping, shape, budget: int, tolerance: float) -> boo
     >>> native_matches(nat, (480, 640), 768, 0.25)  # a quarter of the density
     False
     """
+    from qguide.sensor.density import density_factor
+
     if not native or budget < 1:
         return False
     (h, w), (H, W) = shape, native["shape"]
     lo, hi = 1.0 / (1.0 + tolerance), 1.0 + tolerance
-    density = (budget / (h * w)) / (native["budget"] / (H * W))
-    return lo <= h / H <= hi and lo <= w / W <= hi and lo <= math.sqrt(density) <= hi
+    return lo <= h / H <= hi and lo <= w / W <= hi and \
+        lo <= density_factor(shape, budget, native["shape"], native["budget"]) <= hi

@@ -151,10 +151,24 @@ def model_info(name: str) -> dict:
     return read_model(model_dir(name))
 
 
+def _native_entry(folder: Path, entry) -> dict:
+    """``model.json``'s ``native_network`` as ``SamplerSpec.native``: ``{}`` when absent, else
+    ``{"file": Path, "shape": (H, W), "budget": B}`` (:func:`add_native_network`)."""
+    from qguide.sensor.spec import check_train_shape_budget
+
+    if entry is None:
+        return {}
+    where = f"{folder / 'model.json'}: native_network"
+    if not isinstance(entry, dict) or set(entry) != {"file", "shape", "budget"}:
+        raise ConfigError(f"{where} must be an object with file, shape and budget, got {entry!r}")
+    shape, budget = check_train_shape_budget(entry["shape"], entry["budget"], where)
+    return {"file": _file_in(folder, entry["file"], "native network"), "shape": shape, "budget": budget}
+
+
 def spec_from_model_dir(folder):
     """The :class:`~qguide.sensor.sampler.SamplerSpec` of a model folder."""
     from qguide.sensor.spec import SamplerSpec
-    from qguide.sensor.spec import check_kind_sampling, check_native, check_train_shape_budget
+    from qguide.sensor.spec import check_kind_sampling, check_train_shape_budget
     from qguide.sensor.spec import check_sampling as _check_sampling
 
     from qguide.sensor.verify import verify_model_folder
@@ -176,7 +190,7 @@ def spec_from_model_dir(folder):
                        source=str(folder), onnx_dir=onnx if (onnx / "onnx.json").is_file() else None,
                        extra={"description": doc.get("description", "")},
                        kind_sampling=check_kind_sampling(doc.get("kind_sampling")), translators=translators,
-                       native=check_native(doc.get("native_network"), folder))
+                       native=_native_entry(folder, doc.get("native_network")))
 
 
 # ------------------------------------------------------------------------- packaging
@@ -214,8 +228,8 @@ def add_native_network(model_folder, checkpoint, shape, budget: int | None = Non
     QGuideError
         A missing checkpoint or sidecar.
     """
-    from qguide.core.atomic import read_json, write_json_atomic
-    from qguide.core.checkpoint import read_checkpoint_meta
+    from qguide.core.atomic import atomic_path, read_json, write_json_atomic
+    from qguide.core.checkpoint import read_checkpoint_meta, sidecar_path
     from qguide.sensor.spec import check_train_shape_budget
     from qguide.sensor.verify import write_model_hashes
 
@@ -229,10 +243,9 @@ def add_native_network(model_folder, checkpoint, shape, budget: int | None = Non
         raise ConfigError(f"{ck}: {_size_mb(size)}, more than {_size_mb(MAX_FILE_BYTES)} per file of a model")
     budget = (meta.get("extra") or {}).get("budget") if budget is None else budget
     shape, budget = check_train_shape_budget(shape, budget, f"{ck}")
-    for src, dst in ((ck, NATIVE_FILE), (Path(str(ck) + ".json"), NATIVE_FILE + ".json")):
-        tmp = folder / f".{dst}.tmp"
-        shutil.copyfile(src, tmp)
-        os.replace(tmp, folder / dst)
+    for src, dst in ((ck, folder / NATIVE_FILE), (sidecar_path(ck), sidecar_path(folder / NATIVE_FILE))):
+        with atomic_path(dst) as tmp:
+            shutil.copyfile(src, tmp)
     doc = read_json(folder / "model.json")
     doc["native_network"] = {"file": NATIVE_FILE, "shape": list(shape), "budget": int(budget)}
     write_json_atomic(folder / "model.json", doc)
